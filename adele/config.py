@@ -1,0 +1,312 @@
+"""Typed configuration: YAML files in ``configs/`` -> nested dataclasses, with ``section.key=value``
+overrides from the command line.
+
+Sections: ``data``, ``model``, ``grid``, ``render``, ``train``, ``eval``. Defaults are the paper's
+hyperparameters (ADELE, Appendix A) so that ``configs/*.yaml`` only state what differs.
+Unknown keys fail with the closest valid key suggested (:class:`ConfigError`).
+A YAML file may say ``base: other.yaml`` (path relative to itself) to inherit from another file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import os
+import typing
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """Bad configuration key or value; the message names the key (and the file when known)."""
+
+
+@dataclass
+class DataConfig:
+    format: str = "synthetic"  # synthetic | blender | neus | colmap
+    path: Optional[str] = None  # dataset root (None for synthetic: generated into the run directory)
+    downscale: float = 1.0  # image downscale factor (2 = half resolution); intrinsics scaled consistently
+    background: str = "white"  # white | black | random (Blender RGBA compositing and render background)
+    use_masks: bool = True
+    max_train_views: Optional[int] = None  # subsample training views (CPU-sized runs)
+    max_test_views: Optional[int] = None
+    test_every: int = 8  # neus/colmap formats: every k-th view is held out (0 = none)
+    normalize: bool = True  # recentre/rescale scene (optical-axis intersection; nearest camera at 1)
+    # synthetic (embedded demo scene)
+    synthetic_views: int = 24
+    synthetic_test_views: int = 4
+    synthetic_width: int = 96
+    synthetic_height: int = 96
+    synthetic_seed: int = 0
+    synthetic_gt_points: int = 200_000
+
+
+@dataclass
+class ModelConfig:
+    backend: str = "torch"  # hash grid back end: torch | warp
+    bound: float = 0.6  # hash grid domain [-bound, bound]^3 (ROI)
+    n_levels: int = 16
+    n_features_per_level: int = 2
+    log2_hashmap_size: int = 19
+    base_resolution: int = 32
+    max_resolution: int = 2048
+    sdf_hidden: int = 64
+    sdf_layers: int = 1
+    geo_feat_dim: int = 15
+    include_xyz: bool = True
+    sphere_radius: float = 0.5
+    color_hidden: int = 64
+    color_layers: int = 2
+    sh_degree: int = 4  # spherical-harmonics encoding of the normal
+    view_sh_degree: int = 4  # encoding of the view direction
+    normals: str = "analytic"  # analytic | fd
+    fd_eps: float = 1e-3
+    inv_variance_init: float = 0.3  # NeuS: s = exp(10 * variance)
+    offset_sigma_init: float = 50.0  # depth-offset sampling sharpness sigma (learnable)
+    residual_sdf: bool = False
+    lambda_res: float = 0.1
+
+
+@dataclass
+class GridConfig:
+    n_init: int = 250_000
+    roi: str = "sphere"  # sphere | cube
+    radius: float = 0.6
+    cage_points: int = 2000  # fixed outer layer, sdf forced positive
+    backend: str = "scipy"  # scipy | tetgen | auto
+    rebuild_every: int = 100
+    background_rebuild: bool = False
+    densify: bool = True
+    densify_start: int = 2000
+    densify_every: int = 200
+    densify_until: int = 4500
+    densify_fraction: float = 0.5
+    max_points: int = 1_000_000
+    grad_ema_decay: float = 0.9
+    prune: bool = True
+    prune_start: int = 2000
+    prune_every: int = 500
+    lr: float = 1e-4  # learning rate of the grid vertex positions
+    seed: int = 0
+
+
+@dataclass
+class RenderConfig:
+    mesh: bool = True  # mesh-based rendering branch (ablation: False = volumetric only + final MT)
+    offset_sampling: bool = True  # ablation: False = N = 1 at the surface
+    offset_samples_min: int = 1
+    offset_samples_max: int = 3
+    antialias: bool = True
+    near: float = 0.05
+    far: float = 10.0
+    # volumetric (NeuS) branch
+    volumetric: bool = True  # ablation "no hybrid" sets False (mesh only)
+    occ_resolution: int = 128
+    occ_update_every: int = 16
+    occ_threshold: float = 0.01
+    max_samples_per_ray: int = 1280
+    step_size: Optional[float] = None  # None: ROI diameter * sqrt(3) / 1024
+    rays_init: int = 256
+    rays_max: int = 8192
+    rays_min: int = 64
+    target_samples: int = 262_144
+    cos_anneal_end: int = 0  # NeuS cosine annealing end iteration (0 = off)
+
+
+@dataclass
+class TrainConfig:
+    iterations: int = 4500
+    joint_iterations: int = 3000  # volumetric + mesh; then mesh only
+    anneal_start: int = 1000
+    anneal_end: int = 3000
+    lambda_mesh_start: float = 0.5
+    lambda_mesh_end: float = 1.0
+    lambda_vol_start: float = 0.5
+    lambda_vol_end: float = 0.0
+    batch_images: int = 4
+    grad_accum: int = 4
+    lr: float = 1e-2  # everything except grid positions
+    lr_inv_variance: Optional[float] = None  # None: same as lr
+    lr_offset_sigma: Optional[float] = None
+    betas: tuple = (0.9, 0.99)
+    weight_decay: float = 0.01
+    lambda_photo: float = 10.0
+    lambda_mask: float = 1.0
+    lambda_eik: float = 0.1
+    lambda_fairness: float = 0.0  # App. D triangle fairness (paper: 0.01 when used)
+    seed: int = 0
+    deterministic: bool = False
+    checkpoint_every: int = 500
+    preview_every: int = 500
+    log_every: int = 50
+    eval_every: int = 0  # 0: only at the end
+
+
+@dataclass
+class EvalConfig:
+    chamfer_samples: int = 200_000
+    fscore_threshold: float = 0.01  # normalised scene units (object radius ~0.5)
+    visibility_filter: bool = False  # App. C: drop triangles seen in <= 1 view
+    cull_unseen: bool = False  # ORB-style: drop triangles seen in no view
+    albedo_directions: int = 32
+    render_scale: float = 1.0
+
+
+@dataclass
+class Config:
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    grid: GridConfig = field(default_factory=GridConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    name: str = "adele"
+
+
+SECTIONS = ("data", "model", "grid", "render", "train", "eval")
+
+
+def _suggest(key: str, options) -> str:
+    close = difflib.get_close_matches(key, list(options), n=1, cutoff=0.5)
+    return f"; did you mean {close[0]!r}?" if close else f"; valid keys: {', '.join(sorted(options))}"
+
+
+def _coerce(value: Any, typ, where: str):
+    """Convert ``value`` (YAML scalar or CLI string) to the dataclass field type ``typ``."""
+    origin = typing.get_origin(typ)
+    args = typing.get_args(typ)
+    if origin is typing.Union:  # Optional[T]
+        if value is None or (isinstance(value, str) and value.lower() in ("none", "null", "~")):
+            return None
+        inner = [a for a in args if a is not type(None)][0]
+        return _coerce(value, inner, where)
+    if typ is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "1", "yes", "on"):
+            return True
+        if isinstance(value, str) and value.lower() in ("false", "0", "no", "off"):
+            return False
+        if isinstance(value, int) and value in (0, 1):
+            return bool(value)
+        raise ConfigError(f"{where}: expected true/false, got {value!r}")
+    if typ is int:
+        if isinstance(value, bool):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        try:
+            f = float(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}") from None
+        if f != int(f):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return int(f)
+    if typ is float:
+        try:
+            return float(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{where}: expected a number, got {value!r}") from None
+    if typ is str:
+        if not isinstance(value, (str, int, float)):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return str(value)
+    if typ is tuple or origin is tuple:
+        if isinstance(value, str):
+            value = yaml.safe_load(value)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        return tuple(float(v) for v in value)
+    return value
+
+
+def _field_types(cls):
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
+
+
+def apply_dict(cfg: Config, d: dict, source: str = "<dict>") -> Config:
+    """Merge nested dict ``d`` into ``cfg`` in place, validating keys and types."""
+    if not isinstance(d, dict):
+        raise ConfigError(f"{source}: top level must be a mapping, got {type(d).__name__}")
+    top = _field_types(Config)
+    for sec, val in d.items():
+        if sec == "base":
+            continue
+        if sec not in top:
+            raise ConfigError(f"{source}: unknown config section {sec!r}{_suggest(sec, top)}")
+        if sec not in SECTIONS:
+            setattr(cfg, sec, _coerce(val, top[sec], f"{source}: {sec}"))
+            continue
+        if val is None:
+            continue
+        if not isinstance(val, dict):
+            raise ConfigError(f"{source}: section {sec!r} must be a mapping")
+        obj = getattr(cfg, sec)
+        types = _field_types(type(obj))
+        for k, v in val.items():
+            if k not in types:
+                raise ConfigError(f"{source}: unknown key {sec}.{k}{_suggest(k, types)}")
+            setattr(obj, k, _coerce(v, types[k], f"{source}: {sec}.{k}"))
+    return cfg
+
+
+def load_yaml(path: str, cfg: Optional[Config] = None, _seen=None) -> Config:
+    """Load YAML ``path`` (following ``base:`` inheritance) on top of ``cfg`` (default: paper defaults)."""
+    cfg = cfg if cfg is not None else Config()
+    _seen = _seen or set()
+    path = os.path.abspath(path)
+    if path in _seen:
+        raise ConfigError(f"{path}: circular 'base:' inheritance")
+    _seen.add(path)
+    if not os.path.isfile(path):
+        raise ConfigError(f"config file not found: {path}")
+    with open(path) as f:
+        try:
+            d = yaml.safe_load(f) or {}
+        except yaml.YAMLError as e:
+            raise ConfigError(f"{path}: invalid YAML: {e}") from None
+    if isinstance(d, dict) and d.get("base"):
+        load_yaml(os.path.join(os.path.dirname(path), d["base"]), cfg, _seen)
+    return apply_dict(cfg, d, source=path)
+
+
+def apply_overrides(cfg: Config, overrides) -> Config:
+    """Apply CLI overrides ``["section.key=value", ...]`` (values parsed as YAML scalars)."""
+    for item in overrides or []:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r}: expected section.key=value")
+        key, raw = item.split("=", 1)
+        parts = key.strip().split(".")
+        if len(parts) == 1 and parts[0] == "name":
+            cfg.name = raw
+            continue
+        if len(parts) != 2:
+            raise ConfigError(f"override {item!r}: expected section.key=value (e.g. train.iterations=100)")
+        sec, k = parts
+        try:
+            val = yaml.safe_load(raw) if raw.strip() != "" else ""
+        except yaml.YAMLError:
+            val = raw
+        apply_dict(cfg, {sec: {k: val}}, source=f"override {item!r}")
+    return cfg
+
+
+def load_config(path: Optional[str] = None, overrides=None) -> Config:
+    """Paper defaults <- YAML file (optional) <- CLI overrides."""
+    cfg = load_yaml(path) if path else Config()
+    return apply_overrides(cfg, overrides)
+
+
+def to_dict(cfg: Config) -> dict:
+    d = dataclasses.asdict(cfg)
+    d["train"]["betas"] = list(cfg.train.betas)
+    return d
+
+
+def save_config(cfg: Config, path: str) -> None:
+    """Write the resolved config as YAML (loadable again with :func:`load_yaml`)."""
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        yaml.safe_dump(to_dict(cfg), f, sort_keys=False)
+    os.replace(tmp, path)
