@@ -1,0 +1,171 @@
+"""Mesh-quality report and visibility-based triangle filtering.
+
+- :func:`mesh_report`: watertight (every undirected edge in exactly two faces, opposite directions),
+  edge/vertex manifoldness, triangle / vertex counts, connected components, Euler characteristic,
+  interior-angle histogram (degrees) and degenerate-face count.
+- :func:`triangle_view_counts`: in how many views every triangle is visible, from the rasterizer's
+  triangle ids (``rast[..., 3] = id + 1``, docs/conventions.md) at ``scale`` x the view resolution.
+- :func:`visibility_filter` (ADELE App. C): render every training view at 2x resolution, a triangle is
+  *observed* when seen in more than one view; remove every vertex whose incident triangles are all
+  unobserved (with the faces using it).
+- :func:`cull_unseen` (Stanford-ORB style): drop triangles seen in no view.
+
+Mesh arrays: ``verts`` [V,3] float, ``faces`` [F,3] int (numpy or torch).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+
+def _np_mesh(verts, faces):
+    v = verts.detach().cpu().numpy() if isinstance(verts, torch.Tensor) else np.asarray(verts)
+    f = faces.detach().cpu().numpy() if isinstance(faces, torch.Tensor) else np.asarray(faces)
+    return v.astype(np.float64), f.astype(np.int64).reshape(-1, 3)
+
+
+def face_angles(verts, faces) -> np.ndarray:
+    """Interior angles [F,3] in degrees (angle k at corner k)."""
+    v, f = _np_mesh(verts, faces)
+    p = v[f]
+    out = np.zeros((len(f), 3))
+    for k in range(3):
+        a = p[:, (k + 1) % 3] - p[:, k]
+        b = p[:, (k + 2) % 3] - p[:, k]
+        den = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
+        cos = np.where(den > 0, (a * b).sum(1) / np.maximum(den, 1e-300), 1.0)
+        out[:, k] = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    return out
+
+
+def _components(n_nodes: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    g = coo_matrix((np.ones(len(a)), (a, b)), shape=(n_nodes, n_nodes))
+    return connected_components(g, directed=False)[1]
+
+
+def edge_stats(faces):
+    """(undirected edge keys [E,2], use count [E], directed-duplicate flag [E]) of a face array."""
+    _, f = _np_mesh(np.zeros((0, 3)), faces)
+    d = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], 0)
+    u = np.sort(d, axis=1)
+    keys, inv, counts = np.unique(u, axis=0, return_inverse=True, return_counts=True)
+    # directed uses: an edge used twice must be used once in each direction
+    fwd = (d[:, 0] < d[:, 1]).astype(np.int64)
+    nfwd = np.bincount(inv.ravel(), weights=fwd, minlength=len(keys))
+    bad_dir = (counts == 2) & (nfwd != 1)
+    return keys, counts, bad_dir
+
+
+def mesh_report(verts, faces, angle_bins: int = 18) -> dict:
+    """Quality report of a triangle mesh (JSON-serialisable dict)."""
+    v, f = _np_mesh(verts, faces)
+    rep = {"num_vertices": int(len(v)), "num_faces": int(len(f))}
+    if len(f) == 0:
+        rep.update(watertight=False, edge_manifold=False, vertex_manifold=False, consistently_oriented=False,
+                   num_components=0, euler_characteristic=int(len(v)), boundary_edges=0,
+                   nonmanifold_edges=0, degenerate_faces=0, angle_hist_deg={"edges": [], "counts": []})
+        return rep
+    keys, counts, bad_dir = edge_stats(f)
+    boundary = int((counts == 1).sum())
+    nonman = int((counts > 2).sum())
+    edge_manifold = nonman == 0
+    oriented = bool(edge_manifold and not bad_dir.any())
+    # vertex manifoldness: the link of every used vertex must be one connected fan
+    corner_v = f.reshape(-1)
+    a_nb = np.roll(f, -1, axis=1).reshape(-1)
+    b_nb = np.roll(f, -2, axis=1).reshape(-1)
+    nv = len(v)
+    node_a = corner_v * nv + a_nb
+    node_b = corner_v * nv + b_nb
+    nodes, inv = np.unique(np.concatenate([node_a, node_b]), return_inverse=True)
+    comp = _components(len(nodes), inv[: len(node_a)], inv[len(node_a):])
+    owner = nodes // nv
+    per_vertex = np.unique(np.stack([owner, comp], 1), axis=0)[:, 0]
+    fans = np.bincount(per_vertex, minlength=nv)
+    vertex_manifold = bool(edge_manifold and (fans[np.unique(corner_v)] == 1).all())
+    # connected components over faces via shared vertices
+    fc = _components(nv, np.concatenate([f[:, 0], f[:, 1]]), np.concatenate([f[:, 1], f[:, 2]]))
+    ncomp = int(len(np.unique(fc[np.unique(corner_v)])))
+    ang = face_angles(v, f)
+    area2 = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    hist, edges = np.histogram(ang.ravel(), bins=angle_bins, range=(0.0, 180.0))
+    used = len(np.unique(corner_v))
+    rep.update(
+        watertight=bool(boundary == 0 and oriented),
+        edge_manifold=bool(edge_manifold),
+        vertex_manifold=vertex_manifold,
+        consistently_oriented=oriented,
+        boundary_edges=boundary,
+        nonmanifold_edges=nonman,
+        num_components=ncomp,
+        num_used_vertices=int(used),
+        euler_characteristic=int(used - len(keys) + len(f)),
+        degenerate_faces=int((area2 <= 1e-14).sum()),
+        min_angle_deg=float(ang.min()),
+        max_angle_deg=float(ang.max()),
+        mean_abs_dev_from_60_deg=float(np.abs(ang - 60.0).mean()),
+        angle_hist_deg={"edges": [float(x) for x in edges], "counts": [int(x) for x in hist]},
+    )
+    return rep
+
+
+# --------------------------------------------------------------------------------- visibility
+
+
+@torch.no_grad()
+def triangle_view_counts(verts, faces, cameras, scale: float = 2.0, device="cpu", batch: int = 1) -> np.ndarray:
+    """Number of views [F] (int64) in which each triangle covers at least one pixel centre.
+
+    ``cameras``: :class:`adele.cameras.Cameras`; rendered at ``scale`` x their resolution with the
+    adele rasterizer (``adele.kernels.rasterize``)."""
+    from adele.kernels.rasterize import rasterize
+
+    dev = torch.device(device)
+    v = torch.as_tensor(np.asarray(_np_mesh(verts, faces)[0]), dtype=torch.float32, device=dev)
+    f = torch.as_tensor(_np_mesh(verts, faces)[1], dtype=torch.int32, device=dev).contiguous()
+    F = f.shape[0]
+    counts = torch.zeros(F, dtype=torch.int64, device=dev)
+    if F == 0:
+        return counts.cpu().numpy()
+    cams = cameras.scaled(scale) if scale != 1.0 else cameras
+    cams = cams.to(dev)
+    for s in range(0, len(cams), batch):
+        sub = cams[list(range(s, min(s + batch, len(cams))))]
+        pos = sub.world_to_clip(v)
+        rast, _ = rasterize(None, pos, f, (sub.height, sub.width))
+        ids = rast[..., 3].round().long()  # id + 1, 0 = empty
+        for b in range(ids.shape[0]):
+            seen = torch.unique(ids[b])
+            seen = seen[seen > 0] - 1
+            counts[seen] += 1
+    return counts.cpu().numpy()
+
+
+def remove_faces(verts, faces, keep_face: np.ndarray):
+    """Keep faces where ``keep_face`` [F] is True and drop unreferenced vertices; returns (v, f)."""
+    v, f = _np_mesh(verts, faces)
+    f = f[np.asarray(keep_face, dtype=bool)]
+    used = np.unique(f.reshape(-1))
+    remap = np.full(len(v), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    return v[used], remap[f]
+
+
+def visibility_filter(verts, faces, view_counts: np.ndarray, min_views: int = 2):
+    """App. C: triangles seen in < ``min_views`` views are unobserved; delete vertices whose incident
+    triangles are all unobserved (and every face touching them). Returns (verts, faces)."""
+    v, f = _np_mesh(verts, faces)
+    observed = np.asarray(view_counts) >= min_views
+    vert_obs = np.zeros(len(v), bool)
+    vert_obs[f[observed].reshape(-1)] = True
+    keep = vert_obs[f].all(1)
+    return remove_faces(v, f, keep)
+
+
+def cull_unseen(verts, faces, view_counts: np.ndarray):
+    """Stanford-ORB culling: remove triangles seen in no view. Returns (verts, faces)."""
+    return remove_faces(verts, faces, np.asarray(view_counts) > 0)

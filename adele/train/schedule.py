@@ -1,0 +1,98 @@
+"""Training schedule (ADELE App. A): hybrid loss weights, offset-sample counts and grid events.
+
+All iteration numbers come from the config (``train.*``, ``grid.*``, ``render.*``); iterations are
+0-based and an event "at iteration i" runs after the optimiser step of iteration i.
+
+Hybrid weights: lambda_mesh = 0.5 and lambda_vol = 0.5 until ``anneal_start``, then linear to 1.0 / 0.0
+at ``anneal_end``; from ``joint_iterations`` on only the mesh branch trains. Ablations:
+``render.volumetric = False`` -> (1, 0) always (mesh only, "no hybrid"); ``render.mesh = False`` ->
+(0, 1) always (volumetric only, a mesh is extracted by marching tets at the end).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def _lerp(a: float, b: float, t: float) -> float:
+    return a + (b - a) * min(max(t, 0.0), 1.0)
+
+
+@dataclass
+class Schedule:
+    cfg: object  # adele.config.Config
+
+    # ----------------------------------------------------------------------------- loss weights
+    def weights(self, it: int):
+        """(lambda_mesh, lambda_vol) at iteration ``it``."""
+        r, t = self.cfg.render, self.cfg.train
+        if not r.mesh:
+            return 0.0, 1.0
+        if not r.volumetric:
+            return 1.0, 0.0
+        if it >= t.joint_iterations:
+            return float(t.lambda_mesh_end), 0.0
+        span = max(t.anneal_end - t.anneal_start, 1)
+        a = (it - t.anneal_start) / span
+        lm = _lerp(t.lambda_mesh_start, t.lambda_mesh_end, a)
+        lv = _lerp(t.lambda_vol_start, t.lambda_vol_end, a)
+        return float(lm), float(lv)
+
+    def volumetric_active(self, it: int) -> bool:
+        return self.weights(it)[1] > 0
+
+    def mesh_active(self, it: int) -> bool:
+        return self.weights(it)[0] > 0
+
+    # ----------------------------------------------------------------------------- offset samples
+    def offset_samples(self, rng: np.random.Generator) -> int:
+        """N ~ U{min..max} per batch (paper: 1..3); 1 when offset sampling is ablated."""
+        r = self.cfg.render
+        if not r.offset_sampling:
+            return 1
+        lo, hi = int(r.offset_samples_min), int(r.offset_samples_max)
+        if hi <= lo:
+            return max(lo, 1)
+        return int(rng.integers(lo, hi + 1))
+
+    # ----------------------------------------------------------------------------- grid events
+    def _every(self, it: int, start: int, every: int, until: int | None = None) -> bool:
+        if every <= 0 or it < start:
+            return False
+        if until is not None and it >= until:
+            return False
+        return (it - start) % every == 0
+
+    def densify(self, it: int) -> bool:
+        g = self.cfg.grid
+        if not g.densify or not self.cfg.render.mesh:
+            return False
+        return self._every(it, g.densify_start, g.densify_every, g.densify_until)
+
+    def prune(self, it: int) -> bool:
+        g = self.cfg.grid
+        if not g.prune or not self.cfg.render.mesh:
+            return False
+        return self._every(it, g.prune_start, g.prune_every)
+
+    def rebuild(self, it: int) -> bool:
+        """Delaunay re-triangulation of the moved grid points (not needed in the same iteration as a
+        densify/prune, which rebuild anyway)."""
+        g = self.cfg.grid
+        if g.rebuild_every <= 0 or it == 0 or not self.cfg.render.mesh:
+            return False
+        return (it % g.rebuild_every) == 0 and not self.densify(it) and not self.prune(it)
+
+    def checkpoint(self, it: int) -> bool:
+        e = self.cfg.train.checkpoint_every
+        return e > 0 and it > 0 and it % e == 0
+
+    def preview(self, it: int) -> bool:
+        e = self.cfg.train.preview_every
+        return e > 0 and it % e == 0
+
+    def log(self, it: int) -> bool:
+        e = self.cfg.train.log_every
+        return e > 0 and it % e == 0
