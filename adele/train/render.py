@@ -1,0 +1,175 @@
+"""The mesh-branch renderer shared by the trainer and the evaluation (ADELE §3.3-3.4, App. A).
+
+Given a triangle mesh (marching-tets output), cameras and a shading function it renders, per view:
+
+1. clip coordinates of all mesh vertices for all views (``Cameras.world_to_clip``),
+2. rasterization (``adele.kernels.rasterize``), one layer, pixel centres (docs/conventions.md),
+3. interpolation of world position and area-weighted vertex normals (``adele.kernels.interpolate``),
+4. depth-offset sampling: N points per covered pixel around the surface along the pixel ray, with
+   weights T_{i+1} - T_i (``adele.kernels.offset_sampling``); N = 1 puts the single sample on the
+   surface,
+5. shading of every sample by ``shade_fn(x, view_dir, normal)`` and blending C = sum_i w_i c_i,
+6. compositing over the background and antialiasing colour + coverage together
+   (``adele.kernels.antialias``), which gives the silhouette gradients of the mask loss.
+
+Everything stays on the device of the mesh; the only host syncs are the ones inside the kernels
+(variable-size outputs) and ``nonzero`` on the coverage.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Optional
+
+import torch
+
+from adele.cameras import Cameras, pixel_centers
+
+ShadeFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def _nullctx(_name):
+    import contextlib
+
+    return contextlib.nullcontext()
+
+
+def face_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """Unnormalised face normals cross(v1 - v0, v2 - v0) [F,3] (length = 2 * area; outward for MT
+    meshes, docs/conventions.md)."""
+    f = faces.long()
+    v0, v1, v2 = verts[f[:, 0]], verts[f[:, 1]], verts[f[:, 2]]
+    return torch.linalg.cross(v1 - v0, v2 - v0)
+
+
+def vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """Area-weighted unit vertex normals [K,3] (differentiable; isolated vertices get zero)."""
+    fn = face_normals(verts, faces)
+    f = faces.long()
+    vn = torch.zeros_like(verts)
+    for k in range(3):
+        vn = vn.index_add(0, f[:, k], fn)
+    return vn / vn.norm(dim=-1, keepdim=True).clamp_min(1e-20)
+
+
+def pixel_ray_dirs(cams: Cameras) -> torch.Tensor:
+    """Unit world ray directions of every pixel centre [B,H,W,3] (docs/conventions.md)."""
+    dev = cams.c2w.device
+    uv = pixel_centers(cams.height, cams.width, device=dev)  # [H,W,2]
+    ones = torch.ones_like(uv[..., :1])
+    Kinv = torch.linalg.inv(cams.K)  # [B,3,3]
+    d_cam = torch.einsum("bij,hwj->bhwi", Kinv, torch.cat([uv, ones], -1))
+    d = torch.einsum("bij,bhwj->bhwi", cams.c2w[:, :3, :3], d_cam)
+    return d / d.norm(dim=-1, keepdim=True)
+
+
+def render_mesh(
+    verts: torch.Tensor,
+    faces: torch.Tensor,
+    cams: Cameras,
+    shade_fn: ShadeFn,
+    *,
+    background: torch.Tensor,
+    n_samples: int = 1,
+    sigma: Optional[torch.Tensor] = None,
+    antialias: bool = True,
+    generator: Optional[torch.Generator] = None,
+    timers=None,
+    shade_chunk: int = 0,
+) -> dict:
+    """Render a mesh into every camera of ``cams``.
+
+    Args:
+        verts: [K,3] float32 world-space mesh vertices (differentiable).
+        faces: [F,3] int32 faces, wound outward (docs/conventions.md).
+        cams: B cameras on the mesh's device, all H x W.
+        shade_fn: ``(x [P,3], view_dir [P,3] unit camera->point, normal [P,3] unit) -> rgb [P,3]``.
+        background: [3] colour composited behind the mesh.
+        n_samples: depth-offset samples per pixel (1 = the surface point itself).
+        sigma: learnable sharpness of the offset-sampling opacity (scalar tensor), needed if n_samples > 1.
+        antialias: apply the silhouette antialias to colour and coverage.
+        generator: torch generator for the stratified offsets (None: global RNG).
+        timers: :class:`adele.train.timers.StageTimers` or None.
+        shade_chunk: evaluate ``shade_fn`` in chunks of this many points (0 = all at once).
+
+    Returns dict with ``rgb`` [B,H,W,3] (antialiased, composited), ``mask`` [B,H,W] (antialiased
+    coverage in [0,1]), ``depth`` [B,H,W] camera z (0 where empty), ``normal`` [B,H,W,3] unit world
+    normals (0 where empty), ``rast`` [B,H,W,4], ``num_covered`` (int tensor), ``pos`` [B,K,4].
+    """
+    from adele.kernels.antialias import antialias as aa_op
+    from adele.kernels.interpolate import interpolate
+    from adele.kernels.rasterize import rasterize
+
+    T = timers if timers is not None else _nullctx
+    B, H, W = len(cams), cams.height, cams.width
+    dev = verts.device
+    bg = background.to(device=dev, dtype=verts.dtype).reshape(1, 1, 1, 3)
+    faces = faces.to(torch.int32).contiguous()
+    if faces.shape[0] == 0:
+        raise EmptyMeshError("render_mesh: the mesh has no faces (SDF has no zero crossing in the grid)")
+
+    with T("clip"):
+        pos = cams.world_to_clip(verts)  # [B,K,4]
+    with T("rasterize"):
+        rast, _ = rasterize(None, pos, faces, (H, W))
+    with T("interpolate"):
+        vn = vertex_normals(verts, faces)
+        attr = torch.cat([verts, vn], -1).contiguous()  # [K,6]
+        feat, _ = interpolate(attr, rast, faces)  # [B,H,W,6]
+    cover = rast[..., 3] > 0  # [B,H,W]
+    flat = cover.reshape(-1).nonzero().squeeze(1)  # covered pixel ids into B*H*W
+    P = flat.numel()
+
+    with T("offset_sampling"):
+        dirs = pixel_ray_dirs(cams)  # [B,H,W,3], no grad
+        x_s = feat[..., 0:3].reshape(-1, 3)[flat]
+        n_s = feat[..., 3:6].reshape(-1, 3)[flat]
+        n_s = n_s / n_s.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        d_s = dirs.reshape(-1, 3)[flat]
+        b_s = flat // (H * W)
+        o_s = cams.c2w[:, :3, 3][b_s]
+        t0 = ((x_s - o_s) * d_s).sum(-1)
+        if n_samples > 1:
+            from adele.kernels.offset_sampling import offset_sample
+
+            xs, _ts, w = offset_sample(t0, n_s, o_s, d_s, sigma, n_samples, generator=generator)
+        else:
+            xs = (o_s + t0[:, None] * d_s)[:, None]  # [P,1,3]: the surface point on the pixel ray
+            w = torch.ones(P, 1, dtype=verts.dtype, device=dev)
+    N = xs.shape[1]
+    with T("color_mlp"):
+        xq = xs.reshape(-1, 3)
+        dq = d_s[:, None].expand(P, N, 3).reshape(-1, 3)
+        nq = n_s[:, None].expand(P, N, 3).reshape(-1, 3)
+        if shade_chunk and xq.shape[0] > shade_chunk:
+            c = torch.cat([shade_fn(xq[s:s + shade_chunk], dq[s:s + shade_chunk], nq[s:s + shade_chunk])
+                           for s in range(0, xq.shape[0], shade_chunk)], 0)
+        else:
+            c = shade_fn(xq, dq, nq)
+    with T("blend"):
+        rgb_p = (w[..., None] * c.reshape(P, N, 3)).sum(1)  # [P,3]
+        img = bg.expand(B, H, W, 3).reshape(-1, 3)
+        img = img.index_put((flat,), rgb_p)  # out-of-place: differentiable scatter
+        alpha = cover.to(verts.dtype)[..., None]
+        img = torch.cat([img.reshape(B, H, W, 3), alpha], -1).contiguous()
+    if antialias:
+        with T("antialias"):
+            img = aa_op(img, rast, pos, faces)
+    with torch.no_grad():
+        fwd = cams.c2w[:, :3, 2][b_s]
+        depth = torch.zeros(B * H * W, dtype=verts.dtype, device=dev)
+        depth[flat] = ((x_s - o_s) * fwd).sum(-1)
+    normal = torch.zeros(B * H * W, 3, dtype=verts.dtype, device=dev).index_put((flat,), n_s)
+    return {
+        "rgb": img[..., 0:3],
+        "mask": img[..., 3],
+        "depth": depth.reshape(B, H, W),
+        "normal": normal.reshape(B, H, W, 3),
+        "rast": rast,
+        "pos": pos,
+        "num_covered": P,
+        "offset_weights": w,
+    }
+
+
+class EmptyMeshError(RuntimeError):
+    """Marching tets produced no triangles (the SDF is positive -- or negative -- everywhere)."""

@@ -1,0 +1,161 @@
+"""Evaluation metrics against values known in closed form (PSNR, SSIM, Chamfer, F-score, DTU steps,
+mesh-quality report, albedo bake)."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from adele.eval import metrics
+from adele.eval.albedo import bake_albedo, hemisphere_directions
+from adele.eval.dtu import dtu_evaluate_points, lattice_sample_mesh, radius_downsample
+from adele.eval.mesh_quality import cull_unseen, mesh_report, visibility_filter
+
+
+def test_psnr_known_values():
+    a = np.zeros((8, 8, 3))
+    assert metrics.psnr(a, a) == math.inf
+    b = a + 0.1  # mse = 0.01 -> 20 dB
+    assert metrics.psnr(a, b) == pytest.approx(20.0, abs=1e-9)
+    assert metrics.psnr(a * 255, b * 255, max_val=255.0) == pytest.approx(20.0, abs=1e-9)
+    mask = np.zeros((8, 8))
+    mask[:4] = 1
+    c = a.copy()
+    c[4:] = 1.0  # errors only outside the mask
+    assert metrics.psnr(a, c, mask=mask) == math.inf
+    with pytest.raises(ValueError):
+        metrics.psnr(a, a[:4])
+
+
+def test_ssim_identical_and_constant_images():
+    rng = np.random.default_rng(0)
+    img = rng.random((32, 40, 3))
+    assert metrics.ssim(img, img) == pytest.approx(1.0, abs=1e-12)
+    # two constant images: variances vanish, SSIM = luminance term (2 m0 m1 + c1) / (m0^2 + m1^2 + c1)
+    m0, m1 = 0.3, 0.7
+    c1 = 0.01**2
+    want = (2 * m0 * m1 + c1) / (m0**2 + m1**2 + c1)
+    got = metrics.ssim(np.full((20, 20, 3), m0), np.full((20, 20, 3), m1))
+    assert got == pytest.approx(want, rel=1e-9)
+    # noise lowers SSIM monotonically
+    s1 = metrics.ssim(img, np.clip(img + 0.05 * rng.standard_normal(img.shape), 0, 1))
+    s2 = metrics.ssim(img, np.clip(img + 0.2 * rng.standard_normal(img.shape), 0, 1))
+    assert 1.0 > s1 > s2
+    # contrast-inverted image: structure term negative
+    assert metrics.ssim(img, 1 - img) < 0
+
+
+def _sphere_mesh(subdiv=4, radius=0.5):
+    import trimesh
+
+    s = trimesh.creation.icosphere(subdiv, radius=radius)
+    return np.asarray(s.vertices), np.asarray(s.faces)
+
+
+def test_chamfer_of_mesh_to_itself_and_to_a_shifted_copy():
+    v, f = _sphere_mesh()
+    gt = metrics.sample_mesh(v, f, 50_000, seed=1)
+    self_c = metrics.mesh_chamfer(v, f, gt, n_samples=50_000, seed=2)  # independent samples
+    # sample spacing sqrt(pi / 50k) ~ 8e-3 -> mean nearest-neighbour distance ~ 4e-3
+    assert self_c["chamfer"] < 6e-3 and self_c["f_score"] > 0.9
+    # concentric spheres of radius 0.5 and 0.52: every distance is 0.02 (up to tessellation)
+    v2 = v * (0.52 / 0.5)
+    c = metrics.mesh_chamfer(v2, f, gt, n_samples=50_000, seed=3, threshold=0.01)
+    assert c["accuracy"] == pytest.approx(0.02, abs=1.5e-3)
+    assert c["completeness"] == pytest.approx(0.02, abs=1.5e-3)
+    assert c["f_score"] == 0.0
+    assert metrics.mesh_chamfer(v, np.zeros((0, 3), int), gt)["chamfer"] == math.inf
+
+
+def test_chamfer_point_sets_exact():
+    pred = np.array([[0.0, 0, 0], [1, 0, 0]])
+    gt = np.array([[0.0, 0, 0.005], [3, 0, 0]])
+    c = metrics.chamfer(pred, gt, threshold=0.01)
+    assert c["accuracy"] == pytest.approx((0.005 + math.sqrt(1 + 0.005**2)) / 2)
+    assert c["completeness"] == pytest.approx((0.005 + 2.0) / 2)
+    assert c["precision"] == 0.5 and c["recall"] == 0.5 and c["f_score"] == pytest.approx(0.5)
+
+
+def test_sample_mesh_is_area_uniform():
+    # two triangles, the second with 3x the area of the first
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [10, 0, 0], [13, 0, 0], [10, 1, 0]], float)
+    f = np.array([[0, 1, 2], [3, 4, 5]])
+    p = metrics.sample_mesh(v, f, 40_000, seed=0)
+    share = (p[:, 0] > 5).mean()
+    assert share == pytest.approx(0.75, abs=0.01)
+    assert np.all(p[p[:, 0] < 5].sum(1) <= 1 + 1e-9)  # inside the unit triangle
+
+
+def test_dtu_steps_on_synthetic_stand_in():
+    # a 40 mm plane patch "scanned" perfectly, a ground plane z = -1 (stl above it), full obs mask
+    g = np.linspace(0, 40, 81)
+    X, Y = np.meshgrid(g, g)
+    stl = np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], 1)
+    verts = np.array([[0, 0, 0], [40, 0, 0], [40, 40, 0], [0, 40, 0]], float)
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    pcd = lattice_sample_mesh(verts, faces, 0.5)
+    assert len(pcd) > 0.9 * (40 * 40) / 0.5**2  # about one point per density^2 of area
+    down = radius_downsample(pcd, 0.5)
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(down).query(down, k=2)
+    assert d[:, 1].min() >= 0.5 - 1e-9  # no two kept points closer than the radius
+    bb = np.array([[-5.0, -5, -5], [45, 45, 5]])
+    res = 1.0
+    obs = np.ones((51, 51, 11), bool)
+    plane = np.array([0, 0, 1.0, 1.0])  # z + 1 > 0
+    out = dtu_evaluate_points(pcd, obs, bb, res, plane, stl, density=0.5)
+    assert out["accuracy"] < 0.45 and out["completeness"] < 0.45  # sampling spacing 0.5 mm
+    # lift the mesh by 2 mm: both distances become 2 mm
+    out2 = dtu_evaluate_points(pcd + [0, 0, 2.0], obs, bb, res, plane, stl, density=0.5)
+    assert out2["accuracy"] == pytest.approx(2.0, abs=0.05)
+    assert out2["completeness"] == pytest.approx(2.0, abs=0.05)
+    # masking out half the volume removes those data points from accuracy only
+    obs_half = obs.copy()
+    obs_half[25:] = False
+    out3 = dtu_evaluate_points(pcd, obs_half, bb, res, plane, stl, density=0.5)
+    assert out3["num_data_in_obs"] < 0.6 * out["num_data_in_obs"]
+    # outliers beyond 20 mm are ignored in the means
+    far = np.concatenate([pcd, [[20.0, 20.0, 30.0]]])
+    bb_big = np.array([[-5.0, -5, -5], [45, 45, 40]])
+    obs_big = np.ones((51, 51, 46), bool)
+    out4 = dtu_evaluate_points(far, obs_big, bb_big, res, plane, stl, density=0.5)
+    assert out4["accuracy"] < 0.45
+
+
+def test_mesh_report_and_filters():
+    v, f = _sphere_mesh(2)
+    r = mesh_report(v, f)
+    assert r["watertight"] and r["vertex_manifold"] and r["euler_characteristic"] == 2
+    assert r["num_faces"] == len(f) and sum(r["angle_hist_deg"]["counts"]) == 3 * len(f)
+    r2 = mesh_report(v, f[1:])
+    assert not r2["watertight"] and r2["boundary_edges"] == 3
+    flipped = f.copy()
+    flipped[0] = flipped[0, ::-1]
+    assert not mesh_report(v, flipped)["watertight"]
+    # two tetrahedra glued at one vertex: edge-manifold, closed, but not vertex-manifold
+    tv = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [-1, 0, 0], [0, -1, 0], [0, 0, -1]], float)
+    tf = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3], [0, 4, 5], [0, 6, 4], [0, 5, 6], [4, 6, 5]])
+    r3 = mesh_report(tv, tf)
+    assert r3["watertight"] and not r3["vertex_manifold"]
+    # visibility filtering
+    counts = np.zeros(len(f), int)
+    counts[: len(f) // 2] = 3
+    v_keep, f_keep = cull_unseen(v, f, counts)
+    assert len(f_keep) == len(f) // 2
+    v_vis, f_vis = visibility_filter(v, f, counts, min_views=2)
+    assert len(f) // 2 <= len(f_vis) <= len(f)
+    assert len(visibility_filter(v, f, np.ones(len(f), int))[1]) == 0
+
+
+def test_albedo_bake_known_values():
+    n = torch.nn.functional.normalize(torch.randn(50, 3, generator=torch.Generator().manual_seed(0)), dim=-1)
+    x = torch.randn(50, 3)
+    const = bake_albedo(x, n, lambda x, d, nn: torch.sigmoid(x))
+    assert torch.allclose(const, torch.sigmoid(x), atol=1e-6)
+    # colour = cos(view, n): cosine-weighted mean over the hemisphere of cos = E[cos^2]/E[cos] = 2/3
+    cosv = bake_albedo(x, n, lambda x, d, nn: (-(d * nn).sum(-1, keepdim=True)).expand(-1, 3), n_dirs=256)
+    assert torch.allclose(cosv, torch.full_like(cosv, 2 / 3), atol=2e-3)
+    dirs = hemisphere_directions(32)
+    assert torch.all(dirs[:, 2] > 0) and torch.allclose(dirs.norm(dim=-1), torch.ones(32))
