@@ -1,0 +1,507 @@
+"""Delaunay tetrahedralisation of a 3D point set behind one interface (numpy only, no torch).
+
+Used by :class:`adele.model.tetgrid.TetGrid` to rebuild the grid connectivity (paper §3.2). This module
+imports only numpy/scipy so that a background worker *process* can import it cheaply.
+
+Back ends
+---------
+``"scipy"`` (default, BSD)
+    ``scipy.spatial.Delaunay`` (Qhull). scipy always adds option ``Qt`` (triangulated output) to its
+    defaults ``Qbb Qc Qz Q12``. With ``Qt`` a degenerate input (4+ cospherical points, e.g. a regular
+    lattice) is triangulated with possibly *flat* (zero-volume) tets; those are detected here and the
+    input is repaired (see ``repair``). ``QJ`` (joggle) would avoid flat tets but triangulates
+    randomly *moved* copies of the points, so the result is not exactly Delaunay for the real
+    positions and a nearly flat tet can come out inverted; we therefore do not use ``QJ`` by default
+    (it can still be requested with ``qhull_options``; orientation is fixed afterwards either way).
+    Qhull releases the GIL, so a background *thread* keeps the training loop running.
+``"tetgen"`` (optional, AGPL: never a hard dependency)
+    TetGen through the ``tetgen`` PyPI package. Its high-level ``tetgen.TetGen`` class of 0.8.x
+    refuses point-only input ("Failed to load input faces"), but the bundled low-level extension
+    ``tetgen._tetgen.PyTetgen`` accepts an empty face array and, with ``plc=0, quality=0`` (no ``-p``,
+    no ``-q``), computes the plain Delaunay tetrahedralisation of the points (verified with 0.8.4).
+    For older releases (0.6.x) the high-level class with point-only input is tried instead. Usability
+    is probed once per process in a *subprocess* (so an incompatible build that segfaults cannot take
+    the trainer down) and cached; :func:`tetgen_status` reports the outcome and the reason. TetGen
+    silently merges duplicate points and renumbers its output nodes; input is de-duplicated here
+    first and any remaining renumbering is mapped back by position. The TetGen extension holds the
+    GIL, so background rebuilds with it should use a worker process.
+
+Front end (:func:`triangulate`) guarantees, for every back end:
+  * input validation with clear :class:`TriangulationError`: fewer than 5 points, NaN/inf, all points
+    (nearly) coplanar / collinear, wrong shape;
+  * near-duplicate points (closer than ``dup_tol`` x bounding-box diagonal) are jittered
+    (``repair="jitter"``, default), dropped from the triangulation (``"drop"``, reported as unused)
+    or rejected (``"raise"``) -- always with a log line on logger ``adele.tetgrid``;
+  * int32 tets [M,4], all positively oriented, det[b-a, c-a, d-a] > 0 (docs/conventions.md), obtained by
+    swapping two indices where needed;
+  * flat tets (|det| < ``flat_tol`` x longest edge^3) are repaired by jittering their corners and
+    re-running (up to ``max_attempts``, jitter x10 per repair); if some remain, the ones with det > 0
+    are kept and exactly flat ones dropped, with a warning (random points never get there; regular
+    lattices can);
+  * vertices referenced by no tet are reported in ``Triangulation.unused`` (and logged);
+  * no tet references a missing vertex; the wall time is logged.
+
+Jitter moves points by a random offset of length ``jitter`` x bbox diagonal (default 1e-5, far above
+float32 resolution of positions in the unit ball); moved positions are rounded to float32 when the
+input was float32 so that the caller can store them exactly. ``Triangulation.points`` holds the
+positions actually triangulated and ``Triangulation.jittered`` the moved indices.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+logger = logging.getLogger("adele.tetgrid")
+
+__all__ = [
+    "Triangulation",
+    "TriangulationError",
+    "triangulate",
+    "available_backends",
+    "tetgen_status",
+    "tet_signed_volumes6",
+    "orient_tets",
+    "BACKENDS",
+]
+
+
+class TriangulationError(ValueError):
+    """Bad input for (or unrecoverable failure of) the Delaunay tetrahedralisation."""
+
+
+@dataclass
+class Triangulation:
+    """Result of :func:`triangulate`.
+
+    Attributes:
+        tets: int32 [M,4] vertex indices into ``points``, every tet positively oriented
+            (det[b-a, c-a, d-a] > 0, docs/conventions.md).
+        points: float64 [N,3] positions that were triangulated (the input, except ``jittered`` rows).
+        jittered: int64 [J] indices of points moved by the repair (J = 0 normally).
+        unused: int64 [U] indices of points referenced by no tet (U = 0 normally).
+        n_flipped: number of tets re-oriented by swapping two indices.
+        n_flat_dropped: number of zero-volume tets dropped after the repair attempts ran out.
+        backend: back end name.
+        seconds: wall time of the whole :func:`triangulate` call (validation, repair, orientation).
+        backend_seconds: wall time spent inside the back end (summed over attempts).
+        attempts: number of back end runs (1 normally).
+    """
+
+    tets: np.ndarray
+    points: np.ndarray
+    jittered: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    unused: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    n_flipped: int = 0
+    n_flat_dropped: int = 0
+    backend: str = "scipy"
+    seconds: float = 0.0
+    backend_seconds: float = 0.0
+    attempts: int = 1
+
+
+# --------------------------------------------------------------------------------------------------
+# geometry helpers
+
+
+def tet_signed_volumes6(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """6 x signed volume, det[b-a, c-a, d-a], of tets int [M,4] over points [N,3] (float64 [M])."""
+    p = np.asarray(points, dtype=np.float64)
+    t = np.asarray(tets)
+    a = p[t[:, 0]]
+    b = p[t[:, 1]] - a
+    c = p[t[:, 2]] - a
+    d = p[t[:, 3]] - a
+    return (
+        b[:, 0] * (c[:, 1] * d[:, 2] - c[:, 2] * d[:, 1])
+        - b[:, 1] * (c[:, 0] * d[:, 2] - c[:, 2] * d[:, 0])
+        + b[:, 2] * (c[:, 0] * d[:, 1] - c[:, 1] * d[:, 0])
+    )
+
+
+def _max_edge_len(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    p = np.asarray(points, dtype=np.float64)
+    best = np.zeros(len(tets))
+    for i, j in ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)):
+        e = p[tets[:, i]] - p[tets[:, j]]
+        np.maximum(best, np.einsum("ij,ij->i", e, e), out=best)
+    return np.sqrt(best)
+
+
+def orient_tets(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, int, np.ndarray]:
+    """Swap indices 2 and 3 of negatively oriented tets (in place on a copy).
+
+    Returns (tets int32 [M,4], number flipped, det float64 [M] after flipping, i.e. |det|).
+    """
+    t = np.array(tets, dtype=np.int32, copy=True)
+    det = tet_signed_volumes6(points, t)
+    neg = det < 0
+    n = int(neg.sum())
+    if n:
+        t[neg, 2], t[neg, 3] = t[neg, 3].copy(), t[neg, 2].copy()
+        det = np.abs(det)
+    return t, n, det
+
+
+# --------------------------------------------------------------------------------------------------
+# back ends: each takes float64 [n,3] unique, finite, non-degenerate points and returns
+# (tets int64 [M,4] indexing those points, missing int64 [k] indices the back end left out)
+
+
+def _run_scipy(points: np.ndarray, qhull_options: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    from scipy.spatial import Delaunay
+
+    try:
+        from scipy.spatial import QhullError
+    except ImportError:  # older scipy
+        from scipy.spatial.qhull import QhullError  # type: ignore
+    try:
+        d = Delaunay(points, qhull_options=qhull_options)
+    except QhullError as e:
+        raise TriangulationError(f"scipy/Qhull failed: {str(e).strip().splitlines()[0]}") from e
+    tets = np.asarray(d.simplices, dtype=np.int64)
+    missing = np.asarray(d.coplanar[:, 0], dtype=np.int64) if len(d.coplanar) else np.zeros(0, np.int64)
+    return tets, missing
+
+
+_TETGEN_STATUS: dict | None = None
+
+# Runs inside the probe subprocess and (as a function) inside this process. Kept as source so the
+# probe exercises exactly the code path the back end uses.
+_TETGEN_CODE = r'''
+def _tetgen_delaunay(points, method):
+    import numpy as np
+    if method == "lowlevel":
+        from tetgen import _tetgen
+        t = _tetgen.PyTetgen()
+        t.load_mesh(np.ascontiguousarray(points, dtype=np.float64), np.zeros((0, 3), dtype=np.int32))
+        t.tetrahedralize(plc=0, quality=0, quiet=1)
+        nodes = np.asarray(t.return_nodes(), dtype=np.float64)
+        tets = np.asarray(t.return_tets(), dtype=np.int64)
+    elif method == "highlevel":
+        import tetgen
+        tg = tetgen.TetGen(np.ascontiguousarray(points, dtype=np.float64))
+        out = tg.tetrahedralize(plc=0, quality=0, quiet=1)
+        nodes = np.asarray(out[0], dtype=np.float64)
+        tets = np.asarray(out[1], dtype=np.int64)
+    else:
+        raise ValueError(method)
+    if tets.size and tets.min() == 1 and tets.max() == len(nodes):  # one-based output
+        tets = tets - 1
+    return nodes, tets
+'''
+exec(_TETGEN_CODE)  # defines _tetgen_delaunay
+
+_TETGEN_PROBE = _TETGEN_CODE + r'''
+import json, sys
+import numpy as np
+res = {"usable": False, "method": None, "version": None, "reason": ""}
+try:
+    import tetgen
+    res["version"] = getattr(tetgen, "__version__", "unknown")
+except Exception as e:
+    res["reason"] = f"import tetgen failed: {type(e).__name__}: {e}"
+    print(json.dumps(res)); sys.exit(0)
+rng = np.random.default_rng(0)
+pts = rng.uniform(-1.0, 1.0, (64, 3))
+reasons = []
+for method in ("lowlevel", "highlevel"):
+    try:
+        nodes, tets = _tetgen_delaunay(pts, method)
+        if nodes.shape != pts.shape or np.abs(nodes - pts).max() > 0:
+            raise RuntimeError(f"output nodes differ from input ({nodes.shape})")
+        if tets.ndim != 2 or tets.shape[1] != 4 or tets.min() < 0 or tets.max() >= len(pts):
+            raise RuntimeError(f"bad tet array {tets.shape}")
+        a = pts[tets[:, 0]]
+        det = np.einsum("ij,ij->i", np.cross(pts[tets[:, 1]] - a, pts[tets[:, 2]] - a), pts[tets[:, 3]] - a)
+        from scipy.spatial import ConvexHull
+        if abs(np.abs(det).sum() / 6.0 - ConvexHull(pts).volume) > 1e-9:
+            raise RuntimeError("tets do not tile the convex hull")
+        res.update(usable=True, method=method, reason=f"point-only Delaunay via {method} API works")
+        break
+    except Exception as e:
+        reasons.append(f"{method}: {type(e).__name__}: {str(e).strip()[:200]}")
+if not res["usable"]:
+    res["reason"] = "; ".join(reasons)
+print(json.dumps(res))
+'''
+
+
+def tetgen_status(refresh: bool = False) -> dict:
+    """Whether the optional tetgen back end is usable here (probed once in a subprocess, cached).
+
+    Returns a dict {"usable": bool, "method": "lowlevel"|"highlevel"|None, "version": str|None,
+    "reason": str}. Set environment variable ``ADELE_TETGEN_PROBE=0`` to skip the subprocess and probe
+    in-process (only the import is then checked; the first real call reveals any failure).
+    """
+    global _TETGEN_STATUS
+    if _TETGEN_STATUS is not None and not refresh:
+        return _TETGEN_STATUS
+    try:
+        import importlib.util
+
+        if importlib.util.find_spec("tetgen") is None:
+            _TETGEN_STATUS = {"usable": False, "method": None, "version": None,
+                              "reason": "package 'tetgen' is not installed (optional extra: pip install tetgen)"}
+            return _TETGEN_STATUS
+    except Exception as e:  # pragma: no cover
+        _TETGEN_STATUS = {"usable": False, "method": None, "version": None, "reason": f"find_spec failed: {e}"}
+        return _TETGEN_STATUS
+    if os.environ.get("ADELE_TETGEN_PROBE", "1") == "0":
+        import tetgen  # noqa: F401
+
+        _TETGEN_STATUS = {"usable": True, "method": "lowlevel", "version": getattr(tetgen, "__version__", None),
+                          "reason": "subprocess probe disabled by ADELE_TETGEN_PROBE=0"}
+        return _TETGEN_STATUS
+    try:
+        out = subprocess.run([sys.executable, "-c", _TETGEN_PROBE], capture_output=True, text=True, timeout=120)
+        lines = [ln for ln in out.stdout.splitlines() if ln.startswith("{")]
+        if out.returncode != 0 or not lines:
+            st = {"usable": False, "method": None, "version": None,
+                  "reason": f"tetgen probe subprocess exited with code {out.returncode}: {out.stderr.strip()[-300:]}"}
+        else:
+            st = json.loads(lines[-1])
+    except Exception as e:
+        st = {"usable": False, "method": None, "version": None, "reason": f"tetgen probe failed: {type(e).__name__}: {e}"}
+    _TETGEN_STATUS = st
+    logger.info("tetgen back end: usable=%s version=%s (%s)", st["usable"], st["version"], st["reason"])
+    return st
+
+
+def _run_tetgen(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    st = tetgen_status()
+    if not st["usable"]:
+        raise TriangulationError(f"tetgen back end unusable: {st['reason']}")
+    try:
+        nodes, tets = _tetgen_delaunay(points, st["method"])  # noqa: F821 (defined by exec)
+    except Exception as e:
+        raise TriangulationError(f"tetgen failed: {type(e).__name__}: {str(e).strip()[:300]}") from e
+    n = len(points)
+    if nodes.shape == points.shape and np.array_equal(nodes, points):
+        return tets, np.zeros(0, np.int64)
+    # TetGen merged/renumbered nodes: map its nodes back to input indices by exact position.
+    from scipy.spatial import cKDTree
+
+    dist, idx = cKDTree(points).query(nodes, k=1)
+    if np.any(dist > 0):
+        raise TriangulationError(f"tetgen returned {int((dist > 0).sum())} nodes that are not input points")
+    tets = idx[tets]
+    used = np.zeros(n, bool)
+    used[idx] = True
+    return tets, np.flatnonzero(~used)
+
+
+BACKENDS = ("scipy", "tetgen")
+
+
+def available_backends() -> list[str]:
+    """Names of the back ends usable in this environment (scipy always; tetgen if its probe passes)."""
+    out = ["scipy"]
+    if tetgen_status()["usable"]:
+        out.append("tetgen")
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# front end
+
+
+def _as_points(points) -> tuple[np.ndarray, bool]:
+    if hasattr(points, "detach"):  # torch tensor, without importing torch
+        points = points.detach().cpu().numpy()
+    arr = np.asarray(points)
+    was_f32 = arr.dtype == np.float32
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise TriangulationError(f"points must have shape [N,3], got {tuple(arr.shape)}")
+    if not np.issubdtype(arr.dtype, np.floating) and not np.issubdtype(arr.dtype, np.integer):
+        raise TriangulationError(f"points must be a real array, got dtype {arr.dtype}")
+    return np.array(arr, dtype=np.float64, copy=True, order="C"), was_f32
+
+
+def _check_points(p: np.ndarray, min_points: int = 5) -> float:
+    n = len(p)
+    if n < min_points:
+        raise TriangulationError(f"need at least {min_points} points for a tetrahedralisation, got {n}")
+    bad = ~np.isfinite(p).all(axis=1)
+    if bad.any():
+        idx = np.flatnonzero(bad)
+        raise TriangulationError(
+            f"{len(idx)} of {n} points have NaN/inf coordinates (first indices {idx[:8].tolist()})"
+        )
+    lo, hi = p.min(0), p.max(0)
+    diag = float(np.linalg.norm(hi - lo))
+    if diag == 0.0:
+        raise TriangulationError(f"all {n} points are identical")
+    c = (p - p.mean(0)) / diag
+    ev = np.linalg.eigvalsh(c.T @ c / n)  # ascending
+    thickness = float(np.sqrt(max(ev[0], 0.0) / ev[2]))
+    if thickness < 1e-9:
+        kind = "collinear" if np.sqrt(max(ev[1], 0.0) / ev[2]) < 1e-9 else "coplanar"
+        raise TriangulationError(
+            f"all {n} points are (nearly) {kind} (relative thickness {thickness:.2e}); "
+            "a 3D tetrahedralisation needs points spanning a volume"
+        )
+    return diag
+
+
+def _near_duplicates(p: np.ndarray, tol: float) -> np.ndarray:
+    """Indices (sorted, unique) of points within ``tol`` of a lower-indexed point."""
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(p, balanced_tree=False, compact_nodes=False).query_pairs(tol, output_type="ndarray")
+    if len(pairs) == 0:
+        return np.zeros(0, np.int64)
+    return np.unique(pairs.max(axis=1)).astype(np.int64)
+
+
+def _jitter(p: np.ndarray, idx: np.ndarray, scale: float, rng: np.random.Generator, round_f32: bool) -> None:
+    d = rng.normal(size=(len(idx), 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True) + 1e-300
+    p[idx] += d * scale
+    if round_f32:
+        p[idx] = p[idx].astype(np.float32).astype(np.float64)
+
+
+def triangulate(
+    points,
+    backend: str = "scipy",
+    *,
+    repair: str = "jitter",
+    dup_tol: float = 1e-7,
+    jitter: float = 1e-5,
+    flat_tol: float = 1e-12,
+    max_attempts: int = 3,
+    seed: int = 0,
+    qhull_options: str | None = None,
+) -> Triangulation:
+    """Delaunay tetrahedralisation with clean, positively oriented int32 output.
+
+    Args:
+        points: float [N,3] array (numpy or torch, any device; copied to float64 on the CPU), N >= 5.
+        backend: "scipy" (default), "tetgen" (optional, see :func:`tetgen_status`) or "auto"
+            (tetgen when usable, else scipy).
+        repair: what to do with near-duplicate points, flat tets and points a back end left out:
+            "jitter" (move them by ``jitter`` x bbox diagonal and re-run), "drop" (keep going without
+            them; they are reported as unused) or "raise" (:class:`TriangulationError`).
+        dup_tol: near-duplicate distance, relative to the bounding-box diagonal (0 disables the check).
+        jitter: jitter length, relative to the bounding-box diagonal; x10 on each further repair.
+        flat_tol: a tet is flat when |det| < flat_tol x (longest edge)^3 (a regular tet has 0.707).
+            When the attempts run out, flat tets with det > 0 are kept (logged; dropping them would
+            leave a crack) and exactly flat ones dropped (logged).
+        max_attempts: maximum number of back end runs (repairs re-run the back end).
+        seed: seed of the jitter generator (deterministic output).
+        qhull_options: passed to scipy.spatial.Delaunay (None = scipy defaults "Qbb Qc Qz Q12" + "Qt").
+
+    Returns:
+        :class:`Triangulation`. Every event (jitter, drop, flip count, unused points, timing) is logged on
+        logger ``adele.tetgrid``. Raises :class:`TriangulationError` on bad input or back end failure.
+    """
+    t_start = time.perf_counter()
+    if backend == "auto":
+        backend = "tetgen" if tetgen_status()["usable"] else "scipy"
+    if backend not in BACKENDS:
+        raise TriangulationError(f"unknown triangulation back end {backend!r}; choose from {BACKENDS} or 'auto'")
+    if repair not in ("jitter", "drop", "raise"):
+        raise TriangulationError(f"repair must be 'jitter', 'drop' or 'raise', got {repair!r}")
+    p, was_f32 = _as_points(points)
+    n = len(p)
+    diag = _check_points(p)
+    rng = np.random.default_rng(seed)
+    jittered: list[np.ndarray] = []
+    excluded = np.zeros(n, bool)  # points left out of the triangulation ("drop")
+
+    def handle(idx: np.ndarray, what: str, last: bool) -> bool:
+        """Repair points idx; returns True when the back end must run again."""
+        if repair == "raise":
+            raise TriangulationError(f"{len(idx)} {what} (first indices {idx[:8].tolist()}); repair='raise'")
+        if repair == "drop" or last:
+            logger.warning("triangulate[%s]: dropping %d %s from the triangulation (first indices %s)",
+                           backend, len(idx), what, idx[:8].tolist())
+            excluded[idx] = True
+            return False
+        scale = jitter * diag * 10.0 ** len(jittered)  # escalate on repeated repairs
+        logger.warning("triangulate[%s]: jittering %d %s by %.2e (first indices %s)",
+                       backend, len(idx), what, scale, idx[:8].tolist())
+        _jitter(p, idx, scale, rng, was_f32)
+        jittered.append(idx)
+        return True
+
+    if dup_tol > 0:
+        for attempt in range(max_attempts + 1):
+            dup = _near_duplicates(p, dup_tol * diag)
+            if len(dup) == 0 or not handle(dup, f"near-duplicate points (closer than {dup_tol * diag:.2e})",
+                                           last=attempt == max_attempts):
+                break
+
+    backend_seconds = 0.0
+    attempts = 0
+    n_flat_dropped = 0
+    while True:
+        attempts += 1
+        last = attempts >= max_attempts
+        sub = np.flatnonzero(~excluded)
+        if len(sub) < 5:
+            raise TriangulationError(f"only {len(sub)} points left after dropping degenerate ones")
+        t0 = time.perf_counter()
+        if backend == "scipy":
+            tets, missing = _run_scipy(p[sub], qhull_options)
+        else:
+            tets, missing = _run_tetgen(p[sub])
+        backend_seconds += time.perf_counter() - t0
+        tets = sub[tets]
+        missing = sub[missing]
+        if len(tets) == 0:
+            raise TriangulationError(f"back end {backend} produced no tetrahedra for {len(sub)} points")
+        if len(missing) and handle(np.unique(missing), "points left out by the back end", last):
+            continue
+        tets, n_flipped, det = orient_tets(p, tets)
+        flat = det < flat_tol * _max_edge_len(p, tets) ** 3
+        if flat.any():
+            n_fl = int(flat.sum())
+            if repair == "raise":
+                raise TriangulationError(f"{n_fl} flat (near-zero-volume) tets; repair='raise'")
+            if repair == "jitter" and not last:
+                logger.warning("triangulate[%s]: %d flat tets (cospherical/coplanar input)", backend, n_fl)
+                handle(np.unique(tets[flat]), "corners of flat tets", last=False)
+                continue
+            # attempts exhausted (or repair="drop"): a thin tet with det > 0 is kept (dropping it would
+            # leave a non-conforming crack in the grid); exactly flat ones cannot be oriented: dropped.
+            drop = det <= 0 if repair == "jitter" else flat
+            n_flat_dropped = int(drop.sum())
+            logger.warning("triangulate[%s]: %d flat tets remain after %d run(s): kept %d with det > 0, "
+                           "dropped %d", backend, n_fl, attempts, n_fl - n_flat_dropped, n_flat_dropped)
+            tets = tets[~drop]
+        break
+
+    used = np.zeros(n, bool)
+    used[tets.ravel()] = True
+    unused = np.flatnonzero(~used).astype(np.int64)
+    if len(unused):
+        logger.warning("triangulate[%s]: %d of %d points are used by no tet (first indices %s)",
+                       backend, len(unused), n, unused[:8].tolist())
+    jit = np.unique(np.concatenate(jittered)).astype(np.int64) if jittered else np.zeros(0, np.int64)
+    seconds = time.perf_counter() - t_start
+    logger.info(
+        "triangulate[%s]: %d points -> %d tets in %.3f s (back end %.3f s, %d run(s)); flipped %d, "
+        "jittered %d, unused %d, flat dropped %d",
+        backend, n, len(tets), seconds, backend_seconds, attempts, n_flipped, len(jit), len(unused), n_flat_dropped,
+    )
+    return Triangulation(
+        tets=np.ascontiguousarray(tets, dtype=np.int32),
+        points=p,
+        jittered=jit,
+        unused=unused,
+        n_flipped=n_flipped,
+        n_flat_dropped=n_flat_dropped,
+        backend=backend,
+        seconds=seconds,
+        backend_seconds=backend_seconds,
+        attempts=attempts,
+    )

@@ -1,0 +1,822 @@
+"""Adaptive Delaunay tetrahedral grid with optimisable vertex positions (ADELE paper §3.1-3.2, App. A).
+
+Coordinate conventions: docs/conventions.md (world space after scene normalisation; ROI = ball of radius
+0.6 or a cube; SDF negative inside; tets [a, b, c, d] positively oriented, det[b-a, c-a, d-a] > 0).
+
+Layout of the vertex array ``points`` (float32 [N,3], an ``nn.Parameter`` optimised by the trainer,
+paper: AdamW, lr 1e-4):
+
+* rows ``[0, n_cage)`` are the fixed outer **cage**: a layer of points just outside the ROI (radius
+  ``radius * (1 + cage_margin)`` with a few % random radial spread, or the faces and corners of an
+  enlarged cube) in general position. It is the convex hull of the triangulation, is never
+  optimised (a gradient hook zeroes its rows, :meth:`TetGrid.clamp_` restores its positions after each
+  optimiser step, undoing e.g. AdamW weight decay), never pruned, and its SDF is forced positive by
+  the trainer with :meth:`TetGrid.force_cage_positive`, so the marching-tets mesh is always closed
+  inside the ROI. ``is_cage`` (bool [N]) marks these rows.
+* rows ``[n_cage, N)`` are free points, initialised uniformly in the ROI, clamped to it by
+  :meth:`TetGrid.clamp_`. Densified points are appended at the end; pruning keeps row order.
+
+Connectivity ``tets`` (int32 [M,4], positively oriented) is rebuilt by Delaunay triangulation
+(:mod:`adele.model.delaunay`, scipy or tetgen) every ``rebuild_every`` iterations
+(:meth:`TetGrid.maybe_rebuild`) and right after every densify/prune; optionally in the background
+(a worker thread or process triangulates a snapshot while training goes on; the result is swapped in
+only if all its tets are still positively oriented for the moved points, else a synchronous rebuild
+runs). ``tets_version`` increases with every new connectivity (cache marching-tets topology on it).
+
+Densification (:meth:`TetGrid.densify`): per-vertex EMA of |dL/dv_i| (:meth:`accumulate_grad_stats`
+after each backward), tets sampled without replacement with probability proportional to the mean EMA
+of their 4 corners, one new point per sampled tet at Dirichlet(1,1,1,1) barycentric coordinates.
+Pruning (:meth:`TetGrid.prune`): vertices of tets that produced a visible face since the last prune
+(:meth:`mark_visible`) are active; passive vertices are removed except the 1-ring (tet-graph)
+neighbours of active vertices; the cage is never pruned.
+
+Every insert/remove is described by a :class:`GridUpdate` whose ``index`` maps new rows to old rows
+(-1 = new point); :func:`remap_optimizer_state` (or passing ``optimizer=`` / :meth:`attach_optimizer`)
+moves the optimiser state (AdamW ``exp_avg``/``exp_avg_sq``, any per-row tensor) along with the points;
+new points start with zero moments, ``step`` is kept.
+
+Typical training-loop use::
+
+    grid = TetGrid(n_init=250_000, device="cuda")
+    opt = torch.optim.AdamW(grid.param_groups(lr=1e-4) + other_groups, betas=(0.9, 0.99))
+    grid.attach_optimizer(opt)
+    for it in range(iters):
+        sdf = grid.force_cage_positive(field(grid.points))
+        mesh = marching_tets(grid.points, grid.tets, sdf)        # adele.kernels.marching_tets
+        ...rasterize...; grid.mark_visible(mesh.face_tet[visible_face_ids])
+        loss.backward(); grid.accumulate_grad_stats(); opt.step(); opt.zero_grad(); grid.clamp_()
+        if densify_now: grid.densify(0.5, max_points=1_000_000)
+        if prune_now: grid.prune()
+        grid.maybe_rebuild(it)
+
+All log lines (rebuild timings, jitter/repair events, densify/prune counts) go to logger ``adele.tetgrid``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from concurrent.futures import Future
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from adele.model import delaunay as _dl
+from adele.model.delaunay import Triangulation, TriangulationError, triangulate
+
+logger = logging.getLogger("adele.tetgrid")
+
+__all__ = ["TetGrid", "GridUpdate", "remap_optimizer_state", "tet_signed_volumes6", "one_ring_mask",
+           "vertex_adjacency", "is_scheduled", "Triangulation", "TriangulationError"]
+
+_TET_EDGES = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
+
+
+# --------------------------------------------------------------------------------------------------
+# free helpers
+
+
+def tet_signed_volumes6(points: torch.Tensor, tets: torch.Tensor) -> torch.Tensor:
+    """float64 [M] 6 x signed volume det[b-a, c-a, d-a] (docs/conventions.md) of tets [M,4] over points [N,3]."""
+    p = points.detach().to(torch.float64)
+    t = tets.long()
+    a = p[t[:, 0]]
+    b, c, d = p[t[:, 1]] - a, p[t[:, 2]] - a, p[t[:, 3]] - a
+    return (b * torch.linalg.cross(c, d)).sum(1)
+
+
+def one_ring_mask(tets: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """``mask`` (bool [N]) plus every vertex sharing a tet with a masked vertex (1-ring in the tet graph).
+
+    tets: int [M,4]. Returns bool [N]. (In a tet every vertex pair is an edge, so this is the edge 1-ring.)
+    """
+    t = tets.long()
+    hit = mask[t].any(1)
+    out = mask.clone()
+    out[t[hit].reshape(-1)] = True
+    return out
+
+
+def vertex_adjacency(tets: torch.Tensor, num_vertices: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Vertex 1-ring graph of a tet mesh in CSR form (vectorised).
+
+    Returns (indptr int64 [N+1], indices int64 [2E]): the neighbours of vertex i are
+    ``indices[indptr[i]:indptr[i+1]]`` (sorted, unique).
+    """
+    t = tets.long()
+    e = torch.cat([t[:, [i, j]] for i, j in _TET_EDGES], 0)
+    e = torch.cat([e, e.flip(1)], 0)
+    key = torch.unique(e[:, 0] * num_vertices + e[:, 1])
+    src, dst = key // num_vertices, key % num_vertices
+    counts = torch.bincount(src, minlength=num_vertices)
+    indptr = torch.zeros(num_vertices + 1, dtype=torch.int64, device=t.device)
+    indptr[1:] = torch.cumsum(counts, 0)
+    return indptr, dst
+
+
+@dataclass
+class GridUpdate:
+    """What an insert/remove did to the vertex array.
+
+    index: int64 [N_after] old row of every new row, -1 for inserted points (zero optimiser moments).
+    kind: "densify" | "prune" | "none".
+    n_before, n_after: vertex counts.
+    parent_tet: densify only, int64 [K] tet (of the connectivity before the insert) each new point
+        was sampled in; the new points are rows ``n_before + arange(K)``.
+    barycentric: densify only, float32 [K,4] barycentric coordinates used (before ROI clamping).
+    """
+
+    index: torch.Tensor
+    kind: str
+    n_before: int
+    n_after: int
+    parent_tet: torch.Tensor | None = None
+    barycentric: torch.Tensor | None = None
+
+    @property
+    def n_inserted(self) -> int:
+        return int((self.index < 0).sum())
+
+    @property
+    def n_removed(self) -> int:
+        return self.n_before - (self.n_after - self.n_inserted)
+
+
+def remap_optimizer_state(optimizer: torch.optim.Optimizer, old_param: torch.Tensor, new_param: torch.Tensor,
+                          index: torch.Tensor) -> None:
+    """Replace ``old_param`` by ``new_param`` in ``optimizer`` and re-index its per-row state.
+
+    index: int64 [N_new]; row i of the new parameter continues old row ``index[i]``, or starts fresh
+    (zero moments) where ``index[i] < 0``. Every state tensor shaped like ``old_param`` (AdamW exp_avg,
+    exp_avg_sq, max_exp_avg_sq; SGD momentum_buffer) is gathered; other entries (``step``) are kept.
+    """
+    n_old = old_param.shape[0]
+    found = False
+    for group in optimizer.param_groups:
+        for k, p in enumerate(group["params"]):
+            if p is old_param:
+                group["params"][k] = new_param
+                found = True
+    if not found:
+        raise ValueError("remap_optimizer_state: old_param is not in the optimizer's param groups")
+    state = optimizer.state.pop(old_param, None)
+    if not state:
+        return
+    index = index.to(old_param.device).long()
+    keep = index >= 0
+    src = index[keep]
+    new_state = {}
+    for key, v in state.items():
+        if torch.is_tensor(v) and v.dim() >= 1 and v.shape[0] == n_old and v.shape[1:] == old_param.shape[1:]:
+            nv = torch.zeros((index.shape[0],) + tuple(v.shape[1:]), dtype=v.dtype, device=v.device)
+            nv[keep] = v[src]
+            new_state[key] = nv
+        else:
+            new_state[key] = v
+    optimizer.state[new_param] = new_state
+
+
+def _fibonacci_sphere(n: int) -> np.ndarray:
+    i = np.arange(n) + 0.5
+    phi = np.arccos(1.0 - 2.0 * i / n)
+    theta = math.pi * (1.0 + 5.0 ** 0.5) * i
+    return np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], 1)
+
+
+# --------------------------------------------------------------------------------------------------
+
+
+class TetGrid(nn.Module):
+    """Optimisable Delaunay tet grid (see module docstring; conventions: docs/conventions.md).
+
+    Args:
+        n_init: number of free points sampled uniformly in the ROI (paper: 250k).
+        roi: "sphere" (ball of ``radius`` around ``center``) or "cube" (half side ``half_extent``,
+            default ``radius``).
+        radius, center, half_extent: ROI geometry (world units after normalisation).
+        cage_points: number of cage points; None = from the free-point spacing h = (V_roi / n_init)^(1/3)
+            as area / (cage_spacing * h)^2 (at least 128).
+        cage_margin: cage distance outside the ROI, relative to radius / half_extent.
+        cage_spacing: cage point spacing relative to h (when ``cage_points`` is None).
+        backend: triangulation back end "scipy" | "tetgen" | "auto" (:mod:`adele.model.delaunay`).
+        rebuild_every: :meth:`maybe_rebuild` re-triangulates every this many iterations (0 = never).
+        background: None/False (synchronous), True/"auto" (thread for scipy, process for tetgen, whose
+            extension holds the GIL), "thread" or "process".
+        grad_ema_decay: EMA decay of |dL/dv_i| (ema = decay * ema + (1 - decay) * |g|).
+        seed: seeds the initial sampling, the cage, the densify generator and the triangulation jitter.
+        device: torch device of all tensors (triangulation itself runs on the CPU).
+        build: triangulate at construction.
+    """
+
+    def __init__(
+        self,
+        n_init: int = 250_000,
+        *,
+        roi: str = "sphere",
+        radius: float = 0.6,
+        center=(0.0, 0.0, 0.0),
+        half_extent: float | None = None,
+        cage_points: int | None = None,
+        cage_margin: float = 0.1,
+        cage_spacing: float = 2.0,
+        backend: str = "scipy",
+        rebuild_every: int = 100,
+        background=None,
+        grad_ema_decay: float = 0.9,
+        seed: int = 0,
+        device="cpu",
+        build: bool = True,
+    ):
+        super().__init__()
+        if roi not in ("sphere", "cube"):
+            raise ValueError(f"roi must be 'sphere' or 'cube', got {roi!r}")
+        if n_init < 1:
+            raise ValueError(f"n_init must be >= 1, got {n_init}")
+        if not 0.0 <= grad_ema_decay < 1.0:
+            raise ValueError(f"grad_ema_decay must be in [0, 1), got {grad_ema_decay}")
+        if background is True:
+            background = "auto"
+        if background not in (None, False, "auto", "thread", "process"):
+            raise ValueError(f"background must be None, True, 'auto', 'thread' or 'process', got {background!r}")
+        device = torch.device(device.torch if hasattr(device, "torch") else device)
+        self.roi = roi
+        self.radius = float(radius)
+        self.half_extent = float(half_extent if half_extent is not None else radius)
+        self.center = tuple(float(c) for c in center)
+        self.cage_margin = float(cage_margin)
+        self.backend = backend
+        self.rebuild_every = int(rebuild_every)
+        self.background = background or None
+        self.grad_ema_decay = float(grad_ema_decay)
+        self.seed = int(seed)
+
+        rng = np.random.default_rng(seed)
+        cage = self._make_cage(rng, n_init, cage_points, cage_spacing)
+        free = self._sample_roi(rng, n_init)
+        pts = torch.from_numpy(np.concatenate([cage, free], 0).astype(np.float32)).to(device)
+        self.n_cage = int(len(cage))
+        n = pts.shape[0]
+        self._set_points(pts)
+        self.register_buffer("cage_positions", pts[: self.n_cage].clone())
+        self.register_buffer("tets", torch.zeros((0, 4), dtype=torch.int32, device=device))
+        self.register_buffer("grad_ema", torch.zeros(n, dtype=torch.float32, device=device))
+        self.register_buffer("vertex_active", torch.zeros(n, dtype=torch.bool, device=device))
+        self._generator = torch.Generator(device="cpu").manual_seed(seed)
+        # counters (checkpointed through get_extra_state)
+        self.tets_version = 0
+        self.n_rebuilds = 0
+        self.n_densify = 0
+        self.n_prune = 0
+        self.n_grad_accum = 0
+        self.last_rebuild_iteration = -1
+        self.rebuild_seconds_blocking = 0.0  # wall time the caller spent inside rebuilds (sync + swap)
+        self.last_triangulation: Triangulation | None = None
+        self.unused_vertices = torch.zeros(0, dtype=torch.int64)
+        self._dirty = True  # connectivity does not match the vertex set
+        self._optimizer = None
+        self._executor = None
+        self._executor_kind = None
+        self._bg: tuple | None = None
+        if build:
+            self.rebuild()
+
+    # ------------------------------------------------------------------ construction helpers
+    def _roi_volume_area(self, scale: float = 1.0) -> tuple[float, float]:
+        if self.roi == "sphere":
+            r = self.radius * scale
+            return 4.0 / 3.0 * math.pi * r ** 3, 4.0 * math.pi * r ** 2
+        a = self.half_extent * scale
+        return 8.0 * a ** 3, 24.0 * a ** 2
+
+    def _make_cage(self, rng: np.random.Generator, n_init: int, cage_points, cage_spacing: float) -> np.ndarray:
+        c = np.asarray(self.center)
+        if cage_points is None:
+            vol, _ = self._roi_volume_area()
+            _, area = self._roi_volume_area(1.0 + self.cage_margin)
+            h = (vol / n_init) ** (1.0 / 3.0)
+            cage_points = max(128, int(math.ceil(area / (cage_spacing * h) ** 2)))
+        cage_points = int(cage_points)
+        if cage_points < 32:
+            raise ValueError(f"cage_points must be >= 32, got {cage_points}")
+        if self.roi == "sphere":
+            d = _fibonacci_sphere(cage_points)
+            r = self.radius * (1.0 + self.cage_margin) * (1.0 + 0.05 * rng.random(cage_points))
+            return c + d * r[:, None]
+        a = self.half_extent * (1.0 + self.cage_margin)
+        k = max(2, int(round(math.sqrt(max(cage_points - 8, 6) / 6.0))))
+        u = (np.arange(k) + 0.5) / k * 2.0 - 1.0
+        uu, vv = np.meshgrid(u, u, indexing="ij")
+        faces = []
+        for axis in range(3):
+            for sign in (-1.0, 1.0):
+                q = np.zeros((k * k, 3))
+                o = [ax for ax in range(3) if ax != axis]
+                q[:, o[0]] = (uu.ravel() + (rng.random(k * k) - 0.5) * 0.6 * 2 / k) * a
+                q[:, o[1]] = (vv.ravel() + (rng.random(k * k) - 0.5) * 0.6 * 2 / k) * a
+                q[:, axis] = sign * a * (1.0 + 0.03 * rng.random(k * k))
+                faces.append(q)
+        corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
+        corners = corners * a * (1.0 + 0.02 + 0.03 * rng.random((8, 3)))
+        return c + np.concatenate(faces + [corners], 0)
+
+    def _sample_roi(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        c = np.asarray(self.center)
+        if self.roi == "sphere":
+            d = rng.normal(size=(n, 3))
+            d /= np.linalg.norm(d, axis=1, keepdims=True)
+            r = self.radius * rng.random(n) ** (1.0 / 3.0)
+            return c + d * r[:, None]
+        return c + rng.uniform(-self.half_extent, self.half_extent, size=(n, 3))
+
+    def _set_points(self, pts: torch.Tensor) -> None:
+        """Install a new vertex parameter (with the gradient hook that zeroes the cage rows)."""
+        p = nn.Parameter(pts.detach().contiguous(), requires_grad=True)
+        n_cage = self.n_cage
+
+        def _zero_cage(g: torch.Tensor) -> torch.Tensor:
+            g = g.clone()
+            g[:n_cage] = 0
+            return g
+
+        p.register_hook(_zero_cage)
+        self.points = p
+
+    @classmethod
+    def from_config(cls, grid_cfg, device="cpu", **kw) -> "TetGrid":
+        """Build from ``adele.config.GridConfig`` (fields n_init, roi, radius, cage_points, backend,
+        rebuild_every, background_rebuild, grad_ema_decay, seed)."""
+        args = dict(
+            n_init=grid_cfg.n_init, roi=grid_cfg.roi, radius=grid_cfg.radius,
+            cage_points=getattr(grid_cfg, "cage_points", None), backend=grid_cfg.backend,
+            rebuild_every=grid_cfg.rebuild_every,
+            background="auto" if getattr(grid_cfg, "background_rebuild", False) else None,
+            grad_ema_decay=grid_cfg.grad_ema_decay, seed=grid_cfg.seed, device=device,
+        )
+        args.update(kw)
+        return cls(**args)
+
+    # ------------------------------------------------------------------ basic properties
+    @property
+    def num_points(self) -> int:
+        return int(self.points.shape[0])
+
+    @property
+    def num_free(self) -> int:
+        return self.num_points - self.n_cage
+
+    @property
+    def num_tets(self) -> int:
+        return int(self.tets.shape[0])
+
+    @property
+    def device(self) -> torch.device:
+        return self.points.device
+
+    @property
+    def is_cage(self) -> torch.Tensor:
+        """bool [N]: True for the fixed cage rows (the first ``n_cage``)."""
+        m = torch.zeros(self.num_points, dtype=torch.bool, device=self.device)
+        m[: self.n_cage] = True
+        return m
+
+    @property
+    def needs_rebuild(self) -> bool:
+        """True when ``tets`` does not describe the current vertex set (after densify/prune with rebuild=False)."""
+        return self._dirty
+
+    def extra_repr(self) -> str:
+        return (f"roi={self.roi}, radius={self.radius}, n_points={self.num_points}, n_cage={self.n_cage}, "
+                f"n_tets={self.num_tets}, backend={self.backend}")
+
+    # ------------------------------------------------------------------ optimiser integration
+    def param_groups(self, lr: float = 1e-4, weight_decay: float = 0.0) -> list[dict]:
+        """Optimizer parameter group(s) for the vertex positions (paper: lr 1e-4; no weight decay by
+        default, decaying positions towards the origin makes no sense)."""
+        return [{"params": [self.points], "lr": lr, "weight_decay": weight_decay, "name": "tet_points"}]
+
+    def attach_optimizer(self, optimizer: torch.optim.Optimizer | None) -> None:
+        """Remember ``optimizer``: densify/prune then keep its state aligned automatically."""
+        self._optimizer = optimizer
+
+    def _apply_update(self, new_points: torch.Tensor, index: torch.Tensor, optimizer=None) -> None:
+        """Install the new vertex array and re-index every per-vertex tensor (+ optimiser state)."""
+        old = self.points
+        keep = index >= 0
+        src = index[keep]
+
+        def remap(buf: torch.Tensor) -> torch.Tensor:
+            out = torch.zeros((index.shape[0],) + tuple(buf.shape[1:]), dtype=buf.dtype, device=buf.device)
+            out[keep] = buf[src]
+            return out
+
+        self.grad_ema = remap(self.grad_ema)
+        self.vertex_active = remap(self.vertex_active)
+        self._set_points(new_points)
+        for opt in {id(o): o for o in (optimizer, self._optimizer) if o is not None}.values():
+            remap_optimizer_state(opt, old, self.points, index)
+        self._dirty = True
+        self.unused_vertices = torch.zeros(0, dtype=torch.int64)
+
+    # ------------------------------------------------------------------ SDF / position constraints
+    def force_cage_positive(self, sdf: torch.Tensor, min_value: float = 1e-3) -> torch.Tensor:
+        """Return ``sdf`` (float [N]) with the cage rows clamped to >= ``min_value`` (differentiable
+        where not clamped; out of place). Keeps the marching-tets surface strictly inside the cage."""
+        if sdf.shape[0] != self.num_points:
+            raise ValueError(f"sdf has {sdf.shape[0]} rows, grid has {self.num_points} points")
+        cage = self.is_cage.view(-1, *([1] * (sdf.dim() - 1)))
+        return torch.where(cage, sdf.clamp_min(min_value), sdf)
+
+    @torch.no_grad()
+    def clamp_(self) -> "TetGrid":
+        """Project free points into the ROI and restore the cage positions (call after optimizer.step())."""
+        p = self.points.data
+        c = torch.tensor(self.center, dtype=p.dtype, device=p.device)
+        free = p[self.n_cage:]
+        if self.roi == "sphere":
+            d = free - c
+            r = d.norm(dim=1, keepdim=True)
+            scale = torch.where(r > self.radius, self.radius / r.clamp_min(1e-30), torch.ones_like(r))
+            free.copy_(c + d * scale)
+        else:
+            free.copy_(torch.minimum(torch.maximum(free, c - self.half_extent), c + self.half_extent))
+        p[: self.n_cage] = self.cage_positions
+        return self
+
+    def _project_rows_(self, rows: torch.Tensor) -> None:
+        """Clamp the given free rows into the ROI (used for freshly inserted points)."""
+        p = self.points.data
+        c = torch.tensor(self.center, dtype=p.dtype, device=p.device)
+        q = p[rows]
+        if self.roi == "sphere":
+            d = q - c
+            r = d.norm(dim=1, keepdim=True)
+            q = c + d * torch.where(r > self.radius, self.radius / r.clamp_min(1e-30), torch.ones_like(r))
+        else:
+            q = torch.minimum(torch.maximum(q, c - self.half_extent), c + self.half_extent)
+        p[rows] = q
+
+    # ------------------------------------------------------------------ triangulation
+    def _install_triangulation(self, tri: Triangulation, snapshot: np.ndarray | None = None) -> None:
+        if len(tri.jittered):
+            idx = torch.from_numpy(tri.jittered).to(self.device)
+            with torch.no_grad():
+                if snapshot is None:
+                    self.points.data[idx] = torch.from_numpy(tri.points[tri.jittered]).to(self.points.dtype).to(self.device)
+                else:  # background result: apply the jitter displacement to the moved points
+                    delta = tri.points[tri.jittered] - snapshot[tri.jittered]
+                    self.points.data[idx] += torch.from_numpy(delta).to(self.points.dtype).to(self.device)
+            logger.info("tetgrid: wrote back %d jittered positions", len(tri.jittered))
+        self.tets = torch.from_numpy(tri.tets).to(self.device)
+        self.unused_vertices = torch.from_numpy(tri.unused)
+        self.last_triangulation = tri
+        self.tets_version += 1
+        self.n_rebuilds += 1
+        self._dirty = False
+
+    def _snapshot(self) -> np.ndarray:
+        return self.points.detach().to("cpu", torch.float32).numpy().copy()
+
+    def rebuild(self, iteration: int | None = None, backend: str | None = None) -> Triangulation:
+        """Synchronous Delaunay re-triangulation of the current points (logs the timing).
+
+        Jittered (near-duplicate) points are written back into ``points``. Cancels (ignores) an
+        in-flight background rebuild. Returns the :class:`~adele.model.delaunay.Triangulation`.
+        """
+        t0 = time.perf_counter()
+        self._drop_background("superseded by a synchronous rebuild")
+        snap = self._snapshot()
+        tri = triangulate(snap, backend or self.backend, seed=self.seed + self.n_rebuilds)
+        self._install_triangulation(tri)
+        if iteration is not None:
+            self.last_rebuild_iteration = int(iteration)
+        dt = time.perf_counter() - t0
+        self.rebuild_seconds_blocking += dt
+        logger.info("tetgrid rebuild #%d (sync, %s): %d points (%d cage) -> %d tets in %.3f s (triangulate %.3f s)",
+                    self.n_rebuilds, tri.backend, self.num_points, self.n_cage, self.num_tets, dt, tri.seconds)
+        return tri
+
+    def _get_executor(self, kind: str):
+        if self._executor is not None and self._executor_kind == kind:
+            return self._executor
+        self.close()
+        if kind == "thread":
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="adele-tetgrid")
+        else:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            # spawn: never fork a process holding a CUDA context
+            self._executor = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"))
+        self._executor_kind = kind
+        return self._executor
+
+    def _background_kind(self) -> str:
+        kind = self.background or "auto"
+        if kind == "auto":
+            be = self.backend
+            if be == "auto":
+                be = "tetgen" if _dl.tetgen_status()["usable"] else "scipy"
+            kind = "process" if be == "tetgen" else "thread"
+        return kind
+
+    def start_background_rebuild(self, iteration: int | None = None, kind: str | None = None) -> bool:
+        """Triangulate a snapshot of the current positions in a worker (thread or process).
+
+        Returns False (and does nothing) if one is already in flight. The result is installed by
+        :meth:`poll_background_rebuild` (called by :meth:`maybe_rebuild`).
+        """
+        if self._bg is not None:
+            return False
+        if self._dirty:
+            raise RuntimeError("start_background_rebuild: the vertex set changed since the last rebuild; "
+                               "rebuild synchronously first")
+        kind = kind or self._background_kind()
+        snap = self._snapshot()
+        ex = self._get_executor(kind)
+        fut: Future = ex.submit(triangulate, snap, self.backend, seed=self.seed + self.n_rebuilds)
+        self._bg = (fut, self.num_points, self.tets_version, snap, time.perf_counter(), iteration, kind)
+        logger.debug("tetgrid: background rebuild started (%s, %d points)", kind, self.num_points)
+        return True
+
+    @property
+    def background_in_flight(self) -> bool:
+        return self._bg is not None
+
+    def _drop_background(self, why: str) -> None:
+        if self._bg is not None:
+            fut = self._bg[0]
+            fut.cancel()
+            logger.info("tetgrid: background rebuild discarded (%s)", why)
+            self._bg = None
+
+    def poll_background_rebuild(self, wait: bool = False) -> bool:
+        """Install a finished background triangulation; True when new tets were swapped in.
+
+        The swap happens only if the vertex set is unchanged since the snapshot and every tet is still
+        positively oriented for the *current* (moved) positions; otherwise a synchronous rebuild runs
+        (fallback, logged) and True is returned as well.
+        """
+        if self._bg is None:
+            return False
+        fut, n_snap, ver_snap, snap, t_submit, it_snap, kind = self._bg
+        if not wait and not fut.done():
+            return False
+        t0 = time.perf_counter()
+        self._bg = None
+        try:
+            tri: Triangulation = fut.result()
+        except Exception as e:  # worker crashed / bad input: fall back
+            logger.warning("tetgrid: background rebuild failed (%s: %s); rebuilding synchronously", type(e).__name__, e)
+            self.rebuild(it_snap)
+            return True
+        if n_snap != self.num_points or ver_snap != self.tets_version or self._dirty:
+            logger.info("tetgrid: background result discarded (vertex set changed since the snapshot)")
+            return False
+        tets = torch.from_numpy(tri.tets).to(self.device)
+        pts = self.points.detach().clone()
+        if len(tri.jittered):
+            idx = torch.from_numpy(tri.jittered).to(self.device)
+            pts[idx] += torch.from_numpy(tri.points[tri.jittered] - snap[tri.jittered]).to(pts.dtype).to(self.device)
+        det = tet_signed_volumes6(pts, tets)
+        bad = int((det <= 0).sum())
+        if bad:
+            logger.warning("tetgrid: background tets: %d of %d inverted/flat for the moved points; "
+                           "synchronous fallback rebuild", bad, len(det))
+            self.rebuild(it_snap)
+            return True
+        self._install_triangulation(tri, snapshot=snap)
+        if it_snap is not None:
+            self.last_rebuild_iteration = int(it_snap)
+        dt = time.perf_counter() - t0
+        self.rebuild_seconds_blocking += dt
+        logger.info("tetgrid rebuild #%d (background %s, %s): %d points -> %d tets; worker %.3f s, "
+                    "latency %.3f s, swap %.3f s", self.n_rebuilds, kind, tri.backend, self.num_points,
+                    self.num_tets, tri.seconds, time.perf_counter() - t_submit, dt)
+        return True
+
+    def maybe_rebuild(self, iteration: int) -> str | None:
+        """Rebuild schedule; call once per iteration (after the optimizer step, clamp_, densify/prune).
+
+        * a finished background rebuild is swapped in (with its orientation check / fallback);
+        * if the vertex set changed without a rebuild (``needs_rebuild``) a synchronous rebuild runs;
+        * every ``rebuild_every`` iterations (iteration > 0) a rebuild runs: synchronously, or in the
+          background when ``background`` is set (skipped while one is still in flight).
+        Returns "sync", "swapped", "started" or None.
+        """
+        did = None
+        if self._bg is not None and self.poll_background_rebuild():
+            did = "swapped"
+        if self._dirty:
+            self.rebuild(iteration)
+            return "sync"
+        due = (self.rebuild_every > 0 and iteration > 0 and iteration % self.rebuild_every == 0
+               and self.last_rebuild_iteration != iteration)
+        if due:
+            if self.background:
+                if self._bg is None and self.start_background_rebuild(iteration):
+                    return did or "started"
+                logger.debug("tetgrid: scheduled rebuild at %d skipped (background rebuild in flight)", iteration)
+            else:
+                self.rebuild(iteration)
+                return "sync"
+        return did
+
+    def close(self) -> None:
+        """Shut the background worker down (pending results are dropped)."""
+        self._bg = None
+        if self._executor is not None:
+            self._executor.shutdown(wait=False, cancel_futures=True)
+            self._executor = None
+            self._executor_kind = None
+
+    def __del__(self):  # pragma: no cover
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    # ------------------------------------------------------------------ densification
+    @torch.no_grad()
+    def accumulate_grad_stats(self, grad: torch.Tensor | None = None) -> None:
+        """Update the EMA of |dL/dv_i| from ``points.grad`` (or ``grad`` [N,3]); call after backward."""
+        g = self.points.grad if grad is None else grad
+        if g is None:
+            return
+        mag = g.detach().norm(dim=1).to(self.grad_ema.dtype)
+        mag[: self.n_cage] = 0
+        self.grad_ema.mul_(self.grad_ema_decay).add_(mag, alpha=1.0 - self.grad_ema_decay)
+        self.n_grad_accum += 1
+
+    def _ensure_tets(self, what: str) -> None:
+        if self._bg is not None:
+            self.poll_background_rebuild()
+        if self._dirty or self.num_tets == 0:
+            logger.info("tetgrid: %s needs current connectivity; rebuilding first", what)
+            self.rebuild()
+
+    @torch.no_grad()
+    def densify(self, fraction: float = 0.5, max_points: int = 1_000_000, generator: torch.Generator | None = None,
+                optimizer=None, rebuild: bool = True, min_barycentric: float = 1e-3) -> GridUpdate:
+        """Insert one point into each of K sampled tets, K = min(round(fraction * M), max_points - N).
+
+        Tets are sampled without replacement with probability proportional to the mean ``grad_ema`` of
+        their corners (Efraimidis-Spirakis keys; zero-weight tets only fill up when fewer than K tets
+        have weight, uniformly then). Each new point is ``sum_k b_k v_k`` with b ~ Dirichlet(1,1,1,1)
+        (normalised Exp(1) draws, floored at ``min_barycentric`` and renormalised so points are strictly
+        inside their tet), clamped into the ROI, with zero EMA, zero activity and zero optimiser
+        moments. ``generator``: a CPU torch.Generator (default: the grid's own, seeded and checkpointed).
+        Returns a :class:`GridUpdate`; with ``rebuild`` the grid is re-triangulated right away.
+        """
+        t0 = time.perf_counter()
+        self._ensure_tets("densify")
+        g = generator if generator is not None else self._generator
+        n = self.num_points
+        m = self.num_tets
+        k = min(int(round(fraction * m)), int(max_points) - n)
+        if k <= 0:
+            logger.info("tetgrid densify: nothing to insert (N=%d, max_points=%d, fraction=%.3f)", n, max_points, fraction)
+            return GridUpdate(torch.arange(n, device=self.device), "none", n, n)
+        tets = self.tets.long()
+        w = self.grad_ema[tets].mean(1).to(torch.float64).cpu()
+        e = torch.empty(m, dtype=torch.float64).exponential_(generator=g)
+        pos = w > 0
+        key = torch.where(pos, e / w.clamp_min(1e-300), math.inf)
+        n_pos = int(pos.sum())
+        if n_pos < k:  # zero-weight tets fill up uniformly at random (rank after every positive one)
+            key = torch.where(pos, key, 1e300 * (1.0 + e))
+        if k < m:
+            sel = torch.topk(key, k, largest=False, sorted=False).indices
+        else:
+            sel = torch.arange(m)
+        sel, _ = torch.sort(sel)
+        b = torch.empty((k, 4), dtype=torch.float64).exponential_(generator=g)
+        b = b / b.sum(1, keepdim=True)
+        b = b.clamp_min(min_barycentric)
+        b = b / b.sum(1, keepdim=True)
+        sel_d = sel.to(self.device)
+        corners = self.points.detach()[tets[sel_d]].to(torch.float64)  # [k,4,3]
+        newp = (b.to(self.device)[:, :, None] * corners).sum(1).to(self.points.dtype)
+        index = torch.cat([torch.arange(n, device=self.device), torch.full((k,), -1, dtype=torch.int64, device=self.device)])
+        self._apply_update(torch.cat([self.points.detach(), newp], 0), index, optimizer)
+        self._project_rows_(torch.arange(n, n + k, device=self.device))
+        self.n_densify += 1
+        upd = GridUpdate(index, "densify", n, n + k, parent_tet=sel_d, barycentric=b.to(torch.float32).to(self.device))
+        dt = time.perf_counter() - t0
+        logger.info("tetgrid densify #%d: +%d points (%d -> %d; %d of %d tets had weight) in %.3f s",
+                    self.n_densify, k, n, n + k, n_pos, m, dt)
+        if rebuild:
+            self.rebuild()
+        return upd
+
+    # ------------------------------------------------------------------ pruning
+    @torch.no_grad()
+    def mark_visible(self, face_tet_ids: torch.Tensor) -> None:
+        """Mark the 4 corners of the given tets (int tensor, any shape; negative ids ignored) active.
+
+        Pass ``mesh.face_tet[visible_face_ids]`` (or :func:`adele.kernels.marching_tets.tets_of_faces`)
+        for the faces rasterized in a training view; ids refer to the *current* ``tets``, so call it in
+        the same iteration, before :meth:`maybe_rebuild`.
+        """
+        ids = face_tet_ids.reshape(-1).to(self.device).long()
+        ids = ids[(ids >= 0) & (ids < self.num_tets)]
+        if ids.numel():
+            self.vertex_active[self.tets[ids].long().reshape(-1)] = True
+
+    def prune_mask(self) -> torch.Tensor:
+        """bool [N] of the vertices :meth:`prune` would keep: active + their 1-ring + cage."""
+        keep = one_ring_mask(self.tets, self.vertex_active)
+        keep[: self.n_cage] = True
+        return keep
+
+    @torch.no_grad()
+    def prune(self, optimizer=None, rebuild: bool = True, reset: bool = True) -> GridUpdate:
+        """Remove passive vertices except the 1-ring neighbours of active ones; never the cage.
+
+        Skipped (logged) when no vertex was marked active since the last prune. ``reset`` clears the
+        activity marks afterwards. Returns a :class:`GridUpdate`; with ``rebuild`` the grid is
+        re-triangulated right away.
+        """
+        t0 = time.perf_counter()
+        self._ensure_tets("prune")
+        n = self.num_points
+        n_active = int(self.vertex_active.sum())
+        if n_active == 0:
+            logger.warning("tetgrid prune: no vertex marked active since the last prune (mark_visible never "
+                           "called?); skipping")
+            return GridUpdate(torch.arange(n, device=self.device), "none", n, n)
+        keep = self.prune_mask()
+        index = torch.nonzero(keep).squeeze(1)
+        n_after = int(index.shape[0])
+        if n_after == n:
+            logger.info("tetgrid prune: all %d vertices active or 1-ring neighbours; nothing removed", n)
+            if reset:
+                self.vertex_active.zero_()
+            return GridUpdate(torch.arange(n, device=self.device), "none", n, n)
+        self._apply_update(self.points.detach()[index].clone(), index, optimizer)
+        if reset:
+            self.vertex_active.zero_()
+        self.n_prune += 1
+        dt = time.perf_counter() - t0
+        logger.info("tetgrid prune #%d: removed %d of %d vertices (%d active, %d kept) in %.3f s",
+                    self.n_prune, n - n_after, n, n_active, n_after, dt)
+        if rebuild:
+            self.rebuild()
+        return GridUpdate(index, "prune", n, n_after)
+
+    # ------------------------------------------------------------------ checkpointing
+    def get_extra_state(self):
+        return {
+            "version": 1,
+            "roi": self.roi, "radius": self.radius, "half_extent": self.half_extent, "center": self.center,
+            "cage_margin": self.cage_margin, "n_cage": self.n_cage, "backend": self.backend,
+            "rebuild_every": self.rebuild_every, "background": self.background,
+            "grad_ema_decay": self.grad_ema_decay, "seed": self.seed,
+            "tets_version": self.tets_version, "n_rebuilds": self.n_rebuilds, "n_densify": self.n_densify,
+            "n_prune": self.n_prune, "n_grad_accum": self.n_grad_accum,
+            "last_rebuild_iteration": self.last_rebuild_iteration, "dirty": self._dirty,
+            "generator": self._generator.get_state(),
+        }
+
+    def set_extra_state(self, state) -> None:
+        for k in ("roi", "radius", "half_extent", "cage_margin", "n_cage", "backend", "rebuild_every",
+                  "background", "grad_ema_decay", "seed", "tets_version", "n_rebuilds", "n_densify",
+                  "n_prune", "n_grad_accum", "last_rebuild_iteration"):
+            setattr(self, k, state[k])
+        self.center = tuple(state["center"])
+        self._dirty = bool(state["dirty"])
+        self._generator.set_state(state["generator"])
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        """Exact restore of points, tets, cage, EMA, activity, counters and the densify generator.
+
+        Tensors are resized to the checkpoint's sizes first. The vertex Parameter is replaced: build
+        (or re-create) the optimizer *after* loading, then load its state dict. An in-flight background
+        rebuild is dropped.
+        """
+        self._drop_background("checkpoint load")
+        dev = self.device
+        extra = state_dict.get("_extra_state")
+        if extra is not None:
+            self.n_cage = int(extra["n_cage"])
+        if "points" in state_dict:
+            self._set_points(state_dict["points"].detach().to(dev, torch.float32).clone())
+        for name in ("cage_positions", "tets", "grad_ema", "vertex_active"):
+            if name in state_dict:
+                setattr(self, name, torch.empty_like(state_dict[name], device=dev))
+        out = super().load_state_dict(state_dict, strict=strict, assign=assign)
+        self.last_triangulation = None
+        self.unused_vertices = torch.zeros(0, dtype=torch.int64)
+        return out
+
+
+def is_scheduled(iteration: int, start: int, every: int, until: int | None = None) -> bool:
+    """True at iterations start, start+every, ... (< until if given); every <= 0 means never."""
+    if every <= 0 or iteration < start or (until is not None and iteration >= until):
+        return False
+    return (iteration - start) % every == 0
+
