@@ -340,12 +340,12 @@ def _check_points(p: np.ndarray, min_points: int = 5) -> float:
     if diag == 0.0:
         raise TriangulationError(f"all {n} points are identical")
     c = (p - p.mean(0)) / diag
-    ev = np.linalg.eigvalsh(c.T @ c / n)  # ascending
-    thickness = float(np.sqrt(max(ev[0], 0.0) / ev[2]))
-    if thickness < 1e-9:
-        kind = "collinear" if np.sqrt(max(ev[1], 0.0) / ev[2]) < 1e-9 else "coplanar"
+    _, vecs = np.linalg.eigh(c.T @ c / n)  # ascending eigenvalues; extents along the axes are accurate
+    ext = np.ptp(c @ vecs, axis=0)  # relative extent along the thinnest .. widest principal axis
+    if ext[0] < 1e-9:
+        kind = "collinear" if ext[1] < 1e-9 else "coplanar"
         raise TriangulationError(
-            f"all {n} points are (nearly) {kind} (relative thickness {thickness:.2e}); "
+            f"all {n} points are (nearly) {kind} (relative thickness {ext[0]:.2e}); "
             "a 3D tetrahedralisation needs points spanning a volume"
         )
     return diag

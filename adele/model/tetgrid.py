@@ -70,7 +70,7 @@ from adele.model.delaunay import Triangulation, TriangulationError, triangulate
 logger = logging.getLogger("adele.tetgrid")
 
 __all__ = ["TetGrid", "GridUpdate", "remap_optimizer_state", "tet_signed_volumes6", "one_ring_mask",
-           "vertex_adjacency", "is_scheduled", "Triangulation", "TriangulationError"]
+           "vertex_adjacency", "is_scheduled", "sample_weighted", "Triangulation", "TriangulationError"]
 
 _TET_EDGES = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
 
@@ -177,6 +177,30 @@ def remap_optimizer_state(optimizer: torch.optim.Optimizer, old_param: torch.Ten
         else:
             new_state[key] = v
     optimizer.state[new_param] = new_state
+
+
+def sample_weighted(weights: torch.Tensor, k: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """k distinct indices drawn without replacement with probability proportional to ``weights`` [M].
+
+    Efraimidis-Spirakis: smallest k of E_j / w_j, E_j ~ Exp(1) (for k = 1 exactly P(j) = w_j / sum w).
+    Zero-weight entries are taken only when fewer than k entries have weight (uniformly then).
+    Runs on the CPU with ``generator`` (a CPU torch.Generator); returns sorted int64 [k] on the CPU.
+    """
+    w = weights.detach().to("cpu", torch.float64).reshape(-1)
+    m = w.shape[0]
+    if not 0 <= k <= m:
+        raise ValueError(f"cannot draw {k} distinct indices from {m}")
+    if torch.any(w < 0) or not torch.all(torch.isfinite(w)):
+        raise ValueError("weights must be finite and >= 0")
+    e = torch.empty(m, dtype=torch.float64).exponential_(generator=generator)
+    pos = w > 0
+    key = torch.where(pos, e / w.clamp_min(1e-300), math.inf)
+    if int(pos.sum()) < k:  # zero-weight entries rank after every positive one, in random order
+        key = torch.where(pos, key, 1e300 * (1.0 + e))
+    if k == m:
+        return torch.arange(m)
+    sel = torch.topk(key, k, largest=False, sorted=False).indices
+    return torch.sort(sel).values
 
 
 def _fibonacci_sphere(n: int) -> np.ndarray:
@@ -682,18 +706,9 @@ class TetGrid(nn.Module):
             logger.info("tetgrid densify: nothing to insert (N=%d, max_points=%d, fraction=%.3f)", n, max_points, fraction)
             return GridUpdate(torch.arange(n, device=self.device), "none", n, n)
         tets = self.tets.long()
-        w = self.grad_ema[tets].mean(1).to(torch.float64).cpu()
-        e = torch.empty(m, dtype=torch.float64).exponential_(generator=g)
-        pos = w > 0
-        key = torch.where(pos, e / w.clamp_min(1e-300), math.inf)
-        n_pos = int(pos.sum())
-        if n_pos < k:  # zero-weight tets fill up uniformly at random (rank after every positive one)
-            key = torch.where(pos, key, 1e300 * (1.0 + e))
-        if k < m:
-            sel = torch.topk(key, k, largest=False, sorted=False).indices
-        else:
-            sel = torch.arange(m)
-        sel, _ = torch.sort(sel)
+        w = self.grad_ema[tets].mean(1)
+        sel = sample_weighted(w, k, g)
+        n_pos = int((w > 0).sum())
         b = torch.empty((k, 4), dtype=torch.float64).exponential_(generator=g)
         b = b / b.sum(1, keepdim=True)
         b = b.clamp_min(min_barycentric)

@@ -1,0 +1,551 @@
+"""Tests of adele.model.tetgrid.TetGrid (CPU): initialisation + cage, rebuild schedule and background
+rebuild, densification, pruning (marching-tets invariance), optimiser-state alignment, checkpoints.
+Conventions: docs/conventions.md."""
+
+import io
+import logging
+import math
+import time
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial import ConvexHull
+
+from adele.model import delaunay as dl
+from adele.model.tetgrid import (
+    GridUpdate,
+    TetGrid,
+    TriangulationError,
+    is_scheduled,
+    one_ring_mask,
+    remap_optimizer_state,
+    sample_weighted,
+    tet_signed_volumes6,
+    vertex_adjacency,
+)
+
+try:  # pure-torch reference marching tets (another helper's file); local fallback below
+    from adele.kernels.marching_tets_ref import marching_tets_ref as _mt_ref
+except Exception:  # pragma: no cover
+    _mt_ref = None
+
+TETGEN = dl.tetgen_status()
+
+
+def small_grid(n=1500, **kw):
+    kw.setdefault("seed", 0)
+    return TetGrid(n, **kw)
+
+
+def barycentric(p, t, q):
+    """float64 barycentric coordinates [K,4] of points q [K,3] in tets t [K,4] over p [N,3]."""
+    p = p.double()
+    q = q.double()
+    a, b, c, d = (p[t[:, k]] for k in range(4))
+    m = torch.stack([b - a, c - a, d - a], -1)  # [K,3,3]
+    x = torch.linalg.solve(m, (q - a)[..., None])[..., 0]
+    return torch.cat([1 - x.sum(1, keepdim=True), x], 1)
+
+
+# ----------------------------------------------------------------------------------------- init
+
+
+@pytest.mark.parametrize("roi", ["sphere", "cube"])
+def test_init_cage_and_triangulation(roi):
+    g = small_grid(2000, roi=roi, radius=0.6, half_extent=0.5)
+    n = g.num_points
+    assert g.points.dtype == torch.float32 and g.points.shape == (n, 3) and g.points.requires_grad
+    assert g.num_free == 2000 and g.is_cage.sum() == g.n_cage and g.is_cage[: g.n_cage].all()
+    free = g.points.detach()[g.n_cage:].double()
+    cage = g.points.detach()[: g.n_cage].double()
+    if roi == "sphere":
+        assert free.norm(dim=1).max() <= 0.6 and cage.norm(dim=1).min() > 0.6
+    else:
+        assert free.abs().max() <= 0.5 and cage.abs().max(1).values.min() > 0.5
+    # tets: int32, positive, every point used, volume = hull volume = hull of the cage
+    assert g.tets.dtype == torch.int32 and g.num_tets > 0
+    det = tet_signed_volumes6(g.points, g.tets)
+    assert (det > 0).all()
+    assert torch.unique(g.tets).numel() == n
+    pts = g.points.detach().double().numpy()
+    hull = ConvexHull(pts)
+    assert abs(det.sum().item() / 6 - hull.volume) < 1e-6 * hull.volume
+    assert set(np.unique(hull.simplices).tolist()) <= set(range(g.n_cage)), "a free point lies on the hull"
+    # ROI is inside the cage hull: every hull plane is farther than the ROI from the centre
+    off = -hull.equations[:, 3]
+    roi_reach = 0.6 if roi == "sphere" else 0.5 * math.sqrt(3)
+    if roi == "sphere":
+        assert off.min() > roi_reach
+    else:  # cube: the hull contains the ROI corners
+        corners = np.array([[x, y, z] for x in (-.5, .5) for y in (-.5, .5) for z in (-.5, .5)])
+        assert (hull.equations[:, :3] @ corners.T + hull.equations[:, 3:] < 0).all()
+
+
+def test_init_seeded():
+    a, b, c = small_grid(500, seed=3), small_grid(500, seed=3), small_grid(500, seed=4)
+    assert torch.equal(a.points, b.points) and torch.equal(a.tets, b.tets)
+    assert not torch.equal(a.points, c.points)
+
+
+def test_init_bad_args():
+    with pytest.raises(ValueError, match="roi"):
+        TetGrid(10, roi="torus", build=False)
+    with pytest.raises(ValueError, match="background"):
+        TetGrid(10, background="gpu", build=False)
+    with pytest.raises(ValueError, match="cage_points"):
+        TetGrid(10, cage_points=4, build=False)
+
+
+def test_from_config():
+    from dataclasses import dataclass
+
+    @dataclass
+    class Cfg:
+        n_init: int = 300
+        roi: str = "sphere"
+        radius: float = 0.5
+        cage_points: int = 200
+        backend: str = "scipy"
+        rebuild_every: int = 7
+        background_rebuild: bool = False
+        grad_ema_decay: float = 0.8
+        seed: int = 1
+
+    g = TetGrid.from_config(Cfg())
+    assert g.n_cage == 200 and g.num_free == 300 and g.rebuild_every == 7 and g.grad_ema_decay == 0.8
+
+
+# ----------------------------------------------------------------------------------------- cage / clamp
+
+
+def test_force_cage_positive_and_grad_hook():
+    g = small_grid(400)
+    sdf = (g.points.norm(dim=1) - 0.3) * -1.0  # negative outside: cage would be "inside"
+    out = g.force_cage_positive(sdf, min_value=0.01)
+    assert (out[: g.n_cage] >= 0.01).all() and torch.equal(out[g.n_cage:], sdf[g.n_cage:])
+    out.sum().backward()
+    assert g.points.grad is not None
+    assert (g.points.grad[: g.n_cage] == 0).all() and (g.points.grad[g.n_cage:].abs().sum(1) > 0).all()
+    with pytest.raises(ValueError, match="rows"):
+        g.force_cage_positive(sdf[:-1])
+
+
+def test_clamp_restores_cage_and_projects():
+    g = small_grid(400)
+    opt = torch.optim.AdamW(g.param_groups(lr=0.5, weight_decay=0.5))
+    cage0 = g.points.detach()[: g.n_cage].clone()
+    (-(g.points ** 2).sum()).backward()  # pushes every point outwards
+    opt.step()
+    assert not torch.equal(g.points.detach()[: g.n_cage], cage0)  # weight decay moved the cage ...
+    g.clamp_()
+    assert torch.equal(g.points.detach()[: g.n_cage], cage0)  # ... clamp_ restores it
+    r = g.points.detach()[g.n_cage:].norm(dim=1)
+    assert r.max() <= 0.6 * (1 + 1e-6) and (r > 0.6 * (1 - 1e-6)).sum() > 0
+    gc = small_grid(300, roi="cube", half_extent=0.4)
+    with torch.no_grad():
+        gc.points[gc.n_cage:] *= 3
+    gc.clamp_()
+    assert gc.points.detach()[gc.n_cage:].abs().max() <= 0.4
+
+
+# ----------------------------------------------------------------------------------------- rebuild
+
+
+def test_rebuild_schedule():
+    g = small_grid(500, rebuild_every=5)
+    v0 = g.tets_version
+    did = [g.maybe_rebuild(it) for it in range(0, 11)]
+    assert did == [None, None, None, None, None, "sync", None, None, None, None, "sync"]
+    assert g.tets_version == v0 + 2 and g.last_rebuild_iteration == 10
+    g.grad_ema.fill_(1.0)
+    g.densify(0.1, rebuild=False)
+    assert g.needs_rebuild
+    assert g.maybe_rebuild(11) == "sync" and not g.needs_rebuild
+    assert torch.unique(g.tets).numel() == g.num_points
+
+
+def test_rebuild_follows_moved_points():
+    g = small_grid(800)
+    with torch.no_grad():
+        g.points[g.n_cage:] += 0.05 * torch.randn(g.num_free, 3, generator=torch.Generator().manual_seed(0))
+    g.clamp_()
+    assert (tet_signed_volumes6(g.points, g.tets) <= 0).any()  # stale connectivity is now invalid
+    g.rebuild()
+    assert (tet_signed_volumes6(g.points, g.tets) > 0).all()
+
+
+def test_rebuild_jitters_duplicates_and_writes_back(caplog):
+    g = small_grid(600)
+    with torch.no_grad():
+        g.points[g.n_cage + 5] = g.points[g.n_cage + 9]
+    with caplog.at_level(logging.INFO, logger="adele.tetgrid"):
+        tri = g.rebuild()
+    assert "near-duplicate" in caplog.text and "rebuild #" in caplog.text
+    assert len(tri.jittered) == 1
+    assert not torch.equal(g.points[g.n_cage + 5], g.points[g.n_cage + 9])
+    np.testing.assert_array_equal(g.points.detach().double().numpy(), tri.points)
+    assert (tet_signed_volumes6(g.points, g.tets) > 0).all() and torch.unique(g.tets).numel() == g.num_points
+
+
+def test_rebuild_nan_clear_error():
+    g = small_grid(300)
+    with torch.no_grad():
+        g.points[g.n_cage + 3, 1] = float("nan")
+    with pytest.raises(TriangulationError, match="NaN"):
+        g.rebuild()
+
+
+def _wait(g, timeout=60.0):
+    t0 = time.time()
+    while g.background_in_flight and time.time() - t0 < timeout:
+        if g.poll_background_rebuild():
+            return True
+        time.sleep(0.01)
+    return False
+
+
+def test_background_rebuild_thread_swap_and_fallback(caplog):
+    g = small_grid(1500, rebuild_every=2, background="thread")
+    v0 = g.tets_version
+    assert g.maybe_rebuild(1) is None
+    assert g.maybe_rebuild(2) == "started" and g.background_in_flight
+    assert g.maybe_rebuild(2) is None or g.background_in_flight is False  # no second job
+    with torch.no_grad():  # tiny motion while the worker runs: its tets stay valid
+        g.points[g.n_cage:] += 1e-6
+    assert _wait(g)
+    assert g.tets_version == v0 + 1 and (tet_signed_volumes6(g.points, g.tets) > 0).all()
+    # large motion -> swapped tets would be inverted -> synchronous fallback
+    assert g.start_background_rebuild()
+    with torch.no_grad():
+        g.points[g.n_cage:] += 0.05 * torch.randn(g.num_free, 3, generator=torch.Generator().manual_seed(1))
+    g.clamp_()
+    with caplog.at_level(logging.WARNING, logger="adele.tetgrid"):
+        assert g.poll_background_rebuild(wait=True)
+    assert "synchronous fallback" in caplog.text
+    assert (tet_signed_volumes6(g.points, g.tets) > 0).all() and torch.unique(g.tets).numel() == g.num_points
+    # vertex-set change while in flight -> result discarded, grid rebuilt synchronously by densify
+    assert g.start_background_rebuild()
+    g.grad_ema.fill_(1.0)
+    g.densify(0.05)
+    assert not g.background_in_flight and (tet_signed_volumes6(g.points, g.tets) > 0).all()
+    g.close()
+
+
+@pytest.mark.parametrize("backend", ["scipy"] + (["tetgen"] if TETGEN["usable"] else []))
+def test_background_rebuild_process(backend):
+    g = small_grid(800, backend=backend, background="process")
+    assert g.start_background_rebuild()
+    assert _wait(g, timeout=120)
+    assert g.tets_version == 2 and (tet_signed_volumes6(g.points, g.tets) > 0).all()
+    assert g.last_triangulation.backend == backend
+    g.close()
+
+
+# ----------------------------------------------------------------------------------------- densify
+
+
+def test_grad_ema():
+    g = small_grid(300, grad_ema_decay=0.75)
+    gen = torch.Generator().manual_seed(0)
+    ref = torch.zeros(g.num_points)
+    for _ in range(3):
+        w = torch.randn(g.num_points, 3, generator=gen)
+        g.points.grad = None
+        (g.points * w).sum().backward()
+        g.accumulate_grad_stats()
+        mag = w.norm(dim=1)
+        mag[: g.n_cage] = 0
+        ref = 0.75 * ref + 0.25 * mag
+    torch.testing.assert_close(g.grad_ema, ref, rtol=1e-6, atol=1e-7)
+    assert g.n_grad_accum == 3
+
+
+def test_sample_weighted_proportional():
+    w = torch.tensor([1.0, 2.0, 3.0, 4.0, 0.0])
+    gen = torch.Generator().manual_seed(0)
+    counts = torch.zeros(5)
+    trials = 4000
+    for _ in range(trials):
+        counts[sample_weighted(w, 1, gen)] += 1
+    assert counts[4] == 0
+    expected = w / w.sum() * trials
+    assert ((counts - expected).abs() < 4 * expected.sqrt() + 1).all(), counts
+    s = sample_weighted(w, 4, gen)  # k == number of positive weights: exactly those
+    assert s.tolist() == [0, 1, 2, 3]
+    s = sample_weighted(w, 5, gen)
+    assert s.tolist() == [0, 1, 2, 3, 4]
+    with pytest.raises(ValueError):
+        sample_weighted(w, 6, gen)
+
+
+def test_densify_inside_and_count():
+    g = small_grid(1500)
+    # gradient statistics only in the +x half space
+    with torch.no_grad():
+        g.grad_ema[g.n_cage:] = (g.points[g.n_cage:, 0] > 0.1).float() * torch.rand(g.num_free)
+    p_old = g.points.detach().clone()
+    t_old = g.tets.long().clone()
+    w = g.grad_ema[t_old].mean(1)
+    n0, m0 = g.num_points, g.num_tets
+    upd = g.densify(fraction=0.2, max_points=10 ** 6, generator=torch.Generator().manual_seed(0), rebuild=False)
+    k = round(0.2 * m0)
+    assert isinstance(upd, GridUpdate) and upd.kind == "densify"
+    assert upd.n_before == n0 and upd.n_after == n0 + k == g.num_points and upd.n_inserted == k
+    assert torch.equal(upd.index[:n0], torch.arange(n0)) and (upd.index[n0:] == -1).all()
+    assert torch.equal(g.points.detach()[:n0], p_old)  # old points untouched
+    assert len(torch.unique(upd.parent_tet)) == k  # one point per sampled tet
+    assert (w[upd.parent_tet] > 0).all()  # k < #weighted tets: only weighted tets sampled
+    newp = g.points.detach()[n0:]
+    bary = barycentric(p_old, t_old[upd.parent_tet], newp)
+    in_roi = newp.double().norm(dim=1) < 0.6 * (1 - 1e-6)
+    assert in_roi.sum() > 0.9 * k
+    assert (bary[in_roi] > 0).all(), "new point not strictly inside its sampled tet"
+    torch.testing.assert_close(bary[in_roi].float(), upd.barycentric[in_roi], atol=1e-4, rtol=0)
+    assert (newp.double().norm(dim=1) <= 0.6 * (1 + 1e-6)).all()  # clamped to the ROI
+    assert (g.grad_ema[n0:] == 0).all() and not g.vertex_active[n0:].any()
+    # Dirichlet(1,1,1,1): mean 1/4, var 3/80 per coordinate
+    b = upd.barycentric.double()
+    assert (b.mean(0) - 0.25).abs().max() < 0.03 and (b.var(0) - 3 / 80).abs().max() < 0.01
+    g.rebuild()
+    assert torch.unique(g.tets).numel() == g.num_points and (tet_signed_volumes6(g.points, g.tets) > 0).all()
+
+
+def test_densify_max_points_and_uniform_fallback():
+    g = small_grid(500)
+    n0 = g.num_points
+    upd = g.densify(fraction=0.5, max_points=n0 + 17)  # no gradient statistics yet: uniform
+    assert upd.n_inserted == 17 and g.num_points == n0 + 17
+    upd = g.densify(fraction=0.5, max_points=n0 + 17)
+    assert upd.kind == "none" and g.num_points == n0 + 17
+
+
+# ----------------------------------------------------------------------------------------- prune
+
+
+def test_one_ring_and_adjacency_bruteforce():
+    g = small_grid(300)
+    t = g.tets.long().tolist()
+    n = g.num_points
+    nbr = [set() for _ in range(n)]
+    for tet in t:
+        for a in tet:
+            nbr[a].update(x for x in tet if x != a)
+    indptr, idx = vertex_adjacency(g.tets, n)
+    for i in range(n):
+        assert idx[indptr[i]:indptr[i + 1]].tolist() == sorted(nbr[i])
+    mask = torch.zeros(n, dtype=torch.bool)
+    mask[torch.randperm(n, generator=torch.Generator().manual_seed(0))[:10]] = True
+    ring = set(torch.nonzero(mask).squeeze(1).tolist())
+    for i in list(ring):
+        ring |= nbr[i]
+    assert set(torch.nonzero(one_ring_mask(g.tets, mask)).squeeze(1).tolist()) == ring
+
+
+def test_prune_keeps_active_ring_and_cage(caplog):
+    g = small_grid(1200)
+    with caplog.at_level(logging.WARNING, logger="adele.tetgrid"):
+        upd = g.prune()
+    assert upd.kind == "none" and "no vertex marked active" in caplog.text
+    vis = torch.arange(0, g.num_tets, 37)
+    g.mark_visible(torch.cat([vis, torch.tensor([-1, -5])]))
+    active = torch.zeros(g.num_points, dtype=torch.bool)
+    active[g.tets[vis].long().reshape(-1)] = True
+    assert torch.equal(g.vertex_active, active)
+    expected = one_ring_mask(g.tets, active)
+    expected[: g.n_cage] = True
+    pts_old = g.points.detach().clone()
+    upd = g.prune()
+    assert upd.kind == "prune" and upd.n_after == int(expected.sum()) < upd.n_before
+    assert torch.equal(upd.index, torch.nonzero(expected).squeeze(1))
+    assert torch.equal(g.points.detach(), pts_old[expected])
+    assert g.points.shape[0] == upd.n_after and g.n_cage == int(g.is_cage.sum())
+    assert torch.equal(g.points.detach()[: g.n_cage], pts_old[: g.n_cage])
+    assert not g.vertex_active.any()  # reset after prune
+    assert torch.unique(g.tets).numel() == g.num_points and (tet_signed_volumes6(g.points, g.tets) > 0).all()
+
+
+def _mt_local(v, t, s):
+    """Tiny numpy marching tets (fallback when adele.kernels.marching_tets_ref is missing)."""
+    v, t, s = v.double().numpy(), t.long().numpy(), s.double().numpy()
+    edges = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
+    verts, faces, ftet, vid = [], [], [], {}
+
+    def vert(a, b):
+        a, b = min(a, b), max(a, b)
+        if (a, b) not in vid:
+            vid[(a, b)] = len(verts)
+            verts.append(v[a] + s[a] / (s[a] - s[b]) * (v[b] - v[a]))
+        return vid[(a, b)]
+
+    for j, tet in enumerate(t):
+        inside = s[tet] < 0
+        if inside.all() or not inside.any():
+            continue
+        cross = [vert(tet[i], tet[k]) for i, k in edges if inside[i] != inside[k]]
+        # order the crossing vertices into a polygon around the inside->outside direction
+        pc = np.array([verts[c] for c in cross])
+        nrm = v[tet][~inside].mean(0) - v[tet][inside].mean(0)
+        ctr = pc.mean(0)
+        u = pc[0] - ctr
+        w = np.cross(nrm, u)
+        ang = np.arctan2((pc - ctr) @ w, (pc - ctr) @ u)
+        cyc = [cross[i] for i in np.argsort(ang)]
+        for k in range(1, len(cyc) - 1):
+            faces.append([cyc[0], cyc[k], cyc[k + 1]])
+            ftet.append(j)
+    return (torch.tensor(np.array(verts)), torch.tensor(faces, dtype=torch.long).reshape(-1, 3),
+            torch.tensor(ftet, dtype=torch.long), None)
+
+
+def _mt(v, t, s, impl):
+    if impl == "ref":
+        return _mt_ref(v.double(), t, s.double())
+    return _mt_local(v, t, s)
+
+
+def _mesh_signature(points, tets, sdf, impl):
+    """Per crossing tet (keyed by its corner positions): set of MT vertex positions + vector area.
+    Independent of vertex numbering, tet corner order and quad-split diagonal."""
+    verts, faces, face_tet, _ = _mt(points, tets, sdf, impl)
+    p = points.double().numpy()
+    t = tets.long().numpy()
+    vv = verts.detach().double().numpy()
+    f = faces.long().numpy()
+    ft = face_tet.long().numpy()
+    area = 0.5 * np.cross(vv[f[:, 1]] - vv[f[:, 0]], vv[f[:, 2]] - vv[f[:, 0]])
+    sig = {}
+    for fi in range(len(f)):
+        key = tuple(sorted(tuple(x) for x in p[t[ft[fi]]].tolist()))
+        vs, a = sig.get(key, (frozenset(), np.zeros(3)))
+        sig[key] = (vs | frozenset(tuple(x) for x in vv[f[fi]].tolist()), a + area[fi])
+    return sig, len(f)
+
+
+@pytest.mark.parametrize("mt", ["ref", "local"])
+def test_pruning_invariance_marching_tets(mt):
+    """Removing vertices whose whole star has one SDF sign leaves the marching-tets mesh unchanged."""
+    if mt == "ref" and _mt_ref is None:
+        pytest.skip("adele.kernels.marching_tets_ref not available")
+    g = small_grid(3000 if mt == "ref" else 1500, seed=5)
+    sdf_fn = lambda x: x.double().norm(dim=1) - 0.33  # noqa: E731
+    sdf = g.force_cage_positive(sdf_fn(g.points.detach()))
+    sig0, nf0 = _mesh_signature(g.points.detach(), g.tets, sdf, mt)
+    assert nf0 > 100
+    _, _, face_tet, _ = _mt(g.points.detach(), g.tets, sdf, mt)
+    g.mark_visible(face_tet)  # every MT face visible
+    upd = g.prune()
+    assert upd.n_removed > 0.2 * upd.n_before  # plenty of single-sign stars removed
+    sdf1 = g.force_cage_positive(sdf_fn(g.points.detach()))
+    sig1, nf1 = _mesh_signature(g.points.detach(), g.tets, sdf1, mt)
+    assert nf1 == nf0 and sig1.keys() == sig0.keys()
+    for key in sig0:
+        assert sig0[key][0] == sig1[key][0]
+        np.testing.assert_allclose(sig0[key][1], sig1[key][1], rtol=1e-9, atol=1e-15)
+
+
+# ----------------------------------------------------------------------------------------- optimiser
+
+
+def _adam_steps(g, opt, steps, seed):
+    gen = torch.Generator().manual_seed(seed)
+    for _ in range(steps):
+        w = torch.randn(g.num_points, 3, generator=gen)
+        opt.zero_grad()
+        (g.points * w).sum().backward()
+        g.accumulate_grad_stats()
+        opt.step()
+        g.clamp_()
+
+
+def test_optimizer_moments_follow_points():
+    g = small_grid(800)
+    other = torch.nn.Parameter(torch.zeros(5))
+    opt = torch.optim.AdamW(g.param_groups(lr=1e-3) + [{"params": [other], "lr": 1e-2}], betas=(0.9, 0.99))
+    g.attach_optimizer(opt)
+    _adam_steps(g, opt, 3, 0)
+    st = opt.state[g.points]
+    key = lambda p: [tuple(r) for r in p.tolist()]  # noqa: E731
+    before = {k: (a.clone(), b.clone()) for k, a, b in zip(key(g.points.detach()), st["exp_avg"], st["exp_avg_sq"])}
+    step = st["step"].clone()
+    upd = g.densify(0.3)
+    assert opt.param_groups[0]["params"][0] is g.points and opt.param_groups[1]["params"][0] is other
+    st = opt.state[g.points]
+    assert st["exp_avg"].shape == g.points.shape and torch.equal(st["step"], step)
+    for i, k in enumerate(key(g.points.detach())):
+        if i < upd.n_before:
+            assert torch.equal(st["exp_avg"][i], before[k][0]) and torch.equal(st["exp_avg_sq"][i], before[k][1])
+        else:
+            assert (st["exp_avg"][i] == 0).all() and (st["exp_avg_sq"][i] == 0).all()
+    _adam_steps(g, opt, 2, 1)
+    st = opt.state[g.points]
+    before = {k: (a.clone(), b.clone()) for k, a, b in zip(key(g.points.detach()), st["exp_avg"], st["exp_avg_sq"])}
+    g.mark_visible(torch.arange(0, g.num_tets, 50))
+    upd = g.prune()
+    assert upd.kind == "prune" and upd.n_removed > 0
+    st = opt.state[g.points]
+    assert st["exp_avg"].shape == g.points.shape and {id(p) for p in opt.state} == {id(g.points)}
+    for i, k in enumerate(key(g.points.detach())):
+        assert torch.equal(st["exp_avg"][i], before[k][0]) and torch.equal(st["exp_avg_sq"][i], before[k][1])
+    _adam_steps(g, opt, 1, 2)  # optimiser keeps working on the new parameter
+
+
+def test_remap_optimizer_state_sgd_and_errors():
+    p = torch.nn.Parameter(torch.randn(6, 3))
+    opt = torch.optim.SGD([p], lr=0.1, momentum=0.9)
+    (p ** 2).sum().backward()
+    opt.step()
+    mom = opt.state[p]["momentum_buffer"].clone()
+    index = torch.tensor([5, -1, 0, 2])
+    q = torch.nn.Parameter(torch.randn(4, 3))
+    remap_optimizer_state(opt, p, q, index)
+    nb = opt.state[q]["momentum_buffer"]
+    assert torch.equal(nb[0], mom[5]) and (nb[1] == 0).all() and torch.equal(nb[2], mom[0]) and torch.equal(nb[3], mom[2])
+    assert p not in opt.state and opt.param_groups[0]["params"][0] is q
+    with pytest.raises(ValueError, match="not in the optimizer"):
+        remap_optimizer_state(opt, p, q, index)
+
+
+# ----------------------------------------------------------------------------------------- checkpoint
+
+
+def test_checkpoint_round_trip_exact():
+    g = small_grid(900, seed=2)
+    opt = torch.optim.AdamW(g.param_groups())
+    g.attach_optimizer(opt)
+    _adam_steps(g, opt, 2, 0)
+    g.densify(0.2)
+    g.mark_visible(torch.arange(0, g.num_tets, 3))
+    g.prune()
+    g.mark_visible(torch.arange(0, g.num_tets, 11))
+    _adam_steps(g, opt, 1, 1)
+    g.maybe_rebuild(100)
+    buf = io.BytesIO()
+    torch.save({"grid": g.state_dict(), "opt": opt.state_dict()}, buf)
+    buf.seek(0)
+    ck = torch.load(buf, weights_only=True)
+    h = TetGrid(50, seed=9, cage_points=40, build=False)
+    h.load_state_dict(ck["grid"])
+    for name in ("points", "tets", "cage_positions", "grad_ema", "vertex_active"):
+        a, b = getattr(g, name), getattr(h, name)
+        assert a.dtype == b.dtype and torch.equal(a.detach(), b.detach()), name
+    assert torch.equal(g.is_cage, h.is_cage)
+    for k in ("n_cage", "tets_version", "n_rebuilds", "n_densify", "n_prune", "n_grad_accum",
+              "last_rebuild_iteration", "roi", "radius", "center", "grad_ema_decay", "seed", "needs_rebuild"):
+        assert getattr(g, k) == getattr(h, k), k
+    # optimiser resumes identically, and the densify generator continues identically
+    opt_h = torch.optim.AdamW(h.param_groups())
+    opt_h.load_state_dict(ck["opt"])
+    h.attach_optimizer(opt_h)
+    _adam_steps(g, opt, 1, 7)
+    _adam_steps(h, opt_h, 1, 7)
+    assert torch.equal(g.points, h.points)
+    ug, uh = g.densify(0.1), h.densify(0.1)
+    assert torch.equal(ug.parent_tet, uh.parent_tet) and torch.equal(g.points, h.points)
+    assert torch.equal(g.tets, h.tets)
+
+
+def test_is_scheduled():
+    its = [i for i in range(0, 3000) if is_scheduled(i, 2000, 200, until=2700)]
+    assert its == [2000, 2200, 2400, 2600]
+    assert not any(is_scheduled(i, 0, 0) for i in range(10))
