@@ -114,11 +114,9 @@ class Triangulation:
 def tet_signed_volumes6(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     """6 x signed volume, det[b-a, c-a, d-a], of tets int [M,4] over points [N,3] (float64 [M])."""
     p = np.asarray(points, dtype=np.float64)
-    t = np.asarray(tets)
-    a = p[t[:, 0]]
-    b = p[t[:, 1]] - a
-    c = p[t[:, 2]] - a
-    d = p[t[:, 3]] - a
+    q = p[np.asarray(tets)]  # [M,4,3], one gather
+    e = q[:, 1:] - q[:, :1]  # [M,3,3] rows b-a, c-a, d-a
+    b, c, d = e[:, 0], e[:, 1], e[:, 2]
     return (
         b[:, 0] * (c[:, 1] * d[:, 2] - c[:, 2] * d[:, 1])
         - b[:, 1] * (c[:, 0] * d[:, 2] - c[:, 2] * d[:, 0])
@@ -127,18 +125,27 @@ def tet_signed_volumes6(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
 
 
 def _max_edge_len(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
-    p = np.asarray(points, dtype=np.float64)
+    q = np.asarray(points, dtype=np.float64)[tets]  # [M,4,3]
     best = np.zeros(len(tets))
     for i, j in ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)):
-        e = p[tets[:, i]] - p[tets[:, j]]
+        e = q[:, i] - q[:, j]
         np.maximum(best, np.einsum("ij,ij->i", e, e), out=best)
     return np.sqrt(best)
 
 
-def orient_tets(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, int, np.ndarray]:
-    """Swap indices 2 and 3 of negatively oriented tets (in place on a copy).
+def _flat_mask(points: np.ndarray, tets: np.ndarray, det: np.ndarray, flat_tol: float, diag: float) -> np.ndarray:
+    """|det| < flat_tol * (longest edge)^3, evaluating edge lengths only where it can hold."""
+    cand = np.flatnonzero(np.abs(det) < flat_tol * diag ** 3)
+    flat = np.zeros(len(det), bool)
+    if len(cand):
+        flat[cand] = np.abs(det[cand]) < flat_tol * _max_edge_len(points, tets[cand]) ** 3
+    return flat
 
-    Returns (tets int32 [M,4], number flipped, det float64 [M] after flipping, i.e. |det|).
+
+def orient_tets(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, int, np.ndarray]:
+    """Swap indices 2 and 3 of negatively oriented tets (on a copy).
+
+    Returns (tets int32 [M,4], number flipped, |det| float64 [M]).
     """
     t = np.array(tets, dtype=np.int32, copy=True)
     det = tet_signed_volumes6(points, t)
@@ -146,8 +153,7 @@ def orient_tets(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, int, 
     n = int(neg.sum())
     if n:
         t[neg, 2], t[neg, 3] = t[neg, 3].copy(), t[neg, 2].copy()
-        det = np.abs(det)
-    return t, n, det
+    return t, n, np.abs(det)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -462,7 +468,7 @@ def triangulate(
         if len(missing) and handle(np.unique(missing), "points left out by the back end", last):
             continue
         tets, n_flipped, det = orient_tets(p, tets)
-        flat = det < flat_tol * _max_edge_len(p, tets) ** 3
+        flat = _flat_mask(p, tets, det, flat_tol, diag)
         if flat.any():
             n_fl = int(flat.sum())
             if repair == "raise":
