@@ -104,15 +104,12 @@ def _classify_tets(
     m = wp.tid()
     t = tets[m]
     zero = type(sdf[0])(0.0)
-    c = int(0)
-    if sdf[t[0]] < zero:
-        c = c | 1
-    if sdf[t[1]] < zero:
-        c = c | 2
-    if sdf[t[2]] < zero:
-        c = c | 4
-    if sdf[t[3]] < zero:
-        c = c | 8
+    c = (
+        wp.where(sdf[t[0]] < zero, 1, 0)
+        | wp.where(sdf[t[1]] < zero, 2, 0)
+        | wp.where(sdf[t[2]] < zero, 4, 0)
+        | wp.where(sdf[t[3]] < zero, 8, 0)
+    )
     code[m] = wp.uint8(c)
     count[m] = num_tris[c]
 

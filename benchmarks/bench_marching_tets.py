@@ -1,0 +1,161 @@
+"""Benchmark: Warp marching tets (adele.kernels.marching_tets) vs the vectorised torch reference.
+
+Workload (as /work/shared/anchors/marching_tets_h100.md): ``points`` uniform in the ball of radius
+0.6 plus the 8 corners of [-1,1]^3, scipy Delaunay; SDF = |x| - 0.4 + 0.01 sin(20 x_0) (``x_0`` the
+x coordinate, our reading of "sin(20 x)"); one step = extraction + backward of ``verts.sum()`` to the
+grid positions and the SDF (both leaf tensors). The Warp path reuses a :class:`TetTopology` built
+once (timed separately, ``topology_ms``); the reference recomputes unique edges every call, as DMTet.
+Median of ``--repeats`` warm steps, synchronised. Prints JSON lines.
+
+The triangulation is cached as ``/tmp/adele_bench_mt_<points>_<seed>.npz`` (1M points take ~1 min
+in scipy). Usage::
+
+    python benchmarks/bench_marching_tets.py --device cpu --size large   # 250k points on CPU
+    python benchmarks/bench_marching_tets.py --device cuda --size large  # 1M points on CUDA
+    python benchmarks/bench_marching_tets.py --points 100000
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from adele.kernels._wp import wp  # noqa: E402
+from adele.kernels.marching_tets import TetTopology, marching_tets, orient_tets  # noqa: E402
+from adele.kernels.marching_tets_ref import marching_tets_ref  # noqa: E402
+
+
+def make_grid(points: int, seed: int = 0):
+    path = f"/tmp/adele_bench_mt_{points}_{seed}.npz"
+    if os.path.exists(path):
+        d = np.load(path)
+        return d["pts"], d["tets"], 0.0
+    from scipy.spatial import Delaunay
+
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(points, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    p = d * 0.6 * rng.uniform(size=(points, 1)) ** (1.0 / 3.0)
+    corners = np.array([[x, y, z] for x in (-1.0, 1.0) for y in (-1.0, 1.0) for z in (-1.0, 1.0)])
+    p = np.concatenate([p, corners]).astype(np.float64)
+    t0 = time.perf_counter()
+    tets = Delaunay(p).simplices.astype(np.int32)
+    dt = time.perf_counter() - t0
+    tets = orient_tets(torch.from_numpy(p), torch.from_numpy(tets)).numpy()
+    np.savez(path, pts=p, tets=tets)
+    return p, tets, dt
+
+
+def sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    wp.synchronize_device("cpu" if device.type == "cpu" else f"cuda:{device.index or 0}")
+
+
+def timeit(fn, device, repeats, warmup=2):
+    for _ in range(warmup):
+        fn()
+    sync(device)
+    ts = []
+    for _ in range(repeats):
+        sync(device)
+        t0 = time.perf_counter()
+        fn()
+        sync(device)
+        ts.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(ts)
+
+
+def device_name(device):
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    return f"cpu ({platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch threads {torch.get_num_threads()})"
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--size", choices=["small", "large"], default="small")
+    ap.add_argument("--points", type=int, default=None, help="overrides --size")
+    ap.add_argument("--repeats", type=int, default=10)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-ref", action="store_true", help="skip the torch reference")
+    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    if args.points is None:
+        args.points = 50_000 if args.size == "small" else (1_000_000 if device.type == "cuda" else 250_000)
+
+    p, tets_np, delaunay_s = make_grid(args.points, args.seed)
+    verts = torch.from_numpy(p).float().to(device)
+    tets = torch.from_numpy(tets_np).to(device)
+    sdf0 = verts.norm(dim=1) - 0.4 + 0.01 * torch.sin(20.0 * verts[:, 0])
+    v_leaf = verts.clone().requires_grad_()
+    s_leaf = sdf0.clone().requires_grad_()
+
+    sync(device)
+    t0 = time.perf_counter()
+    topo = TetTopology.build(tets, verts.shape[0])
+    sync(device)
+    topo_ms = (time.perf_counter() - t0) * 1e3
+
+    out = {}
+
+    def warp_fwd():
+        out["m"] = marching_tets(v_leaf, topo, s_leaf, validate=False)
+
+    def warp_step():
+        m = marching_tets(v_leaf, topo, s_leaf, validate=False)
+        m.verts.sum().backward()
+        out["m"] = m
+
+    def ref_fwd():
+        out["r"] = marching_tets_ref(v_leaf, tets, s_leaf)
+
+    def ref_step():
+        r = marching_tets_ref(v_leaf, tets, s_leaf)
+        r[0].sum().backward()
+        out["r"] = r
+
+    base = dict(
+        bench="marching_tets",
+        device=device_name(device),
+        points=int(verts.shape[0]),
+        tets=int(tets.shape[0]),
+        edges=int(topo.num_edges),
+        delaunay_s=round(delaunay_s, 2) if delaunay_s else "cached",
+    )
+    w_fwd = timeit(warp_fwd, device, args.repeats)
+    w_step = timeit(warp_step, device, args.repeats)
+    m = out["m"]
+    rec = dict(base, impl="warp", faces=m.num_faces, mesh_verts=m.num_verts, topology_ms=round(topo_ms, 2),
+               fwd_ms=round(w_fwd, 3), fwd_bwd_ms=round(w_step, 3),
+               mtets_per_s=round(tets.shape[0] / w_step / 1e3, 1))
+    print(json.dumps(rec), flush=True)
+    if not args.no_ref:
+        r_fwd = timeit(ref_fwd, device, args.repeats)
+        r_step = timeit(ref_step, device, args.repeats)
+        r = out["r"]
+        assert r[1].shape[0] == m.num_faces, "reference and warp disagree on the face count"
+        print(json.dumps(dict(base, impl="torch_ref", faces=int(r[1].shape[0]), fwd_ms=round(r_fwd, 3),
+                              fwd_bwd_ms=round(r_step, 3), mtets_per_s=round(tets.shape[0] / r_step / 1e3, 1))),
+              flush=True)
+        print(json.dumps(dict(bench="marching_tets", impl="ratio", device=base["device"], points=base["points"],
+                              speedup_fwd_bwd=round(r_step / w_step, 2), speedup_fwd=round(r_fwd / w_fwd, 2))),
+              flush=True)
+
+
+if __name__ == "__main__":
+    main()
