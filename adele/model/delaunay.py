@@ -93,6 +93,7 @@ class Triangulation:
         seconds: wall time of the whole :func:`triangulate` call (validation, repair, orientation).
         backend_seconds: wall time spent inside the back end (summed over attempts).
         attempts: number of back end runs (1 normally).
+        stage_seconds: wall time per front-end stage ("check", "dedup", "backend", "orient", "finish").
     """
 
     tets: np.ndarray
@@ -105,23 +106,29 @@ class Triangulation:
     seconds: float = 0.0
     backend_seconds: float = 0.0
     attempts: int = 1
+    stage_seconds: dict = field(default_factory=dict)
 
 
 # --------------------------------------------------------------------------------------------------
 # geometry helpers
 
 
-def tet_signed_volumes6(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
-    """6 x signed volume, det[b-a, c-a, d-a], of tets int [M,4] over points [N,3] (float64 [M])."""
+def tet_signed_volumes6(points: np.ndarray, tets: np.ndarray, chunk: int = 1 << 15) -> np.ndarray:
+    """6 x signed volume, det[b-a, c-a, d-a], of tets int [M,4] over points [N,3] (float64 [M]).
+
+    Evaluated in cache-sized chunks of ``chunk`` tets (3-4x faster than one pass at 1M+ tets)."""
     p = np.asarray(points, dtype=np.float64)
-    q = p[np.asarray(tets)]  # [M,4,3], one gather
-    e = q[:, 1:] - q[:, :1]  # [M,3,3] rows b-a, c-a, d-a
-    b, c, d = e[:, 0], e[:, 1], e[:, 2]
-    return (
-        b[:, 0] * (c[:, 1] * d[:, 2] - c[:, 2] * d[:, 1])
-        - b[:, 1] * (c[:, 0] * d[:, 2] - c[:, 2] * d[:, 0])
-        + b[:, 2] * (c[:, 0] * d[:, 1] - c[:, 1] * d[:, 0])
-    )
+    t = np.asarray(tets)
+    out = np.empty(len(t), dtype=np.float64)
+    for s in range(0, len(t), chunk):
+        q = p[t[s : s + chunk]]  # [m,4,3], one gather
+        b, c, d = q[:, 1] - q[:, 0], q[:, 2] - q[:, 0], q[:, 3] - q[:, 0]
+        out[s : s + chunk] = (
+            b[:, 0] * (c[:, 1] * d[:, 2] - c[:, 2] * d[:, 1])
+            - b[:, 1] * (c[:, 0] * d[:, 2] - c[:, 2] * d[:, 0])
+            + b[:, 2] * (c[:, 0] * d[:, 1] - c[:, 1] * d[:, 0])
+        )
+    return out
 
 
 def _max_edge_len(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
@@ -172,7 +179,7 @@ def _run_scipy(points: np.ndarray, qhull_options: str | None = None) -> tuple[np
         d = Delaunay(points, qhull_options=qhull_options)
     except QhullError as e:
         raise TriangulationError(f"scipy/Qhull failed: {str(e).strip().splitlines()[0]}") from e
-    tets = np.asarray(d.simplices, dtype=np.int64)
+    tets = np.asarray(d.simplices)  # int32
     missing = np.asarray(d.coplanar[:, 0], dtype=np.int64) if len(d.coplanar) else np.zeros(0, np.int64)
     return tets, missing
 
@@ -190,13 +197,13 @@ def _tetgen_delaunay(points, method):
         t.load_mesh(np.ascontiguousarray(points, dtype=np.float64), np.zeros((0, 3), dtype=np.int32))
         t.tetrahedralize(plc=0, quality=0, quiet=1)
         nodes = np.asarray(t.return_nodes(), dtype=np.float64)
-        tets = np.asarray(t.return_tets(), dtype=np.int64)
+        tets = np.asarray(t.return_tets())
     elif method == "highlevel":
         import tetgen
         tg = tetgen.TetGen(np.ascontiguousarray(points, dtype=np.float64))
         out = tg.tetrahedralize(plc=0, quality=0, quiet=1)
         nodes = np.asarray(out[0], dtype=np.float64)
-        tets = np.asarray(out[1], dtype=np.int64)
+        tets = np.asarray(out[1])
     else:
         raise ValueError(method)
     if tets.size and tets.min() == 1 and tets.max() == len(nodes):  # one-based output
@@ -419,6 +426,8 @@ def triangulate(
     p, was_f32 = _as_points(points)
     n = len(p)
     diag = _check_points(p)
+    stages = {"check": time.perf_counter() - t_start}
+    t_stage = time.perf_counter()
     rng = np.random.default_rng(seed)
     jittered: list[np.ndarray] = []
     excluded = np.zeros(n, bool)  # points left out of the triangulation ("drop")
@@ -446,6 +455,8 @@ def triangulate(
                                            last=attempt == max_attempts):
                 break
 
+    stages["dedup"] = time.perf_counter() - t_stage
+    orient_seconds = 0.0
     backend_seconds = 0.0
     attempts = 0
     n_flat_dropped = 0
@@ -461,14 +472,17 @@ def triangulate(
         else:
             tets, missing = _run_tetgen(p[sub])
         backend_seconds += time.perf_counter() - t0
-        tets = sub[tets]
-        missing = sub[missing]
+        if len(sub) < n:  # map back to input indices (only when points were dropped)
+            tets = sub[tets]
+            missing = sub[missing]
         if len(tets) == 0:
             raise TriangulationError(f"back end {backend} produced no tetrahedra for {len(sub)} points")
         if len(missing) and handle(np.unique(missing), "points left out by the back end", last):
             continue
+        t_stage = time.perf_counter()
         tets, n_flipped, det = orient_tets(p, tets)
         flat = _flat_mask(p, tets, det, flat_tol, diag)
+        orient_seconds += time.perf_counter() - t_stage
         if flat.any():
             n_fl = int(flat.sum())
             if repair == "raise":
@@ -486,6 +500,7 @@ def triangulate(
             tets = tets[~drop]
         break
 
+    t_stage = time.perf_counter()
     used = np.zeros(n, bool)
     used[tets.ravel()] = True
     unused = np.flatnonzero(~used).astype(np.int64)
@@ -493,6 +508,8 @@ def triangulate(
         logger.warning("triangulate[%s]: %d of %d points are used by no tet (first indices %s)",
                        backend, len(unused), n, unused[:8].tolist())
     jit = np.unique(np.concatenate(jittered)).astype(np.int64) if jittered else np.zeros(0, np.int64)
+    tets = np.ascontiguousarray(tets, dtype=np.int32)
+    stages.update(backend=backend_seconds, orient=orient_seconds, finish=time.perf_counter() - t_stage)
     seconds = time.perf_counter() - t_start
     logger.info(
         "triangulate[%s]: %d points -> %d tets in %.3f s (back end %.3f s, %d run(s)); flipped %d, "
@@ -500,7 +517,7 @@ def triangulate(
         backend, n, len(tets), seconds, backend_seconds, attempts, n_flipped, len(jit), len(unused), n_flat_dropped,
     )
     return Triangulation(
-        tets=np.ascontiguousarray(tets, dtype=np.int32),
+        tets=tets,
         points=p,
         jittered=jit,
         unused=unused,
@@ -510,4 +527,5 @@ def triangulate(
         seconds=seconds,
         backend_seconds=backend_seconds,
         attempts=attempts,
+        stage_seconds=stages,
     )

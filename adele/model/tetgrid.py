@@ -79,13 +79,16 @@ _TET_EDGES = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
 # free helpers
 
 
-def tet_signed_volumes6(points: torch.Tensor, tets: torch.Tensor) -> torch.Tensor:
+def tet_signed_volumes6(points: torch.Tensor, tets: torch.Tensor, chunk: int = 1 << 20) -> torch.Tensor:
     """float64 [M] 6 x signed volume det[b-a, c-a, d-a] (docs/conventions.md) of tets [M,4] over points [N,3]."""
     p = points.detach().to(torch.float64)
-    t = tets.long()
-    a = p[t[:, 0]]
-    b, c, d = p[t[:, 1]] - a, p[t[:, 2]] - a, p[t[:, 3]] - a
-    return (b * torch.linalg.cross(c, d)).sum(1)
+    t = tets.long() if tets.device == p.device else tets.to(p.device).long()
+    out = torch.empty(t.shape[0], dtype=torch.float64, device=p.device)
+    for s in range(0, t.shape[0], chunk):
+        q = p[t[s : s + chunk]]  # [m,4,3]
+        e = q[:, 1:] - q[:, :1]
+        out[s : s + chunk] = (e[:, 0] * torch.linalg.cross(e[:, 1], e[:, 2])).sum(1)
+    return out
 
 
 def one_ring_mask(tets: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
