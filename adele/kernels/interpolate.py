@@ -1,0 +1,282 @@
+"""Warp attribute interpolation over a rasterized image (nvdiffrast.torch.interpolate-compatible).
+
+Conventions: docs/conventions.md; ``rast`` comes from :func:`adele.kernels.rasterize.rasterize`
+((u, v, z/w, triangle_id + 1) per pixel, u / v weighting the triangle's vertices 0 / 1, vertex 2 getting
+1 - u - v).
+
+``interpolate(attr, rast, tri, rast_db=None, diff_attrs=None) -> (out, out_da)``
+
+- ``attr``: float32 ``[V, C]`` (shared by all images; the only form in range mode), or ``[B, V, C]`` / ``[1, V, C]``
+  (per image / broadcast) in instanced mode. ``tri``: int32 ``[T, 3]``. ``rast``: float32 ``[B, H, W, 4]``.
+- ``out``: float32 ``[B, H, W, C]`` = u a_0 + v a_1 + (1 - u - v) a_2, zero where ``rast`` is empty.
+- ``out_da``: float32 ``[B, H, W, 2 * len(diff_attrs)]`` with (dA/dX, dA/dY) per listed attribute (X = pixel column,
+  Y = pixel row), computed from ``rast_db``; an empty ``[B, H, W, 0]`` tensor when ``diff_attrs`` is None.
+  ``diff_attrs`` is ``"all"`` or a sequence of attribute indices.
+
+Gradients go to ``attr``, to ``rast[..., 0:2]`` (u, v) and, when ``diff_attrs`` is used, to ``rast_db``; hence
+through :func:`rasterize` to the clip positions. The attribute gradient is scattered with float ``atomic_add``
+(serial and deterministic on CPU; on CUDA the summation order of the last bits may vary). The forward pass
+is a gather (deterministic).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ._wp import check, launch_ctx, to_wp, wp, wp_device
+
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.kernel
+def _interp_fwd(
+    rast: wp.array(dtype=wp.vec4),
+    tri: wp.array(dtype=wp.vec3i),
+    attr: wp.array2d(dtype=wp.float32),
+    astride: int,
+    HW: int,
+    rast_db: wp.array(dtype=wp.vec4),
+    da_idx: wp.array(dtype=wp.int32),
+    out: wp.array2d(dtype=wp.float32),
+    out_da: wp.array2d(dtype=wp.float32),
+):
+    pix = wp.tid()
+    r = rast[pix]
+    C = attr.shape[1]
+    nda = da_idx.shape[0]
+    if r[3] <= 0.0:
+        for c in range(C):
+            out[pix, c] = 0.0
+        for k in range(2 * nda):
+            out_da[pix, k] = 0.0
+        return
+    ti = int(r[3]) - 1
+    t = tri[ti]
+    base = (pix // HW) * astride
+    i0 = base + t[0]
+    i1 = base + t[1]
+    i2 = base + t[2]
+    u = r[0]
+    v = r[1]
+    w = 1.0 - u - v
+    for c in range(C):
+        out[pix, c] = u * attr[i0, c] + v * attr[i1, c] + w * attr[i2, c]
+    if nda > 0:
+        db = rast_db[pix]
+        for k in range(nda):
+            c = da_idx[k]
+            a2 = attr[i2, c]
+            d0 = attr[i0, c] - a2
+            d1 = attr[i1, c] - a2
+            out_da[pix, 2 * k] = d0 * db[0] + d1 * db[2]
+            out_da[pix, 2 * k + 1] = d0 * db[1] + d1 * db[3]
+
+
+@wp.kernel
+def _interp_bwd(
+    rast: wp.array(dtype=wp.vec4),
+    tri: wp.array(dtype=wp.vec3i),
+    attr: wp.array2d(dtype=wp.float32),
+    astride: int,
+    HW: int,
+    rast_db: wp.array(dtype=wp.vec4),
+    da_idx: wp.array(dtype=wp.int32),
+    grad_out: wp.array2d(dtype=wp.float32),
+    grad_da: wp.array2d(dtype=wp.float32),
+    need_attr: int,
+    grad_attr: wp.array2d(dtype=wp.float32),
+    grad_rast: wp.array(dtype=wp.vec4),
+    grad_db: wp.array(dtype=wp.vec4),
+):
+    pix = wp.tid()
+    r = rast[pix]
+    nda = da_idx.shape[0]
+    if r[3] <= 0.0:
+        grad_rast[pix] = wp.vec4()
+        if nda > 0:
+            grad_db[pix] = wp.vec4()
+        return
+    C = attr.shape[1]
+    ti = int(r[3]) - 1
+    t = tri[ti]
+    base = (pix // HW) * astride
+    i0 = base + t[0]
+    i1 = base + t[1]
+    i2 = base + t[2]
+    u = r[0]
+    v = r[1]
+    w = 1.0 - u - v
+    gu = float(0.0)
+    gv = float(0.0)
+    for c in range(C):
+        g = grad_out[pix, c]
+        if g != 0.0:
+            a2 = attr[i2, c]
+            gu += g * (attr[i0, c] - a2)
+            gv += g * (attr[i1, c] - a2)
+            if need_attr != 0:
+                wp.atomic_add(grad_attr, i0, c, g * u)
+                wp.atomic_add(grad_attr, i1, c, g * v)
+                wp.atomic_add(grad_attr, i2, c, g * w)
+    grad_rast[pix] = wp.vec4(gu, gv, 0.0, 0.0)
+    if nda > 0:
+        db = rast_db[pix]
+        g0 = float(0.0)
+        g1 = float(0.0)
+        g2 = float(0.0)
+        g3 = float(0.0)
+        for k in range(nda):
+            c = da_idx[k]
+            gX = grad_da[pix, 2 * k]
+            gY = grad_da[pix, 2 * k + 1]
+            if gX != 0.0 or gY != 0.0:
+                a2 = attr[i2, c]
+                d0 = attr[i0, c] - a2
+                d1 = attr[i1, c] - a2
+                g0 += gX * d0
+                g1 += gY * d0
+                g2 += gX * d1
+                g3 += gY * d1
+                if need_attr != 0:
+                    gd0 = gX * db[0] + gY * db[1]
+                    gd1 = gX * db[2] + gY * db[3]
+                    wp.atomic_add(grad_attr, i0, c, gd0)
+                    wp.atomic_add(grad_attr, i1, c, gd1)
+                    wp.atomic_add(grad_attr, i2, c, -(gd0 + gd1))
+        grad_db[pix] = wp.vec4(g0, g1, g2, g3)
+
+
+def _parse(attr, rast, tri, rast_db, diff_attrs):
+    rast = check("rast", rast, dtype=torch.float32, ndim=4)
+    if rast.shape[-1] != 4:
+        raise ValueError(f"rast: expected shape [B,H,W,4], got {list(rast.shape)}")
+    dev = rast.device
+    attr = check("attr", attr, dtype=torch.float32, ndim=(2, 3), device=dev)
+    tri = check("tri", tri, dtype=torch.int32, shape=(None, 3), device=dev)
+    B, H, W, _ = rast.shape
+    if attr.dim() == 3:
+        if attr.shape[0] not in (1, B):
+            raise ValueError(f"attr: batch size {attr.shape[0]} does not match rast's {B} (use [V,C], [1,V,C] or [B,V,C])")
+        astride = attr.shape[1] if (attr.shape[0] == B and B > 1) else 0
+    else:
+        astride = 0
+    C = attr.shape[-1]
+    if diff_attrs is None:
+        idx = []
+    elif isinstance(diff_attrs, str):
+        if diff_attrs != "all":
+            raise ValueError(f"diff_attrs: expected 'all' or a list of attribute indices, got {diff_attrs!r}")
+        idx = list(range(C))
+    else:
+        idx = [int(i) for i in diff_attrs]
+        if any(i < 0 or i >= C for i in idx):
+            raise ValueError(f"diff_attrs: indices must lie in [0, {C}), got {idx}")
+    if idx:
+        if rast_db is None:
+            raise ValueError("rast_db: required when diff_attrs is given (pass the rast_db returned by rasterize)")
+        rast_db = check("rast_db", rast_db, dtype=torch.float32, shape=(B, H, W, 4), device=dev)
+    return attr, rast, tri, rast_db, idx, astride
+
+
+class _InterpolateFn(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, attr, rast, tri, rast_db, da_idx, astride):
+        B, H, W, _ = rast.shape
+        C = attr.shape[-1]
+        nda = da_idx.shape[0]
+        dev = rast.device
+        out = torch.empty((B, H, W, C), dtype=torch.float32, device=dev)
+        out_da = torch.empty((B, H, W, 2 * nda), dtype=torch.float32, device=dev)
+        db = rast_db if nda > 0 else rast
+        if tri.shape[0] == 0 or attr.shape[-2] == 0:
+            out.zero_()
+            out_da.zero_()
+        elif B * H * W > 0:
+            with launch_ctx(rast):
+                wp.launch(
+                    _interp_fwd,
+                    dim=B * H * W,
+                    inputs=[
+                        to_wp(rast.view(-1, 4), dtype=wp.vec4),
+                        to_wp(tri, dtype=wp.vec3i),
+                        to_wp(attr.reshape(-1, C)),
+                        astride,
+                        H * W,
+                        to_wp(db.view(-1, 4), dtype=wp.vec4),
+                        to_wp(da_idx),
+                    ],
+                    outputs=[to_wp(out.view(B * H * W, C)), to_wp(out_da.view(B * H * W, 2 * nda))],
+                    device=wp_device(rast),
+                )
+        ctx.save_for_backward(attr, rast, tri, db, da_idx)
+        ctx.astride = astride
+        if nda == 0:
+            ctx.mark_non_differentiable(out_da)
+        return out, out_da
+
+    @staticmethod
+    def backward(ctx, grad_out, grad_da):
+        attr, rast, tri, db, da_idx = ctx.saved_tensors
+        B, H, W, _ = rast.shape
+        C = attr.shape[-1]
+        nda = da_idx.shape[0]
+        need_attr, need_rast, _, need_db = ctx.needs_input_grad[:4]
+        grad_attr = torch.zeros_like(attr) if need_attr else None
+        grad_rast = torch.zeros_like(rast) if need_rast else None
+        grad_db = torch.zeros_like(db) if (need_db and nda > 0) else None
+        if not (need_attr or need_rast or grad_db is not None):
+            return None, None, None, None, None, None
+        if tri.shape[0] == 0 or attr.shape[-2] == 0 or B * H * W == 0:
+            return grad_attr, grad_rast, None, grad_db, None, None
+        dev = rast.device
+        if grad_out is None:
+            grad_out = torch.zeros((B, H, W, C), dtype=torch.float32, device=dev)
+        grad_out = grad_out.contiguous()
+        if nda > 0 and grad_da is None:
+            grad_da = torch.zeros((B, H, W, 2 * nda), dtype=torch.float32, device=dev)
+        gda = grad_da.contiguous() if nda > 0 else grad_out
+        ga = grad_attr if grad_attr is not None else torch.zeros((1, C), dtype=torch.float32, device=dev)
+        gr = grad_rast if grad_rast is not None else torch.empty_like(rast)
+        gd = grad_db if grad_db is not None else (torch.empty_like(rast) if nda > 0 else rast.new_empty((1, 4)))
+        with launch_ctx(rast):
+            wp.launch(
+                _interp_bwd,
+                dim=B * H * W,
+                inputs=[
+                    to_wp(rast.view(-1, 4), dtype=wp.vec4),
+                    to_wp(tri, dtype=wp.vec3i),
+                    to_wp(attr.reshape(-1, C)),
+                    ctx.astride,
+                    H * W,
+                    to_wp(db.view(-1, 4), dtype=wp.vec4),
+                    to_wp(da_idx),
+                    to_wp(grad_out.view(B * H * W, C)),
+                    to_wp(gda.view(B * H * W, gda.shape[-1])),
+                    int(grad_attr is not None),
+                ],
+                outputs=[
+                    to_wp(ga.view(-1, C)),
+                    to_wp(gr.view(-1, 4), dtype=wp.vec4),
+                    to_wp(gd.view(-1, 4), dtype=wp.vec4),
+                ],
+                device=wp_device(rast),
+            )
+        return grad_attr, grad_rast, None, grad_db, None, None
+
+
+def interpolate(attr, rast, tri, rast_db=None, diff_attrs=None):
+    """Interpolate vertex attributes (nvdiffrast.torch.interpolate-compatible). See the module docstring.
+
+    Args:
+        attr: float32 ``[V, C]``, ``[1, V, C]`` or ``[B, V, C]`` vertex attributes.
+        rast: float32 ``[B, H, W, 4]`` rasterizer output (docs/conventions.md).
+        tri: int32 ``[T, 3]``, the triangles given to the rasterizer.
+        rast_db: float32 ``[B, H, W, 4]`` barycentric pixel derivatives (needed with ``diff_attrs``).
+        diff_attrs: ``None``, ``"all"`` or a sequence of attribute indices whose pixel derivatives are output.
+
+    Returns:
+        ``(out [B, H, W, C], out_da [B, H, W, 2 * len(diff_attrs)])``, float32 on ``rast``'s device.
+    """
+    attr, rast, tri, rast_db, idx, astride = _parse(attr, rast, tri, rast_db, diff_attrs)
+    da_idx = torch.tensor(idx, dtype=torch.int32, device=rast.device)
+    return _InterpolateFn.apply(attr, rast, tri, rast_db, da_idx, astride)

@@ -1,0 +1,902 @@
+"""Warp triangle rasterizer with an nvdiffrast.torch-compatible interface.
+
+Conventions (see docs/conventions.md): ``pos`` is OpenGL-style homogeneous clip space (x, y, z, w), w = camera
+depth; pixel (row i, column j) samples NDC ``((2j+1)/W - 1, (2i+1)/H - 1)``, so row 0 is at y_ndc = -1 (the top
+of adele's images) and the output needs no flip.
+
+``rasterize(ctx, pos, tri, resolution, ranges=None, grad_db=False) -> (rast, rast_db)``
+
+- ``pos``: float32 ``[B, V, 4]`` (instanced mode, every minibatch item draws all of ``tri``) or ``[V, 4]`` with
+  ``ranges`` (range mode). ``tri``: int32 ``[T, 3]``. ``ranges``: int32 ``[B, 2]`` (first triangle, count), any device.
+- ``rast``: float32 ``[B, H, W, 4]`` = (u, v, z/w, triangle_id + 1); zeros where no triangle is visible. (u, v) are
+  perspective-correct barycentric weights of the triangle's vertices 0 and 1 (vertex 2 gets 1 - u - v), clamped
+  to u, v >= 0, u + v <= 1 as nvdiffrast does; z/w is the NDC depth clamped to [-1, 1]. triangle_id is the index
+  into ``tri`` (global index in range mode), stored as a float (exact below 2**24 triangles).
+- ``rast_db``: float32 ``[B, H, W, 4]`` = (du/dX, du/dY, dv/dX, dv/dY), derivatives of the perspective-correct
+  barycentrics w.r.t. pixel coordinates X (columns) and Y (rows); always computed. Gradients flow back through it
+  to ``pos`` only when ``grad_db=True``.
+
+Algorithm (all deterministic, no float atomics in the forward pass):
+
+1. Per triangle (launch over ``[B, T]``): trivial frustum rejection, then one of two coverage paths.
+   *Fixed-point path* (all w > 0 and projected vertices within a +-2**21 pixel guard band): vertices are snapped
+   to 1/256 pixel and the three edge functions are evaluated exactly in int64, so triangles that share an edge
+   cover every pixel on it exactly once (top-left tie rule, equivalent to sampling at centre + (d, d^2) for an
+   infinitesimal d). *Homogeneous path* (any vertex with w <= 0, or outside the guard band): 2D-homogeneous
+   edge functions (Olano & Greer) in float64, no clipping needed: a pixel is covered when all three
+   homogeneous barycentrics are >= 0, which also rejects the part of the plane behind the camera; the bounding
+   box comes from clipping the triangle against the near/far planes. Shared edges of two homogeneous-path
+   triangles use bitwise-identical edge functions (computed in canonical vertex order), so they are watertight
+   too, except where rounding makes the three edges of a vertex disagree; an edge shared between one
+   fixed-point and one homogeneous triangle (only next to vertices at/behind the camera plane) is not
+   guaranteed watertight. Pixels with z/w outside [-1, 1] are discarded (near/far clipping as in OpenGL).
+   Covered pixels ``atomic_min`` a 64-bit key ``(depth << 32) | triangle_id`` into a z-buffer, where depth is
+   z/w mapped monotonically onto uint32: the nearest surface wins, exact ties go to the lower triangle id, and
+   the result does not depend on thread order.
+   On CUDA, triangles whose bounding box exceeds ``BIG_TRIANGLE_PIXELS`` pixels are queued and rasterized by a
+   second kernel in which ``_BIG_THREADS`` threads share each triangle (so one huge triangle does not serialise
+   the whole launch). On CPU (serial launches) this is off by default.
+2. Per pixel resolve: the winning triangle's perspective-correct (u, v), z/w and their pixel derivatives are
+   computed from unsnapped float32 clip coordinates with the pixel-centred formula
+   a_k = cross2(q_i, q_j), q = (x - x_pix w, y - y_pix w) (no division by w, valid for any w sign).
+
+Backward (``grad_rast[..., 0:2]`` and, with ``grad_db``, ``grad_rast_db``): one thread per covered pixel with a
+nonzero incoming gradient differentiates the pixel-centred formula exactly (no epsilon) w.r.t. the clip x, y, w of
+the three vertices and ``atomic_add``s into ``grad_pos`` (float atomics: on CUDA the summation order, hence the
+last bits, can vary between runs; CPU launches are serial and deterministic). As in nvdiffrast, z/w
+(``rast[..., 2]``) and the triangle id carry no gradient, and the clamping of (u, v) is ignored by the gradient.
+Coverage changes (silhouette gradients) come from :func:`adele.kernels.antialias.antialias`.
+
+Empty meshes (T = 0) give an all-zero ``rast`` and zero gradients.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ._wp import check, launch_ctx, to_wp, wp, wp_device
+
+wp.set_module_options({"enable_backward": False})
+
+SUBPIXEL = 256  # 8 sub-pixel bits for the fixed-point path
+GUARD_PIXELS = float(2**21)  # projected |coordinate| limit of the fixed-point path (keeps int64 exact)
+EMPTY_KEY = 0xFFFFFFFFFFFFFFFF
+MAX_TRIANGLES = 2**24 - 2  # ids are stored as float32 (tri_id + 1 must be exact)
+
+# Bounding-box area (pixels) above which a triangle goes to the shared-thread "big triangle" kernel.
+# None disables it. Tests may change these.
+BIG_TRIANGLE_PIXELS = {"cpu": None, "cuda": 1024}
+_BIG_GROUPS = 1024  # thread groups of the big-triangle kernel (grid-stride over the queue)
+_BIG_THREADS = 128  # threads per big triangle
+
+
+class RasterizeContext:
+    """Stand-in for nvdiffrast's ``RasterizeCudaContext`` / ``RasterizeGLContext``: accepted and ignored."""
+
+    def __init__(self, device=None, **kwargs):
+        self.device = device
+
+
+RasterizeCudaContext = RasterizeContext
+RasterizeGLContext = RasterizeContext
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Kernels
+
+
+@wp.struct
+class _Setup:
+    kind: wp.int32  # 0 = nothing to draw, 1 = fixed-point path, 2 = homogeneous path
+    bx0: wp.int32  # inclusive pixel bounding box, clamped to the viewport
+    bx1: wp.int32
+    by0: wp.int32
+    by1: wp.int32
+    # fixed point: oriented, tie-biased edge functions e_k(X, Y) = ea_k X + eb_k Y + ec_k (X, Y in 1/256 px);
+    # covered iff all e_k >= 0 (the -1 tie bias is folded into ec)
+    ea: wp.vec3l
+    eb: wp.vec3l
+    ec: wp.vec3l
+    # fixed point: depth plane z/w = zpl[0] x_ndc + zpl[1] y_ndc + zpl[2] from the unsnapped float64 vertices
+    zpl: wp.vec3d
+    # homogeneous: oriented edge functions h_k . (x_ndc, y_ndc, 1), covered iff all > 0 or == 0 with tie_k
+    h0: wp.vec3d
+    h1: wp.vec3d
+    h2: wp.vec3d
+    tie: wp.vec3i
+    inv_det: wp.float64
+    # homogeneous: vertex clip z; depth = sum_k e_k zv_k * inv_det
+    zv: wp.vec3d
+
+
+@wp.func
+def _all_out(a: float, b: float, c: float, wa: float, wb: float, wc: float) -> bool:
+    return a > wa and b > wb and c > wc
+
+
+@wp.func
+def _frustum_reject(p0: wp.vec4, p1: wp.vec4, p2: wp.vec4) -> bool:
+    # whole triangle outside one clip plane (x <= w, -x <= w, y.., z..): valid for any sign of w
+    if _all_out(p0[0], p1[0], p2[0], p0[3], p1[3], p2[3]):
+        return True
+    if _all_out(-p0[0], -p1[0], -p2[0], p0[3], p1[3], p2[3]):
+        return True
+    if _all_out(p0[1], p1[1], p2[1], p0[3], p1[3], p2[3]):
+        return True
+    if _all_out(-p0[1], -p1[1], -p2[1], p0[3], p1[3], p2[3]):
+        return True
+    if _all_out(p0[2], p1[2], p2[2], p0[3], p1[3], p2[3]):
+        return True
+    if _all_out(-p0[2], -p1[2], -p2[2], p0[3], p1[3], p2[3]):
+        return True
+    return False
+
+
+@wp.func
+def _snap(ndc: float, half: float) -> wp.int64:
+    # pixel coordinate (ndc + 1) * size / 2 in 1/256 pixel units, rounded to nearest
+    return wp.int64(wp.floor((ndc * half + half) * 256.0 + 0.5))
+
+
+@wp.func
+def _in_guard(ndc: float, half: float) -> bool:
+    v = ndc * half + half
+    return wp.isfinite(v) and wp.abs(v) < 2097152.0
+
+
+@wp.func
+def _bbox_add(bb: wp.vec4d, q: wp.vec3d) -> wp.vec4d:
+    # bb = (xmin, xmax, ymin, ymax) in NDC; q = (x, y, w) with w >= 0; tiny w -> unbounded
+    r = bb
+    if q[2] <= wp.float64(1e-30):
+        r = wp.vec4d(wp.float64(-1e30), wp.float64(1e30), wp.float64(-1e30), wp.float64(1e30))
+    else:
+        x = q[0] / q[2]
+        y = q[1] / q[2]
+        r = wp.vec4d(wp.min(bb[0], x), wp.max(bb[1], x), wp.min(bb[2], y), wp.max(bb[3], y))
+    return r
+
+
+@wp.func
+def _clip_edge(bb: wp.vec4d, a: wp.vec4d, b: wp.vec4d) -> wp.vec4d:
+    # add the points where edge a-b crosses the near (z + w = 0) / far (w - z = 0) plane inside the other one
+    r = bb
+    na = a[2] + a[3]
+    nb = b[2] + b[3]
+    fa = a[3] - a[2]
+    fb = b[3] - b[2]
+    zero = wp.float64(0.0)
+    if (na < zero) != (nb < zero):
+        t = na / (na - nb)
+        q = a + t * (b - a)
+        if q[3] - q[2] >= wp.float64(-1e-12) * wp.abs(q[3]):
+            r = _bbox_add(r, wp.vec3d(q[0], q[1], q[3]))
+    if (fa < zero) != (fb < zero):
+        t = fa / (fa - fb)
+        q = a + t * (b - a)
+        if q[2] + q[3] >= wp.float64(-1e-12) * wp.abs(q[3]):
+            r = _bbox_add(r, wp.vec3d(q[0], q[1], q[3]))
+    return r
+
+
+@wp.func
+def _clip_vert(bb: wp.vec4d, a: wp.vec4d) -> wp.vec4d:
+    r = bb
+    if a[2] + a[3] >= wp.float64(0.0) and a[3] - a[2] >= wp.float64(0.0):
+        r = _bbox_add(r, wp.vec3d(a[0], a[1], a[3]))
+    return r
+
+
+@wp.func
+def _canon_cross(va: wp.vec3d, vb: wp.vec3d, ia: int, ib: int) -> wp.vec3d:
+    # va x vb, computed in canonical (lower vertex index first) order so that the triangle on the other side of
+    # the edge obtains the exact negation
+    r = wp.vec3d()
+    if ia < ib:
+        r = wp.cross(va, vb)
+    else:
+        r = -wp.cross(vb, va)
+    return r
+
+
+@wp.func
+def _tie(h: wp.vec3d) -> int:
+    r = 0
+    if h[0] > wp.float64(0.0) or (h[0] == wp.float64(0.0) and h[1] > wp.float64(0.0)):
+        r = 1
+    return r
+
+
+@wp.func
+def _depth_plane(p0: wp.vec4, p1: wp.vec4, p2: wp.vec4) -> wp.vec3d:
+    # plane z/w = a x + b y + c through the projected vertices (float64, unsnapped)
+    w0 = wp.float64(p0[3])
+    w1 = wp.float64(p1[3])
+    w2 = wp.float64(p2[3])
+    X0 = wp.float64(p0[0]) / w0
+    Y0 = wp.float64(p0[1]) / w0
+    Z0 = wp.float64(p0[2]) / w0
+    dX1 = wp.float64(p1[0]) / w1 - X0
+    dY1 = wp.float64(p1[1]) / w1 - Y0
+    dZ1 = wp.float64(p1[2]) / w1 - Z0
+    dX2 = wp.float64(p2[0]) / w2 - X0
+    dY2 = wp.float64(p2[1]) / w2 - Y0
+    dZ2 = wp.float64(p2[2]) / w2 - Z0
+    den = dX1 * dY2 - dX2 * dY1
+    a = wp.float64(0.0)
+    b = wp.float64(0.0)
+    c = (Z0 + (Z0 + dZ1) + (Z0 + dZ2)) / wp.float64(3.0)
+    if den != wp.float64(0.0):
+        a = (dZ1 * dY2 - dZ2 * dY1) / den
+        b = (dX1 * dZ2 - dX2 * dZ1) / den
+        c = Z0 - a * X0 - b * Y0
+    return wp.vec3d(a, b, c)
+
+
+@wp.func
+def _setup(p0: wp.vec4, p1: wp.vec4, p2: wp.vec4, i0: int, i1: int, i2: int, W: int, H: int) -> _Setup:
+    s = _Setup()
+    s.kind = 0
+    if _frustum_reject(p0, p1, p2):
+        return s
+    hw = float(W) * 0.5
+    hh = float(H) * 0.5
+    fixed = False
+    nx0 = float(0.0)
+    nx1 = float(0.0)
+    nx2 = float(0.0)
+    ny0 = float(0.0)
+    ny1 = float(0.0)
+    ny2 = float(0.0)
+    if p0[3] > 0.0 and p1[3] > 0.0 and p2[3] > 0.0:
+        nx0 = p0[0] / p0[3]
+        nx1 = p1[0] / p1[3]
+        nx2 = p2[0] / p2[3]
+        ny0 = p0[1] / p0[3]
+        ny1 = p1[1] / p1[3]
+        ny2 = p2[1] / p2[3]
+        fixed = (
+            _in_guard(nx0, hw)
+            and _in_guard(nx1, hw)
+            and _in_guard(nx2, hw)
+            and _in_guard(ny0, hh)
+            and _in_guard(ny1, hh)
+            and _in_guard(ny2, hh)
+        )
+    if fixed:
+        X0 = _snap(nx0, hw)
+        X1 = _snap(nx1, hw)
+        X2 = _snap(nx2, hw)
+        Y0 = _snap(ny0, hh)
+        Y1 = _snap(ny1, hh)
+        Y2 = _snap(ny2, hh)
+        # edge k joins vertices k+1 -> k+2; E_k(P) = A_k X + B_k Y + C_k, E_k(V_k) = 2 * signed area
+        A0 = Y1 - Y2
+        B0 = X2 - X1
+        C0 = -(A0 * X1 + B0 * Y1)
+        A1 = Y2 - Y0
+        B1 = X0 - X2
+        C1 = -(A1 * X2 + B1 * Y2)
+        A2 = Y0 - Y1
+        B2 = X1 - X0
+        C2 = -(A2 * X0 + B2 * Y0)
+        area = A0 * X0 + B0 * Y0 + C0
+        zero = wp.int64(0)
+        if area == zero:
+            return s
+        if area < zero:
+            A0 = -A0
+            B0 = -B0
+            C0 = -C0
+            A1 = -A1
+            B1 = -B1
+            C1 = -C1
+            A2 = -A2
+            B2 = -B2
+            C2 = -C2
+            area = -area
+        one = wp.int64(1)
+        k0 = one
+        k1 = one
+        k2 = one
+        if A0 > zero or (A0 == zero and B0 > zero):
+            k0 = zero
+        if A1 > zero or (A1 == zero and B1 > zero):
+            k1 = zero
+        if A2 > zero or (A2 == zero and B2 > zero):
+            k2 = zero
+        s.ea = wp.vec3l(A0, A1, A2)
+        s.eb = wp.vec3l(B0, B1, B2)
+        s.ec = wp.vec3l(C0 - k0, C1 - k1, C2 - k2)
+        s.zpl = _depth_plane(p0, p1, p2)
+        xmin = wp.min(X0, wp.min(X1, X2))
+        xmax = wp.max(X0, wp.max(X1, X2))
+        ymin = wp.min(Y0, wp.min(Y1, Y2))
+        ymax = wp.max(Y0, wp.max(Y1, Y2))
+        # pixel centre j is at 256 j + 128
+        sub = wp.int64(256)
+        half = wp.int64(128)
+        bx0 = (xmin - half + wp.int64(255)) // sub
+        bx1 = (xmax - half) // sub
+        by0 = (ymin - half + wp.int64(255)) // sub
+        by1 = (ymax - half) // sub
+        s.bx0 = wp.int32(wp.max(bx0, zero))
+        s.bx1 = wp.int32(wp.min(bx1, wp.int64(W - 1)))
+        s.by0 = wp.int32(wp.max(by0, zero))
+        s.by1 = wp.int32(wp.min(by1, wp.int64(H - 1)))
+        if s.bx0 > s.bx1 or s.by0 > s.by1:
+            return s
+        s.kind = 1
+        return s
+    # homogeneous path
+    v0 = wp.vec3d(wp.float64(p0[0]), wp.float64(p0[1]), wp.float64(p0[3]))
+    v1 = wp.vec3d(wp.float64(p1[0]), wp.float64(p1[1]), wp.float64(p1[3]))
+    v2 = wp.vec3d(wp.float64(p2[0]), wp.float64(p2[1]), wp.float64(p2[3]))
+    c0 = _canon_cross(v1, v2, i1, i2)
+    c1 = _canon_cross(v2, v0, i2, i0)
+    c2 = _canon_cross(v0, v1, i0, i1)
+    det = wp.dot(v0, c0)
+    if det == wp.float64(0.0) or not wp.isfinite(det):
+        return s
+    if det < wp.float64(0.0):
+        c0 = -c0
+        c1 = -c1
+        c2 = -c2
+    s.h0 = c0
+    s.h1 = c1
+    s.h2 = c2
+    s.tie = wp.vec3i(_tie(c0), _tie(c1), _tie(c2))
+    s.inv_det = wp.float64(1.0) / wp.abs(det)
+    s.zv = wp.vec3d(wp.float64(p0[2]), wp.float64(p1[2]), wp.float64(p2[2]))
+    # bounding box of the part between the near and far planes
+    big = wp.float64(1e30)
+    bb = wp.vec4d(big, -big, big, -big)
+    d0 = wp.vec4d(wp.float64(p0[0]), wp.float64(p0[1]), wp.float64(p0[2]), wp.float64(p0[3]))
+    d1 = wp.vec4d(wp.float64(p1[0]), wp.float64(p1[1]), wp.float64(p1[2]), wp.float64(p1[3]))
+    d2 = wp.vec4d(wp.float64(p2[0]), wp.float64(p2[1]), wp.float64(p2[2]), wp.float64(p2[3]))
+    bb = _clip_vert(bb, d0)
+    bb = _clip_vert(bb, d1)
+    bb = _clip_vert(bb, d2)
+    bb = _clip_edge(bb, d0, d1)
+    bb = _clip_edge(bb, d1, d2)
+    bb = _clip_edge(bb, d2, d0)
+    if bb[0] > bb[1] or bb[2] > bb[3]:
+        return s
+    # NDC -> pixel index range, one pixel of margin (the per-pixel test is exact)
+    fw = wp.float64(W)
+    fh = wp.float64(H)
+    lo = wp.float64(-4.0)
+    hi = wp.float64(4.0) + wp.max(fw, fh)
+    hx = wp.float64(0.5)
+    xa = wp.clamp((bb[0] + wp.float64(1.0)) * hx * fw - hx, lo, hi)
+    xb = wp.clamp((bb[1] + wp.float64(1.0)) * hx * fw - hx, lo, hi)
+    ya = wp.clamp((bb[2] + wp.float64(1.0)) * hx * fh - hx, lo, hi)
+    yb = wp.clamp((bb[3] + wp.float64(1.0)) * hx * fh - hx, lo, hi)
+    s.bx0 = wp.max(int(wp.floor(xa)) - 1, 0)
+    s.bx1 = wp.min(int(wp.floor(xb)) + 1, W - 1)
+    s.by0 = wp.max(int(wp.floor(ya)) - 1, 0)
+    s.by1 = wp.min(int(wp.floor(yb)) + 1, H - 1)
+    if s.bx0 > s.bx1 or s.by0 > s.by1:
+        return s
+    s.kind = 2
+    return s
+
+
+@wp.func
+def _key(z: wp.float64, ti: int) -> wp.uint64:
+    # monotone map of z/w in [-1, 1] onto uint32, packed above the triangle id
+    q = wp.uint64((z + wp.float64(1.0)) * wp.float64(2147483647.5))
+    return (q << wp.uint64(32)) | wp.uint64(ti)
+
+
+@wp.func
+def _depth_ok(z: wp.float64) -> bool:
+    return z >= wp.float64(-1.0) and z <= wp.float64(1.0)
+
+
+@wp.func
+def _homog_pixel(s: _Setup, x: int, y: int, W: int, H: int, zbuf: wp.array(dtype=wp.uint64), pix: int, ti: int):
+    px = wp.float64(2 * x + 1) / wp.float64(W) - wp.float64(1.0)
+    py = wp.float64(2 * y + 1) / wp.float64(H) - wp.float64(1.0)
+    P = wp.vec3d(px, py, wp.float64(1.0))
+    e0 = wp.dot(s.h0, P)
+    e1 = wp.dot(s.h1, P)
+    e2 = wp.dot(s.h2, P)
+    zero = wp.float64(0.0)
+    in0 = e0 > zero or (e0 == zero and s.tie[0] == 1)
+    in1 = e1 > zero or (e1 == zero and s.tie[1] == 1)
+    in2 = e2 > zero or (e2 == zero and s.tie[2] == 1)
+    if in0 and in1 and in2:
+        z = (e0 * s.zv[0] + e1 * s.zv[1] + e2 * s.zv[2]) * s.inv_det
+        if _depth_ok(z):
+            wp.atomic_min(zbuf, pix, _key(z, ti))
+
+
+@wp.func
+def _fixed_depth(s: _Setup, x: int, y: int, W: int, H: int) -> wp.float64:
+    px = wp.float64(2 * x + 1) / wp.float64(W) - wp.float64(1.0)
+    py = wp.float64(2 * y + 1) / wp.float64(H) - wp.float64(1.0)
+    return s.zpl[0] * px + s.zpl[1] * py + s.zpl[2]
+
+
+@wp.func
+def _fixed_pixel(s: _Setup, x: int, y: int, W: int, H: int, zbuf: wp.array(dtype=wp.uint64), pix: int, ti: int):
+    X = wp.int64(x) * wp.int64(256) + wp.int64(128)
+    Y = wp.int64(y) * wp.int64(256) + wp.int64(128)
+    e0 = s.ea[0] * X + s.eb[0] * Y + s.ec[0]
+    e1 = s.ea[1] * X + s.eb[1] * Y + s.ec[1]
+    e2 = s.ea[2] * X + s.eb[2] * Y + s.ec[2]
+    if (e0 | e1 | e2) >= wp.int64(0):
+        z = _fixed_depth(s, x, y, W, H)
+        if _depth_ok(z):
+            wp.atomic_min(zbuf, pix, _key(z, ti))
+
+
+@wp.func
+def _fetch(
+    pos: wp.array(dtype=wp.vec4), tri: wp.array(dtype=wp.vec3i), ti: int, vbase: int, V: int
+):
+    t = tri[ti]
+    ok = t[0] >= 0 and t[0] < V and t[1] >= 0 and t[1] < V and t[2] >= 0 and t[2] < V
+    p0 = wp.vec4()
+    p1 = wp.vec4()
+    p2 = wp.vec4()
+    if ok:
+        p0 = pos[vbase + t[0]]
+        p1 = pos[vbase + t[1]]
+        p2 = pos[vbase + t[2]]
+    return ok, t, p0, p1, p2
+
+
+@wp.kernel
+def _raster_tris(
+    pos: wp.array(dtype=wp.vec4),
+    tri: wp.array(dtype=wp.vec3i),
+    tri_start: wp.array(dtype=wp.int32),
+    tri_count: wp.array(dtype=wp.int32),
+    vstride: int,
+    V: int,
+    H: int,
+    W: int,
+    zbuf: wp.array(dtype=wp.uint64),
+    big_pixels: int,
+    big_list: wp.array(dtype=wp.vec2i),
+    big_count: wp.array(dtype=wp.int32),
+):
+    b, t = wp.tid()
+    if t >= tri_count[b]:
+        return
+    ti = tri_start[b] + t
+    ok, tv, p0, p1, p2 = _fetch(pos, tri, ti, b * vstride, V)
+    if not ok:
+        return
+    s = _setup(p0, p1, p2, tv[0], tv[1], tv[2], W, H)
+    if s.kind == 0:
+        return
+    if big_pixels > 0:
+        if (s.bx1 - s.bx0 + 1) * (s.by1 - s.by0 + 1) > big_pixels:
+            slot = wp.atomic_add(big_count, 0, 1)
+            if slot < big_list.shape[0]:
+                big_list[slot] = wp.vec2i(b, ti)
+                return
+    base = b * H * W
+    if s.kind == 1:
+        sub = wp.int64(256)
+        X = wp.int64(s.bx0) * sub + wp.int64(128)
+        sx0 = s.ea[0] * sub
+        sx1 = s.ea[1] * sub
+        sx2 = s.ea[2] * sub
+        for y in range(s.by0, s.by1 + 1):
+            Y = wp.int64(y) * sub + wp.int64(128)
+            e0 = s.ea[0] * X + s.eb[0] * Y + s.ec[0]
+            e1 = s.ea[1] * X + s.eb[1] * Y + s.ec[1]
+            e2 = s.ea[2] * X + s.eb[2] * Y + s.ec[2]
+            row = base + y * W
+            for x in range(s.bx0, s.bx1 + 1):
+                if (e0 | e1 | e2) >= wp.int64(0):
+                    z = _fixed_depth(s, x, y, W, H)
+                    if _depth_ok(z):
+                        wp.atomic_min(zbuf, row + x, _key(z, ti))
+                e0 = e0 + sx0
+                e1 = e1 + sx1
+                e2 = e2 + sx2
+    else:
+        for y in range(s.by0, s.by1 + 1):
+            for x in range(s.bx0, s.bx1 + 1):
+                _homog_pixel(s, x, y, W, H, zbuf, base + y * W + x, ti)
+
+
+@wp.kernel
+def _raster_big(
+    pos: wp.array(dtype=wp.vec4),
+    tri: wp.array(dtype=wp.vec3i),
+    vstride: int,
+    V: int,
+    H: int,
+    W: int,
+    zbuf: wp.array(dtype=wp.uint64),
+    big_list: wp.array(dtype=wp.vec2i),
+    big_count: wp.array(dtype=wp.int32),
+    groups: int,
+    threads: int,
+):
+    tid = wp.tid()
+    g = tid // threads
+    lane = tid - g * threads
+    n = wp.min(big_count[0], big_list.shape[0])
+    for item in range(g, n, groups):
+        bt = big_list[item]
+        b = bt[0]
+        ti = bt[1]
+        ok, tv, p0, p1, p2 = _fetch(pos, tri, ti, b * vstride, V)
+        if not ok:
+            continue
+        s = _setup(p0, p1, p2, tv[0], tv[1], tv[2], W, H)
+        if s.kind == 0:
+            continue
+        bw = s.bx1 - s.bx0 + 1
+        npix = bw * (s.by1 - s.by0 + 1)
+        base = b * H * W
+        for k in range(lane, npix, threads):
+            yy = k // bw
+            x = s.bx0 + (k - yy * bw)
+            y = s.by0 + yy
+            if s.kind == 1:
+                _fixed_pixel(s, x, y, W, H, zbuf, base + y * W + x, ti)
+            else:
+                _homog_pixel(s, x, y, W, H, zbuf, base + y * W + x, ti)
+
+
+@wp.func
+def _pixel_ndc(x: int, y: int, W: int, H: int):
+    fx = float(2 * x + 1) / float(W) - 1.0
+    fy = float(2 * y + 1) / float(H) - 1.0
+    return fx, fy
+
+
+@wp.kernel
+def _resolve(
+    zbuf: wp.array(dtype=wp.uint64),
+    pos: wp.array(dtype=wp.vec4),
+    tri: wp.array(dtype=wp.vec3i),
+    vstride: int,
+    H: int,
+    W: int,
+    rast: wp.array(dtype=wp.vec4),
+    rast_db: wp.array(dtype=wp.vec4),
+):
+    b, y, x = wp.tid()
+    pix = (b * H + y) * W + x
+    key = zbuf[pix]
+    if key == wp.uint64(0xFFFFFFFFFFFFFFFF):
+        rast[pix] = wp.vec4()
+        rast_db[pix] = wp.vec4()
+        return
+    ti = int(key & wp.uint64(0xFFFFFFFF))
+    t = tri[ti]
+    vb = b * vstride
+    p0 = pos[vb + t[0]]
+    p1 = pos[vb + t[1]]
+    p2 = pos[vb + t[2]]
+    fx, fy = _pixel_ndc(x, y, W, H)
+    q0x = p0[0] - fx * p0[3]
+    q0y = p0[1] - fy * p0[3]
+    q1x = p1[0] - fx * p1[3]
+    q1y = p1[1] - fy * p1[3]
+    q2x = p2[0] - fx * p2[3]
+    q2y = p2[1] - fy * p2[3]
+    a0 = q1x * q2y - q1y * q2x
+    a1 = q2x * q0y - q2y * q0x
+    a2 = q0x * q1y - q0y * q1x
+    sa = a0 + a1 + a2
+    u = float(0.0)
+    v = float(0.0)
+    zw = float(0.0)
+    du_dx = float(0.0)
+    du_dy = float(0.0)
+    dv_dx = float(0.0)
+    dv_dy = float(0.0)
+    if sa != 0.0:
+        inv = 1.0 / sa
+        u = a0 * inv
+        v = a1 * inv
+        zw = (p0[2] * a0 + p1[2] * a1 + p2[2] * a2) / (p0[3] * a0 + p1[3] * a1 + p2[3] * a2)
+        # derivatives of a_k w.r.t. the pixel's NDC x / y (independent of the pixel)
+        d0x = p2[3] * p1[1] - p1[3] * p2[1]
+        d1x = p0[3] * p2[1] - p2[3] * p0[1]
+        d2x = p1[3] * p0[1] - p0[3] * p1[1]
+        d0y = p1[3] * p2[0] - p2[3] * p1[0]
+        d1y = p2[3] * p0[0] - p0[3] * p2[0]
+        d2y = p0[3] * p1[0] - p1[3] * p0[0]
+        sx = d0x + d1x + d2x
+        sy = d0y + d1y + d2y
+        kx = 2.0 / float(W) * inv
+        ky = 2.0 / float(H) * inv
+        du_dx = kx * (d0x - u * sx)
+        du_dy = ky * (d0y - u * sy)
+        dv_dx = kx * (d1x - v * sx)
+        dv_dy = ky * (d1y - v * sy)
+    if not wp.isfinite(zw):
+        zw = 0.0
+    u = wp.clamp(u, 0.0, 1.0)
+    v = wp.clamp(v, 0.0, 1.0)
+    suv = u + v
+    if suv > 1.0:
+        u = u / suv
+        v = v / suv
+    zw = wp.clamp(zw, -1.0, 1.0)
+    rast[pix] = wp.vec4(u, v, zw, float(ti + 1))
+    rast_db[pix] = wp.vec4(du_dx, du_dy, dv_dx, dv_dy)
+
+
+@wp.kernel
+def _raster_bwd(
+    rast: wp.array(dtype=wp.vec4),
+    grad_rast: wp.array(dtype=wp.vec4),
+    grad_db: wp.array(dtype=wp.vec4),
+    use_db: int,
+    pos: wp.array(dtype=wp.vec4),
+    tri: wp.array(dtype=wp.vec3i),
+    vstride: int,
+    H: int,
+    W: int,
+    grad_pos: wp.array(dtype=wp.vec4),
+):
+    b, y, x = wp.tid()
+    pix = (b * H + y) * W + x
+    idf = rast[pix][3]
+    if idf <= 0.0:
+        return
+    g = grad_rast[pix]
+    gu = g[0]
+    gv = g[1]
+    gd = wp.vec4()
+    if use_db != 0:
+        gd = grad_db[pix]
+    if gu == 0.0 and gv == 0.0 and gd[0] == 0.0 and gd[1] == 0.0 and gd[2] == 0.0 and gd[3] == 0.0:
+        return
+    ti = int(idf) - 1
+    t = tri[ti]
+    vb = b * vstride
+    p0 = pos[vb + t[0]]
+    p1 = pos[vb + t[1]]
+    p2 = pos[vb + t[2]]
+    fx, fy = _pixel_ndc(x, y, W, H)
+    q0x = p0[0] - fx * p0[3]
+    q0y = p0[1] - fy * p0[3]
+    q1x = p1[0] - fx * p1[3]
+    q1y = p1[1] - fy * p1[3]
+    q2x = p2[0] - fx * p2[3]
+    q2y = p2[1] - fy * p2[3]
+    a0 = q1x * q2y - q1y * q2x
+    a1 = q2x * q0y - q2y * q0x
+    a2 = q0x * q1y - q0y * q1x
+    sa = a0 + a1 + a2
+    if sa == 0.0:
+        return
+    inv = 1.0 / sa
+    u = a0 * inv
+    v = a1 * inv
+    gx0 = float(0.0)
+    gy0 = float(0.0)
+    gw0 = float(0.0)
+    gx1 = float(0.0)
+    gy1 = float(0.0)
+    gw1 = float(0.0)
+    gx2 = float(0.0)
+    gy2 = float(0.0)
+    gw2 = float(0.0)
+    gs = float(0.0)  # explicit gradient w.r.t. sa (from the 1/sa factor of the derivatives)
+    if use_db != 0:
+        d0x = p2[3] * p1[1] - p1[3] * p2[1]
+        d1x = p0[3] * p2[1] - p2[3] * p0[1]
+        d2x = p1[3] * p0[1] - p0[3] * p1[1]
+        d0y = p1[3] * p2[0] - p2[3] * p1[0]
+        d1y = p2[3] * p0[0] - p0[3] * p2[0]
+        d2y = p0[3] * p1[0] - p1[3] * p0[0]
+        sx = d0x + d1x + d2x
+        sy = d0y + d1y + d2y
+        kx = 2.0 / float(W) * inv
+        ky = 2.0 / float(H) * inv
+        t1 = gd[0] * kx
+        t2 = gd[1] * ky
+        t3 = gd[2] * kx
+        t4 = gd[3] * ky
+        ldb = t1 * (d0x - u * sx) + t2 * (d0y - u * sy) + t3 * (d1x - v * sx) + t4 * (d1y - v * sy)
+        gs = -ldb * inv
+        gsx = -(t1 * u + t3 * v)
+        gsy = -(t2 * u + t4 * v)
+        gu = gu - (t1 * sx + t2 * sy)
+        gv = gv - (t3 * sx + t4 * sy)
+        g0x = t1 + gsx
+        g1x = t3 + gsx
+        g2x = gsx
+        g0y = t2 + gsy
+        g1y = t4 + gsy
+        g2y = gsy
+        # d0x = w2 y1 - w1 y2, d1x = w0 y2 - w2 y0, d2x = w1 y0 - w0 y1
+        gy1 += g0x * p2[3] - g2x * p0[3]
+        gy2 += g1x * p0[3] - g0x * p1[3]
+        gy0 += g2x * p1[3] - g1x * p2[3]
+        gw2 += g0x * p1[1] - g1x * p0[1]
+        gw1 += g2x * p0[1] - g0x * p2[1]
+        gw0 += g1x * p2[1] - g2x * p1[1]
+        # d0y = w1 x2 - w2 x1, d1y = w2 x0 - w0 x2, d2y = w0 x1 - w1 x0
+        gx2 += g0y * p1[3] - g1y * p0[3]
+        gx0 += g1y * p2[3] - g2y * p1[3]
+        gx1 += g2y * p0[3] - g0y * p2[3]
+        gw1 += g0y * p2[0] - g2y * p0[0]
+        gw2 += g1y * p0[0] - g0y * p1[0]
+        gw0 += g2y * p1[0] - g1y * p2[0]
+    # gradient w.r.t. a_k: u = a0 / sa, v = a1 / sa
+    guv = gu * u + gv * v
+    G0 = (gu - guv) * inv + gs
+    G1 = (gv - guv) * inv + gs
+    G2 = (-guv) * inv + gs
+    # a0 = q1x q2y - q1y q2x, a1 = q2x q0y - q2y q0x, a2 = q0x q1y - q0y q1x
+    gq0x = G2 * q1y - G1 * q2y
+    gq0y = G1 * q2x - G2 * q1x
+    gq1x = G0 * q2y - G2 * q0y
+    gq1y = G2 * q0x - G0 * q2x
+    gq2x = G1 * q0y - G0 * q1y
+    gq2y = G0 * q1x - G1 * q0x
+    gx0 += gq0x
+    gy0 += gq0y
+    gw0 += -fx * gq0x - fy * gq0y
+    gx1 += gq1x
+    gy1 += gq1y
+    gw1 += -fx * gq1x - fy * gq1y
+    gx2 += gq2x
+    gy2 += gq2y
+    gw2 += -fx * gq2x - fy * gq2y
+    wp.atomic_add(grad_pos, vb + t[0], wp.vec4(gx0, gy0, 0.0, gw0))
+    wp.atomic_add(grad_pos, vb + t[1], wp.vec4(gx1, gy1, 0.0, gw1))
+    wp.atomic_add(grad_pos, vb + t[2], wp.vec4(gx2, gy2, 0.0, gw2))
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Wrappers
+
+
+def _parse_inputs(pos, tri, resolution, ranges):
+    pos = check("pos", pos, dtype=torch.float32, ndim=(2, 3))
+    if pos.shape[-1] != 4:
+        raise ValueError(f"pos: expected shape [B,V,4] or [V,4], got {list(pos.shape)}")
+    tri = check("tri", tri, dtype=torch.int32, shape=(None, 3), device=pos.device)
+    if len(resolution) != 2:
+        raise ValueError(f"resolution: expected (height, width), got {resolution!r}")
+    H, W = int(resolution[0]), int(resolution[1])
+    if H <= 0 or W <= 0:
+        raise ValueError(f"resolution: expected positive (height, width), got {resolution!r}")
+    T = tri.shape[0]
+    if T > MAX_TRIANGLES:
+        raise ValueError(f"tri: at most {MAX_TRIANGLES} triangles are supported (ids are stored as float32), got {T}")
+    if pos.dim() == 3:
+        B, V = pos.shape[0], pos.shape[1]
+        start = torch.zeros(B, dtype=torch.int32)
+        count = torch.full((B,), T, dtype=torch.int32)
+        vstride = V
+        tmax = T
+    else:
+        if ranges is None:
+            raise ValueError("ranges: required in range mode (pos of shape [V,4]); pass an int32 [B,2] tensor")
+        ranges = check("ranges", ranges, dtype=torch.int32, shape=(None, 2), contiguous=False)
+        r = ranges.detach().to("cpu")
+        B, V = r.shape[0], pos.shape[0]
+        start, count = r[:, 0].contiguous(), r[:, 1].contiguous()
+        if B == 0:
+            raise ValueError("ranges: expected at least one range")
+        if (start < 0).any() or (count < 0).any() or ((start + count) > T).any():
+            raise ValueError(f"ranges: every (start, count) must satisfy 0 <= start, 0 <= count, start+count <= {T}")
+        vstride = 0
+        tmax = int(count.max())
+    return pos, tri, H, W, B, V, T, start, count, vstride, tmax
+
+
+def _rasterize_fwd(pos, tri, H, W, B, V, T, start, count, vstride, tmax):
+    dev = pos.device
+    rast = torch.empty((B, H, W, 4), dtype=torch.float32, device=dev)
+    rast_db = torch.empty((B, H, W, 4), dtype=torch.float32, device=dev)
+    if T == 0 or tmax == 0 or V == 0:
+        rast.zero_()
+        rast_db.zero_()
+        return rast, rast_db
+    wdev = wp_device(pos)
+    with launch_ctx(pos):
+        zbuf = wp.full(B * H * W, value=wp.uint64(EMPTY_KEY), dtype=wp.uint64, device=wdev)
+        pos_w = to_wp(pos.reshape(-1, 4), dtype=wp.vec4)
+        tri_w = to_wp(tri, dtype=wp.vec3i)
+        start_w = wp.from_torch(start.to(dev), dtype=wp.int32)
+        count_w = wp.from_torch(count.to(dev), dtype=wp.int32)
+        big = BIG_TRIANGLE_PIXELS.get(dev.type)
+        big_pixels = int(big) if big else 0
+        cap = min(B * tmax, 1 << 20) if big_pixels > 0 else 1
+        big_list = wp.empty(cap, dtype=wp.vec2i, device=wdev)
+        big_count = wp.zeros(1, dtype=wp.int32, device=wdev)
+        wp.launch(
+            _raster_tris,
+            dim=(B, tmax),
+            inputs=[pos_w, tri_w, start_w, count_w, vstride, V, H, W, zbuf, big_pixels, big_list, big_count],
+            device=wdev,
+        )
+        if big_pixels > 0:
+            wp.launch(
+                _raster_big,
+                dim=_BIG_GROUPS * _BIG_THREADS,
+                inputs=[pos_w, tri_w, vstride, V, H, W, zbuf, big_list, big_count, _BIG_GROUPS, _BIG_THREADS],
+                device=wdev,
+            )
+        wp.launch(
+            _resolve,
+            dim=(B, H, W),
+            inputs=[zbuf, pos_w, tri_w, vstride, H, W],
+            outputs=[to_wp(rast.view(-1, 4), dtype=wp.vec4), to_wp(rast_db.view(-1, 4), dtype=wp.vec4)],
+            device=wdev,
+        )
+    return rast, rast_db
+
+
+class _RasterizeFn(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, pos, tri, H, W, B, V, T, start, count, vstride, tmax, grad_db):
+        rast, rast_db = _rasterize_fwd(pos, tri, H, W, B, V, T, start, count, vstride, tmax)
+        ctx.save_for_backward(pos, tri, rast)
+        ctx.meta = (H, W, B, vstride, grad_db)
+        if not grad_db:
+            ctx.mark_non_differentiable(rast_db)
+        return rast, rast_db
+
+    @staticmethod
+    def backward(ctx, grad_rast, grad_db):
+        pos, tri, rast = ctx.saved_tensors
+        H, W, B, vstride, use_db = ctx.meta
+        if not ctx.needs_input_grad[0]:
+            return (None,) * 12
+        grad_pos = torch.zeros_like(pos)
+        use_db = bool(use_db and grad_db is not None)
+        if tri.shape[0] == 0 or (grad_rast is None and not use_db):
+            return (grad_pos,) + (None,) * 11
+        if grad_rast is None:
+            grad_rast = torch.zeros_like(rast)
+        grad_rast = grad_rast.contiguous()
+        gdb = grad_db.contiguous() if use_db else grad_rast
+        wdev = wp_device(pos)
+        with launch_ctx(pos):
+            wp.launch(
+                _raster_bwd,
+                dim=(B, H, W),
+                inputs=[
+                    to_wp(rast.view(-1, 4), dtype=wp.vec4),
+                    to_wp(grad_rast.view(-1, 4), dtype=wp.vec4),
+                    to_wp(gdb.view(-1, 4), dtype=wp.vec4),
+                    int(use_db),
+                    to_wp(pos.reshape(-1, 4), dtype=wp.vec4),
+                    to_wp(tri, dtype=wp.vec3i),
+                    vstride,
+                    H,
+                    W,
+                ],
+                outputs=[to_wp(grad_pos.view(-1, 4), dtype=wp.vec4)],
+                device=wdev,
+            )
+        return (grad_pos,) + (None,) * 11
+
+
+def rasterize(glctx, pos, tri, resolution, ranges=None, grad_db=False):
+    """Rasterize triangles (nvdiffrast.torch.rasterize-compatible). See the module docstring.
+
+    Args:
+        glctx: ignored (any object or None; nvdiffrast contexts are accepted for drop-in use).
+        pos: float32 clip-space positions, ``[B, V, 4]`` (instanced) or ``[V, 4]`` (range mode), see
+            docs/conventions.md (x_ndc = 2u/W - 1, y_ndc = 2v/H - 1, w = camera depth).
+        tri: int32 ``[T, 3]`` vertex indices, same device as ``pos``. Both windings are drawn.
+        resolution: ``(height, width)``.
+        ranges: int32 ``[B, 2]`` (start, count) into ``tri``, range mode only.
+        grad_db: propagate gradients of ``rast_db`` to ``pos``.
+
+    Returns:
+        ``(rast, rast_db)``, both float32 ``[B, H, W, 4]`` on ``pos``'s device.
+    """
+    del glctx
+    pos, tri, H, W, B, V, T, start, count, vstride, tmax = _parse_inputs(pos, tri, resolution, ranges)
+    return _RasterizeFn.apply(pos, tri, H, W, B, V, T, start, count, vstride, tmax, bool(grad_db))
