@@ -331,6 +331,9 @@ def generate(out_dir: str, params: Optional[SyntheticParams] = None) -> str:
     parent = os.path.dirname(os.path.abspath(out_dir))
     os.makedirs(parent, exist_ok=True)
     tmp = tempfile.mkdtemp(prefix=".synthetic-", dir=parent)
+    umask = os.umask(0o022)
+    os.umask(umask)
+    os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it private; use normal permissions
     threads = torch.get_num_threads()
     # many tiny ops: one thread is ~10x faster than an oversubscribed pool (and deterministic)
     torch.set_num_threads(1)

@@ -1,0 +1,253 @@
+"""``adele-train``: train ADELE on one scene.
+
+    adele-train --config configs/demo.yaml --device cpu [--out DIR] [--resume | --force]
+                [--prepare-only] [section.key=value ...]
+
+Order of work (nothing is written before everything is validated):
+1. config file + ``section.key=value`` overrides (:func:`adele.config.load_config`; unknown keys fail
+   with the closest valid key suggested);
+2. device (:func:`adele.device.resolve_device`; ``cuda`` without a GPU fails);
+3. run directory state: an existing non-empty directory is refused unless ``--resume`` (continue
+   it) or ``--force`` (replace it; only directories that look like adele runs, i.e. contain
+   ``config.yaml``, are ever deleted);
+4. the scene is loaded and validated (:func:`adele.data.load_scene`);
+5. the trainer module is imported;
+6. only then the run directory is written: ``config.yaml`` (resolved config), ``scene_summary.json``,
+   ``run.json`` (command line, device, versions) and, for the synthetic demo, a copy of the
+   generated scene in ``scene/`` (images, cameras, GT points). A fresh run directory is assembled in
+   a temporary sibling and renamed into place.
+7. ``adele.train.trainer.train(cfg, scene, device, run_dir, resume=...)`` runs (skipped with
+   ``--prepare-only`` or while that module does not exist yet).
+
+Exit status: 0 on success, 2 on bad input (config, device, data, run directory), 1 on a failure
+during training.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import importlib
+import importlib.util
+import json
+import os
+import platform
+import shutil
+import sys
+import tempfile
+import time
+from typing import Optional
+
+from .. import __version__
+from ..config import ConfigError, load_config, save_config
+from ..device import DeviceError, resolve_device
+
+TRAINER_MODULE = "adele.train.trainer"
+
+
+class RunDirError(ValueError):
+    """The requested run directory cannot be used (exists without --resume/--force, ...)."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="adele-train",
+        description="Train ADELE (adaptive Delaunay tet grid + hash-grid SDF) on a posed multi-view scene.",
+        epilog="Overrides: section.key=value with sections data, model, grid, render, train, eval "
+        "(e.g. train.iterations=200 data.downscale=2). See README.md and configs/.",
+    )
+    p.add_argument("--config", "-c", help="YAML config (configs/*.yaml); with --resume defaults to DIR/config.yaml")
+    p.add_argument("--device", "-d", default="cpu", help="cpu | cuda | cuda:N (default: cpu)")
+    p.add_argument("--out", "-o", help="run directory (default: runs/<name>_<YYYYmmdd-HHMMSS>)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--resume", action="store_true", help="continue the run in --out (latest checkpoint)")
+    g.add_argument("--force", action="store_true", help="delete an existing run directory --out and start over")
+    p.add_argument("--prepare-only", action="store_true", help="validate, load the scene, write the run directory; do not train")
+    p.add_argument("overrides", nargs="*", metavar="section.key=value", help="config overrides")
+    return p
+
+
+def _is_run_dir(d: str) -> bool:
+    return os.path.isfile(os.path.join(d, "config.yaml"))
+
+
+def check_run_dir(out: str, resume: bool, force: bool) -> str:
+    """Decide what to do with ``out``: 'create', 'resume' or 'replace'. Raises :class:`RunDirError`."""
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise RunDirError(f"run directory {out} exists and is not a directory")
+    exists = os.path.isdir(out)
+    nonempty = exists and bool(os.listdir(out))
+    if resume:
+        if not exists or not _is_run_dir(out):
+            raise RunDirError(f"--resume: {out} is not an existing run directory (no {os.path.join(out, 'config.yaml')})")
+        return "resume"
+    if nonempty:
+        if not force:
+            raise RunDirError(
+                f"run directory {out} already exists; pass --resume to continue it, --force to replace it, "
+                "or choose another --out"
+            )
+        if not _is_run_dir(out):
+            raise RunDirError(f"--force: {out} is not an adele run directory (no config.yaml); refusing to delete it")
+        return "replace"
+    return "create"
+
+
+def _umask() -> int:
+    m = os.umask(0o022)
+    os.umask(m)
+    return m
+
+
+def _git_commit() -> Optional[str]:
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    head = os.path.join(root, ".git", "HEAD")
+    try:
+        with open(head) as f:
+            ref = f.read().strip()
+        if ref.startswith("ref: "):
+            with open(os.path.join(root, ".git", ref[5:])) as f:
+                return f.read().strip()
+        return ref
+    except OSError:
+        return None
+
+
+def _find_trainer():
+    """Import the trainer module if it exists; None if it does not exist (yet)."""
+    if importlib.util.find_spec(TRAINER_MODULE) is None:
+        return None
+    return importlib.import_module(TRAINER_MODULE)
+
+
+def _write_run_files(d: str, cfg, scene, device, argv, mode: str) -> None:
+    if mode == "resume" and os.path.isfile(os.path.join(d, "config.yaml")):
+        shutil.copy2(os.path.join(d, "config.yaml"), os.path.join(d, "config.prev.yaml"))
+    save_config(cfg, os.path.join(d, "config.yaml"))
+    with open(os.path.join(d, "scene_summary.json"), "w") as f:
+        json.dump(scene.summary(), f, indent=1)
+    info = {
+        "argv": list(argv),
+        "mode": mode,
+        "device": device.name,
+        "adele_version": __version__,
+        "git_commit": _git_commit(),
+        "python": platform.python_version(),
+        "time": datetime.datetime.now().isoformat(timespec="seconds"),
+    }
+    try:
+        import torch
+        import warp
+
+        info["torch"] = torch.__version__
+        info["warp"] = warp.__version__
+    except Exception:  # pragma: no cover - informational only
+        pass
+    with open(os.path.join(d, "run.json"), "w") as f:
+        json.dump(info, f, indent=1)
+    src = scene.meta.get("scene_dir")
+    if scene.meta.get("format") == "synthetic" and src and not os.path.exists(os.path.join(d, "scene")):
+        shutil.copytree(src, os.path.join(d, "scene"))
+
+
+def print_summary(scene, device, run_dir: str, file=sys.stdout) -> None:
+    s = scene.summary()
+    tr, te = s["train"], s["test"]
+    scale = float(scene.normalization[:3, :3].det().abs() ** (1 / 3))
+    print(f"adele-train: scene '{s['name']}' ({scene.meta.get('format', '?')}) from {s['source']}", file=file)
+    print(
+        f"  train: {tr['views']} views {tr['width']}x{tr['height']}, masks: {'yes' if tr['masks'] else 'no'};"
+        f"  test: {te['views']} views",
+        file=file,
+    )
+    print(
+        f"  normalised: scale {scale:.4g}, cameras at distance {s['camera_distance_min']:.3f}..{s['camera_distance_max']:.3f},"
+        f" ROI radius {s['roi_radius']}, near/far {s['near']:.3f}/{s['far']:.3f}, background {s['background_mode']}",
+        file=file,
+    )
+    if s["gt_points"]:
+        print(f"  ground-truth surface points: {s['gt_points']}", file=file)
+    print(f"  device: {device.name}; run directory: {run_dir}", file=file)
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)
+
+    def fail(msg: str) -> int:
+        print(f"adele-train: error: {msg}", file=sys.stderr)
+        return 2
+
+    # 1. config
+    cfg_path = args.config
+    if cfg_path is None:
+        if args.resume and args.out:
+            cfg_path = os.path.join(args.out, "config.yaml")
+        else:
+            return fail("--config is required (e.g. --config configs/demo.yaml)")
+    try:
+        cfg = load_config(cfg_path, args.overrides)
+    except ConfigError as e:
+        return fail(str(e))
+    # 2. device
+    try:
+        device = resolve_device(args.device)
+    except DeviceError as e:
+        return fail(f"--device: {e}")
+    # 3. run directory
+    out = args.out or os.path.join("runs", f"{cfg.name}_{time.strftime('%Y%m%d-%H%M%S')}")
+    out = os.path.abspath(out)
+    try:
+        mode = check_run_dir(out, args.resume, args.force)
+    except RunDirError as e:
+        return fail(str(e))
+    # 4. scene
+    from ..data import DatasetError, load_scene
+
+    try:
+        scene = load_scene(cfg.data)
+    except DatasetError as e:
+        return fail(str(e))
+    # 5. trainer (import errors surface before anything is written)
+    trainer = None
+    if not args.prepare_only:
+        trainer = _find_trainer()
+    # 6. run directory
+    try:
+        if mode == "resume":
+            _write_run_files(out, cfg, scene, device, argv, mode)
+        else:
+            parent = os.path.dirname(out)
+            os.makedirs(parent, exist_ok=True)
+            stage = tempfile.mkdtemp(prefix=f".{os.path.basename(out)}.tmp-", dir=parent)
+            os.chmod(stage, 0o777 & ~_umask())  # mkdtemp makes it private; use normal permissions
+            try:
+                _write_run_files(stage, cfg, scene, device, argv, mode)
+                if os.path.isdir(out):
+                    if mode == "replace":
+                        shutil.rmtree(out)
+                    else:
+                        os.rmdir(out)  # exists but empty (checked above)
+                os.rename(stage, out)
+            except BaseException:
+                shutil.rmtree(stage, ignore_errors=True)
+                raise
+    except OSError as e:
+        return fail(f"cannot write run directory {out}: {e}")
+    print_summary(scene, device, out)
+    # 7. train
+    if args.prepare_only:
+        print("adele-train: --prepare-only: run directory written, not training")
+        return 0
+    if trainer is None:
+        print(
+            f"adele-train: the trainer ({TRAINER_MODULE}) is not available in this build; "
+            "the scene was loaded and the run directory written, nothing was trained"
+        )
+        return 0
+    trainer.train(cfg, scene, device, out, resume=args.resume)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
