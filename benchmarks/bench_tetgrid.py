@@ -81,6 +81,7 @@ def run_triangulate_one(n: int, backend: str, seed: int) -> dict:
     return {
         "bench": "triangulate", "backend": backend, "points": int(len(pts)), "tets": int(len(tri.tets)),
         "ms": dt * 1e3, "backend_ms": tri.backend_seconds * 1e3,
+        "stage_ms": {k: round(v * 1e3, 1) for k, v in tri.stage_seconds.items()},
         "points_per_s": len(pts) / dt, "unused": int(len(tri.unused)), "jittered": int(len(tri.jittered)),
         "peak_rss_mb": rss1 / 1024.0, "rss_growth_mb": (rss1 - rss0) / 1024.0,
         "device": cpu_name(), "threads": "1 (back ends are single threaded)",

@@ -113,7 +113,7 @@ class Triangulation:
 # geometry helpers
 
 
-def tet_signed_volumes6(points: np.ndarray, tets: np.ndarray, chunk: int = 1 << 15) -> np.ndarray:
+def tet_signed_volumes6(points: np.ndarray, tets: np.ndarray, chunk: int = 1 << 13) -> np.ndarray:
     """6 x signed volume, det[b-a, c-a, d-a], of tets int [M,4] over points [N,3] (float64 [M]).
 
     Evaluated in cache-sized chunks of ``chunk`` tets (3-4x faster than one pass at 1M+ tets)."""
@@ -286,6 +286,12 @@ def tetgen_status(refresh: bool = False) -> dict:
     _TETGEN_STATUS = st
     logger.info("tetgen back end: usable=%s version=%s (%s)", st["usable"], st["version"], st["reason"])
     return st
+
+
+def set_tetgen_status(status: dict | None) -> None:
+    """Install a known :func:`tetgen_status` result (e.g. in a worker process, to skip the probe)."""
+    global _TETGEN_STATUS
+    _TETGEN_STATUS = dict(status) if status is not None else None
 
 
 def _run_tetgen(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

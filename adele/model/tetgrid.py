@@ -537,8 +537,10 @@ class TetGrid(nn.Module):
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor
 
-            # spawn: never fork a process holding a CUDA context
-            self._executor = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"))
+            # spawn: never fork a process holding a CUDA context; hand the tetgen probe result over
+            st = _dl.tetgen_status() if self.backend in ("tetgen", "auto") else None
+            self._executor = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"),
+                                                 initializer=_dl.set_tetgen_status, initargs=(st,))
         self._executor_kind = kind
         return self._executor
 
