@@ -90,6 +90,21 @@ def test_sphere_silhouette_and_depth(device, early_stop_eps):
     assert out["num_samples"] == out["eikonal_grad"].shape[0] > 0
 
 
+def test_early_stop_prunes_only_occluded_samples():
+    o, d = camera_rays(24, 24)
+    grid = OccupancyGrid(roi_radius=0.6, resolution=32)
+    grid.update(sphere_field(), 800.0, 0)
+    full = render_rays(o, d, sphere_field(), normal_color, 800.0, grid, create_graph=False)
+    es = render_rays(o, d, sphere_field(), normal_color, 800.0, grid, create_graph=False, early_stop_eps=1e-3)
+    assert es["num_samples"] < 0.5 * full["num_samples"]
+    for k in ("rgb", "opacity", "depth_t", "normal"):
+        torch.testing.assert_close(es[k], full[k], atol=3e-3, rtol=0)
+    s = es["samples"]
+    assert int(s.ray_count.sum()) == s.num_samples
+    assert torch.equal(s.ray_start, (torch.cumsum(s.ray_count, 0) - s.ray_count).int())
+    assert torch.equal(s.ray_idx.long(), torch.repeat_interleave(torch.arange(576), s.ray_count.long()))
+
+
 def test_eikonal_detects_non_sdf():
     o, d = camera_rays(16, 16)
     scaled = lambda x: (2.0 * (x.norm(dim=-1) - RADIUS), x)  # noqa: E731  |grad| = 2
@@ -250,7 +265,16 @@ class _SphereModel(nn.Module):
         return self.c.expand(feat.shape[0], 3)
 
 
-def test_train_volumetric_recovers_sphere():
+@pytest.fixture
+def one_thread():
+    """Many small ops: torch's 2-thread pool is several times slower when other jobs share the 2 cores."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_train_volumetric_recovers_sphere(one_thread):
     """Volumetric-only training through the whole branch: the radius and colour of a learnable sphere
     converge to the ground truth rendered analytically (mask and white background)."""
     torch.manual_seed(0)

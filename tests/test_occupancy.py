@@ -227,3 +227,14 @@ def test_cpu_cuda_agreement():
     assert same.float().mean() > 0.995
     if bool(same.all()):
         torch.testing.assert_close(a.t, b.t.cpu(), atol=2e-5, rtol=0)
+
+
+def test_grid_cull_interior():
+    radius = 0.37
+    sdf_fn = lambda x: x.norm(dim=-1) - radius  # noqa: E731
+    grid = OccupancyGrid(roi_radius=0.6, resolution=32, cull_interior=True)
+    surf, dmin = sphere_surface_cells(grid.spec, radius)
+    grid.update(sdf_fn, torch.tensor(2000.0), 0)
+    occ = grid.binary().reshape(-1).numpy()
+    assert occ[surf].all()
+    assert not occ[(dmin + math.sqrt(3) * grid.spec.cell) < radius - 0.08].any()

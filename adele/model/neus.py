@@ -198,6 +198,9 @@ class OccupancyGrid(nn.Module):
         occ_thre: a cell is occupied when ``occ > min(mean(occ), occ_thre)``.
         conservative: shrink |sdf| at the random cell sample by the cell diagonal before taking the NeuS
             alpha, so a cell the (1-Lipschitz) surface passes through is never culled.
+        cull_interior: use the alpha of ``|sdf|``, so cells deep inside the object are empty too (a CPU
+            speed option; off = instant-nsr-pl, where the interior has alpha ~1 and stays occupied,
+            which matters while s is small and the interior is still semi-transparent).
         step_size: step used in the NeuS-alpha estimate (default :func:`default_step_size`).
         eval_chunk: points per SDF call during updates.
 
@@ -218,6 +221,7 @@ class OccupancyGrid(nn.Module):
         ema_decay: float = 0.95,
         occ_thre: float = 0.01,
         conservative: bool = True,
+        cull_interior: bool = False,
         step_size: float | None = None,
         eval_chunk: int = 1 << 18,
     ):
@@ -232,6 +236,7 @@ class OccupancyGrid(nn.Module):
         self.ema_decay = float(ema_decay)
         self.occ_thre = float(occ_thre)
         self.conservative = bool(conservative)
+        self.cull_interior = bool(cull_interior)
         self.step_size = float(step_size) if step_size is not None else default_step_size(roi_radius)
         self.eval_chunk = int(eval_chunk)
         n = self.spec.num_cells
@@ -292,6 +297,8 @@ class OccupancyGrid(nn.Module):
             c = cells[i : i + self.eval_chunk]
             x = cells_to_points(c, u[i : i + self.eval_chunk].contiguous(), self.spec)
             f = fe.sdf(x).float()
+            if self.cull_interior:
+                f = f.abs()
             if margin > 0:
                 f = torch.sign(f) * (f.abs() - margin).clamp_min(0.0)
             vals[i : i + c.shape[0]] = neus_alpha_isotropic(f, s, step)
@@ -310,7 +317,8 @@ class OccupancyGrid(nn.Module):
 
 
 # ----------------------------------------------------------------------------------------------
-# Packed segment ops (deterministic: float64 cumsum + differences, no atomics)
+# Packed segment ops: float64 cumsum + differences. Forward is deterministic (no atomics); the backward
+# of the gathers accumulates with atomics on CUDA unless torch.use_deterministic_algorithms(True).
 # ----------------------------------------------------------------------------------------------
 
 
@@ -383,11 +391,13 @@ def _ray_slope(f: torch.Tensor, s: PackedSamples) -> torch.Tensor:
 
 
 def _compact(s: PackedSamples, keep: torch.Tensor) -> PackedSamples:
-    R = s.num_rays
-    ri = s.ray_idx[keep]
-    count = torch.bincount(ri.long(), minlength=R).to(torch.int32)
+    """Keep the samples where ``keep`` (a per-ray prefix or any subset); order is preserved and the
+    per-ray counts come from an integer prefix sum (deterministic, no atomics)."""
+    csp = torch.cat([keep.new_zeros(1, dtype=torch.int64), torch.cumsum(keep.long(), 0)])
+    st = s.ray_start.long()
+    count = (csp[st + s.ray_count.long()] - csp[st]).to(torch.int32)
     start = (torch.cumsum(count, 0) - count).to(torch.int32)
-    return PackedSamples(ri, s.t[keep], s.dt[keep], start, count)
+    return PackedSamples(s.ray_idx[keep], s.t[keep], s.dt[keep], start, count)
 
 
 # ----------------------------------------------------------------------------------------------
