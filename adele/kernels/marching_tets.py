@@ -206,22 +206,26 @@ def _verts_backward(
 
 
 _F = {torch.float32: (wp.float32, wp.vec3f), torch.float64: (wp.float64, wp.vec3d)}
-for _s, _v in _F.values():
-    wp.overload(_classify_edges, {"sdf": wp.array(dtype=_s)})
-    wp.overload(_classify_tets, {"sdf": wp.array(dtype=_s)})
-    wp.overload(
-        _emit_verts, {"vertices": wp.array(dtype=_v), "sdf": wp.array(dtype=_s), "verts": wp.array(dtype=_v)}
-    )
-    wp.overload(
-        _verts_backward,
-        {
-            "vertices": wp.array(dtype=_v),
-            "sdf": wp.array(dtype=_s),
-            "grad_verts": wp.array(dtype=_v),
-            "eps2": _s,
-            "grad_vertices": wp.array(dtype=_v),
-            "grad_sdf": wp.array(dtype=_s),
-        },
+# concrete overloads per torch dtype (launching these skips Warp's per-launch overload inference)
+_K: dict = {}
+for _dt, (_s, _v) in _F.items():
+    _K[_dt] = dict(
+        classify_edges=wp.overload(_classify_edges, {"sdf": wp.array(dtype=_s)}),
+        classify_tets=wp.overload(_classify_tets, {"sdf": wp.array(dtype=_s)}),
+        emit_verts=wp.overload(
+            _emit_verts, {"vertices": wp.array(dtype=_v), "sdf": wp.array(dtype=_s), "verts": wp.array(dtype=_v)}
+        ),
+        verts_backward=wp.overload(
+            _verts_backward,
+            {
+                "vertices": wp.array(dtype=_v),
+                "sdf": wp.array(dtype=_s),
+                "grad_verts": wp.array(dtype=_v),
+                "eps2": _s,
+                "grad_vertices": wp.array(dtype=_v),
+                "grad_sdf": wp.array(dtype=_s),
+            },
+        ),
     )
 
 # ----------------------------------------------------------------------------------------------
@@ -232,12 +236,12 @@ _TABLE_CACHE: dict = {}
 
 
 def _tables(device: torch.device):
+    """(tri_table [16,6], num_tris [16]) int32 torch tensors and their Warp views, per device."""
     key = str(device)
     if key not in _TABLE_CACHE:
-        _TABLE_CACHE[key] = (
-            torch.tensor(TRI_TABLE, dtype=torch.int32, device=device).contiguous(),
-            torch.tensor(NUM_TRIS, dtype=torch.int32, device=device),
-        )
+        tri = torch.tensor(TRI_TABLE, dtype=torch.int32, device=device).contiguous()
+        num = torch.tensor(NUM_TRIS, dtype=torch.int32, device=device)
+        _TABLE_CACHE[key] = (tri, num, to_wp(tri), to_wp(num))
     return _TABLE_CACHE[key]
 
 
@@ -308,10 +312,11 @@ class TetTopology:
         return self.tets.device
 
     def _workspace(self):
+        """Per-step int32 scratch buffers (reused every call) and cached Warp views of the topology."""
         if not self._ws:
             dev, e, m = self.device, self.num_edges, self.num_tets
             i32 = dict(dtype=torch.int32, device=dev)
-            self._ws = dict(
+            ws = dict(
                 flag=torch.empty(e, **i32),
                 edge_scan=torch.empty(e, **i32),
                 code=torch.empty(m, dtype=torch.uint8, device=dev),
@@ -319,6 +324,11 @@ class TetTopology:
                 tet_scan=torch.empty(m, **i32),
                 totals=torch.zeros(2, **i32),
             )
+            ws["w"] = {k: to_wp(v) for k, v in ws.items()}
+            ws["w"]["edges"] = to_wp(self.edges, dtype=wp.vec2i)
+            ws["w"]["tets"] = to_wp(self.tets, dtype=wp.vec4i)
+            ws["w"]["tet_edges"] = to_wp(self.tet_edges)
+            self._ws = ws
         return self._ws
 
 
@@ -474,6 +484,7 @@ def _mt_forward(vertices: torch.Tensor, sdf: torch.Tensor, topo: TetTopology):
     wdev = wp_device(vertices)
     e_n, m_n = topo.num_edges, topo.num_tets
     _, vec = _F[vertices.dtype]
+    kern = _K[vertices.dtype]
     i32 = dict(dtype=torch.int32, device=dev)
     if e_n == 0 or m_n == 0:
         return (
@@ -483,22 +494,15 @@ def _mt_forward(vertices: torch.Tensor, sdf: torch.Tensor, topo: TetTopology):
             torch.zeros(0, 2, **i32),
         )
     ws = topo._workspace()
-    tri_table, num_tris = _tables(dev)
-    w_edges = to_wp(topo.edges, dtype=wp.vec2i)
+    w = ws["w"]
+    _, _, w_tri, w_num = _tables(dev)
     w_sdf = to_wp(sdf)
-    w_flag, w_escan = to_wp(ws["flag"]), to_wp(ws["edge_scan"])
-    w_code, w_count, w_tscan = to_wp(ws["code"]), to_wp(ws["count"]), to_wp(ws["tet_scan"])
     with launch_ctx(vertices):
-        wp.launch(_classify_edges, dim=e_n, inputs=[w_edges, w_sdf, w_flag], device=wdev)
-        wp.launch(
-            _classify_tets,
-            dim=m_n,
-            inputs=[to_wp(topo.tets, dtype=wp.vec4i), w_sdf, to_wp(num_tris), w_code, w_count],
-            device=wdev,
-        )
-        wp.utils.array_scan(w_flag, w_escan, inclusive=True)
-        wp.utils.array_scan(w_count, w_tscan, inclusive=True)
-        wp.launch(_totals, dim=1, inputs=[w_escan, w_tscan, e_n, m_n, to_wp(ws["totals"])], device=wdev)
+        wp.launch(kern["classify_edges"], dim=e_n, inputs=[w["edges"], w_sdf, w["flag"]], device=wdev)
+        wp.launch(kern["classify_tets"], dim=m_n, inputs=[w["tets"], w_sdf, w_num, w["code"], w["count"]], device=wdev)
+        wp.utils.array_scan(w["flag"], w["edge_scan"], inclusive=True)
+        wp.utils.array_scan(w["count"], w["tet_scan"], inclusive=True)
+        wp.launch(_totals, dim=1, inputs=[w["edge_scan"], w["tet_scan"], e_n, m_n, w["totals"]], device=wdev)
     k_n, f_n = ws["totals"].tolist()  # the one host sync
     verts = torch.empty(k_n, 3, dtype=vertices.dtype, device=dev)
     vert_edge = torch.empty(k_n, 2, **i32)
@@ -507,16 +511,16 @@ def _mt_forward(vertices: torch.Tensor, sdf: torch.Tensor, topo: TetTopology):
     if k_n and f_n:
         with launch_ctx(vertices):
             wp.launch(
-                _emit_verts,
+                kern["emit_verts"],
                 dim=e_n,
-                inputs=[w_edges, w_flag, w_escan, to_wp(vertices, dtype=vec), w_sdf,
+                inputs=[w["edges"], w["flag"], w["edge_scan"], to_wp(vertices, dtype=vec), w_sdf,
                         to_wp(verts, dtype=vec), to_wp(vert_edge, dtype=wp.vec2i)],
                 device=wdev,
             )
             wp.launch(
                 _emit_faces,
                 dim=m_n,
-                inputs=[w_code, w_count, w_tscan, to_wp(topo.tet_edges), w_escan, to_wp(tri_table),
+                inputs=[w["code"], w["count"], w["tet_scan"], w["tet_edges"], w["edge_scan"], w_tri,
                         to_wp(faces, dtype=wp.vec3i), to_wp(face_tet)],
                 device=wdev,
             )
@@ -547,7 +551,7 @@ class _MarchingTetsFn(torch.autograd.Function):
         gs_w = to_wp(gs if want_s else sdf.new_zeros(1))
         with launch_ctx(vertices):
             wp.launch(
-                _verts_backward,
+                _K[vertices.dtype]["verts_backward"],
                 dim=k_n,
                 inputs=[to_wp(vert_edge, dtype=wp.vec2i), to_wp(vertices, dtype=vec), to_wp(sdf),
                         to_wp(g_verts, dtype=vec), scal(DENOM_EPS**2), int(want_v), int(want_s), gv_w, gs_w],

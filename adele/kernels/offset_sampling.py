@@ -160,16 +160,21 @@ def _offset_bwd(
 
 
 _F = {torch.float32: (wp.float32, wp.vec3f), torch.float64: (wp.float64, wp.vec3d)}
-for _s, _v in _F.values():
+# concrete overloads per torch dtype (launching these skips Warp's per-launch overload inference)
+_K: dict = {}
+for _dt, (_s, _v) in _F.items():
     _a, _a2, _av, _av2 = wp.array(dtype=_s), wp.array2d(dtype=_s), wp.array(dtype=_v), wp.array2d(dtype=_v)
-    wp.overload(
-        _offset_fwd,
-        dict(t0=_a, normal=_av, origin=_av, direction=_av, sigma=_a, u=_a2, nd_eps=_s, alpha_eps=_s, x=_av2, t=_a2, w=_a2),
-    )
-    wp.overload(
-        _offset_bwd,
-        dict(t0=_a, normal=_av, direction=_av, sigma=_a, u=_a2, nd_eps=_s, alpha_eps=_s, gx=_av2, gt=_a2,
-             g_t0=_a, g_normal=_av, g_origin=_av, g_direction=_av, g_sigma=_a),
+    _K[_dt] = dict(
+        fwd=wp.overload(
+            _offset_fwd,
+            dict(t0=_a, normal=_av, origin=_av, direction=_av, sigma=_a, u=_a2, nd_eps=_s, alpha_eps=_s,
+                 x=_av2, t=_a2, w=_a2),
+        ),
+        bwd=wp.overload(
+            _offset_bwd,
+            dict(t0=_a, normal=_av, direction=_av, sigma=_a, u=_a2, nd_eps=_s, alpha_eps=_s, gx=_av2, gt=_a2,
+                 g_t0=_a, g_normal=_av, g_origin=_av, g_direction=_av, g_sigma=_a),
+        ),
     )
 
 
@@ -192,7 +197,7 @@ class _OffsetSampleFn(torch.autograd.Function):
         if p:
             with launch_ctx(t0):
                 wp.launch(
-                    _offset_fwd,
+                    _K[t0.dtype]["fwd"],
                     dim=p,
                     inputs=[to_wp(t0), to_wp(normal, dtype=vec), to_wp(origin, dtype=vec), to_wp(direction, dtype=vec),
                             to_wp(sigma), to_wp(u), n, scal(nd_eps), scal(alpha_eps),
@@ -220,7 +225,7 @@ class _OffsetSampleFn(torch.autograd.Function):
         if p:
             with launch_ctx(t0):
                 wp.launch(
-                    _offset_bwd,
+                    _K[t0.dtype]["bwd"],
                     dim=p,
                     inputs=[to_wp(t0), to_wp(normal, dtype=vec), to_wp(direction, dtype=vec), to_wp(sigma), to_wp(u), n,
                             scal(ctx.nd_eps), scal(ctx.alpha_eps), to_wp(gx, dtype=vec), to_wp(gt),
