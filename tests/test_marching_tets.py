@@ -519,3 +519,18 @@ def test_cpu_cuda_agree(del6k):
     gb = torch.autograd.grad(b.verts.sum(), (vc, sc))
     for x, y in zip(ga, gb):
         assert torch.allclose(x, y.cpu(), atol=1e-4, rtol=1e-4)
+
+
+def test_open_surface_boundary_edges():
+    """A plane cuts the grid: the mesh is a disk (Euler 1) whose boundary edges get opp = -1."""
+    v, t = regular_grid(6)
+    sdf = v @ torch.tensor([0.2, 0.3, 0.93], dtype=torch.float64) - 0.1
+    m = marching_tets(v, t, sdf, validate=True)
+    assert euler(m.faces, m.num_verts) == 1
+    adj = mesh_edge_adjacency(m.faces, m.num_verts)
+    boundary = adj.opp[:, 1] < 0
+    assert boundary.any() and (adj.opp[:, 0] >= 0).all()
+    # boundary mesh edges lie on the cube's surface
+    p = m.verts[adj.edges[boundary].long()]  # [B,2,3]
+    on_face = ((p.abs() - 1).abs() < 1e-12).any(-1).all(-1)
+    assert on_face.all()

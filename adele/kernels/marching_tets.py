@@ -45,6 +45,7 @@ from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import torch
+from torch.autograd.function import once_differentiable
 
 from ._wp import check, launch_ctx, to_wp, wp, wp_device
 from .marching_tets_ref import NUM_TRIS, TET_EDGES, TRI_TABLE, tet_orientation_det
@@ -536,6 +537,7 @@ class _MarchingTetsFn(torch.autograd.Function):
         return verts, faces, face_tet, vert_edge
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, g_verts, *_):
         vertices, sdf, vert_edge = ctx.saved_tensors
         want_v, want_s = ctx.needs_input_grad[0], ctx.needs_input_grad[1]

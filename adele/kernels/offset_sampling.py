@@ -38,6 +38,7 @@ from __future__ import annotations
 from typing import Any
 
 import torch
+from torch.autograd.function import once_differentiable
 
 from ._wp import check, launch_ctx, to_wp, wp, wp_device
 from .offset_sampling_ref import ALPHA_EPS, ND_EPS
@@ -210,6 +211,7 @@ class _OffsetSampleFn(torch.autograd.Function):
         return x, t, w
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, gx, gt, _gw):
         t0, normal, direction, sigma, u = ctx.saved_tensors
         n = ctx.n
