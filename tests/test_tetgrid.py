@@ -399,6 +399,11 @@ def _mt_local(v, t, s):
 
 
 def _mt(v, t, s, impl):
+    if impl == "warp":
+        from adele.kernels.marching_tets import marching_tets
+
+        m = marching_tets(v.float(), t, s.float())
+        return m.verts, m.faces, m.face_tet, m.vert_edge
     if impl == "ref":
         return _mt_ref(v.double(), t, s.double())
     return _mt_local(v, t, s)
@@ -409,7 +414,7 @@ def _mesh_signature(points, tets, sdf, impl):
     Independent of vertex numbering, tet corner order and quad-split diagonal."""
     verts, faces, face_tet, _ = _mt(points, tets, sdf, impl)
     p = points.double().numpy()
-    t = tets.long().numpy()
+    t = (tets.tets if hasattr(tets, "tets") else tets).long().numpy()
     vv = verts.detach().double().numpy()
     f = faces.long().numpy()
     ft = face_tet.long().numpy()
@@ -422,22 +427,27 @@ def _mesh_signature(points, tets, sdf, impl):
     return sig, len(f)
 
 
-@pytest.mark.parametrize("mt", ["ref", "local"])
+@pytest.mark.parametrize("mt", ["ref", "local", "warp"])
 def test_pruning_invariance_marching_tets(mt):
     """Removing vertices whose whole star has one SDF sign leaves the marching-tets mesh unchanged."""
     if mt == "ref" and _mt_ref is None:
         pytest.skip("adele.kernels.marching_tets_ref not available")
+    if mt == "warp":
+        pytest.importorskip("adele.kernels.marching_tets")
     g = small_grid(3000 if mt == "ref" else 1500, seed=5)
     sdf_fn = lambda x: x.double().norm(dim=1) - 0.33  # noqa: E731
     sdf = g.force_cage_positive(sdf_fn(g.points.detach()))
-    sig0, nf0 = _mesh_signature(g.points.detach(), g.tets, sdf, mt)
+    tets = g.topology() if mt == "warp" else g.tets
+    sig0, nf0 = _mesh_signature(g.points.detach(), tets, sdf, mt)
     assert nf0 > 100
-    _, _, face_tet, _ = _mt(g.points.detach(), g.tets, sdf, mt)
+    _, _, face_tet, _ = _mt(g.points.detach(), tets, sdf, mt)
     g.mark_visible(face_tet)  # every MT face visible
     upd = g.prune()
     assert upd.n_removed > 0.2 * upd.n_before  # plenty of single-sign stars removed
     sdf1 = g.force_cage_positive(sdf_fn(g.points.detach()))
-    sig1, nf1 = _mesh_signature(g.points.detach(), g.tets, sdf1, mt)
+    tets = g.topology() if mt == "warp" else g.tets
+    assert mt != "warp" or tets.num_vertices == g.num_points
+    sig1, nf1 = _mesh_signature(g.points.detach(), tets, sdf1, mt)
     assert nf1 == nf0 and sig1.keys() == sig0.keys()
     for key in sig0:
         assert sig0[key][0] == sig1[key][0]

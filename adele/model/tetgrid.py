@@ -307,6 +307,7 @@ class TetGrid(nn.Module):
         self._executor = None
         self._executor_kind = None
         self._bg: tuple | None = None
+        self._topo = None
         if build:
             self.rebuild()
 
@@ -417,6 +418,18 @@ class TetGrid(nn.Module):
     def extra_repr(self) -> str:
         return (f"roi={self.roi}, radius={self.radius}, n_points={self.num_points}, n_cage={self.n_cage}, "
                 f"n_tets={self.num_tets}, backend={self.backend}")
+
+    def topology(self):
+        """:class:`adele.kernels.marching_tets.TetTopology` of the current ``tets`` (built once per
+        connectivity, i.e. per ``tets_version`` and vertex count; imports the Warp kernels lazily)."""
+        from adele.kernels.marching_tets import TetTopology
+
+        key = (self.tets_version, self.num_points, self.num_tets)
+        if self._topo is None or self._topo[0] != key:
+            if self._dirty:
+                raise RuntimeError("topology(): the vertex set changed since the last rebuild; call rebuild() first")
+            self._topo = (key, TetTopology.build(self.tets, self.num_points))
+        return self._topo[1]
 
     # ------------------------------------------------------------------ optimiser integration
     def param_groups(self, lr: float = 1e-4, weight_decay: float = 0.0) -> list[dict]:
