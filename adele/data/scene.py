@@ -16,6 +16,7 @@ meshes can be mapped back to dataset world coordinates for evaluation.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, field
 from typing import Optional, Sequence
 
@@ -151,6 +152,18 @@ class Scene:
             "gt_points": None if self.gt_points is None else int(self.gt_points.shape[0]),
             "source": self.meta.get("source"),
         }
+
+
+@contextlib.contextmanager
+def torch_threads(n: int = 1):
+    """Temporarily set torch's intra-op thread count (many small CPU ops run far faster on one
+    thread than on a pool oversubscribed by other processes)."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
 
 
 # --------------------------------------------------------------------------------------------
@@ -465,6 +478,11 @@ def load_split(
     area filter on the composited images and the masks, with intrinsics scaled consistently
     (:func:`scale_intrinsics`).
     """
+    with torch_threads(1):
+        return _load_split(raw, T, background, downscale, use_masks, mask_images, roi_radius, split)
+
+
+def _load_split(raw, T, background, downscale, use_masks, mask_images, roi_radius, split) -> Views:
     from .imageio import read_image
 
     W, H, K = probe_split(raw, use_masks, split)

@@ -335,7 +335,7 @@ def generate(out_dir: str, params: Optional[SyntheticParams] = None) -> str:
     os.umask(umask)
     os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it private; use normal permissions
     threads = torch.get_num_threads()
-    # many tiny ops: one thread is ~10x faster than an oversubscribed pool (and deterministic)
+    # many small ops: one thread is much faster than a pool oversubscribed by other processes
     torch.set_num_threads(1)
     try:
         K = intrinsics(p)
