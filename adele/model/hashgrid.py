@@ -1,0 +1,391 @@
+"""Multi-resolution hash grid encoding with tiny-cuda-nn (tcnn) semantics, two back ends.
+
+Coordinates: world points (docs/conventions.md; after scene normalisation the region of interest is
+the ball of radius 0.6, or a cube for large scenes) are mapped to the unit cube by the grid's axis
+aligned box ``aabb = [[lo_x, lo_y, lo_z], [hi_x, hi_y, hi_z]]`` (default ``[-bound, bound]^3`` with
+``bound = 0.6``, the paper's ROI radius): ``u = clamp((x - lo) / (hi - lo), 0, 1)``. Points outside
+the box are clamped onto its surface (their gradient w.r.t. x is zero).
+
+tcnn semantics (``include/tiny-cuda-nn/encodings/grid.h``), reproduced exactly:
+
+- ``L`` levels, ``F`` features per level, table size ``T = 2^log2_T`` per level.
+- per-level scale factor ``b = exp(ln(max_res / base_res) / (L - 1))`` (when ``per_level_scale`` is
+  not given), and level ``l`` uses ``scale_l = exp2(l * log2(b)) * base_res - 1`` evaluated in float32
+  as tcnn does (numpy float32 ``exp2``; tcnn's CUDA ``exp2f`` may differ by an ulp).
+- grid resolution (vertices per axis) ``res_l = ceil(scale_l) + 1``.
+- table rows of level l: ``size_l = min(next_multiple_of_8(res_l^3), T)``; levels are concatenated,
+  ``offset_l = sum_{k<l} size_k`` (tcnn's parameter layout: row ``offset_l + index``, ``F`` columns).
+- dense indexing iff ``res_l^3 <= size_l`` (equivalently ``res_l^3 <= T``), tcnn's ``stride <=
+  hashmap_size`` rule: ``index = (c_x + c_y res + c_z res^2) % size_l`` (the +0.5 offset can reach
+  ``c = res``, which wraps, as in tcnn); otherwise the spatial hash
+  ``index = (c_x * 1 XOR c_y * 2654435761 XOR c_z * 805459861) mod 2^32 % T`` (uint32 arithmetic).
+- ``pos = u * scale_l + 0.5`` (computed as a float32 multiply then add, not an FMA), cell
+  ``c = floor(pos)``, fraction ``f = pos - c``; trilinear weights ``prod_d (f_d or 1 - f_d)``; the 8
+  corners are visited with bit ``d`` of the corner id selecting ``c_d + 1``.
+- output ``[P, L*F]`` with level-major columns (level l, feature j at column ``l*F + j``).
+- parameters initialised ``U(-1e-4, 1e-4)``.
+
+With the paper's configuration (L=16, F=2, T=2^19, base 32, max 2048) levels 0-3 (res 32, 43, 56, 74)
+are dense and levels 4-15 hashed; the table has 6,984,576 rows (55.9 MB float32).
+
+Back ends (``backend=`` constructor argument or :meth:`HashGrid.set_backend`), identical numerics:
+
+- ``"torch"``: vectorised over levels and corners; a custom autograd Function with a hand-written
+  first-order backward (fast path) which, when called with ``create_graph=True`` (analytic normals
+  inside an eikonal loss), recomputes the encoding with differentiable torch ops so any order of
+  derivative is exact. Works on CPU and CUDA, float32 and float64 (gradcheck).
+- ``"warp"``: :mod:`adele.kernels.hashgrid_warp` kernels (float32 only), with an exact hand-written
+  double backward as well.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+__all__ = [
+    "PRIMES",
+    "GridLevel",
+    "grid_levels",
+    "per_level_scale_from_resolutions",
+    "HashGrid",
+    "encode_reference",
+]
+
+PRIMES = (1, 2654435761, 805459861)
+BACKENDS = ("torch", "warp")
+
+
+@dataclass(frozen=True)
+class GridLevel:
+    """One level: float32 ``scale``, ``resolution`` (vertices per axis), table rows ``size``,
+    row ``offset`` into the concatenated table and whether indexing is ``dense``."""
+
+    level: int
+    scale: float
+    resolution: int
+    size: int
+    offset: int
+    dense: bool
+
+
+def per_level_scale_from_resolutions(base_resolution: int, max_resolution: int, n_levels: int) -> float:
+    """``b = exp(ln(max/base) / (L-1))`` (instant-NGP / instant-nsr-pl convention)."""
+    if n_levels <= 1:
+        return 1.0
+    return math.exp(math.log(max_resolution / base_resolution) / (n_levels - 1))
+
+
+def grid_levels(n_levels: int = 16, log2_hashmap_size: int = 19, base_resolution: int = 32,
+                per_level_scale: float | None = None, max_resolution: int = 2048) -> list[GridLevel]:
+    """Per-level scales / resolutions / table sizes / offsets exactly as tcnn's GridEncoding (3-D)."""
+    if per_level_scale is None:
+        per_level_scale = per_level_scale_from_resolutions(base_resolution, max_resolution, n_levels)
+    if per_level_scale < 1.0:
+        raise ValueError(f"per_level_scale must be >= 1, got {per_level_scale}")
+    if not 1 <= log2_hashmap_size <= 30:
+        raise ValueError(f"log2_hashmap_size must be in [1, 30], got {log2_hashmap_size}")
+    T = 1 << log2_hashmap_size
+    log2_b = np.log2(np.float32(per_level_scale))  # tcnn: std::log2(float)
+    levels, offset = [], 0
+    for l in range(n_levels):
+        scale = np.float32(np.exp2(np.float32(l) * log2_b) * np.float32(base_resolution) - np.float32(1.0))
+        res = int(math.ceil(float(scale))) + 1
+        dense_params = res ** 3
+        size = min(((dense_params + 7) // 8) * 8, T)
+        levels.append(GridLevel(l, float(scale), res, size, offset, dense_params <= size))
+        offset += size
+    if offset >= 2 ** 31:
+        raise ValueError("hash grid too large: more than 2^31 table rows")
+    return levels
+
+
+# ----------------------------------------------------------------------------------------------
+# torch back end
+# ----------------------------------------------------------------------------------------------
+
+
+class _TorchLevels:
+    """Level tables as small tensors on one device (built per call from the module's buffers)."""
+
+    def __init__(self, levels: list[GridLevel], scale: torch.Tensor, log2_T: int):
+        self.L = len(levels)
+        self.n_entries = levels[-1].offset + levels[-1].size
+        self.n_dense = sum(1 for lv in levels if lv.dense)
+        if any(lv.dense for lv in levels[self.n_dense:]):
+            raise ValueError("dense levels must precede hashed ones (per_level_scale >= 1)")
+        self.T = 1 << log2_T
+        max_c = levels[-1].resolution + 1
+        safe32 = max_c * self.T < 2 ** 31 and all(lv.resolution ** 3 + lv.resolution ** 2 + 2 * lv.resolution < 2 ** 31
+                                                   for lv in levels if lv.dense)
+        self.idtype = torch.int32 if safe32 else torch.int64
+        dev = scale.device
+        self.scale = scale  # [L] float32 (exact tcnn values)
+        nd = self.n_dense
+        self.res_d = torch.tensor([lv.resolution for lv in levels[:nd]], dtype=self.idtype, device=dev)
+        self.size_d = torch.tensor([lv.size for lv in levels[:nd]], dtype=self.idtype, device=dev)
+        self.off = torch.tensor([lv.offset for lv in levels], dtype=self.idtype, device=dev)
+        # Only the low log2_T bits of each product survive `% T` (T divides 2^32), so reduced primes
+        # give the same index as tcnn's uint32 products without overflowing int32.
+        self.p1 = PRIMES[1] & (self.T - 1)
+        self.p2 = PRIMES[2] & (self.T - 1)
+
+
+def _corner_indices(u: torch.Tensor, lv: _TorchLevels):
+    """(idx [P, L, 8] int32/int64 table rows, frac [P, L, 3] u.dtype); no autograd.
+
+    Corner c = bx + 2 by + 4 bz (tcnn order); stored as [..., bz, by, bx] flattened."""
+    P, L = u.shape[0], lv.L
+    pos = u.unsqueeze(1) * lv.scale.to(u.dtype).view(1, L, 1) + 0.5
+    fl = torch.floor(pos)
+    frac = pos - fl
+    g = fl.to(lv.idtype)
+    idx = torch.empty((P, L, 2, 2, 2), dtype=lv.idtype, device=u.device)
+    nd = lv.n_dense
+    if nd > 0:
+        gd = g[:, :nd]
+        r = lv.res_d.view(1, nd)
+        x0 = gd[..., 0]
+        y0 = gd[..., 1] * r
+        z0 = gd[..., 2] * (r * r)
+        xs = torch.stack((x0, x0 + 1), -1)
+        ys = torch.stack((y0, y0 + r), -1)
+        zs = torch.stack((z0, z0 + r * r), -1)
+        lin = zs[..., :, None, None] + ys[..., None, :, None] + xs[..., None, None, :]
+        lin = torch.remainder(lin, lv.size_d.view(1, nd, 1, 1, 1))
+        idx[:, :nd] = lin + lv.off[:nd].view(1, nd, 1, 1, 1)
+    if nd < L:
+        nh = L - nd
+        gh = g[:, nd:]
+        x0 = gh[..., 0]
+        y0 = gh[..., 1] * lv.p1
+        z0 = gh[..., 2] * lv.p2
+        xs = torch.stack((x0, x0 + 1), -1)
+        ys = torch.stack((y0, y0 + lv.p1), -1)
+        zs = torch.stack((z0, z0 + lv.p2), -1)
+        h = torch.bitwise_xor(torch.bitwise_xor(zs[..., :, None, None], ys[..., None, :, None]), xs[..., None, None, :])
+        h = torch.bitwise_and(h, lv.T - 1)
+        idx[:, nd:] = h + lv.off[nd:].view(1, nh, 1, 1, 1)
+    return idx.view(P, L, 8), frac
+
+
+def _axis_weights(frac: torch.Tensor):
+    """frac [P,L,3] -> (wx, wy, wz) each [P,L,2] = (1-f, f)."""
+    w = torch.stack((1.0 - frac, frac), -1)
+    return w[:, :, 0], w[:, :, 1], w[:, :, 2]
+
+
+def _trilinear_weights(frac: torch.Tensor) -> torch.Tensor:
+    """frac [P,L,3] -> weights [P,L,8] in corner order [bz, by, bx]."""
+    wx, wy, wz = _axis_weights(frac)
+    w = wz[..., :, None, None] * wy[..., None, :, None] * wx[..., None, None, :]
+    return w.reshape(frac.shape[0], frac.shape[1], 8)
+
+
+def _encode_autograd(u: torch.Tensor, table: torch.Tensor, lv: _TorchLevels) -> torch.Tensor:
+    """Differentiable (any order) vectorised encoding: [P, L*F]."""
+    P, L, F = u.shape[0], lv.L, table.shape[1]
+    with torch.no_grad():
+        idx, _ = _corner_indices(u, lv)
+    pos = u.unsqueeze(1) * lv.scale.to(u.dtype).view(1, L, 1) + 0.5
+    frac = pos - torch.floor(pos).detach()
+    w = _trilinear_weights(frac)
+    vals = table.index_select(0, idx.reshape(-1)).view(P, L, 8, F)
+    return (vals * w.unsqueeze(-1)).sum(2).reshape(P, L * F)
+
+
+class _HashGridTorchFn(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, u, table, lv):
+        P, L, F = u.shape[0], lv.L, table.shape[1]
+        idx, frac = _corner_indices(u, lv)
+        w = _trilinear_weights(frac)
+        vals = table.index_select(0, idx.view(-1)).view(P, L, 8, F)
+        out = torch.matmul(w.unsqueeze(-2), vals).view(P, L * F)
+        ctx.save_for_backward(u, table, idx, frac)
+        ctx.lv = lv
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        u, table, idx, frac = ctx.saved_tensors
+        lv = ctx.lv
+        need_u, need_table = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        if torch.is_grad_enabled():
+            # create_graph=True: recompute with differentiable ops so higher derivatives are exact
+            inputs = [t for t, n in ((u, need_u), (table, need_table)) if n]
+            with torch.enable_grad():
+                out = _encode_autograd(u, table, lv)
+                grads = list(torch.autograd.grad(out, inputs, grad_out, create_graph=True, allow_unused=True))
+            gu = grads.pop(0) if need_u else None
+            gt = grads.pop(0) if need_table else None
+            return gu, gt, None
+        P, L, F = u.shape[0], lv.L, table.shape[1]
+        go = grad_out.reshape(P, L, 1, F).to(table.dtype)
+        w = _trilinear_weights(frac)
+        grad_u = grad_table = None
+        if need_table:
+            src = w.unsqueeze(-1) * go  # [P,L,8,F]
+            grad_table = torch.zeros_like(table)
+            flat_idx = (idx.view(-1, 1).long() * F + torch.arange(F, device=idx.device)).view(-1)
+            grad_table.view(-1).index_add_(0, flat_idx, src.view(-1))
+        if need_u:
+            vals = table.index_select(0, idx.view(-1)).view(P, L, 8, F)
+            gv = torch.matmul(vals, go.transpose(-1, -2)).view(P, L, 2, 2, 2)  # [bz, by, bx]
+            wx, wy, wz = _axis_weights(frac)
+            dfx = ((gv[..., 1] - gv[..., 0]) * (wz[..., :, None] * wy[..., None, :])).sum((-1, -2))
+            dfy = ((gv[..., 1, :] - gv[..., 0, :]) * (wz[..., :, None] * wx[..., None, :])).sum((-1, -2))
+            dfz = ((gv[:, :, 1] - gv[:, :, 0]) * (wy[..., :, None] * wx[..., None, :])).sum((-1, -2))
+            dfrac = torch.stack((dfx, dfy, dfz), -1)  # [P,L,3]
+            grad_u = (dfrac * lv.scale.to(dfrac.dtype).view(1, L, 1)).sum(1).to(u.dtype)
+        return grad_u, grad_table, None
+
+
+def encode_reference(u: torch.Tensor, table: torch.Tensor, levels: list[GridLevel]) -> torch.Tensor:
+    """Slow, obviously-correct reference (python loops over levels and corners, int64 arithmetic
+    with explicit ``& 0xFFFFFFFF`` uint32 wrap-around, differentiable by autograd).
+
+    u: [P,3] in [0,1]^3 (any float dtype); table: [N,F]; returns [P, L*F]."""
+    outs = []
+    M32 = 0xFFFFFFFF
+    for lv in levels:
+        s = torch.tensor(lv.scale, dtype=torch.float32).to(u.dtype)
+        pos = u * s + 0.5
+        cell = torch.floor(pos).detach()
+        f = pos - cell
+        c = cell.long()
+        acc = 0
+        for corner in range(8):
+            b = [(corner >> d) & 1 for d in range(3)]
+            cc = [c[:, d] + b[d] for d in range(3)]
+            w = 1.0
+            for d in range(3):
+                w = w * (f[:, d] if b[d] else 1.0 - f[:, d])
+            if lv.dense:
+                index = (cc[0] + cc[1] * lv.resolution + cc[2] * lv.resolution ** 2) % lv.size
+            else:
+                h = (cc[0] * PRIMES[0]) & M32
+                h = torch.bitwise_xor(h, (cc[1] * PRIMES[1]) & M32)
+                h = torch.bitwise_xor(h, (cc[2] * PRIMES[2]) & M32)
+                index = h % lv.size
+            acc = acc + w.unsqueeze(-1) * table[lv.offset + index]
+        outs.append(acc)
+    return torch.cat(outs, -1)
+
+
+# ----------------------------------------------------------------------------------------------
+# module
+# ----------------------------------------------------------------------------------------------
+
+
+class HashGrid(nn.Module):
+    """Multi-resolution hash encoding of 3-D world points (tcnn semantics, see module docstring).
+
+    Args:
+        n_levels, n_features_per_level, log2_hashmap_size, base_resolution, max_resolution: tcnn
+            config (paper: 16, 2, 19, 32, 2048). ``per_level_scale`` overrides the value derived
+            from ``max_resolution``.
+        bound: half side of the default box ``[-bound, bound]^3`` (paper ROI radius 0.6).
+        aabb: optional explicit box, float [2,3] ``[lo, hi]`` (overrides ``bound``).
+        backend: ``"torch"`` or ``"warp"``.
+        init_range: table initialised ``U(-init_range, init_range)`` (tcnn: 1e-4).
+
+    ``forward(x)``: x float [..., 3] world points (docs/conventions.md) -> [..., L*F] in the table's
+    dtype. The Warp back end needs float32 and a device Warp can use.
+    """
+
+    def __init__(self, n_levels: int = 16, n_features_per_level: int = 2, log2_hashmap_size: int = 19,
+                 base_resolution: int = 32, max_resolution: int = 2048, per_level_scale: float | None = None,
+                 bound: float = 0.6, aabb=None, backend: str = "torch", init_range: float = 1e-4):
+        super().__init__()
+        self.n_levels = int(n_levels)
+        self.n_features_per_level = int(n_features_per_level)
+        self.log2_hashmap_size = int(log2_hashmap_size)
+        self.base_resolution = int(base_resolution)
+        self.max_resolution = int(max_resolution)
+        if per_level_scale is None:
+            per_level_scale = per_level_scale_from_resolutions(base_resolution, max_resolution, n_levels)
+        self.per_level_scale = float(per_level_scale)
+        self.levels = grid_levels(n_levels, log2_hashmap_size, base_resolution, self.per_level_scale)
+        self.n_entries = self.levels[-1].offset + self.levels[-1].size
+        self.table = nn.Parameter(torch.empty(self.n_entries, self.n_features_per_level))
+        self.init_range = float(init_range)
+        self.reset_parameters()
+        if aabb is None:
+            aabb = [[-bound] * 3, [bound] * 3]
+        aabb = torch.as_tensor(aabb, dtype=torch.float32).reshape(2, 3)
+        if not bool((aabb[1] > aabb[0]).all()):
+            raise ValueError(f"aabb: need hi > lo on every axis, got {aabb.tolist()}")
+        self.register_buffer("aabb", aabb.clone())
+        self.register_buffer("_lv_scale", torch.tensor([lv.scale for lv in self.levels], dtype=torch.float32),
+                             persistent=False)
+        for name, vals in (("_lv_res", [lv.resolution for lv in self.levels]),
+                           ("_lv_size", [lv.size for lv in self.levels]),
+                           ("_lv_off", [lv.offset for lv in self.levels]),
+                           ("_lv_dense", [int(lv.dense) for lv in self.levels])):
+            self.register_buffer(name, torch.tensor(vals, dtype=torch.int32), persistent=False)
+        self._torch_levels_cache = None
+        self.set_backend(backend)
+
+    # -- configuration ------------------------------------------------------------------------
+    def reset_parameters(self):
+        with torch.no_grad():
+            self.table.uniform_(-self.init_range, self.init_range)
+
+    def set_backend(self, backend: str):
+        if backend not in BACKENDS:
+            raise ValueError(f"HashGrid backend must be one of {BACKENDS}, got {backend!r}")
+        self.backend = backend
+        return self
+
+    @property
+    def output_dim(self) -> int:
+        return self.n_levels * self.n_features_per_level
+
+    def extra_repr(self) -> str:
+        return (f"levels={self.n_levels}, F={self.n_features_per_level}, log2_T={self.log2_hashmap_size}, "
+                f"base={self.base_resolution}, max={self.max_resolution}, rows={self.n_entries}, backend={self.backend}")
+
+    # -- evaluation -----------------------------------------------------------------------------
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        """World points [..., 3] -> u in [0,1]^3 (clamped), differentiable inside the box."""
+        lo, hi = self.aabb[0].to(x.dtype), self.aabb[1].to(x.dtype)
+        return ((x - lo) / (hi - lo)).clamp(0.0, 1.0)
+
+    def _torch_levels(self) -> _TorchLevels:
+        c = self._torch_levels_cache
+        if c is None or c.scale is not self._lv_scale:
+            c = _TorchLevels(self.levels, self._lv_scale, self.log2_hashmap_size)
+            self._torch_levels_cache = c
+        return c
+
+    def encode_normalized(self, u: torch.Tensor, backend: str | None = None) -> torch.Tensor:
+        """u [P,3] in [0,1]^3 -> features [P, L*F]."""
+        backend = backend or self.backend
+        if u.dim() != 2 or u.shape[-1] != 3:
+            raise ValueError(f"u: expected shape [P,3], got {list(u.shape)}")
+        if u.device != self.table.device:
+            raise ValueError(f"input on {u.device} but hash table on {self.table.device}")
+        u = u.to(self.table.dtype).contiguous()
+        if backend == "warp":
+            from ..kernels.hashgrid_warp import WarpLevels, hashgrid_encode_warp
+
+            if self.table.dtype != torch.float32:
+                raise TypeError("HashGrid warp back end needs a float32 table (use backend='torch' for float64)")
+            lv = WarpLevels(self._lv_scale.float(), self._lv_res, self._lv_size, self._lv_off, self._lv_dense,
+                            self.n_entries)
+            return hashgrid_encode_warp(u, self.table, lv)
+        if backend != "torch":
+            raise ValueError(f"HashGrid backend must be one of {BACKENDS}, got {backend!r}")
+        return _HashGridTorchFn.apply(u, self.table, self._torch_levels())
+
+    def forward(self, x: torch.Tensor, backend: str | None = None) -> torch.Tensor:
+        if x.shape[-1] != 3:
+            raise ValueError(f"x: expected [..., 3] points, got {list(x.shape)}")
+        lead = x.shape[:-1]
+        u = self.normalize(x.reshape(-1, 3))
+        return self.encode_normalized(u, backend).reshape(*lead, self.output_dim)

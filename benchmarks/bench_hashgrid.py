@@ -1,0 +1,179 @@
+"""Benchmark the hash grid encoding: forward and forward+backward for both back ends.
+
+Prints one JSON line per (backend, size): config, device name, warm timings in ms (median and min
+over ``--repeat`` runs, synchronised), throughput and peak memory.
+
+- fwd: ``features = grid(x)`` under ``torch.no_grad()``.
+- fwd_bwd: forward + ``features.backward(g)`` with gradients for the table and for x.
+- (``--double``) eikonal-style double backward: ``grad = autograd.grad(sum(feat @ w), x,
+  create_graph=True)`` then ``((|grad|-1)^2).mean().backward()``.
+
+Peak memory: CUDA ``torch.cuda.max_memory_allocated`` minus the memory held before the run; CPU:
+peak resident set size of this process during the run minus the RSS before it (Linux VmHWM, reset
+through ``/proc/self/clear_refs``), so it includes allocator caching.
+
+Usage::
+
+    python benchmarks/bench_hashgrid.py --device cpu --size small
+    python benchmarks/bench_hashgrid.py --device cuda --size large --backend both
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+import torch  # noqa: E402
+
+from adele.device import device_name, resolve_device  # noqa: E402
+from adele.model.hashgrid import HashGrid  # noqa: E402
+
+SIZES = {"small": [1 << 16], "large": [1 << 20], "both": [1 << 16, 1 << 20]}
+
+
+def _sync(dev):
+    if dev.is_cuda:
+        torch.cuda.synchronize(dev.torch)
+    from adele.kernels._wp import wp
+
+    if dev.is_cuda:
+        wp.synchronize_device(dev.warp)
+
+
+def _rss_kb(field="VmRSS"):
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith(field + ":"):
+                    return int(line.split()[1])
+    except OSError:
+        pass
+    return None
+
+
+def _reset_peak_cpu():
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def _time(fn, dev, repeat, warmup):
+    for _ in range(warmup):
+        fn()
+    _sync(dev)
+    ts = []
+    for _ in range(repeat):
+        _sync(dev)
+        t0 = time.perf_counter()
+        fn()
+        _sync(dev)
+        ts.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(ts), min(ts)
+
+
+def _peak_mem_mb(fn, dev):
+    """Peak extra memory (MB) of one call of fn."""
+    _sync(dev)
+    if dev.is_cuda:
+        torch.cuda.empty_cache()
+        base = torch.cuda.memory_allocated(dev.torch)
+        torch.cuda.reset_peak_memory_stats(dev.torch)
+        fn()
+        _sync(dev)
+        return (torch.cuda.max_memory_allocated(dev.torch) - base) / 2**20
+    base = _rss_kb()
+    if base is None or not _reset_peak_cpu():
+        return None
+    fn()
+    peak = _rss_kb("VmHWM")
+    return max(peak - base, 0) / 1024.0
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
+    ap.add_argument("--backend", default="both", choices=["torch", "warp", "both"])
+    ap.add_argument("--size", default="both", choices=sorted(SIZES), help="small = 2^16 points, large = 2^20")
+    ap.add_argument("--points", type=int, default=None, help="explicit point count (overrides --size)")
+    ap.add_argument("--levels", type=int, default=16)
+    ap.add_argument("--features", type=int, default=2)
+    ap.add_argument("--log2-hashmap-size", type=int, default=19)
+    ap.add_argument("--base-resolution", type=int, default=32)
+    ap.add_argument("--max-resolution", type=int, default=2048)
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--warmup", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    ap.add_argument("--double", action="store_true", help="also time the eikonal-style double backward")
+    args = ap.parse_args(argv)
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    dev = resolve_device(args.device)
+    name = device_name(dev)
+    sizes = [args.points] if args.points else SIZES[args.size]
+    backends = ["torch", "warp"] if args.backend == "both" else [args.backend]
+    grid = HashGrid(args.levels, args.features, args.log2_hashmap_size, args.base_resolution,
+                    args.max_resolution).to(dev.torch)
+    gen = torch.Generator(device="cpu").manual_seed(0)
+    results = {}
+    for P in sizes:
+        x0 = ((torch.rand(P, 3, generator=gen) * 2 - 1) * 0.6).to(dev.torch)
+        g = torch.randn(P, grid.output_dim, generator=gen).to(dev.torch)
+        w = torch.randn(grid.output_dim, generator=gen).to(dev.torch)
+        for be in backends:
+            grid.set_backend(be)
+            x = x0.clone().requires_grad_(True)
+
+            def fwd():
+                with torch.no_grad():
+                    grid(x0)
+
+            def fwd_bwd():
+                grid.table.grad = None
+                x.grad = None
+                grid(x).backward(g)
+
+            def dbl():
+                grid.table.grad = None
+                x.grad = None
+                s = grid(x) @ w
+                (gr,) = torch.autograd.grad(s.sum(), x, create_graph=True)
+                ((gr.norm(dim=-1) - 1) ** 2).mean().backward()
+
+            row = {"bench": "hashgrid", "device": dev.name, "device_name": name, "backend": be, "points": P,
+                   "levels": args.levels, "features": args.features, "log2_T": args.log2_hashmap_size,
+                   "base_res": args.base_resolution, "max_res": args.max_resolution,
+                   "torch_threads": torch.get_num_threads()}
+            med, mn = _time(fwd, dev, args.repeat, args.warmup)
+            row.update(fwd_ms=round(med, 3), fwd_ms_min=round(mn, 3))
+            med, mn = _time(fwd_bwd, dev, args.repeat, args.warmup)
+            row.update(fwd_bwd_ms=round(med, 3), fwd_bwd_ms_min=round(mn, 3),
+                       fwd_bwd_mpts_per_s=round(P / med / 1e3, 3))
+            mem = _peak_mem_mb(fwd_bwd, dev)
+            row["fwd_bwd_peak_mem_mb"] = None if mem is None else round(mem, 1)
+            if args.double:
+                med, mn = _time(dbl, dev, args.repeat, args.warmup)
+                row.update(double_bwd_ms=round(med, 3), double_bwd_ms_min=round(mn, 3))
+                mem = _peak_mem_mb(dbl, dev)
+                row["double_bwd_peak_mem_mb"] = None if mem is None else round(mem, 1)
+            results[(be, P)] = row
+            print(json.dumps(row), flush=True)
+    for P in sizes:
+        if ("torch", P) in results and ("warp", P) in results:
+            t, wv = results[("torch", P)], results[("warp", P)]
+            print(json.dumps({"bench": "hashgrid_speedup", "device": dev.name, "device_name": name, "points": P,
+                              "warp_over_torch_fwd_bwd": round(t["fwd_bwd_ms"] / wv["fwd_bwd_ms"], 2),
+                              "warp_fwd_bwd_ms": wv["fwd_bwd_ms"]}), flush=True)
+
+
+if __name__ == "__main__":
+    main()
