@@ -22,6 +22,7 @@ from adele.model.neus import (
     neus_losses,
     render_rays,
     render_rays_chunked,
+    segment_exclusive_cumsum,
     segment_sum,
     train_volumetric,
 )
@@ -158,6 +159,12 @@ def test_compositing_gradcheck():
         return segment_sum(torch.cat([w[:, None], w[:, None] * col], 1), start, cnt)
 
     assert torch.autograd.gradcheck(f, (sdf, grad, inv_s, col), eps=1e-6, atol=1e-6)
+    # the hand-written backward of the per-ray exclusive cumsum, first and second order
+    x = torch.randn(S, dtype=dd, generator=gen).requires_grad_()
+    g = lambda x: segment_exclusive_cumsum(x, ri, start, cnt)  # noqa: E731
+    assert torch.autograd.gradcheck(g, (x,)) and torch.autograd.gradgradcheck(g, (x,))
+    ref = torch.cat([torch.cumsum(x[s0 : s0 + n], 0) - x[s0 : s0 + n] for s0, n in zip(start.tolist(), cnt.tolist())])
+    torch.testing.assert_close(g(x), ref)
 
 
 def test_composite_large_scale_precision():

@@ -317,29 +317,55 @@ class OccupancyGrid(nn.Module):
 
 
 # ----------------------------------------------------------------------------------------------
-# Packed segment ops: float64 cumsum + differences. Forward is deterministic (no atomics); the backward
-# of the gathers accumulates with atomics on CUDA unless torch.use_deterministic_algorithms(True).
+# Packed segment ops: deterministic forward and backward (float64 cumsum, segment_reduce, gathers; no
+# scatter-add / atomics anywhere).
 # ----------------------------------------------------------------------------------------------
 
 
-def segment_exclusive_cumsum(x: torch.Tensor, ray_idx: torch.Tensor, ray_start: torch.Tensor) -> torch.Tensor:
-    """Per-ray exclusive prefix sum of ``x`` ([S], samples packed ray after ray), in float64."""
+def _excl_cumsum_f64(x: torch.Tensor, first: torch.Tensor) -> torch.Tensor:
     x = x.double()
-    cs = torch.cumsum(x, 0)
-    excl = cs - x
-    first = ray_start.long()[ray_idx.long()]
+    excl = torch.cumsum(x, 0) - x
     return excl - excl[first]
 
 
+class _SegmentExclusiveCumsum(torch.autograd.Function):
+    """Per-ray exclusive cumsum with an explicit backward (the per-ray *reverse* exclusive cumsum), so
+    no scatter-add is needed: deterministic on CPU and CUDA, and no cross-ray cancellation."""
+
+    @staticmethod
+    def forward(ctx, x, first, ray_idx, ray_start, ray_count):
+        ctx.save_for_backward(first, ray_idx, ray_start, ray_count)
+        ctx.in_dtype = x.dtype
+        return _excl_cumsum_f64(x, first)
+
+    @staticmethod
+    def backward(ctx, g):
+        first, ray_idx, ray_start, ray_count = ctx.saved_tensors
+        # d out_i / d x_j = 1 for j < i in the same ray  =>  grad_j = sum_{i > j} g_i = total - inclusive_j
+        incl = _SegmentExclusiveCumsum.apply(g, first, ray_idx, ray_start, ray_count) + g.double()
+        total = segment_sum(g.double(), ray_start, ray_count)[ray_idx.long()]
+        return (total - incl).to(ctx.in_dtype), None, None, None, None
+
+
+def segment_exclusive_cumsum(x: torch.Tensor, ray_idx: torch.Tensor, ray_start: torch.Tensor,
+                             ray_count: torch.Tensor | None = None) -> torch.Tensor:
+    """Per-ray exclusive prefix sum of ``x`` ([S], samples packed ray after ray): one global float64
+    cumsum minus each ray's value at its first sample (|error| ~ 1e-16 * |total sum|). Differentiable
+    with a hand-written, deterministic backward. Returns float64 [S]."""
+    first = ray_start.long()[ray_idx.long()]
+    if ray_count is None:
+        ray_count = torch.bincount(ray_idx.long(), minlength=ray_start.shape[0])
+    return _SegmentExclusiveCumsum.apply(x, first, ray_idx, ray_start, ray_count)
+
+
 def segment_sum(v: torch.Tensor, ray_start: torch.Tensor, ray_count: torch.Tensor) -> torch.Tensor:
-    """Per-ray sums of packed ``v`` ([S] or [S,C]) -> [R] or [R,C] float64 (zero for empty rays)."""
-    squeeze = v.dim() == 1
-    v2 = v.double().reshape(v.shape[0], -1)
-    csp = torch.cat([v2.new_zeros(1, v2.shape[1]), torch.cumsum(v2, 0)], 0)
-    s = ray_start.long()
-    e = s + ray_count.long()
-    out = csp[e] - csp[s]
-    return out[:, 0] if squeeze else out
+    """Per-ray sums of packed ``v`` ([S] or [S,C]) -> [R] or [R,C] in v's dtype (0 for empty rays).
+
+    Uses ``torch.segment_reduce`` (a per-segment loop: deterministic, no atomics); ``ray_count`` must
+    sum to S (true for :class:`PackedSamples`)."""
+    if v.shape[0] == 0:
+        return v.new_zeros((ray_count.shape[0],) + tuple(v.shape[1:]))
+    return torch.segment_reduce(v, "sum", lengths=ray_count.to(device=v.device, dtype=torch.int64), axis=0, unsafe=True)
 
 
 def neus_alpha(sdf, grad, dirs, dt, inv_s, cos_anneal_ratio: float = 1.0) -> torch.Tensor:
@@ -360,15 +386,16 @@ def neus_alpha(sdf, grad, dirs, dt, inv_s, cos_anneal_ratio: float = 1.0) -> tor
     return ((prev_cdf - next_cdf + 1e-5) / (prev_cdf + 1e-5)).clamp(0.0, 1.0)
 
 
-def composite_weights(alpha: torch.Tensor, ray_idx: torch.Tensor, ray_start: torch.Tensor) -> torch.Tensor:
+def composite_weights(alpha: torch.Tensor, ray_idx: torch.Tensor, ray_start: torch.Tensor,
+                      ray_count: torch.Tensor | None = None) -> torch.Tensor:
     """Volume-rendering weights ``w_i = alpha_i * prod_{j<i, same ray} (1 - alpha_j)`` for packed samples.
 
-    Computed in log space with a float64 per-ray exclusive cumsum of ``log(max(1 - alpha, 1e-10))``;
-    differentiable. Returns weights [S] in alpha's dtype.
+    Log space: per-ray exclusive cumsum (float64, :func:`segment_exclusive_cumsum`) of
+    ``log(max(1 - alpha, 1e-10))``; differentiable. Returns weights [S] in alpha's dtype.
     """
-    la = torch.log((1.0 - alpha.double()).clamp_min(1e-10))
-    logT = segment_exclusive_cumsum(la, ray_idx, ray_start)
-    return (alpha.double() * torch.exp(logT)).to(alpha.dtype)
+    la = torch.log((1.0 - alpha).clamp_min(1e-10))
+    logT = segment_exclusive_cumsum(la, ray_idx, ray_start, ray_count).to(alpha.dtype)
+    return alpha * torch.exp(logT)
 
 
 def _ray_slope(f: torch.Tensor, s: PackedSamples) -> torch.Tensor:
@@ -498,7 +525,8 @@ def render_rays(
             pc = torch.sigmoid((f0 - half) * s)
             nc = torch.sigmoid((f0 + half) * s)
             a0 = ((pc - nc + 1e-5) / (pc + 1e-5)).clamp(0.0, 1.0)
-            logT = segment_exclusive_cumsum(torch.log((1.0 - a0.double()).clamp_min(1e-10)), smp.ray_idx, smp.ray_start)
+            logT = segment_exclusive_cumsum(torch.log((1.0 - a0.double()).clamp_min(1e-10)), smp.ray_idx, smp.ray_start,
+                                            smp.ray_count)
             keep = logT > math.log(early_stop_eps)
             smp = _compact(smp, keep)
     bg = _background(bg_color, rays_d)
@@ -521,11 +549,11 @@ def render_rays(
     if not torch.is_grad_enabled():
         sdf = sdf.detach()
     alpha = neus_alpha(sdf, grad, dirs, smp.dt, s, cos_anneal_ratio)
-    w = composite_weights(alpha, smp.ray_idx, smp.ray_start)
+    w = composite_weights(alpha, smp.ray_idx, smp.ray_start, smp.ray_count)
     normal = F.normalize(grad, dim=-1, eps=1e-12)
     rgb_s = color_fn(feat, dirs, normal)
     vals = torch.cat([w[:, None], (w * smp.t)[:, None], w[:, None] * rgb_s, w[:, None] * normal], 1)
-    sums = segment_sum(vals, smp.ray_start, smp.ray_count).to(rays_o.dtype)
+    sums = segment_sum(vals, smp.ray_start, smp.ray_count)
     opacity = sums[:, 0]
     out = dict(
         rgb=sums[:, 2:5] + (1.0 - opacity)[:, None] * bg,
