@@ -141,12 +141,42 @@ def shade(x: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
 # sphere tracing
 
 
-def sphere_trace(o: torch.Tensor, d: torch.Tensor, max_steps: int = 96, eps: float = 2e-5):
+def _march_remaining(oa, da, ta, touta, h: float = 2e-3, chunk: int = 2048):
+    """Finish rays the sphere tracer could not resolve (grazing a face: convergence is geometric with
+    ratio 1 - sin(angle)): dense fixed-step sign test from ``ta`` to ``touta`` (step ``h``), then
+    bisection of the first sign change. Returns (hit [R] bool, t [R])."""
+    hit = torch.zeros(ta.shape[0], dtype=torch.bool)
+    t_out = ta.clone()
+    for s0 in range(0, ta.shape[0], chunk):
+        sl = slice(s0, s0 + chunk)
+        o, d, t0, t1 = oa[sl], da[sl], ta[sl], touta[sl]
+        k = int(torch.ceil((t1 - t0).max() / h).clamp(min=1))
+        ts = t0[:, None] + h * torch.arange(1, k + 1, dtype=t0.dtype)[None]  # [r,k]
+        f = sdf(o[:, None] + ts[..., None] * d[:, None])
+        neg = (f <= 0) & (ts <= t1[:, None] + h)
+        any_neg = neg.any(1)
+        first = torch.argmax(neg.to(torch.int8), dim=1)
+        hi = ts.gather(1, first[:, None])[:, 0]
+        lo = (hi - h).clamp(min=0)
+        lo = torch.maximum(lo, t0)
+        for _ in range(24):
+            mid = 0.5 * (lo + hi)
+            fm = sdf(o + mid[:, None] * d)
+            inside = fm <= 0
+            hi = torch.where(inside, mid, hi)
+            lo = torch.where(inside, lo, mid)
+        hit[sl] = any_neg
+        t_out[sl] = torch.where(any_neg, hi, t0)
+    return hit, t_out
+
+
+def sphere_trace(o: torch.Tensor, d: torch.Tensor, max_steps: int = 128, eps: float = 2e-5):
     """Trace rays (o, d unit) [R,3] against :func:`sdf`. Returns (hit [R] bool, x [R,3] hit points).
 
     Rays start where they enter the bounding ball (radius 0.5 + margin) and stop when |f| < eps
-    (hit) or they leave the ball (miss); rays still marching after ``max_steps`` (grazing an edge)
-    count as hits when |f| < 5e-4. Only active rays are evaluated (compacted every step)."""
+    (hit) or they leave the ball (miss). Only active rays are evaluated (compacted every step).
+    Rays still marching after ``max_steps`` (grazing a face or an edge) are finished by a dense
+    fixed-step sign test + bisection (:func:`_march_remaining`)."""
     R = o.shape[0]
     rb = BOUND_RADIUS + 0.02
     b = (o * d).sum(-1)
@@ -169,10 +199,10 @@ def sphere_trace(o: torch.Tensor, d: torch.Tensor, max_steps: int = 96, eps: flo
             t[idx[fin]] = ta[fin]
             hit[idx[done]] = True
             idx, oa, da, ta, touta = idx[alive], oa[alive], da[alive], ta[alive], touta[alive]
-    if idx.numel():  # step budget exhausted (rays grazing an edge): accept if within 5e-4
-        f = sdf(torch.addcmul(oa, ta[:, None], da))
-        t[idx] = ta
-        hit[idx[f.abs() < 5e-4]] = True
+    if idx.numel():
+        h2, t2 = _march_remaining(oa, da, ta, touta)
+        t[idx] = t2
+        hit[idx] = h2
     x = o + t[:, None] * d
     return hit, x
 
@@ -191,9 +221,10 @@ def fibonacci_cameras(n: int, distance: float, angle: float) -> torch.Tensor:
 
 
 def intrinsics(p: SyntheticParams) -> torch.Tensor:
-    """[3,3] float64 K: horizontal field of view ``fov_deg``, square pixels, centred principal point."""
-    fx = 0.5 * p.width / math.tan(math.radians(p.fov_deg) / 2)
-    return torch.tensor([[fx, 0, p.width / 2], [0, fx, p.height / 2], [0, 0, 1]], dtype=torch.float64)
+    """[3,3] float64 K: field of view ``fov_deg`` across the *smaller* image side (so the object fits
+    in both directions), square pixels, principal point at the image centre."""
+    f = 0.5 * min(p.width, p.height) / math.tan(math.radians(p.fov_deg) / 2)
+    return torch.tensor([[f, 0, p.width / 2], [0, f, p.height / 2], [0, 0, 1]], dtype=torch.float64)
 
 
 def _trace_shade(c2w: torch.Tensor, Kinv: torch.Tensor, uv: torch.Tensor):

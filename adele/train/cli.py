@@ -150,7 +150,8 @@ def _write_run_files(d: str, cfg, scene, device, argv, mode: str) -> None:
         shutil.copytree(src, os.path.join(d, "scene"))
 
 
-def print_summary(scene, device, run_dir: str, file=sys.stdout) -> None:
+def print_summary(scene, device, run_dir: str, file=None) -> None:
+    file = file or sys.stdout
     s = scene.summary()
     tr, te = s["train"], s["test"]
     scale = float(scene.normalization[:3, :3].det().abs() ** (1 / 3))
