@@ -14,6 +14,9 @@ Two parts, each printing JSON lines (config, device name, ms, throughput):
   The triangulation runs on the CPU; with ``--device cuda`` the grid tensors live on the GPU
   (timings synchronised).
 
+``ms`` is wall time, ``cpu_ms`` the process CPU time (more stable on a shared machine; torch may use
+several threads for densify/prune, so there cpu_ms can exceed ms).
+
 Usage::
 
     python benchmarks/bench_tetgrid.py --part triangulate --sizes 50000,250000
@@ -74,13 +77,13 @@ def run_triangulate_one(n: int, backend: str, seed: int) -> dict:
     cage = _fibonacci_sphere(2000) * 0.66 * (1 + 0.05 * np.random.default_rng(seed).random(2000))[:, None]
     pts = np.concatenate([cage, ball(n, seed)]).astype(np.float32)
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     tri = triangulate(pts, backend)
-    dt = time.perf_counter() - t0
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return {
         "bench": "triangulate", "backend": backend, "points": int(len(pts)), "tets": int(len(tri.tets)),
-        "ms": dt * 1e3, "backend_ms": tri.backend_seconds * 1e3,
+        "ms": dt * 1e3, "cpu_ms": cpu * 1e3, "backend_ms": tri.backend_seconds * 1e3,
         "stage_ms": {k: round(v * 1e3, 1) for k, v in tri.stage_seconds.items()},
         "points_per_s": len(pts) / dt, "unused": int(len(tri.unused)), "jittered": int(len(tri.jittered)),
         "peak_rss_mb": rss1 / 1024.0, "rss_growth_mb": (rss1 - rss0) / 1024.0,
@@ -143,11 +146,12 @@ def part_densify_prune(args) -> None:
     max_points = args.max_points or int(n0 * 1.5)
     sync()
     t0 = time.perf_counter()
+    c0 = time.process_time()
     upd = g.densify(0.5, max_points=max_points, rebuild=False)
     sync()
-    dt = time.perf_counter() - t0
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     print(json.dumps({**base, "stage": "densify", "points_before": n0, "tets_before": m0, "inserted": upd.n_inserted,
-                      "ms": dt * 1e3, "inserted_per_s": upd.n_inserted / dt}), flush=True)
+                      "ms": dt * 1e3, "cpu_ms": cpu * 1e3, "inserted_per_s": upd.n_inserted / dt}), flush=True)
     t0 = time.perf_counter()
     g.rebuild()
     sync()
@@ -164,12 +168,13 @@ def part_densify_prune(args) -> None:
     sync()
     dt_mark = time.perf_counter() - t0
     n1 = g.num_points
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     upd = g.prune(rebuild=False)
     sync()
-    dt = time.perf_counter() - t0
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     print(json.dumps({**base, "stage": "prune", "points_before": n1, "visible_tets": int(crossing.numel()),
-                      "removed": upd.n_removed, "ms": dt * 1e3, "mark_visible_ms": dt_mark * 1e3}), flush=True)
+                      "removed": upd.n_removed, "ms": dt * 1e3, "cpu_ms": cpu * 1e3,
+                      "mark_visible_ms": dt_mark * 1e3}), flush=True)
     t0 = time.perf_counter()
     g.rebuild()
     sync()
