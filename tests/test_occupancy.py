@@ -204,7 +204,8 @@ def test_grid_update_sphere(device, inv_s):
         assert grid.update(sdf_fn, torch.tensor(inv_s), it, generator=gen)
         occ = grid.binary().reshape(-1).cpu().numpy()
         assert occ[surf].all(), f"iteration {it}: {np.sum(~occ[surf])} surface cells culled"
-    assert not grid.update(sdf_fn, torch.tensor(inv_s), 113)
+    assert not grid.update(sdf_fn, torch.tensor(inv_s), 113)  # not an update iteration
+    assert not grid.update(sdf_fn, torch.tensor(inv_s), 96)  # already updated at this iteration
     if inv_s > 1000:
         far = dmin > radius + 0.08
         assert not occ[far].any()

@@ -35,6 +35,19 @@ Typical hybrid-trainer use::
 or :func:`volumetric_step` (all of the above in one call) / :func:`train_volumetric` (standalone
 volumetric-only mode, the paper's "w/o mesh-based rendering" ablation; mesh extraction by marching tets
 afterwards is the caller's, see its docstring).
+
+Notes
+- Occupancy grid: one 128^3 level over the ROI's bounding cube (nerfacc/instant-nsr-pl semantics: EMA
+  0.95, threshold min(mean, 0.01), warm-up over all cells, then 1/4 random + 1/4 occupied cells per
+  update). The paper's "multiresolution" grid matters for unbounded scenes (nerfacc cascades); samples
+  here never leave the ROI, so one level is used.
+- Speed options (off by default = instant-nsr-pl behaviour): ``render_rays(early_stop_eps=1e-4)``
+  drops samples behind an (estimated) opaque surface after a cheap SDF-only prepass;
+  ``OccupancyGrid(cull_interior=True)`` also empties cells deep inside the object. With s ~ 500 they cut
+  samples per ray ~7x (bench_neus.py); while s is small (~20, early training) they change little.
+- Determinism: sampler, grid update (float atomic max only) and compositing (float64 cumsum,
+  segment_reduce, explicit backward) use no order-dependent float atomics; the field's own backward
+  (e.g. hash-grid scatter) is outside this module.
 """
 
 from __future__ import annotations
@@ -243,6 +256,7 @@ class OccupancyGrid(nn.Module):
         self.register_buffer("occs", torch.zeros(n, dtype=torch.float32))
         self.register_buffer("bits", torch.full((self.spec.num_words,), -1, dtype=torch.int32))
         self.register_buffer("threshold", torch.tensor(0.0))
+        self._last_update = None
 
     @property
     def resolution(self) -> int:
@@ -266,13 +280,16 @@ class OccupancyGrid(nn.Module):
     @torch.no_grad()
     def update(self, field, inv_s, iteration: int, step_size: float | None = None, force: bool = False,
                generator: torch.Generator | None = None) -> bool:
-        """Update the grid if ``iteration % update_every == 0`` (or ``force``). Returns whether it did.
+        """Update the grid if ``iteration % update_every == 0`` (or ``force``) and it was not already
+        updated at this iteration (repeated calls in gradient-accumulation micro-batches are no-ops).
+        Returns whether it updated.
 
         ``field``: any field form of the module docstring, or ``sdf_fn(x) -> sdf | (sdf, feat)``;
         ``inv_s``: NeuS s (tensor/float/module). Random cell samples use ``generator`` (torch RNG).
         """
-        if not force and (self.update_every <= 0 or iteration % self.update_every != 0):
+        if not force and (self.update_every <= 0 or iteration % self.update_every != 0 or iteration == self._last_update):
             return False
+        self._last_update = int(iteration)
         dev = self.occs.device
         fe = _Field(field)
         n = self.spec.num_cells
@@ -672,19 +689,26 @@ class DynamicRayBatch:
 def volumetric_step(field, color_fn, inv_s, occ_grid: OccupancyGrid, batch: dict, iteration: int, *,
                     ray_batch: DynamicRayBatch | None = None, step_size: float | None = None,
                     cos_anneal_end: int = 0, bg_color=None, lambda_photo: float = 10.0, lambda_mask: float = 1.0,
-                    lambda_eik: float = 0.1, early_stop_eps: float = 0.0, jitter: bool = True) -> tuple[dict, dict]:
-    """One NeuS branch step without the optimizer: grid update (every ``occ_grid.update_every``), jittered
-    render of ``batch`` (dict: rays_o, rays_d float32 [R,3]; rgb [R,3]; optional mask [R], bg_color),
-    losses, and the dynamic-batch update. Returns ``(losses, out)``; the caller backpropagates
-    ``lambda_vol * losses["loss"]``. Grid updates evaluate the field under no_grad."""
-    occ_grid.update(field, inv_s, iteration, step_size)
+                    lambda_eik: float = 0.1, early_stop_eps: float = 0.0, jitter: bool = True, near: float = 0.0,
+                    far: float = 1e10, max_samples: int = MAX_SAMPLES_DEFAULT, update_grid: bool = True,
+                    generator: torch.Generator | None = None) -> tuple[dict, dict]:
+    """One NeuS branch step without the optimizer: grid update (every ``occ_grid.update_every``, once per
+    iteration; ``update_grid=False`` skips it), jittered render of ``batch`` (dict: rays_o, rays_d float32
+    [R,3]; rgb [R,3]; optional mask [R], bg_color), losses (mask term only when ``batch`` has "mask"),
+    and the dynamic-batch update. Returns ``(losses, out)``; the caller backpropagates
+    ``lambda_vol * losses["loss"]``. Grid updates evaluate the field under no_grad; ``generator`` drives
+    the grid's cell sampling and the ray jitter."""
+    if update_grid:
+        occ_grid.update(field, inv_s, iteration, step_size, generator=generator)
     bg = batch.get("bg_color", bg_color)
+    R = batch["rays_o"].shape[0]
+    jit = torch.rand(R, device=batch["rays_o"].device, generator=generator) if jitter else None
     out = render_rays(batch["rays_o"], batch["rays_d"], field, color_fn, inv_s, occ_grid, step_size=step_size,
-                      bg_color=bg, cos_anneal_ratio=cos_anneal_ratio(iteration, cos_anneal_end), jitter=jitter,
-                      early_stop_eps=early_stop_eps)
+                      bg_color=bg, cos_anneal_ratio=cos_anneal_ratio(iteration, cos_anneal_end), jitter=jit,
+                      early_stop_eps=early_stop_eps, near=near, far=far, max_samples=max_samples)
     losses = neus_losses(out, batch["rgb"], batch.get("mask"), lambda_photo, lambda_mask, lambda_eik)
     if ray_batch is not None:
-        ray_batch.update(out["num_samples"], batch["rays_o"].shape[0])
+        ray_batch.update(out["num_samples"], R)
     return losses, out
 
 
@@ -713,14 +737,15 @@ def train_volumetric(field, color_fn, inv_s, get_batch: Callable, iterations: in
                      optimizer: torch.optim.Optimizer | None = None, lr: float = 1e-2, ray_batch: DynamicRayBatch | None = None,
                      step_size: float | None = None, cos_anneal_end: int = 0, bg_color=None, lambda_photo: float = 10.0,
                      lambda_mask: float = 1.0, lambda_eik: float = 0.1, early_stop_eps: float = 0.0, start_iteration: int = 0,
-                     callback: Callable | None = None) -> list[dict]:
+                     callback: Callable | None = None, **step_kwargs) -> list[dict]:
     """Standalone volumetric-only NeuS training (the paper's "w/o mesh-based rendering" ablation).
 
     ``get_batch(num_rays, iteration) -> dict(rays_o, rays_d, rgb[, mask, bg_color])`` supplies random
     training rays (float32, world space, docs/conventions.md). The optimizer defaults to AdamW(betas
     0.9, 0.99, lr) over the parameters of ``field``, ``color_fn`` and ``inv_s`` (modules / tensors /
     bound methods of modules). ``callback(iteration, losses, out)`` runs after each step; returning True
-    stops early. Returns the per-iteration history (loss, photo, mask, eikonal, psnr, num_rays,
+    stops early. ``step_kwargs`` go to :func:`volumetric_step` (near, far, max_samples, jitter,
+    generator). Returns the per-iteration history (loss, photo, mask, eikonal, psnr, num_rays,
     num_samples). Afterwards the caller extracts the mesh from the trained SDF (paper: marching tets on
     the adaptive Delaunay grid, done by the trainer).
     """
@@ -741,7 +766,7 @@ def train_volumetric(field, color_fn, inv_s, get_batch: Callable, iterations: in
         losses, out = volumetric_step(field, color_fn, inv_s, occ_grid, batch, it, ray_batch=ray_batch,
                                       step_size=step_size, cos_anneal_end=cos_anneal_end, bg_color=bg_color,
                                       lambda_photo=lambda_photo, lambda_mask=lambda_mask, lambda_eik=lambda_eik,
-                                      early_stop_eps=early_stop_eps)
+                                      early_stop_eps=early_stop_eps, **step_kwargs)
         if losses["loss"].requires_grad:
             losses["loss"].backward()
             optimizer.step()
