@@ -10,7 +10,6 @@ import torch
 import torch.nn as nn
 
 from adele.cameras import look_at, pixel_centers, pixel_rays
-from adele.kernels.occupancy import PackedSamples
 from adele.model.neus import (
     DynamicRayBatch,
     OccupancyGrid,
