@@ -5,7 +5,7 @@ Workload (as /work/shared/anchors/marching_tets_h100.md): ``points`` uniform in 
 x coordinate, our reading of "sin(20 x)"); one step = extraction + backward of ``verts.sum()`` to the
 grid positions and the SDF (both leaf tensors). The Warp path reuses a :class:`TetTopology` built
 once (timed separately, ``topology_ms``); the reference recomputes unique edges every call, as DMTet.
-Median of ``--repeats`` warm steps, synchronised. Prints JSON lines.
+Median (and min) of ``--repeats`` warm steps, synchronised. Prints JSON lines.
 
 The triangulation is cached as ``/tmp/adele_bench_mt_<points>_<seed>.npz`` (1M points take ~1 min
 in scipy). Usage::
@@ -73,7 +73,7 @@ def timeit(fn, device, repeats, warmup=2):
         fn()
         sync(device)
         ts.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(ts)
+    return statistics.median(ts), min(ts)
 
 
 def device_name(device):
@@ -137,23 +137,26 @@ def main():
         edges=int(topo.num_edges),
         delaunay_s=round(delaunay_s, 2) if delaunay_s else "cached",
     )
-    w_fwd = timeit(warp_fwd, device, args.repeats)
-    w_step = timeit(warp_step, device, args.repeats)
+    w_fwd, w_fwd_min = timeit(warp_fwd, device, args.repeats)
+    w_step, w_step_min = timeit(warp_step, device, args.repeats)
     m = out["m"]
     rec = dict(base, impl="warp", faces=m.num_faces, mesh_verts=m.num_verts, topology_ms=round(topo_ms, 2),
                fwd_ms=round(w_fwd, 3), fwd_bwd_ms=round(w_step, 3),
+               fwd_min_ms=round(w_fwd_min, 3), fwd_bwd_min_ms=round(w_step_min, 3),
                mtets_per_s=round(tets.shape[0] / w_step / 1e3, 1))
     print(json.dumps(rec), flush=True)
     if not args.no_ref:
-        r_fwd = timeit(ref_fwd, device, args.repeats)
-        r_step = timeit(ref_step, device, args.repeats)
+        r_fwd, r_fwd_min = timeit(ref_fwd, device, args.repeats)
+        r_step, r_step_min = timeit(ref_step, device, args.repeats)
         r = out["r"]
         assert r[1].shape[0] == m.num_faces, "reference and warp disagree on the face count"
         print(json.dumps(dict(base, impl="torch_ref", faces=int(r[1].shape[0]), fwd_ms=round(r_fwd, 3),
-                              fwd_bwd_ms=round(r_step, 3), mtets_per_s=round(tets.shape[0] / r_step / 1e3, 1))),
+                              fwd_bwd_ms=round(r_step, 3), fwd_min_ms=round(r_fwd_min, 3),
+                              fwd_bwd_min_ms=round(r_step_min, 3), mtets_per_s=round(tets.shape[0] / r_step / 1e3, 1))),
               flush=True)
         print(json.dumps(dict(bench="marching_tets", impl="ratio", device=base["device"], points=base["points"],
-                              speedup_fwd_bwd=round(r_step / w_step, 2), speedup_fwd=round(r_fwd / w_fwd, 2))),
+                              speedup_fwd_bwd=round(r_step / w_step, 2), speedup_fwd=round(r_fwd / w_fwd, 2),
+                              speedup_fwd_bwd_min=round(r_step_min / w_step_min, 2))),
               flush=True)
 
 

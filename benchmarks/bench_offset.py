@@ -4,7 +4,7 @@ Workload: ``--views`` x H x W pixels (default large: 4 x 1600 x 1200, small: 1 x
 samples per pixel (default 3), random unit rays / front-facing normals / t0 in [1, 3], learnable
 sigma; one step = ``offset_sample`` + backward of ``(x * gx).sum() + (t * gt).sum()`` with fixed random
 ``gx``, ``gt`` to t0, normal, origin, direction and sigma. Also times the float32 torch reference on the
-same input (``--no-ref`` to skip). Median of ``--repeats`` warm steps, synchronised; JSON lines.
+same input (``--no-ref`` to skip). Median (and min) of ``--repeats`` warm steps, synchronised; JSON lines.
 
     python benchmarks/bench_offset.py --device cpu --size small
     python benchmarks/bench_offset.py --device cuda --size large
@@ -45,7 +45,7 @@ def timeit(fn, device, repeats, warmup=1):
         fn()
         sync(device)
         ts.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(ts)
+    return statistics.median(ts), min(ts)
 
 
 def device_name(device):
@@ -99,14 +99,16 @@ def main():
 
     base = dict(bench="offset_sampling", device=device_name(device), views=v, height=h, width=w, pixels=p,
                 samples=n, label="paper size" if p == 4 * 1600 * 1200 else "scaled size")
-    f_ms = timeit(fwd, device, args.repeats)
-    s_ms = timeit(step, device, args.repeats)
+    f_ms, f_min = timeit(fwd, device, args.repeats)
+    s_ms, s_min = timeit(step, device, args.repeats)
     print(json.dumps(dict(base, impl="warp", fwd_ms=round(f_ms, 3), fwd_bwd_ms=round(s_ms, 3),
+                          fwd_min_ms=round(f_min, 3), fwd_bwd_min_ms=round(s_min, 3),
                           msamples_per_s=round(p * n / s_ms / 1e3, 2))), flush=True)
     if not args.no_ref:
-        rf = timeit(ref_fwd, device, args.repeats)
-        rs = timeit(ref_step, device, args.repeats)
+        rf, rf_min = timeit(ref_fwd, device, args.repeats)
+        rs, rs_min = timeit(ref_step, device, args.repeats)
         print(json.dumps(dict(base, impl="torch_ref_float32", fwd_ms=round(rf, 3), fwd_bwd_ms=round(rs, 3),
+                              fwd_min_ms=round(rf_min, 3), fwd_bwd_min_ms=round(rs_min, 3),
                               msamples_per_s=round(p * n / rs / 1e3, 2))), flush=True)
 
 
