@@ -1,0 +1,349 @@
+"""Hash grid: tcnn formulas, torch vs Warp back ends, float64 gradcheck incl. double backward."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from adele.model.hashgrid import (
+    HashGrid,
+    _corner_indices,
+    _HashGridTorchFn,
+    encode_reference,
+    grid_levels,
+    per_level_scale_from_resolutions,
+)
+
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+BACKENDS = ["torch", "warp"]
+SMALL = dict(n_levels=3, log2_hashmap_size=6, base_resolution=3, per_level_scale=2.0)  # hand case
+MEDIUM = dict(n_levels=6, log2_hashmap_size=12, base_resolution=4, max_resolution=64)
+
+
+# ---------------------------------------------------------------------------------------------
+# independent scalar implementation of the tcnn rules (python ints, numpy float32 positions)
+# ---------------------------------------------------------------------------------------------
+
+def _scalar_corners(u_row, lv):
+    """[(table row, weight)] for the 8 corners of one point at one level."""
+    s = np.float32(lv.scale)
+    pos = [np.float32(np.float32(c) * s) + np.float32(0.5) for c in u_row]  # float32 mul, then add
+    cell = [int(math.floor(float(p))) for p in pos]
+    frac = [float(p) - math.floor(float(p)) for p in pos]
+    res, size = lv.resolution, lv.size
+    out = []
+    for corner in range(8):
+        b = [(corner >> d) & 1 for d in range(3)]
+        c = [cell[d] + b[d] for d in range(3)]
+        w = 1.0
+        for d in range(3):
+            w *= frac[d] if b[d] else 1.0 - frac[d]
+        if res ** 3 <= size:
+            idx = (c[0] + c[1] * res + c[2] * res * res) % size
+        else:
+            h = (c[0] * 1) % 2 ** 32
+            h ^= (c[1] * 2654435761) % 2 ** 32
+            h ^= (c[2] * 805459861) % 2 ** 32
+            idx = h % size
+        out.append((lv.offset + idx, w))
+    return out
+
+
+def _scalar_features(u, levels, table):
+    u = u.detach().cpu().float().numpy()
+    t = table.detach().cpu().double().numpy()
+    rows = []
+    for ur in u:
+        feats = []
+        for lv in levels:
+            acc = np.zeros(t.shape[1])
+            for idx, w in _scalar_corners(ur, lv):
+                acc += w * t[idx]
+            feats.append(acc)
+        rows.append(np.concatenate(feats))
+    return torch.tensor(np.stack(rows))
+
+
+def _away_from_cell_faces(u, levels, margin=0.02):
+    """Mask of points whose fractional cell coordinate is in [margin, 1-margin] on every level."""
+    keep = torch.ones(u.shape[0], dtype=torch.bool)
+    for lv in levels:
+        pos = u.double() * lv.scale + 0.5
+        f = pos - torch.floor(pos)
+        keep &= ((f > margin) & (f < 1 - margin)).all(-1)
+    return keep
+
+
+def _points(n, gen, lo=-0.6, hi=0.6):
+    return torch.rand(n, 3, generator=gen) * (hi - lo) + lo
+
+
+# ---------------------------------------------------------------------------------------------
+# formulas
+# ---------------------------------------------------------------------------------------------
+
+def test_level_table_paper_config():
+    b = math.exp(math.log(2048 / 32) / 15)
+    assert per_level_scale_from_resolutions(32, 2048, 16) == pytest.approx(b, rel=1e-15)
+    lv = grid_levels(16, 19, 32, None, 2048)
+    # hand computed: scale_l = 32 b^l - 1 -> 31, 41.22, 54.72, 72.52, 96.01; res = ceil(scale) + 1
+    assert [x.resolution for x in lv[:5]] == [32, 43, 56, 74, 98]
+    assert lv[0].scale == 31.0
+    # 32^3, 43^3 = 79507 -> multiple of 8, 56^3, 74^3 = 405224 <= 2^19; 98^3 > 2^19 -> hashed
+    assert [x.size for x in lv[:5]] == [32768, 79512, 175616, 405224, 524288]
+    assert [x.dense for x in lv] == [True] * 4 + [False] * 12
+    assert all(x.size == 2 ** 19 for x in lv[4:])
+    assert [x.offset for x in lv[:6]] == [0, 32768, 112280, 287896, 693120, 1217408]
+    assert lv[-1].offset + lv[-1].size == 6984576
+    for x in lv:
+        assert x.scale == pytest.approx(32 * b ** x.level - 1, rel=2e-6)
+        assert x.resolution == math.ceil(x.scale) + 1
+    g = HashGrid()
+    assert tuple(g.table.shape) == (6984576, 2) and g.output_dim == 32
+
+
+def test_level_table_small_hand_case():
+    lv = grid_levels(**SMALL)
+    assert [x.scale for x in lv] == [2.0, 5.0, 11.0]  # 3 * 2^l - 1
+    assert [x.resolution for x in lv] == [3, 6, 12]
+    assert [x.size for x in lv] == [32, 64, 64]  # 27 -> 32 (multiple of 8); 216, 1728 > 64 -> T
+    assert [x.dense for x in lv] == [True, False, False]
+    assert [x.offset for x in lv] == [0, 32, 96]
+
+
+def test_hash_function_hand_values():
+    # corner (1, 2, 3) of a hashed level with T = 2^19, computed by hand:
+    # 2 * 2654435761 = 5308871522 -> mod 2^32 = 1013904226 ; 3 * 805459861 = 2416379583
+    # 1 ^ 1013904226 ^ 2416379583 = 2892625372 -> mod 2^19 = 2892625372 - 5517 * 524288 = 128476
+    assert (1 ^ 1013904226 ^ 2416379583) == 2892625372
+    lv = grid_levels(16, 19, 32, None, 2048)[4]
+    pts = _scalar_corners([0.0, 0.0, 0.0], lv)  # sanity: corner 0 of cell (0,0,0) is row offset + 0
+    assert pts[0][0] == lv.offset
+    g = HashGrid()
+    tl = g._torch_levels()
+    # find u whose level-4 cell is (1, 2, 3): pos = u * s + 0.5 in [c, c+1) -> u = (c + 0.25) / s
+    s = lv.scale
+    u = torch.tensor([[(1 + 0.25) / s, (2 + 0.25) / s, (3 + 0.25) / s]], dtype=torch.float32)
+    idx, _ = _corner_indices(u, tl)
+    assert int(idx[0, 4, 0]) == lv.offset + 128476
+
+
+def test_corner_indices_match_scalar_rules():
+    gen = torch.Generator().manual_seed(1)
+    for cfg in (SMALL, dict()):
+        g = HashGrid(**cfg)
+        u = torch.cat([torch.rand(64, 3, generator=gen), torch.tensor([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0], [1.0, 0.0, 0.5]])])
+        idx, _ = _corner_indices(u, g._torch_levels())
+        for p in range(u.shape[0]):
+            for li, lv in enumerate(g.levels):
+                want = [r for r, _ in _scalar_corners(u[p].numpy(), lv)]
+                # _corner_indices stores corners as [bz, by, bx]; corner id = bx + 2 by + 4 bz
+                got = idx[p, li].tolist()
+                assert got == want, (cfg, p, li)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_features_match_scalar_rules(backend):
+    gen = torch.Generator().manual_seed(2)
+    for cfg in (SMALL, dict()):
+        g = HashGrid(**cfg, backend=backend)
+        with torch.no_grad():  # distinct, exactly representable row values: a wrong index shows
+            n = g.n_entries
+            g.table[:, 0] = torch.arange(n, dtype=torch.float32)
+            g.table[:, 1] = -0.5 * torch.arange(n, dtype=torch.float32) + 7.0
+        u = torch.cat([torch.rand(40, 3, generator=gen), torch.tensor([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]])])
+        got = g.encode_normalized(u).double()
+        want = _scalar_features(u, g.levels, g.table)
+        assert torch.allclose(got, want, rtol=2e-6, atol=1e-3), (got - want).abs().max()
+
+
+def test_init_range_and_normalisation():
+    g = HashGrid(**MEDIUM)
+    t = g.table.detach()
+    assert t.abs().max() <= 1e-4
+    assert abs(t.mean().item()) < 3e-6 and t.std().item() == pytest.approx(1e-4 / math.sqrt(3), rel=0.05)
+    x = torch.tensor([[-0.6, 0.0, 0.6], [0.0, 0.3, -0.3], [2.0, -5.0, 0.1]])
+    u = g.normalize(x)
+    assert torch.allclose(u, torch.tensor([[0.0, 0.5, 1.0], [0.5, 0.75, 0.25], [1.0, 0.0, 0.5 + 0.1 / 1.2]]), atol=1e-6)
+    g2 = HashGrid(**MEDIUM, aabb=[[0.0, 0.0, 0.0], [2.0, 1.0, 4.0]])
+    assert torch.allclose(g2.normalize(torch.tensor([[1.0, 0.5, 1.0]])), torch.tensor([[0.5, 0.5, 0.25]]))
+
+
+# ---------------------------------------------------------------------------------------------
+# torch back end vs reference; gradcheck
+# ---------------------------------------------------------------------------------------------
+
+def test_torch_backend_matches_reference_float64():
+    gen = torch.Generator().manual_seed(3)
+    g = HashGrid(**MEDIUM).double()
+    with torch.no_grad():
+        g.table.uniform_(-1, 1, generator=gen)
+    u = torch.cat([torch.rand(300, 3, generator=gen, dtype=torch.float64),
+                   torch.tensor([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]], dtype=torch.float64)]).requires_grad_(True)
+    go = torch.randn(u.shape[0], g.output_dim, generator=gen, dtype=torch.float64)
+    out = g.encode_normalized(u)
+    ref = encode_reference(u, g.table, g.levels)
+    assert torch.allclose(out, ref, atol=1e-12)
+    gu, gt = torch.autograd.grad(out, (u, g.table), go)
+    ru, rt = torch.autograd.grad(ref, (u, g.table), go)
+    assert torch.allclose(gu, ru, atol=1e-9) and torch.allclose(gt, rt, atol=1e-12)
+
+
+def test_torch_gradcheck_and_double_backward_float64():
+    gen = torch.Generator().manual_seed(4)
+    g = HashGrid(**SMALL).double()
+    with torch.no_grad():
+        g.table.uniform_(-1, 1, generator=gen)
+    u = torch.rand(64, 3, generator=gen, dtype=torch.float64)
+    u = u[_away_from_cell_faces(u, g.levels, 0.05)][:5].clone().requires_grad_(True)
+    assert u.shape[0] == 5
+    table = g.table.detach().clone().requires_grad_(True)
+    lv = g._torch_levels()
+
+    def f(uu, tt):
+        return _HashGridTorchFn.apply(uu, tt, lv)
+
+    assert torch.autograd.gradcheck(f, (u, table), eps=1e-6, atol=1e-6)
+    assert torch.autograd.gradgradcheck(f, (u, table), eps=1e-6, atol=1e-6)
+
+    # through world coordinates (normalisation) as the SDF network uses it
+    x = (u.detach() * 1.2 - 0.6).requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda xx: g(xx), (x,), eps=1e-6, atol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------
+# torch vs Warp
+# ---------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_backends_agree(device):
+    gen = torch.Generator().manual_seed(5)
+    g = HashGrid().to(device)
+    with torch.no_grad():
+        g.table.copy_((torch.rand(g.table.shape, generator=gen) * 2 - 1).to(device))
+    x0 = torch.cat([_points(4096, gen, -0.65, 0.65), torch.tensor([[0.6, 0.6, 0.6], [-0.6, -0.6, -0.6]])]).to(device)
+    go = torch.randn(x0.shape[0], g.output_dim, generator=gen).to(device)
+    res = {}
+    for be in BACKENDS:
+        x = x0.clone().requires_grad_(True)
+        g.table.grad = None
+        out = g(x, backend=be)
+        out.backward(go)
+        res[be] = (out.detach(), g.table.grad.clone(), x.grad.clone())
+    (ot, tt, xt), (ow, tw, xw) = res["torch"], res["warp"]
+    assert (ot - ow).abs().max() <= 1e-6
+    assert (tt - tw).abs().max() <= 1e-5 * max(1.0, tt.abs().max().item())
+    assert (xt - xw).abs().max() <= 1e-5 * max(1.0, xt.abs().max().item())
+    assert xt.abs().max() > 1.0  # the comparison is not vacuous
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_warp_double_backward_matches_float64_reference(device):
+    gen = torch.Generator().manual_seed(6)
+    g = HashGrid(**MEDIUM).to(device)
+    with torch.no_grad():
+        g.table.copy_((torch.rand(g.table.shape, generator=gen) * 2 - 1).to(device))
+    x0 = _points(400, gen, -0.55, 0.55).to(device)
+    w0 = torch.randn(g.output_dim, generator=gen).to(device)
+
+    def run(backend, dtype):
+        x = x0.to(dtype).clone().requires_grad_(True)
+        w = w0.to(dtype).clone().requires_grad_(True)
+        table = g.table.detach().to(dtype).clone().requires_grad_(True)
+        u = g.normalize(x)
+        if backend == "ref":
+            f = encode_reference(u, table, g.levels)
+        else:
+            from adele.kernels.hashgrid_warp import WarpLevels, hashgrid_encode_warp
+
+            lv = WarpLevels(g._lv_scale, g._lv_res, g._lv_size, g._lv_off, g._lv_dense, g.n_entries)
+            f = hashgrid_encode_warp(u.contiguous(), table, lv)
+        s = torch.tanh(f @ w)  # grad_output of the grid depends on the parameters
+        (gr,) = torch.autograd.grad(s.sum(), x, create_graph=True)
+        loss = ((gr.norm(dim=-1) - 1) ** 2).mean() + 1e-3 * (gr * torch.sin(3 * x)).sum()
+        return [gr.detach()] + [t.double() for t in torch.autograd.grad(loss, (table, w, x))]
+
+    got = run("warp", torch.float32)
+    want = run("ref", torch.float64)
+    for name, a, b in zip(["grad", "d_table", "d_w", "d_x"], got, want):
+        err = (a.double() - b).abs().max() / b.abs().max()
+        assert err < 1e-4, (name, err.item())  # float32 vs float64 rounding (formula errors are O(1))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_outside_points_are_clamped(backend):
+    g = HashGrid(**MEDIUM, backend=backend)
+    with torch.no_grad():
+        g.table.uniform_(-1, 1)
+    x = torch.tensor([[0.9, 0.1, -0.2], [-3.0, 0.7, 0.65], [0.1, 0.2, 0.3]], requires_grad=True)
+    xc = torch.max(torch.min(x.detach(), torch.tensor(0.6)), torch.tensor(-0.6))
+    out = g(x)
+    assert torch.allclose(out, g(xc), atol=1e-7)
+    out.sum().backward()
+    assert x.grad[0, 0] == 0 and (x.grad[1] == 0).all() and (x.grad[2] != 0).all()
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_empty_and_batched_shapes(backend):
+    g = HashGrid(**MEDIUM, backend=backend)
+    x = torch.zeros(0, 3, requires_grad=True)
+    out = g(x)
+    assert out.shape == (0, g.output_dim)
+    out.sum().backward()
+    xb = torch.rand(2, 5, 3) - 0.5
+    assert g(xb).shape == (2, 5, g.output_dim)
+    assert torch.equal(g(xb).reshape(10, -1), g(xb.reshape(10, 3)))
+
+
+def test_validation_errors():
+    g = HashGrid(**MEDIUM)
+    with pytest.raises(ValueError, match="backend"):
+        g.set_backend("cuda")
+    with pytest.raises(ValueError, match=r"\[\.\.\., 3\]"):
+        g(torch.zeros(4, 2))
+    with pytest.raises(ValueError, match="aabb"):
+        HashGrid(**MEDIUM, aabb=[[0, 0, 0], [1, -1, 1]])
+    with pytest.raises(TypeError, match="float32"):
+        g.double()(torch.zeros(3, 3, dtype=torch.float64), backend="warp")
+    from adele.kernels.hashgrid_warp import WarpLevels, hashgrid_encode_warp
+
+    g = HashGrid(**MEDIUM)
+    lv = WarpLevels(g._lv_scale, g._lv_res, g._lv_size, g._lv_off, g._lv_dense, g.n_entries)
+    with pytest.raises(ValueError, match="u"):
+        hashgrid_encode_warp(torch.zeros(4, 2), g.table, lv)
+    with pytest.raises(ValueError, match="rows"):
+        hashgrid_encode_warp(torch.zeros(4, 3), g.table[:-8], lv)
+
+
+def test_state_dict_round_trip():
+    a = HashGrid(**MEDIUM, aabb=[[-1.0, -0.5, -0.25], [1.0, 0.5, 0.25]])
+    b = HashGrid(**MEDIUM)
+    sd = a.state_dict()
+    assert set(sd) == {"table", "aabb"}
+    b.load_state_dict(sd)
+    x = torch.rand(50, 3) - 0.5
+    assert torch.equal(a(x), b(x))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_cpu_cuda_agree(backend):
+    gen = torch.Generator().manual_seed(7)
+    g = HashGrid(backend=backend)
+    with torch.no_grad():
+        g.table.uniform_(-1, 1, generator=gen)
+    x = _points(2048, gen)
+    go = torch.randn(2048, g.output_dim, generator=gen)
+    outs = []
+    for dev in ("cpu", "cuda"):
+        gd = g.to(dev)
+        xd = x.to(dev).requires_grad_(True)
+        gd.table.grad = None
+        o = gd(xd)
+        o.backward(go.to(dev))
+        outs.append((o.detach().cpu(), gd.table.grad.cpu(), xd.grad.cpu()))
+    (o0, t0, x0), (o1, t1, x1) = outs
+    assert (o0 - o1).abs().max() <= 1e-6
+    assert (t0 - t1).abs().max() <= 1e-5 * max(1.0, t0.abs().max().item())
+    assert (x0 - x1).abs().max() <= 1e-5 * max(1.0, x0.abs().max().item())
