@@ -49,9 +49,9 @@ def test_orthonormal_monte_carlo():
     y = sh_encode(d, 5)
     gram = y.T @ y * (4.0 * math.pi / n)
     err = (gram - torch.eye(25, dtype=torch.float64)).abs().max().item()
-    assert err < 0.05, err  # Monte-Carlo error ~ 1e-2
+    assert err < 0.03, err  # Monte-Carlo error ~ 6e-3 here
     # a wrong constant (e.g. 10 %) or a missing cross term would show far above that
-    assert (gram.diagonal() - 1).abs().max() < 0.05
+    assert (gram.diagonal() - 1).abs().max() < 0.03
 
 
 def test_orthonormal_quasi_monte_carlo():
