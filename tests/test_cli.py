@@ -53,7 +53,7 @@ def fake_trainer(monkeypatch):
     mod = types.ModuleType(cli.TRAINER_MODULE)
     mod.__spec__ = importlib.machinery.ModuleSpec(cli.TRAINER_MODULE, None)
 
-    def train(cfg, scene, device, run_dir, resume=False):
+    def train(cfg, scene, device, run_dir, resume=None):
         calls.append(dict(cfg=cfg, scene=scene, device=device, run_dir=run_dir, resume=resume))
         with open(os.path.join(run_dir, "trained.txt"), "w") as f:
             f.write("ok")
@@ -83,13 +83,13 @@ def test_trainer_plug_in_and_resume(tiny, tmp_path, fake_trainer):
     out = str(tmp_path / "run")
     assert cli.main(["--config", tiny, "--out", out]) == 0
     (call,) = fake_trainer
-    assert call["run_dir"] == os.path.abspath(out) and call["resume"] is False
+    assert call["run_dir"] == os.path.abspath(out) and call["resume"] is None
     assert call["device"].name == "cpu" and call["cfg"].name == "tiny" and len(call["scene"].train) == 3
     assert isinstance(call["scene"].train.images, torch.Tensor)
     assert os.path.isfile(os.path.join(out, "trained.txt"))
     # --resume without --config reads the run's config.yaml; overrides still apply
     assert cli.main(["--out", out, "--resume", "train.iterations=5"]) == 0
-    assert fake_trainer[1]["resume"] is True and fake_trainer[1]["cfg"].train.iterations == 5
+    assert fake_trainer[1]["resume"] == os.path.abspath(out) and fake_trainer[1]["cfg"].train.iterations == 5
     assert os.path.isfile(os.path.join(out, "config.prev.yaml"))
     assert os.path.isfile(os.path.join(out, "trained.txt"))  # resume keeps the directory
 

@@ -50,7 +50,7 @@ import torch
 from ..cameras import GL_TO_CV, look_at
 from .scene import ROI_RADIUS, DatasetError, Scene
 
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2  # bump whenever the rendered output changes (cache key)
 
 # primitives (generator coordinates)
 BOX_CENTER = (0.0, 0.0, -0.05)

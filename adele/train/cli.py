@@ -16,8 +16,9 @@ Order of work (nothing is written before everything is validated):
    ``run.json`` (command line, device, versions) and, for the synthetic demo, a copy of the
    generated scene in ``scene/`` (images, cameras, GT points). A fresh run directory is assembled in
    a temporary sibling and renamed into place.
-7. ``adele.train.trainer.train(cfg, scene, device, run_dir, resume=...)`` runs (skipped with
-   ``--prepare-only`` or while that module does not exist yet).
+7. ``adele.train.trainer.train(cfg, scene, device, run_dir, resume=run_dir or None)`` runs
+   (``resume`` is the run directory with ``--resume``, whose latest checkpoint the trainer loads, else
+   None); skipped with ``--prepare-only`` or while that module does not exist.
 
 Exit status: 0 on success, 2 on bad input (config, device, data, run directory), 1 on a failure
 during training.
@@ -246,7 +247,7 @@ def main(argv=None) -> int:
             "the scene was loaded and the run directory written, nothing was trained"
         )
         return 0
-    trainer.train(cfg, scene, device, out, resume=args.resume)
+    trainer.train(cfg, scene, device, out, resume=out if args.resume else None)
     return 0
 
 
