@@ -1,0 +1,566 @@
+"""Neural fields of ADELE (paper Sec. 3.1, Eq. 1, App. A): SDF/feature network, colour network,
+residual SDF for large scenes and the learnable scalars (NeuS inverse variance, offset sigma).
+
+All points are world-space float [P, 3] (or [..., 3]) following docs/conventions.md: the SDF is
+negative inside, positive outside, outward normal = grad SDF / |grad SDF|; after scene normalisation
+the region of interest (ROI) is the ball of radius ``bound = 0.6`` (or a cube ``aabb`` for large
+scenes).
+
+Architecture (paper App. A, following instant-nsr-pl):
+
+- :class:`SDFNetwork`: one multi-resolution hash grid (16 levels, 2 features, T = 2^19, resolution
+  32..2048) encodes x; the "feature MLP" (``n_hidden_layers = 1`` x 64, softplus(beta=100),
+  weight normalisation on every layer) maps ``[p, hash(x)]`` with ``p = (x - centre) / half_extent``
+  (the xyz input, in [-1,1] inside the ROI) to ``(sdf, geo_feat)``. ``geo_feat`` (15 dims by default)
+  is the appearance feature used by the colour network. One grid serves SDF and appearance.
+- :class:`ColorNetwork`: MLP 2 x 64 (ReLU) on ``[geo_feat, SH_4(view_dir), SH_4(normal)]`` ->
+  sigmoid RGB in [0, 1] (SH_4 = 16 real spherical harmonics, :mod:`adele.model.sh`).
+
+Sphere initialisation (``init="sphere"``): the SDF starts as ``|x - centre| - sphere_radius``
+(paper: radius 0.5). IDR-style random geometric init with only 64 hidden units is a poor sphere
+(|sdf - (|x| - 0.5)| up to ~0.18 in the ROI: each random unit adds an angular ripple), so the xyz
+columns of the first layer use 64 *fixed, well-spread* unit directions ``d_i`` (scaled by
+``geo_init_scale``; see :data:`SPHERE_DIRECTIONS`), the hash-feature columns start at zero (so the
+U(-1e-4, 1e-4) table entries do not perturb the sphere; Adam moves these weights from the first
+step) and the SDF output row is a constant ``a`` with bias ``-radius``: since
+``sum_i relu(d_i . p) ~= mean_sum * |p|`` for well-spread directions, ``a * sum_i softplus(k d_i . p)
+~= |x| - r``. Measured error in the ball of radius 0.6 (defaults): < 3.2e-3 for |x| > 0.05; the
+softplus smoothing of the cone tip adds ``64 ln2 / beta * a`` at the centre (8.3e-3). A larger
+``geo_init_scale`` shrinks that bump (~1/scale) but makes the first Adam steps (lr 1e-2) move the
+SDF more, because the output weights ``a`` are ~1/scale (toy fit: mean |error| after step 1 ~0.08 /
+0.13 / 0.21 for scale 0.3 / 1 / 3, all recovering within ~40 steps).
+The initial surface is finely faceted (64 ridge units): ``|grad sdf| = 1`` within 1 %, normal
+directions within ~6 degrees of ``x / |x|`` (mean ~2.5 degrees).
+Extra hidden layers (``n_hidden_layers > 1``) start as identities (softplus(h) ~ h for h >= 0).
+``init="zero"`` gives an SDF of exactly 0 (residual field), ``init="default"`` torch's default.
+
+Normals: :meth:`SDFNetwork.gradient` returns d sdf / d x, ``mode="analytic"`` (autograd; with
+``create_graph=True`` it is differentiable again, e.g. for the eikonal loss, on both hash-grid back
+ends) or ``mode="fd"`` (central differences with step ``fd_eps`` world units, 6 extra SDF
+evaluations).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as Fnn
+from torch import nn
+
+from .hashgrid import HashGrid
+from .sh import sh_encode
+
+__all__ = [
+    "WNLinear",
+    "SDFNetwork",
+    "ColorNetwork",
+    "ResidualSDF",
+    "sample_grid_trilinear",
+    "LearnableScalar",
+    "NeuSVariance",
+    "OffsetSigma",
+    "SPHERE_DIRECTIONS",
+    "sphere_directions",
+]
+
+GRADIENT_MODES = ("analytic", "fd")
+
+# 64 unit directions (rounded to 1e-5, re-normalised at use) chosen so that sum_i relu(d_i . u) is
+# nearly constant over the unit sphere: max relative deviation 5.6e-3 (Fibonacci lattice: 1.6e-2).
+# Produced by `_optimise_directions(64)` below (Adam on the L8 norm of the deviation, started from
+# the Fibonacci lattice).
+SPHERE_DIRECTIONS = (
+    (0.13585, 0.13629, 0.98131), (-0.17874, -0.11816, 0.97678), (0.44794, -0.22412, 0.86552),
+    (-0.24040, 0.39925, 0.88477), (-0.06809, -0.41914, 0.90537), (0.42637, 0.37105, 0.82495),
+    (-0.70282, 0.04638, 0.70986), (0.48557, -0.51444, 0.70681), (-0.04759, 0.65668, 0.75266),
+    (-0.49404, -0.48066, 0.72449), (0.74001, 0.03329, 0.67177), (-0.62624, 0.35819, 0.69247),
+    (-0.04622, -0.80714, 0.58854), (0.44475, 0.66218, 0.60309), (-0.89044, -0.24017, 0.38657),
+    (0.79603, -0.37863, 0.47220), (-0.25097, 0.80512, 0.53740), (-0.34943, -0.82314, 0.44759),
+    (0.79304, 0.41223, 0.44850), (-0.85602, 0.31511, 0.40980), (0.33061, -0.86268, 0.38272),
+    (0.24551, 0.89542, 0.37141), (-0.75450, -0.52195, 0.39786), (0.96939, -0.08266, 0.23120),
+    (-0.65602, 0.73538, 0.16987), (0.15618, -0.97697, 0.14537), (0.70855, 0.69192, 0.13854),
+    (-0.99077, 0.04478, 0.12796), (0.71713, -0.66171, 0.21878), (0.06054, 0.99392, 0.09199),
+    (-0.62631, -0.76854, 0.13068), (0.97805, 0.20810, 0.01016), (-0.81682, 0.57615, 0.02925),
+    (0.31591, -0.93897, -0.13616), (0.35223, 0.92474, -0.14421), (-0.89712, -0.41151, -0.16073),
+    (0.93715, -0.32950, -0.11476), (-0.48567, 0.86671, -0.11373), (-0.40065, -0.90644, -0.13361),
+    (0.85370, 0.50498, -0.12728), (-0.91424, 0.31251, -0.25788), (0.48520, -0.78326, -0.38870),
+    (0.07810, 0.95065, -0.30029), (-0.59626, -0.70204, -0.38938), (0.90254, -0.01617, -0.43031),
+    (-0.57998, 0.66823, -0.46593), (0.06765, -0.92170, -0.38195), (0.55654, 0.66015, -0.50444),
+    (-0.89509, -0.12377, -0.42836), (0.69575, -0.53815, -0.47574), (-0.21339, 0.75480, -0.62028),
+    (-0.20203, -0.73900, -0.64270), (0.69670, 0.23713, -0.67704), (-0.69074, 0.22659, -0.68669),
+    (0.40857, -0.57238, -0.71095), (0.20812, 0.60688, -0.76706), (-0.63934, -0.33712, -0.69108),
+    (0.48333, -0.11907, -0.86730), (-0.21089, 0.52688, -0.82336), (-0.15048, -0.45025, -0.88013),
+    (0.41840, 0.23676, -0.87686), (-0.43946, -0.05500, -0.89658), (0.15046, -0.18647, -0.97087),
+    (-0.13510, 0.19242, -0.97197),
+)
+
+
+def fibonacci_sphere(n: int, dtype=torch.float64) -> torch.Tensor:
+    """n roughly uniform unit vectors [n,3] (Fibonacci lattice)."""
+    i = torch.arange(n, dtype=dtype) + 0.5
+    z = 1.0 - 2.0 * i / n
+    phi = i * math.pi * (3.0 - math.sqrt(5.0))
+    r = torch.sqrt((1.0 - z * z).clamp_min(0.0))
+    return torch.stack((r * torch.cos(phi), r * torch.sin(phi), z), -1)
+
+
+def _optimise_directions(n: int, iters: int = 2000, n_eval: int = 16384, seed_dirs=None) -> torch.Tensor:
+    """Regenerate well-spread directions (slow: seconds); kept for reproducibility of the table."""
+    U = fibonacci_sphere(n_eval)
+    D = (fibonacci_sphere(n) if seed_dirs is None else seed_dirs.clone().double()).requires_grad_(True)
+    opt = torch.optim.Adam([D], lr=3e-3)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, iters)
+    for _ in range(iters):
+        Dn = D / D.norm(dim=-1, keepdim=True)
+        f = torch.relu(U @ Dn.T).sum(-1)
+        loss = ((f / f.mean() - 1.0).abs() ** 8).mean() ** 0.125
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+    return (D / D.norm(dim=-1, keepdim=True)).detach()
+
+
+def sphere_directions(n: int) -> torch.Tensor:
+    """[n,3] float64 unit directions for the sphere init (the optimised table for n = 64)."""
+    if n == 64:
+        d = torch.tensor(SPHERE_DIRECTIONS, dtype=torch.float64)
+    else:
+        d = fibonacci_sphere(n)
+    return d / d.norm(dim=-1, keepdim=True)
+
+
+def _mean_relu_sum(d: torch.Tensor) -> float:
+    """Average over the unit sphere of sum_i relu(d_i . u) (quasi-Monte-Carlo, Fibonacci points)."""
+    u = fibonacci_sphere(20000)
+    return float(torch.relu(u @ d.T).sum(-1).mean())
+
+
+# ----------------------------------------------------------------------------------------------
+# layers
+# ----------------------------------------------------------------------------------------------
+
+
+class WNLinear(nn.Module):
+    """Linear layer with weight normalisation (Salimans & Kingma): ``W = g * v / ||v||`` per output
+    row. Parameters ``weight_g`` [out], ``weight_v`` [out, in], ``bias`` [out]; with
+    ``weight_norm=False`` a plain ``weight`` [out, in]. Any-order differentiable."""
+
+    def __init__(self, in_features: int, out_features: int, bias: bool = True, weight_norm: bool = True):
+        super().__init__()
+        self.in_features, self.out_features = int(in_features), int(out_features)
+        self.weight_norm = bool(weight_norm)
+        w = torch.empty(out_features, in_features)
+        nn.init.kaiming_uniform_(w, a=math.sqrt(5))
+        if self.weight_norm:
+            self.weight_v = nn.Parameter(w)
+            self.weight_g = nn.Parameter(w.norm(dim=1))
+        else:
+            self.weight = nn.Parameter(w)
+        if bias:
+            bound = 1.0 / math.sqrt(in_features) if in_features > 0 else 0.0
+            self.bias = nn.Parameter(torch.empty(out_features).uniform_(-bound, bound))
+        else:
+            self.register_parameter("bias", None)
+
+    def effective_weight(self) -> torch.Tensor:
+        if self.weight_norm:
+            return self.weight_g.unsqueeze(1) * self.weight_v / self.weight_v.norm(dim=1, keepdim=True).clamp_min(1e-12)
+        return self.weight
+
+    @torch.no_grad()
+    def set_weight(self, w: torch.Tensor, g: torch.Tensor | None = None):
+        """Set the effective weight (and optionally the row norms ``g``, keeping direction ``w``)."""
+        w = w.to(self.weight_v.dtype if self.weight_norm else self.weight.dtype)
+        if self.weight_norm:
+            self.weight_v.copy_(w)
+            self.weight_g.copy_(w.norm(dim=1) if g is None else g)
+        else:
+            self.weight.copy_(w if g is None else w / w.norm(dim=1, keepdim=True) * g.unsqueeze(1))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return Fnn.linear(x, self.effective_weight(), self.bias)
+
+    def extra_repr(self) -> str:
+        return f"in={self.in_features}, out={self.out_features}, weight_norm={self.weight_norm}"
+
+
+# ----------------------------------------------------------------------------------------------
+# SDF networks
+# ----------------------------------------------------------------------------------------------
+
+
+class _SDFField(nn.Module):
+    """Shared normal computation for SDF fields: subclasses implement ``forward(x) -> (sdf, feat)``."""
+
+    gradient_mode: str = "analytic"
+    fd_eps: float = 1e-3
+
+    def sdf(self, x: torch.Tensor) -> torch.Tensor:
+        return self.forward(x)[0]
+
+    def forward_with_gradient(self, x: torch.Tensor, create_graph: bool = False, mode: str | None = None):
+        """(sdf [...], geo_feat [..., Fg], grad [..., 3]) in one pass.
+
+        ``sdf``/``geo_feat`` keep their graph whenever grad mode is on (so they can be used in a
+        loss). ``grad`` = d sdf / d x: with ``create_graph=True`` it is differentiable w.r.t. the
+        parameters (and x), else detached. ``mode`` overrides ``self.gradient_mode``."""
+        mode = mode or self.gradient_mode
+        if mode not in GRADIENT_MODES:
+            raise ValueError(f"gradient mode must be one of {GRADIENT_MODES}, got {mode!r}")
+        if x.shape[-1] != 3:
+            raise ValueError(f"x: expected [..., 3] points, got {list(x.shape)}")
+        if mode == "analytic":
+            keep = torch.is_grad_enabled()
+            with torch.enable_grad():
+                xg = x if x.requires_grad else x.detach().requires_grad_(True)
+                sdf, feat = self.forward(xg)
+                (grad,) = torch.autograd.grad(sdf, xg, torch.ones_like(sdf), create_graph=create_graph,
+                                              retain_graph=create_graph or keep)
+            if not keep:
+                sdf, feat = sdf.detach(), feat.detach()
+            return sdf, feat, grad if create_graph else grad.detach()
+        sdf, feat = self.forward(x)
+        grad = self._fd_gradient(x)
+        return sdf, feat, grad if create_graph else grad.detach()
+
+    def _fd_gradient(self, x: torch.Tensor) -> torch.Tensor:
+        lead = x.shape[:-1]
+        xf = x.reshape(-1, 3)
+        eps = float(self.fd_eps)
+        offs = torch.eye(3, dtype=xf.dtype, device=xf.device) * eps  # [3,3]
+        pts = torch.cat([(xf.unsqueeze(0) + offs.unsqueeze(1)), (xf.unsqueeze(0) - offs.unsqueeze(1))], 0)  # [6,P,3]
+        s = self.sdf(pts.reshape(-1, 3)).reshape(2, 3, -1)
+        grad = ((s[0] - s[1]) / (2.0 * eps)).transpose(0, 1)  # [P,3]
+        return grad.reshape(*lead, 3)
+
+    def gradient(self, x: torch.Tensor, create_graph: bool = False, mode: str | None = None) -> torch.Tensor:
+        """d sdf / d x [..., 3] (un-normalised normals; outward = grad / |grad|)."""
+        mode = mode or self.gradient_mode
+        if mode == "fd":
+            if x.shape[-1] != 3:
+                raise ValueError(f"x: expected [..., 3] points, got {list(x.shape)}")
+            g = self._fd_gradient(x)
+            return g if create_graph else g.detach()
+        return self.forward_with_gradient(x, create_graph=create_graph, mode=mode)[2]
+
+
+class SDFNetwork(_SDFField):
+    """Hash grid + feature MLP -> (SDF, geometry/appearance feature). See module docstring.
+
+    Args:
+        bound / aabb: ROI box for the hash grid (``[-bound, bound]^3`` or ``aabb`` [2,3]).
+        encoding: dict of :class:`~adele.model.hashgrid.HashGrid` options (n_levels,
+            n_features_per_level, log2_hashmap_size, base_resolution, max_resolution, ...).
+        backend: hash grid back end, ``"torch"`` or ``"warp"``.
+        hidden_dim, n_hidden_layers: feature MLP size (paper 64 x 1).
+        feature_dim: size of ``geo_feat`` (MLP output is ``1 + feature_dim``).
+        include_xyz: feed ``p = (x - centre) / half_extent`` besides the hash features (required by
+            the sphere init).
+        weight_norm: weight normalisation on all layers (paper: yes).
+        softplus_beta: hidden activation softplus(beta) (NeuS/IDR: 100).
+        init: ``"sphere"`` | ``"zero"`` | ``"default"``.
+        sphere_radius: radius of the initial sphere, world units (paper 0.5).
+        geo_init_scale: norm of the xyz weights of the first layer in the sphere init.
+        gradient_mode: default for :meth:`gradient`: ``"analytic"`` or ``"fd"``; ``fd_eps``: FD step.
+
+    ``forward(x [..., 3]) -> (sdf [...], geo_feat [..., feature_dim])`` in the table's dtype.
+    """
+
+    def __init__(self, bound: float = 0.6, aabb=None, encoding: dict | None = None, backend: str = "torch",
+                 hidden_dim: int = 64, n_hidden_layers: int = 1, feature_dim: int = 15, include_xyz: bool = True,
+                 weight_norm: bool = True, softplus_beta: float = 100.0, init: str = "sphere",
+                 sphere_radius: float = 0.5, geo_init_scale: float = 2.0, gradient_mode: str = "analytic",
+                 fd_eps: float = 1e-3):
+        super().__init__()
+        enc = dict(encoding or {})
+        enc.setdefault("bound", bound)
+        if aabb is not None:
+            enc["aabb"] = aabb
+        enc.setdefault("backend", backend)
+        self.encoding = HashGrid(**enc)
+        if gradient_mode not in GRADIENT_MODES:
+            raise ValueError(f"gradient_mode must be one of {GRADIENT_MODES}, got {gradient_mode!r}")
+        if init not in ("sphere", "zero", "default"):
+            raise ValueError(f"init must be 'sphere', 'zero' or 'default', got {init!r}")
+        if init == "sphere" and not include_xyz:
+            raise ValueError("init='sphere' needs include_xyz=True")
+        if n_hidden_layers < 1:
+            raise ValueError("n_hidden_layers must be >= 1")
+        self.gradient_mode = gradient_mode
+        self.fd_eps = float(fd_eps)
+        self.include_xyz = bool(include_xyz)
+        self.feature_dim = int(feature_dim)
+        self.hidden_dim = int(hidden_dim)
+        self.softplus_beta = float(softplus_beta)
+        self.sphere_radius = float(sphere_radius)
+        self.init_mode = init
+        aabb_t = self.encoding.aabb
+        # isotropic normalisation of the xyz input: p = (x - centre) / half_extent
+        self.register_buffer("xyz_center", ((aabb_t[0] + aabb_t[1]) / 2).clone())
+        self.register_buffer("xyz_scale", ((aabb_t[1] - aabb_t[0]).max() / 2).reshape(()).clone())
+        in_dim = self.encoding.output_dim + (3 if include_xyz else 0)
+        dims = [in_dim] + [hidden_dim] * n_hidden_layers + [1 + feature_dim]
+        self.layers = nn.ModuleList([WNLinear(dims[i], dims[i + 1], weight_norm=weight_norm) for i in range(len(dims) - 1)])
+        self._init_weights(init, geo_init_scale)
+
+    @property
+    def backend(self) -> str:
+        return self.encoding.backend
+
+    def set_backend(self, backend: str):
+        self.encoding.set_backend(backend)
+        return self
+
+    @torch.no_grad()
+    def _init_weights(self, init: str, kappa: float):
+        if init == "default":
+            return
+        last = self.layers[-1]
+        H = self.hidden_dim
+        if init == "zero":
+            # sdf row: g = 0 -> effective weight 0, bias 0 => sdf == 0 exactly; features random
+            w = last.effective_weight().clone()
+            g = w.norm(dim=1)
+            g[0] = 0.0
+            last.set_weight(w, g)
+            last.bias[0] = 0.0
+            return
+        # sphere init
+        first = self.layers[0]
+        d = sphere_directions(H)  # [H,3] float64
+        w0 = torch.zeros(H, first.in_features, dtype=torch.float64)
+        w0[:, :3] = kappa * d  # xyz columns; hash columns zero
+        first.set_weight(w0.float())
+        first.bias.zero_()
+        for layer in self.layers[1:-1]:
+            layer.set_weight(torch.eye(H))
+            layer.bias.zero_()
+        a = float(self.xyz_scale) / (kappa * _mean_relu_sum(d))
+        w = last.effective_weight().clone()
+        w[0] = a
+        # appearance features: small random rows (std 1/sqrt(H)), zero bias
+        w[1:] = torch.randn(self.feature_dim, H) / math.sqrt(H)
+        last.set_weight(w)
+        last.bias.zero_()
+        last.bias[0] = -self.sphere_radius
+
+    def mlp_input(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.encoding(x)
+        if self.include_xyz:
+            p = (x - self.xyz_center.to(x.dtype)) / self.xyz_scale.to(x.dtype)
+            h = torch.cat([p.to(h.dtype), h], -1)
+        return h
+
+    def forward(self, x: torch.Tensor):
+        """x [..., 3] world points -> (sdf [...], geo_feat [..., feature_dim])."""
+        if x.shape[-1] != 3:
+            raise ValueError(f"x: expected [..., 3] points, got {list(x.shape)}")
+        h = self.mlp_input(x)
+        for layer in self.layers[:-1]:
+            h = Fnn.softplus(layer(h), beta=self.softplus_beta)
+        out = self.layers[-1](h)
+        return out[..., 0], out[..., 1:]
+
+
+def sample_grid_trilinear(grid: torch.Tensor, aabb: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """Trilinear sample of a node-aligned scalar grid.
+
+    ``grid[i, j, k]`` (float [Rx, Ry, Rz]) is the value at world point
+    ``lo + (i, j, k) * (hi - lo) / (R - 1)`` (i along x, j along y, k along z; aabb = [lo, hi] [2,3]).
+    x [..., 3] world points (docs/conventions.md), clamped to the box. Returns [...], differentiable
+    w.r.t. x (any order, zero outside the box) and w.r.t. ``grid``.
+    """
+    if grid.dim() != 3:
+        raise ValueError(f"grid: expected [Rx,Ry,Rz], got {list(grid.shape)}")
+    lead = x.shape[:-1]
+    xf = x.reshape(-1, 3)
+    R = torch.tensor(grid.shape, device=x.device, dtype=x.dtype)
+    lo, hi = aabb[0].to(x.dtype), aabb[1].to(x.dtype)
+    t = ((xf - lo) / (hi - lo)).clamp(0.0, 1.0) * (R - 1)
+    i0 = torch.floor(t).detach().clamp(max=R - 2).clamp(min=0)
+    f = t - i0
+    i0 = i0.long()
+    Ry, Rz = grid.shape[1], grid.shape[2]
+    flat = grid.reshape(-1).to(x.dtype)
+    out = 0.0
+    for c in range(8):
+        b = [(c >> d) & 1 for d in range(3)]
+        w = 1.0
+        for d in range(3):
+            w = w * (f[:, d] if b[d] else 1.0 - f[:, d])
+        idx = ((i0[:, 0] + b[0]) * Ry + (i0[:, 1] + b[1])) * Rz + (i0[:, 2] + b[2])
+        out = out + w * flat[idx]
+    return out.reshape(lead)
+
+
+class ResidualSDF(_SDFField):
+    """Large-scene SDF ``s(x) = s0(x) + lambda_res * s_res(x)`` (paper App., lambda_res = 0.1).
+
+    ``s0`` is a static node-aligned grid (buffer ``base_grid`` [R,R,R], default 64^3 zeros until
+    :meth:`set_base_grid`; layout as :func:`sample_grid_trilinear`) over ``aabb``/``bound``, sampled
+    trilinearly; ``s_res`` and the features come from an :class:`SDFNetwork` with ``init="zero"``
+    (randomly initialised hash grid, SDF output exactly 0 at start) sharing the same box.
+    ``forward(x) -> (sdf, geo_feat)``; :meth:`gradient` as :class:`SDFNetwork`.
+    """
+
+    def __init__(self, base_grid: torch.Tensor | None = None, bound: float = 0.6, aabb=None,
+                 lambda_res: float = 0.1, base_resolution_grid: int = 64, **sdf_kwargs):
+        super().__init__()
+        sdf_kwargs.setdefault("init", "zero")
+        self.residual = SDFNetwork(bound=bound, aabb=aabb, **sdf_kwargs)
+        self.lambda_res = float(lambda_res)
+        self.gradient_mode = self.residual.gradient_mode
+        self.fd_eps = self.residual.fd_eps
+        if base_grid is None:
+            base_grid = torch.zeros(base_resolution_grid, base_resolution_grid, base_resolution_grid)
+        self.register_buffer("base_grid", torch.empty(0))
+        self.set_base_grid(base_grid)
+
+    @property
+    def aabb(self) -> torch.Tensor:
+        return self.residual.encoding.aabb
+
+    @property
+    def feature_dim(self) -> int:
+        return self.residual.feature_dim
+
+    def set_backend(self, backend: str):
+        self.residual.set_backend(backend)
+        return self
+
+    @torch.no_grad()
+    def set_base_grid(self, grid: torch.Tensor):
+        """Replace s0 (float [Rx,Ry,Rz], each R >= 2, values at the box's grid nodes)."""
+        if grid.dim() != 3 or min(grid.shape) < 2:
+            raise ValueError(f"base grid: expected [Rx,Ry,Rz] with R >= 2, got {list(grid.shape)}")
+        self.base_grid = grid.detach().to(device=self.aabb.device, dtype=self.residual.encoding.table.dtype).clone()
+
+    def base(self, x: torch.Tensor) -> torch.Tensor:
+        return sample_grid_trilinear(self.base_grid, self.aabb, x)
+
+    def forward(self, x: torch.Tensor):
+        s_res, feat = self.residual(x)
+        return self.base(x).to(s_res.dtype) + self.lambda_res * s_res, feat
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        key = prefix + "base_grid"
+        if key in state_dict:  # allow a different grid resolution than the constructed one
+            self.base_grid = torch.empty_like(state_dict[key], device=self.base_grid.device)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+
+# ----------------------------------------------------------------------------------------------
+# colour network
+# ----------------------------------------------------------------------------------------------
+
+
+class ColorNetwork(nn.Module):
+    """Eq. 1: ``c = MLP_col(Phi_app(x), enc(d), SH(n))`` -> RGB in [0, 1].
+
+    Args:
+        feature_dim: size of the appearance feature (``SDFNetwork.feature_dim``).
+        hidden_dim, n_hidden_layers: MLP size (paper 64 x 2), ReLU.
+        view_encoding: ``"sh"`` (real SH with ``view_degree`` bands, 16 coefficients by default) or
+            ``"raw"`` (the 3 direction components).
+        normal_degree: SH bands for the normal (paper: 4 -> 16 coefficients).
+        weight_norm: weight normalisation (off by default).
+
+    ``forward(feat [P, Fg], view_dir [P, 3], normal [P, 3]) -> rgb [P, 3]``; ``view_dir`` is the ray
+    direction (camera -> point, world space, docs/conventions.md) and ``normal`` the outward normal
+    or SDF gradient; both are normalised here. Leading dims ``[...]`` are allowed.
+    """
+
+    def __init__(self, feature_dim: int = 15, hidden_dim: int = 64, n_hidden_layers: int = 2,
+                 view_encoding: str = "sh", view_degree: int = 4, normal_degree: int = 4, weight_norm: bool = False):
+        super().__init__()
+        if view_encoding not in ("sh", "raw"):
+            raise ValueError(f"view_encoding must be 'sh' or 'raw', got {view_encoding!r}")
+        self.feature_dim = int(feature_dim)
+        self.view_encoding = view_encoding
+        self.view_degree = int(view_degree)
+        self.normal_degree = int(normal_degree)
+        vdim = view_degree ** 2 if view_encoding == "sh" else 3
+        in_dim = feature_dim + vdim + normal_degree ** 2
+        dims = [in_dim] + [hidden_dim] * n_hidden_layers + [3]
+        self.layers = nn.ModuleList([WNLinear(dims[i], dims[i + 1], weight_norm=weight_norm) for i in range(len(dims) - 1)])
+
+    def forward(self, feat: torch.Tensor, view_dir: torch.Tensor, normal: torch.Tensor) -> torch.Tensor:
+        if feat.shape[-1] != self.feature_dim:
+            raise ValueError(f"feat: expected [..., {self.feature_dim}], got {list(feat.shape)}")
+        if view_dir.shape[-1] != 3 or normal.shape[-1] != 3:
+            raise ValueError(f"view_dir/normal: expected [..., 3], got {list(view_dir.shape)} / {list(normal.shape)}")
+        if self.view_encoding == "sh":
+            v = sh_encode(view_dir, self.view_degree)
+        else:
+            v = view_dir / view_dir.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        n = sh_encode(normal, self.normal_degree)
+        dt = self.layers[0].bias.dtype
+        h = torch.cat([feat.to(dt), v.to(dt), n.to(dt)], -1)
+        for layer in self.layers[:-1]:
+            h = torch.relu(layer(h))
+        return torch.sigmoid(self.layers[-1](h))
+
+
+# ----------------------------------------------------------------------------------------------
+# learnable scalars
+# ----------------------------------------------------------------------------------------------
+
+
+class LearnableScalar(nn.Module):
+    """A positive scalar ``value = exp(log_scale * raw)`` with one parameter ``raw`` (own module so
+    the trainer can put it in its own optimiser group / learning rate).
+
+    ``forward()`` returns the 0-dim value tensor; ``init_value`` is the value at initialisation."""
+
+    param_name = "raw"
+
+    def __init__(self, init_value: float, log_scale: float = 1.0):
+        super().__init__()
+        if init_value <= 0:
+            raise ValueError(f"init_value must be > 0, got {init_value}")
+        self.log_scale = float(log_scale)
+        self.register_parameter(self.param_name, nn.Parameter(torch.tensor(math.log(init_value) / self.log_scale)))
+
+    @property
+    def raw_param(self) -> nn.Parameter:
+        return getattr(self, self.param_name)
+
+    def forward(self) -> torch.Tensor:
+        return torch.exp(self.raw_param * self.log_scale)
+
+    @property
+    def value(self) -> float:
+        return float(self.forward().detach())
+
+    def extra_repr(self) -> str:
+        return f"{self.param_name}={float(self.raw_param.detach()):.6g}, value={self.value:.6g}"
+
+
+class NeuSVariance(LearnableScalar):
+    """NeuS ``SingleVarianceNetwork``: parameter ``variance`` (init 0.3), inverse standard deviation
+    ``s = exp(10 * variance)`` (init exp(3) ~ 20.1) used in the logistic CDF ``Phi_s(sdf)``.
+    ``forward()`` returns s (0-dim); ``inv_s(n)`` returns it broadcast to [n, 1] as NeuS does."""
+
+    param_name = "variance"
+
+    def __init__(self, init_variance: float = 0.3):
+        super().__init__(math.exp(10.0 * init_variance), log_scale=10.0)
+
+    def inv_s(self, n: int | None = None) -> torch.Tensor:
+        s = self.forward()
+        return s if n is None else s.expand(n, 1)
+
+
+class OffsetSigma(LearnableScalar):
+    """Steepness ``sigma`` of the depth-offset opacity ``Psi(t) = 1 / (1 + exp(sigma f(t)))`` (paper
+    Sec. 3.4, 1/length units), parameterised as ``sigma = exp(log_sigma)`` so it stays positive and
+    Adam steps are relative. Default init sigma = 100: the outermost of 5 offset samples
+    (alpha ~ 0.1) then lies ``log(9) / sigma ~ 0.022`` world units from the surface along a head-on
+    ray, about one and a half spacings of the initial 250k-point tet grid in the radius-0.6 ROI."""
+
+    param_name = "log_sigma"
+
+    def __init__(self, init_sigma: float = 100.0):
+        super().__init__(init_sigma, log_scale=1.0)
