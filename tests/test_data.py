@@ -395,3 +395,61 @@ def test_unknown_format_and_colmap_without_pycolmap(tmp_path):
     empty.mkdir()
     with pytest.raises(MissingFileError, match="cameras.bin"):
         load_scene(DataConfig(format="colmap", path=str(empty)))
+
+
+def test_colmap_loader_with_stub_pycolmap(tmp_path, monkeypatch):
+    """The COLMAP loader against a stand-in pycolmap module (the real one is an optional extra)."""
+    import sys
+    import types
+
+    W, H = 20, 16
+    root = tmp_path / "c"
+    (root / "images").mkdir(parents=True)
+    (root / "sparse" / "0").mkdir(parents=True)
+    (root / "sparse" / "0" / "cameras.bin").write_bytes(b"")
+    img = np.full((H, W, 3), 0.4, np.float32)
+    poses = {}
+    for i in range(5):
+        a = 2 * math.pi * i / 5
+        c2w = look_at((3 * math.cos(a), 3 * math.sin(a), 0.5), (0.2, 0.1, 0.0), up=(0, 0, 1), dtype=torch.float64)
+        poses[f"im{i}.png"] = np.linalg.inv(c2w.numpy())[:3]
+        write_image(str(root / "images" / f"im{i}.png"), img)
+
+    class Rigid:
+        def __init__(self, m):
+            self.m = m
+
+        def matrix(self):
+            return self.m
+
+    class Image:
+        def __init__(self, name, m):
+            self.name, self.camera_id, self._m = name, 1, m
+
+        def cam_from_world(self):  # pycolmap >= 3.12 style (a method)
+            return Rigid(self._m)
+
+    class Camera:
+        model = types.SimpleNamespace(name="SIMPLE_RADIAL")
+        width, height = W, H
+        params = [25.0, W / 2, H / 2, 0.0]
+
+    class Reconstruction:
+        def __init__(self, path):
+            assert path.endswith(os.path.join("sparse", "0"))
+            self.cameras = {1: Camera()}
+            self.images = {k + 1: Image(n, m) for k, (n, m) in enumerate(sorted(poses.items(), reverse=True))}
+
+    monkeypatch.setitem(sys.modules, "pycolmap", types.SimpleNamespace(Reconstruction=Reconstruction))
+    s = load_scene(DataConfig(format="colmap", path=str(root), test_every=5))
+    assert len(s.train) == 4 and s.test.names == ["im0"] and s.train.names == ["im1", "im2", "im3", "im4"]
+    assert s.train.masks is None and s.train.images.shape == (4, H, W, 3)
+    assert torch.allclose(s.train.cameras.K[0], torch.tensor([[25.0, 0, 10], [0, 25.0, 8], [0, 0, 1]]))
+    # optical axes meet at the look-at target -> origin; nearest camera at 1
+    c = torch.cat([s.train.cameras.c2w, s.test.cameras.c2w]).double()
+    assert abs(float(c[:, :3, 3].norm(dim=-1).min()) - 1) < 1e-5
+    assert torch.allclose(s.to_original(torch.zeros(1, 3)), torch.tensor([[0.2, 0.1, 0.0]], dtype=torch.float64),
+                          atol=1e-6)
+    Camera.params = [25.0, W / 2, H / 2, 0.1]  # real distortion: refused
+    with pytest.raises(DatasetError, match="distorted camera model SIMPLE_RADIAL"):
+        load_scene(DataConfig(format="colmap", path=str(root)))
