@@ -53,10 +53,15 @@ def _kernels(F: int):
     @wp.func
     def grid_index(cx: int, cy: int, cz: int, res: int, size: int, dense: int):
         # tcnn grid_index: dense row-major index when res^3 <= size, else the XOR hash; then % size.
+        # Dense: the index only exceeds size at the +0.5 wrap-around, so the division is rare.
+        # Hashed levels have size = T, a power of two: % T == & (T - 1).
         if dense != 0:
-            return (cx + cy * res + cz * res * res) % size
+            i = cx + cy * res + cz * res * res
+            if i >= size:
+                i = i % size
+            return i
         h = wp.uint32(cx) ^ (wp.uint32(cy) * _PRIME1) ^ (wp.uint32(cz) * _PRIME2)
-        return wp.int32(h % wp.uint32(size))
+        return wp.int32(h & wp.uint32(size - 1))
 
     @wp.kernel(module=mod)
     def fwd(

@@ -98,6 +98,7 @@ def grid_levels(n_levels: int = 16, log2_hashmap_size: int = 19, base_resolution
         dense_params = res ** 3
         size = min(((dense_params + 7) // 8) * 8, T)
         levels.append(GridLevel(l, float(scale), res, size, offset, dense_params <= size))
+        assert levels[-1].dense or size == T  # hashed levels: size is the power of two T (kernels use & (T-1))
         offset += size
     if offset >= 2 ** 31:
         raise ValueError("hash grid too large: more than 2^31 table rows")
@@ -206,13 +207,14 @@ class _HashGridTorchFn(torch.autograd.Function):
         w = _trilinear_weights(frac)
         vals = table.index_select(0, idx.view(-1)).view(P, L, 8, F)
         out = torch.matmul(w.unsqueeze(-2), vals).view(P, L * F)
-        ctx.save_for_backward(u, table, idx, frac)
+        # keep the gathered corner values for d/du (saves a second random gather; P*L*8*F floats)
+        ctx.save_for_backward(u, table, idx, frac, vals if ctx.needs_input_grad[0] else None)
         ctx.lv = lv
         return out
 
     @staticmethod
     def backward(ctx, grad_out):
-        u, table, idx, frac = ctx.saved_tensors
+        u, table, idx, frac, vals = ctx.saved_tensors
         lv = ctx.lv
         need_u, need_table = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         if torch.is_grad_enabled():
@@ -230,11 +232,10 @@ class _HashGridTorchFn(torch.autograd.Function):
         grad_u = grad_table = None
         if need_table:
             src = w.unsqueeze(-1) * go  # [P,L,8,F]
-            grad_table = torch.zeros_like(table)
-            flat_idx = (idx.view(-1, 1).long() * F + torch.arange(F, device=idx.device)).view(-1)
-            grad_table.view(-1).index_add_(0, flat_idx, src.view(-1))
+            grad_table = _scatter_add_rows(table, idx.view(-1), src.view(-1, F))
         if need_u:
-            vals = table.index_select(0, idx.view(-1)).view(P, L, 8, F)
+            if vals is None:
+                vals = table.index_select(0, idx.view(-1)).view(P, L, 8, F)
             gv = torch.matmul(vals, go.transpose(-1, -2)).view(P, L, 2, 2, 2)  # [bz, by, bx]
             wx, wy, wz = _axis_weights(frac)
             dfx = ((gv[..., 1] - gv[..., 0]) * (wz[..., :, None] * wy[..., None, :])).sum((-1, -2))
@@ -243,6 +244,26 @@ class _HashGridTorchFn(torch.autograd.Function):
             dfrac = torch.stack((dfx, dfy, dfz), -1)  # [P,L,3]
             grad_u = (dfrac * lv.scale.to(dfrac.dtype).view(1, L, 1)).sum(1).to(u.dtype)
         return grad_u, grad_table, None
+
+
+_COMPLEX = {torch.float32: torch.complex64, torch.float64: torch.complex128}
+
+
+def _scatter_add_rows(table: torch.Tensor, idx: torch.Tensor, src: torch.Tensor) -> torch.Tensor:
+    """zeros_like(table) with ``src[i]`` added to row ``idx[i]`` (table [N,F], src [M,F]).
+
+    On CPU, rows of F = 1 / 2 are accumulated as 1-D real / complex elements (``index_add_`` on
+    rows of a 2-D tensor is several times slower there); CUDA uses row ``index_add_`` (atomics)."""
+    out = torch.zeros_like(table)
+    F = table.shape[1]
+    if table.device.type == "cpu" and F == 1:
+        out.view(-1).index_add_(0, idx, src.reshape(-1))
+    elif table.device.type == "cpu" and F == 2 and table.dtype in _COMPLEX:
+        cdt = _COMPLEX[table.dtype]
+        out.view(cdt).view(-1).index_add_(0, idx, src.contiguous().view(cdt).view(-1))
+    else:
+        out.index_add_(0, idx.long() if idx.device.type == "cuda" else idx, src)
+    return out
 
 
 def encode_reference(u: torch.Tensor, table: torch.Tensor, levels: list[GridLevel]) -> torch.Tensor:
