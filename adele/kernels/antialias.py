@@ -75,36 +75,34 @@ def _topo_fill(
     V: int,
     offsets: wp.array(dtype=wp.int32),
     cursor: wp.array(dtype=wp.int32),
-    inc: wp.array(dtype=wp.int32),
+    inc: wp.array(dtype=wp.vec4i),
 ):
+    # incidence entry of corner j of triangle t: (t, j, next vertex, previous vertex)
     t = wp.tid()
     v = tri[t]
     if _tri_ok(v, V):
-        for k in range(3):
-            s = wp.atomic_add(cursor, v[k], 1)
-            inc[offsets[v[k]] + s] = t
+        s0 = wp.atomic_add(cursor, v[0], 1)
+        inc[offsets[v[0]] + s0] = wp.vec4i(t, 0, v[1], v[2])
+        s1 = wp.atomic_add(cursor, v[1], 1)
+        inc[offsets[v[1]] + s1] = wp.vec4i(t, 1, v[2], v[0])
+        s2 = wp.atomic_add(cursor, v[2], 1)
+        inc[offsets[v[2]] + s2] = wp.vec4i(t, 2, v[0], v[1])
 
 
 @wp.func
-def _find_opp(
-    tri: wp.array(dtype=wp.vec3i),
-    offsets: wp.array(dtype=wp.int32),
-    count: wp.array(dtype=wp.int32),
-    inc: wp.array(dtype=wp.int32),
-    t: int,
-    a: int,
-    b: int,
-) -> int:
+def _partner(inc: wp.array(dtype=wp.vec4i), start: int, end: int, t: int, x: int) -> int:
+    # third vertex of the unique other triangle around this vertex that also contains x, else -1
     n = int(0)
     o = int(-1)
-    start = offsets[a]
-    for i in range(start, start + count[a]):
-        t2 = inc[i]
-        if t2 != t:
-            w = tri[t2]
-            if w[0] == b or w[1] == b or w[2] == b:
+    for i in range(start, end):
+        e = inc[i]
+        if e[0] != t:
+            if e[2] == x:
                 n += 1
-                o = w[0] + w[1] + w[2] - a - b
+                o = e[3]
+            elif e[3] == x:
+                n += 1
+                o = e[2]
     if n != 1:
         o = -1
     return o
@@ -112,23 +110,26 @@ def _find_opp(
 
 @wp.kernel
 def _topo_lookup(
-    tri: wp.array(dtype=wp.vec3i),
-    V: int,
     offsets: wp.array(dtype=wp.int32),
     count: wp.array(dtype=wp.int32),
-    inc: wp.array(dtype=wp.int32),
-    opp: wp.array(dtype=wp.vec3i),
+    inc: wp.array(dtype=wp.vec4i),
+    opp: wp.array2d(dtype=wp.int32),
 ):
-    t = wp.tid()
-    v = tri[t]
-    r = wp.vec3i(-1, -1, -1)
-    if _tri_ok(v, V):
-        r = wp.vec3i(
-            _find_opp(tri, offsets, count, inc, t, v[1], v[2]),
-            _find_opp(tri, offsets, count, inc, t, v[2], v[0]),
-            _find_opp(tri, offsets, count, inc, t, v[0], v[1]),
-        )
-    opp[t] = r
+    # one thread per vertex a: every triangle edge (a, x) with a < x is resolved here, scanning only a's own
+    # (contiguous) incidence list; each (triangle, edge) slot is written exactly once
+    a = wp.tid()
+    start = offsets[a]
+    end = start + count[a]
+    for i in range(start, end):
+        e = inc[i]
+        t = e[0]
+        j = e[1]
+        if a < e[2]:
+            # edge a -> next is opposite corner j + 2
+            opp[t, (j + 2) % 3] = _partner(inc, start, end, t, e[2])
+        if a < e[3]:
+            # edge prev -> a is opposite corner j + 1
+            opp[t, (j + 1) % 3] = _partner(inc, start, end, t, e[3])
 
 
 @wp.kernel
@@ -671,13 +672,14 @@ def antialias_construct_topology_hash(tri: torch.Tensor) -> TopologyHash:
         wp.launch(_topo_count, dim=T, inputs=[tri_w, V, to_wp(count)], device=dev)
         offsets = (torch.cumsum(count, 0, dtype=torch.int32) - count).contiguous()
         cursor = torch.zeros_like(count)
-        inc = torch.empty(3 * T, dtype=torch.int32, device=tri.device)
-        wp.launch(_topo_fill, dim=T, inputs=[tri_w, V, to_wp(offsets), to_wp(cursor), to_wp(inc)], device=dev)
+        inc = torch.empty((3 * T, 4), dtype=torch.int32, device=tri.device)
+        inc_w = to_wp(inc, dtype=wp.vec4i)
+        wp.launch(_topo_fill, dim=T, inputs=[tri_w, V, to_wp(offsets), to_wp(cursor), inc_w], device=dev)
         wp.launch(
             _topo_lookup,
-            dim=T,
-            inputs=[tri_w, V, to_wp(offsets), to_wp(count), to_wp(inc)],
-            outputs=[to_wp(opp, dtype=wp.vec3i)],
+            dim=V,
+            inputs=[to_wp(offsets), to_wp(count), inc_w],
+            outputs=[to_wp(opp)],
             device=dev,
         )
     return TopologyHash(opp)

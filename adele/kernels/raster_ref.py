@@ -87,14 +87,16 @@ def rasterize_ref(pos, tri, resolution, ranges=None, tie_px=1.0 / 256, tie_z=1e-
             nb = torch.where(posw, dmin < tie_px, bmin.abs() < 1e-9) & (det != 0)
             near |= nb.any(-1)
             zc = torch.where(inside, zw, torch.full_like(zw, float("inf")))
-            for k in range(zc.shape[1]):  # increasing id: strict < keeps the lower id on exact ties
-                zk = zc[:, k]
-                better = zk < best_z
-                second_z = torch.where(better, best_z, torch.minimum(second_z, zk))
-                best_z = torch.where(better, zk, best_z)
-                best = torch.where(better, cid[k].expand_as(best), best)
-                uv = torch.stack([a0[:, k] / s[:, k], a1[:, k] / s[:, k]], -1)
-                best_uv = torch.where(better[:, None], uv, best_uv)
+            # nearest in this chunk (torch.min returns the first, i.e. lowest id, of equal minima)
+            zk, k = zc.min(1)
+            z2 = zc.topk(2, dim=1, largest=False).values[:, 1] if zc.shape[1] > 1 else torch.full_like(zk, float("inf"))
+            better = zk < best_z  # earlier chunks (lower ids) win exact ties
+            second_z = torch.where(better, torch.minimum(best_z, z2), torch.minimum(second_z, zk))
+            best_z = torch.where(better, zk, best_z)
+            best = torch.where(better, cid[k], best)
+            ar = torch.arange(len(k))
+            uv = torch.stack([a0[ar, k] / s[ar, k], a1[ar, k] / s[ar, k]], -1)
+            best_uv = torch.where(better[:, None], uv, best_uv)
         hit = best >= 0
         u = best_uv[:, 0].clamp(0, 1)
         v = best_uv[:, 1].clamp(0, 1)

@@ -68,6 +68,7 @@ MAX_TRIANGLES = 2**24 - 2  # ids are stored as float32 (tri_id + 1 must be exact
 BIG_TRIANGLE_PIXELS = {"cpu": None, "cuda": 1024}
 _BIG_GROUPS = 1024  # thread groups of the big-triangle kernel (grid-stride over the queue)
 _BIG_THREADS = 128  # threads per big triangle
+_FORCE_HOMOGENEOUS = False  # testing hook: send every triangle through the homogeneous (float64) path
 
 
 class RasterizeContext:
@@ -97,7 +98,8 @@ class _Setup:
     ea: wp.vec3l
     eb: wp.vec3l
     ec: wp.vec3l
-    # fixed point: depth plane z/w = zpl[0] x_ndc + zpl[1] y_ndc + zpl[2] from the unsnapped float64 vertices
+    # fixed point: depth plane z/w = zpl[0] x + zpl[1] y + zpl[2] over pixel indices (x, y), from the unsnapped
+    # float64 vertices
     zpl: wp.vec3d
     # homogeneous: oriented edge functions h_k . (x_ndc, y_ndc, 1), covered iff all > 0 or == 0 with tie_k
     h0: wp.vec3d
@@ -210,31 +212,35 @@ def _tie(h: wp.vec3d) -> int:
 @wp.func
 def _depth_plane(p0: wp.vec4, p1: wp.vec4, p2: wp.vec4) -> wp.vec3d:
     # plane z/w = a x + b y + c through the projected vertices (float64, unsnapped)
-    w0 = wp.float64(p0[3])
-    w1 = wp.float64(p1[3])
-    w2 = wp.float64(p2[3])
-    X0 = wp.float64(p0[0]) / w0
-    Y0 = wp.float64(p0[1]) / w0
-    Z0 = wp.float64(p0[2]) / w0
-    dX1 = wp.float64(p1[0]) / w1 - X0
-    dY1 = wp.float64(p1[1]) / w1 - Y0
-    dZ1 = wp.float64(p1[2]) / w1 - Z0
-    dX2 = wp.float64(p2[0]) / w2 - X0
-    dY2 = wp.float64(p2[1]) / w2 - Y0
-    dZ2 = wp.float64(p2[2]) / w2 - Z0
+    one = wp.float64(1.0)
+    i0 = one / wp.float64(p0[3])
+    i1 = one / wp.float64(p1[3])
+    i2 = one / wp.float64(p2[3])
+    X0 = wp.float64(p0[0]) * i0
+    Y0 = wp.float64(p0[1]) * i0
+    Z0 = wp.float64(p0[2]) * i0
+    dX1 = wp.float64(p1[0]) * i1 - X0
+    dY1 = wp.float64(p1[1]) * i1 - Y0
+    dZ1 = wp.float64(p1[2]) * i1 - Z0
+    dX2 = wp.float64(p2[0]) * i2 - X0
+    dY2 = wp.float64(p2[1]) * i2 - Y0
+    dZ2 = wp.float64(p2[2]) * i2 - Z0
     den = dX1 * dY2 - dX2 * dY1
     a = wp.float64(0.0)
     b = wp.float64(0.0)
     c = (Z0 + (Z0 + dZ1) + (Z0 + dZ2)) / wp.float64(3.0)
     if den != wp.float64(0.0):
-        a = (dZ1 * dY2 - dZ2 * dY1) / den
-        b = (dX1 * dZ2 - dX2 * dZ1) / den
+        iden = one / den
+        a = (dZ1 * dY2 - dZ2 * dY1) * iden
+        b = (dX1 * dZ2 - dX2 * dZ1) * iden
         c = Z0 - a * X0 - b * Y0
     return wp.vec3d(a, b, c)
 
 
 @wp.func
-def _setup(p0: wp.vec4, p1: wp.vec4, p2: wp.vec4, i0: int, i1: int, i2: int, W: int, H: int) -> _Setup:
+def _setup(
+    p0: wp.vec4, p1: wp.vec4, p2: wp.vec4, i0: int, i1: int, i2: int, W: int, H: int, force_h: int
+) -> _Setup:
     s = _Setup()
     s.kind = 0
     if _frustum_reject(p0, p1, p2):
@@ -248,13 +254,16 @@ def _setup(p0: wp.vec4, p1: wp.vec4, p2: wp.vec4, i0: int, i1: int, i2: int, W: 
     ny0 = float(0.0)
     ny1 = float(0.0)
     ny2 = float(0.0)
-    if p0[3] > 0.0 and p1[3] > 0.0 and p2[3] > 0.0:
-        nx0 = p0[0] / p0[3]
-        nx1 = p1[0] / p1[3]
-        nx2 = p2[0] / p2[3]
-        ny0 = p0[1] / p0[3]
-        ny1 = p1[1] / p1[3]
-        ny2 = p2[1] / p2[3]
+    if p0[3] > 0.0 and p1[3] > 0.0 and p2[3] > 0.0 and force_h == 0:
+        iw0 = 1.0 / p0[3]
+        iw1 = 1.0 / p1[3]
+        iw2 = 1.0 / p2[3]
+        nx0 = p0[0] * iw0
+        nx1 = p1[0] * iw1
+        nx2 = p2[0] * iw2
+        ny0 = p0[1] * iw0
+        ny1 = p1[1] * iw1
+        ny2 = p2[1] * iw2
         fixed = (
             _in_guard(nx0, hw)
             and _in_guard(nx1, hw)
@@ -308,7 +317,15 @@ def _setup(p0: wp.vec4, p1: wp.vec4, p2: wp.vec4, i0: int, i1: int, i2: int, W: 
         s.ea = wp.vec3l(A0, A1, A2)
         s.eb = wp.vec3l(B0, B1, B2)
         s.ec = wp.vec3l(C0 - k0, C1 - k1, C2 - k2)
-        s.zpl = _depth_plane(p0, p1, p2)
+        zn = _depth_plane(p0, p1, p2)
+        # NDC x = (2 x_pix + 1) / W - 1 -> plane over pixel indices
+        iw = wp.float64(1.0) / wp.float64(W)
+        ih = wp.float64(1.0) / wp.float64(H)
+        s.zpl = wp.vec3d(
+            zn[0] * wp.float64(2.0) * iw,
+            zn[1] * wp.float64(2.0) * ih,
+            zn[2] + zn[0] * (iw - wp.float64(1.0)) + zn[1] * (ih - wp.float64(1.0)),
+        )
         xmin = wp.min(X0, wp.min(X1, X2))
         xmax = wp.max(X0, wp.max(X1, X2))
         ymin = wp.min(Y0, wp.min(Y1, Y2))
@@ -384,8 +401,8 @@ def _setup(p0: wp.vec4, p1: wp.vec4, p2: wp.vec4, i0: int, i1: int, i2: int, W: 
 
 @wp.func
 def _key(z: wp.float64, ti: int) -> wp.uint64:
-    # monotone map of z/w in [-1, 1] onto uint32, packed above the triangle id
-    q = wp.uint64((z + wp.float64(1.0)) * wp.float64(2147483647.5))
+    # monotone map of z/w in [-1, 1] onto [0, 2**32), packed above the triangle id
+    q = wp.uint64(wp.int64((z + wp.float64(1.0)) * wp.float64(2147483647.5)))
     return (q << wp.uint64(32)) | wp.uint64(ti)
 
 
@@ -413,10 +430,10 @@ def _homog_pixel(s: _Setup, x: int, y: int, W: int, H: int, zbuf: wp.array(dtype
 
 
 @wp.func
-def _fixed_depth(s: _Setup, x: int, y: int, W: int, H: int) -> wp.float64:
-    px = wp.float64(2 * x + 1) / wp.float64(W) - wp.float64(1.0)
-    py = wp.float64(2 * y + 1) / wp.float64(H) - wp.float64(1.0)
-    return s.zpl[0] * px + s.zpl[1] * py + s.zpl[2]
+def _fixed_depth(s: _Setup, x: int, y: int) -> wp.float64:
+    # same operation order as the row loop of _raster_tris (identical results on both paths)
+    zr = s.zpl[1] * wp.float64(y) + s.zpl[2]
+    return zr + s.zpl[0] * wp.float64(x)
 
 
 @wp.func
@@ -427,7 +444,7 @@ def _fixed_pixel(s: _Setup, x: int, y: int, W: int, H: int, zbuf: wp.array(dtype
     e1 = s.ea[1] * X + s.eb[1] * Y + s.ec[1]
     e2 = s.ea[2] * X + s.eb[2] * Y + s.ec[2]
     if (e0 | e1 | e2) >= wp.int64(0):
-        z = _fixed_depth(s, x, y, W, H)
+        z = _fixed_depth(s, x, y)
         if _depth_ok(z):
             wp.atomic_min(zbuf, pix, _key(z, ti))
 
@@ -462,6 +479,7 @@ def _raster_tris(
     big_pixels: int,
     big_list: wp.array(dtype=wp.vec2i),
     big_count: wp.array(dtype=wp.int32),
+    force_h: int,
 ):
     b, t = wp.tid()
     if t >= tri_count[b]:
@@ -470,7 +488,7 @@ def _raster_tris(
     ok, tv, p0, p1, p2 = _fetch(pos, tri, ti, b * vstride, V)
     if not ok:
         return
-    s = _setup(p0, p1, p2, tv[0], tv[1], tv[2], W, H)
+    s = _setup(p0, p1, p2, tv[0], tv[1], tv[2], W, H, force_h)
     if s.kind == 0:
         return
     if big_pixels > 0:
@@ -482,24 +500,34 @@ def _raster_tris(
     base = b * H * W
     if s.kind == 1:
         sub = wp.int64(256)
-        X = wp.int64(s.bx0) * sub + wp.int64(128)
         sx0 = s.ea[0] * sub
         sx1 = s.ea[1] * sub
         sx2 = s.ea[2] * sub
+        X = wp.int64(s.bx0) * sub + wp.int64(128)
+        r0 = s.ea[0] * X + s.ec[0]
+        r1 = s.ea[1] * X + s.ec[1]
+        r2 = s.ea[2] * X + s.ec[2]
         for y in range(s.by0, s.by1 + 1):
             Y = wp.int64(y) * sub + wp.int64(128)
-            e0 = s.ea[0] * X + s.eb[0] * Y + s.ec[0]
-            e1 = s.ea[1] * X + s.eb[1] * Y + s.ec[1]
-            e2 = s.ea[2] * X + s.eb[2] * Y + s.ec[2]
+            e0 = r0 + s.eb[0] * Y
+            e1 = r1 + s.eb[1] * Y
+            e2 = r2 + s.eb[2] * Y
+            zr = s.zpl[1] * wp.float64(y) + s.zpl[2]
             row = base + y * W
-            for x in range(s.bx0, s.bx1 + 1):
+            seen = bool(False)
+            x = s.bx0
+            while x <= s.bx1:
                 if (e0 | e1 | e2) >= wp.int64(0):
-                    z = _fixed_depth(s, x, y, W, H)
+                    seen = True
+                    z = zr + s.zpl[0] * wp.float64(x)
                     if _depth_ok(z):
                         wp.atomic_min(zbuf, row + x, _key(z, ti))
+                elif seen:
+                    break  # rows of a convex region are contiguous
                 e0 = e0 + sx0
                 e1 = e1 + sx1
                 e2 = e2 + sx2
+                x += 1
     else:
         for y in range(s.by0, s.by1 + 1):
             for x in range(s.bx0, s.bx1 + 1):
@@ -519,6 +547,7 @@ def _raster_big(
     big_count: wp.array(dtype=wp.int32),
     groups: int,
     threads: int,
+    force_h: int,
 ):
     tid = wp.tid()
     g = tid // threads
@@ -531,7 +560,7 @@ def _raster_big(
         ok, tv, p0, p1, p2 = _fetch(pos, tri, ti, b * vstride, V)
         if not ok:
             continue
-        s = _setup(p0, p1, p2, tv[0], tv[1], tv[2], W, H)
+        s = _setup(p0, p1, p2, tv[0], tv[1], tv[2], W, H, force_h)
         if s.kind == 0:
             continue
         bw = s.bx1 - s.bx0 + 1
@@ -813,17 +842,18 @@ def _rasterize_fwd(pos, tri, H, W, B, V, T, start, count, vstride, tmax):
         cap = min(B * tmax, 1 << 20) if big_pixels > 0 else 1
         big_list = wp.empty(cap, dtype=wp.vec2i, device=wdev)
         big_count = wp.zeros(1, dtype=wp.int32, device=wdev)
+        force_h = int(_FORCE_HOMOGENEOUS)
         wp.launch(
             _raster_tris,
             dim=(B, tmax),
-            inputs=[pos_w, tri_w, start_w, count_w, vstride, V, H, W, zbuf, big_pixels, big_list, big_count],
+            inputs=[pos_w, tri_w, start_w, count_w, vstride, V, H, W, zbuf, big_pixels, big_list, big_count, force_h],
             device=wdev,
         )
         if big_pixels > 0:
             wp.launch(
                 _raster_big,
                 dim=_BIG_GROUPS * _BIG_THREADS,
-                inputs=[pos_w, tri_w, vstride, V, H, W, zbuf, big_list, big_count, _BIG_GROUPS, _BIG_THREADS],
+                inputs=[pos_w, tri_w, vstride, V, H, W, zbuf, big_list, big_count, _BIG_GROUPS, _BIG_THREADS, force_h],
                 device=wdev,
             )
         wp.launch(
