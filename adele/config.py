@@ -142,6 +142,11 @@ class TrainConfig:
     preview_every: int = 500
     log_every: int = 50
     eval_every: int = 0  # 0: only at the end
+    # appended by the trainer (issue 8): learning-rate schedule as instant-nsr-pl, which the paper builds on
+    lr_warmup: int = 0  # linear warm-up of every lr from lr_warmup_start x over this many iterations (0 = off)
+    lr_warmup_start: float = 0.01
+    lr_final_factor: float = 1.0  # exponential decay to this multiple of the lr at the last iteration (1 = off)
+    keep_checkpoints: int = 3  # checkpoints kept in <run>/checkpoints (oldest deleted)
 
 
 @dataclass

@@ -46,6 +46,20 @@ class Schedule:
     def mesh_active(self, it: int) -> bool:
         return self.weights(it)[0] > 0
 
+    # ----------------------------------------------------------------------------- learning rate
+    def lr_factor(self, it: int) -> float:
+        """Multiplier of every base learning rate at iteration ``it``: linear warm-up from
+        ``train.lr_warmup_start`` to 1 over ``train.lr_warmup`` iterations, then exponential decay
+        reaching ``train.lr_final_factor`` at the last iteration (instant-nsr-pl's schedule)."""
+        t = self.cfg.train
+        w = int(t.lr_warmup)
+        if w > 0 and it < w:
+            return float(t.lr_warmup_start + (1.0 - t.lr_warmup_start) * it / w)
+        if t.lr_final_factor != 1.0 and t.iterations > w:
+            a = min(max((it - w) / float(t.iterations - w), 0.0), 1.0)
+            return float(t.lr_final_factor ** a)
+        return 1.0
+
     # ----------------------------------------------------------------------------- offset samples
     def offset_samples(self, rng: np.random.Generator) -> int:
         """N ~ U{min..max} per batch (paper: 1..3); 1 when offset sampling is ablated."""

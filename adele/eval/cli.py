@@ -1,0 +1,203 @@
+"""``adele-eval``: evaluate a trained run (or any mesh) -- images, geometry, DTU protocol, mesh quality.
+
+    adele-eval RUN_DIR [--iteration N | --checkpoint PATH] [--mesh MESH.ply [--mesh-world]]
+               [--gt GT.ply|GT.npy [--gt-world]] [--dtu-gt-dir DIR [--scan N]]
+               [--visibility-filter] [--cull-unseen] [--no-images] [--device cpu] [--out eval.json]
+
+Reported (JSON, also printed):
+
+- ``psnr`` / ``ssim``: test views, native rendering (neural-shaded mesh, the trainer's mesh branch
+  with the surface sample); ``psnr_albedo`` / ``ssim_albedo``: the extracted mesh drawn with its
+  diffuse vertex albedo only (baked from the colour network, or the vertex colours of ``--mesh``).
+  SSIM is mip-NeRF's (Gaussian 11 taps, sigma 1.5).
+- ``chamfer`` (mean of ``accuracy`` and ``completeness``), ``f_score`` at ``eval.fscore_threshold``
+  against ``--gt`` (a mesh -- sampled by area -- or a point cloud) or the scene's GT surface points
+  (synthetic scene), in normalised units unless the GT is given in world units (``--gt-world``: the mesh
+  is then mapped to the dataset's coordinates first).
+- ``dtu``: the official DTU protocol (:mod:`adele.eval.dtu`) in DTU world millimetres, when
+  ``--dtu-gt-dir`` points at the DTU ground truth (ObsMask/, Points/stl/); ``--scan`` defaults to the
+  number in the data path (``scan24`` -> 24).
+- ``--visibility-filter`` (App. C: triangles seen in <= 1 training view rendered at 2x resolution are
+  unobserved, vertices with only unobserved triangles are removed) and ``--cull-unseen`` (ORB-style:
+  triangles seen in no training view are removed) apply before the geometric metrics.
+- ``mesh_quality``: watertight, manifold, counts, angle histogram (:mod:`adele.eval.mesh_quality`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import sys
+
+import numpy as np
+import torch
+
+
+def _load_points(path: str) -> np.ndarray:
+    if path.endswith(".npy"):
+        return np.load(path).astype(np.float64).reshape(-1, 3)
+    import trimesh
+
+    m = trimesh.load(path, process=False)
+    if hasattr(m, "faces") and len(getattr(m, "faces", [])):
+        from .metrics import sample_mesh
+
+        return sample_mesh(m.vertices, m.faces, 200_000, seed=0)
+    return np.asarray(m.vertices, dtype=np.float64)
+
+
+def _load_mesh(path: str):
+    import trimesh
+
+    m = trimesh.load(path, process=False, force="mesh")
+    col = None
+    vc = getattr(m.visual, "vertex_colors", None)
+    if vc is not None and len(vc) == len(m.vertices):
+        col = torch.from_numpy(np.asarray(vc)[:, :3].astype(np.float32) / 255.0)
+    return (torch.from_numpy(np.asarray(m.vertices, dtype=np.float32)),
+            torch.from_numpy(np.asarray(m.faces, dtype=np.int32)), col)
+
+
+def image_metrics(tr, views, verts, faces, colors=None, native: bool = True, scale: float = 1.0) -> dict:
+    """PSNR/SSIM of native (neural) and diffuse-albedo renderings of the mesh over ``views``."""
+    from adele.kernels.marching_tets import MTMesh
+
+    from .metrics import psnr, ssim
+
+    cams = views.cameras if scale == 1.0 else views.cameras.scaled(scale)
+    gt = views.images
+    if scale != 1.0:
+        gt = torch.nn.functional.interpolate(gt.permute(0, 3, 1, 2), size=(cams.height, cams.width),
+                                             mode="area").permute(0, 2, 3, 1)
+    dev = tr.dev
+    mesh = MTMesh(verts.to(dev), faces.to(dev).to(torch.int32), torch.zeros(0, dtype=torch.int32),
+                  torch.zeros(0, 2, dtype=torch.int32))
+    out = {}
+    if native:
+        r = tr.render_views(cams, mesh=mesh, n_samples=1)
+        out["psnr"] = float(np.mean([psnr(r["rgb"][b].cpu(), gt[b]) for b in range(len(gt))]))
+        out["ssim"] = float(np.mean([ssim(r["rgb"][b].cpu(), gt[b]) for b in range(len(gt))]))
+    if colors is not None:
+        r = tr.render_views(cams, mesh=mesh, colors=colors.to(dev))
+        out["psnr_albedo"] = float(np.mean([psnr(r["rgb"][b].cpu(), gt[b]) for b in range(len(gt))]))
+        out["ssim_albedo"] = float(np.mean([ssim(r["rgb"][b].cpu(), gt[b]) for b in range(len(gt))]))
+    out["num_views"] = len(gt)
+    return out
+
+
+def _scan_from_path(p) -> int | None:
+    m = re.search(r"scan_?(\d+)", str(p or ""))
+    return int(m.group(1)) if m else None
+
+
+def main(argv=None) -> int:
+    from adele.eval.export import load_run
+
+    p = argparse.ArgumentParser(prog="adele-eval", description="Evaluate an adele run or mesh.")
+    p.add_argument("run_dir")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--iteration", "-i", type=int, default=None)
+    g.add_argument("--checkpoint", default=None)
+    p.add_argument("--mesh", default=None, help="evaluate this mesh file instead of the checkpoint's")
+    p.add_argument("--mesh-world", action="store_true", help="--mesh is in the dataset's original coordinates")
+    p.add_argument("--gt", default=None, help="GT mesh / point cloud (.ply/.obj/.npy)")
+    p.add_argument("--gt-world", action="store_true", help="--gt is in the dataset's original coordinates")
+    p.add_argument("--dtu-gt-dir", default=None, help="DTU ground truth root (ObsMask/, Points/stl/)")
+    p.add_argument("--scan", type=int, default=None)
+    p.add_argument("--visibility-filter", action="store_true")
+    p.add_argument("--cull-unseen", action="store_true")
+    p.add_argument("--no-images", action="store_true", help="skip the image metrics")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--out", default=None, help="JSON output (default: RUN_DIR/eval.json)")
+    a = p.parse_args(argv)
+
+    from . import metrics as M
+    from .albedo import bake_albedo
+    from .mesh_quality import cull_unseen, mesh_report, triangle_view_counts, visibility_filter
+
+    try:
+        cfg, scene, tr, ck = load_run(a.run_dir, a.checkpoint, a.iteration, a.device)
+    except (FileNotFoundError, RuntimeError, ValueError) as e:
+        print(f"adele-eval: error: {e}", file=sys.stderr)
+        return 2
+    norm = scene.normalization.to(torch.float64)
+    inv = torch.linalg.inv(norm)
+    res = {"run_dir": os.path.abspath(a.run_dir), "checkpoint": ck, "iteration": tr.iteration}
+    colors = None
+    if a.mesh:
+        verts, faces, colors = _load_mesh(a.mesh)
+        if a.mesh_world:
+            verts = (verts.double() @ norm[:3, :3].T + norm[:3, 3]).float()
+        res["mesh"] = os.path.abspath(a.mesh)
+    else:
+        mesh = tr.extract_mesh(grad=False)
+        verts, faces = mesh.verts.detach().cpu(), mesh.faces.cpu()
+        if mesh.num_faces:
+            from adele.train.render import vertex_normals
+
+            v_d, f_d = mesh.verts.detach(), mesh.faces
+            colors = bake_albedo(v_d, vertex_normals(v_d, f_d), tr.fields.shade,
+                                 n_dirs=cfg.eval.albedo_directions).clamp(0, 1).cpu()
+    if faces.shape[0] == 0:
+        print("adele-eval: error: the mesh is empty", file=sys.stderr)
+        return 1
+    res["mesh_quality"] = mesh_report(verts, faces)
+    if not a.no_images:
+        views = scene.test if len(scene.test) else scene.train
+        res["image_split"] = "test" if len(scene.test) else "train"
+        res.update(image_metrics(tr, views, verts, faces, colors, native=True, scale=cfg.eval.render_scale))
+    # filters for the geometric metrics
+    gv, gf = verts.numpy(), faces.numpy()
+    if a.visibility_filter or cfg.eval.visibility_filter:
+        cnt = triangle_view_counts(gv, gf, scene.train.cameras, scale=2.0, device=tr.dev)
+        gv, gf = visibility_filter(gv, gf, cnt, min_views=2)
+        res["visibility_filter"] = {"faces_kept": int(len(gf)), "faces_before": int(len(faces))}
+    if a.cull_unseen or cfg.eval.cull_unseen:
+        cnt = triangle_view_counts(gv, gf, scene.train.cameras, scale=1.0, device=tr.dev)
+        n0 = len(gf)
+        gv, gf = cull_unseen(gv, gf, cnt)
+        res["cull_unseen"] = {"faces_kept": int(len(gf)), "faces_before": int(n0)}
+    gt_pts = None
+    world = False
+    if a.gt:
+        gt_pts = _load_points(a.gt)
+        world = a.gt_world
+    elif scene.gt_points is not None:
+        gt_pts = scene.gt_points.numpy().astype(np.float64)
+    if gt_pts is not None and len(gf):
+        ev = gv
+        if world:
+            ev = gv @ inv[:3, :3].numpy().T + inv[:3, 3].numpy()
+        thr = cfg.eval.fscore_threshold
+        c = M.mesh_chamfer(ev, gf, gt_pts, n_samples=cfg.eval.chamfer_samples, threshold=thr)
+        res.update({k: c[k] for k in ("chamfer", "accuracy", "completeness", "precision", "recall", "f_score")})
+        res["chamfer_units"] = "dataset world" if world else "normalised"
+    if a.dtu_gt_dir:
+        from .dtu import dtu_evaluate_mesh
+
+        scan = a.scan or _scan_from_path(cfg.data.path)
+        if scan is None:
+            print("adele-eval: error: --scan is needed (not found in data.path)", file=sys.stderr)
+            return 2
+        res["dtu"] = dtu_evaluate_mesh(gv, gf, scan, a.dtu_gt_dir, scale_mat=inv.numpy())
+    out = a.out or os.path.join(a.run_dir, "eval.json")
+    tmp = out + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(res, f, indent=2, default=lambda o: o.item() if hasattr(o, "item") else str(o))
+    os.replace(tmp, out)
+    short = {k: res[k] for k in ("psnr", "ssim", "psnr_albedo", "ssim_albedo", "chamfer", "accuracy",
+                                 "completeness", "f_score") if k in res}
+    short["watertight"] = res["mesh_quality"]["watertight"]
+    short["num_faces"] = res["mesh_quality"]["num_faces"]
+    if "dtu" in res:
+        short["dtu_chamfer_mm"] = res["dtu"]["chamfer"]
+    print(json.dumps(short, default=lambda o: None if (isinstance(o, float) and not math.isfinite(o)) else o))
+    print(f"adele-eval: wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,128 @@
+"""``adele-export``: extract the mesh (PLY or OBJ) from a checkpoint at any iteration.
+
+    adele-export RUN_DIR [--iteration N | --checkpoint PATH] [--out mesh.ply] [--no-albedo]
+                 [--world] [--device cpu]
+
+The mesh is marching tets of the checkpoint's SDF on its tet grid (cage forced positive, so it is
+closed), in normalised scene coordinates (docs/conventions.md) unless ``--world`` maps it back to the
+dataset's original coordinates (``Scene.normalization`` inverse; DTU: millimetres). Vertex colours are
+the diffuse albedo baked from the colour network (32 cosine-weighted hemisphere directions) unless
+``--no-albedo``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import torch
+
+
+def load_run(run_dir: str, checkpoint: str | None = None, iteration: int | None = None, device="cpu",
+             load_data: bool = True, overrides=None):
+    """(cfg, scene or None, trainer with the checkpoint loaded, checkpoint path) for a run directory."""
+    from adele.config import load_config
+    from adele.train import checkpoint as ckpt
+    from adele.train.trainer import Trainer
+
+    cfg_path = os.path.join(run_dir, "config.yaml")
+    if not os.path.isfile(cfg_path):
+        raise FileNotFoundError(f"{run_dir} is not an adele run directory (no config.yaml)")
+    cfg = load_config(cfg_path, overrides)
+    ck_dir = os.path.join(run_dir, "checkpoints")
+    if checkpoint is None:
+        cks = ckpt.list_checkpoints(ck_dir)
+        if not cks:
+            raise FileNotFoundError(f"no checkpoints in {ck_dir}")
+        if iteration is None:
+            checkpoint = cks[-1][1]
+        else:
+            match = [p for i, p in cks if i == iteration]
+            if not match:
+                raise FileNotFoundError(f"no checkpoint for iteration {iteration} in {ck_dir} "
+                                        f"(available: {', '.join(str(i) for i, _ in cks)})")
+            checkpoint = match[0]
+    scene = None
+    if load_data:
+        from adele.data import load_scene
+
+        scene_dir = os.path.join(run_dir, "scene")
+        if cfg.data.format == "synthetic" and os.path.isdir(scene_dir) and not cfg.data.path:
+            cfg.data.path = scene_dir
+        scene = load_scene(cfg.data)
+    else:
+        scene = _stub_scene(cfg)
+    tr = Trainer(cfg, scene, device, run_dir=None, build_grid=False)
+    st = ckpt.load_checkpoint(checkpoint, map_location=tr.dev)
+    tr.load_state_dict(st)
+    return cfg, scene, tr, checkpoint
+
+
+def _stub_scene(cfg):
+    """A one-view placeholder scene (for mesh export without the dataset on disk)."""
+    from adele.cameras import Cameras, look_at
+    from adele.data.scene import Scene, Views
+
+    cams = Cameras(look_at((0, 0, 1.0), (0, 0, 0))[None], torch.tensor([[[8.0, 0, 4], [0, 8.0, 4], [0, 0, 1]]]), 8, 8)
+    v = Views(torch.zeros(1, 8, 8, 3), None, cams, ["stub"])
+    return Scene("stub", v, v, torch.ones(3), torch.eye(4, dtype=torch.float64))
+
+
+def export_mesh(tr, path: str, albedo: bool = True, world: bool = False, normalization=None) -> dict:
+    """Extract and write the mesh of a loaded trainer; returns counts."""
+    from adele.eval.albedo import bake_albedo
+    from adele.train.render import vertex_normals
+    from adele.train.trainer import write_mesh
+
+    with torch.no_grad():
+        mesh = tr.extract_mesh(grad=False)
+        if mesh.num_faces == 0:
+            raise RuntimeError("the checkpoint's SDF gives an empty mesh (one sign at every grid vertex)")
+        v, f = mesh.verts.detach(), mesh.faces
+        col = None
+        if albedo:
+            col = bake_albedo(v, vertex_normals(v, f), tr.fields.shade, n_dirs=tr.cfg.eval.albedo_directions).clamp(0, 1)
+        if world:
+            if normalization is None:
+                raise ValueError("--world needs the scene normalisation")
+            inv = torch.linalg.inv(normalization.to(torch.float64))
+            v = (v.double().cpu() @ inv[:3, :3].T + inv[:3, 3]).float()
+    os.makedirs(os.path.dirname(os.path.abspath(path)) or ".", exist_ok=True)
+    write_mesh(path, v, f, col)
+    return {"path": path, "num_vertices": int(v.shape[0]), "num_faces": int(f.shape[0])}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="adele-export", description="Export the mesh of an adele checkpoint (PLY/OBJ).")
+    p.add_argument("run_dir", help="run directory (with config.yaml and checkpoints/)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--iteration", "-i", type=int, default=None, help="checkpoint iteration (default: latest)")
+    g.add_argument("--checkpoint", default=None, help="explicit checkpoint file")
+    p.add_argument("--out", "-o", default=None, help="output .ply or .obj (default: RUN_DIR/mesh_<iter>.ply)")
+    p.add_argument("--no-albedo", action="store_true", help="no baked vertex colours")
+    p.add_argument("--world", action="store_true", help="write in the dataset's original coordinates")
+    p.add_argument("--device", default="cpu")
+    a = p.parse_args(argv)
+    try:
+        cfg, scene, tr, path = load_run(a.run_dir, a.checkpoint, a.iteration, a.device, load_data=a.world)
+    except (FileNotFoundError, RuntimeError, ValueError) as e:
+        print(f"adele-export: error: {e}", file=sys.stderr)
+        return 2
+    out = a.out or os.path.join(a.run_dir, f"mesh_{tr.iteration:07d}.ply")
+    if os.path.splitext(out)[1].lower() not in (".ply", ".obj"):
+        print("adele-export: error: --out must end in .ply or .obj", file=sys.stderr)
+        return 2
+    try:
+        info = export_mesh(tr, out, albedo=not a.no_albedo, world=a.world,
+                           normalization=scene.normalization if a.world else None)
+    except RuntimeError as e:
+        print(f"adele-export: error: {e}", file=sys.stderr)
+        return 1
+    print(f"adele-export: {path} (iteration {tr.iteration}) -> {info['path']}: "
+          f"{info['num_vertices']} vertices, {info['num_faces']} faces")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

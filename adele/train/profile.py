@@ -1,0 +1,157 @@
+"""``adele-profile``: run N training steps with stage timers on and print where the time goes.
+
+Usage::
+
+    adele-profile --config configs/demo.yaml --device cpu --steps 20 --warmup 3 [--at 1500]
+                  [--trace trace.json] [--json out.json] [section.key=value ...]
+
+The stages are the trainer's own named timers (:mod:`adele.train.timers`; nested stages are shown
+indented, a parent's time includes its children): SDF at grid vertices, marching tets, clip, rasterize,
+interpolate, offset sampling, colour MLP, blend, antialias, losses, volumetric (occupancy update +
+NeuS), backward, optimiser, rebuild, densify/prune. With timers on, every stage boundary synchronises
+the device, so the sum is the true step time; normal training runs with them off.
+
+``--at IT`` starts the profiled window at iteration IT of the schedule (e.g. after the volumetric
+branch has faded out) by fast-forwarding the iteration counter without training; useful to profile the
+mesh-only phase. Peak memory: torch CUDA allocator high-water mark and Warp's mempool high-water mark on
+CUDA; the process peak RSS on CPU. ``--trace`` writes a torch.profiler chrome trace of the profiled steps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import torch
+
+# stage display order and nesting (child -> parent)
+STAGES = [
+    ("sdf_grid", None), ("marching_tets", None), ("data", None), ("clip", None), ("rasterize", None),
+    ("interpolate", None), ("offset_sampling", None), ("color_mlp", None), ("blend", None),
+    ("antialias", None), ("losses", None), ("occupancy", None), ("volumetric", None), ("backward", None),
+    ("optimizer", None), ("densify_prune", None), ("rebuild", None),
+]
+
+
+def _peak_memory(dev) -> dict:
+    out = {}
+    if dev.type == "cuda":
+        out["torch_cuda_peak_mb"] = torch.cuda.max_memory_allocated(dev) / 2**20
+        try:
+            from adele.kernels._wp import wp
+
+            d = f"cuda:{dev.index or 0}"
+            if wp.is_mempool_enabled(d):
+                out["warp_mempool_peak_mb"] = wp.get_mempool_used_mem_high(d) / 2**20
+        except Exception:  # noqa: BLE001
+            pass
+    try:
+        import resource
+
+        out["process_peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    except Exception:  # noqa: BLE001
+        pass
+    return out
+
+
+def format_table(summary: dict, step_ms: float) -> str:
+    rows = [f"{'stage':<18}{'ms/step':>10}{'share':>8}{'calls':>8}"]
+    known = [s for s, _ in STAGES if s in summary]
+    extra = sorted(k for k in summary if k not in dict(STAGES))
+    for k in known + extra:
+        ms, n = summary[k]
+        rows.append(f"{k:<18}{ms:>10.2f}{100 * ms / max(step_ms, 1e-9):>7.1f}%{n:>8d}")
+    acc = sum(summary[k][0] for k in known + extra)
+    rows.append(f"{'(sum of stages)':<18}{acc:>10.2f}{100 * acc / max(step_ms, 1e-9):>7.1f}%")
+    rows.append(f"{'step (wall)':<18}{step_ms:>10.2f}{100.0:>7.1f}%")
+    return "\n".join(rows)
+
+
+def profile(cfg, scene, device="cpu", steps: int = 20, warmup: int = 3, at: int | None = None,
+            trace: str | None = None) -> dict:
+    """Run ``warmup`` untimed then ``steps`` timed trainer steps; returns a JSON-able report."""
+    from adele.device import device_name, resolve_device
+    from adele.train.timers import StageTimers
+    from adele.train.trainer import Trainer
+
+    dev = resolve_device(device)
+    timers = StageTimers(enabled=False, device=dev.torch)
+    tr = Trainer(cfg, scene, dev, run_dir=None, timers=timers)
+    if at:
+        tr.iteration = int(at)
+    for _ in range(warmup):
+        tr.step()
+    if dev.is_cuda:
+        torch.cuda.reset_peak_memory_stats(dev.torch)
+        torch.cuda.synchronize(dev.torch)
+    timers.enabled = True
+    timers.reset()
+    prof = None
+    if trace:
+        from torch.profiler import ProfilerActivity, profile as tprof
+
+        acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if dev.is_cuda else [])
+        prof = tprof(activities=acts)
+        prof.__enter__()
+    t0 = time.perf_counter()
+    faces = []
+    for _ in range(steps):
+        st = tr.step()
+        faces.append(st["faces"])
+    if dev.is_cuda:
+        torch.cuda.synchronize(dev.torch)
+    wall = time.perf_counter() - t0
+    if prof is not None:
+        prof.__exit__(None, None, None)
+        prof.export_chrome_trace(trace)
+    summ = timers.summary(steps)
+    step_ms = 1000.0 * wall / max(steps, 1)
+    return {
+        "device": device_name(dev), "device_spec": dev.name, "steps": steps, "start_iteration": (at or 0) + warmup,
+        "step_ms": step_ms, "stages_ms": {k: v[0] for k, v in summ.items()},
+        "stage_calls": {k: v[1] for k, v in summ.items()}, "points": tr.grid.num_points,
+        "faces_mean": float(sum(faces) / max(len(faces), 1)), "memory": _peak_memory(dev.torch),
+        "table": format_table(summ, step_ms), "trace": trace,
+    }
+
+
+def main(argv=None) -> int:
+    from adele.config import ConfigError, load_config
+
+    p = argparse.ArgumentParser(prog="adele-profile", description=__doc__.split("\n\n")[0])
+    p.add_argument("--config", default=None, help="YAML config (default: paper defaults)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--steps", type=int, default=20)
+    p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--at", type=int, default=None, help="schedule iteration to profile at (fast-forward)")
+    p.add_argument("--trace", default=None, help="write a chrome trace (torch.profiler) here")
+    p.add_argument("--json", default=None, help="also write the report as JSON here")
+    p.add_argument("--work-dir", default=None, help="where the synthetic scene is generated (default: cache)")
+    p.add_argument("overrides", nargs="*", help="section.key=value overrides")
+    a = p.parse_args(argv)
+    try:
+        cfg = load_config(a.config, a.overrides)
+    except ConfigError as e:
+        print(f"adele-profile: {e}", file=sys.stderr)
+        return 2
+    from adele.data import load_scene
+
+    scene = load_scene(cfg.data, a.work_dir)
+    rep = profile(cfg, scene, a.device, a.steps, a.warmup, a.at, a.trace)
+    print(f"adele-profile: {rep['steps']} steps from iteration {rep['start_iteration']} on {rep['device']} "
+          f"({rep['points']} grid points, {rep['faces_mean']:.0f} triangles on average)")
+    print(rep["table"])
+    print("peak memory: " + ", ".join(f"{k} {v:.1f}" for k, v in rep["memory"].items()))
+    if a.trace:
+        print(f"chrome trace: {a.trace}")
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump({k: v for k, v in rep.items() if k != "table"}, f, indent=2)
+    print(json.dumps({k: rep[k] for k in ("device", "steps", "step_ms", "stages_ms", "points", "faces_mean")}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,794 @@
+"""The ADELE training loop (paper §3.3-3.5, App. A) -- plain PyTorch, no framework.
+
+One optimiser step (:meth:`Trainer.step`) reads top-down::
+
+    lambda_mesh, lambda_vol = schedule.weights(it);  N ~ U{1..3}
+    sdf   = grid.force_cage_positive(SDF(grid.points))          # SDF at tet vertices, cage > 0
+    mesh  = marching_tets(grid.points, topology, sdf)            # watertight mesh, differentiable
+    for each of grad_accum micro-batches of batch_images views:
+        pos   = cameras.world_to_clip(mesh.verts)                # clip coords for all views
+        rast  = rasterize(pos, faces)                            # + interpolate position / normal
+        x_i   = offset_sample(t0, n, o, d, sigma, N)             # depth-offset samples
+        rgb   = sum_i w_i colour(x_i, d, n); antialias(rgb, coverage)
+        loss  = lambda_mesh (10 L1 + 1 mask MSE [+ fairness]) + lambda_vol NeuS(rays)
+        loss.backward()        # per micro-batch; mesh-vertex grads accumulate on a detached leaf
+    mesh.verts.backward(accumulated grad)   # one backward through MT + SDF at the grid vertices
+    AdamW step (grid points lr 1e-4, everything else 1e-2); grid EMA stats; clamp
+    densify / prune / Delaunay rebuild per schedule
+
+The marching-tets mesh is shared by the micro-batches of one step (the parameters do not change
+between them, so this equals per-micro-batch extraction) and its graph is backpropagated once.
+
+Every stage runs inside a named :class:`adele.train.timers.StageTimers` context; ``adele-profile``
+enables them (with device syncs), normal training leaves them off (no syncs added).
+
+Run directory (see :func:`train`): ``config.yaml``, ``checkpoints/``, ``previews/``, ``mesh.ply``,
+``metrics.json``, ``train.log``, ``history.json``, ``curves.png``.
+
+Conventions: docs/conventions.md (normalised world space, OpenCV cameras, SDF negative inside).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import signal
+import time
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+import torch
+from torch import nn
+
+from adele.config import Config, save_config, to_dict
+from adele.train import checkpoint as ckpt
+from adele.train.losses import fairness, mask_mse, photo_l1
+from adele.train.render import EmptyMeshError, render_mesh, vertex_normals
+from adele.train.schedule import Schedule
+from adele.train.timers import StageTimers
+
+log = logging.getLogger("adele.train")
+
+
+class TrainingError(RuntimeError):
+    """Training cannot continue (the message says why and where the last good checkpoint is)."""
+
+
+class NonFiniteLossError(TrainingError):
+    """The loss (or a gradient) became NaN/inf; no optimiser step was taken with it."""
+
+
+# ---------------------------------------------------------------------------------------- model
+
+
+class AdeleFields(nn.Module):
+    """SDF network (one hash grid for SDF + appearance features), colour network, NeuS inverse
+    variance s and the learnable depth-offset sharpness sigma (:mod:`adele.model.fields`)."""
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        from adele.model import fields as F
+
+        m = cfg.model
+        enc = dict(n_levels=m.n_levels, n_features_per_level=m.n_features_per_level,
+                   log2_hashmap_size=m.log2_hashmap_size, base_resolution=m.base_resolution,
+                   max_resolution=m.max_resolution)
+        self.sdf_net = F.SDFNetwork(bound=m.bound, encoding=enc, backend=m.backend, hidden_dim=m.sdf_hidden,
+                                    n_hidden_layers=m.sdf_layers, feature_dim=m.geo_feat_dim,
+                                    include_xyz=m.include_xyz, sphere_radius=m.sphere_radius,
+                                    gradient_mode=m.normals, fd_eps=m.fd_eps)
+        self.color_net = F.ColorNetwork(feature_dim=m.geo_feat_dim, hidden_dim=m.color_hidden,
+                                        n_hidden_layers=m.color_layers, view_degree=m.view_sh_degree,
+                                        normal_degree=m.sh_degree)
+        self.variance = F.NeuSVariance(m.inv_variance_init)
+        self.offset_sigma = F.OffsetSigma(m.offset_sigma_init)
+
+    def sdf(self, x: torch.Tensor) -> torch.Tensor:
+        """SDF [P] at world points x [P,3]."""
+        return self.sdf_net(x)[0].reshape(-1)
+
+    def sdf_grad_feat(self, x: torch.Tensor, create_graph: bool):
+        """NeuS field interface: (sdf [P], grad [P,3], feat [P,F]) (model.normals: analytic | fd)."""
+        s, f, g = self.sdf_net.forward_with_gradient(x, create_graph=create_graph)
+        return s, g, f
+
+    def color(self, feat, view_dir, normal):
+        return self.color_net(feat, view_dir, normal)
+
+    def shade(self, x: torch.Tensor, view_dir: torch.Tensor, normal: torch.Tensor) -> torch.Tensor:
+        """Colour [P,3] of points x seen along unit ``view_dir`` with unit ``normal`` (Eq. 1)."""
+        _, feat = self.sdf_net(x)
+        return self.color_net(feat, view_dir, normal)
+
+    def sigma(self) -> torch.Tensor:
+        return self.offset_sigma()
+
+    @torch.no_grad()
+    def sdf_chunked(self, x: torch.Tensor, chunk: int = 1 << 17) -> torch.Tensor:
+        if x.shape[0] == 0:
+            return x[:, 0]
+        return torch.cat([self.sdf(x[s:s + chunk]) for s in range(0, x.shape[0], chunk)], 0)
+
+
+def build_optimizer(cfg: Config, fields: AdeleFields, grid) -> torch.optim.Optimizer:
+    """AdamW, betas (0.9, 0.99): grid positions lr ``grid.lr`` (1e-4, no decay), networks lr
+    ``train.lr`` (1e-2) with ``train.weight_decay``, the two scalars without decay."""
+    t = cfg.train
+    net_params = list(fields.sdf_net.parameters()) + list(fields.color_net.parameters())
+    groups = [
+        {"params": [grid.points], "lr": cfg.grid.lr, "weight_decay": 0.0, "name": "tet_points"},
+        {"params": net_params, "lr": t.lr, "weight_decay": t.weight_decay, "name": "networks"},
+        {"params": list(fields.variance.parameters()), "lr": t.lr_inv_variance or t.lr, "weight_decay": 0.0,
+         "name": "inv_variance"},
+        {"params": list(fields.offset_sigma.parameters()), "lr": t.lr_offset_sigma or t.lr, "weight_decay": 0.0,
+         "name": "offset_sigma"},
+    ]
+    for grp in groups:
+        grp["base_lr"] = grp["lr"]
+    return torch.optim.AdamW(groups, betas=tuple(t.betas), eps=1e-15)
+
+
+class ViewSampler:
+    """Epoch-wise random permutation of the training views (numpy Generator; checkpointable)."""
+
+    def __init__(self, n: int, rng: np.random.Generator):
+        self.n, self.rng = n, rng
+        self.perm = np.zeros(0, np.int64)
+        self.pos = 0
+
+    def next(self, k: int) -> list:
+        out = []
+        while len(out) < k:
+            if self.pos >= len(self.perm):
+                self.perm = self.rng.permutation(self.n)
+                self.pos = 0
+            take = min(k - len(out), len(self.perm) - self.pos)
+            out += [int(i) for i in self.perm[self.pos:self.pos + take]]
+            self.pos += take
+        return out
+
+    def state_dict(self):
+        return {"perm": self.perm.copy(), "pos": self.pos}
+
+    def load_state_dict(self, d):
+        self.perm, self.pos = np.asarray(d["perm"], np.int64), int(d["pos"])
+
+
+# -------------------------------------------------------------------------------------- trainer
+
+
+@dataclass
+class TrainResult:
+    status: str  # completed | interrupted | diverged
+    iteration: int
+    run_dir: str
+    metrics: Optional[dict] = None
+
+
+class Trainer:
+    """Holds model, grid, optimiser and the training state; :meth:`step` runs one iteration."""
+
+    def __init__(self, cfg: Config, scene, device, run_dir: Optional[str] = None, timers: Optional[StageTimers] = None,
+                 build_grid: bool = True):
+        from adele.device import resolve_device
+        from adele.model.neus import DynamicRayBatch, OccupancyGrid, default_step_size
+        from adele.model.tetgrid import TetGrid
+
+        self.cfg = cfg
+        self.scene = scene
+        self.device = resolve_device(device)
+        dev = self.device.torch
+        self.dev = dev
+        self.run_dir = run_dir
+        self.timers = timers or StageTimers(False, dev)
+        self.schedule = Schedule(cfg)
+        t = cfg.train
+        torch.manual_seed(t.seed)
+        np.random.seed(t.seed % (2**32))
+        self.np_rng = np.random.default_rng(t.seed)
+        self.gen = torch.Generator(device=dev).manual_seed(t.seed + 1)
+        if t.deterministic:
+            torch.use_deterministic_algorithms(True, warn_only=True)
+
+        self.fields = AdeleFields(cfg).to(dev)
+        # build_grid=False skips the initial triangulation (a checkpoint is loaded next)
+        self.grid = TetGrid.from_config(cfg.grid, device=dev, build=build_grid)
+        self.topology = None
+        self._topo_version = -1
+        self.optimizer = build_optimizer(cfg, self.fields, self.grid)
+        self.grid.attach_optimizer(self.optimizer)
+        r = cfg.render
+        step = r.step_size if r.step_size is not None else default_step_size(cfg.grid.radius)
+        self.occ = OccupancyGrid(roi_radius=cfg.grid.radius, resolution=r.occ_resolution,
+                                 roi="ball" if cfg.grid.roi == "sphere" else "cube",
+                                 update_every=r.occ_update_every, occ_thre=r.occ_threshold, step_size=step).to(dev)
+        self.ray_batch = DynamicRayBatch(start_rays=r.rays_init, target_samples=r.target_samples,
+                                         max_rays=r.rays_max, min_rays=r.rays_min)
+        # data on the device
+        tr = scene.train
+        self.images = tr.images.to(dev)
+        self.masks = tr.masks.to(dev) if (tr.masks is not None and cfg.data.use_masks) else None
+        self.cams = tr.cameras.to(dev)
+        self.Kinv = torch.linalg.inv(self.cams.K)
+        self.background = scene.background.to(dev, torch.float32)
+        self.views = ViewSampler(len(tr), self.np_rng)
+        self.iteration = 0
+        self.history = {k: [] for k in ("it", "loss", "psnr", "points", "faces", "lambda_mesh", "lambda_vol",
+                                        "sigma", "inv_s", "time_s")}
+        self.wall_time_s = 0.0
+        self._empty_warned = -10**9
+        self.last = {}
+
+    # ---------------------------------------------------------------------------- helpers
+    def tet_topology(self):
+        from adele.kernels.marching_tets import TetTopology
+
+        if self.topology is None or self._topo_version != self.grid.tets_version or self.grid.needs_rebuild:
+            if self.grid.needs_rebuild or self.grid.num_tets == 0:
+                self.grid.rebuild(self.iteration)
+            self.topology = TetTopology.build(self.grid.tets, self.grid.num_points)
+            self._topo_version = self.grid.tets_version
+        return self.topology
+
+    def extract_mesh(self, grad: bool = True):
+        """SDF at the grid vertices (cage forced positive) -> marching tets. Returns MTMesh."""
+        from adele.kernels.marching_tets import marching_tets
+
+        T = self.timers
+        topo = self.tet_topology()
+        with T("sdf_grid"):
+            if grad:
+                sdf = self.fields.sdf(self.grid.points)
+            else:
+                sdf = self.fields.sdf_chunked(self.grid.points.detach())
+            sdf = self.grid.force_cage_positive(sdf)
+        with T("marching_tets"):
+            pts = self.grid.points if grad else self.grid.points.detach()
+            return marching_tets(pts, topo, sdf.contiguous())
+
+    def sample_rays(self, n: int):
+        """``n`` random training pixels (all views): rays, colours, masks (pixel centres)."""
+        N, H, W = self.images.shape[:3]
+        g = self.gen
+        v = torch.randint(0, N, (n,), device=self.dev, generator=g)
+        i = torch.randint(0, H, (n,), device=self.dev, generator=g)
+        j = torch.randint(0, W, (n,), device=self.dev, generator=g)
+        uv1 = torch.stack([j.float() + 0.5, i.float() + 0.5, torch.ones_like(i, dtype=torch.float32)], -1)
+        d_cam = torch.einsum("nij,nj->ni", self.Kinv[v], uv1)
+        d = torch.einsum("nij,nj->ni", self.cams.c2w[v, :3, :3], d_cam)
+        d = d / d.norm(dim=-1, keepdim=True)
+        o = self.cams.c2w[v, :3, 3]
+        out = {"rays_o": o.contiguous(), "rays_d": d.contiguous(), "rgb": self.images[v, i, j]}
+        if self.masks is not None:
+            out["mask"] = self.masks[v, i, j]
+        return out
+
+    # ---------------------------------------------------------------------------- one step
+    def step(self) -> dict:
+        """One optimiser step at ``self.iteration`` (then increments it). Returns float stats."""
+        from adele.model.neus import volumetric_step
+
+        cfg, T, it = self.cfg, self.timers, self.iteration
+        t, r = cfg.train, cfg.render
+        lam_mesh, lam_vol = self.schedule.weights(it)
+        n_off = self.schedule.offset_samples(self.np_rng)
+        stats = {"lambda_mesh": lam_mesh, "lambda_vol": lam_vol, "n_offset": n_off}
+        accum = max(int(t.grad_accum), 1)
+
+        # -- SDF at the tet vertices -> marching tets (shared by the micro-batches)
+        mesh, verts_leaf = None, None
+        if lam_mesh > 0:
+            mesh = self.extract_mesh(grad=True)
+            if mesh.num_faces == 0:
+                if lam_vol <= 0:
+                    raise EmptyMeshError(
+                        f"iteration {it}: marching tets produced an empty mesh (the SDF has the same sign at "
+                        "every grid vertex) and the volumetric branch is off, so nothing can recover it. Turn "
+                        "on render.volumetric, check the scene normalisation, or raise model.sphere_radius.")
+                if it - self._empty_warned >= 100:
+                    log.warning("iteration %d: empty mesh; training the volumetric branch only until the "
+                                "surface reappears", it)
+                    self._empty_warned = it
+                mesh = None
+            else:
+                verts_leaf = mesh.verts.detach().requires_grad_(True)
+        stats["faces"] = mesh.num_faces if mesh is not None else 0
+
+        if lam_vol > 0:
+            with T("occupancy"):
+                self.occ.update(self.fields.sdf_net, self.fields.variance, it, generator=self.gen)
+
+        loss_sum, psnr_acc, n_psnr = 0.0, 0.0, 0
+        for _ in range(accum):
+            loss = None
+            if mesh is not None:
+                with T("data"):
+                    idx = self.views.next(int(t.batch_images))
+                    cams = self.cams[idx]
+                    gt = self.images[idx]
+                    gtm = self.masks[idx] if self.masks is not None else None
+                out = render_mesh(verts_leaf, mesh.faces, cams, self.fields.shade, background=self.background,
+                                  n_samples=n_off, sigma=self.fields.sigma(), antialias=r.antialias,
+                                  generator=self.gen, timers=T)
+                with T("losses"):
+                    l_photo = photo_l1(out["rgb"], gt)
+                    l_mesh = t.lambda_photo * l_photo
+                    if gtm is not None and t.lambda_mask > 0:
+                        l_mesh = l_mesh + t.lambda_mask * mask_mse(out["mask"], gtm)
+                    if t.lambda_fairness > 0:
+                        l_mesh = l_mesh + t.lambda_fairness * fairness(verts_leaf, mesh.faces)
+                    loss = lam_mesh * l_mesh
+                    with torch.no_grad():
+                        mse = ((out["rgb"] - gt) ** 2).mean()
+                        psnr_acc += float(-10 * torch.log10(mse.clamp_min(1e-12)))
+                        n_psnr += 1
+                    if r.mesh and cfg.grid.prune:
+                        ids = out["rast"][..., 3].reshape(-1)
+                        ids = torch.unique(ids[ids > 0].long() - 1)
+                        self.grid.mark_visible(mesh.face_tet[ids])
+            if lam_vol > 0:
+                with T("volumetric"):
+                    batch = self.sample_rays(self.ray_batch.num_rays)
+                    vl, vout = volumetric_step(
+                        self.fields, self.fields.color, self.fields.variance, self.occ, batch, it,
+                        ray_batch=self.ray_batch, cos_anneal_end=r.cos_anneal_end, bg_color=self.background,
+                        lambda_photo=t.lambda_photo, lambda_mask=t.lambda_mask, lambda_eik=t.lambda_eik,
+                        near=self.cams.near, far=self.cams.far, max_samples=r.max_samples_per_ray,
+                        update_grid=False, generator=self.gen)
+                    stats["vol_samples"] = int(vout["num_samples"])
+                    stats["vol_psnr"] = float(vl["psnr"])
+                    if mesh is None:
+                        psnr_acc += float(vl["psnr"])
+                        n_psnr += 1
+                    lv = lam_vol * vl["loss"]
+                    loss = lv if loss is None else loss + lv
+            if loss is None:
+                continue
+            lval = float(loss.detach())
+            if not math.isfinite(lval):
+                self.optimizer.zero_grad(set_to_none=True)
+                raise NonFiniteLossError(f"iteration {it}: loss is {lval}")
+            loss_sum += lval
+            with T("backward"):
+                (loss / accum).backward()
+        if mesh is not None and verts_leaf.grad is not None:
+            with T("backward"):
+                mesh.verts.backward(verts_leaf.grad)
+
+        with T("optimizer"):
+            f = self.schedule.lr_factor(it)
+            for grp in self.optimizer.param_groups:
+                grp["lr"] = grp["base_lr"] * f
+            if not self._grads_finite():
+                self.optimizer.zero_grad(set_to_none=True)
+                raise NonFiniteLossError(f"iteration {it}: a gradient is NaN/inf (loss {loss_sum / accum:.4g})")
+            self.grid.accumulate_grad_stats()
+            self.optimizer.step()
+            self.optimizer.zero_grad(set_to_none=True)
+            self.grid.clamp_()
+
+        # -- grid events (after the step of iteration it)
+        g = cfg.grid
+        with T("densify_prune"):
+            if self.schedule.densify(it):
+                self.grid.densify(g.densify_fraction, max_points=g.max_points)
+            if self.schedule.prune(it):
+                self.grid.prune()
+        with T("rebuild"):
+            if r.mesh:
+                self.grid.maybe_rebuild(it)
+        self.iteration = it + 1
+        stats.update(loss=loss_sum / accum, psnr=psnr_acc / max(n_psnr, 1) if n_psnr else float("nan"),
+                     points=self.grid.num_points, sigma=float(self.fields.sigma().detach()),
+                     inv_s=float(self.fields.variance().detach()))
+        self.last = stats
+        return stats
+
+    def _grads_finite(self) -> bool:
+        gs = [p.grad for grp in self.optimizer.param_groups for p in grp["params"] if p.grad is not None]
+        if not gs:
+            return True
+        norms = torch._foreach_norm(gs)
+        return bool(torch.isfinite(torch.stack(norms)).all())
+
+    # ---------------------------------------------------------------------------- state
+    def state_dict(self) -> dict:
+        return {
+            "config": to_dict(self.cfg),
+            "iteration": self.iteration,
+            "fields": self.fields.state_dict(),
+            "grid": self.grid.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "occ": self.occ.state_dict(),
+            "ray_batch": self.ray_batch.state_dict(),
+            "views": self.views.state_dict(),
+            "rng": ckpt.capture_rng(self.np_rng, None),
+            "torch_gen": self.gen.get_state(),
+            "history": self.history,
+            "wall_time_s": self.wall_time_s,
+            "empty_warned": self._empty_warned,
+        }
+
+    def load_state_dict(self, st: dict) -> None:
+        self.fields.load_state_dict(st["fields"])
+        self.grid.load_state_dict(st["grid"])
+        self.optimizer = build_optimizer(self.cfg, self.fields, self.grid)
+        self.optimizer.load_state_dict(st["optimizer"])
+        self.grid.attach_optimizer(self.optimizer)
+        self.occ.load_state_dict(st["occ"])
+        self.ray_batch.load_state_dict(st["ray_batch"])
+        self.views.load_state_dict(st["views"])
+        ckpt.restore_rng(st["rng"], self.np_rng, None)
+        self.gen.set_state(st["torch_gen"])
+        self.history = st["history"]
+        self.wall_time_s = float(st.get("wall_time_s", 0.0))
+        self._empty_warned = st.get("empty_warned", -10**9)
+        self.iteration = int(st["iteration"])
+        self.topology = None
+
+    def save(self, keep_last: int = 3) -> Optional[str]:
+        if self.run_dir is None:
+            return None
+        return ckpt.save_checkpoint(os.path.join(self.run_dir, "checkpoints"), self.iteration, self.state_dict(),
+                                    keep_last=keep_last)
+
+    # ---------------------------------------------------------------------------- rendering
+    @torch.no_grad()
+    def render_views(self, cams, mesh=None, n_samples: int = 1, colors: Optional[torch.Tensor] = None) -> dict:
+        """Render cameras one at a time with the current mesh (no grad). With ``colors`` [K,3] the
+        mesh is drawn with those vertex colours (no network), else neural-shaded."""
+        if mesh is None:
+            mesh = self.extract_mesh(grad=False)
+        outs = []
+        for b in range(len(cams)):
+            cb = cams[b].to(self.dev)
+            if colors is not None:
+                o = render_vertex_colors(mesh.verts, mesh.faces, cb, colors, self.background,
+                                         antialias=self.cfg.render.antialias)
+            else:
+                o = render_mesh(mesh.verts, mesh.faces, cb, self.fields.shade, background=self.background,
+                                n_samples=n_samples, sigma=self.fields.sigma(), antialias=self.cfg.render.antialias,
+                                generator=None, shade_chunk=1 << 16)
+            outs.append({k: o[k] for k in ("rgb", "mask", "depth", "normal")})
+        return {k: torch.cat([o[k] for o in outs], 0) for k in outs[0]}
+
+
+@torch.no_grad()
+def render_vertex_colors(verts, faces, cams, colors, background, antialias: bool = True) -> dict:
+    """Rasterize a mesh with per-vertex colours [K,3] (the extracted-mesh / diffuse-albedo protocol)."""
+    from adele.kernels.antialias import antialias as aa_op
+    from adele.kernels.interpolate import interpolate
+    from adele.kernels.rasterize import rasterize
+
+    faces = faces.to(torch.int32).contiguous()
+    pos = cams.world_to_clip(verts)
+    rast, _ = rasterize(None, pos, faces, (cams.height, cams.width))
+    vn = vertex_normals(verts, faces)
+    attr = torch.cat([colors.to(verts.dtype), vn, verts], -1).contiguous()
+    feat, _ = interpolate(attr, rast, faces)
+    cover = (rast[..., 3:4] > 0).to(verts.dtype)
+    bg = background.to(verts.dtype).reshape(1, 1, 1, 3)
+    img = torch.cat([feat[..., 0:3] * cover + bg * (1 - cover), cover], -1).contiguous()
+    if antialias:
+        img = aa_op(img, rast, pos, faces)
+    o = cams.c2w[:, None, None, :3, 3]
+    fwd = cams.c2w[:, None, None, :3, 2]
+    depth = ((feat[..., 6:9] - o) * fwd).sum(-1) * cover[..., 0]
+    n = feat[..., 3:6]
+    n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    return {"rgb": img[..., 0:3], "mask": img[..., 3], "depth": depth, "normal": n * cover}
+
+
+# ------------------------------------------------------------------------------------- outputs
+
+
+def write_mesh(path: str, verts, faces, colors=None) -> None:
+    """Write a PLY/OBJ (by extension) atomically; ``colors`` [K,3] float in [0,1] -> uint8 vertex colours."""
+    import trimesh
+
+    v = verts.detach().cpu().numpy() if isinstance(verts, torch.Tensor) else np.asarray(verts)
+    f = faces.detach().cpu().numpy() if isinstance(faces, torch.Tensor) else np.asarray(faces)
+    kw = {}
+    if colors is not None:
+        c = colors.detach().cpu().numpy() if isinstance(colors, torch.Tensor) else np.asarray(colors)
+        c8 = (np.clip(c, 0, 1) * 255 + 0.5).astype(np.uint8)
+        kw["vertex_colors"] = np.concatenate([c8, np.full((len(c8), 1), 255, np.uint8)], 1)
+    m = trimesh.Trimesh(vertices=v.astype(np.float64), faces=f.astype(np.int64), process=False, **kw)
+    ext = os.path.splitext(path)[1].lower().lstrip(".") or "ply"
+    tmp = f"{path}.tmp.{ext}"
+    m.export(tmp, file_type=ext)
+    os.replace(tmp, path)
+
+
+def evaluate(trainer: Trainer, out_dir: Optional[str] = None, write_outputs: bool = True) -> dict:
+    """Final extraction + evaluation: mesh.ply with baked albedo, test PSNR/SSIM (neural-shaded mesh and
+    diffuse vertex albedo), Chamfer/F-score vs the scene's GT points, mesh-quality report."""
+    from adele.eval import metrics as M
+    from adele.eval.albedo import bake_albedo
+    from adele.eval.mesh_quality import mesh_report
+
+    cfg, scene = trainer.cfg, trainer.scene
+    mesh = trainer.extract_mesh(grad=False)
+    verts, faces = mesh.verts.detach(), mesh.faces
+    res = {"num_points": int(trainer.grid.num_points), "num_faces": int(mesh.num_faces),
+           "num_vertices": int(mesh.num_verts), "iteration": int(trainer.iteration)}
+    if mesh.num_faces == 0:
+        log.error("final mesh is empty (the SDF has one sign at every grid vertex)")
+        res.update(chamfer=math.inf, accuracy=math.inf, completeness=math.inf, f_score=0.0,
+                   psnr=float("nan"), ssim=float("nan"), watertight=False)
+        return res
+    with torch.no_grad():
+        vn = vertex_normals(verts, faces)
+        albedo = bake_albedo(verts, vn, trainer.fields.shade, n_dirs=cfg.eval.albedo_directions).clamp(0, 1)
+    if write_outputs and out_dir:
+        write_mesh(os.path.join(out_dir, "mesh.ply"), verts, faces, albedo)
+    rep = mesh_report(verts, faces)
+    res.update(watertight=rep["watertight"], manifold=rep["vertex_manifold"],
+               num_components=rep["num_components"], mesh_quality=rep)
+    # image metrics on the test views (falls back to training views when there are none)
+    views = scene.test if len(scene.test) else scene.train
+    res["image_split"] = "test" if len(scene.test) else "train"
+    cams = views.cameras
+    if cfg.eval.render_scale != 1.0:
+        cams = cams.scaled(cfg.eval.render_scale)
+    native = trainer.render_views(cams, mesh=mesh, n_samples=1)
+    diffuse = trainer.render_views(cams, mesh=mesh, colors=albedo)
+    gt = views.images
+    if cfg.eval.render_scale != 1.0:
+        gt = torch.nn.functional.interpolate(gt.permute(0, 3, 1, 2), size=(cams.height, cams.width),
+                                             mode="area").permute(0, 2, 3, 1)
+    ps, ss, pd, sd = [], [], [], []
+    for b in range(len(gt)):
+        ps.append(M.psnr(native["rgb"][b].cpu(), gt[b]))
+        ss.append(M.ssim(native["rgb"][b].cpu(), gt[b]))
+        pd.append(M.psnr(diffuse["rgb"][b].cpu(), gt[b]))
+        sd.append(M.ssim(diffuse["rgb"][b].cpu(), gt[b]))
+    res.update(psnr=float(np.mean(ps)), ssim=float(np.mean(ss)), psnr_albedo=float(np.mean(pd)),
+               ssim_albedo=float(np.mean(sd)), psnr_per_view=[float(x) for x in ps])
+    if views.masks is not None:
+        res["mask_iou"] = float(((native["mask"].cpu() > 0.5) & (views.masks > 0.5)).sum()
+                                / ((native["mask"].cpu() > 0.5) | (views.masks > 0.5)).sum().clamp_min(1))
+    if write_outputs and out_dir:
+        from adele.train.previews import preview_grid, write_png
+
+        k = min(4, len(gt))
+        write_png(os.path.join(out_dir, "previews", "final_test.png"),
+                  preview_grid(gt[:k], {kk: v[:k] for kk, v in native.items()}))
+        write_png(os.path.join(out_dir, "previews", "final_test_albedo.png"),
+                  preview_grid(gt[:k], {kk: v[:k] for kk, v in diffuse.items()}))
+    if scene.gt_points is not None:
+        c = M.mesh_chamfer(verts.cpu().numpy(), faces.cpu().numpy(), scene.gt_points.numpy(),
+                           n_samples=cfg.eval.chamfer_samples, threshold=cfg.eval.fscore_threshold)
+        res.update({k: c[k] for k in ("chamfer", "accuracy", "completeness", "precision", "recall", "f_score")})
+        res["fscore_threshold"] = cfg.eval.fscore_threshold
+    else:
+        res.update(chamfer=None, accuracy=None, completeness=None, f_score=None)
+    return res
+
+
+# ------------------------------------------------------------------------------------------ train
+
+
+def _setup_logging(run_dir: Optional[str]):
+    logger = logging.getLogger("adele")
+    logger.setLevel(logging.INFO)
+    handlers = []
+    if run_dir:
+        fh = logging.FileHandler(os.path.join(run_dir, "train.log"))
+        fh.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+        logger.addHandler(fh)
+        handlers.append(fh)
+    if not any(isinstance(h, logging.StreamHandler) and not isinstance(h, logging.FileHandler)
+               for h in logger.handlers):
+        sh = _TqdmHandler()
+        sh.setFormatter(logging.Formatter("%(levelname)s %(message)s"))
+        logger.addHandler(sh)
+        handlers.append(sh)
+    return handlers
+
+
+class _TqdmHandler(logging.StreamHandler):
+    """Log to stdout without breaking the tqdm bar."""
+
+    def emit(self, record):
+        try:
+            from tqdm import tqdm
+
+            tqdm.write(self.format(record))
+        except Exception:  # noqa: BLE001
+            super().emit(record)
+
+
+class _SigintGuard:
+    """First Ctrl-C: finish the current step, save a checkpoint, stop. Second: abort immediately."""
+
+    def __init__(self):
+        self.requested = False
+        self._old = None
+
+    def __enter__(self):
+        try:
+            self._old = signal.signal(signal.SIGINT, self._handler)
+        except ValueError:  # not the main thread
+            self._old = None
+        return self
+
+    def _handler(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        log.warning("interrupt: finishing this step and writing a checkpoint (Ctrl-C again to abort)")
+
+    def __exit__(self, *exc):
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+        return False
+
+
+def train(cfg: Config, scene, device="cpu", run_dir: Optional[str] = None, resume: Optional[str] = None,
+          progress: bool = True, timers: Optional[StageTimers] = None, max_steps: Optional[int] = None,
+          evaluate_at_end: bool = True) -> TrainResult:
+    """Train ADELE on ``scene`` and write the run directory (module docstring).
+
+    Args:
+        cfg: resolved configuration.
+        scene: :class:`adele.data.scene.Scene` (normalised coordinates).
+        device: "cpu" | "cuda" | "cuda:N" | Device.
+        run_dir: output directory (created; the caller -- adele-train -- decides about overwriting).
+        resume: a checkpoint file or a checkpoints directory to continue from (bit-identical in
+            deterministic mode); None starts fresh.
+        progress: show a tqdm bar.
+        max_steps: stop after this many steps in this call (tests, profiling); the schedule is unchanged.
+        evaluate_at_end: extract the mesh and write metrics after the last iteration.
+    Returns a :class:`TrainResult`; NaN/inf losses raise :class:`NonFiniteLossError` after logging
+    the last good checkpoint; an empty mesh with no volumetric branch raises :class:`EmptyMeshError`.
+    """
+    t_start = time.perf_counter()
+    if run_dir:
+        for sub in ("checkpoints", "previews"):
+            os.makedirs(os.path.join(run_dir, sub), exist_ok=True)
+        save_config(cfg, os.path.join(run_dir, "config.yaml"))
+    handlers = _setup_logging(run_dir)
+    try:
+        return _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, evaluate_at_end, t_start)
+    finally:
+        lg = logging.getLogger("adele")
+        for h in handlers:
+            lg.removeHandler(h)
+            h.close()
+
+
+def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, evaluate_at_end, t_start):
+    from adele.device import device_name
+    from adele.train.previews import plot_curves, preview_grid, write_png
+
+    tr = Trainer(cfg, scene, device, run_dir, timers=timers)
+    if resume:
+        path = resume
+        if os.path.isdir(resume):
+            path = ckpt.latest_checkpoint(resume) or ckpt.latest_checkpoint(os.path.join(resume, "checkpoints"))
+            if path is None:
+                raise TrainingError(f"--resume: no checkpoint found in {resume}")
+        st = ckpt.load_checkpoint(path, map_location=tr.dev)
+        tr.load_state_dict(st)
+        log.info("resumed from %s at iteration %d", path, tr.iteration)
+    else:
+        log.info("scene %s: %d train / %d test views %dx%d, device %s", scene.name, len(scene.train),
+                 len(scene.test), scene.train.width, scene.train.height, tr.device.name)
+    total = int(cfg.train.iterations)
+    end = total if max_steps is None else min(total, tr.iteration + int(max_steps))
+    preview_views = scene.test if len(scene.test) else scene.train
+    pv_idx = list(range(min(4, len(preview_views))))
+    pv_cams = preview_views.cameras[pv_idx] if pv_idx else None
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, initial=tr.iteration, dynamic_ncols=True, desc="adele", unit="it")
+    status = "completed"
+    wall0 = tr.wall_time_s
+    t0 = time.perf_counter()
+    last_ckpt = ckpt.latest_checkpoint(os.path.join(run_dir, "checkpoints")) if run_dir else None
+    try:
+        with _SigintGuard() as guard:
+            while tr.iteration < end:
+                it = tr.iteration
+                try:
+                    st = tr.step()
+                except NonFiniteLossError as e:
+                    msg = (f"{e}; training stopped. Last good checkpoint: {last_ckpt or 'none'} "
+                           "(no mesh written from the diverged state)")
+                    log.error(msg)
+                    raise NonFiniteLossError(msg) from None
+                tr.wall_time_s = wall0 + time.perf_counter() - t0
+                done = it  # the iteration just completed
+                if tr.schedule.log(done) or tr.iteration == end:
+                    h = tr.history
+                    h["it"].append(done)
+                    h["loss"].append(st["loss"])
+                    h["psnr"].append(st["psnr"])
+                    h["points"].append(st["points"])
+                    h["faces"].append(st["faces"])
+                    h["lambda_mesh"].append(st["lambda_mesh"])
+                    h["lambda_vol"].append(st["lambda_vol"])
+                    h["sigma"].append(st["sigma"])
+                    h["inv_s"].append(st["inv_s"])
+                    h["time_s"].append(tr.wall_time_s)
+                    log.debug("it %d loss %.4f psnr %.2f points %d faces %d", done, st["loss"], st["psnr"],
+                              st["points"], st["faces"])
+                if bar is not None:
+                    bar.update(1)
+                    if done % 5 == 0 or tr.iteration == end:
+                        bar.set_postfix(loss=f"{st['loss']:.3f}", psnr=f"{st['psnr']:.2f}", pts=st["points"],
+                                        tris=st["faces"], refresh=False)
+                if run_dir and pv_cams is not None and tr.schedule.preview(done) and tr.iteration < end:
+                    _write_preview(tr, pv_cams, preview_views.images[pv_idx],
+                                   os.path.join(run_dir, "previews", f"iter_{done:07d}.png"))
+                if run_dir and tr.schedule.checkpoint(tr.iteration):
+                    last_ckpt = tr.save()
+                if guard.requested:
+                    status = "interrupted"
+                    break
+    finally:
+        if bar is not None:
+            bar.close()
+    if run_dir and (status == "interrupted" or tr.iteration == end):
+        last_ckpt = tr.save()
+        log.info("checkpoint %s", last_ckpt)
+    if run_dir:
+        with open(os.path.join(run_dir, "history.json"), "w") as f:
+            json.dump(tr.history, f)
+        if plot_curves(tr.history, os.path.join(run_dir, "curves.png")) is False:
+            log.info("curves.png skipped (matplotlib not installed)")
+    if status == "interrupted":
+        log.warning("stopped at iteration %d; resume with --resume", tr.iteration)
+        return TrainResult("interrupted", tr.iteration, run_dir)
+    metrics = None
+    if evaluate_at_end and tr.iteration >= total:
+        t_eval = time.perf_counter()
+        metrics = evaluate(tr, run_dir, write_outputs=run_dir is not None)
+        metrics["train_time_s"] = tr.wall_time_s
+        metrics["eval_time_s"] = time.perf_counter() - t_eval
+        metrics["wall_time_s"] = wall0 + (time.perf_counter() - t_start)  # setup + training + eval (+ earlier runs)
+        metrics["device"] = device_name(tr.device)
+        metrics["device_spec"] = tr.device.name
+        metrics["sigma"] = float(tr.fields.sigma())
+        metrics["config_name"] = cfg.name
+        if run_dir:
+            with open(os.path.join(run_dir, "metrics.json.tmp"), "w") as f:
+                json.dump(metrics, f, indent=2, default=_json_default)
+            os.replace(os.path.join(run_dir, "metrics.json.tmp"), os.path.join(run_dir, "metrics.json"))
+        log.info("done: chamfer %s, PSNR %.2f dB (albedo %.2f), SSIM %.4f, %d faces, watertight %s, %.1f s",
+                 _fmt(metrics.get("chamfer")), metrics.get("psnr", float("nan")),
+                 metrics.get("psnr_albedo", float("nan")), metrics.get("ssim", float("nan")),
+                 metrics["num_faces"], metrics.get("watertight"), metrics["wall_time_s"])
+    return TrainResult(status, tr.iteration, run_dir, metrics)
+
+
+def _fmt(x):
+    return "n/a" if x is None else f"{x:.5f}"
+
+
+def _json_default(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, torch.Tensor):
+        return o.tolist()
+    return str(o)
+
+
+def _write_preview(tr: Trainer, cams, gt, path: str) -> None:
+    from adele.train.previews import preview_grid, write_png
+
+    try:
+        mesh = tr.extract_mesh(grad=False)
+        if mesh.num_faces == 0:
+            return
+        out = tr.render_views(cams, mesh=mesh, n_samples=1)
+        write_png(path, preview_grid(gt, out))
+    except Exception as e:  # noqa: BLE001 -- a preview must never kill training
+        log.warning("preview failed: %s: %s", type(e).__name__, e)
