@@ -247,7 +247,25 @@ def main(argv=None) -> int:
             "the scene was loaded and the run directory written, nothing was trained"
         )
         return 0
-    trainer.train(cfg, scene, device, out, resume=out if args.resume else None)
+    try:
+        result = trainer.train(cfg, scene, device, out, resume=out if args.resume else None)
+    except (trainer.TrainingError, trainer.EmptyMeshError) as e:
+        print(f"adele-train: training failed: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"adele-train: aborted; the last checkpoint in {os.path.join(out, 'checkpoints')} is intact "
+              "(continue with --resume)", file=sys.stderr)
+        return 130
+    if getattr(result, "status", "completed") == "interrupted":
+        print(f"adele-train: interrupted at iteration {result.iteration}; checkpoint written, continue with "
+              f"--resume --out {out}", file=sys.stderr)
+        return 130
+    m = getattr(result, "metrics", None) or {}
+    if m:
+        keys = ("chamfer", "psnr", "ssim", "num_faces", "watertight", "wall_time_s")
+        print("adele-train: " + ", ".join(f"{k} {m[k]:.5g}" if isinstance(m[k], float) else f"{k} {m[k]}"
+                                          for k in keys if k in m and m[k] is not None))
+        print(f"adele-train: outputs in {out} (mesh.ply, metrics.json, previews/, curves.png)")
     return 0
 
 

@@ -639,7 +639,7 @@ def train(cfg: Config, scene, device="cpu", run_dir: Optional[str] = None, resum
         device: "cpu" | "cuda" | "cuda:N" | Device.
         run_dir: output directory (created; the caller -- adele-train -- decides about overwriting).
         resume: a checkpoint file or a checkpoints directory to continue from (bit-identical in
-            deterministic mode); None starts fresh.
+            deterministic mode); True = the latest checkpoint in ``run_dir``; None/False starts fresh.
         progress: show a tqdm bar.
         max_steps: stop after this many steps in this call (tests, profiling); the schedule is unchanged.
         evaluate_at_end: extract the mesh and write metrics after the last iteration.
@@ -665,7 +665,11 @@ def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, eva
     from adele.device import device_name
     from adele.train.previews import plot_curves, preview_grid, write_png
 
-    tr = Trainer(cfg, scene, device, run_dir, timers=timers)
+    if resume is True:  # adele-train --resume: the run directory's latest checkpoint
+        if not run_dir:
+            raise TrainingError("resume=True needs a run directory")
+        resume = os.path.join(run_dir, "checkpoints")
+    tr = Trainer(cfg, scene, device, run_dir, timers=timers, build_grid=not resume)
     if resume:
         path = resume
         if os.path.isdir(resume):
@@ -756,7 +760,7 @@ def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, eva
         metrics["wall_time_s"] = wall0 + (time.perf_counter() - t_start)  # setup + training + eval (+ earlier runs)
         metrics["device"] = device_name(tr.device)
         metrics["device_spec"] = tr.device.name
-        metrics["sigma"] = float(tr.fields.sigma())
+        metrics["sigma"] = float(tr.fields.sigma().detach())
         metrics["config_name"] = cfg.name
         if run_dir:
             with open(os.path.join(run_dir, "metrics.json.tmp"), "w") as f:
