@@ -617,8 +617,8 @@ class TopologyHash:
     def from_edges(cls, tri: torch.Tensor, edges: torch.Tensor, edge_opp: torch.Tensor) -> "TopologyHash":
         """Build from an edge list: ``edges`` int32 ``[E, 2]`` (vertex pairs, either order) and ``edge_opp`` int32
         ``[E, 2]``, the vertices opposite edge e in its (up to two) incident triangles, -1 where absent (e.g. what
-        a marching-tets extractor knows). An edge listed twice, or a triangle edge missing from the list, counts
-        as a silhouette (-1)."""
+        a marching-tets extractor knows). An edge listed twice, a triangle edge missing from the list, or an edge
+        whose two opposite vertices coincide (a duplicated triangle) counts as a silhouette (-1)."""
         tri = check("tri", tri, dtype=torch.int32, shape=(None, 3))
         edges = check("edges", edges, dtype=torch.int32, shape=(None, 2), device=tri.device)
         edge_opp = check("edge_opp", edge_opp, dtype=torch.int32, shape=(edges.shape[0], 2), device=tri.device)
@@ -778,6 +778,23 @@ class _AntialiasFn(torch.autograd.Function):
         return grad_color, None, grad_pos, None, None, None, None, None
 
 
+def _as_opposite(topology_hash, tri):
+    if topology_hash is None:
+        return antialias_construct_topology_hash(tri).opp
+    if isinstance(topology_hash, TopologyHash):
+        return topology_hash.opp
+    if isinstance(topology_hash, torch.Tensor):
+        return topology_hash
+    if isinstance(topology_hash, tuple) and len(topology_hash) == 2 and not hasattr(topology_hash, "edges"):
+        return TopologyHash.from_edges(tri, *topology_hash).opp
+    if hasattr(topology_hash, "edges") and hasattr(topology_hash, "opp"):
+        return TopologyHash.from_edges(tri, topology_hash.edges, topology_hash.opp).opp
+    raise TypeError(
+        "topology_hash: expected None, a TopologyHash, an int32 [T,3] tensor, or an edge adjacency "
+        f"(edges, edge_opp); got {type(topology_hash).__name__}"
+    )
+
+
 def antialias(color, rast, pos, tri, topology_hash=None, pos_gradient_boost=1.0):
     """Analytic antialiasing of ``color`` along silhouette edges (nvdiffrast.torch.antialias-compatible).
 
@@ -786,8 +803,11 @@ def antialias(color, rast, pos, tri, topology_hash=None, pos_gradient_boost=1.0)
         rast: float32 ``[B, H, W, 4]`` rasterizer output for ``pos`` / ``tri`` (docs/conventions.md).
         pos: float32 clip-space positions ``[B, V, 4]`` (instanced) or ``[V, 4]`` (range mode).
         tri: int32 ``[T, 3]``.
-        topology_hash: a :class:`TopologyHash`, or an int32 ``[T, 3]`` opposite-vertex tensor; built from
-            ``tri`` when None (costs a pass over the mesh: pass it in when calling repeatedly on one mesh).
+        topology_hash: a :class:`TopologyHash`; or an int32 ``[T, 3]`` opposite-vertex tensor; or an edge
+            adjacency, i.e. an object with ``edges`` / ``opp`` int32 ``[E, 2]`` attributes (such as marching
+            tets' ``EdgeAdjacency``) or a tuple ``(edges, edge_opp)``, converted with
+            :meth:`TopologyHash.from_edges`; built from ``tri`` when None. Building or converting costs a pass
+            over the mesh: convert once and pass the :class:`TopologyHash` when calling repeatedly.
         pos_gradient_boost: multiplier of the position gradients.
 
     Returns:
@@ -803,9 +823,7 @@ def antialias(color, rast, pos, tri, topology_hash=None, pos_gradient_boost=1.0)
     if pos.dim() == 3 and pos.shape[0] != B:
         raise ValueError(f"pos: minibatch size {pos.shape[0]} does not match color's {B}")
     tri = check("tri", tri, dtype=torch.int32, shape=(None, 3), device=dev)
-    if topology_hash is None:
-        topology_hash = antialias_construct_topology_hash(tri)
-    opp = topology_hash.opp if isinstance(topology_hash, TopologyHash) else topology_hash
+    opp = _as_opposite(topology_hash, tri)
     opp = check("topology_hash", opp, dtype=torch.int32, shape=(tri.shape[0], 3), device=dev)
     V = pos.shape[-2]
     vstride = V if pos.dim() == 3 else 0
