@@ -165,12 +165,14 @@ def run(subdiv, views, H, W, device, repeats, breakdown):
         for _ in range(3):
             step(verts, tri, mvp, col, R, H, W, topo)
         sync(device)
-        times = []
+        times, cpu_times = [], []
         for _ in range(repeats):
             t0 = time.perf_counter()
+            c0 = time.thread_time()
             step(verts, tri, mvp, col, R, H, W, topo)
             sync(device)
             times.append((time.perf_counter() - t0) * 1e3)
+            cpu_times.append((time.thread_time() - c0) * 1e3)
         ms = statistics.median(times)
         line = {
             "bench": "raster",
@@ -180,6 +182,8 @@ def run(subdiv, views, H, W, device, repeats, breakdown):
             "torch_threads": torch.get_num_threads(),
             "ms_median": round(ms, 3),
             "ms_min": round(min(times), 3),
+            # CPU time of the calling thread (on CPU: less sensitive to other processes sharing the cores)
+            "thread_cpu_ms_median": round(statistics.median(cpu_times), 3),
             "mtris_per_s": round(tri.shape[0] * views / ms / 1e3, 3),
             "mpix_per_s": round(views * H * W / ms / 1e3, 3),
         }

@@ -384,6 +384,28 @@ def test_empty_mesh(device):
     assert torch.equal(col.grad, w) and (pos.grad == 0).all()
 
 
+def test_range_mode_matches_instanced():
+    v, f = icosphere(1, noise=0.05)
+    pos = sphere_views(v, 2)
+    # range mode: both views' vertices in one [2V,4] array, triangles offset per view
+    V, T = v.shape[0], f.shape[0]
+    pos_r = pos.reshape(-1, 4).contiguous()
+    tri_r = torch.cat([f, f + V])
+    ranges = torch.tensor([[0, T], [T, T]], dtype=torch.int32)
+    rast_i, _ = rasterize(None, pos, f, (24, 28))
+    rast_r, _ = rasterize(None, pos_r, tri_r, (24, 28), ranges=ranges)
+    col = flat_colors(rast_i, [1.0, 0.3], [0.0, 0.6])
+    pi = pos.clone().requires_grad_(True)
+    pr = pos_r.clone().requires_grad_(True)
+    oi = antialias(col, rast_i, pi, f)
+    orr = antialias(col, rast_r, pr, tri_r)
+    assert torch.equal(oi, orr)
+    w = torch.randn(oi.shape)
+    (oi * w).sum().backward()
+    (orr * w).sum().backward()
+    assert torch.allclose(pi.grad.reshape(-1, 4), pr.grad, atol=1e-6)
+
+
 def test_topology_argument_forms():
     v, f = icosphere(1)
     pos = sphere_views(v, 1)

@@ -37,6 +37,8 @@ from ._wp import check, launch_ctx, to_wp, wp, wp_device
 
 wp.set_module_options({"enable_backward": False})
 
+__all__ = ["antialias", "antialias_construct_topology_hash", "TopologyHash"]
+
 EDGE_EPS = 1.0 / 16.0  # tolerated crossing overshoot (pixels), as nvdiffrast
 
 
@@ -614,7 +616,9 @@ class TopologyHash:
         return cls(opp)
 
     @classmethod
-    def from_edges(cls, tri: torch.Tensor, edges: torch.Tensor, edge_opp: torch.Tensor) -> "TopologyHash":
+    def from_edges(
+        cls, tri: torch.Tensor, edges: torch.Tensor, edge_opp: torch.Tensor, num_vertices: int | None = None
+    ) -> "TopologyHash":
         """Build from an edge list: ``edges`` int32 ``[E, 2]`` (vertex pairs, either order) and ``edge_opp`` int32
         ``[E, 2]``, the vertices opposite edge e in its (up to two) incident triangles, -1 where absent (e.g. what
         a marching-tets extractor knows). An edge listed twice, a triangle edge missing from the list, or an edge
@@ -626,7 +630,7 @@ class TopologyHash:
         opp = torch.full((T, 3), -1, dtype=torch.int32, device=tri.device)
         if T == 0 or E == 0:
             return cls(opp)
-        V = int(max(int(tri.max()), int(edges.max()))) + 1
+        V = int(max(int(tri.max()), int(edges.max()))) + 1 if num_vertices is None else int(num_vertices)
         dev = wp_device(tri)
         count = torch.zeros(V, dtype=torch.int32, device=tri.device)
         edges_w = to_wp(edges, dtype=wp.vec2i)
@@ -654,15 +658,18 @@ class TopologyHash:
         return cls(opp)
 
 
-def antialias_construct_topology_hash(tri: torch.Tensor) -> TopologyHash:
+def antialias_construct_topology_hash(tri: torch.Tensor, num_vertices: int | None = None) -> TopologyHash:
     """Build the edge adjacency of ``tri`` (int32 ``[T, 3]``) for :func:`antialias`; reuse it while the mesh
-    connectivity is unchanged. Deterministic: the opposite vertex of an edge shared by exactly two triangles."""
+    connectivity is unchanged. Deterministic: the opposite vertex of an edge shared by exactly two triangles.
+
+    ``num_vertices`` (indices at or above it are ignored) saves a device synchronisation (``tri.max()``) on CUDA.
+    Cost: one pass over the triangles plus one over the vertices (vertex -> incident-triangle lists)."""
     tri = check("tri", tri, dtype=torch.int32, shape=(None, 3))
     T = tri.shape[0]
     opp = torch.full((T, 3), -1, dtype=torch.int32, device=tri.device)
     if T == 0:
         return TopologyHash(opp)
-    V = int(tri.max()) + 1
+    V = int(tri.max()) + 1 if num_vertices is None else int(num_vertices)
     if V <= 0:
         return TopologyHash(opp)
     dev = wp_device(tri)
@@ -778,17 +785,17 @@ class _AntialiasFn(torch.autograd.Function):
         return grad_color, None, grad_pos, None, None, None, None, None
 
 
-def _as_opposite(topology_hash, tri):
+def _as_opposite(topology_hash, tri, V):
     if topology_hash is None:
-        return antialias_construct_topology_hash(tri).opp
+        return antialias_construct_topology_hash(tri, V).opp
     if isinstance(topology_hash, TopologyHash):
         return topology_hash.opp
     if isinstance(topology_hash, torch.Tensor):
         return topology_hash
     if isinstance(topology_hash, tuple) and len(topology_hash) == 2 and not hasattr(topology_hash, "edges"):
-        return TopologyHash.from_edges(tri, *topology_hash).opp
+        return TopologyHash.from_edges(tri, *topology_hash, num_vertices=V).opp
     if hasattr(topology_hash, "edges") and hasattr(topology_hash, "opp"):
-        return TopologyHash.from_edges(tri, topology_hash.edges, topology_hash.opp).opp
+        return TopologyHash.from_edges(tri, topology_hash.edges, topology_hash.opp, num_vertices=V).opp
     raise TypeError(
         "topology_hash: expected None, a TopologyHash, an int32 [T,3] tensor, or an edge adjacency "
         f"(edges, edge_opp); got {type(topology_hash).__name__}"
@@ -823,8 +830,8 @@ def antialias(color, rast, pos, tri, topology_hash=None, pos_gradient_boost=1.0)
     if pos.dim() == 3 and pos.shape[0] != B:
         raise ValueError(f"pos: minibatch size {pos.shape[0]} does not match color's {B}")
     tri = check("tri", tri, dtype=torch.int32, shape=(None, 3), device=dev)
-    opp = _as_opposite(topology_hash, tri)
-    opp = check("topology_hash", opp, dtype=torch.int32, shape=(tri.shape[0], 3), device=dev)
     V = pos.shape[-2]
+    opp = _as_opposite(topology_hash, tri, V)
+    opp = check("topology_hash", opp, dtype=torch.int32, shape=(tri.shape[0], 3), device=dev)
     vstride = V if pos.dim() == 3 else 0
     return _AntialiasFn.apply(color, rast, pos, tri, opp, float(pos_gradient_boost), vstride, V)

@@ -27,6 +27,8 @@ from ._wp import check, launch_ctx, to_wp, wp, wp_device
 
 wp.set_module_options({"enable_backward": False})
 
+__all__ = ["interpolate"]
+
 
 @wp.kernel
 def _interp_fwd(

@@ -58,6 +58,8 @@ from ._wp import check, launch_ctx, to_wp, wp, wp_device
 
 wp.set_module_options({"enable_backward": False})
 
+__all__ = ["rasterize", "RasterizeContext", "RasterizeCudaContext", "RasterizeGLContext"]
+
 SUBPIXEL = 256  # 8 sub-pixel bits for the fixed-point path
 GUARD_PIXELS = float(2**21)  # projected |coordinate| limit of the fixed-point path (keeps int64 exact)
 EMPTY_KEY = 0xFFFFFFFFFFFFFFFF
@@ -210,27 +212,27 @@ def _tie(h: wp.vec3d) -> int:
 
 
 @wp.func
-def _depth_plane(p0: wp.vec4, p1: wp.vec4, p2: wp.vec4) -> wp.vec3d:
-    # plane z/w = a x + b y + c through the projected vertices (float64, unsnapped)
-    one = wp.float64(1.0)
-    i0 = one / wp.float64(p0[3])
-    i1 = one / wp.float64(p1[3])
-    i2 = one / wp.float64(p2[3])
-    X0 = wp.float64(p0[0]) * i0
-    Y0 = wp.float64(p0[1]) * i0
-    Z0 = wp.float64(p0[2]) * i0
-    dX1 = wp.float64(p1[0]) * i1 - X0
-    dY1 = wp.float64(p1[1]) * i1 - Y0
-    dZ1 = wp.float64(p1[2]) * i1 - Z0
-    dX2 = wp.float64(p2[0]) * i2 - X0
-    dY2 = wp.float64(p2[1]) * i2 - Y0
-    dZ2 = wp.float64(p2[2]) * i2 - Z0
+def _depth_plane(
+    nx0: float, ny0: float, nz0: float, nx1: float, ny1: float, nz1: float, nx2: float, ny2: float, nz2: float,
+    hw: float, hh: float,
+) -> wp.vec3d:
+    # plane z/w = a x + b y + c over pixel indices (x, y) through the projected vertices (NDC x, y, z/w);
+    # float32 inputs, float64 solve (one division)
+    X0 = wp.float64(nx0 * hw + hw) - wp.float64(0.5)  # pixel-index coordinates (centre of pixel j is at j)
+    Y0 = wp.float64(ny0 * hh + hh) - wp.float64(0.5)
+    Z0 = wp.float64(nz0)
+    dX1 = wp.float64(nx1 * hw + hw) - wp.float64(0.5) - X0
+    dY1 = wp.float64(ny1 * hh + hh) - wp.float64(0.5) - Y0
+    dZ1 = wp.float64(nz1) - Z0
+    dX2 = wp.float64(nx2 * hw + hw) - wp.float64(0.5) - X0
+    dY2 = wp.float64(ny2 * hh + hh) - wp.float64(0.5) - Y0
+    dZ2 = wp.float64(nz2) - Z0
     den = dX1 * dY2 - dX2 * dY1
     a = wp.float64(0.0)
     b = wp.float64(0.0)
     c = (Z0 + (Z0 + dZ1) + (Z0 + dZ2)) / wp.float64(3.0)
     if den != wp.float64(0.0):
-        iden = one / den
+        iden = wp.float64(1.0) / den
         a = (dZ1 * dY2 - dZ2 * dY1) * iden
         b = (dX1 * dZ2 - dX2 * dZ1) * iden
         c = Z0 - a * X0 - b * Y0
@@ -248,6 +250,9 @@ def _setup(
     hw = float(W) * 0.5
     hh = float(H) * 0.5
     fixed = False
+    iw0 = float(0.0)
+    iw1 = float(0.0)
+    iw2 = float(0.0)
     nx0 = float(0.0)
     nx1 = float(0.0)
     nx2 = float(0.0)
@@ -317,15 +322,7 @@ def _setup(
         s.ea = wp.vec3l(A0, A1, A2)
         s.eb = wp.vec3l(B0, B1, B2)
         s.ec = wp.vec3l(C0 - k0, C1 - k1, C2 - k2)
-        zn = _depth_plane(p0, p1, p2)
-        # NDC x = (2 x_pix + 1) / W - 1 -> plane over pixel indices
-        iw = wp.float64(1.0) / wp.float64(W)
-        ih = wp.float64(1.0) / wp.float64(H)
-        s.zpl = wp.vec3d(
-            zn[0] * wp.float64(2.0) * iw,
-            zn[1] * wp.float64(2.0) * ih,
-            zn[2] + zn[0] * (iw - wp.float64(1.0)) + zn[1] * (ih - wp.float64(1.0)),
-        )
+        s.zpl = _depth_plane(nx0, ny0, p0[2] * iw0, nx1, ny1, p1[2] * iw1, nx2, ny2, p2[2] * iw2, hw, hh)
         xmin = wp.min(X0, wp.min(X1, X2))
         xmax = wp.max(X0, wp.max(X1, X2))
         ymin = wp.min(Y0, wp.min(Y1, Y2))
@@ -802,8 +799,8 @@ def _parse_inputs(pos, tri, resolution, ranges):
         raise ValueError(f"tri: at most {MAX_TRIANGLES} triangles are supported (ids are stored as float32), got {T}")
     if pos.dim() == 3:
         B, V = pos.shape[0], pos.shape[1]
-        start = torch.zeros(B, dtype=torch.int32)
-        count = torch.full((B,), T, dtype=torch.int32)
+        start = torch.zeros(B, dtype=torch.int32, device=pos.device)  # made on the device: no host copy
+        count = torch.full((B,), T, dtype=torch.int32, device=pos.device)
         vstride = V
         tmax = T
     else:
