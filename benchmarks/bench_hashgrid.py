@@ -9,8 +9,10 @@ over ``--repeat`` runs, synchronised), throughput and peak memory.
   create_graph=True)`` then ``((|grad|-1)^2).mean().backward()``.
 
 Peak memory: CUDA ``torch.cuda.max_memory_allocated`` minus the memory held before the run; CPU:
-peak resident set size of this process during the run minus the RSS before it (Linux VmHWM, reset
-through ``/proc/self/clear_refs``), so it includes allocator caching.
+measured in a fresh subprocess per configuration (so earlier runs' cached allocations do not hide
+it): peak resident set size during one call minus the RSS before it (Linux VmHWM, reset through
+``/proc/self/clear_refs``), after a tiny warm-up call (kernel load). It includes the table gradient
+(56 MB for the paper config).
 
 Usage::
 
@@ -98,6 +100,58 @@ def _peak_mem_mb(fn, dev):
     return max(peak - base, 0) / 1024.0
 
 
+def _config_args(args):
+    return ["--levels", str(args.levels), "--features", str(args.features),
+            "--log2-hashmap-size", str(args.log2_hashmap_size), "--base-resolution", str(args.base_resolution),
+            "--max-resolution", str(args.max_resolution)] + (["--threads", str(args.threads)] if args.threads else [])
+
+
+def _mem_subprocess(args, backend, P, kind):
+    import subprocess
+
+    cmd = [sys.executable, os.path.abspath(__file__), "--device", "cpu", "--backend", backend, "--points", str(P),
+           "--_mem-probe", kind] + _config_args(args)
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    for line in r.stdout.splitlines()[::-1]:
+        if line.startswith("{"):
+            return json.loads(line).get("peak_mem_mb")
+    print(f"memory probe failed: {r.stderr[-2000:]}", file=sys.stderr)
+    return None
+
+
+def _mem_probe(args):
+    """Child process: one warm-up call on 64 points, then peak RSS growth of one call."""
+    import gc
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    grid = HashGrid(args.levels, args.features, args.log2_hashmap_size, args.base_resolution,
+                    args.max_resolution, backend=args.backend)
+    gen = torch.Generator().manual_seed(0)
+    P = args.points
+    w = torch.randn(grid.output_dim, generator=gen)
+
+    def call(n):
+        x = ((torch.rand(n, 3, generator=gen) * 2 - 1) * 0.6).requires_grad_(True)
+        grid.table.grad = None
+        if args.mem_probe == "double_bwd":
+            (gr,) = torch.autograd.grad((grid(x) @ w).sum(), x, create_graph=True)
+            ((gr.norm(dim=-1) - 1) ** 2).mean().backward()
+        else:
+            grid(x).backward(torch.ones(n, grid.output_dim))
+
+    call(64)
+    grid.table.grad = None
+    x = None  # noqa: F841
+    gc.collect()
+    base = _rss_kb()
+    ok = _reset_peak_cpu()
+    call(P)
+    peak = _rss_kb("VmHWM")
+    mem = (peak - base) / 1024.0 if (ok and base is not None and peak is not None) else None
+    print(json.dumps({"peak_mem_mb": mem}))
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
@@ -113,7 +167,11 @@ def main(argv=None):
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     ap.add_argument("--double", action="store_true", help="also time the eikonal-style double backward")
+    ap.add_argument("--no-mem", action="store_true", help="skip the peak-memory measurement")
+    ap.add_argument("--_mem-probe", dest="mem_probe", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.mem_probe:
+        return _mem_probe(args)
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -158,13 +216,15 @@ def main(argv=None):
             med, mn = _time(fwd_bwd, dev, args.repeat, args.warmup)
             row.update(fwd_bwd_ms=round(med, 3), fwd_bwd_ms_min=round(mn, 3),
                        fwd_bwd_mpts_per_s=round(P / med / 1e3, 3))
-            mem = _peak_mem_mb(fwd_bwd, dev)
-            row["fwd_bwd_peak_mem_mb"] = None if mem is None else round(mem, 1)
             if args.double:
                 med, mn = _time(dbl, dev, args.repeat, args.warmup)
                 row.update(double_bwd_ms=round(med, 3), double_bwd_ms_min=round(mn, 3))
-                mem = _peak_mem_mb(dbl, dev)
-                row["double_bwd_peak_mem_mb"] = None if mem is None else round(mem, 1)
+            if not args.no_mem:
+                for kind, fn in (("fwd_bwd", fwd_bwd), ("double_bwd", dbl)):
+                    if kind == "double_bwd" and not args.double:
+                        continue
+                    mem = _peak_mem_mb(fn, dev) if dev.is_cuda else _mem_subprocess(args, be, P, kind)
+                    row[f"{kind}_peak_mem_mb"] = None if mem is None else round(mem, 1)
             results[(be, P)] = row
             print(json.dumps(row), flush=True)
     for P in sizes:

@@ -126,7 +126,7 @@ def test_hash_function_hand_values():
     s = lv.scale
     u = torch.tensor([[(1 + 0.25) / s, (2 + 0.25) / s, (3 + 0.25) / s]], dtype=torch.float32)
     idx, _ = _corner_indices(u, tl)
-    assert int(idx[0, 4, 0]) == lv.offset + 128476
+    assert int(idx[0, 4, 0]) == lv.offset + 128476  # idx [corner, level, point]
 
 
 def test_corner_indices_match_scalar_rules():
@@ -138,8 +138,8 @@ def test_corner_indices_match_scalar_rules():
         for p in range(u.shape[0]):
             for li, lv in enumerate(g.levels):
                 want = [r for r, _ in _scalar_corners(u[p].numpy(), lv)]
-                # _corner_indices stores corners as [bz, by, bx]; corner id = bx + 2 by + 4 bz
-                got = idx[p, li].tolist()
+                # _corner_indices: idx[corner, level, point], corner id = bx + 2 by + 4 bz
+                got = idx[:, li, p].tolist()
                 assert got == want, (cfg, p, li)
 
 

@@ -137,116 +137,62 @@ class _TorchLevels:
 
 
 def _corner_indices(u: torch.Tensor, lv: _TorchLevels):
-    """(idx [P, L, 8] int32/int64 table rows, frac [P, L, 3] u.dtype); no autograd.
+    """(idx [8, L, P] int32/int64 table rows, frac [3, L, P] in u.dtype); no autograd.
 
-    Corner c = bx + 2 by + 4 bz (tcnn order); stored as [..., bz, by, bx] flattened."""
+    Corner-major layout (the small corner/axis dims lead, so broadcasts are cheap): corner
+    c = bx + 2 by + 4 bz (tcnn order) is ``idx[c]`` (i.e. ``idx.view(2, 2, 2, L, P)[bz, by, bx]``)."""
     P, L = u.shape[0], lv.L
-    pos = u.unsqueeze(1) * lv.scale.to(u.dtype).view(1, L, 1) + 0.5
+    pos = u.t().unsqueeze(1) * lv.scale.to(u.dtype).view(1, L, 1) + 0.5  # [3, L, P]
     fl = torch.floor(pos)
     frac = pos - fl
     g = fl.to(lv.idtype)
-    idx = torch.empty((P, L, 2, 2, 2), dtype=lv.idtype, device=u.device)
+    idx = torch.empty((2, 2, 2, L, P), dtype=lv.idtype, device=u.device)
     nd = lv.n_dense
     if nd > 0:
-        gd = g[:, :nd]
-        r = lv.res_d.view(1, nd)
-        x0 = gd[..., 0]
-        y0 = gd[..., 1] * r
-        z0 = gd[..., 2] * (r * r)
-        xs = torch.stack((x0, x0 + 1), -1)
-        ys = torch.stack((y0, y0 + r), -1)
-        zs = torch.stack((z0, z0 + r * r), -1)
-        lin = zs[..., :, None, None] + ys[..., None, :, None] + xs[..., None, None, :]
-        lin = torch.remainder(lin, lv.size_d.view(1, nd, 1, 1, 1))
-        idx[:, :nd] = lin + lv.off[:nd].view(1, nd, 1, 1, 1)
+        r = lv.res_d.view(nd, 1)
+        x0 = g[0, :nd]
+        y0 = g[1, :nd] * r
+        z0 = g[2, :nd] * (r * r)
+        xs = torch.stack((x0, x0 + 1))
+        ys = torch.stack((y0, y0 + r))
+        zs = torch.stack((z0, z0 + r * r))
+        lin = zs[:, None, None] + ys[None, :, None] + xs[None, None, :]  # [2,2,2,nd,P]
+        lin = torch.remainder(lin, lv.size_d.view(1, 1, 1, nd, 1))
+        torch.add(lin, lv.off[:nd].view(1, 1, 1, nd, 1), out=idx[:, :, :, :nd])
     if nd < L:
-        nh = L - nd
-        gh = g[:, nd:]
-        x0 = gh[..., 0]
-        y0 = gh[..., 1] * lv.p1
-        z0 = gh[..., 2] * lv.p2
-        xs = torch.stack((x0, x0 + 1), -1)
-        ys = torch.stack((y0, y0 + lv.p1), -1)
-        zs = torch.stack((z0, z0 + lv.p2), -1)
-        h = torch.bitwise_xor(torch.bitwise_xor(zs[..., :, None, None], ys[..., None, :, None]), xs[..., None, None, :])
-        h = torch.bitwise_and(h, lv.T - 1)
-        idx[:, nd:] = h + lv.off[nd:].view(1, nh, 1, 1, 1)
-    return idx.view(P, L, 8), frac
+        x0 = g[0, nd:]
+        y0 = g[1, nd:] * lv.p1
+        z0 = g[2, nd:] * lv.p2
+        xs = torch.stack((x0, x0 + 1))
+        ys = torch.stack((y0, y0 + lv.p1))
+        zs = torch.stack((z0, z0 + lv.p2))
+        # (x ^ y ^ z) & (T-1) == ((z ^ y) & (T-1)) ^ x because x < T
+        zy = torch.bitwise_and(torch.bitwise_xor(zs[:, None], ys[None, :]), lv.T - 1)  # [2,2,nh,P]
+        h = torch.bitwise_xor(zy[:, :, None], xs[None, None, :])
+        torch.add(h, lv.off[nd:].view(1, 1, 1, L - nd, 1), out=idx[:, :, :, nd:])
+    return idx.view(8, L, P), frac
 
 
 def _axis_weights(frac: torch.Tensor):
-    """frac [P,L,3] -> (wx, wy, wz) each [P,L,2] = (1-f, f)."""
-    w = torch.stack((1.0 - frac, frac), -1)
-    return w[:, :, 0], w[:, :, 1], w[:, :, 2]
+    """frac [3,L,P] -> [3, 2, L, P]: per axis (1 - f, f)."""
+    return torch.stack((1.0 - frac, frac), 1)
 
 
 def _trilinear_weights(frac: torch.Tensor) -> torch.Tensor:
-    """frac [P,L,3] -> weights [P,L,8] in corner order [bz, by, bx]."""
-    wx, wy, wz = _axis_weights(frac)
-    w = wz[..., :, None, None] * wy[..., None, :, None] * wx[..., None, None, :]
-    return w.reshape(frac.shape[0], frac.shape[1], 8)
-
-
-def _encode_autograd(u: torch.Tensor, table: torch.Tensor, lv: _TorchLevels) -> torch.Tensor:
-    """Differentiable (any order) vectorised encoding: [P, L*F]."""
-    P, L, F = u.shape[0], lv.L, table.shape[1]
-    with torch.no_grad():
-        idx, _ = _corner_indices(u, lv)
-    pos = u.unsqueeze(1) * lv.scale.to(u.dtype).view(1, L, 1) + 0.5
-    frac = pos - torch.floor(pos).detach()
-    w = _trilinear_weights(frac)
-    vals = table.index_select(0, idx.reshape(-1)).view(P, L, 8, F)
-    return (vals * w.unsqueeze(-1)).sum(2).reshape(P, L * F)
-
-
-class _HashGridTorchFn(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, u, table, lv):
-        P, L, F = u.shape[0], lv.L, table.shape[1]
-        idx, frac = _corner_indices(u, lv)
-        w = _trilinear_weights(frac)
-        vals = table.index_select(0, idx.view(-1)).view(P, L, 8, F)
-        out = torch.matmul(w.unsqueeze(-2), vals).view(P, L * F)
-        # keep the gathered corner values for d/du (saves a second random gather; P*L*8*F floats)
-        ctx.save_for_backward(u, table, idx, frac, vals if ctx.needs_input_grad[0] else None)
-        ctx.lv = lv
-        return out
-
-    @staticmethod
-    def backward(ctx, grad_out):
-        u, table, idx, frac, vals = ctx.saved_tensors
-        lv = ctx.lv
-        need_u, need_table = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-        if torch.is_grad_enabled():
-            # create_graph=True: recompute with differentiable ops so higher derivatives are exact
-            inputs = [t for t, n in ((u, need_u), (table, need_table)) if n]
-            with torch.enable_grad():
-                out = _encode_autograd(u, table, lv)
-                grads = list(torch.autograd.grad(out, inputs, grad_out, create_graph=True, allow_unused=True))
-            gu = grads.pop(0) if need_u else None
-            gt = grads.pop(0) if need_table else None
-            return gu, gt, None
-        P, L, F = u.shape[0], lv.L, table.shape[1]
-        go = grad_out.reshape(P, L, 1, F).to(table.dtype)
-        w = _trilinear_weights(frac)
-        grad_u = grad_table = None
-        if need_table:
-            src = w.unsqueeze(-1) * go  # [P,L,8,F]
-            grad_table = _scatter_add_rows(table, idx.view(-1), src.view(-1, F))
-        if need_u:
-            if vals is None:
-                vals = table.index_select(0, idx.view(-1)).view(P, L, 8, F)
-            gv = torch.matmul(vals, go.transpose(-1, -2)).view(P, L, 2, 2, 2)  # [bz, by, bx]
-            wx, wy, wz = _axis_weights(frac)
-            dfx = ((gv[..., 1] - gv[..., 0]) * (wz[..., :, None] * wy[..., None, :])).sum((-1, -2))
-            dfy = ((gv[..., 1, :] - gv[..., 0, :]) * (wz[..., :, None] * wx[..., None, :])).sum((-1, -2))
-            dfz = ((gv[:, :, 1] - gv[:, :, 0]) * (wy[..., :, None] * wx[..., None, :])).sum((-1, -2))
-            dfrac = torch.stack((dfx, dfy, dfz), -1)  # [P,L,3]
-            grad_u = (dfrac * lv.scale.to(dfrac.dtype).view(1, L, 1)).sum(1).to(u.dtype)
-        return grad_u, grad_table, None
+    """frac [3,L,P] -> corner weights [8, L, P] (corner order of :func:`_corner_indices`)."""
+    w = _axis_weights(frac)
+    wzy = w[2][:, None] * w[1][None, :]  # [2(z), 2(y), L, P]
+    return (wzy[:, :, None] * w[0][None, None, :]).view(8, *frac.shape[1:])
 
 
 _COMPLEX = {torch.float32: torch.complex64, torch.float64: torch.complex128}
+
+
+def _gather_rows(table: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """table[idx] -> [M, F] without autograd; F = 2 rows are moved as single complex elements."""
+    if table.shape[1] == 2 and table.dtype in _COMPLEX:
+        return torch.view_as_real(table.view(_COMPLEX[table.dtype]).view(-1).index_select(0, idx.reshape(-1)))
+    return table.index_select(0, idx.reshape(-1))
 
 
 def _scatter_add_rows(table: torch.Tensor, idx: torch.Tensor, src: torch.Tensor) -> torch.Tensor:
@@ -264,6 +210,74 @@ def _scatter_add_rows(table: torch.Tensor, idx: torch.Tensor, src: torch.Tensor)
     else:
         out.index_add_(0, idx.long() if idx.device.type == "cuda" else idx, src)
     return out
+
+
+def _encode_autograd(u: torch.Tensor, table: torch.Tensor, lv: _TorchLevels) -> torch.Tensor:
+    """Differentiable (any order) vectorised encoding: [P, L*F]."""
+    P, L, F = u.shape[0], lv.L, table.shape[1]
+    with torch.no_grad():
+        idx, _ = _corner_indices(u, lv)
+    pos = u.t().unsqueeze(1) * lv.scale.to(u.dtype).view(1, L, 1) + 0.5
+    frac = pos - torch.floor(pos).detach()
+    w = _trilinear_weights(frac)
+    if F == 2 and table.dtype in _COMPLEX and table.device.type == "cpu":
+        # differentiable complex view: its index_select backward is a fast 1-D index_add on CPU
+        vals = torch.view_as_real(torch.view_as_complex(table).index_select(0, idx.reshape(-1)))
+    else:
+        vals = table.index_select(0, idx.reshape(-1))
+    vals = vals.view(8, L, P, F)
+    return (w.unsqueeze(-1) * vals).sum(0).permute(1, 0, 2).reshape(P, L * F)
+
+
+class _HashGridTorchFn(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, u, table, lv):
+        P, L, F = u.shape[0], lv.L, table.shape[1]
+        idx, frac = _corner_indices(u, lv)
+        w = _trilinear_weights(frac)
+        vals = _gather_rows(table, idx).view(8, L, P, F)
+        out = (w.unsqueeze(-1) * vals).sum(0)  # [L, P, F]
+        # keep weights and the gathered corner values (for d/du; saves a second random gather)
+        ctx.save_for_backward(u, table, idx, frac, w, vals if ctx.needs_input_grad[0] else None)
+        ctx.lv = lv
+        return out.permute(1, 0, 2).reshape(P, L * F)
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        u, table, idx, frac, w, vals = ctx.saved_tensors
+        lv = ctx.lv
+        need_u, need_table = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        if torch.is_grad_enabled():
+            # create_graph=True: recompute with differentiable ops so higher derivatives are exact
+            inputs = [t for t, n in ((u, need_u), (table, need_table)) if n]
+            with torch.enable_grad():
+                out = _encode_autograd(u, table, lv)
+                grads = list(torch.autograd.grad(out, inputs, grad_out, create_graph=True, allow_unused=True))
+            gu = grads.pop(0) if need_u else None
+            gt = grads.pop(0) if need_table else None
+            return gu, gt, None
+        P, L, F = u.shape[0], lv.L, table.shape[1]
+        go = grad_out.to(table.dtype).reshape(P, L, F).permute(1, 0, 2).contiguous()  # [L, P, F]
+        grad_u = grad_table = None
+        if need_table:
+            src = w.unsqueeze(-1) * go.unsqueeze(0)  # [8, L, P, F]
+            grad_table = _scatter_add_rows(table, idx.view(-1), src.view(-1, F))
+        if need_u:
+            if vals is None:
+                vals = _gather_rows(table, idx).view(8, L, P, F)
+            if F == 2 and table.dtype in _COMPLEX:  # dot over the 2 features as Re(v * conj(g))
+                gv = (torch.view_as_complex(vals) * torch.view_as_complex(go).conj()).real
+            else:
+                gv = (vals * go.unsqueeze(0)).sum(-1)
+            gv = gv.reshape(2, 2, 2, L, P)  # [bz, by, bx, L, P]
+            wa = _axis_weights(frac)
+            wx, wy, wz = wa[0], wa[1], wa[2]
+            dfx = ((gv[:, :, 1] - gv[:, :, 0]) * (wz[:, None] * wy[None, :])).sum((0, 1))
+            dfy = ((gv[:, 1] - gv[:, 0]) * (wz[:, None] * wx[None, :])).sum((0, 1))
+            dfz = ((gv[1] - gv[0]) * (wy[:, None] * wx[None, :])).sum((0, 1))
+            dfrac = torch.stack((dfx, dfy, dfz))  # [3, L, P]
+            grad_u = (dfrac * lv.scale.to(dfrac.dtype).view(1, L, 1)).sum(1).t().to(u.dtype)
+        return grad_u, grad_table, None
 
 
 def encode_reference(u: torch.Tensor, table: torch.Tensor, levels: list[GridLevel]) -> torch.Tensor:
