@@ -284,6 +284,20 @@ def _setup(
         Y0 = _snap(ny0, hh)
         Y1 = _snap(ny1, hh)
         Y2 = _snap(ny2, hh)
+        zero = wp.int64(0)
+        # pixel bounding box first (most small triangles contain no pixel centre): centre j is at 256 j + 128
+        sub = wp.int64(256)
+        half = wp.int64(128)
+        bx0 = (wp.min(X0, wp.min(X1, X2)) - half + wp.int64(255)) // sub
+        bx1 = (wp.max(X0, wp.max(X1, X2)) - half) // sub
+        by0 = (wp.min(Y0, wp.min(Y1, Y2)) - half + wp.int64(255)) // sub
+        by1 = (wp.max(Y0, wp.max(Y1, Y2)) - half) // sub
+        s.bx0 = wp.int32(wp.max(bx0, zero))
+        s.bx1 = wp.int32(wp.min(bx1, wp.int64(W - 1)))
+        s.by0 = wp.int32(wp.max(by0, zero))
+        s.by1 = wp.int32(wp.min(by1, wp.int64(H - 1)))
+        if s.bx0 > s.bx1 or s.by0 > s.by1:
+            return s
         # edge k joins vertices k+1 -> k+2; E_k(P) = A_k X + B_k Y + C_k, E_k(V_k) = 2 * signed area
         A0 = Y1 - Y2
         B0 = X2 - X1
@@ -295,7 +309,6 @@ def _setup(
         B2 = X1 - X0
         C2 = -(A2 * X0 + B2 * Y0)
         area = A0 * X0 + B0 * Y0 + C0
-        zero = wp.int64(0)
         if area == zero:
             return s
         if area < zero:
@@ -308,7 +321,6 @@ def _setup(
             A2 = -A2
             B2 = -B2
             C2 = -C2
-            area = -area
         one = wp.int64(1)
         k0 = one
         k1 = one
@@ -323,23 +335,6 @@ def _setup(
         s.eb = wp.vec3l(B0, B1, B2)
         s.ec = wp.vec3l(C0 - k0, C1 - k1, C2 - k2)
         s.zpl = _depth_plane(nx0, ny0, p0[2] * iw0, nx1, ny1, p1[2] * iw1, nx2, ny2, p2[2] * iw2, hw, hh)
-        xmin = wp.min(X0, wp.min(X1, X2))
-        xmax = wp.max(X0, wp.max(X1, X2))
-        ymin = wp.min(Y0, wp.min(Y1, Y2))
-        ymax = wp.max(Y0, wp.max(Y1, Y2))
-        # pixel centre j is at 256 j + 128
-        sub = wp.int64(256)
-        half = wp.int64(128)
-        bx0 = (xmin - half + wp.int64(255)) // sub
-        bx1 = (xmax - half) // sub
-        by0 = (ymin - half + wp.int64(255)) // sub
-        by1 = (ymax - half) // sub
-        s.bx0 = wp.int32(wp.max(bx0, zero))
-        s.bx1 = wp.int32(wp.min(bx1, wp.int64(W - 1)))
-        s.by0 = wp.int32(wp.max(by0, zero))
-        s.by1 = wp.int32(wp.min(by1, wp.int64(H - 1)))
-        if s.bx0 > s.bx1 or s.by0 > s.by1:
-            return s
         s.kind = 1
         return s
     # homogeneous path
