@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import torch
 
 from ._wp import check, launch_ctx, to_wp, wp, wp_device
+from .rasterize import _workspace
 
 wp.set_module_options({"enable_backward": False})
 
@@ -632,13 +633,15 @@ class TopologyHash:
             return cls(opp)
         V = int(max(int(tri.max()), int(edges.max()))) + 1 if num_vertices is None else int(num_vertices)
         dev = wp_device(tri)
-        count = torch.zeros(V, dtype=torch.int32, device=tri.device)
         edges_w = to_wp(edges, dtype=wp.vec2i)
         with launch_ctx(tri):
+            count = _workspace("edge_count", (V,), torch.int32, tri.device).zero_()
             wp.launch(_edge_count, dim=E, inputs=[edges_w, V, to_wp(count)], device=dev)
-            offsets = (torch.cumsum(count, 0, dtype=torch.int32) - count).contiguous()
-            cursor = torch.zeros_like(count)
-            inc = torch.empty(int(E), dtype=torch.int32, device=tri.device)
+            offsets = _workspace("edge_offsets", (V,), torch.int32, tri.device)
+            torch.cumsum(count, 0, dtype=torch.int32, out=offsets)
+            offsets -= count
+            cursor = _workspace("edge_cursor", (V,), torch.int32, tri.device).zero_()
+            inc = _workspace("edge_inc", (int(E),), torch.int32, tri.device)
             wp.launch(_edge_fill, dim=E, inputs=[edges_w, V, to_wp(offsets), to_wp(cursor), to_wp(inc)], device=dev)
             wp.launch(
                 _edge_lookup,
@@ -674,12 +677,14 @@ def antialias_construct_topology_hash(tri: torch.Tensor, num_vertices: int | Non
         return TopologyHash(opp)
     dev = wp_device(tri)
     tri_w = to_wp(tri, dtype=wp.vec3i)
-    count = torch.zeros(V, dtype=torch.int32, device=tri.device)
     with launch_ctx(tri):
+        count = _workspace("topo_count", (V,), torch.int32, tri.device).zero_()
         wp.launch(_topo_count, dim=T, inputs=[tri_w, V, to_wp(count)], device=dev)
-        offsets = (torch.cumsum(count, 0, dtype=torch.int32) - count).contiguous()
-        cursor = torch.zeros_like(count)
-        inc = torch.empty((3 * T, 4), dtype=torch.int32, device=tri.device)
+        offsets = _workspace("topo_offsets", (V,), torch.int32, tri.device)
+        torch.cumsum(count, 0, dtype=torch.int32, out=offsets)
+        offsets -= count
+        cursor = _workspace("topo_cursor", (V,), torch.int32, tri.device).zero_()
+        inc = _workspace("topo_inc", (3 * T, 4), torch.int32, tri.device)
         inc_w = to_wp(inc, dtype=wp.vec4i)
         wp.launch(_topo_fill, dim=T, inputs=[tri_w, V, to_wp(offsets), to_wp(cursor), inc_w], device=dev)
         wp.launch(

@@ -52,6 +52,8 @@ Empty meshes (T = 0) give an all-zero ``rast`` and zero gradients.
 
 from __future__ import annotations
 
+import threading
+
 import torch
 
 from ._wp import check, launch_ctx, to_wp, wp, wp_device
@@ -71,6 +73,28 @@ BIG_TRIANGLE_PIXELS = {"cpu": None, "cuda": 1024}
 _BIG_GROUPS = 1024  # thread groups of the big-triangle kernel (grid-stride over the queue)
 _BIG_THREADS = 128  # threads per big triangle
 _FORCE_HOMOGENEOUS = False  # testing hook: send every triangle through the homogeneous (float64) path
+
+
+_WS = threading.local()
+
+
+def _workspace(name: str, shape, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """Scratch tensor for temporaries of one call (contents undefined). On CPU the memory is kept per thread
+    and reused across calls: fresh multi-megabyte allocations cost ~0.3 ms/MB in page faults. On CUDA torch's
+    caching allocator already does this, so a plain ``torch.empty`` is returned."""
+    n = 1
+    for d in shape:
+        n *= int(d)
+    if device.type != "cpu" or n * torch.empty((), dtype=dtype).element_size() > (256 << 20):
+        return torch.empty(shape, dtype=dtype, device=device)
+    cache = getattr(_WS, "bufs", None)
+    if cache is None:
+        cache = _WS.bufs = {}
+    buf = cache.get((name, dtype))
+    if buf is None or buf.numel() < n:
+        buf = torch.empty(max(n, 1), dtype=dtype)
+        cache[(name, dtype)] = buf
+    return buf[:n].view(shape)
 
 
 class RasterizeContext:
@@ -824,7 +848,9 @@ def _rasterize_fwd(pos, tri, H, W, B, V, T, start, count, vstride, tmax):
         return rast, rast_db
     wdev = wp_device(pos)
     with launch_ctx(pos):
-        zbuf = wp.full(B * H * W, value=wp.uint64(EMPTY_KEY), dtype=wp.uint64, device=wdev)
+        zt = _workspace("zbuf", (B * H * W,), torch.int64, dev)
+        zt.fill_(-1)  # EMPTY_KEY: all bits set
+        zbuf = wp.from_torch(zt, dtype=wp.uint64)
         pos_w = to_wp(pos.reshape(-1, 4), dtype=wp.vec4)
         tri_w = to_wp(tri, dtype=wp.vec3i)
         start_w = wp.from_torch(start.to(dev), dtype=wp.int32)
