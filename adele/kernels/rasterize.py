@@ -97,6 +97,20 @@ def _workspace(name: str, shape, dtype: torch.dtype, device: torch.device) -> to
     return buf[:n].view(shape)
 
 
+def _wp_workspace(name: str, n: int, dtype, device: str):
+    """Warp-array counterpart of :func:`_workspace` (reused per thread on CPU, fresh on CUDA)."""
+    if device != "cpu":
+        return wp.empty(n, dtype=dtype, device=device)
+    cache = getattr(_WS, "wbufs", None)
+    if cache is None:
+        cache = _WS.wbufs = {}
+    buf = cache.get(name)
+    if buf is None or buf.shape[0] < n:
+        buf = wp.empty(max(n, 1), dtype=dtype, device="cpu")
+        cache[name] = buf
+    return buf[:n] if buf.shape[0] != n else buf
+
+
 class RasterizeContext:
     """Stand-in for nvdiffrast's ``RasterizeCudaContext`` / ``RasterizeGLContext``: accepted and ignored."""
 
@@ -137,39 +151,57 @@ class _Setup:
     zv: wp.vec3d
 
 
-@wp.func
-def _all_out(a: float, b: float, c: float, wa: float, wb: float, wc: float) -> bool:
-    return a > wa and b > wb and c > wc
+@wp.struct
+class _VProj:
+    x: float  # pixel coordinate (x/w + 1) W / 2 (unsnapped)
+    y: float
+    z: float  # z / w
+    X: wp.int32  # snapped to 1/256 pixel
+    Y: wp.int32
+    code: wp.int32  # bits 0-5: outside clip plane x<=w, -x<=w, y.., z..; bit 6: not fixed-point eligible
 
 
-@wp.func
-def _frustum_reject(p0: wp.vec4, p1: wp.vec4, p2: wp.vec4) -> bool:
-    # whole triangle outside one clip plane (x <= w, -x <= w, y.., z..): valid for any sign of w
-    if _all_out(p0[0], p1[0], p2[0], p0[3], p1[3], p2[3]):
-        return True
-    if _all_out(-p0[0], -p1[0], -p2[0], p0[3], p1[3], p2[3]):
-        return True
-    if _all_out(p0[1], p1[1], p2[1], p0[3], p1[3], p2[3]):
-        return True
-    if _all_out(-p0[1], -p1[1], -p2[1], p0[3], p1[3], p2[3]):
-        return True
-    if _all_out(p0[2], p1[2], p2[2], p0[3], p1[3], p2[3]):
-        return True
-    if _all_out(-p0[2], -p1[2], -p2[2], p0[3], p1[3], p2[3]):
-        return True
-    return False
-
-
-@wp.func
-def _snap(ndc: float, half: float) -> wp.int64:
-    # pixel coordinate (ndc + 1) * size / 2 in 1/256 pixel units, rounded to nearest
-    return wp.int64(wp.floor((ndc * half + half) * 256.0 + 0.5))
-
-
-@wp.func
-def _in_guard(ndc: float, half: float) -> bool:
-    v = ndc * half + half
-    return wp.isfinite(v) and wp.abs(v) < 2097152.0
+@wp.kernel
+def _project(pos: wp.array(dtype=wp.vec4), H: int, W: int, force_h: int, out: wp.array(dtype=_VProj)):
+    # once per vertex (and image): clip-plane outcodes, projection and snapping shared by its ~6 triangles
+    i = wp.tid()
+    p = pos[i]
+    v = _VProj()
+    c = int(0)
+    if p[0] > p[3]:
+        c = c | 1
+    if -p[0] > p[3]:
+        c = c | 2
+    if p[1] > p[3]:
+        c = c | 4
+    if -p[1] > p[3]:
+        c = c | 8
+    if p[2] > p[3]:
+        c = c | 16
+    if -p[2] > p[3]:
+        c = c | 32
+    hw = float(W) * 0.5
+    hh = float(H) * 0.5
+    ok = p[3] > 0.0 and force_h == 0
+    if ok:
+        iw = 1.0 / p[3]
+        v.x = p[0] * iw * hw + hw
+        v.y = p[1] * iw * hh + hh
+        v.z = p[2] * iw
+        ok = (
+            wp.isfinite(v.x)
+            and wp.isfinite(v.y)
+            and wp.isfinite(v.z)
+            and wp.abs(v.x) < 2097152.0
+            and wp.abs(v.y) < 2097152.0
+        )
+    if ok:
+        v.X = int(wp.floor(v.x * 256.0 + 0.5))
+        v.Y = int(wp.floor(v.y * 256.0 + 0.5))
+    else:
+        c = c | 64
+    v.code = c
+    out[i] = v
 
 
 @wp.func
@@ -236,21 +268,19 @@ def _tie(h: wp.vec3d) -> int:
 
 
 @wp.func
-def _depth_plane(
-    nx0: float, ny0: float, nz0: float, nx1: float, ny1: float, nz1: float, nx2: float, ny2: float, nz2: float,
-    hw: float, hh: float,
-) -> wp.vec3d:
-    # plane z/w = a x + b y + c over pixel indices (x, y) through the projected vertices (NDC x, y, z/w);
-    # float32 inputs, float64 solve (one division)
-    X0 = wp.float64(nx0 * hw + hw) - wp.float64(0.5)  # pixel-index coordinates (centre of pixel j is at j)
-    Y0 = wp.float64(ny0 * hh + hh) - wp.float64(0.5)
-    Z0 = wp.float64(nz0)
-    dX1 = wp.float64(nx1 * hw + hw) - wp.float64(0.5) - X0
-    dY1 = wp.float64(ny1 * hh + hh) - wp.float64(0.5) - Y0
-    dZ1 = wp.float64(nz1) - Z0
-    dX2 = wp.float64(nx2 * hw + hw) - wp.float64(0.5) - X0
-    dY2 = wp.float64(ny2 * hh + hh) - wp.float64(0.5) - Y0
-    dZ2 = wp.float64(nz2) - Z0
+def _depth_plane(v0: _VProj, v1: _VProj, v2: _VProj) -> wp.vec3d:
+    # plane z/w = a x + b y + c over pixel indices (x, y) (pixel j's centre is at coordinate j + 0.5) through
+    # the unsnapped projected vertices; float32 inputs, float64 solve (one division)
+    h = wp.float64(0.5)
+    X0 = wp.float64(v0.x) - h
+    Y0 = wp.float64(v0.y) - h
+    Z0 = wp.float64(v0.z)
+    dX1 = wp.float64(v1.x) - h - X0
+    dY1 = wp.float64(v1.y) - h - Y0
+    dZ1 = wp.float64(v1.z) - Z0
+    dX2 = wp.float64(v2.x) - h - X0
+    dY2 = wp.float64(v2.y) - h - Y0
+    dZ2 = wp.float64(v2.z) - Z0
     den = dX1 * dY2 - dX2 * dY1
     a = wp.float64(0.0)
     b = wp.float64(0.0)
@@ -265,49 +295,29 @@ def _depth_plane(
 
 @wp.func
 def _setup(
-    p0: wp.vec4, p1: wp.vec4, p2: wp.vec4, i0: int, i1: int, i2: int, W: int, H: int, force_h: int
+    v0: _VProj,
+    v1: _VProj,
+    v2: _VProj,
+    pos: wp.array(dtype=wp.vec4),
+    vb: int,
+    i0: int,
+    i1: int,
+    i2: int,
+    W: int,
+    H: int,
 ) -> _Setup:
     s = _Setup()
     s.kind = 0
-    if _frustum_reject(p0, p1, p2):
-        return s
-    hw = float(W) * 0.5
-    hh = float(H) * 0.5
-    fixed = False
-    iw0 = float(0.0)
-    iw1 = float(0.0)
-    iw2 = float(0.0)
-    nx0 = float(0.0)
-    nx1 = float(0.0)
-    nx2 = float(0.0)
-    ny0 = float(0.0)
-    ny1 = float(0.0)
-    ny2 = float(0.0)
-    if p0[3] > 0.0 and p1[3] > 0.0 and p2[3] > 0.0 and force_h == 0:
-        iw0 = 1.0 / p0[3]
-        iw1 = 1.0 / p1[3]
-        iw2 = 1.0 / p2[3]
-        nx0 = p0[0] * iw0
-        nx1 = p1[0] * iw1
-        nx2 = p2[0] * iw2
-        ny0 = p0[1] * iw0
-        ny1 = p1[1] * iw1
-        ny2 = p2[1] * iw2
-        fixed = (
-            _in_guard(nx0, hw)
-            and _in_guard(nx1, hw)
-            and _in_guard(nx2, hw)
-            and _in_guard(ny0, hh)
-            and _in_guard(ny1, hh)
-            and _in_guard(ny2, hh)
-        )
+    if (v0.code & v1.code & v2.code & 63) != 0:
+        return s  # whole triangle outside one clip plane (valid for any sign of w)
+    fixed = ((v0.code | v1.code | v2.code) & 64) == 0
     if fixed:
-        X0 = _snap(nx0, hw)
-        X1 = _snap(nx1, hw)
-        X2 = _snap(nx2, hw)
-        Y0 = _snap(ny0, hh)
-        Y1 = _snap(ny1, hh)
-        Y2 = _snap(ny2, hh)
+        X0 = wp.int64(v0.X)
+        X1 = wp.int64(v1.X)
+        X2 = wp.int64(v2.X)
+        Y0 = wp.int64(v0.Y)
+        Y1 = wp.int64(v1.Y)
+        Y2 = wp.int64(v2.Y)
         zero = wp.int64(0)
         # pixel bounding box first (most small triangles contain no pixel centre): centre j is at 256 j + 128
         sub = wp.int64(256)
@@ -358,17 +368,20 @@ def _setup(
         s.ea = wp.vec3l(A0, A1, A2)
         s.eb = wp.vec3l(B0, B1, B2)
         s.ec = wp.vec3l(C0 - k0, C1 - k1, C2 - k2)
-        s.zpl = _depth_plane(nx0, ny0, p0[2] * iw0, nx1, ny1, p1[2] * iw1, nx2, ny2, p2[2] * iw2, hw, hh)
+        s.zpl = _depth_plane(v0, v1, v2)
         s.kind = 1
         return s
-    # homogeneous path
-    v0 = wp.vec3d(wp.float64(p0[0]), wp.float64(p0[1]), wp.float64(p0[3]))
-    v1 = wp.vec3d(wp.float64(p1[0]), wp.float64(p1[1]), wp.float64(p1[3]))
-    v2 = wp.vec3d(wp.float64(p2[0]), wp.float64(p2[1]), wp.float64(p2[3]))
-    c0 = _canon_cross(v1, v2, i1, i2)
-    c1 = _canon_cross(v2, v0, i2, i0)
-    c2 = _canon_cross(v0, v1, i0, i1)
-    det = wp.dot(v0, c0)
+    # homogeneous path (needs the clip coordinates)
+    p0 = pos[vb + i0]
+    p1 = pos[vb + i1]
+    p2 = pos[vb + i2]
+    h0 = wp.vec3d(wp.float64(p0[0]), wp.float64(p0[1]), wp.float64(p0[3]))
+    h1 = wp.vec3d(wp.float64(p1[0]), wp.float64(p1[1]), wp.float64(p1[3]))
+    h2 = wp.vec3d(wp.float64(p2[0]), wp.float64(p2[1]), wp.float64(p2[3]))
+    c0 = _canon_cross(h1, h2, i1, i2)
+    c1 = _canon_cross(h2, h0, i2, i0)
+    c2 = _canon_cross(h0, h1, i0, i1)
+    det = wp.dot(h0, c0)
     if det == wp.float64(0.0) or not wp.isfinite(det):
         return s
     if det < wp.float64(0.0):
@@ -466,24 +479,23 @@ def _fixed_pixel(s: _Setup, x: int, y: int, W: int, H: int, zbuf: wp.array(dtype
 
 
 @wp.func
-def _fetch(
-    pos: wp.array(dtype=wp.vec4), tri: wp.array(dtype=wp.vec3i), ti: int, vbase: int, V: int
-):
+def _fetch(vproj: wp.array(dtype=_VProj), tri: wp.array(dtype=wp.vec3i), ti: int, vbase: int, V: int):
     t = tri[ti]
     ok = t[0] >= 0 and t[0] < V and t[1] >= 0 and t[1] < V and t[2] >= 0 and t[2] < V
-    p0 = wp.vec4()
-    p1 = wp.vec4()
-    p2 = wp.vec4()
+    v0 = _VProj()
+    v1 = _VProj()
+    v2 = _VProj()
     if ok:
-        p0 = pos[vbase + t[0]]
-        p1 = pos[vbase + t[1]]
-        p2 = pos[vbase + t[2]]
-    return ok, t, p0, p1, p2
+        v0 = vproj[vbase + t[0]]
+        v1 = vproj[vbase + t[1]]
+        v2 = vproj[vbase + t[2]]
+    return ok, t, v0, v1, v2
 
 
 @wp.kernel
 def _raster_tris(
     pos: wp.array(dtype=wp.vec4),
+    vproj: wp.array(dtype=_VProj),
     tri: wp.array(dtype=wp.vec3i),
     tri_start: wp.array(dtype=wp.int32),
     tri_count: wp.array(dtype=wp.int32),
@@ -495,16 +507,16 @@ def _raster_tris(
     big_pixels: int,
     big_list: wp.array(dtype=wp.vec2i),
     big_count: wp.array(dtype=wp.int32),
-    force_h: int,
 ):
     b, t = wp.tid()
     if t >= tri_count[b]:
         return
     ti = tri_start[b] + t
-    ok, tv, p0, p1, p2 = _fetch(pos, tri, ti, b * vstride, V)
+    vb = b * vstride
+    ok, tv, v0, v1, v2 = _fetch(vproj, tri, ti, vb, V)
     if not ok:
         return
-    s = _setup(p0, p1, p2, tv[0], tv[1], tv[2], W, H, force_h)
+    s = _setup(v0, v1, v2, pos, vb, tv[0], tv[1], tv[2], W, H)
     if s.kind == 0:
         return
     if big_pixels > 0:
@@ -553,6 +565,7 @@ def _raster_tris(
 @wp.kernel
 def _raster_big(
     pos: wp.array(dtype=wp.vec4),
+    vproj: wp.array(dtype=_VProj),
     tri: wp.array(dtype=wp.vec3i),
     vstride: int,
     V: int,
@@ -563,7 +576,6 @@ def _raster_big(
     big_count: wp.array(dtype=wp.int32),
     groups: int,
     threads: int,
-    force_h: int,
 ):
     tid = wp.tid()
     g = tid // threads
@@ -573,10 +585,11 @@ def _raster_big(
         bt = big_list[item]
         b = bt[0]
         ti = bt[1]
-        ok, tv, p0, p1, p2 = _fetch(pos, tri, ti, b * vstride, V)
+        vb = b * vstride
+        ok, tv, v0, v1, v2 = _fetch(vproj, tri, ti, vb, V)
         if not ok:
             continue
-        s = _setup(p0, p1, p2, tv[0], tv[1], tv[2], W, H, force_h)
+        s = _setup(v0, v1, v2, pos, vb, tv[0], tv[1], tv[2], W, H)
         if s.kind == 0:
             continue
         bw = s.bx1 - s.bx0 + 1
@@ -853,6 +866,9 @@ def _rasterize_fwd(pos, tri, H, W, B, V, T, start, count, vstride, tmax):
         zbuf = wp.from_torch(zt, dtype=wp.uint64)
         pos_w = to_wp(pos.reshape(-1, 4), dtype=wp.vec4)
         tri_w = to_wp(tri, dtype=wp.vec3i)
+        nv = pos_w.shape[0]
+        vproj = _wp_workspace("vproj", nv, _VProj, wdev)
+        wp.launch(_project, dim=nv, inputs=[pos_w, H, W, int(_FORCE_HOMOGENEOUS)], outputs=[vproj], device=wdev)
         start_w = wp.from_torch(start.to(dev), dtype=wp.int32)
         count_w = wp.from_torch(count.to(dev), dtype=wp.int32)
         big = BIG_TRIANGLE_PIXELS.get(dev.type)
@@ -860,18 +876,17 @@ def _rasterize_fwd(pos, tri, H, W, B, V, T, start, count, vstride, tmax):
         cap = min(B * tmax, 1 << 20) if big_pixels > 0 else 1
         big_list = wp.empty(cap, dtype=wp.vec2i, device=wdev)
         big_count = wp.zeros(1, dtype=wp.int32, device=wdev)
-        force_h = int(_FORCE_HOMOGENEOUS)
         wp.launch(
             _raster_tris,
             dim=(B, tmax),
-            inputs=[pos_w, tri_w, start_w, count_w, vstride, V, H, W, zbuf, big_pixels, big_list, big_count, force_h],
+            inputs=[pos_w, vproj, tri_w, start_w, count_w, vstride, V, H, W, zbuf, big_pixels, big_list, big_count],
             device=wdev,
         )
         if big_pixels > 0:
             wp.launch(
                 _raster_big,
                 dim=_BIG_GROUPS * _BIG_THREADS,
-                inputs=[pos_w, tri_w, vstride, V, H, W, zbuf, big_list, big_count, _BIG_GROUPS, _BIG_THREADS, force_h],
+                inputs=[pos_w, vproj, tri_w, vstride, V, H, W, zbuf, big_list, big_count, _BIG_GROUPS, _BIG_THREADS],
                 device=wdev,
             )
         wp.launch(
