@@ -18,7 +18,9 @@ of adele's images) and the output needs no flip.
 
 Algorithm (all deterministic, no float atomics in the forward pass):
 
-1. Per triangle (launch over ``[B, T]``): trivial frustum rejection, then one of two coverage paths.
+0. Per vertex (and image): clip-plane outcodes, projection to pixels and snapping, shared by the ~6
+   triangles around each vertex.
+1. Per triangle (launch over ``[B, T]``): trivial frustum rejection (outcodes), then one of two coverage paths.
    *Fixed-point path* (all w > 0 and projected vertices within a +-2**21 pixel guard band): vertices are snapped
    to 1/256 pixel and the three edge functions are evaluated exactly in int64, so triangles that share an edge
    cover every pixel on it exactly once (top-left tie rule, equivalent to sampling at centre + (d, d^2) for an
@@ -47,7 +49,8 @@ last bits, can vary between runs; CPU launches are serial and deterministic). As
 (``rast[..., 2]``) and the triangle id carry no gradient, and the clamping of (u, v) is ignored by the gradient.
 Coverage changes (silhouette gradients) come from :func:`adele.kernels.antialias.antialias`.
 
-Empty meshes (T = 0) give an all-zero ``rast`` and zero gradients.
+Empty meshes (T = 0) give an all-zero ``rast`` and zero gradients. On CPU, scratch buffers (z-buffer, projected
+vertices) are kept per thread and reused across calls (fresh multi-megabyte allocations cost page faults).
 """
 
 from __future__ import annotations
