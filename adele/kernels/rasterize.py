@@ -100,18 +100,13 @@ def _workspace(name: str, shape, dtype: torch.dtype, device: torch.device) -> to
     return buf[:n].view(shape)
 
 
-def _wp_workspace(name: str, n: int, dtype, device: str):
-    """Warp-array counterpart of :func:`_workspace` (reused per thread on CPU, fresh on CUDA)."""
-    if device != "cpu":
-        return wp.empty(n, dtype=dtype, device=device)
-    cache = getattr(_WS, "wbufs", None)
-    if cache is None:
-        cache = _WS.wbufs = {}
-    buf = cache.get(name)
-    if buf is None or buf.shape[0] < n:
-        buf = wp.empty(max(n, 1), dtype=dtype, device="cpu")
-        cache[name] = buf
-    return buf[:n] if buf.shape[0] != n else buf
+def _struct_workspace(name: str, n: int, dtype, device: torch.device):
+    """A Warp array of ``n`` structs ``dtype`` backed by a torch scratch tensor (see :func:`_workspace`), so on
+    CUDA its memory follows torch's stream-ordered caching allocator. Returns (tensor to keep alive, array)."""
+    size = wp.types.type_size_in_bytes(dtype)
+    t = _workspace(name, (max(n, 1) * size,), torch.uint8, device)
+    arr = wp.array(ptr=t.data_ptr(), dtype=dtype, shape=(n,), capacity=t.numel(), device=wp_device(t))
+    return t, arr
 
 
 class RasterizeContext:
@@ -870,15 +865,17 @@ def _rasterize_fwd(pos, tri, H, W, B, V, T, start, count, vstride, tmax):
         pos_w = to_wp(pos.reshape(-1, 4), dtype=wp.vec4)
         tri_w = to_wp(tri, dtype=wp.vec3i)
         nv = pos_w.shape[0]
-        vproj = _wp_workspace("vproj", nv, _VProj, wdev)
+        vproj_t, vproj = _struct_workspace("vproj", nv, _VProj, dev)
         wp.launch(_project, dim=nv, inputs=[pos_w, H, W, int(_FORCE_HOMOGENEOUS)], outputs=[vproj], device=wdev)
         start_w = wp.from_torch(start.to(dev), dtype=wp.int32)
         count_w = wp.from_torch(count.to(dev), dtype=wp.int32)
         big = BIG_TRIANGLE_PIXELS.get(dev.type)
         big_pixels = int(big) if big else 0
         cap = min(B * tmax, 1 << 20) if big_pixels > 0 else 1
-        big_list = wp.empty(cap, dtype=wp.vec2i, device=wdev)
-        big_count = wp.zeros(1, dtype=wp.int32, device=wdev)
+        big_list_t = _workspace("big_list", (cap, 2), torch.int32, dev)
+        big_count_t = torch.zeros(1, dtype=torch.int32, device=dev)
+        big_list = wp.from_torch(big_list_t, dtype=wp.vec2i)
+        big_count = wp.from_torch(big_count_t)
         wp.launch(
             _raster_tris,
             dim=(B, tmax),
