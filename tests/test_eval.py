@@ -1,0 +1,118 @@
+"""adele-eval / adele-export on a tiny trained run, visibility filtering with the real rasterizer, and the
+DTU protocol reading stand-in ground-truth files."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from test_trainer import tiny_cfg
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    from adele.data import load_scene
+    from adele.train.trainer import train
+
+    root = tmp_path_factory.mktemp("evalrun")
+    cfg = tiny_cfg("train.iterations=12", "train.joint_iterations=6", "train.anneal_start=0",
+                   "train.anneal_end=6", "train.checkpoint_every=6")
+    # the run keeps its scene inside the run directory, as adele-train does
+    scene = load_scene(cfg.data, str(root / "run"))
+    res = train(cfg, scene, "cpu", str(root / "run"), progress=False)
+    assert res.status == "completed"
+    return str(root / "run"), scene
+
+
+def test_export_ply_and_obj_from_any_checkpoint(run):
+    import trimesh
+
+    from adele.eval.export import main
+
+    run_dir, _ = run
+    out = os.path.join(run_dir, "exp6.obj")
+    assert main([run_dir, "--iteration", "6", "--out", out, "--no-albedo"]) == 0
+    m6 = trimesh.load(out, process=False, force="mesh")
+    out12 = os.path.join(run_dir, "exp12.ply")
+    assert main([run_dir, "--out", out12]) == 0
+    m12 = trimesh.load(out12, process=False)
+    ref = trimesh.load(os.path.join(run_dir, "mesh.ply"), process=False)
+    # the latest checkpoint reproduces the training run's final mesh exactly
+    assert np.array_equal(np.asarray(m12.faces), np.asarray(ref.faces))
+    assert np.allclose(m12.vertices, ref.vertices, atol=1e-6)
+    assert len(m6.faces) > 0 and len(m6.faces) != len(m12.faces)
+    assert main([run_dir, "--iteration", "7"]) == 2  # no such checkpoint
+
+
+def test_eval_cli_reports_all_metrics(run):
+    from adele.eval.cli import main
+
+    run_dir, _ = run
+    out = os.path.join(run_dir, "eval_test.json")
+    assert main([run_dir, "--visibility-filter", "--cull-unseen", "--out", out]) == 0
+    r = json.load(open(out))
+    for k in ("psnr", "ssim", "psnr_albedo", "ssim_albedo", "chamfer", "accuracy", "completeness", "f_score",
+              "mesh_quality", "visibility_filter", "cull_unseen"):
+        assert k in r, k
+    assert r["mesh_quality"]["watertight"]
+    assert 0 < r["visibility_filter"]["faces_kept"] <= r["visibility_filter"]["faces_before"]
+    metrics = json.load(open(os.path.join(run_dir, "metrics.json")))
+    assert r["psnr"] == pytest.approx(metrics["psnr"], abs=1e-4)  # same checkpoint, same renderer
+    # evaluating the exported mesh file against itself as GT gives ~0 Chamfer
+    mesh = os.path.join(run_dir, "mesh.ply")
+    out2 = os.path.join(run_dir, "eval_self.json")
+    assert main([run_dir, "--mesh", mesh, "--gt", mesh, "--no-images", "--out", out2]) == 0
+    assert json.load(open(out2))["chamfer"] < 5e-3
+
+
+def test_triangle_view_counts_with_rasterizer():
+    from adele.cameras import Cameras, look_at
+    from adele.eval.mesh_quality import triangle_view_counts, visibility_filter
+
+    # a big quad (z = 0.2) hides a small quad (z = -0.2) from a camera on +z; a camera on -z sees
+    # the small quad and the rim of the big one around it
+    v = np.array([[-1, -1, 0.2], [1, -1, 0.2], [1, 1, 0.2], [-1, 1, 0.2],
+                  [-.5, -.5, -.2], [.5, -.5, -.2], [.5, .5, -.2], [-.5, .5, -.2]], np.float32)
+    f = np.array([[0, 1, 2], [0, 2, 3], [4, 6, 5], [4, 7, 6]], np.int32)
+    K = torch.tensor([[20.0, 0, 16], [0, 20.0, 16], [0, 0, 1]])
+    c2w = torch.stack([look_at((0, 0, 3.0), (0, 0, 0)), look_at((0, 0, -3.0), (0, 0, 0))])
+    cams = Cameras(c2w, K.expand(2, 3, 3).clone(), 32, 32)
+    cnt = triangle_view_counts(v, f, cams, scale=1.0)
+    assert cnt.tolist() == [2, 2, 1, 1]
+    cnt_front = triangle_view_counts(v, f, cams[0], scale=2.0)
+    assert cnt_front.tolist() == [1, 1, 0, 0]
+    vv, ff = visibility_filter(v, f, cnt, min_views=2)  # App. C: seen in <= 1 view -> unobserved
+    assert ff.shape == (2, 3) and len(vv) == 4 and np.allclose(vv[:, 2], 0.2)
+
+
+def test_dtu_protocol_reads_ground_truth_files(tmp_path):
+    import trimesh
+    from scipy.io import savemat
+
+    from adele.eval.dtu import dtu_evaluate_mesh
+
+    scan = 24
+    root = tmp_path / "dtu"
+    (root / "ObsMask").mkdir(parents=True)
+    (root / "Points" / "stl").mkdir(parents=True)
+    # GT: a 20 mm sphere at (100, 50, 600) scanned densely; mesh: the same sphere in normalised units
+    center, radius = np.array([100.0, 50.0, 600.0]), 20.0
+    sph = trimesh.creation.icosphere(6, radius=radius)  # GT point spacing ~0.3 mm
+    stl = sph.vertices + center
+    trimesh.PointCloud(stl).export(root / "Points" / "stl" / f"stl{scan:03d}_total.ply")
+    bb = np.stack([center - 30, center + 30])
+    savemat(root / "ObsMask" / f"ObsMask{scan}_10.mat",
+            {"ObsMask": np.ones((61, 61, 61), np.uint8), "BB": bb, "Res": np.array([[1.0]])})
+    savemat(root / "ObsMask" / f"Plane{scan}.mat", {"P": np.array([[0.0], [0.0], [1.0], [-550.0]])})
+    scale_mat = np.diag([50.0, 50.0, 50.0, 1.0])
+    scale_mat[:3, 3] = center
+    m = trimesh.creation.icosphere(4, radius=radius / 50.0)
+    out = dtu_evaluate_mesh(m.vertices, m.faces, scan, str(root), scale_mat=scale_mat)
+    assert out["accuracy"] < 0.25 and out["completeness"] < 0.25  # GT spacing floor
+    bigger = trimesh.creation.icosphere(4, radius=(radius + 1.0) / 50.0)
+    out2 = dtu_evaluate_mesh(bigger.vertices, bigger.faces, scan, str(root), scale_mat=scale_mat)
+    assert out2["chamfer"] == pytest.approx(1.0, abs=0.15)
+    with pytest.raises(FileNotFoundError, match="ObsMask25"):
+        dtu_evaluate_mesh(m.vertices, m.faces, 25, str(root), scale_mat=scale_mat)

@@ -1,0 +1,220 @@
+"""Trainer: tiny end-to-end runs on the embedded synthetic scene (CPU), schedule, checkpoint/resume
+bit-identity, failure handling (NaN loss, empty mesh, interrupt)."""
+
+import json
+import math
+import os
+import signal
+
+import numpy as np
+import pytest
+import torch
+
+from adele.config import load_config
+from adele.train import checkpoint as ckpt
+from adele.train.schedule import Schedule
+
+TINY = [
+    "data.synthetic_views=8", "data.synthetic_test_views=2", "data.synthetic_width=32",
+    "data.synthetic_height=32", "data.synthetic_gt_points=20000",
+    "model.n_levels=4", "model.log2_hashmap_size=12", "model.base_resolution=8", "model.max_resolution=64",
+    "model.backend=warp",
+    "grid.n_init=2500", "grid.cage_points=300", "grid.rebuild_every=10", "grid.densify=false", "grid.prune=false",
+    "render.occ_resolution=16", "render.step_size=0.02", "render.rays_init=64", "render.rays_max=128",
+    "render.rays_min=32", "render.target_samples=2048",
+    "train.batch_images=2", "train.grad_accum=1", "train.lr_warmup=5", "train.checkpoint_every=0",
+    "train.preview_every=0", "train.log_every=1", "eval.chamfer_samples=20000",
+]
+
+
+def tiny_cfg(*extra):
+    return load_config(None, TINY + list(extra))
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    from adele.data import load_scene
+
+    cfg = tiny_cfg()
+    return load_scene(cfg.data, str(tmp_path_factory.mktemp("scene")))
+
+
+def _chamfer(tr, scene):
+    from adele.eval.metrics import mesh_chamfer
+
+    m = tr.extract_mesh(grad=False)
+    return mesh_chamfer(m.verts.numpy(), m.faces.numpy(), scene.gt_points.numpy(), n_samples=20000)["chamfer"]
+
+
+# ---------------------------------------------------------------------------------------- schedule
+
+
+def test_schedule_hybrid_weights_and_ablations():
+    cfg = load_config(None)
+    s = Schedule(cfg)
+    assert s.weights(0) == (0.5, 0.5)
+    assert s.weights(1000) == (0.5, 0.5)
+    assert s.weights(2000) == pytest.approx((0.75, 0.25))
+    assert s.weights(3000) == (1.0, 0.0) and s.weights(4499) == (1.0, 0.0)
+    cfg.render.volumetric = False
+    assert s.weights(0) == (1.0, 0.0)
+    cfg.render.volumetric, cfg.render.mesh = True, False
+    assert s.weights(4000) == (0.0, 1.0) and not s.densify(2000)
+    cfg.render.mesh = True
+    assert s.densify(2000) and s.densify(2200) and not s.densify(2100) and not s.densify(4600)
+    rng = np.random.default_rng(0)
+    ns = {s.offset_samples(rng) for _ in range(200)}
+    assert ns == {1, 2, 3}
+    cfg.render.offset_sampling = False
+    assert s.offset_samples(rng) == 1
+    cfg.train.lr_warmup, cfg.train.lr_final_factor = 100, 0.1
+    assert s.lr_factor(0) == pytest.approx(0.01) and s.lr_factor(100) == pytest.approx(1.0)
+    assert s.lr_factor(cfg.train.iterations) == pytest.approx(0.1)
+
+
+# ------------------------------------------------------------------------------------- end to end
+
+
+def test_tiny_training_run_improves_loss_and_chamfer(scene, tmp_path):
+    from adele.train.trainer import Trainer, train
+
+    cfg = tiny_cfg("train.iterations=40", "train.joint_iterations=20", "train.anneal_start=0",
+                   "train.anneal_end=20", "train.checkpoint_every=20", "train.preview_every=20")
+    init = Trainer(cfg, scene, "cpu")
+    c0 = _chamfer(init, scene)
+    run = tmp_path / "run"
+    res = train(cfg, scene, "cpu", str(run), progress=False)
+    assert res.status == "completed" and res.iteration == 40
+    h = res.metrics
+    loss = json.load(open(run / "history.json"))["loss"]
+    assert np.mean(loss[-5:]) < 0.7 * np.mean(loss[:5])
+    assert h["chamfer"] < 0.8 * c0, (h["chamfer"], c0)
+    assert h["watertight"] and h["num_faces"] > 0
+    for k in ("chamfer", "accuracy", "completeness", "f_score", "psnr", "ssim", "num_points", "num_faces",
+              "wall_time_s", "device"):
+        assert k in json.load(open(run / "metrics.json"))
+    for f in ("config.yaml", "mesh.ply", "metrics.json", "train.log", "previews/iter_0000020.png",
+              "previews/final_test.png"):
+        assert (run / f).exists(), f
+    assert [i for i, _ in ckpt.list_checkpoints(str(run / "checkpoints"))] == [20, 40]
+    import trimesh
+
+    m = trimesh.load(run / "mesh.ply", process=False)
+    assert len(m.faces) == h["num_faces"] and m.visual.vertex_colors.shape[0] == len(m.vertices)
+
+
+def _params(tr):
+    out = {k: v.detach().clone() for k, v in tr.fields.state_dict().items()}
+    out["points"] = tr.grid.points.detach().clone()
+    out["tets"] = tr.grid.tets.clone()
+    return out
+
+
+def test_resume_is_bit_identical(scene, tmp_path):
+    from adele.train.trainer import Trainer, train
+
+    extra = ["train.iterations=8", "train.joint_iterations=5", "train.anneal_start=0", "train.anneal_end=5",
+             "grid.rebuild_every=3", "grid.densify=true", "grid.densify_start=4", "grid.densify_every=100",
+             "grid.densify_fraction=0.05", "train.deterministic=true"]
+    cfg = tiny_cfg(*extra)
+    full = train(cfg, scene, "cpu", str(tmp_path / "a"), progress=False, evaluate_at_end=False)
+    assert full.iteration == 8
+    cfg_b = tiny_cfg(*extra)
+    part = train(cfg_b, scene, "cpu", str(tmp_path / "b"), progress=False, max_steps=4, evaluate_at_end=False)
+    assert part.iteration == 4
+    rest = train(cfg_b, scene, "cpu", str(tmp_path / "b"), resume=str(tmp_path / "b"), progress=False,
+                 evaluate_at_end=False)
+    assert rest.iteration == 8
+    ta = Trainer(cfg, scene, "cpu", build_grid=False)
+    ta.load_state_dict(ckpt.load_checkpoint(str(tmp_path / "a" / "checkpoints")))
+    tb = Trainer(cfg, scene, "cpu", build_grid=False)
+    tb.load_state_dict(ckpt.load_checkpoint(str(tmp_path / "b" / "checkpoints")))
+    pa, pb = _params(ta), _params(tb)
+    assert pa.keys() == pb.keys()
+    for k in pa:
+        assert torch.equal(pa[k], pb[k]), k
+    assert ta.grid.num_points > 2500 + 300  # the densify event happened inside the window
+    ha = json.load(open(tmp_path / "a" / "history.json"))
+    hb = json.load(open(tmp_path / "b" / "history.json"))
+    assert ha["loss"] == hb["loss"]
+
+
+def test_nan_loss_stops_with_last_good_checkpoint(scene, tmp_path, monkeypatch):
+    import adele.train.trainer as T
+
+    cfg = tiny_cfg("train.iterations=10", "render.volumetric=false", "train.checkpoint_every=2")
+    real = T.photo_l1
+    calls = {"n": 0}
+
+    def bad(pred, gt, weight=None):
+        calls["n"] += 1
+        v = real(pred, gt, weight)
+        return v * float("nan") if calls["n"] == 4 else v
+
+    monkeypatch.setattr(T, "photo_l1", bad)
+    with pytest.raises(T.NonFiniteLossError, match="ckpt_0000002.pt"):
+        T.train(cfg, scene, "cpu", str(tmp_path / "r"), progress=False)
+    cks = ckpt.list_checkpoints(str(tmp_path / "r" / "checkpoints"))
+    assert [i for i, _ in cks] == [2]
+    st = ckpt.load_checkpoint(cks[-1][1])
+    assert all(torch.isfinite(v).all() for v in st["fields"].values() if v.is_floating_point())
+    assert not (tmp_path / "r" / "mesh.ply").exists()
+
+
+def test_empty_mesh_fails_clearly_without_volumetric_branch(scene):
+    from adele.train.render import EmptyMeshError
+    from adele.train.trainer import Trainer
+
+    # a sphere of radius 0.001 contains no grid vertex: the SDF is positive everywhere
+    cfg = tiny_cfg("model.sphere_radius=0.001", "render.volumetric=false")
+    tr = Trainer(cfg, scene, "cpu")
+    with pytest.raises(EmptyMeshError, match="empty mesh"):
+        tr.step()
+    cfg = tiny_cfg("model.sphere_radius=0.001")  # hybrid: the volumetric branch carries on
+    tr = Trainer(cfg, scene, "cpu")
+    st = tr.step()
+    assert st["faces"] == 0 and math.isfinite(st["loss"])
+
+
+def test_interrupt_writes_a_valid_checkpoint(scene, tmp_path, monkeypatch):
+    import adele.train.trainer as T
+
+    cfg = tiny_cfg("train.iterations=20", "render.volumetric=false")
+    real_step = T.Trainer.step
+
+    def step(self):
+        out = real_step(self)
+        if self.iteration == 3:
+            os.kill(os.getpid(), signal.SIGINT)  # handled by the trainer's guard: stop after this step
+        return out
+
+    monkeypatch.setattr(T.Trainer, "step", step)
+    res = T.train(cfg, scene, "cpu", str(tmp_path / "r"), progress=False)
+    assert res.status == "interrupted" and res.iteration == 3
+    cks = ckpt.list_checkpoints(str(tmp_path / "r" / "checkpoints"))
+    assert cks[-1][0] == 3
+    st = ckpt.load_checkpoint(cks[-1][1])
+    assert st["iteration"] == 3
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_atomic_checkpoint_write_never_leaves_a_partial_file(tmp_path, monkeypatch):
+    d = str(tmp_path)
+    ckpt.save_checkpoint(d, 5, {"x": torch.ones(3)})
+    real = torch.save
+
+    def boom(obj, f, *a, **k):
+        f.write(b"partial")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", boom)
+    with pytest.raises(OSError):
+        ckpt.save_checkpoint(d, 10, {"x": torch.zeros(3)})
+    monkeypatch.setattr(torch, "save", real)
+    assert [i for i, _ in ckpt.list_checkpoints(d)] == [5]
+    assert os.listdir(d) == ["ckpt_0000005.pt"]
+    assert torch.equal(ckpt.load_checkpoint(d)["x"], torch.ones(3))
+    with open(os.path.join(d, "ckpt_0000007.pt"), "wb") as f:
+        f.write(b"garbage")
+    with pytest.raises(RuntimeError, match="ckpt_0000007.pt"):
+        ckpt.load_checkpoint(d)
