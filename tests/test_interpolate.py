@@ -142,6 +142,28 @@ def test_range_mode():
 
 
 @pytest.mark.parametrize("device", DEVICES)
+def test_determinism_and_no_nan_for_degenerate_scenes(device):
+    pos = torch.tensor(
+        [
+            [0.1, 0.1, 0.5, 1.0], [0.1, 0.1, 0.5, 1.0], [0.4, 0.3, 0.5, 1.0],  # zero area
+            [-1e7, -1e7, 0.0, 1.0], [1e7, -1e7, 0.0, 1.0], [0.0, 1e7, 0.0, 1.0],  # huge
+            [-0.5, -0.5, 0.0, 1.0], [0.5, -0.5, 0.0, 1.0], [0.0, 0.5, 0.0, -1e-8],  # w crosses zero
+            [-1.0, -1.0, -2.0, -1.0], [1.0, -1.0, -2.0, -1.0], [0.0, 1.0, -2.0, -1.0],  # behind the camera
+        ]
+    )[None].to(device)  # fmt: skip
+    tri = torch.arange(12, dtype=torch.int32, device=device).view(-1, 3)
+    p = pos.detach().clone().requires_grad_(True)
+    attr = torch.randn(12, 3, device=device, requires_grad=True)
+    r, d = rasterize(None, p, tri, (16, 16), grad_db=True)
+    outs = [interpolate(attr, r, tri, d, diff_attrs="all") for _ in range(2)]
+    assert torch.equal(outs[0][0], outs[1][0]) and torch.equal(outs[0][1], outs[1][1])
+    out, da = outs[0]
+    assert torch.isfinite(out).all() and torch.isfinite(da).all() and (r[..., 3] > 0).any()
+    (out.sum() + da.sum()).backward()
+    assert torch.isfinite(p.grad).all() and torch.isfinite(attr.grad).all()
+
+
+@pytest.mark.parametrize("device", DEVICES)
 def test_empty_mesh(device):
     rast = torch.zeros(1, 4, 5, 4, device=device, requires_grad=True)
     attr = torch.randn(3, 2, device=device, requires_grad=True)

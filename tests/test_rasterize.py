@@ -327,6 +327,8 @@ def test_empty_mesh(device):
 def test_validation_errors():
     pos = torch.randn(1, 5, 4)
     tri = torch.zeros(1, 3, dtype=torch.int32)
+    r1, _ = rasterize(R.RasterizeCudaContext(device="cpu"), pos, tri, (8, 8))  # nvdiffrast-style context: ignored
+    assert torch.equal(r1, rasterize(None, pos, tri, (8, 8))[0])
     with pytest.raises(TypeError, match="pos"):
         rasterize(None, pos.double(), tri, (8, 8))
     with pytest.raises(ValueError, match="pos"):
