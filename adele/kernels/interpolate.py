@@ -30,6 +30,30 @@ wp.set_module_options({"enable_backward": False})
 __all__ = ["interpolate"]
 
 
+@wp.func
+def _valid(
+    r: wp.vec4, tri: wp.array(dtype=wp.vec3i), attr: wp.array2d(dtype=wp.float32), astride: int, HW: int, pix: int
+) -> bool:
+    # covered pixel whose triangle and vertices exist (a rast from another mesh must not read out of bounds)
+    ok = r[3] > 0.0
+    if ok:
+        ti = int(r[3]) - 1
+        ok = ti < tri.shape[0]
+        if ok:
+            t = tri[ti]
+            base = (pix // HW) * astride
+            n = attr.shape[0]
+            ok = (
+                t[0] >= 0
+                and t[1] >= 0
+                and t[2] >= 0
+                and base + t[0] < n
+                and base + t[1] < n
+                and base + t[2] < n
+            )
+    return ok
+
+
 @wp.kernel
 def _interp_fwd(
     rast: wp.array(dtype=wp.vec4),
@@ -46,7 +70,8 @@ def _interp_fwd(
     r = rast[pix]
     C = attr.shape[1]
     nda = da_idx.shape[0]
-    if r[3] <= 0.0:
+    ok = _valid(r, tri, attr, astride, HW, pix)
+    if not ok:
         for c in range(C):
             out[pix, c] = 0.0
         for k in range(2 * nda):
@@ -93,7 +118,7 @@ def _interp_bwd(
     pix = wp.tid()
     r = rast[pix]
     nda = da_idx.shape[0]
-    if r[3] <= 0.0:
+    if not _valid(r, tri, attr, astride, HW, pix):
         grad_rast[pix] = wp.vec4()
         if nda > 0:
             grad_db[pix] = wp.vec4()
