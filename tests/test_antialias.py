@@ -47,7 +47,9 @@ def sphere_views(v, B, dist=3.2):
 
 def flat_colors(rast, fg, bg):
     m = rast[..., 3:4] > 0
-    return torch.where(m, torch.as_tensor(fg, dtype=torch.float32), torch.as_tensor(bg, dtype=torch.float32)).contiguous()
+    fg = torch.as_tensor(fg, dtype=torch.float32, device=rast.device)
+    bg = torch.as_tensor(bg, dtype=torch.float32, device=rast.device)
+    return torch.where(m, fg, bg).contiguous()
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -301,7 +303,8 @@ def test_mesh_over_mesh_gradients_only_to_occluder(device):
     tri = torch.tensor([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]], dtype=torch.int32, device=device)
     rast, _ = rasterize(None, pos, tri, (32, 32))
     ids = rast[..., 3:4]
-    col = torch.where(ids > 2, torch.tensor([0.9, 0.1, 0.4], device=device), torch.tensor([0.2, 0.6, 0.3], device=device))
+    c_front = torch.tensor([0.9, 0.1, 0.4], device=device)
+    col = torch.where(ids > 2, c_front, torch.tensor([0.2, 0.6, 0.3], device=device))
     col = (col + 0.05 * (ids == 2) + 0.1 * (ids == 4)).contiguous()  # the quads' diagonals are colour edges too
     p = pos.detach().clone().requires_grad_(True)
     out = antialias(col, rast, p, tri)

@@ -182,7 +182,9 @@ def test_plane_covers_every_pixel_exactly_once(device, cfg, monkeypatch):
 @pytest.mark.parametrize("device", DEVICES)
 def test_depth_test_and_ties(device):
     # two identical triangles (tie -> lower id) and one in front of half the screen
-    X = torch.tensor([[-2.0, -2.0, 2.0], [3.0, -2.0, 2.0], [-2.0, 3.0, 2.0], [0.0, -2.0, 1.5], [3.0, -2.0, 1.5], [0.0, 3.0, 1.5]])
+    X = torch.tensor(
+        [[-2.0, -2.0, 2.0], [3.0, -2.0, 2.0], [-2.0, 3.0, 2.0], [0.0, -2.0, 1.5], [3.0, -2.0, 1.5], [0.0, 3.0, 1.5]]
+    )
     pos = to_clip(X, 1.0, 1.0)[None].contiguous().to(device)
     tri = torch.tensor([[0, 1, 2], [0, 1, 2], [3, 4, 5]], dtype=torch.int32, device=device)
     rast, _ = rasterize(None, pos, tri, (16, 16))

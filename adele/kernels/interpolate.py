@@ -183,7 +183,9 @@ def _parse(attr, rast, tri, rast_db, diff_attrs):
     B, H, W, _ = rast.shape
     if attr.dim() == 3:
         if attr.shape[0] not in (1, B):
-            raise ValueError(f"attr: batch size {attr.shape[0]} does not match rast's {B} (use [V,C], [1,V,C] or [B,V,C])")
+            raise ValueError(
+                f"attr: batch size {attr.shape[0]} does not match rast's {B} (use [V,C], [1,V,C] or [B,V,C])"
+            )
         astride = attr.shape[1] if (attr.shape[0] == B and B > 1) else 0
     else:
         astride = 0
