@@ -36,7 +36,7 @@ def test_forward_vs_reference(device, attr_kind):
     assert out.shape == (B, 20, 24, 5) and out_da.shape == (B, 20, 24, 4)
     assert torch.allclose(out.cpu().double(), ref, atol=1e-5)
     assert torch.allclose(out_da.cpu().double(), ref_da, atol=1e-5)
-    assert (out[rast[..., 3] == 0] == 0).all()
+    assert (out.cpu()[rast[..., 3] == 0] == 0).all()
     out2, da2 = interpolate(attr.to(device), rast.to(device), tri.to(device))
     assert torch.equal(out2, out) and da2.shape == (B, 20, 24, 0)
     _, da_all = interpolate(attr.to(device), rast.to(device), tri.to(device), db.to(device), diff_attrs="all")
