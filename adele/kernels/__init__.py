@@ -1,0 +1,27 @@
+"""Warp kernels and their torch autograd wrappers (nothing else lives here).
+
+Conventions for every op: docs/conventions.md. Each op has a float64 torch reference beside it
+(``*_ref.py``) that the tests compare against.
+"""
+
+from .antialias import TopologyHash, antialias, antialias_construct_topology_hash
+from .interpolate import interpolate
+from .marching_tets import (
+    EdgeAdjacency,
+    MTMesh,
+    TetTopology,
+    check_tet_orientation,
+    marching_tets,
+    mesh_edge_adjacency,
+    orient_tets,
+    tets_of_faces,
+)
+from .offset_sampling import offset_sample
+from .rasterize import RasterizeContext, RasterizeCudaContext, RasterizeGLContext, rasterize
+
+__all__ = [
+    "rasterize", "interpolate", "antialias", "antialias_construct_topology_hash", "TopologyHash",
+    "RasterizeContext", "RasterizeCudaContext", "RasterizeGLContext",
+    "marching_tets", "TetTopology", "MTMesh", "EdgeAdjacency", "mesh_edge_adjacency",
+    "check_tet_orientation", "orient_tets", "tets_of_faces", "offset_sample",
+]
