@@ -46,7 +46,8 @@ def init_warp(quiet: bool = True):
         cache = default_cache_dir()
         os.makedirs(cache, exist_ok=True)
         wp.config.kernel_cache_dir = cache
-        wp.config.quiet = quiet
+        if quiet:
+            wp.config.log_level = wp.LOG_WARNING  # no start-up banner
         wp.init()
         _WARP_READY = True
     return wp
