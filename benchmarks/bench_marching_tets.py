@@ -35,8 +35,8 @@ from adele.kernels.marching_tets import TetTopology, marching_tets, orient_tets 
 from adele.kernels.marching_tets_ref import marching_tets_ref  # noqa: E402
 
 
-def make_grid(points: int, seed: int = 0):
-    path = f"/tmp/adele_bench_mt_{points}_{seed}.npz"
+def make_grid(points: int, seed: int = 0, backend: str = "scipy"):
+    path = f"/tmp/adele_bench_mt_{points}_{seed}_{backend}.npz"
     if os.path.exists(path):
         d = np.load(path)
         return d["pts"], d["tets"], 0.0
@@ -49,7 +49,12 @@ def make_grid(points: int, seed: int = 0):
     corners = np.array([[x, y, z] for x in (-1.0, 1.0) for y in (-1.0, 1.0) for z in (-1.0, 1.0)])
     p = np.concatenate([p, corners]).astype(np.float64)
     t0 = time.perf_counter()
-    tets = Delaunay(p).simplices.astype(np.int32)
+    if backend == "scipy":
+        tets = Delaunay(p).simplices.astype(np.int32)
+    else:  # same points, tetgen (optional extra): faster on big grids, identical Delaunay tets in general position
+        from adele.model.delaunay import triangulate
+
+        tets = triangulate(p, backend=backend).tets.astype(np.int32)
     dt = time.perf_counter() - t0
     tets = orient_tets(torch.from_numpy(p), torch.from_numpy(tets)).numpy()
     np.savez(path, pts=p, tets=tets)
@@ -89,6 +94,7 @@ def main():
     ap.add_argument("--points", type=int, default=None, help="overrides --size")
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--backend", default="scipy", help="triangulation of the grid: scipy (anchor) | tetgen | auto")
     ap.add_argument("--no-ref", action="store_true", help="skip the torch reference")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     args = ap.parse_args()
@@ -98,7 +104,7 @@ def main():
     if args.points is None:
         args.points = 50_000 if args.size == "small" else (1_000_000 if device.type == "cuda" else 250_000)
 
-    p, tets_np, delaunay_s = make_grid(args.points, args.seed)
+    p, tets_np, delaunay_s = make_grid(args.points, args.seed, args.backend)
     verts = torch.from_numpy(p).float().to(device)
     tets = torch.from_numpy(tets_np).to(device)
     sdf0 = verts.norm(dim=1) - 0.4 + 0.01 * torch.sin(20.0 * verts[:, 0])
@@ -136,6 +142,7 @@ def main():
         tets=int(tets.shape[0]),
         edges=int(topo.num_edges),
         delaunay_s=round(delaunay_s, 2) if delaunay_s else "cached",
+        delaunay_backend=args.backend,
     )
     w_fwd, w_fwd_min = timeit(warp_fwd, device, args.repeats)
     w_step, w_step_min = timeit(warp_step, device, args.repeats)
