@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# Runs on the GPU machine (see README "Performance"): the test suite with CUDA enabled, then the
+# kernel benchmarks on the same card, one after the other. Output: JSON lines and logs under $OUT
+# (or ./out). Usage: bash benchmarks/gpu_suite.sh [tests|bench|all]
+set -u
+what=${1:-all}
+out=${OUT:-out}
+mkdir -p "$out"
+export WARP_CACHE_PATH=${WARP_CACHE_PATH:-/tmp/warpcache} PYTHONUNBUFFERED=1
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$out/gpu.txt"
+if [ "$what" = tests ] || [ "$what" = all ]; then
+  timeout ${TEST_TIMEOUT:-330} python3 -m pytest -q -p no:cacheprovider -x --durations=15 tests ${PYTEST_ARGS:-} 2>&1 | tee "$out/pytest_cuda.log" | tail -40
+fi
+if [ "$what" = bench ] || [ "$what" = all ]; then
+  b="$out/bench_cuda.jsonl"
+  run() { echo "## $*" >&2; timeout ${BENCH_TIMEOUT:-150} python3 "$@" 2>>"$out/bench_cuda.err" | tee -a "$b"; }
+  run benchmarks/bench_raster.py --device cuda --size large
+  run benchmarks/bench_marching_tets.py --device cuda --points 250000 --backend tetgen
+  run benchmarks/bench_marching_tets.py --device cuda --points 1000000 --backend tetgen
+  run benchmarks/bench_offset.py --device cuda --size large
+  run benchmarks/bench_hashgrid.py --device cuda --backend both --size both
+  run benchmarks/bench_neus.py --device cuda --size large
+  tail -20 "$out/bench_cuda.err"
+fi
