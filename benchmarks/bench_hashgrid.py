@@ -1,7 +1,9 @@
 """Benchmark the hash grid encoding: forward and forward+backward for both back ends.
 
 Prints one JSON line per (backend, size): config, device name, warm timings in ms (median and min
-over ``--repeat`` runs, synchronised), throughput and peak memory.
+over ``--repeat`` runs, synchronised), throughput and peak memory. On CPU also the median process
+CPU time (all threads; ``*_cpu_time_ms``), which tells contention on a shared machine apart. Warp's
+CPU launches use one core; the torch back end uses ``--threads`` (default: torch's choice).
 
 - fwd: ``features = grid(x)`` under ``torch.no_grad()``.
 - fwd_bwd: forward + ``features.backward(g)`` with gradients for the table and for x.
@@ -72,14 +74,15 @@ def _time(fn, dev, repeat, warmup):
     for _ in range(warmup):
         fn()
     _sync(dev)
-    ts = []
+    ts, cs = [], []
     for _ in range(repeat):
         _sync(dev)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
         _sync(dev)
         ts.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(ts), min(ts)
+        cs.append((time.process_time() - c0) * 1e3)
+    return statistics.median(ts), min(ts), statistics.median(cs)
 
 
 def _peak_mem_mb(fn, dev):
@@ -211,13 +214,17 @@ def main(argv=None):
                    "levels": args.levels, "features": args.features, "log2_T": args.log2_hashmap_size,
                    "base_res": args.base_resolution, "max_res": args.max_resolution,
                    "torch_threads": torch.get_num_threads()}
-            med, mn = _time(fwd, dev, args.repeat, args.warmup)
+            med, mn, cpu = _time(fwd, dev, args.repeat, args.warmup)
             row.update(fwd_ms=round(med, 3), fwd_ms_min=round(mn, 3))
-            med, mn = _time(fwd_bwd, dev, args.repeat, args.warmup)
+            if not dev.is_cuda:
+                row["fwd_cpu_time_ms"] = round(cpu, 1)
+            med, mn, cpu = _time(fwd_bwd, dev, args.repeat, args.warmup)
             row.update(fwd_bwd_ms=round(med, 3), fwd_bwd_ms_min=round(mn, 3),
                        fwd_bwd_mpts_per_s=round(P / med / 1e3, 3))
+            if not dev.is_cuda:
+                row["fwd_bwd_cpu_time_ms"] = round(cpu, 1)
             if args.double:
-                med, mn = _time(dbl, dev, args.repeat, args.warmup)
+                med, mn, cpu = _time(dbl, dev, args.repeat, args.warmup)
                 row.update(double_bwd_ms=round(med, 3), double_bwd_ms_min=round(mn, 3))
             if not args.no_mem:
                 for kind, fn in (("fwd_bwd", fwd_bwd), ("double_bwd", dbl)):

@@ -11,10 +11,14 @@ Public entry point: :func:`hashgrid_encode_warp` ``(u [P,3] float32, table [N,F]
 
 Autograd:
 
-- forward: one thread per (level, point), no atomics (deterministic).
+- forward: one thread per (level, point), no atomics (deterministic). When ``u`` needs a gradient
+  the forward also writes ``d features / d u`` ([L, 3, P, F] float32, 24 bytes per point and level
+  for F = 2; tcnn's ``dy_dx``), saved for the backward.
 - backward: d/d table with ``wp.atomic_add`` (float atomics: summation order, and therefore the last
-  bits of the table gradient, may vary run to run on CUDA); d/du per (level, point) into a
-  [L, P, 3] buffer summed over levels by torch (deterministic).
+  bits of the table gradient, may vary run to run on CUDA); d/du = per-point contraction of
+  ``grad_output`` with the saved ``dy/du`` over the levels in fixed order (deterministic). (Without
+  the saved Jacobian, e.g. inside the double backward, d/du is computed per (level, point) into a
+  [L, P, 3] buffer summed by torch.)
 - double backward (``create_graph=True``, e.g. eikonal loss on analytic normals): the backward is
   itself an autograd Function whose backward is a hand-written kernel giving the exact second-order
   terms w.r.t. ``grad_output``, ``table`` (atomics again) and ``u`` (the mixed second derivatives of
@@ -72,8 +76,11 @@ def _kernels(F: int):
         lv_size: wp.array(dtype=wp.int32),
         lv_off: wp.array(dtype=wp.int32),
         lv_dense: wp.array(dtype=wp.int32),
+        need_dydu: int,
         out: wp.array2d(dtype=vecF),
+        dydu: wp.array3d(dtype=vecF),
     ):
+        # out[p, l] = features; with need_dydu also dydu[l, k, p] = d features / d u_k (tcnn's dy_dx)
         l, p = wp.tid()
         s = lv_scale[l]
         res = lv_res[l]
@@ -94,22 +101,55 @@ def _kernels(F: int):
         iy = int(fly)
         iz = int(flz)
         acc = vecF()
+        ax = vecF()
+        ay = vecF()
+        az = vecF()
         for c in range(8):
             bx = c & 1
             by = (c >> 1) & 1
             bz = (c >> 2) & 1
             wx = 1.0 - fx
+            sx = -1.0
             if bx == 1:
                 wx = fx
+                sx = 1.0
             wy = 1.0 - fy
+            sy = -1.0
             if by == 1:
                 wy = fy
+                sy = 1.0
             wz = 1.0 - fz
+            sz = -1.0
             if bz == 1:
                 wz = fz
+                sz = 1.0
             idx = off + grid_index(ix + bx, iy + by, iz + bz, res, size, dense)
-            acc += (wx * wy * wz) * table[idx]
+            t = table[idx]
+            acc += (wx * wy * wz) * t
+            if need_dydu != 0:
+                ax += (sx * wy * wz) * t
+                ay += (wx * sy * wz) * t
+                az += (wx * wy * sz) * t
         out[p, l] = acc
+        if need_dydu != 0:
+            dydu[l, 0, p] = ax * s
+            dydu[l, 1, p] = ay * s
+            dydu[l, 2, p] = az * s
+
+    @wp.kernel(module=mod)
+    def bwd_u_from_dydu(
+        dydu: wp.array3d(dtype=vecF),
+        grad_out: wp.array2d(dtype=vecF),
+        n_levels: int,
+        grad_u: wp.array(dtype=wp.vec3),
+    ):
+        # grad_u[p] = sum_l grad_out[p, l] . dydu[l, :, p] (fixed level order: deterministic)
+        p = wp.tid()
+        acc = wp.vec3()
+        for l in range(n_levels):
+            g = grad_out[p, l]
+            acc += wp.vec3(wp.dot(g, dydu[l, 0, p]), wp.dot(g, dydu[l, 1, p]), wp.dot(g, dydu[l, 2, p]))
+        grad_u[p] = acc
 
     @wp.kernel(module=mod)
     def bwd(
@@ -269,7 +309,7 @@ def _kernels(F: int):
         if need_u != 0:
             d_u_lv[l, p] = du * s
 
-    return vecF, fwd, bwd, bwd2
+    return vecF, fwd, bwd, bwd2, bwd_u_from_dydu
 
 
 class WarpLevels:
@@ -313,38 +353,48 @@ def _check_inputs(u: torch.Tensor, table: torch.Tensor, levels: WarpLevels):
     return F
 
 
-def _launch_fwd(u, table, levels, tab_override=None):
-    """features(u; table) -> [P, L, F]. ``tab_override`` evaluates the same map on another table."""
+def _launch_fwd(u, table, levels, need_dydu: bool = False):
+    """(features [P, L, F], dydu [L, 3, P, F] or None)."""
     F = table.shape[1]
-    vecF, fwd, _, _ = _kernels(F)
+    vecF, fwd, _, _, _ = _kernels(F)
     P, L = u.shape[0], levels.n_levels
-    tab = table if tab_override is None else tab_override
     out = torch.empty((P, L, F), dtype=torch.float32, device=u.device)
-    if P == 0:
-        return out
-    with launch_ctx(u):
-        wp.launch(fwd, dim=(L, P), device=wp_device(u),
-                  inputs=[to_wp(u, dtype=wp.vec3), to_wp(tab, dtype=vecF), *levels.wp_args(), to_wp(out, dtype=vecF)])
-    return out
+    dydu = torch.empty((L, 3, P, F) if need_dydu else (1, 1, 1, F), dtype=torch.float32, device=u.device)
+    if P > 0:
+        with launch_ctx(u):
+            wp.launch(fwd, dim=(L, P), device=wp_device(u),
+                      inputs=[to_wp(u, dtype=wp.vec3), to_wp(table, dtype=vecF), *levels.wp_args(), int(need_dydu),
+                              to_wp(out, dtype=vecF), to_wp(dydu, dtype=vecF)])
+    return out, (dydu if need_dydu else None)
 
 
-def _launch_bwd(u, table, grad_out, levels, need_u: bool, need_table: bool):
+def _launch_bwd(u, table, grad_out, levels, need_u: bool, need_table: bool, dydu=None):
+    """(grad_u [P,3] or None, grad_table [N,F] or None). With ``dydu`` (from the forward) grad_u is a
+    streaming contraction; without it the corner values are gathered again."""
     F = table.shape[1]
-    vecF, _, bwd, _ = _kernels(F)
+    vecF, _, bwd, _, bwd_u = _kernels(F)
     P, L = u.shape[0], levels.n_levels
     dev = u.device
+    u_in_bwd = need_u and dydu is None
     grad_table = torch.zeros_like(table) if need_table else torch.zeros((1, F), dtype=torch.float32, device=dev)
-    grad_u_lv = torch.empty((L, P, 3) if need_u else (1, 1, 3), dtype=torch.float32, device=dev)
-    if P > 0 and (need_u or need_table):
+    grad_u_lv = torch.empty((L, P, 3) if u_in_bwd else (1, 1, 3), dtype=torch.float32, device=dev)
+    grad_u = None
+    if P > 0:
         go = grad_out.reshape(P, L, F)
         with launch_ctx(u):
-            wp.launch(bwd, dim=(L, P), device=wp_device(u),
-                      inputs=[to_wp(u, dtype=wp.vec3), to_wp(table, dtype=vecF), to_wp(go, dtype=vecF),
-                              *levels.wp_args(), int(need_table), int(need_u),
-                              to_wp(grad_table, dtype=vecF), to_wp(grad_u_lv, dtype=wp.vec3)])
-    grad_u = None
-    if need_u:
+            if u_in_bwd or need_table:
+                wp.launch(bwd, dim=(L, P), device=wp_device(u),
+                          inputs=[to_wp(u, dtype=wp.vec3), to_wp(table, dtype=vecF), to_wp(go, dtype=vecF),
+                                  *levels.wp_args(), int(need_table), int(u_in_bwd),
+                                  to_wp(grad_table, dtype=vecF), to_wp(grad_u_lv, dtype=wp.vec3)])
+            if need_u and not u_in_bwd:
+                grad_u = torch.empty((P, 3), dtype=torch.float32, device=dev)
+                wp.launch(bwd_u, dim=P, device=wp_device(u),
+                          inputs=[to_wp(dydu, dtype=vecF), to_wp(go, dtype=vecF), L, to_wp(grad_u, dtype=wp.vec3)])
+    if u_in_bwd:
         grad_u = grad_u_lv.sum(0) if P > 0 else torch.zeros_like(u)
+    elif need_u and grad_u is None:
+        grad_u = torch.zeros_like(u)
     return grad_u, (grad_table if need_table else None)
 
 
@@ -352,21 +402,21 @@ class _HashGridWarpFn(torch.autograd.Function):
     @staticmethod
     def forward(ctx, u, table, levels):
         F = _check_inputs(u, table, levels)
-        out = _launch_fwd(u, table, levels)
-        ctx.save_for_backward(u, table)
+        out, dydu = _launch_fwd(u, table, levels, need_dydu=ctx.needs_input_grad[0])
+        ctx.save_for_backward(u, table, dydu)
         ctx.levels = levels
         return out.view(u.shape[0], levels.n_levels * F)
 
     @staticmethod
     def backward(ctx, grad_out):
-        u, table = ctx.saved_tensors
+        u, table, dydu = ctx.saved_tensors
         need_u, need_table = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         grad_out = grad_out.contiguous().float()
         if torch.is_grad_enabled():
             # create_graph=True: make the backward itself differentiable (analytic-normal eikonal)
             grad_u, grad_table = _HashGridWarpBwdFn.apply(grad_out, u, table, ctx.levels, need_u, need_table)
         else:
-            grad_u, grad_table = _launch_bwd(u, table, grad_out, ctx.levels, need_u, need_table)
+            grad_u, grad_table = _launch_bwd(u, table, grad_out, ctx.levels, need_u, need_table, dydu)
         return grad_u, grad_table, None
 
 
@@ -387,7 +437,7 @@ class _HashGridWarpBwdFn(torch.autograd.Function):
         grad_out, u, table = ctx.saved_tensors
         levels = ctx.levels
         F = table.shape[1]
-        vecF, _, _, bwd2 = _kernels(F)
+        vecF, _, _, bwd2, _ = _kernels(F)
         P, L = u.shape[0], levels.n_levels
         dev = u.device
         need_go, need_u, need_table = ctx.needs_input_grad[0], ctx.needs_input_grad[1], ctx.needs_input_grad[2]

@@ -30,12 +30,16 @@ are dense and levels 4-15 hashed; the table has 6,984,576 rows (55.9 MB float32)
 
 Back ends (``backend=`` constructor argument or :meth:`HashGrid.set_backend`), identical numerics:
 
-- ``"torch"``: vectorised over levels and corners; a custom autograd Function with a hand-written
-  first-order backward (fast path) which, when called with ``create_graph=True`` (analytic normals
-  inside an eikonal loss), recomputes the encoding with differentiable torch ops so any order of
-  derivative is exact. Works on CPU and CUDA, float32 and float64 (gradcheck).
+- ``"torch"``: vectorised over levels and corners in a corner-major layout ([8, L, P] index and
+  weight tensors, so broadcasts run over leading dims); a custom autograd Function with a
+  hand-written first-order backward (fast path) which, when called with ``create_graph=True``
+  (analytic normals inside an eikonal loss), recomputes the encoding with differentiable torch ops
+  so any order of derivative is exact. It saves indices, weights and (when x needs a gradient) the
+  gathered corner values for the backward: about ``8 L (8 + 4 F)`` bytes per point (2 KB with the
+  paper config). Works on CPU and CUDA, float32 and float64 (gradcheck).
 - ``"warp"``: :mod:`adele.kernels.hashgrid_warp` kernels (float32 only), with an exact hand-written
-  double backward as well.
+  double backward as well; saves only ``x`` and the table. On CPU, Warp runs on one core and is
+  still several times faster than the torch back end (benchmarks/bench_hashgrid.py).
 """
 
 from __future__ import annotations
@@ -189,8 +193,8 @@ _COMPLEX = {torch.float32: torch.complex64, torch.float64: torch.complex128}
 
 
 def _gather_rows(table: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """table[idx] -> [M, F] without autograd; F = 2 rows are moved as single complex elements."""
-    if table.shape[1] == 2 and table.dtype in _COMPLEX:
+    """table[idx] -> [M, F] without autograd; on CPU, F = 2 rows are moved as single complex elements."""
+    if table.shape[1] == 2 and table.dtype in _COMPLEX and table.device.type == "cpu":
         return torch.view_as_real(table.view(_COMPLEX[table.dtype]).view(-1).index_select(0, idx.reshape(-1)))
     return table.index_select(0, idx.reshape(-1))
 
