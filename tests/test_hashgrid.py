@@ -347,3 +347,22 @@ def test_cpu_cuda_agree(backend):
     assert (o0 - o1).abs().max() <= 1e-6
     assert (t0 - t1).abs().max() <= 1e-5 * max(1.0, t0.abs().max().item())
     assert (x0 - x1).abs().max() <= 1e-5 * max(1.0, x0.abs().max().item())
+
+
+def test_double_backward_with_frozen_table():
+    # e.g. a frozen grid: grad_output / x get second-order gradients, the table none
+    gen = torch.Generator().manual_seed(8)
+    g = HashGrid(**MEDIUM)
+    with torch.no_grad():
+        g.table.uniform_(-1, 1, generator=gen)
+    g.table.requires_grad_(False)
+    x0 = _points(300, gen, -0.55, 0.55)
+    w0 = torch.randn(g.output_dim, generator=gen)
+    res = {}
+    for be in BACKENDS:
+        x = x0.clone().requires_grad_(True)
+        w = w0.clone().requires_grad_(True)
+        (gr,) = torch.autograd.grad(torch.tanh(g(x, backend=be) @ w).sum(), x, create_graph=True)
+        res[be] = torch.autograd.grad(((gr.norm(dim=-1) - 1) ** 2).mean(), (w, x))
+    for a, b in zip(res["torch"], res["warp"]):
+        assert (a - b).abs().max() <= 1e-4 * b.abs().max()
