@@ -12,7 +12,9 @@ import torch
 from scipy.spatial import Delaunay
 
 from adele.kernels._wp import to_wp, wp
-from adele.kernels import marching_tets as mtmod
+import importlib
+
+mtmod = importlib.import_module("adele.kernels.marching_tets")  # the module (the package exports the function)
 from adele.kernels.marching_tets import (
     MTMesh,
     TetTopology,

@@ -9,7 +9,9 @@ import pytest
 import torch
 from conftest import DEVICES, requires_cuda
 
-import adele.kernels.rasterize as R
+import importlib
+
+R = importlib.import_module("adele.kernels.rasterize")  # the module (the package exports the function)
 from adele.kernels.raster_ref import barycentrics_ref, rasterize_ref
 from adele.kernels.rasterize import rasterize
 
