@@ -46,7 +46,9 @@ def eikonal(grad: torch.Tensor) -> torch.Tensor:
 def triangle_angles(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     """Interior angles [F,3] (radians) of triangles ``faces`` [F,3] (long) over ``verts`` [V,3];
     angle k is at corner k. Degenerate triangles get finite (clamped) values."""
-    p = verts[faces.long()]  # [F,3,3]
+    f = faces.long()
+    # index_select: deterministic backward on CPU (see adele.train.render.face_normals)
+    p = torch.index_select(verts, 0, f.reshape(-1)).reshape(f.shape[0], 3, 3)  # [F,3,3]
     out = []
     for k in range(3):
         a = p[:, (k + 1) % 3] - p[:, k]

@@ -13,7 +13,8 @@ the device, so the sum is the true step time; normal training runs with them off
 
 ``--at IT`` starts the profiled window at iteration IT of the schedule (e.g. after the volumetric
 branch has faded out) by fast-forwarding the iteration counter without training; useful to profile the
-mesh-only phase. Peak memory: torch CUDA allocator high-water mark and Warp's mempool high-water mark on
+mesh-only phase. ``--checkpoint RUN/checkpoints`` starts from a trained state instead (its iteration,
+unless ``--at`` is given). Peak memory: torch CUDA allocator high-water mark and Warp's mempool high-water mark on
 CUDA; the process peak RSS on CPU. ``--trace`` writes a torch.profiler chrome trace of the profiled steps.
 """
 
@@ -70,15 +71,21 @@ def format_table(summary: dict, step_ms: float) -> str:
 
 
 def profile(cfg, scene, device="cpu", steps: int = 20, warmup: int = 3, at: int | None = None,
-            trace: str | None = None) -> dict:
-    """Run ``warmup`` untimed then ``steps`` timed trainer steps; returns a JSON-able report."""
+            trace: str | None = None, checkpoint: str | None = None) -> dict:
+    """Run ``warmup`` untimed then ``steps`` timed trainer steps; returns a JSON-able report.
+    ``checkpoint``: start from this checkpoint (file or run/checkpoints directory) instead of the
+    initial state, e.g. to profile a trained grid."""
     from adele.device import device_name, resolve_device
     from adele.train.timers import StageTimers
     from adele.train.trainer import Trainer
 
     dev = resolve_device(device)
     timers = StageTimers(enabled=False, device=dev.torch)
-    tr = Trainer(cfg, scene, dev, run_dir=None, timers=timers)
+    tr = Trainer(cfg, scene, dev, run_dir=None, timers=timers, build_grid=checkpoint is None)
+    if checkpoint:
+        from adele.train.checkpoint import load_checkpoint
+
+        tr.load_state_dict(load_checkpoint(checkpoint, map_location=dev.torch))
     if at:
         tr.iteration = int(at)
     for _ in range(warmup):
@@ -127,6 +134,7 @@ def main(argv=None) -> int:
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--at", type=int, default=None, help="schedule iteration to profile at (fast-forward)")
     p.add_argument("--trace", default=None, help="write a chrome trace (torch.profiler) here")
+    p.add_argument("--checkpoint", default=None, help="start from this checkpoint (file or directory)")
     p.add_argument("--json", default=None, help="also write the report as JSON here")
     p.add_argument("--work-dir", default=None, help="where the synthetic scene is generated (default: cache)")
     p.add_argument("overrides", nargs="*", help="section.key=value overrides")
@@ -139,7 +147,7 @@ def main(argv=None) -> int:
     from adele.data import load_scene
 
     scene = load_scene(cfg.data, a.work_dir)
-    rep = profile(cfg, scene, a.device, a.steps, a.warmup, a.at, a.trace)
+    rep = profile(cfg, scene, a.device, a.steps, a.warmup, a.at, a.trace, a.checkpoint)
     print(f"adele-profile: {rep['steps']} steps from iteration {rep['start_iteration']} on {rep['device']} "
           f"({rep['points']} grid points, {rep['faces_mean']:.0f} triangles on average)")
     print(rep["table"])

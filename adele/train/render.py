@@ -35,9 +35,13 @@ def _nullctx(_name):
 
 def face_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     """Unnormalised face normals cross(v1 - v0, v2 - v0) [F,3] (length = 2 * area; outward for MT
-    meshes, docs/conventions.md)."""
+    meshes, docs/conventions.md).
+
+    Gathers use ``index_select`` (backward: ``index_add``, serial and deterministic on CPU) rather than
+    advanced indexing, whose backward ``index_put_(accumulate=True)`` sums in a thread-dependent order
+    on CPU."""
     f = faces.long()
-    v0, v1, v2 = verts[f[:, 0]], verts[f[:, 1]], verts[f[:, 2]]
+    v0, v1, v2 = (torch.index_select(verts, 0, f[:, k]) for k in range(3))
     return torch.linalg.cross(v1 - v0, v2 - v0)
 
 

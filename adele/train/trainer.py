@@ -429,9 +429,11 @@ class Trainer:
         self.iteration = int(st["iteration"])
         self.topology = None
 
-    def save(self, keep_last: int = 3) -> Optional[str]:
+    def save(self, keep_last: Optional[int] = None) -> Optional[str]:
         if self.run_dir is None:
             return None
+        if keep_last is None:
+            keep_last = int(self.cfg.train.keep_checkpoints)
         return ckpt.save_checkpoint(os.path.join(self.run_dir, "checkpoints"), self.iteration, self.state_dict(),
                                     keep_last=keep_last)
 
