@@ -338,7 +338,7 @@ def test_cpu_cuda_agree(backend):
     outs = []
     for dev in ("cpu", "cuda"):
         gd = g.to(dev)
-        xd = x.to(dev).requires_grad_(True)
+        xd = x.detach().to(dev).requires_grad_(True)  # a fresh leaf per device
         gd.table.grad = None
         o = gd(xd)
         o.backward(go.to(dev))
