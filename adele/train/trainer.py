@@ -48,6 +48,7 @@ from adele.train import checkpoint as ckpt
 from adele.train.losses import fairness, mask_mse, photo_l1
 from adele.train.render import EmptyMeshError, render_mesh, vertex_normals
 from adele.train.schedule import Schedule
+from adele.train.distributed import SINGLE, average_gradients, broadcast_object, or_reduce_, shard, shard_rays
 from adele.train.timers import StageTimers
 
 log = logging.getLogger("adele.train")
@@ -172,7 +173,7 @@ class Trainer:
     """Holds model, grid, optimiser and the training state; :meth:`step` runs one iteration."""
 
     def __init__(self, cfg: Config, scene, device, run_dir: Optional[str] = None, timers: Optional[StageTimers] = None,
-                 build_grid: bool = True):
+                 build_grid: bool = True, dist=None):
         from adele.device import resolve_device
         from adele.model.neus import DynamicRayBatch, OccupancyGrid, default_step_size
         from adele.model.tetgrid import TetGrid
@@ -184,6 +185,7 @@ class Trainer:
         self.dev = dev
         self.run_dir = run_dir
         self.timers = timers or StageTimers(False, dev)
+        self.dist = dist or SINGLE  # torch.distributed context (adele.train.distributed); SINGLE = one process
         self.schedule = Schedule(cfg)
         t = cfg.train
         torch.manual_seed(t.seed)
@@ -306,7 +308,7 @@ class Trainer:
             loss = None
             if mesh is not None:
                 with T("data"):
-                    idx = self.views.next(int(t.batch_images))
+                    idx = shard(self.views.next(int(t.batch_images)), self.dist)  # this rank's views
                     cams = self.cams[idx]
                     gt = self.images[idx]
                     gtm = self.masks[idx] if self.masks is not None else None
@@ -331,7 +333,7 @@ class Trainer:
                         self.grid.mark_visible(mesh.face_tet[ids])
             if lam_vol > 0:
                 with T("volumetric"):
-                    batch = self.sample_rays(self.ray_batch.num_rays)
+                    batch = shard_rays(self.sample_rays(self.ray_batch.num_rays), self.dist)
                     vl, vout = volumetric_step(
                         self.fields, self.fields.color, self.fields.variance, self.occ, batch, it,
                         ray_batch=self.ray_batch, cos_anneal_end=r.cos_anneal_end, bg_color=self.background,
@@ -362,6 +364,7 @@ class Trainer:
             f = self.schedule.lr_factor(it)
             for grp in self.optimizer.param_groups:
                 grp["lr"] = grp["base_lr"] * f
+            average_gradients([p for grp in self.optimizer.param_groups for p in grp["params"]], self.dist)
             if not self._grads_finite():
                 self.optimizer.zero_grad(set_to_none=True)
                 raise NonFiniteLossError(f"iteration {it}: a gradient is NaN/inf (loss {loss_sum / accum:.4g})")
@@ -373,19 +376,41 @@ class Trainer:
         # -- grid events (after the step of iteration it)
         g = cfg.grid
         with T("densify_prune"):
-            if self.schedule.densify(it):
-                self.grid.densify(g.densify_fraction, max_points=g.max_points)
+            changed = False
             if self.schedule.prune(it):
-                self.grid.prune()
+                or_reduce_(self.grid.vertex_active, self.dist)  # a vertex seen by any rank is active
+            if self.dist.is_main:  # grid events run on rank 0; the result is broadcast below
+                if self.schedule.densify(it):
+                    self.grid.densify(g.densify_fraction, max_points=g.max_points)
+                    changed = True
+                if self.schedule.prune(it):
+                    self.grid.prune()
+                    changed = True
         with T("rebuild"):
-            if r.mesh:
-                self.grid.maybe_rebuild(it)
+            if r.mesh and self.dist.is_main:
+                changed = self.grid.maybe_rebuild(it) is not None or changed
+            if self.dist.enabled:
+                self._broadcast_grid(changed)
         self.iteration = it + 1
         stats.update(loss=loss_sum / accum, psnr=psnr_acc / max(n_psnr, 1) if n_psnr else float("nan"),
                      points=self.grid.num_points, sigma=float(self.fields.sigma().detach()),
                      inv_s=float(self.fields.variance().detach()))
         self.last = stats
         return stats
+
+    def _broadcast_grid(self, changed: bool) -> None:
+        """Distributed: after grid events on rank 0, give every rank the same grid and optimiser state."""
+        changed = broadcast_object(changed, self.dist)
+        if not changed:
+            return
+        st = broadcast_object({"grid": self.grid.state_dict(), "optimizer": self.optimizer.state_dict()}
+                              if self.dist.is_main else None, self.dist)
+        if not self.dist.is_main:
+            self.grid.load_state_dict(st["grid"])
+            self.optimizer = build_optimizer(self.cfg, self.fields, self.grid)
+            self.optimizer.load_state_dict(st["optimizer"])
+            self.grid.attach_optimizer(self.optimizer)
+        self.topology = None
 
     def _grads_finite(self) -> bool:
         gs = [p.grad for grp in self.optimizer.param_groups for p in grp["params"] if p.grad is not None]
