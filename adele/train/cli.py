@@ -63,6 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--resume", action="store_true", help="continue the run in --out (latest checkpoint)")
     g.add_argument("--force", action="store_true", help="delete an existing run directory --out and start over")
+    p.add_argument("--nproc", type=int, default=1,
+                   help="data-parallel processes on this machine (re-runs itself under torchrun; README)")
     p.add_argument("--prepare-only", action="store_true", help="validate, load the scene, write the run directory; do not train")
     p.add_argument("overrides", nargs="*", metavar="section.key=value", help="config overrides")
     return p
@@ -191,7 +193,14 @@ def main(argv=None) -> int:
         cfg = load_config(cfg_path, args.overrides)
     except ConfigError as e:
         return fail(str(e))
-    # 2. device
+    # 2. device (+ torch.distributed under torchrun / --nproc)
+    if args.nproc > 1 and "LOCAL_RANK" not in os.environ:
+        return _launch_torchrun(args.nproc, argv)
+    from .distributed import barrier, init_from_env
+
+    dist_ctx, args.device = init_from_env(args.device)
+    if not dist_ctx.is_main:
+        return _follower(cfg, args, dist_ctx)
     try:
         device = resolve_device(args.device)
     except DeviceError as e:
@@ -247,8 +256,9 @@ def main(argv=None) -> int:
             "the scene was loaded and the run directory written, nothing was trained"
         )
         return 0
+    barrier(dist_ctx)  # the other ranks wait until the run directory (and a generated scene) exist
     try:
-        result = trainer.train(cfg, scene, device, out, resume=out if args.resume else None)
+        result = trainer.train(cfg, scene, device, out, resume=out if args.resume else None, dist=dist_ctx)
     except (trainer.TrainingError, trainer.EmptyMeshError) as e:
         print(f"adele-train: training failed: {e}", file=sys.stderr)
         return 1
@@ -266,6 +276,44 @@ def main(argv=None) -> int:
         print("adele-train: " + ", ".join(f"{k} {m[k]:.5g}" if isinstance(m[k], float) else f"{k} {m[k]}"
                                           for k in keys if k in m and m[k] is not None))
         print(f"adele-train: outputs in {out} (mesh.ply, metrics.json, previews/, curves.png)")
+    return 0
+
+
+
+
+def _launch_torchrun(nproc: int, argv) -> int:
+    """``adele-train --nproc N ...`` = ``torchrun --nproc_per_node N -m adele.train.cli ...``."""
+    import subprocess
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    rest, skip = [], False
+    for a in argv:  # drop --nproc N / --nproc=N
+        if skip:
+            skip = False
+            continue
+        if a == "--nproc":
+            skip = True
+            continue
+        if a.startswith("--nproc="):
+            continue
+        rest.append(a)
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
+           "-m", "adele.train.cli"] + rest
+    print("adele-train: " + " ".join(cmd))
+    return subprocess.call(cmd)
+
+
+def _follower(cfg, args, ctx) -> int:
+    """Ranks > 0: wait for rank 0 to validate and write the run directory, then train without writing."""
+    from ..data import load_scene
+    from .distributed import barrier
+
+    barrier(ctx)
+    trainer = _find_trainer()
+    scene = load_scene(cfg.data)
+    resume = os.path.abspath(args.out) if args.resume and args.out else None
+    trainer.train(cfg, scene, resolve_device(args.device), None, resume=resume, progress=False,
+                  evaluate_at_end=False, dist=ctx)
     return 0
 
 

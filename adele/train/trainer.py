@@ -657,7 +657,7 @@ class _SigintGuard:
 
 def train(cfg: Config, scene, device="cpu", run_dir: Optional[str] = None, resume: Optional[str] = None,
           progress: bool = True, timers: Optional[StageTimers] = None, max_steps: Optional[int] = None,
-          evaluate_at_end: bool = True) -> TrainResult:
+          evaluate_at_end: bool = True, dist=None) -> TrainResult:
     """Train ADELE on ``scene`` and write the run directory (module docstring).
 
     Args:
@@ -670,6 +670,8 @@ def train(cfg: Config, scene, device="cpu", run_dir: Optional[str] = None, resum
         progress: show a tqdm bar.
         max_steps: stop after this many steps in this call (tests, profiling); the schedule is unchanged.
         evaluate_at_end: extract the mesh and write metrics after the last iteration.
+        dist: :class:`adele.train.distributed.DistContext` under torchrun (None = one process); ranks other
+            than 0 are called with ``run_dir=None`` (rank 0 alone writes outputs).
     Returns a :class:`TrainResult`; NaN/inf losses raise :class:`NonFiniteLossError` after logging
     the last good checkpoint; an empty mesh with no volumetric branch raises :class:`EmptyMeshError`.
     """
@@ -680,7 +682,8 @@ def train(cfg: Config, scene, device="cpu", run_dir: Optional[str] = None, resum
         save_config(cfg, os.path.join(run_dir, "config.yaml"))
     handlers = _setup_logging(run_dir)
     try:
-        return _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, evaluate_at_end, t_start)
+        return _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, evaluate_at_end, t_start,
+                      dist)
     finally:
         lg = logging.getLogger("adele")
         for h in handlers:
@@ -688,7 +691,7 @@ def train(cfg: Config, scene, device="cpu", run_dir: Optional[str] = None, resum
             h.close()
 
 
-def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, evaluate_at_end, t_start):
+def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, evaluate_at_end, t_start, dist=None):
     from adele.device import device_name
     from adele.train.previews import plot_curves, preview_grid, write_png
 
@@ -696,7 +699,7 @@ def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, eva
         if not run_dir:
             raise TrainingError("resume=True needs a run directory")
         resume = os.path.join(run_dir, "checkpoints")
-    tr = Trainer(cfg, scene, device, run_dir, timers=timers, build_grid=not resume)
+    tr = Trainer(cfg, scene, device, run_dir, timers=timers, build_grid=not resume, dist=dist)
     if resume:
         path = resume
         if os.path.isdir(resume):
