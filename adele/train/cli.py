@@ -258,7 +258,8 @@ def main(argv=None) -> int:
         return 0
     barrier(dist_ctx)  # the other ranks wait until the run directory (and a generated scene) exist
     try:
-        result = trainer.train(cfg, scene, device, out, resume=out if args.resume else None, dist=dist_ctx)
+        kw = {"dist": dist_ctx} if dist_ctx.enabled else {}
+        result = trainer.train(cfg, scene, device, out, resume=out if args.resume else None, **kw)
     except (trainer.TrainingError, trainer.EmptyMeshError) as e:
         print(f"adele-train: training failed: {e}", file=sys.stderr)
         return 1
