@@ -90,6 +90,8 @@ class GridConfig:
     prune_every: int = 500
     lr: float = 1e-4  # learning rate of the grid vertex positions
     seed: int = 0
+    # appended by the trainer (issue 8): last iteration (exclusive) at which pruning may run (None = no limit)
+    prune_until: Optional[int] = None
 
 
 @dataclass

@@ -90,6 +90,7 @@ def profile(cfg, scene, device="cpu", steps: int = 20, warmup: int = 3, at: int 
         tr.iteration = int(at)
     for _ in range(warmup):
         tr.step()
+    start_it = tr.iteration
     if dev.is_cuda:
         torch.cuda.reset_peak_memory_stats(dev.torch)
         torch.cuda.synchronize(dev.torch)
@@ -116,7 +117,7 @@ def profile(cfg, scene, device="cpu", steps: int = 20, warmup: int = 3, at: int 
     summ = timers.summary(steps)
     step_ms = 1000.0 * wall / max(steps, 1)
     return {
-        "device": device_name(dev), "device_spec": dev.name, "steps": steps, "start_iteration": (at or 0) + warmup,
+        "device": device_name(dev), "device_spec": dev.name, "steps": steps, "start_iteration": start_it,
         "step_ms": step_ms, "stages_ms": {k: v[0] for k, v in summ.items()},
         "stage_calls": {k: v[1] for k, v in summ.items()}, "points": tr.grid.num_points,
         "faces_mean": float(sum(faces) / max(len(faces), 1)), "memory": _peak_memory(dev.torch),

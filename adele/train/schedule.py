@@ -89,7 +89,7 @@ class Schedule:
         g = self.cfg.grid
         if not g.prune or not self.cfg.render.mesh:
             return False
-        return self._every(it, g.prune_start, g.prune_every)
+        return self._every(it, g.prune_start, g.prune_every, g.prune_until)
 
     def rebuild(self, it: int) -> bool:
         """Delaunay re-triangulation of the moved grid points (not needed in the same iteration as a
