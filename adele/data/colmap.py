@@ -26,12 +26,9 @@ from .scene import (
     Scene,
     background_color,
     check_rigid,
-    empty_views,
     finish_scene,
-    load_split,
+    load_train_test,
     normalization_transform,
-    probe_split,
-    scaled_size,
     select_views,
 )
 from .neus import split_indices
@@ -175,16 +172,7 @@ def load_colmap(data_cfg, path: Optional[str] = None, roi_radius: float = ROI_RA
         )
 
     rtr, rte = raw(tr), (raw(te) if te else None)
-    W, H, _ = probe_split(rtr, data_cfg.use_masks, "train")
-    scaled_size(W, H, data_cfg.downscale)
-    if rte is not None:
-        probe_split(rte, data_cfg.use_masks, "test")
-    args = dict(
-        T=T, background=bg, downscale=data_cfg.downscale, use_masks=data_cfg.use_masks and mask_paths is not None,
-        mask_images=True, roi_radius=roi_radius,
-    )
-    train = load_split(rtr, split="train", **args)
-    test = load_split(rte, split="test", **args) if rte is not None else empty_views(train.width, train.height)
+    train, test = load_train_test(rtr, rte, data_cfg, T, bg, mask_paths is not None, roi_radius)
     meta = {
         "format": "colmap",
         "source": os.path.abspath(root),

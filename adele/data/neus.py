@@ -35,12 +35,9 @@ from .scene import (
     RawSplit,
     Scene,
     background_color,
-    empty_views,
     finish_scene,
-    load_split,
+    load_train_test,
     normalization_transform,
-    probe_split,
-    scaled_size,
     select_views,
     similarity_scale,
 )
@@ -215,18 +212,7 @@ def load_neus(data_cfg, path: Optional[str] = None, roi_radius: float = ROI_RADI
         )
 
     rtr, rte = raw(tr), (raw(te) if te else None)
-    W, H, _ = probe_split(rtr, data_cfg.use_masks, "train")
-    scaled_size(W, H, data_cfg.downscale)
-    if rte is not None:
-        probe_split(rte, data_cfg.use_masks, "test")
-    args = dict(
-        T=T, background=bg, downscale=data_cfg.downscale, use_masks=data_cfg.use_masks and mask_paths is not None,
-        mask_images=True, roi_radius=roi_radius,
-    )
-    train = load_split(rtr, split="train", **args)
-    test = load_split(rte, split="test", **args) if rte is not None else empty_views(
-        train.width, train.height, with_masks=train.masks is not None
-    )
+    train, test = load_train_test(rtr, rte, data_cfg, T, bg, mask_paths is not None, roi_radius)
     meta = {
         "format": "neus",
         "source": os.path.abspath(root),

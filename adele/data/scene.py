@@ -550,3 +550,19 @@ def finish_scene(
         roi_radius=float(roi_radius),
         meta=meta,
     )
+
+
+def load_train_test(rtr: RawSplit, rte, data_cfg, T, background, has_masks: bool, roi_radius: float):
+    """Validate (probe sizes, downscale) and load the train split and the optional test split of a format
+    whose masks are separate images (NeuS/IDR, COLMAP). Returns ``(train, test)``; ``test`` is an empty
+    :class:`Views` of the train size when there is no test split."""
+    W, H, _ = probe_split(rtr, data_cfg.use_masks, "train")
+    scaled_size(W, H, data_cfg.downscale)
+    if rte is not None:
+        probe_split(rte, data_cfg.use_masks, "test")
+    args = dict(T=T, background=background, downscale=data_cfg.downscale,
+                use_masks=data_cfg.use_masks and has_masks, mask_images=True, roi_radius=roi_radius)
+    train = load_split(rtr, split="train", **args)
+    test = load_split(rte, split="test", **args) if rte is not None else empty_views(
+        train.width, train.height, with_masks=train.masks is not None)
+    return train, test
