@@ -19,7 +19,6 @@ import os
 from typing import Optional
 
 import numpy as np
-import torch
 
 from ..cameras import GL_TO_CV
 from .scene import (

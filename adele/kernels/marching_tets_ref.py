@@ -28,7 +28,6 @@ positively oriented tet.
 
 from __future__ import annotations
 
-import itertools
 
 import torch
 
