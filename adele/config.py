@@ -159,6 +159,9 @@ class EvalConfig:
     cull_unseen: bool = False  # ORB-style: drop triangles seen in no view
     albedo_directions: int = 32
     render_scale: float = 1.0
+    # appended by the trainer (issue 8): extra image metrics (psnr_ss / ssim_ss) of the native renderer
+    # at supersample x the resolution, box-filtered down (the GT of the demo scene is supersampled); 1 = off
+    supersample: int = 3
 
 
 @dataclass

@@ -7,9 +7,11 @@
 Reported (JSON, also printed):
 
 - ``psnr`` / ``ssim``: test views, native rendering (neural-shaded mesh, the trainer's mesh branch
-  with the surface sample); ``psnr_albedo`` / ``ssim_albedo``: the extracted mesh drawn with its
-  diffuse vertex albedo only (baked from the colour network, or the vertex colours of ``--mesh``).
-  SSIM is mip-NeRF's (Gaussian 11 taps, sigma 1.5).
+  with the surface sample, analytic antialiasing at the image resolution); ``psnr_ss`` / ``ssim_ss``:
+  the same renderer at ``eval.supersample`` x the resolution, box-filtered down (silhouette pixels then
+  get their true fractional coverage, as in supersampled ground truth); ``psnr_albedo`` /
+  ``ssim_albedo``: the extracted mesh drawn with its diffuse vertex albedo only (baked from the colour
+  network, or the vertex colours of ``--mesh``). SSIM is mip-NeRF's (Gaussian 11 taps, sigma 1.5).
 - ``chamfer`` (mean of ``accuracy`` and ``completeness``), ``f_score`` at ``eval.fscore_threshold``
   against ``--gt`` (a mesh -- sampled by area -- or a point cloud) or the scene's GT surface points
   (synthetic scene), in normalised units unless the GT is given in world units (``--gt-world``: the mesh
@@ -61,8 +63,14 @@ def _load_mesh(path: str):
             torch.from_numpy(np.asarray(m.faces, dtype=np.int32)), col)
 
 
-def image_metrics(tr, views, verts, faces, colors=None, native: bool = True, scale: float = 1.0) -> dict:
-    """PSNR/SSIM of native (neural) and diffuse-albedo renderings of the mesh over ``views``."""
+def image_metrics(tr, views, verts, faces, colors=None, native: bool = True, scale: float = 1.0,
+                  supersample: int = 1, return_renders: bool = False) -> dict:
+    """PSNR/SSIM over ``views`` of the mesh (``verts`` [K,3], ``faces`` [F,3]) rendered natively
+    (neural shading, trainer's mesh branch, surface sample) and, with ``colors`` [K,3], with its
+    diffuse vertex albedo only. ``scale`` != 1 evaluates at that resolution (GT area-resampled);
+    ``supersample`` > 1 adds ``psnr_ss`` / ``ssim_ss``: native rendering at ``supersample`` x the
+    resolution, box-filtered down to it. ``return_renders`` adds the native / albedo renders
+    (key ``_renders``)."""
     from adele.kernels.marching_tets import MTMesh
 
     from .metrics import psnr, ssim
@@ -75,16 +83,33 @@ def image_metrics(tr, views, verts, faces, colors=None, native: bool = True, sca
     dev = tr.dev
     mesh = MTMesh(verts.to(dev), faces.to(dev).to(torch.int32), torch.zeros(0, dtype=torch.int32),
                   torch.zeros(0, 2, dtype=torch.int32))
-    out = {}
+    out, renders = {}, {}
+
+    def score(img, key):
+        out[f"psnr{key}"] = float(np.mean([psnr(img[b].cpu(), gt[b]) for b in range(len(gt))]))
+        out[f"ssim{key}"] = float(np.mean([ssim(img[b].cpu(), gt[b]) for b in range(len(gt))]))
+
     if native:
         r = tr.render_views(cams, mesh=mesh, n_samples=1)
-        out["psnr"] = float(np.mean([psnr(r["rgb"][b].cpu(), gt[b]) for b in range(len(gt))]))
-        out["ssim"] = float(np.mean([ssim(r["rgb"][b].cpu(), gt[b]) for b in range(len(gt))]))
+        score(r["rgb"], "")
+        out["psnr_per_view"] = [float(psnr(r["rgb"][b].cpu(), gt[b])) for b in range(len(gt))]
+        renders["native"] = r
+        if views.masks is not None and scale == 1.0:
+            a, b = r["mask"].cpu() > 0.5, views.masks > 0.5
+            out["mask_iou"] = float((a & b).sum() / (a | b).sum().clamp_min(1))
+        if supersample and supersample > 1:
+            s = int(supersample)
+            rs = tr.render_views(cams.scaled(s), mesh=mesh, n_samples=1)["rgb"]
+            rs = torch.nn.functional.avg_pool2d(rs.permute(0, 3, 1, 2), s).permute(0, 2, 3, 1)
+            score(rs, "_ss")
+            out["supersample"] = s
     if colors is not None:
         r = tr.render_views(cams, mesh=mesh, colors=colors.to(dev))
-        out["psnr_albedo"] = float(np.mean([psnr(r["rgb"][b].cpu(), gt[b]) for b in range(len(gt))]))
-        out["ssim_albedo"] = float(np.mean([ssim(r["rgb"][b].cpu(), gt[b]) for b in range(len(gt))]))
+        score(r["rgb"], "_albedo")
+        renders["albedo"] = r
     out["num_views"] = len(gt)
+    if return_renders:
+        out["_renders"] = renders
     return out
 
 
@@ -148,7 +173,8 @@ def main(argv=None) -> int:
     if not a.no_images:
         views = scene.test if len(scene.test) else scene.train
         res["image_split"] = "test" if len(scene.test) else "train"
-        res.update(image_metrics(tr, views, verts, faces, colors, native=True, scale=cfg.eval.render_scale))
+        res.update(image_metrics(tr, views, verts, faces, colors, native=True, scale=cfg.eval.render_scale,
+                                 supersample=cfg.eval.supersample))
     # filters for the geometric metrics
     gv, gf = verts.numpy(), faces.numpy()
     if a.visibility_filter or cfg.eval.visibility_filter:
@@ -188,7 +214,7 @@ def main(argv=None) -> int:
     with open(tmp, "w") as f:
         json.dump(res, f, indent=2, default=lambda o: o.item() if hasattr(o, "item") else str(o))
     os.replace(tmp, out)
-    short = {k: res[k] for k in ("psnr", "ssim", "psnr_albedo", "ssim_albedo", "chamfer", "accuracy",
+    short = {k: res[k] for k in ("psnr", "ssim", "psnr_ss", "psnr_albedo", "ssim_albedo", "chamfer", "accuracy",
                                  "completeness", "f_score") if k in res}
     short["watertight"] = res["mesh_quality"]["watertight"]
     short["num_faces"] = res["mesh_quality"]["num_faces"]

@@ -273,7 +273,7 @@ def main(argv=None) -> int:
         return 130
     m = getattr(result, "metrics", None) or {}
     if m:
-        keys = ("chamfer", "psnr", "ssim", "num_faces", "watertight", "wall_time_s")
+        keys = ("chamfer", "psnr", "psnr_ss", "ssim", "num_faces", "watertight", "wall_time_s")
         print("adele-train: " + ", ".join(f"{k} {m[k]:.5g}" if isinstance(m[k], float) else f"{k} {m[k]}"
                                           for k in keys if k in m and m[k] is not None))
         print(f"adele-train: outputs in {out} (mesh.ply, metrics.json, previews/, curves.png)")

@@ -556,38 +556,36 @@ def evaluate(trainer: Trainer, out_dir: Optional[str] = None, write_outputs: boo
     res.update(watertight=rep["watertight"], manifold=rep["vertex_manifold"],
                num_components=rep["num_components"], mesh_quality=rep)
     # image metrics on the test views (falls back to training views when there are none)
+    from adele.eval.cli import image_metrics
+
     views = scene.test if len(scene.test) else scene.train
     res["image_split"] = "test" if len(scene.test) else "train"
-    cams = views.cameras
-    if cfg.eval.render_scale != 1.0:
-        cams = cams.scaled(cfg.eval.render_scale)
-    native = trainer.render_views(cams, mesh=mesh, n_samples=1)
-    diffuse = trainer.render_views(cams, mesh=mesh, colors=albedo)
-    gt = views.images
-    if cfg.eval.render_scale != 1.0:
-        gt = torch.nn.functional.interpolate(gt.permute(0, 3, 1, 2), size=(cams.height, cams.width),
-                                             mode="area").permute(0, 2, 3, 1)
-    ps, ss, pd, sd = [], [], [], []
-    for b in range(len(gt)):
-        ps.append(M.psnr(native["rgb"][b].cpu(), gt[b]))
-        ss.append(M.ssim(native["rgb"][b].cpu(), gt[b]))
-        pd.append(M.psnr(diffuse["rgb"][b].cpu(), gt[b]))
-        sd.append(M.ssim(diffuse["rgb"][b].cpu(), gt[b]))
-    res.update(psnr=float(np.mean(ps)), ssim=float(np.mean(ss)), psnr_albedo=float(np.mean(pd)),
-               ssim_albedo=float(np.mean(sd)), psnr_per_view=[float(x) for x in ps])
-    if views.masks is not None:
-        res["mask_iou"] = float(((native["mask"].cpu() > 0.5) & (views.masks > 0.5)).sum()
-                                / ((native["mask"].cpu() > 0.5) | (views.masks > 0.5)).sum().clamp_min(1))
+    im = image_metrics(trainer, views, verts, faces, albedo, native=True, scale=cfg.eval.render_scale,
+                       supersample=cfg.eval.supersample, return_renders=True)
+    renders = im.pop("_renders")
+    res.update(im)
     if write_outputs and out_dir:
         from adele.train.previews import preview_grid, write_png
 
-        k = min(4, len(gt))
-        write_png(os.path.join(out_dir, "previews", "final_test.png"),
-                  preview_grid(gt[:k], {kk: v[:k] for kk, v in native.items()}))
-        write_png(os.path.join(out_dir, "previews", "final_test_albedo.png"),
-                  preview_grid(gt[:k], {kk: v[:k] for kk, v in diffuse.items()}))
+        gt = views.images if cfg.eval.render_scale == 1.0 else None
+        if gt is not None:
+            k = min(4, len(gt))
+            for name, key in (("final_test.png", "native"), ("final_test_albedo.png", "albedo")):
+                write_png(os.path.join(out_dir, "previews", name),
+                          preview_grid(gt[:k], {kk: v[:k] for kk, v in renders[key].items()}))
     if scene.gt_points is not None:
-        c = M.mesh_chamfer(verts.cpu().numpy(), faces.cpu().numpy(), scene.gt_points.numpy(),
+        gv, gf = verts.cpu().numpy(), faces.cpu().numpy()
+        if cfg.eval.visibility_filter or cfg.eval.cull_unseen:
+            from adele.eval.mesh_quality import cull_unseen, triangle_view_counts, visibility_filter
+
+            if cfg.eval.visibility_filter:  # App. C: seen in <= 1 training view at 2x -> dropped
+                cnt = triangle_view_counts(gv, gf, scene.train.cameras, scale=2.0, device=trainer.dev)
+                gv, gf = visibility_filter(gv, gf, cnt, min_views=2)
+            if cfg.eval.cull_unseen:
+                cnt = triangle_view_counts(gv, gf, scene.train.cameras, scale=1.0, device=trainer.dev)
+                gv, gf = cull_unseen(gv, gf, cnt)
+            res["filtered_num_faces"] = int(len(gf))
+        c = M.mesh_chamfer(gv, gf, scene.gt_points.numpy(),
                            n_samples=cfg.eval.chamfer_samples, threshold=cfg.eval.fscore_threshold)
         res.update({k: c[k] for k in ("chamfer", "accuracy", "completeness", "precision", "recall", "f_score")})
         res["fscore_threshold"] = cfg.eval.fscore_threshold
@@ -796,9 +794,11 @@ def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, eva
             with open(os.path.join(run_dir, "metrics.json.tmp"), "w") as f:
                 json.dump(metrics, f, indent=2, default=_json_default)
             os.replace(os.path.join(run_dir, "metrics.json.tmp"), os.path.join(run_dir, "metrics.json"))
-        log.info("done: chamfer %s, PSNR %.2f dB (albedo %.2f), SSIM %.4f, %d faces, watertight %s, %.1f s",
+        log.info("done: chamfer %s, PSNR %.2f dB (supersampled %.2f, albedo %.2f), SSIM %.4f, %d faces, "
+                 "watertight %s, %.1f s",
                  _fmt(metrics.get("chamfer")), metrics.get("psnr", float("nan")),
-                 metrics.get("psnr_albedo", float("nan")), metrics.get("ssim", float("nan")),
+                 metrics.get("psnr_ss", float("nan")), metrics.get("psnr_albedo", float("nan")),
+                 metrics.get("ssim", float("nan")),
                  metrics["num_faces"], metrics.get("watertight"), metrics["wall_time_s"])
     return TrainResult(status, tr.iteration, run_dir, metrics)
 
