@@ -342,7 +342,8 @@ def test_cpu_cuda_agree(backend):
         gd.table.grad = None
         o = gd(xd)
         o.backward(go.to(dev))
-        outs.append((o.detach().cpu(), gd.table.grad.cpu(), xd.grad.cpu()))
+        # clone: on the CPU pass .cpu() is no copy, and g.to("cuda") would move the grad it aliases
+        outs.append((o.detach().cpu().clone(), gd.table.grad.cpu().clone(), xd.grad.cpu().clone()))
     (o0, t0, x0), (o1, t1, x1) = outs
     assert (o0 - o1).abs().max() <= 1e-6
     assert (t0 - t1).abs().max() <= 1e-5 * max(1.0, t0.abs().max().item())
