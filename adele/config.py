@@ -149,6 +149,7 @@ class TrainConfig:
     lr_warmup_start: float = 0.01
     lr_final_factor: float = 1.0  # exponential decay to this multiple of the lr at the last iteration (1 = off)
     keep_checkpoints: int = 3  # checkpoints kept in <run>/checkpoints (oldest deleted)
+    vertex_grad_clip: float = 100.0  # clip per-mesh-vertex gradient norms to this x their median (0 = off)
 
 
 @dataclass

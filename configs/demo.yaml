@@ -25,8 +25,8 @@ model:
   sphere_radius: 0.45      # initial sphere slightly smaller than the paper's 0.5 (less overdraw early)
 
 grid:
-  n_init: 15000
-  cage_points: 800
+  n_init: 6000             # coarse start; densification adds points where the gradients are
+  cage_points: 500
   rebuild_every: 50
   densify_start: 250
   densify_every: 100

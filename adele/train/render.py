@@ -45,14 +45,21 @@ def face_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     return torch.linalg.cross(v1 - v0, v2 - v0)
 
 
-def vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """Area-weighted unit vertex normals [K,3] (differentiable; isolated vertices get zero)."""
+def vertex_normals(verts: torch.Tensor, faces: torch.Tensor, rel_eps: float = 1e-2) -> torch.Tensor:
+    """Area-weighted unit vertex normals [K,3] (differentiable; isolated vertices get zero).
+
+    Normalised as ``n / sqrt(|n|^2 + eps^2)`` with ``eps = rel_eps * mean |n|``: a vertex whose
+    incident (marching-tets sliver) faces are nearly degenerate or cancel gets a shorter normal
+    instead of a gradient that grows like ``1 / |n|`` (such spikes of 1e6 x the usual gradient were
+    seen to wreck training); ordinary vertices (``|n| >> eps``) are unaffected."""
     fn = face_normals(verts, faces)
     f = faces.long()
     vn = torch.zeros_like(verts)
     for k in range(3):
         vn = vn.index_add(0, f[:, k], fn)
-    return vn / vn.norm(dim=-1, keepdim=True).clamp_min(1e-20)
+    n2 = (vn * vn).sum(-1, keepdim=True)
+    eps = rel_eps * n2.detach().sqrt().mean().clamp_min(1e-30)
+    return vn * torch.rsqrt(n2 + eps * eps)
 
 
 def pixel_ray_dirs(cams: Cameras) -> torch.Tensor:

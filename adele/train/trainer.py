@@ -52,6 +52,9 @@ from adele.train.distributed import SINGLE, average_gradients, broadcast_object,
 from adele.train.timers import StageTimers
 
 log = logging.getLogger("adele.train")
+# per-iteration statistics: written to <run>/train.log only (the console shows them in the tqdm bar)
+plog = logging.getLogger("adele_progress")
+plog.propagate = False
 
 
 class TrainingError(RuntimeError):
@@ -112,6 +115,18 @@ class AdeleFields(nn.Module):
         if x.shape[0] == 0:
             return x[:, 0]
         return torch.cat([self.sdf(x[s:s + chunk]) for s in range(0, x.shape[0], chunk)], 0)
+
+
+def clip_vertex_grads(g: torch.Tensor, factor: float) -> torch.Tensor:
+    """Scale rows of the mesh-vertex gradient [K,3] whose norm exceeds ``factor`` x the median of the
+    nonzero row norms down to that bound (a guard against isolated spikes from near-degenerate
+    marching-tets triangles; typical steps have max/median ~1e2, q99/median ~30)."""
+    n = g.norm(dim=1)
+    nz = n[n > 0]
+    if nz.numel() == 0:
+        return g
+    thr = factor * nz.median()
+    return g * (thr / n.clamp_min(1e-30)).clamp(max=1.0)[:, None]
 
 
 def build_optimizer(cfg: Config, fields: AdeleFields, grid) -> torch.optim.Optimizer:
@@ -358,7 +373,10 @@ class Trainer:
                 (loss / accum).backward()
         if mesh is not None and verts_leaf.grad is not None:
             with T("backward"):
-                mesh.verts.backward(verts_leaf.grad)
+                g = verts_leaf.grad
+                if t.vertex_grad_clip > 0:
+                    g = clip_vertex_grads(g, t.vertex_grad_clip)
+                mesh.verts.backward(g)
 
         with T("optimizer"):
             f = self.schedule.lr_factor(it)
@@ -380,14 +398,15 @@ class Trainer:
             if self.schedule.prune(it):
                 or_reduce_(self.grid.vertex_active, self.dist)  # a vertex seen by any rank is active
             if self.dist.is_main:  # grid events run on rank 0; the result is broadcast below
+                # the Delaunay rebuild after an insert/remove is left to maybe_rebuild (one per iteration)
                 if self.schedule.densify(it):
-                    self.grid.densify(g.densify_fraction, max_points=g.max_points)
+                    self.grid.densify(g.densify_fraction, max_points=g.max_points, rebuild=False)
                     changed = True
                 if self.schedule.prune(it):
-                    self.grid.prune()
+                    self.grid.prune(rebuild=False)
                     changed = True
         with T("rebuild"):
-            if r.mesh and self.dist.is_main:
+            if (r.mesh or self.grid.needs_rebuild) and self.dist.is_main:
                 changed = self.grid.maybe_rebuild(it) is not None or changed
             if self.dist.enabled:
                 self._broadcast_grid(changed)
@@ -606,6 +625,8 @@ def _setup_logging(run_dir: Optional[str]):
         fh.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
         logger.addHandler(fh)
         handlers.append(fh)
+        plog.setLevel(logging.INFO)
+        plog.addHandler(fh)
     if not any(isinstance(h, logging.StreamHandler) and not isinstance(h, logging.FileHandler)
                for h in logger.handlers):
         sh = _TqdmHandler()
@@ -686,6 +707,7 @@ def train(cfg: Config, scene, device="cpu", run_dir: Optional[str] = None, resum
         lg = logging.getLogger("adele")
         for h in handlers:
             lg.removeHandler(h)
+            plog.removeHandler(h)
             h.close()
 
 
@@ -750,8 +772,10 @@ def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, eva
                     h["sigma"].append(st["sigma"])
                     h["inv_s"].append(st["inv_s"])
                     h["time_s"].append(tr.wall_time_s)
-                    log.debug("it %d loss %.4f psnr %.2f points %d faces %d", done, st["loss"], st["psnr"],
-                              st["points"], st["faces"])
+                    plog.info("it %d loss %.5f psnr %.2f points %d faces %d lambda_mesh %.3f lambda_vol %.3f "
+                              "sigma %.1f inv_s %.1f time %.1fs", done, st["loss"], st["psnr"], st["points"],
+                              st["faces"], st["lambda_mesh"], st["lambda_vol"], st["sigma"], st["inv_s"],
+                              tr.wall_time_s)
                 if bar is not None:
                     bar.update(1)
                     if done % 5 == 0 or tr.iteration == end:
