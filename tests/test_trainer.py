@@ -218,3 +218,22 @@ def test_atomic_checkpoint_write_never_leaves_a_partial_file(tmp_path, monkeypat
         f.write(b"garbage")
     with pytest.raises(RuntimeError, match="ckpt_0000007.pt"):
         ckpt.load_checkpoint(d)
+
+
+def test_random_background_recomposites_gt(scene):
+    from adele.train.trainer import Trainer
+
+    cfg = tiny_cfg("data.background=random")
+    scene.meta["background_mode"] = "random"
+    try:
+        tr = Trainer(cfg, scene, "cpu")
+        assert tr.random_bg
+        b = tr.sample_rays(4096)
+        m = b["mask"][:, None]
+        # empty pixels show exactly the random colour, object pixels are unchanged
+        assert torch.allclose(b["rgb"][(m[:, 0] == 0)], b["bg_color"][(m[:, 0] == 0)], atol=1e-6)
+        assert b["bg_color"].std() > 0.2  # really random, not the white of the stored images
+        st = tr.step()
+        assert math.isfinite(st["loss"])
+    finally:
+        scene.meta["background_mode"] = "white"

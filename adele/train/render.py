@@ -94,7 +94,7 @@ def render_mesh(
         faces: [F,3] int32 faces, wound outward (docs/conventions.md).
         cams: B cameras on the mesh's device, all H x W.
         shade_fn: ``(x [P,3], view_dir [P,3] unit camera->point, normal [P,3] unit) -> rgb [P,3]``.
-        background: [3] colour composited behind the mesh.
+        background: [3] colour composited behind the mesh, or [B,3] one per view.
         n_samples: depth-offset samples per pixel (1 = the surface point itself).
         sigma: learnable sharpness of the offset-sampling opacity (scalar tensor), needed if n_samples > 1.
         antialias: apply the silhouette antialias to colour and coverage.
@@ -113,7 +113,7 @@ def render_mesh(
     T = timers if timers is not None else _nullctx
     B, H, W = len(cams), cams.height, cams.width
     dev = verts.device
-    bg = background.to(device=dev, dtype=verts.dtype).reshape(1, 1, 1, 3)
+    bg = background.to(device=dev, dtype=verts.dtype).reshape(-1, 1, 1, 3)  # [3] or one per view [B,3]
     faces = faces.to(torch.int32).contiguous()
     if faces.shape[0] == 0:
         raise EmptyMeshError("render_mesh: the mesh has no faces (SDF has no zero crossing in the grid)")

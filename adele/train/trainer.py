@@ -231,6 +231,10 @@ class Trainer:
         self.cams = tr.cameras.to(dev)
         self.Kinv = torch.linalg.inv(self.cams.K)
         self.background = scene.background.to(dev, torch.float32)
+        # data.background=random (with masks): every training image / ray gets a fresh random background
+        # colour, GT recomposited as img + (b - background) (1 - mask) (instant-nsr-pl's NeRF-synthetic
+        # setting; keeps the colour network from saturating towards a constant background colour)
+        self.random_bg = scene.meta.get("background_mode") == "random" and self.masks is not None
         self.views = ViewSampler(len(tr), self.np_rng)
         self.iteration = 0
         self.history = {k: [] for k in ("it", "loss", "psnr", "points", "faces", "lambda_mesh", "lambda_vol",
@@ -281,6 +285,10 @@ class Trainer:
         out = {"rays_o": o.contiguous(), "rays_d": d.contiguous(), "rgb": self.images[v, i, j]}
         if self.masks is not None:
             out["mask"] = self.masks[v, i, j]
+        if self.random_bg:
+            b = torch.rand(n, 3, device=self.dev, generator=g)
+            out["rgb"] = out["rgb"] + (b - self.background) * (1.0 - out["mask"][:, None])
+            out["bg_color"] = b
         return out
 
     # ---------------------------------------------------------------------------- one step
@@ -327,7 +335,11 @@ class Trainer:
                     cams = self.cams[idx]
                     gt = self.images[idx]
                     gtm = self.masks[idx] if self.masks is not None else None
-                out = render_mesh(verts_leaf, mesh.faces, cams, self.fields.shade, background=self.background,
+                bg = self.background
+                if self.random_bg:
+                    bg = torch.rand(len(idx), 3, device=self.dev, generator=self.gen)
+                    gt = gt + (bg[:, None, None, :] - self.background) * (1.0 - gtm[..., None])
+                out = render_mesh(verts_leaf, mesh.faces, cams, self.fields.shade, background=bg,
                                   n_samples=n_off, sigma=self.fields.sigma(), antialias=r.antialias,
                                   generator=self.gen, timers=T)
                 with T("losses"):
