@@ -148,7 +148,7 @@ class TrainConfig:
     lr_warmup: int = 0  # linear warm-up of every lr from lr_warmup_start x over this many iterations (0 = off)
     lr_warmup_start: float = 0.01
     lr_final_factor: float = 1.0  # exponential decay to this multiple of the lr at the last iteration (1 = off)
-    keep_checkpoints: int = 3  # checkpoints kept in <run>/checkpoints (oldest deleted)
+    keep_checkpoints: int = 0  # newest checkpoints kept in <run>/checkpoints (0 = all, so adele-export can pick any)
     vertex_grad_clip: float = 100.0  # clip per-mesh-vertex gradient norms to this x their median (0 = off)
 
 
