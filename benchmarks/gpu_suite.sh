@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Runs on the GPU machine (see README "Performance"): the test suite with CUDA enabled, then the
 # kernel benchmarks on the same card, one after the other. Output: JSON lines and logs under $OUT
-# (or ./out). Usage: bash benchmarks/gpu_suite.sh [tests|bench|all]
+# (or ./out). Usage: bash benchmarks/gpu_suite.sh [tests|bench|all|profile]
 set -u
 what=${1:-all}
 out=${OUT:-out}
@@ -21,4 +21,14 @@ if [ "$what" = bench ] || [ "$what" = all ]; then
   run benchmarks/bench_hashgrid.py --device cuda --backend both --size both
   run benchmarks/bench_neus.py --device cuda --size large
   tail -20 "$out/bench_cuda.err"
+fi
+if [ "$what" = profile ]; then
+  # per-kernel device time of the kernel benchmarks' steps (torch.profiler), text tables
+  p="$out/profile_kernels.txt"
+  prof() { echo "## $*" | tee -a "$p"; timeout ${BENCH_TIMEOUT:-150} python3 benchmarks/profile_kernels.py "$@" --device cuda >>"$p" 2>&1; tail -1 "$p"; }
+  prof raster --subdiv 8 --views 4 --height 1200 --width 1600
+  prof raster --subdiv 6 --views 4 --height 1024 --width 1024
+  prof hashgrid --backend warp
+  prof hashgrid --backend torch --rows 15
+  prof mt --points 1000000 --backend tetgen
 fi
