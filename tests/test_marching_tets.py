@@ -399,7 +399,8 @@ def test_backward_only_sdf_or_only_vertices(del6k):
 
 
 def test_explicit_adjoint_matches_warp_tape(del6k):
-    """The hand-written backward kernel against Warp's own adjoint of the forward emit kernel."""
+    """The hand-written backward kernel against Warp's own adjoint of the forward's vertex formula
+    (``_interp_verts`` uses the same ``wp.func`` as the fused emit kernel: checked bitwise)."""
     v, t, topo = del6k
     v = v.clone()
     s = sphere_sdf(v)
@@ -408,23 +409,99 @@ def test_explicit_adjoint_matches_warp_tape(del6k):
     g = torch.randn(m.verts.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
     gv, gs = torch.autograd.grad(m.verts, (vv, ss), g)
 
-    ws = topo._workspace()  # holds flag / edge_scan of the last call on this topology
     w_v = to_wp(v, dtype=wp.vec3d, requires_grad=True)
     w_s = to_wp(s, requires_grad=True)
     out = wp.zeros(m.num_verts, dtype=wp.vec3d, device="cpu", requires_grad=True)
-    ve = wp.zeros(m.num_verts, dtype=wp.vec2i, device="cpu")
     tape = wp.Tape()
     with tape:
         wp.launch(
-            mtmod._emit_verts,
-            dim=topo.num_edges,
-            inputs=[to_wp(topo.edges, dtype=wp.vec2i), to_wp(ws["flag"]), to_wp(ws["edge_scan"]), w_v, w_s, out, ve],
+            mtmod._interp_verts,
+            dim=m.num_verts,
+            inputs=[to_wp(m.vert_edge, dtype=wp.vec2i), w_v, w_s, out],
             device="cpu",
         )
-    assert torch.allclose(wp.to_torch(out), m.verts.detach(), atol=0, rtol=0)
+    assert torch.equal(wp.to_torch(out), m.verts.detach())
     tape.backward(grads={out: wp.from_torch(g.contiguous(), dtype=wp.vec3d)})
     assert torch.allclose(wp.to_torch(w_v.grad), gv, atol=1e-12)
     assert torch.allclose(wp.to_torch(w_s.grad), gs, atol=1e-10, rtol=1e-10)
+
+
+def test_strided_output_grads(del6k):
+    """The backward reads grad_output with its strides: expanded (stride 0), transposed, contiguous."""
+    v, t, topo = del6k
+    vv = v.float().requires_grad_()
+    s = sphere_sdf(v).float().requires_grad_()
+    m = marching_tets(vv, topo, s)
+    k = m.num_verts
+    g = torch.randn(3, k, generator=torch.Generator().manual_seed(4)).t()  # strides (1, K)
+    assert not g.is_contiguous()
+    for grad in (g, torch.ones(1, 1).expand(k, 3)):
+        a = torch.autograd.grad(m.verts, (vv, s), grad, retain_graph=True)
+        b = torch.autograd.grad(m.verts, (vv, s), grad.contiguous(), retain_graph=True)
+        assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+
+
+def _disconnected_tets(m: int, seed: int):
+    """m tets with private vertices (E = 6 M, the widest chunk layout), random signs."""
+    g = torch.Generator().manual_seed(seed)
+    v = torch.rand(4 * m, 3, generator=g, dtype=torch.float64)
+    t = torch.arange(4 * m, dtype=torch.int32).reshape(m, 4)
+    t = orient_tets(v, t)
+    s = torch.rand(4 * m, generator=g, dtype=torch.float64) - 0.5
+    return v, t, s
+
+
+@pytest.mark.parametrize("m", [1, 7, 8, 9, 17, 40])
+def test_chunk_layout_matches_reference(m):
+    """Chunk boundaries (M not a multiple of 8, partial last chunk, up to 48 edges per chunk)."""
+    v, t, s = _disconnected_tets(m, seed=m)
+    topo = TetTopology.build(t, v.shape[0])
+    ws = topo._workspace()
+    assert ws.n_chunks == -(-m // mtmod.CHUNK_TETS) and ws.ce * ws.n_chunks >= topo.num_edges
+    vv, ss = v.clone().requires_grad_(), s.clone().requires_grad_()
+    mesh = marching_tets(vv, topo, ss, validate=True)
+    rv, rf, rft, rve = marching_tets_ref(vv, t, ss)
+    assert mesh.num_faces > 0
+    assert torch.equal(mesh.faces.long(), rf) and torch.equal(mesh.face_tet.long(), rft)
+    assert torch.equal(mesh.vert_edge.long(), rve)
+    assert torch.allclose(mesh.verts, rv, atol=1e-14, rtol=0)
+    a = torch.autograd.grad(mesh.verts.sum(), (vv, ss))
+    b = torch.autograd.grad(rv.sum(), (vv, ss))
+    for x, y in zip(a, b):
+        assert torch.allclose(x, y, atol=1e-10, rtol=1e-10)
+
+
+def test_step_launches_and_host_reads(del6k, monkeypatch):
+    """Warm forward: 2 Warp launches and 1 host read (the output sizes); backward: 1 launch, no host
+    read. (Counts what the GPU path does too; a regression here costs per-call latency on CUDA.)"""
+    v, t, topo = del6k
+    vv = v.float().requires_grad_()
+    s = sphere_sdf(v).float().requires_grad_()
+    marching_tets(vv, topo, s).verts.sum().backward()  # warm: records the launches
+    counts = {"launch": 0, "host": 0}
+    launch_cls = type(topo._workspace().launches(torch.float32)[0])
+    orig = launch_cls.launch
+
+    def counting(self, *a, **k):
+        counts["launch"] += 1
+        return orig(self, *a, **k)
+
+    def forbidden(*a, **k):
+        raise AssertionError("wp.launch on the hot path")
+
+    monkeypatch.setattr(launch_cls, "launch", counting)
+    monkeypatch.setattr(wp, "launch", forbidden)
+
+    for name in ("item", "tolist", "cpu", "numpy", "__int__", "__bool__", "__index__", "__float__"):
+        def reader(self, *a, _f=getattr(torch.Tensor, name), **k):
+            counts["host"] += 1
+            return _f(self, *a, **k)
+
+        monkeypatch.setattr(torch.Tensor, name, reader)
+    m = marching_tets(vv, topo, s)
+    assert counts == {"launch": 2, "host": 1}
+    m.verts.sum().backward()
+    assert counts == {"launch": 3, "host": 1}
 
 
 def test_deterministic_and_topology_cache(del6k):

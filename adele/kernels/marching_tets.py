@@ -13,21 +13,31 @@ Usage::
     mesh = marching_tets(vertices, topo, sdf)        # every step; mesh.verts differentiable
     adj = mesh.edge_adjacency()                      # for the rasterizer's antialias
 
-Per step (all on the input tensors' device, on torch's current stream):
+Per step (all on the input tensors' device, on torch's current stream), over chunks ``c`` of
+:data:`CHUNK_TETS` = 8 consecutive tets ``[8c, 8c+8)`` and ``ce`` consecutive edges ``[ce c, ce c+ce)``
+(``ce = ceil(E / C)``, at most 48 since ``E <= 6 M``; one thread per chunk):
 
-1. classify: per unique grid edge a crossing flag (int32), per tet its case code (uint8) and
-   triangle count (0, 1 or 2) from the 16-case table;
-2. ``wp.utils.array_scan`` (inclusive) of both; one tiny kernel gathers the two totals and a single
-   host read gets them (the only host sync of the op);
-3. emit: crossing edge ``e`` writes mesh vertex ``edge_scan[e] - 1``, tet ``m`` writes its faces at
-   ``tet_scan[m] - count[m]``. No atomic counters, so the output (order included) is deterministic:
-   mesh vertices are the crossing edges in lexicographic ``(a, b)`` order, faces are ordered by tet
-   then table slot, exactly as :func:`adele.kernels.marching_tets_ref.marching_tets_ref`.
+1. classify (1 Warp launch): per chunk the 8 case codes (4 bits each), a crossing bit per edge, and
+   ``cnt[c] = (#crossing edges << 32) | #triangles`` (triangle counts from the 16-case table);
+2. one inclusive ``torch.cumsum`` of ``cnt`` scans both counts at once; its last element holds both
+   totals, read with one ``.item()`` -- the only host sync of the op (forward and backward);
+3. emit (1 Warp launch): chunk ``c`` writes its crossing edges' mesh vertices from the high word of
+   its exclusive offset ``scan[c] - cnt[c]`` on, and its tets' faces from the low word on; a face's
+   mesh vertex ids come from the owning chunk of each edge (its exclusive offset + popcount of the
+   lower crossing bits). No atomic counters, so the output (order included) is deterministic: mesh
+   vertices are the crossing edges in lexicographic ``(a, b)`` order, faces are ordered by tet then
+   table slot, exactly as :func:`adele.kernels.marching_tets_ref.marching_tets_ref`.
+
+The per-chunk buffers (4 x C int64) live in the topology's workspace and are reused; both launches
+are recorded once per topology and dtype (:class:`warp.Launch`) and replayed with the call's
+tensors, so a warm forward costs two launches, one cumsum, one 8-byte read and the four output
+allocations (nothing is zero-filled). The backward is one launch over the K mesh vertices plus the
+zero-filled gradient buffers of the inputs that need one.
 
 Mesh vertex on crossing edge ``(a, b)`` (``a < b``): ``v = v_a + t (v_b - v_a)``, ``t = s_a / (s_a -
 s_b)``, which is the paper's ``(|s_b| v_a + |s_a| v_b) / (|s_a| + |s_b|)`` in signed form; the
 denominator is never zero on a crossing edge (one value < 0, the other >= 0). Backward: hand-written
-adjoint kernel (compared against Warp's ``wp.Tape`` adjoint of the forward kernel in the tests);
+adjoint kernel (compared in the tests against Warp's ``wp.Tape`` adjoint of the same vertex formula);
 ``dt/ds_a = -s_b / (s_a - s_b)^2``, ``dt/ds_b = s_a / (s_a - s_b)^2`` with the squared denominator
 clamped to ``>= DENOM_EPS**2`` so the sdf gradient stays finite (bounded by ``1 / DENOM_EPS``) even
 when both values vanish; for one value -> 0 the exact gradient is already finite. The backward
@@ -41,13 +51,16 @@ from __future__ import annotations
 
 import itertools
 import os
+import threading
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import torch
 from torch.autograd.function import once_differentiable
 
-from ._wp import check, launch_ctx, to_wp, wp, wp_device
+from warp._src.types import array_t as _array_t  # Warp's kernel-argument array descriptor (as wp.from_torch(return_ctype=True))
+
+from ._wp import check, to_wp, wp, wp_device
 from .marching_tets_ref import NUM_TRIS, TET_EDGES, TRI_TABLE, tet_orientation_det
 
 __all__ = [
@@ -72,6 +85,9 @@ _uid = itertools.count(1)
 # Warp kernels (one module; all defined before the first launch)
 # ----------------------------------------------------------------------------------------------
 
+#: Tets per chunk (one classify / emit thread each). The chunk's 8 case codes fit one 32-bit word.
+CHUNK_TETS = 8
+
 
 @wp.func
 def _interp_t(sa: Any, sb: Any):
@@ -84,94 +100,136 @@ def _interp_t(sa: Any, sb: Any):
     return t
 
 
-@wp.kernel(enable_backward=False)
-def _classify_edges(edges: wp.array(dtype=wp.vec2i), sdf: wp.array(dtype=Any), flag: wp.array(dtype=wp.int32)):
-    e = wp.tid()
-    ab = edges[e]
-    zero = type(sdf[0])(0.0)
-    ia = sdf[ab[0]] < zero
-    ib = sdf[ab[1]] < zero
-    flag[e] = wp.where(ia != ib, 1, 0)
+@wp.func
+def _edge_point(vertices: wp.array(dtype=Any), sdf: wp.array(dtype=Any), a: int, b: int):
+    t = _interp_t(sdf[a], sdf[b])
+    va = vertices[a]
+    return va + t * (vertices[b] - va)
+
+
+@wp.func
+def _mesh_vertex_id(e: int, ce: int, cnt: wp.array(dtype=wp.int64), scan: wp.array(dtype=wp.int64),
+                    emask: wp.array(dtype=wp.int64)):
+    # Mesh vertex of crossing grid edge e: crossing edges of all earlier chunks (high word of the
+    # chunk's exclusive scan) + crossing edges before e inside its chunk (popcount of the mask).
+    c = e / ce
+    j = e - c * ce
+    before = (scan[c] - cnt[c]) >> wp.int64(32)
+    low = emask[c] & ((wp.int64(1) << wp.int64(j)) - wp.int64(1))
+    return int(before) + wp.bit_count(low)
 
 
 @wp.kernel(enable_backward=False)
-def _classify_tets(
+def _classify(
     tets: wp.array(dtype=wp.vec4i),
-    sdf: wp.array(dtype=Any),
+    edges: wp.array(dtype=wp.vec2i),
     num_tris: wp.array(dtype=wp.int32),
-    code: wp.array(dtype=wp.uint8),
-    count: wp.array(dtype=wp.int32),
+    n_tets: int,
+    n_edges: int,
+    ce: int,
+    sdf: wp.array(dtype=Any),
+    cnt: wp.array(dtype=wp.int64),
+    codes: wp.array(dtype=wp.int64),
+    emask: wp.array(dtype=wp.int64),
 ):
-    m = wp.tid()
-    t = tets[m]
+    # chunk c: tets [8c, 8c+8) and edges [ce*c, ce*c+ce). Writes
+    #   cnt[c]   = (#crossing edges << 32) | #triangles   (scanned once, read back once)
+    #   codes[c] = the 8 case codes, 4 bits each;  emask[c] = crossing flag of each edge, 1 bit each
+    c = wp.tid()
     zero = type(sdf[0])(0.0)
-    c = (
-        wp.where(sdf[t[0]] < zero, 1, 0)
-        | wp.where(sdf[t[1]] < zero, 2, 0)
-        | wp.where(sdf[t[2]] < zero, 4, 0)
-        | wp.where(sdf[t[3]] < zero, 8, 0)
-    )
-    code[m] = wp.uint8(c)
-    count[m] = num_tris[c]
+    m0 = c * CHUNK_TETS
+    m1 = wp.min(m0 + CHUNK_TETS, n_tets)
+    word = wp.int64(0)
+    tris = int(0)
+    for m in range(m0, m1):
+        t = tets[m]
+        code = (
+            wp.where(sdf[t[0]] < zero, 1, 0)
+            | wp.where(sdf[t[1]] < zero, 2, 0)
+            | wp.where(sdf[t[2]] < zero, 4, 0)
+            | wp.where(sdf[t[3]] < zero, 8, 0)
+        )
+        tris += num_tris[code]
+        word = word | (wp.int64(code) << wp.int64(4 * (m - m0)))
+    e0 = c * ce
+    e1 = wp.min(e0 + ce, n_edges)
+    mask = wp.int64(0)
+    ncross = int(0)
+    for e in range(e0, e1):
+        ab = edges[e]
+        if (sdf[ab[0]] < zero) != (sdf[ab[1]] < zero):
+            mask = mask | (wp.int64(1) << wp.int64(e - e0))
+            ncross += 1
+    cnt[c] = (wp.int64(ncross) << wp.int64(32)) | wp.int64(tris)
+    codes[c] = word
+    emask[c] = mask
 
 
 @wp.kernel(enable_backward=False)
-def _totals(
-    edge_scan: wp.array(dtype=wp.int32),
-    tet_scan: wp.array(dtype=wp.int32),
-    n_edges: int,
-    n_tets: int,
-    totals: wp.array(dtype=wp.int32),
-):
-    totals[0] = edge_scan[n_edges - 1]
-    totals[1] = tet_scan[n_tets - 1]
-
-
-@wp.kernel
-def _emit_verts(
+def _emit(
     edges: wp.array(dtype=wp.vec2i),
-    flag: wp.array(dtype=wp.int32),
-    edge_scan: wp.array(dtype=wp.int32),
+    tet_edges: wp.array2d(dtype=wp.int32),
+    tri_table: wp.array2d(dtype=wp.int32),
+    num_tris: wp.array(dtype=wp.int32),
+    cnt: wp.array(dtype=wp.int64),
+    scan: wp.array(dtype=wp.int64),
+    codes: wp.array(dtype=wp.int64),
+    emask: wp.array(dtype=wp.int64),
+    ce: int,
     vertices: wp.array(dtype=Any),
     sdf: wp.array(dtype=Any),
     verts: wp.array(dtype=Any),
     vert_edge: wp.array(dtype=wp.vec2i),
-):
-    e = wp.tid()
-    if flag[e] == 0:
-        return
-    k = edge_scan[e] - 1
-    ab = edges[e]
-    t = _interp_t(sdf[ab[0]], sdf[ab[1]])
-    va = vertices[ab[0]]
-    vb = vertices[ab[1]]
-    verts[k] = va + t * (vb - va)
-    vert_edge[k] = ab
-
-
-@wp.kernel(enable_backward=False)
-def _emit_faces(
-    code: wp.array(dtype=wp.uint8),
-    count: wp.array(dtype=wp.int32),
-    tet_scan: wp.array(dtype=wp.int32),
-    tet_edges: wp.array2d(dtype=wp.int32),
-    edge_scan: wp.array(dtype=wp.int32),
-    tri_table: wp.array2d(dtype=wp.int32),
     faces: wp.array(dtype=wp.vec3i),
     face_tet: wp.array(dtype=wp.int32),
 ):
-    m = wp.tid()
-    n = count[m]
-    if n == 0:
+    # chunk c writes its crossing edges' mesh vertices and its tets' faces at the chunk's
+    # exclusive-scan offsets (inclusive scan - own count), in edge / tet order.
+    c = wp.tid()
+    own = cnt[c]
+    if own == wp.int64(0):
         return
-    c = int(code[m])
-    base = tet_scan[m] - n
-    for j in range(n):
-        f0 = edge_scan[tet_edges[m, tri_table[c, 3 * j + 0]]] - 1
-        f1 = edge_scan[tet_edges[m, tri_table[c, 3 * j + 1]]] - 1
-        f2 = edge_scan[tet_edges[m, tri_table[c, 3 * j + 2]]] - 1
-        faces[base + j] = wp.vec3i(f0, f1, f2)
-        face_tet[base + j] = m
+    ex = scan[c] - own
+    hi = own >> wp.int64(32)
+    if hi != wp.int64(0):
+        k = int(ex >> wp.int64(32))
+        mask = emask[c]
+        e0 = c * ce
+        for j in range(ce):
+            if ((mask >> wp.int64(j)) & wp.int64(1)) != wp.int64(0):
+                ab = edges[e0 + j]
+                verts[k] = _edge_point(vertices, sdf, ab[0], ab[1])
+                vert_edge[k] = ab
+                k += 1
+    if own - (hi << wp.int64(32)) != wp.int64(0):
+        f = int(ex - ((ex >> wp.int64(32)) << wp.int64(32)))
+        word = codes[c]
+        m0 = c * CHUNK_TETS
+        for i in range(CHUNK_TETS):
+            code = int((word >> wp.int64(4 * i)) & wp.int64(15))
+            n = num_tris[code]
+            m = m0 + i
+            for j in range(n):
+                f0 = _mesh_vertex_id(tet_edges[m, tri_table[code, 3 * j + 0]], ce, cnt, scan, emask)
+                f1 = _mesh_vertex_id(tet_edges[m, tri_table[code, 3 * j + 1]], ce, cnt, scan, emask)
+                f2 = _mesh_vertex_id(tet_edges[m, tri_table[code, 3 * j + 2]], ce, cnt, scan, emask)
+                faces[f] = wp.vec3i(f0, f1, f2)
+                face_tet[f] = m
+                f += 1
+
+
+@wp.kernel
+def _interp_verts(
+    vert_edge: wp.array(dtype=wp.vec2i),
+    vertices: wp.array(dtype=Any),
+    sdf: wp.array(dtype=Any),
+    verts: wp.array(dtype=Any),
+):
+    # The forward's vertex formula alone (same wp.func as _emit). Not used by marching_tets: the
+    # tests differentiate it with wp.Tape to check the hand-written _verts_backward.
+    k = wp.tid()
+    ab = vert_edge[k]
+    verts[k] = _edge_point(vertices, sdf, ab[0], ab[1])
 
 
 @wp.kernel(enable_backward=False)
@@ -179,20 +237,21 @@ def _verts_backward(
     vert_edge: wp.array(dtype=wp.vec2i),
     vertices: wp.array(dtype=Any),
     sdf: wp.array(dtype=Any),
-    grad_verts: wp.array(dtype=Any),
+    grad_verts: wp.array2d(dtype=Any),
     eps2: Any,
     want_v: int,
     want_s: int,
     grad_vertices: wp.array(dtype=Any),
     grad_sdf: wp.array(dtype=Any),
 ):
+    # grad_verts [K,3] may have any strides (e.g. the stride-0 expanded grad of verts.sum()).
     k = wp.tid()
     ab = vert_edge[k]
     a = ab[0]
     b = ab[1]
     sa = sdf[a]
     sb = sdf[b]
-    g = grad_verts[k]
+    g = type(vertices[a])(grad_verts[k, 0], grad_verts[k, 1], grad_verts[k, 2])
     t = _interp_t(sa, sb)
     one = type(sa)(1.0)
     if want_v != 0:
@@ -207,21 +266,23 @@ def _verts_backward(
 
 
 _F = {torch.float32: (wp.float32, wp.vec3f), torch.float64: (wp.float64, wp.vec3d)}
-# concrete overloads per torch dtype (launching these skips Warp's per-launch overload inference)
+# concrete overloads per torch dtype (compiled together with the module)
 _K: dict = {}
 for _dt, (_s, _v) in _F.items():
     _K[_dt] = dict(
-        classify_edges=wp.overload(_classify_edges, {"sdf": wp.array(dtype=_s)}),
-        classify_tets=wp.overload(_classify_tets, {"sdf": wp.array(dtype=_s)}),
-        emit_verts=wp.overload(
-            _emit_verts, {"vertices": wp.array(dtype=_v), "sdf": wp.array(dtype=_s), "verts": wp.array(dtype=_v)}
+        classify=wp.overload(_classify, {"sdf": wp.array(dtype=_s)}),
+        emit=wp.overload(
+            _emit, {"vertices": wp.array(dtype=_v), "sdf": wp.array(dtype=_s), "verts": wp.array(dtype=_v)}
+        ),
+        interp_verts=wp.overload(
+            _interp_verts, {"vertices": wp.array(dtype=_v), "sdf": wp.array(dtype=_s), "verts": wp.array(dtype=_v)}
         ),
         verts_backward=wp.overload(
             _verts_backward,
             {
                 "vertices": wp.array(dtype=_v),
                 "sdf": wp.array(dtype=_s),
-                "grad_verts": wp.array(dtype=_v),
+                "grad_verts": wp.array2d(dtype=_s),
                 "eps2": _s,
                 "grad_vertices": wp.array(dtype=_v),
                 "grad_sdf": wp.array(dtype=_s),
@@ -229,22 +290,46 @@ for _dt, (_s, _v) in _F.items():
         ),
     )
 
+# argument positions of the per-call arrays (set on cached Launch objects)
+_CLS_SDF = 6
+_EMIT_VERTICES, _EMIT_SDF, _EMIT_VERTS, _EMIT_VERT_EDGE, _EMIT_FACES, _EMIT_FACE_TET = 9, 10, 11, 12, 13, 14
+_BWD_VERT_EDGE, _BWD_VERTICES, _BWD_SDF, _BWD_GRAD, _BWD_WANT_V, _BWD_WANT_S, _BWD_GV, _BWD_GS = 0, 1, 2, 3, 5, 6, 7, 8
+
+
+def _arr(t: torch.Tensor, inner: int = 0):
+    """Warp array descriptor of tensor ``t`` without a ``wp.array`` (fast path for cached launches).
+
+    ``inner=0``: an array with ``t``'s shape and strides (any strides); ``inner=k``: a 1-D array of
+    length-k vectors over ``t`` [N,k] whose rows are contiguous. Holds no reference to ``t``: only
+    for arguments of a launch issued while ``t`` is alive (stream order does the rest on CUDA)."""
+    es = t.element_size()
+    if inner:
+        return _array_t(t.data_ptr(), 0, 1, (t.shape[0],), (t.stride(0) * es,))
+    return _array_t(t.data_ptr(), 0, t.dim(), tuple(t.shape), tuple(s * es for s in t.stride()))
+
+
+def _null_arr():
+    return _array_t(0, 0, 1, (0,), (0,))
+
+
+_STREAMS: dict = {}
+
+
+def _stream(t: torch.Tensor):
+    """Warp wrapper of torch's current CUDA stream on ``t``'s device (cached per stream), None on CPU."""
+    if t.device.type != "cuda":
+        return None
+    ts = torch.cuda.current_stream(t.device)
+    key = (ts.device_index, ts.cuda_stream)
+    s = _STREAMS.get(key)
+    if s is None:
+        s = _STREAMS[key] = wp.stream_from_torch(ts)
+    return s
+
+
 # ----------------------------------------------------------------------------------------------
 # Topology
 # ----------------------------------------------------------------------------------------------
-
-_TABLE_CACHE: dict = {}
-
-
-def _tables(device: torch.device):
-    """(tri_table [16,6], num_tris [16]) int32 torch tensors and their Warp views, per device."""
-    key = str(device)
-    if key not in _TABLE_CACHE:
-        tri = torch.tensor(TRI_TABLE, dtype=torch.int32, device=device).contiguous()
-        num = torch.tensor(NUM_TRIS, dtype=torch.int32, device=device)
-        _TABLE_CACHE[key] = (tri, num, to_wp(tri), to_wp(num))
-    return _TABLE_CACHE[key]
-
 
 @dataclass(eq=False)
 class TetTopology:
@@ -263,7 +348,7 @@ class TetTopology:
     tet_edges: torch.Tensor
     num_vertices: int
     uid: int = field(default_factory=lambda: next(_uid))
-    _ws: dict = field(default_factory=dict, repr=False)
+    _ws: Any = field(default=None, repr=False)
 
     @classmethod
     def build(cls, tets, num_vertices: int | None = None, device=None) -> "TetTopology":
@@ -312,25 +397,73 @@ class TetTopology:
     def device(self) -> torch.device:
         return self.tets.device
 
-    def _workspace(self):
-        """Per-step int32 scratch buffers (reused every call) and cached Warp views of the topology."""
-        if not self._ws:
-            dev, e, m = self.device, self.num_edges, self.num_tets
-            i32 = dict(dtype=torch.int32, device=dev)
-            ws = dict(
-                flag=torch.empty(e, **i32),
-                edge_scan=torch.empty(e, **i32),
-                code=torch.empty(m, dtype=torch.uint8, device=dev),
-                count=torch.empty(m, **i32),
-                tet_scan=torch.empty(m, **i32),
-                totals=torch.zeros(2, **i32),
-            )
-            ws["w"] = {k: to_wp(v) for k, v in ws.items()}
-            ws["w"]["edges"] = to_wp(self.edges, dtype=wp.vec2i)
-            ws["w"]["tets"] = to_wp(self.tets, dtype=wp.vec4i)
-            ws["w"]["tet_edges"] = to_wp(self.tet_edges)
-            self._ws = ws
+    def _workspace(self) -> "_Workspace":
+        """Per-topology scratch buffers and recorded Warp launches (created on first use, reused)."""
+        if self._ws is None:
+            self._ws = _Workspace(self)
         return self._ws
+
+
+class _Workspace:
+    """Scratch of one :class:`TetTopology`: per-chunk int64 buffers ``cnt``, ``scan``, ``codes``,
+    ``emask`` ([C], C = ceil(M / CHUNK_TETS), chunk c owns tets [8c, 8c+8) and edges [ce c, ce c + ce)),
+    the case tables, and per dtype the recorded classify / emit launches whose topology arguments are
+    bound once (only the per-call tensors are set each call). Calls on one topology are serialised by
+    ``lock``; on CUDA they must also share a stream (the scratch is reused in stream order)."""
+
+    def __init__(self, topo: TetTopology):
+        dev, m, e = topo.device, topo.num_tets, topo.num_edges
+        self.device = dev
+        self.wdev = wp_device(topo.tets)
+        self.n_chunks = (m + CHUNK_TETS - 1) // CHUNK_TETS
+        self.ce = max(1, (e + self.n_chunks - 1) // self.n_chunks) if self.n_chunks else 1
+        if self.ce > 62:  # cannot happen for edges of the tets (E <= 6 M gives ce <= 48)
+            raise ValueError(f"TetTopology: {e} edges for {m} tets exceed the chunk layout")
+        i64 = dict(dtype=torch.int64, device=dev)
+        c = max(self.n_chunks, 1)
+        self.cnt, self.scan = torch.zeros(c, **i64), torch.zeros(c, **i64)
+        self.codes, self.emask = torch.zeros(c, **i64), torch.zeros(c, **i64)
+        self.tri = torch.tensor(TRI_TABLE, dtype=torch.int32, device=dev)
+        self.num = torch.tensor(NUM_TRIS, dtype=torch.int32, device=dev)
+        self._topo = topo
+        self._launches: dict = {}
+        self.lock = threading.Lock()
+
+    def launches(self, dtype: torch.dtype):
+        """(classify, emit) :class:`warp.Launch` objects for ``dtype``, recorded on first use."""
+        ls = self._launches.get(dtype)
+        if ls is None:
+            t = self._topo
+            k = _K[dtype]
+            w = dict(
+                tets=to_wp(t.tets, dtype=wp.vec4i),
+                edges=to_wp(t.edges, dtype=wp.vec2i),
+                tet_edges=to_wp(t.tet_edges),
+                tri=to_wp(self.tri),
+                num=to_wp(self.num),
+                cnt=to_wp(self.cnt),
+                scan=to_wp(self.scan),
+                codes=to_wp(self.codes),
+                emask=to_wp(self.emask),
+            )
+            classify = wp.launch(
+                k["classify"],
+                dim=self.n_chunks,
+                inputs=[w["tets"], w["edges"], w["num"], t.num_tets, t.num_edges, self.ce, None,
+                        w["cnt"], w["codes"], w["emask"]],
+                device=self.wdev,
+                record_cmd=True,
+            )
+            emit = wp.launch(
+                k["emit"],
+                dim=self.n_chunks,
+                inputs=[w["edges"], w["tet_edges"], w["tri"], w["num"], w["cnt"], w["scan"], w["codes"],
+                        w["emask"], self.ce, None, None, None, None, None, None],
+                device=self.wdev,
+                record_cmd=True,
+            )
+            ls = self._launches[dtype] = (classify, emit, w)  # w keeps the views alive
+        return ls[0], ls[1]
 
 
 _LAST_TOPO: list = [None, None, None, None]  # [tets tensor, version, num_vertices, topology]
@@ -480,52 +613,62 @@ def tets_of_faces(face_tet, face_ids: torch.Tensor, num_tets: int | None = None)
     return mask
 
 
-def _mt_forward(vertices: torch.Tensor, sdf: torch.Tensor, topo: TetTopology):
+def _empty_outputs(vertices: torch.Tensor):
     dev = vertices.device
-    wdev = wp_device(vertices)
-    e_n, m_n = topo.num_edges, topo.num_tets
-    _, vec = _F[vertices.dtype]
-    kern = _K[vertices.dtype]
     i32 = dict(dtype=torch.int32, device=dev)
-    if e_n == 0 or m_n == 0:
-        return (
-            torch.zeros(0, 3, dtype=vertices.dtype, device=dev),
-            torch.zeros(0, 3, **i32),
-            torch.zeros(0, **i32),
-            torch.zeros(0, 2, **i32),
-        )
+    return (
+        torch.zeros(0, 3, dtype=vertices.dtype, device=dev),
+        torch.zeros(0, 3, **i32),
+        torch.zeros(0, **i32),
+        torch.zeros(0, 2, **i32),
+    )
+
+
+def _mt_forward(vertices: torch.Tensor, sdf: torch.Tensor, topo: TetTopology):
+    """Two Warp launches, one torch cumsum, one host read (the output sizes)."""
+    if topo.num_edges == 0 or topo.num_tets == 0:
+        return _empty_outputs(vertices)
+    dev = vertices.device
     ws = topo._workspace()
-    w = ws["w"]
-    _, _, w_tri, w_num = _tables(dev)
-    w_sdf = to_wp(sdf)
-    with launch_ctx(vertices):
-        wp.launch(kern["classify_edges"], dim=e_n, inputs=[w["edges"], w_sdf, w["flag"]], device=wdev)
-        wp.launch(kern["classify_tets"], dim=m_n, inputs=[w["tets"], w_sdf, w_num, w["code"], w["count"]], device=wdev)
-        wp.utils.array_scan(w["flag"], w["edge_scan"], inclusive=True)
-        wp.utils.array_scan(w["count"], w["tet_scan"], inclusive=True)
-        wp.launch(_totals, dim=1, inputs=[w["edge_scan"], w["tet_scan"], e_n, m_n, w["totals"]], device=wdev)
-    k_n, f_n = ws["totals"].tolist()  # the one host sync
-    verts = torch.empty(k_n, 3, dtype=vertices.dtype, device=dev)
-    vert_edge = torch.empty(k_n, 2, **i32)
-    faces = torch.empty(f_n, 3, **i32)
-    face_tet = torch.empty(f_n, **i32)
-    if k_n and f_n:
-        with launch_ctx(vertices):
-            wp.launch(
-                kern["emit_verts"],
-                dim=e_n,
-                inputs=[w["edges"], w["flag"], w["edge_scan"], to_wp(vertices, dtype=vec), w_sdf,
-                        to_wp(verts, dtype=vec), to_wp(vert_edge, dtype=wp.vec2i)],
-                device=wdev,
-            )
-            wp.launch(
-                _emit_faces,
-                dim=m_n,
-                inputs=[w["code"], w["count"], w["tet_scan"], w["tet_edges"], w["edge_scan"], w_tri,
-                        to_wp(faces, dtype=wp.vec3i), to_wp(face_tet)],
-                device=wdev,
-            )
+    classify, emit = ws.launches(vertices.dtype)
+    stream = _stream(vertices)
+    with ws.lock:
+        classify.set_param_at_index_from_ctype(_CLS_SDF, _arr(sdf))
+        classify.launch(stream)
+        torch.cumsum(ws.cnt, 0, out=ws.scan)
+        total = ws.scan[-1].item()  # the one host sync: (#mesh vertices << 32) | #faces
+        k_n, f_n = total >> 32, total & 0xFFFFFFFF
+        verts = torch.empty(k_n, 3, dtype=vertices.dtype, device=dev)
+        vert_edge = torch.empty(k_n, 2, dtype=torch.int32, device=dev)
+        faces = torch.empty(f_n, 3, dtype=torch.int32, device=dev)
+        face_tet = torch.empty(f_n, dtype=torch.int32, device=dev)
+        if k_n or f_n:
+            emit.set_param_at_index_from_ctype(_EMIT_VERTICES, _arr(vertices, 3))
+            emit.set_param_at_index_from_ctype(_EMIT_SDF, _arr(sdf))
+            emit.set_param_at_index_from_ctype(_EMIT_VERTS, _arr(verts, 3))
+            emit.set_param_at_index_from_ctype(_EMIT_VERT_EDGE, _arr(vert_edge, 2))
+            emit.set_param_at_index_from_ctype(_EMIT_FACES, _arr(faces, 3))
+            emit.set_param_at_index_from_ctype(_EMIT_FACE_TET, _arr(face_tet))
+            emit.launch(stream)
     return verts, faces, face_tet, vert_edge
+
+
+_BWD: dict = {}
+_BWD_LOCK = threading.Lock()
+
+
+def _backward_launch(wdev: str, dtype: torch.dtype):
+    key = (wdev, dtype)
+    if key not in _BWD:
+        scal, _ = _F[dtype]
+        _BWD[key] = wp.launch(
+            _K[dtype]["verts_backward"],
+            dim=1,
+            inputs=[None, None, None, None, scal(DENOM_EPS**2), 0, 0, None, None],
+            device=wdev,
+            record_cmd=True,
+        )
+    return _BWD[key]
 
 
 class _MarchingTetsFn(torch.autograd.Function):
@@ -539,6 +682,8 @@ class _MarchingTetsFn(torch.autograd.Function):
     @staticmethod
     @once_differentiable
     def backward(ctx, g_verts, *_):
+        # One Warp launch over the K mesh vertices, float atomics into the grid (see module docstring);
+        # no host sync. g_verts is used with its strides (verts.sum() gives a stride-0 expand).
         vertices, sdf, vert_edge = ctx.saved_tensors
         want_v, want_s = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         gv = torch.zeros_like(vertices) if want_v else None
@@ -546,19 +691,19 @@ class _MarchingTetsFn(torch.autograd.Function):
         k_n = vert_edge.shape[0]
         if g_verts is None or k_n == 0 or not (want_v or want_s):
             return gv, gs, None
-        scal, vec = _F[vertices.dtype]
-        g_verts = g_verts.contiguous()
-        # dummies keep the launch signature when one of the two gradients is not wanted
-        gv_w = to_wp(gv if want_v else vertices.new_zeros(1, 3), dtype=vec)
-        gs_w = to_wp(gs if want_s else sdf.new_zeros(1))
-        with launch_ctx(vertices):
-            wp.launch(
-                _K[vertices.dtype]["verts_backward"],
-                dim=k_n,
-                inputs=[to_wp(vert_edge, dtype=wp.vec2i), to_wp(vertices, dtype=vec), to_wp(sdf),
-                        to_wp(g_verts, dtype=vec), scal(DENOM_EPS**2), int(want_v), int(want_s), gv_w, gs_w],
-                device=wp_device(vertices),
-            )
+        launch = _backward_launch(wp_device(vertices), vertices.dtype)
+        stream = _stream(vertices)
+        with _BWD_LOCK:
+            launch.set_dim(k_n)
+            launch.set_param_at_index_from_ctype(_BWD_VERT_EDGE, _arr(vert_edge, 2))
+            launch.set_param_at_index_from_ctype(_BWD_VERTICES, _arr(vertices, 3))
+            launch.set_param_at_index_from_ctype(_BWD_SDF, _arr(sdf))
+            launch.set_param_at_index_from_ctype(_BWD_GRAD, _arr(g_verts))
+            launch.set_param_at_index_from_ctype(_BWD_WANT_V, int(want_v))
+            launch.set_param_at_index_from_ctype(_BWD_WANT_S, int(want_s))
+            launch.set_param_at_index_from_ctype(_BWD_GV, _arr(gv, 3) if want_v else _null_arr())
+            launch.set_param_at_index_from_ctype(_BWD_GS, _arr(gs) if want_s else _null_arr())
+            launch.launch(stream)
         return gv, gs, None
 
 
