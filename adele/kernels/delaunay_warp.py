@@ -1,0 +1,1788 @@
+"""Delaunay tetrahedralisation in NVIDIA Warp (CUDA, or serially on the CPU with the same code) with
+exact predicates, and incremental repair after the points moved.
+
+Conventions: docs/conventions.md (tets [a, b, c, d] positively oriented, det[b-a, c-a, d-a] > 0).
+No torch autograd here: a triangulation is not differentiable.
+
+Algorithm (per-point star growth)
+---------------------------------
+* **Exact arithmetic on snapped points.** Points are snapped to an integer lattice over their bounding
+  box: ``q = rint((p - lo) * s)`` with one scale ``s = (2^35 - 1) / max extent`` for all three axes
+  (so spheres stay spheres and a rectilinear lattice stays exactly co-spherical / coplanar). The
+  triangulation is the *exact* Delaunay tetrahedralisation of the snapped points (resolution
+  2.9e-11 x the largest extent; it can differ from the one of the unsnapped input only for
+  configurations that are co-spherical to within that tolerance). Orientation and insphere tests are
+  float64 determinants with a static error bound (``|det| > c * permanent``, c ~ 100x the rounding
+  bound; differences of snapped coordinates are exact in float64) and an exact fallback in 192-bit
+  integer arithmetic (8 balanced limbs of 24 bits in int64, see ``_bmul``).
+* **Symbolic perturbation.** Co-spherical sets are resolved by perturbing the lifted coordinate
+  ``|q_i|^2`` by ``eps^(i+1)`` (a point with a smaller index is lifted more): the insphere test never
+  returns 0 (a 0 determinant is decided by the first non-zero cofactor, an orientation of 4 of the 5
+  points, in index order). This is a regular triangulation with infinitesimal weights, unique and a
+  refinement of the Delaunay subdivision, so every thread makes the same decisions and no flat tet is
+  emitted for exactly co-spherical input (orientation is not perturbed: coplanar points never form a tet).
+* **Stars.** One thread per point ``p`` computes the star of ``p`` (all Delaunay tets incident to it)
+  independently: nearest neighbour ``q`` (its diametral ball is empty, so ``pq`` is a Delaunay edge);
+  the sphere pencil through ``p, q`` grown along ``u = (p - q) x w`` (``w`` a small pseudo-random
+  integer vector; an exact tie retries with another ``w``) hits a first point ``r``, a Delaunay
+  triangle; gift-wrapping across the faces of the star around ``p`` (an open-edge list of the link,
+  at most ``LINK_CAP`` entries) finds each next tet as the apex of maximal empty circumsphere on the
+  positive side of the face. Each tet is written once, by one of its 4 vertices chosen by a hash of the
+  tet. No waves, no global synchronisation, deterministic output order (by owner point, then growth order).
+* **Apex search.** Points are bucketed in a uniform grid (about ``occupancy`` points per cell, sorted by
+  cell with ``wp.utils.radix_sort_pairs``); a search visits cells in Chebyshev rings around the face
+  centroid, pruning cells on the negative side of the face plane and outside the current best
+  sphere (with rigorous float margins), and stops when the covered cube contains the part of the best
+  sphere on the positive side. After ``KF`` rings it continues over rings of 4x4x4-cell blocks with
+  tight point bounds (so hull faces, with no apex, are proven empty cheaply).
+* **Repair** (:func:`repair`): after the points moved, every tet of the previous triangulation is
+  checked (exact orientation), every interior face (exact insphere of the opposite apex) and every hull
+  edge (convexity); the vertices of failing elements form the set S whose stars are recomputed. Kept
+  tets (no vertex in S) and new star tets are merged once the stars agree on every vertex outside S
+  (else those vertices join S and the loop repeats). The result is certified (every face matched by
+  two oppositely oriented tets or on a convex hull, all faces locally Delaunay, all tets positive,
+  all points used: by the Delaunay lemma this is the Delaunay tetrahedralisation); otherwise a full
+  rebuild runs (logged).
+
+Limits: at most ``MAX_POINTS`` = 2^21 - 1 points (face keys pack 3 x 21 bits); a point whose link needs
+more than ``LINK_CAP`` open edges fails the build (reported; :mod:`adele.model.delaunay` then falls back
+to scipy). Exact duplicates after snapping are reported as ``missing`` (the front end jitters them).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from adele.kernels._wp import wp
+
+logger = logging.getLogger("adele.tetgrid")
+
+__all__ = ["WarpDelaunay", "triangulate_warp", "repair", "warp_device_default", "MAX_POINTS", "QBITS"]
+
+wp.set_module_options({"enable_backward": False, "max_unroll": 8})
+
+QBITS = 35
+MAX_POINTS = (1 << 21) - 1
+LINK_CAP = 128  # open edges of a star's link
+KF = 2  # fine rings before the block rings
+BLOCK = 4  # cells per block edge
+
+# status bits of a star
+ST_NN = 1
+ST_PENCIL = 2
+ST_FIRST = 4
+ST_OVERFLOW = 8
+ST_ITER = 16
+
+_big = wp.types.vector(length=8, dtype=wp.int64)
+_vecE = wp.types.vector(length=LINK_CAP, dtype=wp.int32)
+
+_HUGE = 1.0e300
+
+
+# ------------------------------------------------------------------------------------------------
+# exact integer arithmetic: balanced base-2^24 limbs in int64, value = sum limb_i 2^(24 i)
+
+
+@wp.func
+def _bnorm(a: _big) -> _big:
+    r = a
+    for i in range(7):
+        c = (r[i] + wp.int64(8388608)) >> wp.int64(24)
+        r[i] = r[i] - c * wp.int64(16777216)
+        r[i + 1] = r[i + 1] + c
+    return r
+
+
+@wp.func
+def _bfrom(x: wp.int64) -> _big:
+    r = _big()
+    r[0] = x
+    return _bnorm(r)
+
+
+@wp.func
+def _bmul(a: _big, b: _big) -> _big:
+    x = _bnorm(a)
+    y = _bnorm(b)
+    r = _big()
+    for k in range(8):
+        s = wp.int64(0)
+        for i in range(k + 1):
+            s = s + x[i] * y[k - i]
+        r[k] = s
+    return _bnorm(r)
+
+
+@wp.func
+def _bmii(x: wp.int64, y: wp.int64) -> _big:
+    """Exact product of two int64 with |x|, |y| < 2^46."""
+    x1 = (x + wp.int64(8388608)) >> wp.int64(24)
+    x0 = x - x1 * wp.int64(16777216)
+    y1 = (y + wp.int64(8388608)) >> wp.int64(24)
+    y0 = y - y1 * wp.int64(16777216)
+    r = _big()
+    r[0] = x0 * y0
+    r[1] = x0 * y1 + x1 * y0
+    r[2] = x1 * y1
+    return _bnorm(r)
+
+
+@wp.func
+def _bsign(a: _big) -> int:
+    r = _bnorm(a)
+    s = int(0)
+    for i in range(8):
+        if s == 0:
+            v = r[7 - i]
+            if v > wp.int64(0):
+                s = 1
+            elif v < wp.int64(0):
+                s = -1
+    return s
+
+
+@wp.func
+def _iv(a: wp.vec3d) -> wp.vec3l:
+    return wp.vec3l(wp.int64(a[0]), wp.int64(a[1]), wp.int64(a[2]))
+
+
+# ------------------------------------------------------------------------------------------------
+# predicates on snapped coordinates (float64 holding integers < 2^35)
+
+
+@wp.func
+def _orient_exact(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, d: wp.vec3d) -> int:
+    ia = _iv(a)
+    u = _iv(b) - ia
+    v = _iv(c) - ia
+    w = _iv(d) - ia
+    m1 = _bmii(v[1], w[2]) - _bmii(v[2], w[1])
+    m2 = _bmii(v[0], w[2]) - _bmii(v[2], w[0])
+    m3 = _bmii(v[0], w[1]) - _bmii(v[1], w[0])
+    det = _bmul(_bfrom(u[0]), m1) - _bmul(_bfrom(u[1]), m2) + _bmul(_bfrom(u[2]), m3)
+    return _bsign(det)
+
+
+@wp.func
+def _orient(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, d: wp.vec3d) -> int:
+    """Sign of det[b-a, c-a, d-a] (exact)."""
+    u = b - a
+    v = c - a
+    w = d - a
+    m1 = v[1] * w[2] - v[2] * w[1]
+    m2 = v[0] * w[2] - v[2] * w[0]
+    m3 = v[0] * w[1] - v[1] * w[0]
+    det = u[0] * m1 - u[1] * m2 + u[2] * m3
+    p1 = wp.abs(v[1] * w[2]) + wp.abs(v[2] * w[1])
+    p2 = wp.abs(v[0] * w[2]) + wp.abs(v[2] * w[0])
+    p3 = wp.abs(v[0] * w[1]) + wp.abs(v[1] * w[0])
+    perm = wp.abs(u[0]) * p1 + wp.abs(u[1]) * p2 + wp.abs(u[2]) * p3
+    err = perm * wp.float64(1.0e-14)
+    if det > err:
+        return 1
+    if det < -err:
+        return -1
+    return _orient_exact(a, b, c, d)
+
+
+@wp.func
+def _insph_exact(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, d: wp.vec3d, e: wp.vec3d) -> int:
+    ie = _iv(e)
+    A = _iv(a) - ie
+    B = _iv(b) - ie
+    C = _iv(c) - ie
+    D = _iv(d) - ie
+    mab = _bmii(A[0], B[1]) - _bmii(A[1], B[0])
+    mac = _bmii(A[0], C[1]) - _bmii(A[1], C[0])
+    mad = _bmii(A[0], D[1]) - _bmii(A[1], D[0])
+    mbc = _bmii(B[0], C[1]) - _bmii(B[1], C[0])
+    mbd = _bmii(B[0], D[1]) - _bmii(B[1], D[0])
+    mcd = _bmii(C[0], D[1]) - _bmii(C[1], D[0])
+    dbcd = _bmul(_bfrom(B[2]), mcd) - _bmul(_bfrom(C[2]), mbd) + _bmul(_bfrom(D[2]), mbc)
+    dacd = _bmul(_bfrom(A[2]), mcd) - _bmul(_bfrom(C[2]), mad) + _bmul(_bfrom(D[2]), mac)
+    dabd = _bmul(_bfrom(A[2]), mbd) - _bmul(_bfrom(B[2]), mad) + _bmul(_bfrom(D[2]), mab)
+    dabc = _bmul(_bfrom(A[2]), mbc) - _bmul(_bfrom(B[2]), mac) + _bmul(_bfrom(C[2]), mab)
+    la = _bmii(A[0], A[0]) + _bmii(A[1], A[1]) + _bmii(A[2], A[2])
+    lb = _bmii(B[0], B[0]) + _bmii(B[1], B[1]) + _bmii(B[2], B[2])
+    lc = _bmii(C[0], C[0]) + _bmii(C[1], C[1]) + _bmii(C[2], C[2])
+    ld = _bmii(D[0], D[0]) + _bmii(D[1], D[1]) + _bmii(D[2], D[2])
+    det = _bmul(lb, dacd) - _bmul(la, dbcd) - _bmul(lc, dabd) + _bmul(ld, dabc)
+    return _bsign(det)
+
+
+@wp.func
+def _insph_det(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, d: wp.vec3d, e: wp.vec3d) -> int:
+    """Sign of det4 with rows (v - e, |v - e|^2), v = a, b, c, d (exact, unperturbed).
+
+    For det[b-a, c-a, d-a] > 0 it is negative when e lies inside the circumsphere of abcd."""
+    A = a - e
+    B = b - e
+    C = c - e
+    D = d - e
+    mab = A[0] * B[1] - A[1] * B[0]
+    mac = A[0] * C[1] - A[1] * C[0]
+    mad = A[0] * D[1] - A[1] * D[0]
+    mbc = B[0] * C[1] - B[1] * C[0]
+    mbd = B[0] * D[1] - B[1] * D[0]
+    mcd = C[0] * D[1] - C[1] * D[0]
+    pab = wp.abs(A[0] * B[1]) + wp.abs(A[1] * B[0])
+    pac = wp.abs(A[0] * C[1]) + wp.abs(A[1] * C[0])
+    pad = wp.abs(A[0] * D[1]) + wp.abs(A[1] * D[0])
+    pbc = wp.abs(B[0] * C[1]) + wp.abs(B[1] * C[0])
+    pbd = wp.abs(B[0] * D[1]) + wp.abs(B[1] * D[0])
+    pcd = wp.abs(C[0] * D[1]) + wp.abs(C[1] * D[0])
+    dbcd = B[2] * mcd - C[2] * mbd + D[2] * mbc
+    dacd = A[2] * mcd - C[2] * mad + D[2] * mac
+    dabd = A[2] * mbd - B[2] * mad + D[2] * mab
+    dabc = A[2] * mbc - B[2] * mac + C[2] * mab
+    qbcd = wp.abs(B[2]) * pcd + wp.abs(C[2]) * pbd + wp.abs(D[2]) * pbc
+    qacd = wp.abs(A[2]) * pcd + wp.abs(C[2]) * pad + wp.abs(D[2]) * pac
+    qabd = wp.abs(A[2]) * pbd + wp.abs(B[2]) * pad + wp.abs(D[2]) * pab
+    qabc = wp.abs(A[2]) * pbc + wp.abs(B[2]) * pac + wp.abs(C[2]) * pab
+    la = wp.dot(A, A)
+    lb = wp.dot(B, B)
+    lc = wp.dot(C, C)
+    ld = wp.dot(D, D)
+    det = (lb * dacd - la * dbcd) + (ld * dabc - lc * dabd)
+    perm = (lb * qacd + la * qbcd) + (ld * qabc + lc * qabd)
+    err = perm * wp.float64(1.0e-13)
+    if det > err:
+        return 1
+    if det < -err:
+        return -1
+    return _insph_exact(a, b, c, d, e)
+
+
+@wp.func
+def _sos_term(k: int, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, d: wp.vec3d, e: wp.vec3d) -> int:
+    """(-1)^(k+1) * orient(the 4 rows other than row k), k = 1..5 for rows (a, b, c, d, e)."""
+    if k == 1:
+        return _orient(b, c, d, e)
+    if k == 2:
+        return -_orient(a, c, d, e)
+    if k == 3:
+        return _orient(a, b, d, e)
+    if k == 4:
+        return -_orient(a, b, c, e)
+    return _orient(a, b, c, d)
+
+
+@wp.func
+def _insphere(ia: int, ib: int, ic: int, id: int, ie: int, Q: wp.array(dtype=wp.vec3d)) -> int:
+    """+1 if point ie is inside the circumsphere of the positively oriented tet (ia, ib, ic, id),
+    -1 if outside; never 0 (symbolic perturbation of the lifted coordinates, smaller index lifted more)."""
+    a = Q[ia]
+    b = Q[ib]
+    c = Q[ic]
+    d = Q[id]
+    e = Q[ie]
+    s = _insph_det(a, b, c, d, e)
+    if s != 0:
+        return -s
+    res = int(0)
+    used = int(0)
+    for it in range(5):
+        if res == 0:
+            # next row in ascending point index
+            k = int(0)
+            kv = int(2147483647)
+            if (used & 1) == 0 and ia < kv:
+                k = 1
+                kv = ia
+            if (used & 2) == 0 and ib < kv:
+                k = 2
+                kv = ib
+            if (used & 4) == 0 and ic < kv:
+                k = 3
+                kv = ic
+            if (used & 8) == 0 and id < kv:
+                k = 4
+                kv = id
+            if (used & 16) == 0 and ie < kv:
+                k = 5
+                kv = ie
+            used = used | (1 << (k - 1))
+            t = _sos_term(k, a, b, c, d, e)
+            if t != 0:
+                res = -t
+    return res
+
+
+@wp.func
+def _dist_cmp_exact(p: wp.vec3d, x: wp.vec3d, y: wp.vec3d) -> int:
+    """sign(|x - p|^2 - |y - p|^2), exact."""
+    ip = _iv(p)
+    X = _iv(x) - ip
+    Y = _iv(y) - ip
+    s = (_bmii(X[0], X[0]) + _bmii(X[1], X[1]) + _bmii(X[2], X[2])) - (
+        _bmii(Y[0], Y[0]) + _bmii(Y[1], Y[1]) + _bmii(Y[2], Y[2]))
+    return _bsign(s)
+
+
+@wp.func
+def _dot_sign_exact(u: wp.vec3d, K: wp.vec3d) -> int:
+    s = _bmii(wp.int64(u[0]), wp.int64(K[0])) + _bmii(wp.int64(u[1]), wp.int64(K[1])) + _bmii(
+        wp.int64(u[2]), wp.int64(K[2]))
+    return _bsign(s)
+
+
+@wp.func
+def _pencil_cmp_exact(u: wp.vec3d, m2: wp.vec3d, P: wp.vec3d, x: wp.vec3d, y: wp.vec3d) -> int:
+    """sign(s_x - s_y) with s_k = (|K|^2 - |P|^2) / (u.K), K = 2k - m2 (both u.K > 0)."""
+    im = _iv(m2)
+    iP = _iv(P)
+    KX = wp.vec3l(wp.int64(2) * wp.int64(x[0]), wp.int64(2) * wp.int64(x[1]), wp.int64(2) * wp.int64(x[2])) - im
+    KY = wp.vec3l(wp.int64(2) * wp.int64(y[0]), wp.int64(2) * wp.int64(y[1]), wp.int64(2) * wp.int64(y[2])) - im
+    lP = _bmii(iP[0], iP[0]) + _bmii(iP[1], iP[1]) + _bmii(iP[2], iP[2])
+    nx = _bmii(KX[0], KX[0]) + _bmii(KX[1], KX[1]) + _bmii(KX[2], KX[2]) - lP
+    ny = _bmii(KY[0], KY[0]) + _bmii(KY[1], KY[1]) + _bmii(KY[2], KY[2]) - lP
+    iu = _iv(u)
+    dx = _bmii(iu[0], KX[0]) + _bmii(iu[1], KX[1]) + _bmii(iu[2], KX[2])
+    dy = _bmii(iu[0], KY[0]) + _bmii(iu[1], KY[1]) + _bmii(iu[2], KY[2])
+    return _bsign(_bmul(nx, dy) - _bmul(ny, dx))
+
+
+# ------------------------------------------------------------------------------------------------
+# spatial grid and searches
+
+
+@wp.struct
+class _Grid:
+    gx: int
+    gy: int
+    gz: int
+    hc: wp.float64
+    bx: int
+    by: int
+    bz: int
+    bs: int
+    hb: wp.float64
+
+
+@wp.struct
+class _Srch:
+    mode: int  # 0 apex of face (ia, ib, ic), 1 nearest neighbour of ia, 2 pencil through ia, ib
+    ia: int
+    ib: int
+    ic: int
+    a: wp.vec3d
+    b: wp.vec3d
+    c: wp.vec3d
+    g: wp.vec3d  # search centre
+    n: wp.vec3d  # half-space normal: candidates have dot(n, x) > hoff
+    hoff: wp.float64
+    hmarg: wp.float64
+    use_half: int
+    best: int
+    cen: wp.vec3d  # sphere that contains every better candidate (when use_sph)
+    rad: wp.float64
+    use_sph: int
+    pref_r2: wp.float64  # apex: squared radius beyond which a point is certainly outside (when pref)
+    pref: int
+    rho: wp.float64  # stop once the covered cube contains the ball (g, rho)
+    bd2: wp.float64  # nn: best squared distance
+    u: wp.vec3d  # pencil direction (integer valued)
+    m2: wp.vec3d  # pencil: p + q
+    P2: wp.float64  # pencil: |p - q|^2
+    bs: wp.float64  # pencil: best s
+    tie: int
+
+
+@wp.func
+def _apex_sphere(st: _Srch, Q: wp.array(dtype=wp.vec3d)) -> _Srch:
+    """Circumsphere of (a, b, c, best) with a rigorous error bound on its centre."""
+    r = st
+    x = Q[r.best]
+    u = r.b - r.a
+    v = r.c - r.a
+    w = x - r.a
+    cvw = wp.cross(v, w)
+    det = wp.dot(u, cvw)
+    l2 = wp.max(wp.max(wp.dot(u, u), wp.dot(v, v)), wp.dot(w, w))
+    l2 = wp.max(l2, wp.max(wp.max(wp.length_sq(v - u), wp.length_sq(w - u)), wp.length_sq(w - v)))
+    lmax = wp.sqrt(l2)
+    ok = int(0)
+    if det > wp.float64(0.0):
+        num = wp.dot(u, u) * cvw + wp.dot(v, v) * wp.cross(w, u) + wp.dot(w, w) * wp.cross(u, v)
+        cen = r.a + num / (wp.float64(2.0) * det)
+        R = wp.max(wp.max(wp.length(r.a - cen), wp.length(r.b - cen)), wp.max(wp.length(r.c - cen), wp.length(x - cen)))
+        kappa = l2 * lmax / det
+        amax = wp.max(wp.max(wp.abs(cen[0]), wp.abs(cen[1])), wp.abs(cen[2]))
+        e = wp.float64(4.0e-15) * kappa * (lmax + R) + wp.float64(1.0e-14) * (amax + R) + wp.float64(1.0e-6)
+        if e < wp.float64(1.0e-4) * (lmax + R):
+            ok = 1
+            r.cen = cen
+            r.rad = R + wp.float64(2.0) * e
+            r.pref_r2 = r.rad * r.rad
+            r.pref = 1
+            r.use_sph = 1
+            rho = wp.length(cen - r.g) + r.rad
+            nl = wp.length(r.n)
+            nh = r.n / nl
+            t = wp.dot(nh, cen - r.a)
+            if t < -wp.float64(2.0) * e:  # centre on the negative side: only a cap is on the positive side
+                c0 = cen - t * nh
+                r0 = wp.max(wp.max(wp.length(r.a - c0), wp.length(r.b - c0)), wp.length(r.c - c0))
+                rho = wp.min(rho, wp.length(c0 - r.g) + r0 + wp.float64(4.0) * e)
+            r.rho = rho * wp.float64(1.000001) + wp.float64(1.0)
+    if ok == 0:  # ill-conditioned: no pruning, search the whole positive side
+        r.pref = 0
+        r.use_sph = 0
+        r.rho = wp.float64(_HUGE)
+    return r
+
+
+@wp.func
+def _visit_apex(st: _Srch, j: int, Q: wp.array(dtype=wp.vec3d)) -> _Srch:
+    if j == st.ia or j == st.ib or j == st.ic or j == st.best:
+        return st
+    x = Q[j]
+    if st.pref == 1:
+        dd = x - st.cen
+        if wp.dot(dd, dd) > st.pref_r2:
+            return st
+    if _orient(st.a, st.b, st.c, x) <= 0:
+        return st
+    r = st
+    if r.best < 0:
+        r.best = j
+        return _apex_sphere(r, Q)
+    if _insphere(r.ia, r.ib, r.ic, r.best, j, Q) > 0:
+        r.best = j
+        return _apex_sphere(r, Q)
+    return r
+
+
+@wp.func
+def _nn_set(st: _Srch, j: int, d2: wp.float64) -> _Srch:
+    r = st
+    r.best = j
+    r.bd2 = d2
+    r.cen = r.a
+    r.rad = wp.sqrt(d2) * wp.float64(1.000001) + wp.float64(1.0)
+    r.use_sph = 1
+    r.rho = r.rad
+    return r
+
+
+@wp.func
+def _visit_nn(st: _Srch, j: int, Q: wp.array(dtype=wp.vec3d)) -> _Srch:
+    if j == st.ia or j == st.best:
+        return st
+    x = Q[j]
+    d = x - st.a
+    d2 = wp.dot(d, d)
+    if st.best < 0:
+        return _nn_set(st, j, d2)
+    if d2 < st.bd2 * wp.float64(1.0 - 1.0e-12):
+        return _nn_set(st, j, d2)
+    if d2 <= st.bd2 * wp.float64(1.0 + 1.0e-12):
+        c = _dist_cmp_exact(st.a, x, Q[st.best])
+        if c < 0 or (c == 0 and j < st.best):
+            return _nn_set(st, j, wp.min(d2, st.bd2))
+    return st
+
+
+@wp.func
+def _pencil_set(st: _Srch, j: int, s: wp.float64) -> _Srch:
+    r = st
+    r.best = j
+    r.bs = s
+    r.tie = 0
+    # centre m + s' u with s' = s / 4, radius^2 = |P|^2 / 4 + s'^2 |u|^2
+    sp = s * wp.float64(0.25)
+    cen = r.m2 * wp.float64(0.5) + sp * r.u
+    R = wp.sqrt(r.P2 * wp.float64(0.25) + sp * sp * wp.dot(r.u, r.u))
+    r.cen = cen
+    r.rad = R * wp.float64(1.000001) + wp.float64(1.0)
+    r.use_sph = 1
+    r.rho = (wp.length(cen - r.g) + r.rad) * wp.float64(1.000001) + wp.float64(1.0)
+    return r
+
+
+@wp.func
+def _visit_pencil(st: _Srch, j: int, Q: wp.array(dtype=wp.vec3d)) -> _Srch:
+    if j == st.ia or j == st.ib or j == st.best:
+        return st
+    x = Q[j]
+    K = wp.float64(2.0) * x - st.m2
+    den = wp.dot(st.u, K)
+    dperm = wp.abs(st.u[0] * K[0]) + wp.abs(st.u[1] * K[1]) + wp.abs(st.u[2] * K[2])
+    if den <= dperm * wp.float64(1.0e-14):
+        if den < -dperm * wp.float64(1.0e-14):
+            return st
+        if _dot_sign_exact(st.u, K) <= 0:
+            return st
+        den = wp.max(den, dperm * wp.float64(1.0e-14))
+    s = (wp.dot(K, K) - st.P2) / den
+    if st.best < 0:
+        return _pencil_set(st, j, s)
+    if s < st.bs * wp.float64(1.0 - 1.0e-9):
+        return _pencil_set(st, j, s)
+    if s <= st.bs * wp.float64(1.0 + 1.0e-9) or den <= dperm * wp.float64(1.0e-9):
+        c = _pencil_cmp_exact(st.u, st.m2, st.a - st.b, x, Q[st.best])
+        if c < 0:
+            return _pencil_set(st, j, s)
+        if c == 0:
+            r = st
+            r.tie = 1
+            return r
+    return st
+
+
+@wp.func
+def _visit(st: _Srch, j: int, Q: wp.array(dtype=wp.vec3d)) -> _Srch:
+    if st.mode == 0:
+        return _visit_apex(st, j, Q)
+    if st.mode == 1:
+        return _visit_nn(st, j, Q)
+    return _visit_pencil(st, j, Q)
+
+
+@wp.func
+def _box_ok(st: _Srch, lo: wp.vec3d, hi: wp.vec3d) -> int:
+    if st.use_half == 1:
+        m = wp.float64(0.0)
+        for k in range(3):
+            m = m + wp.max(st.n[k] * lo[k], st.n[k] * hi[k])
+        if m <= st.hoff - st.hmarg:
+            return 0
+    if st.use_sph == 1:
+        d2 = wp.float64(0.0)
+        for k in range(3):
+            t = wp.max(wp.max(lo[k] - st.cen[k], st.cen[k] - hi[k]), wp.float64(0.0))
+            d2 = d2 + t * t
+        if d2 > st.rad * st.rad:
+            return 0
+    return 1
+
+
+@wp.func
+def _cover(g: wp.vec3d, cx: int, cy: int, cz: int, k: int, h: wp.float64, nx: int, ny: int, nz: int) -> wp.float64:
+    """Radius of the ball around g inside the cube of cells [c-k, c+k] (sides at the grid edge are open)."""
+    cov = wp.float64(_HUGE)
+    if cx - k > 0:
+        cov = wp.min(cov, g[0] - wp.float64(cx - k) * h)
+    if cx + k < nx - 1:
+        cov = wp.min(cov, wp.float64(cx + k + 1) * h - g[0])
+    if cy - k > 0:
+        cov = wp.min(cov, g[1] - wp.float64(cy - k) * h)
+    if cy + k < ny - 1:
+        cov = wp.min(cov, wp.float64(cy + k + 1) * h - g[1])
+    if cz - k > 0:
+        cov = wp.min(cov, g[2] - wp.float64(cz - k) * h)
+    if cz + k < nz - 1:
+        cov = wp.min(cov, wp.float64(cz + k + 1) * h - g[2])
+    return cov
+
+
+@wp.func
+def _scan_cell(st: _Srch, x: int, y: int, z: int, grid: _Grid, Q: wp.array(dtype=wp.vec3d),
+               cstart: wp.array(dtype=wp.int32), cpts: wp.array(dtype=wp.int32)) -> _Srch:
+    r = st
+    h = grid.hc
+    lo = wp.vec3d(wp.float64(x) * h, wp.float64(y) * h, wp.float64(z) * h)
+    hi = lo + wp.vec3d(h, h, h)
+    if _box_ok(r, lo, hi) == 1:
+        cid = (z * grid.gy + y) * grid.gx + x
+        for t in range(cstart[cid], cstart[cid + 1]):
+            r = _visit(r, cpts[t], Q)
+    return r
+
+
+@wp.func
+def _search(st: _Srch, grid: _Grid, Q: wp.array(dtype=wp.vec3d), cstart: wp.array(dtype=wp.int32),
+            cpts: wp.array(dtype=wp.int32), blo: wp.array(dtype=wp.vec3d), bhi: wp.array(dtype=wp.vec3d),
+            bcnt: wp.array(dtype=wp.int32)) -> _Srch:
+    r = st
+    g = r.g
+    h = grid.hc
+    cx = wp.clamp(int(wp.floor(g[0] / h)), 0, grid.gx - 1)
+    cy = wp.clamp(int(wp.floor(g[1] / h)), 0, grid.gy - 1)
+    cz = wp.clamp(int(wp.floor(g[2] / h)), 0, grid.gz - 1)
+    done = int(0)
+    k = int(0)
+    while k <= KF and done == 0:
+        if k > 0:
+            if _cover(g, cx, cy, cz, k - 1, h, grid.gx, grid.gy, grid.gz) >= r.rho:
+                done = 1
+        if done == 0:
+            for dz in range(-k, k + 1):
+                z = cz + dz
+                if z >= 0 and z < grid.gz:
+                    for dy in range(-k, k + 1):
+                        y = cy + dy
+                        if y >= 0 and y < grid.gy:
+                            step = int(1)
+                            if k > 0 and wp.abs(dz) != k and wp.abs(dy) != k:
+                                step = 2 * k
+                            dx = -k
+                            while dx <= k:
+                                x = cx + dx
+                                if x >= 0 and x < grid.gx:
+                                    r = _scan_cell(r, x, y, z, grid, Q, cstart, cpts)
+                                dx = dx + step
+        k = k + 1
+    if done == 0:
+        if _cover(g, cx, cy, cz, KF, h, grid.gx, grid.gy, grid.gz) >= r.rho:
+            done = 1
+    if done == 1:
+        return r
+    # block rings
+    bs = grid.bs
+    hb = grid.hb
+    bxi = cx / bs
+    byi = cy / bs
+    bzi = cz / bs
+    kmax = wp.max(wp.max(wp.max(bxi, grid.bx - 1 - bxi), wp.max(byi, grid.by - 1 - byi)),
+                  wp.max(bzi, grid.bz - 1 - bzi))
+    kk = int(0)
+    while kk <= kmax and done == 0:
+        if kk > 0:
+            if _cover(g, bxi, byi, bzi, kk - 1, hb, grid.bx, grid.by, grid.bz) >= r.rho:
+                done = 1
+        if done == 0:
+            for dz in range(-kk, kk + 1):
+                bz = bzi + dz
+                if bz >= 0 and bz < grid.bz:
+                    for dy in range(-kk, kk + 1):
+                        by = byi + dy
+                        if by >= 0 and by < grid.by:
+                            step = int(1)
+                            if kk > 0 and wp.abs(dz) != kk and wp.abs(dy) != kk:
+                                step = 2 * kk
+                            dx = -kk
+                            while dx <= kk:
+                                bx = bxi + dx
+                                if bx >= 0 and bx < grid.bx:
+                                    bid = (bz * grid.by + by) * grid.bx + bx
+                                    if bcnt[bid] > 0:
+                                        if _box_ok(r, blo[bid], bhi[bid]) == 1:
+                                            for z in range(bz * bs, wp.min(bz * bs + bs, grid.gz)):
+                                                for y in range(by * bs, wp.min(by * bs + bs, grid.gy)):
+                                                    for x in range(bx * bs, wp.min(bx * bs + bs, grid.gx)):
+                                                        inner = (wp.abs(x - cx) <= KF and wp.abs(y - cy) <= KF
+                                                                 and wp.abs(z - cz) <= KF)
+                                                        if not inner:
+                                                            r = _scan_cell(r, x, y, z, grid, Q, cstart, cpts)
+                                dx = dx + step
+        kk = kk + 1
+    return r
+
+
+@wp.func
+def _apex_init(ia: int, ib: int, ic: int, Q: wp.array(dtype=wp.vec3d)) -> _Srch:
+    s = _Srch()
+    s.mode = 0
+    s.ia = ia
+    s.ib = ib
+    s.ic = ic
+    s.a = Q[ia]
+    s.b = Q[ib]
+    s.c = Q[ic]
+    v = s.b - s.a
+    w = s.c - s.a
+    s.n = wp.cross(v, w)
+    s.hoff = wp.dot(s.n, s.a)
+    s.hmarg = wp.float64(3.0e-4) * (wp.length(v) * wp.length(w) + wp.length(s.n))
+    s.use_half = 1
+    s.g = (s.a + s.b + s.c) / wp.float64(3.0)
+    s.best = -1
+    s.rho = wp.float64(_HUGE)
+    return s
+
+
+@wp.func
+def _find_apex(ia: int, ib: int, ic: int, grid: _Grid, Q: wp.array(dtype=wp.vec3d), cstart: wp.array(dtype=wp.int32),
+               cpts: wp.array(dtype=wp.int32), blo: wp.array(dtype=wp.vec3d), bhi: wp.array(dtype=wp.vec3d),
+               bcnt: wp.array(dtype=wp.int32)) -> int:
+    """Point on the positive side of face (ia, ib, ic) whose circumsphere with the face is empty, or -1."""
+    s = _search(_apex_init(ia, ib, ic, Q), grid, Q, cstart, cpts, blo, bhi, bcnt)
+    return s.best
+
+
+@wp.func
+def _hash32(x: wp.uint32) -> wp.uint32:
+    h = x
+    h = h ^ (h >> wp.uint32(16))
+    h = h * wp.uint32(0x7FEB352D)
+    h = h ^ (h >> wp.uint32(15))
+    h = h * wp.uint32(0x846CA68B)
+    h = h ^ (h >> wp.uint32(16))
+    return h
+
+
+@wp.func
+def _sort4(t: wp.vec4i) -> wp.vec4i:
+    a = wp.min(t[0], t[1])
+    b = wp.max(t[0], t[1])
+    c = wp.min(t[2], t[3])
+    d = wp.max(t[2], t[3])
+    a2 = wp.min(a, c)
+    c2 = wp.max(a, c)
+    b2 = wp.min(b, d)
+    d2 = wp.max(b, d)
+    return wp.vec4i(a2, wp.min(b2, c2), wp.max(b2, c2), d2)
+
+
+@wp.func
+def _owner(t: wp.vec4i) -> int:
+    s = _sort4(t)
+    h = _hash32(wp.uint32(s[0]) * wp.uint32(0x9E3779B1) ^ wp.uint32(s[1]) * wp.uint32(0x85EBCA77)
+                ^ wp.uint32(s[2]) * wp.uint32(0xC2B2AE3D) ^ wp.uint32(s[3]) * wp.uint32(0x27D4EB2F))
+    return s[int(h >> wp.uint32(30))]
+
+
+@wp.func
+def _emit(t: wp.vec4i, p: int, i: int, cnt: int, emit_all: int, cap: int, slots: wp.array(dtype=wp.vec4i),
+          direct: int, off: int, out: wp.array(dtype=wp.vec4i)) -> int:
+    if emit_all == 1 or _owner(t) == p:
+        if direct == 1:
+            out[off + cnt] = t
+        elif cnt < cap:
+            slots[i * cap + cnt] = t
+        return cnt + 1
+    return cnt
+
+
+@wp.kernel
+def _k_star(Q: wp.array(dtype=wp.vec3d), cstart: wp.array(dtype=wp.int32), cpts: wp.array(dtype=wp.int32),
+            blo: wp.array(dtype=wp.vec3d), bhi: wp.array(dtype=wp.vec3d), bcnt: wp.array(dtype=wp.int32),
+            grid: _Grid, targets: wp.array(dtype=wp.int32), emit_all: int, cap: int,
+            slots: wp.array(dtype=wp.vec4i), counts: wp.array(dtype=wp.int32), status: wp.array(dtype=wp.int32),
+            direct: int, offs: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.vec4i)):
+    i = wp.tid()
+    p = targets[i]
+    P = Q[p]
+    code = int(0)
+    cnt = int(0)
+    off = int(0)
+    if direct == 1:
+        off = offs[i]
+    # 1. nearest neighbour: a Delaunay edge
+    s = _Srch()
+    s.mode = 1
+    s.ia = p
+    s.a = P
+    s.g = P
+    s.best = -1
+    s.rho = wp.float64(_HUGE)
+    s = _search(s, grid, Q, cstart, cpts, blo, bhi, bcnt)
+    q = s.best
+    if q < 0:
+        code = code | ST_NN
+    # 2. pencil of spheres through p, q: a Delaunay triangle (p, q, r)
+    r = int(-1)
+    if code == 0:
+        attempt = int(0)
+        while r < 0 and attempt < 8:
+            hh = _hash32(wp.uint32(p) * wp.uint32(8) + wp.uint32(attempt) + wp.uint32(0x5bd1e995))
+            wv = wp.vec3d(wp.float64(int(hh & wp.uint32(63)) - 32), wp.float64(int((hh >> wp.uint32(6)) & wp.uint32(63)) - 32),
+                          wp.float64(int((hh >> wp.uint32(12)) & wp.uint32(63)) - 32))
+            Pv = P - Q[q]
+            u0 = wp.cross(Pv, wv)
+            if wp.dot(u0, u0) > wp.float64(0.0):
+                for side in range(2):
+                    if r < 0:
+                        ps = _Srch()
+                        ps.mode = 2
+                        ps.ia = p
+                        ps.ib = q
+                        ps.a = P
+                        ps.b = Q[q]
+                        ps.u = u0 * wp.float64(1 - 2 * side)
+                        ps.m2 = P + Q[q]
+                        ps.P2 = wp.dot(Pv, Pv)
+                        ps.n = ps.u
+                        ps.hoff = wp.dot(ps.u, ps.m2) * wp.float64(0.5)
+                        ps.hmarg = wp.float64(1.0e-4) * wp.length(ps.u) * wp.float64(4.0)
+                        ps.use_half = 1
+                        ps.g = ps.m2 * wp.float64(0.5)
+                        ps.best = -1
+                        ps.rho = wp.float64(_HUGE)
+                        ps = _search(ps, grid, Q, cstart, cpts, blo, bhi, bcnt)
+                        if ps.best >= 0:
+                            if ps.tie == 0:
+                                r = ps.best
+                            else:
+                                break
+            attempt = attempt + 1
+        if r < 0:
+            code = code | ST_PENCIL
+    # 3. first tet of the star
+    la = int(-1)
+    lb = int(-1)
+    lc = int(-1)
+    if code == 0:
+        x = _find_apex(p, q, r, grid, Q, cstart, cpts, blo, bhi, bcnt)
+        if x >= 0:
+            la = q
+            lb = r
+            lc = x
+        else:
+            x = _find_apex(p, r, q, grid, Q, cstart, cpts, blo, bhi, bcnt)
+            if x >= 0:
+                la = r
+                lb = q
+                lc = x
+            else:
+                code = code | ST_FIRST
+    # 4. gift-wrap the link of p (triangles (a, b, c) <-> tets (p, a, b, c))
+    if code == 0:
+        eu = _vecE()
+        ev = _vecE()
+        cnt = _emit(wp.vec4i(p, la, lb, lc), p, i, cnt, emit_all, cap, slots, direct, off, out)
+        eu[0] = la
+        ev[0] = lb
+        eu[1] = lb
+        ev[1] = lc
+        eu[2] = lc
+        ev[2] = la
+        ne = int(3)
+        it = int(0)
+        while ne > 0 and code == 0:
+            ne = ne - 1
+            eu_ = eu[ne]
+            ev_ = ev[ne]
+            x = _find_apex(p, ev_, eu_, grid, Q, cstart, cpts, blo, bhi, bcnt)
+            if x >= 0:
+                cnt = _emit(wp.vec4i(p, ev_, eu_, x), p, i, cnt, emit_all, cap, slots, direct, off, out)
+                # new link triangle (v, u, x): edges (u, x) and (x, v)
+                for e in range(2):
+                    a0 = eu_
+                    a1 = x
+                    if e == 1:
+                        a0 = x
+                        a1 = ev_
+                    found = int(-1)
+                    for m in range(ne):
+                        if eu[m] == a1 and ev[m] == a0:
+                            found = m
+                    if found >= 0:
+                        ne = ne - 1
+                        eu[found] = eu[ne]
+                        ev[found] = ev[ne]
+                    elif ne >= LINK_CAP:
+                        code = code | ST_OVERFLOW
+                    else:
+                        eu[ne] = a0
+                        ev[ne] = a1
+                        ne = ne + 1
+            it = it + 1
+            if it > 4 * LINK_CAP:
+                code = code | ST_ITER
+    counts[i] = cnt
+    status[i] = code
+
+
+# ------------------------------------------------------------------------------------------------
+# grid construction kernels
+
+
+@wp.kernel
+def _k_quantize(p: wp.array(dtype=wp.vec3d), lo: wp.vec3d, scale: wp.float64, qmax: wp.float64,
+                Q: wp.array(dtype=wp.vec3d)):
+    i = wp.tid()
+    d = p[i] - lo
+    x = wp.vec3d(d[0] * scale, d[1] * scale, d[2] * scale)
+    Q[i] = wp.vec3d(wp.clamp(wp.rint(x[0]), wp.float64(0.0), qmax), wp.clamp(wp.rint(x[1]), wp.float64(0.0), qmax),
+                    wp.clamp(wp.rint(x[2]), wp.float64(0.0), qmax))
+
+
+@wp.kernel
+def _k_cell_keys(Q: wp.array(dtype=wp.vec3d), grid: _Grid, keys: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    x = Q[i]
+    h = grid.hc
+    cx = wp.clamp(int(wp.floor(x[0] / h)), 0, grid.gx - 1)
+    cy = wp.clamp(int(wp.floor(x[1] / h)), 0, grid.gy - 1)
+    cz = wp.clamp(int(wp.floor(x[2] / h)), 0, grid.gz - 1)
+    keys[i] = (cz * grid.gy + cy) * grid.gx + cx
+    vals[i] = i
+
+
+@wp.kernel
+def _k_cell_start(keys: wp.array(dtype=wp.int32), n: int, cstart: wp.array(dtype=wp.int32)):
+    c = wp.tid()
+    lo = int(0)
+    hi = n
+    while lo < hi:
+        mid = (lo + hi) / 2
+        if keys[mid] < c:
+            lo = mid + 1
+        else:
+            hi = mid
+    cstart[c] = lo
+
+
+@wp.kernel
+def _k_dups(Q: wp.array(dtype=wp.vec3d), keys: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.int32),
+            cstart: wp.array(dtype=wp.int32), dup: wp.array(dtype=wp.int32), ndup: wp.array(dtype=wp.int32)):
+    t = wp.tid()
+    j = vals[t]
+    c = keys[t]
+    x = Q[j]
+    d = int(0)
+    for s in range(cstart[c], cstart[c + 1]):
+        k = vals[s]
+        if k < j:
+            y = Q[k]
+            if y[0] == x[0] and y[1] == x[1] and y[2] == x[2]:
+                d = 1
+    dup[j] = d
+    if d == 1:
+        wp.atomic_add(ndup, 0, 1)
+
+
+@wp.kernel
+def _k_dup_keys(dup: wp.array(dtype=wp.int32), sentinel: int, keys: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.int32)):
+    t = wp.tid()
+    if dup[vals[t]] == 1:
+        keys[t] = sentinel
+
+
+@wp.kernel
+def _k_blocks(Q: wp.array(dtype=wp.vec3d), cstart: wp.array(dtype=wp.int32), cpts: wp.array(dtype=wp.int32), grid: _Grid,
+              blo: wp.array(dtype=wp.vec3d), bhi: wp.array(dtype=wp.vec3d), bcnt: wp.array(dtype=wp.int32)):
+    b = wp.tid()
+    bx = b % grid.bx
+    by = (b / grid.bx) % grid.by
+    bz = b / (grid.bx * grid.by)
+    bs = grid.bs
+    lo = wp.vec3d(wp.float64(_HUGE), wp.float64(_HUGE), wp.float64(_HUGE))
+    hi = -lo
+    n = int(0)
+    for z in range(bz * bs, wp.min(bz * bs + bs, grid.gz)):
+        for y in range(by * bs, wp.min(by * bs + bs, grid.gy)):
+            for x in range(bx * bs, wp.min(bx * bs + bs, grid.gx)):
+                cid = (z * grid.gy + y) * grid.gx + x
+                for t in range(cstart[cid], cstart[cid + 1]):
+                    q = Q[cpts[t]]
+                    lo = wp.min(lo, q)
+                    hi = wp.max(hi, q)
+                    n = n + 1
+    blo[b] = lo
+    bhi[b] = hi
+    bcnt[b] = n
+
+
+@wp.kernel
+def _k_compact(counts: wp.array(dtype=wp.int32), offs: wp.array(dtype=wp.int32), cap: int,
+               slots: wp.array(dtype=wp.vec4i), out: wp.array(dtype=wp.vec4i)):
+    i = wp.tid()
+    c = counts[i]
+    if c <= cap:
+        o = offs[i]
+        for k in range(c):
+            out[o + k] = slots[i * cap + k]
+
+
+@wp.kernel
+def _k_count_bad(status: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32), cap: int,
+                 nbad: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    if status[i] != 0:
+        wp.atomic_add(nbad, 0, 1)
+    if counts[i] > cap:
+        wp.atomic_add(nbad, 1, 1)
+
+
+# ------------------------------------------------------------------------------------------------
+# face adjacency, certification checks (used by repair and verify)
+
+
+@wp.func
+def _face_of(t: wp.vec4i, f: int) -> wp.vec3i:
+    """Outward-oriented face opposite corner f of a positive tet (a, b, c, d)."""
+    if f == 0:
+        return wp.vec3i(t[1], t[2], t[3])
+    if f == 1:
+        return wp.vec3i(t[0], t[3], t[2])
+    if f == 2:
+        return wp.vec3i(t[0], t[1], t[3])
+    return wp.vec3i(t[0], t[2], t[1])
+
+
+@wp.func
+def _face_key(f: wp.vec3i) -> wp.uint64:
+    a = wp.min(wp.min(f[0], f[1]), f[2])
+    c = wp.max(wp.max(f[0], f[1]), f[2])
+    b = f[0] + f[1] + f[2] - a - c
+    return (wp.uint64(a) << wp.uint64(42)) | (wp.uint64(b) << wp.uint64(21)) | wp.uint64(c)
+
+
+@wp.func
+def _face_parity(f: wp.vec3i) -> int:
+    """0 if (f0, f1, f2) is an even permutation of its sorted order, 1 if odd."""
+    p = int(0)
+    if f[0] > f[1]:
+        p = 1 - p
+    if f[0] > f[2]:
+        p = 1 - p
+    if f[1] > f[2]:
+        p = 1 - p
+    return p
+
+
+@wp.kernel
+def _k_face_keys(tets: wp.array(dtype=wp.vec4i), keys: wp.array(dtype=wp.uint64), vals: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    t = tets[i / 4]
+    keys[i] = _face_key(_face_of(t, i % 4))
+    vals[i] = i
+
+
+@wp.kernel
+def _k_face_match(keys: wp.array(dtype=wp.uint64), vals: wp.array(dtype=wp.int32), n: int,
+                  tets: wp.array(dtype=wp.vec4i), nb: wp.array(dtype=wp.int32), err: wp.array(dtype=wp.int32)):
+    """nb[tet*4 + f] = the other (tet*4 + f') sharing the face, or -1 on the hull; err[0] counts bad faces."""
+    i = wp.tid()
+    k = keys[i]
+    prev_same = int(0)
+    if i > 0:
+        if keys[i - 1] == k:
+            prev_same = 1
+    next_same = int(0)
+    if i + 1 < n:
+        if keys[i + 1] == k:
+            next_same = 1
+    me = vals[i]
+    if prev_same == 0 and next_same == 0:
+        nb[me] = -1
+    elif next_same == 1 and prev_same == 0:
+        other = vals[i + 1]
+        third = int(0)
+        if i + 2 < n:
+            if keys[i + 2] == k:
+                third = 1
+        pa = _face_parity(_face_of(tets[me / 4], me % 4))
+        pb = _face_parity(_face_of(tets[other / 4], other % 4))
+        if third == 1 or pa == pb or me / 4 == other / 4:
+            wp.atomic_add(err, 0, 1)
+        nb[me] = other
+        nb[other] = me
+
+
+@wp.kernel
+def _k_check(tets: wp.array(dtype=wp.vec4i), nb: wp.array(dtype=wp.int32), Q: wp.array(dtype=wp.vec3d),
+             mark: wp.array(dtype=wp.int32), nviol: wp.array(dtype=wp.int32)):
+    """Per tet: exact orientation; per face shared with a higher slot: insphere of the opposite apex;
+    per hull face edge: convexity with the adjacent hull face (walked around the edge). Vertices of
+    failing elements get mark = 1; nviol[0] counts the failures."""
+    ti = wp.tid()
+    t = tets[ti]
+    a = Q[t[0]]
+    b = Q[t[1]]
+    c = Q[t[2]]
+    d = Q[t[3]]
+    bad = int(0)
+    if _orient(a, b, c, d) <= 0:
+        bad = 1
+        for k in range(4):
+            mark[t[k]] = 1
+    for f in range(4):
+        me = ti * 4 + f
+        o = nb[me]
+        if o > me and bad == 0:
+            apex = tets[o / 4][o % 4]
+            if _insphere(t[0], t[1], t[2], t[3], apex, Q) > 0:
+                bad = 1
+                for k in range(4):
+                    mark[t[k]] = 1
+                mark[apex] = 1
+        if o < 0:
+            # hull face (outward) h = face opposite corner f; its 3 edges
+            h = _face_of(t, f)
+            for e in range(3):
+                u = h[e]
+                v = h[(e + 1) % 3]
+                # walk around edge (u, v) from this tet until the other hull face
+                ct = ti
+                cf = f  # face of ct we came from (hull at the start)
+                steps = int(0)
+                found = int(-1)
+                while found < 0 and steps < 64:
+                    tt = tets[ct]
+                    # the other face of ct containing u and v: opposite the corner that is neither u, v,
+                    # nor the corner opposite cf
+                    nf = int(-1)
+                    for k in range(4):
+                        if k != cf and tt[k] != u and tt[k] != v:
+                            nf = k
+                    if nf < 0:
+                        steps = 64
+                    else:
+                        o2 = nb[ct * 4 + nf]
+                        if o2 < 0:
+                            found = ct * 4 + nf
+                        else:
+                            ct = o2 / 4
+                            cf = o2 % 4
+                    steps = steps + 1
+                if found < 0:
+                    bad = 1
+                    for k in range(4):
+                        mark[t[k]] = 1
+                else:
+                    h2 = _face_of(tets[found / 4], found % 4)
+                    w = int(0)
+                    for k in range(3):
+                        if h2[k] != u and h2[k] != v:
+                            w = h2[k]
+                    if _orient(Q[h[0]], Q[h[1]], Q[h[2]], Q[w]) > 0:
+                        bad = 1
+                        mark[h[0]] = 1
+                        mark[h[1]] = 1
+                        mark[h[2]] = 1
+                        mark[w] = 1
+    if bad == 1:
+        wp.atomic_add(nviol, 0, 1)
+
+
+@wp.kernel
+def _k_used(tets: wp.array(dtype=wp.vec4i), used: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    t = tets[i]
+    for k in range(4):
+        used[t[k]] = 1
+
+
+@wp.kernel
+def _k_unused_mark(used: wp.array(dtype=wp.int32), dup: wp.array(dtype=wp.int32), mark: wp.array(dtype=wp.int32),
+                   nun: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    if used[i] == 0 and dup[i] == 0:
+        mark[i] = 1
+        wp.atomic_add(nun, 0, 1)
+
+
+# ------------------------------------------------------------------------------------------------
+# repair: closure between recomputed stars and the kept tets
+
+
+@wp.func
+def _tet_hash(t: wp.vec4i) -> wp.uint64:
+    s = _sort4(t)
+    h = wp.uint64(1469598103934665603)
+    for k in range(4):
+        h = (h ^ wp.uint64(s[k])) * wp.uint64(1099511628211)
+        h = h ^ (h >> wp.uint64(29))
+    return h
+
+
+@wp.kernel
+def _k_old_flags(tets: wp.array(dtype=wp.vec4i), inS: wp.array(dtype=wp.int32), touch: wp.array(dtype=wp.int32),
+                 ext: wp.array(dtype=wp.int32)):
+    """touch = tet has a vertex in S; ext = touch and a vertex outside S."""
+    i = wp.tid()
+    t = tets[i]
+    ns = int(0)
+    for k in range(4):
+        ns = ns + inS[t[k]]
+    tch = int(0)
+    ex = int(0)
+    if ns > 0:
+        tch = 1
+        if ns < 4:
+            ex = 1
+    touch[i] = tch
+    ext[i] = ex
+
+
+@wp.kernel
+def _k_new_flags(tets: wp.array(dtype=wp.vec4i), prod: wp.array(dtype=wp.int32), inS: wp.array(dtype=wp.int32),
+                 canon: wp.array(dtype=wp.int32), ext: wp.array(dtype=wp.int32)):
+    """canon = the producing point is the smallest vertex of the tet in S; ext = canon and a vertex outside S."""
+    i = wp.tid()
+    t = tets[i]
+    ns = int(0)
+    mn = int(2147483647)
+    for k in range(4):
+        if inS[t[k]] == 1:
+            ns = ns + 1
+            mn = wp.min(mn, t[k])
+    c = int(0)
+    if mn == prod[i]:
+        c = 1
+    ex = int(0)
+    if c == 1 and ns < 4:
+        ex = 1
+    canon[i] = c
+    ext[i] = ex
+
+
+@wp.kernel
+def _k_scatter(flags: wp.array(dtype=wp.int32), offs: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    if flags[i] == 1:
+        out[offs[i]] = i
+
+
+@wp.kernel
+def _k_gather_tets(src: wp.array(dtype=wp.vec4i), idx: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.vec4i), start: int):
+    i = wp.tid()
+    out[start + i] = src[idx[i]]
+
+
+@wp.kernel
+def _k_closure_keys(oldt: wp.array(dtype=wp.vec4i), old_idx: wp.array(dtype=wp.int32), nwt: wp.array(dtype=wp.vec4i),
+                    new_idx: wp.array(dtype=wp.int32), n_old: int, keys: wp.array(dtype=wp.uint64),
+                    vals: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    if i < n_old:
+        keys[i] = _tet_hash(oldt[old_idx[i]])
+        vals[i] = i
+    else:
+        keys[i] = _tet_hash(nwt[new_idx[i - n_old]])
+        vals[i] = i
+
+
+@wp.kernel
+def _k_closure_match(keys: wp.array(dtype=wp.uint64), vals: wp.array(dtype=wp.int32), n: int, n_old: int,
+                     oldt: wp.array(dtype=wp.vec4i), old_idx: wp.array(dtype=wp.int32), nwt: wp.array(dtype=wp.vec4i),
+                     new_idx: wp.array(dtype=wp.int32), inS: wp.array(dtype=wp.int32), mark: wp.array(dtype=wp.int32),
+                     nmark: wp.array(dtype=wp.int32)):
+    """Each entry must pair with exactly one entry of the other set holding the same tet; vertices
+    outside S of unpaired entries join S (mark = 1)."""
+    i = wp.tid()
+    k = keys[i]
+    s = i
+    sgo = int(1)
+    while sgo == 1:
+        sgo = 0
+        if s > 0:
+            if keys[s - 1] == k:
+                s = s - 1
+                sgo = 1
+    e = i + 1
+    ego = int(1)
+    while ego == 1:
+        ego = 0
+        if e < n:
+            if keys[e] == k:
+                e = e + 1
+                ego = 1
+    me = vals[i]
+    tm = wp.vec4i()
+    if me < n_old:
+        tm = oldt[old_idx[me]]
+    else:
+        tm = nwt[new_idx[me - n_old]]
+    sm = _sort4(tm)
+    ok = int(0)
+    if e - s == 2:
+        o = vals[s]
+        if o == me:
+            o = vals[s + 1]
+        o_old = int(0)
+        if o < n_old:
+            o_old = 1
+        me_old = int(0)
+        if me < n_old:
+            me_old = 1
+        if o_old != me_old:
+            to = wp.vec4i()
+            if o < n_old:
+                to = oldt[old_idx[o]]
+            else:
+                to = nwt[new_idx[o - n_old]]
+            so = _sort4(to)
+            if so[0] == sm[0] and so[1] == sm[1] and so[2] == sm[2] and so[3] == sm[3]:
+                ok = 1
+    if ok == 0:
+        for m in range(4):
+            if inS[tm[m]] == 0:
+                mark[tm[m]] = 1
+        wp.atomic_add(nmark, 0, 1)
+
+
+@wp.kernel
+def _k_set_prod(targets: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32), offs: wp.array(dtype=wp.int32),
+                prod: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    o = offs[i]
+    p = targets[i]
+    for k in range(counts[i]):
+        prod[o + k] = p
+
+
+@wp.kernel
+def _k_pred(Q: wp.array(dtype=wp.vec3d), idx: wp.array(dtype=wp.int32, ndim=2), mode: int, out: wp.array(dtype=wp.int32)):
+    """Test hook: mode 0 orientation sign of rows idx[i, :4]; 1 symbolic insphere of idx[i, :5];
+    2 unperturbed insphere determinant sign; 3 exact orientation without the float filter."""
+    i = wp.tid()
+    if mode == 0:
+        out[i] = _orient(Q[idx[i, 0]], Q[idx[i, 1]], Q[idx[i, 2]], Q[idx[i, 3]])
+    elif mode == 1:
+        out[i] = _insphere(idx[i, 0], idx[i, 1], idx[i, 2], idx[i, 3], idx[i, 4], Q)
+    elif mode == 2:
+        out[i] = _insph_det(Q[idx[i, 0]], Q[idx[i, 1]], Q[idx[i, 2]], Q[idx[i, 3]], Q[idx[i, 4]])
+    else:
+        out[i] = _orient_exact(Q[idx[i, 0]], Q[idx[i, 1]], Q[idx[i, 2]], Q[idx[i, 3]])
+
+
+# ------------------------------------------------------------------------------------------------
+# host side
+
+
+def warp_device_default() -> str:
+    """"cuda:0" when Warp sees a CUDA device, else "cpu"."""
+    try:
+        return "cuda:0" if wp.is_cuda_available() else "cpu"
+    except Exception:  # pragma: no cover
+        return "cpu"
+
+
+def _sync(device):
+    wp.synchronize_device(device)
+
+
+def _exclusive_scan(counts, device):
+    offs = wp.empty(len(counts), dtype=wp.int32, device=device)
+    wp.utils.array_scan(counts, offs, inclusive=False)
+    return offs
+
+
+def _total(counts, offs) -> int:
+    n = len(counts)
+    if n == 0:
+        return 0
+    return int(offs[n - 1:n].numpy()[0]) + int(counts[n - 1:n].numpy()[0])
+
+
+def _compact_indices(flags, device):
+    """Indices i with flags[i] == 1 (int32, ascending)."""
+    n = len(flags)
+    if n == 0:
+        return wp.empty(0, dtype=wp.int32, device=device)
+    offs = _exclusive_scan(flags, device)
+    m = _total(flags, offs)
+    out = wp.empty(max(m, 1), dtype=wp.int32, device=device)
+    if m:
+        wp.launch(_k_scatter, dim=n, inputs=[flags, offs, out], device=device)
+    return out[:m]
+
+
+@dataclass
+class StarResult:
+    tets: "wp.array"  # vec4i [M]
+    prod: "wp.array | None"  # int32 [M] producing point (emit_all) or None
+    n_bad: int
+    status: np.ndarray | None  # status codes of the failing targets (only when n_bad)
+    failed_points: np.ndarray | None
+
+
+class WarpDelaunay:
+    """Snapped points, their spatial grid and the star / check kernels on one device.
+
+    Args:
+        points: float [N,3] (numpy, or anything ``np.asarray`` accepts), finite, N >= 5, N <= MAX_POINTS.
+        device: Warp device ("cpu", "cuda", "cuda:N"); default :func:`warp_device_default`.
+        occupancy: target mean points per grid cell.
+    """
+
+    def __init__(self, points, device: str | None = None, occupancy: float = 2.0):
+        t0 = time.perf_counter()
+        self.device = device or warp_device_default()
+        p = np.ascontiguousarray(np.asarray(points, dtype=np.float64))
+        if p.ndim != 2 or p.shape[1] != 3:
+            raise ValueError(f"points must have shape [N,3], got {p.shape}")
+        n = len(p)
+        if n > MAX_POINTS:
+            raise ValueError(f"warp Delaunay supports at most {MAX_POINTS} points, got {n}")
+        if n < 5:
+            raise ValueError(f"need at least 5 points, got {n}")
+        self.n = n
+        lo = p.min(0)
+        ext = p.max(0) - lo
+        emax = float(ext.max())
+        if not np.isfinite(emax) or emax <= 0:
+            raise ValueError("points must be finite and not all identical")
+        qmax = float(2**QBITS - 1)
+        self.lo = lo
+        self.scale = qmax / emax
+        dev = self.device
+        self.P = wp.array(p, dtype=wp.vec3d, device=dev)
+        self.Q = wp.empty(n, dtype=wp.vec3d, device=dev)
+        wp.launch(_k_quantize, dim=n, inputs=[self.P, wp.vec3d(*lo), wp.float64(self.scale), wp.float64(qmax), self.Q],
+                  device=dev)
+        # grid: cubic cells of edge hc (snapped units) with ~occupancy points each
+        qext = np.maximum(ext * self.scale, 1.0)
+        vol = float(np.prod(qext))
+        hc = (vol * occupancy / n) ** (1.0 / 3.0)
+        hc = max(hc, float(qext.max()) / 256.0, 1.0)
+        dims = [int(np.floor(e / hc)) + 1 for e in qext]
+        while dims[0] * dims[1] * dims[2] > 8 * n + 64:
+            hc *= 1.25
+            dims = [int(np.floor(e / hc)) + 1 for e in qext]
+        g = _Grid()
+        g.gx, g.gy, g.gz = dims
+        g.hc = hc
+        g.bs = BLOCK
+        g.bx, g.by, g.bz = [(d + BLOCK - 1) // BLOCK for d in dims]
+        g.hb = hc * BLOCK
+        self.grid = g
+        self.dims = tuple(dims)
+        ncell = dims[0] * dims[1] * dims[2]
+        self.ncell = ncell
+        keys = wp.empty(2 * n, dtype=wp.int32, device=dev)
+        vals = wp.empty(2 * n, dtype=wp.int32, device=dev)
+        wp.launch(_k_cell_keys, dim=n, inputs=[self.Q, g, keys, vals], device=dev)
+        wp.utils.radix_sort_pairs(keys, vals, n)
+        cstart = wp.empty(ncell + 2, dtype=wp.int32, device=dev)
+        wp.launch(_k_cell_start, dim=ncell + 2, inputs=[keys, n, cstart], device=dev)
+        self.dup = wp.zeros(n, dtype=wp.int32, device=dev)
+        ndup = wp.zeros(1, dtype=wp.int32, device=dev)
+        wp.launch(_k_dups, dim=n, inputs=[self.Q, keys, vals, cstart, self.dup, ndup], device=dev)
+        self.n_dup = int(ndup.numpy()[0])
+        if self.n_dup:
+            wp.launch(_k_dup_keys, dim=n, inputs=[self.dup, ncell, keys, vals], device=dev)
+            wp.utils.radix_sort_pairs(keys, vals, n)
+            wp.launch(_k_cell_start, dim=ncell + 2, inputs=[keys, n, cstart], device=dev)
+        self.cstart = cstart
+        self.cpts = vals
+        nb = g.bx * g.by * g.bz
+        self.blo = wp.empty(nb, dtype=wp.vec3d, device=dev)
+        self.bhi = wp.empty(nb, dtype=wp.vec3d, device=dev)
+        self.bcnt = wp.empty(nb, dtype=wp.int32, device=dev)
+        wp.launch(_k_blocks, dim=nb, inputs=[self.Q, cstart, vals, g, self.blo, self.bhi, self.bcnt], device=dev)
+        self.duplicates = np.flatnonzero(self.dup.numpy()).astype(np.int64) if self.n_dup else np.zeros(0, np.int64)
+        self.seconds_setup = time.perf_counter() - t0
+
+    # -- stars ---------------------------------------------------------------------------------
+    def active_targets(self):
+        if self.n_dup == 0:
+            return wp.array(np.arange(self.n, dtype=np.int32), device=self.device)
+        keep = np.flatnonzero(self.dup.numpy() == 0).astype(np.int32)
+        return wp.array(keep, device=self.device)
+
+    def stars(self, targets, emit_all: bool, cap: int | None = None) -> StarResult:
+        """Star tets of ``targets`` (int32 point indices): all of them (``emit_all``, with the producing
+        point in ``prod``) or each tet once, from the owner vertex chosen by a hash of the tet."""
+        dev = self.device
+        nt = len(targets)
+        if cap is None:
+            cap = 48 if emit_all else 16
+        empty_i = wp.empty(1, dtype=wp.int32, device=dev)
+        if nt == 0:
+            return StarResult(wp.empty(0, dtype=wp.vec4i, device=dev), wp.empty(0, dtype=wp.int32, device=dev) if emit_all
+                              else None, 0, None, None)
+        slots = wp.empty(nt * cap, dtype=wp.vec4i, device=dev)
+        counts = wp.empty(nt, dtype=wp.int32, device=dev)
+        status = wp.empty(nt, dtype=wp.int32, device=dev)
+        dummy_out = wp.empty(1, dtype=wp.vec4i, device=dev)
+        args = [self.Q, self.cstart, self.cpts, self.blo, self.bhi, self.bcnt, self.grid, targets, int(emit_all), cap,
+                slots, counts, status, 0, empty_i, dummy_out]
+        wp.launch(_k_star, dim=nt, inputs=args, device=dev)
+        nbad = wp.zeros(2, dtype=wp.int32, device=dev)
+        wp.launch(_k_count_bad, dim=nt, inputs=[status, counts, cap, nbad], device=dev)
+        n_bad, n_over = (int(x) for x in nbad.numpy())
+        if n_bad:
+            st = status.numpy()
+            bad = np.flatnonzero(st)
+            tnp = targets.numpy()
+            return StarResult(wp.empty(0, dtype=wp.vec4i, device=dev), None, n_bad, st[bad], tnp[bad])
+        offs = _exclusive_scan(counts, dev)
+        m = _total(counts, offs)
+        out = wp.empty(max(m, 1), dtype=wp.vec4i, device=dev)
+        wp.launch(_k_compact, dim=nt, inputs=[counts, offs, cap, slots, out], device=dev)
+        if n_over:
+            cnp = counts.numpy()
+            over = np.flatnonzero(cnp > cap).astype(np.int32)
+            sub_t = wp.array(targets.numpy()[over], dtype=wp.int32, device=dev)
+            sub_o = wp.array(offs.numpy()[over], dtype=wp.int32, device=dev)
+            c2 = wp.empty(len(over), dtype=wp.int32, device=dev)
+            s2 = wp.empty(len(over), dtype=wp.int32, device=dev)
+            args = [self.Q, self.cstart, self.cpts, self.blo, self.bhi, self.bcnt, self.grid, sub_t, int(emit_all), 0,
+                    dummy_out, c2, s2, 1, sub_o, out]
+            wp.launch(_k_star, dim=len(over), inputs=args, device=dev)
+        out = out[:m]
+        prod = None
+        if emit_all:
+            prod = wp.empty(max(m, 1), dtype=wp.int32, device=dev)
+            wp.launch(_k_set_prod, dim=nt, inputs=[targets, counts, offs, prod], device=dev)
+            prod = prod[:m]
+        return StarResult(out, prod, 0, None, None)
+
+    # -- adjacency and certification ------------------------------------------------------------
+    def adjacency(self, tets):
+        """(nb int32 [4M], number of faces shared by more than two tets or by two same-side tets)."""
+        dev = self.device
+        m = len(tets)
+        nf = 4 * m
+        keys = wp.empty(2 * nf, dtype=wp.uint64, device=dev)
+        vals = wp.empty(2 * nf, dtype=wp.int32, device=dev)
+        wp.launch(_k_face_keys, dim=nf, inputs=[tets, keys, vals], device=dev)
+        wp.utils.radix_sort_pairs(keys, vals, nf)
+        nb = wp.empty(nf, dtype=wp.int32, device=dev)
+        err = wp.zeros(1, dtype=wp.int32, device=dev)
+        wp.launch(_k_face_match, dim=nf, inputs=[keys, vals, nf, tets, nb, err], device=dev)
+        return nb, int(err.numpy()[0])
+
+    def check(self, tets, nb=None):
+        """Mark the vertices of non-positive tets, non-locally-Delaunay faces, reflex hull edges and
+        unused points. Returns (mark int32 [N] wp.array, n_violations, n_face_errors, n_unused)."""
+        dev = self.device
+        face_err = 0
+        if nb is None:
+            nb, face_err = self.adjacency(tets)
+        mark = wp.zeros(self.n, dtype=wp.int32, device=dev)
+        nviol = wp.zeros(1, dtype=wp.int32, device=dev)
+        if len(tets):
+            wp.launch(_k_check, dim=len(tets), inputs=[tets, nb, self.Q, mark, nviol], device=dev)
+        used = wp.zeros(self.n, dtype=wp.int32, device=dev)
+        if len(tets):
+            wp.launch(_k_used, dim=len(tets), inputs=[tets, used], device=dev)
+        nun = wp.zeros(1, dtype=wp.int32, device=dev)
+        wp.launch(_k_unused_mark, dim=self.n, inputs=[used, self.dup, mark, nun], device=dev)
+        return mark, int(nviol.numpy()[0]), face_err, int(nun.numpy()[0])
+
+    def certify(self, tets) -> tuple[bool, dict]:
+        """True when ``tets`` is the (symbolically perturbed) Delaunay tetrahedralisation of the snapped points."""
+        _, nviol, face_err, nun = self.check(tets)
+        info = {"violations": nviol, "face_errors": face_err, "unused": nun}
+        return (nviol == 0 and face_err == 0 and nun == 0 and len(tets) > 0), info
+
+    def predicate(self, idx: np.ndarray, mode: int) -> np.ndarray:
+        """Test hook (see ``_k_pred``): idx int [K, 4 or 5] point indices."""
+        a = wp.array(np.ascontiguousarray(idx, dtype=np.int32), dtype=wp.int32, device=self.device)
+        out = wp.empty(len(idx), dtype=wp.int32, device=self.device)
+        wp.launch(_k_pred, dim=len(idx), inputs=[self.Q, a, mode, out], device=self.device)
+        return out.numpy()
+
+    def snapped(self) -> np.ndarray:
+        """Snapped integer coordinates float64 [N,3] (what the predicates see)."""
+        return self.Q.numpy()
+
+
+class WarpDelaunayError(RuntimeError):
+    """The Warp triangulation could not be completed (star failures or failed certification)."""
+
+
+@dataclass
+class WarpResult:
+    """tets int32 [M,4] positive in snapped coordinates; missing int64 [K] duplicate points left out."""
+
+    tets: np.ndarray
+    missing: np.ndarray
+    device: str
+    seconds: float
+    stage_seconds: dict = field(default_factory=dict)
+    certified: bool | None = None
+    repaired: bool = False
+    n_recomputed: int = 0
+    rounds: int = 0
+    fallback: str | None = None
+    info: dict = field(default_factory=dict)
+
+
+def _to_tets_wp(tets, device):
+    t = np.ascontiguousarray(np.asarray(tets, dtype=np.int32))
+    if t.ndim != 2 or t.shape[1] != 4:
+        raise ValueError(f"tets must have shape [M,4], got {t.shape}")
+    return wp.array(t, dtype=wp.vec4i, device=device)
+
+
+def _full(dl: WarpDelaunay, verify: bool, stages: dict):
+    t0 = time.perf_counter()
+    targets = dl.active_targets()
+    res = dl.stars(targets, emit_all=False)
+    _sync(dl.device)
+    stages["stars"] = time.perf_counter() - t0
+    if res.n_bad:
+        codes = np.bitwise_or.reduce(res.status)
+        raise WarpDelaunayError(f"{res.n_bad} star(s) failed (status bits {int(codes)}: 1 nn, 2 pencil, 4 first tet, "
+                                f"8 link overflow, 16 iterations; first points {res.failed_points[:8].tolist()})")
+    certified = None
+    info = {}
+    if verify:
+        t0 = time.perf_counter()
+        certified, info = dl.certify(res.tets)
+        stages["verify"] = time.perf_counter() - t0
+        if not certified:
+            raise WarpDelaunayError(f"warp triangulation failed certification: {info}")
+    return res.tets, certified, info
+
+
+def triangulate_warp(points, device: str | None = None, verify: bool = True, occupancy: float = 2.0) -> WarpResult:
+    """Delaunay tetrahedralisation of ``points`` float [N,3] on a Warp device.
+
+    Returns a :class:`WarpResult` (tets int32 [M,4] positively oriented for the snapped points, which
+    for non-degenerate tets means for the input points too; ``missing`` = exact duplicates after
+    snapping, left out). ``verify`` certifies the result on the device (face matching, local Delaunay,
+    hull convexity, all points used). Raises :class:`WarpDelaunayError` on failure.
+    """
+    t_start = time.perf_counter()
+    stages = {}
+    dl = WarpDelaunay(points, device=device, occupancy=occupancy)
+    _sync(dl.device)
+    stages["setup"] = time.perf_counter() - t_start
+    tets, certified, info = _full(dl, verify, stages)
+    t0 = time.perf_counter()
+    out = tets.numpy().reshape(-1, 4).astype(np.int32, copy=False)
+    stages["download"] = time.perf_counter() - t0
+    return WarpResult(tets=out, missing=dl.duplicates, device=dl.device, seconds=time.perf_counter() - t_start,
+                      stage_seconds=stages, certified=certified, info=info)
+
+
+def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, verify: bool = True,
+           occupancy: float = 2.0, full_fallback: bool = True) -> WarpResult:
+    """Restore the Delaunay property of ``prev_tets`` (int [M,4], a triangulation of the same points
+    before they moved) for the moved ``points`` float [N,3] by recomputing only the stars of the
+    vertices of failing tets / faces / hull edges (plus points the old tets left out).
+
+    Falls back to a full rebuild (``result.fallback`` says why, logged) when the closure does not
+    converge within ``max_rounds``, the old tets are not a face-matched complex, or certification fails
+    (``full_fallback=False`` raises :class:`WarpDelaunayError` instead).
+    """
+    t_start = time.perf_counter()
+    stages = {}
+    dl = WarpDelaunay(points, device=device, occupancy=occupancy)
+    dev = dl.device
+    _sync(dev)
+    stages["setup"] = time.perf_counter() - t_start
+
+    def fallback(why: str) -> WarpResult:
+        if not full_fallback:
+            raise WarpDelaunayError(f"repair failed: {why}")
+        logger.warning("warp delaunay repair: %s; full rebuild", why)
+        t0 = time.perf_counter()
+        tets, certified, info = _full(dl, verify, stages)
+        out = tets.numpy().reshape(-1, 4).astype(np.int32, copy=False)
+        stages["full"] = time.perf_counter() - t0
+        return WarpResult(tets=out, missing=dl.duplicates, device=dev, seconds=time.perf_counter() - t_start,
+                          stage_seconds=stages, certified=certified, repaired=False, fallback=why, info=info)
+
+    prev = np.asarray(prev_tets)
+    if prev.ndim != 2 or prev.shape[1] != 4 or len(prev) == 0 or prev.min() < 0 or prev.max() >= dl.n:
+        return fallback(f"previous tets unusable (shape {prev.shape})")
+    if dl.n_dup:
+        return fallback(f"{dl.n_dup} duplicate points after snapping")
+    t0 = time.perf_counter()
+    old = _to_tets_wp(prev, dev)
+    nb, face_err = dl.adjacency(old)
+    if face_err:
+        return fallback(f"previous tets are not face-matched ({face_err} bad faces)")
+    mark, nviol, _, nun = dl.check(old, nb)
+    _sync(dev)
+    stages["check"] = time.perf_counter() - t0
+    if nviol == 0 and nun == 0:
+        out = prev.astype(np.int32, copy=True)
+        return WarpResult(tets=out, missing=dl.duplicates, device=dev, seconds=time.perf_counter() - t_start,
+                          stage_seconds=stages, certified=True, repaired=True, n_recomputed=0, rounds=0,
+                          info={"violations": 0})
+    t0 = time.perf_counter()
+    inS = wp.zeros(dl.n, dtype=wp.int32, device=dev)
+    new_chunks = []  # (tets, prod)
+    mark_np = mark.numpy()
+    rounds = 0
+    m_old = len(prev)
+    touch = wp.empty(m_old, dtype=wp.int32, device=dev)
+    ext_old = wp.empty(m_old, dtype=wp.int32, device=dev)
+    converged = False
+    while rounds < max_rounds:
+        rounds += 1
+        add = np.flatnonzero(mark_np).astype(np.int32)
+        if len(add) == 0:
+            converged = True
+            break
+        ins_np = inS.numpy()
+        ins_np[add] = 1
+        inS = wp.array(ins_np, dtype=wp.int32, device=dev)
+        res = dl.stars(wp.array(add, dtype=wp.int32, device=dev), emit_all=True)
+        if res.n_bad:
+            return fallback(f"{res.n_bad} star(s) failed during repair")
+        new_chunks.append((res.tets, res.prod))
+        # closure: canonical new tets with a vertex outside S <-> old tets touching S and outside S
+        new_t = _concat_tets([c[0] for c in new_chunks], dev)
+        new_p = _concat_i32([c[1] for c in new_chunks], dev)
+        canon = wp.empty(len(new_t), dtype=wp.int32, device=dev)
+        ext_new = wp.empty(len(new_t), dtype=wp.int32, device=dev)
+        if len(new_t):
+            wp.launch(_k_new_flags, dim=len(new_t), inputs=[new_t, new_p, inS, canon, ext_new], device=dev)
+        wp.launch(_k_old_flags, dim=m_old, inputs=[old, inS, touch, ext_old], device=dev)
+        oi = _compact_indices(ext_old, dev)
+        ni = _compact_indices(ext_new, dev)
+        n_o, n_n = len(oi), len(ni)
+        mark = wp.zeros(dl.n, dtype=wp.int32, device=dev)
+        if n_o + n_n:
+            keys = wp.empty(2 * (n_o + n_n), dtype=wp.uint64, device=dev)
+            vals = wp.empty(2 * (n_o + n_n), dtype=wp.int32, device=dev)
+            wp.launch(_k_closure_keys, dim=n_o + n_n, inputs=[old, oi, new_t, ni, n_o, keys, vals], device=dev)
+            wp.utils.radix_sort_pairs(keys, vals, n_o + n_n)
+            nmark = wp.zeros(1, dtype=wp.int32, device=dev)
+            wp.launch(_k_closure_match, dim=n_o + n_n, inputs=[keys, vals, n_o + n_n, n_o, old, oi, new_t, ni, inS, mark,
+                                                                nmark], device=dev)
+        mark_np = mark.numpy()
+        mark_np[ins_np == 1] = 0
+    if not converged:
+        return fallback(f"closure did not converge in {max_rounds} rounds")
+    # assemble: old tets not touching S + canonical new tets
+    wp.launch(_k_old_flags, dim=m_old, inputs=[old, inS, touch, ext_old], device=dev)
+    keep_flags = wp.array((touch.numpy() == 0).astype(np.int32), dtype=wp.int32, device=dev)
+    ki = _compact_indices(keep_flags, dev)
+    new_t = _concat_tets([c[0] for c in new_chunks], dev)
+    new_p = _concat_i32([c[1] for c in new_chunks], dev)
+    canon = wp.empty(max(len(new_t), 1), dtype=wp.int32, device=dev)
+    ext_new = wp.empty(max(len(new_t), 1), dtype=wp.int32, device=dev)
+    if len(new_t):
+        wp.launch(_k_new_flags, dim=len(new_t), inputs=[new_t, new_p, inS, canon, ext_new], device=dev)
+    ci = _compact_indices(canon[: len(new_t)], dev)
+    total = len(ki) + len(ci)
+    res_t = wp.empty(max(total, 1), dtype=wp.vec4i, device=dev)
+    if len(ki):
+        wp.launch(_k_gather_tets, dim=len(ki), inputs=[old, ki, res_t, 0], device=dev)
+    if len(ci):
+        wp.launch(_k_gather_tets, dim=len(ci), inputs=[new_t, ci, res_t, len(ki)], device=dev)
+    res_t = res_t[:total]
+    n_s = int(inS.numpy().sum())
+    _sync(dev)
+    stages["repair"] = time.perf_counter() - t0
+    certified = None
+    info = {"recomputed": n_s, "rounds": rounds, "violations_before": nviol, "unused_before": nun}
+    if verify:
+        t0 = time.perf_counter()
+        certified, cinfo = dl.certify(res_t)
+        stages["verify"] = time.perf_counter() - t0
+        info.update(cinfo)
+        if not certified:
+            return fallback(f"repaired tets failed certification ({cinfo})")
+    out = res_t.numpy().reshape(-1, 4).astype(np.int32, copy=False)
+    return WarpResult(tets=out, missing=dl.duplicates, device=dev, seconds=time.perf_counter() - t_start,
+                      stage_seconds=stages, certified=certified, repaired=True, n_recomputed=n_s, rounds=rounds,
+                      info=info)
+
+
+def _concat_tets(chunks, device):
+    chunks = [c for c in chunks if len(c)]
+    if not chunks:
+        return wp.empty(0, dtype=wp.vec4i, device=device)
+    if len(chunks) == 1:
+        return chunks[0]
+    total = sum(len(c) for c in chunks)
+    out = wp.empty(total, dtype=wp.vec4i, device=device)
+    o = 0
+    for c in chunks:
+        wp.copy(out, c, dest_offset=o, src_offset=0, count=len(c))
+        o += len(c)
+    return out
+
+
+def _concat_i32(chunks, device):
+    chunks = [c for c in chunks if c is not None and len(c)]
+    if not chunks:
+        return wp.empty(0, dtype=wp.int32, device=device)
+    if len(chunks) == 1:
+        return chunks[0]
+    total = sum(len(c) for c in chunks)
+    out = wp.empty(total, dtype=wp.int32, device=device)
+    o = 0
+    for c in chunks:
+        wp.copy(out, c, dest_offset=o, src_offset=0, count=len(c))
+        o += len(c)
+    return out
