@@ -108,15 +108,13 @@ def _edge_point(vertices: wp.array(dtype=Any), sdf: wp.array(dtype=Any), a: int,
 
 
 @wp.func
-def _mesh_vertex_id(e: int, ce: int, cnt: wp.array(dtype=wp.int64), scan: wp.array(dtype=wp.int64),
-                    emask: wp.array(dtype=wp.int64)):
-    # Mesh vertex of crossing grid edge e: crossing edges of all earlier chunks (high word of the
-    # chunk's exclusive scan) + crossing edges before e inside its chunk (popcount of the mask).
+def _mesh_vertex_id(e: int, ce: int, scan: wp.array(dtype=wp.int64), emask: wp.array(dtype=wp.int64)):
+    # Mesh vertex of crossing grid edge e = crossing edges up to and including its chunk (high word
+    # of the inclusive scan) - crossing edges of the chunk from e on (popcount of the mask >> j).
+    # Masks use at most 62 bits, so the arithmetic shift never meets a sign bit.
     c = e / ce
     j = e - c * ce
-    before = (scan[c] - cnt[c]) >> wp.int64(32)
-    low = emask[c] & ((wp.int64(1) << wp.int64(j)) - wp.int64(1))
-    return int(before) + wp.bit_count(low)
+    return int(scan[c] >> wp.int64(32)) - wp.bit_count(emask[c] >> wp.int64(j))
 
 
 @wp.kernel(enable_backward=False)
@@ -135,31 +133,37 @@ def _classify(
     # chunk c: tets [8c, 8c+8) and edges [ce*c, ce*c+ce). Writes
     #   cnt[c]   = (#crossing edges << 32) | #triangles   (scanned once, read back once)
     #   codes[c] = the 8 case codes, 4 bits each;  emask[c] = crossing flag of each edge, 1 bit each
+    # Loads use clamped (always valid) indices and the results are masked, so the unrolled loops
+    # issue independent loads (memory-level parallelism) instead of a chain of guarded ones.
     c = wp.tid()
     zero = type(sdf[0])(0.0)
     m0 = c * CHUNK_TETS
-    m1 = wp.min(m0 + CHUNK_TETS, n_tets)
     word = wp.int64(0)
     tris = int(0)
-    for m in range(m0, m1):
-        t = tets[m]
+    for i in range(CHUNK_TETS):  # constant trip count: unrolled
+        m = m0 + i
+        t = tets[wp.min(m, n_tets - 1)]
         code = (
             wp.where(sdf[t[0]] < zero, 1, 0)
             | wp.where(sdf[t[1]] < zero, 2, 0)
             | wp.where(sdf[t[2]] < zero, 4, 0)
             | wp.where(sdf[t[3]] < zero, 8, 0)
         )
+        code = wp.where(m < n_tets, code, 0)
         tris += num_tris[code]
-        word = word | (wp.int64(code) << wp.int64(4 * (m - m0)))
+        word = word | (wp.int64(code) << wp.int64(4 * i))
     e0 = c * ce
-    e1 = wp.min(e0 + ce, n_edges)
+    n_here = wp.min(ce, n_edges - e0)  # may be <= 0 for the last chunks
     mask = wp.int64(0)
     ncross = int(0)
-    for e in range(e0, e1):
-        ab = edges[e]
-        if (sdf[ab[0]] < zero) != (sdf[ab[1]] < zero):
-            mask = mask | (wp.int64(1) << wp.int64(e - e0))
-            ncross += 1
+    for j0 in range(0, n_here, 4):
+        for jj in range(4):  # unrolled
+            j = j0 + jj
+            ab = edges[wp.min(e0 + j, n_edges - 1)]
+            x = (sdf[ab[0]] < zero) != (sdf[ab[1]] < zero)
+            if x and j < n_here:
+                mask = mask | (wp.int64(1) << wp.int64(j))
+                ncross += 1
     cnt[c] = (wp.int64(ncross) << wp.int64(32)) | wp.int64(tris)
     codes[c] = word
     emask[c] = mask
@@ -210,9 +214,9 @@ def _emit(
             n = num_tris[code]
             m = m0 + i
             for j in range(n):
-                f0 = _mesh_vertex_id(tet_edges[m, tri_table[code, 3 * j + 0]], ce, cnt, scan, emask)
-                f1 = _mesh_vertex_id(tet_edges[m, tri_table[code, 3 * j + 1]], ce, cnt, scan, emask)
-                f2 = _mesh_vertex_id(tet_edges[m, tri_table[code, 3 * j + 2]], ce, cnt, scan, emask)
+                f0 = _mesh_vertex_id(tet_edges[m, tri_table[code, 3 * j + 0]], ce, scan, emask)
+                f1 = _mesh_vertex_id(tet_edges[m, tri_table[code, 3 * j + 1]], ce, scan, emask)
+                f2 = _mesh_vertex_id(tet_edges[m, tri_table[code, 3 * j + 2]], ce, scan, emask)
                 faces[f] = wp.vec3i(f0, f1, f2)
                 face_tet[f] = m
                 f += 1
