@@ -13,6 +13,12 @@ in scipy). Usage::
     python benchmarks/bench_marching_tets.py --device cpu --size large   # 250k points on CPU
     python benchmarks/bench_marching_tets.py --device cuda --size large  # 1M points on CUDA
     python benchmarks/bench_marching_tets.py --points 100000
+    python benchmarks/bench_marching_tets.py --device cuda --points 1000000 --backend tetgen --breakdown
+
+``--breakdown`` adds one JSON line per implementation with the forward and the backward of a step
+timed separately: on CUDA with ``torch.cuda.Event`` pairs recorded around each (device timeline,
+host gaps included, e.g. the forward's wait for its output sizes), and on every device the host time
+of each call (``perf_counter``; the forward includes its host sync, the backward is enqueue time).
 """
 
 from __future__ import annotations
@@ -81,6 +87,36 @@ def timeit(fn, device, repeats, warmup=2):
     return statistics.median(ts), min(ts)
 
 
+def breakdown(fwd, loss_of, device, repeats, warmup=2):
+    """Median ms of forward / backward of one step, separately (see module docstring)."""
+    cuda = device.type == "cuda"
+    rows = []
+    for i in range(warmup + repeats):
+        sync(device)
+        if cuda:
+            ev = [torch.cuda.Event(enable_timing=True) for _ in range(3)]
+            ev[0].record()
+        t0 = time.perf_counter()
+        out = fwd()
+        t1 = time.perf_counter()
+        if cuda:
+            ev[1].record()
+        loss = loss_of(out)
+        t2 = time.perf_counter()
+        loss.backward()
+        t3 = time.perf_counter()
+        if cuda:
+            ev[2].record()
+        sync(device)
+        t4 = time.perf_counter()
+        if i >= warmup:
+            r = dict(fwd_host_ms=(t1 - t0) * 1e3, bwd_host_ms=(t3 - t2) * 1e3, step_wall_ms=(t4 - t0) * 1e3)
+            if cuda:
+                r.update(fwd_event_ms=ev[0].elapsed_time(ev[1]), bwd_event_ms=ev[1].elapsed_time(ev[2]))
+            rows.append(r)
+    return {k: round(statistics.median(r[k] for r in rows), 4) for k in rows[0]}
+
+
 def device_name(device):
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
@@ -97,6 +133,7 @@ def main():
     ap.add_argument("--backend", default="scipy", help="triangulation of the grid: scipy (anchor) | tetgen | auto")
     ap.add_argument("--no-ref", action="store_true", help="skip the torch reference")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    ap.add_argument("--breakdown", action="store_true", help="also time forward and backward separately")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -152,6 +189,11 @@ def main():
                fwd_min_ms=round(w_fwd_min, 3), fwd_bwd_min_ms=round(w_step_min, 3),
                mtets_per_s=round(tets.shape[0] / w_step / 1e3, 1))
     print(json.dumps(rec), flush=True)
+    if args.breakdown:
+        bd = breakdown(lambda: marching_tets(v_leaf, topo, s_leaf, validate=False), lambda m: m.verts.sum(),
+                       device, args.repeats)
+        print(json.dumps(dict(bench="marching_tets_breakdown", impl="warp", device=base["device"],
+                              points=base["points"], **bd)), flush=True)
     if not args.no_ref:
         r_fwd, r_fwd_min = timeit(ref_fwd, device, args.repeats)
         r_step, r_step_min = timeit(ref_step, device, args.repeats)
@@ -161,6 +203,11 @@ def main():
                               fwd_bwd_ms=round(r_step, 3), fwd_min_ms=round(r_fwd_min, 3),
                               fwd_bwd_min_ms=round(r_step_min, 3), mtets_per_s=round(tets.shape[0] / r_step / 1e3, 1))),
               flush=True)
+        if args.breakdown:
+            bd = breakdown(lambda: marching_tets_ref(v_leaf, tets, s_leaf), lambda r: r[0].sum(), device,
+                           args.repeats)
+            print(json.dumps(dict(bench="marching_tets_breakdown", impl="torch_ref", device=base["device"],
+                                  points=base["points"], **bd)), flush=True)
         print(json.dumps(dict(bench="marching_tets", impl="ratio", device=base["device"], points=base["points"],
                               speedup_fwd_bwd=round(r_step / w_step, 2), speedup_fwd=round(r_fwd / w_fwd, 2),
                               speedup_fwd_bwd_min=round(r_step_min / w_step_min, 2))),

@@ -479,7 +479,7 @@ def test_step_launches_and_host_reads(del6k, monkeypatch):
     s = sphere_sdf(v).float().requires_grad_()
     marching_tets(vv, topo, s).verts.sum().backward()  # warm: records the launches
     counts = {"launch": 0, "host": 0}
-    launch_cls = type(topo._workspace().launches(torch.float32)[0])
+    launch_cls = type(topo._workspace().launches(topo, torch.float32)[0])
     orig = launch_cls.launch
 
     def counting(self, *a, **k):
@@ -502,6 +502,25 @@ def test_step_launches_and_host_reads(del6k, monkeypatch):
     assert counts == {"launch": 2, "host": 1}
     m.verts.sum().backward()
     assert counts == {"launch": 3, "host": 1}
+
+
+def test_topology_freed_without_gc():
+    """A used topology (workspace, recorded launches) is freed by refcounting alone: grid rebuilds
+    must not keep old scratch buffers alive until a cyclic GC pass."""
+    import gc
+    import weakref
+
+    v, t = regular_grid(3)
+    topo = TetTopology.build(t, v.shape[0])
+    vv = v.clone().requires_grad_()
+    marching_tets(vv, topo, sphere_sdf(v, 0.5)).verts.sum().backward()
+    ref, wsref = weakref.ref(topo), weakref.ref(topo._workspace())
+    gc.disable()
+    try:
+        del topo
+        assert ref() is None and wsref() is None
+    finally:
+        gc.enable()
 
 
 def test_deterministic_and_topology_cache(del6k):

@@ -429,15 +429,14 @@ class _Workspace:
         self.codes, self.emask = torch.zeros(c, **i64), torch.zeros(c, **i64)
         self.tri = torch.tensor(TRI_TABLE, dtype=torch.int32, device=dev)
         self.num = torch.tensor(NUM_TRIS, dtype=torch.int32, device=dev)
-        self._topo = topo
         self._launches: dict = {}
         self.lock = threading.Lock()
 
-    def launches(self, dtype: torch.dtype):
-        """(classify, emit) :class:`warp.Launch` objects for ``dtype``, recorded on first use."""
+    def launches(self, t: TetTopology, dtype: torch.dtype):
+        """(classify, emit) :class:`warp.Launch` objects of topology ``t`` (the owner of this
+        workspace; passed in so that no reference cycle delays freeing) for ``dtype``."""
         ls = self._launches.get(dtype)
         if ls is None:
-            t = self._topo
             k = _K[dtype]
             w = dict(
                 tets=to_wp(t.tets, dtype=wp.vec4i),
@@ -634,7 +633,7 @@ def _mt_forward(vertices: torch.Tensor, sdf: torch.Tensor, topo: TetTopology):
         return _empty_outputs(vertices)
     dev = vertices.device
     ws = topo._workspace()
-    classify, emit = ws.launches(vertices.dtype)
+    classify, emit = ws.launches(topo, vertices.dtype)
     stream = _stream(vertices)
     with ws.lock:
         classify.set_param_at_index_from_ctype(_CLS_SDF, _arr(sdf))
