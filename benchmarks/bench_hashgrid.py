@@ -16,6 +16,11 @@ it): peak resident set size during one call minus the RSS before it (Linux VmHWM
 ``/proc/self/clear_refs``), after a tiny warm-up call (kernel load). It includes the table gradient
 (56 MB for the paper config).
 
+``--count`` prints, per configuration, one JSON line with what one fwd+bwd step issues: Warp launches
+(by kernel name) and torch operator calls (every aten op that reaches the dispatcher, incl. the
+autograd backward; ``torch_compute_ops`` leaves out views/metadata ops such as view/reshape/permute/
+detach, ``torch_alloc_ops`` counts empty/zeros allocations).
+
 Usage::
 
     python benchmarks/bench_hashgrid.py --device cpu --size small
@@ -103,6 +108,44 @@ def _peak_mem_mb(fn, dev):
     return max(peak - base, 0) / 1024.0
 
 
+_VIEW_OPS = {"view", "_unsafe_view", "reshape", "permute", "t", "transpose", "detach", "alias", "as_strided",
+             "expand", "unsqueeze", "squeeze", "select", "slice", "split", "unbind", "lift_fresh", "_to_copy_noop",
+             "is_same_size", "view_as_real", "view_as_complex", "contiguous", "_reshape_alias", "unfold"}
+
+
+def _count_step(fn):
+    """(warp launches by kernel name, all aten ops, compute ops, allocation ops) of one call of fn."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    from adele.kernels._wp import wp
+
+    launches = {}
+    ops = []
+
+    class _Count(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            ops.append(func.overloadpacket.__name__)
+            return func(*args, **(kwargs or {}))
+
+    real_launch = wp.launch
+
+    def counting_launch(kernel, *a, **k):
+        name = getattr(kernel, "key", str(kernel)).split(".")[-1]
+        launches[name] = launches.get(name, 0) + 1
+        return real_launch(kernel, *a, **k)
+
+    wp.launch = counting_launch
+    try:
+        with _Count():
+            fn()
+    finally:
+        wp.launch = real_launch
+    compute = [o for o in ops if o not in _VIEW_OPS]
+    alloc = [o for o in ops if o in ("empty", "zeros", "zeros_like", "empty_like", "new_zeros", "new_empty",
+                                     "empty_strided", "full", "ones")]
+    return launches, ops, compute, alloc
+
+
 def _config_args(args):
     return ["--levels", str(args.levels), "--features", str(args.features),
             "--log2-hashmap-size", str(args.log2_hashmap_size), "--base-resolution", str(args.base_resolution),
@@ -145,7 +188,6 @@ def _mem_probe(args):
 
     call(64)
     grid.table.grad = None
-    x = None  # noqa: F841
     gc.collect()
     base = _rss_kb()
     ok = _reset_peak_cpu()
@@ -171,6 +213,7 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     ap.add_argument("--double", action="store_true", help="also time the eikonal-style double backward")
     ap.add_argument("--no-mem", action="store_true", help="skip the peak-memory measurement")
+    ap.add_argument("--count", action="store_true", help="also print Warp launches / torch ops of one fwd+bwd step")
     ap.add_argument("--_mem-probe", dest="mem_probe", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.mem_probe:
@@ -234,6 +277,14 @@ def main(argv=None):
                     row[f"{kind}_peak_mem_mb"] = None if mem is None else round(mem, 1)
             results[(be, P)] = row
             print(json.dumps(row), flush=True)
+            if args.count:
+                for kind, fn in (("fwd", fwd), ("fwd_bwd", fwd_bwd)) + ((("double_bwd", dbl),) if args.double else ()):
+                    launches, ops, compute, alloc = _count_step(fn)
+                    print(json.dumps({"bench": "hashgrid_counts", "device": dev.name, "backend": be, "points": P,
+                                      "step": kind, "warp_launches": sum(launches.values()),
+                                      "warp_kernels": launches, "torch_ops": len(ops),
+                                      "torch_compute_ops": len(compute), "torch_alloc_ops": len(alloc),
+                                      "compute_op_names": sorted(set(compute))}), flush=True)
     for P in sizes:
         if ("torch", P) in results and ("warp", P) in results:
             t, wv = results[("torch", P)], results[("warp", P)]
