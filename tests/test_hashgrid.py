@@ -310,7 +310,7 @@ def test_validation_errors():
 
     g = HashGrid(**MEDIUM)
     lv = WarpLevels(g._lv_scale, g._lv_res, g._lv_size, g._lv_off, g._lv_dense, g.n_entries)
-    with pytest.raises(ValueError, match="u"):
+    with pytest.raises(ValueError, match="x"):
         hashgrid_encode_warp(torch.zeros(4, 2), g.table, lv)
     with pytest.raises(ValueError, match="rows"):
         hashgrid_encode_warp(torch.zeros(4, 3), g.table[:-8], lv)

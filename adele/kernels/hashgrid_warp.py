@@ -2,57 +2,175 @@
 
 The numerics (level scales, dense/hash indexing, uint32 spatial hash, trilinear weights) are
 identical to the pure-torch back end in :mod:`adele.model.hashgrid`, which documents them; the
-kernels here only receive the per-level tables that module computes. Input points are the
-*normalised* coordinates ``u`` in [0,1]^3 (world -> unit cube mapping and clamping happen in torch,
-see :class:`adele.model.hashgrid.HashGrid`); world coordinates follow docs/conventions.md.
+kernels here only receive the per-level tables that module computes. World coordinates follow
+docs/conventions.md; the kernels map them to the unit cube themselves (fused normalisation, bit
+identical to :meth:`adele.model.hashgrid.HashGrid.normalize`): with ``box = [lo, hi - lo]``
+(float32 [2,3]), ``v = (x - lo) / (hi - lo)`` (IEEE float32 subtract and divide), ``u = clamp(v, 0,
+1)``, and the chain rule ``d/dx = [0 <= v <= 1] * (d/du) / (hi - lo)`` (torch's clamp and div
+backward). Passing already normalised points with ``box = [0, 1]`` is the identity.
 
-Public entry point: :func:`hashgrid_encode_warp` ``(u [P,3] float32, table [N,F] float32, levels)
--> features [P, L*F] float32`` (feature of level ``l``, channel ``f`` at column ``l*F + f``, as tcnn).
+Public entry point: :func:`hashgrid_encode_warp` ``(x [P,3] float32, table [N,F] float32, levels,
+box=None) -> features [P, L*F] float32`` (level ``l``, channel ``f`` at column ``l*F + f``, as tcnn).
+
+Thread mapping (GPU performance): one thread per (level group, point), ``lpt`` consecutive levels
+per group (:data:`CONFIG`, default 4), with the *group as the slow index* of a 1-D launch, so the
+threads resident at any time work on the same few levels: the table rows they gather / scatter
+(4 MB per hashed level for F = 2 float32) stay in L2, and 32 consecutive threads of a warp handle
+32 consecutive points (coalesced ``x`` loads and ``dy_dx`` stores / loads). Table rows are moved
+with one 8-byte (F = 2) or 16-byte (F = 4, 8) access per row, and on sm_90+ the table-gradient
+scatter uses vector reductions (``red.global.add.v2.f32`` / ``.v4.f32``: one L2 atomic per row
+instead of F) -- ``CONFIG["vec"] = False`` falls back to Warp's element-wise code.
 
 Autograd:
 
-- forward: one thread per (level, point), no atomics (deterministic). When ``u`` needs a gradient
-  the forward also writes ``d features / d u`` ([L, 3, P, F] float32, 24 bytes per point and level
-  for F = 2; tcnn's ``dy_dx``), saved for the backward.
-- backward: d/d table with ``wp.atomic_add`` (float atomics: summation order, and therefore the last
-  bits of the table gradient, may vary run to run on CUDA); d/du = per-point contraction of
-  ``grad_output`` with the saved ``dy/du`` over the levels in fixed order (deterministic). (Without
-  the saved Jacobian, e.g. inside the double backward, d/du is computed per (level, point) into a
-  [L, P, 3] buffer summed by torch.)
+- forward: no atomics (deterministic). When ``x`` needs a gradient the forward also writes
+  ``d features / d u`` ([L, 3, P, F] float32, 24 bytes per point and level for F = 2; tcnn's
+  ``dy_dx``), saved for the backward; without it nothing extra is computed or stored.
+- backward (one kernel + one small reduction kernel): d/d table with float atomics (summation
+  order, and therefore the last bits of the table gradient, may vary run to run on CUDA); d/dx =
+  per-point contraction of ``grad_output`` with the saved ``dy/du`` within each level group, then
+  the groups summed in fixed order and the normalisation chain rule applied (deterministic).
 - double backward (``create_graph=True``, e.g. eikonal loss on analytic normals): the backward is
   itself an autograd Function whose backward is a hand-written kernel giving the exact second-order
-  terms w.r.t. ``grad_output``, ``table`` (atomics again) and ``u`` (the mixed second derivatives of
-  the trilinear weights). Third-order derivatives are not supported (raises).
+  terms w.r.t. ``grad_output``, ``table`` (atomics again) and ``x`` (the mixed second derivatives of
+  the trilinear weights; the normalisation is affine with a piecewise-constant mask, so it only
+  scales). Third-order derivatives are not supported (raises).
 
-Kernels are compiled per feature width F in {1, 2, 4, 8} (one Warp module per F, built on first
-use) with FMA contraction disabled (``fuse_fp=False``) so that ``u * scale + 0.5`` rounds exactly like
-the torch back end and both pick the same cell.
+Kernels are compiled per (F in {1, 2, 4, 8}, ``lpt``, ``vec``) (one Warp module each, built on
+first use) with FMA contraction disabled (``fuse_fp=False``) so that ``u * scale + 0.5`` rounds
+exactly like the torch back end and both pick the same cell. Index arithmetic is int32: ``P * L *
+3 < 2^31`` is required (about 44M points for 16 levels; larger batches raise).
 """
 
-
-
 import functools
+import os
 
 import torch
 
 from ._wp import check, launch_ctx, to_wp, wp, wp_device
 
-__all__ = ["hashgrid_encode_warp", "SUPPORTED_F"]
+__all__ = ["hashgrid_encode_warp", "WarpLevels", "SUPPORTED_F", "CONFIG"]
 
 SUPPORTED_F = (1, 2, 4, 8)
 
+#: Kernel variant used by new launches (read on every call; benchmarks may change it):
+#: ``lpt`` levels per thread (1..16), ``vec`` vector loads/stores/reductions, ``block_dim``.
+CONFIG = {
+    "lpt": int(os.environ.get("ADELE_HASHGRID_LPT", "4")),
+    "vec": os.environ.get("ADELE_HASHGRID_VEC", "1") != "0",
+    "block_dim": int(os.environ.get("ADELE_HASHGRID_BLOCK", "256")),
+}
+
 _PRIME1 = wp.constant(wp.uint32(2654435761))
 _PRIME2 = wp.constant(wp.uint32(805459861))
+_INT32_MAX = 2 ** 31 - 1
+
+
+def _native_row_ops(F: int, vec: bool):
+    """(load, store, atomic add) of one table row ``a[i]`` (vecF) as Warp functions.
+
+    With ``vec`` (F = 2, 4, 8) CUDA moves a row with 8/16-byte accesses (rows are 8/16-byte
+    aligned: the wrapper checks the base pointers) and adds with ``red.global.add.v2/v4.f32`` on
+    sm_90+; CPU code and F = 1 use Warp's own element-wise operations."""
+    vecF = wp.types.vector(length=F, dtype=wp.float32)
+    if not vec or F == 1:
+        @wp.func
+        def ld(a: wp.array(dtype=vecF), i: int):
+            return a[i]
+
+        @wp.func
+        def st(a: wp.array(dtype=vecF), i: int, v: vecF):
+            a[i] = v
+
+        @wp.func
+        def red(a: wp.array(dtype=vecF), i: int, v: vecF):
+            wp.atomic_add(a, i, v)
+
+        return ld, st, red
+
+    T = f"wp::vec_t<{F}, wp::float32>"
+    if F == 2:
+        ld_cuda = """
+    struct alignas(8) hg_f2 { float x, y; };
+    const hg_f2 t = *reinterpret_cast<const hg_f2*>(wp::address(a, i));
+    r.c[0] = t.x; r.c[1] = t.y;"""
+        st_cuda = """
+    struct alignas(8) hg_f2 { float x, y; };
+    hg_f2 t; t.x = v.c[0]; t.y = v.c[1];
+    *reinterpret_cast<hg_f2*>(wp::address(a, i)) = t;"""
+        red_cuda = """
+    float* d = reinterpret_cast<float*>(wp::address(a, i));
+    asm volatile("red.global.add.v2.f32 [%0], {%1, %2};" :: "l"(d), "f"(v.c[0]), "f"(v.c[1]));"""
+    else:
+        ld_cuda = f"""
+    struct alignas(16) hg_f4 {{ float x, y, z, w; }};
+    const hg_f4* s = reinterpret_cast<const hg_f4*>(wp::address(a, i));
+    for (int k = 0; k < {F // 4}; ++k) {{
+        const hg_f4 t = s[k];
+        r.c[4 * k] = t.x; r.c[4 * k + 1] = t.y; r.c[4 * k + 2] = t.z; r.c[4 * k + 3] = t.w;
+    }}"""
+        st_cuda = f"""
+    struct alignas(16) hg_f4 {{ float x, y, z, w; }};
+    hg_f4* s = reinterpret_cast<hg_f4*>(wp::address(a, i));
+    for (int k = 0; k < {F // 4}; ++k) {{
+        hg_f4 t; t.x = v.c[4 * k]; t.y = v.c[4 * k + 1]; t.z = v.c[4 * k + 2]; t.w = v.c[4 * k + 3];
+        s[k] = t;
+    }}"""
+        red_cuda = f"""
+    float* d = reinterpret_cast<float*>(wp::address(a, i));
+    for (int k = 0; k < {F // 4}; ++k)
+        asm volatile("red.global.add.v4.f32 [%0], {{%1, %2, %3, %4}};" :: "l"(d + 4 * k),
+                     "f"(v.c[4 * k]), "f"(v.c[4 * k + 1]), "f"(v.c[4 * k + 2]), "f"(v.c[4 * k + 3]));"""
+
+    ld_snip = f"""
+#if defined(__CUDA_ARCH__)
+    {T} r;{ld_cuda}
+    return r;
+#else
+    return wp::index(a, i);
+#endif
+"""
+    st_snip = f"""
+#if defined(__CUDA_ARCH__){st_cuda}
+#else
+    wp::index(a, i) = v;
+#endif
+"""
+    red_snip = f"""
+#if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 900){red_cuda}
+#else
+    wp::atomic_add(a, i, v);
+#endif
+"""
+
+    @wp.func_native(ld_snip)
+    def ld(a: wp.array(dtype=vecF), i: int) -> vecF: ...
+
+    @wp.func_native(st_snip)
+    def st(a: wp.array(dtype=vecF), i: int, v: vecF): ...
+
+    @wp.func_native(red_snip)
+    def red(a: wp.array(dtype=vecF), i: int, v: vecF): ...
+
+    return ld, st, red
+
+
+class _Kernels:
+    __slots__ = ("vecF", "fwd", "bwd", "bwd2", "reduce", "lpt", "vec")
 
 
 @functools.lru_cache(maxsize=None)
-def _kernels(F: int):
-    """Build (once per F) the forward / backward / double-backward kernels in their own module."""
+def _kernels(F: int, lpt: int, vec: bool) -> _Kernels:
+    """Build (once per variant) the kernels of one Warp module."""
     if F not in SUPPORTED_F:
         raise ValueError(f"hashgrid_warp: n_features_per_level must be one of {SUPPORTED_F}, got {F}")
-    mod = f"adele_hashgrid_warp_f{F}"
+    if not 1 <= lpt <= 16:
+        raise ValueError(f"hashgrid_warp: levels per thread must be in [1, 16], got {lpt}")
+    mod = f"adele_hashgrid_warp_f{F}_l{lpt}{'_v' if vec else ''}"
     wp.set_module_options({"fuse_fp": False, "enable_backward": False}, module=mod)
     vecF = wp.types.vector(length=F, dtype=wp.float32)
+    ld, st, red = _native_row_ops(F, vec)
+    LPT = lpt
 
     @wp.func
     def grid_index(cx: int, cy: int, cz: int, res: int, size: int, dense: int):
@@ -67,190 +185,239 @@ def _kernels(F: int):
         h = wp.uint32(cx) ^ (wp.uint32(cy) * _PRIME1) ^ (wp.uint32(cz) * _PRIME2)
         return wp.int32(h & wp.uint32(size - 1))
 
-    @wp.kernel(module=mod)
-    def fwd(
-        u: wp.array(dtype=wp.vec3),
-        table: wp.array(dtype=vecF),
-        lv_scale: wp.array(dtype=wp.float32),
-        lv_res: wp.array(dtype=wp.int32),
-        lv_size: wp.array(dtype=wp.int32),
-        lv_off: wp.array(dtype=wp.int32),
-        lv_dense: wp.array(dtype=wp.int32),
-        need_dydu: int,
-        out: wp.array2d(dtype=vecF),
-        dydu: wp.array3d(dtype=vecF),
-    ):
-        # out[p, l] = features; with need_dydu also dydu[l, k, p] = d features / d u_k (tcnn's dy_dx)
-        l, p = wp.tid()
-        s = lv_scale[l]
-        res = lv_res[l]
-        size = lv_size[l]
-        off = lv_off[l]
-        dense = lv_dense[l]
-        x = u[p]
-        px = x[0] * s + 0.5
-        py = x[1] * s + 0.5
-        pz = x[2] * s + 0.5
-        flx = wp.floor(px)
-        fly = wp.floor(py)
-        flz = wp.floor(pz)
-        fx = px - flx
-        fy = py - fly
-        fz = pz - flz
-        ix = int(flx)
-        iy = int(fly)
-        iz = int(flz)
-        acc = vecF()
-        ax = vecF()
-        ay = vecF()
-        az = vecF()
-        for c in range(8):
-            bx = c & 1
-            by = (c >> 1) & 1
-            bz = (c >> 2) & 1
-            wx = 1.0 - fx
-            sx = -1.0
-            if bx == 1:
-                wx = fx
-                sx = 1.0
-            wy = 1.0 - fy
-            sy = -1.0
-            if by == 1:
-                wy = fy
-                sy = 1.0
-            wz = 1.0 - fz
-            sz = -1.0
-            if bz == 1:
-                wz = fz
-                sz = 1.0
-            idx = off + grid_index(ix + bx, iy + by, iz + bz, res, size, dense)
-            t = table[idx]
-            acc += (wx * wy * wz) * t
-            if need_dydu != 0:
-                ax += (sx * wy * wz) * t
-                ay += (wx * sy * wz) * t
-                az += (wx * wy * sz) * t
-        out[p, l] = acc
-        if need_dydu != 0:
-            dydu[l, 0, p] = ax * s
-            dydu[l, 1, p] = ay * s
-            dydu[l, 2, p] = az * s
+    @wp.func
+    def normalize(x: wp.vec3, lo: wp.vec3, ext: wp.vec3):
+        # HashGrid.normalize: clamp((x - lo) / (hi - lo), 0, 1), same float32 operations as torch
+        return wp.vec3(wp.clamp((x[0] - lo[0]) / ext[0], 0.0, 1.0),
+                       wp.clamp((x[1] - lo[1]) / ext[1], 0.0, 1.0),
+                       wp.clamp((x[2] - lo[2]) / ext[2], 0.0, 1.0))
+
+    @wp.func
+    def chain(x: wp.vec3, lo: wp.vec3, ext: wp.vec3, g: wp.vec3):
+        # d/dx of normalize applied to d/du = g: torch's clamp backward (mask on the unclamped
+        # value, bounds included) followed by div backward (g / ext)
+        r = wp.vec3()
+        for k in range(3):
+            v = (x[k] - lo[k]) / ext[k]
+            if v >= 0.0 and v <= 1.0:
+                r[k] = g[k] / ext[k]
+        return r
+
+    def make_fwd(with_dydu: bool):
+        # thread i = (group g, point p), g slow. out[p * L + l] = features of level l; with_dydu
+        # (static: no dy_dx arithmetic or stores otherwise) also dydu[(l * 3 + k) * P + p] =
+        # d features / d u_k (tcnn's dy_dx)
+        @wp.kernel(module=mod)
+        def fwd(
+            x: wp.array(dtype=wp.vec3),
+            box: wp.array(dtype=wp.vec3),
+            table: wp.array(dtype=vecF),
+            lv_scale: wp.array(dtype=wp.float32),
+            lv_res: wp.array(dtype=wp.int32),
+            lv_size: wp.array(dtype=wp.int32),
+            lv_off: wp.array(dtype=wp.int32),
+            lv_dense: wp.array(dtype=wp.int32),
+            n_levels: int,
+            n_points: int,
+            out: wp.array(dtype=vecF),
+            dydu: wp.array(dtype=vecF),
+        ):
+            i = wp.tid()
+            g = i // n_points
+            p = i - g * n_points
+            u = normalize(x[p], box[0], box[1])
+            for j in range(wp.static(LPT)):
+                l = g * wp.static(LPT) + j
+                if l < n_levels:
+                    s = lv_scale[l]
+                    res = lv_res[l]
+                    size = lv_size[l]
+                    off = lv_off[l]
+                    dense = lv_dense[l]
+                    px = u[0] * s + 0.5
+                    py = u[1] * s + 0.5
+                    pz = u[2] * s + 0.5
+                    flx = wp.floor(px)
+                    fly = wp.floor(py)
+                    flz = wp.floor(pz)
+                    fx = px - flx
+                    fy = py - fly
+                    fz = pz - flz
+                    ix = int(flx)
+                    iy = int(fly)
+                    iz = int(flz)
+                    acc = vecF()
+                    ax = vecF()
+                    ay = vecF()
+                    az = vecF()
+                    for c in range(8):
+                        bx = c & 1
+                        by = (c >> 1) & 1
+                        bz = (c >> 2) & 1
+                        wx = 1.0 - fx
+                        sx = -1.0
+                        if bx == 1:
+                            wx = fx
+                            sx = 1.0
+                        wy = 1.0 - fy
+                        sy = -1.0
+                        if by == 1:
+                            wy = fy
+                            sy = 1.0
+                        wz = 1.0 - fz
+                        sz = -1.0
+                        if bz == 1:
+                            wz = fz
+                            sz = 1.0
+                        t = ld(table, off + grid_index(ix + bx, iy + by, iz + bz, res, size, dense))
+                        acc += (wx * wy * wz) * t
+                        if wp.static(with_dydu):
+                            ax += (sx * wy * wz) * t
+                            ay += (wx * sy * wz) * t
+                            az += (wx * wy * sz) * t
+                    st(out, p * n_levels + l, acc)
+                    if wp.static(with_dydu):
+                        b = l * 3 * n_points + p
+                        st(dydu, b, ax * s)
+                        st(dydu, b + n_points, ay * s)
+                        st(dydu, b + 2 * n_points, az * s)
+
+        return fwd
+
+    def make_bwd(need_table: bool, need_u: bool):
+        @wp.kernel(module=mod)
+        def bwd(
+            x: wp.array(dtype=wp.vec3),
+            box: wp.array(dtype=wp.vec3),
+            grad_out: wp.array(dtype=vecF),
+            lv_scale: wp.array(dtype=wp.float32),
+            lv_res: wp.array(dtype=wp.int32),
+            lv_size: wp.array(dtype=wp.int32),
+            lv_off: wp.array(dtype=wp.int32),
+            lv_dense: wp.array(dtype=wp.int32),
+            n_levels: int,
+            n_points: int,
+            dydu: wp.array(dtype=vecF),
+            grad_table: wp.array(dtype=vecF),
+            gu_part: wp.array(dtype=wp.vec3),
+        ):
+            # grad_table[row] += w_c * grad_out[p, l] (8 vector atomics per point and level);
+            # gu_part[g * P + p] = sum over the group's levels of grad_out[p, l] . dydu[l, :, p]
+            i = wp.tid()
+            g = i // n_points
+            p = i - g * n_points
+            u = wp.vec3()
+            if wp.static(need_table):
+                u = normalize(x[p], box[0], box[1])
+            d = wp.vec3()
+            for j in range(wp.static(LPT)):
+                l = g * wp.static(LPT) + j
+                if l < n_levels:
+                    go = ld(grad_out, p * n_levels + l)
+                    if wp.static(need_table):
+                        s = lv_scale[l]
+                        res = lv_res[l]
+                        size = lv_size[l]
+                        off = lv_off[l]
+                        dense = lv_dense[l]
+                        px = u[0] * s + 0.5
+                        py = u[1] * s + 0.5
+                        pz = u[2] * s + 0.5
+                        flx = wp.floor(px)
+                        fly = wp.floor(py)
+                        flz = wp.floor(pz)
+                        fx = px - flx
+                        fy = py - fly
+                        fz = pz - flz
+                        ix = int(flx)
+                        iy = int(fly)
+                        iz = int(flz)
+                        for c in range(8):
+                            bx = c & 1
+                            by = (c >> 1) & 1
+                            bz = (c >> 2) & 1
+                            wx = 1.0 - fx
+                            if bx == 1:
+                                wx = fx
+                            wy = 1.0 - fy
+                            if by == 1:
+                                wy = fy
+                            wz = 1.0 - fz
+                            if bz == 1:
+                                wz = fz
+                            red(grad_table, off + grid_index(ix + bx, iy + by, iz + bz, res, size, dense),
+                                (wx * wy * wz) * go)
+                    if wp.static(need_u):
+                        b = l * 3 * n_points + p
+                        d += wp.vec3(wp.dot(go, ld(dydu, b)), wp.dot(go, ld(dydu, b + n_points)),
+                                     wp.dot(go, ld(dydu, b + 2 * n_points)))
+            if wp.static(need_u):
+                gu_part[i] = d
+
+        return bwd
 
     @wp.kernel(module=mod)
-    def bwd_u_from_dydu(
-        dydu: wp.array3d(dtype=vecF),
-        grad_out: wp.array2d(dtype=vecF),
-        n_levels: int,
-        grad_u: wp.array(dtype=wp.vec3),
+    def reduce_chain(
+        x: wp.array(dtype=wp.vec3),
+        box: wp.array(dtype=wp.vec3),
+        parts: wp.array(dtype=wp.vec3),
+        n_parts: int,
+        n_points: int,
+        grad_x: wp.array(dtype=wp.vec3),
     ):
-        # grad_u[p] = sum_l grad_out[p, l] . dydu[l, :, p] (fixed level order: deterministic)
+        # grad_x[p] = chain(sum_k parts[k * P + p]) (fixed order: deterministic)
         p = wp.tid()
         acc = wp.vec3()
-        for l in range(n_levels):
-            g = grad_out[p, l]
-            acc += wp.vec3(wp.dot(g, dydu[l, 0, p]), wp.dot(g, dydu[l, 1, p]), wp.dot(g, dydu[l, 2, p]))
-        grad_u[p] = acc
-
-    @wp.kernel(module=mod)
-    def bwd(
-        u: wp.array(dtype=wp.vec3),
-        table: wp.array(dtype=vecF),
-        grad_out: wp.array2d(dtype=vecF),
-        lv_scale: wp.array(dtype=wp.float32),
-        lv_res: wp.array(dtype=wp.int32),
-        lv_size: wp.array(dtype=wp.int32),
-        lv_off: wp.array(dtype=wp.int32),
-        lv_dense: wp.array(dtype=wp.int32),
-        need_table: int,
-        need_u: int,
-        grad_table: wp.array(dtype=vecF),
-        grad_u_lv: wp.array2d(dtype=wp.vec3),
-    ):
-        l, p = wp.tid()
-        s = lv_scale[l]
-        res = lv_res[l]
-        size = lv_size[l]
-        off = lv_off[l]
-        dense = lv_dense[l]
-        x = u[p]
-        px = x[0] * s + 0.5
-        py = x[1] * s + 0.5
-        pz = x[2] * s + 0.5
-        flx = wp.floor(px)
-        fly = wp.floor(py)
-        flz = wp.floor(pz)
-        fx = px - flx
-        fy = py - fly
-        fz = pz - flz
-        ix = int(flx)
-        iy = int(fly)
-        iz = int(flz)
-        g = grad_out[p, l]
-        d = wp.vec3()
-        for c in range(8):
-            bx = c & 1
-            by = (c >> 1) & 1
-            bz = (c >> 2) & 1
-            wx = 1.0 - fx
-            sx = -1.0
-            if bx == 1:
-                wx = fx
-                sx = 1.0
-            wy = 1.0 - fy
-            sy = -1.0
-            if by == 1:
-                wy = fy
-                sy = 1.0
-            wz = 1.0 - fz
-            sz = -1.0
-            if bz == 1:
-                wz = fz
-                sz = 1.0
-            idx = off + grid_index(ix + bx, iy + by, iz + bz, res, size, dense)
-            if need_table != 0:
-                wp.atomic_add(grad_table, idx, (wx * wy * wz) * g)
-            if need_u != 0:
-                gv = wp.dot(g, table[idx])
-                d += gv * wp.vec3(sx * wy * wz, wx * sy * wz, wx * wy * sz)
-        if need_u != 0:
-            grad_u_lv[l, p] = d * s
+        for k in range(n_parts):
+            acc += parts[k * n_points + p]
+        grad_x[p] = chain(x[p], box[0], box[1], acc)
 
     @wp.kernel(module=mod)
     def bwd2(
-        u: wp.array(dtype=wp.vec3),
+        x: wp.array(dtype=wp.vec3),
+        box: wp.array(dtype=wp.vec3),
         table: wp.array(dtype=vecF),
-        grad_out: wp.array2d(dtype=vecF),
-        gg_u: wp.array(dtype=wp.vec3),
+        grad_out: wp.array(dtype=vecF),
+        gg_x: wp.array(dtype=wp.vec3),
         gg_table: wp.array(dtype=vecF),
-        has_gg_u: int,
+        has_gg_x: int,
         has_gg_table: int,
         lv_scale: wp.array(dtype=wp.float32),
         lv_res: wp.array(dtype=wp.int32),
         lv_size: wp.array(dtype=wp.int32),
         lv_off: wp.array(dtype=wp.int32),
         lv_dense: wp.array(dtype=wp.int32),
+        n_levels: int,
+        n_points: int,
         need_go: int,
         need_table: int,
-        need_u: int,
-        d_go: wp.array2d(dtype=vecF),
+        need_x: int,
+        d_go: wp.array(dtype=vecF),
         d_table: wp.array(dtype=vecF),
-        d_u_lv: wp.array2d(dtype=wp.vec3),
+        d_u_lv: wp.array(dtype=wp.vec3),
     ):
-        # Backward of (grad_u, grad_table) = B(grad_out, u, table) given upstream (gg_u, gg_table):
+        # Backward of (grad_u, grad_table) = B(grad_out, u, table) given upstream (gg_u, gg_table),
+        # gg_u = chain(gg_x) (the normalisation is affine per axis with a constant mask):
         #   d_go    = sum_c (gg_u . dw_c/du) table_c + sum_c w_c gg_table_c
         #   d_table = sum_p (gg_u . dw_c/du) grad_out        (scattered to corner c)
         #   d_u_j   = sum_c (grad_out . table_c) sum_k gg_u_k d2w_c/du_k du_j
         #           + sum_c (grad_out . gg_table_c) dw_c/du_j
-        l, p = wp.tid()
+        # one thread per (level l, point p), l slow; d_u_lv[l * P + p] (chain applied after the sum)
+        i = wp.tid()
+        l = i // n_points
+        p = i - l * n_points
         s = lv_scale[l]
         res = lv_res[l]
         size = lv_size[l]
         off = lv_off[l]
         dense = lv_dense[l]
-        x = u[p]
-        px = x[0] * s + 0.5
-        py = x[1] * s + 0.5
-        pz = x[2] * s + 0.5
+        xp = x[p]
+        lo = box[0]
+        ext = box[1]
+        u = normalize(xp, lo, ext)
+        px = u[0] * s + 0.5
+        py = u[1] * s + 0.5
+        pz = u[2] * s + 0.5
         flx = wp.floor(px)
         fly = wp.floor(py)
         flz = wp.floor(pz)
@@ -260,10 +427,10 @@ def _kernels(F: int):
         ix = int(flx)
         iy = int(fly)
         iz = int(flz)
-        g = grad_out[p, l]
+        g = ld(grad_out, p * n_levels + l)
         v = wp.vec3()
-        if has_gg_u != 0:
-            v = gg_u[p] * s  # direction in fractional-cell coordinates (d frac / du = s)
+        if has_gg_x != 0:
+            v = chain(xp, lo, ext, gg_x[p]) * s  # direction in fractional-cell coordinates
         dgo = vecF()
         du = wp.vec3()
         for c in range(8):
@@ -288,14 +455,14 @@ def _kernels(F: int):
             idx = off + grid_index(ix + bx, iy + by, iz + bz, res, size, dense)
             dw = wp.vec3(sx * wy * wz, wx * sy * wz, wx * wy * sz)  # d w_c / d frac
             jv = wp.dot(dw, v)
-            t = table[idx]
+            t = ld(table, idx)
             if need_go != 0:
                 dgo += jv * t
                 if has_gg_table != 0:
-                    dgo += (wx * wy * wz) * gg_table[idx]
-            if need_table != 0 and has_gg_u != 0:
-                wp.atomic_add(d_table, idx, jv * g)
-            if need_u != 0:
+                    dgo += (wx * wy * wz) * ld(gg_table, idx)
+            if need_table != 0 and has_gg_x != 0:
+                red(d_table, idx, jv * g)
+            if need_x != 0:
                 gt = wp.dot(g, t)
                 hxy = sx * sy * wz
                 hxz = sx * wy * sz
@@ -303,44 +470,55 @@ def _kernels(F: int):
                 hv = wp.vec3(v[1] * hxy + v[2] * hxz, v[0] * hxy + v[2] * hyz, v[0] * hxz + v[1] * hyz)
                 du += gt * hv
                 if has_gg_table != 0:
-                    du += wp.dot(g, gg_table[idx]) * dw
+                    du += wp.dot(g, ld(gg_table, idx)) * dw
         if need_go != 0:
-            d_go[p, l] = dgo
-        if need_u != 0:
-            d_u_lv[l, p] = du * s
+            st(d_go, p * n_levels + l, dgo)
+        if need_x != 0:
+            d_u_lv[i] = du * s
 
-    return vecF, fwd, bwd, bwd2, bwd_u_from_dydu
+    k = _Kernels()
+    k.vecF, k.lpt, k.vec = vecF, lpt, vec
+    k.fwd = {False: make_fwd(False), True: make_fwd(True)}
+    k.bwd = {(t, u): make_bwd(t, u) for t, u in ((True, True), (True, False), (False, True))}
+    k.bwd2 = bwd2
+    k.reduce = reduce_chain
+    return k
 
 
 class WarpLevels:
     """Per-level tables for the kernels: int32/float32 tensors [L] on one device.
 
     Built by :class:`adele.model.hashgrid.HashGrid` (``scale`` float32, ``res``/``size``/``offset``/
-    ``dense`` int32); ``n_entries`` is the table row count."""
+    ``dense`` int32); ``n_entries`` is the table row count. The Warp views of the tables are made
+    once (:meth:`wp_args`)."""
 
-    __slots__ = ("scale", "res", "size", "offset", "dense", "n_entries")
+    __slots__ = ("scale", "res", "size", "offset", "dense", "n_entries", "_wp")
 
     def __init__(self, scale, res, size, offset, dense, n_entries: int):
         self.scale, self.res, self.size, self.offset, self.dense = scale, res, size, offset, dense
         self.n_entries = int(n_entries)
+        self._wp = None
 
     @property
     def n_levels(self) -> int:
         return int(self.scale.shape[0])
 
     def wp_args(self):
-        return [
-            to_wp(self.scale, dtype=wp.float32),
-            to_wp(self.res, dtype=wp.int32),
-            to_wp(self.size, dtype=wp.int32),
-            to_wp(self.offset, dtype=wp.int32),
-            to_wp(self.dense, dtype=wp.int32),
-        ]
+        if self._wp is None:
+            self._wp = [
+                to_wp(self.scale, dtype=wp.float32),
+                to_wp(self.res, dtype=wp.int32),
+                to_wp(self.size, dtype=wp.int32),
+                to_wp(self.offset, dtype=wp.int32),
+                to_wp(self.dense, dtype=wp.int32),
+            ]
+        return self._wp
 
 
-def _check_inputs(u: torch.Tensor, table: torch.Tensor, levels: WarpLevels):
-    check("u", u, dtype=torch.float32, shape=(None, 3))
-    check("table", table, dtype=torch.float32, ndim=2, device=u.device)
+def _check_inputs(x: torch.Tensor, table: torch.Tensor, levels: WarpLevels, box: torch.Tensor):
+    check("x", x, dtype=torch.float32, shape=(None, 3))
+    check("table", table, dtype=torch.float32, ndim=2, device=x.device)
+    check("box", box, dtype=torch.float32, shape=(2, 3), device=x.device)
     if table.shape[0] != levels.n_entries:
         raise ValueError(f"table: expected {levels.n_entries} rows, got {table.shape[0]}")
     F = table.shape[1]
@@ -349,131 +527,182 @@ def _check_inputs(u: torch.Tensor, table: torch.Tensor, levels: WarpLevels):
     for name in ("scale", "res", "size", "offset", "dense"):
         t = getattr(levels, name)
         check(f"levels.{name}", t, dtype=torch.float32 if name == "scale" else torch.int32,
-              shape=(levels.n_levels,), device=u.device)
+              shape=(levels.n_levels,), device=x.device)
+    if x.shape[0] * levels.n_levels * 3 > _INT32_MAX:
+        raise ValueError(f"x: at most {_INT32_MAX // (3 * levels.n_levels)} points per call with "
+                         f"{levels.n_levels} levels (int32 indexing), got {x.shape[0]}; split the batch")
     return F
 
 
-def _launch_fwd(u, table, levels, need_dydu: bool = False):
+def _aligned(*tensors) -> bool:
+    return all(t is None or t.data_ptr() % 16 == 0 for t in tensors)
+
+
+def _variant(F: int, *tensors) -> _Kernels:
+    """Kernels of the current :data:`CONFIG` (vector row accesses only when every row is aligned)."""
+    vec = bool(CONFIG["vec"]) and F > 1 and _aligned(*tensors)
+    return _kernels(F, int(CONFIG["lpt"]), vec)
+
+
+def _wp_opt(t, dtype):
+    return None if t is None else to_wp(t, dtype=dtype)
+
+
+def _launch_fwd(x, box, table, levels, need_dydu: bool):
     """(features [P, L, F], dydu [L, 3, P, F] or None)."""
     F = table.shape[1]
-    vecF, fwd, _, _, _ = _kernels(F)
-    P, L = u.shape[0], levels.n_levels
-    out = torch.empty((P, L, F), dtype=torch.float32, device=u.device)
-    dydu = torch.empty((L, 3, P, F) if need_dydu else (1, 1, 1, F), dtype=torch.float32, device=u.device)
+    P, L = x.shape[0], levels.n_levels
+    out = torch.empty((P, L, F), dtype=torch.float32, device=x.device)
+    dydu = torch.empty((L, 3, P, F), dtype=torch.float32, device=x.device) if need_dydu else None
     if P > 0:
-        with launch_ctx(u):
-            wp.launch(fwd, dim=(L, P), device=wp_device(u),
-                      inputs=[to_wp(u, dtype=wp.vec3), to_wp(table, dtype=vecF), *levels.wp_args(), int(need_dydu),
-                              to_wp(out, dtype=vecF), to_wp(dydu, dtype=vecF)])
-    return out, (dydu if need_dydu else None)
+        K = _variant(F, table, out, dydu)
+        G = -(-L // K.lpt)
+        with launch_ctx(x):
+            wp.launch(K.fwd[bool(need_dydu)], dim=G * P, device=wp_device(x), block_dim=CONFIG["block_dim"],
+                      inputs=[to_wp(x, dtype=wp.vec3), to_wp(box, dtype=wp.vec3), to_wp(table, dtype=K.vecF),
+                              *levels.wp_args(), L, P, to_wp(out.view(-1, F), dtype=K.vecF),
+                              _wp_opt(None if dydu is None else dydu.view(-1, F), K.vecF)])
+    return out, dydu
 
 
-def _launch_bwd(u, table, grad_out, levels, need_u: bool, need_table: bool, dydu=None):
-    """(grad_u [P,3] or None, grad_table [N,F] or None). With ``dydu`` (from the forward) grad_u is a
-    streaming contraction; without it the corner values are gathered again."""
+def _launch_bwd(x, box, table, grad_out, levels, dydu, need_x: bool, need_table: bool):
+    """(grad_x [P,3] or None, grad_table [N,F] or None) from the forward's ``dydu``."""
     F = table.shape[1]
-    vecF, _, bwd, _, bwd_u = _kernels(F)
-    P, L = u.shape[0], levels.n_levels
-    dev = u.device
-    u_in_bwd = need_u and dydu is None
-    grad_table = torch.zeros_like(table) if need_table else torch.zeros((1, F), dtype=torch.float32, device=dev)
-    grad_u_lv = torch.empty((L, P, 3) if u_in_bwd else (1, 1, 3), dtype=torch.float32, device=dev)
-    grad_u = None
-    if P > 0:
-        go = grad_out.reshape(P, L, F)
-        with launch_ctx(u):
-            if u_in_bwd or need_table:
-                wp.launch(bwd, dim=(L, P), device=wp_device(u),
-                          inputs=[to_wp(u, dtype=wp.vec3), to_wp(table, dtype=vecF), to_wp(go, dtype=vecF),
-                                  *levels.wp_args(), int(need_table), int(u_in_bwd),
-                                  to_wp(grad_table, dtype=vecF), to_wp(grad_u_lv, dtype=wp.vec3)])
-            if need_u and not u_in_bwd:
-                grad_u = torch.empty((P, 3), dtype=torch.float32, device=dev)
-                wp.launch(bwd_u, dim=P, device=wp_device(u),
-                          inputs=[to_wp(dydu, dtype=vecF), to_wp(go, dtype=vecF), L, to_wp(grad_u, dtype=wp.vec3)])
-    if u_in_bwd:
-        grad_u = grad_u_lv.sum(0) if P > 0 else torch.zeros_like(u)
-    elif need_u and grad_u is None:
-        grad_u = torch.zeros_like(u)
-    return grad_u, (grad_table if need_table else None)
+    P, L = x.shape[0], levels.n_levels
+    dev = x.device
+    grad_table = torch.zeros_like(table) if need_table else None
+    grad_x = None
+    if need_x:
+        if dydu is None:
+            raise RuntimeError("hashgrid_warp: d/dx needs the forward's dy/du (x must require grad in the forward)")
+        grad_x = torch.empty((P, 3), dtype=torch.float32, device=dev)
+    if P == 0 or not (need_x or need_table):
+        return grad_x, grad_table
+    if not _aligned(grad_out):
+        grad_out = grad_out.clone()
+    K = _variant(F, table, grad_out, dydu, grad_table)
+    G = -(-L // K.lpt)
+    parts = torch.empty((G * P, 3), dtype=torch.float32, device=dev) if need_x else None
+    with launch_ctx(x):
+        wp.launch(K.bwd[(bool(need_table), bool(need_x))], dim=G * P, device=wp_device(x),
+                  block_dim=CONFIG["block_dim"],
+                  inputs=[to_wp(x, dtype=wp.vec3), to_wp(box, dtype=wp.vec3),
+                          to_wp(grad_out.view(-1, F), dtype=K.vecF), *levels.wp_args(), L, P,
+                          _wp_opt(None if dydu is None else dydu.view(-1, F), K.vecF),
+                          _wp_opt(grad_table, K.vecF), _wp_opt(parts, wp.vec3)])
+        if need_x:
+            wp.launch(K.reduce, dim=P, device=wp_device(x),
+                      inputs=[to_wp(x, dtype=wp.vec3), to_wp(box, dtype=wp.vec3), to_wp(parts, dtype=wp.vec3),
+                              G, P, to_wp(grad_x, dtype=wp.vec3)])
+    return grad_x, grad_table
 
 
 class _HashGridWarpFn(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, u, table, levels):
-        F = _check_inputs(u, table, levels)
-        out, dydu = _launch_fwd(u, table, levels, need_dydu=ctx.needs_input_grad[0])
-        ctx.save_for_backward(u, table, dydu)
+    def forward(ctx, x, table, levels, box):
+        F = _check_inputs(x, table, levels, box)
+        out, dydu = _launch_fwd(x, box, table, levels, need_dydu=ctx.needs_input_grad[0])
+        ctx.save_for_backward(x, table, box, dydu)
         ctx.levels = levels
-        return out.view(u.shape[0], levels.n_levels * F)
+        return out.view(x.shape[0], levels.n_levels * F)
 
     @staticmethod
     def backward(ctx, grad_out):
-        u, table, dydu = ctx.saved_tensors
-        need_u, need_table = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        x, table, box, dydu = ctx.saved_tensors
+        need_x, need_table = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         grad_out = grad_out.contiguous().float()
         if torch.is_grad_enabled():
             # create_graph=True: make the backward itself differentiable (analytic-normal eikonal)
-            grad_u, grad_table = _HashGridWarpBwdFn.apply(grad_out, u, table, ctx.levels, need_u, need_table)
+            grad_x, grad_table = _HashGridWarpBwdFn.apply(grad_out, x, table, ctx.levels, box, dydu,
+                                                          need_x, need_table)
         else:
-            grad_u, grad_table = _launch_bwd(u, table, grad_out, ctx.levels, need_u, need_table, dydu)
-        return grad_u, grad_table, None
+            grad_x, grad_table = _launch_bwd(x, box, table, grad_out, ctx.levels, dydu, need_x, need_table)
+        return grad_x, grad_table, None, None
 
 
 class _HashGridWarpBwdFn(torch.autograd.Function):
-    """(grad_out, u, table) -> (grad_u, grad_table); differentiable once more (see module doc)."""
+    """(grad_out, x, table) -> (grad_x, grad_table); differentiable once more (see module doc)."""
 
     @staticmethod
-    def forward(ctx, grad_out, u, table, levels, need_u, need_table):
-        grad_u, grad_table = _launch_bwd(u, table, grad_out, levels, need_u, need_table)
-        ctx.save_for_backward(grad_out, u, table)
+    def forward(ctx, grad_out, x, table, levels, box, dydu, need_x, need_table):
+        grad_x, grad_table = _launch_bwd(x, box, table, grad_out, levels, dydu, need_x, need_table)
+        ctx.save_for_backward(grad_out, x, table, box)
         ctx.levels = levels
         ctx.need_table = need_table
-        return grad_u, grad_table
+        return grad_x, grad_table
 
     @staticmethod
     @torch.autograd.function.once_differentiable
-    def backward(ctx, gg_u, gg_table):
-        grad_out, u, table = ctx.saved_tensors
+    def backward(ctx, gg_x, gg_table):
+        grad_out, x, table, box = ctx.saved_tensors
         levels = ctx.levels
         F = table.shape[1]
-        vecF, _, _, bwd2, _ = _kernels(F)
-        P, L = u.shape[0], levels.n_levels
-        dev = u.device
-        need_go, need_u, need_table = ctx.needs_input_grad[0], ctx.needs_input_grad[1], ctx.needs_input_grad[2]
-        has_gg_u = gg_u is not None
+        P, L = x.shape[0], levels.n_levels
+        dev = x.device
+        need_go, need_x, need_table = ctx.needs_input_grad[0], ctx.needs_input_grad[1], ctx.needs_input_grad[2]
+        none = (None,) * 8
+        has_gg_x = gg_x is not None
         has_gg_table = ctx.need_table and gg_table is not None and gg_table.numel() > 0
-        if not has_gg_u and not has_gg_table:
-            return None, None, None, None, None, None
-        gg_u_c = gg_u.contiguous().float() if has_gg_u else torch.zeros((1, 3), dtype=torch.float32, device=dev)
-        gg_t_c = gg_table.contiguous().float() if has_gg_table else torch.zeros((1, F), dtype=torch.float32, device=dev)
-        d_go = torch.empty((P, L, F) if need_go else (1, 1, F), dtype=torch.float32, device=dev)
-        d_table = torch.zeros_like(table) if need_table else torch.zeros((1, F), dtype=torch.float32, device=dev)
-        d_u_lv = torch.empty((L, P, 3) if need_u else (1, 1, 3), dtype=torch.float32, device=dev)
+        if not has_gg_x and not has_gg_table:
+            return none
+        gg_x_c = gg_x.contiguous().float() if has_gg_x else None
+        gg_t_c = gg_table.contiguous().float() if has_gg_table else None
+        if gg_t_c is not None and not _aligned(gg_t_c):
+            gg_t_c = gg_t_c.clone()
+        d_go = torch.empty((P, L * F), dtype=torch.float32, device=dev) if need_go else None
+        d_table = torch.zeros_like(table) if need_table else None
+        d_x = torch.empty((P, 3), dtype=torch.float32, device=dev) if need_x else None
+        d_u_lv = torch.empty((L * P, 3), dtype=torch.float32, device=dev) if need_x else None
         if P > 0:
-            with launch_ctx(u):
-                wp.launch(bwd2, dim=(L, P), device=wp_device(u),
-                          inputs=[to_wp(u, dtype=wp.vec3), to_wp(table, dtype=vecF),
-                                  to_wp(grad_out.view(P, L, F), dtype=vecF),
-                                  to_wp(gg_u_c, dtype=wp.vec3), to_wp(gg_t_c, dtype=vecF),
-                                  int(has_gg_u), int(has_gg_table), *levels.wp_args(),
-                                  int(need_go), int(need_table), int(need_u),
-                                  to_wp(d_go, dtype=vecF), to_wp(d_table, dtype=vecF), to_wp(d_u_lv, dtype=wp.vec3)])
-        r_go = (d_go.view(P, L * F) if P > 0 else torch.zeros_like(grad_out)) if need_go else None
-        r_u = (d_u_lv.sum(0) if P > 0 else torch.zeros_like(u)) if need_u else None
-        r_t = d_table if need_table else None
-        return r_go, r_u, r_t, None, None, None
+            K = _variant(F, table, grad_out, gg_t_c, d_go, d_table)
+            with launch_ctx(x):
+                wp.launch(K.bwd2, dim=L * P, device=wp_device(x), block_dim=CONFIG["block_dim"],
+                          inputs=[to_wp(x, dtype=wp.vec3), to_wp(box, dtype=wp.vec3), to_wp(table, dtype=K.vecF),
+                                  to_wp(grad_out.view(-1, F), dtype=K.vecF),
+                                  _wp_opt(gg_x_c, wp.vec3), _wp_opt(gg_t_c, K.vecF),
+                                  int(has_gg_x), int(has_gg_table), *levels.wp_args(), L, P,
+                                  int(need_go), int(need_table), int(need_x),
+                                  _wp_opt(None if d_go is None else d_go.view(-1, F), K.vecF),
+                                  _wp_opt(d_table, K.vecF), _wp_opt(d_u_lv, wp.vec3)])
+                if need_x:
+                    wp.launch(K.reduce, dim=P, device=wp_device(x),
+                              inputs=[to_wp(x, dtype=wp.vec3), to_wp(box, dtype=wp.vec3),
+                                      to_wp(d_u_lv, dtype=wp.vec3), L, P, to_wp(d_x, dtype=wp.vec3)])
+        elif need_go:
+            d_go.zero_()
+        return d_go, d_x, d_table, None, None, None, None, None
 
 
-def hashgrid_encode_warp(u: torch.Tensor, table: torch.Tensor, levels: WarpLevels) -> torch.Tensor:
-    """Hash-grid features of normalised points.
+_UNIT_BOX = {}
+
+
+def unit_box(device) -> torch.Tensor:
+    """float32 [2,3] ``[lo, hi - lo] = [0, 1]`` on ``device`` (identity normalisation), cached."""
+    key = str(torch.device(device))
+    b = _UNIT_BOX.get(key)
+    if b is None:
+        b = torch.tensor([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]], dtype=torch.float32, device=device)
+        _UNIT_BOX[key] = b
+    return b
+
+
+def hashgrid_encode_warp(x: torch.Tensor, table: torch.Tensor, levels: WarpLevels,
+                         box: torch.Tensor | None = None) -> torch.Tensor:
+    """Hash-grid features of points.
 
     Args:
-        u: float32 [P, 3] points in [0,1]^3 (already normalised/clamped), contiguous, any device.
+        x: float32 [P, 3] contiguous points, any device. Without ``box`` they are normalised
+            coordinates ``u`` in [0,1]^3 (clamped in-kernel, so values outside get the clamped
+            feature and a zero gradient); with ``box`` world points (docs/conventions.md).
         table: float32 [N, F] parameter table (levels concatenated, tcnn layout), same device.
         levels: :class:`WarpLevels` built by :class:`adele.model.hashgrid.HashGrid` on that device.
+        box: optional float32 [2, 3] ``[lo, hi - lo]`` of the grid's box (``hi - lo`` computed in
+            float32, as :meth:`HashGrid.normalize` does): ``u = clamp((x - lo) / (hi - lo), 0, 1)``
+            is fused into the kernels (and its chain rule into the backward).
 
     Returns:
-        float32 [P, L*F]; differentiable w.r.t. ``u`` and ``table``, twice (see module doc).
+        float32 [P, L*F]; differentiable w.r.t. ``x`` and ``table``, twice (see module doc).
     """
-    return _HashGridWarpFn.apply(u, table, levels)
+    if box is None:
+        box = unit_box(x.device)
+    return _HashGridWarpFn.apply(x, table, levels, box)

@@ -368,6 +368,8 @@ class HashGrid(nn.Module):
                            ("_lv_dense", [int(lv.dense) for lv in self.levels])):
             self.register_buffer(name, torch.tensor(vals, dtype=torch.int32), persistent=False)
         self._torch_levels_cache = None
+        self._warp_levels_cache = None
+        self._warp_box_cache = None
         self.set_backend(backend)
 
     # -- configuration ------------------------------------------------------------------------
@@ -402,6 +404,29 @@ class HashGrid(nn.Module):
             self._torch_levels_cache = c
         return c
 
+    def _warp_levels(self):
+        """Cached :class:`~adele.kernels.hashgrid_warp.WarpLevels` of the current level buffers."""
+        from ..kernels.hashgrid_warp import WarpLevels
+
+        c = self._warp_levels_cache
+        if c is None or c.scale is not self._lv_scale:
+            c = WarpLevels(self._lv_scale, self._lv_res, self._lv_size, self._lv_off, self._lv_dense, self.n_entries)
+            self._warp_levels_cache = c
+        return c
+
+    def _warp_box(self) -> torch.Tensor:
+        """float32 [2,3] ``[lo, hi - lo]`` of ``aabb`` (recomputed when the buffer changes)."""
+        a = self.aabb
+        key = (a.data_ptr(), a._version, a.device, a.dtype)
+        if self._warp_box_cache is None or self._warp_box_cache[0] != key:
+            lo, hi = a[0].float(), a[1].float()
+            self._warp_box_cache = (key, torch.stack((lo, hi - lo)).contiguous())
+        return self._warp_box_cache[1]
+
+    def _check_warp(self):
+        if self.table.dtype != torch.float32:
+            raise TypeError("HashGrid warp back end needs a float32 table (use backend='torch' for float64)")
+
     def encode_normalized(self, u: torch.Tensor, backend: str | None = None) -> torch.Tensor:
         """u [P,3] in [0,1]^3 -> features [P, L*F]."""
         backend = backend or self.backend
@@ -411,13 +436,10 @@ class HashGrid(nn.Module):
             raise ValueError(f"input on {u.device} but hash table on {self.table.device}")
         u = u.to(self.table.dtype).contiguous()
         if backend == "warp":
-            from ..kernels.hashgrid_warp import WarpLevels, hashgrid_encode_warp
+            from ..kernels.hashgrid_warp import hashgrid_encode_warp
 
-            if self.table.dtype != torch.float32:
-                raise TypeError("HashGrid warp back end needs a float32 table (use backend='torch' for float64)")
-            lv = WarpLevels(self._lv_scale.float(), self._lv_res, self._lv_size, self._lv_off, self._lv_dense,
-                            self.n_entries)
-            return hashgrid_encode_warp(u, self.table, lv)
+            self._check_warp()
+            return hashgrid_encode_warp(u, self.table, self._warp_levels())
         if backend != "torch":
             raise ValueError(f"HashGrid backend must be one of {BACKENDS}, got {backend!r}")
         return _HashGridTorchFn.apply(u, self.table, self._torch_levels())
@@ -426,5 +448,15 @@ class HashGrid(nn.Module):
         if x.shape[-1] != 3:
             raise ValueError(f"x: expected [..., 3] points, got {list(x.shape)}")
         lead = x.shape[:-1]
-        u = self.normalize(x.reshape(-1, 3))
-        return self.encode_normalized(u, backend).reshape(*lead, self.output_dim)
+        x = x.reshape(-1, 3)
+        if (backend or self.backend) == "warp" and x.dtype == torch.float32 == self.aabb.dtype:
+            # normalisation fused into the kernels (same float32 operations as normalize())
+            from ..kernels.hashgrid_warp import hashgrid_encode_warp
+
+            if x.device != self.table.device:
+                raise ValueError(f"input on {x.device} but hash table on {self.table.device}")
+            self._check_warp()
+            out = hashgrid_encode_warp(x.contiguous(), self.table, self._warp_levels(), self._warp_box())
+        else:
+            out = self.encode_normalized(self.normalize(x), backend)
+        return out.reshape(*lead, self.output_dim)
