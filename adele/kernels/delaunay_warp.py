@@ -24,8 +24,8 @@ Algorithm (per-point star growth)
 * **Stars.** One thread per point ``p`` computes the star of ``p`` (all Delaunay tets incident to it)
   independently: nearest neighbour ``q`` (its diametral ball is empty, so ``pq`` is a Delaunay edge);
   the sphere pencil through ``p, q`` grown along ``u = (p - q) x w`` (``w`` a small pseudo-random
-  integer vector; an exact tie retries with another ``w``) hits a first point ``r``, a Delaunay
-  triangle; gift-wrapping across the faces of the star around ``p`` (an open-edge list of the link,
+  integer vector; exact ties are ordered by the same symbolic perturbation) hits a first point ``r``,
+  a Delaunay triangle; gift-wrapping across the faces of the star around ``p`` (an open-edge list of the link,
   at most ``LINK_CAP`` entries) finds each next tet as the apex of maximal empty circumsphere on the
   positive side of the face. Each tet is written once, by one of its 4 vertices chosen by a hash of the
   tet. No waves, no global synchronisation, deterministic output order (by owner point, then growth order).
@@ -67,7 +67,9 @@ wp.set_module_options({"enable_backward": False, "max_unroll": 8})
 
 QBITS = 35
 MAX_POINTS = (1 << 21) - 1
-LINK_CAP = 128  # open edges of a star's link
+LINK_CAP = 128  # open edges of a star's link (first pass)
+LINK_CAP_BIG = 16384  # retry of the stars that overflowed
+SCRATCH_EDGES = 1 << 25  # open-edge scratch entries per launch (batches the first pass)
 KF = 2  # fine rings before the block rings
 BLOCK = 4  # cells per block edge
 
@@ -79,9 +81,22 @@ ST_OVERFLOW = 8
 ST_ITER = 16
 
 _big = wp.types.vector(length=8, dtype=wp.int64)
-_vecE = wp.types.vector(length=LINK_CAP, dtype=wp.int32)
 
 _HUGE = 1.0e300
+# float64 constants (an inline wp.float64(1.0 - 1e-9) would be evaluated in float32)
+_F_1P12 = wp.constant(wp.float64(1.0 + 1.0e-12))
+_F_1M12 = wp.constant(wp.float64(1.0 - 1.0e-12))
+_F_1P9 = wp.constant(wp.float64(1.0 + 1.0e-9))
+_F_1M9 = wp.constant(wp.float64(1.0 - 1.0e-9))
+_F_1P6 = wp.constant(wp.float64(1.000001))
+_F_E13 = wp.constant(wp.float64(1.0e-13))
+_F_E14 = wp.constant(wp.float64(1.0e-14))
+_F_E4 = wp.constant(wp.float64(1.0e-4))
+_F_E6 = wp.constant(wp.float64(1.0e-6))
+_F_E9 = wp.constant(wp.float64(1.0e-9))
+_F_3E4 = wp.constant(wp.float64(3.0e-4))
+_F_4E15 = wp.constant(wp.float64(4.0e-15))
+_F_HUGE = wp.constant(wp.float64(_HUGE))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -182,7 +197,7 @@ def _orient(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, d: wp.vec3d) -> int:
     p2 = wp.abs(v[0] * w[2]) + wp.abs(v[2] * w[0])
     p3 = wp.abs(v[0] * w[1]) + wp.abs(v[1] * w[0])
     perm = wp.abs(u[0]) * p1 + wp.abs(u[1]) * p2 + wp.abs(u[2]) * p3
-    err = perm * wp.float64(1.0e-14)
+    err = perm * _F_E14
     if det > err:
         return 1
     if det < -err:
@@ -250,7 +265,7 @@ def _insph_det(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, d: wp.vec3d, e: wp.vec3d) 
     ld = wp.dot(D, D)
     det = (lb * dacd - la * dbcd) + (ld * dabc - lc * dabd)
     perm = (lb * qacd + la * qbcd) + (ld * qabc + lc * qabd)
-    err = perm * wp.float64(1.0e-13)
+    err = perm * _F_E13
     if det > err:
         return 1
     if det < -err:
@@ -347,6 +362,61 @@ def _pencil_cmp_exact(u: wp.vec3d, m2: wp.vec3d, P: wp.vec3d, x: wp.vec3d, y: wp
     return _bsign(_bmul(nx, dy) - _bmul(ny, dx))
 
 
+@wp.func
+def _bdot3(a: wp.vec3l, b: wp.vec3l) -> _big:
+    return _bmii(a[0], b[0]) + _bmii(a[1], b[1]) + _bmii(a[2], b[2])
+
+
+@wp.func
+def _pencil_sos(u: wp.vec3d, m2: wp.vec3d, ip: int, iq: int, ik: int, ij: int, Q: wp.array(dtype=wp.vec3d)) -> int:
+    """Tie of the pencil hits s_k == s_j (k = ik, j = ij): sign of s_k - s_j under the lifted
+    perturbation (power |c - x_i|^2 + eps_i, eps larger for smaller index). Negative: k is hit first.
+
+    s_k - s_j = sum_i C_i eps_i (times a positive factor) with
+    C_p = (q-p).(q-j) D_k - (q-p).(q-k) D_j, C_q = (q-p).(p-k) D_j - (q-p).(p-j) D_k,
+    C_k = |q-p|^2 D_j, C_j = -|q-p|^2 D_k, D = u.(2x - m2) > 0."""
+    p = _iv(Q[ip])
+    q = _iv(Q[iq])
+    k = _iv(Q[ik])
+    j = _iv(Q[ij])
+    iu = _iv(u)
+    im = _iv(m2)
+    qp = q - p
+    Dk = _bdot3(iu, k + k - im)
+    Dj = _bdot3(iu, j + j - im)
+    P2 = _bdot3(qp, qp)
+    res = int(0)
+    used = int(0)
+    for it in range(4):
+        if res == 0:
+            w = int(0)
+            wv = int(2147483647)
+            if (used & 1) == 0 and ip < wv:
+                w = 1
+                wv = ip
+            if (used & 2) == 0 and iq < wv:
+                w = 2
+                wv = iq
+            if (used & 4) == 0 and ik < wv:
+                w = 3
+                wv = ik
+            if (used & 8) == 0 and ij < wv:
+                w = 4
+                wv = ij
+            used = used | (1 << (w - 1))
+            c = _big()
+            if w == 1:
+                c = _bmul(_bdot3(qp, q - j), Dk) - _bmul(_bdot3(qp, q - k), Dj)
+            elif w == 2:
+                c = _bmul(_bdot3(qp, p - k), Dj) - _bmul(_bdot3(qp, p - j), Dk)
+            elif w == 3:
+                c = _bmul(P2, Dj)
+            else:
+                c = -_bmul(P2, Dk)
+            res = _bsign(c)
+    return res
+
+
 # ------------------------------------------------------------------------------------------------
 # spatial grid and searches
 
@@ -390,7 +460,6 @@ class _Srch:
     m2: wp.vec3d  # pencil: p + q
     P2: wp.float64  # pencil: |p - q|^2
     bs: wp.float64  # pencil: best s
-    tie: int
 
 
 @wp.func
@@ -413,8 +482,8 @@ def _apex_sphere(st: _Srch, Q: wp.array(dtype=wp.vec3d)) -> _Srch:
         R = wp.max(wp.max(wp.length(r.a - cen), wp.length(r.b - cen)), wp.max(wp.length(r.c - cen), wp.length(x - cen)))
         kappa = l2 * lmax / det
         amax = wp.max(wp.max(wp.abs(cen[0]), wp.abs(cen[1])), wp.abs(cen[2]))
-        e = wp.float64(4.0e-15) * kappa * (lmax + R) + wp.float64(1.0e-14) * (amax + R) + wp.float64(1.0e-6)
-        if e < wp.float64(1.0e-4) * (lmax + R):
+        e = _F_4E15 * kappa * (lmax + R) + _F_E14 * (amax + R) + _F_E6
+        if e < _F_E4 * (lmax + R):
             ok = 1
             r.cen = cen
             r.rad = R + wp.float64(2.0) * e
@@ -429,11 +498,11 @@ def _apex_sphere(st: _Srch, Q: wp.array(dtype=wp.vec3d)) -> _Srch:
                 c0 = cen - t * nh
                 r0 = wp.max(wp.max(wp.length(r.a - c0), wp.length(r.b - c0)), wp.length(r.c - c0))
                 rho = wp.min(rho, wp.length(c0 - r.g) + r0 + wp.float64(4.0) * e)
-            r.rho = rho * wp.float64(1.000001) + wp.float64(1.0)
+            r.rho = rho * _F_1P6 + wp.float64(1.0)
     if ok == 0:  # ill-conditioned: no pruning, search the whole positive side
         r.pref = 0
         r.use_sph = 0
-        r.rho = wp.float64(_HUGE)
+        r.rho = _F_HUGE
     return r
 
 
@@ -464,7 +533,7 @@ def _nn_set(st: _Srch, j: int, d2: wp.float64) -> _Srch:
     r.best = j
     r.bd2 = d2
     r.cen = r.a
-    r.rad = wp.sqrt(d2) * wp.float64(1.000001) + wp.float64(1.0)
+    r.rad = wp.sqrt(d2) * _F_1P6 + wp.float64(1.0)
     r.use_sph = 1
     r.rho = r.rad
     return r
@@ -479,9 +548,9 @@ def _visit_nn(st: _Srch, j: int, Q: wp.array(dtype=wp.vec3d)) -> _Srch:
     d2 = wp.dot(d, d)
     if st.best < 0:
         return _nn_set(st, j, d2)
-    if d2 < st.bd2 * wp.float64(1.0 - 1.0e-12):
+    if d2 < st.bd2 * _F_1M12:
         return _nn_set(st, j, d2)
-    if d2 <= st.bd2 * wp.float64(1.0 + 1.0e-12):
+    if d2 <= st.bd2 * _F_1P12:
         c = _dist_cmp_exact(st.a, x, Q[st.best])
         if c < 0 or (c == 0 and j < st.best):
             return _nn_set(st, j, wp.min(d2, st.bd2))
@@ -493,15 +562,14 @@ def _pencil_set(st: _Srch, j: int, s: wp.float64) -> _Srch:
     r = st
     r.best = j
     r.bs = s
-    r.tie = 0
     # centre m + s' u with s' = s / 4, radius^2 = |P|^2 / 4 + s'^2 |u|^2
     sp = s * wp.float64(0.25)
     cen = r.m2 * wp.float64(0.5) + sp * r.u
     R = wp.sqrt(r.P2 * wp.float64(0.25) + sp * sp * wp.dot(r.u, r.u))
     r.cen = cen
-    r.rad = R * wp.float64(1.000001) + wp.float64(1.0)
+    r.rad = R * _F_1P6 + wp.float64(1.0)
     r.use_sph = 1
-    r.rho = (wp.length(cen - r.g) + r.rad) * wp.float64(1.000001) + wp.float64(1.0)
+    r.rho = (wp.length(cen - r.g) + r.rad) * _F_1P6 + wp.float64(1.0)
     return r
 
 
@@ -513,25 +581,23 @@ def _visit_pencil(st: _Srch, j: int, Q: wp.array(dtype=wp.vec3d)) -> _Srch:
     K = wp.float64(2.0) * x - st.m2
     den = wp.dot(st.u, K)
     dperm = wp.abs(st.u[0] * K[0]) + wp.abs(st.u[1] * K[1]) + wp.abs(st.u[2] * K[2])
-    if den <= dperm * wp.float64(1.0e-14):
-        if den < -dperm * wp.float64(1.0e-14):
+    if den <= dperm * _F_E14:
+        if den < -dperm * _F_E14:
             return st
         if _dot_sign_exact(st.u, K) <= 0:
             return st
-        den = wp.max(den, dperm * wp.float64(1.0e-14))
+        den = wp.max(den, dperm * _F_E14)
     s = (wp.dot(K, K) - st.P2) / den
     if st.best < 0:
         return _pencil_set(st, j, s)
-    if s < st.bs * wp.float64(1.0 - 1.0e-9):
+    if s < st.bs * _F_1M9:
         return _pencil_set(st, j, s)
-    if s <= st.bs * wp.float64(1.0 + 1.0e-9) or den <= dperm * wp.float64(1.0e-9):
+    if s <= st.bs * _F_1P9 or den <= dperm * _F_E9:
         c = _pencil_cmp_exact(st.u, st.m2, st.a - st.b, x, Q[st.best])
+        if c == 0:
+            c = _pencil_sos(st.u, st.m2, st.ia, st.ib, j, st.best, Q)
         if c < 0:
             return _pencil_set(st, j, s)
-        if c == 0:
-            r = st
-            r.tie = 1
-            return r
     return st
 
 
@@ -565,7 +631,7 @@ def _box_ok(st: _Srch, lo: wp.vec3d, hi: wp.vec3d) -> int:
 @wp.func
 def _cover(g: wp.vec3d, cx: int, cy: int, cz: int, k: int, h: wp.float64, nx: int, ny: int, nz: int) -> wp.float64:
     """Radius of the ball around g inside the cube of cells [c-k, c+k] (sides at the grid edge are open)."""
-    cov = wp.float64(_HUGE)
+    cov = _F_HUGE
     if cx - k > 0:
         cov = wp.min(cov, g[0] - wp.float64(cx - k) * h)
     if cx + k < nx - 1:
@@ -689,11 +755,11 @@ def _apex_init(ia: int, ib: int, ic: int, Q: wp.array(dtype=wp.vec3d)) -> _Srch:
     w = s.c - s.a
     s.n = wp.cross(v, w)
     s.hoff = wp.dot(s.n, s.a)
-    s.hmarg = wp.float64(3.0e-4) * (wp.length(v) * wp.length(w) + wp.length(s.n))
+    s.hmarg = _F_3E4 * (wp.length(v) * wp.length(w) + wp.length(s.n))
     s.use_half = 1
     s.g = (s.a + s.b + s.c) / wp.float64(3.0)
     s.best = -1
-    s.rho = wp.float64(_HUGE)
+    s.rho = _F_HUGE
     return s
 
 
@@ -753,10 +819,15 @@ def _emit(t: wp.vec4i, p: int, i: int, cnt: int, emit_all: int, cap: int, slots:
 @wp.kernel
 def _k_star(Q: wp.array(dtype=wp.vec3d), cstart: wp.array(dtype=wp.int32), cpts: wp.array(dtype=wp.int32),
             blo: wp.array(dtype=wp.vec3d), bhi: wp.array(dtype=wp.vec3d), bcnt: wp.array(dtype=wp.int32),
-            grid: _Grid, targets: wp.array(dtype=wp.int32), emit_all: int, cap: int,
+            grid: _Grid, rows: wp.array(dtype=wp.int32), targets: wp.array(dtype=wp.int32), emit_all: int, cap: int,
             slots: wp.array(dtype=wp.vec4i), counts: wp.array(dtype=wp.int32), status: wp.array(dtype=wp.int32),
-            direct: int, offs: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.vec4i)):
-    i = wp.tid()
+            direct: int, offs: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.vec4i),
+            edges: wp.array(dtype=wp.vec2i), ecap: int):
+    """Star of point targets[row], row = rows[tid]: its tets go to slots[row*cap + k] (k < cap; all of
+    them counted in counts[row]) or, with ``direct``, to out[offs[row] + k]. ``edges`` holds ``ecap``
+    open link edges per launched thread."""
+    tid = wp.tid()
+    i = rows[tid]
     p = targets[i]
     P = Q[p]
     code = int(0)
@@ -764,6 +835,7 @@ def _k_star(Q: wp.array(dtype=wp.vec3d), cstart: wp.array(dtype=wp.int32), cpts:
     off = int(0)
     if direct == 1:
         off = offs[i]
+    eb = tid * ecap
     # 1. nearest neighbour: a Delaunay edge
     s = _Srch()
     s.mode = 1
@@ -771,7 +843,7 @@ def _k_star(Q: wp.array(dtype=wp.vec3d), cstart: wp.array(dtype=wp.int32), cpts:
     s.a = P
     s.g = P
     s.best = -1
-    s.rho = wp.float64(_HUGE)
+    s.rho = _F_HUGE
     s = _search(s, grid, Q, cstart, cpts, blo, bhi, bcnt)
     q = s.best
     if q < 0:
@@ -800,17 +872,14 @@ def _k_star(Q: wp.array(dtype=wp.vec3d), cstart: wp.array(dtype=wp.int32), cpts:
                         ps.P2 = wp.dot(Pv, Pv)
                         ps.n = ps.u
                         ps.hoff = wp.dot(ps.u, ps.m2) * wp.float64(0.5)
-                        ps.hmarg = wp.float64(1.0e-4) * wp.length(ps.u) * wp.float64(4.0)
+                        ps.hmarg = _F_E4 * wp.length(ps.u) * wp.float64(4.0)
                         ps.use_half = 1
                         ps.g = ps.m2 * wp.float64(0.5)
                         ps.best = -1
-                        ps.rho = wp.float64(_HUGE)
+                        ps.rho = _F_HUGE
                         ps = _search(ps, grid, Q, cstart, cpts, blo, bhi, bcnt)
                         if ps.best >= 0:
-                            if ps.tie == 0:
-                                r = ps.best
-                            else:
-                                break
+                            r = ps.best
             attempt = attempt + 1
         if r < 0:
             code = code | ST_PENCIL
@@ -832,23 +901,20 @@ def _k_star(Q: wp.array(dtype=wp.vec3d), cstart: wp.array(dtype=wp.int32), cpts:
                 lc = x
             else:
                 code = code | ST_FIRST
-    # 4. gift-wrap the link of p (triangles (a, b, c) <-> tets (p, a, b, c))
+    # 4. gift-wrap the link of p (triangles (a, b, c) <-> tets (p, a, b, c)); open directed link edges
+    #    (u, v) whose other triangle is not known yet live in edges[eb : eb + ne]
     if code == 0:
-        eu = _vecE()
-        ev = _vecE()
         cnt = _emit(wp.vec4i(p, la, lb, lc), p, i, cnt, emit_all, cap, slots, direct, off, out)
-        eu[0] = la
-        ev[0] = lb
-        eu[1] = lb
-        ev[1] = lc
-        eu[2] = lc
-        ev[2] = la
+        edges[eb + 0] = wp.vec2i(la, lb)
+        edges[eb + 1] = wp.vec2i(lb, lc)
+        edges[eb + 2] = wp.vec2i(lc, la)
         ne = int(3)
         it = int(0)
         while ne > 0 and code == 0:
             ne = ne - 1
-            eu_ = eu[ne]
-            ev_ = ev[ne]
+            ed = edges[eb + ne]
+            eu_ = ed[0]
+            ev_ = ed[1]
             x = _find_apex(p, ev_, eu_, grid, Q, cstart, cpts, blo, bhi, bcnt)
             if x >= 0:
                 cnt = _emit(wp.vec4i(p, ev_, eu_, x), p, i, cnt, emit_all, cap, slots, direct, off, out)
@@ -861,20 +927,19 @@ def _k_star(Q: wp.array(dtype=wp.vec3d), cstart: wp.array(dtype=wp.int32), cpts:
                         a1 = ev_
                     found = int(-1)
                     for m in range(ne):
-                        if eu[m] == a1 and ev[m] == a0:
+                        em = edges[eb + m]
+                        if em[0] == a1 and em[1] == a0:
                             found = m
                     if found >= 0:
                         ne = ne - 1
-                        eu[found] = eu[ne]
-                        ev[found] = ev[ne]
-                    elif ne >= LINK_CAP:
+                        edges[eb + found] = edges[eb + ne]
+                    elif ne >= ecap:
                         code = code | ST_OVERFLOW
                     else:
-                        eu[ne] = a0
-                        ev[ne] = a1
+                        edges[eb + ne] = wp.vec2i(a0, a1)
                         ne = ne + 1
             it = it + 1
-            if it > 4 * LINK_CAP:
+            if it > 4 * ecap + 64:
                 code = code | ST_ITER
     counts[i] = cnt
     status[i] = code
@@ -954,7 +1019,7 @@ def _k_blocks(Q: wp.array(dtype=wp.vec3d), cstart: wp.array(dtype=wp.int32), cpt
     by = (b / grid.bx) % grid.by
     bz = b / (grid.bx * grid.by)
     bs = grid.bs
-    lo = wp.vec3d(wp.float64(_HUGE), wp.float64(_HUGE), wp.float64(_HUGE))
+    lo = wp.vec3d(_F_HUGE, _F_HUGE, _F_HUGE)
     hi = -lo
     n = int(0)
     for z in range(bz * bs, wp.min(bz * bs + bs, grid.gz)):
@@ -1326,6 +1391,16 @@ def _k_pred(Q: wp.array(dtype=wp.vec3d), idx: wp.array(dtype=wp.int32, ndim=2), 
         out[i] = _orient_exact(Q[idx[i, 0]], Q[idx[i, 1]], Q[idx[i, 2]], Q[idx[i, 3]])
 
 
+@wp.kernel
+def _k_apex(Q: wp.array(dtype=wp.vec3d), cstart: wp.array(dtype=wp.int32), cpts: wp.array(dtype=wp.int32),
+            blo: wp.array(dtype=wp.vec3d), bhi: wp.array(dtype=wp.vec3d), bcnt: wp.array(dtype=wp.int32), grid: _Grid,
+            faces: wp.array(dtype=wp.vec3i), out: wp.array(dtype=wp.int32)):
+    """Test hook: apex of maximal empty circumsphere on the positive side of each face (or -1)."""
+    i = wp.tid()
+    f = faces[i]
+    out[i] = _find_apex(f[0], f[1], f[2], grid, Q, cstart, cpts, blo, bhi, bcnt)
+
+
 # ------------------------------------------------------------------------------------------------
 # host side
 
@@ -1461,6 +1536,17 @@ class WarpDelaunay:
         keep = np.flatnonzero(self.dup.numpy() == 0).astype(np.int32)
         return wp.array(keep, device=self.device)
 
+    def _launch_star(self, rows, targets, emit_all, cap, slots, counts, status, direct, offs, out, ecap):
+        dev = self.device
+        n = len(rows)
+        batch = max(1, SCRATCH_EDGES // ecap)
+        edges = wp.empty(min(n, batch) * ecap, dtype=wp.vec2i, device=dev)
+        for s0 in range(0, n, batch):
+            r = rows[s0: min(n, s0 + batch)]
+            wp.launch(_k_star, dim=len(r), inputs=[self.Q, self.cstart, self.cpts, self.blo, self.bhi, self.bcnt,
+                                                   self.grid, r, targets, int(emit_all), cap, slots, counts, status,
+                                                   direct, offs, out, edges, ecap], device=dev)
+
     def stars(self, targets, emit_all: bool, cap: int | None = None) -> StarResult:
         """Star tets of ``targets`` (int32 point indices): all of them (``emit_all``, with the producing
         point in ``prod``) or each tet once, from the owner vertex chosen by a hash of the tet."""
@@ -1468,39 +1554,47 @@ class WarpDelaunay:
         nt = len(targets)
         if cap is None:
             cap = 48 if emit_all else 16
-        empty_i = wp.empty(1, dtype=wp.int32, device=dev)
         if nt == 0:
             return StarResult(wp.empty(0, dtype=wp.vec4i, device=dev), wp.empty(0, dtype=wp.int32, device=dev) if emit_all
                               else None, 0, None, None)
         slots = wp.empty(nt * cap, dtype=wp.vec4i, device=dev)
         counts = wp.empty(nt, dtype=wp.int32, device=dev)
         status = wp.empty(nt, dtype=wp.int32, device=dev)
-        dummy_out = wp.empty(1, dtype=wp.vec4i, device=dev)
-        args = [self.Q, self.cstart, self.cpts, self.blo, self.bhi, self.bcnt, self.grid, targets, int(emit_all), cap,
-                slots, counts, status, 0, empty_i, dummy_out]
-        wp.launch(_k_star, dim=nt, inputs=args, device=dev)
+        dummy_i = wp.empty(1, dtype=wp.int32, device=dev)
+        dummy_v = wp.empty(1, dtype=wp.vec4i, device=dev)
+        rows = wp.array(np.arange(nt, dtype=np.int32), device=dev)
+        self._launch_star(rows, targets, emit_all, cap, slots, counts, status, 0, dummy_i, dummy_v, LINK_CAP)
         nbad = wp.zeros(2, dtype=wp.int32, device=dev)
         wp.launch(_k_count_bad, dim=nt, inputs=[status, counts, cap, nbad], device=dev)
         n_bad, n_over = (int(x) for x in nbad.numpy())
-        if n_bad:
+        big_rows = np.zeros(0, np.int32)
+        if n_bad:  # link overflow / iteration limit: retry those stars with a large open-edge list
             st = status.numpy()
-            bad = np.flatnonzero(st)
-            tnp = targets.numpy()
-            return StarResult(wp.empty(0, dtype=wp.vec4i, device=dev), None, n_bad, st[bad], tnp[bad])
+            big_rows = np.flatnonzero((st & (ST_OVERFLOW | ST_ITER)) != 0).astype(np.int32)
+            if len(big_rows):
+                self._launch_star(wp.array(big_rows, device=dev), targets, emit_all, cap, slots, counts, status, 0,
+                                  dummy_i, dummy_v, LINK_CAP_BIG)
+            nbad.zero_()
+            wp.launch(_k_count_bad, dim=nt, inputs=[status, counts, cap, nbad], device=dev)
+            n_bad, n_over = (int(x) for x in nbad.numpy())
+            if n_bad:
+                st = status.numpy()
+                bad = np.flatnonzero(st)
+                tnp = targets.numpy()
+                return StarResult(wp.empty(0, dtype=wp.vec4i, device=dev), None, n_bad, st[bad], tnp[bad])
         offs = _exclusive_scan(counts, dev)
         m = _total(counts, offs)
         out = wp.empty(max(m, 1), dtype=wp.vec4i, device=dev)
         wp.launch(_k_compact, dim=nt, inputs=[counts, offs, cap, slots, out], device=dev)
-        if n_over:
+        if n_over:  # stars with more than cap tets to write: recompute them, writing straight to out
             cnp = counts.numpy()
             over = np.flatnonzero(cnp > cap).astype(np.int32)
-            sub_t = wp.array(targets.numpy()[over], dtype=wp.int32, device=dev)
-            sub_o = wp.array(offs.numpy()[over], dtype=wp.int32, device=dev)
-            c2 = wp.empty(len(over), dtype=wp.int32, device=dev)
-            s2 = wp.empty(len(over), dtype=wp.int32, device=dev)
-            args = [self.Q, self.cstart, self.cpts, self.blo, self.bhi, self.bcnt, self.grid, sub_t, int(emit_all), 0,
-                    dummy_out, c2, s2, 1, sub_o, out]
-            wp.launch(_k_star, dim=len(over), inputs=args, device=dev)
+            isbig = np.isin(over, big_rows)
+            for sel, ecap in ((over[~isbig], LINK_CAP), (over[isbig], LINK_CAP_BIG)):
+                if len(sel):
+                    c2 = wp.empty(nt, dtype=wp.int32, device=dev)
+                    s2 = wp.empty(nt, dtype=wp.int32, device=dev)
+                    self._launch_star(wp.array(sel, device=dev), targets, emit_all, 0, dummy_v, c2, s2, 1, offs, out, ecap)
         out = out[:m]
         prod = None
         if emit_all:
@@ -1553,6 +1647,14 @@ class WarpDelaunay:
         a = wp.array(np.ascontiguousarray(idx, dtype=np.int32), dtype=wp.int32, device=self.device)
         out = wp.empty(len(idx), dtype=wp.int32, device=self.device)
         wp.launch(_k_pred, dim=len(idx), inputs=[self.Q, a, mode, out], device=self.device)
+        return out.numpy()
+
+    def apex(self, faces: np.ndarray) -> np.ndarray:
+        """Test hook: apex index (or -1) on the positive side of each face int [K,3]."""
+        fa = wp.array(np.ascontiguousarray(faces, dtype=np.int32), dtype=wp.vec3i, device=self.device)
+        out = wp.empty(len(faces), dtype=wp.int32, device=self.device)
+        wp.launch(_k_apex, dim=len(faces), inputs=[self.Q, self.cstart, self.cpts, self.blo, self.bhi, self.bcnt,
+                                                    self.grid, fa, out], device=self.device)
         return out.numpy()
 
     def snapped(self) -> np.ndarray:
