@@ -41,6 +41,8 @@ class DataConfig:
     synthetic_height: int = 96
     synthetic_seed: int = 0
     synthetic_gt_points: int = 200_000
+    # COLMAP: resample images of distorted cameras (SIMPLE_RADIAL, RADIAL, OPENCV, FULL_OPENCV) to pinhole
+    undistort: bool = False
 
 
 @dataclass
@@ -67,6 +69,32 @@ class ModelConfig:
     offset_sigma_init: float = 50.0  # depth-offset sampling sharpness sigma (learnable)
     residual_sdf: bool = False
     lambda_res: float = 0.1
+    # large scenes (paper App. B). Base SDF s0 of residual_sdf: an input mesh, or TSDF fusion of depth maps
+    base_mesh: Optional[str] = None  # coarse mesh file (PLY/OBJ/...), relative paths also tried below data.path
+    base_mesh_space: str = "original"  # original (dataset coordinates, mapped by the scene normalisation) | normalized
+    base_depth: Optional[str] = None  # directory of <image>.npy depth maps (+ <image>_conf.npy) for TSDF fusion
+    base_grid_resolution: int = 64
+    base_sign: str = "winding"  # winding | parity
+    tsdf_voxel: float = 0.02  # normalised units
+    tsdf_trunc: Optional[float] = None  # None: 3 voxels
+    tsdf_keep_fraction: float = 0.5  # most confident share of pixels kept per view
+    # background: constant (data.background colour) | env (2D hash grid on the view direction + MLP)
+    background_model: str = "constant"
+    env_levels: int = 12
+    env_features: int = 2
+    env_log2_hashmap_size: int = 19
+    env_base_resolution: int = 16
+    env_max_resolution: int = 338
+    env_hidden: int = 64
+    env_up: tuple = (0.0, 0.0, 1.0)  # polar axis of the spherical mapping (normalised world space)
+    # colour model: default (Eq. 1 colour MLP) | unisdf (f_cam / f_ref blended by f_w)
+    appearance: str = "default"
+    app_hidden: int = 64
+    app_layers: int = 2
+    blend_hidden: int = 64
+    blend_layers: int = 1
+    embedding_dim: int = 0  # per-image appearance embedding (NeRF-W), 0 = off
+    embedding_novel: str = "mean"  # novel views: mean of the training embeddings | zero
 
 
 @dataclass
@@ -92,6 +120,10 @@ class GridConfig:
     seed: int = 0
     # appended by the trainer (issue 8): last iteration (exclusive) at which pruning may run (None = no limit)
     prune_until: Optional[int] = None
+    # large scenes: cube ROI centred at the mean camera position, side roi_scale x the median camera distance
+    # to it (overrides roi / radius; tet grid, hash grids, occupancy grid and base SDF use it)
+    roi_from_cameras: bool = False
+    roi_scale: float = 1.5
 
 
 @dataclass
@@ -150,6 +182,8 @@ class TrainConfig:
     lr_final_factor: float = 1.0  # exponential decay to this multiple of the lr at the last iteration (1 = off)
     keep_checkpoints: int = 0  # newest checkpoints kept in <run>/checkpoints (0 = all, so adele-export can pick any)
     vertex_grad_clip: float = 100.0  # clip per-mesh-vertex gradient norms to this x their median (0 = off)
+    lr_background: Optional[float] = None  # environment model (paper App. B: 0.05); None: same as lr
+    lr_embedding: Optional[float] = None  # per-image appearance embeddings; None: same as lr
 
 
 @dataclass
@@ -163,6 +197,8 @@ class EvalConfig:
     # appended by the trainer (issue 8): extra image metrics (psnr_ss / ssim_ss) of the native renderer
     # at supersample x the resolution, box-filtered down (the GT of the demo scene is supersampled); 1 = off
     supersample: int = 3
+    chamfer_crop: str = "none"  # none | roi: Chamfer of the mesh and GT points inside the ROI shrunk by crop_margin
+    crop_margin: float = 0.05
 
 
 @dataclass
@@ -311,7 +347,10 @@ def load_config(path: Optional[str] = None, overrides=None) -> Config:
 
 def to_dict(cfg: Config) -> dict:
     d = dataclasses.asdict(cfg)
-    d["train"]["betas"] = list(cfg.train.betas)
+    for sec in SECTIONS:  # tuples (train.betas, model.env_up) as YAML lists
+        for k, v in d[sec].items():
+            if isinstance(v, tuple):
+                d[sec][k] = list(v)
     return d
 
 

@@ -8,9 +8,12 @@ Given a triangle mesh (marching-tets output), cameras and a shading function it 
 4. depth-offset sampling: N points per covered pixel around the surface along the pixel ray, with
    weights T_{i+1} - T_i (``adele.kernels.offset_sampling``); N = 1 puts the single sample on the
    surface,
-5. shading of every sample by ``shade_fn(x, view_dir, normal)`` and blending C = sum_i w_i c_i,
-6. compositing over the background and antialiasing colour + coverage together
-   (``adele.kernels.antialias``), which gives the silhouette gradients of the mask loss.
+5. shading of every sample by ``shade_fn(x, view_dir, normal)`` (or ``shade_fn(x, view_dir, normal,
+   appearance)`` with per-view appearance embeddings) and blending C = sum_i w_i c_i,
+6. compositing over the background -- a constant colour, one per view, or (large scenes) a function of
+   the pixel ray direction evaluated at the uncovered pixels (the environment model) -- and
+   antialiasing colour + coverage together (``adele.kernels.antialias``), which gives the silhouette
+   gradients of the mask loss.
 
 Everything stays on the device of the mesh; the only host syncs are the ones inside the kernels
 (variable-size outputs) and ``nonzero`` on the coverage.
@@ -86,6 +89,7 @@ def render_mesh(
     generator: Optional[torch.Generator] = None,
     timers=None,
     shade_chunk: int = 0,
+    appearance: Optional[torch.Tensor] = None,
 ) -> dict:
     """Render a mesh into every camera of ``cams``.
 
@@ -93,14 +97,18 @@ def render_mesh(
         verts: [K,3] float32 world-space mesh vertices (differentiable).
         faces: [F,3] int32 faces, wound outward (docs/conventions.md).
         cams: B cameras on the mesh's device, all H x W.
-        shade_fn: ``(x [P,3], view_dir [P,3] unit camera->point, normal [P,3] unit) -> rgb [P,3]``.
-        background: [3] colour composited behind the mesh, or [B,3] one per view.
+        shade_fn: ``(x [P,3], view_dir [P,3] unit camera->point, normal [P,3] unit) -> rgb [P,3]``; with
+            ``appearance`` it gets a fourth argument, the embedding of each point's view [P,E].
+        background: [3] colour composited behind the mesh, [B,3] one per view, or a callable
+            ``(dirs [M,3] unit world ray directions) -> rgb [M,3]`` evaluated at the uncovered pixels
+            (differentiable: it receives gradients through the composite and the antialias).
         n_samples: depth-offset samples per pixel (1 = the surface point itself).
         sigma: learnable sharpness of the offset-sampling opacity (scalar tensor), needed if n_samples > 1.
         antialias: apply the silhouette antialias to colour and coverage.
         generator: torch generator for the stratified offsets (None: global RNG).
         timers: :class:`adele.train.timers.StageTimers` or None.
         shade_chunk: evaluate ``shade_fn`` in chunks of this many points (0 = all at once).
+        appearance: optional [B,E] per-view appearance embeddings (or [1,E] for all views).
 
     Returns dict with ``rgb`` [B,H,W,3] (antialiased, composited), ``mask`` [B,H,W] (antialiased
     coverage in [0,1]), ``depth`` [B,H,W] camera z (0 where empty), ``normal`` [B,H,W,3] unit world
@@ -113,7 +121,9 @@ def render_mesh(
     T = timers if timers is not None else _nullctx
     B, H, W = len(cams), cams.height, cams.width
     dev = verts.device
-    bg = background.to(device=dev, dtype=verts.dtype).reshape(-1, 1, 1, 3)  # [3] or one per view [B,3]
+    bg_fn = background if callable(background) and not isinstance(background, torch.Tensor) else None
+    if bg_fn is None:
+        bg = background.to(device=dev, dtype=verts.dtype).reshape(-1, 1, 1, 3)  # [3] or one per view [B,3]
     faces = faces.to(torch.int32).contiguous()
     if faces.shape[0] == 0:
         raise EmptyMeshError("render_mesh: the mesh has no faces (SDF has no zero crossing in the grid)")
@@ -151,14 +161,24 @@ def render_mesh(
         xq = xs.reshape(-1, 3)
         dq = d_s[:, None].expand(P, N, 3).reshape(-1, 3)
         nq = n_s[:, None].expand(P, N, 3).reshape(-1, 3)
+        args = [xq, dq, nq]
+        if appearance is not None:
+            a = appearance.to(dev)
+            a_s = a[b_s] if a.shape[0] == B else a[:1].expand(P, a.shape[1])
+            args.append(a_s[:, None].expand(P, N, a.shape[1]).reshape(P * N, a.shape[1]))
         if shade_chunk and xq.shape[0] > shade_chunk:
-            c = torch.cat([shade_fn(xq[s:s + shade_chunk], dq[s:s + shade_chunk], nq[s:s + shade_chunk])
+            c = torch.cat([shade_fn(*[t[s:s + shade_chunk] for t in args])
                            for s in range(0, xq.shape[0], shade_chunk)], 0)
         else:
-            c = shade_fn(xq, dq, nq)
+            c = shade_fn(*args)
     with T("blend"):
         rgb_p = (w[..., None] * c.reshape(P, N, 3)).sum(1)  # [P,3]
-        img = bg.expand(B, H, W, 3).reshape(-1, 3)
+        if bg_fn is None:
+            img = bg.expand(B, H, W, 3).reshape(-1, 3)
+        else:  # background model at the uncovered pixels only
+            empty = (~cover).reshape(-1).nonzero().squeeze(1)
+            img = torch.zeros(B * H * W, 3, dtype=verts.dtype, device=dev)
+            img = img.index_put((empty,), bg_fn(dirs.reshape(-1, 3)[empty]).to(verts.dtype))
         img = img.index_put((flat,), rgb_p)  # out-of-place: differentiable scatter
         alpha = cover.to(verts.dtype)[..., None]
         img = torch.cat([img.reshape(B, H, W, 3), alpha], -1).contiguous()

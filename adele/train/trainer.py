@@ -19,6 +19,16 @@ One optimiser step (:meth:`Trainer.step`) reads top-down::
 The marching-tets mesh is shared by the micro-batches of one step (the parameters do not change
 between them, so this equals per-micro-batch extraction) and its graph is backpropagated once.
 
+Large / unbounded scenes (paper §4.5, App. B; ``configs/large_scene.yaml``, every option off by default):
+``grid.roi_from_cameras`` makes the ROI a cube around the mean camera position (tet grid, hash grid,
+occupancy grid, base SDF); ``model.residual_sdf`` with ``model.base_mesh`` / ``model.base_depth``
+initialises the SDF as a distilled base grid s0 plus 0.1 x a residual hash-grid SDF
+(:meth:`Trainer.init_base_sdf`); ``model.background_model=env`` explains pixels whose ray misses the
+mesh (and the volumetric remainder) by an environment map of the view direction;
+``model.appearance=unisdf`` and ``model.embedding_dim`` switch the colour model to UniSDF's blend with
+per-image codes (novel views: their mean). ``evaluate`` then also reports ``eval.chamfer_crop=roi``
+Chamfer and background / foreground PSNR when the scene has ``meta['eval_masks']``.
+
 Every stage runs inside a named :class:`adele.train.timers.StageTimers` context; ``adele-profile``
 enables them (with device syncs), normal training leaves them off (no syncs added).
 
@@ -68,25 +78,101 @@ class NonFiniteLossError(TrainingError):
 # ---------------------------------------------------------------------------------------- model
 
 
+@dataclass(frozen=True)
+class ROI:
+    """Region of interest in normalised world space: a ball (``kind="sphere"``, radius ``half``) or an
+    axis-aligned cube (``kind="cube"``, half side ``half``) around ``center``."""
+
+    kind: str
+    center: tuple
+    half: float
+
+    @property
+    def aabb(self) -> list:
+        return [[c - self.half for c in self.center], [c + self.half for c in self.center]]
+
+
+def scene_roi(cfg: Config, cameras=None) -> ROI:
+    """The ROI of a run: ``grid.roi`` / ``grid.radius`` around the origin, or, with
+    ``grid.roi_from_cameras`` (paper App. B), the cube of side ``roi_scale`` x the median distance of
+    the cameras to their mean position, centred there."""
+    g = cfg.grid
+    if not g.roi_from_cameras:
+        return ROI(g.roi, (0.0, 0.0, 0.0), float(g.radius))
+    if cameras is None or len(cameras) == 0:
+        raise ValueError("grid.roi_from_cameras needs the training cameras")
+    c = cameras.centers.double()
+    center = c.mean(0)
+    d = float((c - center).norm(dim=-1).median())
+    return ROI("cube", tuple(float(x) for x in center), 0.5 * float(g.roi_scale) * d)
+
+
+def _choice(value, options, key):
+    from adele.config import ConfigError
+
+    if value not in options:
+        raise ConfigError(f"{key}: expected one of {', '.join(options)}, got {value!r}")
+
+
 class AdeleFields(nn.Module):
     """SDF network (one hash grid for SDF + appearance features), colour network, NeuS inverse
-    variance s and the learnable depth-offset sharpness sigma (:mod:`adele.model.fields`)."""
+    variance s and the learnable depth-offset sharpness sigma (:mod:`adele.model.fields`).
 
-    def __init__(self, cfg: Config):
+    Large-scene options (paper App. B, all off by default): ``model.residual_sdf`` (SDF = static base
+    grid s0 + 0.1 x residual hash-grid SDF, :class:`~adele.model.fields.ResidualSDF`),
+    ``model.appearance=unisdf`` (:class:`~adele.model.appearance.UniSDFAppearance`),
+    ``model.embedding_dim`` > 0 (per-image :class:`~adele.model.appearance.AppearanceEmbeddings`,
+    ``num_images`` of them) and ``model.background_model=env``
+    (:class:`~adele.model.background.EnvironmentMap`). ``roi`` (:class:`ROI`) gives the box of the hash
+    grid (default: the ball of radius ``model.bound``)."""
+
+    def __init__(self, cfg: Config, roi: Optional[ROI] = None, num_images: int = 1):
         super().__init__()
         from adele.model import fields as F
 
         m = cfg.model
+        _choice(m.appearance, ("default", "unisdf"), "model.appearance")
+        _choice(m.background_model, ("constant", "env"), "model.background_model")
+        _choice(m.embedding_novel, ("mean", "zero"), "model.embedding_novel")
         enc = dict(n_levels=m.n_levels, n_features_per_level=m.n_features_per_level,
                    log2_hashmap_size=m.log2_hashmap_size, base_resolution=m.base_resolution,
                    max_resolution=m.max_resolution)
-        self.sdf_net = F.SDFNetwork(bound=m.bound, encoding=enc, backend=m.backend, hidden_dim=m.sdf_hidden,
-                                    n_hidden_layers=m.sdf_layers, feature_dim=m.geo_feat_dim,
-                                    include_xyz=m.include_xyz, sphere_radius=m.sphere_radius,
-                                    gradient_mode=m.normals, fd_eps=m.fd_eps)
-        self.color_net = F.ColorNetwork(feature_dim=m.geo_feat_dim, hidden_dim=m.color_hidden,
-                                        n_hidden_layers=m.color_layers, view_degree=m.view_sh_degree,
-                                        normal_degree=m.sh_degree)
+        box = dict(bound=m.bound) if roi is None or not cfg.grid.roi_from_cameras else dict(aabb=roi.aabb)
+        net = dict(encoding=enc, backend=m.backend, hidden_dim=m.sdf_hidden, n_hidden_layers=m.sdf_layers,
+                   feature_dim=m.geo_feat_dim, include_xyz=m.include_xyz, gradient_mode=m.normals, fd_eps=m.fd_eps)
+        if m.residual_sdf:
+            self.sdf_net = F.ResidualSDF(lambda_res=m.lambda_res, base_resolution_grid=m.base_grid_resolution,
+                                         **box, **net)
+        else:
+            self.sdf_net = F.SDFNetwork(sphere_radius=m.sphere_radius, **box, **net)
+        aabb = self.sdf_net.aabb if m.residual_sdf else self.sdf_net.encoding.aabb
+        self.register_buffer("xyz_center", ((aabb[0] + aabb[1]) / 2).clone(), persistent=False)
+        self.register_buffer("xyz_scale", ((aabb[1] - aabb[0]).max() / 2).reshape(()).clone(), persistent=False)
+        self.embed_dim = int(m.embedding_dim)
+        self.embeddings = None
+        if self.embed_dim > 0:
+            from adele.model.appearance import AppearanceEmbeddings
+
+            self.embeddings = AppearanceEmbeddings(max(int(num_images), 1), self.embed_dim, mode=m.embedding_novel,
+                                                   seed=cfg.train.seed)
+        self.unisdf = m.appearance == "unisdf"
+        if self.unisdf:
+            from adele.model.appearance import UniSDFAppearance
+
+            self.color_net = UniSDFAppearance(feature_dim=m.geo_feat_dim, embedding_dim=self.embed_dim,
+                                              hidden_dim=m.app_hidden, n_hidden_layers=m.app_layers,
+                                              blend_hidden=m.blend_hidden, blend_layers=m.blend_layers,
+                                              sh_degree=m.sh_degree)
+        else:
+            self.color_net = F.ColorNetwork(feature_dim=m.geo_feat_dim + self.embed_dim, hidden_dim=m.color_hidden,
+                                            n_hidden_layers=m.color_layers, view_degree=m.view_sh_degree,
+                                            normal_degree=m.sh_degree)
+        self.env = None
+        if m.background_model == "env":
+            from adele.model.background import EnvironmentMap
+
+            self.env = EnvironmentMap(m.env_levels, m.env_features, m.env_log2_hashmap_size, m.env_base_resolution,
+                                      m.env_max_resolution, m.env_hidden, up=m.env_up)
         self.variance = F.NeuSVariance(m.inv_variance_init)
         self.offset_sigma = F.OffsetSigma(m.offset_sigma_init)
 
@@ -95,17 +181,47 @@ class AdeleFields(nn.Module):
         return self.sdf_net(x)[0].reshape(-1)
 
     def sdf_grad_feat(self, x: torch.Tensor, create_graph: bool):
-        """NeuS field interface: (sdf [P], grad [P,3], feat [P,F]) (model.normals: analytic | fd)."""
+        """NeuS field interface: (sdf [P], grad [P,3], feat [P,F]) (model.normals: analytic | fd). With
+        the UniSDF appearance ``feat`` also carries the ROI-normalised position (its last 3 columns)."""
         s, f, g = self.sdf_net.forward_with_gradient(x, create_graph=create_graph)
+        if self.unisdf:
+            f = torch.cat([f, self._p(x).to(f.dtype)], -1)
         return s, g, f
 
-    def color(self, feat, view_dir, normal):
+    def _p(self, x):
+        return (x - self.xyz_center.to(x.dtype)) / self.xyz_scale.to(x.dtype)
+
+    def _embedding(self, n: int, embedding):
+        if self.embeddings is None:
+            return None
+        if embedding is None:
+            embedding = self.embeddings.novel(1)
+        return embedding.expand(n, self.embed_dim) if embedding.shape[0] == 1 else embedding
+
+    def color(self, feat, view_dir, normal, embedding=None):
+        """Colour from the SDF network's features (NeuS branch: ``feat`` of :meth:`sdf_grad_feat`).
+        ``embedding``: [P,E] or [1,E] per-image code (None: the novel-view code)."""
+        e = self._embedding(feat.shape[0], embedding)
+        if self.unisdf:
+            return self.color_net(feat[..., -3:], feat[..., :-3], view_dir, normal, e)
+        if e is not None:
+            feat = torch.cat([feat, e.to(feat.dtype)], -1)
         return self.color_net(feat, view_dir, normal)
 
-    def shade(self, x: torch.Tensor, view_dir: torch.Tensor, normal: torch.Tensor) -> torch.Tensor:
-        """Colour [P,3] of points x seen along unit ``view_dir`` with unit ``normal`` (Eq. 1)."""
+    def shade(self, x: torch.Tensor, view_dir: torch.Tensor, normal: torch.Tensor, embedding=None) -> torch.Tensor:
+        """Colour [P,3] of points x seen along unit ``view_dir`` with unit ``normal`` (Eq. 1 / UniSDF);
+        ``embedding`` as :meth:`color`."""
         _, feat = self.sdf_net(x)
+        e = self._embedding(x.shape[0], embedding)
+        if self.unisdf:
+            return self.color_net(self._p(x), feat, view_dir, normal, e)
+        if e is not None:
+            feat = torch.cat([feat, e.to(feat.dtype)], -1)
         return self.color_net(feat, view_dir, normal)
+
+    def background(self, dirs: torch.Tensor) -> torch.Tensor:
+        """Environment colour [M,3] for unit ray directions [M,3] (needs ``model.background_model=env``)."""
+        return self.env(dirs)
 
     def sigma(self) -> torch.Tensor:
         return self.offset_sigma()
@@ -115,6 +231,28 @@ class AdeleFields(nn.Module):
         if x.shape[0] == 0:
             return x[:, 0]
         return torch.cat([self.sdf(x[s:s + chunk]) for s in range(0, x.shape[0], chunk)], 0)
+
+
+def _resolve_data_path(path: str, data_path: Optional[str]) -> str:
+    """``path`` as given, or relative to ``data.path`` when it does not exist as given."""
+    if os.path.exists(path) or os.path.isabs(path) or not data_path:
+        return path
+    cand = os.path.join(data_path, path)
+    return cand if os.path.exists(cand) else path
+
+
+def _cover_roi_clip_planes(scene, roi: ROI) -> None:
+    """Raise the far plane of both splits' cameras (in place) so it covers the whole ROI cube from every
+    camera (the loaders size near/far for the ball of radius 0.6 around the origin)."""
+    corners = torch.tensor([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=torch.float64)
+    corners = corners * roi.half + torch.tensor(roi.center, dtype=torch.float64)
+    for views in (scene.train, scene.test):
+        if len(views) == 0:
+            continue
+        c = views.cameras.centers.double()
+        need = float(torch.cdist(c, corners).max()) * 1.05
+        if need > views.cameras.far:
+            views.cameras.far = need
 
 
 def clip_vertex_grads(g: torch.Tensor, factor: float) -> torch.Tensor:
@@ -131,7 +269,9 @@ def clip_vertex_grads(g: torch.Tensor, factor: float) -> torch.Tensor:
 
 def build_optimizer(cfg: Config, fields: AdeleFields, grid) -> torch.optim.Optimizer:
     """AdamW, betas (0.9, 0.99): grid positions lr ``grid.lr`` (1e-4, no decay), networks lr
-    ``train.lr`` (1e-2) with ``train.weight_decay``, the two scalars without decay."""
+    ``train.lr`` (1e-2) with ``train.weight_decay``, the two scalars without decay; the environment
+    model (``train.lr_background``) and the per-image embeddings (``train.lr_embedding``, no decay) in
+    groups of their own when present."""
     t = cfg.train
     net_params = list(fields.sdf_net.parameters()) + list(fields.color_net.parameters())
     groups = [
@@ -142,6 +282,12 @@ def build_optimizer(cfg: Config, fields: AdeleFields, grid) -> torch.optim.Optim
         {"params": list(fields.offset_sigma.parameters()), "lr": t.lr_offset_sigma or t.lr, "weight_decay": 0.0,
          "name": "offset_sigma"},
     ]
+    if fields.env is not None:  # large scenes (paper App. B: lr 0.05)
+        groups.append({"params": list(fields.env.parameters()), "lr": t.lr_background or t.lr,
+                       "weight_decay": t.weight_decay, "name": "background"})
+    if fields.embeddings is not None:
+        groups.append({"params": list(fields.embeddings.parameters()), "lr": t.lr_embedding or t.lr,
+                       "weight_decay": 0.0, "name": "embeddings"})
     for grp in groups:
         grp["base_lr"] = grp["lr"]
     return torch.optim.AdamW(groups, betas=tuple(t.betas), eps=1e-15)
@@ -210,22 +356,32 @@ class Trainer:
         if t.deterministic:
             torch.use_deterministic_algorithms(True, warn_only=True)
 
-        self.fields = AdeleFields(cfg).to(dev)
+        tr = scene.train
+        self.roi = scene_roi(cfg, tr.cameras)
+        self.fields = AdeleFields(cfg, self.roi, num_images=len(tr)).to(dev)
         # build_grid=False skips the initial triangulation (a checkpoint is loaded next)
-        self.grid = TetGrid.from_config(cfg.grid, device=dev, build=build_grid)
+        roi_kw = {}
+        if cfg.grid.roi_from_cameras:
+            roi_kw = dict(roi="cube", radius=self.roi.half, half_extent=self.roi.half, center=self.roi.center)
+            log.info("ROI: cube of half side %.4f around (%.4f, %.4f, %.4f)", self.roi.half, *self.roi.center)
+        self.grid = TetGrid.from_config(cfg.grid, device=dev, build=build_grid, **roi_kw)
         self.topology = None
         self._topo_version = -1
         self.optimizer = build_optimizer(cfg, self.fields, self.grid)
         self.grid.attach_optimizer(self.optimizer)
         r = cfg.render
-        step = r.step_size if r.step_size is not None else default_step_size(cfg.grid.radius)
-        self.occ = OccupancyGrid(roi_radius=cfg.grid.radius, resolution=r.occ_resolution,
-                                 roi="ball" if cfg.grid.roi == "sphere" else "cube",
+        roi_r = self.roi.half if cfg.grid.roi_from_cameras else cfg.grid.radius
+        step = r.step_size if r.step_size is not None else default_step_size(roi_r)
+        self.occ = OccupancyGrid(roi_radius=roi_r, resolution=r.occ_resolution,
+                                 roi="ball" if self.roi.kind == "sphere" else "cube", center=self.roi.center,
                                  update_every=r.occ_update_every, occ_thre=r.occ_threshold, step_size=step).to(dev)
         self.ray_batch = DynamicRayBatch(start_rays=r.rays_init, target_samples=r.target_samples,
                                          max_rays=r.rays_max, min_rays=r.rays_min)
+        if cfg.grid.roi_from_cameras:
+            _cover_roi_clip_planes(scene, self.roi)
+        if build_grid and cfg.model.residual_sdf:
+            self.init_base_sdf()
         # data on the device
-        tr = scene.train
         self.images = tr.images.to(dev)
         self.masks = tr.masks.to(dev) if (tr.masks is not None and cfg.data.use_masks) else None
         self.cams = tr.cameras.to(dev)
@@ -234,7 +390,8 @@ class Trainer:
         # data.background=random (with masks): every training image / ray gets a fresh random background
         # colour, GT recomposited as img + (b - background) (1 - mask) (instant-nsr-pl's NeRF-synthetic
         # setting; keeps the colour network from saturating towards a constant background colour)
-        self.random_bg = scene.meta.get("background_mode") == "random" and self.masks is not None
+        self.random_bg = (scene.meta.get("background_mode") == "random" and self.masks is not None
+                          and self.fields.env is None)
         self.views = ViewSampler(len(tr), self.np_rng)
         self.iteration = 0
         self.history = {k: [] for k in ("it", "loss", "psnr", "points", "faces", "lambda_mesh", "lambda_vol",
@@ -270,11 +427,59 @@ class Trainer:
             pts = self.grid.points if grad else self.grid.points.detach()
             return marching_tets(pts, topo, sdf.contiguous())
 
-    def sample_rays(self, n: int):
-        """``n`` random training pixels (all views): rays, colours, masks (pixel centres)."""
+    def init_base_sdf(self) -> None:
+        """Distil the base SDF s0 of ``model.residual_sdf`` (paper App. B) from ``model.base_mesh``, or from
+        a TSDF fusion of the depth maps in ``model.base_depth``, into the residual SDF's static grid."""
+        from adele.model.base_sdf import load_mesh, mesh_to_sdf_grid
+
+        m, scene = self.cfg.model, self.scene
+        T = scene.normalization.double()
+        t0 = time.perf_counter()
+        if m.base_mesh:
+            path = _resolve_data_path(m.base_mesh, self.cfg.data.path)
+            v, f = load_mesh(path)
+            if m.base_mesh_space == "original":
+                v = v @ T[:3, :3].numpy().T + T[:3, 3].numpy()
+            elif m.base_mesh_space != "normalized":
+                from adele.config import ConfigError
+
+                raise ConfigError(f"model.base_mesh_space: expected original or normalized, got {m.base_mesh_space!r}")
+            src = path
+        elif m.base_depth:
+            from adele.data.tsdf import load_depth_maps, tsdf_fusion
+
+            path = _resolve_data_path(m.base_depth, self.cfg.data.path)
+            depth, conf = load_depth_maps(path, scene.train.names)
+            scale = float(torch.linalg.det(T[:3, :3]).abs() ** (1.0 / 3.0))  # dataset units -> normalised
+            lo, hi = np.asarray(self.roi.aabb)
+            pad = 2 * m.tsdf_voxel
+            vol = tsdf_fusion(depth * scale, scene.train.cameras, aabb=np.stack([lo - pad, hi + pad]),
+                              voxel_size=m.tsdf_voxel, trunc=m.tsdf_trunc, confidence=conf,
+                              keep_fraction=m.tsdf_keep_fraction)
+            v, f = vol.mesh()
+            src = f"TSDF fusion of {path} ({len(f)} faces)"
+        else:
+            log.warning("model.residual_sdf without model.base_mesh or model.base_depth: the base SDF s0 is 0")
+            return
+        if len(f) == 0:
+            raise TrainingError(f"base SDF: {src} has no triangles inside the ROI")
+        grid = mesh_to_sdf_grid(v, f, self.fields.sdf_net.aabb.cpu(), m.base_grid_resolution, sign=m.base_sign,
+                                device=self.dev)
+        self.fields.sdf_net.set_base_grid(grid.to(self.dev))
+        if not bool((grid < 0).any()) or not bool((grid > 0).any()):
+            log.warning("base SDF from %s has one sign everywhere in the ROI (no surface inside it)", src)
+        log.info("base SDF: %d^3 grid from %s in %.1f s", m.base_grid_resolution, src, time.perf_counter() - t0)
+
+    def sample_rays(self, n: int, views=None):
+        """``n`` random training pixels (all views, or only the training views ``views``): rays, colours,
+        masks (pixel centres); with ``views`` also the view id of every ray (``"view"``)."""
         N, H, W = self.images.shape[:3]
         g = self.gen
-        v = torch.randint(0, N, (n,), device=self.dev, generator=g)
+        if views is None:
+            v = torch.randint(0, N, (n,), device=self.dev, generator=g)
+        else:
+            vt = torch.as_tensor(views, dtype=torch.long, device=self.dev)
+            v = vt[torch.randint(0, len(vt), (n,), device=self.dev, generator=g)]
         i = torch.randint(0, H, (n,), device=self.dev, generator=g)
         j = torch.randint(0, W, (n,), device=self.dev, generator=g)
         uv1 = torch.stack([j.float() + 0.5, i.float() + 0.5, torch.ones_like(i, dtype=torch.float32)], -1)
@@ -289,13 +494,60 @@ class Trainer:
             b = torch.rand(n, 3, device=self.dev, generator=g)
             out["rgb"] = out["rgb"] + (b - self.background) * (1.0 - out["mask"][:, None])
             out["bg_color"] = b
+        if views is not None:
+            out["view"] = v
         return out
+
+    def volumetric_loss(self, it: int, views=None):
+        """NeuS branch of one micro-batch -> (losses, out) (:func:`adele.model.neus.volumetric_step`).
+
+        Rays are drawn from all training views; with per-image appearance embeddings they are drawn
+        from this micro-batch's ``views`` instead and rendered view by view (the colour function of a
+        NeuS render takes no per-ray input, so each view's render binds its own embedding). The
+        background is the environment model when there is one."""
+        from adele.model.neus import cos_anneal_ratio, neus_losses, render_rays, volumetric_step
+
+        t, r = self.cfg.train, self.cfg.render
+        bg = self.fields.background if self.fields.env is not None else self.background
+        common = dict(near=self.cams.near, far=self.cams.far, max_samples=r.max_samples_per_ray)
+        if self.fields.embeddings is None:
+            batch = shard_rays(self.sample_rays(self.ray_batch.num_rays), self.dist)
+            return volumetric_step(
+                self.fields, self.fields.color, self.fields.variance, self.occ, batch, it,
+                ray_batch=self.ray_batch, cos_anneal_end=r.cos_anneal_end, bg_color=bg,
+                lambda_photo=t.lambda_photo, lambda_mask=t.lambda_mask, lambda_eik=t.lambda_eik,
+                update_grid=False, generator=self.gen, **common)
+        if views is None:
+            views = shard(self.views.next(int(t.batch_images)), self.dist)
+        n = max(self.ray_batch.num_rays // max(self.dist.world_size, 1), 1)
+        batch = self.sample_rays(n, views=views)
+        jit = torch.rand(n, device=self.dev, generator=self.gen)
+        ratio = cos_anneal_ratio(it, r.cos_anneal_end)
+        order, parts = [], []
+        for v in sorted(set(int(x) for x in views)):
+            sel = torch.nonzero(batch["view"] == v).squeeze(1)
+            if sel.numel() == 0:
+                continue
+            e = self.fields.embeddings([v])
+
+            def color_fn(feat, d, nrm, e=e):
+                return self.fields.color(feat, d, nrm, e)
+
+            parts.append(render_rays(batch["rays_o"][sel], batch["rays_d"][sel], self.fields, color_fn,
+                                     self.fields.variance, self.occ, bg_color=batch.get("bg_color", bg),
+                                     cos_anneal_ratio=ratio, jitter=jit[sel], **common))
+            order.append(sel)
+        sel = torch.cat(order)
+        out = {k: torch.cat([p[k] for p in parts], 0) for k in ("rgb", "opacity", "depth_t", "normal", "eikonal_grad")}
+        out["num_samples"] = sum(int(p["num_samples"]) for p in parts)
+        mask = batch["mask"][sel] if "mask" in batch else None
+        losses = neus_losses(out, batch["rgb"][sel], mask, t.lambda_photo, t.lambda_mask, t.lambda_eik)
+        self.ray_batch.update(out["num_samples"], n)
+        return losses, out
 
     # ---------------------------------------------------------------------------- one step
     def step(self) -> dict:
         """One optimiser step at ``self.iteration`` (then increments it). Returns float stats."""
-        from adele.model.neus import volumetric_step
-
         cfg, T, it = self.cfg, self.timers, self.iteration
         t, r = cfg.train, cfg.render
         lam_mesh, lam_vol = self.schedule.weights(it)
@@ -335,13 +587,14 @@ class Trainer:
                     cams = self.cams[idx]
                     gt = self.images[idx]
                     gtm = self.masks[idx] if self.masks is not None else None
-                bg = self.background
+                bg = self.fields.background if self.fields.env is not None else self.background
                 if self.random_bg:
                     bg = torch.rand(len(idx), 3, device=self.dev, generator=self.gen)
                     gt = gt + (bg[:, None, None, :] - self.background) * (1.0 - gtm[..., None])
+                app = self.fields.embeddings(idx) if self.fields.embeddings is not None else None
                 out = render_mesh(verts_leaf, mesh.faces, cams, self.fields.shade, background=bg,
                                   n_samples=n_off, sigma=self.fields.sigma(), antialias=r.antialias,
-                                  generator=self.gen, timers=T)
+                                  generator=self.gen, timers=T, appearance=app)
                 with T("losses"):
                     l_photo = photo_l1(out["rgb"], gt)
                     l_mesh = t.lambda_photo * l_photo
@@ -360,13 +613,7 @@ class Trainer:
                         self.grid.mark_visible(mesh.face_tet[ids])
             if lam_vol > 0:
                 with T("volumetric"):
-                    batch = shard_rays(self.sample_rays(self.ray_batch.num_rays), self.dist)
-                    vl, vout = volumetric_step(
-                        self.fields, self.fields.color, self.fields.variance, self.occ, batch, it,
-                        ray_batch=self.ray_batch, cos_anneal_end=r.cos_anneal_end, bg_color=self.background,
-                        lambda_photo=t.lambda_photo, lambda_mask=t.lambda_mask, lambda_eik=t.lambda_eik,
-                        near=self.cams.near, far=self.cams.far, max_samples=r.max_samples_per_ray,
-                        update_grid=False, generator=self.gen)
+                    vl, vout = self.volumetric_loss(it, idx if mesh is not None else None)
                     stats["vol_samples"] = int(vout["num_samples"])
                     stats["vol_psnr"] = float(vl["psnr"])
                     if mesh is None:
@@ -466,6 +713,7 @@ class Trainer:
             "history": self.history,
             "wall_time_s": self.wall_time_s,
             "empty_warned": self._empty_warned,
+            "roi": {"kind": self.roi.kind, "center": list(self.roi.center), "half": self.roi.half},
         }
 
     def load_state_dict(self, st: dict) -> None:
@@ -474,6 +722,19 @@ class Trainer:
         self.optimizer = build_optimizer(self.cfg, self.fields, self.grid)
         self.optimizer.load_state_dict(st["optimizer"])
         self.grid.attach_optimizer(self.optimizer)
+        roi = st.get("roi")
+        if roi is not None and (abs(roi["half"] - self.roi.half) > 1e-6 or
+                                max(abs(a - b) for a, b in zip(roi["center"], self.roi.center)) > 1e-6):
+            # the scene given now implies another ROI (e.g. a stub scene for export): keep the checkpoint's
+            log.warning("checkpoint ROI %s differs from the scene's %s; using the checkpoint's", roi, self.roi)
+            self.roi = ROI(roi["kind"], tuple(roi["center"]), float(roi["half"]))
+            from adele.model.neus import OccupancyGrid
+
+            o = self.occ
+            self.occ = OccupancyGrid(roi_radius=self.roi.half, resolution=o.resolution,
+                                     roi="ball" if self.roi.kind == "sphere" else "cube", center=self.roi.center,
+                                     update_every=o.update_every, occ_thre=o.occ_thre,
+                                     step_size=o.step_size).to(self.dev)
         self.occ.load_state_dict(st["occ"])
         self.ray_batch.load_state_dict(st["ray_batch"])
         self.views.load_state_dict(st["views"])
@@ -497,26 +758,31 @@ class Trainer:
     @torch.no_grad()
     def render_views(self, cams, mesh=None, n_samples: int = 1, colors: Optional[torch.Tensor] = None) -> dict:
         """Render cameras one at a time with the current mesh (no grad). With ``colors`` [K,3] the
-        mesh is drawn with those vertex colours (no network), else neural-shaded."""
+        mesh is drawn with those vertex colours (no network), else neural-shaded. Backgrounds: the
+        environment model when there is one; appearance embeddings: the novel-view code (the
+        cameras are treated as views not in the training set)."""
         if mesh is None:
             mesh = self.extract_mesh(grad=False)
+        bg = self.fields.background if self.fields.env is not None else self.background
+        app = self.fields.embeddings.novel(1) if self.fields.embeddings is not None else None
         outs = []
         for b in range(len(cams)):
             cb = cams[b].to(self.dev)
             if colors is not None:
-                o = render_vertex_colors(mesh.verts, mesh.faces, cb, colors, self.background,
+                o = render_vertex_colors(mesh.verts, mesh.faces, cb, colors, bg,
                                          antialias=self.cfg.render.antialias)
             else:
-                o = render_mesh(mesh.verts, mesh.faces, cb, self.fields.shade, background=self.background,
+                o = render_mesh(mesh.verts, mesh.faces, cb, self.fields.shade, background=bg,
                                 n_samples=n_samples, sigma=self.fields.sigma(), antialias=self.cfg.render.antialias,
-                                generator=None, shade_chunk=1 << 16)
+                                generator=None, shade_chunk=1 << 16, appearance=app)
             outs.append({k: o[k] for k in ("rgb", "mask", "depth", "normal")})
         return {k: torch.cat([o[k] for o in outs], 0) for k in outs[0]}
 
 
 @torch.no_grad()
 def render_vertex_colors(verts, faces, cams, colors, background, antialias: bool = True) -> dict:
-    """Rasterize a mesh with per-vertex colours [K,3] (the extracted-mesh / diffuse-albedo protocol)."""
+    """Rasterize a mesh with per-vertex colours [K,3] (the extracted-mesh / diffuse-albedo protocol);
+    ``background`` [3] or a callable of the pixel ray directions (as :func:`render_mesh`)."""
     from adele.kernels.antialias import antialias as aa_op
     from adele.kernels.interpolate import interpolate
     from adele.kernels.rasterize import rasterize
@@ -528,7 +794,13 @@ def render_vertex_colors(verts, faces, cams, colors, background, antialias: bool
     attr = torch.cat([colors.to(verts.dtype), vn, verts], -1).contiguous()
     feat, _ = interpolate(attr, rast, faces)
     cover = (rast[..., 3:4] > 0).to(verts.dtype)
-    bg = background.to(verts.dtype).reshape(1, 1, 1, 3)
+    if callable(background) and not isinstance(background, torch.Tensor):
+        from adele.train.render import pixel_ray_dirs
+
+        d = pixel_ray_dirs(cams)
+        bg = background(d.reshape(-1, 3)).to(verts.dtype).reshape(d.shape)
+    else:
+        bg = background.to(verts.dtype).reshape(1, 1, 1, 3)
     img = torch.cat([feat[..., 0:3] * cover + bg * (1 - cover), cover], -1).contiguous()
     if antialias:
         img = aa_op(img, rast, pos, faces)
@@ -616,13 +888,65 @@ def evaluate(trainer: Trainer, out_dir: Optional[str] = None, write_outputs: boo
                 cnt = triangle_view_counts(gv, gf, scene.train.cameras, scale=1.0, device=trainer.dev)
                 gv, gf = cull_unseen(gv, gf, cnt)
             res["filtered_num_faces"] = int(len(gf))
-        c = M.mesh_chamfer(gv, gf, scene.gt_points.numpy(),
-                           n_samples=cfg.eval.chamfer_samples, threshold=cfg.eval.fscore_threshold)
+        if cfg.eval.chamfer_crop == "roi":
+            c = roi_chamfer(gv, gf, scene.gt_points.numpy(), trainer.roi, cfg.eval.crop_margin,
+                            n_samples=cfg.eval.chamfer_samples, threshold=cfg.eval.fscore_threshold)
+            res["chamfer_crop"] = {"roi": trainer.roi.aabb, "margin": cfg.eval.crop_margin,
+                                   "pred_points": c.pop("pred_points"), "gt_points": c.pop("gt_points")}
+        elif cfg.eval.chamfer_crop == "none":
+            c = M.mesh_chamfer(gv, gf, scene.gt_points.numpy(),
+                               n_samples=cfg.eval.chamfer_samples, threshold=cfg.eval.fscore_threshold)
+        else:
+            raise ValueError(f"eval.chamfer_crop: expected none or roi, got {cfg.eval.chamfer_crop!r}")
         res.update({k: c[k] for k in ("chamfer", "accuracy", "completeness", "precision", "recall", "f_score")})
         res["fscore_threshold"] = cfg.eval.fscore_threshold
     else:
         res.update(chamfer=None, accuracy=None, completeness=None, f_score=None)
+    em = (scene.meta.get("eval_masks") or {}).get(res["image_split"])
+    if em is not None and cfg.eval.render_scale == 1.0:
+        res.update(background_metrics(renders["native"]["rgb"].cpu(), views.images, em))
     return res
+
+
+def roi_chamfer(verts, faces, gt_points, roi: ROI, margin: float, n_samples: int = 200_000,
+                threshold: float = 0.01, seed: int = 0) -> dict:
+    """Chamfer metrics (:func:`adele.eval.metrics.chamfer`) restricted to the ROI box shrunk by ``margin``
+    on every side: ``n_samples`` area-uniform mesh samples and the GT points are both cropped to it (the
+    marching-tets surface closes at the ROI boundary, and geometry outside the ROI is not modelled).
+    Adds ``pred_points`` / ``gt_points``, the numbers of points inside."""
+    from adele.eval import metrics as M
+
+    lo = np.asarray(roi.aabb[0]) + margin
+    hi = np.asarray(roi.aabb[1]) - margin
+
+    def inside(p):
+        return np.all((p >= lo) & (p <= hi), axis=1)
+
+    gt = np.asarray(gt_points, dtype=np.float64)
+    gt = gt[inside(gt)]
+    if len(faces) == 0:
+        pred = np.zeros((0, 3))
+    else:
+        pred = M.sample_mesh(verts, faces, n_samples, seed=seed)
+        pred = pred[inside(pred)]
+    if len(pred) == 0 or len(gt) == 0:
+        out = {"chamfer": math.inf, "accuracy": math.inf, "completeness": math.inf, "precision": 0.0,
+               "recall": 0.0, "f_score": 0.0, "threshold": float(threshold)}
+    else:
+        out = M.chamfer(pred, gt, threshold=threshold)
+    out.update(pred_points=int(len(pred)), gt_points=int(len(gt)))
+    return out
+
+
+def background_metrics(rgb: torch.Tensor, gt: torch.Tensor, fg_mask: torch.Tensor) -> dict:
+    """PSNR over the background pixels (``fg_mask < 0.5``: rays that leave the ROI without hitting the
+    explicit geometry, explained by the environment model) and over the foreground pixels, pooled over
+    all views (rgb / gt [N,H,W,3], fg_mask [N,H,W] coverage in [0,1])."""
+    from adele.eval.metrics import psnr
+
+    bgm = (fg_mask < 0.5).to(torch.float64)
+    return {"psnr_background": psnr(rgb, gt, mask=bgm), "psnr_foreground": psnr(rgb, gt, mask=1.0 - bgm),
+            "background_fraction": float(bgm.mean())}
 
 
 # ------------------------------------------------------------------------------------------ train
@@ -725,7 +1049,7 @@ def train(cfg: Config, scene, device="cpu", run_dir: Optional[str] = None, resum
 
 def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, evaluate_at_end, t_start, dist=None):
     from adele.device import device_name
-    from adele.train.previews import plot_curves, preview_grid, write_png
+    from adele.train.previews import plot_curves
 
     if resume is True:  # adele-train --resume: the run directory's latest checkpoint
         if not run_dir:
