@@ -19,6 +19,8 @@ in scipy). Usage::
 timed separately: on CUDA with ``torch.cuda.Event`` pairs recorded around each (device timeline,
 host gaps included, e.g. the forward's wait for its output sizes), and on every device the host time
 of each call (``perf_counter``; the forward includes its host sync, the backward is enqueue time).
+``--overhead`` adds the fixed per-call cost (a one-tet grid, see :func:`overhead`). ``topology_ms``
+is the one-off :class:`TetTopology` build plus its workspace (done once per triangulation).
 """
 
 from __future__ import annotations
@@ -117,6 +119,37 @@ def breakdown(fwd, loss_of, device, repeats, warmup=2):
     return {k: round(statistics.median(r[k] for r in rows), 4) for k in rows[0]}
 
 
+def overhead(device, repeats):
+    """Fixed per-call costs on ``device`` (ms, median of synchronised calls): marching tets on a
+    single tet (no work: host side + launch latency + the forward's host read), a trivial custom
+    autograd Function and a bare ``.item()`` for comparison."""
+
+    class Trivial(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx, x):
+            return x * 2
+
+        @staticmethod
+        def backward(ctx, g):
+            return g * 2
+
+    v = torch.tensor([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], device=device).requires_grad_()
+    s = torch.tensor([-0.5, 0.5, 0.6, 0.7], device=device).requires_grad_()
+    topo = TetTopology.build(torch.tensor([[0, 1, 2, 3]], dtype=torch.int32, device=device), 4)
+    x = torch.ones(3, device=device, requires_grad=True)
+    ready = torch.ones(1, device=device)
+    cases = dict(
+        mt_fwd=lambda: marching_tets(v, topo, s, validate=False),
+        mt_fwd_bwd=lambda: marching_tets(v, topo, s, validate=False).verts.sum().backward(),
+        autograd_fn_fwd_bwd=lambda: Trivial.apply(x).sum().backward(),
+        item=lambda: ready.item(),
+    )
+    out = {}
+    for name, fn in cases.items():
+        out[name + "_ms"] = round(timeit(fn, device, repeats, warmup=5)[0], 4)
+    return out
+
+
 def device_name(device):
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
@@ -134,6 +167,7 @@ def main():
     ap.add_argument("--no-ref", action="store_true", help="skip the torch reference")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     ap.add_argument("--breakdown", action="store_true", help="also time forward and backward separately")
+    ap.add_argument("--overhead", action="store_true", help="also time the fixed per-call cost (one-tet grid)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -151,6 +185,7 @@ def main():
     sync(device)
     t0 = time.perf_counter()
     topo = TetTopology.build(tets, verts.shape[0])
+    topo._workspace()  # the per-topology scratch / layout, otherwise built by the first call
     sync(device)
     topo_ms = (time.perf_counter() - t0) * 1e3
 
@@ -194,6 +229,9 @@ def main():
                        device, args.repeats)
         print(json.dumps(dict(bench="marching_tets_breakdown", impl="warp", device=base["device"],
                               points=base["points"], **bd)), flush=True)
+    if args.overhead:
+        print(json.dumps(dict(bench="marching_tets_overhead", device=base["device"], **overhead(device, 200))),
+              flush=True)
     if not args.no_ref:
         r_fwd, r_fwd_min = timeit(ref_fwd, device, args.repeats)
         r_step, r_step_min = timeit(ref_step, device, args.repeats)

@@ -139,6 +139,15 @@ def assert_outward(mesh: MTMesh, vertices, tets, sdf):
     assert (cos > 0).all(), f"{int((cos <= 0).sum())} faces wound inward"
 
 
+def topology(t, n, chunk_major=None):
+    """TetTopology whose workspace uses the given layout (None: the device's default; True: the
+    GPU layout -- chunk-major copies + per-element emit -- also on CPU)."""
+    topo = TetTopology.build(t, n)
+    if chunk_major is not None:
+        topo._ws = mtmod._Workspace(topo, chunk_major=chunk_major)
+    return topo
+
+
 @pytest.fixture(scope="module")
 def reg40():
     v, t = regular_grid(40)
@@ -353,11 +362,12 @@ def test_gradient_one_side_to_zero_matches_limit():
 
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_matches_reference(del6k, device, dtype):
+@pytest.mark.parametrize("chunk_major", [False, True])
+def test_matches_reference(del6k, device, dtype, chunk_major):
     v, t, _ = del6k
     v = v.to(device, dtype)
     t = t.to(device)
-    topo = TetTopology.build(t, v.shape[0])
+    topo = topology(t, v.shape[0], chunk_major)
     vv = v.clone().requires_grad_()
     s = (sphere_sdf(v) + 0.02 * torch.sin(9 * v[:, 0])).detach().requires_grad_()
     m = marching_tets(vv, topo, s)
@@ -452,10 +462,11 @@ def _disconnected_tets(m: int, seed: int):
 
 
 @pytest.mark.parametrize("m", [1, 7, 8, 9, 17, 40])
-def test_chunk_layout_matches_reference(m):
+@pytest.mark.parametrize("chunk_major", [False, True])
+def test_chunk_layout_matches_reference(m, chunk_major):
     """Chunk boundaries (M not a multiple of 8, partial last chunk, up to 48 edges per chunk)."""
     v, t, s = _disconnected_tets(m, seed=m)
-    topo = TetTopology.build(t, v.shape[0])
+    topo = topology(t, v.shape[0], chunk_major)
     ws = topo._workspace()
     assert ws.n_chunks == -(-m // mtmod.CHUNK_TETS) and ws.ce * ws.n_chunks >= topo.num_edges
     vv, ss = v.clone().requires_grad_(), s.clone().requires_grad_()
@@ -469,6 +480,24 @@ def test_chunk_layout_matches_reference(m):
     b = torch.autograd.grad(rv.sum(), (vv, ss))
     for x, y in zip(a, b):
         assert torch.allclose(x, y, atol=1e-10, rtol=1e-10)
+
+
+@pytest.mark.parametrize("grid", ["reg40", "del6k"])
+def test_layouts_agree_bitwise(grid, request):
+    """CPU layout (plain arrays, per-chunk emit) == GPU layout (chunk-major copies, per-element emit)."""
+    v, t, _ = request.getfixturevalue(grid)
+    s = (torus_sdf(v) if grid == "reg40" else sphere_sdf(v)).float()
+    out = []
+    for cm in (False, True):
+        topo = topology(t, v.shape[0], cm)
+        assert topo._workspace().chunk_major is cm
+        vv, ss = v.float().requires_grad_(), s.clone().requires_grad_()
+        m = marching_tets(vv, topo, ss)
+        out.append((m, torch.autograd.grad(m.verts.square().sum(), (vv, ss))))
+    (a, ga), (b, gb) = out
+    for x, y in [(a.verts, b.verts), (a.faces, b.faces), (a.face_tet, b.face_tet), (a.vert_edge, b.vert_edge)]:
+        assert torch.equal(x, y)
+    assert torch.equal(ga[0], gb[0]) and torch.equal(ga[1], gb[1])
 
 
 def test_step_launches_and_host_reads(del6k, monkeypatch):

@@ -15,24 +15,27 @@ Usage::
 
 Per step (all on the input tensors' device, on torch's current stream), over chunks ``c`` of
 :data:`CHUNK_TETS` = 8 consecutive tets ``[8c, 8c+8)`` and ``ce`` consecutive edges ``[ce c, ce c+ce)``
-(``ce = ceil(E / C)``, at most 48 since ``E <= 6 M``; one thread per chunk):
+(``ce`` the smallest even number >= E / C, at most 48 since ``E <= 6 M``):
 
-1. classify (1 Warp launch): per chunk the 8 case codes (4 bits each), a crossing bit per edge, and
+1. classify (1 Warp launch, one thread per chunk, coalesced reads of chunk-major copies of the tets
+   and edges): per chunk the 8 case codes (4 bits each), a crossing bit per edge, and
    ``cnt[c] = (#crossing edges << 32) | #triangles`` (triangle counts from the 16-case table);
 2. one inclusive ``torch.cumsum`` of ``cnt`` scans both counts at once; its last element holds both
    totals, read with one ``.item()`` -- the only host sync of the op (forward and backward);
-3. emit (1 Warp launch): chunk ``c`` writes its crossing edges' mesh vertices from the high word of
-   its exclusive offset ``scan[c] - cnt[c]`` on, and its tets' faces from the low word on; a face's
-   mesh vertex ids come from the owning chunk of each edge (its exclusive offset + popcount of the
-   lower crossing bits). No atomic counters, so the output (order included) is deterministic: mesh
-   vertices are the crossing edges in lexicographic ``(a, b)`` order, faces are ordered by tet then
-   table slot, exactly as :func:`adele.kernels.marching_tets_ref.marching_tets_ref`.
+3. emit (1 Warp launch, one thread per tet and one per edge): a crossing edge writes its mesh vertex
+   at the high word of its chunk's exclusive offset ``scan[c] - cnt[c]`` plus the crossing bits below
+   it; a tet writes its faces at the low word plus the triangles of the chunk's earlier tets; a
+   face's mesh vertex ids come the same way from each edge's chunk. No atomic counters, so the
+   output (order included) is deterministic: mesh vertices are the crossing edges in lexicographic
+   ``(a, b)`` order, faces are ordered by tet then table slot, exactly as
+   :func:`adele.kernels.marching_tets_ref.marching_tets_ref`.
 
-The per-chunk buffers (4 x C int64) live in the topology's workspace and are reused; both launches
-are recorded once per topology and dtype (:class:`warp.Launch`) and replayed with the call's
-tensors, so a warm forward costs two launches, one cumsum, one 8-byte read and the four output
-allocations (nothing is zero-filled). The backward is one launch over the K mesh vertices plus the
-zero-filled gradient buffers of the inputs that need one.
+The chunk-major copies and the per-chunk buffers (4 x C int64) live in the topology's workspace
+(built on the first call, reused); both launches are recorded once per topology and dtype
+(:class:`warp.Launch`) and replayed with the call's tensors, so a warm forward costs two launches,
+one cumsum, one 8-byte read and the four output allocations (nothing is zero-filled). The backward
+is one launch over the K mesh vertices plus the zero-filled gradient buffers of the inputs that
+need one.
 
 Mesh vertex on crossing edge ``(a, b)`` (``a < b``): ``v = v_a + t (v_b - v_a)``, ``t = s_a / (s_a -
 s_b)``, which is the paper's ``(|s_b| v_a + |s_a| v_b) / (|s_a| + |s_b|)`` in signed form; the
@@ -119,49 +122,53 @@ def _mesh_vertex_id(e: int, ce: int, scan: wp.array(dtype=wp.int64), emask: wp.a
 
 @wp.kernel(enable_backward=False)
 def _classify(
-    tets: wp.array(dtype=wp.vec4i),
-    edges: wp.array(dtype=wp.vec2i),
+    tets_p: wp.array(dtype=wp.vec4i),
+    edges_p: wp.array(dtype=wp.vec2i),
     num_tris: wp.array(dtype=wp.int32),
     n_tets: int,
     n_edges: int,
     ce: int,
+    st_i: int,
+    st_c: int,
+    se_j: int,
+    se_c: int,
     sdf: wp.array(dtype=Any),
     cnt: wp.array(dtype=wp.int64),
     codes: wp.array(dtype=wp.int64),
     emask: wp.array(dtype=wp.int64),
 ):
-    # chunk c: tets [8c, 8c+8) and edges [ce*c, ce*c+ce). Writes
+    # Chunk c (one thread): tets m = 8c + i, i < 8, and edges e = ce c + j, j < ce, stored at
+    # tets_p[i st_i + c st_c] / edges_p[j se_j + c se_c]: the plain arrays (st = (1, 8), se = (1, ce))
+    # or chunk-major copies (st = se = (C, 1): consecutive threads read consecutive elements, i.e.
+    # coalesced on a GPU). Loads use clamped (always valid) indices and masked results, so the
+    # unrolled loops issue independent loads. Writes
     #   cnt[c]   = (#crossing edges << 32) | #triangles   (scanned once, read back once)
     #   codes[c] = the 8 case codes, 4 bits each;  emask[c] = crossing flag of each edge, 1 bit each
-    # Loads use clamped (always valid) indices and the results are masked, so the unrolled loops
-    # issue independent loads (memory-level parallelism) instead of a chain of guarded ones.
     c = wp.tid()
     zero = type(sdf[0])(0.0)
-    m0 = c * CHUNK_TETS
+    last_t = tets_p.shape[0] - 1
+    last_e = edges_p.shape[0] - 1
     word = wp.int64(0)
     tris = int(0)
     for i in range(CHUNK_TETS):  # constant trip count: unrolled
-        m = m0 + i
-        t = tets[wp.min(m, n_tets - 1)]
+        t = tets_p[wp.min(i * st_i + c * st_c, last_t)]
         code = (
             wp.where(sdf[t[0]] < zero, 1, 0)
             | wp.where(sdf[t[1]] < zero, 2, 0)
             | wp.where(sdf[t[2]] < zero, 4, 0)
             | wp.where(sdf[t[3]] < zero, 8, 0)
         )
-        code = wp.where(m < n_tets, code, 0)
+        code = wp.where(c * CHUNK_TETS + i < n_tets, code, 0)
         tris += num_tris[code]
         word = word | (wp.int64(code) << wp.int64(4 * i))
-    e0 = c * ce
-    n_here = wp.min(ce, n_edges - e0)  # may be <= 0 for the last chunks
     mask = wp.int64(0)
     ncross = int(0)
-    for j0 in range(0, n_here, 4):
-        for jj in range(4):  # unrolled
+    for j0 in range(0, ce, 2):  # ce is even
+        for jj in range(2):  # unrolled
             j = j0 + jj
-            ab = edges[wp.min(e0 + j, n_edges - 1)]
+            ab = edges_p[wp.min(j * se_j + c * se_c, last_e)]
             x = (sdf[ab[0]] < zero) != (sdf[ab[1]] < zero)
-            if x and j < n_here:
+            if x and c * ce + j < n_edges:
                 mask = mask | (wp.int64(1) << wp.int64(j))
                 ncross += 1
     cnt[c] = (wp.int64(ncross) << wp.int64(32)) | wp.int64(tris)
@@ -169,8 +176,36 @@ def _classify(
     emask[c] = mask
 
 
+@wp.func
+def _tet_faces(
+    m: int,
+    code: int,
+    n: int,
+    f: int,
+    ce: int,
+    tet_edges: wp.array2d(dtype=wp.int32),
+    tri_table: wp.array2d(dtype=wp.int32),
+    scan: wp.array(dtype=wp.int64),
+    emask: wp.array(dtype=wp.int64),
+    faces: wp.array(dtype=wp.vec3i),
+    face_tet: wp.array(dtype=wp.int32),
+):
+    for j in range(n):
+        f0 = _mesh_vertex_id(tet_edges[m, tri_table[code, 3 * j + 0]], ce, scan, emask)
+        f1 = _mesh_vertex_id(tet_edges[m, tri_table[code, 3 * j + 1]], ce, scan, emask)
+        f2 = _mesh_vertex_id(tet_edges[m, tri_table[code, 3 * j + 2]], ce, scan, emask)
+        faces[f + j] = wp.vec3i(f0, f1, f2)
+        face_tet[f + j] = m
+    return f + n
+
+
+@wp.func
+def _low_word(x: wp.int64):
+    return int(x - ((x >> wp.int64(32)) << wp.int64(32)))
+
+
 @wp.kernel(enable_backward=False)
-def _emit(
+def _emit_chunks(
     edges: wp.array(dtype=wp.vec2i),
     tet_edges: wp.array2d(dtype=wp.int32),
     tri_table: wp.array2d(dtype=wp.int32),
@@ -180,6 +215,7 @@ def _emit(
     codes: wp.array(dtype=wp.int64),
     emask: wp.array(dtype=wp.int64),
     ce: int,
+    n_tets: int,
     vertices: wp.array(dtype=Any),
     sdf: wp.array(dtype=Any),
     verts: wp.array(dtype=Any),
@@ -187,8 +223,8 @@ def _emit(
     faces: wp.array(dtype=wp.vec3i),
     face_tet: wp.array(dtype=wp.int32),
 ):
-    # chunk c writes its crossing edges' mesh vertices and its tets' faces at the chunk's
-    # exclusive-scan offsets (inclusive scan - own count), in edge / tet order.
+    # CPU emit, one thread per chunk: the chunk's crossing edges' mesh vertices and its tets' faces,
+    # in edge / tet order from the chunk's exclusive-scan offsets (inclusive scan - own count).
     c = wp.tid()
     own = cnt[c]
     if own == wp.int64(0):
@@ -206,20 +242,64 @@ def _emit(
                 vert_edge[k] = ab
                 k += 1
     if own - (hi << wp.int64(32)) != wp.int64(0):
-        f = int(ex - ((ex >> wp.int64(32)) << wp.int64(32)))
+        f = _low_word(ex)
         word = codes[c]
-        m0 = c * CHUNK_TETS
         for i in range(CHUNK_TETS):
             code = int((word >> wp.int64(4 * i)) & wp.int64(15))
             n = num_tris[code]
-            m = m0 + i
-            for j in range(n):
-                f0 = _mesh_vertex_id(tet_edges[m, tri_table[code, 3 * j + 0]], ce, scan, emask)
-                f1 = _mesh_vertex_id(tet_edges[m, tri_table[code, 3 * j + 1]], ce, scan, emask)
-                f2 = _mesh_vertex_id(tet_edges[m, tri_table[code, 3 * j + 2]], ce, scan, emask)
-                faces[f] = wp.vec3i(f0, f1, f2)
-                face_tet[f] = m
-                f += 1
+            if n != 0:
+                f = _tet_faces(c * CHUNK_TETS + i, code, n, f, ce, tet_edges, tri_table, scan, emask, faces, face_tet)
+
+
+@wp.kernel(enable_backward=False)
+def _emit_elems(
+    edges: wp.array(dtype=wp.vec2i),
+    tet_edges: wp.array2d(dtype=wp.int32),
+    tri_table: wp.array2d(dtype=wp.int32),
+    num_tris: wp.array(dtype=wp.int32),
+    cnt: wp.array(dtype=wp.int64),
+    scan: wp.array(dtype=wp.int64),
+    codes: wp.array(dtype=wp.int64),
+    emask: wp.array(dtype=wp.int64),
+    ce: int,
+    n_tet_slots: int,
+    vertices: wp.array(dtype=Any),
+    sdf: wp.array(dtype=Any),
+    verts: wp.array(dtype=Any),
+    vert_edge: wp.array(dtype=wp.vec2i),
+    faces: wp.array(dtype=wp.vec3i),
+    face_tet: wp.array(dtype=wp.int32),
+):
+    # GPU emit, threads [0, 8C): tet m writes its faces; threads [8C, 8C + E): edge e its mesh vertex.
+    # Offsets: chunk's exclusive scan (inclusive scan - own count) + what precedes inside the chunk
+    # (triangles of the earlier tets of the word / crossing bits below e), so the order is the
+    # tet / edge order.
+    tid = wp.tid()
+    if tid < n_tet_slots:
+        m = tid
+        c = m / CHUNK_TETS
+        i = m - c * CHUNK_TETS
+        word = codes[c]
+        code = int((word >> wp.int64(4 * i)) & wp.int64(15))
+        n = num_tris[code]
+        if n == 0:
+            return
+        f = _low_word(scan[c] - cnt[c])
+        for i2 in range(CHUNK_TETS):  # unrolled
+            if i2 < i:
+                f += num_tris[int((word >> wp.int64(4 * i2)) & wp.int64(15))]
+        _tet_faces(m, code, n, f, ce, tet_edges, tri_table, scan, emask, faces, face_tet)
+    else:
+        e = tid - n_tet_slots
+        c = e / ce
+        j = e - c * ce
+        rest = emask[c] >> wp.int64(j)
+        if (rest & wp.int64(1)) == wp.int64(0):
+            return
+        k = int(scan[c] >> wp.int64(32)) - wp.bit_count(rest)
+        ab = edges[e]
+        verts[k] = _edge_point(vertices, sdf, ab[0], ab[1])
+        vert_edge[k] = ab
 
 
 @wp.kernel
@@ -275,8 +355,11 @@ _K: dict = {}
 for _dt, (_s, _v) in _F.items():
     _K[_dt] = dict(
         classify=wp.overload(_classify, {"sdf": wp.array(dtype=_s)}),
-        emit=wp.overload(
-            _emit, {"vertices": wp.array(dtype=_v), "sdf": wp.array(dtype=_s), "verts": wp.array(dtype=_v)}
+        emit_chunks=wp.overload(
+            _emit_chunks, {"vertices": wp.array(dtype=_v), "sdf": wp.array(dtype=_s), "verts": wp.array(dtype=_v)}
+        ),
+        emit_elems=wp.overload(
+            _emit_elems, {"vertices": wp.array(dtype=_v), "sdf": wp.array(dtype=_s), "verts": wp.array(dtype=_v)}
         ),
         interp_verts=wp.overload(
             _interp_verts, {"vertices": wp.array(dtype=_v), "sdf": wp.array(dtype=_s), "verts": wp.array(dtype=_v)}
@@ -295,8 +378,8 @@ for _dt, (_s, _v) in _F.items():
     )
 
 # argument positions of the per-call arrays (set on cached Launch objects)
-_CLS_SDF = 6
-_EMIT_VERTICES, _EMIT_SDF, _EMIT_VERTS, _EMIT_VERT_EDGE, _EMIT_FACES, _EMIT_FACE_TET = 9, 10, 11, 12, 13, 14
+_CLS_SDF = 10
+_EMIT_VERTICES, _EMIT_SDF, _EMIT_VERTS, _EMIT_VERT_EDGE, _EMIT_FACES, _EMIT_FACE_TET = 10, 11, 12, 13, 14, 15
 _BWD_VERT_EDGE, _BWD_VERTICES, _BWD_SDF, _BWD_GRAD, _BWD_WANT_V, _BWD_WANT_S, _BWD_GV, _BWD_GS = 0, 1, 2, 3, 5, 6, 7, 8
 
 
@@ -306,10 +389,23 @@ def _arr(t: torch.Tensor, inner: int = 0):
     ``inner=0``: an array with ``t``'s shape and strides (any strides); ``inner=k``: a 1-D array of
     length-k vectors over ``t`` [N,k] whose rows are contiguous. Holds no reference to ``t``: only
     for arguments of a launch issued while ``t`` is alive (stream order does the rest on CUDA)."""
+    a = _new_array_t(_array_t)  # ctypes zero-fills: grad = 0, flags = 0
+    a.data = t.data_ptr()
     es = t.element_size()
     if inner:
-        return _array_t(t.data_ptr(), 0, 1, (t.shape[0],), (t.stride(0) * es,))
-    return _array_t(t.data_ptr(), 0, t.dim(), tuple(t.shape), tuple(s * es for s in t.stride()))
+        a.ndim = 1
+        a.shape[0] = t.shape[0]
+        a.strides[0] = t.stride(0) * es
+    else:
+        nd = a.ndim = t.dim()
+        shape, strides, sh, st = t.shape, t.stride(), a.shape, a.strides
+        for i in range(nd):
+            sh[i] = shape[i]
+            st[i] = strides[i] * es
+    return a
+
+
+_new_array_t = _array_t.__new__
 
 
 def _null_arr():
@@ -409,22 +505,48 @@ class TetTopology:
 
 
 class _Workspace:
-    """Scratch of one :class:`TetTopology`: per-chunk int64 buffers ``cnt``, ``scan``, ``codes``,
-    ``emask`` ([C], C = ceil(M / CHUNK_TETS), chunk c owns tets [8c, 8c+8) and edges [ce c, ce c + ce)),
-    the case tables, and per dtype the recorded classify / emit launches whose topology arguments are
-    bound once (only the per-call tensors are set each call). Calls on one topology are serialised by
-    ``lock``; on CUDA they must also share a stream (the scratch is reused in stream order)."""
+    """Scratch of one :class:`TetTopology` (built on first use, reused every call).
 
-    def __init__(self, topo: TetTopology):
+    Chunk c (C = ceil(M / CHUNK_TETS) chunks) owns tets [8c, 8c+8) and edges [ce c, ce c + ce) with
+    ``ce`` the smallest even number >= E / C (<= 48, as E <= 6 M). Holds four per-chunk int64
+    buffers ``cnt``, ``scan``, ``codes``, ``emask`` [C], the case tables, and per dtype the recorded
+    classify / emit launches whose topology arguments are bound once (only the per-call tensors are
+    set each call; the recorded launches keep the last call's raw pointers, so they are private).
+
+    ``chunk_major`` (default: on for CUDA) selects the GPU layout: chunk-major copies of the tets and
+    edges (``tets_t`` [8 C] vec4i, ``edges_t`` [ce C] vec2i, element (i, c) at i C + c, zero padded;
+    about the size of ``tets`` + ``edges`` again) so that the classify threads read coalesced, and the
+    per-element emit kernel (one thread per tet and per edge). Without it (CPU, where launches run
+    serially and per-thread overhead dominates) classify reads the topology's arrays and emit runs
+    one thread per chunk. Both layouts give identical results (tested on CPU).
+
+    Calls on one topology are serialised by ``lock``; on CUDA they must also share a stream (the
+    scratch is reused in stream order)."""
+
+    def __init__(self, topo: TetTopology, chunk_major: bool | None = None):
         dev, m, e = topo.device, topo.num_tets, topo.num_edges
         self.device = dev
         self.wdev = wp_device(topo.tets)
-        self.n_chunks = (m + CHUNK_TETS - 1) // CHUNK_TETS
-        self.ce = max(1, (e + self.n_chunks - 1) // self.n_chunks) if self.n_chunks else 1
-        if self.ce > 62:  # cannot happen for edges of the tets (E <= 6 M gives ce <= 48)
+        self.chunk_major = dev.type == "cuda" if chunk_major is None else bool(chunk_major)
+        c = self.n_chunks = max(1, (m + CHUNK_TETS - 1) // CHUNK_TETS)
+        ce = max(1, (e + c - 1) // c)
+        self.ce = ce + (ce & 1)
+        if self.ce > 62:  # cannot happen for the edges of the tets (E <= 6 M gives ce <= 48)
             raise ValueError(f"TetTopology: {e} edges for {m} tets exceed the chunk layout")
+        if self.chunk_major:
+            i32 = dict(dtype=torch.int32, device=dev)
+            tt = torch.zeros(c * CHUNK_TETS, 4, **i32)
+            tt[:m] = topo.tets
+            self.tets_t = tt.view(c, CHUNK_TETS, 4).transpose(0, 1).contiguous().view(-1, 4)
+            et = torch.zeros(c * self.ce, 2, **i32)
+            et[:e] = topo.edges
+            self.edges_t = et.view(c, self.ce, 2).transpose(0, 1).contiguous().view(-1, 2)
+            del tt, et
+            self.strides = (c, 1, c, 1)
+        else:
+            self.tets_t, self.edges_t = topo.tets, topo.edges
+            self.strides = (1, CHUNK_TETS, 1, self.ce)
         i64 = dict(dtype=torch.int64, device=dev)
-        c = max(self.n_chunks, 1)
         self.cnt, self.scan = torch.zeros(c, **i64), torch.zeros(c, **i64)
         self.codes, self.emask = torch.zeros(c, **i64), torch.zeros(c, **i64)
         self.tri = torch.tensor(TRI_TABLE, dtype=torch.int32, device=dev)
@@ -439,7 +561,8 @@ class _Workspace:
         if ls is None:
             k = _K[dtype]
             w = dict(
-                tets=to_wp(t.tets, dtype=wp.vec4i),
+                tets_p=to_wp(self.tets_t, dtype=wp.vec4i),
+                edges_p=to_wp(self.edges_t, dtype=wp.vec2i),
                 edges=to_wp(t.edges, dtype=wp.vec2i),
                 tet_edges=to_wp(t.tet_edges),
                 tri=to_wp(self.tri),
@@ -452,19 +575,20 @@ class _Workspace:
             classify = wp.launch(
                 k["classify"],
                 dim=self.n_chunks,
-                inputs=[w["tets"], w["edges"], w["num"], t.num_tets, t.num_edges, self.ce, None,
-                        w["cnt"], w["codes"], w["emask"]],
+                inputs=[w["tets_p"], w["edges_p"], w["num"], t.num_tets, t.num_edges, self.ce, *self.strides,
+                        None, w["cnt"], w["codes"], w["emask"]],
                 device=self.wdev,
                 record_cmd=True,
             )
-            emit = wp.launch(
-                k["emit"],
-                dim=self.n_chunks,
-                inputs=[w["edges"], w["tet_edges"], w["tri"], w["num"], w["cnt"], w["scan"], w["codes"],
-                        w["emask"], self.ce, None, None, None, None, None, None],
-                device=self.wdev,
-                record_cmd=True,
-            )
+            fixed = [w["edges"], w["tet_edges"], w["tri"], w["num"], w["cnt"], w["scan"], w["codes"], w["emask"],
+                     self.ce]
+            if self.chunk_major:
+                n_slots = self.n_chunks * CHUNK_TETS
+                emit = wp.launch(k["emit_elems"], dim=n_slots + t.num_edges, inputs=[*fixed, n_slots] + [None] * 6,
+                                 device=self.wdev, record_cmd=True)
+            else:
+                emit = wp.launch(k["emit_chunks"], dim=self.n_chunks, inputs=[*fixed, t.num_tets] + [None] * 6,
+                                 device=self.wdev, record_cmd=True)
             ls = self._launches[dtype] = (classify, emit, w)  # w keeps the views alive
         return ls[0], ls[1]
 
