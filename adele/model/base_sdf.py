@@ -127,6 +127,49 @@ def _subdivide(tri: np.ndarray, max_edge: float, max_rounds: int = 12) -> np.nda
     return np.concatenate(out, 0)
 
 
+def _tri_table(tri: torch.Tensor) -> torch.Tensor:
+    """Per-triangle constants [13, F] (float64, one contiguous row per quantity): a (3), ab (3), ac (3),
+    ab.ab, ac.ac, bc.bc, ab.ac (bc = c - b; ab.bc = ab.ac - ab.ab)."""
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    ab, ac, bc = b - a, c - a, c - b
+    return torch.cat([a.T, ab.T, ac.T, torch.stack([(ab * ab).sum(-1), (ac * ac).sum(-1), (bc * bc).sum(-1),
+                                                    (ab * ac).sum(-1)])], 0).contiguous()
+
+
+def _pair_dist2(P: torch.Tensor, TT: torch.Tensor, pid: torch.Tensor, tid: torch.Tensor) -> torch.Tensor:
+    """Squared exact distances [M] for (point, triangle) pairs: P [3, Q] point components, TT the
+    :func:`_tri_table`, pid / tid [M] indices. Edge distances from dot products with the edges
+    (``|p - a - t e|^2 = |ap|^2 - 2 t ap.e + t^2 e.e``), the plane distance ``(ap.n)^2 / |n|^2`` where
+    the barycentric projection lies inside (``|n|^2 = ab.ab ac.ac - (ab.ac)^2``); degenerate
+    triangles / edges fall back to the other terms."""
+    T = TT.index_select(1, tid)
+    p = P.index_select(1, pid)
+    apx, apy, apz = p[0] - T[0], p[1] - T[1], p[2] - T[2]
+    abx, aby, abz, acx, acy, acz = T[3], T[4], T[5], T[6], T[7], T[8]
+    e_ab, e_ac, e_bc, d01 = T[9], T[10], T[11], T[12]
+    ap2 = apx * apx + apy * apy + apz * apz
+    d1 = apx * abx + apy * aby + apz * abz
+    d2 = apx * acx + apy * acy + apz * acz
+
+    def seg(q2, qe, ee):
+        t = torch.where(ee > 0, qe / torch.where(ee > 0, ee, torch.ones_like(ee)), torch.zeros_like(ee)).clamp(0.0, 1.0)
+        return q2 - 2.0 * t * qe + t * t * ee
+
+    bp2 = ap2 - 2.0 * d1 + e_ab  # |p - b|^2
+    bpbc = (d2 - d1) - (d01 - e_ab)  # (p - b).(c - b) = ap.ac - ap.ab - ab.ac + ab.ab
+    d = torch.minimum(torch.minimum(seg(ap2, d1, e_ab), seg(ap2, d2, e_ac)), seg(bp2, bpbc, e_bc))
+    den = e_ab * e_ac - d01 * d01  # |ab x ac|^2
+    ok = den > 1e-30 * (e_ab * e_ac).clamp_min(1e-300)
+    den_s = torch.where(ok, den, torch.ones_like(den))
+    v = (e_ac * d1 - d01 * d2) / den_s
+    w = (e_ab * d2 - d01 * d1) / den_s
+    inside = ok & (v >= 0) & (w >= 0) & (v + w <= 1)
+    nx, ny, nz = aby * acz - abz * acy, abz * acx - abx * acz, abx * acy - aby * acx
+    h = apx * nx + apy * ny + apz * nz
+    d = torch.where(inside, torch.minimum(d, h * h / den_s), d)
+    return d.clamp_min(0.0)
+
+
 def unsigned_distance(points, verts, faces, subdivide_to: float | None = None, k0: int = 16,
                       chunk: int = 1 << 20) -> np.ndarray:
     """Exact distance [Q] (float64) from ``points`` [Q,3] to the triangle mesh (``verts`` [V,3],
@@ -134,8 +177,9 @@ def unsigned_distance(points, verts, faces, subdivide_to: float | None = None, k
 
     ``subdivide_to``: maximum edge length after 1 -> 4 splitting (default: 2 x the median edge
     length). ``k0``: nearest centroids tried first per point; points whose bound test fails get every
-    triangle whose centroid lies within ``d_ub + r_max`` (a ball query). ``chunk``: (point, triangle)
-    pairs evaluated at once."""
+    triangle whose centroid lies within ``d_ub + r_max`` (a ball query), of which only those whose
+    bounding sphere (centroid, own radius) can beat ``d_ub`` are evaluated. ``chunk``: (point,
+    triangle) pairs evaluated at once."""
     from scipy.spatial import cKDTree
 
     q = np.asarray(points, dtype=np.float64).reshape(-1, 3)
@@ -150,35 +194,41 @@ def unsigned_distance(points, verts, faces, subdivide_to: float | None = None, k
     if subdivide_to > 0:
         tri = _subdivide(tri, float(subdivide_to))
     cen = tri.mean(1)
-    r_max = float(np.linalg.norm(tri - cen[:, None], axis=2).max())
+    rad = np.linalg.norm(tri - cen[:, None], axis=2).max(1)
+    r_max = float(rad.max())
     tree = cKDTree(cen)
-    T = torch.from_numpy(np.ascontiguousarray(tri))
-    Q = torch.from_numpy(q)
+    TT = _tri_table(torch.from_numpy(np.ascontiguousarray(tri)))
+    P = torch.from_numpy(np.ascontiguousarray(q.T))
     nf = len(tri)
     k = min(int(k0), nf)
     out = np.empty(len(q))
     fail = []
     step = max(1, chunk // k)
     for s in range(0, len(q), step):
-        dk, ik = tree.query(q[s:s + step], k=k)
-        dk, ik = dk.reshape(-1, k), torch.from_numpy(ik.reshape(-1, k))
-        t = T[ik]  # [n,k,3,3]
-        d = point_triangle_distance(Q[s:s + step, None], t[:, :, 0], t[:, :, 1], t[:, :, 2]).min(1).values.numpy()
-        out[s:s + step] = d
+        n = min(step, len(q) - s)
+        dk, ik = tree.query(q[s:s + n], k=k)
+        dk = dk.reshape(n, k)
+        pid = torch.arange(s, s + n).repeat_interleave(k)
+        d2 = _pair_dist2(P, TT, pid, torch.from_numpy(ik.reshape(-1)))
+        d = torch.sqrt(d2.reshape(n, k).min(1).values).numpy()
+        out[s:s + n] = d
         fail.append(s + np.nonzero(dk[:, -1] < d + r_max)[0])
     fail = np.concatenate(fail)
     if len(fail):
-        # exact minimum over every triangle that can beat the bound: centroid within d_ub + r_max
+        # exact minimum over every triangle that can beat the bound: centroid within d_ub + r_max ...
         lists = tree.query_ball_point(q[fail], out[fail] + r_max)
         cnt = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(lists))
-        tid = torch.from_numpy(np.fromiter((i for x in lists for i in x), dtype=np.int64, count=int(cnt.sum())))
-        pid = torch.from_numpy(np.repeat(fail, cnt))
-        best = torch.full((len(q),), float("inf"), dtype=torch.float64)
-        for s in range(0, len(tid), chunk):
-            t = T[tid[s:s + chunk]]
-            d = point_triangle_distance(Q[pid[s:s + chunk]], t[:, 0], t[:, 1], t[:, 2])
-            best.scatter_reduce_(0, pid[s:s + chunk], d, reduce="amin")
-        out[fail] = np.minimum(out[fail], best[torch.from_numpy(fail)].numpy())
+        tid = np.fromiter((i for x in lists for i in x), dtype=np.int64, count=int(cnt.sum()))
+        pid = np.repeat(fail, cnt)
+        # ... and whose own bounding sphere reaches below it
+        lb = np.linalg.norm(q[pid] - cen[tid], axis=1) - rad[tid]
+        keep = lb < out[pid]
+        pid_t, tid_t = torch.from_numpy(pid[keep]), torch.from_numpy(tid[keep])
+        best = torch.from_numpy(out ** 2)
+        for s in range(0, len(pid_t), chunk):
+            d2 = _pair_dist2(P, TT, pid_t[s:s + chunk], tid_t[s:s + chunk])
+            best.scatter_reduce_(0, pid_t[s:s + chunk], d2, reduce="amin")
+        out = torch.sqrt(best).numpy()
     return out
 
 
