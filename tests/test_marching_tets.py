@@ -552,6 +552,20 @@ def test_topology_freed_without_gc():
         gc.enable()
 
 
+def test_topology_copy_and_pickle():
+    import copy
+    import pickle
+
+    v, t = regular_grid(3)
+    s = sphere_sdf(v, 0.5)
+    topo = TetTopology.build(t, v.shape[0])
+    a = marching_tets(v, topo, s)
+    for other in (copy.deepcopy(topo), pickle.loads(pickle.dumps(topo))):
+        assert other._ws is None
+        b = marching_tets(v, other, s)
+        assert torch.equal(a.faces, b.faces) and torch.equal(a.verts, b.verts)
+
+
 def test_deterministic_and_topology_cache(del6k):
     v, t, topo = del6k
     s = sphere_sdf(v).float()

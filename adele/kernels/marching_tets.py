@@ -497,6 +497,13 @@ class TetTopology:
     def device(self) -> torch.device:
         return self.tets.device
 
+    def __getstate__(self):
+        # pickling / deepcopy leave the workspace (locks, recorded launches) behind; it is rebuilt
+        # on the next call
+        state = self.__dict__.copy()
+        state["_ws"] = None
+        return state
+
     def _workspace(self) -> "_Workspace":
         """Per-topology scratch buffers and recorded Warp launches (created on first use, reused)."""
         if self._ws is None:
