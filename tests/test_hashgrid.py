@@ -367,3 +367,77 @@ def test_double_backward_with_frozen_table():
         res[be] = torch.autograd.grad(((gr.norm(dim=-1) - 1) ** 2).mean(), (w, x))
     for a, b in zip(res["torch"], res["warp"]):
         assert (a - b).abs().max() <= 1e-4 * b.abs().max()
+
+
+# ---------------------------------------------------------------------------------------------
+# Warp kernel variants (levels per thread, vector row accesses, paired reductions) and layouts
+# ---------------------------------------------------------------------------------------------
+
+WARP_VARIANTS = [dict(lpt=4, vec=False, pair=0), dict(lpt=1, vec=True, pair=1), dict(lpt=7, vec=True, pair=0)]
+
+
+def _warp_step(g, x0, go, w):
+    """(features, table grad, x grad, double-backward x grad) of the Warp back end."""
+    x = x0.clone().requires_grad_(True)
+    g.table.grad = None
+    out = g(x, backend="warp")
+    out.backward(go)
+    res = [out.detach().clone(), g.table.grad.clone(), x.grad.clone()]
+    x = x0.clone().requires_grad_(True)
+    (gr,) = torch.autograd.grad(torch.tanh(g(x, backend="warp") @ w).sum(), x, create_graph=True)
+    res.append(torch.autograd.grad(((gr.norm(dim=-1) - 1) ** 2).mean(), x)[0])
+    return res
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("variant", WARP_VARIANTS, ids=lambda v: "lpt{lpt}_vec{vec:d}_pair{pair}".format(**v))
+def test_warp_variants_agree(device, variant, monkeypatch):
+    # every kernel variant computes the same features bit for bit (only the level grouping / access
+    # width changes) and the same gradients up to summation order; 6 levels: lpt 4 leaves a partial
+    # group, lpt 7 a single one
+    from adele.kernels import hashgrid_warp as hw
+
+    gen = torch.Generator().manual_seed(9)
+    g = HashGrid(**MEDIUM).to(device)
+    with torch.no_grad():
+        g.table.copy_((torch.rand(g.table.shape, generator=gen) * 2 - 1).to(device))
+    x0 = torch.cat([_points(700, gen, -0.62, 0.62), torch.tensor([[0.6, -0.6, 0.6]])]).to(device)
+    go = torch.randn(x0.shape[0], g.output_dim, generator=gen).to(device)
+    w = torch.randn(g.output_dim, generator=gen).to(device)
+    ref = _warp_step(g, x0, go, w)  # default CONFIG
+    for k, v in variant.items():
+        monkeypatch.setitem(hw.CONFIG, k, v)
+    got = _warp_step(g, x0, go, w)
+    assert torch.equal(got[0], ref[0])
+    for a, b in zip(got[1:], ref[1:]):
+        assert (a - b).abs().max() <= 1e-6 * max(1.0, b.abs().max().item())
+    assert ref[2].abs().max() > 1.0 and ref[3].abs().max() > 0  # not vacuous
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_warp_fused_normalisation_and_unaligned_table(device):
+    # world points through the fused normalisation == normalize() then the unit-cube entry point,
+    # bit for bit; a table view that is not 16-byte aligned takes the element-wise kernels
+    from adele.kernels.hashgrid_warp import hashgrid_encode_warp
+
+    gen = torch.Generator().manual_seed(10)
+    g = HashGrid(**MEDIUM, aabb=[[-0.7, -0.5, -0.6], [0.5, 0.7, 0.6]], backend="warp").to(device)
+    with torch.no_grad():
+        g.table.copy_((torch.rand(g.table.shape, generator=gen) * 2 - 1).to(device))
+    x = torch.cat([_points(500, gen, -0.8, 0.8), torch.tensor([[-0.7, 0.7, 0.6], [0.5, -0.5, -0.6]])]).to(device)
+    x1 = x.clone().requires_grad_(True)
+    x2 = x.clone().requires_grad_(True)
+    f1 = g(x1)
+    f2 = g.encode_normalized(g.normalize(x2))
+    assert torch.equal(f1, f2)
+    go = torch.randn(f1.shape, generator=gen).to(device)
+    f1.backward(go)
+    f2.backward(go)
+    assert torch.equal(x1.grad, x2.grad)
+    assert (x1.grad == 0).any() and (x1.grad != 0).any()  # some coordinates outside the box, most inside
+    store = torch.empty(g.table.numel() + 2, device=device)
+    shifted = store[2:].view_as(g.table)  # 8-byte offset: rows not 16-byte aligned
+    shifted.copy_(g.table.detach())
+    assert shifted.data_ptr() % 16 != 0
+    u = g.normalize(x)
+    assert torch.equal(hashgrid_encode_warp(u, shifted, g._warp_levels()), f2.detach())

@@ -12,14 +12,28 @@ backward). Passing already normalised points with ``box = [0, 1]`` is the identi
 Public entry point: :func:`hashgrid_encode_warp` ``(x [P,3] float32, table [N,F] float32, levels,
 box=None) -> features [P, L*F] float32`` (level ``l``, channel ``f`` at column ``l*F + f``, as tcnn).
 
-Thread mapping (GPU performance): one thread per (level group, point), ``lpt`` consecutive levels
-per group (:data:`CONFIG`, default 4), with the *group as the slow index* of a 1-D launch, so the
-threads resident at any time work on the same few levels: the table rows they gather / scatter
-(4 MB per hashed level for F = 2 float32) stay in L2, and 32 consecutive threads of a warp handle
-32 consecutive points (coalesced ``x`` loads and ``dy_dx`` stores / loads). Table rows are moved
-with one 8-byte (F = 2) or 16-byte (F = 4, 8) access per row, and on sm_90+ the table-gradient
-scatter uses vector reductions (``red.global.add.v2.f32`` / ``.v4.f32``: one L2 atomic per row
-instead of F) -- ``CONFIG["vec"] = False`` falls back to Warp's element-wise code.
+GPU design (the 2^20-point, 16-level benchmark is bound by table gathers in the forward and table
+atomics in the backward, so the kernels minimise and localise those):
+
+- one thread per (level group, point), ``lpt`` consecutive levels per group (:data:`CONFIG`,
+  default 4), the *group as the slow index* of a 1-D launch: the threads resident at any time work
+  on the same few levels, so the rows they gather / scatter (4 MB per hashed level for F = 2
+  float32) stay in L2, and the 32 threads of a warp handle 32 consecutive points (coalesced ``x``
+  loads, ``dy_dx`` stores / loads);
+- a table row is moved with one 8-byte (F = 2) or 16-byte (F = 4, 8) access; on sm_90+ the
+  gradient scatter uses vector reductions (``red.global.add.v2.f32`` / ``.v4.f32``: one L2 atomic
+  per row instead of F);
+- per level, the 8 corner rows are computed branch-free, then the 8 gathers are issued together
+  (no branch or store between them: 8 loads in flight per thread), then the arithmetic;
+- F = 2 backward: the two x-neighbour corners of a cell are scattered as a pair. The hash's x prime
+  is 1 and dense rows are x-major, so about half of the pairs are the two rows ``{2k, 2k+1}`` of
+  one aligned 16-byte block, added with one ``red.global.add.v4.f32`` (``CONFIG["pair"]``);
+- static kernel variants: the forward computes and stores ``dy_dx`` only when ``x`` needs a
+  gradient, the backward skips the table or ``x`` part when not needed; no grid-stride loop.
+
+``CONFIG["vec"] = False`` falls back to Warp's element-wise row code. The native row snippets are
+plain C++ except the sm_90 reductions (element-wise atomics on CPU and older GPUs), so the CPU tests
+run the same index / pairing logic as CUDA.
 
 Autograd:
 
@@ -36,10 +50,12 @@ Autograd:
   the trilinear weights; the normalisation is affine with a piecewise-constant mask, so it only
   scales). Third-order derivatives are not supported (raises).
 
-Kernels are compiled per (F in {1, 2, 4, 8}, ``lpt``, ``vec``) (one Warp module each, built on
-first use) with FMA contraction disabled (``fuse_fp=False``) so that ``u * scale + 0.5`` rounds
-exactly like the torch back end and both pick the same cell. Index arithmetic is int32: ``P * L *
-3 < 2^31`` is required (about 44M points for 16 levels; larger batches raise).
+Trilinear weights are formed as ``w_x * (w_y * w_z)``, bit-identical to the torch back end's
+``(w_z * w_y) * w_x``. Kernels are compiled per variant (F in {1, 2, 4, 8}, ``lpt``, ``vec``,
+``pair``, ``maxreg``; one Warp module each, built on first use) with FMA contraction disabled
+(``fuse_fp=False``) so that ``u * scale + 0.5`` rounds exactly like the torch back end and both pick
+the same cell. Index arithmetic is int32: ``P * L * 3 < 2^31`` is required (about 44M points for 16
+levels; larger batches raise).
 """
 
 import functools
@@ -53,25 +69,41 @@ __all__ = ["hashgrid_encode_warp", "WarpLevels", "SUPPORTED_F", "CONFIG"]
 
 SUPPORTED_F = (1, 2, 4, 8)
 
-#: Kernel variant used by new launches (read on every call; benchmarks may change it):
-#: ``lpt`` levels per thread (1..16), ``vec`` vector loads/stores/reductions, ``block_dim``.
+
+def _env_int(name, default):
+    v = os.environ.get(name)
+    return default if v in (None, "") else int(v)
+
+
+#: Kernel variant used by new launches (read on every call, so benchmarks can change it):
+#: ``lpt`` levels per thread (1..16), ``vec`` vector row accesses / reductions, ``pair`` F = 2
+#: x-pair merging of the gradient reductions (0 / 1), ``maxreg`` register cap of the forward /
+#: backward kernels (0: compiler's choice), ``block_dim`` threads per block.
 CONFIG = {
-    "lpt": int(os.environ.get("ADELE_HASHGRID_LPT", "4")),
-    "vec": os.environ.get("ADELE_HASHGRID_VEC", "1") != "0",
-    "block_dim": int(os.environ.get("ADELE_HASHGRID_BLOCK", "256")),
+    "lpt": _env_int("ADELE_HASHGRID_LPT", 4),
+    "vec": _env_int("ADELE_HASHGRID_VEC", 1) != 0,
+    "pair": _env_int("ADELE_HASHGRID_PAIR", 1),
+    "maxreg": _env_int("ADELE_HASHGRID_MAXREG", 0),
+    "block_dim": _env_int("ADELE_HASHGRID_BLOCK", 256),
 }
 
 _PRIME1 = wp.constant(wp.uint32(2654435761))
 _PRIME2 = wp.constant(wp.uint32(805459861))
 _INT32_MAX = 2 ** 31 - 1
 
+_F2 = "struct alignas(8) hg_f2 { float x, y; };"
+_F4 = "struct alignas(16) hg_f4 { float x, y, z, w; };"
 
-def _native_row_ops(F: int, vec: bool):
-    """(load, store, atomic add) of one table row ``a[i]`` (vecF) as Warp functions.
+
+def _row_ops(F: int, vec: bool, pair: int):
+    """Row access functions ``(ld, st, red, red_pair)`` on ``a: array(vecF)``: ``ld(a, i)``,
+    ``st(a, i, v)``, ``red(a, i, v)`` (atomic add) and the x-pair form ``red_pair(a, i0, v0, i1,
+    v1)``.
 
     With ``vec`` (F = 2, 4, 8) CUDA moves a row with 8/16-byte accesses (rows are 8/16-byte
     aligned: the wrapper checks the base pointers) and adds with ``red.global.add.v2/v4.f32`` on
-    sm_90+; CPU code and F = 1 use Warp's own element-wise operations."""
+    sm_90+ (Warp's element-wise atomics on CPU and older GPUs); F = 1 uses Warp's own operations.
+    ``red_pair`` merges rows ``{2k, 2k+1}`` into one 16-byte reduction for F = 2 (``pair``)."""
     vecF = wp.types.vector(length=F, dtype=wp.float32)
     if not vec or F == 1:
         @wp.func
@@ -85,105 +117,173 @@ def _native_row_ops(F: int, vec: bool):
         @wp.func
         def red(a: wp.array(dtype=vecF), i: int, v: vecF):
             wp.atomic_add(a, i, v)
-
-        return ld, st, red
-
-    T = f"wp::vec_t<{F}, wp::float32>"
-    if F == 2:
-        ld_cuda = """
-    struct alignas(8) hg_f2 { float x, y; };
+    else:
+        T = f"wp::vec_t<{F}, wp::float32>"
+        if F == 2:
+            ld_cuda = f"""{_F2}
     const hg_f2 t = *reinterpret_cast<const hg_f2*>(wp::address(a, i));
     r.c[0] = t.x; r.c[1] = t.y;"""
-        st_cuda = """
-    struct alignas(8) hg_f2 { float x, y; };
+            st_cuda = f"""
+    {_F2}
     hg_f2 t; t.x = v.c[0]; t.y = v.c[1];
     *reinterpret_cast<hg_f2*>(wp::address(a, i)) = t;"""
-        red_cuda = """
+            red_cuda = """
     float* d = reinterpret_cast<float*>(wp::address(a, i));
     asm volatile("red.global.add.v2.f32 [%0], {%1, %2};" :: "l"(d), "f"(v.c[0]), "f"(v.c[1]));"""
-    else:
-        ld_cuda = f"""
-    struct alignas(16) hg_f4 {{ float x, y, z, w; }};
+        else:
+            ld_cuda = f"""{_F4}
     const hg_f4* s = reinterpret_cast<const hg_f4*>(wp::address(a, i));
     for (int k = 0; k < {F // 4}; ++k) {{
         const hg_f4 t = s[k];
         r.c[4 * k] = t.x; r.c[4 * k + 1] = t.y; r.c[4 * k + 2] = t.z; r.c[4 * k + 3] = t.w;
     }}"""
-        st_cuda = f"""
-    struct alignas(16) hg_f4 {{ float x, y, z, w; }};
+            st_cuda = f"""
+    {_F4}
     hg_f4* s = reinterpret_cast<hg_f4*>(wp::address(a, i));
     for (int k = 0; k < {F // 4}; ++k) {{
         hg_f4 t; t.x = v.c[4 * k]; t.y = v.c[4 * k + 1]; t.z = v.c[4 * k + 2]; t.w = v.c[4 * k + 3];
         s[k] = t;
     }}"""
-        red_cuda = f"""
+            red_cuda = f"""
     float* d = reinterpret_cast<float*>(wp::address(a, i));
     for (int k = 0; k < {F // 4}; ++k)
         asm volatile("red.global.add.v4.f32 [%0], {{%1, %2, %3, %4}};" :: "l"(d + 4 * k),
                      "f"(v.c[4 * k]), "f"(v.c[4 * k + 1]), "f"(v.c[4 * k + 2]), "f"(v.c[4 * k + 3]));"""
-
-    ld_snip = f"""
-#if defined(__CUDA_ARCH__)
+        # (plain C++: the same code runs on CPU, so the CPU tests cover it)
+        ld_snip = f"""
     {T} r;{ld_cuda}
     return r;
-#else
-    return wp::index(a, i);
-#endif
 """
-    st_snip = f"""
-#if defined(__CUDA_ARCH__){st_cuda}
-#else
-    wp::index(a, i) = v;
-#endif
-"""
-    red_snip = f"""
+        st_snip = st_cuda
+        red_snip = f"""
 #if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 900){red_cuda}
 #else
     wp::atomic_add(a, i, v);
 #endif
 """
 
-    @wp.func_native(ld_snip)
-    def ld(a: wp.array(dtype=vecF), i: int) -> vecF: ...
+        @wp.func_native(ld_snip)
+        def ld(a: wp.array(dtype=vecF), i: int) -> vecF: ...
 
-    @wp.func_native(st_snip)
-    def st(a: wp.array(dtype=vecF), i: int, v: vecF): ...
+        @wp.func_native(st_snip)
+        def st(a: wp.array(dtype=vecF), i: int, v: vecF): ...
 
-    @wp.func_native(red_snip)
-    def red(a: wp.array(dtype=vecF), i: int, v: vecF): ...
+        @wp.func_native(red_snip)
+        def red(a: wp.array(dtype=vecF), i: int, v: vecF): ...
 
-    return ld, st, red
+    if vec and F == 2 and pair & 1:
+        # rows {2k, 2k+1}: one 16-byte reduction of (row 2k, row 2k+1), swapped when i0 is odd.
+        # The CPU / pre-sm_90 branch adds the same swapped halves to the same rows (so the CPU
+        # tests cover the pairing logic; only the asm is CUDA-only).
+        red2_snip = """
+    if ((i0 ^ i1) == 1) {
+        const bool sw = (i0 & 1) != 0;
+        const float a0 = sw ? v1.c[0] : v0.c[0], a1 = sw ? v1.c[1] : v0.c[1];
+        const float b0 = sw ? v0.c[0] : v1.c[0], b1 = sw ? v0.c[1] : v1.c[1];
+        const int k = i0 & ~1;
+#if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 900)
+        float* d = reinterpret_cast<float*>(wp::address(a, k));
+        asm volatile("red.global.add.v4.f32 [%0], {%1, %2, %3, %4};" :: "l"(d), "f"(a0), "f"(a1), "f"(b0), "f"(b1));
+#else
+        wp::vec_t<2, wp::float32> lo, hi;
+        lo.c[0] = a0; lo.c[1] = a1; hi.c[0] = b0; hi.c[1] = b1;
+        wp::atomic_add(a, k, lo);
+        wp::atomic_add(a, k + 1, hi);
+#endif
+    } else {
+#if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 900)
+        float* d0 = reinterpret_cast<float*>(wp::address(a, i0));
+        float* d1 = reinterpret_cast<float*>(wp::address(a, i1));
+        asm volatile("red.global.add.v2.f32 [%0], {%1, %2};" :: "l"(d0), "f"(v0.c[0]), "f"(v0.c[1]));
+        asm volatile("red.global.add.v2.f32 [%0], {%1, %2};" :: "l"(d1), "f"(v1.c[0]), "f"(v1.c[1]));
+#else
+        wp::atomic_add(a, i0, v0);
+        wp::atomic_add(a, i1, v1);
+#endif
+    }
+"""
+
+        @wp.func_native(red2_snip)
+        def red_pair(a: wp.array(dtype=vecF), i0: int, v0: vecF, i1: int, v1: vecF): ...
+    else:
+        @wp.func
+        def red_pair(a: wp.array(dtype=vecF), i0: int, v0: vecF, i1: int, v1: vecF):
+            red(a, i0, v0)
+            red(a, i1, v1)
+
+    return ld, st, red, red_pair
 
 
 class _Kernels:
-    __slots__ = ("vecF", "fwd", "bwd", "bwd2", "reduce", "lpt", "vec")
+    __slots__ = ("vecF", "fwd", "bwd", "bwd2", "reduce", "lpt", "key")
 
 
 @functools.lru_cache(maxsize=None)
-def _kernels(F: int, lpt: int, vec: bool) -> _Kernels:
+def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int) -> _Kernels:
     """Build (once per variant) the kernels of one Warp module."""
     if F not in SUPPORTED_F:
         raise ValueError(f"hashgrid_warp: n_features_per_level must be one of {SUPPORTED_F}, got {F}")
     if not 1 <= lpt <= 16:
         raise ValueError(f"hashgrid_warp: levels per thread must be in [1, 16], got {lpt}")
-    mod = f"adele_hashgrid_warp_f{F}_l{lpt}{'_v' if vec else ''}"
+    mod = f"adele_hashgrid_warp_f{F}_l{lpt}_v{int(vec)}_p{pair}_r{maxreg}"
     wp.set_module_options({"fuse_fp": False, "enable_backward": False}, module=mod)
     vecF = wp.types.vector(length=F, dtype=wp.float32)
-    ld, st, red = _native_row_ops(F, vec)
+    ld, st, red, red_pair = _row_ops(F, vec, pair)
     LPT = lpt
+    kopt = dict(module=mod, grid_stride=False)
+    hot = dict(kopt, cuda_max_registers=maxreg) if maxreg > 0 else kopt
+
+    vec8i = wp.types.vector(length=8, dtype=wp.int32)
+    matLF = wp.types.matrix(shape=(LPT, F), dtype=wp.float32)  # one grad_out row per level of a group
 
     @wp.func
-    def grid_index(cx: int, cy: int, cz: int, res: int, size: int, dense: int):
-        # tcnn grid_index: dense row-major index when res^3 <= size, else the XOR hash; then % size.
-        # Dense: the index only exceeds size at the +0.5 wrap-around, so the division is rare.
-        # Hashed levels have size = T, a power of two: % T == & (T - 1).
-        if dense != 0:
-            i = cx + cy * res + cz * res * res
-            if i >= size:
-                i = i % size
-            return i
-        h = wp.uint32(cx) ^ (wp.uint32(cy) * _PRIME1) ^ (wp.uint32(cz) * _PRIME2)
-        return wp.int32(h & wp.uint32(size - 1))
+    def corner_row(dx: wp.uint32, dy: wp.uint32, dz: wp.uint32, hx: wp.uint32, hy: wp.uint32, hz: wp.uint32,
+                   size: int, dense: int):
+        # tcnn grid_index, branch-free (both candidates are computed; `dense` is uniform per level):
+        # dense: row-major x + y res + z res^2, then % size -- the +0.5 offset lets a corner reach
+        # c = res, but the index stays < res^3 + res^2 + res < 2 size, so % size is one conditional
+        # subtraction; hashed (size = T, a power of two): (x ^ y * P1 ^ z * P2) & (T - 1).
+        # uint32 arithmetic: the dense candidate of a hashed level may wrap (unused, no UB).
+        di = dx + dy + dz
+        us = wp.uint32(size)
+        di = wp.where(di >= us, di - us, di)
+        hi = (hx ^ hy ^ hz) & (us - wp.uint32(1))
+        return wp.int32(wp.where(dense != 0, di, hi))
+
+    @wp.func
+    def level_rows(u: wp.vec3, s: float, res: int, size: int, off: int, dense: int):
+        # (rows vec8i of the 8 corners, corner c = bx + 2 by + 4 bz; frac vec3)
+        # pos = u * scale + 0.5 (separate multiply and add), cell = floor(pos), frac = pos - cell
+        px = u[0] * s + 0.5
+        py = u[1] * s + 0.5
+        pz = u[2] * s + 0.5
+        flx = wp.floor(px)
+        fly = wp.floor(py)
+        flz = wp.floor(pz)
+        ix = wp.uint32(int(flx))
+        iy = wp.uint32(int(fly))
+        iz = wp.uint32(int(flz))
+        one = wp.uint32(1)
+        r = wp.uint32(res)
+        rr = r * r
+        dy0 = iy * r
+        dz0 = iz * rr
+        dy1 = dy0 + r
+        dz1 = dz0 + rr
+        hy0 = iy * _PRIME1
+        hz0 = iz * _PRIME2
+        hy1 = (iy + one) * _PRIME1
+        hz1 = (iz + one) * _PRIME2
+        x1 = ix + one
+        rows = vec8i(corner_row(ix, dy0, dz0, ix, hy0, hz0, size, dense),
+                     corner_row(x1, dy0, dz0, x1, hy0, hz0, size, dense),
+                     corner_row(ix, dy1, dz0, ix, hy1, hz0, size, dense),
+                     corner_row(x1, dy1, dz0, x1, hy1, hz0, size, dense),
+                     corner_row(ix, dy0, dz1, ix, hy0, hz1, size, dense),
+                     corner_row(x1, dy0, dz1, x1, hy0, hz1, size, dense),
+                     corner_row(ix, dy1, dz1, ix, hy1, hz1, size, dense),
+                     corner_row(x1, dy1, dz1, x1, hy1, hz1, size, dense)) + vec8i(off)
+        return rows, wp.vec3(px - flx, py - fly, pz - flz)
 
     @wp.func
     def normalize(x: wp.vec3, lo: wp.vec3, ext: wp.vec3):
@@ -204,10 +304,7 @@ def _kernels(F: int, lpt: int, vec: bool) -> _Kernels:
         return r
 
     def make_fwd(with_dydu: bool):
-        # thread i = (group g, point p), g slow. out[p * L + l] = features of level l; with_dydu
-        # (static: no dy_dx arithmetic or stores otherwise) also dydu[(l * 3 + k) * P + p] =
-        # d features / d u_k (tcnn's dy_dx)
-        @wp.kernel(module=mod)
+        @wp.kernel(name="hashgrid_fwd_dydu" if with_dydu else "hashgrid_fwd", **hot)
         def fwd(
             x: wp.array(dtype=wp.vec3),
             box: wp.array(dtype=wp.vec3),
@@ -222,6 +319,10 @@ def _kernels(F: int, lpt: int, vec: bool) -> _Kernels:
             out: wp.array(dtype=vecF),
             dydu: wp.array(dtype=vecF),
         ):
+            # thread i = (group g, point p), g slow. out[p * L + l] = features of level l; with_dydu
+            # (static: no dy_dx arithmetic or stores otherwise) also dydu[(l * 3 + k) * P + p] =
+            # d features / d u_k (tcnn's dy_dx). Per level: 8 rows, then the 8 gathers issued
+            # together (no branch or store between them), then the arithmetic.
             i = wp.tid()
             g = i // n_points
             p = i - g * n_points
@@ -230,53 +331,37 @@ def _kernels(F: int, lpt: int, vec: bool) -> _Kernels:
                 l = g * wp.static(LPT) + j
                 if l < n_levels:
                     s = lv_scale[l]
-                    res = lv_res[l]
-                    size = lv_size[l]
-                    off = lv_off[l]
-                    dense = lv_dense[l]
-                    px = u[0] * s + 0.5
-                    py = u[1] * s + 0.5
-                    pz = u[2] * s + 0.5
-                    flx = wp.floor(px)
-                    fly = wp.floor(py)
-                    flz = wp.floor(pz)
-                    fx = px - flx
-                    fy = py - fly
-                    fz = pz - flz
-                    ix = int(flx)
-                    iy = int(fly)
-                    iz = int(flz)
-                    acc = vecF()
-                    ax = vecF()
-                    ay = vecF()
-                    az = vecF()
-                    for c in range(8):
-                        bx = c & 1
-                        by = (c >> 1) & 1
-                        bz = (c >> 2) & 1
-                        wx = 1.0 - fx
-                        sx = -1.0
-                        if bx == 1:
-                            wx = fx
-                            sx = 1.0
-                        wy = 1.0 - fy
-                        sy = -1.0
-                        if by == 1:
-                            wy = fy
-                            sy = 1.0
-                        wz = 1.0 - fz
-                        sz = -1.0
-                        if bz == 1:
-                            wz = fz
-                            sz = 1.0
-                        t = ld(table, off + grid_index(ix + bx, iy + by, iz + bz, res, size, dense))
-                        acc += (wx * wy * wz) * t
-                        if wp.static(with_dydu):
-                            ax += (sx * wy * wz) * t
-                            ay += (wx * sy * wz) * t
-                            az += (wx * wy * sz) * t
+                    rows, f = level_rows(u, s, lv_res[l], lv_size[l], lv_off[l], lv_dense[l])
+                    t0 = ld(table, rows[0])
+                    t1 = ld(table, rows[1])
+                    t2 = ld(table, rows[2])
+                    t3 = ld(table, rows[3])
+                    t4 = ld(table, rows[4])
+                    t5 = ld(table, rows[5])
+                    t6 = ld(table, rows[6])
+                    t7 = ld(table, rows[7])
+                    fx = f[0]
+                    fy = f[1]
+                    fz = f[2]
+                    gx = 1.0 - fx
+                    gy = 1.0 - fy
+                    gz = 1.0 - fz
+                    # w_c = w_x * (w_y * w_z): the torch back end's (w_z * w_y) * w_x bit for bit
+                    w00 = gy * gz
+                    w10 = fy * gz
+                    w01 = gy * fz
+                    w11 = fy * fz
+                    acc = ((gx * w00) * t0 + (fx * w00) * t1) + ((gx * w10) * t2 + (fx * w10) * t3)
+                    acc += ((gx * w01) * t4 + (fx * w01) * t5) + ((gx * w11) * t6 + (fx * w11) * t7)
                     st(out, p * n_levels + l, acc)
                     if wp.static(with_dydu):
+                        l00 = gx * t0 + fx * t1  # x-interpolated values of the four (y, z) edges
+                        l10 = gx * t2 + fx * t3
+                        l01 = gx * t4 + fx * t5
+                        l11 = gx * t6 + fx * t7
+                        ax = (w00 * (t1 - t0) + w10 * (t3 - t2)) + (w01 * (t5 - t4) + w11 * (t7 - t6))
+                        ay = gz * (l10 - l00) + fz * (l11 - l01)
+                        az = gy * (l01 - l00) + fy * (l11 - l10)
                         b = l * 3 * n_points + p
                         st(dydu, b, ax * s)
                         st(dydu, b + n_points, ay * s)
@@ -285,7 +370,9 @@ def _kernels(F: int, lpt: int, vec: bool) -> _Kernels:
         return fwd
 
     def make_bwd(need_table: bool, need_u: bool):
-        @wp.kernel(module=mod)
+        name = "hashgrid_bwd" + ("_table" if need_table else "") + ("_x" if need_u else "")
+
+        @wp.kernel(name=name, **hot)
         def bwd(
             x: wp.array(dtype=wp.vec3),
             box: wp.array(dtype=wp.vec3),
@@ -301,62 +388,51 @@ def _kernels(F: int, lpt: int, vec: bool) -> _Kernels:
             grad_table: wp.array(dtype=vecF),
             gu_part: wp.array(dtype=wp.vec3),
         ):
-            # grad_table[row] += w_c * grad_out[p, l] (8 vector atomics per point and level);
-            # gu_part[g * P + p] = sum over the group's levels of grad_out[p, l] . dydu[l, :, p]
+            # grad_table[row_c] += w_c * grad_out[p, l] (8 row reductions per point and level, x
+            # pairs merged where possible); gu_part[g * P + p] = sum over the group's levels of
+            # grad_out[p, l] . dydu[l, :, p]. All streaming loads (grad_out, dydu) of the group are
+            # issued first: the reductions are volatile asm, which loads do not move across.
             i = wp.tid()
             g = i // n_points
             p = i - g * n_points
-            u = wp.vec3()
-            if wp.static(need_table):
-                u = normalize(x[p], box[0], box[1])
+            gos = matLF()
             d = wp.vec3()
             for j in range(wp.static(LPT)):
                 l = g * wp.static(LPT) + j
                 if l < n_levels:
                     go = ld(grad_out, p * n_levels + l)
-                    if wp.static(need_table):
-                        s = lv_scale[l]
-                        res = lv_res[l]
-                        size = lv_size[l]
-                        off = lv_off[l]
-                        dense = lv_dense[l]
-                        px = u[0] * s + 0.5
-                        py = u[1] * s + 0.5
-                        pz = u[2] * s + 0.5
-                        flx = wp.floor(px)
-                        fly = wp.floor(py)
-                        flz = wp.floor(pz)
-                        fx = px - flx
-                        fy = py - fly
-                        fz = pz - flz
-                        ix = int(flx)
-                        iy = int(fly)
-                        iz = int(flz)
-                        for c in range(8):
-                            bx = c & 1
-                            by = (c >> 1) & 1
-                            bz = (c >> 2) & 1
-                            wx = 1.0 - fx
-                            if bx == 1:
-                                wx = fx
-                            wy = 1.0 - fy
-                            if by == 1:
-                                wy = fy
-                            wz = 1.0 - fz
-                            if bz == 1:
-                                wz = fz
-                            red(grad_table, off + grid_index(ix + bx, iy + by, iz + bz, res, size, dense),
-                                (wx * wy * wz) * go)
+                    gos[j] = go
                     if wp.static(need_u):
                         b = l * 3 * n_points + p
                         d += wp.vec3(wp.dot(go, ld(dydu, b)), wp.dot(go, ld(dydu, b + n_points)),
                                      wp.dot(go, ld(dydu, b + 2 * n_points)))
             if wp.static(need_u):
                 gu_part[i] = d
+            if wp.static(need_table):
+                u = normalize(x[p], box[0], box[1])
+                for j in range(wp.static(LPT)):
+                    l = g * wp.static(LPT) + j
+                    if l < n_levels:
+                        go = gos[j]
+                        rows, f = level_rows(u, lv_scale[l], lv_res[l], lv_size[l], lv_off[l], lv_dense[l])
+                        fx = f[0]
+                        fy = f[1]
+                        fz = f[2]
+                        gx = 1.0 - fx
+                        gy = 1.0 - fy
+                        gz = 1.0 - fz
+                        w00 = gy * gz
+                        w10 = fy * gz
+                        w01 = gy * fz
+                        w11 = fy * fz
+                        red_pair(grad_table, rows[0], (gx * w00) * go, rows[1], (fx * w00) * go)
+                        red_pair(grad_table, rows[2], (gx * w10) * go, rows[3], (fx * w10) * go)
+                        red_pair(grad_table, rows[4], (gx * w01) * go, rows[5], (fx * w01) * go)
+                        red_pair(grad_table, rows[6], (gx * w11) * go, rows[7], (fx * w11) * go)
 
         return bwd
 
-    @wp.kernel(module=mod)
+    @wp.kernel(name="hashgrid_reduce_dx", **kopt)
     def reduce_chain(
         x: wp.array(dtype=wp.vec3),
         box: wp.array(dtype=wp.vec3),
@@ -372,7 +448,7 @@ def _kernels(F: int, lpt: int, vec: bool) -> _Kernels:
             acc += parts[k * n_points + p]
         grad_x[p] = chain(x[p], box[0], box[1], acc)
 
-    @wp.kernel(module=mod)
+    @wp.kernel(name="hashgrid_bwd2", **kopt)
     def bwd2(
         x: wp.array(dtype=wp.vec3),
         box: wp.array(dtype=wp.vec3),
@@ -414,19 +490,10 @@ def _kernels(F: int, lpt: int, vec: bool) -> _Kernels:
         xp = x[p]
         lo = box[0]
         ext = box[1]
-        u = normalize(xp, lo, ext)
-        px = u[0] * s + 0.5
-        py = u[1] * s + 0.5
-        pz = u[2] * s + 0.5
-        flx = wp.floor(px)
-        fly = wp.floor(py)
-        flz = wp.floor(pz)
-        fx = px - flx
-        fy = py - fly
-        fz = pz - flz
-        ix = int(flx)
-        iy = int(fly)
-        iz = int(flz)
+        rows, f = level_rows(normalize(xp, lo, ext), s, res, size, off, dense)
+        fx = f[0]
+        fy = f[1]
+        fz = f[2]
         g = ld(grad_out, p * n_levels + l)
         v = wp.vec3()
         if has_gg_x != 0:
@@ -452,14 +519,14 @@ def _kernels(F: int, lpt: int, vec: bool) -> _Kernels:
             if bz == 1:
                 wz = fz
                 sz = 1.0
-            idx = off + grid_index(ix + bx, iy + by, iz + bz, res, size, dense)
+            idx = rows[c]
             dw = wp.vec3(sx * wy * wz, wx * sy * wz, wx * wy * sz)  # d w_c / d frac
             jv = wp.dot(dw, v)
             t = ld(table, idx)
             if need_go != 0:
                 dgo += jv * t
                 if has_gg_table != 0:
-                    dgo += (wx * wy * wz) * ld(gg_table, idx)
+                    dgo += (wx * (wy * wz)) * ld(gg_table, idx)
             if need_table != 0 and has_gg_x != 0:
                 red(d_table, idx, jv * g)
             if need_x != 0:
@@ -477,7 +544,7 @@ def _kernels(F: int, lpt: int, vec: bool) -> _Kernels:
             d_u_lv[i] = du * s
 
     k = _Kernels()
-    k.vecF, k.lpt, k.vec = vecF, lpt, vec
+    k.vecF, k.lpt, k.key = vecF, lpt, mod
     k.fwd = {False: make_fwd(False), True: make_fwd(True)}
     k.bwd = {(t, u): make_bwd(t, u) for t, u in ((True, True), (True, False), (False, True))}
     k.bwd2 = bwd2
@@ -541,7 +608,7 @@ def _aligned(*tensors) -> bool:
 def _variant(F: int, *tensors) -> _Kernels:
     """Kernels of the current :data:`CONFIG` (vector row accesses only when every row is aligned)."""
     vec = bool(CONFIG["vec"]) and F > 1 and _aligned(*tensors)
-    return _kernels(F, int(CONFIG["lpt"]), vec)
+    return _kernels(F, int(CONFIG["lpt"]), vec, int(CONFIG["pair"]) if vec and F == 2 else 0, int(CONFIG["maxreg"]))
 
 
 def _wp_opt(t, dtype):
