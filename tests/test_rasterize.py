@@ -82,7 +82,7 @@ def test_visibility_and_barycentrics_vs_reference(device, path, monkeypatch):
     if path == "homogeneous":
         monkeypatch.setattr(R, "_FORCE_HOMOGENEOUS", True)
     if path == "big":
-        monkeypatch.setitem(R.BIG_TRIANGLE_PIXELS, torch.device(device).type, 16)
+        _queue_everything(monkeypatch, device, 16)
     for pos, tri, res in [
         (*random_scene(2, 40, 30, seed=1), (48, 64)),
         (*icosphere_scene(2), (40, 36)),
@@ -96,6 +96,15 @@ def test_visibility_and_barycentrics_vs_reference(device, path, monkeypatch):
 
 
 _REF_CACHE = {}
+
+
+def _queue_everything(monkeypatch, device, cost):
+    """Send every triangle whose estimated cost exceeds ``cost`` pixels to the shared-thread queue kernel, with
+    several threads per triangle and several groups (so the lane / group striding is exercised on CPU too)."""
+    kind = torch.device(device).type
+    monkeypatch.setitem(R.BIG_TRIANGLE_PIXELS, kind, cost)
+    monkeypatch.setitem(R._QUEUE_THREADS, kind, 3)
+    monkeypatch.setitem(R._QUEUE_GROUPS, kind, 2)
 
 
 def test_range_mode_matches_instanced():
@@ -165,7 +174,7 @@ def test_plane_covers_every_pixel_exactly_once(device, cfg, monkeypatch):
     if path == "homogeneous":
         monkeypatch.setattr(R, "_FORCE_HOMOGENEOUS", True)
     if path == "big":
-        monkeypatch.setitem(R.BIG_TRIANGLE_PIXELS, torch.device(device).type, 4)
+        _queue_everything(monkeypatch, device, 1)
     res = (32, 32)
     pos, tri = plane_mesh(10, res, **cfg)
     T = tri.shape[0]
@@ -179,6 +188,41 @@ def test_plane_covers_every_pixel_exactly_once(device, cfg, monkeypatch):
     # and all triangles together give every pixel one id
     full, _ = rasterize(None, pos[None].to(device), tri.to(device), res)
     assert (full[..., 3] > 0).all()
+
+
+def sliver_scene(res, n_big=5, n_sliver=80, seed=11):
+    """Big overlapping triangles (boxes beyond the per-triangle kernel's 128-pixel limit) and long thin slivers
+    in every orientation (walked along rows or columns), at varying depths; one image."""
+    H, W = res
+    g = torch.Generator().manual_seed(seed)
+    big = (torch.rand(n_big, 3, 2, generator=g) * 2.6 - 1.3).double()
+    c = (torch.rand(n_sliver, 1, 2, generator=g) * 2 - 1).double()
+    ang = torch.rand(n_sliver, generator=g).double() * math.pi
+    length = (5 + 55 * torch.rand(n_sliver, generator=g).double()) * 2 / max(H, W)
+    d = torch.stack([ang.cos(), ang.sin()], -1)[:, None] * length[:, None, None]
+    n = torch.stack([-ang.sin(), ang.cos()], -1)[:, None] * (0.4 * 2 / max(H, W))
+    sl = torch.cat([c - d, c + d + n, c + d - n], 1)
+    xy = torch.cat([big, sl]).reshape(-1, 2)
+    w = 1.0 + 2.0 * torch.rand(xy.shape[0], generator=g).double()
+    z = (torch.rand(xy.shape[0], generator=g).double() * 1.6 - 0.8) * w
+    pos = torch.stack([xy[:, 0] * w, xy[:, 1] * w, z, w], -1).float()[None].contiguous()
+    tri = torch.arange(xy.shape[0], dtype=torch.int32).view(-1, 3)
+    return pos, tri
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_large_and_sliver_triangles_vs_reference(device, monkeypatch):
+    res = (150, 170)
+    pos, tri = sliver_scene(res)
+    rast, _ = rasterize(None, pos.to(device), tri.to(device), res)
+    ref, amb = rasterize_ref(pos, tri, res)
+    compare(rast.cpu(), ref, amb)
+    ids = rast[..., 3].cpu()
+    assert (ids > 5).sum() > 300 and (ids.unique() > 5).sum() > 40  # the slivers are drawn
+    # every triangle through the queue kernel: the same image
+    _queue_everything(monkeypatch, device, 1)
+    rast2, db2 = rasterize(None, pos.to(device), tri.to(device), res)
+    assert torch.equal(rast2, rast)
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -290,7 +334,7 @@ def test_determinism(device, monkeypatch):
     pos, tri = pos.to(device), tri.to(device)
     a = rasterize(None, pos, tri, (40, 48))
     b = rasterize(None, pos, tri, (40, 48))
-    monkeypatch.setitem(R.BIG_TRIANGLE_PIXELS, torch.device(device).type, 8)
+    _queue_everything(monkeypatch, device, 8)
     c = rasterize(None, pos, tri, (40, 48))
     for x, y, z in zip(a, b, c):
         assert torch.equal(x, y) and torch.equal(x, z)

@@ -16,41 +16,52 @@ of adele's images) and the output needs no flip.
   barycentrics w.r.t. pixel coordinates X (columns) and Y (rows); always computed. Gradients flow back through it
   to ``pos`` only when ``grad_db=True``.
 
-Algorithm (all deterministic, no float atomics in the forward pass):
+Algorithm (all deterministic, no float atomics in the forward pass; 4 launches):
 
-0. Per vertex (and image): clip-plane outcodes, projection to pixels and snapping, shared by the ~6
-   triangles around each vertex.
-1. Per triangle (launch over ``[B, T]``): trivial frustum rejection (outcodes), then one of two coverage paths.
-   *Fixed-point path* (all w > 0 and projected vertices within a +-2**21 pixel guard band): vertices are snapped
-   to 1/256 pixel and the three edge functions are evaluated exactly in int64, so triangles that share an edge
-   cover every pixel on it exactly once (top-left tie rule, equivalent to sampling at centre + (d, d^2) for an
-   infinitesimal d). *Homogeneous path* (any vertex with w <= 0, or outside the guard band): 2D-homogeneous
-   edge functions (Olano & Greer) in float64, no clipping needed: a pixel is covered when all three
-   homogeneous barycentrics are >= 0, which also rejects the part of the plane behind the camera; the bounding
-   box comes from clipping the triangle against the near/far planes. Shared edges of two homogeneous-path
-   triangles use bitwise-identical edge functions (computed in canonical vertex order), so they are watertight
-   too, except where rounding makes the three edges of a vertex disagree; an edge shared between one
-   fixed-point and one homogeneous triangle (only next to vertices at/behind the camera plane) is not
-   guaranteed watertight. Pixels with z/w outside [-1, 1] are discarded (near/far clipping as in OpenGL).
-   Covered pixels ``atomic_min`` a 64-bit key ``(depth << 32) | triangle_id`` into a z-buffer, where depth is
-   z/w mapped monotonically onto uint32: the nearest surface wins, exact ties go to the lower triangle id, and
-   the result does not depend on thread order.
-   On CUDA, triangles whose bounding box exceeds ``BIG_TRIANGLE_PIXELS`` pixels are queued and rasterized by a
-   second kernel in which ``_BIG_THREADS`` threads share each triangle (so one huge triangle does not serialise
-   the whole launch). On CPU (serial launches) this is off by default.
-2. Per pixel resolve: the winning triangle's perspective-correct (u, v), z/w and their pixel derivatives are
-   computed from unsnapped float32 clip coordinates with the pixel-centred formula
+0. ``_prep``, per vertex (and image): clip-plane outcodes and projection to pixel coordinates, shared by the ~6
+   triangles around each vertex (16 bytes per vertex: x_pix, y_pix, z/w, code); on CUDA the same launch clears
+   the z-buffer.
+1. ``_raster_tris``, one thread per (image, triangle): trivial frustum rejection (outcodes), then, in the common
+   case, the *fixed-point path*: vertices are snapped to 1/256 pixel and the three edge functions are evaluated
+   exactly in integers, so triangles that share an edge cover every pixel on it exactly once (top-left tie rule,
+   equivalent to sampling at centre + (d, d^2) for an infinitesimal d). A triangle whose vertex box is below
+   128 px on both axes is drawn here with exact 32-bit edge functions, walking the lines of its pixel box along
+   the box's shorter axis; each line's covered span comes from the three edge equations (float bounds widened
+   to whole pixels, then every candidate pixel tested exactly), so the cost is ~ lines + covered pixels rather
+   than the box area (meshes of long slivers have boxes ~20x their area). Everything else is appended to a
+   queue: triangles with a vertex at w <= 0 or outside a +-2**21 pixel guard band, larger boxes, and (on CUDA)
+   triangles whose estimated cost (lines + covered pixels) exceeds ``BIG_TRIANGLE_PIXELS``, so that one big
+   triangle does not hold up the 31 other lanes of its warp.
+2. ``_raster_queue``: ``_QUEUE_THREADS`` threads share each queued triangle. Fixed-point triangles are walked as
+   (row, 64-pixel segment) spans with exact int64 edge functions. The *homogeneous path* (any vertex with w <= 0,
+   or outside the guard band) tests each pixel of the box with 2D-homogeneous edge functions (Olano & Greer) in
+   float64, no clipping needed: a pixel is covered when all three homogeneous barycentrics are >= 0, which also
+   rejects the part of the plane behind the camera; the box comes from clipping the triangle against the
+   near/far planes. Shared edges of two homogeneous-path triangles use bitwise-identical edge functions
+   (computed in canonical vertex order), so they are watertight too, except where rounding makes the three
+   edges of a vertex disagree; an edge shared between one fixed-point and one homogeneous triangle (only next
+   to vertices at/behind the camera plane) is not guaranteed watertight.
+   In both kernels pixels with z/w outside [-1, 1] are discarded (near/far clipping as in OpenGL) and covered
+   pixels ``atomic_min`` a 64-bit key ``(depth << 32) | triangle_id`` into a z-buffer, where depth is z/w (a
+   float64 plane through the unsnapped vertices) mapped monotonically onto uint32: the nearest surface wins,
+   exact ties go to the lower triangle id, and the result depends neither on thread order nor on which path
+   drew a triangle. An early depth test skips the atomic when the key is not below the value read (the buffer
+   only decreases, so this is exact); with deep overdraw most fragments end there.
+3. ``_resolve``, per pixel: the winning triangle's perspective-correct (u, v), z/w and their pixel derivatives
+   are computed from unsnapped float32 clip coordinates with the pixel-centred formula
    a_k = cross2(q_i, q_j), q = (x - x_pix w, y - y_pix w) (no division by w, valid for any w sign).
 
 Backward (``grad_rast[..., 0:2]`` and, with ``grad_db``, ``grad_rast_db``): one thread per covered pixel with a
 nonzero incoming gradient differentiates the pixel-centred formula exactly (no epsilon) w.r.t. the clip x, y, w of
-the three vertices and ``atomic_add``s into ``grad_pos`` (float atomics: on CUDA the summation order, hence the
+the three vertices and ``atomic_add``s the 9 values into ``grad_pos`` (float atomics: on CUDA the summation order, hence the
 last bits, can vary between runs; CPU launches are serial and deterministic). As in nvdiffrast, z/w
 (``rast[..., 2]``) and the triangle id carry no gradient, and the clamping of (u, v) is ignored by the gradient.
 Coverage changes (silhouette gradients) come from :func:`adele.kernels.antialias.antialias`.
 
-Empty meshes (T = 0) give an all-zero ``rast`` and zero gradients. On CPU, scratch buffers (z-buffer, projected
-vertices) are kept per thread and reused across calls (fresh multi-megabyte allocations cost page faults).
+Empty meshes (T = 0) give an all-zero ``rast`` and zero gradients. Scratch per call: the z-buffer (8 bytes per
+pixel), projected vertices (16 bytes per vertex and image) and the queue (4 bytes per (image, triangle) pair, so it
+cannot overflow; untouched unless triangles are queued). On CPU these are kept per thread and reused across calls
+(fresh multi-megabyte allocations cost page faults); on CUDA they come from torch's caching allocator.
 """
 
 from __future__ import annotations
@@ -70,11 +81,11 @@ GUARD_PIXELS = float(2**21)  # projected |coordinate| limit of the fixed-point p
 EMPTY_KEY = 0xFFFFFFFFFFFFFFFF
 MAX_TRIANGLES = 2**24 - 2  # ids are stored as float32 (tri_id + 1 must be exact)
 
-# Bounding-box area (pixels) above which a triangle goes to the shared-thread "big triangle" kernel.
-# None disables it. Tests may change these.
-BIG_TRIANGLE_PIXELS = {"cpu": None, "cuda": 1024}
-_BIG_GROUPS = 1024  # thread groups of the big-triangle kernel (grid-stride over the queue)
-_BIG_THREADS = 128  # threads per big triangle
+# Estimated cost (lines walked + covered pixels) above which a triangle goes to the queue kernel (shared by
+# _QUEUE_THREADS threads) instead of being drawn by its own thread; None: no limit. Tests may change these.
+BIG_TRIANGLE_PIXELS = {"cpu": None, "cuda": 512}
+_QUEUE_GROUPS = {"cpu": 1, "cuda": 1024}  # thread groups of the queue kernel (grid-stride over the queue)
+_QUEUE_THREADS = {"cpu": 1, "cuda": 128}  # threads sharing one queued triangle
 _FORCE_HOMOGENEOUS = False  # testing hook: send every triangle through the homogeneous (float64) path
 
 
@@ -98,15 +109,6 @@ def _workspace(name: str, shape, dtype: torch.dtype, device: torch.device) -> to
         buf = torch.empty(max(n, 1), dtype=dtype)
         cache[(name, dtype)] = buf
     return buf[:n].view(shape)
-
-
-def _struct_workspace(name: str, n: int, dtype, device: torch.device):
-    """A Warp array of ``n`` structs ``dtype`` backed by a torch scratch tensor (see :func:`_workspace`), so on
-    CUDA its memory follows torch's stream-ordered caching allocator. Returns (tensor to keep alive, array)."""
-    size = wp.types.type_size_in_bytes(dtype)
-    t = _workspace(name, (max(n, 1) * size,), torch.uint8, device)
-    arr = wp.array(ptr=t.data_ptr(), dtype=dtype, shape=(n,), capacity=t.numel(), device=wp_device(t))
-    return t, arr
 
 
 class RasterizeContext:
@@ -149,22 +151,43 @@ class _Setup:
     zv: wp.vec3d
 
 
-@wp.struct
-class _VProj:
-    x: float  # pixel coordinate (x/w + 1) W / 2 (unsnapped)
-    y: float
-    z: float  # z / w
-    X: wp.int32  # snapped to 1/256 pixel
-    Y: wp.int32
-    code: wp.int32  # bits 0-5: outside clip plane x<=w, -x<=w, y.., z..; bit 6: not fixed-point eligible
+@wp.func
+def _snap(x: float) -> int:
+    # pixel coordinate -> 1/256 pixel fixed point (the only place snapping happens: every path agrees)
+    return int(wp.floor(x * 256.0 + 0.5))
+
+
+@wp.func
+def _tri_range(ranges: wp.array(dtype=wp.vec2i), inst_T: int, b: int) -> wp.vec2i:
+    # (first triangle, count) of image b: all inst_T triangles in instanced mode (inst_T >= 0), else ranges[b]
+    r = wp.vec2i(0, inst_T)
+    if inst_T < 0:
+        r = ranges[b]
+    return r
 
 
 @wp.kernel
-def _project(pos: wp.array(dtype=wp.vec4), H: int, W: int, force_h: int, out: wp.array(dtype=_VProj)):
-    # once per vertex (and image): clip-plane outcodes, projection and snapping shared by its ~6 triangles
+def _prep(
+    pos: wp.array(dtype=wp.vec4),
+    nv: int,
+    H: int,
+    W: int,
+    force_h: int,
+    vproj: wp.array(dtype=wp.vec4),
+    zbuf: wp.array(dtype=wp.uint64),
+    qcount: wp.array(dtype=wp.int32),
+):
+    # threads [0, nv): per vertex (and image) projection, clip outcodes and fixed-point eligibility, shared by the
+    # ~6 triangles around each vertex: vproj = (x_pix, y_pix, z/w, code) with pixel coordinate (x/w + 1) W / 2,
+    # code bits 0-5 = outside clip plane x<=w, -x<=w, y.., z.. and bit 6 = not fixed-point eligible (w <= 0, not
+    # finite, or outside the +-2**21 pixel guard band). Threads [nv, nv + len(zbuf)): clear the z-buffer.
     i = wp.tid()
+    if i == 0:
+        qcount[0] = 0
+    if i >= nv:
+        zbuf[i - nv] = wp.uint64(0xFFFFFFFFFFFFFFFF)
+        return
     p = pos[i]
-    v = _VProj()
     c = int(0)
     if p[0] > p[3]:
         c = c | 1
@@ -180,26 +203,22 @@ def _project(pos: wp.array(dtype=wp.vec4), H: int, W: int, force_h: int, out: wp
         c = c | 32
     hw = float(W) * 0.5
     hh = float(H) * 0.5
+    x = float(0.0)
+    y = float(0.0)
+    z = float(0.0)
     ok = p[3] > 0.0 and force_h == 0
     if ok:
         iw = 1.0 / p[3]
-        v.x = p[0] * iw * hw + hw
-        v.y = p[1] * iw * hh + hh
-        v.z = p[2] * iw
-        ok = (
-            wp.isfinite(v.x)
-            and wp.isfinite(v.y)
-            and wp.isfinite(v.z)
-            and wp.abs(v.x) < 2097152.0
-            and wp.abs(v.y) < 2097152.0
-        )
-    if ok:
-        v.X = int(wp.floor(v.x * 256.0 + 0.5))
-        v.Y = int(wp.floor(v.y * 256.0 + 0.5))
-    else:
+        x = p[0] * iw * hw + hw
+        y = p[1] * iw * hh + hh
+        z = p[2] * iw
+        ok = wp.isfinite(x) and wp.isfinite(y) and wp.isfinite(z) and wp.abs(x) < 2097152.0 and wp.abs(y) < 2097152.0
+    if not ok:
         c = c | 64
-    v.code = c
-    out[i] = v
+        x = 0.0
+        y = 0.0
+        z = 0.0
+    vproj[i] = wp.vec4(x, y, z, float(c))
 
 
 @wp.func
@@ -266,19 +285,19 @@ def _tie(h: wp.vec3d) -> int:
 
 
 @wp.func
-def _depth_plane(v0: _VProj, v1: _VProj, v2: _VProj) -> wp.vec3d:
+def _depth_plane(v0: wp.vec4, v1: wp.vec4, v2: wp.vec4) -> wp.vec3d:
     # plane z/w = a x + b y + c over pixel indices (x, y) (pixel j's centre is at coordinate j + 0.5) through
-    # the unsnapped projected vertices; float32 inputs, float64 solve (one division)
+    # the unsnapped projected vertices (x_pix, y_pix, z/w, .); float32 inputs, float64 solve (one division)
     h = wp.float64(0.5)
-    X0 = wp.float64(v0.x) - h
-    Y0 = wp.float64(v0.y) - h
-    Z0 = wp.float64(v0.z)
-    dX1 = wp.float64(v1.x) - h - X0
-    dY1 = wp.float64(v1.y) - h - Y0
-    dZ1 = wp.float64(v1.z) - Z0
-    dX2 = wp.float64(v2.x) - h - X0
-    dY2 = wp.float64(v2.y) - h - Y0
-    dZ2 = wp.float64(v2.z) - Z0
+    X0 = wp.float64(v0[0]) - h
+    Y0 = wp.float64(v0[1]) - h
+    Z0 = wp.float64(v0[2])
+    dX1 = wp.float64(v1[0]) - h - X0
+    dY1 = wp.float64(v1[1]) - h - Y0
+    dZ1 = wp.float64(v1[2]) - Z0
+    dX2 = wp.float64(v2[0]) - h - X0
+    dY2 = wp.float64(v2[1]) - h - Y0
+    dZ2 = wp.float64(v2[2]) - Z0
     den = dX1 * dY2 - dX2 * dY1
     a = wp.float64(0.0)
     b = wp.float64(0.0)
@@ -293,9 +312,9 @@ def _depth_plane(v0: _VProj, v1: _VProj, v2: _VProj) -> wp.vec3d:
 
 @wp.func
 def _setup(
-    v0: _VProj,
-    v1: _VProj,
-    v2: _VProj,
+    v0: wp.vec4,
+    v1: wp.vec4,
+    v2: wp.vec4,
     pos: wp.array(dtype=wp.vec4),
     vb: int,
     i0: int,
@@ -304,18 +323,22 @@ def _setup(
     W: int,
     H: int,
 ) -> _Setup:
+    # full setup of one triangle for the queue kernel (any size, either path)
     s = _Setup()
     s.kind = 0
-    if (v0.code & v1.code & v2.code & 63) != 0:
+    o0 = int(v0[3])
+    o1 = int(v1[3])
+    o2 = int(v2[3])
+    if (o0 & o1 & o2 & 63) != 0:
         return s  # whole triangle outside one clip plane (valid for any sign of w)
-    fixed = ((v0.code | v1.code | v2.code) & 64) == 0
+    fixed = ((o0 | o1 | o2) & 64) == 0
     if fixed:
-        X0 = wp.int64(v0.X)
-        X1 = wp.int64(v1.X)
-        X2 = wp.int64(v2.X)
-        Y0 = wp.int64(v0.Y)
-        Y1 = wp.int64(v1.Y)
-        Y2 = wp.int64(v2.Y)
+        X0 = wp.int64(_snap(v0[0]))
+        X1 = wp.int64(_snap(v1[0]))
+        X2 = wp.int64(_snap(v2[0]))
+        Y0 = wp.int64(_snap(v0[1]))
+        Y1 = wp.int64(_snap(v1[1]))
+        Y2 = wp.int64(_snap(v2[1]))
         zero = wp.int64(0)
         # pixel bounding box first (most small triangles contain no pixel centre): centre j is at 256 j + 128
         sub = wp.int64(256)
@@ -369,6 +392,8 @@ def _setup(
         s.zpl = _depth_plane(v0, v1, v2)
         s.kind = 1
         return s
+
+
     # homogeneous path (needs the clip coordinates)
     p0 = pos[vb + i0]
     p1 = pos[vb + i1]
@@ -439,6 +464,39 @@ def _depth_ok(z: wp.float64) -> bool:
 
 
 @wp.func
+def _zkey(zpl: wp.vec3d, x: int, y: int, ti: int) -> wp.uint64:
+    # packed depth key of the depth plane at pixel (x, y); EMPTY_KEY when z/w is outside [-1, 1]. Every path
+    # evaluates the plane with this one expression, so a triangle's keys do not depend on the path.
+    z = (zpl[1] * wp.float64(y) + zpl[2]) + zpl[0] * wp.float64(x)
+    k = wp.uint64(0xFFFFFFFFFFFFFFFF)
+    if _depth_ok(z):
+        k = _key(z, ti)
+    return k
+
+
+@wp.func
+def _zwrite(zbuf: wp.array(dtype=wp.uint64), pix: int, key: wp.uint64):
+    # early depth test: the z-buffer only decreases, so any value read (even a stale one) bounds the current one
+    # from above and skipping the atomic when key >= it is exact
+    if key < zbuf[pix]:
+        wp.atomic_min(zbuf, pix, key)
+
+
+@wp.func
+def _lo_bound(e: int, a: int, f: float, lo: int) -> int:
+    # lowest pixel offset d >= lo that can satisfy e + 256 a d >= 0 (a > 0), f = -1 / (256 a); floor() of the
+    # float32 quotient is at most one pixel too low (|rounding| << 1 pixel): the caller tests exactly
+    return wp.max(lo, int(wp.floor(float(e) * f)))
+
+
+@wp.func
+def _hi_bound(e: int, a: int, f: float, hi: int) -> int:
+    # highest pixel offset d <= hi that can satisfy e + 256 a d >= 0 (a < 0), f = -1 / (256 a)
+    return wp.min(hi, int(wp.ceil(float(e) * f)))
+
+
+
+@wp.func
 def _homog_pixel(s: _Setup, x: int, y: int, W: int, H: int, zbuf: wp.array(dtype=wp.uint64), pix: int, ti: int):
     px = wp.float64(2 * x + 1) / wp.float64(W) - wp.float64(1.0)
     py = wp.float64(2 * y + 1) / wp.float64(H) - wp.float64(1.0)
@@ -453,161 +511,304 @@ def _homog_pixel(s: _Setup, x: int, y: int, W: int, H: int, zbuf: wp.array(dtype
     if in0 and in1 and in2:
         z = (e0 * s.zv[0] + e1 * s.zv[1] + e2 * s.zv[2]) * s.inv_det
         if _depth_ok(z):
-            wp.atomic_min(zbuf, pix, _key(z, ti))
+            _zwrite(zbuf, pix, _key(z, ti))
 
 
 @wp.func
-def _fixed_depth(s: _Setup, x: int, y: int) -> wp.float64:
-    # same operation order as the row loop of _raster_tris (identical results on both paths)
-    zr = s.zpl[1] * wp.float64(y) + s.zpl[2]
-    return zr + s.zpl[0] * wp.float64(x)
+def _enqueue(queue: wp.array(dtype=wp.int32), qcount: wp.array(dtype=wp.int32), item: int):
+    # the queue holds one slot per (image, triangle): it cannot overflow
+    slot = wp.atomic_add(qcount, 0, 1)
+    queue[slot] = item
 
 
 @wp.func
-def _fixed_pixel(s: _Setup, x: int, y: int, W: int, H: int, zbuf: wp.array(dtype=wp.uint64), pix: int, ti: int):
-    X = wp.int64(x) * wp.int64(256) + wp.int64(128)
+def _bound64(e: wp.int64, a: wp.int64, lo: int, hi: int) -> wp.vec2i:
+    # restrict the offsets [lo, hi] to those that can satisfy e + 256 a d >= 0 (float64 bounds widened to whole
+    # pixels; clamped before the integer conversion)
+    r = wp.vec2i(lo, hi)
+    if a != wp.int64(0):
+        q = wp.float64(e) / (wp.float64(-256.0) * wp.float64(a))
+        q = wp.clamp(q, wp.float64(-2.0), wp.float64(hi + 2))
+        if a > wp.int64(0):
+            r = wp.vec2i(wp.max(lo, int(wp.floor(q))), hi)
+        else:
+            r = wp.vec2i(lo, wp.min(hi, int(wp.ceil(q))))
+    elif e < wp.int64(0):
+        r = wp.vec2i(lo, -1)
+    return r
+
+
+@wp.func
+def _fixed_span(s: _Setup, y: int, xs: int, xe: int, zbuf: wp.array(dtype=wp.uint64), row: int, ti: int):
+    # fixed-point (int64) pixels xs..xe of row y: float bounds from the edge equations, then exact tests
+    X = wp.int64(xs) * wp.int64(256) + wp.int64(128)
     Y = wp.int64(y) * wp.int64(256) + wp.int64(128)
     e0 = s.ea[0] * X + s.eb[0] * Y + s.ec[0]
     e1 = s.ea[1] * X + s.eb[1] * Y + s.ec[1]
     e2 = s.ea[2] * X + s.eb[2] * Y + s.ec[2]
-    if (e0 | e1 | e2) >= wp.int64(0):
-        z = _fixed_depth(s, x, y)
-        if _depth_ok(z):
-            wp.atomic_min(zbuf, pix, _key(z, ti))
+    r = wp.vec2i(0, xe - xs)
+    r = _bound64(e0, s.ea[0], r[0], r[1])
+    r = _bound64(e1, s.ea[1], r[0], r[1])
+    r = _bound64(e2, s.ea[2], r[0], r[1])
+    sub = wp.int64(256)
+    for d in range(r[0], r[1] + 1):
+        dd = wp.int64(d) * sub
+        if ((e0 + s.ea[0] * dd) | (e1 + s.ea[1] * dd) | (e2 + s.ea[2] * dd)) >= wp.int64(0):
+            _zwrite(zbuf, row + xs + d, _zkey(s.zpl, xs + d, y, ti))
 
 
-@wp.func
-def _fetch(vproj: wp.array(dtype=_VProj), tri: wp.array(dtype=wp.vec3i), ti: int, vbase: int, V: int):
-    t = tri[ti]
-    ok = t[0] >= 0 and t[0] < V and t[1] >= 0 and t[1] < V and t[2] >= 0 and t[2] < V
-    v0 = _VProj()
-    v1 = _VProj()
-    v2 = _VProj()
-    if ok:
-        v0 = vproj[vbase + t[0]]
-        v1 = vproj[vbase + t[1]]
-        v2 = vproj[vbase + t[2]]
-    return ok, t, v0, v1, v2
+@wp.kernel
+def _raster_queue(
+    pos: wp.array(dtype=wp.vec4),
+    vproj: wp.array(dtype=wp.vec4),
+    tri: wp.array(dtype=wp.vec3i),
+    ranges: wp.array(dtype=wp.vec2i),
+    inst_T: int,
+    vstride: int,
+    H: int,
+    W: int,
+    tmax: int,
+    zbuf: wp.array(dtype=wp.uint64),
+    queue: wp.array(dtype=wp.int32),
+    qcount: wp.array(dtype=wp.int32),
+    groups: int,
+    threads: int,
+):
+    # queued triangles (large, w <= 0 or outside the guard band): `threads` threads share each one, `groups`
+    # groups stride over the queue, so one huge triangle does not serialise a launch. Fixed-point triangles are
+    # split into (row, 64-pixel segment) items walked as spans; homogeneous ones are tested pixel by pixel.
+    tid = wp.tid()
+    g = tid // threads
+    lane = tid - g * threads
+    n = qcount[0]
+    for item in range(g, n, groups):
+        it = queue[item]
+        b = it // tmax
+        t = it - b * tmax
+        ti = _tri_range(ranges, inst_T, b)[0] + t
+        tv = tri[ti]
+        vb = b * vstride
+        s = _setup(vproj[vb + tv[0]], vproj[vb + tv[1]], vproj[vb + tv[2]], pos, vb, tv[0], tv[1], tv[2], W, H)
+        if s.kind == 0:
+            continue
+        bw = s.bx1 - s.bx0 + 1
+        bh = s.by1 - s.by0 + 1
+        base = b * H * W
+        if s.kind == 1:
+            nseg = (bw + 63) // 64
+            for k in range(lane, bh * nseg, threads):
+                yy = k // nseg
+                xs = s.bx0 + (k - yy * nseg) * 64
+                y = s.by0 + yy
+                _fixed_span(s, y, xs, wp.min(xs + 63, s.bx1), zbuf, base + y * W, ti)
+        else:
+            for k in range(lane, bw * bh, threads):
+                yy = k // bw
+                x = s.bx0 + (k - yy * bw)
+                y = s.by0 + yy
+                _homog_pixel(s, x, y, W, H, zbuf, base + y * W + x, ti)
 
 
 @wp.kernel
 def _raster_tris(
-    pos: wp.array(dtype=wp.vec4),
-    vproj: wp.array(dtype=_VProj),
+    vproj: wp.array(dtype=wp.vec4),
     tri: wp.array(dtype=wp.vec3i),
-    tri_start: wp.array(dtype=wp.int32),
-    tri_count: wp.array(dtype=wp.int32),
+    ranges: wp.array(dtype=wp.vec2i),
+    inst_T: int,
     vstride: int,
     V: int,
     H: int,
     W: int,
+    tmax: int,
+    big_cost: int,
     zbuf: wp.array(dtype=wp.uint64),
-    big_pixels: int,
-    big_list: wp.array(dtype=wp.vec2i),
-    big_count: wp.array(dtype=wp.int32),
+    queue: wp.array(dtype=wp.int32),
+    qcount: wp.array(dtype=wp.int32),
 ):
+    # One thread per (image, triangle): the common case inline, with exact 32-bit edge functions. Requires every
+    # vertex fixed-point eligible and a vertex box of at most 32767 sub-pixel units (< 128 px) on each axis, so
+    # |E| <= 2 * 32767**2 < 2**31 at every pixel centre of the box. The triangle is walked along its box's shorter
+    # axis: per line (row or column) the covered span comes from the three edge equations (float32 bounds widened
+    # to whole pixels, then every candidate pixel is tested exactly), so the cost is ~ lines + covered pixels, not
+    # the box area. Everything else (w <= 0, outside the guard band, larger, or an estimated cost
+    # lines + area above big_cost pixels) is queued for _raster_queue.
     b, t = wp.tid()
-    if t >= tri_count[b]:
+    r = _tri_range(ranges, inst_T, b)
+    if t >= r[1]:
         return
-    ti = tri_start[b] + t
+    ti = r[0] + t
+    tv = tri[ti]
+    if tv[0] < 0 or tv[0] >= V or tv[1] < 0 or tv[1] >= V or tv[2] < 0 or tv[2] >= V:
+        return
     vb = b * vstride
-    ok, tv, v0, v1, v2 = _fetch(vproj, tri, ti, vb, V)
-    if not ok:
+    p0 = vproj[vb + tv[0]]
+    p1 = vproj[vb + tv[1]]
+    p2 = vproj[vb + tv[2]]
+    c0 = int(p0[3])
+    c1 = int(p1[3])
+    c2 = int(p2[3])
+    if (c0 & c1 & c2 & 63) != 0:
+        return  # whole triangle outside one clip plane
+    if ((c0 | c1 | c2) & 64) != 0:
+        _enqueue(queue, qcount, b * tmax + t)
         return
-    s = _setup(v0, v1, v2, pos, vb, tv[0], tv[1], tv[2], W, H)
-    if s.kind == 0:
+    X0 = _snap(p0[0])
+    X1 = _snap(p1[0])
+    X2 = _snap(p2[0])
+    Y0 = _snap(p0[1])
+    Y1 = _snap(p1[1])
+    Y2 = _snap(p2[1])
+    xmin = wp.min(X0, wp.min(X1, X2))
+    xmax = wp.max(X0, wp.max(X1, X2))
+    ymin = wp.min(Y0, wp.min(Y1, Y2))
+    ymax = wp.max(Y0, wp.max(Y1, Y2))
+    # pixel centres inside the box (centre j is at 256 j + 128; >> 8 is a floor division)
+    bx0 = wp.max((xmin + 127) >> 8, 0)
+    bx1 = wp.min((xmax - 128) >> 8, W - 1)
+    by0 = wp.max((ymin + 127) >> 8, 0)
+    by1 = wp.min((ymax - 128) >> 8, H - 1)
+    if bx0 > bx1 or by0 > by1:
+        return  # no pixel centre in the box (many sub-pixel triangles end here)
+    if xmax - xmin > 32767 or ymax - ymin > 32767:
+        _enqueue(queue, qcount, b * tmax + t)
         return
-    if big_pixels > 0:
-        if (s.bx1 - s.bx0 + 1) * (s.by1 - s.by0 + 1) > big_pixels:
-            slot = wp.atomic_add(big_count, 0, 1)
-            if slot < big_list.shape[0]:
-                big_list[slot] = wp.vec2i(b, ti)
-                return
+    # edge k joins vertices i = k+1 -> j = k+2: E_k(P) = A_k (P_x - X_i) + B_k (P_y - Y_i), E_k(V_k) = 2 * area
+    A0 = Y1 - Y2
+    B0 = X2 - X1
+    A1 = Y2 - Y0
+    B1 = X0 - X2
+    A2 = Y0 - Y1
+    B2 = X1 - X0
+    area = A0 * (X0 - X1) + B0 * (Y0 - Y1)
+    if area == 0:
+        return
+    nx = bx1 - bx0
+    ny = by1 - by0
+    if big_cost > 0:
+        # lines walked + covered pixels (|area| is twice the area in 1/256 px units squared)
+        if wp.min(nx, ny) + 1 + wp.abs(area) / 131072 > big_cost:
+            _enqueue(queue, qcount, b * tmax + t)
+            return
+    if area < 0:
+        A0 = -A0
+        B0 = -B0
+        A1 = -A1
+        B1 = -B1
+        A2 = -A2
+        B2 = -B2
+    # top-left rule: an edge that is not a "left/top" edge loses exact ties (bias -1)
+    k0 = 1
+    k1 = 1
+    k2 = 1
+    if A0 > 0 or (A0 == 0 and B0 > 0):
+        k0 = 0
+    if A1 > 0 or (A1 == 0 and B1 > 0):
+        k1 = 0
+    if A2 > 0 or (A2 == 0 and B2 > 0):
+        k2 = 0
+    zpl = _depth_plane(p0, p1, p2)
     base = b * H * W
-    if s.kind == 1:
-        sub = wp.int64(256)
-        sx0 = s.ea[0] * sub
-        sx1 = s.ea[1] * sub
-        sx2 = s.ea[2] * sub
-        X = wp.int64(s.bx0) * sub + wp.int64(128)
-        r0 = s.ea[0] * X + s.ec[0]
-        r1 = s.ea[1] * X + s.ec[1]
-        r2 = s.ea[2] * X + s.ec[2]
-        for y in range(s.by0, s.by1 + 1):
-            Y = wp.int64(y) * sub + wp.int64(128)
-            e0 = r0 + s.eb[0] * Y
-            e1 = r1 + s.eb[1] * Y
-            e2 = r2 + s.eb[2] * Y
-            zr = s.zpl[1] * wp.float64(y) + s.zpl[2]
-            row = base + y * W
-            seen = bool(False)
-            x = s.bx0
-            while x <= s.bx1:
-                if (e0 | e1 | e2) >= wp.int64(0):
-                    seen = True
-                    z = zr + s.zpl[0] * wp.float64(x)
-                    if _depth_ok(z):
-                        wp.atomic_min(zbuf, row + x, _key(z, ti))
-                elif seen:
-                    break  # rows of a convex region are contiguous
-                e0 = e0 + sx0
-                e1 = e1 + sx1
-                e2 = e2 + sx2
-                x += 1
-    else:
-        for y in range(s.by0, s.by1 + 1):
-            for x in range(s.bx0, s.bx1 + 1):
-                _homog_pixel(s, x, y, W, H, zbuf, base + y * W + x, ti)
-
-
-@wp.kernel
-def _raster_big(
-    pos: wp.array(dtype=wp.vec4),
-    vproj: wp.array(dtype=_VProj),
-    tri: wp.array(dtype=wp.vec3i),
-    vstride: int,
-    V: int,
-    H: int,
-    W: int,
-    zbuf: wp.array(dtype=wp.uint64),
-    big_list: wp.array(dtype=wp.vec2i),
-    big_count: wp.array(dtype=wp.int32),
-    groups: int,
-    threads: int,
-):
-    tid = wp.tid()
-    g = tid // threads
-    lane = tid - g * threads
-    n = wp.min(big_count[0], big_list.shape[0])
-    for item in range(g, n, groups):
-        bt = big_list[item]
-        b = bt[0]
-        ti = bt[1]
-        vb = b * vstride
-        ok, tv, v0, v1, v2 = _fetch(vproj, tri, ti, vb, V)
-        if not ok:
-            continue
-        s = _setup(v0, v1, v2, pos, vb, tv[0], tv[1], tv[2], W, H)
-        if s.kind == 0:
-            continue
-        bw = s.bx1 - s.bx0 + 1
-        npix = bw * (s.by1 - s.by0 + 1)
-        base = b * H * W
-        for k in range(lane, npix, threads):
-            yy = k // bw
-            x = s.bx0 + (k - yy * bw)
-            y = s.by0 + yy
-            if s.kind == 1:
-                _fixed_pixel(s, x, y, W, H, zbuf, base + y * W + x, ti)
-            else:
-                _homog_pixel(s, x, y, W, H, zbuf, base + y * W + x, ti)
+    # walk lines along the shorter box axis: "u" runs along a line, "v" across lines
+    rows = ny <= nx
+    u0 = bx0
+    v0 = by0
+    nu = nx
+    nv = ny
+    au0 = A0
+    au1 = A1
+    au2 = A2
+    av0 = B0
+    av1 = B1
+    av2 = B2
+    U0 = X0
+    U1 = X1
+    U2 = X2
+    V0 = Y0
+    V1 = Y1
+    V2 = Y2
+    ustep = 1
+    vstep = W
+    if not rows:
+        u0 = by0
+        v0 = bx0
+        nu = ny
+        nv = nx
+        au0 = B0
+        au1 = B1
+        au2 = B2
+        av0 = A0
+        av1 = A1
+        av2 = A2
+        U0 = Y0
+        U1 = Y1
+        U2 = Y2
+        V0 = X0
+        V1 = X1
+        V2 = X2
+        ustep = W
+        vstep = 1
+    PU = u0 * 256 + 128
+    r0 = au0 * (PU - U1) - k0
+    r1 = au1 * (PU - U2) - k1
+    r2 = au2 * (PU - U0) - k2
+    s0 = au0 * 256
+    s1 = au1 * 256
+    s2 = au2 * 256
+    f0 = float(0.0)
+    f1 = float(0.0)
+    f2 = float(0.0)
+    if s0 != 0:
+        f0 = -1.0 / float(s0)
+    if s1 != 0:
+        f1 = -1.0 / float(s1)
+    if s2 != 0:
+        f2 = -1.0 / float(s2)
+    for j in range(nv + 1):
+        PV = (v0 + j) * 256 + 128
+        e0 = r0 + av0 * (PV - V1)
+        e1 = r1 + av1 * (PV - V2)
+        e2 = r2 + av2 * (PV - V0)
+        lo = int(0)
+        hi = nu
+        if s0 > 0:
+            lo = _lo_bound(e0, au0, f0, lo)
+        elif s0 < 0:
+            hi = _hi_bound(e0, au0, f0, hi)
+        elif e0 < 0:
+            hi = -1
+        if s1 > 0:
+            lo = _lo_bound(e1, au1, f1, lo)
+        elif s1 < 0:
+            hi = _hi_bound(e1, au1, f1, hi)
+        elif e1 < 0:
+            hi = -1
+        if s2 > 0:
+            lo = _lo_bound(e2, au2, f2, lo)
+        elif s2 < 0:
+            hi = _hi_bound(e2, au2, f2, hi)
+        elif e2 < 0:
+            hi = -1
+        line = base + (v0 + j) * vstep + u0 * ustep
+        for d in range(lo, hi + 1):
+            if ((e0 + s0 * d) | (e1 + s1 * d) | (e2 + s2 * d)) >= 0:
+                x = u0 + d
+                y = v0 + j
+                if not rows:
+                    x = v0 + j
+                    y = u0 + d
+                _zwrite(zbuf, line + d * ustep, _zkey(zpl, x, y, ti))
 
 
 @wp.func
 def _pixel_ndc(x: int, y: int, W: int, H: int):
-    fx = float(2 * x + 1) / float(W) - 1.0
-    fy = float(2 * y + 1) / float(H) - 1.0
+    fx = wp.float64(2 * x + 1) / wp.float64(W) - wp.float64(1.0)
+    fy = wp.float64(2 * y + 1) / wp.float64(H) - wp.float64(1.0)
     return fx, fy
+
+
+@wp.func
+def _vec4d(p: wp.vec4) -> wp.vec4d:
+    return wp.vec4d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]), wp.float64(p[3]))
 
 
 @wp.kernel
@@ -621,6 +822,7 @@ def _resolve(
     rast: wp.array(dtype=wp.vec4),
     rast_db: wp.array(dtype=wp.vec4),
 ):
+    # float64 arithmetic (from the float32 clip coordinates): the cross products cancel badly for slivers
     b, y, x = wp.tid()
     pix = (b * H + y) * W + x
     key = zbuf[pix]
@@ -631,9 +833,9 @@ def _resolve(
     ti = int(key & wp.uint64(0xFFFFFFFF))
     t = tri[ti]
     vb = b * vstride
-    p0 = pos[vb + t[0]]
-    p1 = pos[vb + t[1]]
-    p2 = pos[vb + t[2]]
+    p0 = _vec4d(pos[vb + t[0]])
+    p1 = _vec4d(pos[vb + t[1]])
+    p2 = _vec4d(pos[vb + t[2]])
     fx, fy = _pixel_ndc(x, y, W, H)
     q0x = p0[0] - fx * p0[3]
     q0y = p0[1] - fy * p0[3]
@@ -645,15 +847,17 @@ def _resolve(
     a1 = q2x * q0y - q2y * q0x
     a2 = q0x * q1y - q0y * q1x
     sa = a0 + a1 + a2
-    u = float(0.0)
-    v = float(0.0)
-    zw = float(0.0)
-    du_dx = float(0.0)
-    du_dy = float(0.0)
-    dv_dx = float(0.0)
-    dv_dy = float(0.0)
-    if sa != 0.0:
-        inv = 1.0 / sa
+    zero = wp.float64(0.0)
+    one = wp.float64(1.0)
+    u = zero
+    v = zero
+    zw = zero
+    du_dx = zero
+    du_dy = zero
+    dv_dx = zero
+    dv_dy = zero
+    if sa != zero:
+        inv = one / sa
         u = a0 * inv
         v = a1 * inv
         zw = (p0[2] * a0 + p1[2] * a1 + p2[2] * a2) / (p0[3] * a0 + p1[3] * a1 + p2[3] * a2)
@@ -666,23 +870,23 @@ def _resolve(
         d2y = p0[3] * p1[0] - p1[3] * p0[0]
         sx = d0x + d1x + d2x
         sy = d0y + d1y + d2y
-        kx = 2.0 / float(W) * inv
-        ky = 2.0 / float(H) * inv
+        kx = wp.float64(2.0) / wp.float64(W) * inv
+        ky = wp.float64(2.0) / wp.float64(H) * inv
         du_dx = kx * (d0x - u * sx)
         du_dy = ky * (d0y - u * sy)
         dv_dx = kx * (d1x - v * sx)
         dv_dy = ky * (d1y - v * sy)
     if not wp.isfinite(zw):
-        zw = 0.0
-    u = wp.clamp(u, 0.0, 1.0)
-    v = wp.clamp(v, 0.0, 1.0)
+        zw = zero
+    u = wp.clamp(u, zero, one)
+    v = wp.clamp(v, zero, one)
     suv = u + v
-    if suv > 1.0:
+    if suv > one:
         u = u / suv
         v = v / suv
-    zw = wp.clamp(zw, -1.0, 1.0)
-    rast[pix] = wp.vec4(u, v, zw, float(ti + 1))
-    rast_db[pix] = wp.vec4(du_dx, du_dy, dv_dx, dv_dy)
+    zw = wp.clamp(zw, -one, one)
+    rast[pix] = wp.vec4(float(u), float(v), float(zw), float(ti + 1))
+    rast_db[pix] = wp.vec4(float(du_dx), float(du_dy), float(dv_dx), float(dv_dy))
 
 
 @wp.kernel
@@ -696,7 +900,7 @@ def _raster_bwd(
     vstride: int,
     H: int,
     W: int,
-    grad_pos: wp.array(dtype=wp.vec4),
+    grad_pos: wp.array(dtype=float),
 ):
     b, y, x = wp.tid()
     pix = (b * H + y) * W + x
@@ -704,19 +908,21 @@ def _raster_bwd(
     if idf <= 0.0:
         return
     g = grad_rast[pix]
-    gu = g[0]
-    gv = g[1]
-    gd = wp.vec4()
+    gf = wp.vec4()
     if use_db != 0:
-        gd = grad_db[pix]
-    if gu == 0.0 and gv == 0.0 and gd[0] == 0.0 and gd[1] == 0.0 and gd[2] == 0.0 and gd[3] == 0.0:
+        gf = grad_db[pix]
+    if g[0] == 0.0 and g[1] == 0.0 and gf[0] == 0.0 and gf[1] == 0.0 and gf[2] == 0.0 and gf[3] == 0.0:
         return
+    # float64 arithmetic, as in _resolve
+    gu = wp.float64(g[0])
+    gv = wp.float64(g[1])
+    gd = _vec4d(gf)
     ti = int(idf) - 1
     t = tri[ti]
     vb = b * vstride
-    p0 = pos[vb + t[0]]
-    p1 = pos[vb + t[1]]
-    p2 = pos[vb + t[2]]
+    p0 = _vec4d(pos[vb + t[0]])
+    p1 = _vec4d(pos[vb + t[1]])
+    p2 = _vec4d(pos[vb + t[2]])
     fx, fy = _pixel_ndc(x, y, W, H)
     q0x = p0[0] - fx * p0[3]
     q0y = p0[1] - fy * p0[3]
@@ -728,21 +934,22 @@ def _raster_bwd(
     a1 = q2x * q0y - q2y * q0x
     a2 = q0x * q1y - q0y * q1x
     sa = a0 + a1 + a2
-    if sa == 0.0:
+    zero = wp.float64(0.0)
+    if sa == zero:
         return
-    inv = 1.0 / sa
+    inv = wp.float64(1.0) / sa
     u = a0 * inv
     v = a1 * inv
-    gx0 = float(0.0)
-    gy0 = float(0.0)
-    gw0 = float(0.0)
-    gx1 = float(0.0)
-    gy1 = float(0.0)
-    gw1 = float(0.0)
-    gx2 = float(0.0)
-    gy2 = float(0.0)
-    gw2 = float(0.0)
-    gs = float(0.0)  # explicit gradient w.r.t. sa (from the 1/sa factor of the derivatives)
+    gx0 = zero
+    gy0 = zero
+    gw0 = zero
+    gx1 = zero
+    gy1 = zero
+    gw1 = zero
+    gx2 = zero
+    gy2 = zero
+    gw2 = zero
+    gs = zero  # explicit gradient w.r.t. sa (from the 1/sa factor of the derivatives)
     if use_db != 0:
         d0x = p2[3] * p1[1] - p1[3] * p2[1]
         d1x = p0[3] * p2[1] - p2[3] * p0[1]
@@ -752,8 +959,8 @@ def _raster_bwd(
         d2y = p0[3] * p1[0] - p1[3] * p0[0]
         sx = d0x + d1x + d2x
         sy = d0y + d1y + d2y
-        kx = 2.0 / float(W) * inv
-        ky = 2.0 / float(H) * inv
+        kx = wp.float64(2.0) / wp.float64(W) * inv
+        ky = wp.float64(2.0) / wp.float64(H) * inv
         t1 = gd[0] * kx
         t2 = gd[1] * ky
         t3 = gd[2] * kx
@@ -805,13 +1012,34 @@ def _raster_bwd(
     gx2 += gq2x
     gy2 += gq2y
     gw2 += -fx * gq2x - fy * gq2y
-    wp.atomic_add(grad_pos, vb + t[0], wp.vec4(gx0, gy0, 0.0, gw0))
-    wp.atomic_add(grad_pos, vb + t[1], wp.vec4(gx1, gy1, 0.0, gw1))
-    wp.atomic_add(grad_pos, vb + t[2], wp.vec4(gx2, gy2, 0.0, gw2))
+    # z carries no gradient: 9 scalar atomics (grad_pos is the flat float view of [.., 4])
+    o0 = 4 * (vb + t[0])
+    o1 = 4 * (vb + t[1])
+    o2 = 4 * (vb + t[2])
+    wp.atomic_add(grad_pos, o0, float(gx0))
+    wp.atomic_add(grad_pos, o0 + 1, float(gy0))
+    wp.atomic_add(grad_pos, o0 + 3, float(gw0))
+    wp.atomic_add(grad_pos, o1, float(gx1))
+    wp.atomic_add(grad_pos, o1 + 1, float(gy1))
+    wp.atomic_add(grad_pos, o1 + 3, float(gw1))
+    wp.atomic_add(grad_pos, o2, float(gx2))
+    wp.atomic_add(grad_pos, o2 + 1, float(gy2))
+    wp.atomic_add(grad_pos, o2 + 3, float(gw2))
 
 
 # --------------------------------------------------------------------------------------------------------------
 # Wrappers
+
+
+_DUMMY_RANGES: dict = {}
+
+
+def _dummy_ranges(dev: torch.device) -> torch.Tensor:
+    """A [1, 2] int32 placeholder for the ``ranges`` kernel argument in instanced mode (allocated once)."""
+    t = _DUMMY_RANGES.get(dev)
+    if t is None:
+        t = _DUMMY_RANGES[dev] = torch.zeros((1, 2), dtype=torch.int32, device=dev)
+    return t
 
 
 def _parse_inputs(pos, tri, resolution, ranges):
@@ -829,8 +1057,7 @@ def _parse_inputs(pos, tri, resolution, ranges):
         raise ValueError(f"tri: at most {MAX_TRIANGLES} triangles are supported (ids are stored as float32), got {T}")
     if pos.dim() == 3:
         B, V = pos.shape[0], pos.shape[1]
-        start = torch.zeros(B, dtype=torch.int32, device=pos.device)  # made on the device: no host copy
-        count = torch.full((B,), T, dtype=torch.int32, device=pos.device)
+        rng = None  # instanced: every image draws triangles [0, T)
         vstride = V
         tmax = T
     else:
@@ -839,17 +1066,20 @@ def _parse_inputs(pos, tri, resolution, ranges):
         ranges = check("ranges", ranges, dtype=torch.int32, shape=(None, 2), contiguous=False)
         r = ranges.detach().to("cpu")
         B, V = r.shape[0], pos.shape[0]
-        start, count = r[:, 0].contiguous(), r[:, 1].contiguous()
+        start, count = r[:, 0], r[:, 1]
         if B == 0:
             raise ValueError("ranges: expected at least one range")
         if (start < 0).any() or (count < 0).any() or ((start + count) > T).any():
             raise ValueError(f"ranges: every (start, count) must satisfy 0 <= start, 0 <= count, start+count <= {T}")
+        rng = r.contiguous().to(pos.device)
         vstride = 0
         tmax = int(count.max())
-    return pos, tri, H, W, B, V, T, start, count, vstride, tmax
+    if B * tmax >= 2**31:
+        raise ValueError(f"rasterize: {B} images x {tmax} triangles exceed 2**31 (image, triangle) pairs")
+    return pos, tri, H, W, B, V, T, rng, vstride, tmax
 
 
-def _rasterize_fwd(pos, tri, H, W, B, V, T, start, count, vstride, tmax):
+def _rasterize_fwd(pos, tri, H, W, B, V, T, rng, vstride, tmax):
     dev = pos.device
     rast = torch.empty((B, H, W, 4), dtype=torch.float32, device=dev)
     rast_db = torch.empty((B, H, W, 4), dtype=torch.float32, device=dev)
@@ -858,37 +1088,44 @@ def _rasterize_fwd(pos, tri, H, W, B, V, T, start, count, vstride, tmax):
         rast_db.zero_()
         return rast, rast_db
     wdev = wp_device(pos)
+    cuda = dev.type == "cuda"
+    kind = dev.type
+    npix = B * H * W
     with launch_ctx(pos):
-        zt = _workspace("zbuf", (B * H * W,), torch.int64, dev)
-        zt.fill_(-1)  # EMPTY_KEY: all bits set
+        zt = _workspace("zbuf", (npix,), torch.int64, dev)
         zbuf = wp.from_torch(zt, dtype=wp.uint64)
         pos_w = to_wp(pos.reshape(-1, 4), dtype=wp.vec4)
         tri_w = to_wp(tri, dtype=wp.vec3i)
         nv = pos_w.shape[0]
-        vproj_t, vproj = _struct_workspace("vproj", nv, _VProj, dev)
-        wp.launch(_project, dim=nv, inputs=[pos_w, H, W, int(_FORCE_HOMOGENEOUS)], outputs=[vproj], device=wdev)
-        start_w = wp.from_torch(start.to(dev), dtype=wp.int32)
-        count_w = wp.from_torch(count.to(dev), dtype=wp.int32)
-        big = BIG_TRIANGLE_PIXELS.get(dev.type)
-        big_pixels = int(big) if big else 0
-        cap = min(B * tmax, 1 << 20) if big_pixels > 0 else 1
-        big_list_t = _workspace("big_list", (cap, 2), torch.int32, dev)
-        big_count_t = torch.zeros(1, dtype=torch.int32, device=dev)
-        big_list = wp.from_torch(big_list_t, dtype=wp.vec2i)
-        big_count = wp.from_torch(big_count_t)
+        vproj = to_wp(_workspace("vproj", (nv, 4), torch.float32, dev), dtype=wp.vec4)
+        queue = to_wp(_workspace("queue", (B * tmax,), torch.int32, dev))
+        qcount = to_wp(_workspace("qcount", (1,), torch.int32, dev))
+        ranges_w = to_wp(rng if rng is not None else _dummy_ranges(dev), dtype=wp.vec2i)
+        inst_T = T if rng is None else -1
+        if not cuda:
+            zt.fill_(-1)  # EMPTY_KEY (all bits set); on CUDA _prep's extra threads clear it (one launch less)
+        wp.launch(
+            _prep,
+            dim=nv + (npix if cuda else 0),
+            inputs=[pos_w, nv, H, W, int(_FORCE_HOMOGENEOUS)],
+            outputs=[vproj, zbuf, qcount],
+            device=wdev,
+        )
+        big = BIG_TRIANGLE_PIXELS.get(kind)
         wp.launch(
             _raster_tris,
             dim=(B, tmax),
-            inputs=[pos_w, vproj, tri_w, start_w, count_w, vstride, V, H, W, zbuf, big_pixels, big_list, big_count],
+            inputs=[vproj, tri_w, ranges_w, inst_T, vstride, V, H, W, tmax, int(big) if big else 0],
+            outputs=[zbuf, queue, qcount],
             device=wdev,
         )
-        if big_pixels > 0:
-            wp.launch(
-                _raster_big,
-                dim=_BIG_GROUPS * _BIG_THREADS,
-                inputs=[pos_w, vproj, tri_w, vstride, V, H, W, zbuf, big_list, big_count, _BIG_GROUPS, _BIG_THREADS],
-                device=wdev,
-            )
+        groups, threads = _QUEUE_GROUPS[kind], _QUEUE_THREADS[kind]
+        wp.launch(
+            _raster_queue,
+            dim=groups * threads,
+            inputs=[pos_w, vproj, tri_w, ranges_w, inst_T, vstride, H, W, tmax, zbuf, queue, qcount, groups, threads],
+            device=wdev,
+        )
         wp.launch(
             _resolve,
             dim=(B, H, W),
@@ -901,8 +1138,8 @@ def _rasterize_fwd(pos, tri, H, W, B, V, T, start, count, vstride, tmax):
 
 class _RasterizeFn(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, pos, tri, H, W, B, V, T, start, count, vstride, tmax, grad_db):
-        rast, rast_db = _rasterize_fwd(pos, tri, H, W, B, V, T, start, count, vstride, tmax)
+    def forward(ctx, pos, tri, H, W, B, V, T, rng, vstride, tmax, grad_db):
+        rast, rast_db = _rasterize_fwd(pos, tri, H, W, B, V, T, rng, vstride, tmax)
         ctx.save_for_backward(pos, tri, rast)
         ctx.meta = (H, W, B, vstride, grad_db)
         if not grad_db:
@@ -914,11 +1151,11 @@ class _RasterizeFn(torch.autograd.Function):
         pos, tri, rast = ctx.saved_tensors
         H, W, B, vstride, use_db = ctx.meta
         if not ctx.needs_input_grad[0]:
-            return (None,) * 12
+            return (None,) * 11
         grad_pos = torch.zeros_like(pos)
         use_db = bool(use_db and grad_db is not None)
         if tri.shape[0] == 0 or (grad_rast is None and not use_db):
-            return (grad_pos,) + (None,) * 11
+            return (grad_pos,) + (None,) * 10
         if grad_rast is None:
             grad_rast = torch.zeros_like(rast)
         grad_rast = grad_rast.contiguous()
@@ -939,10 +1176,10 @@ class _RasterizeFn(torch.autograd.Function):
                     H,
                     W,
                 ],
-                outputs=[to_wp(grad_pos.view(-1, 4), dtype=wp.vec4)],
+                outputs=[to_wp(grad_pos.view(-1))],
                 device=wdev,
             )
-        return (grad_pos,) + (None,) * 11
+        return (grad_pos,) + (None,) * 10
 
 
 def rasterize(glctx, pos, tri, resolution, ranges=None, grad_db=False):
@@ -961,5 +1198,6 @@ def rasterize(glctx, pos, tri, resolution, ranges=None, grad_db=False):
         ``(rast, rast_db)``, both float32 ``[B, H, W, 4]`` on ``pos``'s device.
     """
     del glctx
-    pos, tri, H, W, B, V, T, start, count, vstride, tmax = _parse_inputs(pos, tri, resolution, ranges)
-    return _RasterizeFn.apply(pos, tri, H, W, B, V, T, start, count, vstride, tmax, bool(grad_db))
+    pos, tri, H, W, B, V, T, rng, vstride, tmax = _parse_inputs(pos, tri, resolution, ranges)
+    return _RasterizeFn.apply(pos, tri, H, W, B, V, T, rng, vstride, tmax, bool(grad_db))
+
