@@ -501,7 +501,7 @@ def test_layouts_agree_bitwise(grid, request):
 
 
 def test_step_launches_and_host_reads(del6k, monkeypatch):
-    """Warm forward: 2 Warp launches and 1 host read (the output sizes); backward: 1 launch, no host
+    """Warm forward: 3 Warp launches and 1 host read (the output sizes); backward: 1 launch, no host
     read. (Counts what the GPU path does too; a regression here costs per-call latency on CUDA.)"""
     v, t, topo = del6k
     vv = v.float().requires_grad_()
@@ -528,9 +528,9 @@ def test_step_launches_and_host_reads(del6k, monkeypatch):
 
         monkeypatch.setattr(torch.Tensor, name, reader)
     m = marching_tets(vv, topo, s)
-    assert counts == {"launch": 2, "host": 1}
-    m.verts.sum().backward()
     assert counts == {"launch": 3, "host": 1}
+    m.verts.sum().backward()
+    assert counts == {"launch": 4, "host": 1}
 
 
 def test_topology_freed_without_gc():

@@ -17,12 +17,15 @@ Per step (all on the input tensors' device, on torch's current stream), over chu
 :data:`CHUNK_TETS` = 8 consecutive tets ``[8c, 8c+8)`` and ``ce`` consecutive edges ``[ce c, ce c+ce)``
 (``ce`` the smallest even number >= E / C, at most 48 since ``E <= 6 M``):
 
-1. classify (1 Warp launch, one thread per chunk, coalesced reads of chunk-major copies of the tets
-   and edges): per chunk the 8 case codes (4 bits each), a crossing bit per edge, and
+1. pack + classify (2 Warp launches): the inside bits ``sdf < 0`` of all grid vertices are packed
+   32 to a word (a 128 KiB table for 1M vertices, so the classify gathers stay in cache); then one
+   thread per chunk (coalesced reads of chunk-major copies of the tets and edges on CUDA) writes the
+   8 case codes (4 bits each), a crossing bit per edge, and
    ``cnt[c] = (#crossing edges << 32) | #triangles`` (triangle counts from the 16-case table);
 2. one inclusive ``torch.cumsum`` of ``cnt`` scans both counts at once; its last element holds both
    totals, read with one ``.item()`` -- the only host sync of the op (forward and backward);
-3. emit (1 Warp launch, one thread per tet and one per edge): a crossing edge writes its mesh vertex
+3. emit (1 Warp launch; on CUDA one thread per tet and one per edge, on CPU one per chunk, see
+   :class:`_Workspace`): a crossing edge writes its mesh vertex
    at the high word of its chunk's exclusive offset ``scan[c] - cnt[c]`` plus the crossing bits below
    it; a tet writes its faces at the low word plus the triangles of the chunk's earlier tets; a
    face's mesh vertex ids come the same way from each edge's chunk. No atomic counters, so the
@@ -30,9 +33,10 @@ Per step (all on the input tensors' device, on torch's current stream), over chu
    ``(a, b)`` order, faces are ordered by tet then table slot, exactly as
    :func:`adele.kernels.marching_tets_ref.marching_tets_ref`.
 
-The chunk-major copies and the per-chunk buffers (4 x C int64) live in the topology's workspace
-(built on the first call, reused); both launches are recorded once per topology and dtype
-(:class:`warp.Launch`) and replayed with the call's tensors, so a warm forward costs two launches,
+The chunk-major copies (CUDA), the bit table and the per-chunk buffers (4 x C int64) live in the
+topology's workspace (built on the first call, reused); the launches are recorded once per topology
+and dtype
+(:class:`warp.Launch`) and replayed with the call's tensors, so a warm forward costs three launches,
 one cumsum, one 8-byte read and the four output allocations (nothing is zero-filled). The backward
 is one launch over the K mesh vertices plus the zero-filled gradient buffers of the inputs that
 need one.
@@ -121,6 +125,28 @@ def _mesh_vertex_id(e: int, ce: int, scan: wp.array(dtype=wp.int64), emask: wp.a
 
 
 @wp.kernel(enable_backward=False)
+def _pack_inside(sdf: wp.array(dtype=Any), n: int, nw: int, bits: wp.array(dtype=wp.uint32)):
+    # bits[w] bit i = [sdf[v] < 0] for vertex v = i nw + w (nw a power of two >= ceil(N / 32)):
+    # consecutive threads read consecutive sdf values. 4 bytes per 32 vertices, so the classify
+    # gathers hit a table that stays in cache (128 KiB for 1M vertices) instead of the sdf array.
+    w = wp.tid()
+    zero = type(sdf[0])(0.0)
+    word = wp.uint32(0)
+    for i0 in range(2):
+        for i1 in range(16):  # unrolled
+            v = (i0 * 16 + i1) * nw + w
+            x = sdf[wp.min(v, n - 1)] < zero
+            if x and v < n:
+                word = word | (wp.uint32(1) << wp.uint32(i0 * 16 + i1))
+    bits[w] = word
+
+
+@wp.func
+def _inside(bits: wp.array(dtype=wp.uint32), v: int, wmask: int, lg: int):
+    return int((bits[v & wmask] >> wp.uint32(v >> lg)) & wp.uint32(1))
+
+
+@wp.kernel(enable_backward=False)
 def _classify(
     tets_p: wp.array(dtype=wp.vec4i),
     edges_p: wp.array(dtype=wp.vec2i),
@@ -132,7 +158,9 @@ def _classify(
     st_c: int,
     se_j: int,
     se_c: int,
-    sdf: wp.array(dtype=Any),
+    bits: wp.array(dtype=wp.uint32),
+    wmask: int,
+    lg: int,
     cnt: wp.array(dtype=wp.int64),
     codes: wp.array(dtype=wp.int64),
     emask: wp.array(dtype=wp.int64),
@@ -141,11 +169,10 @@ def _classify(
     # tets_p[i st_i + c st_c] / edges_p[j se_j + c se_c]: the plain arrays (st = (1, 8), se = (1, ce))
     # or chunk-major copies (st = se = (C, 1): consecutive threads read consecutive elements, i.e.
     # coalesced on a GPU). Loads use clamped (always valid) indices and masked results, so the
-    # unrolled loops issue independent loads. Writes
+    # unrolled loops issue independent loads. Inside bits come from _pack_inside. Writes
     #   cnt[c]   = (#crossing edges << 32) | #triangles   (scanned once, read back once)
     #   codes[c] = the 8 case codes, 4 bits each;  emask[c] = crossing flag of each edge, 1 bit each
     c = wp.tid()
-    zero = type(sdf[0])(0.0)
     last_t = tets_p.shape[0] - 1
     last_e = edges_p.shape[0] - 1
     word = wp.int64(0)
@@ -153,10 +180,10 @@ def _classify(
     for i in range(CHUNK_TETS):  # constant trip count: unrolled
         t = tets_p[wp.min(i * st_i + c * st_c, last_t)]
         code = (
-            wp.where(sdf[t[0]] < zero, 1, 0)
-            | wp.where(sdf[t[1]] < zero, 2, 0)
-            | wp.where(sdf[t[2]] < zero, 4, 0)
-            | wp.where(sdf[t[3]] < zero, 8, 0)
+            _inside(bits, t[0], wmask, lg)
+            | (_inside(bits, t[1], wmask, lg) << 1)
+            | (_inside(bits, t[2], wmask, lg) << 2)
+            | (_inside(bits, t[3], wmask, lg) << 3)
         )
         code = wp.where(c * CHUNK_TETS + i < n_tets, code, 0)
         tris += num_tris[code]
@@ -167,7 +194,7 @@ def _classify(
         for jj in range(2):  # unrolled
             j = j0 + jj
             ab = edges_p[wp.min(j * se_j + c * se_c, last_e)]
-            x = (sdf[ab[0]] < zero) != (sdf[ab[1]] < zero)
+            x = _inside(bits, ab[0], wmask, lg) != _inside(bits, ab[1], wmask, lg)
             if x and c * ce + j < n_edges:
                 mask = mask | (wp.int64(1) << wp.int64(j))
                 ncross += 1
@@ -354,7 +381,7 @@ _F = {torch.float32: (wp.float32, wp.vec3f), torch.float64: (wp.float64, wp.vec3
 _K: dict = {}
 for _dt, (_s, _v) in _F.items():
     _K[_dt] = dict(
-        classify=wp.overload(_classify, {"sdf": wp.array(dtype=_s)}),
+        pack_inside=wp.overload(_pack_inside, {"sdf": wp.array(dtype=_s)}),
         emit_chunks=wp.overload(
             _emit_chunks, {"vertices": wp.array(dtype=_v), "sdf": wp.array(dtype=_s), "verts": wp.array(dtype=_v)}
         ),
@@ -378,7 +405,7 @@ for _dt, (_s, _v) in _F.items():
     )
 
 # argument positions of the per-call arrays (set on cached Launch objects)
-_CLS_SDF = 10
+_PACK_SDF = 0
 _EMIT_VERTICES, _EMIT_SDF, _EMIT_VERTS, _EMIT_VERT_EDGE, _EMIT_FACES, _EMIT_FACE_TET = 10, 11, 12, 13, 14, 15
 _BWD_VERT_EDGE, _BWD_VERTICES, _BWD_SDF, _BWD_GRAD, _BWD_WANT_V, _BWD_WANT_S, _BWD_GV, _BWD_GS = 0, 1, 2, 3, 5, 6, 7, 8
 
@@ -515,9 +542,10 @@ class _Workspace:
     """Scratch of one :class:`TetTopology` (built on first use, reused every call).
 
     Chunk c (C = ceil(M / CHUNK_TETS) chunks) owns tets [8c, 8c+8) and edges [ce c, ce c + ce) with
-    ``ce`` the smallest even number >= E / C (<= 48, as E <= 6 M). Holds four per-chunk int64
-    buffers ``cnt``, ``scan``, ``codes``, ``emask`` [C], the case tables, and per dtype the recorded
-    classify / emit launches whose topology arguments are bound once (only the per-call tensors are
+    ``ce`` the smallest even number >= E / C (<= 48, as E <= 6 M). Holds the packed inside bits
+    ``bits`` [nw] (vertex v at word ``v & (nw - 1)``, bit ``v >> log2(nw)``, nw a power of two),
+    four per-chunk int64 buffers ``cnt``, ``scan``, ``codes``, ``emask`` [C], the case tables, and
+    per dtype the recorded pack / classify / emit launches whose topology arguments are bound once (only the per-call tensors are
     set each call; the recorded launches keep the last call's raw pointers, so they are private).
 
     ``chunk_major`` (default: on for CUDA) selects the GPU layout: chunk-major copies of the tets and
@@ -553,6 +581,11 @@ class _Workspace:
         else:
             self.tets_t, self.edges_t = topo.tets, topo.edges
             self.strides = (1, CHUNK_TETS, 1, self.ce)
+        nw = 1
+        while 32 * nw < topo.num_vertices:
+            nw *= 2
+        self.nw, self.lg = nw, nw.bit_length() - 1
+        self.bits = torch.zeros(nw, dtype=torch.int32, device=dev)  # viewed as uint32
         i64 = dict(dtype=torch.int64, device=dev)
         self.cnt, self.scan = torch.zeros(c, **i64), torch.zeros(c, **i64)
         self.codes, self.emask = torch.zeros(c, **i64), torch.zeros(c, **i64)
@@ -562,7 +595,7 @@ class _Workspace:
         self.lock = threading.Lock()
 
     def launches(self, t: TetTopology, dtype: torch.dtype):
-        """(classify, emit) :class:`warp.Launch` objects of topology ``t`` (the owner of this
+        """(pack, classify, emit) :class:`warp.Launch` objects of topology ``t`` (the owner of this
         workspace; passed in so that no reference cycle delays freeing) for ``dtype``."""
         ls = self._launches.get(dtype)
         if ls is None:
@@ -574,16 +607,19 @@ class _Workspace:
                 tet_edges=to_wp(t.tet_edges),
                 tri=to_wp(self.tri),
                 num=to_wp(self.num),
+                bits=to_wp(self.bits, dtype=wp.uint32),
                 cnt=to_wp(self.cnt),
                 scan=to_wp(self.scan),
                 codes=to_wp(self.codes),
                 emask=to_wp(self.emask),
             )
+            pack = wp.launch(k["pack_inside"], dim=self.nw, inputs=[None, t.num_vertices, self.nw, w["bits"]],
+                             device=self.wdev, record_cmd=True)
             classify = wp.launch(
-                k["classify"],
+                _classify,
                 dim=self.n_chunks,
                 inputs=[w["tets_p"], w["edges_p"], w["num"], t.num_tets, t.num_edges, self.ce, *self.strides,
-                        None, w["cnt"], w["codes"], w["emask"]],
+                        w["bits"], self.nw - 1, self.lg, w["cnt"], w["codes"], w["emask"]],
                 device=self.wdev,
                 record_cmd=True,
             )
@@ -596,8 +632,8 @@ class _Workspace:
             else:
                 emit = wp.launch(k["emit_chunks"], dim=self.n_chunks, inputs=[*fixed, t.num_tets] + [None] * 6,
                                  device=self.wdev, record_cmd=True)
-            ls = self._launches[dtype] = (classify, emit, w)  # w keeps the views alive
-        return ls[0], ls[1]
+            ls = self._launches[dtype] = (pack, classify, emit, w)  # w keeps the views alive
+        return ls[:3]
 
 
 _LAST_TOPO: list = [None, None, None, None]  # [tets tensor, version, num_vertices, topology]
@@ -759,15 +795,16 @@ def _empty_outputs(vertices: torch.Tensor):
 
 
 def _mt_forward(vertices: torch.Tensor, sdf: torch.Tensor, topo: TetTopology):
-    """Two Warp launches, one torch cumsum, one host read (the output sizes)."""
+    """Three Warp launches, one torch cumsum, one host read (the output sizes)."""
     if topo.num_edges == 0 or topo.num_tets == 0:
         return _empty_outputs(vertices)
     dev = vertices.device
     ws = topo._workspace()
-    classify, emit = ws.launches(topo, vertices.dtype)
+    pack, classify, emit = ws.launches(topo, vertices.dtype)
     stream = _stream(vertices)
     with ws.lock:
-        classify.set_param_at_index_from_ctype(_CLS_SDF, _arr(sdf))
+        pack.set_param_at_index_from_ctype(_PACK_SDF, _arr(sdf))
+        pack.launch(stream)
         classify.launch(stream)
         torch.cumsum(ws.cnt, 0, out=ws.scan)
         total = ws.scan[-1].item()  # the one host sync: (#mesh vertices << 32) | #faces
