@@ -21,10 +21,18 @@ it): peak resident set size during one call minus the RSS before it (Linux VmHWM
 autograd backward; ``torch_compute_ops`` leaves out views/metadata ops such as view/reshape/permute/
 detach, ``torch_alloc_ops`` counts empty/zeros allocations).
 
+Warp kernel variants (:data:`adele.kernels.hashgrid_warp.CONFIG`: levels per thread ``lpt``, vector
+row accesses ``vec``, paired reductions ``pair``, register cap ``maxreg``, ``block_dim``): ``--config
+lpt=2,pair=0`` selects one for the whole run (the ``ADELE_HASHGRID_*`` environment variables do the
+same); ``--sweep`` times the Warp back end for a list of variants, one factor at a time from the
+default, one JSON line each (``hashgrid_sweep``), with a check against the default variant
+(features bit-identical, gradients within 1e-6 relative: ``agrees``).
+
 Usage::
 
     python benchmarks/bench_hashgrid.py --device cpu --size small
     python benchmarks/bench_hashgrid.py --device cuda --size large --backend both
+    python benchmarks/bench_hashgrid.py --device cuda --size large --backend warp --sweep --no-mem
 """
 
 from __future__ import annotations
@@ -44,6 +52,35 @@ from adele.device import device_name, resolve_device  # noqa: E402
 from adele.model.hashgrid import HashGrid  # noqa: E402
 
 SIZES = {"small": [1 << 16], "large": [1 << 20], "both": [1 << 16, 1 << 20]}
+
+SWEEP = [dict(), dict(lpt=1), dict(lpt=2), dict(lpt=8), dict(lpt=16), dict(vec=0), dict(pair=0),
+         dict(block_dim=128), dict(block_dim=512), dict(lpt=2, pair=0), dict(lpt=8, block_dim=128)]
+
+
+def _parse_config(text):
+    out = {}
+    for item in filter(None, (t.strip() for t in (text or "").split(","))):
+        k, _, v = item.partition("=")
+        out[k.strip()] = int(v)
+    return out
+
+
+def _apply_config(cfg):
+    """Set the Warp kernel variant; returns the previous CONFIG (for restoring)."""
+    from adele.kernels import hashgrid_warp as hw
+
+    old = dict(hw.CONFIG)
+    for k, v in cfg.items():
+        if k not in hw.CONFIG:
+            raise SystemExit(f"--config: unknown key {k!r} (one of {sorted(hw.CONFIG)})")
+        hw.CONFIG[k] = bool(v) if k == "vec" else int(v)
+    return old
+
+
+def _warp_config():
+    from adele.kernels import hashgrid_warp as hw
+
+    return {k: (int(v) if isinstance(v, bool) else v) for k, v in hw.CONFIG.items()}
 
 
 def _sync(dev):
@@ -149,7 +186,8 @@ def _count_step(fn):
 def _config_args(args):
     return ["--levels", str(args.levels), "--features", str(args.features),
             "--log2-hashmap-size", str(args.log2_hashmap_size), "--base-resolution", str(args.base_resolution),
-            "--max-resolution", str(args.max_resolution)] + (["--threads", str(args.threads)] if args.threads else [])
+            "--max-resolution", str(args.max_resolution)] + (["--threads", str(args.threads)] if args.threads else []) \
+        + (["--config", args.config] if args.config else [])
 
 
 def _mem_subprocess(args, backend, P, kind):
@@ -169,6 +207,7 @@ def _mem_probe(args):
     """Child process: one warm-up call on 64 points, then peak RSS growth of one call."""
     import gc
 
+    _apply_config(_parse_config(args.config))
     if args.threads:
         torch.set_num_threads(args.threads)
     grid = HashGrid(args.levels, args.features, args.log2_hashmap_size, args.base_resolution,
@@ -197,6 +236,48 @@ def _mem_probe(args):
     print(json.dumps({"peak_mem_mb": mem}))
 
 
+def _sweep(args, grid, dev, name, sizes):
+    """Warp back end, one JSON line per kernel variant in SWEEP (applied on top of the current CONFIG)."""
+    grid.set_backend("warp")
+    gen = torch.Generator(device="cpu").manual_seed(1)
+    for P in sizes:
+        x0 = ((torch.rand(P, 3, generator=gen) * 2 - 1) * 0.6).to(dev.torch)
+        g = torch.randn(P, grid.output_dim, generator=gen).to(dev.torch)
+        x = x0.clone().requires_grad_(True)
+
+        def fwd():
+            with torch.no_grad():
+                grid(x0)
+
+        def fwd_bwd():
+            grid.table.grad = None
+            x.grad = None
+            grid(x).backward(g)
+
+        def outputs():
+            fwd_bwd()
+            with torch.no_grad():
+                return grid(x0), grid.table.grad.clone(), x.grad.clone()
+
+        ref = None
+        for var in SWEEP:
+            old = _apply_config(var)
+            try:
+                got = outputs()
+                if ref is None:
+                    ref = got
+                agrees = bool(torch.equal(got[0], ref[0])) and all(
+                    float((a - b).abs().max()) <= 1e-6 * max(1.0, float(b.abs().max())) for a, b in zip(got[1:], ref[1:]))
+                f_med, f_min, _ = _time(fwd, dev, args.repeat, args.warmup)
+                b_med, b_min, _ = _time(fwd_bwd, dev, args.repeat, args.warmup)
+                print(json.dumps({"bench": "hashgrid_sweep", "device": dev.name, "device_name": name, "points": P,
+                                  "variant": var, "warp_config": _warp_config(), "fwd_ms": round(f_med, 3),
+                                  "fwd_ms_min": round(f_min, 3), "fwd_bwd_ms": round(b_med, 3),
+                                  "fwd_bwd_ms_min": round(b_min, 3), "agrees": agrees}), flush=True)
+            finally:
+                _apply_config(old)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
@@ -214,6 +295,8 @@ def main(argv=None):
     ap.add_argument("--double", action="store_true", help="also time the eikonal-style double backward")
     ap.add_argument("--no-mem", action="store_true", help="skip the peak-memory measurement")
     ap.add_argument("--count", action="store_true", help="also print Warp launches / torch ops of one fwd+bwd step")
+    ap.add_argument("--config", default="", help="Warp kernel variant, e.g. lpt=2,vec=1,pair=0,block_dim=128")
+    ap.add_argument("--sweep", action="store_true", help="time the Warp back end for a list of kernel variants")
     ap.add_argument("--_mem-probe", dest="mem_probe", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.mem_probe:
@@ -221,6 +304,7 @@ def main(argv=None):
 
     if args.threads:
         torch.set_num_threads(args.threads)
+    _apply_config(_parse_config(args.config))
     dev = resolve_device(args.device)
     name = device_name(dev)
     sizes = [args.points] if args.points else SIZES[args.size]
@@ -257,6 +341,8 @@ def main(argv=None):
                    "levels": args.levels, "features": args.features, "log2_T": args.log2_hashmap_size,
                    "base_res": args.base_resolution, "max_res": args.max_resolution,
                    "torch_threads": torch.get_num_threads()}
+            if be == "warp":
+                row["warp_config"] = _warp_config()
             med, mn, cpu = _time(fwd, dev, args.repeat, args.warmup)
             row.update(fwd_ms=round(med, 3), fwd_ms_min=round(mn, 3))
             if not dev.is_cuda:
@@ -285,6 +371,8 @@ def main(argv=None):
                                       "warp_kernels": launches, "torch_ops": len(ops),
                                       "torch_compute_ops": len(compute), "torch_alloc_ops": len(alloc),
                                       "compute_op_names": sorted(set(compute))}), flush=True)
+    if args.sweep:
+        _sweep(args, grid, dev, name, sizes)
     for P in sizes:
         if ("torch", P) in results and ("warp", P) in results:
             t, wv = results[("torch", P)], results[("warp", P)]
