@@ -190,11 +190,16 @@ def _classify(
         word = word | (wp.int64(code) << wp.int64(4 * i))
     mask = wp.int64(0)
     ncross = int(0)
+    pa = int(-1)
+    ia = int(0)
     for j0 in range(0, ce, 2):  # ce is even
         for jj in range(2):  # unrolled
             j = j0 + jj
             ab = edges_p[wp.min(j * se_j + c * se_c, last_e)]
-            x = _inside(bits, ab[0], wmask, lg) != _inside(bits, ab[1], wmask, lg)
+            if ab[0] != pa:  # edges are sorted by a: a chunk has few distinct a
+                pa = ab[0]
+                ia = _inside(bits, pa, wmask, lg)
+            x = ia != _inside(bits, ab[1], wmask, lg)
             if x and c * ce + j < n_edges:
                 mask = mask | (wp.int64(1) << wp.int64(j))
                 ncross += 1
