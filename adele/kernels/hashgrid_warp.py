@@ -129,7 +129,8 @@ def _row_ops(F: int, vec: bool, pair: int):
     *reinterpret_cast<hg_f2*>(wp::address(a, i)) = t;"""
             red_cuda = """
     float* d = reinterpret_cast<float*>(wp::address(a, i));
-    asm volatile("red.global.add.v2.f32 [%0], {%1, %2};" :: "l"(d), "f"(v.c[0]), "f"(v.c[1]));"""
+    asm volatile("{ .reg .u64 g; cvta.to.global.u64 g, %0; red.global.add.v2.f32 [g], {%1, %2}; }"
+                 :: "l"(d), "f"(v.c[0]), "f"(v.c[1]));"""
         else:
             ld_cuda = f"""{_F4}
     const hg_f4* s = reinterpret_cast<const hg_f4*>(wp::address(a, i));
@@ -147,7 +148,8 @@ def _row_ops(F: int, vec: bool, pair: int):
             red_cuda = f"""
     float* d = reinterpret_cast<float*>(wp::address(a, i));
     for (int k = 0; k < {F // 4}; ++k)
-        asm volatile("red.global.add.v4.f32 [%0], {{%1, %2, %3, %4}};" :: "l"(d + 4 * k),
+        asm volatile("{{ .reg .u64 g; cvta.to.global.u64 g, %0; red.global.add.v4.f32 [g], {{%1, %2, %3, %4}}; }}"
+                     :: "l"(d + 4 * k),
                      "f"(v.c[4 * k]), "f"(v.c[4 * k + 1]), "f"(v.c[4 * k + 2]), "f"(v.c[4 * k + 3]));"""
         # (plain C++: the same code runs on CPU, so the CPU tests cover it)
         ld_snip = f"""
@@ -183,7 +185,8 @@ def _row_ops(F: int, vec: bool, pair: int):
         const int k = i0 & ~1;
 #if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 900)
         float* d = reinterpret_cast<float*>(wp::address(a, k));
-        asm volatile("red.global.add.v4.f32 [%0], {%1, %2, %3, %4};" :: "l"(d), "f"(a0), "f"(a1), "f"(b0), "f"(b1));
+        asm volatile("{ .reg .u64 g; cvta.to.global.u64 g, %0; red.global.add.v4.f32 [g], {%1, %2, %3, %4}; }"
+                     :: "l"(d), "f"(a0), "f"(a1), "f"(b0), "f"(b1));
 #else
         wp::vec_t<2, wp::float32> lo, hi;
         lo.c[0] = a0; lo.c[1] = a1; hi.c[0] = b0; hi.c[1] = b1;
@@ -194,8 +197,10 @@ def _row_ops(F: int, vec: bool, pair: int):
 #if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 900)
         float* d0 = reinterpret_cast<float*>(wp::address(a, i0));
         float* d1 = reinterpret_cast<float*>(wp::address(a, i1));
-        asm volatile("red.global.add.v2.f32 [%0], {%1, %2};" :: "l"(d0), "f"(v0.c[0]), "f"(v0.c[1]));
-        asm volatile("red.global.add.v2.f32 [%0], {%1, %2};" :: "l"(d1), "f"(v1.c[0]), "f"(v1.c[1]));
+        asm volatile("{ .reg .u64 g; cvta.to.global.u64 g, %0; red.global.add.v2.f32 [g], {%1, %2}; }"
+                     :: "l"(d0), "f"(v0.c[0]), "f"(v0.c[1]));
+        asm volatile("{ .reg .u64 g; cvta.to.global.u64 g, %0; red.global.add.v2.f32 [g], {%1, %2}; }"
+                     :: "l"(d1), "f"(v1.c[0]), "f"(v1.c[1]));
 #else
         wp::atomic_add(a, i0, v0);
         wp::atomic_add(a, i1, v1);
