@@ -38,8 +38,12 @@ Back ends (``backend=`` constructor argument or :meth:`HashGrid.set_backend`), i
   gathered corner values for the backward: about ``8 L (8 + 4 F)`` bytes per point (2 KB with the
   paper config). Works on CPU and CUDA, float32 and float64 (gradcheck).
 - ``"warp"``: :mod:`adele.kernels.hashgrid_warp` kernels (float32 only), with an exact hand-written
-  double backward as well; saves only ``x`` and the table. On CPU, Warp runs on one core and is
-  still several times faster than the torch back end (benchmarks/bench_hashgrid.py).
+  double backward as well. :meth:`HashGrid.forward` on float32 points fuses the normalisation into
+  the kernels (bit-identical to :meth:`HashGrid.normalize`, including its gradient), so a fwd+bwd is
+  3 Warp launches and no torch elementwise ops. It saves ``x``, the table and, when ``x`` needs a
+  gradient, ``d features / d u`` (``24 L`` bytes per point for F = 2: 384 B with the paper config).
+  On CPU, Warp runs on one core and is still several times faster than the torch back end
+  (benchmarks/bench_hashgrid.py).
 """
 
 from __future__ import annotations
