@@ -441,3 +441,29 @@ def test_warp_fused_normalisation_and_unaligned_table(device):
     assert shifted.data_ptr() % 16 != 0
     u = g.normalize(x)
     assert torch.equal(hashgrid_encode_warp(u, shifted, g._warp_levels()), f2.detach())
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_warp_partial_gradients(device):
+    # x without grad (table-only backward kernel, forward without dy/du) and a frozen table
+    # (x-only backward kernel) give the torch back end's gradients
+    gen = torch.Generator().manual_seed(11)
+    g = HashGrid(**MEDIUM).to(device)
+    with torch.no_grad():
+        g.table.copy_((torch.rand(g.table.shape, generator=gen) * 2 - 1).to(device))
+    x0 = _points(600, gen).to(device)
+    go = torch.randn(600, g.output_dim, generator=gen).to(device)
+    res = {}
+    for be in BACKENDS:
+        g.table.requires_grad_(True)
+        g.table.grad = None
+        g(x0, backend=be).backward(go)
+        gt = g.table.grad.clone()
+        g.table.requires_grad_(False)
+        x = x0.clone().requires_grad_(True)
+        g(x, backend=be).backward(go)
+        res[be] = (gt, x.grad.clone())
+    g.table.requires_grad_(True)
+    for a, b in zip(res["warp"], res["torch"]):
+        assert (a - b).abs().max() <= 1e-5 * max(1.0, b.abs().max().item())
+    assert res["torch"][1].abs().max() > 1.0
