@@ -25,9 +25,10 @@ atomics in the backward, so the kernels minimise and localise those):
   per row instead of F);
 - per level, the 8 corner rows are computed branch-free, then the 8 gathers are issued together
   (no branch or store between them: 8 loads in flight per thread), then the arithmetic;
-- F = 2 backward: the two x-neighbour corners of a cell are scattered as a pair. The hash's x prime
+- F = 2: the two x-neighbour corners of a cell are scattered as a pair. The hash's x prime
   is 1 and dense rows are x-major, so about half of the pairs are the two rows ``{2k, 2k+1}`` of
-  one aligned 16-byte block, added with one ``red.global.add.v4.f32`` (``CONFIG["pair"]``);
+  one aligned 16-byte block, added with one ``red.global.add.v4.f32`` (``CONFIG["pair"]`` bit 1;
+  bit 2 also gathers such pairs with one 16-byte load in the forward, predicated, off by default);
 - static kernel variants: the forward computes and stores ``dy_dx`` only when ``x`` needs a
   gradient, the backward skips the table or ``x`` part when not needed; no grid-stride loop.
 
@@ -77,7 +78,7 @@ def _env_int(name, default):
 
 #: Kernel variant used by new launches (read on every call, so benchmarks can change it):
 #: ``lpt`` levels per thread (1..16), ``vec`` vector row accesses / reductions, ``pair`` F = 2
-#: x-pair merging of the gradient reductions (0 / 1), ``maxreg`` register cap of the forward /
+#: x-pair merging (bit 1: gradient reductions, bit 2: forward gathers), ``maxreg`` register cap of the forward /
 #: backward kernels (0: compiler's choice), ``block_dim`` threads per block.
 CONFIG = {
     "lpt": _env_int("ADELE_HASHGRID_LPT", 4),
@@ -96,14 +97,15 @@ _F4 = "struct alignas(16) hg_f4 { float x, y, z, w; };"
 
 
 def _row_ops(F: int, vec: bool, pair: int):
-    """Row access functions ``(ld, st, red, red_pair)`` on ``a: array(vecF)``: ``ld(a, i)``,
-    ``st(a, i, v)``, ``red(a, i, v)`` (atomic add) and the x-pair form ``red_pair(a, i0, v0, i1,
-    v1)``.
+    """Row access functions ``(ld, st, red, ld_pair, red_pair)`` on ``a: array(vecF)``: ``ld(a,
+    i)``, ``st(a, i, v)``, ``red(a, i, v)`` (atomic add) and the x-pair forms ``ld_pair(a, i0, i1)
+    -> (a[i0], a[i1])``, ``red_pair(a, i0, v0, i1, v1)``.
 
     With ``vec`` (F = 2, 4, 8) CUDA moves a row with 8/16-byte accesses (rows are 8/16-byte
     aligned: the wrapper checks the base pointers) and adds with ``red.global.add.v2/v4.f32`` on
     sm_90+ (Warp's element-wise atomics on CPU and older GPUs); F = 1 uses Warp's own operations.
-    ``red_pair`` merges rows ``{2k, 2k+1}`` into one 16-byte reduction for F = 2 (``pair``)."""
+    The pair forms merge rows ``{2k, 2k+1}`` into one 16-byte access for F = 2 (``pair`` bit 1:
+    reductions, bit 2: loads)."""
     vecF = wp.types.vector(length=F, dtype=wp.float32)
     if not vec or F == 1:
         @wp.func
@@ -173,6 +175,55 @@ def _row_ops(F: int, vec: bool, pair: int):
         @wp.func_native(red_snip)
         def red(a: wp.array(dtype=vecF), i: int, v: vecF): ...
 
+    if vec and F == 2 and pair & 2:
+        # rows {2k, 2k+1} (i0 ^ i1 == 1): one 16-byte load of the block, halves swapped when i0 is
+        # odd; otherwise two 8-byte loads. CUDA: predicated PTX (no branch, so the 8 gathers of a
+        # level still issue together); CPU: the same selection in C++.
+        ld2_snip = f"""
+    const bool m = (i0 ^ i1) == 1;
+    const bool sw = (i0 & 1) != 0;
+    float r0, r1, r2, r3;
+#if defined(__CUDA_ARCH__)
+    const float* pk = reinterpret_cast<const float*>(wp::address(a, i0 & ~1));
+    const float* p0 = reinterpret_cast<const float*>(wp::address(a, i0));
+    const float* p1 = reinterpret_cast<const float*>(wp::address(a, i1));
+    asm("{{ .reg .pred q; .reg .u64 gk, g0, g1; setp.ne.u32 q, %4, 0;"
+        " cvta.to.global.u64 gk, %5; cvta.to.global.u64 g0, %6; cvta.to.global.u64 g1, %7;"
+        " @q ld.global.v4.f32 {{%0, %1, %2, %3}}, [gk];"
+        " @!q ld.global.v2.f32 {{%0, %1}}, [g0];"
+        " @!q ld.global.v2.f32 {{%2, %3}}, [g1]; }}"
+        : "=f"(r0), "=f"(r1), "=f"(r2), "=f"(r3)
+        : "r"((unsigned)m), "l"(pk), "l"(p0), "l"(p1));
+#else
+    {_F4}
+    {_F2}
+    if (m) {{
+        const hg_f4 t = *reinterpret_cast<const hg_f4*>(wp::address(a, i0 & ~1));
+        r0 = t.x; r1 = t.y; r2 = t.z; r3 = t.w;
+    }} else {{
+        const hg_f2 t0 = *reinterpret_cast<const hg_f2*>(wp::address(a, i0));
+        const hg_f2 t1 = *reinterpret_cast<const hg_f2*>(wp::address(a, i1));
+        r0 = t0.x; r1 = t0.y; r2 = t1.x; r3 = t1.y;
+    }}
+#endif
+    const bool s = m && sw;
+    wp::vec_t<4, wp::float32> r;
+    r.c[0] = s ? r2 : r0; r.c[1] = s ? r3 : r1; r.c[2] = s ? r0 : r2; r.c[3] = s ? r1 : r3;
+    return r;
+"""
+
+        @wp.func_native(ld2_snip)
+        def ld2_v4(a: wp.array(dtype=vecF), i0: int, i1: int) -> wp.vec4: ...
+
+        @wp.func
+        def ld_pair(a: wp.array(dtype=vecF), i0: int, i1: int):
+            r = ld2_v4(a, i0, i1)
+            return vecF(r[0], r[1]), vecF(r[2], r[3])
+    else:
+        @wp.func
+        def ld_pair(a: wp.array(dtype=vecF), i0: int, i1: int):
+            return ld(a, i0), ld(a, i1)
+
     if vec and F == 2 and pair & 1:
         # rows {2k, 2k+1}: one 16-byte reduction of (row 2k, row 2k+1), swapped when i0 is odd.
         # The CPU / pre-sm_90 branch adds the same swapped halves to the same rows (so the CPU
@@ -216,7 +267,7 @@ def _row_ops(F: int, vec: bool, pair: int):
             red(a, i0, v0)
             red(a, i1, v1)
 
-    return ld, st, red, red_pair
+    return ld, st, red, ld_pair, red_pair
 
 
 class _Kernels:
@@ -233,7 +284,7 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int) -> _Kernels:
     mod = f"adele_hashgrid_warp_f{F}_l{lpt}_v{int(vec)}_p{pair}_r{maxreg}"
     wp.set_module_options({"fuse_fp": False, "enable_backward": False}, module=mod)
     vecF = wp.types.vector(length=F, dtype=wp.float32)
-    ld, st, red, red_pair = _row_ops(F, vec, pair)
+    ld, st, red, ld_pair, red_pair = _row_ops(F, vec, pair)
     LPT = lpt
     kopt = dict(module=mod, grid_stride=False)
     hot = dict(kopt, cuda_max_registers=maxreg) if maxreg > 0 else kopt
@@ -337,14 +388,10 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int) -> _Kernels:
                 if l < n_levels:
                     s = lv_scale[l]
                     rows, f = level_rows(u, s, lv_res[l], lv_size[l], lv_off[l], lv_dense[l])
-                    t0 = ld(table, rows[0])
-                    t1 = ld(table, rows[1])
-                    t2 = ld(table, rows[2])
-                    t3 = ld(table, rows[3])
-                    t4 = ld(table, rows[4])
-                    t5 = ld(table, rows[5])
-                    t6 = ld(table, rows[6])
-                    t7 = ld(table, rows[7])
+                    t0, t1 = ld_pair(table, rows[0], rows[1])
+                    t2, t3 = ld_pair(table, rows[2], rows[3])
+                    t4, t5 = ld_pair(table, rows[4], rows[5])
+                    t6, t7 = ld_pair(table, rows[6], rows[7])
                     fx = f[0]
                     fy = f[1]
                     fz = f[2]
