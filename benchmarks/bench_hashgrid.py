@@ -23,8 +23,8 @@ detach, ``torch_alloc_ops`` counts empty/zeros allocations).
 
 Warp kernel variants (:data:`adele.kernels.hashgrid_warp.CONFIG`: levels per thread ``lpt``, vector
 row accesses ``vec``, paired reductions ``pair``, register cap ``maxreg``, ``block_dim``): ``--config
-lpt=2,pair=0`` selects one for the whole run (the ``ADELE_HASHGRID_*`` environment variables do the
-same); ``--sweep`` times the Warp back end for a list of variants, one factor at a time from the
+lpt=2,pair=0`` selects one for the whole run on the benchmarked device type (the ``ADELE_HASHGRID_*``
+environment variables do the same); ``--sweep`` times the Warp back end for a list of variants, one factor at a time from the
 default, one JSON line each (``hashgrid_sweep``), with a check against the default variant
 (features bit-identical, gradients within 1e-6 relative: ``agrees``).
 
@@ -65,22 +65,24 @@ def _parse_config(text):
     return out
 
 
-def _apply_config(cfg):
-    """Set the Warp kernel variant; returns the previous CONFIG (for restoring)."""
+def _apply_config(cfg, dev_type):
+    """Set the Warp kernel variant of device type ``dev_type`` ("cpu" / "cuda"); returns the
+    previous values (for restoring)."""
     from adele.kernels import hashgrid_warp as hw
 
-    old = dict(hw.CONFIG)
+    conf = hw.CONFIG[dev_type]
+    old = dict(conf)
     for k, v in cfg.items():
-        if k not in hw.CONFIG:
-            raise SystemExit(f"--config: unknown key {k!r} (one of {sorted(hw.CONFIG)})")
-        hw.CONFIG[k] = bool(v) if k == "vec" else int(v)
+        if k not in conf:
+            raise SystemExit(f"--config: unknown key {k!r} (one of {sorted(conf)})")
+        conf[k] = bool(v) if k == "vec" else int(v)
     return old
 
 
-def _warp_config():
+def _warp_config(dev_type):
     from adele.kernels import hashgrid_warp as hw
 
-    return {k: (int(v) if isinstance(v, bool) else v) for k, v in hw.CONFIG.items()}
+    return {k: (int(v) if isinstance(v, bool) else v) for k, v in hw.CONFIG[dev_type].items()}
 
 
 def _sync(dev):
@@ -207,7 +209,7 @@ def _mem_probe(args):
     """Child process: one warm-up call on 64 points, then peak RSS growth of one call."""
     import gc
 
-    _apply_config(_parse_config(args.config))
+    _apply_config(_parse_config(args.config), "cpu")
     if args.threads:
         torch.set_num_threads(args.threads)
     grid = HashGrid(args.levels, args.features, args.log2_hashmap_size, args.base_resolution,
@@ -236,7 +238,7 @@ def _mem_probe(args):
     print(json.dumps({"peak_mem_mb": mem}))
 
 
-def _sweep(args, grid, dev, name, sizes):
+def _sweep(args, grid, dev, name, sizes, dev_type):
     """Warp back end, one JSON line per kernel variant in SWEEP (applied on top of the current CONFIG)."""
     grid.set_backend("warp")
     gen = torch.Generator(device="cpu").manual_seed(1)
@@ -261,7 +263,7 @@ def _sweep(args, grid, dev, name, sizes):
 
         ref = None
         for var in SWEEP:
-            old = _apply_config(var)
+            old = _apply_config(var, dev_type)
             try:
                 got = outputs()
                 if ref is None:
@@ -271,11 +273,11 @@ def _sweep(args, grid, dev, name, sizes):
                 f_med, f_min, _ = _time(fwd, dev, args.repeat, args.warmup)
                 b_med, b_min, _ = _time(fwd_bwd, dev, args.repeat, args.warmup)
                 print(json.dumps({"bench": "hashgrid_sweep", "device": dev.name, "device_name": name, "points": P,
-                                  "variant": var, "warp_config": _warp_config(), "fwd_ms": round(f_med, 3),
+                                  "variant": var, "warp_config": _warp_config(dev_type), "fwd_ms": round(f_med, 3),
                                   "fwd_ms_min": round(f_min, 3), "fwd_bwd_ms": round(b_med, 3),
                                   "fwd_bwd_ms_min": round(b_min, 3), "agrees": agrees}), flush=True)
             finally:
-                _apply_config(old)
+                _apply_config(old, dev_type)
 
 
 def main(argv=None):
@@ -304,8 +306,9 @@ def main(argv=None):
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    _apply_config(_parse_config(args.config))
     dev = resolve_device(args.device)
+    dev_type = "cuda" if dev.is_cuda else "cpu"
+    _apply_config(_parse_config(args.config), dev_type)
     name = device_name(dev)
     sizes = [args.points] if args.points else SIZES[args.size]
     backends = ["torch", "warp"] if args.backend == "both" else [args.backend]
@@ -342,7 +345,7 @@ def main(argv=None):
                    "base_res": args.base_resolution, "max_res": args.max_resolution,
                    "torch_threads": torch.get_num_threads()}
             if be == "warp":
-                row["warp_config"] = _warp_config()
+                row["warp_config"] = _warp_config(dev_type)
             med, mn, cpu = _time(fwd, dev, args.repeat, args.warmup)
             row.update(fwd_ms=round(med, 3), fwd_ms_min=round(mn, 3))
             if not dev.is_cuda:
@@ -372,7 +375,7 @@ def main(argv=None):
                                       "torch_compute_ops": len(compute), "torch_alloc_ops": len(alloc),
                                       "compute_op_names": sorted(set(compute))}), flush=True)
     if args.sweep:
-        _sweep(args, grid, dev, name, sizes)
+        _sweep(args, grid, dev, name, sizes, dev_type)
     for P in sizes:
         if ("torch", P) in results and ("warp", P) in results:
             t, wv = results[("torch", P)], results[("warp", P)]

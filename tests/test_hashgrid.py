@@ -373,7 +373,8 @@ def test_double_backward_with_frozen_table():
 # Warp kernel variants (levels per thread, vector row accesses, paired reductions) and layouts
 # ---------------------------------------------------------------------------------------------
 
-WARP_VARIANTS = [dict(lpt=4, vec=False, pair=0), dict(lpt=1, vec=True, pair=3), dict(lpt=7, vec=True, pair=0)]
+WARP_VARIANTS = [dict(lpt=4, vec=True, pair=1), dict(lpt=4, vec=False, pair=0), dict(lpt=1, vec=True, pair=3),
+                 dict(lpt=7, vec=True, pair=1)]
 
 
 def _warp_step(g, x0, go, w):
@@ -393,7 +394,8 @@ def _warp_step(g, x0, go, w):
 @pytest.mark.parametrize("variant", WARP_VARIANTS, ids=lambda v: "lpt{lpt}_vec{vec:d}_pair{pair}".format(**v))
 def test_warp_variants_agree(device, variant, monkeypatch):
     # every kernel variant computes the same features bit for bit (only the level grouping / access
-    # width changes) and the same gradients up to summation order; 6 levels: lpt 4 leaves a partial
+    # width changes) and the same gradients up to summation order as the device's default variant
+    # (CUDA: lpt 4 with paired reductions, CPU: lpt 1 without); 6 levels: lpt 4 leaves a partial
     # group, lpt 7 a single one
     from adele.kernels import hashgrid_warp as hw
 
@@ -406,7 +408,7 @@ def test_warp_variants_agree(device, variant, monkeypatch):
     w = torch.randn(g.output_dim, generator=gen).to(device)
     ref = _warp_step(g, x0, go, w)  # default CONFIG
     for k, v in variant.items():
-        monkeypatch.setitem(hw.CONFIG, k, v)
+        monkeypatch.setitem(hw.CONFIG[device], k, v)
     got = _warp_step(g, x0, go, w)
     assert torch.equal(got[0], ref[0])
     for a, b in zip(got[1:], ref[1:]):

@@ -16,7 +16,7 @@ GPU design (the 2^20-point, 16-level benchmark is bound by table gathers in the 
 atomics in the backward, so the kernels minimise and localise those):
 
 - one thread per (level group, point), ``lpt`` consecutive levels per group (:data:`CONFIG`,
-  default 4), the *group as the slow index* of a 1-D launch: the threads resident at any time work
+  default 4 on CUDA, 1 on CPU), the *group as the slow index* of a 1-D launch: the threads resident at any time work
   on the same few levels, so the rows they gather / scatter (4 MB per hashed level for F = 2
   float32) stay in L2, and the 32 threads of a warp handle 32 consecutive points (coalesced ``x``
   loads, ``dy_dx`` stores / loads);
@@ -27,12 +27,12 @@ atomics in the backward, so the kernels minimise and localise those):
   (no branch or store between them: 8 loads in flight per thread), then the arithmetic;
 - F = 2: the two x-neighbour corners of a cell are scattered as a pair. The hash's x prime
   is 1 and dense rows are x-major, so about half of the pairs are the two rows ``{2k, 2k+1}`` of
-  one aligned 16-byte block, added with one ``red.global.add.v4.f32`` (``CONFIG["pair"]`` bit 1;
+  one aligned 16-byte block, added with one ``red.global.add.v4.f32`` (``CONFIG[dev]["pair"]`` bit 1;
   bit 2 also gathers such pairs with one 16-byte load in the forward, predicated, off by default);
 - static kernel variants: the forward computes and stores ``dy_dx`` only when ``x`` needs a
   gradient, the backward skips the table or ``x`` part when not needed; no grid-stride loop.
 
-``CONFIG["vec"] = False`` falls back to Warp's element-wise row code. The native row snippets are
+``CONFIG[dev]["vec"] = False`` falls back to Warp's element-wise row code. The native row snippets are
 plain C++ except the sm_90 reductions (element-wise atomics on CPU and older GPUs), so the CPU tests
 run the same index / pairing logic as CUDA.
 
@@ -76,17 +76,26 @@ def _env_int(name, default):
     return default if v in (None, "") else int(v)
 
 
-#: Kernel variant used by new launches (read on every call, so benchmarks can change it):
-#: ``lpt`` levels per thread (1..16), ``vec`` vector row accesses / reductions, ``pair`` F = 2
-#: x-pair merging (bit 1: gradient reductions, bit 2: forward gathers), ``maxreg`` register cap of the forward /
-#: backward kernels (0: compiler's choice), ``block_dim`` threads per block.
-CONFIG = {
-    "lpt": _env_int("ADELE_HASHGRID_LPT", 4),
-    "vec": _env_int("ADELE_HASHGRID_VEC", 1) != 0,
-    "pair": _env_int("ADELE_HASHGRID_PAIR", 1),
-    "maxreg": _env_int("ADELE_HASHGRID_MAXREG", 0),
-    "block_dim": _env_int("ADELE_HASHGRID_BLOCK", 256),
-}
+def _device_config(lpt: int, pair: int, dev: str):
+    e = f"ADELE_HASHGRID_{dev.upper()}_"
+    return {
+        "lpt": _env_int(e + "LPT", _env_int("ADELE_HASHGRID_LPT", lpt)),
+        "vec": _env_int(e + "VEC", _env_int("ADELE_HASHGRID_VEC", 1)) != 0,
+        "pair": _env_int(e + "PAIR", _env_int("ADELE_HASHGRID_PAIR", pair)),
+        "maxreg": _env_int(e + "MAXREG", _env_int("ADELE_HASHGRID_MAXREG", 0)),
+        "block_dim": _env_int(e + "BLOCK", _env_int("ADELE_HASHGRID_BLOCK", 256)),
+    }
+
+
+#: Kernel variant used by new launches, per device type (read on every call, so benchmarks can
+#: change it): ``lpt`` levels per thread (1..16), ``vec`` vector row accesses / reductions,
+#: ``pair`` F = 2 x-pair merging (bit 1: gradient reductions, bit 2: forward gathers), ``maxreg``
+#: register cap of the forward / backward kernels (0: compiler's choice), ``block_dim`` threads
+#: per block (CUDA). CPU launches are serial: one level per thread keeps one level's table in
+#: cache, and pairing only adds an unpredictable branch there. Environment overrides:
+#: ``ADELE_HASHGRID_{LPT,VEC,PAIR,MAXREG,BLOCK}`` (both devices) and ``ADELE_HASHGRID_CUDA_LPT``,
+#: ``ADELE_HASHGRID_CPU_LPT``, ... (one device).
+CONFIG = {"cuda": _device_config(4, 1, "cuda"), "cpu": _device_config(1, 0, "cpu")}
 
 _PRIME1 = wp.constant(wp.uint32(2654435761))
 _PRIME2 = wp.constant(wp.uint32(805459861))
@@ -657,10 +666,16 @@ def _aligned(*tensors) -> bool:
     return all(t is None or t.data_ptr() % 16 == 0 for t in tensors)
 
 
+def _config(t: torch.Tensor) -> dict:
+    return CONFIG["cuda" if t.device.type == "cuda" else "cpu"]
+
+
 def _variant(F: int, *tensors) -> _Kernels:
-    """Kernels of the current :data:`CONFIG` (vector row accesses only when every row is aligned)."""
-    vec = bool(CONFIG["vec"]) and F > 1 and _aligned(*tensors)
-    return _kernels(F, int(CONFIG["lpt"]), vec, int(CONFIG["pair"]) if vec and F == 2 else 0, int(CONFIG["maxreg"]))
+    """Kernels of the current :data:`CONFIG` of the tensors' device (vector row accesses only when
+    every row is aligned). ``tensors[0]`` must not be None."""
+    c = _config(tensors[0])
+    vec = bool(c["vec"]) and F > 1 and _aligned(*tensors)
+    return _kernels(F, int(c["lpt"]), vec, int(c["pair"]) if vec and F == 2 else 0, int(c["maxreg"]))
 
 
 def _wp_opt(t, dtype):
@@ -677,7 +692,7 @@ def _launch_fwd(x, box, table, levels, need_dydu: bool):
         K = _variant(F, table, out, dydu)
         G = -(-L // K.lpt)
         with launch_ctx(x):
-            wp.launch(K.fwd[bool(need_dydu)], dim=G * P, device=wp_device(x), block_dim=CONFIG["block_dim"],
+            wp.launch(K.fwd[bool(need_dydu)], dim=G * P, device=wp_device(x), block_dim=_config(x)["block_dim"],
                       inputs=[to_wp(x, dtype=wp.vec3), to_wp(box, dtype=wp.vec3), to_wp(table, dtype=K.vecF),
                               *levels.wp_args(), L, P, to_wp(out.view(-1, F), dtype=K.vecF),
                               _wp_opt(None if dydu is None else dydu.view(-1, F), K.vecF)])
@@ -704,7 +719,7 @@ def _launch_bwd(x, box, table, grad_out, levels, dydu, need_x: bool, need_table:
     parts = torch.empty((G * P, 3), dtype=torch.float32, device=dev) if need_x else None
     with launch_ctx(x):
         wp.launch(K.bwd[(bool(need_table), bool(need_x))], dim=G * P, device=wp_device(x),
-                  block_dim=CONFIG["block_dim"],
+                  block_dim=_config(x)["block_dim"],
                   inputs=[to_wp(x, dtype=wp.vec3), to_wp(box, dtype=wp.vec3),
                           to_wp(grad_out.view(-1, F), dtype=K.vecF), *levels.wp_args(), L, P,
                           _wp_opt(None if dydu is None else dydu.view(-1, F), K.vecF),
@@ -775,7 +790,7 @@ class _HashGridWarpBwdFn(torch.autograd.Function):
         if P > 0:
             K = _variant(F, table, grad_out, gg_t_c, d_go, d_table)
             with launch_ctx(x):
-                wp.launch(K.bwd2, dim=L * P, device=wp_device(x), block_dim=CONFIG["block_dim"],
+                wp.launch(K.bwd2, dim=L * P, device=wp_device(x), block_dim=_config(x)["block_dim"],
                           inputs=[to_wp(x, dtype=wp.vec3), to_wp(box, dtype=wp.vec3), to_wp(table, dtype=K.vecF),
                                   to_wp(grad_out.view(-1, F), dtype=K.vecF),
                                   _wp_opt(gg_x_c, wp.vec3), _wp_opt(gg_t_c, K.vecF),
