@@ -432,6 +432,16 @@ def test_large_scene_training_smoke_and_checkpoint(unbounded_dir, tmp_path):
     assert {"background", "embeddings"} <= names
     assert tr.fields.embeddings.num_images == 8 and float(tr.fields.sdf_net.base_grid.abs().max()) > 0
     assert torch.equal(tr.fields.sdf_net.base_grid, st["fields"]["sdf_net.base_grid"])
+    # without the dataset (adele-export's one-camera stub scene) the checkpoint's ROI is used
+    from adele.eval.export import load_run
+
+    _, _, tr2, _ = load_run(str(tmp_path / "run"), load_data=False)
+    assert tr2.roi == tr.roi
+    x = torch.tensor(tr.roi.center, dtype=torch.float32)[None] + 0.3 * torch.rand(64, 3)
+    d, n = torch.nn.functional.normalize(torch.randn(64, 3), dim=-1), torch.nn.functional.normalize(x, dim=-1)
+    with torch.no_grad():
+        assert torch.equal(tr2.fields.sdf(x), tr.fields.sdf(x))
+        assert torch.equal(tr2.fields.shade(x, d, n), tr.fields.shade(x, d, n))
 
 
 def test_large_scene_base_sdf_from_tsdf_depth(unbounded_dir):

@@ -104,6 +104,10 @@ def scene_roi(cfg: Config, cameras=None) -> ROI:
     c = cameras.centers.double()
     center = c.mean(0)
     d = float((c - center).norm(dim=-1).median())
+    if not d > 0:  # one camera (e.g. the stub scene of adele-export; the checkpoint's ROI is restored)
+        log.warning("grid.roi_from_cameras: the cameras do not span a ROI; using a cube of half side "
+                    "grid.radius = %g", g.radius)
+        return ROI("cube", tuple(float(x) for x in center), float(g.radius))
     return ROI("cube", tuple(float(x) for x in center), 0.5 * float(g.roi_scale) * d)
 
 
@@ -145,9 +149,6 @@ class AdeleFields(nn.Module):
                                          **box, **net)
         else:
             self.sdf_net = F.SDFNetwork(sphere_radius=m.sphere_radius, **box, **net)
-        aabb = self.sdf_net.aabb if m.residual_sdf else self.sdf_net.encoding.aabb
-        self.register_buffer("xyz_center", ((aabb[0] + aabb[1]) / 2).clone(), persistent=False)
-        self.register_buffer("xyz_scale", ((aabb[1] - aabb[0]).max() / 2).reshape(()).clone(), persistent=False)
         self.embed_dim = int(m.embedding_dim)
         self.embeddings = None
         if self.embed_dim > 0:
@@ -189,7 +190,10 @@ class AdeleFields(nn.Module):
         return s, g, f
 
     def _p(self, x):
-        return (x - self.xyz_center.to(x.dtype)) / self.xyz_scale.to(x.dtype)
+        """ROI-normalised position (the hash grid's box mapped to [-1, 1]^3; the box is a checkpointed buffer)."""
+        net = self.sdf_net
+        aabb = (net.aabb if hasattr(net, "aabb") else net.encoding.aabb).to(x.dtype)
+        return (x - (aabb[0] + aabb[1]) / 2) / ((aabb[1] - aabb[0]).max() / 2)
 
     def _embedding(self, n: int, embedding):
         if self.embeddings is None:
