@@ -3,6 +3,8 @@ finite differences."""
 
 from __future__ import annotations
 
+import importlib
+
 import pytest
 import torch
 from conftest import DEVICES, requires_cuda
@@ -65,6 +67,28 @@ def test_gradients_vs_reference(device):
     assert torch.allclose(r.grad.cpu().double()[..., :2], r64.grad[..., :2], atol=1e-4, rtol=1e-4)
     assert (r.grad[..., 2:] == 0).all()
     assert torch.allclose(d.grad.cpu().double(), d64.grad, atol=1e-4, rtol=1e-4)
+
+
+def test_backward_run_length(monkeypatch):
+    """The attribute gradients of consecutive pixels of one triangle are summed before the atomics (_BWD_RUN
+    pixels per thread): the run length only changes the summation order."""
+    I = importlib.import_module("adele.kernels.interpolate")
+    pos, tri, rast, db = scene(seed=2)
+    g = torch.Generator().manual_seed(4)
+    attr = torch.randn(2, pos.shape[1], 3, generator=g)
+    Wo, Wd = torch.randn(2, 20, 24, 3, generator=g), torch.randn(2, 20, 24, 4, generator=g)
+
+    def run():
+        a, r, d = (t.clone().requires_grad_(True) for t in (attr, rast, db))
+        out, da = interpolate(a, r, tri, d, diff_attrs=[0, 2])
+        ((out * Wo).sum() + (da * Wd).sum()).backward()
+        return a.grad, r.grad, d.grad
+
+    ref = run()
+    for n in (1, 5, 32):
+        monkeypatch.setattr(I, "_BWD_RUN", n)
+        for x, y in zip(run(), ref):
+            assert torch.allclose(x, y, rtol=1e-5, atol=1e-6)
 
 
 def test_finite_differences():

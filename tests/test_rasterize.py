@@ -300,6 +300,33 @@ def test_gradients_vs_float64_reference(device, grad_db):
     assert (g[..., 2] == 0).all()
 
 
+def test_backward_runs_and_plain_launch_path_agree(monkeypatch):
+    # the backward sums the gradients of consecutive pixels of one triangle before its atomics (_BWD_RUN pixels per
+    # thread): the run length only changes the summation order; and the plain wp.launch fallback of _FastKernel
+    # (Warp versions without the ctypes array descriptor) gives the same results
+    pos, tri = icosphere_scene(2)
+    res = (24, 28)
+    Wr, Wdb = _loss_weights((2, *res, 4), 5)
+
+    def run():
+        p = pos.clone().requires_grad_(True)
+        r, db = rasterize(None, p, tri, res, grad_db=True)
+        r2, _ = rasterize(None, p, tri, res)
+        ((r[..., :2] * Wr[..., :2]).sum() + (db * Wdb).sum() + (r2[..., :2] * Wdb[..., :2]).sum()).backward()
+        return r, db, p.grad
+
+    r0, db0, g0 = run()
+    for n in (1, 7):
+        monkeypatch.setattr(R, "_BWD_RUN", n)
+        r, db, g = run()
+        assert torch.equal(r, r0) and torch.equal(db, db0)
+        assert torch.allclose(g, g0, rtol=1e-5, atol=1e-5 * g0.abs().max().item())
+    monkeypatch.setattr(R, "_array_t_struct", None)
+    r, db, g = run()
+    assert torch.equal(r, r0) and torch.equal(db, db0)
+    assert torch.allclose(g, g0, rtol=1e-5, atol=1e-5 * g0.abs().max().item())
+
+
 def test_gradient_finite_differences():
     # one large triangle; pixels well inside keep their triangle under the perturbation
     X = torch.tensor([[-0.8, -0.7, 1.5], [0.9, -0.5, 2.5], [-0.1, 0.9, 2.0]])

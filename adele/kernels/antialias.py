@@ -33,8 +33,8 @@ from dataclasses import dataclass
 
 import torch
 
-from ._wp import check, launch_ctx, to_wp, wp, wp_device
-from .rasterize import _workspace
+from ._wp import check, wp
+from .rasterize import _FastKernel, _workspace
 
 wp.set_module_options({"enable_backward": False})
 
@@ -592,6 +592,17 @@ def _aa_bwd(
                     _edge_grad(pos, grad_pos, ia, ib, cx, cy, d, H, W, -dd * boost)
 
 
+_K_EDGE_COUNT = _FastKernel(_edge_count)
+_K_EDGE_FILL = _FastKernel(_edge_fill)
+_K_EDGE_LOOKUP = _FastKernel(_edge_lookup)
+_K_TOPO_COUNT = _FastKernel(_topo_count)
+_K_TOPO_FILL = _FastKernel(_topo_fill)
+_K_TOPO_LOOKUP = _FastKernel(_topo_lookup)
+_K_ANALYZE = _FastKernel(_aa_analyze)
+_K_FWD = _FastKernel(_aa_fwd)
+_K_BWD = _FastKernel(_aa_bwd)
+
+
 # --------------------------------------------------------------------------------------------------------------
 # Topology objects
 
@@ -632,32 +643,16 @@ class TopologyHash:
         if T == 0 or E == 0:
             return cls(opp)
         V = int(max(int(tri.max()), int(edges.max()))) + 1 if num_vertices is None else int(num_vertices)
-        dev = wp_device(tri)
-        edges_w = to_wp(edges, dtype=wp.vec2i)
-        with launch_ctx(tri):
-            count = _workspace("edge_count", (V,), torch.int32, tri.device).zero_()
-            wp.launch(_edge_count, dim=E, inputs=[edges_w, V, to_wp(count)], device=dev)
-            offsets = _workspace("edge_offsets", (V,), torch.int32, tri.device)
-            torch.cumsum(count, 0, dtype=torch.int32, out=offsets)
-            offsets -= count
-            cursor = _workspace("edge_cursor", (V,), torch.int32, tri.device).zero_()
-            inc = _workspace("edge_inc", (int(E),), torch.int32, tri.device)
-            wp.launch(_edge_fill, dim=E, inputs=[edges_w, V, to_wp(offsets), to_wp(cursor), to_wp(inc)], device=dev)
-            wp.launch(
-                _edge_lookup,
-                dim=T,
-                inputs=[
-                    to_wp(tri, dtype=wp.vec3i),
-                    V,
-                    edges_w,
-                    to_wp(edge_opp, dtype=wp.vec2i),
-                    to_wp(offsets),
-                    to_wp(count),
-                    to_wp(inc),
-                ],
-                outputs=[to_wp(opp, dtype=wp.vec3i)],
-                device=dev,
-            )
+        dev = tri.device
+        count = _workspace("edge_count", (V,), torch.int32, dev).zero_()
+        _K_EDGE_COUNT(E, [edges, V, count], dev)
+        offsets = _workspace("edge_offsets", (V,), torch.int32, dev)
+        torch.cumsum(count, 0, dtype=torch.int32, out=offsets)
+        offsets -= count
+        cursor = _workspace("edge_cursor", (V,), torch.int32, dev).zero_()
+        inc = _workspace("edge_inc", (int(E),), torch.int32, dev)
+        _K_EDGE_FILL(E, [edges, V, offsets, cursor, inc], dev)
+        _K_EDGE_LOOKUP(T, [tri, V, edges, edge_opp, offsets, count, inc, opp], dev)
         return cls(opp)
 
 
@@ -675,25 +670,16 @@ def antialias_construct_topology_hash(tri: torch.Tensor, num_vertices: int | Non
     V = int(tri.max()) + 1 if num_vertices is None else int(num_vertices)
     if V <= 0:
         return TopologyHash(opp)
-    dev = wp_device(tri)
-    tri_w = to_wp(tri, dtype=wp.vec3i)
-    with launch_ctx(tri):
-        count = _workspace("topo_count", (V,), torch.int32, tri.device).zero_()
-        wp.launch(_topo_count, dim=T, inputs=[tri_w, V, to_wp(count)], device=dev)
-        offsets = _workspace("topo_offsets", (V,), torch.int32, tri.device)
-        torch.cumsum(count, 0, dtype=torch.int32, out=offsets)
-        offsets -= count
-        cursor = _workspace("topo_cursor", (V,), torch.int32, tri.device).zero_()
-        inc = _workspace("topo_inc", (3 * T, 4), torch.int32, tri.device)
-        inc_w = to_wp(inc, dtype=wp.vec4i)
-        wp.launch(_topo_fill, dim=T, inputs=[tri_w, V, to_wp(offsets), to_wp(cursor), inc_w], device=dev)
-        wp.launch(
-            _topo_lookup,
-            dim=V,
-            inputs=[to_wp(offsets), to_wp(count), inc_w],
-            outputs=[to_wp(opp)],
-            device=dev,
-        )
+    dev = tri.device
+    count = _workspace("topo_count", (V,), torch.int32, dev).zero_()
+    _K_TOPO_COUNT(T, [tri, V, count], dev)
+    offsets = _workspace("topo_offsets", (V,), torch.int32, dev)
+    torch.cumsum(count, 0, dtype=torch.int32, out=offsets)
+    offsets -= count
+    cursor = _workspace("topo_cursor", (V,), torch.int32, dev).zero_()
+    inc = _workspace("topo_inc", (3 * T, 4), torch.int32, dev)
+    _K_TOPO_FILL(T, [tri, V, offsets, cursor, inc], dev)
+    _K_TOPO_LOOKUP(V, [offsets, count, inc, opp], dev)
     return TopologyHash(opp)
 
 
@@ -715,32 +701,8 @@ class _AntialiasFn(torch.autograd.Function):
         alpha = torch.empty(B * H * W * 2, dtype=torch.float32, device=dev)
         info = torch.empty(B * H * W * 2, dtype=torch.int32, device=dev)
         out = torch.empty_like(color)
-        wdev = wp_device(color)
-        with launch_ctx(color):
-            wp.launch(
-                _aa_analyze,
-                dim=(B, H, W),
-                inputs=[
-                    to_wp(rast.view(-1, 4), dtype=wp.vec4),
-                    to_wp(pos.reshape(-1, 4), dtype=wp.vec4),
-                    to_wp(tri, dtype=wp.vec3i),
-                    to_wp(opp, dtype=wp.vec3i),
-                    vstride,
-                    V,
-                    T,
-                    H,
-                    W,
-                ],
-                outputs=[to_wp(alpha), to_wp(info)],
-                device=wdev,
-            )
-            wp.launch(
-                _aa_fwd,
-                dim=(B, H, W),
-                inputs=[to_wp(color.view(B * H * W, C)), to_wp(alpha), H, W],
-                outputs=[to_wp(out.view(B * H * W, C))],
-                device=wdev,
-            )
+        _K_ANALYZE((B, H, W), [rast, pos, tri, opp, vstride, V, T, H, W, alpha, info], dev)
+        _K_FWD((B, H, W), [color.view(B * H * W, C), alpha, H, W, out.view(B * H * W, C)], dev)
         ctx.save_for_backward(color, rast, pos, tri, alpha, info)
         ctx.meta = (boost, vstride)
         return out
@@ -765,28 +727,12 @@ class _AntialiasFn(torch.autograd.Function):
             return (None,) * 8
         gc = grad_color if grad_color is not None else color.new_empty((1, C))
         gp = grad_pos if grad_pos is not None else pos.new_empty((1, 4))
-        with launch_ctx(color):
-            wp.launch(
-                _aa_bwd,
-                dim=(B, H, W),
-                inputs=[
-                    to_wp(color.view(B * H * W, C)),
-                    to_wp(grad_out.view(B * H * W, C)),
-                    to_wp(alpha),
-                    to_wp(info),
-                    to_wp(rast.view(-1, 4), dtype=wp.vec4),
-                    to_wp(pos.reshape(-1, 4), dtype=wp.vec4),
-                    to_wp(tri, dtype=wp.vec3i),
-                    vstride,
-                    H,
-                    W,
-                    float(boost),
-                    int(need_color),
-                    int(need_pos),
-                ],
-                outputs=[to_wp(gc.view(-1, C)), to_wp(gp.view(-1, 4), dtype=wp.vec4)],
-                device=wp_device(color),
-            )
+        _K_BWD(
+            (B, H, W),
+            [color.view(B * H * W, C), grad_out.view(B * H * W, C), alpha, info, rast, pos, tri, vstride, H, W,
+             float(boost), int(need_color), int(need_pos), gc.view(-1, C), gp],
+            color.device,
+        )
         return grad_color, None, grad_pos, None, None, None, None, None
 
 

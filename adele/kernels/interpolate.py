@@ -23,7 +23,8 @@ from __future__ import annotations
 
 import torch
 
-from ._wp import check, launch_ctx, to_wp, wp, wp_device
+from ._wp import check, wp
+from .rasterize import _FastKernel
 
 wp.set_module_options({"enable_backward": False})
 
@@ -99,6 +100,15 @@ def _interp_fwd(
             out_da[pix, 2 * k + 1] = d0 * db[1] + d1 * db[3]
 
 
+@wp.func
+def _flush_attr(
+    grad_attr: wp.array2d(dtype=wp.float32), t: wp.vec3i, base: int, c: int, s0: float, s1: float, s2: float
+):
+    wp.atomic_add(grad_attr, base + t[0], c, s0)
+    wp.atomic_add(grad_attr, base + t[1], c, s1)
+    wp.atomic_add(grad_attr, base + t[2], c, s2)
+
+
 @wp.kernel
 def _interp_bwd(
     rast: wp.array(dtype=wp.vec4),
@@ -106,6 +116,8 @@ def _interp_bwd(
     attr: wp.array2d(dtype=wp.float32),
     astride: int,
     HW: int,
+    W: int,
+    run: int,
     rast_db: wp.array(dtype=wp.vec4),
     da_idx: wp.array(dtype=wp.int32),
     grad_out: wp.array2d(dtype=wp.float32),
@@ -115,62 +127,118 @@ def _interp_bwd(
     grad_rast: wp.array(dtype=wp.vec4),
     grad_db: wp.array(dtype=wp.vec4),
 ):
-    pix = wp.tid()
-    r = rast[pix]
-    nda = da_idx.shape[0]
-    if not _valid(r, tri, attr, astride, HW, pix):
-        grad_rast[pix] = wp.vec4()
-        if nda > 0:
-            grad_db[pix] = wp.vec4()
-        return
+    # one thread per run of `run` (<= 32) pixels of a row (launch over [B * H, ceil(W / run)])
+    row, xr = wp.tid()
+    x0 = xr * run
+    x1 = wp.min(x0 + run, W)
     C = attr.shape[1]
-    ti = int(r[3]) - 1
-    t = tri[ti]
-    base = (pix // HW) * astride
-    i0 = base + t[0]
-    i1 = base + t[1]
-    i2 = base + t[2]
-    u = r[0]
-    v = r[1]
-    w = 1.0 - u - v
-    gu = float(0.0)
-    gv = float(0.0)
-    for c in range(C):
-        g = grad_out[pix, c]
-        if g != 0.0:
-            a2 = attr[i2, c]
-            gu += g * (attr[i0, c] - a2)
-            gv += g * (attr[i1, c] - a2)
-            if need_attr != 0:
-                wp.atomic_add(grad_attr, i0, c, g * u)
-                wp.atomic_add(grad_attr, i1, c, g * v)
-                wp.atomic_add(grad_attr, i2, c, g * w)
-    grad_rast[pix] = wp.vec4(gu, gv, 0.0, 0.0)
-    if nda > 0:
-        db = rast_db[pix]
-        g0 = float(0.0)
-        g1 = float(0.0)
-        g2 = float(0.0)
-        g3 = float(0.0)
-        for k in range(nda):
-            c = da_idx[k]
-            gX = grad_da[pix, 2 * k]
-            gY = grad_da[pix, 2 * k + 1]
-            if gX != 0.0 or gY != 0.0:
+    nda = da_idx.shape[0]
+    # pass 1: per pixel gradients w.r.t. (u, v) and rast_db (no atomics); remembers which pixels are valid
+    valid = int(0)
+    for x in range(x0, x1):
+        pix = row * W + x
+        r = rast[pix]
+        if not _valid(r, tri, attr, astride, HW, pix):
+            grad_rast[pix] = wp.vec4()
+            if nda > 0:
+                grad_db[pix] = wp.vec4()
+            continue
+        valid = valid | (1 << (x - x0))
+        t = tri[int(r[3]) - 1]
+        base = (pix // HW) * astride
+        i0 = base + t[0]
+        i1 = base + t[1]
+        i2 = base + t[2]
+        gu = float(0.0)
+        gv = float(0.0)
+        for c in range(C):
+            g = grad_out[pix, c]
+            if g != 0.0:
                 a2 = attr[i2, c]
-                d0 = attr[i0, c] - a2
-                d1 = attr[i1, c] - a2
-                g0 += gX * d0
-                g1 += gY * d0
-                g2 += gX * d1
-                g3 += gY * d1
-                if need_attr != 0:
-                    gd0 = gX * db[0] + gY * db[1]
-                    gd1 = gX * db[2] + gY * db[3]
-                    wp.atomic_add(grad_attr, i0, c, gd0)
-                    wp.atomic_add(grad_attr, i1, c, gd1)
-                    wp.atomic_add(grad_attr, i2, c, -(gd0 + gd1))
-        grad_db[pix] = wp.vec4(g0, g1, g2, g3)
+                gu += g * (attr[i0, c] - a2)
+                gv += g * (attr[i1, c] - a2)
+        grad_rast[pix] = wp.vec4(gu, gv, 0.0, 0.0)
+        if nda > 0:
+            g0 = float(0.0)
+            g1 = float(0.0)
+            g2 = float(0.0)
+            g3 = float(0.0)
+            for k in range(nda):
+                c = da_idx[k]
+                gX = grad_da[pix, 2 * k]
+                gY = grad_da[pix, 2 * k + 1]
+                if gX != 0.0 or gY != 0.0:
+                    a2 = attr[i2, c]
+                    d0 = attr[i0, c] - a2
+                    d1 = attr[i1, c] - a2
+                    g0 += gX * d0
+                    g1 += gY * d0
+                    g2 += gX * d1
+                    g3 += gY * d1
+            grad_db[pix] = wp.vec4(g0, g1, g2, g3)
+    if need_attr == 0 or valid == 0:
+        return
+    # pass 2: attribute gradients, one term per channel (values) and per listed derivative; the contributions of
+    # consecutive pixels of the same triangle are summed before the atomics
+    for j in range(C + nda):
+        c = j
+        if j >= C:
+            c = da_idx[j - C]
+        cur = int(-1)
+        s0 = float(0.0)
+        s1 = float(0.0)
+        s2 = float(0.0)
+        for x in range(x0, x1):
+            if (valid & (1 << (x - x0))) == 0:
+                continue
+            pix = row * W + x
+            r = rast[pix]
+            w0 = float(0.0)
+            w1 = float(0.0)
+            if j < C:
+                g = grad_out[pix, j]
+                w0 = g * r[0]
+                w1 = g * r[1]
+                w2 = g * (1.0 - r[0] - r[1])
+            else:
+                k = j - C
+                gX = grad_da[pix, 2 * k]
+                gY = grad_da[pix, 2 * k + 1]
+                db = rast_db[pix]
+                w0 = gX * db[0] + gY * db[1]
+                w1 = gX * db[2] + gY * db[3]
+                w2 = -(w0 + w1)
+            if w0 == 0.0 and w1 == 0.0 and w2 == 0.0:
+                continue
+            ti = int(r[3]) - 1
+            if ti != cur:
+                if cur >= 0:
+                    _flush_attr(grad_attr, tri[cur], (((row * W + x0) // HW) * astride), c, s0, s1, s2)
+                cur = ti
+                s0 = 0.0
+                s1 = 0.0
+                s2 = 0.0
+            s0 += w0
+            s1 += w1
+            s2 += w2
+        if cur >= 0:
+            _flush_attr(grad_attr, tri[cur], (((row * W + x0) // HW) * astride), c, s0, s1, s2)
+
+
+_K_FWD = _FastKernel(_interp_fwd)
+_K_BWD = _FastKernel(_interp_bwd)
+_BWD_RUN = 4  # pixels of a row per backward thread (<= 32; attribute gradients of one triangle summed first)
+_DA_IDX: dict = {}
+
+
+def _da_index(idx, dev: torch.device) -> torch.Tensor:
+    """int32 tensor of the ``diff_attrs`` indices on ``dev``, cached (a fresh host-to-device copy per call would
+    synchronise the host with the device on CUDA)."""
+    key = (tuple(idx), dev.type, dev.index)
+    t = _DA_IDX.get(key)
+    if t is None:
+        t = _DA_IDX[key] = torch.tensor(idx, dtype=torch.int32, device=dev)
+    return t
 
 
 def _parse(attr, rast, tri, rast_db, diff_attrs):
@@ -221,22 +289,12 @@ class _InterpolateFn(torch.autograd.Function):
             out.zero_()
             out_da.zero_()
         elif B * H * W > 0:
-            with launch_ctx(rast):
-                wp.launch(
-                    _interp_fwd,
-                    dim=B * H * W,
-                    inputs=[
-                        to_wp(rast.view(-1, 4), dtype=wp.vec4),
-                        to_wp(tri, dtype=wp.vec3i),
-                        to_wp(attr.reshape(-1, C)),
-                        astride,
-                        H * W,
-                        to_wp(db.view(-1, 4), dtype=wp.vec4),
-                        to_wp(da_idx),
-                    ],
-                    outputs=[to_wp(out.view(B * H * W, C)), to_wp(out_da.view(B * H * W, 2 * nda))],
-                    device=wp_device(rast),
-                )
+            _K_FWD(
+                B * H * W,
+                [rast, tri, attr.reshape(-1, C), astride, H * W, db, da_idx, out.view(B * H * W, C),
+                 out_da.view(B * H * W, 2 * nda)],
+                dev,
+            )
         ctx.save_for_backward(attr, rast, tri, db, da_idx)
         ctx.astride = astride
         if nda == 0:
@@ -267,29 +325,13 @@ class _InterpolateFn(torch.autograd.Function):
         ga = grad_attr if grad_attr is not None else torch.zeros((1, C), dtype=torch.float32, device=dev)
         gr = grad_rast if grad_rast is not None else torch.empty_like(rast)
         gd = grad_db if grad_db is not None else (torch.empty_like(rast) if nda > 0 else rast.new_empty((1, 4)))
-        with launch_ctx(rast):
-            wp.launch(
-                _interp_bwd,
-                dim=B * H * W,
-                inputs=[
-                    to_wp(rast.view(-1, 4), dtype=wp.vec4),
-                    to_wp(tri, dtype=wp.vec3i),
-                    to_wp(attr.reshape(-1, C)),
-                    ctx.astride,
-                    H * W,
-                    to_wp(db.view(-1, 4), dtype=wp.vec4),
-                    to_wp(da_idx),
-                    to_wp(grad_out.view(B * H * W, C)),
-                    to_wp(gda.view(B * H * W, gda.shape[-1])),
-                    int(grad_attr is not None),
-                ],
-                outputs=[
-                    to_wp(ga.view(-1, C)),
-                    to_wp(gr.view(-1, 4), dtype=wp.vec4),
-                    to_wp(gd.view(-1, 4), dtype=wp.vec4),
-                ],
-                device=wp_device(rast),
-            )
+        run = _BWD_RUN
+        _K_BWD(
+            (B * H, (W + run - 1) // run),
+            [rast, tri, attr.reshape(-1, C), ctx.astride, H * W, W, run, db, da_idx, grad_out.view(B * H * W, C),
+             gda.view(B * H * W, gda.shape[-1]), int(grad_attr is not None), ga.view(-1, C), gr, gd],
+            dev,
+        )
         return grad_attr, grad_rast, None, grad_db, None, None
 
 
@@ -307,5 +349,5 @@ def interpolate(attr, rast, tri, rast_db=None, diff_attrs=None):
         ``(out [B, H, W, C], out_da [B, H, W, 2 * len(diff_attrs)])``, float32 on ``rast``'s device.
     """
     attr, rast, tri, rast_db, idx, astride = _parse(attr, rast, tri, rast_db, diff_attrs)
-    da_idx = torch.tensor(idx, dtype=torch.int32, device=rast.device)
+    da_idx = _da_index(idx, rast.device)
     return _InterpolateFn.apply(attr, rast, tri, rast_db, da_idx, astride)

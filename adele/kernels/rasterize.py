@@ -70,7 +70,12 @@ import threading
 
 import torch
 
-from ._wp import check, launch_ctx, to_wp, wp, wp_device
+from ._wp import check, to_wp, wp, wp_device
+
+try:  # the ctypes descriptor of a Warp array (private in warp 1.19): lets _FastKernel skip wp.array objects
+    from warp._src.types import array_t as _array_t_struct
+except ImportError:  # pragma: no cover - other Warp versions: plain wp.launch
+    _array_t_struct = None
 
 wp.set_module_options({"enable_backward": False})
 
@@ -86,6 +91,8 @@ MAX_TRIANGLES = 2**24 - 2  # ids are stored as float32 (tri_id + 1 must be exact
 BIG_TRIANGLE_PIXELS = {"cpu": None, "cuda": 512}
 _QUEUE_GROUPS = {"cpu": 1, "cuda": 1024}  # thread groups of the queue kernel (grid-stride over the queue)
 _QUEUE_THREADS = {"cpu": 1, "cuda": 128}  # threads sharing one queued triangle
+_SPAN_MIN = {"cpu": 4, "cuda": 4}  # lines of fewer pixels + 1 are tested pixel by pixel, without span bounds
+_BWD_RUN = 4  # pixels of a row per backward thread (gradients of one triangle summed before the atomics)
 _FORCE_HOMOGENEOUS = False  # testing hook: send every triangle through the homogeneous (float64) path
 
 
@@ -109,6 +116,96 @@ def _workspace(name: str, shape, dtype: torch.dtype, device: torch.device) -> to
         buf = torch.empty(max(n, 1), dtype=dtype)
         cache[(name, dtype)] = buf
     return buf[:n].view(shape)
+
+
+class _FastKernel:
+    """Launches a Warp kernel from torch tensors with little host overhead: the launch is recorded once per thread
+    and device (``wp.launch(..., record_cmd=True)``) and replayed with its parameters set from raw ctypes array
+    descriptors built from the tensors (no ``wp.array`` objects, no argument re-packing, no stream scope); on
+    CUDA it runs on torch's current stream. ``wp.launch`` with ``wp.from_torch`` views costs ~10x more host time
+    per launch, which bounds small workloads.
+
+    ``args`` follow the kernel signature: contiguous tensors for array parameters (reinterpreted as the
+    parameter's dtype, e.g. a float32 ``[N, 4]`` tensor for ``wp.array(dtype=wp.vec4)``; a 2D parameter takes a
+    2D tensor of scalars), Python numbers for scalars."""
+
+    def __init__(self, kernel):
+        self.kernel = kernel
+        self.spec = []  # per parameter: None (scalar) or (ndim, bytes per element)
+        for a in kernel.adj.args:
+            if wp.types.is_array(a.type):
+                self.spec.append((a.type.ndim, wp.types.type_size_in_bytes(a.type.dtype)))
+            else:
+                self.spec.append(None)
+        self._arr0 = next(i for i, sp in enumerate(self.spec) if sp is not None)
+        self._local = threading.local()
+
+    def _array_t(self, t: torch.Tensor, ndim: int, size: int):
+        if not t.is_contiguous():
+            raise ValueError(f"{self.kernel.key}: array argument must be contiguous")
+        if ndim == 1:
+            nbytes = t.numel() * t.element_size()
+            return _array_t_struct(data=t.data_ptr(), grad=0, ndim=1, shape=(nbytes // size,), strides=(size,))
+        es = t.element_size()
+        return _array_t_struct(
+            data=t.data_ptr(), grad=0, ndim=2, shape=(t.shape[0], t.shape[1]), strides=(t.stride(0) * es, es)
+        )
+
+    def _slow(self, dim, args, dev: torch.device):
+        # plain wp.launch with non-owning wp.array views (for Warp versions without the private descriptor)
+        wargs = []
+        for a, sp, arg in zip(args, self.spec, self.kernel.adj.args):
+            if sp is None:
+                wargs.append(a)
+            elif sp[0] == 1:
+                n = a.numel() * a.element_size() // sp[1]
+                wargs.append(wp.array(ptr=a.data_ptr(), dtype=arg.type.dtype, shape=(n,), device=wp_device(a)))
+            else:
+                wargs.append(to_wp(a))
+        stream = _wp_stream(dev) if dev.type == "cuda" else None
+        wp.launch(self.kernel, dim=dim, inputs=wargs, device=wp_device(args[self._arr0]), stream=stream)
+
+    def __call__(self, dim, args, dev: torch.device):
+        if _array_t_struct is None:
+            return self._slow(dim, args, dev)
+        cmds = getattr(self._local, "cmds", None)
+        if cmds is None:
+            cmds = self._local.cmds = {}
+        key = (dev.type, dev.index or 0)
+        cmd = cmds.get(key)
+        if cmd is None:  # record with wp.array views of this call's tensors
+            wdev = "cpu" if dev.type == "cpu" else f"cuda:{dev.index or 0}"
+            wargs = []
+            for a, sp, arg in zip(args, self.spec, self.kernel.adj.args):
+                if sp is None:
+                    wargs.append(a)
+                    continue
+                c = self._array_t(a, *sp)
+                shape = tuple(c.shape[i] for i in range(sp[0]))
+                strides = tuple(c.strides[i] for i in range(sp[0]))
+                wargs.append(wp.array(ptr=c.data, dtype=arg.type.dtype, shape=shape, strides=strides, device=wdev))
+            cmd = cmds[key] = wp.launch(self.kernel, dim=dim, inputs=wargs, device=wdev, record_cmd=True)
+        else:
+            cmd.set_dim(dim)
+        for i, (a, sp) in enumerate(zip(args, self.spec)):
+            cmd.set_param_at_index_from_ctype(i, a if sp is None else self._array_t(a, *sp))
+        if dev.type == "cuda":
+            cmd.launch(_wp_stream(dev))
+        else:
+            cmd.launch()
+
+
+_STREAMS: dict = {}
+
+
+def _wp_stream(dev: torch.device):
+    """Warp stream wrapping torch's current CUDA stream on ``dev`` (cached per stream handle)."""
+    ts = torch.cuda.current_stream(dev)
+    key = (dev.index, ts.cuda_stream)
+    st = _STREAMS.get(key)
+    if st is None:
+        st = _STREAMS[key] = wp.stream_from_torch(ts)
+    return st
 
 
 class RasterizeContext:
@@ -621,6 +718,7 @@ def _raster_tris(
     W: int,
     tmax: int,
     big_cost: int,
+    span_min: int,
     zbuf: wp.array(dtype=wp.uint64),
     queue: wp.array(dtype=wp.int32),
     qcount: wp.array(dtype=wp.int32),
@@ -757,12 +855,13 @@ def _raster_tris(
     f0 = float(0.0)
     f1 = float(0.0)
     f2 = float(0.0)
-    if s0 != 0:
-        f0 = -1.0 / float(s0)
-    if s1 != 0:
-        f1 = -1.0 / float(s1)
-    if s2 != 0:
-        f2 = -1.0 / float(s2)
+    if nu >= span_min:
+        if s0 != 0:
+            f0 = -1.0 / float(s0)
+        if s1 != 0:
+            f1 = -1.0 / float(s1)
+        if s2 != 0:
+            f2 = -1.0 / float(s2)
     for j in range(nv + 1):
         PV = (v0 + j) * 256 + 128
         e0 = r0 + av0 * (PV - V1)
@@ -770,24 +869,25 @@ def _raster_tris(
         e2 = r2 + av2 * (PV - V0)
         lo = int(0)
         hi = nu
-        if s0 > 0:
-            lo = _lo_bound(e0, au0, f0, lo)
-        elif s0 < 0:
-            hi = _hi_bound(e0, au0, f0, hi)
-        elif e0 < 0:
-            hi = -1
-        if s1 > 0:
-            lo = _lo_bound(e1, au1, f1, lo)
-        elif s1 < 0:
-            hi = _hi_bound(e1, au1, f1, hi)
-        elif e1 < 0:
-            hi = -1
-        if s2 > 0:
-            lo = _lo_bound(e2, au2, f2, lo)
-        elif s2 < 0:
-            hi = _hi_bound(e2, au2, f2, hi)
-        elif e2 < 0:
-            hi = -1
+        if nu >= span_min:  # short lines: test every pixel (cheaper than the bounds)
+            if s0 > 0:
+                lo = _lo_bound(e0, au0, f0, lo)
+            elif s0 < 0:
+                hi = _hi_bound(e0, au0, f0, hi)
+            elif e0 < 0:
+                hi = -1
+            if s1 > 0:
+                lo = _lo_bound(e1, au1, f1, lo)
+            elif s1 < 0:
+                hi = _hi_bound(e1, au1, f1, hi)
+            elif e1 < 0:
+                hi = -1
+            if s2 > 0:
+                lo = _lo_bound(e2, au2, f2, lo)
+            elif s2 < 0:
+                hi = _hi_bound(e2, au2, f2, hi)
+            elif e2 < 0:
+                hi = -1
         line = base + (v0 + j) * vstep + u0 * ustep
         for d in range(lo, hi + 1):
             if ((e0 + s0 * d) | (e1 + s1 * d) | (e2 + s2 * d)) >= 0:
@@ -889,40 +989,12 @@ def _resolve(
     rast_db[pix] = wp.vec4(float(du_dx), float(du_dy), float(dv_dx), float(dv_dy))
 
 
-@wp.kernel
-def _raster_bwd(
-    rast: wp.array(dtype=wp.vec4),
-    grad_rast: wp.array(dtype=wp.vec4),
-    grad_db: wp.array(dtype=wp.vec4),
-    use_db: int,
-    pos: wp.array(dtype=wp.vec4),
-    tri: wp.array(dtype=wp.vec3i),
-    vstride: int,
-    H: int,
-    W: int,
-    grad_pos: wp.array(dtype=float),
+@wp.func
+def _bwd_pixel(
+    p0: wp.vec4d, p1: wp.vec4d, p2: wp.vec4d, gu: wp.float64, gv: wp.float64, gd: wp.vec4d, use_db: int,
+    x: int, y: int, W: int, H: int,
 ):
-    b, y, x = wp.tid()
-    pix = (b * H + y) * W + x
-    idf = rast[pix][3]
-    if idf <= 0.0:
-        return
-    g = grad_rast[pix]
-    gf = wp.vec4()
-    if use_db != 0:
-        gf = grad_db[pix]
-    if g[0] == 0.0 and g[1] == 0.0 and gf[0] == 0.0 and gf[1] == 0.0 and gf[2] == 0.0 and gf[3] == 0.0:
-        return
-    # float64 arithmetic, as in _resolve
-    gu = wp.float64(g[0])
-    gv = wp.float64(g[1])
-    gd = _vec4d(gf)
-    ti = int(idf) - 1
-    t = tri[ti]
-    vb = b * vstride
-    p0 = _vec4d(pos[vb + t[0]])
-    p1 = _vec4d(pos[vb + t[1]])
-    p2 = _vec4d(pos[vb + t[2]])
+    # gradient of (u, v) [and rast_db] at pixel (x, y) w.r.t. the clip (x, y, w) of the three vertices, float64
     fx, fy = _pixel_ndc(x, y, W, H)
     q0x = p0[0] - fx * p0[3]
     q0y = p0[1] - fy * p0[3]
@@ -935,11 +1007,6 @@ def _raster_bwd(
     a2 = q0x * q1y - q0y * q1x
     sa = a0 + a1 + a2
     zero = wp.float64(0.0)
-    if sa == zero:
-        return
-    inv = wp.float64(1.0) / sa
-    u = a0 * inv
-    v = a1 * inv
     gx0 = zero
     gy0 = zero
     gw0 = zero
@@ -949,6 +1016,11 @@ def _raster_bwd(
     gx2 = zero
     gy2 = zero
     gw2 = zero
+    if sa == zero:
+        return wp.vec3d(), wp.vec3d(), wp.vec3d()
+    inv = wp.float64(1.0) / sa
+    u = a0 * inv
+    v = a1 * inv
     gs = zero  # explicit gradient w.r.t. sa (from the 1/sa factor of the derivatives)
     if use_db != 0:
         d0x = p2[3] * p1[1] - p1[3] * p2[1]
@@ -1012,19 +1084,143 @@ def _raster_bwd(
     gx2 += gq2x
     gy2 += gq2y
     gw2 += -fx * gq2x - fy * gq2y
-    # z carries no gradient: 9 scalar atomics (grad_pos is the flat float view of [.., 4])
-    o0 = 4 * (vb + t[0])
-    o1 = 4 * (vb + t[1])
-    o2 = 4 * (vb + t[2])
-    wp.atomic_add(grad_pos, o0, float(gx0))
-    wp.atomic_add(grad_pos, o0 + 1, float(gy0))
-    wp.atomic_add(grad_pos, o0 + 3, float(gw0))
-    wp.atomic_add(grad_pos, o1, float(gx1))
-    wp.atomic_add(grad_pos, o1 + 1, float(gy1))
-    wp.atomic_add(grad_pos, o1 + 3, float(gw1))
-    wp.atomic_add(grad_pos, o2, float(gx2))
-    wp.atomic_add(grad_pos, o2 + 1, float(gy2))
-    wp.atomic_add(grad_pos, o2 + 3, float(gw2))
+    return wp.vec3d(gx0, gy0, gw0), wp.vec3d(gx1, gy1, gw1), wp.vec3d(gx2, gy2, gw2)
+
+
+@wp.func
+def _bwd_pixel_uv(
+    p0: wp.vec4d, p1: wp.vec4d, p2: wp.vec4d, gu: wp.float64, gv: wp.float64, x: int, y: int, W: int, H: int
+):
+    # _bwd_pixel without rast_db gradients
+    fx, fy = _pixel_ndc(x, y, W, H)
+    q0x = p0[0] - fx * p0[3]
+    q0y = p0[1] - fy * p0[3]
+    q1x = p1[0] - fx * p1[3]
+    q1y = p1[1] - fy * p1[3]
+    q2x = p2[0] - fx * p2[3]
+    q2y = p2[1] - fy * p2[3]
+    a0 = q1x * q2y - q1y * q2x
+    a1 = q2x * q0y - q2y * q0x
+    a2 = q0x * q1y - q0y * q1x
+    sa = a0 + a1 + a2
+    zero = wp.float64(0.0)
+    gx0 = zero
+    gy0 = zero
+    gw0 = zero
+    gx1 = zero
+    gy1 = zero
+    gw1 = zero
+    gx2 = zero
+    gy2 = zero
+    gw2 = zero
+    if sa == zero:
+        return wp.vec3d(), wp.vec3d(), wp.vec3d()
+    inv = wp.float64(1.0) / sa
+    u = a0 * inv
+    v = a1 * inv
+    gs = zero
+    # gradient w.r.t. a_k: u = a0 / sa, v = a1 / sa
+    guv = gu * u + gv * v
+    G0 = (gu - guv) * inv + gs
+    G1 = (gv - guv) * inv + gs
+    G2 = (-guv) * inv + gs
+    # a0 = q1x q2y - q1y q2x, a1 = q2x q0y - q2y q0x, a2 = q0x q1y - q0y q1x
+    gq0x = G2 * q1y - G1 * q2y
+    gq0y = G1 * q2x - G2 * q1x
+    gq1x = G0 * q2y - G2 * q0y
+    gq1y = G2 * q0x - G0 * q2x
+    gq2x = G1 * q0y - G0 * q1y
+    gq2y = G0 * q1x - G1 * q0x
+    gx0 += gq0x
+    gy0 += gq0y
+    gw0 += -fx * gq0x - fy * gq0y
+    gx1 += gq1x
+    gy1 += gq1y
+    gw1 += -fx * gq1x - fy * gq1y
+    gx2 += gq2x
+    gy2 += gq2y
+    gw2 += -fx * gq2x - fy * gq2y
+    return wp.vec3d(gx0, gy0, gw0), wp.vec3d(gx1, gy1, gw1), wp.vec3d(gx2, gy2, gw2)
+
+
+@wp.func
+def _flush_pos(grad_pos: wp.array(dtype=float), o: int, g: wp.vec3):
+    # z carries no gradient: 3 scalar atomics per vertex (grad_pos is the flat float view of [.., 4])
+    wp.atomic_add(grad_pos, o, g[0])
+    wp.atomic_add(grad_pos, o + 1, g[1])
+    wp.atomic_add(grad_pos, o + 3, g[2])
+
+
+def _make_raster_bwd(with_db: bool):
+    """The backward kernel, without (``_raster_bwd``) or with (``_raster_bwd_db``) gradients of rast_db."""
+
+    def _raster_bwd(
+        rast: wp.array(dtype=wp.vec4),
+        grad_rast: wp.array(dtype=wp.vec4),
+        grad_db: wp.array(dtype=wp.vec4),
+        pos: wp.array(dtype=wp.vec4),
+        tri: wp.array(dtype=wp.vec3i),
+        vstride: int,
+        H: int,
+        W: int,
+        run: int,
+        grad_pos: wp.array(dtype=float),
+    ):
+        # one thread per run of `run` pixels of a row: the gradients of consecutive pixels of the same triangle are
+        # summed before the atomics (big triangles otherwise send every pixel's 9 atomics to the same 3 vertices)
+        b, y, xr = wp.tid()
+        x0 = xr * run
+        x1 = wp.min(x0 + run, W)
+        vb = b * vstride
+        cur = int(-1)
+        a0 = wp.vec3()
+        a1 = wp.vec3()
+        a2 = wp.vec3()
+        for x in range(x0, x1):
+            pix = (b * H + y) * W + x
+            idf = rast[pix][3]
+            if idf > 0.0:
+                g = grad_rast[pix]
+                gf = wp.vec4()
+                if wp.static(with_db):
+                    gf = grad_db[pix]
+                if g[0] != 0.0 or g[1] != 0.0 or gf[0] != 0.0 or gf[1] != 0.0 or gf[2] != 0.0 or gf[3] != 0.0:
+                    ti = int(idf) - 1
+                    t = tri[ti]
+                    if ti != cur:
+                        if cur >= 0:
+                            tc = tri[cur]
+                            _flush_pos(grad_pos, 4 * (vb + tc[0]), a0)
+                            _flush_pos(grad_pos, 4 * (vb + tc[1]), a1)
+                            _flush_pos(grad_pos, 4 * (vb + tc[2]), a2)
+                        cur = ti
+                        a0 = wp.vec3()
+                        a1 = wp.vec3()
+                        a2 = wp.vec3()
+                    p0 = _vec4d(pos[vb + t[0]])
+                    p1 = _vec4d(pos[vb + t[1]])
+                    p2 = _vec4d(pos[vb + t[2]])
+                    d0 = wp.vec3d()
+                    d1 = wp.vec3d()
+                    d2 = wp.vec3d()
+                    if wp.static(with_db):
+                        d0, d1, d2 = _bwd_pixel(p0, p1, p2, wp.float64(g[0]), wp.float64(g[1]), _vec4d(gf), 1, x, y, W, H)
+                    else:
+                        d0, d1, d2 = _bwd_pixel_uv(p0, p1, p2, wp.float64(g[0]), wp.float64(g[1]), x, y, W, H)
+                    a0 = a0 + wp.vec3(float(d0[0]), float(d0[1]), float(d0[2]))
+                    a1 = a1 + wp.vec3(float(d1[0]), float(d1[1]), float(d1[2]))
+                    a2 = a2 + wp.vec3(float(d2[0]), float(d2[1]), float(d2[2]))
+        if cur >= 0:
+            tc = tri[cur]
+            _flush_pos(grad_pos, 4 * (vb + tc[0]), a0)
+            _flush_pos(grad_pos, 4 * (vb + tc[1]), a1)
+            _flush_pos(grad_pos, 4 * (vb + tc[2]), a2)
+
+    return wp.kernel(_raster_bwd, name="_raster_bwd_db" if with_db else "_raster_bwd")
+
+
+_raster_bwd = _make_raster_bwd(False)
+_raster_bwd_db = _make_raster_bwd(True)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -1079,6 +1275,14 @@ def _parse_inputs(pos, tri, resolution, ranges):
     return pos, tri, H, W, B, V, T, rng, vstride, tmax
 
 
+_K_PREP = _FastKernel(_prep)
+_K_TRIS = _FastKernel(_raster_tris)
+_K_QUEUE = _FastKernel(_raster_queue)
+_K_RESOLVE = _FastKernel(_resolve)
+_K_BWD = _FastKernel(_raster_bwd)
+_K_BWD_DB = _FastKernel(_raster_bwd_db)
+
+
 def _rasterize_fwd(pos, tri, H, W, B, V, T, rng, vstride, tmax):
     dev = pos.device
     rast = torch.empty((B, H, W, 4), dtype=torch.float32, device=dev)
@@ -1087,52 +1291,33 @@ def _rasterize_fwd(pos, tri, H, W, B, V, T, rng, vstride, tmax):
         rast.zero_()
         rast_db.zero_()
         return rast, rast_db
-    wdev = wp_device(pos)
     cuda = dev.type == "cuda"
     kind = dev.type
     npix = B * H * W
-    with launch_ctx(pos):
-        zt = _workspace("zbuf", (npix,), torch.int64, dev)
-        zbuf = wp.from_torch(zt, dtype=wp.uint64)
-        pos_w = to_wp(pos.reshape(-1, 4), dtype=wp.vec4)
-        tri_w = to_wp(tri, dtype=wp.vec3i)
-        nv = pos_w.shape[0]
-        vproj = to_wp(_workspace("vproj", (nv, 4), torch.float32, dev), dtype=wp.vec4)
-        queue = to_wp(_workspace("queue", (B * tmax,), torch.int32, dev))
-        qcount = to_wp(_workspace("qcount", (1,), torch.int32, dev))
-        ranges_w = to_wp(rng if rng is not None else _dummy_ranges(dev), dtype=wp.vec2i)
-        inst_T = T if rng is None else -1
-        if not cuda:
-            zt.fill_(-1)  # EMPTY_KEY (all bits set); on CUDA _prep's extra threads clear it (one launch less)
-        wp.launch(
-            _prep,
-            dim=nv + (npix if cuda else 0),
-            inputs=[pos_w, nv, H, W, int(_FORCE_HOMOGENEOUS)],
-            outputs=[vproj, zbuf, qcount],
-            device=wdev,
-        )
-        big = BIG_TRIANGLE_PIXELS.get(kind)
-        wp.launch(
-            _raster_tris,
-            dim=(B, tmax),
-            inputs=[vproj, tri_w, ranges_w, inst_T, vstride, V, H, W, tmax, int(big) if big else 0],
-            outputs=[zbuf, queue, qcount],
-            device=wdev,
-        )
-        groups, threads = _QUEUE_GROUPS[kind], _QUEUE_THREADS[kind]
-        wp.launch(
-            _raster_queue,
-            dim=groups * threads,
-            inputs=[pos_w, vproj, tri_w, ranges_w, inst_T, vstride, H, W, tmax, zbuf, queue, qcount, groups, threads],
-            device=wdev,
-        )
-        wp.launch(
-            _resolve,
-            dim=(B, H, W),
-            inputs=[zbuf, pos_w, tri_w, vstride, H, W],
-            outputs=[to_wp(rast.view(-1, 4), dtype=wp.vec4), to_wp(rast_db.view(-1, 4), dtype=wp.vec4)],
-            device=wdev,
-        )
+    nv = pos.numel() // 4
+    zbuf = _workspace("zbuf", (npix,), torch.int64, dev)
+    vproj = _workspace("vproj", (nv, 4), torch.float32, dev)
+    queue = _workspace("queue", (B * tmax,), torch.int32, dev)
+    qcount = _workspace("qcount", (1,), torch.int32, dev)
+    ranges = rng if rng is not None else _dummy_ranges(dev)
+    inst_T = T if rng is None else -1
+    if not cuda:
+        zbuf.fill_(-1)  # EMPTY_KEY (all bits set); on CUDA _prep's extra threads clear it (one launch less)
+    _K_PREP(nv + (npix if cuda else 0), [pos, nv, H, W, int(_FORCE_HOMOGENEOUS), vproj, zbuf, qcount], dev)
+    big = BIG_TRIANGLE_PIXELS.get(kind)
+    _K_TRIS(
+        (B, tmax),
+        [vproj, tri, ranges, inst_T, vstride, V, H, W, tmax, int(big) if big else 0, _SPAN_MIN[kind], zbuf, queue,
+         qcount],
+        dev,
+    )
+    groups, threads = _QUEUE_GROUPS[kind], _QUEUE_THREADS[kind]
+    _K_QUEUE(
+        groups * threads,
+        [pos, vproj, tri, ranges, inst_T, vstride, H, W, tmax, zbuf, queue, qcount, groups, threads],
+        dev,
+    )
+    _K_RESOLVE((B, H, W), [zbuf, pos, tri, vstride, H, W, rast, rast_db], dev)
     return rast, rast_db
 
 
@@ -1160,25 +1345,10 @@ class _RasterizeFn(torch.autograd.Function):
             grad_rast = torch.zeros_like(rast)
         grad_rast = grad_rast.contiguous()
         gdb = grad_db.contiguous() if use_db else grad_rast
-        wdev = wp_device(pos)
-        with launch_ctx(pos):
-            wp.launch(
-                _raster_bwd,
-                dim=(B, H, W),
-                inputs=[
-                    to_wp(rast.view(-1, 4), dtype=wp.vec4),
-                    to_wp(grad_rast.view(-1, 4), dtype=wp.vec4),
-                    to_wp(gdb.view(-1, 4), dtype=wp.vec4),
-                    int(use_db),
-                    to_wp(pos.reshape(-1, 4), dtype=wp.vec4),
-                    to_wp(tri, dtype=wp.vec3i),
-                    vstride,
-                    H,
-                    W,
-                ],
-                outputs=[to_wp(grad_pos.view(-1))],
-                device=wdev,
-            )
+        run = _BWD_RUN
+        (_K_BWD_DB if use_db else _K_BWD)(
+            (B, H, (W + run - 1) // run), [rast, grad_rast, gdb, pos, tri, vstride, H, W, run, grad_pos], pos.device
+        )
         return (grad_pos,) + (None,) * 10
 
 
