@@ -7,14 +7,14 @@ No torch autograd here: a triangulation is not differentiable.
 Algorithm (per-point star growth)
 ---------------------------------
 * **Exact arithmetic on snapped points.** Points are snapped to an integer lattice over their bounding
-  box: ``q = rint((p - lo) * s)`` with one scale ``s = (2^35 - 1) / max extent`` for all three axes
+  box: ``q = rint((p - lo) * s)`` with one scale ``s = (2^50 - 1) / max extent`` for all three axes
   (so spheres stay spheres and a rectilinear lattice stays exactly co-spherical / coplanar). The
   triangulation is the *exact* Delaunay tetrahedralisation of the snapped points (resolution
-  2.9e-11 x the largest extent; it can differ from the one of the unsnapped input only for
-  configurations that are co-spherical to within that tolerance). Orientation and insphere tests are
-  float64 determinants with a static error bound (``|det| > c * permanent``, c ~ 100x the rounding
-  bound; differences of snapped coordinates are exact in float64) and an exact fallback in 192-bit
-  integer arithmetic (8 balanced limbs of 24 bits in int64, see ``_bmul``).
+  8.9e-16 x the largest extent, the float64 resolution at the far end of the box; it can differ from
+  the one of the unsnapped input only for configurations co-spherical to within that). Orientation and
+  insphere tests are float64 determinants with a static error bound (``|det| > c * permanent``,
+  c ~ 100x the rounding bound; differences of snapped coordinates are exact in float64) and an exact
+  fallback in 288-bit integer arithmetic (12 balanced limbs of 24 bits in int64, see ``_bmul``).
 * **Symbolic perturbation.** Co-spherical sets are resolved by perturbing the lifted coordinate
   ``|q_i|^2`` by ``eps^(i+1)`` (a point with a smaller index is lifted more): the insphere test never
   returns 0 (a 0 determinant is decided by the first non-zero cofactor, an orientation of 4 of the 5
@@ -23,8 +23,8 @@ Algorithm (per-point star growth)
   emitted for exactly co-spherical input (orientation is not perturbed: coplanar points never form a tet).
 * **Stars.** One thread per point ``p`` computes the star of ``p`` (all Delaunay tets incident to it)
   independently: nearest neighbour ``q`` (its diametral ball is empty, so ``pq`` is a Delaunay edge);
-  the sphere pencil through ``p, q`` grown along ``u = (p - q) x w`` (``w`` a small pseudo-random
-  integer vector; exact ties are ordered by the same symbolic perturbation) hits a first point ``r``,
+  the sphere pencil through ``p, q`` grown along ``u = (p - q) x w`` (``w`` a pseudo-random vector
+  in {-1, 0, 1}^3; exact ties are ordered by the same symbolic perturbation) hits a first point ``r``,
   a Delaunay triangle; gift-wrapping across the faces of the star around ``p`` (an open-edge list of the link,
   at most ``LINK_CAP`` entries) finds each next tet as the apex of maximal empty circumsphere on the
   positive side of the face. Each tet is written once, by one of its 4 vertices chosen by a hash of the
@@ -63,9 +63,9 @@ logger = logging.getLogger("adele.tetgrid")
 
 __all__ = ["WarpDelaunay", "triangulate_warp", "repair", "warp_device_default", "MAX_POINTS", "QBITS"]
 
-wp.set_module_options({"enable_backward": False, "max_unroll": 8})
+wp.set_module_options({"enable_backward": False, "max_unroll": 1})
 
-QBITS = 35
+QBITS = 50
 MAX_POINTS = (1 << 21) - 1
 LINK_CAP = 128  # open edges of a star's link (first pass)
 LINK_CAP_BIG = 16384  # retry of the stars that overflowed
@@ -80,7 +80,8 @@ ST_FIRST = 4
 ST_OVERFLOW = 8
 ST_ITER = 16
 
-_big = wp.types.vector(length=8, dtype=wp.int64)
+_NLIMB = 12
+_big = wp.types.vector(length=_NLIMB, dtype=wp.int64)
 
 _HUGE = 1.0e300
 # float64 constants (an inline wp.float64(1.0 - 1e-9) would be evaluated in float32)
@@ -100,13 +101,14 @@ _F_HUGE = wp.constant(wp.float64(_HUGE))
 
 
 # ------------------------------------------------------------------------------------------------
-# exact integer arithmetic: balanced base-2^24 limbs in int64, value = sum limb_i 2^(24 i)
+# exact integer arithmetic: balanced base-2^24 limbs in int64, value = sum limb_i 2^(24 i), |value| < 2^287
+# (insphere of 50-bit coordinates needs 5 * 51 + 7 = 262 bits, the pencil comparison 215)
 
 
 @wp.func
 def _bnorm(a: _big) -> _big:
     r = a
-    for i in range(7):
+    for i in range(_NLIMB - 1):
         c = (r[i] + wp.int64(8388608)) >> wp.int64(24)
         r[i] = r[i] - c * wp.int64(16777216)
         r[i + 1] = r[i + 1] + c
@@ -120,12 +122,12 @@ def _bfrom(x: wp.int64) -> _big:
     return _bnorm(r)
 
 
-@wp.func
+@wp.func(inline=False)
 def _bmul(a: _big, b: _big) -> _big:
     x = _bnorm(a)
     y = _bnorm(b)
     r = _big()
-    for k in range(8):
+    for k in range(_NLIMB):
         s = wp.int64(0)
         for i in range(k + 1):
             s = s + x[i] * y[k - i]
@@ -135,15 +137,21 @@ def _bmul(a: _big, b: _big) -> _big:
 
 @wp.func
 def _bmii(x: wp.int64, y: wp.int64) -> _big:
-    """Exact product of two int64 with |x|, |y| < 2^46."""
+    """Exact product of two int64 with |x|, |y| < 2^62."""
     x1 = (x + wp.int64(8388608)) >> wp.int64(24)
     x0 = x - x1 * wp.int64(16777216)
+    x2 = (x1 + wp.int64(8388608)) >> wp.int64(24)
+    x1 = x1 - x2 * wp.int64(16777216)
     y1 = (y + wp.int64(8388608)) >> wp.int64(24)
     y0 = y - y1 * wp.int64(16777216)
+    y2 = (y1 + wp.int64(8388608)) >> wp.int64(24)
+    y1 = y1 - y2 * wp.int64(16777216)
     r = _big()
     r[0] = x0 * y0
     r[1] = x0 * y1 + x1 * y0
-    r[2] = x1 * y1
+    r[2] = x0 * y2 + x1 * y1 + x2 * y0
+    r[3] = x1 * y2 + x2 * y1
+    r[4] = x2 * y2
     return _bnorm(r)
 
 
@@ -151,9 +159,9 @@ def _bmii(x: wp.int64, y: wp.int64) -> _big:
 def _bsign(a: _big) -> int:
     r = _bnorm(a)
     s = int(0)
-    for i in range(8):
+    for i in range(_NLIMB):
         if s == 0:
-            v = r[7 - i]
+            v = r[_NLIMB - 1 - i]
             if v > wp.int64(0):
                 s = 1
             elif v < wp.int64(0):
@@ -167,10 +175,10 @@ def _iv(a: wp.vec3d) -> wp.vec3l:
 
 
 # ------------------------------------------------------------------------------------------------
-# predicates on snapped coordinates (float64 holding integers < 2^35)
+# predicates on snapped coordinates (float64 holding integers < 2^50)
 
 
-@wp.func
+@wp.func(inline=False)
 def _orient_exact(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, d: wp.vec3d) -> int:
     ia = _iv(a)
     u = _iv(b) - ia
@@ -205,7 +213,7 @@ def _orient(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, d: wp.vec3d) -> int:
     return _orient_exact(a, b, c, d)
 
 
-@wp.func
+@wp.func(inline=False)
 def _insph_exact(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, d: wp.vec3d, e: wp.vec3d) -> int:
     ie = _iv(e)
     A = _iv(a) - ie
@@ -299,6 +307,13 @@ def _insphere(ia: int, ib: int, ic: int, id: int, ie: int, Q: wp.array(dtype=wp.
     s = _insph_det(a, b, c, d, e)
     if s != 0:
         return -s
+    return _insphere_sos(ia, ib, ic, id, ie, a, b, c, d, e)
+
+
+@wp.func(inline=False)
+def _insphere_sos(ia: int, ib: int, ic: int, id: int, ie: int, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, d: wp.vec3d,
+                  e: wp.vec3d) -> int:
+    """Sign for an exactly co-spherical (a, b, c, d, e): first non-zero cofactor in point index order."""
     res = int(0)
     used = int(0)
     for it in range(5):
@@ -328,7 +343,7 @@ def _insphere(ia: int, ib: int, ic: int, id: int, ie: int, Q: wp.array(dtype=wp.
     return res
 
 
-@wp.func
+@wp.func(inline=False)
 def _dist_cmp_exact(p: wp.vec3d, x: wp.vec3d, y: wp.vec3d) -> int:
     """sign(|x - p|^2 - |y - p|^2), exact."""
     ip = _iv(p)
@@ -339,14 +354,14 @@ def _dist_cmp_exact(p: wp.vec3d, x: wp.vec3d, y: wp.vec3d) -> int:
     return _bsign(s)
 
 
-@wp.func
+@wp.func(inline=False)
 def _dot_sign_exact(u: wp.vec3d, K: wp.vec3d) -> int:
     s = _bmii(wp.int64(u[0]), wp.int64(K[0])) + _bmii(wp.int64(u[1]), wp.int64(K[1])) + _bmii(
         wp.int64(u[2]), wp.int64(K[2]))
     return _bsign(s)
 
 
-@wp.func
+@wp.func(inline=False)
 def _pencil_cmp_exact(u: wp.vec3d, m2: wp.vec3d, P: wp.vec3d, x: wp.vec3d, y: wp.vec3d) -> int:
     """sign(s_x - s_y) with s_k = (|K|^2 - |P|^2) / (u.K), K = 2k - m2 (both u.K > 0)."""
     im = _iv(m2)
@@ -367,7 +382,7 @@ def _bdot3(a: wp.vec3l, b: wp.vec3l) -> _big:
     return _bmii(a[0], b[0]) + _bmii(a[1], b[1]) + _bmii(a[2], b[2])
 
 
-@wp.func
+@wp.func(inline=False)
 def _pencil_sos(u: wp.vec3d, m2: wp.vec3d, ip: int, iq: int, ik: int, ij: int, Q: wp.array(dtype=wp.vec3d)) -> int:
     """Tie of the pencil hits s_k == s_j (k = ik, j = ij): sign of s_k - s_j under the lifted
     perturbation (power |c - x_i|^2 + eps_i, eps larger for smaller index). Negative: k is hit first.
@@ -436,7 +451,7 @@ class _Grid:
 
 @wp.struct
 class _Srch:
-    mode: int  # 0 apex of face (ia, ib, ic), 1 nearest neighbour of ia, 2 pencil through ia, ib
+    mode: int  # 1 nearest neighbour of ia, 2 pencil through ia, ib (apex searches: _find_apex)
     ia: int
     ib: int
     ic: int
@@ -452,79 +467,12 @@ class _Srch:
     cen: wp.vec3d  # sphere that contains every better candidate (when use_sph)
     rad: wp.float64
     use_sph: int
-    pref_r2: wp.float64  # apex: squared radius beyond which a point is certainly outside (when pref)
-    pref: int
     rho: wp.float64  # stop once the covered cube contains the ball (g, rho)
     bd2: wp.float64  # nn: best squared distance
     u: wp.vec3d  # pencil direction (integer valued)
     m2: wp.vec3d  # pencil: p + q
     P2: wp.float64  # pencil: |p - q|^2
     bs: wp.float64  # pencil: best s
-
-
-@wp.func
-def _apex_sphere(st: _Srch, Q: wp.array(dtype=wp.vec3d)) -> _Srch:
-    """Circumsphere of (a, b, c, best) with a rigorous error bound on its centre."""
-    r = st
-    x = Q[r.best]
-    u = r.b - r.a
-    v = r.c - r.a
-    w = x - r.a
-    cvw = wp.cross(v, w)
-    det = wp.dot(u, cvw)
-    l2 = wp.max(wp.max(wp.dot(u, u), wp.dot(v, v)), wp.dot(w, w))
-    l2 = wp.max(l2, wp.max(wp.max(wp.length_sq(v - u), wp.length_sq(w - u)), wp.length_sq(w - v)))
-    lmax = wp.sqrt(l2)
-    ok = int(0)
-    if det > wp.float64(0.0):
-        num = wp.dot(u, u) * cvw + wp.dot(v, v) * wp.cross(w, u) + wp.dot(w, w) * wp.cross(u, v)
-        cen = r.a + num / (wp.float64(2.0) * det)
-        R = wp.max(wp.max(wp.length(r.a - cen), wp.length(r.b - cen)), wp.max(wp.length(r.c - cen), wp.length(x - cen)))
-        kappa = l2 * lmax / det
-        amax = wp.max(wp.max(wp.abs(cen[0]), wp.abs(cen[1])), wp.abs(cen[2]))
-        e = _F_4E15 * kappa * (lmax + R) + _F_E14 * (amax + R) + _F_E6
-        if e < _F_E4 * (lmax + R):
-            ok = 1
-            r.cen = cen
-            r.rad = R + wp.float64(2.0) * e
-            r.pref_r2 = r.rad * r.rad
-            r.pref = 1
-            r.use_sph = 1
-            rho = wp.length(cen - r.g) + r.rad
-            nl = wp.length(r.n)
-            nh = r.n / nl
-            t = wp.dot(nh, cen - r.a)
-            if t < -wp.float64(2.0) * e:  # centre on the negative side: only a cap is on the positive side
-                c0 = cen - t * nh
-                r0 = wp.max(wp.max(wp.length(r.a - c0), wp.length(r.b - c0)), wp.length(r.c - c0))
-                rho = wp.min(rho, wp.length(c0 - r.g) + r0 + wp.float64(4.0) * e)
-            r.rho = rho * _F_1P6 + wp.float64(1.0)
-    if ok == 0:  # ill-conditioned: no pruning, search the whole positive side
-        r.pref = 0
-        r.use_sph = 0
-        r.rho = _F_HUGE
-    return r
-
-
-@wp.func
-def _visit_apex(st: _Srch, j: int, Q: wp.array(dtype=wp.vec3d)) -> _Srch:
-    if j == st.ia or j == st.ib or j == st.ic or j == st.best:
-        return st
-    x = Q[j]
-    if st.pref == 1:
-        dd = x - st.cen
-        if wp.dot(dd, dd) > st.pref_r2:
-            return st
-    if _orient(st.a, st.b, st.c, x) <= 0:
-        return st
-    r = st
-    if r.best < 0:
-        r.best = j
-        return _apex_sphere(r, Q)
-    if _insphere(r.ia, r.ib, r.ic, r.best, j, Q) > 0:
-        r.best = j
-        return _apex_sphere(r, Q)
-    return r
 
 
 @wp.func
@@ -603,27 +551,25 @@ def _visit_pencil(st: _Srch, j: int, Q: wp.array(dtype=wp.vec3d)) -> _Srch:
 
 @wp.func
 def _visit(st: _Srch, j: int, Q: wp.array(dtype=wp.vec3d)) -> _Srch:
-    if st.mode == 0:
-        return _visit_apex(st, j, Q)
     if st.mode == 1:
         return _visit_nn(st, j, Q)
     return _visit_pencil(st, j, Q)
 
 
 @wp.func
-def _box_ok(st: _Srch, lo: wp.vec3d, hi: wp.vec3d) -> int:
-    if st.use_half == 1:
-        m = wp.float64(0.0)
-        for k in range(3):
-            m = m + wp.max(st.n[k] * lo[k], st.n[k] * hi[k])
-        if m <= st.hoff - st.hmarg:
+def _box_ok(use_half: int, n: wp.vec3d, hlim: wp.float64, use_sph: int, cen: wp.vec3d, rad: wp.float64,
+            lo: wp.vec3d, hi: wp.vec3d) -> int:
+    """0 when the box [lo, hi] certainly holds no candidate: entirely on the negative side of the
+    half-space (dot(n, x) <= hlim) or entirely outside the sphere (cen, rad)."""
+    if use_half == 1:
+        m = wp.max(n[0] * lo[0], n[0] * hi[0]) + wp.max(n[1] * lo[1], n[1] * hi[1]) + wp.max(n[2] * lo[2], n[2] * hi[2])
+        if m <= hlim:
             return 0
-    if st.use_sph == 1:
-        d2 = wp.float64(0.0)
-        for k in range(3):
-            t = wp.max(wp.max(lo[k] - st.cen[k], st.cen[k] - hi[k]), wp.float64(0.0))
-            d2 = d2 + t * t
-        if d2 > st.rad * st.rad:
+    if use_sph == 1:
+        t0 = wp.max(wp.max(lo[0] - cen[0], cen[0] - hi[0]), wp.float64(0.0))
+        t1 = wp.max(wp.max(lo[1] - cen[1], cen[1] - hi[1]), wp.float64(0.0))
+        t2 = wp.max(wp.max(lo[2] - cen[2], cen[2] - hi[2]), wp.float64(0.0))
+        if t0 * t0 + t1 * t1 + t2 * t2 > rad * rad:
             return 0
     return 1
 
@@ -650,18 +596,19 @@ def _cover(g: wp.vec3d, cx: int, cy: int, cz: int, k: int, h: wp.float64, nx: in
 @wp.func
 def _scan_cell(st: _Srch, x: int, y: int, z: int, grid: _Grid, Q: wp.array(dtype=wp.vec3d),
                cstart: wp.array(dtype=wp.int32), cpts: wp.array(dtype=wp.int32)) -> _Srch:
-    r = st
     h = grid.hc
     lo = wp.vec3d(wp.float64(x) * h, wp.float64(y) * h, wp.float64(z) * h)
     hi = lo + wp.vec3d(h, h, h)
-    if _box_ok(r, lo, hi) == 1:
-        cid = (z * grid.gy + y) * grid.gx + x
-        for t in range(cstart[cid], cstart[cid + 1]):
-            r = _visit(r, cpts[t], Q)
+    if _box_ok(st.use_half, st.n, st.hoff - st.hmarg, st.use_sph, st.cen, st.rad, lo, hi) == 0:
+        return st
+    r = st
+    cid = (z * grid.gy + y) * grid.gx + x
+    for t in range(cstart[cid], cstart[cid + 1]):
+        r = _visit(r, cpts[t], Q)
     return r
 
 
-@wp.func
+@wp.func(inline=False)
 def _search(st: _Srch, grid: _Grid, Q: wp.array(dtype=wp.vec3d), cstart: wp.array(dtype=wp.int32),
             cpts: wp.array(dtype=wp.int32), blo: wp.array(dtype=wp.vec3d), bhi: wp.array(dtype=wp.vec3d),
             bcnt: wp.array(dtype=wp.int32)) -> _Srch:
@@ -691,7 +638,10 @@ def _search(st: _Srch, grid: _Grid, Q: wp.array(dtype=wp.vec3d), cstart: wp.arra
                             while dx <= k:
                                 x = cx + dx
                                 if x >= 0 and x < grid.gx:
-                                    r = _scan_cell(r, x, y, z, grid, Q, cstart, cpts)
+                                    lo = wp.vec3d(wp.float64(x) * h, wp.float64(y) * h, wp.float64(z) * h)
+                                    if _box_ok(r.use_half, r.n, r.hoff - r.hmarg, r.use_sph, r.cen, r.rad, lo,
+                                               lo + wp.vec3d(h, h, h)) == 1:
+                                        r = _scan_cell(r, x, y, z, grid, Q, cstart, cpts)
                                 dx = dx + step
         k = k + 1
     if done == 0:
@@ -728,7 +678,8 @@ def _search(st: _Srch, grid: _Grid, Q: wp.array(dtype=wp.vec3d), cstart: wp.arra
                                 if bx >= 0 and bx < grid.bx:
                                     bid = (bz * grid.by + by) * grid.bx + bx
                                     if bcnt[bid] > 0:
-                                        if _box_ok(r, blo[bid], bhi[bid]) == 1:
+                                        if _box_ok(r.use_half, r.n, r.hoff - r.hmarg, r.use_sph, r.cen, r.rad,
+                                                   blo[bid], bhi[bid]) == 1:
                                             for z in range(bz * bs, wp.min(bz * bs + bs, grid.gz)):
                                                 for y in range(by * bs, wp.min(by * bs + bs, grid.gy)):
                                                     for x in range(bx * bs, wp.min(bx * bs + bs, grid.gx)):
@@ -741,35 +692,186 @@ def _search(st: _Srch, grid: _Grid, Q: wp.array(dtype=wp.vec3d), cstart: wp.arra
     return r
 
 
-@wp.func
-def _apex_init(ia: int, ib: int, ic: int, Q: wp.array(dtype=wp.vec3d)) -> _Srch:
-    s = _Srch()
-    s.mode = 0
-    s.ia = ia
-    s.ib = ib
-    s.ic = ic
-    s.a = Q[ia]
-    s.b = Q[ib]
-    s.c = Q[ic]
-    v = s.b - s.a
-    w = s.c - s.a
-    s.n = wp.cross(v, w)
-    s.hoff = wp.dot(s.n, s.a)
-    s.hmarg = _F_3E4 * (wp.length(v) * wp.length(w) + wp.length(s.n))
-    s.use_half = 1
-    s.g = (s.a + s.b + s.c) / wp.float64(3.0)
-    s.best = -1
-    s.rho = _F_HUGE
-    return s
+@wp.struct
+class _Ap:
+    """State of an apex search: best point so far and a sphere (cen, rad) that contains every better
+    candidate (valid when ``pref``; ``r2`` = rad^2); stop once the ball (g, rho) is covered."""
+
+    best: int
+    pref: int
+    cen: wp.vec3d
+    rad: wp.float64
+    r2: wp.float64
+    rho: wp.float64
+
+
+@wp.func(inline=False)
+def _ap_sphere(st: _Ap, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, x: wp.vec3d, nh: wp.vec3d, g: wp.vec3d) -> _Ap:
+    """Circumsphere of (a, b, c, x) with a rigorous bound e on the error of its centre; without a
+    usable bound (nearly flat tet) no pruning: the whole positive side is searched."""
+    r = st
+    u = b - a
+    v = c - a
+    w = x - a
+    cvw = wp.cross(v, w)
+    det = wp.dot(u, cvw)
+    l2 = wp.max(wp.max(wp.dot(u, u), wp.dot(v, v)), wp.dot(w, w))
+    l2 = wp.max(l2, wp.max(wp.max(wp.length_sq(v - u), wp.length_sq(w - u)), wp.length_sq(w - v)))
+    lmax = wp.sqrt(l2)
+    ok = int(0)
+    if det > wp.float64(0.0):
+        num = wp.dot(u, u) * cvw + wp.dot(v, v) * wp.cross(w, u) + wp.dot(w, w) * wp.cross(u, v)
+        cen = a + num / (wp.float64(2.0) * det)
+        R = wp.max(wp.max(wp.length(a - cen), wp.length(b - cen)), wp.max(wp.length(c - cen), wp.length(x - cen)))
+        kappa = l2 * lmax / det
+        amax = wp.max(wp.max(wp.abs(cen[0]), wp.abs(cen[1])), wp.abs(cen[2]))
+        e = _F_4E15 * kappa * (lmax + R) + _F_E14 * (amax + R) + _F_E6
+        if e < _F_E4 * (lmax + R):
+            ok = 1
+            r.cen = cen
+            r.rad = R + wp.float64(2.0) * e
+            r.r2 = r.rad * r.rad
+            r.pref = 1
+            rho = wp.length(cen - g) + r.rad
+            t = wp.dot(nh, cen - a)
+            if t < -wp.float64(2.0) * e:  # centre on the negative side: only a cap is on the positive side
+                c0 = cen - t * nh
+                r0 = wp.max(wp.max(wp.length(a - c0), wp.length(b - c0)), wp.length(c - c0))
+                rho = wp.min(rho, wp.length(c0 - g) + r0 + wp.float64(4.0) * e)
+            r.rho = rho * _F_1P6 + wp.float64(1.0)
+    if ok == 0:
+        r.pref = 0
+        r.rho = _F_HUGE
+    return r
 
 
 @wp.func
+def _ap_cell(st: _Ap, cid: int, ia: int, ib: int, ic: int, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, nh: wp.vec3d,
+             g: wp.vec3d, Q: wp.array(dtype=wp.vec3d), cstart: wp.array(dtype=wp.int32),
+             cpts: wp.array(dtype=wp.int32)) -> _Ap:
+    r = st
+    for t in range(cstart[cid], cstart[cid + 1]):
+        j = cpts[t]
+        if j == ia or j == ib or j == ic or j == r.best:
+            continue
+        x = Q[j]
+        if r.pref == 1:  # certainly outside the current sphere
+            dd = x - r.cen
+            if wp.dot(dd, dd) > r.r2:
+                continue
+        if _orient(a, b, c, x) <= 0:
+            continue
+        better = int(1)
+        if r.best >= 0:
+            better = int(_insphere(ia, ib, ic, r.best, j, Q) > 0)
+        if better == 1:
+            r.best = j
+            r = _ap_sphere(r, a, b, c, x, nh, g)
+    return r
+
+
+@wp.func(inline=False)
 def _find_apex(ia: int, ib: int, ic: int, grid: _Grid, Q: wp.array(dtype=wp.vec3d), cstart: wp.array(dtype=wp.int32),
                cpts: wp.array(dtype=wp.int32), blo: wp.array(dtype=wp.vec3d), bhi: wp.array(dtype=wp.vec3d),
                bcnt: wp.array(dtype=wp.int32)) -> int:
-    """Point on the positive side of face (ia, ib, ic) whose circumsphere with the face is empty, or -1."""
-    s = _search(_apex_init(ia, ib, ic, Q), grid, Q, cstart, cpts, blo, bhi, bcnt)
-    return s.best
+    """Point on the positive side of face (ia, ib, ic) whose circumsphere with the face is empty, or -1.
+
+    Cells in Chebyshev rings around the face centroid g (then rings of blocks), skipping boxes on the
+    negative side of the face plane or outside the current sphere; stops once the covered cube holds
+    the ball (g, rho) that contains the positive-side part of the current sphere."""
+    a = Q[ia]
+    b = Q[ib]
+    c = Q[ic]
+    v = b - a
+    w = c - a
+    n = wp.cross(v, w)
+    nl = wp.length(n)
+    nh = n / nl
+    hlim = wp.dot(n, a) - _F_3E4 * (wp.length(v) * wp.length(w) + nl)
+    g = (a + b + c) / wp.float64(3.0)
+    r = _Ap()
+    r.best = -1
+    r.pref = 0
+    r.rho = _F_HUGE
+    h = grid.hc
+    cx = wp.clamp(int(wp.floor(g[0] / h)), 0, grid.gx - 1)
+    cy = wp.clamp(int(wp.floor(g[1] / h)), 0, grid.gy - 1)
+    cz = wp.clamp(int(wp.floor(g[2] / h)), 0, grid.gz - 1)
+    done = int(0)
+    k = int(0)
+    while k <= KF and done == 0:
+        if k > 0:
+            if _cover(g, cx, cy, cz, k - 1, h, grid.gx, grid.gy, grid.gz) >= r.rho:
+                done = 1
+        if done == 0:
+            for dz in range(-k, k + 1):
+                z = cz + dz
+                if z >= 0 and z < grid.gz:
+                    for dy in range(-k, k + 1):
+                        y = cy + dy
+                        if y >= 0 and y < grid.gy:
+                            step = int(1)
+                            if k > 0 and wp.abs(dz) != k and wp.abs(dy) != k:
+                                step = 2 * k
+                            dx = -k
+                            while dx <= k:
+                                x = cx + dx
+                                if x >= 0 and x < grid.gx:
+                                    lo = wp.vec3d(wp.float64(x) * h, wp.float64(y) * h, wp.float64(z) * h)
+                                    if _box_ok(1, n, hlim, r.pref, r.cen, r.rad, lo, lo + wp.vec3d(h, h, h)) == 1:
+                                        r = _ap_cell(r, (z * grid.gy + y) * grid.gx + x, ia, ib, ic, a, b, c, nh, g,
+                                                     Q, cstart, cpts)
+                                dx = dx + step
+        k = k + 1
+    if done == 0:
+        if _cover(g, cx, cy, cz, KF, h, grid.gx, grid.gy, grid.gz) >= r.rho:
+            done = 1
+    if done == 1:
+        return r.best
+    bs = grid.bs
+    hb = grid.hb
+    bxi = cx / bs
+    byi = cy / bs
+    bzi = cz / bs
+    kmax = wp.max(wp.max(wp.max(bxi, grid.bx - 1 - bxi), wp.max(byi, grid.by - 1 - byi)),
+                  wp.max(bzi, grid.bz - 1 - bzi))
+    kk = int(0)
+    while kk <= kmax and done == 0:
+        if kk > 0:
+            if _cover(g, bxi, byi, bzi, kk - 1, hb, grid.bx, grid.by, grid.bz) >= r.rho:
+                done = 1
+        if done == 0:
+            for dz in range(-kk, kk + 1):
+                bz = bzi + dz
+                if bz >= 0 and bz < grid.bz:
+                    for dy in range(-kk, kk + 1):
+                        by = byi + dy
+                        if by >= 0 and by < grid.by:
+                            step = int(1)
+                            if kk > 0 and wp.abs(dz) != kk and wp.abs(dy) != kk:
+                                step = 2 * kk
+                            dx = -kk
+                            while dx <= kk:
+                                bx = bxi + dx
+                                if bx >= 0 and bx < grid.bx:
+                                    bid = (bz * grid.by + by) * grid.bx + bx
+                                    if bcnt[bid] > 0:
+                                        if _box_ok(1, n, hlim, r.pref, r.cen, r.rad, blo[bid], bhi[bid]) == 1:
+                                            for z in range(bz * bs, wp.min(bz * bs + bs, grid.gz)):
+                                                for y in range(by * bs, wp.min(by * bs + bs, grid.gy)):
+                                                    for x in range(bx * bs, wp.min(bx * bs + bs, grid.gx)):
+                                                        inner = (wp.abs(x - cx) <= KF and wp.abs(y - cy) <= KF
+                                                                 and wp.abs(z - cz) <= KF)
+                                                        if not inner:
+                                                            lo = wp.vec3d(wp.float64(x) * h, wp.float64(y) * h,
+                                                                          wp.float64(z) * h)
+                                                            if _box_ok(1, n, hlim, r.pref, r.cen, r.rad, lo,
+                                                                       lo + wp.vec3d(h, h, h)) == 1:
+                                                                r = _ap_cell(r, (z * grid.gy + y) * grid.gx + x, ia,
+                                                                             ib, ic, a, b, c, nh, g, Q, cstart, cpts)
+                                dx = dx + step
+        kk = kk + 1
+    return r.best
 
 
 @wp.func
@@ -778,7 +880,7 @@ def _hash32(x: wp.uint32) -> wp.uint32:
     h = h ^ (h >> wp.uint32(16))
     h = h * wp.uint32(0x7FEB352D)
     h = h ^ (h >> wp.uint32(15))
-    h = h * wp.uint32(0x846CA68B)
+    h = h * wp.uint32(0x046CA68B)
     h = h ^ (h >> wp.uint32(16))
     return h
 
@@ -799,8 +901,8 @@ def _sort4(t: wp.vec4i) -> wp.vec4i:
 @wp.func
 def _owner(t: wp.vec4i) -> int:
     s = _sort4(t)
-    h = _hash32(wp.uint32(s[0]) * wp.uint32(0x9E3779B1) ^ wp.uint32(s[1]) * wp.uint32(0x85EBCA77)
-                ^ wp.uint32(s[2]) * wp.uint32(0xC2B2AE3D) ^ wp.uint32(s[3]) * wp.uint32(0x27D4EB2F))
+    h = _hash32(wp.uint32(s[0]) * wp.uint32(0x1E3779B9) ^ wp.uint32(s[1]) * wp.uint32(0x05EBCA77)
+                ^ wp.uint32(s[2]) * wp.uint32(0x42B2AE3D) ^ wp.uint32(s[3]) * wp.uint32(0x27D4EB2F))
     return s[int(h >> wp.uint32(30))]
 
 
@@ -854,8 +956,12 @@ def _k_star(Q: wp.array(dtype=wp.vec3d), cstart: wp.array(dtype=wp.int32), cpts:
         attempt = int(0)
         while r < 0 and attempt < 8:
             hh = _hash32(wp.uint32(p) * wp.uint32(8) + wp.uint32(attempt) + wp.uint32(0x5bd1e995))
-            wv = wp.vec3d(wp.float64(int(hh & wp.uint32(63)) - 32), wp.float64(int((hh >> wp.uint32(6)) & wp.uint32(63)) - 32),
-                          wp.float64(int((hh >> wp.uint32(12)) & wp.uint32(63)) - 32))
+            wv = wp.vec3d(wp.float64(int(hh % wp.uint32(3)) - 1), wp.float64(int((hh / wp.uint32(3)) % wp.uint32(3)) - 1),
+                          wp.float64(int((hh / wp.uint32(9)) % wp.uint32(3)) - 1))
+            if attempt == 7:
+                wv = wp.vec3d(wp.float64(1.0), wp.float64(0.0), wp.float64(0.0))
+                if wp.abs(P[1] - Q[q][1]) < wp.abs(P[0] - Q[q][0]):
+                    wv = wp.vec3d(wp.float64(0.0), wp.float64(1.0), wp.float64(0.0))
             Pv = P - Q[q]
             u0 = wp.cross(Pv, wv)
             if wp.dot(u0, u0) > wp.float64(0.0):
@@ -1461,7 +1567,7 @@ class WarpDelaunay:
         occupancy: target mean points per grid cell.
     """
 
-    def __init__(self, points, device: str | None = None, occupancy: float = 2.0):
+    def __init__(self, points, device: str | None = None, occupancy: float = 6.0):
         t0 = time.perf_counter()
         self.device = device or warp_device_default()
         p = np.ascontiguousarray(np.asarray(points, dtype=np.float64))
@@ -1711,7 +1817,7 @@ def _full(dl: WarpDelaunay, verify: bool, stages: dict):
     return res.tets, certified, info
 
 
-def triangulate_warp(points, device: str | None = None, verify: bool = True, occupancy: float = 2.0) -> WarpResult:
+def triangulate_warp(points, device: str | None = None, verify: bool = True, occupancy: float = 6.0) -> WarpResult:
     """Delaunay tetrahedralisation of ``points`` float [N,3] on a Warp device.
 
     Returns a :class:`WarpResult` (tets int32 [M,4] positively oriented for the snapped points, which
@@ -1733,7 +1839,7 @@ def triangulate_warp(points, device: str | None = None, verify: bool = True, occ
 
 
 def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, verify: bool = True,
-           occupancy: float = 2.0, full_fallback: bool = True) -> WarpResult:
+           occupancy: float = 6.0, full_fallback: bool = True) -> WarpResult:
     """Restore the Delaunay property of ``prev_tets`` (int [M,4], a triangulation of the same points
     before they moved) for the moved ``points`` float [N,3] by recomputing only the stars of the
     vertices of failing tets / faces / hull edges (plus points the old tets left out).

@@ -25,6 +25,17 @@ Back ends
     silently merges duplicate points and renumbers its output nodes; input is de-duplicated here
     first and any remaining renumbering is mapped back by position. The TetGen extension holds the
     GIL, so background rebuilds with it should use a worker process.
+``"warp"`` (optional, GPU; never the default)
+    :mod:`adele.kernels.delaunay_warp`: exact-predicate Delaunay (symbolic perturbation, per-point star
+    growth) in NVIDIA Warp on ``ADELE_WARP_DELAUNAY_DEVICE`` (default: ``cuda:0`` when Warp sees a GPU,
+    else the -- serial, slow -- Warp CPU path). It triangulates the points snapped to a 2^35 lattice over
+    their bounding box; tets that come out non-positive for the unsnapped positions (only possible for
+    input co-spherical within ~3e-11 x extent) are handed back as "left out" points, which the front end
+    jitters like Qhull's flat tets. On a failure (reported by the kernels or by the on-device
+    certification) it falls back to scipy with a warning. ``ADELE_DELAUNAY_VALIDATE=1`` additionally runs
+    :func:`adele.kernels.delaunay_check.check_triangulation` against scipy and logs the report.
+    :func:`repair_triangulation` restores the Delaunay property after the points moved, reusing the
+    previous tets (falls back to a full rebuild).
 
 Front end (:func:`triangulate`) guarantees, for every back end:
   * input validation with clear :class:`TriangulationError`: fewer than 5 points, NaN/inf, all points
@@ -69,6 +80,7 @@ __all__ = [
     "tetgen_status",
     "tet_signed_volumes6",
     "orient_tets",
+    "repair_triangulation",
     "BACKENDS",
 ]
 
@@ -317,14 +329,61 @@ def _run_tetgen(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return tets, np.flatnonzero(~used)
 
 
-BACKENDS = ("scipy", "tetgen")
+def _warp_device() -> str:
+    from adele.kernels import delaunay_warp as dw
+
+    return os.environ.get("ADELE_WARP_DELAUNAY_DEVICE") or dw.warp_device_default()
+
+
+def _warp_inverted(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """Corners of tets that are not positive for the unsnapped positions (int64, unique)."""
+    bad = tet_signed_volumes6(points, tets) <= 0
+    return np.unique(tets[bad]).astype(np.int64) if bad.any() else np.zeros(0, np.int64)
+
+
+def _warp_validate(points: np.ndarray, tets: np.ndarray) -> None:
+    if os.environ.get("ADELE_DELAUNAY_VALIDATE", "0") in ("", "0"):
+        return
+    from adele.kernels.delaunay_check import check_triangulation
+
+    rep = check_triangulation(points, tets, compare_scipy=True)
+    (logger.info if rep.ok else logger.warning)("triangulate[warp] validation: %s", rep.summary())
+
+
+def _run_warp(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        from adele.kernels import delaunay_warp as dw
+    except Exception as e:  # pragma: no cover (warp missing / broken)
+        raise TriangulationError(f"warp back end unusable: {type(e).__name__}: {e}") from e
+    dev = _warp_device()
+    try:
+        res = dw.triangulate_warp(points, device=dev)
+    except dw.WarpDelaunayError as e:
+        logger.warning("triangulate[warp]: %s; falling back to scipy for this run", e)
+        return _run_scipy(points)
+    logger.debug("triangulate[warp] on %s: %s", res.device, {k: round(v, 4) for k, v in res.stage_seconds.items()})
+    inv = _warp_inverted(points, res.tets)
+    if len(inv):
+        logger.warning("triangulate[warp]: %d tets non-positive for the unsnapped positions (co-spherical within "
+                       "the snapping resolution); their corners go back to the front end", len(inv))
+    _warp_validate(points, res.tets)
+    missing = np.union1d(res.missing, inv).astype(np.int64)
+    return res.tets, missing
+
+
+BACKENDS = ("scipy", "tetgen", "warp")
 
 
 def available_backends() -> list[str]:
-    """Names of the back ends usable in this environment (scipy always; tetgen if its probe passes)."""
+    """Names of the back ends usable in this environment (scipy always; tetgen if its probe passes;
+    warp when NVIDIA Warp is installed -- on a machine without CUDA it runs the slow serial CPU path)."""
     out = ["scipy"]
     if tetgen_status()["usable"]:
         out.append("tetgen")
+    import importlib.util
+
+    if importlib.util.find_spec("warp") is not None:
+        out.append("warp")
     return out
 
 
@@ -404,8 +463,8 @@ def triangulate(
 
     Args:
         points: float [N,3] array (numpy or torch, any device; copied to float64 on the CPU), N >= 5.
-        backend: "scipy" (default), "tetgen" (optional, see :func:`tetgen_status`) or "auto"
-            (tetgen when usable, else scipy).
+        backend: "scipy" (default), "tetgen" (optional, see :func:`tetgen_status`), "warp" (optional,
+            GPU, see the module docstring) or "auto" (tetgen when usable, else scipy; never warp yet).
         repair: what to do with near-duplicate points, flat tets and points a back end left out:
             "jitter" (move them by ``jitter`` x bbox diagonal and re-run), "drop" (keep going without
             them; they are reported as unused) or "raise" (:class:`TriangulationError`).
@@ -475,6 +534,8 @@ def triangulate(
         t0 = time.perf_counter()
         if backend == "scipy":
             tets, missing = _run_scipy(p[sub], qhull_options)
+        elif backend == "warp":
+            tets, missing = _run_warp(p[sub])
         else:
             tets, missing = _run_tetgen(p[sub])
         backend_seconds += time.perf_counter() - t0
@@ -535,3 +596,44 @@ def triangulate(
         attempts=attempts,
         stage_seconds=stages,
     )
+
+
+def repair_triangulation(points, prev_tets, backend: str = "warp", **kwargs) -> Triangulation:
+    """Delaunay tets of the moved ``points`` float [N,3] from the previous triangulation ``prev_tets``
+    int [M,4] of the same point set (same row order), by local repair on the Warp device
+    (:func:`adele.kernels.delaunay_warp.repair`: only the stars of vertices of failing tets / faces /
+    hull edges are recomputed; certified on the device).
+
+    Returns a :class:`Triangulation` with the same guarantees as :func:`triangulate` (int32, all tets
+    positive for the given positions). When the repair cannot be used -- it fell back, the snapped points
+    have duplicates, a tet is non-positive for the unsnapped positions -- this runs :func:`triangulate`
+    (``backend`` and ``kwargs`` passed through) instead and logs why. ``backend`` must be "warp".
+    """
+    t_start = time.perf_counter()
+    if backend != "warp":
+        raise TriangulationError(f"repair_triangulation supports backend 'warp' only, got {backend!r}")
+    p, was_f32 = _as_points(points)
+    _check_points(p)
+    prev = np.asarray(prev_tets)
+    why = None
+    try:
+        from adele.kernels import delaunay_warp as dw
+
+        res = dw.repair(p, prev, device=_warp_device(), full_fallback=False)
+    except Exception as e:  # WarpDelaunayError (closure / certification), bad previous tets, warp missing
+        why = f"{type(e).__name__}: {e}"
+        res = None
+    if res is not None and len(res.missing):
+        why = f"{len(res.missing)} duplicate points after snapping"
+    if res is not None and why is None and len(_warp_inverted(p, res.tets)):
+        why = "tets non-positive for the unsnapped positions"
+    if why is not None:
+        logger.warning("repair_triangulation[warp]: %s; full triangulation", why)
+        return triangulate(points, backend, **kwargs)
+    tets = np.ascontiguousarray(res.tets, dtype=np.int32)
+    _warp_validate(p, tets)
+    seconds = time.perf_counter() - t_start
+    logger.info("repair_triangulation[warp]: %d points -> %d tets in %.3f s (%d stars recomputed in %d round(s))",
+                len(p), len(tets), seconds, res.n_recomputed, res.rounds)
+    return Triangulation(tets=tets, points=p, backend="warp", seconds=seconds, backend_seconds=res.seconds,
+                         stage_seconds=dict(res.stage_seconds))
