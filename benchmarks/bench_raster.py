@@ -14,13 +14,16 @@ Workload (exactly as /work/shared/anchors/nvdiffrast_h100.md, so the figures com
 
 The antialias topology is built inside every step (``topology: "per_step"``, what ``antialias(...,
 topology_hash=None)`` does, as nvdiffrast without a precomputed hash); a second line per configuration
-reuses one built beforehand (``topology: "once"``). ``--breakdown`` adds per-stage forward timings.
+reuses one built beforehand (``topology: "once"``). ``--breakdown`` adds per-stage timings (forward stages and the
+whole backward; synchronised). ``--count-launches`` adds, per step, the Warp kernel launches and the torch ops that
+are not views or bare allocations (an estimate of the device kernels besides Warp's) of the "once" configuration.
 
 Usage::
 
     python benchmarks/bench_raster.py --device cpu                 # CPU goal: 82k tris, 1 x 256x256
     python benchmarks/bench_raster.py --device cuda --size large   # the anchor table's configurations
     python benchmarks/bench_raster.py --device cpu --subdiv 6 --views 4 --height 1024 --width 1024
+    python benchmarks/bench_raster.py --device cpu --subdiv 8 --views 1 --height 512 --width 512 --breakdown
 """
 
 from __future__ import annotations
@@ -156,7 +159,44 @@ def step(verts, tri, mvp, col, R, H, W, topo, timings=None):
     return pos.grad
 
 
-def run(subdiv, views, H, W, device, repeats, breakdown):
+_NO_KERNEL_OPS = {"empty", "empty_like", "empty_strided", "new_empty", "new_empty_strided", "detach", "lift_fresh"}
+
+
+def count_launches(fn):
+    """(Warp kernel launches, torch ops that are neither views nor bare allocations) during ``fn()``."""
+    import warp._src.context as wctx
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    n = {"warp": 0, "torch": 0}
+    plain, replay = wp.launch, wctx.Launch.launch
+
+    def plain_launch(*a, **kw):
+        if not kw.get("record_cmd"):
+            n["warp"] += 1
+        return plain(*a, **kw)
+
+    def replay_launch(self, *a, **kw):
+        n["warp"] += 1
+        return replay(self, *a, **kw)
+
+    class Ops(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            name = func._schema.name.split("::")[-1]
+            view = any(r.alias_info is not None for r in func._schema.returns)
+            if not view and name not in _NO_KERNEL_OPS:
+                n["torch"] += 1
+            return func(*args, **(kwargs or {}))
+
+    wp.launch, wctx.Launch.launch = plain_launch, replay_launch
+    try:
+        with Ops():
+            fn()
+    finally:
+        wp.launch, wctx.Launch.launch = plain, replay
+    return n
+
+
+def run(subdiv, views, H, W, device, repeats, breakdown, count=False):
     verts, tri, mvp, col, R = make_workload(subdiv, views, H, W, device)
     dev_name = torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or "cpu"
     lines = []
@@ -196,6 +236,8 @@ def run(subdiv, views, H, W, device, repeats, breakdown):
             for a, b in zip(names[:-1], names[1:]):
                 stages[b] = round(statistics.median([(y - x) * 1e3 for x, y in zip(tm[a], tm[b])]), 3)
             line["stage_ms"] = stages
+        if count and mode == "once":
+            line["launches_per_step"] = count_launches(lambda: step(verts, tri, mvp, col, R, H, W, topo))
         lines.append(line)
         print(json.dumps(line), flush=True)
     return lines
@@ -212,6 +254,7 @@ def main():
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (Warp CPU kernels are serial)")
     ap.add_argument("--breakdown", action="store_true")
+    ap.add_argument("--count-launches", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -223,7 +266,7 @@ def main():
         configs = {"small": SMALL, "large": LARGE, "all": SMALL + LARGE}[args.size]
     with torch.cuda.device(device) if device.type == "cuda" else _nullctx():
         for c in configs:
-            run(*c, device, args.repeats, args.breakdown)
+            run(*c, device, args.repeats, args.breakdown, args.count_launches)
 
 
 class _nullctx:

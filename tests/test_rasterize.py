@@ -103,6 +103,7 @@ def _queue_everything(monkeypatch, device, cost):
     several threads per triangle and several groups (so the lane / group striding is exercised on CPU too)."""
     kind = torch.device(device).type
     monkeypatch.setitem(R.BIG_TRIANGLE_PIXELS, kind, cost)
+    monkeypatch.setitem(R._PREP_CLEARS, kind, not R._PREP_CLEARS[kind])  # the other z-buffer clear too
     monkeypatch.setitem(R._QUEUE_THREADS, kind, 3)
     monkeypatch.setitem(R._QUEUE_GROUPS, kind, 2)
 

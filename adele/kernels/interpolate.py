@@ -308,13 +308,16 @@ class _InterpolateFn(torch.autograd.Function):
         C = attr.shape[-1]
         nda = da_idx.shape[0]
         need_attr, need_rast, _, need_db = ctx.needs_input_grad[:4]
-        grad_attr = torch.zeros_like(attr) if need_attr else None
-        grad_rast = torch.zeros_like(rast) if need_rast else None
-        grad_db = torch.zeros_like(db) if (need_db and nda > 0) else None
-        if not (need_attr or need_rast or grad_db is not None):
+        need_db = bool(need_db and nda > 0)
+        if not (need_attr or need_rast or need_db):
             return None, None, None, None, None, None
+        grad_attr = torch.zeros_like(attr) if need_attr else None  # accumulated with atomics
         if tri.shape[0] == 0 or attr.shape[-2] == 0 or B * H * W == 0:
-            return grad_attr, grad_rast, None, grad_db, None, None
+            return (grad_attr, torch.zeros_like(rast) if need_rast else None, None,
+                    torch.zeros_like(db) if need_db else None, None, None)
+        # every pixel of grad_rast / grad_db is written by the kernel
+        grad_rast = torch.empty_like(rast) if need_rast else None
+        grad_db = torch.empty_like(db) if need_db else None
         dev = rast.device
         if grad_out is None:
             grad_out = torch.zeros((B, H, W, C), dtype=torch.float32, device=dev)

@@ -91,6 +91,8 @@ MAX_TRIANGLES = 2**24 - 2  # ids are stored as float32 (tri_id + 1 must be exact
 BIG_TRIANGLE_PIXELS = {"cpu": None, "cuda": 512}
 _QUEUE_GROUPS = {"cpu": 1, "cuda": 1024}  # thread groups of the queue kernel (grid-stride over the queue)
 _QUEUE_THREADS = {"cpu": 1, "cuda": 128}  # threads sharing one queued triangle
+# _prep clears the z-buffer (one launch less on CUDA; on CPU torch's fill is faster than a serial Warp loop)
+_PREP_CLEARS = {"cpu": False, "cuda": True}
 _SPAN_MIN = {"cpu": 4, "cuda": 4}  # lines of fewer pixels + 1 are tested pixel by pixel, without span bounds
 _BWD_RUN = 4  # pixels of a row per backward thread (gradients of one triangle summed before the atomics)
 _FORCE_HOMOGENEOUS = False  # testing hook: send every triangle through the homogeneous (float64) path
@@ -1291,7 +1293,6 @@ def _rasterize_fwd(pos, tri, H, W, B, V, T, rng, vstride, tmax):
         rast.zero_()
         rast_db.zero_()
         return rast, rast_db
-    cuda = dev.type == "cuda"
     kind = dev.type
     npix = B * H * W
     nv = pos.numel() // 4
@@ -1301,9 +1302,10 @@ def _rasterize_fwd(pos, tri, H, W, B, V, T, rng, vstride, tmax):
     qcount = _workspace("qcount", (1,), torch.int32, dev)
     ranges = rng if rng is not None else _dummy_ranges(dev)
     inst_T = T if rng is None else -1
-    if not cuda:
-        zbuf.fill_(-1)  # EMPTY_KEY (all bits set); on CUDA _prep's extra threads clear it (one launch less)
-    _K_PREP(nv + (npix if cuda else 0), [pos, nv, H, W, int(_FORCE_HOMOGENEOUS), vproj, zbuf, qcount], dev)
+    clear = _PREP_CLEARS[kind]
+    if not clear:
+        zbuf.fill_(-1)  # EMPTY_KEY (all bits set)
+    _K_PREP(nv + (npix if clear else 0), [pos, nv, H, W, int(_FORCE_HOMOGENEOUS), vproj, zbuf, qcount], dev)
     big = BIG_TRIANGLE_PIXELS.get(kind)
     _K_TRIS(
         (B, tmax),
