@@ -174,8 +174,8 @@ class _FastKernel:
         if cmds is None:
             cmds = self._local.cmds = {}
         key = (dev.type, dev.index or 0)
-        cmd = cmds.get(key)
-        if cmd is None:  # record with wp.array views of this call's tensors
+        entry = cmds.get(key)
+        if entry is None:  # record with wp.array views of this call's tensors
             wdev = "cpu" if dev.type == "cpu" else f"cuda:{dev.index or 0}"
             wargs = []
             for a, sp, arg in zip(args, self.spec, self.kernel.adj.args):
@@ -186,11 +186,26 @@ class _FastKernel:
                 shape = tuple(c.shape[i] for i in range(sp[0]))
                 strides = tuple(c.strides[i] for i in range(sp[0]))
                 wargs.append(wp.array(ptr=c.data, dtype=arg.type.dtype, shape=shape, strides=strides, device=wdev))
-            cmd = cmds[key] = wp.launch(self.kernel, dim=dim, inputs=wargs, device=wdev, record_cmd=True)
-        else:
+            cmd = wp.launch(self.kernel, dim=dim, inputs=wargs, device=wdev, record_cmd=True)
+            entry = cmds[key] = [cmd, dim, [None] * len(args)]
+        cmd, last_dim, last = entry
+        if dim != last_dim:
             cmd.set_dim(dim)
+            entry[1] = dim
+        # only parameters that changed since the previous launch are re-set (torch's caching allocators often
+        # hand out the same buffers again)
         for i, (a, sp) in enumerate(zip(args, self.spec)):
-            cmd.set_param_at_index_from_ctype(i, a if sp is None else self._array_t(a, *sp))
+            if sp is None:
+                if a != last[i]:
+                    cmd.set_param_at_index_from_ctype(i, a)
+                    last[i] = a
+            else:
+                if not a.is_contiguous():
+                    raise ValueError(f"{self.kernel.key}: array argument must be contiguous")
+                k = (a.data_ptr(), a.numel(), a.shape[-1] if sp[0] == 2 else 0, a.element_size())
+                if k != last[i]:
+                    cmd.set_param_at_index_from_ctype(i, self._array_t(a, *sp))
+                    last[i] = k
         if dev.type == "cuda":
             cmd.launch(_wp_stream(dev))
         else:
