@@ -284,13 +284,13 @@ class _Kernels:
 
 
 @functools.lru_cache(maxsize=None)
-def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int) -> _Kernels:
+def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, serial: bool = False) -> _Kernels:
     """Build (once per variant) the kernels of one Warp module."""
     if F not in SUPPORTED_F:
         raise ValueError(f"hashgrid_warp: n_features_per_level must be one of {SUPPORTED_F}, got {F}")
     if not 1 <= lpt <= 16:
         raise ValueError(f"hashgrid_warp: levels per thread must be in [1, 16], got {lpt}")
-    mod = f"adele_hashgrid_warp_f{F}_l{lpt}_v{int(vec)}_p{pair}_r{maxreg}"
+    mod = f"adele_hashgrid_warp_f{F}_l{lpt}_v{int(vec)}_p{pair}_r{maxreg}{'_s' if serial else ''}"
     wp.set_module_options({"fuse_fp": False, "enable_backward": False}, module=mod)
     vecF = wp.types.vector(length=F, dtype=wp.float32)
     ld, st, red, ld_pair, red_pair = _row_ops(F, vec, pair)
@@ -451,8 +451,10 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int) -> _Kernels:
         ):
             # grad_table[row_c] += w_c * grad_out[p, l] (8 row reductions per point and level, x
             # pairs merged where possible); gu_part[g * P + p] = sum over the group's levels of
-            # grad_out[p, l] . dydu[l, :, p]. All streaming loads (grad_out, dydu) of the group are
-            # issued first: the reductions are volatile asm, which loads do not move across.
+            # grad_out[p, l] . dydu[l, :, p] (``serial`` (CPU): gu_part[p] += instead -- the launch runs
+            # in index order, so still a fixed order -- a [P, 3] buffer rather than [G, P, 3]). All
+            # streaming loads (grad_out, dydu) of the group are issued first: the reductions are
+            # volatile asm, which loads do not move across.
             i = wp.tid()
             g = i // n_points
             p = i - g * n_points
@@ -468,7 +470,10 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int) -> _Kernels:
                         d += wp.vec3(wp.dot(go, ld(dydu, b)), wp.dot(go, ld(dydu, b + n_points)),
                                      wp.dot(go, ld(dydu, b + 2 * n_points)))
             if wp.static(need_u):
-                gu_part[i] = d
+                if wp.static(serial):
+                    gu_part[p] += d
+                else:
+                    gu_part[i] = d
             if wp.static(need_table):
                 u = normalize(x[p], box[0], box[1])
                 for j in range(wp.static(LPT)):
@@ -675,7 +680,8 @@ def _variant(F: int, *tensors) -> _Kernels:
     every row is aligned). ``tensors[0]`` must not be None."""
     c = _config(tensors[0])
     vec = bool(c["vec"]) and F > 1 and _aligned(*tensors)
-    return _kernels(F, int(c["lpt"]), vec, int(c["pair"]) if vec and F == 2 else 0, int(c["maxreg"]))
+    return _kernels(F, int(c["lpt"]), vec, int(c["pair"]) if vec and F == 2 else 0, int(c["maxreg"]),
+                    tensors[0].device.type != "cuda")
 
 
 def _wp_opt(t, dtype):
@@ -716,7 +722,11 @@ def _launch_bwd(x, box, table, grad_out, levels, dydu, need_x: bool, need_table:
         grad_out = grad_out.clone()
     K = _variant(F, table, grad_out, dydu, grad_table)
     G = -(-L // K.lpt)
-    parts = torch.empty((G * P, 3), dtype=torch.float32, device=dev) if need_x else None
+    n_parts = 1 if dev.type != "cuda" else G  # CPU (serial launch): the groups add into one buffer
+    parts = None
+    if need_x:
+        parts = (torch.zeros((P, 3), dtype=torch.float32, device=dev) if dev.type != "cuda"
+                 else torch.empty((G * P, 3), dtype=torch.float32, device=dev))
     with launch_ctx(x):
         wp.launch(K.bwd[(bool(need_table), bool(need_x))], dim=G * P, device=wp_device(x),
                   block_dim=_config(x)["block_dim"],
@@ -727,7 +737,7 @@ def _launch_bwd(x, box, table, grad_out, levels, dydu, need_x: bool, need_table:
         if need_x:
             wp.launch(K.reduce, dim=P, device=wp_device(x),
                       inputs=[to_wp(x, dtype=wp.vec3), to_wp(box, dtype=wp.vec3), to_wp(parts, dtype=wp.vec3),
-                              G, P, to_wp(grad_x, dtype=wp.vec3)])
+                              n_parts, P, to_wp(grad_x, dtype=wp.vec3)])
     return grad_x, grad_table
 
 
