@@ -1348,8 +1348,8 @@ def _tet_hash(t: wp.vec4i) -> wp.uint64:
 
 @wp.kernel
 def _k_old_flags(tets: wp.array(dtype=wp.vec4i), inS: wp.array(dtype=wp.int32), touch: wp.array(dtype=wp.int32),
-                 ext: wp.array(dtype=wp.int32)):
-    """touch = tet has a vertex in S; ext = touch and a vertex outside S."""
+                 ext: wp.array(dtype=wp.int32), keep: wp.array(dtype=wp.int32)):
+    """touch = tet has a vertex in S; ext = touch and a vertex outside S; keep = not touch."""
     i = wp.tid()
     t = tets[i]
     ns = int(0)
@@ -1363,6 +1363,16 @@ def _k_old_flags(tets: wp.array(dtype=wp.vec4i), inS: wp.array(dtype=wp.int32), 
             ex = 1
     touch[i] = tch
     ext[i] = ex
+    keep[i] = 1 - tch
+
+
+@wp.kernel
+def _k_range(tets: wp.array(dtype=wp.vec4i), n: int, bad: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    t = tets[i]
+    for k in range(4):
+        if t[k] < 0 or t[k] >= n:
+            wp.atomic_add(bad, 0, 1)
 
 
 @wp.kernel
@@ -1558,37 +1568,52 @@ class StarResult:
     failed_points: np.ndarray | None
 
 
+def _points_in(points, device: str):
+    """float64 [N,3] Warp array on ``device`` from numpy or torch (a float64 CUDA tensor on that device is
+    viewed without a copy), with the bounding box (numpy float64 [3] lo, extent)."""
+    if hasattr(points, "detach"):  # torch tensor, without importing torch here
+        t = points.detach()
+        if t.ndim != 2 or t.shape[1] != 3:
+            raise ValueError(f"points must have shape [N,3], got {tuple(t.shape)}")
+        if t.device.type == "cuda" and device.startswith("cuda"):
+            t = t.double().contiguous()
+            lo = t.amin(0).cpu().numpy()
+            ext = t.amax(0).cpu().numpy() - lo
+            return wp.from_torch(t, dtype=wp.vec3d), lo, ext
+        points = t.cpu().numpy()
+    p = np.ascontiguousarray(np.asarray(points, dtype=np.float64))
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"points must have shape [N,3], got {p.shape}")
+    lo = p.min(0) if len(p) else np.zeros(3)
+    ext = (p.max(0) - lo) if len(p) else np.zeros(3)
+    return wp.array(p, dtype=wp.vec3d, device=device), lo, ext
+
+
 class WarpDelaunay:
     """Snapped points, their spatial grid and the star / check kernels on one device.
 
     Args:
-        points: float [N,3] (numpy, or anything ``np.asarray`` accepts), finite, N >= 5, N <= MAX_POINTS.
+        points: float [N,3] (numpy, or a torch tensor), finite, 5 <= N <= MAX_POINTS.
         device: Warp device ("cpu", "cuda", "cuda:N"); default :func:`warp_device_default`.
-        occupancy: target mean points per grid cell.
+        occupancy: target mean points per grid cell (6 is fastest on the CPU path; a benchmark knob).
     """
 
     def __init__(self, points, device: str | None = None, occupancy: float = 6.0):
         t0 = time.perf_counter()
-        self.device = device or warp_device_default()
-        p = np.ascontiguousarray(np.asarray(points, dtype=np.float64))
-        if p.ndim != 2 or p.shape[1] != 3:
-            raise ValueError(f"points must have shape [N,3], got {p.shape}")
-        n = len(p)
+        self.device = dev = device or warp_device_default()
+        self.P, lo, ext = _points_in(points, dev)
+        n = len(self.P)
         if n > MAX_POINTS:
             raise ValueError(f"warp Delaunay supports at most {MAX_POINTS} points, got {n}")
         if n < 5:
             raise ValueError(f"need at least 5 points, got {n}")
         self.n = n
-        lo = p.min(0)
-        ext = p.max(0) - lo
         emax = float(ext.max())
         if not np.isfinite(emax) or emax <= 0:
             raise ValueError("points must be finite and not all identical")
         qmax = float(2**QBITS - 1)
         self.lo = lo
         self.scale = qmax / emax
-        dev = self.device
-        self.P = wp.array(p, dtype=wp.vec3d, device=dev)
         self.Q = wp.empty(n, dtype=wp.vec3d, device=dev)
         wp.launch(_k_quantize, dim=n, inputs=[self.P, wp.vec3d(*lo), wp.float64(self.scale), wp.float64(qmax), self.Q],
                   device=dev)
@@ -1596,7 +1621,7 @@ class WarpDelaunay:
         qext = np.maximum(ext * self.scale, 1.0)
         vol = float(np.prod(qext))
         hc = (vol * occupancy / n) ** (1.0 / 3.0)
-        hc = max(hc, float(qext.max()) / 256.0, 1.0)
+        hc = max(hc, float(qext.max()) / 512.0, 1.0)
         dims = [int(np.floor(e / hc)) + 1 for e in qext]
         while dims[0] * dims[1] * dims[2] > 8 * n + 64:
             hc *= 1.25
@@ -1711,14 +1736,15 @@ class WarpDelaunay:
 
     # -- adjacency and certification ------------------------------------------------------------
     def adjacency(self, tets):
-        """(nb int32 [4M], number of faces shared by more than two tets or by two same-side tets)."""
+        """(nb int32 [4M]: for face f of tet t, nb[4t+f] = 4t'+f' of the tet sharing it or -1 on the hull;
+        number of faces shared by more than two tets or by two tets on the same side)."""
         dev = self.device
         m = len(tets)
         nf = 4 * m
         keys = wp.empty(2 * nf, dtype=wp.uint64, device=dev)
         vals = wp.empty(2 * nf, dtype=wp.int32, device=dev)
         wp.launch(_k_face_keys, dim=nf, inputs=[tets, keys, vals], device=dev)
-        wp.utils.radix_sort_pairs(keys, vals, nf)
+        wp.utils.radix_sort_pairs(keys, vals, nf, 0, 42 + max(1, int(self.n - 1).bit_length()))  # key < 2^(42+k)
         nb = wp.empty(nf, dtype=wp.int32, device=dev)
         err = wp.zeros(1, dtype=wp.int32, device=dev)
         wp.launch(_k_face_match, dim=nf, inputs=[keys, vals, nf, tets, nb, err], device=dev)
@@ -1726,26 +1752,28 @@ class WarpDelaunay:
 
     def check(self, tets, nb=None):
         """Mark the vertices of non-positive tets, non-locally-Delaunay faces, reflex hull edges and
-        unused points. Returns (mark int32 [N] wp.array, n_violations, n_face_errors, n_unused)."""
+        unused points. Returns (mark int32 [N] wp.array, n_violations, n_face_errors, n_unused, nb)."""
         dev = self.device
         face_err = 0
         if nb is None:
             nb, face_err = self.adjacency(tets)
         mark = wp.zeros(self.n, dtype=wp.int32, device=dev)
         nviol = wp.zeros(1, dtype=wp.int32, device=dev)
-        if len(tets):
-            wp.launch(_k_check, dim=len(tets), inputs=[tets, nb, self.Q, mark, nviol], device=dev)
         used = wp.zeros(self.n, dtype=wp.int32, device=dev)
         if len(tets):
+            wp.launch(_k_check, dim=len(tets), inputs=[tets, nb, self.Q, mark, nviol], device=dev)
             wp.launch(_k_used, dim=len(tets), inputs=[tets, used], device=dev)
         nun = wp.zeros(1, dtype=wp.int32, device=dev)
         wp.launch(_k_unused_mark, dim=self.n, inputs=[used, self.dup, mark, nun], device=dev)
-        return mark, int(nviol.numpy()[0]), face_err, int(nun.numpy()[0])
+        return mark, int(nviol.numpy()[0]), face_err, int(nun.numpy()[0]), nb
 
-    def certify(self, tets) -> tuple[bool, dict]:
-        """True when ``tets`` is the (symbolically perturbed) Delaunay tetrahedralisation of the snapped points."""
-        _, nviol, face_err, nun = self.check(tets)
-        info = {"violations": nviol, "face_errors": face_err, "unused": nun}
+    def certify(self, tets, nb=None) -> tuple[bool, dict]:
+        """True when ``tets`` (wp.array vec4i) is the (symbolically perturbed) Delaunay tetrahedralisation
+        of the snapped points: faces matched by two oppositely oriented tets or on the hull, every tet
+        positive, every interior face locally Delaunay, every hull edge convex, every point used
+        (Delaunay lemma). ``info`` holds the counts and ``nb`` (the face adjacency, reusable by :func:`repair`)."""
+        _, nviol, face_err, nun, nb = self.check(tets, nb)
+        info = {"violations": nviol, "face_errors": face_err, "unused": nun, "nb": nb}
         return (nviol == 0 and face_err == 0 and nun == 0 and len(tets) > 0), info
 
     def predicate(self, idx: np.ndarray, mode: int) -> np.ndarray:
@@ -1774,9 +1802,17 @@ class WarpDelaunayError(RuntimeError):
 
 @dataclass
 class WarpResult:
-    """tets int32 [M,4] positive in snapped coordinates; missing int64 [K] duplicate points left out."""
+    """Result of :func:`triangulate_warp` / :func:`repair`.
 
-    tets: np.ndarray
+    ``tets`` int32 [M,4] numpy (None with ``download=False``) and ``tets_wp`` the same on the device
+    (wp.vec4i [M]; ``wp.to_torch(tets_wp)`` views it as an int32 [M,4] tensor), positively oriented for
+    the snapped points (so for the input points wherever the tet is not co-spherical/flat within the
+    snapping resolution); ``missing`` int64 [K] exact duplicates after snapping, left out; ``nb`` the
+    face adjacency of ``tets_wp`` when it was certified (lets the next :func:`repair` skip a sort).
+    """
+
+    tets: np.ndarray | None
+    tets_wp: "wp.array"
     missing: np.ndarray
     device: str
     seconds: float
@@ -1787,13 +1823,38 @@ class WarpResult:
     rounds: int = 0
     fallback: str | None = None
     info: dict = field(default_factory=dict)
+    nb: "wp.array | None" = None
 
 
-def _to_tets_wp(tets, device):
+def _tets_in(tets, device):
+    if isinstance(tets, wp.array):
+        if tets.dtype != wp.vec4i:
+            raise ValueError("tets must be a wp.array of vec4i")
+        return tets if str(tets.device) == str(wp.get_device(device)) else wp.clone(tets, device=device)
+    if hasattr(tets, "detach"):
+        t = tets.detach()
+        if t.ndim != 2 or t.shape[1] != 4:
+            raise ValueError(f"tets must have shape [M,4], got {tuple(t.shape)}")
+        t = t.int().contiguous()
+        if t.device.type == "cuda" and str(device).startswith("cuda"):
+            return wp.from_torch(t, dtype=wp.vec4i)
+        tets = t.cpu().numpy()
     t = np.ascontiguousarray(np.asarray(tets, dtype=np.int32))
     if t.ndim != 2 or t.shape[1] != 4:
         raise ValueError(f"tets must have shape [M,4], got {t.shape}")
     return wp.array(t, dtype=wp.vec4i, device=device)
+
+
+def _finish(dl, tets_wp, stages, t_start, download, **kw) -> WarpResult:
+    out = None
+    if download:
+        t0 = time.perf_counter()
+        out = tets_wp.numpy().reshape(-1, 4).astype(np.int32, copy=False)
+        stages["download"] = time.perf_counter() - t0
+    info = kw.pop("info", {})
+    nb = info.pop("nb", None)
+    return WarpResult(tets=out, tets_wp=tets_wp, missing=dl.duplicates, device=dl.device,
+                      seconds=time.perf_counter() - t_start, stage_seconds=stages, info=info, nb=nb, **kw)
 
 
 def _full(dl: WarpDelaunay, verify: bool, stages: dict):
@@ -1813,17 +1874,17 @@ def _full(dl: WarpDelaunay, verify: bool, stages: dict):
         certified, info = dl.certify(res.tets)
         stages["verify"] = time.perf_counter() - t0
         if not certified:
+            info.pop("nb", None)
             raise WarpDelaunayError(f"warp triangulation failed certification: {info}")
     return res.tets, certified, info
 
 
-def triangulate_warp(points, device: str | None = None, verify: bool = True, occupancy: float = 6.0) -> WarpResult:
-    """Delaunay tetrahedralisation of ``points`` float [N,3] on a Warp device.
+def triangulate_warp(points, device: str | None = None, verify: bool = True, occupancy: float = 6.0,
+                     download: bool = True) -> WarpResult:
+    """Delaunay tetrahedralisation of ``points`` float [N,3] (numpy or torch) on a Warp device.
 
-    Returns a :class:`WarpResult` (tets int32 [M,4] positively oriented for the snapped points, which
-    for non-degenerate tets means for the input points too; ``missing`` = exact duplicates after
-    snapping, left out). ``verify`` certifies the result on the device (face matching, local Delaunay,
-    hull convexity, all points used). Raises :class:`WarpDelaunayError` on failure.
+    Returns a :class:`WarpResult`. ``verify`` certifies the result on the device
+    (:meth:`WarpDelaunay.certify`). Raises :class:`WarpDelaunayError` on failure.
     """
     t_start = time.perf_counter()
     stages = {}
@@ -1831,18 +1892,17 @@ def triangulate_warp(points, device: str | None = None, verify: bool = True, occ
     _sync(dl.device)
     stages["setup"] = time.perf_counter() - t_start
     tets, certified, info = _full(dl, verify, stages)
-    t0 = time.perf_counter()
-    out = tets.numpy().reshape(-1, 4).astype(np.int32, copy=False)
-    stages["download"] = time.perf_counter() - t0
-    return WarpResult(tets=out, missing=dl.duplicates, device=dl.device, seconds=time.perf_counter() - t_start,
-                      stage_seconds=stages, certified=certified, info=info)
+    return _finish(dl, tets, stages, t_start, download, certified=certified, info=info)
 
 
 def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, verify: bool = True,
-           occupancy: float = 6.0, full_fallback: bool = True) -> WarpResult:
-    """Restore the Delaunay property of ``prev_tets`` (int [M,4], a triangulation of the same points
-    before they moved) for the moved ``points`` float [N,3] by recomputing only the stars of the
-    vertices of failing tets / faces / hull edges (plus points the old tets left out).
+           occupancy: float = 6.0, full_fallback: bool = True, download: bool = True,
+           prev_nb=None) -> WarpResult:
+    """Restore the Delaunay property of ``prev_tets`` (a triangulation of the same points before they
+    moved: int [M,4] numpy / torch, a wp.vec4i array, or a previous :class:`WarpResult`, whose ``nb``
+    is then reused) for the moved ``points`` float [N,3], recomputing only the stars of the vertices of
+    failing tets / faces / hull edges and of points the old tets left out, then of every vertex whose
+    star disagrees with the kept tets, until they all agree.
 
     Falls back to a full rebuild (``result.fallback`` says why, logged) when the closure does not
     converge within ``max_rounds``, the old tets are not a face-matched complex, or certification fails
@@ -1861,37 +1921,46 @@ def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, v
         logger.warning("warp delaunay repair: %s; full rebuild", why)
         t0 = time.perf_counter()
         tets, certified, info = _full(dl, verify, stages)
-        out = tets.numpy().reshape(-1, 4).astype(np.int32, copy=False)
         stages["full"] = time.perf_counter() - t0
-        return WarpResult(tets=out, missing=dl.duplicates, device=dev, seconds=time.perf_counter() - t_start,
-                          stage_seconds=stages, certified=certified, repaired=False, fallback=why, info=info)
+        return _finish(dl, tets, stages, t_start, download, certified=certified, repaired=False, fallback=why, info=info)
 
-    prev = np.asarray(prev_tets)
-    if prev.ndim != 2 or prev.shape[1] != 4 or len(prev) == 0 or prev.min() < 0 or prev.max() >= dl.n:
-        return fallback(f"previous tets unusable (shape {prev.shape})")
+    if isinstance(prev_tets, WarpResult):
+        prev_nb = prev_tets.nb if prev_nb is None else prev_nb
+        prev_tets = prev_tets.tets_wp
+    t0 = time.perf_counter()
+    try:
+        old = _tets_in(prev_tets, dev)
+    except ValueError as e:
+        return fallback(f"previous tets unusable ({e})")
+    m_old = len(old)
+    if m_old == 0:
+        return fallback("no previous tets")
     if dl.n_dup:
         return fallback(f"{dl.n_dup} duplicate points after snapping")
-    t0 = time.perf_counter()
-    old = _to_tets_wp(prev, dev)
-    nb, face_err = dl.adjacency(old)
+    rng = wp.zeros(2, dtype=wp.int32, device=dev)
+    wp.launch(_k_range, dim=m_old, inputs=[old, dl.n, rng], device=dev)
+    if int(rng.numpy()[0]):
+        return fallback("previous tets index points out of range")
+    if prev_nb is not None and len(prev_nb) == 4 * m_old:
+        nb, face_err = prev_nb, 0
+    else:
+        nb, face_err = dl.adjacency(old)
     if face_err:
         return fallback(f"previous tets are not face-matched ({face_err} bad faces)")
-    mark, nviol, _, nun = dl.check(old, nb)
+    mark, nviol, _, nun, nb = dl.check(old, nb)
     _sync(dev)
     stages["check"] = time.perf_counter() - t0
     if nviol == 0 and nun == 0:
-        out = prev.astype(np.int32, copy=True)
-        return WarpResult(tets=out, missing=dl.duplicates, device=dev, seconds=time.perf_counter() - t_start,
-                          stage_seconds=stages, certified=True, repaired=True, n_recomputed=0, rounds=0,
-                          info={"violations": 0})
+        return _finish(dl, old, stages, t_start, download, certified=True, repaired=True, info={"violations": 0, "nb": nb})
     t0 = time.perf_counter()
+    ins_np = np.zeros(dl.n, np.int32)
     inS = wp.zeros(dl.n, dtype=wp.int32, device=dev)
     new_chunks = []  # (tets, prod)
     mark_np = mark.numpy()
     rounds = 0
-    m_old = len(prev)
     touch = wp.empty(m_old, dtype=wp.int32, device=dev)
     ext_old = wp.empty(m_old, dtype=wp.int32, device=dev)
+    keep = wp.empty(m_old, dtype=wp.int32, device=dev)
     converged = False
     while rounds < max_rounds:
         rounds += 1
@@ -1899,7 +1968,6 @@ def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, v
         if len(add) == 0:
             converged = True
             break
-        ins_np = inS.numpy()
         ins_np[add] = 1
         inS = wp.array(ins_np, dtype=wp.int32, device=dev)
         res = dl.stars(wp.array(add, dtype=wp.int32, device=dev), emit_all=True)
@@ -1907,15 +1975,15 @@ def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, v
             return fallback(f"{res.n_bad} star(s) failed during repair")
         new_chunks.append((res.tets, res.prod))
         # closure: canonical new tets with a vertex outside S <-> old tets touching S and outside S
-        new_t = _concat_tets([c[0] for c in new_chunks], dev)
-        new_p = _concat_i32([c[1] for c in new_chunks], dev)
-        canon = wp.empty(len(new_t), dtype=wp.int32, device=dev)
-        ext_new = wp.empty(len(new_t), dtype=wp.int32, device=dev)
+        new_t = _concat([c[0] for c in new_chunks], wp.vec4i, dev)
+        new_p = _concat([c[1] for c in new_chunks], wp.int32, dev)
+        canon = wp.empty(max(len(new_t), 1), dtype=wp.int32, device=dev)
+        ext_new = wp.empty(max(len(new_t), 1), dtype=wp.int32, device=dev)
         if len(new_t):
             wp.launch(_k_new_flags, dim=len(new_t), inputs=[new_t, new_p, inS, canon, ext_new], device=dev)
-        wp.launch(_k_old_flags, dim=m_old, inputs=[old, inS, touch, ext_old], device=dev)
+        wp.launch(_k_old_flags, dim=m_old, inputs=[old, inS, touch, ext_old, keep], device=dev)
         oi = _compact_indices(ext_old, dev)
-        ni = _compact_indices(ext_new, dev)
+        ni = _compact_indices(ext_new[: len(new_t)], dev)
         n_o, n_n = len(oi), len(ni)
         mark = wp.zeros(dl.n, dtype=wp.int32, device=dev)
         if n_o + n_n:
@@ -1930,16 +1998,8 @@ def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, v
         mark_np[ins_np == 1] = 0
     if not converged:
         return fallback(f"closure did not converge in {max_rounds} rounds")
-    # assemble: old tets not touching S + canonical new tets
-    wp.launch(_k_old_flags, dim=m_old, inputs=[old, inS, touch, ext_old], device=dev)
-    keep_flags = wp.array((touch.numpy() == 0).astype(np.int32), dtype=wp.int32, device=dev)
-    ki = _compact_indices(keep_flags, dev)
-    new_t = _concat_tets([c[0] for c in new_chunks], dev)
-    new_p = _concat_i32([c[1] for c in new_chunks], dev)
-    canon = wp.empty(max(len(new_t), 1), dtype=wp.int32, device=dev)
-    ext_new = wp.empty(max(len(new_t), 1), dtype=wp.int32, device=dev)
-    if len(new_t):
-        wp.launch(_k_new_flags, dim=len(new_t), inputs=[new_t, new_p, inS, canon, ext_new], device=dev)
+    # assemble: old tets not touching S (flags of the last round) + canonical new tets
+    ki = _compact_indices(keep, dev)
     ci = _compact_indices(canon[: len(new_t)], dev)
     total = len(ki) + len(ci)
     res_t = wp.empty(max(total, 1), dtype=wp.vec4i, device=dev)
@@ -1948,47 +2008,31 @@ def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, v
     if len(ci):
         wp.launch(_k_gather_tets, dim=len(ci), inputs=[new_t, ci, res_t, len(ki)], device=dev)
     res_t = res_t[:total]
-    n_s = int(inS.numpy().sum())
+    n_s = int(ins_np.sum())
     _sync(dev)
     stages["repair"] = time.perf_counter() - t0
     certified = None
-    info = {"recomputed": n_s, "rounds": rounds, "violations_before": nviol, "unused_before": nun}
+    info = {"recomputed": n_s, "rounds": rounds, "violations_before": nviol, "unused_before": nun,
+            "new_tets": len(ci), "kept_tets": len(ki)}
     if verify:
         t0 = time.perf_counter()
         certified, cinfo = dl.certify(res_t)
         stages["verify"] = time.perf_counter() - t0
         info.update(cinfo)
         if not certified:
-            return fallback(f"repaired tets failed certification ({cinfo})")
-    out = res_t.numpy().reshape(-1, 4).astype(np.int32, copy=False)
-    return WarpResult(tets=out, missing=dl.duplicates, device=dev, seconds=time.perf_counter() - t_start,
-                      stage_seconds=stages, certified=certified, repaired=True, n_recomputed=n_s, rounds=rounds,
-                      info=info)
+            info.pop("nb", None)
+            return fallback(f"repaired tets failed certification ({ {k: v for k, v in cinfo.items() if k != 'nb'} })")
+    return _finish(dl, res_t, stages, t_start, download, certified=certified, repaired=True, n_recomputed=n_s,
+                   rounds=rounds, info=info)
 
 
-def _concat_tets(chunks, device):
-    chunks = [c for c in chunks if len(c)]
-    if not chunks:
-        return wp.empty(0, dtype=wp.vec4i, device=device)
-    if len(chunks) == 1:
-        return chunks[0]
-    total = sum(len(c) for c in chunks)
-    out = wp.empty(total, dtype=wp.vec4i, device=device)
-    o = 0
-    for c in chunks:
-        wp.copy(out, c, dest_offset=o, src_offset=0, count=len(c))
-        o += len(c)
-    return out
-
-
-def _concat_i32(chunks, device):
+def _concat(chunks, dtype, device):
     chunks = [c for c in chunks if c is not None and len(c)]
     if not chunks:
-        return wp.empty(0, dtype=wp.int32, device=device)
+        return wp.empty(0, dtype=dtype, device=device)
     if len(chunks) == 1:
         return chunks[0]
-    total = sum(len(c) for c in chunks)
-    out = wp.empty(total, dtype=wp.int32, device=device)
+    out = wp.empty(sum(len(c) for c in chunks), dtype=dtype, device=device)
     o = 0
     for c in chunks:
         wp.copy(out, c, dest_offset=o, src_offset=0, count=len(c))
