@@ -26,7 +26,7 @@ import torch
 from ._wp import check, wp
 from .rasterize import _FastKernel
 
-wp.set_module_options({"enable_backward": False})
+wp.set_module_options({"enable_backward": False, "default_grid_stride": False})  # lean launches: fewer registers
 
 __all__ = ["interpolate"]
 

@@ -77,7 +77,7 @@ try:  # the ctypes descriptor of a Warp array (private in warp 1.19): lets _Fast
 except ImportError:  # pragma: no cover - other Warp versions: plain wp.launch
     _array_t_struct = None
 
-wp.set_module_options({"enable_backward": False})
+wp.set_module_options({"enable_backward": False, "default_grid_stride": False})  # lean launches: fewer registers
 
 __all__ = ["rasterize", "RasterizeContext", "RasterizeCudaContext", "RasterizeGLContext"]
 
