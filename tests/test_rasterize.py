@@ -104,6 +104,7 @@ def _queue_everything(monkeypatch, device, cost):
     kind = torch.device(device).type
     monkeypatch.setitem(R.BIG_TRIANGLE_PIXELS, kind, cost)
     monkeypatch.setitem(R._PREP_CLEARS, kind, not R._PREP_CLEARS[kind])  # the other z-buffer clear too
+    monkeypatch.setitem(R._EARLY_Z, kind, 1 - R._EARLY_Z[kind])  # and the other depth-test variant
     monkeypatch.setitem(R._QUEUE_THREADS, kind, 3)
     monkeypatch.setitem(R._QUEUE_GROUPS, kind, 2)
 

@@ -93,6 +93,8 @@ _QUEUE_GROUPS = {"cpu": 1, "cuda": 1024}  # thread groups of the queue kernel (g
 _QUEUE_THREADS = {"cpu": 1, "cuda": 128}  # threads sharing one queued triangle
 # _prep clears the z-buffer (one launch less on CUDA; on CPU torch's fill is faster than a serial Warp loop)
 _PREP_CLEARS = {"cpu": False, "cuda": True}
+# early depth test (read before the atomic) in _raster_tris: saves atomics on CUDA; a mispredicted branch on CPU
+_EARLY_Z = {"cpu": 0, "cuda": 1}
 _SPAN_MIN = {"cpu": 4, "cuda": 4}  # lines of fewer pixels + 1 are tested pixel by pixel, without span bounds
 _BWD_RUN = 4  # pixels of a row per backward thread (gradients of one triangle summed before the atomics)
 _FORCE_HOMOGENEOUS = False  # testing hook: send every triangle through the homogeneous (float64) path
@@ -736,6 +738,7 @@ def _raster_tris(
     tmax: int,
     big_cost: int,
     span_min: int,
+    early_z: int,
     zbuf: wp.array(dtype=wp.uint64),
     queue: wp.array(dtype=wp.int32),
     qcount: wp.array(dtype=wp.int32),
@@ -906,14 +909,22 @@ def _raster_tris(
             elif e2 < 0:
                 hi = -1
         line = base + (v0 + j) * vstep + u0 * ustep
+        zl = zpl[1] * wp.float64(v0 + j) + zpl[2]  # the first half of _zkey's expression, for rows
         for d in range(lo, hi + 1):
             if ((e0 + s0 * d) | (e1 + s1 * d) | (e2 + s2 * d)) >= 0:
                 x = u0 + d
-                y = v0 + j
+                zr = zl
                 if not rows:
                     x = v0 + j
-                    y = u0 + d
-                _zwrite(zbuf, line + d * ustep, _zkey(zpl, x, y, ti))
+                    zr = zpl[1] * wp.float64(u0 + d) + zpl[2]
+                z = zr + zpl[0] * wp.float64(x)
+                if _depth_ok(z):
+                    key = _key(z, ti)
+                    pix = line + d * ustep
+                    if early_z == 0:
+                        wp.atomic_min(zbuf, pix, key)
+                    else:
+                        _zwrite(zbuf, pix, key)
 
 
 @wp.func
@@ -1324,8 +1335,8 @@ def _rasterize_fwd(pos, tri, H, W, B, V, T, rng, vstride, tmax):
     big = BIG_TRIANGLE_PIXELS.get(kind)
     _K_TRIS(
         (B, tmax),
-        [vproj, tri, ranges, inst_T, vstride, V, H, W, tmax, int(big) if big else 0, _SPAN_MIN[kind], zbuf, queue,
-         qcount],
+        [vproj, tri, ranges, inst_T, vstride, V, H, W, tmax, int(big) if big else 0, _SPAN_MIN[kind], _EARLY_Z[kind],
+         zbuf, queue, qcount],
         dev,
     )
     groups, threads = _QUEUE_GROUPS[kind], _QUEUE_THREADS[kind]
