@@ -24,11 +24,18 @@ Usage::
     python benchmarks/bench_raster.py --device cuda --size large   # the anchor table's configurations
     python benchmarks/bench_raster.py --device cpu --subdiv 6 --views 4 --height 1024 --width 1024
     python benchmarks/bench_raster.py --device cpu --subdiv 8 --views 1 --height 512 --width 512 --breakdown
+    python benchmarks/bench_raster.py --device cuda --size large --set rasterize.BIG_TRIANGLE_PIXELS.cuda=128
+
+``--set module.NAME[.key]=value`` (repeatable) overrides a tuning constant of adele.kernels.<module> (rasterize,
+interpolate, antialias) for the run, e.g. ``rasterize._QUEUE_THREADS.cuda=32`` or ``interpolate._BWD_RUN=8``; the
+overrides are echoed in each JSON line.
 """
 
 from __future__ import annotations
 
 import argparse
+import ast
+import importlib
 import json
 import math
 import os
@@ -159,6 +166,7 @@ def step(verts, tri, mvp, col, R, H, W, topo, timings=None):
     return pos.grad
 
 
+OVERRIDES: dict = {}
 _NO_KERNEL_OPS = {"empty", "empty_like", "empty_strided", "new_empty", "new_empty_strided", "detach", "lift_fresh"}
 
 
@@ -236,11 +244,33 @@ def run(subdiv, views, H, W, device, repeats, breakdown, count=False):
             for a, b in zip(names[:-1], names[1:]):
                 stages[b] = round(statistics.median([(y - x) * 1e3 for x, y in zip(tm[a], tm[b])]), 3)
             line["stage_ms"] = stages
+        if OVERRIDES:
+            line["overrides"] = OVERRIDES
         if count and mode == "once":
             line["launches_per_step"] = count_launches(lambda: step(verts, tri, mvp, col, R, H, W, topo))
         lines.append(line)
         print(json.dumps(line), flush=True)
     return lines
+
+
+def apply_overrides(items):
+    """Apply ``module.NAME[.key]=value`` overrides to adele.kernels modules; returns them as a dict."""
+    done = {}
+    for item in items:
+        lhs, _, rhs = item.partition("=")
+        parts = lhs.strip().split(".")
+        if not rhs or len(parts) not in (2, 3) or parts[0] not in ("rasterize", "interpolate", "antialias"):
+            raise SystemExit(f"--set {item!r}: expected module.NAME=value or module.NAME.key=value")
+        mod = importlib.import_module("adele.kernels." + parts[0])
+        if not hasattr(mod, parts[1]):
+            raise SystemExit(f"--set {item!r}: adele.kernels.{parts[0]} has no {parts[1]}")
+        value = ast.literal_eval(rhs.strip())
+        if len(parts) == 2:
+            setattr(mod, parts[1], value)
+        else:
+            getattr(mod, parts[1])[parts[2]] = value
+        done[lhs.strip()] = value
+    return done
 
 
 def main():
@@ -255,8 +285,12 @@ def main():
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (Warp CPU kernels are serial)")
     ap.add_argument("--breakdown", action="store_true")
     ap.add_argument("--count-launches", action="store_true")
+    ap.add_argument("--set", action="append", default=[], metavar="module.NAME[.key]=value",
+                    help="override a tuning constant of adele.kernels.<module> (repeatable)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    global OVERRIDES
+    OVERRIDES = apply_overrides(args.set)
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         sys.exit("--device cuda requested but CUDA is not available")
