@@ -51,9 +51,10 @@ Algorithm (all deterministic, no float atomics in the forward pass; 4 launches):
    are computed from unsnapped float32 clip coordinates with the pixel-centred formula
    a_k = cross2(q_i, q_j), q = (x - x_pix w, y - y_pix w) (no division by w, valid for any w sign).
 
-Backward (``grad_rast[..., 0:2]`` and, with ``grad_db``, ``grad_rast_db``): one thread per covered pixel with a
-nonzero incoming gradient differentiates the pixel-centred formula exactly (no epsilon) w.r.t. the clip x, y, w of
-the three vertices and ``atomic_add``s the 9 values into ``grad_pos`` (float atomics: on CUDA the summation order, hence the
+Backward (``grad_rast[..., 0:2]`` and, with ``grad_db``, ``grad_rast_db``): each covered pixel with a nonzero
+incoming gradient differentiates the pixel-centred formula exactly (no epsilon, float64) w.r.t. the clip x, y, w of
+the three vertices; one thread takes a run of ``_BWD_RUN`` pixels of a row, sums the values of consecutive pixels
+of the same triangle and ``atomic_add``s the 9 sums into ``grad_pos`` (float atomics: on CUDA the summation order, hence the
 last bits, can vary between runs; CPU launches are serial and deterministic). As in nvdiffrast, z/w
 (``rast[..., 2]``) and the triangle id carry no gradient, and the clamping of (u, v) is ignored by the gradient.
 Coverage changes (silhouette gradients) come from :func:`adele.kernels.antialias.antialias`.
@@ -62,6 +63,11 @@ Empty meshes (T = 0) give an all-zero ``rast`` and zero gradients. Scratch per c
 pixel), projected vertices (16 bytes per vertex and image) and the queue (4 bytes per (image, triangle) pair, so it
 cannot overflow; untouched unless triangles are queued). On CPU these are kept per thread and reused across calls
 (fresh multi-megabyte allocations cost page faults); on CUDA they come from torch's caching allocator.
+
+Launches go through :class:`_FastKernel` (a Warp launch recorded once, replayed with raw array descriptors on
+torch's current stream): the host cost per launch is a fraction of ``wp.launch`` with ``wp.from_torch`` views,
+which matters for small workloads. The tuning constants below (``BIG_TRIANGLE_PIXELS``, ``_QUEUE_*``, ``_SPAN_MIN``,
+``_EARLY_Z``, ``_PREP_CLEARS``, ``_BWD_RUN``) are per device kind; ``benchmarks/bench_raster.py --set`` overrides them.
 """
 
 from __future__ import annotations
