@@ -12,14 +12,15 @@ backward). Passing already normalised points with ``box = [0, 1]`` is the identi
 Public entry point: :func:`hashgrid_encode_warp` ``(x [P,3] float32, table [N,F] float32, levels,
 box=None) -> features [P, L*F] float32`` (level ``l``, channel ``f`` at column ``l*F + f``, as tcnn).
 
-GPU design (the 2^20-point, 16-level benchmark is bound by table gathers in the forward and table
-atomics in the backward, so the kernels minimise and localise those):
+GPU design (2^20 points, 16 levels: the table gathers of the forward and the table atomics of the
+backward dominate -- the previous kernels spent 1.6 ms and 3.4 ms of 6.2 ms there on an H100 --
+so the kernels minimise and localise those):
 
 - one thread per (level group, point), ``lpt`` consecutive levels per group (:data:`CONFIG`,
-  default 4 on CUDA, 1 on CPU), the *group as the slow index* of a 1-D launch: the threads resident at any time work
-  on the same few levels, so the rows they gather / scatter (4 MB per hashed level for F = 2
-  float32) stay in L2, and the 32 threads of a warp handle 32 consecutive points (coalesced ``x``
-  loads, ``dy_dx`` stores / loads);
+  default 4 on CUDA, 1 on CPU), the *group as the slow index* of a 1-D launch: the threads
+  resident at any time work on the same few levels, so the rows they gather / scatter (4 MB per
+  hashed level for F = 2 float32) stay in L2, and the 32 threads of a warp handle 32 consecutive
+  points (coalesced ``x`` loads, ``dy_dx`` stores / loads);
 - a table row is moved with one 8-byte (F = 2) or 16-byte (F = 4, 8) access; on sm_90+ the
   gradient scatter uses vector reductions (``red.global.add.v2.f32`` / ``.v4.f32``: one L2 atomic
   per row instead of F);
@@ -27,14 +28,15 @@ atomics in the backward, so the kernels minimise and localise those):
   (no branch or store between them: 8 loads in flight per thread), then the arithmetic;
 - F = 2: the two x-neighbour corners of a cell are scattered as a pair. The hash's x prime
   is 1 and dense rows are x-major, so about half of the pairs are the two rows ``{2k, 2k+1}`` of
-  one aligned 16-byte block, added with one ``red.global.add.v4.f32`` (``CONFIG[dev]["pair"]`` bit 1;
-  bit 2 also gathers such pairs with one 16-byte load in the forward, predicated, off by default);
+  one aligned 16-byte block, added with one ``red.global.add.v4.f32`` (``CONFIG[dev]["pair"]``
+  bit 1; bit 2 also gathers such pairs with one 16-byte load in the forward, predicated, off by
+  default);
 - static kernel variants: the forward computes and stores ``dy_dx`` only when ``x`` needs a
   gradient, the backward skips the table or ``x`` part when not needed; no grid-stride loop.
 
-``CONFIG[dev]["vec"] = False`` falls back to Warp's element-wise row code. The native row snippets are
-plain C++ except the sm_90 reductions (element-wise atomics on CPU and older GPUs), so the CPU tests
-run the same index / pairing logic as CUDA.
+``CONFIG[dev]["vec"] = False`` falls back to Warp's element-wise row code. The native row snippets
+are plain C++ except the sm_90 reductions (element-wise atomics on CPU and older GPUs), so the CPU
+tests run the same index / pairing logic as CUDA.
 
 Autograd:
 
@@ -44,7 +46,8 @@ Autograd:
 - backward (one kernel + one small reduction kernel): d/d table with float atomics (summation
   order, and therefore the last bits of the table gradient, may vary run to run on CUDA); d/dx =
   per-point contraction of ``grad_output`` with the saved ``dy/du`` within each level group, then
-  the groups summed in fixed order and the normalisation chain rule applied (deterministic).
+  the groups summed in fixed order and the normalisation chain rule applied (deterministic; on CPU
+  the groups add into one buffer in launch order, which is serial, so also fixed).
 - double backward (``create_graph=True``, e.g. eikonal loss on analytic normals): the backward is
   itself an autograd Function whose backward is a hand-written kernel giving the exact second-order
   terms w.r.t. ``grad_output``, ``table`` (atomics again) and ``x`` (the mixed second derivatives of
@@ -53,7 +56,7 @@ Autograd:
 
 Trilinear weights are formed as ``w_x * (w_y * w_z)``, bit-identical to the torch back end's
 ``(w_z * w_y) * w_x``. Kernels are compiled per variant (F in {1, 2, 4, 8}, ``lpt``, ``vec``,
-``pair``, ``maxreg``; one Warp module each, built on first use) with FMA contraction disabled
+``pair``, ``maxreg``, CPU/CUDA; one Warp module each, built on first use) with FMA contraction disabled
 (``fuse_fp=False``) so that ``u * scale + 0.5`` rounds exactly like the torch back end and both pick
 the same cell. Index arithmetic is int32: ``P * L * 3 < 2^31`` is required (about 44M points for 16
 levels; larger batches raise).
