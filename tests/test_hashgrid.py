@@ -373,7 +373,8 @@ def test_double_backward_with_frozen_table():
 # Warp kernel variants (levels per thread, vector row accesses, paired reductions) and layouts
 # ---------------------------------------------------------------------------------------------
 
-WARP_VARIANTS = [dict(lpt=4, vec=True, pair=1), dict(lpt=4, vec=False, pair=0), dict(lpt=1, vec=True, pair=3),
+# (lpt 1 without vector rows shares its kernels with the unaligned-table test on CPU)
+WARP_VARIANTS = [dict(lpt=4, vec=True, pair=1), dict(lpt=1, vec=False, pair=0), dict(lpt=1, vec=True, pair=3),
                  dict(lpt=7, vec=True, pair=1)]
 
 
