@@ -200,16 +200,20 @@ def test_bad_input():
 # repair
 
 
+@pytest.mark.parametrize("method", ["cavity", "stars"])
 @pytest.mark.parametrize("device", DEVICES)
-def test_repair_small_move_matches_fresh_scipy(device):
+def test_repair_small_move_matches_fresh_scipy(device, method):
     rng = np.random.default_rng(7)
     n = 1500
     p = rng.random((n, 3))
     old = dw.triangulate_warp(p, device=device).tets
     p2 = p + 0.01 * spacing(n) * rng.normal(size=p.shape)
-    res = dw.repair(p2, old, device=device)
+    res = dw.repair(p2, old, device=device, method=method, full_fallback=False)
     assert res.repaired and res.fallback is None and res.certified
-    assert 0 < res.n_recomputed < n
+    if method == "cavity":
+        assert res.info["method"] == "cavity" and 0 < res.info["new_tets"] < len(old) // 4
+    else:
+        assert 0 < res.n_recomputed < n
     assert same_as_scipy(p2, res.tets)
     assert not same_as_scipy(p2, old)  # the move did change the triangulation
 
@@ -222,11 +226,18 @@ def test_repair_no_move_and_large_move():
     res = dw.repair(p, old, device="cpu")
     assert res.repaired and res.n_recomputed == 0 and res.rounds == 0
     np.testing.assert_array_equal(res.tets, old)
-    # a move of 0.3 spacings inverts tets; the result still equals a fresh triangulation
+    # a move of 0.3 spacings inverts tets and moves hull points; still equal to a fresh triangulation
     p3 = p + 0.3 * spacing(n) * rng.normal(size=p.shape)
     assert (tet_signed_volumes6(p3, old) <= 0).any()
-    res = dw.repair(p3, old, device="cpu")
-    assert res.certified and same_as_scipy(p3, res.tets)
+    for method in ("cavity", "stars"):
+        res = dw.repair(p3, old, device="cpu", method=method, full_fallback=False)
+        assert res.certified and same_as_scipy(p3, res.tets)
+    # chained repairs kept on the device, reusing the certified face adjacency
+    r1 = dw.repair(p3, dw.triangulate_warp(p, device="cpu", download=False), device="cpu", download=False)
+    assert r1.tets is None and r1.nb is not None
+    p4 = p3 + 0.01 * spacing(n) * rng.normal(size=p.shape)
+    r2 = dw.repair(p4, r1, device="cpu")
+    assert r2.certified and same_as_scipy(p4, r2.tets)
 
 
 def test_repair_from_scipy_tets_and_front_end():

@@ -1241,10 +1241,10 @@ def _k_face_match(keys: wp.array(dtype=wp.uint64), vals: wp.array(dtype=wp.int32
 
 @wp.kernel
 def _k_check(tets: wp.array(dtype=wp.vec4i), nb: wp.array(dtype=wp.int32), Q: wp.array(dtype=wp.vec3d),
-             mark: wp.array(dtype=wp.int32), nviol: wp.array(dtype=wp.int32)):
+             mark: wp.array(dtype=wp.int32), tbad: wp.array(dtype=wp.int32), nviol: wp.array(dtype=wp.int32)):
     """Per tet: exact orientation; per face shared with a higher slot: insphere of the opposite apex;
     per hull face edge: convexity with the adjacent hull face (walked around the edge). Vertices of
-    failing elements get mark = 1; nviol[0] counts the failures."""
+    failing elements get mark = 1, the tets involved tbad = 1; nviol[0] counts the failures."""
     ti = wp.tid()
     t = tets[ti]
     a = Q[t[0]]
@@ -1254,6 +1254,7 @@ def _k_check(tets: wp.array(dtype=wp.vec4i), nb: wp.array(dtype=wp.int32), Q: wp
     bad = int(0)
     if _orient(a, b, c, d) <= 0:
         bad = 1
+        tbad[ti] = 1
         for k in range(4):
             mark[t[k]] = 1
     for f in range(4):
@@ -1263,6 +1264,8 @@ def _k_check(tets: wp.array(dtype=wp.vec4i), nb: wp.array(dtype=wp.int32), Q: wp
             apex = tets[o / 4][o % 4]
             if _insphere(t[0], t[1], t[2], t[3], apex, Q) > 0:
                 bad = 1
+                tbad[ti] = 1
+                tbad[o / 4] = 1
                 for k in range(4):
                     mark[t[k]] = 1
                 mark[apex] = 1
@@ -1297,6 +1300,7 @@ def _k_check(tets: wp.array(dtype=wp.vec4i), nb: wp.array(dtype=wp.int32), Q: wp
                     steps = steps + 1
                 if found < 0:
                     bad = 1
+                    tbad[ti] = 1
                     for k in range(4):
                         mark[t[k]] = 1
                 else:
@@ -1307,6 +1311,8 @@ def _k_check(tets: wp.array(dtype=wp.vec4i), nb: wp.array(dtype=wp.int32), Q: wp
                             w = h2[k]
                     if _orient(Q[h[0]], Q[h[1]], Q[h[2]], Q[w]) > 0:
                         bad = 1
+                        tbad[ti] = 1
+                        tbad[found / 4] = 1
                         mark[h[0]] = 1
                         mark[h[1]] = 1
                         mark[h[2]] = 1
@@ -1364,6 +1370,12 @@ def _k_old_flags(tets: wp.array(dtype=wp.vec4i), inS: wp.array(dtype=wp.int32), 
     touch[i] = tch
     ext[i] = ex
     keep[i] = 1 - tch
+
+
+@wp.kernel
+def _k_not(a: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    out[i] = 1 - a[i]
 
 
 @wp.kernel
@@ -1515,6 +1527,237 @@ def _k_apex(Q: wp.array(dtype=wp.vec3d), cstart: wp.array(dtype=wp.int32), cpts:
     i = wp.tid()
     f = faces[i]
     out[i] = _find_apex(f[0], f[1], f[2], grid, Q, cstart, cpts, blo, bhi, bcnt)
+
+
+# ------------------------------------------------------------------------------------------------
+# repair by cavity regrowth
+
+
+@wp.func(inline=False)
+def _sphere_has_point(t: wp.vec4i, grid: _Grid, Q: wp.array(dtype=wp.vec3d), cstart: wp.array(dtype=wp.int32),
+                      cpts: wp.array(dtype=wp.int32), blo: wp.array(dtype=wp.vec3d), bhi: wp.array(dtype=wp.vec3d),
+                      bcnt: wp.array(dtype=wp.int32)) -> int:
+    """1 if some point lies inside the circumsphere of the positive tet t (exact, symbolic perturbation),
+    or if the sphere is too ill-conditioned to bound; 0 if the sphere is empty."""
+    a = Q[t[0]]
+    st = _Ap()
+    st = _ap_sphere(st, a, Q[t[1]], Q[t[2]], Q[t[3]], wp.vec3d(wp.float64(1.0), wp.float64(0.0), wp.float64(0.0)), a)
+    if st.pref == 0:
+        return 1
+    h = grid.hc
+    lo = st.cen - wp.vec3d(st.rad, st.rad, st.rad)
+    hi = st.cen + wp.vec3d(st.rad, st.rad, st.rad)
+    x0 = wp.clamp(int(wp.floor(lo[0] / h)), 0, grid.gx - 1)
+    y0 = wp.clamp(int(wp.floor(lo[1] / h)), 0, grid.gy - 1)
+    z0 = wp.clamp(int(wp.floor(lo[2] / h)), 0, grid.gz - 1)
+    x1 = wp.clamp(int(wp.floor(hi[0] / h)), 0, grid.gx - 1)
+    y1 = wp.clamp(int(wp.floor(hi[1] / h)), 0, grid.gy - 1)
+    z1 = wp.clamp(int(wp.floor(hi[2] / h)), 0, grid.gz - 1)
+    found = int(0)
+    bs = grid.bs
+    for bz in range(z0 / bs, z1 / bs + 1):
+        for by in range(y0 / bs, y1 / bs + 1):
+            for bx in range(x0 / bs, x1 / bs + 1):
+                bid = (bz * grid.by + by) * grid.bx + bx
+                if found == 0 and bcnt[bid] > 0:
+                    if _box_ok(0, st.cen, st.rad, 1, st.cen, st.rad, blo[bid], bhi[bid]) == 1:
+                        for z in range(wp.max(z0, bz * bs), wp.min(z1, bz * bs + bs - 1) + 1):
+                            for y in range(wp.max(y0, by * bs), wp.min(y1, by * bs + bs - 1) + 1):
+                                for x in range(wp.max(x0, bx * bs), wp.min(x1, bx * bs + bs - 1) + 1):
+                                    clo = wp.vec3d(wp.float64(x) * h, wp.float64(y) * h, wp.float64(z) * h)
+                                    if found == 0 and _box_ok(0, st.cen, st.rad, 1, st.cen, st.rad, clo,
+                                                              clo + wp.vec3d(h, h, h)) == 1:
+                                        cid = (z * grid.gy + y) * grid.gx + x
+                                        for k in range(cstart[cid], cstart[cid + 1]):
+                                            j = cpts[k]
+                                            if found == 0 and j != t[0] and j != t[1] and j != t[2] and j != t[3]:
+                                                dd = Q[j] - st.cen
+                                                if wp.dot(dd, dd) <= st.r2:
+                                                    if _insphere(t[0], t[1], t[2], t[3], j, Q) > 0:
+                                                        found = 1
+    return found
+
+
+@wp.kernel
+def _k_hull_verify(tets: wp.array(dtype=wp.vec4i), nb: wp.array(dtype=wp.int32), Q: wp.array(dtype=wp.vec3d),
+                   cstart: wp.array(dtype=wp.int32), cpts: wp.array(dtype=wp.int32), blo: wp.array(dtype=wp.vec3d),
+                   bhi: wp.array(dtype=wp.vec3d), bcnt: wp.array(dtype=wp.int32), grid: _Grid,
+                   tbad: wp.array(dtype=wp.int32), ngrow: wp.array(dtype=wp.int32)):
+    """A kept tet with a hull face must have no point strictly beyond that face, else it joins the cavity."""
+    t = wp.tid()
+    if tbad[t] == 0:
+        out = int(0)
+        for f in range(4):
+            if out == 0 and nb[t * 4 + f] < 0:
+                h = _face_of(tets[t], f)
+                if _find_apex(h[0], h[1], h[2], grid, Q, cstart, cpts, blo, bhi, bcnt) >= 0:
+                    out = 1
+        if out == 1:
+            tbad[t] = 1
+            wp.atomic_add(ngrow, 0, 1)
+
+
+@wp.kernel
+def _k_boundary(nb: wp.array(dtype=wp.int32), tbad: wp.array(dtype=wp.int32), verified: wp.array(dtype=wp.int32),
+                need: wp.array(dtype=wp.int32)):
+    """need[t] = 1 for a kept, not yet verified tet with a face on the cavity."""
+    t = wp.tid()
+    r = int(0)
+    if tbad[t] == 0 and verified[t] == 0:
+        for f in range(4):
+            o = nb[t * 4 + f]
+            if o >= 0:
+                if tbad[o / 4] == 1:
+                    r = 1
+    need[t] = r
+
+
+@wp.kernel
+def _k_verify(tets: wp.array(dtype=wp.vec4i), idx: wp.array(dtype=wp.int32), Q: wp.array(dtype=wp.vec3d),
+              cstart: wp.array(dtype=wp.int32), cpts: wp.array(dtype=wp.int32), blo: wp.array(dtype=wp.vec3d),
+              bhi: wp.array(dtype=wp.vec3d), bcnt: wp.array(dtype=wp.int32), grid: _Grid,
+              tbad: wp.array(dtype=wp.int32), verified: wp.array(dtype=wp.int32), ngrow: wp.array(dtype=wp.int32)):
+    """A kept tet on the cavity must have an empty circumsphere, else it joins the cavity."""
+    i = wp.tid()
+    t = idx[i]
+    verified[t] = 1
+    if _sphere_has_point(tets[t], grid, Q, cstart, cpts, blo, bhi, bcnt) == 1:
+        tbad[t] = 1
+        wp.atomic_add(ngrow, 0, 1)
+
+
+@wp.kernel
+def _k_open_flags(nb: wp.array(dtype=wp.int32), tbad: wp.array(dtype=wp.int32), flags: wp.array(dtype=wp.int32)):
+    """Face slot 4t+f of a kept tet whose neighbour is in the cavity: an open face of the regrowth."""
+    s = wp.tid()
+    r = int(0)
+    if tbad[s / 4] == 0:
+        o = nb[s]
+        if o >= 0:
+            if tbad[o / 4] == 1:
+                r = 1
+    flags[s] = r
+
+
+@wp.kernel
+def _k_slot_faces(tets: wp.array(dtype=wp.vec4i), slots: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.vec3i)):
+    i = wp.tid()
+    s = slots[i]
+    out[i] = _face_of(tets[s / 4], s % 4)
+
+
+@wp.kernel
+def _k_wave_apex(faces: wp.array(dtype=wp.vec3i), Q: wp.array(dtype=wp.vec3d), cstart: wp.array(dtype=wp.int32),
+                 cpts: wp.array(dtype=wp.int32), blo: wp.array(dtype=wp.vec3d), bhi: wp.array(dtype=wp.vec3d),
+                 bcnt: wp.array(dtype=wp.int32), grid: _Grid, apex: wp.array(dtype=wp.int32),
+                 keys: wp.array(dtype=wp.uint64), vals: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    f = faces[i]
+    x = _find_apex(f[0], f[1], f[2], grid, Q, cstart, cpts, blo, bhi, bcnt)
+    apex[i] = x
+    if x >= 0:
+        keys[i] = _tet_hash(wp.vec4i(f[0], f[1], f[2], x))
+    else:
+        keys[i] = wp.uint64(0xFFFFFFFFFFFFFFFF)
+    vals[i] = i
+
+
+@wp.kernel
+def _k_wave_unique(keys: wp.array(dtype=wp.uint64), vals: wp.array(dtype=wp.int32), faces: wp.array(dtype=wp.vec3i),
+                   apex: wp.array(dtype=wp.int32), first: wp.array(dtype=wp.int32)):
+    """first[i] = 1 for the first sorted entry of each distinct new tet (tets found from several faces)."""
+    i = wp.tid()
+    v = vals[i]
+    r = int(0)
+    if apex[v] >= 0:
+        f = faces[v]
+        me = _sort4(wp.vec4i(f[0], f[1], f[2], apex[v]))
+        r = int(1)
+        j = i - 1
+        go = int(1)
+        while go == 1 and j >= 0:
+            if keys[j] != keys[i]:
+                go = 0
+            else:
+                w = vals[j]
+                g = faces[w]
+                o = _sort4(wp.vec4i(g[0], g[1], g[2], apex[w]))
+                if o[0] == me[0] and o[1] == me[1] and o[2] == me[2] and o[3] == me[3]:
+                    r = 0
+                j = j - 1
+    first[i] = r
+
+
+@wp.kernel
+def _k_wave_tets(keys_idx: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.int32), faces: wp.array(dtype=wp.vec3i),
+                 apex: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.vec4i)):
+    i = wp.tid()
+    v = vals[keys_idx[i]]
+    f = faces[v]
+    out[i] = wp.vec4i(f[0], f[1], f[2], apex[v])
+
+
+@wp.kernel
+def _k_wave_face_keys(faces: wp.array(dtype=wp.vec3i), n_open: int, nwt: wp.array(dtype=wp.vec4i),
+                      keys: wp.array(dtype=wp.uint64), vals: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    if i < n_open:
+        keys[i] = _face_key(faces[i])
+    else:
+        j = i - n_open
+        keys[i] = _face_key(_face_of(nwt[j / 4], j % 4))
+    vals[i] = i
+
+
+@wp.func
+def _wave_face(v: int, n_open: int, faces: wp.array(dtype=wp.vec3i), nwt: wp.array(dtype=wp.vec4i)) -> wp.vec3i:
+    if v < n_open:
+        return faces[v]
+    j = v - n_open
+    return _face_of(nwt[j / 4], j % 4)
+
+
+@wp.kernel
+def _k_wave_match(keys: wp.array(dtype=wp.uint64), vals: wp.array(dtype=wp.int32), n: int, n_open: int,
+                  faces: wp.array(dtype=wp.vec3i), apex: wp.array(dtype=wp.int32), nwt: wp.array(dtype=wp.vec4i),
+                  newopen: wp.array(dtype=wp.int32), err: wp.array(dtype=wp.int32)):
+    """Open faces and faces of the wave's new tets, sorted by face: an open face pairs with the face of
+    its new tet (or is a hull face: no apex); two new tets pair on a shared face; a new face alone
+    stays open for the next wave. Anything else counts in err[0]."""
+    i = wp.tid()
+    k = keys[i]
+    prev_same = int(0)
+    if i > 0:
+        if keys[i - 1] == k:
+            prev_same = 1
+    next_same = int(0)
+    if i + 1 < n:
+        if keys[i + 1] == k:
+            next_same = 1
+    v = vals[i]
+    if prev_same == 0 and next_same == 0:
+        if v < n_open:
+            if apex[v] >= 0:
+                wp.atomic_add(err, 0, 1)
+        else:
+            newopen[v - n_open] = 1
+    elif prev_same == 0 and next_same == 1:
+        w = vals[i + 1]
+        third = int(0)
+        if i + 2 < n:
+            if keys[i + 2] == k:
+                third = 1
+        if third == 1 or (v < n_open and w < n_open):
+            wp.atomic_add(err, 0, 1)
+        elif _face_parity(_wave_face(v, n_open, faces, nwt)) == _face_parity(_wave_face(w, n_open, faces, nwt)):
+            wp.atomic_add(err, 0, 1)
+
+
+@wp.kernel
+def _k_open_from_new(slots: wp.array(dtype=wp.int32), nwt: wp.array(dtype=wp.vec4i), out: wp.array(dtype=wp.vec3i)):
+    i = wp.tid()
+    s = slots[i]
+    out[i] = _face_of(nwt[s / 4], s % 4)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -1752,16 +1995,18 @@ class WarpDelaunay:
 
     def check(self, tets, nb=None):
         """Mark the vertices of non-positive tets, non-locally-Delaunay faces, reflex hull edges and
-        unused points. Returns (mark int32 [N] wp.array, n_violations, n_face_errors, n_unused, nb)."""
+        unused points. Returns (mark int32 [N] wp.array, n_violations, n_face_errors, n_unused, nb); the
+        failing tets (tbad int32 [M]) are left in ``self.last_tbad``."""
         dev = self.device
         face_err = 0
         if nb is None:
             nb, face_err = self.adjacency(tets)
         mark = wp.zeros(self.n, dtype=wp.int32, device=dev)
+        self.last_tbad = tbad = wp.zeros(max(len(tets), 1), dtype=wp.int32, device=dev)
         nviol = wp.zeros(1, dtype=wp.int32, device=dev)
         used = wp.zeros(self.n, dtype=wp.int32, device=dev)
         if len(tets):
-            wp.launch(_k_check, dim=len(tets), inputs=[tets, nb, self.Q, mark, nviol], device=dev)
+            wp.launch(_k_check, dim=len(tets), inputs=[tets, nb, self.Q, mark, tbad, nviol], device=dev)
             wp.launch(_k_used, dim=len(tets), inputs=[tets, used], device=dev)
         nun = wp.zeros(1, dtype=wp.int32, device=dev)
         wp.launch(_k_unused_mark, dim=self.n, inputs=[used, self.dup, mark, nun], device=dev)
@@ -1897,17 +2142,24 @@ def triangulate_warp(points, device: str | None = None, verify: bool = True, occ
 
 def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, verify: bool = True,
            occupancy: float = 6.0, full_fallback: bool = True, download: bool = True,
-           prev_nb=None) -> WarpResult:
+           prev_nb=None, method: str = "auto") -> WarpResult:
     """Restore the Delaunay property of ``prev_tets`` (a triangulation of the same points before they
     moved: int [M,4] numpy / torch, a wp.vec4i array, or a previous :class:`WarpResult`, whose ``nb``
     is then reused) for the moved ``points`` float [N,3], recomputing only the stars of the vertices of
     failing tets / faces / hull edges and of points the old tets left out, then of every vertex whose
     star disagrees with the kept tets, until they all agree.
 
+    ``method``: "cavity" removes the failing tets, grows the cavity until every kept tet on it has an
+    empty circumsphere (then every kept tet is Delaunay, by the walk argument of the Delaunay lemma)
+    and refills it wave by wave from its open faces (one exact apex search per new tet); "stars"
+    recomputes the stars as above; "auto" (default) tries the cavity first, then the stars.
+
     Falls back to a full rebuild (``result.fallback`` says why, logged) when the closure does not
     converge within ``max_rounds``, the old tets are not a face-matched complex, or certification fails
     (``full_fallback=False`` raises :class:`WarpDelaunayError` instead).
     """
+    if method not in ("auto", "cavity", "stars"):
+        raise ValueError(f"method must be 'auto', 'cavity' or 'stars', got {method!r}")
     t_start = time.perf_counter()
     stages = {}
     dl = WarpDelaunay(points, device=device, occupancy=occupancy)
@@ -1948,10 +2200,35 @@ def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, v
     if face_err:
         return fallback(f"previous tets are not face-matched ({face_err} bad faces)")
     mark, nviol, _, nun, nb = dl.check(old, nb)
+    tbad = dl.last_tbad
     _sync(dev)
     stages["check"] = time.perf_counter() - t0
     if nviol == 0 and nun == 0:
         return _finish(dl, old, stages, t_start, download, certified=True, repaired=True, info={"violations": 0, "nb": nb})
+    why_cavity = "points unused by the previous tets" if nun else None
+    if method in ("auto", "cavity") and nun == 0:
+        t0 = time.perf_counter()
+        res_t, cinfo = _repair_cavity(dl, old, nb, tbad)
+        _sync(dev)
+        stages["cavity"] = time.perf_counter() - t0
+        if res_t is not None:
+            info = {"violations_before": nviol, **cinfo}
+            certified = None
+            if verify:
+                t0 = time.perf_counter()
+                certified, vinfo = dl.certify(res_t)
+                stages["verify"] = time.perf_counter() - t0
+                info.update(vinfo)
+            if certified or not verify:
+                return _finish(dl, res_t, stages, t_start, download, certified=certified, repaired=True,
+                               n_recomputed=0, rounds=cinfo["waves"], info=info)
+            why_cavity = f"cavity result failed certification ({ {k: v for k, v in vinfo.items() if k != 'nb'} })"
+        else:
+            why_cavity = cinfo
+    if method == "cavity":
+        return fallback(f"cavity repair failed: {why_cavity}")
+    if why_cavity and method == "auto":
+        logger.info("warp delaunay repair: cavity regrowth not used (%s); recomputing stars", why_cavity)
     t0 = time.perf_counter()
     ins_np = np.zeros(dl.n, np.int32)
     inS = wp.zeros(dl.n, dtype=wp.int32, device=dev)
@@ -2024,6 +2301,94 @@ def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, v
             return fallback(f"repaired tets failed certification ({ {k: v for k, v in cinfo.items() if k != 'nb'} })")
     return _finish(dl, res_t, stages, t_start, download, certified=certified, repaired=True, n_recomputed=n_s,
                    rounds=rounds, info=info)
+
+
+def _repair_cavity(dl: WarpDelaunay, old, nb, tbad, max_waves: int = 64):
+    """Cavity regrowth: kept tets (tbad == 0) with a hull face must have nothing beyond it and kept tets
+    on the cavity an empty circumsphere (else they join the cavity), so that every kept tet is Delaunay;
+    the cavity is then refilled wave by wave from its open faces with the exact apex search.
+    Returns (tets wp.vec4i, info) or (None, why)."""
+    dev = dl.device
+    m = len(old)
+    verified = wp.zeros(m, dtype=wp.int32, device=dev)
+    need = wp.empty(m, dtype=wp.int32, device=dev)
+    n_verified = 0
+    args = [dl.Q, dl.cstart, dl.cpts, dl.blo, dl.bhi, dl.bcnt, dl.grid]
+    # kept hull faces: no point beyond them (with the empty spheres of the kept tets on the cavity this
+    # makes every kept tet Delaunay: a point inside a kept sphere could be walked to across kept faces
+    # until a cavity face or a hull face, contradicting one of the two checks)
+    nhull = wp.zeros(1, dtype=wp.int32, device=dev)
+    wp.launch(_k_hull_verify, dim=m, inputs=[old, nb] + args + [tbad, nhull], device=dev)
+    for _ in range(64):
+        wp.launch(_k_boundary, dim=m, inputs=[nb, tbad, verified, need], device=dev)
+        idx = _compact_indices(need, dev)
+        if len(idx) == 0:
+            break
+        n_verified += len(idx)
+        ngrow = wp.zeros(1, dtype=wp.int32, device=dev)
+        wp.launch(_k_verify, dim=len(idx), inputs=[old, idx] + args[:6] + [dl.grid, tbad, verified, ngrow], device=dev)
+        if int(ngrow.numpy()[0]) == 0:
+            break
+    else:
+        return None, "cavity verification did not settle"
+    flags = wp.empty(4 * m, dtype=wp.int32, device=dev)
+    wp.launch(_k_open_flags, dim=4 * m, inputs=[nb, tbad, flags], device=dev)
+    slots = _compact_indices(flags, dev)
+    faces = wp.empty(max(len(slots), 1), dtype=wp.vec3i, device=dev)
+    if len(slots):
+        wp.launch(_k_slot_faces, dim=len(slots), inputs=[old, slots, faces], device=dev)
+    faces = faces[: len(slots)]
+    keep = wp.empty(m, dtype=wp.int32, device=dev)
+    wp.launch(_k_not, dim=m, inputs=[tbad, keep], device=dev)
+    ki = _compact_indices(keep, dev)
+    if len(ki) == 0 or len(faces) == 0:
+        return None, "nothing to keep"
+    new_chunks = []
+    waves = 0
+    n_search = 0
+    while len(faces):
+        waves += 1
+        if waves > max_waves:
+            return None, f"regrowth did not finish in {max_waves} waves"
+        no = len(faces)
+        n_search += no
+        apex = wp.empty(no, dtype=wp.int32, device=dev)
+        keys = wp.empty(2 * no, dtype=wp.uint64, device=dev)
+        vals = wp.empty(2 * no, dtype=wp.int32, device=dev)
+        wp.launch(_k_wave_apex, dim=no, inputs=[faces] + args[:6] + [dl.grid, apex, keys, vals], device=dev)
+        wp.utils.radix_sort_pairs(keys, vals, no)
+        first = wp.empty(no, dtype=wp.int32, device=dev)
+        wp.launch(_k_wave_unique, dim=no, inputs=[keys, vals, faces, apex, first], device=dev)
+        fi = _compact_indices(first, dev)
+        nn = len(fi)
+        new = wp.empty(max(nn, 1), dtype=wp.vec4i, device=dev)
+        if nn:
+            wp.launch(_k_wave_tets, dim=nn, inputs=[fi, vals, faces, apex, new], device=dev)
+        new = new[:nn]
+        new_chunks.append(new)
+        ne = no + 4 * nn
+        keys = wp.empty(2 * ne, dtype=wp.uint64, device=dev)
+        vals = wp.empty(2 * ne, dtype=wp.int32, device=dev)
+        wp.launch(_k_wave_face_keys, dim=ne, inputs=[faces, no, new, keys, vals], device=dev)
+        wp.utils.radix_sort_pairs(keys, vals, ne)
+        newopen = wp.zeros(max(4 * nn, 1), dtype=wp.int32, device=dev)
+        err = wp.zeros(1, dtype=wp.int32, device=dev)
+        wp.launch(_k_wave_match, dim=ne, inputs=[keys, vals, ne, no, faces, apex, new, newopen, err], device=dev)
+        if int(err.numpy()[0]):
+            return None, f"inconsistent regrowth in wave {waves}"
+        oi = _compact_indices(newopen[: 4 * nn], dev)
+        faces = wp.empty(max(len(oi), 1), dtype=wp.vec3i, device=dev)
+        if len(oi):
+            wp.launch(_k_open_from_new, dim=len(oi), inputs=[oi, new, faces], device=dev)
+        faces = faces[: len(oi)]
+    new_t = _concat(new_chunks, wp.vec4i, dev)
+    total = len(ki) + len(new_t)
+    res_t = wp.empty(total, dtype=wp.vec4i, device=dev)
+    wp.launch(_k_gather_tets, dim=len(ki), inputs=[old, ki, res_t, 0], device=dev)
+    if len(new_t):
+        wp.copy(res_t, new_t, dest_offset=len(ki), src_offset=0, count=len(new_t))
+    return res_t, {"method": "cavity", "removed_tets": m - len(ki), "new_tets": len(new_t), "waves": waves,
+                   "verified_tets": n_verified, "hull_removed": int(nhull.numpy()[0]), "apex_searches": n_search}
 
 
 def _concat(chunks, dtype, device):

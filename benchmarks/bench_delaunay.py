@@ -1,0 +1,200 @@
+"""Benchmark: Warp Delaunay tetrahedralisation (adele.kernels.delaunay_warp), full build and repair
+after a small move, with scipy (Qhull) on the same points for reference. JSON lines on stdout.
+
+Per point count (``--points``, comma-separated):
+
+* ``op=full``: :func:`triangulate_warp` of uniform points in the unit cube (``--dist cube``) or the
+  TetGrid layout (``--dist ball``: uniform in the ball of radius 0.6 plus a 2% random cage shell), warm
+  (after a small warm-up build that compiles the kernels), ``--repeat`` times; ``ms`` is the median wall
+  time incl. the host-to-device copy of the points and (``download``) the copy of the tets back;
+  ``device_ms`` excludes both transfers (input already on the device via ``WarpDelaunay``, tets left there).
+  ``stage_ms`` splits setup (snap + grid) / stars / verify (on-device certification) / download.
+* ``op=repair``: every point moved by ``--move`` x mean spacing (Gaussian per coordinate), or with
+  ``--adam-lr LR`` by ``LR x sign(N(0,1))`` per coordinate (an Adam step, positions in the ball layout's
+  units); :func:`repair` from the previous result kept on the device (its adjacency reused), timed the
+  same way; ``recomputed`` = stars recomputed, ``changed_tets``, ``rounds``; ``same_as_scipy`` when scipy ran.
+* ``op=scipy``: ``scipy.spatial.Delaunay`` on the same points (skipped above ``--scipy-max`` points).
+
+``--validate`` runs the float64 checker (adele.kernels.delaunay_check) on the results (slow at 1M).
+
+Usage::
+
+    python benchmarks/bench_delaunay.py --device cpu --points 20000,50000
+    python benchmarks/bench_delaunay.py --device cuda --points 1000000 --scipy-max 0
+    python benchmarks/bench_delaunay.py --device cuda --size large     # 250k and 1M, move 0.01 and Adam 1e-4
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+
+def cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "cpu"
+
+
+def device_name(device: str) -> str:
+    if device.startswith("cuda"):
+        from adele.kernels._wp import wp
+
+        return wp.get_device(device).name
+    return cpu_name()
+
+
+def make_points(n: int, dist: str, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    if dist == "cube":
+        return rng.random((n, 3))
+    n_cage = max(8, n // 50)
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    inner = d[n_cage:] * 0.6 * rng.random(n - n_cage)[:, None] ** (1 / 3)
+    cage = d[:n_cage] * 0.6 * (1.05 + 0.03 * rng.random(n_cage))[:, None]
+    return np.concatenate([cage, inner]).astype(np.float32).astype(np.float64)
+
+
+def mean_spacing(p: np.ndarray) -> float:
+    from scipy.spatial import ConvexHull
+
+    return (ConvexHull(p).volume / len(p)) ** (1.0 / 3.0)
+
+
+def tet_set(t):
+    return np.unique(np.sort(np.asarray(t), 1), axis=0)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
+    ap.add_argument("--points", default=None, help="comma-separated point counts")
+    ap.add_argument("--size", choices=["small", "large"], default="small",
+                    help="default point counts: small = 20k,50k; large = 250k,1M")
+    ap.add_argument("--dist", choices=["cube", "ball"], default="cube")
+    ap.add_argument("--move", type=float, default=0.01, help="repair: Gaussian move in mean spacings (0: skip)")
+    ap.add_argument("--adam-lr", type=float, default=0.0, help="repair: also an Adam-like step lr*sign(N(0,1))")
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--occupancy", type=float, default=6.0, help="points per grid cell")
+    ap.add_argument("--no-verify", action="store_true", help="skip the on-device certification")
+    ap.add_argument("--scipy-max", type=int, default=300000, help="run scipy only up to this many points")
+    ap.add_argument("--validate", action="store_true", help="float64 checker on the results")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+
+    from adele.kernels import delaunay_warp as dw
+    from adele.kernels._wp import wp
+
+    dev = "cuda:0" if args.device == "cuda" else args.device
+    sizes = ([int(float(s)) for s in args.points.split(",")] if args.points else
+             ([20000, 50000] if args.size == "small" else [250000, 1000000]))
+    if args.size == "large" and not args.adam_lr:
+        args.adam_lr = 1e-4
+    verify = not args.no_verify
+    name = device_name(dev)
+    base = {"bench": "delaunay", "device": args.device, "device_name": name, "dist": args.dist,
+            "occupancy": args.occupancy, "verify": verify}
+
+    def emit(rec):
+        print(json.dumps({**base, **rec}), flush=True)
+
+    # warm-up: compiles / loads the kernels
+    dw.triangulate_warp(make_points(2000, args.dist, 99), device=dev, occupancy=args.occupancy)
+
+    def timed(fn):
+        wp.synchronize_device(dev)
+        t0 = time.perf_counter()
+        out = fn()
+        wp.synchronize_device(dev)
+        return out, (time.perf_counter() - t0) * 1e3
+
+    for n in sizes:
+        p = make_points(n, args.dist, args.seed)
+        h = mean_spacing(p)
+        times, dtimes, res = [], [], None
+        for _ in range(args.repeat):
+            res, ms = timed(lambda: dw.triangulate_warp(p, device=dev, verify=verify, occupancy=args.occupancy))
+            times.append(ms)
+        p_dev = wp.array(p, dtype=wp.vec3d, device=dev)
+        for _ in range(args.repeat):
+            _, ms = timed(lambda: dw.triangulate_warp(p_dev, device=dev, verify=verify, occupancy=args.occupancy,
+                                                      download=False))
+            dtimes.append(ms)
+        rec = {"op": "full", "points": n, "tets": int(len(res.tets)), "ms": statistics.median(times),
+               "ms_min": min(times), "device_ms": statistics.median(dtimes), "certified": res.certified,
+               "stage_ms": {k: round(v * 1e3, 2) for k, v in res.stage_seconds.items()},
+               "mpoints_per_s": n / statistics.median(times) / 1e3}
+        sc = None
+        if n <= args.scipy_max:
+            from scipy.spatial import Delaunay
+
+            t0 = time.perf_counter()
+            sc = Delaunay(p).simplices
+            sms = (time.perf_counter() - t0) * 1e3
+            rec["same_as_scipy"] = bool(np.array_equal(tet_set(sc), tet_set(res.tets)))
+            emit({"op": "scipy", "points": n, "tets": int(len(sc)), "ms": sms, "device_name": cpu_name()})
+        if args.validate:
+            from adele.kernels.delaunay_check import check_triangulation
+
+            rec["check"] = check_triangulation(p, res.tets).summary()
+        emit(rec)
+        moves = []
+        if args.move > 0:
+            moves.append(("gauss", args.move))
+        if args.adam_lr > 0:
+            moves.append(("adam", args.adam_lr))
+        rng = np.random.default_rng(args.seed + 1)
+        prev_dev = dw.triangulate_warp(p_dev, device=dev, verify=True, occupancy=args.occupancy, download=False)
+        old_set = tet_set(res.tets)
+        for kind, amount in moves:
+            if kind == "gauss":
+                p2 = p + amount * h * rng.normal(size=p.shape)
+                move_h = amount
+            else:
+                p2 = p + amount * np.sign(rng.normal(size=p.shape))
+                move_h = amount * np.sqrt(3.0) / h
+            p2_dev = wp.array(p2, dtype=wp.vec3d, device=dev)
+            times, dtimes = [], []
+            for _ in range(args.repeat):
+                r, ms = timed(lambda: dw.repair(p2, res.tets, device=dev, verify=verify, occupancy=args.occupancy))
+                times.append(ms)
+            for _ in range(args.repeat):
+                rd, ms = timed(lambda: dw.repair(p2_dev, prev_dev, device=dev, verify=verify, occupancy=args.occupancy,
+                                                 download=False))
+                dtimes.append(ms)
+            new_set = tet_set(r.tets)
+            changed = len(old_set) + len(new_set) - 2 * len(
+                np.intersect1d(old_set.view([("", old_set.dtype)] * 4), new_set.view([("", new_set.dtype)] * 4)))
+            rec = {"op": "repair", "move": kind, "amount": amount, "move_spacings": move_h, "points": n,
+                   "tets": int(len(r.tets)), "ms": statistics.median(times), "ms_min": min(times),
+                   "device_ms": statistics.median(dtimes), "repaired": r.repaired, "fallback": r.fallback,
+                   "certified": r.certified, "recomputed": r.n_recomputed, "rounds": r.rounds,
+                   "changed_tets": int(changed), "stage_ms": {k: round(v * 1e3, 2) for k, v in r.stage_seconds.items()}}
+            if n <= args.scipy_max:
+                from scipy.spatial import Delaunay
+
+                rec["same_as_scipy"] = bool(np.array_equal(tet_set(Delaunay(p2).simplices), new_set))
+            if args.validate:
+                from adele.kernels.delaunay_check import check_triangulation
+
+                rec["check"] = check_triangulation(p2, r.tets).summary()
+            emit(rec)
+
+
+if __name__ == "__main__":
+    main()
