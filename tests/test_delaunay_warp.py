@@ -88,12 +88,14 @@ def test_insphere_sign_convention():
 # full triangulation
 
 
+@pytest.mark.parametrize("method", ["waves", "stars"])
 @pytest.mark.parametrize("device", DEVICES)
-def test_random_matches_scipy(device):
+def test_random_matches_scipy(device, method):
     rng = np.random.default_rng(1)
     p = rng.random((1500, 3))
-    res = dw.triangulate_warp(p, device=device)
+    res = dw.triangulate_warp(p, device=device, method=method)
     assert res.certified and len(res.missing) == 0 and res.tets.dtype == np.int32
+    assert ("waves" in res.stage_seconds) == (method == "waves")
     rep = dc.check_triangulation(p, res.tets, compare_scipy=True, expect_same_as_scipy=True)
     assert rep.ok, rep.summary()
     assert rep.stats["same_count"] and rep.stats["sphere_checked"] == 1000
@@ -128,6 +130,7 @@ def test_exact_lattice_cospherical():
     p = lattice(6)
     res = dw.triangulate_warp(p, device="cpu")
     assert res.certified
+    np.testing.assert_array_equal(tet_set(res.tets), tet_set(dw.triangulate_warp(p, device="cpu", method="stars").tets))
     rep = dc.check_triangulation(p, res.tets, compare_scipy=True)
     assert rep.ok, rep.summary()
     det = tet_signed_volumes6(p, res.tets)
@@ -159,10 +162,11 @@ def test_sphere_points_and_centre_large_star():
     d = rng.normal(size=(300, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     p = np.concatenate([d, [[0.0, 0.0, 0.0]]])
-    res = dw.triangulate_warp(p, device="cpu")
+    res = dw.triangulate_warp(p, device="cpu", method="stars")
     rep = dc.check_triangulation(p, res.tets, sample=2000)
     assert rep.ok, rep.summary()
     assert (res.tets == 300).any(1).sum() > 4 * dw.LINK_CAP + 64
+    np.testing.assert_array_equal(tet_set(res.tets), tet_set(dw.triangulate_warp(p, device="cpu").tets))
 
 
 def test_near_duplicates_and_duplicates(caplog):
@@ -282,10 +286,15 @@ def test_checker_and_certification_detect_corruption():
     assert not rep.ok and rep.stats["nonpositive"] == 1
     assert not dl.certify(wp_tets(inv, dl))[0]
 
-    hole = np.delete(t, 7, axis=0)  # a missing tet: hole in the tiling
-    rep = dc.check_triangulation(p, hole)
-    assert not rep.ok and rep.stats["open_edges"] > 0 and rep.stats["volume_rel_err"] > 1e-9
-    assert not dl.certify(wp_tets(hole, dl))[0]
+    nb = dl.adjacency(wp_tets(t, dl))[0].numpy().reshape(-1, 4)
+    hull_tet = int(np.flatnonzero((nb < 0).any(1))[0])
+    inner_tet = int(np.flatnonzero((nb >= 0).all(1))[0])
+    n_hull = dc.check_triangulation(p, t).stats["hull_faces"]
+    for k in (hull_tet, inner_tet):  # a missing tet: a dent in the hull or a closed interior hole
+        hole = np.delete(t, k, axis=0)
+        rep = dc.check_triangulation(p, hole)
+        assert not rep.ok and rep.stats["volume_rel_err"] > 1e-9 and rep.stats["hull_faces"] != n_hull
+        assert not dl.certify(wp_tets(hole, dl))[0]
 
     rep = dc.check_triangulation(p, np.concatenate([t, t[:1]]))  # a tet listed twice
     assert not rep.ok and any("twice" in e for e in rep.errors)

@@ -28,7 +28,13 @@ Algorithm (per-point star growth)
   a Delaunay triangle; gift-wrapping across the faces of the star around ``p`` (an open-edge list of the link,
   at most ``LINK_CAP`` entries) finds each next tet as the apex of maximal empty circumsphere on the
   positive side of the face. Each tet is written once, by one of its 4 vertices chosen by a hash of the
-  tet. No waves, no global synchronisation, deterministic output order (by owner point, then growth order).
+  tet. One kernel, deterministic output order (by owner point, then growth order).
+* **Waves** (default full build): the stars of one seed point per 4x4x4-cell block give a set of
+  Delaunay tets; their unmatched faces are the open faces of gift-wrapping waves: each open face gets
+  the tet of its apex (same exact search), new tets are de-duplicated (sorted 64-bit tet hashes with an
+  exact tie check), their faces pair with the open faces and with each other (sorted face keys), the
+  unpaired ones open the next wave. Each tet is found ~1.5 times instead of 4 (2.5x faster than stars
+  on the CPU path); tens of waves. Falls back to stars on an inconsistency.
 * **Apex search.** Points are bucketed in a uniform grid (about ``occupancy`` points per cell, sorted by
   cell with ``wp.utils.radix_sort_pairs``); a search visits cells in Chebyshev rings around the face
   centroid, pruning cells on the negative side of the face plane and outside the current best
@@ -1373,6 +1379,12 @@ def _k_old_flags(tets: wp.array(dtype=wp.vec4i), inS: wp.array(dtype=wp.int32), 
 
 
 @wp.kernel
+def _k_gather_i32(src: wp.array(dtype=wp.int32), idx: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    out[i] = src[idx[i]]
+
+
+@wp.kernel
 def _k_not(a: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.int32)):
     i = wp.tid()
     out[i] = 1 - a[i]
@@ -1760,6 +1772,60 @@ def _k_open_from_new(slots: wp.array(dtype=wp.int32), nwt: wp.array(dtype=wp.vec
     out[i] = _face_of(nwt[s / 4], s % 4)
 
 
+@wp.kernel
+def _k_block_seed(bcnt: wp.array(dtype=wp.int32), cstart: wp.array(dtype=wp.int32), cpts: wp.array(dtype=wp.int32),
+                  grid: _Grid, stride: int, flags: wp.array(dtype=wp.int32), seed: wp.array(dtype=wp.int32)):
+    """One seed point (the first one) per non-empty block whose block coordinates are multiples of stride."""
+    b = wp.tid()
+    bx = b % grid.bx
+    by = (b / grid.bx) % grid.by
+    bz = b / (grid.bx * grid.by)
+    r = int(-1)
+    if bcnt[b] > 0 and bx % stride == 0 and by % stride == 0 and bz % stride == 0:
+        bs = grid.bs
+        for z in range(bz * bs, wp.min(bz * bs + bs, grid.gz)):
+            for y in range(by * bs, wp.min(by * bs + bs, grid.gy)):
+                for x in range(bx * bs, wp.min(bx * bs + bs, grid.gx)):
+                    cid = (z * grid.gy + y) * grid.gx + x
+                    if r < 0 and cstart[cid + 1] > cstart[cid]:
+                        r = cpts[cstart[cid]]
+    seed[b] = r
+    flags[b] = int(r >= 0)
+
+
+@wp.kernel
+def _k_tet_keys(tets: wp.array(dtype=wp.vec4i), keys: wp.array(dtype=wp.uint64), vals: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    keys[i] = _tet_hash(tets[i])
+    vals[i] = i
+
+
+@wp.kernel
+def _k_tet_unique(keys: wp.array(dtype=wp.uint64), vals: wp.array(dtype=wp.int32), tets: wp.array(dtype=wp.vec4i),
+                  first: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    me = _sort4(tets[vals[i]])
+    r = int(1)
+    j = i - 1
+    go = int(1)
+    while go == 1 and j >= 0:
+        if keys[j] != keys[i]:
+            go = 0
+        else:
+            o = _sort4(tets[vals[j]])
+            if o[0] == me[0] and o[1] == me[1] and o[2] == me[2] and o[3] == me[3]:
+                r = 0
+            j = j - 1
+    first[i] = r
+
+
+@wp.kernel
+def _k_gather_sorted(src: wp.array(dtype=wp.vec4i), idx: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.int32),
+                     out: wp.array(dtype=wp.vec4i)):
+    i = wp.tid()
+    out[i] = src[vals[idx[i]]]
+
+
 # ------------------------------------------------------------------------------------------------
 # host side
 
@@ -2102,32 +2168,50 @@ def _finish(dl, tets_wp, stages, t_start, download, **kw) -> WarpResult:
                       seconds=time.perf_counter() - t_start, stage_seconds=stages, info=info, nb=nb, **kw)
 
 
-def _full(dl: WarpDelaunay, verify: bool, stages: dict):
+def _full(dl: WarpDelaunay, verify: bool, stages: dict, method: str = "stars"):
     t0 = time.perf_counter()
-    targets = dl.active_targets()
-    res = dl.stars(targets, emit_all=False)
-    _sync(dl.device)
-    stages["stars"] = time.perf_counter() - t0
-    if res.n_bad:
-        codes = np.bitwise_or.reduce(res.status)
-        raise WarpDelaunayError(f"{res.n_bad} star(s) failed (status bits {int(codes)}: 1 nn, 2 pencil, 4 first tet, "
-                                f"8 link overflow, 16 iterations; first points {res.failed_points[:8].tolist()})")
-    certified = None
     info = {}
+    tets = None
+    if method in ("waves", "auto"):
+        try:
+            tets, info = _full_waves(dl)
+        except WarpDelaunayError as e:
+            if method == "waves":
+                raise
+            logger.warning("warp delaunay: wave growth failed (%s); computing every star", e)
+            info = {"waves_failed": str(e)}
+        _sync(dl.device)
+        stages["waves"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+    if tets is None:
+        targets = dl.active_targets()
+        res = dl.stars(targets, emit_all=False)
+        _sync(dl.device)
+        stages["stars"] = time.perf_counter() - t0
+        if res.n_bad:
+            codes = np.bitwise_or.reduce(res.status)
+            raise WarpDelaunayError(f"{res.n_bad} star(s) failed (status bits {int(codes)}: 1 nn, 2 pencil, 4 first "
+                                    f"tet, 8 link overflow, 16 iterations; first points {res.failed_points[:8].tolist()})")
+        tets = res.tets
+    certified = None
     if verify:
         t0 = time.perf_counter()
-        certified, info = dl.certify(res.tets)
+        certified, vinfo = dl.certify(tets)
         stages["verify"] = time.perf_counter() - t0
         if not certified:
-            info.pop("nb", None)
-            raise WarpDelaunayError(f"warp triangulation failed certification: {info}")
-    return res.tets, certified, info
+            vinfo.pop("nb", None)
+            raise WarpDelaunayError(f"warp triangulation failed certification: {vinfo}")
+        info.update(vinfo)
+    return tets, certified, info
 
 
 def triangulate_warp(points, device: str | None = None, verify: bool = True, occupancy: float = 6.0,
-                     download: bool = True) -> WarpResult:
+                     download: bool = True, method: str = "auto") -> WarpResult:
     """Delaunay tetrahedralisation of ``points`` float [N,3] (numpy or torch) on a Warp device.
 
+    ``method``: "waves" grows the tets from the stars of one seed point per grid block by gift-wrapping
+    waves (each tet found about once); "stars" computes the star of every point (each tet found four
+    times, one kernel, no host round trips); "auto" (default) runs waves, and stars if they fail.
     Returns a :class:`WarpResult`. ``verify`` certifies the result on the device
     (:meth:`WarpDelaunay.certify`). Raises :class:`WarpDelaunayError` on failure.
     """
@@ -2136,7 +2220,9 @@ def triangulate_warp(points, device: str | None = None, verify: bool = True, occ
     dl = WarpDelaunay(points, device=device, occupancy=occupancy)
     _sync(dl.device)
     stages["setup"] = time.perf_counter() - t_start
-    tets, certified, info = _full(dl, verify, stages)
+    if method not in ("auto", "stars", "waves"):
+        raise ValueError(f"method must be 'auto', 'stars' or 'waves', got {method!r}")
+    tets, certified, info = _full(dl, verify, stages, method)
     return _finish(dl, tets, stages, t_start, download, certified=certified, info=info)
 
 
@@ -2172,7 +2258,7 @@ def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, v
             raise WarpDelaunayError(f"repair failed: {why}")
         logger.warning("warp delaunay repair: %s; full rebuild", why)
         t0 = time.perf_counter()
-        tets, certified, info = _full(dl, verify, stages)
+        tets, certified, info = _full(dl, verify, stages, "auto")
         stages["full"] = time.perf_counter() - t0
         return _finish(dl, tets, stages, t_start, download, certified=certified, repaired=False, fallback=why, info=info)
 
@@ -2303,6 +2389,114 @@ def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, v
                    rounds=rounds, info=info)
 
 
+def _regrow(dl: WarpDelaunay, faces, max_waves: int):
+    """Gift-wrap from open faces (wp.vec3i, oriented towards the unknown side; each a face of a Delaunay
+    tet) wave by wave: every open face gets the tet of its apex (or is a hull face), the new tets are
+    de-duplicated, their faces pair with the open faces and with each other, and the unpaired ones are
+    the next wave's open faces. Returns (new tets wp.vec4i, waves, apex searches) or (None, why, 0)."""
+    dev = dl.device
+    args = [dl.Q, dl.cstart, dl.cpts, dl.blo, dl.bhi, dl.bcnt, dl.grid]
+    new_chunks = []
+    waves = 0
+    n_search = 0
+    while len(faces):
+        waves += 1
+        if waves > max_waves:
+            return None, f"regrowth did not finish in {max_waves} waves", 0
+        no = len(faces)
+        n_search += no
+        apex = wp.empty(no, dtype=wp.int32, device=dev)
+        keys = wp.empty(2 * no, dtype=wp.uint64, device=dev)
+        vals = wp.empty(2 * no, dtype=wp.int32, device=dev)
+        wp.launch(_k_wave_apex, dim=no, inputs=[faces] + args[:6] + [dl.grid, apex, keys, vals], device=dev)
+        wp.utils.radix_sort_pairs(keys, vals, no)
+        first = wp.empty(no, dtype=wp.int32, device=dev)
+        wp.launch(_k_wave_unique, dim=no, inputs=[keys, vals, faces, apex, first], device=dev)
+        fi = _compact_indices(first, dev)
+        nn = len(fi)
+        new = wp.empty(max(nn, 1), dtype=wp.vec4i, device=dev)
+        if nn:
+            wp.launch(_k_wave_tets, dim=nn, inputs=[fi, vals, faces, apex, new], device=dev)
+        new = new[:nn]
+        new_chunks.append(new)
+        ne = no + 4 * nn
+        keys = wp.empty(2 * ne, dtype=wp.uint64, device=dev)
+        vals = wp.empty(2 * ne, dtype=wp.int32, device=dev)
+        wp.launch(_k_wave_face_keys, dim=ne, inputs=[faces, no, new, keys, vals], device=dev)
+        wp.utils.radix_sort_pairs(keys, vals, ne)
+        newopen = wp.zeros(max(4 * nn, 1), dtype=wp.int32, device=dev)
+        err = wp.zeros(1, dtype=wp.int32, device=dev)
+        wp.launch(_k_wave_match, dim=ne, inputs=[keys, vals, ne, no, faces, apex, new, newopen, err], device=dev)
+        if int(err.numpy()[0]):
+            return None, f"inconsistent regrowth in wave {waves}", 0
+        oi = _compact_indices(newopen[: 4 * nn], dev)
+        faces = wp.empty(max(len(oi), 1), dtype=wp.vec3i, device=dev)
+        if len(oi):
+            wp.launch(_k_open_from_new, dim=len(oi), inputs=[oi, new, faces], device=dev)
+        faces = faces[: len(oi)]
+    return _concat(new_chunks, wp.vec4i, dev), waves, n_search
+
+
+def _unique_tets(tets, device):
+    """Distinct tets of a wp.vec4i array (first occurrence in hash order; deterministic)."""
+    n = len(tets)
+    keys = wp.empty(2 * n, dtype=wp.uint64, device=device)
+    vals = wp.empty(2 * n, dtype=wp.int32, device=device)
+    wp.launch(_k_tet_keys, dim=n, inputs=[tets, keys, vals], device=device)
+    wp.utils.radix_sort_pairs(keys, vals, n)
+    first = wp.empty(n, dtype=wp.int32, device=device)
+    wp.launch(_k_tet_unique, dim=n, inputs=[keys, vals, tets, first], device=device)
+    fi = _compact_indices(first, device)
+    out = wp.empty(max(len(fi), 1), dtype=wp.vec4i, device=device)
+    if len(fi):
+        wp.launch(_k_gather_sorted, dim=len(fi), inputs=[tets, fi, vals, out], device=device)
+    return out[: len(fi)]
+
+
+def _full_waves(dl: WarpDelaunay, seed_stride: int = 1, max_waves: int = 100000):
+    """Full build by gift-wrapping waves from seed stars (one seed point per block, or per every
+    ``seed_stride``-th block along each axis): each tet is found about once instead of once per corner.
+    Returns (tets, info) or raises WarpDelaunayError."""
+    dev = dl.device
+    g = dl.grid
+    nbk = g.bx * g.by * g.bz
+    flags = wp.empty(nbk, dtype=wp.int32, device=dev)
+    seed = wp.empty(nbk, dtype=wp.int32, device=dev)
+    wp.launch(_k_block_seed, dim=nbk, inputs=[dl.bcnt, dl.cstart, dl.cpts, g, seed_stride, flags, seed], device=dev)
+    si = _compact_indices(flags, dev)
+    seeds = wp.empty(max(len(si), 1), dtype=wp.int32, device=dev)
+    if len(si):
+        wp.launch(_k_gather_i32, dim=len(si), inputs=[seed, si, seeds], device=dev)
+    seeds = seeds[: len(si)]
+    res = dl.stars(seeds, emit_all=True)
+    if res.n_bad:
+        raise WarpDelaunayError(f"{res.n_bad} seed star(s) failed")
+    init = _unique_tets(res.tets, dev)
+    ni = len(init)
+    ne = 4 * ni
+    keys = wp.empty(2 * ne, dtype=wp.uint64, device=dev)
+    vals = wp.empty(2 * ne, dtype=wp.int32, device=dev)
+    nofaces = wp.empty(1, dtype=wp.vec3i, device=dev)
+    noapex = wp.empty(1, dtype=wp.int32, device=dev)
+    wp.launch(_k_wave_face_keys, dim=ne, inputs=[nofaces, 0, init, keys, vals], device=dev)
+    wp.utils.radix_sort_pairs(keys, vals, ne)
+    newopen = wp.zeros(ne, dtype=wp.int32, device=dev)
+    err = wp.zeros(1, dtype=wp.int32, device=dev)
+    wp.launch(_k_wave_match, dim=ne, inputs=[keys, vals, ne, 0, nofaces, noapex, init, newopen, err], device=dev)
+    if int(err.numpy()[0]):
+        raise WarpDelaunayError("inconsistent seed stars")
+    oi = _compact_indices(newopen, dev)
+    faces = wp.empty(max(len(oi), 1), dtype=wp.vec3i, device=dev)
+    if len(oi):
+        wp.launch(_k_open_from_new, dim=len(oi), inputs=[oi, init, faces], device=dev)
+    faces = faces[: len(oi)]
+    new_t, waves, n_search = _regrow(dl, faces, max_waves)
+    if new_t is None:
+        raise WarpDelaunayError(f"wave growth failed: {waves}")
+    return _concat([init, new_t], wp.vec4i, dev), {"method": "waves", "seeds": len(seeds), "seed_tets": ni,
+                                                    "waves": waves, "apex_searches": n_search}
+
+
 def _repair_cavity(dl: WarpDelaunay, old, nb, tbad, max_waves: int = 64):
     """Cavity regrowth: kept tets (tbad == 0) with a hull face must have nothing beyond it and kept tets
     on the cavity an empty circumsphere (else they join the cavity), so that every kept tet is Delaunay;
@@ -2343,45 +2537,9 @@ def _repair_cavity(dl: WarpDelaunay, old, nb, tbad, max_waves: int = 64):
     ki = _compact_indices(keep, dev)
     if len(ki) == 0 or len(faces) == 0:
         return None, "nothing to keep"
-    new_chunks = []
-    waves = 0
-    n_search = 0
-    while len(faces):
-        waves += 1
-        if waves > max_waves:
-            return None, f"regrowth did not finish in {max_waves} waves"
-        no = len(faces)
-        n_search += no
-        apex = wp.empty(no, dtype=wp.int32, device=dev)
-        keys = wp.empty(2 * no, dtype=wp.uint64, device=dev)
-        vals = wp.empty(2 * no, dtype=wp.int32, device=dev)
-        wp.launch(_k_wave_apex, dim=no, inputs=[faces] + args[:6] + [dl.grid, apex, keys, vals], device=dev)
-        wp.utils.radix_sort_pairs(keys, vals, no)
-        first = wp.empty(no, dtype=wp.int32, device=dev)
-        wp.launch(_k_wave_unique, dim=no, inputs=[keys, vals, faces, apex, first], device=dev)
-        fi = _compact_indices(first, dev)
-        nn = len(fi)
-        new = wp.empty(max(nn, 1), dtype=wp.vec4i, device=dev)
-        if nn:
-            wp.launch(_k_wave_tets, dim=nn, inputs=[fi, vals, faces, apex, new], device=dev)
-        new = new[:nn]
-        new_chunks.append(new)
-        ne = no + 4 * nn
-        keys = wp.empty(2 * ne, dtype=wp.uint64, device=dev)
-        vals = wp.empty(2 * ne, dtype=wp.int32, device=dev)
-        wp.launch(_k_wave_face_keys, dim=ne, inputs=[faces, no, new, keys, vals], device=dev)
-        wp.utils.radix_sort_pairs(keys, vals, ne)
-        newopen = wp.zeros(max(4 * nn, 1), dtype=wp.int32, device=dev)
-        err = wp.zeros(1, dtype=wp.int32, device=dev)
-        wp.launch(_k_wave_match, dim=ne, inputs=[keys, vals, ne, no, faces, apex, new, newopen, err], device=dev)
-        if int(err.numpy()[0]):
-            return None, f"inconsistent regrowth in wave {waves}"
-        oi = _compact_indices(newopen[: 4 * nn], dev)
-        faces = wp.empty(max(len(oi), 1), dtype=wp.vec3i, device=dev)
-        if len(oi):
-            wp.launch(_k_open_from_new, dim=len(oi), inputs=[oi, new, faces], device=dev)
-        faces = faces[: len(oi)]
-    new_t = _concat(new_chunks, wp.vec4i, dev)
+    new_t, waves, n_search = _regrow(dl, faces, max_waves)
+    if new_t is None:
+        return None, waves
     total = len(ki) + len(new_t)
     res_t = wp.empty(total, dtype=wp.vec4i, device=dev)
     wp.launch(_k_gather_tets, dim=len(ki), inputs=[old, ki, res_t, 0], device=dev)
