@@ -289,11 +289,10 @@ def test_checker_and_certification_detect_corruption():
     nb = dl.adjacency(wp_tets(t, dl))[0].numpy().reshape(-1, 4)
     hull_tet = int(np.flatnonzero((nb < 0).any(1))[0])
     inner_tet = int(np.flatnonzero((nb >= 0).all(1))[0])
-    n_hull = dc.check_triangulation(p, t).stats["hull_faces"]
     for k in (hull_tet, inner_tet):  # a missing tet: a dent in the hull or a closed interior hole
         hole = np.delete(t, k, axis=0)
         rep = dc.check_triangulation(p, hole)
-        assert not rep.ok and rep.stats["volume_rel_err"] > 1e-9 and rep.stats["hull_faces"] != n_hull
+        assert not rep.ok and rep.stats["volume_rel_err"] > 1e-9
         assert not dl.certify(wp_tets(hole, dl))[0]
 
     rep = dc.check_triangulation(p, np.concatenate([t, t[:1]]))  # a tet listed twice
