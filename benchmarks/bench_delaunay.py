@@ -8,11 +8,14 @@ Per point count (``--points``, comma-separated):
   (after a small warm-up build that compiles the kernels), ``--repeat`` times; ``ms`` is the median wall
   time incl. the host-to-device copy of the points and (``download``) the copy of the tets back;
   ``device_ms`` excludes both transfers (input already on the device via ``WarpDelaunay``, tets left there).
-  ``stage_ms`` splits setup (snap + grid) / stars / verify (on-device certification) / download.
+  ``stage_ms`` splits setup (snap + grid) / waves or stars / verify (on-device certification) / download.
+  ``--method`` waves | stars | auto (waves, stars on failure).
 * ``op=repair``: every point moved by ``--move`` x mean spacing (Gaussian per coordinate), or with
   ``--adam-lr LR`` by ``LR x sign(N(0,1))`` per coordinate (an Adam step, positions in the ball layout's
   units); :func:`repair` from the previous result kept on the device (its adjacency reused), timed the
-  same way; ``recomputed`` = stars recomputed, ``changed_tets``, ``rounds``; ``same_as_scipy`` when scipy ran.
+  same way (``--repair-method`` cavity | stars | auto); ``info`` has the cavity size (removed/new tets,
+  waves) or ``recomputed`` the stars recomputed; ``changed_tets`` (old vs new tet sets); ``same_as_scipy``
+  when scipy ran.
 * ``op=scipy``: ``scipy.spatial.Delaunay`` on the same points (skipped above ``--scipy-max`` points).
 
 ``--validate`` runs the float64 checker (adele.kernels.delaunay_check) on the results (slow at 1M).
@@ -91,6 +94,8 @@ def main():
     ap.add_argument("--adam-lr", type=float, default=0.0, help="repair: also an Adam-like step lr*sign(N(0,1))")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--occupancy", type=float, default=6.0, help="points per grid cell")
+    ap.add_argument("--method", choices=["auto", "waves", "stars"], default="auto", help="full build method")
+    ap.add_argument("--repair-method", choices=["auto", "cavity", "stars"], default="auto")
     ap.add_argument("--no-verify", action="store_true", help="skip the on-device certification")
     ap.add_argument("--scipy-max", type=int, default=300000, help="run scipy only up to this many points")
     ap.add_argument("--validate", action="store_true", help="float64 checker on the results")
@@ -108,7 +113,7 @@ def main():
     verify = not args.no_verify
     name = device_name(dev)
     base = {"bench": "delaunay", "device": args.device, "device_name": name, "dist": args.dist,
-            "occupancy": args.occupancy, "verify": verify}
+            "occupancy": args.occupancy, "verify": verify, "method": args.method, "repair_method": args.repair_method}
 
     def emit(rec):
         print(json.dumps({**base, **rec}), flush=True)
@@ -128,15 +133,17 @@ def main():
         h = mean_spacing(p)
         times, dtimes, res = [], [], None
         for _ in range(args.repeat):
-            res, ms = timed(lambda: dw.triangulate_warp(p, device=dev, verify=verify, occupancy=args.occupancy))
+            res, ms = timed(lambda: dw.triangulate_warp(p, device=dev, verify=verify, occupancy=args.occupancy,
+                                                        method=args.method))
             times.append(ms)
         p_dev = wp.array(p, dtype=wp.vec3d, device=dev)
         for _ in range(args.repeat):
             _, ms = timed(lambda: dw.triangulate_warp(p_dev, device=dev, verify=verify, occupancy=args.occupancy,
-                                                      download=False))
+                                                      download=False, method=args.method))
             dtimes.append(ms)
         rec = {"op": "full", "points": n, "tets": int(len(res.tets)), "ms": statistics.median(times),
                "ms_min": min(times), "device_ms": statistics.median(dtimes), "certified": res.certified,
+               "info": {k: v for k, v in res.info.items() if k in ("seeds", "waves", "apex_searches", "waves_failed")},
                "stage_ms": {k: round(v * 1e3, 2) for k, v in res.stage_seconds.items()},
                "mpoints_per_s": n / statistics.median(times) / 1e3}
         sc = None
@@ -171,11 +178,12 @@ def main():
             p2_dev = wp.array(p2, dtype=wp.vec3d, device=dev)
             times, dtimes = [], []
             for _ in range(args.repeat):
-                r, ms = timed(lambda: dw.repair(p2, res.tets, device=dev, verify=verify, occupancy=args.occupancy))
+                r, ms = timed(lambda: dw.repair(p2, res.tets, device=dev, verify=verify, occupancy=args.occupancy,
+                                                method=args.repair_method))
                 times.append(ms)
             for _ in range(args.repeat):
                 rd, ms = timed(lambda: dw.repair(p2_dev, prev_dev, device=dev, verify=verify, occupancy=args.occupancy,
-                                                 download=False))
+                                                 download=False, method=args.repair_method))
                 dtimes.append(ms)
             new_set = tet_set(r.tets)
             changed = len(old_set) + len(new_set) - 2 * len(
@@ -184,6 +192,8 @@ def main():
                    "tets": int(len(r.tets)), "ms": statistics.median(times), "ms_min": min(times),
                    "device_ms": statistics.median(dtimes), "repaired": r.repaired, "fallback": r.fallback,
                    "certified": r.certified, "recomputed": r.n_recomputed, "rounds": r.rounds,
+                   "info": {k: v for k, v in r.info.items() if k in ("method", "removed_tets", "new_tets", "waves",
+                                                                     "verified_tets", "apex_searches")},
                    "changed_tets": int(changed), "stage_ms": {k: round(v * 1e3, 2) for k, v in r.stage_seconds.items()}}
             if n <= args.scipy_max:
                 from scipy.spatial import Delaunay

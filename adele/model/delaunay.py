@@ -26,12 +26,13 @@ Back ends
     first and any remaining renumbering is mapped back by position. The TetGen extension holds the
     GIL, so background rebuilds with it should use a worker process.
 ``"warp"`` (optional, GPU; never the default)
-    :mod:`adele.kernels.delaunay_warp`: exact-predicate Delaunay (symbolic perturbation, per-point star
-    growth) in NVIDIA Warp on ``ADELE_WARP_DELAUNAY_DEVICE`` (default: ``cuda:0`` when Warp sees a GPU,
-    else the -- serial, slow -- Warp CPU path). It triangulates the points snapped to a 2^35 lattice over
-    their bounding box; tets that come out non-positive for the unsnapped positions (only possible for
-    input co-spherical within ~3e-11 x extent) are handed back as "left out" points, which the front end
-    jitters like Qhull's flat tets. On a failure (reported by the kernels or by the on-device
+    :mod:`adele.kernels.delaunay_warp`: exact-predicate Delaunay (symbolic perturbation; seed stars and
+    gift-wrapping waves) in NVIDIA Warp on ``ADELE_WARP_DELAUNAY_DEVICE`` (default: ``cuda:0`` when Warp
+    sees a GPU, else the -- serial, slow -- Warp CPU path). It triangulates the points snapped to a 2^50
+    lattice over their bounding box (8.9e-16 x extent); tets that come out non-positive for the unsnapped
+    positions (only possible for input co-spherical within that) are handed back as "left out" points,
+    which the front end jitters like Qhull's flat tets. Exactly co-spherical input (lattices) gives no
+    flat tets. On a failure (reported by the kernels or by the on-device
     certification) it falls back to scipy with a warning. ``ADELE_DELAUNAY_VALIDATE=1`` additionally runs
     :func:`adele.kernels.delaunay_check.check_triangulation` against scipy and logs the report.
     :func:`repair_triangulation` restores the Delaunay property after the points moved, reusing the
