@@ -75,6 +75,7 @@ QBITS = 50
 MAX_POINTS = (1 << 21) - 1
 LINK_CAP = 128  # open edges of a star's link (first pass)
 LINK_CAP_BIG = 16384  # retry of the stars that overflowed
+SPATIAL_SORT = True  # sort each wave's open faces by grid cell (coherent GPU searches; negligible on the CPU)
 SCRATCH_EDGES = 1 << 25  # open-edge scratch entries per launch (batches the first pass)
 KF = 2  # fine rings before the block rings
 BLOCK = 4  # cells per block edge
@@ -1794,6 +1795,26 @@ def _k_block_seed(bcnt: wp.array(dtype=wp.int32), cstart: wp.array(dtype=wp.int3
 
 
 @wp.kernel
+def _k_face_cells(faces: wp.array(dtype=wp.vec3i), Q: wp.array(dtype=wp.vec3d), grid: _Grid,
+                  keys: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    f = faces[i]
+    g = (Q[f[0]] + Q[f[1]] + Q[f[2]]) / wp.float64(3.0)
+    h = grid.hc
+    cx = wp.clamp(int(wp.floor(g[0] / h)), 0, grid.gx - 1)
+    cy = wp.clamp(int(wp.floor(g[1] / h)), 0, grid.gy - 1)
+    cz = wp.clamp(int(wp.floor(g[2] / h)), 0, grid.gz - 1)
+    keys[i] = (cz * grid.gy + cy) * grid.gx + cx
+    vals[i] = i
+
+
+@wp.kernel
+def _k_gather_faces(src: wp.array(dtype=wp.vec3i), idx: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.vec3i)):
+    i = wp.tid()
+    out[i] = src[idx[i]]
+
+
+@wp.kernel
 def _k_tet_keys(tets: wp.array(dtype=wp.vec4i), keys: wp.array(dtype=wp.uint64), vals: wp.array(dtype=wp.int32)):
     i = wp.tid()
     keys[i] = _tet_hash(tets[i])
@@ -1971,10 +1992,9 @@ class WarpDelaunay:
 
     # -- stars ---------------------------------------------------------------------------------
     def active_targets(self):
-        if self.n_dup == 0:
-            return wp.array(np.arange(self.n, dtype=np.int32), device=self.device)
-        keep = np.flatnonzero(self.dup.numpy() == 0).astype(np.int32)
-        return wp.array(keep, device=self.device)
+        """Indices of the non-duplicate points in grid-cell order (neighbouring threads work on nearby
+        points: coherent memory access)."""
+        return self.cpts[: self.n - self.n_dup]
 
     def _launch_star(self, rows, targets, emit_all, cap, slots, counts, status, direct, offs, out, ecap):
         dev = self.device
@@ -2389,12 +2409,14 @@ def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, v
                    rounds=rounds, info=info)
 
 
-def _regrow(dl: WarpDelaunay, faces, max_waves: int):
+def _regrow(dl: WarpDelaunay, faces, max_waves: int, spatial: bool | None = None):
     """Gift-wrap from open faces (wp.vec3i, oriented towards the unknown side; each a face of a Delaunay
     tet) wave by wave: every open face gets the tet of its apex (or is a hull face), the new tets are
     de-duplicated, their faces pair with the open faces and with each other, and the unpaired ones are
     the next wave's open faces. Returns (new tets wp.vec4i, waves, apex searches) or (None, why, 0)."""
     dev = dl.device
+    if spatial is None:
+        spatial = SPATIAL_SORT
     args = [dl.Q, dl.cstart, dl.cpts, dl.blo, dl.bhi, dl.bcnt, dl.grid]
     new_chunks = []
     waves = 0
@@ -2405,6 +2427,14 @@ def _regrow(dl: WarpDelaunay, faces, max_waves: int):
             return None, f"regrowth did not finish in {max_waves} waves", 0
         no = len(faces)
         n_search += no
+        if spatial and no > 1:  # open faces in grid-cell order of their centroids (coherent searches)
+            ck = wp.empty(2 * no, dtype=wp.int32, device=dev)
+            cv = wp.empty(2 * no, dtype=wp.int32, device=dev)
+            wp.launch(_k_face_cells, dim=no, inputs=[faces, dl.Q, dl.grid, ck, cv], device=dev)
+            wp.utils.radix_sort_pairs(ck, cv, no)
+            sf = wp.empty(no, dtype=wp.vec3i, device=dev)
+            wp.launch(_k_gather_faces, dim=no, inputs=[faces, cv, sf], device=dev)
+            faces = sf
         apex = wp.empty(no, dtype=wp.int32, device=dev)
         keys = wp.empty(2 * no, dtype=wp.uint64, device=dev)
         vals = wp.empty(2 * no, dtype=wp.int32, device=dev)
