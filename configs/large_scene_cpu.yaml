@@ -27,9 +27,9 @@ grid:
   cage_points: 1500
   rebuild_every: 50
   densify_start: 400
-  densify_every: 100
-  densify_until: 801        # 400, 500, ..., 800
-  max_points: 60000
+  densify_every: 200        # (the paper's minimum spacing of 400 scaled down is 40; three events keep a run
+  densify_until: 801        #  under ~15 min on 2 CPU cores) 400, 600, 800
+  max_points: 45000
   prune_start: 400
   prune_every: 100
 

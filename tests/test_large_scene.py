@@ -186,7 +186,7 @@ def test_environment_map_fits_a_two_colour_sky():
         opt.zero_grad()
         loss.backward()
         opt.step()
-    assert float(loss) < 0.3 * first and float(loss) < 0.05
+    assert float(loss.detach()) < 0.3 * first and float(loss.detach()) < 0.05
 
 
 # ---------------------------------------------------------------------------------------- appearance
