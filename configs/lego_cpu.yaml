@@ -1,15 +1,19 @@
 # NeRF-synthetic lego on a CPU: a short schedule at reduced size (the paper setting is
-# configs/nerf_synthetic.yaml on a GPU). Uses the shared 200x200 copy of the scene:
+# configs/nerf_synthetic.yaml on a GPU). Uses the shared 200x200 copy of the scene (100 train views,
+# 20 val views used as the test split):
 #   adele-train --config configs/lego_cpu.yaml --device cpu --out runs/lego_cpu \
 #       data.path=../shared/data/nerf_synthetic_lego_200
+# Measured on the 2-core dev VM (commit 4c27626): 7.7 min of CPU time (15.7 min wall on the busy
+# machine), test PSNR 22.4 dB / SSIM 0.895 on 4 val views, 30k faces, watertight
+# (docs/images/lego_cpu_preview.png).
 base: nerf_synthetic.yaml
 name: lego_cpu
 
 data:
   path: ../shared/data/nerf_synthetic_lego_200
   downscale: 2              # 100x100
-  max_train_views: 50
-  max_test_views: 4
+  max_train_views: null     # all 100 training views (the per-step cost does not depend on it)
+  max_test_views: 4         # 4 of the 20 val views, evenly spaced (this copy has no test split)
   background: random        # training: fresh random background per image (test views: white)
 
 model:
