@@ -193,6 +193,29 @@ def test_near_duplicates_and_duplicates(caplog):
     assert len(tri.jittered) >= 3 and dc.check_triangulation(tri.points, tri.tets).ok
 
 
+def test_front_end_fast_path_checks_on_device():
+    from adele.model import delaunay as dlm
+
+    rng = np.random.default_rng(13)
+    p = rng.random((1000, 3))
+    tri = triangulate(p, "warp")
+    assert "warp_waves" in tri.stage_seconds and tri.attempts == 1  # one warp run, checks on the device
+    # the device near-duplicate count agrees with the front end's cKDTree check
+    diag = float(np.linalg.norm(p.max(0) - p.min(0)))
+    for k, d in ((5, 1e-9), (17, 5e-8), (300, 2e-7)):
+        p[k] = p[k + 1] + d * diag * np.array([0.6, 0.0, 0.8])
+    for tol in (1e-7, 3e-7):
+        dl = dw.WarpDelaunay(p, device="cpu")
+        assert dl.count_near_duplicates(tol * diag) == len(dlm._near_duplicates(p, tol * diag)) > 0
+    # flat / inverted tets for the input positions are counted on the device like the front end does
+    dl = dw.WarpDelaunay(p, device="cpu")
+    t = dw.triangulate_dl(dl, flat_tol=1e-12)
+    det = tet_signed_volumes6(p, t.tets)
+    assert t.info["real_nonpositive"] == int((det <= 0).sum())
+    flat = dlm._flat_mask(p, t.tets, np.abs(det), 1e-3, diag) & (det > 0)
+    assert dl.real_orientation(t.tets_wp, 1e-3)[1] == int(flat.sum()) > 0
+
+
 def test_bad_input():
     with pytest.raises(ValueError, match=r"\[N,3\]"):
         dw.WarpDelaunay(np.zeros((10, 2)), device="cpu")

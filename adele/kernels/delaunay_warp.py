@@ -67,7 +67,8 @@ from adele.kernels._wp import wp
 
 logger = logging.getLogger("adele.tetgrid")
 
-__all__ = ["WarpDelaunay", "triangulate_warp", "repair", "warp_device_default", "MAX_POINTS", "QBITS"]
+__all__ = ["WarpDelaunay", "WarpResult", "WarpDelaunayError", "triangulate_warp", "triangulate_dl", "repair",
+           "warp_device_default", "MAX_POINTS", "QBITS"]
 
 wp.set_module_options({"enable_backward": False, "max_unroll": 1})
 
@@ -1848,6 +1849,61 @@ def _k_gather_sorted(src: wp.array(dtype=wp.vec4i), idx: wp.array(dtype=wp.int32
 
 
 # ------------------------------------------------------------------------------------------------
+# checks on the unsnapped input (front-end parity: adele.model.delaunay)
+
+
+@wp.kernel
+def _k_real_orient(P: wp.array(dtype=wp.vec3d), tets: wp.array(dtype=wp.vec4i), flat_tol: wp.float64,
+                   nbad: wp.array(dtype=wp.int32)):
+    """det[b-a, c-a, d-a] of the input positions: nbad[0] counts det <= 0, nbad[1] flat tets
+    (|det| < flat_tol * longest edge^3, the front end's criterion)."""
+    i = wp.tid()
+    t = tets[i]
+    a = P[t[0]]
+    b = P[t[1]] - a
+    c = P[t[2]] - a
+    d = P[t[3]] - a
+    det = b[0] * (c[1] * d[2] - c[2] * d[1]) - b[1] * (c[0] * d[2] - c[2] * d[0]) + b[2] * (c[0] * d[1] - c[1] * d[0])
+    if det <= wp.float64(0.0):
+        wp.atomic_add(nbad, 0, 1)
+    else:
+        l2 = wp.max(wp.max(wp.dot(b, b), wp.dot(c, c)), wp.dot(d, d))
+        l2 = wp.max(l2, wp.max(wp.max(wp.length_sq(c - b), wp.length_sq(d - b)), wp.length_sq(d - c)))
+        if det < flat_tol * l2 * wp.sqrt(l2):
+            wp.atomic_add(nbad, 1, 1)
+
+
+@wp.kernel
+def _k_near_dups(P: wp.array(dtype=wp.vec3d), Q: wp.array(dtype=wp.vec3d), cstart: wp.array(dtype=wp.int32),
+                 cpts: wp.array(dtype=wp.int32), grid: _Grid, tol: wp.float64, tol_q: wp.float64,
+                 n: wp.array(dtype=wp.int32)):
+    """Counts points within tol (input units) of a point with a smaller index (scipy query_pairs semantics)."""
+    k = wp.tid()
+    i = cpts[k]
+    x = P[i]
+    q = Q[i]
+    h = grid.hc
+    x0 = wp.clamp(int(wp.floor((q[0] - tol_q) / h)), 0, grid.gx - 1)
+    x1 = wp.clamp(int(wp.floor((q[0] + tol_q) / h)), 0, grid.gx - 1)
+    y0 = wp.clamp(int(wp.floor((q[1] - tol_q) / h)), 0, grid.gy - 1)
+    y1 = wp.clamp(int(wp.floor((q[1] + tol_q) / h)), 0, grid.gy - 1)
+    z0 = wp.clamp(int(wp.floor((q[2] - tol_q) / h)), 0, grid.gz - 1)
+    z1 = wp.clamp(int(wp.floor((q[2] + tol_q) / h)), 0, grid.gz - 1)
+    found = int(0)
+    for z in range(z0, z1 + 1):
+        for y in range(y0, y1 + 1):
+            for xx in range(x0, x1 + 1):
+                cid = (z * grid.gy + y) * grid.gx + xx
+                for s in range(cstart[cid], cstart[cid + 1]):
+                    j = cpts[s]
+                    if j < i and found == 0:
+                        if wp.length(P[j] - x) <= tol:
+                            found = 1
+    if found == 1:
+        wp.atomic_add(n, 0, 1)
+
+
+# ------------------------------------------------------------------------------------------------
 # host side
 
 
@@ -2107,6 +2163,23 @@ class WarpDelaunay:
         info = {"violations": nviol, "face_errors": face_err, "unused": nun, "nb": nb}
         return (nviol == 0 and face_err == 0 and nun == 0 and len(tets) > 0), info
 
+    def real_orientation(self, tets, flat_tol: float) -> tuple[int, int]:
+        """(tets with det <= 0, flat tets with |det| < flat_tol * longest edge^3) for the *input* positions."""
+        nbad = wp.zeros(2, dtype=wp.int32, device=self.device)
+        if len(tets):
+            wp.launch(_k_real_orient, dim=len(tets), inputs=[self.P, tets, wp.float64(flat_tol), nbad], device=self.device)
+        a, b = nbad.numpy()
+        return int(a), int(b)
+
+    def count_near_duplicates(self, tol: float) -> int:
+        """Points within ``tol`` (input units) of a lower-indexed point (exact snapped duplicates excluded:
+        they are counted in ``n_dup``)."""
+        n = wp.zeros(1, dtype=wp.int32, device=self.device)
+        na = self.n - self.n_dup
+        wp.launch(_k_near_dups, dim=na, inputs=[self.P, self.Q, self.cstart, self.cpts, self.grid, wp.float64(tol),
+                                                wp.float64(tol * self.scale * (1.0 + 1e-9) + 2.0), n], device=self.device)
+        return int(n.numpy()[0])
+
     def predicate(self, idx: np.ndarray, mode: int) -> np.ndarray:
         """Test hook (see ``_k_pred``): idx int [K, 4 or 5] point indices."""
         a = wp.array(np.ascontiguousarray(idx, dtype=np.int32), dtype=wp.int32, device=self.device)
@@ -2176,7 +2249,10 @@ def _tets_in(tets, device):
     return wp.array(t, dtype=wp.vec4i, device=device)
 
 
-def _finish(dl, tets_wp, stages, t_start, download, **kw) -> WarpResult:
+def _finish(dl, tets_wp, stages, t_start, download, flat_tol=None, **kw) -> WarpResult:
+    if flat_tol is not None:
+        info = kw.setdefault("info", {})
+        info["real_nonpositive"], info["real_flat"] = dl.real_orientation(tets_wp, flat_tol)
     out = None
     if download:
         t0 = time.perf_counter()
@@ -2236,19 +2312,30 @@ def triangulate_warp(points, device: str | None = None, verify: bool = True, occ
     (:meth:`WarpDelaunay.certify`). Raises :class:`WarpDelaunayError` on failure.
     """
     t_start = time.perf_counter()
-    stages = {}
     dl = WarpDelaunay(points, device=device, occupancy=occupancy)
     _sync(dl.device)
-    stages["setup"] = time.perf_counter() - t_start
+    return triangulate_dl(dl, verify=verify, download=download, method=method,
+                          stages={"setup": time.perf_counter() - t_start}, t_start=t_start)
+
+
+def triangulate_dl(dl: WarpDelaunay, verify: bool = True, download: bool = True, method: str = "auto",
+                   flat_tol: float | None = None, stages: dict | None = None, t_start: float | None = None) -> WarpResult:
+    """:func:`triangulate_warp` on an existing :class:`WarpDelaunay`. With ``flat_tol``, ``info`` also gets
+    ``real_nonpositive`` / ``real_flat``: tets with det <= 0 / |det| < flat_tol * longest edge^3 for the
+    input (unsnapped) positions."""
     if method not in ("auto", "stars", "waves"):
         raise ValueError(f"method must be 'auto', 'stars' or 'waves', got {method!r}")
+    t_start = time.perf_counter() if t_start is None else t_start
+    stages = {} if stages is None else stages
     tets, certified, info = _full(dl, verify, stages, method)
+    if flat_tol is not None:
+        info["real_nonpositive"], info["real_flat"] = dl.real_orientation(tets, flat_tol)
     return _finish(dl, tets, stages, t_start, download, certified=certified, info=info)
 
 
 def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, verify: bool = True,
            occupancy: float = 6.0, full_fallback: bool = True, download: bool = True,
-           prev_nb=None, method: str = "auto") -> WarpResult:
+           prev_nb=None, method: str = "auto", flat_tol: float | None = None) -> WarpResult:
     """Restore the Delaunay property of ``prev_tets`` (a triangulation of the same points before they
     moved: int [M,4] numpy / torch, a wp.vec4i array, or a previous :class:`WarpResult`, whose ``nb``
     is then reused) for the moved ``points`` float [N,3], recomputing only the stars of the vertices of
@@ -2262,7 +2349,8 @@ def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, v
 
     Falls back to a full rebuild (``result.fallback`` says why, logged) when the closure does not
     converge within ``max_rounds``, the old tets are not a face-matched complex, or certification fails
-    (``full_fallback=False`` raises :class:`WarpDelaunayError` instead).
+    (``full_fallback=False`` raises :class:`WarpDelaunayError` instead). With ``flat_tol`` the result's
+    ``info`` has ``real_nonpositive`` / ``real_flat`` as in :func:`triangulate_dl`.
     """
     if method not in ("auto", "cavity", "stars"):
         raise ValueError(f"method must be 'auto', 'cavity' or 'stars', got {method!r}")
@@ -2280,7 +2368,8 @@ def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, v
         t0 = time.perf_counter()
         tets, certified, info = _full(dl, verify, stages, "auto")
         stages["full"] = time.perf_counter() - t0
-        return _finish(dl, tets, stages, t_start, download, certified=certified, repaired=False, fallback=why, info=info)
+        return _finish(dl, tets, stages, t_start, download, flat_tol, certified=certified, repaired=False, fallback=why,
+                       info=info)
 
     if isinstance(prev_tets, WarpResult):
         prev_nb = prev_tets.nb if prev_nb is None else prev_nb
@@ -2310,7 +2399,7 @@ def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, v
     _sync(dev)
     stages["check"] = time.perf_counter() - t0
     if nviol == 0 and nun == 0:
-        return _finish(dl, old, stages, t_start, download, certified=True, repaired=True, info={"violations": 0, "nb": nb})
+        return _finish(dl, old, stages, t_start, download, flat_tol, certified=True, repaired=True, info={"violations": 0, "nb": nb})
     why_cavity = "points unused by the previous tets" if nun else None
     if method in ("auto", "cavity") and nun == 0:
         t0 = time.perf_counter()
@@ -2326,7 +2415,7 @@ def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, v
                 stages["verify"] = time.perf_counter() - t0
                 info.update(vinfo)
             if certified or not verify:
-                return _finish(dl, res_t, stages, t_start, download, certified=certified, repaired=True,
+                return _finish(dl, res_t, stages, t_start, download, flat_tol, certified=certified, repaired=True,
                                n_recomputed=0, rounds=cinfo["waves"], info=info)
             why_cavity = f"cavity result failed certification ({ {k: v for k, v in vinfo.items() if k != 'nb'} })"
         else:
@@ -2405,7 +2494,7 @@ def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, v
         if not certified:
             info.pop("nb", None)
             return fallback(f"repaired tets failed certification ({ {k: v for k, v in cinfo.items() if k != 'nb'} })")
-    return _finish(dl, res_t, stages, t_start, download, certified=certified, repaired=True, n_recomputed=n_s,
+    return _finish(dl, res_t, stages, t_start, download, flat_tol, certified=certified, repaired=True, n_recomputed=n_s,
                    rounds=rounds, info=info)
 
 

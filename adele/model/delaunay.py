@@ -36,7 +36,10 @@ Back ends
     certification) it falls back to scipy with a warning. ``ADELE_DELAUNAY_VALIDATE=1`` additionally runs
     :func:`adele.kernels.delaunay_check.check_triangulation` against scipy and logs the report.
     :func:`repair_triangulation` restores the Delaunay property after the points moved, reusing the
-    previous tets (falls back to a full rebuild).
+    previous tets (falls back to a full rebuild). When there is nothing to repair (no near-duplicate,
+    no flat or non-positive tet for the input positions) ``triangulate`` returns the warp result after
+    one run with those checks done on the device, skipping the host-side cKDTree and orientation passes
+    (seconds at 1M points); otherwise the generic loop below runs.
 
 Front end (:func:`triangulate`) guarantees, for every back end:
   * input validation with clear :class:`TriangulationError`: fewer than 5 points, NaN/inf, all points
@@ -351,6 +354,47 @@ def _warp_validate(points: np.ndarray, tets: np.ndarray) -> None:
     (logger.info if rep.ok else logger.warning)("triangulate[warp] validation: %s", rep.summary())
 
 
+def _triangulate_warp_fast(p: np.ndarray, diag: float, dup_tol: float, flat_tol: float, t_start: float,
+                           stages: dict) -> Triangulation | None:
+    """One warp run with the front end's checks done on the device: returns the result when there is
+    nothing to repair (no near-duplicate, no snapped duplicate, no flat or non-positive tet for the
+    input positions), else None (the generic loop then runs, with its jitter / drop / raise handling)."""
+    try:
+        from adele.kernels import delaunay_warp as dw
+    except Exception:  # pragma: no cover
+        return None
+    t0 = time.perf_counter()
+    try:
+        dl = dw.WarpDelaunay(p, device=_warp_device())
+        why = None
+        if dl.n_dup:
+            why = f"{dl.n_dup} duplicate points after snapping"
+        elif dup_tol > 0 and dl.count_near_duplicates(dup_tol * diag):
+            why = "near-duplicate points"
+        stages["dedup"] = time.perf_counter() - t0
+        if why is None:
+            t1 = time.perf_counter()
+            res = dw.triangulate_dl(dl, flat_tol=flat_tol, t_start=t1)
+            backend_seconds = time.perf_counter() - t1
+            if res.info["real_nonpositive"] or res.info["real_flat"]:
+                why = (f"{res.info['real_nonpositive']} non-positive / {res.info['real_flat']} flat tets for the "
+                       "input positions")
+    except dw.WarpDelaunayError as e:
+        why = str(e)
+    if why is not None:
+        logger.info("triangulate[warp]: %s; generic front-end path", why)
+        return None
+    tets = np.ascontiguousarray(res.tets, dtype=np.int32)
+    _warp_validate(p, tets)
+    stages.update(backend=backend_seconds, orient=0.0, finish=0.0)
+    stages.update({f"warp_{k}": v for k, v in res.stage_seconds.items()})
+    seconds = time.perf_counter() - t_start
+    logger.info("triangulate[warp]: %d points -> %d tets in %.3f s (back end %.3f s on %s, checks on the device)",
+                len(p), len(tets), seconds, backend_seconds, res.device)
+    return Triangulation(tets=tets, points=p, backend="warp", seconds=seconds, backend_seconds=backend_seconds,
+                         attempts=1, stage_seconds=stages)
+
+
 def _run_warp(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     try:
         from adele.kernels import delaunay_warp as dw
@@ -493,6 +537,10 @@ def triangulate(
     n = len(p)
     diag = _check_points(p)
     stages = {"check": time.perf_counter() - t_start}
+    if backend == "warp":
+        tri = _triangulate_warp_fast(p, diag, dup_tol, flat_tol, t_start, stages)
+        if tri is not None:
+            return tri
     t_stage = time.perf_counter()
     rng = np.random.default_rng(seed)
     jittered: list[np.ndarray] = []
@@ -620,14 +668,15 @@ def repair_triangulation(points, prev_tets, backend: str = "warp", **kwargs) -> 
     try:
         from adele.kernels import delaunay_warp as dw
 
-        res = dw.repair(p, prev, device=_warp_device(), full_fallback=False)
+        res = dw.repair(p, prev, device=_warp_device(), full_fallback=False,
+                        flat_tol=kwargs.get("flat_tol", 1e-12))
     except Exception as e:  # WarpDelaunayError (closure / certification), bad previous tets, warp missing
         why = f"{type(e).__name__}: {e}"
         res = None
     if res is not None and len(res.missing):
         why = f"{len(res.missing)} duplicate points after snapping"
-    if res is not None and why is None and len(_warp_inverted(p, res.tets)):
-        why = "tets non-positive for the unsnapped positions"
+    if res is not None and why is None and (res.info.get("real_nonpositive") or res.info.get("real_flat")):
+        why = "flat or non-positive tets for the unsnapped positions"
     if why is not None:
         logger.warning("repair_triangulation[warp]: %s; full triangulation", why)
         return triangulate(points, backend, **kwargs)
