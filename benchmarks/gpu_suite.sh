@@ -15,11 +15,13 @@ if [ "$what" = bench ] || [ "$what" = all ]; then
   b="$out/bench_cuda.jsonl"
   run() { echo "## $*" >&2; timeout ${BENCH_TIMEOUT:-150} python3 "$@" 2>>"$out/bench_cuda.err" | tee -a "$b"; }
   run benchmarks/bench_raster.py --device cuda --size large
-  run benchmarks/bench_marching_tets.py --device cuda --points 250000 --backend tetgen
-  run benchmarks/bench_marching_tets.py --device cuda --points 1000000 --backend tetgen
+  run benchmarks/bench_marching_tets.py --device cuda --points 1000000 --backend tetgen --breakdown --overhead
+  run benchmarks/bench_marching_tets.py --device cuda --points 250000 --backend tetgen --breakdown
   run benchmarks/bench_offset.py --device cuda --size large
   run benchmarks/bench_hashgrid.py --device cuda --backend both --size both
+  [ -n "${SWEEP:-}" ] && run benchmarks/bench_hashgrid.py --device cuda --backend warp --size large --sweep --no-mem --count
   run benchmarks/bench_neus.py --device cuda --size large
+  [ -f benchmarks/bench_delaunay.py ] && run benchmarks/bench_delaunay.py --device cuda --size large
   tail -20 "$out/bench_cuda.err"
 fi
 if [ "$what" = profile ]; then
