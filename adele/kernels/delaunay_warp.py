@@ -4,8 +4,8 @@ exact predicates, and incremental repair after the points moved.
 Conventions: docs/conventions.md (tets [a, b, c, d] positively oriented, det[b-a, c-a, d-a] > 0).
 No torch autograd here: a triangulation is not differentiable.
 
-Algorithm (per-point star growth)
----------------------------------
+Algorithm
+---------
 * **Exact arithmetic on snapped points.** Points are snapped to an integer lattice over their bounding
   box: ``q = rint((p - lo) * s)`` with one scale ``s = (2^50 - 1) / max extent`` for all three axes
   (so spheres stay spheres and a rectilinear lattice stays exactly co-spherical / coplanar). The
@@ -43,16 +43,24 @@ Algorithm (per-point star growth)
   tight point bounds (so hull faces, with no apex, are proven empty cheaply).
 * **Repair** (:func:`repair`): after the points moved, every tet of the previous triangulation is
   checked (exact orientation), every interior face (exact insphere of the opposite apex) and every hull
-  edge (convexity); the vertices of failing elements form the set S whose stars are recomputed. Kept
-  tets (no vertex in S) and new star tets are merged once the stars agree on every vertex outside S
-  (else those vertices join S and the loop repeats). The result is certified (every face matched by
-  two oppositely oriented tets or on a convex hull, all faces locally Delaunay, all tets positive,
-  all points used: by the Delaunay lemma this is the Delaunay tetrahedralisation); otherwise a full
-  rebuild runs (logged).
+  edge (convexity); failing tets form a cavity. *Cavity regrowth* (default): kept tets with a hull face
+  must have no point beyond it and kept tets on the cavity an empty circumsphere (exact sphere search),
+  else they join the cavity; then every kept tet is Delaunay (a point inside a kept sphere could be
+  reached across locally Delaunay kept faces until a cavity or hull face, contradicting the checks), and
+  the cavity is refilled by the waves above from its open faces (one exact apex search per new tet).
+  *Star closure* (second path, also for points the old tets left out): the vertices of failing elements
+  form a set S whose stars are recomputed; kept tets (no vertex in S) and new star tets are merged once
+  the stars agree on every vertex outside S (else those vertices join S, repeat). The result is
+  certified (every face matched by two oppositely oriented tets or on the hull, all faces locally
+  Delaunay, all tets positive, all hull edges convex, all points used: by the Delaunay lemma this is
+  the Delaunay tetrahedralisation); otherwise a full rebuild runs (logged).
+* **Output**: int32 tets positive for the snapped points; deterministic (sorted keys, scans, no
+  float atomics), identical on CPU and CUDA.
 
-Limits: at most ``MAX_POINTS`` = 2^21 - 1 points (face keys pack 3 x 21 bits); a point whose link needs
-more than ``LINK_CAP`` open edges fails the build (reported; :mod:`adele.model.delaunay` then falls back
-to scipy). Exact duplicates after snapping are reported as ``missing`` (the front end jitters them).
+Limits: at most ``MAX_POINTS`` = 2^21 - 1 points (face keys pack 3 x 21 bits); a star whose link needs
+more than ``LINK_CAP_BIG`` open edges fails the build (reported; :mod:`adele.model.delaunay` then falls
+back to scipy). Exact duplicates after snapping are reported as ``missing`` (the front end jitters them).
+Cold compile of this module: ~5-15 s on the CPU (LLVM), ~20 s for sm_90 (NVRTC); cached afterwards.
 """
 
 from __future__ import annotations
