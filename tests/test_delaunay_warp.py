@@ -350,4 +350,6 @@ def test_cpu_cuda_agree():
     b = dw.triangulate_warp(p, device="cuda:0").tets
     np.testing.assert_array_equal(a, b)  # deterministic: same tets in the same order
     p2 = p + 0.01 * spacing(2000) * rng.normal(size=p.shape)
-    np.testing.assert_array_equal(dw.repair(p2, a, device="cpu").tets, dw.repair(p2, a, device="cuda:0").tets)
+    ra, rb = dw.repair(p2, a, device="cpu"), dw.repair(p2, a, device="cuda:0")
+    assert rb.certified and rb.info.get("method") == "cavity"
+    np.testing.assert_array_equal(tet_set(ra.tets), tet_set(rb.tets))

@@ -55,7 +55,9 @@ Algorithm
   Delaunay, all tets positive, all hull edges convex, all points used: by the Delaunay lemma this is
   the Delaunay tetrahedralisation); otherwise a full rebuild runs (logged).
 * **Output**: int32 tets positive for the snapped points; deterministic (sorted keys, scans, no
-  float atomics), identical on CPU and CUDA.
+  float atomics). Every decision that shapes the result is exact, so CPU and CUDA give the same tets
+  (``test_cpu_cuda_agree``; in a repair, float-only conditioning limits can change which tets are
+  regrown, hence their order, not the set).
 
 Limits: at most ``MAX_POINTS`` = 2^21 - 1 points (face keys pack 3 x 21 bits); a star whose link needs
 more than ``LINK_CAP_BIG`` open edges fails the build (reported; :mod:`adele.model.delaunay` then falls
