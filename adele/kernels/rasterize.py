@@ -605,17 +605,15 @@ def _zwrite(zbuf: wp.array(dtype=wp.uint64), pix: int, key: wp.uint64):
 
 
 @wp.func
-def _lo_bound(e: int, a: int, f: float, lo: int) -> int:
-    # lowest pixel offset d >= lo that can satisfy e + 256 a d >= 0 (a > 0), f = -1 / (256 a); floor() of the
-    # float32 quotient is at most one pixel too low (|rounding| << 1 pixel): the caller tests exactly
-    return wp.max(lo, int(wp.floor(float(e) * f)))
-
-
-@wp.func
-def _hi_bound(e: int, a: int, f: float, hi: int) -> int:
-    # highest pixel offset d <= hi that can satisfy e + 256 a d >= 0 (a < 0), f = -1 / (256 a)
-    return wp.min(hi, int(wp.ceil(float(e) * f)))
-
+def _span(e: int, s: int, f: float, lo: int, hi: int):
+    # restrict the pixel offsets [lo, hi] of a line to those that can satisfy e + s d >= 0 (s = 256 * the edge's
+    # coefficient along the line, f = -1 / s, or 0 when s == 0). Branch-free: the float32 bound -e / s is
+    # widened to whole pixels (|rounding| << 1 pixel where it matters), the caller tests every candidate exactly.
+    q = float(e) * f
+    lo2 = wp.where(s > 0, wp.max(lo, int(wp.floor(q))), lo)
+    hi2 = wp.where(s < 0, wp.min(hi, int(wp.ceil(q))), hi)
+    hi2 = wp.where(s == 0 and e < 0, -1, hi2)
+    return lo2, hi2
 
 
 @wp.func
@@ -896,24 +894,9 @@ def _raster_tris(
         lo = int(0)
         hi = nu
         if nu >= span_min:  # short lines: test every pixel (cheaper than the bounds)
-            if s0 > 0:
-                lo = _lo_bound(e0, au0, f0, lo)
-            elif s0 < 0:
-                hi = _hi_bound(e0, au0, f0, hi)
-            elif e0 < 0:
-                hi = -1
-            if s1 > 0:
-                lo = _lo_bound(e1, au1, f1, lo)
-            elif s1 < 0:
-                hi = _hi_bound(e1, au1, f1, hi)
-            elif e1 < 0:
-                hi = -1
-            if s2 > 0:
-                lo = _lo_bound(e2, au2, f2, lo)
-            elif s2 < 0:
-                hi = _hi_bound(e2, au2, f2, hi)
-            elif e2 < 0:
-                hi = -1
+            lo, hi = _span(e0, s0, f0, lo, hi)
+            lo, hi = _span(e1, s1, f1, lo, hi)
+            lo, hi = _span(e2, s2, f2, lo, hi)
         line = base + (v0 + j) * vstep + u0 * ustep
         zl = zpl[1] * wp.float64(v0 + j) + zpl[2]  # the first half of _zkey's expression, for rows
         for d in range(lo, hi + 1):
