@@ -1966,7 +1966,10 @@ class StarResult:
 
 def _points_in(points, device: str):
     """float64 [N,3] Warp array on ``device`` from numpy or torch (a float64 CUDA tensor on that device is
-    viewed without a copy), with the bounding box (numpy float64 [3] lo, extent)."""
+    viewed without a copy), with the bounding box (numpy float64 [3] lo, extent). A ``wp.array`` of vec3d /
+    [N,3] float64 on a CUDA device is viewed through torch (no host round trip of the points)."""
+    if isinstance(points, wp.array) and points.device.is_cuda:
+        points = wp.to_torch(points)  # vec3d [N] -> float64 [N,3] view
     if hasattr(points, "detach"):  # torch tensor, without importing torch here
         t = points.detach()
         if t.ndim != 2 or t.shape[1] != 3:
