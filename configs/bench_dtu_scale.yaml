@@ -20,3 +20,6 @@ data:
 grid:
   backend: auto          # tetgen when installed (~9x faster than scipy at 1M points), else scipy
   background_rebuild: true
+
+model:
+  backend: warp            # Warp hash-grid kernels (README "Performance": ~2x faster step, 2.4x less memory on an H100)
