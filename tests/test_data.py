@@ -1,6 +1,5 @@
 """Dataset loaders: real data (skipped when absent), normalisation, camera decomposition, bad input."""
 
-import dataclasses
 import json
 import math
 import os

@@ -169,7 +169,6 @@ def test_compositing_gradcheck():
 def test_composite_large_scale_precision():
     """Many saturated rays: the float64 per-ray log-transmittance must not drift across rays."""
     R, n = 3000, 200
-    cnt = torch.full((R,), n, dtype=torch.int32)
     start = (torch.arange(R, dtype=torch.int32) * n).int()
     ri = torch.repeat_interleave(torch.arange(R, dtype=torch.int32), n)
     a = torch.full((R * n,), 0.3)
