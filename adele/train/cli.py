@@ -116,6 +116,21 @@ def _git_commit() -> Optional[str]:
         return None
 
 
+def _git_dirty() -> Optional[bool]:
+    """True when the source checkout has uncommitted changes to tracked files (None without git)."""
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    if not os.path.isdir(os.path.join(root, ".git")):
+        return None
+    try:
+        import subprocess
+
+        out = subprocess.run(["git", "-C", root, "status", "--porcelain", "--untracked-files=no"],
+                             capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return bool(out.stdout.strip()) if out.returncode == 0 else None
+
+
 def _find_trainer():
     """Import the trainer module if it exists; None if it does not exist (yet)."""
     if importlib.util.find_spec(TRAINER_MODULE) is None:
@@ -135,6 +150,7 @@ def _write_run_files(d: str, cfg, scene, device, argv, mode: str) -> None:
         "device": device.name,
         "adele_version": __version__,
         "git_commit": _git_commit(),
+        "git_dirty": _git_dirty(),
         "python": platform.python_version(),
         "time": datetime.datetime.now().isoformat(timespec="seconds"),
     }
