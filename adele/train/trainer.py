@@ -60,6 +60,7 @@ from adele.train.render import EmptyMeshError, render_mesh, vertex_normals
 from adele.train.schedule import Schedule
 from adele.train.distributed import SINGLE, average_gradients, broadcast_object, or_reduce_, shard, shard_rays
 from adele.train.timers import StageTimers
+from adele.eval.crop import roi_chamfer
 
 log = logging.getLogger("adele.train")
 # per-iteration statistics: written to <run>/train.log only (the console shows them in the tqdm bar)
@@ -910,36 +911,6 @@ def evaluate(trainer: Trainer, out_dir: Optional[str] = None, write_outputs: boo
     if em is not None and cfg.eval.render_scale == 1.0:
         res.update(background_metrics(renders["native"]["rgb"].cpu(), views.images, em))
     return res
-
-
-def roi_chamfer(verts, faces, gt_points, roi: ROI, margin: float, n_samples: int = 200_000,
-                threshold: float = 0.01, seed: int = 0) -> dict:
-    """Chamfer metrics (:func:`adele.eval.metrics.chamfer`) restricted to the ROI box shrunk by ``margin``
-    on every side: ``n_samples`` area-uniform mesh samples and the GT points are both cropped to it (the
-    marching-tets surface closes at the ROI boundary, and geometry outside the ROI is not modelled).
-    Adds ``pred_points`` / ``gt_points``, the numbers of points inside."""
-    from adele.eval import metrics as M
-
-    lo = np.asarray(roi.aabb[0]) + margin
-    hi = np.asarray(roi.aabb[1]) - margin
-
-    def inside(p):
-        return np.all((p >= lo) & (p <= hi), axis=1)
-
-    gt = np.asarray(gt_points, dtype=np.float64)
-    gt = gt[inside(gt)]
-    if len(faces) == 0:
-        pred = np.zeros((0, 3))
-    else:
-        pred = M.sample_mesh(verts, faces, n_samples, seed=seed)
-        pred = pred[inside(pred)]
-    if len(pred) == 0 or len(gt) == 0:
-        out = {"chamfer": math.inf, "accuracy": math.inf, "completeness": math.inf, "precision": 0.0,
-               "recall": 0.0, "f_score": 0.0, "threshold": float(threshold)}
-    else:
-        out = M.chamfer(pred, gt, threshold=threshold)
-    out.update(pred_points=int(len(pred)), gt_points=int(len(gt)))
-    return out
 
 
 def background_metrics(rgb: torch.Tensor, gt: torch.Tensor, fg_mask: torch.Tensor) -> dict:
