@@ -116,3 +116,101 @@ def test_dtu_protocol_reads_ground_truth_files(tmp_path):
     assert out2["chamfer"] == pytest.approx(1.0, abs=0.15)
     with pytest.raises(FileNotFoundError, match="ObsMask25"):
         dtu_evaluate_mesh(m.vertices, m.faces, 25, str(root), scale_mat=scale_mat)
+
+
+def _box_and_blob(center, far):
+    """A 0.4-side box at ``center`` (the object, inside the ROI) plus a same-size box at ``far``
+    (geometry outside the ROI), as one mesh; and 30k GT points sampled on the object box only."""
+    import trimesh
+
+    from adele.eval.metrics import sample_mesh
+
+    obj = trimesh.creation.box(extents=(0.4, 0.4, 0.4))
+    obj.apply_translation(center)
+    blob = trimesh.creation.box(extents=(0.4, 0.4, 0.4))
+    blob.apply_translation(far)
+    both = trimesh.util.concatenate([obj, blob])
+    gt = sample_mesh(obj.vertices, obj.faces, 30_000, seed=1)
+    return np.asarray(both.vertices), np.asarray(both.faces), gt
+
+
+def test_roi_chamfer_ignores_geometry_outside_the_roi():
+    from adele.eval.crop import inside_roi, roi_chamfer
+    from adele.eval.metrics import mesh_chamfer
+    from adele.train import trainer
+    from adele.train.trainer import ROI
+
+    assert trainer.roi_chamfer is roi_chamfer  # the trainer's evaluate uses this very function
+    roi = ROI("cube", (0.3, -0.2, 0.1), 0.5)
+    c = np.array(roi.center)
+    v, f, gt = _box_and_blob(c, c + [2.0, 0.0, 0.0])
+    assert inside_roi(gt, roi, 0.05).all()
+    assert not inside_roi(v[8:], roi, 0.05).any()  # the blob's vertices
+    full = mesh_chamfer(v, f, gt, n_samples=20_000)
+    crop = roi_chamfer(v, f, gt, roi, 0.05, n_samples=20_000)
+    assert full["accuracy"] > 0.5 and full["chamfer"] > 0.3  # half the mesh samples are 2 away
+    assert crop["chamfer"] < 0.01 and crop["f_score"] > 0.5
+    assert 0.4 * 20_000 < crop["pred_points"] < 0.6 * 20_000 and crop["gt_points"] == len(gt)
+    # a margin that cuts into the object drops points on both sides
+    tight = roi_chamfer(v, f, gt, ROI("cube", roi.center, 0.25), 0.1, n_samples=20_000)
+    assert tight["gt_points"] < len(gt) and tight["pred_points"] < crop["pred_points"]
+    # transform: the crop is in the ROI's frame, distances in the transformed one (x2 scale -> x2 Chamfer)
+    t = np.diag([2.0, 2.0, 2.0, 1.0])
+    t[:3, 3] = [5.0, -1.0, 0.5]
+    scaled = roi_chamfer(v, f, gt, roi, 0.05, n_samples=20_000, transform=t)
+    assert scaled["pred_points"] == crop["pred_points"]
+    assert scaled["chamfer"] == pytest.approx(2.0 * crop["chamfer"], rel=1e-9)
+    # nothing inside -> inf, not an exception
+    empty = roi_chamfer(v, f, gt, ROI("cube", (9.0, 9.0, 9.0), 0.5), 0.05, n_samples=1000)
+    assert empty["chamfer"] == float("inf") and empty["f_score"] == 0.0
+
+
+def test_eval_cli_crops_chamfer_to_the_roi(run, tmp_path):
+    import shutil
+
+    import trimesh
+    import yaml
+
+    from adele.eval.cli import main
+
+    run_dir, scene = run
+    v, f, gt = _box_and_blob((0.0, 0.0, 0.0), (2.5, 0.0, 0.0))
+    mesh = str(tmp_path / "blob.ply")
+    trimesh.Trimesh(v, f, process=False).export(mesh)
+    gt_path = str(tmp_path / "gt.npy")
+    np.save(gt_path, gt)
+    args = [run_dir, "--mesh", mesh, "--gt", gt_path, "--no-images"]
+
+    def ev(*extra, rd=run_dir):
+        out = str(tmp_path / f"eval_{len(os.listdir(tmp_path))}.json")
+        assert main([rd] + args[1:] + ["--out", out] + list(extra)) == 0
+        return json.load(open(out))
+
+    full = ev()
+    assert "chamfer_crop" not in full and full["chamfer"] > 0.3
+    crop = ev("eval.chamfer_crop=roi", "eval.crop_margin=0.05")  # command-line override
+    lo, hi = np.array(crop["chamfer_crop"]["roi"])
+    assert (lo < -0.25).all() and (hi > 0.25).all() and (hi < 2.0).all()  # the run's ROI holds the box only
+    assert crop["chamfer"] < 0.01 and crop["chamfer_crop"]["margin"] == 0.05
+    assert crop["chamfer_crop"]["gt_points"] == len(gt)
+    # the run's config.yaml says roi (as configs/large_scene*.yaml do): same figure without overrides
+    rd2 = str(tmp_path / "run_roi")
+    shutil.copytree(run_dir, rd2)
+    cfg = yaml.safe_load(open(os.path.join(rd2, "config.yaml")))
+    cfg.setdefault("eval", {}).update(chamfer_crop="roi", crop_margin=0.05)
+    yaml.safe_dump(cfg, open(os.path.join(rd2, "config.yaml"), "w"))
+    from_cfg = ev(rd=rd2)
+    assert from_cfg["chamfer"] == pytest.approx(crop["chamfer"], rel=1e-12)
+    assert from_cfg["chamfer_crop"] == crop["chamfer_crop"]
+    # ... and an override still turns it off
+    assert "chamfer_crop" not in ev("eval.chamfer_crop=none", rd=rd2)
+    # world-unit GT: cropped in normalised coordinates, distances in world units
+    inv = np.linalg.inv(scene.normalization.numpy())
+    np.save(gt_path, gt @ inv[:3, :3].T + inv[:3, 3])
+    world = ev("--gt-world", "eval.chamfer_crop=roi")
+    scale = abs(np.linalg.det(inv[:3, :3])) ** (1 / 3)
+    assert world["chamfer_units"] == "dataset world"
+    assert world["chamfer"] == pytest.approx(scale * crop["chamfer"], rel=1e-6)
+    # bad overrides are reported, not ignored
+    assert main(args + ["eval.chamfer_crop=box"]) == 2
+    assert main(args + ["eval.no_such_key=1"]) == 2

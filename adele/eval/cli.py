@@ -3,6 +3,10 @@
     adele-eval RUN_DIR [--iteration N | --checkpoint PATH] [--mesh MESH.ply [--mesh-world]]
                [--gt GT.ply|GT.npy [--gt-world]] [--dtu-gt-dir DIR [--scan N]]
                [--visibility-filter] [--cull-unseen] [--no-images] [--device cpu] [--out eval.json]
+               [section.key=value ...]
+
+Trailing ``section.key=value`` items override the run's ``config.yaml`` (as for ``adele-train``; meant
+for the ``eval.*`` options, e.g. ``eval.chamfer_crop=roi eval.crop_margin=0.1 eval.chamfer_samples=50000``).
 
 Reported (JSON, also printed):
 
@@ -15,7 +19,10 @@ Reported (JSON, also printed):
 - ``chamfer`` (mean of ``accuracy`` and ``completeness``), ``f_score`` at ``eval.fscore_threshold``
   against ``--gt`` (a mesh -- sampled by area -- or a point cloud) or the scene's GT surface points
   (synthetic scene), in normalised units unless the GT is given in world units (``--gt-world``: the mesh
-  is then mapped to the dataset's coordinates first).
+  is then mapped to the dataset's coordinates first). With ``eval.chamfer_crop=roi`` (large-scene
+  configs) mesh samples and GT points are both cropped to the run's ROI box shrunk by ``eval.crop_margin``
+  (:func:`adele.eval.crop.roi_chamfer`, the trainer's crop; the box is in normalised coordinates, world
+  GT is mapped into them for the crop) and ``chamfer_crop`` records the box, margin and point counts.
 - ``dtu``: the official DTU protocol (:mod:`adele.eval.dtu`) in DTU world millimetres, when
   ``--dtu-gt-dir`` points at the DTU ground truth (ObsMask/, Points/stl/); ``--scan`` defaults to the
   number in the data path (``scan24`` -> 24).
@@ -137,16 +144,23 @@ def main(argv=None) -> int:
     p.add_argument("--no-images", action="store_true", help="skip the image metrics")
     p.add_argument("--device", default="cpu")
     p.add_argument("--out", default=None, help="JSON output (default: RUN_DIR/eval.json)")
-    a = p.parse_args(argv)
+    p.add_argument("overrides", nargs="*", metavar="section.key=value",
+                   help="config overrides, e.g. eval.chamfer_crop=roi eval.crop_margin=0.1")
+    a = p.parse_intermixed_args(argv)  # overrides may follow options: RUN_DIR --no-images eval.x=y
 
     from . import metrics as M
     from .albedo import bake_albedo
+    from .crop import roi_chamfer
     from .mesh_quality import cull_unseen, mesh_report, triangle_view_counts, visibility_filter
 
     try:
-        cfg, scene, tr, ck = load_run(a.run_dir, a.checkpoint, a.iteration, a.device)
-    except (FileNotFoundError, RuntimeError, ValueError) as e:
+        cfg, scene, tr, ck = load_run(a.run_dir, a.checkpoint, a.iteration, a.device, overrides=a.overrides)
+    except (FileNotFoundError, RuntimeError, ValueError) as e:  # (ConfigError is a ValueError)
         print(f"adele-eval: error: {e}", file=sys.stderr)
+        return 2
+    if cfg.eval.chamfer_crop not in ("none", "roi"):
+        print(f"adele-eval: error: eval.chamfer_crop: expected none or roi, got {cfg.eval.chamfer_crop!r}",
+              file=sys.stderr)
         return 2
     norm = scene.normalization.to(torch.float64)
     inv = torch.linalg.inv(norm)
@@ -194,11 +208,19 @@ def main(argv=None) -> int:
     elif scene.gt_points is not None:
         gt_pts = scene.gt_points.numpy().astype(np.float64)
     if gt_pts is not None and len(gf):
-        ev = gv
-        if world:
-            ev = gv @ inv[:3, :3].numpy().T + inv[:3, 3].numpy()
         thr = cfg.eval.fscore_threshold
-        c = M.mesh_chamfer(ev, gf, gt_pts, n_samples=cfg.eval.chamfer_samples, threshold=thr)
+        if cfg.eval.chamfer_crop == "roi":
+            # crop in normalised coordinates (the ROI's), distances in the GT's units
+            gn = gt_pts @ norm[:3, :3].numpy().T + norm[:3, 3].numpy() if world else gt_pts
+            c = roi_chamfer(gv, gf, gn, tr.roi, cfg.eval.crop_margin, n_samples=cfg.eval.chamfer_samples,
+                            threshold=thr, transform=inv.numpy() if world else None)
+            res["chamfer_crop"] = {"roi": tr.roi.aabb, "margin": cfg.eval.crop_margin,
+                                   "pred_points": c.pop("pred_points"), "gt_points": c.pop("gt_points")}
+        else:
+            ev = gv
+            if world:
+                ev = gv @ inv[:3, :3].numpy().T + inv[:3, 3].numpy()
+            c = M.mesh_chamfer(ev, gf, gt_pts, n_samples=cfg.eval.chamfer_samples, threshold=thr)
         res.update({k: c[k] for k in ("chamfer", "accuracy", "completeness", "precision", "recall", "f_score")})
         res["chamfer_units"] = "dataset world" if world else "normalised"
     if a.dtu_gt_dir:
