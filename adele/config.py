@@ -106,6 +106,10 @@ class GridConfig:
     backend: str = "scipy"  # scipy | tetgen | auto
     rebuild_every: int = 100
     background_rebuild: bool = False
+    # backend=warp only: rebuilds that only follow optimiser moves (vertex set unchanged since the last
+    # triangulation) repair the previous tets incrementally on the Warp device instead of a full
+    # triangulation (full fallback on failure); such rebuilds run synchronously even with background_rebuild
+    repair: bool = False
     densify: bool = True
     densify_start: int = 2000
     densify_every: int = 200

@@ -559,3 +559,143 @@ def test_is_scheduled():
     its = [i for i in range(0, 3000) if is_scheduled(i, 2000, 200, until=2700)]
     assert its == [2000, 2200, 2400, 2600]
     assert not any(is_scheduled(i, 0, 0) for i in range(10))
+
+
+# ----------------------------------------------------------------------------------------- incremental repair
+# grid.repair (warp back end; the Warp CPU path here): rebuilds that only follow optimiser moves repair the
+# previous tets instead of re-triangulating.
+
+
+def _tet_set(tets):
+    return set(map(tuple, np.sort(np.asarray(tets), 1).tolist()))
+
+
+def _scipy_tets(points):
+    from scipy.spatial import Delaunay
+
+    return _tet_set(Delaunay(points.detach().double().numpy()).simplices)
+
+
+def _move(g, scale, seed):
+    with torch.no_grad():
+        g.points[g.n_cage:] += scale * torch.randn(g.num_free, 3, generator=torch.Generator().manual_seed(seed))
+    g.clamp_()
+
+
+def _repair_grid(**kw):
+    kw.setdefault("cage_points", 200)
+    kw.setdefault("backend", "warp")
+    return small_grid(kw.pop("n", 700), **kw)
+
+
+def test_repair_rebuild_matches_scipy_and_logs(caplog):
+    g = _repair_grid(repair=True, rebuild_every=3, background="thread")
+    assert g.last_rebuild_path == "full"  # the construction has no previous tets
+    opt = torch.optim.AdamW(g.param_groups())
+    g.attach_optimizer(opt)
+    g.points.grad = torch.randn_like(g.points)
+    opt.step()
+    g.clamp_()
+    state = {k: v.clone() for k, v in opt.state[g.points].items()}
+    old = _tet_set(g.tets.numpy())
+    _move(g, 0.01, 1)
+    assert (tet_signed_volumes6(g.points, g.tets) <= 0).any() or _scipy_tets(g.points) != old  # moved enough
+    v0, param = g.tets_version, g.points
+    with caplog.at_level(logging.INFO, logger="adele.tetgrid"):
+        assert g.maybe_rebuild(3) == "sync"  # repair runs synchronously even with a background worker
+    assert not g.background_in_flight and g.last_rebuild_path == "repair" and g.tets_version == v0 + 1
+    assert "repair_triangulation[warp]" in caplog.text and "(sync, warp, repair)" in caplog.text
+    new = _tet_set(g.tets.numpy())
+    assert new == _scipy_tets(g.points) and new != old
+    assert g.tets.dtype == torch.int32 and (tet_signed_volumes6(g.points, g.tets) > 0).all()
+    # optimiser state and the Parameter are untouched by a rebuild; topology follows the new tets
+    assert g.points is param and all(torch.equal(state[k], opt.state[g.points][k]) for k in state)
+    assert g.topology().num_vertices == g.num_points
+    # a second move repairs from the repaired tets
+    _move(g, 0.01, 2)
+    g.rebuild()
+    assert g.last_rebuild_path == "repair" and _tet_set(g.tets.numpy()) == _scipy_tets(g.points)
+    g.close()
+
+
+def test_repair_not_used_after_densify_or_prune(caplog):
+    g = _repair_grid(repair=True)
+    _move(g, 0.01, 3)
+    g.rebuild()
+    assert g.last_rebuild_path == "repair"
+    g.grad_ema.fill_(1.0)
+    with caplog.at_level(logging.INFO, logger="adele.tetgrid"):
+        g.densify(0.05)  # vertex set changed -> full triangulation
+    assert g.last_rebuild_path == "full" and "(sync, warp, full)" in caplog.text
+    assert "repair_triangulation" not in caplog.text
+    assert _tet_set(g.tets.numpy()) == _scipy_tets(g.points)
+    g.densify(0.05, rebuild=False)
+    assert not g.can_repair()
+    assert g.maybe_rebuild(1) == "sync" and g.last_rebuild_path == "full"
+    g.mark_visible(torch.arange(0, g.num_tets, 97))
+    assert g.prune().kind == "prune"
+    assert g.last_rebuild_path == "full" and _tet_set(g.tets.numpy()) == _scipy_tets(g.points)
+    _move(g, 0.005, 4)
+    g.rebuild()
+    assert g.last_rebuild_path == "repair" and _tet_set(g.tets.numpy()) == _scipy_tets(g.points)
+
+
+def test_repair_off_is_the_old_full_path(monkeypatch):
+    def boom(*a, **k):
+        raise AssertionError("repair_triangulation must not run")
+
+    monkeypatch.setattr(dl, "repair_triangulation", boom)
+    for kw in (dict(backend="warp", repair=False), dict(backend="scipy", repair=True)):
+        g = _repair_grid(**kw)
+        _move(g, 0.01, 5)
+        snap = g.points.detach().numpy().copy()
+        seed = g.seed + g.n_rebuilds
+        g.rebuild()
+        assert g.last_rebuild_path == "full"
+        assert torch.equal(g.tets, torch.from_numpy(dl.triangulate(snap, kw["backend"], seed=seed).tets))
+
+
+def test_repair_failure_falls_back_to_full(monkeypatch, caplog):
+    g = _repair_grid(repair=True)
+    _move(g, 0.01, 6)
+    real = dl.repair_triangulation
+
+    def raises(*a, **k):
+        raise RuntimeError("simulated warp failure")
+
+    def inverted(points, prev_tets, backend="warp", **k):
+        tri = real(points, prev_tets, backend, **k)
+        tri.tets = tri.tets.copy()
+        tri.tets[0, [0, 1]] = tri.tets[0, [1, 0]]
+        return tri
+
+    def internal_fallback(points, prev_tets, backend="warp", **k):
+        return dl.triangulate(points, backend, **k)  # what repair_triangulation does when it cannot repair
+
+    for fake, msg in ((raises, "simulated warp failure"), (inverted, "1 of"), (internal_fallback, "fell back")):
+        monkeypatch.setattr(dl, "repair_triangulation", fake)
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="adele.tetgrid"):
+            g.rebuild()
+        assert g.last_rebuild_path == "full" and "repair not usable" in caplog.text and msg in caplog.text
+        assert _tet_set(g.tets.numpy()) == _scipy_tets(g.points)
+        assert (tet_signed_volumes6(g.points, g.tets) > 0).all()
+
+
+def test_repair_from_config_and_state_dict():
+    from adele.config import GridConfig
+
+    cfg = GridConfig(n_init=300, cage_points=200, backend="warp", repair=True)
+    assert GridConfig().repair is False
+    g = TetGrid.from_config(cfg)
+    assert g.repair and g.can_repair()
+    h = TetGrid.from_config(GridConfig(n_init=300, cage_points=200, backend="warp"), build=False)
+    assert not h.repair
+    sd = g.state_dict()
+    assert set(sd) == set(h.state_dict()) and "repair" not in sd["_extra_state"]  # checkpoint format unchanged
+    h.repair = True
+    h.load_state_dict(sd)
+    assert h.can_repair()  # loaded tets describe the loaded points: the next rebuild may repair them
+    _move(h, 0.01, 7)
+    h.rebuild()
+    assert h.last_rebuild_path == "repair" and _tet_set(h.tets.numpy()) == _scipy_tets(h.points)

@@ -23,6 +23,17 @@ Connectivity ``tets`` (int32 [M,4], positively oriented) is rebuilt by Delaunay 
 only if all its tets are still positively oriented for the moved points, else a synchronous rebuild
 runs). ``tets_version`` increases with every new connectivity (cache marching-tets topology on it).
 
+With ``repair=True`` and ``backend="warp"`` a rebuild of an unchanged vertex set (one that only follows
+optimiser moves; not the first one after construction, densify, prune or a checkpoint load of a dirty
+grid) restores the Delaunay property of the previous tets for the moved points with
+:func:`adele.model.delaunay.repair_triangulation` (local repair on the Warp device, certified there)
+instead of a full triangulation; on any failure, or when a repaired tet is flat / non-positive for the
+current positions, the full path runs (logged; ``last_rebuild_path`` says "repair" or "full").
+Scheduled rebuilds then run synchronously even with ``background`` set: the repair is cheap (H100, 1M
+points: 0.32 s), and running Warp kernels (and their first-use compile) from a worker thread alongside
+the training's own Warp / CUDA launches is not validated here. Rebuilds that cannot repair (the grid
+just densified / pruned) still use the background worker as before.
+
 Densification (:meth:`TetGrid.densify`): per-vertex EMA of |dL/dv_i| (:meth:`accumulate_grad_stats`
 after each backward), tets sampled without replacement with probability proportional to the mean EMA
 of their 4 corners, one new point per sampled tet at Dirichlet(1,1,1,1) barycentric coordinates.
@@ -232,6 +243,9 @@ class TetGrid(nn.Module):
         rebuild_every: :meth:`maybe_rebuild` re-triangulates every this many iterations (0 = never).
         background: None/False (synchronous), True/"auto" (thread for scipy, process for tetgen, whose
             extension holds the GIL), "thread" or "process".
+        repair: with ``backend="warp"``, rebuild an unchanged vertex set by incremental repair of the
+            previous tets (:func:`adele.model.delaunay.repair_triangulation`) with a full-triangulation
+            fallback; scheduled rebuilds then stay synchronous (see the module docstring).
         grad_ema_decay: EMA decay of |dL/dv_i| (ema = decay * ema + (1 - decay) * |g|).
         seed: seeds the initial sampling, the cage, the densify generator and the triangulation jitter.
         device: torch device of all tensors (triangulation itself runs on the CPU).
@@ -252,6 +266,7 @@ class TetGrid(nn.Module):
         backend: str = "scipy",
         rebuild_every: int = 100,
         background=None,
+        repair: bool = False,
         grad_ema_decay: float = 0.9,
         seed: int = 0,
         device="cpu",
@@ -277,6 +292,7 @@ class TetGrid(nn.Module):
         self.backend = backend
         self.rebuild_every = int(rebuild_every)
         self.background = background or None
+        self.repair = bool(repair)
         self.grad_ema_decay = float(grad_ema_decay)
         self.seed = int(seed)
 
@@ -301,6 +317,7 @@ class TetGrid(nn.Module):
         self.last_rebuild_iteration = -1
         self.rebuild_seconds_blocking = 0.0  # wall time the caller spent inside rebuilds (sync + swap)
         self.last_triangulation: Triangulation | None = None
+        self.last_rebuild_path: str | None = None  # "repair" | "full" | "background" (last connectivity)
         self.unused_vertices = torch.zeros(0, dtype=torch.int64)
         self._dirty = True  # connectivity does not match the vertex set
         self._optimizer = None
@@ -375,12 +392,13 @@ class TetGrid(nn.Module):
     @classmethod
     def from_config(cls, grid_cfg, device="cpu", **kw) -> "TetGrid":
         """Build from ``adele.config.GridConfig`` (fields n_init, roi, radius, cage_points, backend,
-        rebuild_every, background_rebuild, grad_ema_decay, seed)."""
+        rebuild_every, background_rebuild, repair, grad_ema_decay, seed)."""
         args = dict(
             n_init=grid_cfg.n_init, roi=grid_cfg.roi, radius=grid_cfg.radius,
             cage_points=getattr(grid_cfg, "cage_points", None), backend=grid_cfg.backend,
             rebuild_every=grid_cfg.rebuild_every,
             background="auto" if getattr(grid_cfg, "background_rebuild", False) else None,
+            repair=bool(getattr(grid_cfg, "repair", False)),
             grad_ema_decay=grid_cfg.grad_ema_decay, seed=grid_cfg.seed, device=device,
         )
         args.update(kw)
@@ -519,23 +537,65 @@ class TetGrid(nn.Module):
     def _snapshot(self) -> np.ndarray:
         return self.points.detach().to("cpu", torch.float32).numpy().copy()
 
-    def rebuild(self, iteration: int | None = None, backend: str | None = None) -> Triangulation:
-        """Synchronous Delaunay re-triangulation of the current points (logs the timing).
+    def can_repair(self, backend: str | None = None) -> bool:
+        """True when the next rebuild would try the incremental repair: ``repair`` on, back end "warp",
+        and the current ``tets`` triangulate the current vertex set (no densify/prune since)."""
+        return (self.repair and (backend or self.backend) == "warp" and not self._dirty and self.num_tets > 0
+                and int(self.tets.max()) < self.num_points)
 
-        Jittered (near-duplicate) points are written back into ``points``. Cancels (ignores) an
-        in-flight background rebuild. Returns the :class:`~adele.model.delaunay.Triangulation`.
+    def _try_repair(self, snap: np.ndarray) -> tuple[Triangulation | None, str | None]:
+        """Incremental repair of the current tets for ``snap`` (float32 [N,3]); (tri, None) on success,
+        (None, why) when the full path must run."""
+        lt = self.last_triangulation
+        prev = lt.tets if lt is not None and lt.tets.shape == tuple(self.tets.shape) else self.tets.cpu().numpy()
+        try:
+            tri = _dl.repair_triangulation(snap, prev, "warp", seed=self.seed + self.n_rebuilds)
+        except Exception as e:  # TriangulationError of the internal fallback, warp failures, bad input
+            return None, f"{type(e).__name__}: {e}"
+        # repair_triangulation runs triangulate() itself when the repair cannot be used; every
+        # triangulate() result records a "backend" stage, the repair's stages never do
+        if "backend" in tri.stage_seconds:
+            return None, "repair_triangulation fell back to a full triangulation"
+        # flat tets (|det| < flat_tol x edge^3) were already checked on the Warp device; this re-checks
+        # the sign on the grid's device (where the points live: no host pass over millions of tets)
+        det = tet_signed_volumes6(self.points.detach(), torch.from_numpy(tri.tets).to(self.device))
+        bad = int((det <= 0).sum())
+        if bad:
+            return None, f"{bad} of {len(det)} repaired tets flat / non-positive"
+        return tri, None
+
+    def rebuild(self, iteration: int | None = None, backend: str | None = None) -> Triangulation:
+        """Synchronous Delaunay re-triangulation of the current points (logs the timing and the path).
+
+        With ``repair`` (see :meth:`can_repair`) the previous tets are repaired for the moved points
+        first; any failure falls back to a full triangulation. Jittered (near-duplicate) points are
+        written back into ``points``. Cancels (ignores) an in-flight background rebuild. Returns the
+        :class:`~adele.model.delaunay.Triangulation`.
         """
         t0 = time.perf_counter()
         self._drop_background("superseded by a synchronous rebuild")
         snap = self._snapshot()
-        tri = triangulate(snap, backend or self.backend, seed=self.seed + self.n_rebuilds)
+        tri, path, why = None, "full", None
+        if self.can_repair(backend):
+            tri, why = self._try_repair(snap)
+            if tri is not None:
+                path = "repair"
+            else:
+                logger.info("tetgrid: repair not usable (%s); full triangulation", why)
+        if tri is None:
+            t1 = time.perf_counter()
+            tri = triangulate(snap, backend or self.backend, seed=self.seed + self.n_rebuilds)
+            if why is not None:
+                logger.info("tetgrid: full triangulation after the failed repair took %.3f s", time.perf_counter() - t1)
         self._install_triangulation(tri)
+        self.last_rebuild_path = path
         if iteration is not None:
             self.last_rebuild_iteration = int(iteration)
         dt = time.perf_counter() - t0
         self.rebuild_seconds_blocking += dt
-        logger.info("tetgrid rebuild #%d (sync, %s): %d points (%d cage) -> %d tets in %.3f s (triangulate %.3f s)",
-                    self.n_rebuilds, tri.backend, self.num_points, self.n_cage, self.num_tets, dt, tri.seconds)
+        logger.info("tetgrid rebuild #%d (sync, %s, %s): %d points (%d cage) -> %d tets in %.3f s (%s %.3f s)",
+                    self.n_rebuilds, tri.backend, path, self.num_points, self.n_cage, self.num_tets, dt,
+                    "repair" if path == "repair" else "triangulate", tri.seconds)
         return tri
 
     def _get_executor(self, kind: str):
@@ -632,6 +692,7 @@ class TetGrid(nn.Module):
             self.rebuild(it_snap)
             return True
         self._install_triangulation(tri, snapshot=snap)
+        self.last_rebuild_path = "background"
         if it_snap is not None:
             self.last_rebuild_iteration = int(it_snap)
         dt = time.perf_counter() - t0
@@ -647,7 +708,8 @@ class TetGrid(nn.Module):
         * a finished background rebuild is swapped in (with its orientation check / fallback);
         * if the vertex set changed without a rebuild (``needs_rebuild``) a synchronous rebuild runs;
         * every ``rebuild_every`` iterations (iteration > 0) a rebuild runs: synchronously, or in the
-          background when ``background`` is set (skipped while one is still in flight).
+          background when ``background`` is set (skipped while one is still in flight) -- except when
+          the incremental repair applies (:meth:`can_repair`), which always runs synchronously.
         Returns "sync", "swapped", "started" or None.
         """
         did = None
@@ -659,7 +721,7 @@ class TetGrid(nn.Module):
         due = (self.rebuild_every > 0 and iteration > 0 and iteration % self.rebuild_every == 0
                and self.last_rebuild_iteration != iteration)
         if due:
-            if self.background:
+            if self.background and not self.can_repair():
                 if self._bg is None and self.start_background_rebuild(iteration):
                     return did or "started"
                 logger.debug("tetgrid: scheduled rebuild at %d skipped (background rebuild in flight)", iteration)
