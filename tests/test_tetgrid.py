@@ -624,6 +624,7 @@ def test_repair_not_used_after_densify_or_prune(caplog):
     g.rebuild()
     assert g.last_rebuild_path == "repair"
     g.grad_ema.fill_(1.0)
+    caplog.clear()  # the repair above may already be captured when another test raised the log level
     with caplog.at_level(logging.INFO, logger="adele.tetgrid"):
         g.densify(0.05)  # vertex set changed -> full triangulation
     assert g.last_rebuild_path == "full" and "(sync, warp, full)" in caplog.text
