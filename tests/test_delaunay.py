@@ -182,3 +182,61 @@ def test_timing_logged(caplog):
     with caplog.at_level(logging.INFO, logger="adele.tetgrid"):
         tri = triangulate(ball_points(300))
     assert "tets in" in caplog.text and tri.seconds >= tri.backend_seconds > 0
+
+
+# --------------------------------------------------------------------------------------------------
+# repair_triangulation (warp back end, Warp CPU path here): chaining, input types, the repaired flag
+
+
+def _tet_set(t):
+    return set(map(tuple, np.sort(np.asarray(t), 1).tolist()))
+
+
+def _scipy_set(p):
+    from scipy.spatial import Delaunay
+
+    return _tet_set(Delaunay(np.asarray(p, np.float64)).simplices)
+
+
+def test_repair_triangulation_chains_and_flags(monkeypatch):
+    import pickle
+
+    from adele.kernels import delaunay_warp as dw
+
+    rng = np.random.default_rng(21)
+    p = ball_points(600, seed=21)
+    full = triangulate(p, "warp")
+    assert not full.repaired and isinstance(full.warp_result, dw.WarpResult)  # fast path keeps its WarpResult
+    assert not triangulate(p).repaired and triangulate(p).warp_result is None  # scipy
+    seen = []
+    real = dw.repair
+
+    def spy(points, prev_tets, **k):
+        seen.append(prev_tets)
+        return real(points, prev_tets, **k)
+
+    monkeypatch.setattr(dw, "repair", spy)
+    p2 = (p + 0.003 * rng.normal(size=p.shape)).astype(np.float32)
+    assert _scipy_set(p2) != _tet_set(full.tets)  # the move changes the triangulation
+    r1 = dl.repair_triangulation(p2, full)  # a previous Triangulation: its WarpResult is reused
+    assert seen[-1] is full.warp_result and r1.repaired and isinstance(r1.warp_result, dw.WarpResult)
+    assert r1.tets.dtype == np.int32 and (tet_signed_volumes6(r1.points, r1.tets) > 0).all()
+    assert _tet_set(r1.tets) == _scipy_set(p2)
+    # torch input (points and previous tets), and a WarpResult directly
+    p3 = torch.from_numpy(p2 + 0.003 * rng.normal(size=p.shape).astype(np.float32))
+    r2 = dl.repair_triangulation(p3, torch.from_numpy(r1.tets))
+    assert r2.repaired and _tet_set(r2.tets) == _scipy_set(p3.numpy())
+    r3 = dl.repair_triangulation(p3, r2.warp_result)
+    assert seen[-1] is r2.warp_result and r3.repaired and _tet_set(r3.tets) == _tet_set(r2.tets)
+    # pickling (worker processes) drops the device handle only
+    q = pickle.loads(pickle.dumps(r3))
+    assert q.warp_result is None and q.repaired and np.array_equal(q.tets, r3.tets) and r3.warp_result is not None
+    # when the repair cannot be used, the full triangulation it runs says so
+    bad = r3.tets.copy()
+    bad[0, 0] = len(p) + 5  # index out of range -> the warp repair refuses (full_fallback=False raises)
+    r4 = dl.repair_triangulation(p3, bad)
+    assert not r4.repaired and r4.backend == "warp" and _tet_set(r4.tets) == _scipy_set(p3.numpy())
+    r5 = dl.repair_triangulation(p3, dl.Triangulation(tets=None, points=p))  # nothing to repair from
+    assert not r5.repaired and _tet_set(r5.tets) == _scipy_set(p3.numpy())
+    with pytest.raises(TriangulationError, match="NaN"):
+        dl.repair_triangulation(np.full((10, 3), np.nan), r3)

@@ -36,7 +36,9 @@ Back ends
     certification) it falls back to scipy with a warning. ``ADELE_DELAUNAY_VALIDATE=1`` additionally runs
     :func:`adele.kernels.delaunay_check.check_triangulation` against scipy and logs the report.
     :func:`repair_triangulation` restores the Delaunay property after the points moved, reusing the
-    previous tets (falls back to a full rebuild). When there is nothing to repair (no near-duplicate,
+    previous tets (falls back to a full rebuild; ``Triangulation.repaired`` says which ran); passing the
+    previous :class:`Triangulation` chains on the device (its ``warp_result``: tets and face adjacency
+    reused, CUDA tensors accepted without a host round trip). When there is nothing to repair (no near-duplicate,
     no flat or non-positive tet for the input positions) ``triangulate`` returns the warp result after
     one run with those checks done on the device, skipping the host-side cKDTree and orientation passes
     (seconds at 1M points); otherwise the generic loop below runs.
@@ -110,6 +112,18 @@ class Triangulation:
         backend_seconds: wall time spent inside the back end (summed over attempts).
         attempts: number of back end runs (1 normally).
         stage_seconds: wall time per front-end stage ("check", "dedup", "backend", "orient", "finish").
+        repaired: True only when :func:`repair_triangulation`'s incremental repair produced the result
+            (False for every full triangulation, including the one it runs when the repair cannot be used).
+        warp_result: the :class:`adele.kernels.delaunay_warp.WarpResult` behind the result (device tets
+            ``tets_wp`` and their certified face adjacency ``nb``) when the Warp back end produced it in
+            one run on the unchanged input (``triangulate(backend="warp")``'s fast path, or a repair), else
+            None. Pass the Triangulation (or this) to the next :func:`repair_triangulation` to reuse it.
+            Holds device memory while referenced; dropped when the Triangulation is pickled (worker
+            processes).
+
+    With :func:`repair_triangulation` ``download=False`` on a CUDA Warp device, ``tets`` is None (the tets
+    stay on the device: ``wp.to_torch(warp_result.tets_wp)`` views them as an int32 [M,4] tensor) and
+    ``points`` a device copy of the caller's CUDA tensor (its dtype; no host transfer).
     """
 
     tets: np.ndarray
@@ -123,6 +137,13 @@ class Triangulation:
     backend_seconds: float = 0.0
     attempts: int = 1
     stage_seconds: dict = field(default_factory=dict)
+    repaired: bool = False
+    warp_result: object = None
+
+    def __getstate__(self):  # device arrays cannot cross a process boundary
+        state = dict(self.__dict__)
+        state["warp_result"] = None
+        return state
 
 
 # --------------------------------------------------------------------------------------------------
@@ -392,7 +413,7 @@ def _triangulate_warp_fast(p: np.ndarray, diag: float, dup_tol: float, flat_tol:
     logger.info("triangulate[warp]: %d points -> %d tets in %.3f s (back end %.3f s on %s, checks on the device)",
                 len(p), len(tets), seconds, backend_seconds, res.device)
     return Triangulation(tets=tets, points=p, backend="warp", seconds=seconds, backend_seconds=backend_seconds,
-                         attempts=1, stage_seconds=stages)
+                         attempts=1, stage_seconds=stages, warp_result=res)
 
 
 def _run_warp(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -647,29 +668,89 @@ def triangulate(
     )
 
 
-def repair_triangulation(points, prev_tets, backend: str = "warp", **kwargs) -> Triangulation:
-    """Delaunay tets of the moved ``points`` float [N,3] from the previous triangulation ``prev_tets``
-    int [M,4] of the same point set (same row order), by local repair on the Warp device
+def _is_cuda_tensor(x) -> bool:
+    return hasattr(x, "detach") and getattr(getattr(x, "device", None), "type", None) == "cuda"
+
+
+def _check_points_tensor(t) -> None:
+    """The input checks of :func:`_check_points` that a repair needs, on the tensor's device (one sync)."""
+    if t.ndim != 2 or t.shape[1] != 3:
+        raise TriangulationError(f"points must have shape [N,3], got {tuple(t.shape)}")
+    if not t.is_floating_point():
+        raise TriangulationError(f"points must be a real floating-point tensor, got dtype {t.dtype}")
+    if t.shape[0] < 5:
+        raise TriangulationError(f"need at least 5 points for a tetrahedralisation, got {t.shape[0]}")
+    if not bool(t.isfinite().all()):
+        raise TriangulationError(f"{int((~t.isfinite().all(1)).sum())} of {t.shape[0]} points have NaN/inf coordinates")
+
+
+def _prev_for_repair(prev_tets, device: str):
+    """What :func:`adele.kernels.delaunay_warp.repair` takes as previous tets: a WarpResult (adjacency
+    reused) when one on ``device`` is at hand, else its device tets, else the array as given."""
+    from adele.kernels import delaunay_warp as dw
+
+    if isinstance(prev_tets, Triangulation):
+        if prev_tets.warp_result is not None:
+            prev_tets = prev_tets.warp_result
+        elif prev_tets.tets is not None:
+            prev_tets = prev_tets.tets
+        else:
+            raise TriangulationError("previous Triangulation has neither tets nor a warp_result")
+    if isinstance(prev_tets, dw.WarpResult):
+        same = str(dw.wp.get_device(prev_tets.device)) == str(dw.wp.get_device(device))
+        return prev_tets if same else prev_tets.tets_wp  # an adjacency on another device is not reused
+    if isinstance(prev_tets, dw.wp.array) or hasattr(prev_tets, "detach"):
+        return prev_tets
+    return np.asarray(prev_tets)
+
+
+def repair_triangulation(points, prev_tets, backend: str = "warp", download: bool = True,
+                         **kwargs) -> Triangulation:
+    """Delaunay tets of the moved ``points`` float [N,3] from the previous triangulation ``prev_tets`` of the
+    same point set (same row order), by local repair on the Warp device
     (:func:`adele.kernels.delaunay_warp.repair`: only the stars of vertices of failing tets / faces /
     hull edges are recomputed; certified on the device).
 
+    Args:
+        points: float [N,3]: numpy, or a torch tensor. A CUDA tensor goes to the Warp device without a
+            host round trip (validated there: shape, N >= 5, finite).
+        prev_tets: int [M,4] numpy / torch (CUDA tensors are viewed on the device), a wp.vec4i array, a
+            previous :class:`Triangulation` (its ``warp_result`` when set, else its ``tets``) or a
+            :class:`~adele.kernels.delaunay_warp.WarpResult`; from a WarpResult on the same Warp device
+            the certified face adjacency is reused (no sort) and the tets are read on the device.
+        backend: must be "warp".
+        download: copy the tets (and CUDA points) to the host. ``False`` on a CUDA Warp device returns
+            ``tets=None`` (device tets in ``warp_result.tets_wp``) and ``points`` = a device copy of the input
+            when it is a CUDA tensor; on the Warp CPU device the tets are always returned (a view, no copy).
+        kwargs: passed to :func:`triangulate` when it runs (``flat_tol`` also to the repair).
+
     Returns a :class:`Triangulation` with the same guarantees as :func:`triangulate` (int32, all tets
-    positive for the given positions). When the repair cannot be used -- it fell back, the snapped points
-    have duplicates, a tet is non-positive for the unsnapped positions -- this runs :func:`triangulate`
-    (``backend`` and ``kwargs`` passed through) instead and logs why. ``backend`` must be "warp".
+    positive for the given positions), ``repaired=True`` and ``warp_result`` set (chain it into the next
+    call). When the repair cannot be used -- it fell back, the snapped points have duplicates, a tet is
+    non-positive for the unsnapped positions -- this runs :func:`triangulate` (``backend`` and ``kwargs``
+    passed through) instead, logs why and returns its result (``repaired=False``, host tets).
     """
     t_start = time.perf_counter()
     if backend != "warp":
         raise TriangulationError(f"repair_triangulation supports backend 'warp' only, got {backend!r}")
-    p, was_f32 = _as_points(points)
-    _check_points(p)
-    prev = np.asarray(prev_tets)
+    on_device = _is_cuda_tensor(points)
+    if on_device:
+        p_in = points.detach()
+        _check_points_tensor(p_in)
+        p = None
+    else:
+        p, _ = _as_points(points)
+        _check_points(p)
+        p_in = p
     why = None
+    res = None
     try:
         from adele.kernels import delaunay_warp as dw
 
-        res = dw.repair(p, prev, device=_warp_device(), full_fallback=False,
-                        flat_tol=kwargs.get("flat_tol", 1e-12))
+        dev = _warp_device()
+        down = bool(download) or not str(dev).startswith("cuda")
+        res = dw.repair(p_in, _prev_for_repair(prev_tets, dev), device=dev, full_fallback=False,
+                        flat_tol=kwargs.get("flat_tol", 1e-12), download=down)
     except Exception as e:  # WarpDelaunayError (closure / certification), bad previous tets, warp missing
         why = f"{type(e).__name__}: {e}"
         res = None
@@ -680,10 +761,16 @@ def repair_triangulation(points, prev_tets, backend: str = "warp", **kwargs) -> 
     if why is not None:
         logger.warning("repair_triangulation[warp]: %s; full triangulation", why)
         return triangulate(points, backend, **kwargs)
-    tets = np.ascontiguousarray(res.tets, dtype=np.int32)
-    _warp_validate(p, tets)
+    tets = None if res.tets is None else np.ascontiguousarray(res.tets, dtype=np.int32)
+    if on_device and tets is not None:  # host result requested: the positions too (float64, as triangulate)
+        p = p_in.double().cpu().numpy()
+    if os.environ.get("ADELE_DELAUNAY_VALIDATE", "0") not in ("", "0"):
+        _warp_validate(p if p is not None else p_in.double().cpu().numpy(),
+                       tets if tets is not None else res.tets_wp.numpy().reshape(-1, 4))
     seconds = time.perf_counter() - t_start
-    logger.info("repair_triangulation[warp]: %d points -> %d tets in %.3f s (%d stars recomputed in %d round(s))",
-                len(p), len(tets), seconds, res.n_recomputed, res.rounds)
-    return Triangulation(tets=tets, points=p, backend="warp", seconds=seconds, backend_seconds=res.seconds,
-                         stage_seconds=dict(res.stage_seconds))
+    logger.info("repair_triangulation[warp]: %d points -> %d tets in %.3f s (%d stars recomputed in %d round(s)%s)",
+                len(p_in), len(res.tets_wp), seconds, res.n_recomputed, res.rounds,
+                "" if tets is not None else ", tets left on " + str(res.device))
+    return Triangulation(tets=tets, points=p if p is not None else p_in.clone(), backend="warp", seconds=seconds,
+                         backend_seconds=res.seconds, stage_seconds=dict(res.stage_seconds),
+                         repaired=bool(res.repaired), warp_result=res)
