@@ -670,7 +670,7 @@ def test_repair_failure_falls_back_to_full(monkeypatch, caplog):
         tri.tets[0, [0, 1]] = tri.tets[0, [1, 0]]
         return tri
 
-    def internal_fallback(points, prev_tets, backend="warp", **k):
+    def internal_fallback(points, prev_tets, backend="warp", download=True, **k):
         return dl.triangulate(points, backend, **k)  # what repair_triangulation does when it cannot repair
 
     for fake, msg in ((raises, "simulated warp failure"), (inverted, "1 of"), (internal_fallback, "fell back")):
@@ -700,3 +700,78 @@ def test_repair_from_config_and_state_dict():
     _move(h, 0.01, 7)
     h.rebuild()
     assert h.last_rebuild_path == "repair" and _tet_set(h.tets.numpy()) == _scipy_tets(h.points)
+
+
+def test_repair_chains_previous_warp_result(monkeypatch, caplog):
+    from adele.kernels import delaunay_warp as dw
+
+    seen = []
+    real = dw.repair
+
+    def spy(points, prev_tets, **k):
+        seen.append(prev_tets)
+        return real(points, prev_tets, **k)
+
+    monkeypatch.setattr(dw, "repair", spy)
+    g = _repair_grid(repair=True)
+    lt = g.last_triangulation
+    assert not lt.repaired and isinstance(lt.warp_result, dw.WarpResult)  # full warp build, kept for chaining
+    for k in range(3):
+        prev = g.last_triangulation.warp_result
+        _move(g, 0.01, 20 + k)
+        g.rebuild()
+        assert g.last_rebuild_path == "repair" and g.last_triangulation.repaired
+        assert seen[-1] is prev and prev.nb is not None  # chained: the previous result, adjacency and all
+        assert _tet_set(g.tets.numpy()) == _scipy_tets(g.points) and g.tets.dtype == torch.int32
+        assert torch.equal(g.tets, torch.from_numpy(g.last_triangulation.warp_result.tets_wp.numpy().reshape(-1, 4)))
+    # the real internal fallback (the warp repair fails) is detected through `repaired`
+    n_calls = len(seen)
+
+    def fails(points, prev_tets, **k):
+        seen.append(prev_tets)
+        raise dw.WarpDelaunayError("simulated repair failure")
+
+    monkeypatch.setattr(dw, "repair", fails)
+    _move(g, 0.01, 30)
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="adele.tetgrid"):
+        g.rebuild()
+    assert len(seen) == n_calls + 1 and "simulated repair failure" in caplog.text and "fell back" in caplog.text
+    assert g.last_rebuild_path == "full" and not g.last_triangulation.repaired
+    assert _tet_set(g.tets.numpy()) == _scipy_tets(g.points)
+    # after a checkpoint load (no last result) the repair starts from the loaded tets
+    monkeypatch.setattr(dw, "repair", spy)
+    h = _repair_grid(repair=True, build=False)
+    h.load_state_dict(g.state_dict())
+    _move(h, 0.01, 31)
+    h.rebuild()
+    assert h.last_rebuild_path == "repair" and isinstance(seen[-1], np.ndarray)
+    assert _tet_set(h.tets.numpy()) == _scipy_tets(h.points)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_repair_on_cuda_stays_on_device(monkeypatch):
+    from adele.kernels import delaunay_warp as dw
+
+    seen = []
+    real = dw.repair
+
+    def spy(points, prev_tets, **k):
+        seen.append((points, prev_tets, k))
+        return real(points, prev_tets, **k)
+
+    monkeypatch.setattr(dw, "repair", spy)
+    monkeypatch.setenv("ADELE_WARP_DELAUNAY_DEVICE", "cuda:0")
+    g = _repair_grid(repair=True, device="cuda:0")
+    for k in range(2):
+        prev = g.last_triangulation.warp_result
+        _move_dev = torch.randn(g.num_free, 3, generator=torch.Generator().manual_seed(40 + k)).cuda()
+        with torch.no_grad():
+            g.points[g.n_cage:] += 0.01 * _move_dev
+        g.clamp_()
+        g.rebuild()
+        pts, prev_in, kw = seen[-1]
+        assert g.last_rebuild_path == "repair" and g.last_triangulation.repaired
+        assert pts.is_cuda and prev_in is prev and kw["download"] is False and g.last_triangulation.tets is None
+        assert g.tets.is_cuda and g.tets.dtype == torch.int32
+        assert _tet_set(g.tets.cpu().numpy()) == _scipy_tets(g.points.cpu())

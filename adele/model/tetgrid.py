@@ -28,7 +28,10 @@ optimiser moves; not the first one after construction, densify, prune or a check
 grid) restores the Delaunay property of the previous tets for the moved points with
 :func:`adele.model.delaunay.repair_triangulation` (local repair on the Warp device, certified there)
 instead of a full triangulation; on any failure, or when a repaired tet is flat / non-positive for the
-current positions, the full path runs (logged; ``last_rebuild_path`` says "repair" or "full").
+current positions, the full path runs (logged; ``last_rebuild_path`` says "repair" or "full"). Repairs
+chain on the Warp device: the last :class:`~adele.model.delaunay.Triangulation`'s ``warp_result`` (a repair's,
+or a full warp build's) is the next repair's input (its face adjacency reused), and on a CUDA grid whose
+device is the Warp device the points go in and the tets come back as device tensors (no host copies).
 Scheduled rebuilds then run synchronously even with ``background`` set: the repair is cheap (H100, 1M
 points: 0.32 s), and running Warp kernels (and their first-use compile) from a worker thread alongside
 the training's own Warp / CUDA launches is not validated here. Rebuilds that cannot repair (the grid
@@ -517,7 +520,8 @@ class TetGrid(nn.Module):
         p[rows] = q
 
     # ------------------------------------------------------------------ triangulation
-    def _install_triangulation(self, tri: Triangulation, snapshot: np.ndarray | None = None) -> None:
+    def _install_triangulation(self, tri: Triangulation, snapshot: np.ndarray | None = None,
+                               tets: torch.Tensor | None = None) -> None:
         if len(tri.jittered):
             idx = torch.from_numpy(tri.jittered).to(self.device)
             with torch.no_grad():
@@ -527,7 +531,7 @@ class TetGrid(nn.Module):
                     delta = tri.points[tri.jittered] - snapshot[tri.jittered]
                     self.points.data[idx] += torch.from_numpy(delta).to(self.points.dtype).to(self.device)
             logger.info("tetgrid: wrote back %d jittered positions", len(tri.jittered))
-        self.tets = torch.from_numpy(tri.tets).to(self.device)
+        self.tets = tets if tets is not None else torch.from_numpy(tri.tets).to(self.device)
         self.unused_vertices = torch.from_numpy(tri.unused)
         self.last_triangulation = tri
         self.tets_version += 1
@@ -543,26 +547,58 @@ class TetGrid(nn.Module):
         return (self.repair and (backend or self.backend) == "warp" and not self._dirty and self.num_tets > 0
                 and int(self.tets.max()) < self.num_points)
 
-    def _try_repair(self, snap: np.ndarray) -> tuple[Triangulation | None, str | None]:
-        """Incremental repair of the current tets for ``snap`` (float32 [N,3]); (tri, None) on success,
-        (None, why) when the full path must run."""
-        lt = self.last_triangulation
-        prev = lt.tets if lt is not None and lt.tets.shape == tuple(self.tets.shape) else self.tets.cpu().numpy()
+    def _repair_on_device(self) -> bool:
+        """True when the grid lives on the CUDA device the Warp repair runs on: points and tets then go to
+        the repair and come back without host copies."""
+        if self.device.type != "cuda":
+            return False
         try:
-            tri = _dl.repair_triangulation(snap, prev, "warp", seed=self.seed + self.n_rebuilds)
+            from adele.kernels._wp import wp
+
+            wdev = wp.get_device(_dl._warp_device())
+        except Exception:  # warp missing / broken: the repair itself reports it (host path)
+            return False
+        idx = self.device.index if self.device.index is not None else torch.cuda.current_device()
+        return bool(wdev.is_cuda and wdev.ordinal == idx)
+
+    def _previous_tets(self, on_device: bool):
+        """Previous tets for the repair: the last result's WarpResult when it still describes ``tets``
+        (chained on the Warp device: its face adjacency is reused), else the host tets, else ``tets``."""
+        lt = self.last_triangulation
+        m = self.num_tets
+        if lt is not None and lt.warp_result is not None and len(lt.warp_result.tets_wp) == m:
+            return lt.warp_result
+        if lt is not None and lt.tets is not None and lt.tets.shape == tuple(self.tets.shape):
+            return lt.tets
+        return self.tets if on_device else self.tets.cpu().numpy()
+
+    def _try_repair(self) -> tuple[Triangulation | None, torch.Tensor | None, str | None]:
+        """Incremental repair of the current tets for the current positions; (tri, tets on the grid's
+        device, None) on success, (None, None, why) when the full path must run."""
+        on_dev = self._repair_on_device()
+        pts = self.points.detach() if on_dev else self._snapshot()
+        try:
+            kw = {"download": False} if on_dev else {}
+            tri = _dl.repair_triangulation(pts, self._previous_tets(on_dev), "warp", seed=self.seed + self.n_rebuilds,
+                                           **kw)
         except Exception as e:  # TriangulationError of the internal fallback, warp failures, bad input
-            return None, f"{type(e).__name__}: {e}"
-        # repair_triangulation runs triangulate() itself when the repair cannot be used; every
-        # triangulate() result records a "backend" stage, the repair's stages never do
-        if "backend" in tri.stage_seconds:
-            return None, "repair_triangulation fell back to a full triangulation"
+            return None, None, f"{type(e).__name__}: {e}"
+        # repair_triangulation runs triangulate() itself when the repair cannot be used
+        if not tri.repaired:
+            return None, None, "repair_triangulation fell back to a full triangulation"
+        if tri.tets is not None:
+            tets = torch.from_numpy(tri.tets).to(self.device)
+        else:  # CUDA: the repaired tets stay on the device (own copy: the WarpResult is chained next time)
+            from adele.kernels._wp import wp
+
+            tets = wp.to_torch(tri.warp_result.tets_wp).to(self.device, torch.int32).clone()
         # flat tets (|det| < flat_tol x edge^3) were already checked on the Warp device; this re-checks
         # the sign on the grid's device (where the points live: no host pass over millions of tets)
-        det = tet_signed_volumes6(self.points.detach(), torch.from_numpy(tri.tets).to(self.device))
+        det = tet_signed_volumes6(self.points.detach(), tets)
         bad = int((det <= 0).sum())
         if bad:
-            return None, f"{bad} of {len(det)} repaired tets flat / non-positive"
-        return tri, None
+            return None, None, f"{bad} of {len(det)} repaired tets flat / non-positive"
+        return tri, tets, None
 
     def rebuild(self, iteration: int | None = None, backend: str | None = None) -> Triangulation:
         """Synchronous Delaunay re-triangulation of the current points (logs the timing and the path).
@@ -574,20 +610,19 @@ class TetGrid(nn.Module):
         """
         t0 = time.perf_counter()
         self._drop_background("superseded by a synchronous rebuild")
-        snap = self._snapshot()
-        tri, path, why = None, "full", None
+        tri, tets, path, why = None, None, "full", None
         if self.can_repair(backend):
-            tri, why = self._try_repair(snap)
+            tri, tets, why = self._try_repair()
             if tri is not None:
                 path = "repair"
             else:
                 logger.info("tetgrid: repair not usable (%s); full triangulation", why)
         if tri is None:
             t1 = time.perf_counter()
-            tri = triangulate(snap, backend or self.backend, seed=self.seed + self.n_rebuilds)
+            tri = triangulate(self._snapshot(), backend or self.backend, seed=self.seed + self.n_rebuilds)
             if why is not None:
                 logger.info("tetgrid: full triangulation after the failed repair took %.3f s", time.perf_counter() - t1)
-        self._install_triangulation(tri)
+        self._install_triangulation(tri, tets=tets)
         self.last_rebuild_path = path
         if iteration is not None:
             self.last_rebuild_iteration = int(iteration)
