@@ -14,6 +14,15 @@ Two parts, each printing JSON lines (config, device name, ms, throughput):
   The triangulation runs on the CPU; with ``--device cuda`` the grid tensors live on the GPU
   (timings synchronised).
 
+* ``--repair`` (only this part then): two identical TetGrids of ``--grid-points`` free points with
+  ``backend="warp"``, one with ``repair=True``; every repetition moves the free points of both by the same
+  Adam-like step (``--repair-lr`` x sign(N(0,1)) per coordinate, ``--repair-steps`` steps, then
+  ``clamp_``) and times ``rebuild()`` of each: the incremental repair (chained on the previous result) vs
+  the full warp triangulation. ``same_tets`` compares the two tet sets (order-free 64-bit hash);
+  ``path`` is the repair grid's ``last_rebuild_path``. The Warp device is ``ADELE_WARP_DELAUNAY_DEVICE``
+  (default cuda:0 when present, else the serial Warp CPU path); with ``--device cuda`` the grid lives on
+  the GPU and the repair keeps points and tets there.
+
 ``ms`` is wall time, ``cpu_ms`` the process CPU time (more stable on a shared machine; torch may use
 several threads for densify/prune, so there cpu_ms can exceed ms).
 
@@ -24,6 +33,8 @@ Usage::
     python benchmarks/bench_tetgrid.py --part densify_prune --grid-points 1000000 --device cpu
     python benchmarks/bench_tetgrid.py --size small   # 50k triangulation + 50k densify/prune
     python benchmarks/bench_tetgrid.py --size large   # 50k/250k/1M triangulation + 1M densify/prune
+    python benchmarks/bench_tetgrid.py --repair --grid-points 20000 --device cpu
+    python benchmarks/bench_tetgrid.py --repair --grid-points 1000000 --device cuda
 """
 
 from __future__ import annotations
@@ -183,6 +194,74 @@ def part_densify_prune(args) -> None:
                       "ms": dt * 1e3}), flush=True)
 
 
+def _tet_hash(tets):
+    """Order-free 64-bit fingerprint of a tet set (int [M,4] torch): sorted rows mixed, then sorted."""
+    import torch
+
+    t = torch.sort(tets.long(), 1).values
+    h = torch.zeros(len(t), dtype=torch.int64, device=t.device)
+    for k, m in enumerate((0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9, 0x27D4EB2F165667C5)):
+        h = (h ^ t[:, k]) * (m - (1 << 64) if m >= 1 << 63 else m)  # wraps (two's complement)
+        h = h ^ (h >> 29)
+    return torch.sort(h).values
+
+
+def part_repair(args) -> None:
+    import torch
+
+    from adele.model import delaunay as dlm
+    from adele.model.tetgrid import TetGrid
+
+    dev = torch.device(args.device)
+
+    def sync():
+        if dev.type == "cuda":
+            torch.cuda.synchronize(dev)
+        try:
+            from adele.kernels._wp import wp
+
+            wp.synchronize()
+        except Exception:  # pragma: no cover
+            pass
+
+    n = args.grid_points
+    wdev = dlm._warp_device()
+    t0 = time.perf_counter()
+    grids = {"repair": TetGrid(n, backend="warp", repair=True, device=dev, seed=args.seed),
+             "full": TetGrid(n, backend="warp", repair=False, device=dev, seed=args.seed)}
+    sync()
+    base = {"bench": "tetgrid_repair", "device": device_name(args.device), "warp_device": wdev, "free_points": n,
+            "points": grids["repair"].num_points, "n_cage": grids["repair"].n_cage, "repair_lr": args.repair_lr,
+            "repair_steps": args.repair_steps}
+    print(json.dumps({**base, "stage": "init(2 grids)", "tets": grids["repair"].num_tets,
+                      "ms": (time.perf_counter() - t0) * 1e3}), flush=True)
+    gen = torch.Generator(device="cpu").manual_seed(args.seed + 1)
+    for rep in range(args.warmup + args.repeats):
+        step = torch.zeros(grids["repair"].num_free, 3)
+        for _ in range(args.repair_steps):
+            step += args.repair_lr * torch.sign(torch.randn(step.shape, generator=gen))
+        rec = {**base, "rep": rep - args.warmup if rep >= args.warmup else "warmup"}
+        for name, g in grids.items():
+            with torch.no_grad():
+                g.points[g.n_cage:] += step.to(dev)
+            g.clamp_()
+            sync()
+            t0, c0 = time.perf_counter(), time.process_time()
+            tri = g.rebuild()
+            sync()
+            rec[f"{name}_ms"] = (time.perf_counter() - t0) * 1e3
+            rec[f"{name}_cpu_ms"] = (time.process_time() - c0) * 1e3
+            rec[f"{name}_path"] = g.last_rebuild_path
+            rec[f"{name}_tets"] = g.num_tets
+            if name == "repair":
+                rec["repaired"] = bool(tri.repaired)
+                rec["repair_stage_ms"] = {k: round(v * 1e3, 2) for k, v in tri.stage_seconds.items()
+                                          if isinstance(v, float)}
+        rec["same_tets"] = bool(torch.equal(_tet_hash(grids["repair"].tets), _tet_hash(grids["full"].tets)))
+        rec["speedup"] = rec["full_ms"] / rec["repair_ms"]
+        print(json.dumps(rec), flush=True)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--part", choices=["triangulate", "densify_prune", "all"], default="all")
@@ -197,6 +276,12 @@ def main(argv=None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-isolate", dest="isolate", action="store_false",
                     help="run triangulations in this process (no per-run peak memory)")
+    ap.add_argument("--repair", action="store_true",
+                    help="only the TetGrid rebuild benchmark: warp repair vs full warp triangulation after a move")
+    ap.add_argument("--repair-lr", type=float, default=1e-4, help="--repair: Adam-like step size per coordinate")
+    ap.add_argument("--repair-steps", type=int, default=10, help="--repair: steps between two rebuilds")
+    ap.add_argument("--repeats", type=int, default=3, help="--repair: timed repetitions")
+    ap.add_argument("--warmup", type=int, default=1, help="--repair: untimed repetitions first")
     ap.add_argument("--verbose", action="store_true", help="show adele.tetgrid log lines")
     ap.add_argument("--_one", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -209,6 +294,9 @@ def main(argv=None) -> None:
         args.sizes, args.grid_points = "50000", 50_000
     elif args.size == "large":
         args.sizes, args.grid_points = "50000,250000,1000000", 1_000_000
+    if args.repair:
+        part_repair(args)
+        return
     if args.part in ("triangulate", "all"):
         part_triangulate(args)
     if args.part in ("densify_prune", "all"):
