@@ -3,6 +3,7 @@
 - :func:`wp_module` returns the initialised ``warp`` module (one ``wp.init``).
 - :func:`check` validates a tensor argument and raises ``ValueError``/``TypeError`` naming it.
 - :func:`to_wp` views a contiguous torch tensor as a Warp array without a copy.
+- :func:`torch_stream` is the (cached) Warp stream wrapping torch's current CUDA stream of a device.
 - :func:`launch_ctx` is a context manager that makes Warp launch on torch's current CUDA stream
   (no-op on CPU), so kernels order correctly with torch work.
 
@@ -60,11 +61,27 @@ def to_wp(t: torch.Tensor, dtype=None, requires_grad: bool = False):
     return a
 
 
+_STREAMS: dict = {}
+
+
+def torch_stream(device: torch.device):
+    """Warp stream wrapping torch's current CUDA stream on ``device``, cached per stream handle (creating
+    one per launch costs host time); None on CPU."""
+    if device.type != "cuda":
+        return None
+    ts = torch.cuda.current_stream(device)
+    key = (ts.device_index, ts.cuda_stream)
+    st = _STREAMS.get(key)
+    if st is None:
+        st = _STREAMS[key] = wp.stream_from_torch(ts)
+    return st
+
+
 @contextlib.contextmanager
 def launch_ctx(t: torch.Tensor):
     """Run Warp launches on torch's current stream of ``t``'s device (no-op on CPU)."""
     if t.device.type == "cuda":
-        with wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream(t.device))):
+        with wp.ScopedStream(torch_stream(t.device)):
             yield
     else:
         yield

@@ -67,7 +67,7 @@ from torch.autograd.function import once_differentiable
 
 from warp._src.types import array_t as _array_t  # Warp's kernel-argument array descriptor (as wp.from_torch(return_ctype=True))
 
-from ._wp import check, to_wp, wp, wp_device
+from ._wp import check, to_wp, torch_stream, wp, wp_device
 from .marching_tets_ref import NUM_TRIS, TET_EDGES, TRI_TABLE, tet_orientation_det
 
 __all__ = [
@@ -444,21 +444,6 @@ def _null_arr():
     return _array_t(0, 0, 1, (0,), (0,))
 
 
-_STREAMS: dict = {}
-
-
-def _stream(t: torch.Tensor):
-    """Warp wrapper of torch's current CUDA stream on ``t``'s device (cached per stream), None on CPU."""
-    if t.device.type != "cuda":
-        return None
-    ts = torch.cuda.current_stream(t.device)
-    key = (ts.device_index, ts.cuda_stream)
-    s = _STREAMS.get(key)
-    if s is None:
-        s = _STREAMS[key] = wp.stream_from_torch(ts)
-    return s
-
-
 # ----------------------------------------------------------------------------------------------
 # Topology
 # ----------------------------------------------------------------------------------------------
@@ -806,7 +791,7 @@ def _mt_forward(vertices: torch.Tensor, sdf: torch.Tensor, topo: TetTopology):
     dev = vertices.device
     ws = topo._workspace()
     pack, classify, emit = ws.launches(topo, vertices.dtype)
-    stream = _stream(vertices)
+    stream = torch_stream(vertices.device)
     with ws.lock:
         pack.set_param_at_index_from_ctype(_PACK_SDF, _arr(sdf))
         pack.launch(stream)
@@ -868,7 +853,7 @@ class _MarchingTetsFn(torch.autograd.Function):
         if g_verts is None or k_n == 0 or not (want_v or want_s):
             return gv, gs, None
         launch = _backward_launch(wp_device(vertices), vertices.dtype)
-        stream = _stream(vertices)
+        stream = torch_stream(vertices.device)
         with _BWD_LOCK:
             launch.set_dim(k_n)
             launch.set_param_at_index_from_ctype(_BWD_VERT_EDGE, _arr(vert_edge, 2))

@@ -76,7 +76,7 @@ import threading
 
 import torch
 
-from ._wp import check, to_wp, wp, wp_device
+from ._wp import check, to_wp, torch_stream, wp, wp_device
 
 try:  # the ctypes descriptor of a Warp array (private in warp 1.19): lets _FastKernel skip wp.array objects
     from warp._src.types import array_t as _array_t_struct
@@ -172,7 +172,7 @@ class _FastKernel:
                 wargs.append(wp.array(ptr=a.data_ptr(), dtype=arg.type.dtype, shape=(n,), device=wp_device(a)))
             else:
                 wargs.append(to_wp(a))
-        stream = _wp_stream(dev) if dev.type == "cuda" else None
+        stream = torch_stream(dev)
         wp.launch(self.kernel, dim=dim, inputs=wargs, device=wp_device(args[self._arr0]), stream=stream)
 
     def __call__(self, dim, args, dev: torch.device):
@@ -215,22 +215,9 @@ class _FastKernel:
                     cmd.set_param_at_index_from_ctype(i, self._array_t(a, *sp))
                     last[i] = k
         if dev.type == "cuda":
-            cmd.launch(_wp_stream(dev))
+            cmd.launch(torch_stream(dev))
         else:
             cmd.launch()
-
-
-_STREAMS: dict = {}
-
-
-def _wp_stream(dev: torch.device):
-    """Warp stream wrapping torch's current CUDA stream on ``dev`` (cached per stream handle)."""
-    ts = torch.cuda.current_stream(dev)
-    key = (dev.index, ts.cuda_stream)
-    st = _STREAMS.get(key)
-    if st is None:
-        st = _STREAMS[key] = wp.stream_from_torch(ts)
-    return st
 
 
 class RasterizeContext:
