@@ -84,6 +84,20 @@ def resolve_device(spec: str | torch.device | Device | None = "cpu") -> Device:
     return Device(f"cuda:{idx}", torch.device("cuda", idx), f"cuda:{idx}")
 
 
+def cpu_name() -> str:
+    """The CPU model from /proc/cpuinfo (Linux), else ``platform.processor()`` or 'cpu'."""
+    import platform
+
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "cpu"
+
+
 def device_name(dev: Device) -> str:
     """Human-readable hardware name (GPU model or 'cpu'), for benchmark output and metrics."""
     if dev.is_cuda:
