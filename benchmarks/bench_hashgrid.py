@@ -238,6 +238,24 @@ def _mem_probe(args):
     print(json.dumps({"peak_mem_mb": mem}))
 
 
+def _steps(grid, x0, g):
+    """The timed steps on points ``x0`` [P,3] with upstream gradient ``g`` [P, L*F]: returns the leaf ``x``
+    (a requires-grad copy of ``x0``), ``fwd`` (no-grad forward of ``x0``) and ``fwd_bwd`` (forward +
+    backward to the table and ``x``)."""
+    x = x0.clone().requires_grad_(True)
+
+    def fwd():
+        with torch.no_grad():
+            grid(x0)
+
+    def fwd_bwd():
+        grid.table.grad = None
+        x.grad = None
+        grid(x).backward(g)
+
+    return x, fwd, fwd_bwd
+
+
 def _sweep(args, grid, dev, name, sizes, dev_type):
     """Warp back end, one JSON line per kernel variant in SWEEP (applied on top of the current CONFIG)."""
     grid.set_backend("warp")
@@ -245,16 +263,7 @@ def _sweep(args, grid, dev, name, sizes, dev_type):
     for P in sizes:
         x0 = ((torch.rand(P, 3, generator=gen) * 2 - 1) * 0.6).to(dev.torch)
         g = torch.randn(P, grid.output_dim, generator=gen).to(dev.torch)
-        x = x0.clone().requires_grad_(True)
-
-        def fwd():
-            with torch.no_grad():
-                grid(x0)
-
-        def fwd_bwd():
-            grid.table.grad = None
-            x.grad = None
-            grid(x).backward(g)
+        x, fwd, fwd_bwd = _steps(grid, x0, g)
 
         def outputs():
             fwd_bwd()
@@ -322,16 +331,7 @@ def main(argv=None):
         w = torch.randn(grid.output_dim, generator=gen).to(dev.torch)
         for be in backends:
             grid.set_backend(be)
-            x = x0.clone().requires_grad_(True)
-
-            def fwd():
-                with torch.no_grad():
-                    grid(x0)
-
-            def fwd_bwd():
-                grid.table.grad = None
-                x.grad = None
-                grid(x).backward(g)
+            x, fwd, fwd_bwd = _steps(grid, x0, g)
 
             def dbl():
                 grid.table.grad = None
