@@ -237,3 +237,26 @@ def test_random_background_recomposites_gt(scene):
         assert math.isfinite(st["loss"])
     finally:
         scene.meta["background_mode"] = "white"
+
+
+# ---------------------------------------------------------------------------------------- profiler
+
+
+def test_profile_reports_stages_ops_and_free_step_time(scene, capsys):
+    """adele-profile's report: the stage table sums to about the step, the torch.profiler op table
+    (``top``) and the timer-free step time (``free_steps``) are present; bad arguments are refused."""
+    from adele.train import profile as prof
+
+    cfg = tiny_cfg()
+    rep = prof.profile(cfg, scene, "cpu", steps=2, warmup=1, top=5, free_steps=2)
+    assert rep["steps"] == 2 and rep["start_iteration"] == 1
+    for stage in ("sdf_grid", "marching_tets", "rasterize", "backward", "optimizer"):
+        assert stage in rep["stages_ms"], stage
+    assert 0 < rep["stages_ms"]["backward"] < rep["step_ms"]
+    assert "step (wall)" in rep["table"] and "backward" in rep["table"]
+    assert isinstance(rep["ops"], str) and "Self CPU" in rep["ops"]
+    assert rep["free_steps"] == 2 and rep["step_ms_free"] > 0
+    rep2 = prof.profile(cfg, scene, "cpu", steps=1, warmup=0)
+    assert rep2["ops"] is None and rep2["step_ms_free"] is None
+    assert prof.main(["--steps", "0"] + TINY) == 2
+    assert "--steps must be" in capsys.readouterr().err

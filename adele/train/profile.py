@@ -71,10 +71,14 @@ def format_table(summary: dict, step_ms: float) -> str:
 
 
 def profile(cfg, scene, device="cpu", steps: int = 20, warmup: int = 3, at: int | None = None,
-            trace: str | None = None, checkpoint: str | None = None) -> dict:
+            trace: str | None = None, checkpoint: str | None = None, top: int = 0, free_steps: int = 0) -> dict:
     """Run ``warmup`` untimed then ``steps`` timed trainer steps; returns a JSON-able report.
     ``checkpoint``: start from this checkpoint (file or run/checkpoints directory) instead of the
-    initial state, e.g. to profile a trained grid."""
+    initial state, e.g. to profile a trained grid. ``top > 0``: run torch.profiler over the timed
+    steps and add its ``top`` most expensive ops (device time on CUDA, CPU time otherwise) as
+    ``report["ops"]`` (a text table). ``free_steps > 0``: afterwards run that many more steps with the
+    stage timers off (no per-stage synchronisation, as in training) and report their mean wall time as
+    ``step_ms_free``."""
     from adele.device import device_name, resolve_device
     from adele.train.timers import StageTimers
     from adele.train.trainer import Trainer
@@ -97,7 +101,7 @@ def profile(cfg, scene, device="cpu", steps: int = 20, warmup: int = 3, at: int 
     timers.enabled = True
     timers.reset()
     prof = None
-    if trace:
+    if trace or top > 0:
         from torch.profiler import ProfilerActivity, profile as tprof
 
         acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if dev.is_cuda else [])
@@ -113,15 +117,35 @@ def profile(cfg, scene, device="cpu", steps: int = 20, warmup: int = 3, at: int 
     wall = time.perf_counter() - t0
     if prof is not None:
         prof.__exit__(None, None, None)
-        prof.export_chrome_trace(trace)
+        if trace:
+            prof.export_chrome_trace(trace)
     summ = timers.summary(steps)
     step_ms = 1000.0 * wall / max(steps, 1)
+    ops = None
+    if prof is not None and top > 0:
+        key = "self_device_time_total" if dev.is_cuda else "self_cpu_time_total"
+        try:
+            ops = prof.key_averages().table(sort_by=key, row_limit=int(top))
+        except Exception:  # noqa: BLE001 - older torch spells it cuda
+            ops = prof.key_averages().table(sort_by=key.replace("device", "cuda"), row_limit=int(top))
+    timers.enabled = False
+    step_ms_free = None
+    if free_steps > 0:
+        if dev.is_cuda:
+            torch.cuda.synchronize(dev.torch)
+        t1 = time.perf_counter()
+        for _ in range(free_steps):
+            tr.step()
+        if dev.is_cuda:
+            torch.cuda.synchronize(dev.torch)
+        step_ms_free = 1000.0 * (time.perf_counter() - t1) / free_steps
     return {
         "device": device_name(dev), "device_spec": dev.name, "steps": steps, "start_iteration": start_it,
         "step_ms": step_ms, "stages_ms": {k: v[0] for k, v in summ.items()},
         "stage_calls": {k: v[1] for k, v in summ.items()}, "points": tr.grid.num_points,
         "faces_mean": float(sum(faces) / max(len(faces), 1)), "memory": _peak_memory(dev.torch),
-        "table": format_table(summ, step_ms), "trace": trace,
+        "table": format_table(summ, step_ms), "trace": trace, "ops": ops,
+        "free_steps": int(free_steps), "step_ms_free": step_ms_free,
     }
 
 
@@ -136,6 +160,10 @@ def main(argv=None) -> int:
     p.add_argument("--at", type=int, default=None, help="schedule iteration to profile at (fast-forward)")
     p.add_argument("--trace", default=None, help="write a chrome trace (torch.profiler) here")
     p.add_argument("--checkpoint", default=None, help="start from this checkpoint (file or directory)")
+    p.add_argument("--top", type=int, default=0,
+                   help="also print the N most expensive ops of the timed steps (torch.profiler)")
+    p.add_argument("--free-steps", type=int, default=0,
+                   help="then time this many steps with the stage timers off (training's real step time)")
     p.add_argument("--json", default=None, help="also write the report as JSON here")
     p.add_argument("--work-dir", default=None, help="where the synthetic scene is generated (default: cache)")
     p.add_argument("overrides", nargs="*", help="section.key=value overrides")
@@ -148,17 +176,25 @@ def main(argv=None) -> int:
     from adele.data import load_scene
 
     scene = load_scene(cfg.data, a.work_dir)
-    rep = profile(cfg, scene, a.device, a.steps, a.warmup, a.at, a.trace, a.checkpoint)
+    if a.steps < 1 or a.warmup < 0 or a.top < 0 or a.free_steps < 0:
+        print("adele-profile: --steps must be >= 1 and --warmup, --top, --free-steps >= 0", file=sys.stderr)
+        return 2
+    rep = profile(cfg, scene, a.device, a.steps, a.warmup, a.at, a.trace, a.checkpoint, a.top, a.free_steps)
     print(f"adele-profile: {rep['steps']} steps from iteration {rep['start_iteration']} on {rep['device']} "
           f"({rep['points']} grid points, {rep['faces_mean']:.0f} triangles on average)")
     print(rep["table"])
     print("peak memory: " + ", ".join(f"{k} {v:.1f}" for k, v in rep["memory"].items()))
+    if rep["step_ms_free"] is not None:
+        print(f"step without stage timers: {rep['step_ms_free']:.2f} ms ({rep['free_steps']} steps)")
+    if rep["ops"]:
+        print(rep["ops"])
     if a.trace:
         print(f"chrome trace: {a.trace}")
     if a.json:
         with open(a.json, "w") as f:
-            json.dump({k: v for k, v in rep.items() if k != "table"}, f, indent=2)
-    print(json.dumps({k: rep[k] for k in ("device", "steps", "step_ms", "stages_ms", "points", "faces_mean")}))
+            json.dump({k: v for k, v in rep.items() if k not in ("table", "ops")}, f, indent=2)
+    print(json.dumps({k: rep[k] for k in ("device", "steps", "step_ms", "step_ms_free", "stages_ms", "points",
+                                          "faces_mean")}))
     return 0
 
 
