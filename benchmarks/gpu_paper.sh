@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# Runs on the GPU machine (README "Performance"): paper-scale profiles of configs/bench_dtu_scale.yaml
+# (1600x1200, 49 views) with the stage table, the top device ops and the timer-free step time, plus the
+# Warp Delaunay / TetGrid repair checks on CUDA. Output under $OUT (or ./out).
+# Usage: SCENE=<generated bench_dtu_scale scene dir> bash benchmarks/gpu_paper.sh [grid|sweep|profile|all]
+# (SCENE is optional: without it the scene is generated on the fly, ~1.5 min of CPU time).
+set -u
+what=${1:-all}
+out=${OUT:-out}
+mkdir -p "$out"
+export WARP_CACHE_PATH=${WARP_CACHE_PATH:-/tmp/warpcache} PYTHONUNBUFFERED=1
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee -a "$out/gpu.txt"
+scene=()
+[ -n "${SCENE:-}" ] && scene=("data.path=$SCENE")
+log="$out/paper.log"
+if [ "$what" = grid ] || [ "$what" = all ]; then
+  timeout ${TEST_TIMEOUT:-200} python3 -m pytest -q -p no:cacheprovider tests/test_tetgrid.py tests/test_delaunay_warp.py \
+    -k "cuda" 2>&1 | tail -5 | tee -a "$log"
+  timeout ${BENCH_TIMEOUT:-150} python3 benchmarks/bench_tetgrid.py --repair --grid-points ${GRID_POINTS:-1000000} \
+    --device cuda 2>>"$out/paper.err" | tee -a "$out/paper.jsonl"
+fi
+if [ "$what" = sweep ] || [ "$what" = all ]; then
+  timeout ${BENCH_TIMEOUT:-150} python3 benchmarks/bench_hashgrid.py --device cuda --backend warp --size large --sweep \
+    --no-mem --count 2>>"$out/paper.err" | tee -a "$out/paper.jsonl"
+fi
+if [ "$what" = profile ] || [ "$what" = all ]; then
+  prof() {  # name, then adele-profile arguments
+    local n=$1; shift
+    echo "## $n: $*" | tee -a "$log"
+    timeout ${PROFILE_TIMEOUT:-200} python3 -m adele.train.profile --config configs/bench_dtu_scale.yaml --device cuda \
+      --json "$out/profile_$n.json" "$@" "${scene[@]}" 2>&1 | grep -v "^\s*$" | tee -a "$log" | tail -60
+  }
+  # hybrid phase, window over the rebuild at iteration 100 (Warp Delaunay with repair)
+  prof hybrid_warpgrid --at 97 --warmup 2 --steps 6 --free-steps 4 --top ${TOP:-25} grid.backend=warp grid.repair=true
+  # mesh-only phase (volumetric branch faded out)
+  prof mesh_warpgrid --at 3100 --warmup 2 --steps 4 --free-steps 4 grid.backend=warp grid.repair=true
+  # small-batch variant (1 image per batch, accumulation 4)
+  prof small_batch --at 97 --warmup 2 --steps 6 --free-steps 4 grid.backend=warp grid.repair=true train.batch_images=1
+fi
+tail -20 "$out/paper.err" 2>/dev/null
