@@ -253,6 +253,36 @@ def test_color_network():
         net(torch.randn(4, 14), torch.randn(4, 3), torch.randn(4, 3))
 
 
+@pytest.mark.parametrize("layers,extra,view_encoding", [(2, 0, "sh"), (2, 5, "sh"), (0, 0, "raw"), (1, 3, "sh")])
+def test_color_network_grouped_matches_expanded(layers, extra, view_encoding):
+    """forward_grouped (direction encodings once per pixel, split first layer) equals forward on the
+    inputs expanded to every sample: values and the gradients of every input and parameter (float64)."""
+    torch.manual_seed(5)
+    net = ColorNetwork(feature_dim=15 + extra, n_hidden_layers=layers, view_encoding=view_encoding,
+                       weight_norm=True).double()
+    P, N = 37, 3
+    f = torch.randn(P, N, 15, dtype=torch.float64, requires_grad=True)
+    e = torch.randn(P, extra, dtype=torch.float64, requires_grad=True) if extra else None
+    v = torch.randn(P, 3, dtype=torch.float64, requires_grad=True)
+    n = torch.randn(P, 3, dtype=torch.float64, requires_grad=True)
+    go = torch.randn(P, N, 3, dtype=torch.float64)
+    got = net.forward_grouped(f, v, n, e)
+    assert got.shape == (P, N, 3)
+    ins = [f, v, n] + ([e] if extra else [])
+    g1 = torch.autograd.grad((got * go).sum(), ins + list(net.parameters()))
+    ex = (lambda t: t[:, None].expand(P, N, t.shape[-1]))
+    fe = torch.cat([f, ex(e)], -1) if extra else f
+    ref = net(fe, ex(v), ex(n))
+    g2 = torch.autograd.grad((ref * go).sum(), ins + list(net.parameters()))
+    assert torch.allclose(got, ref, atol=1e-12, rtol=0)
+    for a, b in zip(g1, g2):
+        assert torch.allclose(a, b, atol=1e-10, rtol=1e-10)
+    with pytest.raises(ValueError, match="feature_dim"):
+        net.forward_grouped(f[..., :14], v, n, e)
+    with pytest.raises(ValueError, match="expected feat"):
+        net.forward_grouped(f.reshape(P * N, 15), v, n, e)
+
+
 def test_sdf_features_feed_color_network():
     sdf_net = SDFNetwork(encoding=SMALL_ENC)
     col = ColorNetwork(feature_dim=sdf_net.feature_dim)

@@ -260,3 +260,24 @@ def test_profile_reports_stages_ops_and_free_step_time(scene, capsys):
     assert rep2["ops"] is None and rep2["step_ms_free"] is None
     assert prof.main(["--steps", "0"] + TINY) == 2
     assert "--steps must be" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("extra", [[], ["model.embedding_dim=4"],
+                                   ["model.appearance=unisdf", "model.embedding_dim=4"]])
+def test_shade_pixels_matches_per_sample_shading(extra):
+    """Fields.shade_pixels (per-pixel direction encodings) gives the colours of Fields.shade on the
+    expanded samples, with and without per-image embeddings and for the UniSDF appearance."""
+    from adele.train.trainer import AdeleFields
+
+    torch.manual_seed(0)
+    fields = AdeleFields(tiny_cfg(*extra), num_images=3)
+    P, N = 50, 3
+    x = (torch.rand(P, N, 3) - 0.5)
+    d = torch.nn.functional.normalize(torch.randn(P, 3), dim=-1)
+    n = torch.nn.functional.normalize(torch.randn(P, 3), dim=-1)
+    emb = fields.embeddings(torch.tensor([0, 2, 1, 0] * 12 + [1, 2])) if fields.embeddings is not None else None
+    got = fields.shade_pixels(x, d, n, emb)
+    ex = (lambda t: t[:, None].expand(P, N, t.shape[-1]).reshape(P * N, -1))
+    ref = fields.shade(x.reshape(-1, 3), ex(d), ex(n), None if emb is None else ex(emb)).reshape(P, N, 3)
+    assert got.shape == (P, N, 3)
+    assert torch.allclose(got, ref, atol=2e-6, rtol=0)

@@ -502,6 +502,44 @@ class ColorNetwork(nn.Module):
             h = torch.relu(layer(h))
         return torch.sigmoid(self.layers[-1](h))
 
+    def forward_grouped(self, feat: torch.Tensor, view_dir: torch.Tensor, normal: torch.Tensor,
+                        pixel_feat: torch.Tensor | None = None) -> torch.Tensor:
+        """:meth:`forward` for N samples per pixel that share the pixel's view direction and normal
+        (depth-offset sampling): ``feat [P, N, F1]`` per sample, ``view_dir [P, 3]``, ``normal [P, 3]`` and
+        optional ``pixel_feat [P, F2]`` per pixel (the appended per-image embedding), with
+        ``F1 + F2 = feature_dim``; returns rgb ``[P, N, 3]``, equal to :meth:`forward` on the expanded
+        inputs ``cat(feat, pixel_feat)``, ``view_dir``, ``normal`` up to float rounding.
+
+        The first layer is split by input columns, ``W x = W_s feat + W_p [pixel_feat, enc(d), SH(n)]``,
+        so the SH encodings and the per-pixel part of the product are computed once per pixel instead
+        of once per sample, and the [P*N, in_dim] input is never materialised."""
+        if feat.dim() != 3 or view_dir.shape != (feat.shape[0], 3) or normal.shape != (feat.shape[0], 3):
+            raise ValueError(f"forward_grouped: expected feat [P,N,F], view_dir/normal [P,3], got "
+                             f"{list(feat.shape)}, {list(view_dir.shape)}, {list(normal.shape)}")
+        F2 = 0 if pixel_feat is None else pixel_feat.shape[-1]
+        if pixel_feat is not None and pixel_feat.shape[0] != feat.shape[0]:
+            raise ValueError(f"forward_grouped: pixel_feat must be [P={feat.shape[0]}, F2], got {list(pixel_feat.shape)}")
+        F1 = feat.shape[-1]
+        if F1 + F2 != self.feature_dim:
+            raise ValueError(f"forward_grouped: feat ({F1}) + pixel_feat ({F2}) columns must sum to "
+                             f"feature_dim {self.feature_dim}")
+        if self.view_encoding == "sh":
+            v = sh_encode(view_dir, self.view_degree)
+        else:
+            v = view_dir / view_dir.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        n = sh_encode(normal, self.normal_degree)
+        first = self.layers[0]
+        dt = first.bias.dtype
+        per_pixel = [v.to(dt), n.to(dt)] if pixel_feat is None else [pixel_feat.to(dt), v.to(dt), n.to(dt)]
+        W = first.effective_weight()
+        h = Fnn.linear(feat.to(dt), W[:, :F1]) + Fnn.linear(torch.cat(per_pixel, -1), W[:, F1:], first.bias)[:, None]
+        if len(self.layers) == 1:
+            return torch.sigmoid(h)
+        h = torch.relu(h)
+        for layer in self.layers[1:-1]:
+            h = torch.relu(layer(h))
+        return torch.sigmoid(self.layers[-1](h))
+
 
 # ----------------------------------------------------------------------------------------------
 # learnable scalars

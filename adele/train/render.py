@@ -90,6 +90,7 @@ def render_mesh(
     timers=None,
     shade_chunk: int = 0,
     appearance: Optional[torch.Tensor] = None,
+    shade_pixels: bool = False,
 ) -> dict:
     """Render a mesh into every camera of ``cams``.
 
@@ -109,6 +110,10 @@ def render_mesh(
         timers: :class:`adele.train.timers.StageTimers` or None.
         shade_chunk: evaluate ``shade_fn`` in chunks of this many points (0 = all at once).
         appearance: optional [B,E] per-view appearance embeddings (or [1,E] for all views).
+        shade_pixels: ``shade_fn`` takes the samples grouped by pixel instead: ``(x [P,N,3], view_dir [P,3],
+            normal [P,3][, appearance [P,E]]) -> rgb [P,N,3]`` (the N samples of a pixel share its view
+            direction, normal and embedding, so a shader can encode those once per pixel:
+            ``Fields.shade_pixels``); ``shade_chunk`` then counts pixels x N.
 
     Returns dict with ``rgb`` [B,H,W,3] (antialiased, composited), ``mask`` [B,H,W] (antialiased
     coverage in [0,1]), ``depth`` [B,H,W] camera z (0 where empty), ``normal`` [B,H,W,3] unit world
@@ -158,19 +163,19 @@ def render_mesh(
             w = torch.ones(P, 1, dtype=verts.dtype, device=dev)
     N = xs.shape[1]
     with T("color_mlp"):
-        xq = xs.reshape(-1, 3)
-        dq = d_s[:, None].expand(P, N, 3).reshape(-1, 3)
-        nq = n_s[:, None].expand(P, N, 3).reshape(-1, 3)
-        args = [xq, dq, nq]
-        if appearance is not None:
-            a = appearance.to(dev)
-            a_s = a[b_s] if a.shape[0] == B else a[:1].expand(P, a.shape[1])
-            args.append(a_s[:, None].expand(P, N, a.shape[1]).reshape(P * N, a.shape[1]))
-        if shade_chunk and xq.shape[0] > shade_chunk:
-            c = torch.cat([shade_fn(*[t[s:s + shade_chunk] for t in args])
-                           for s in range(0, xq.shape[0], shade_chunk)], 0)
+        if shade_pixels:
+            args = [xs, d_s, n_s]
+            if appearance is not None:
+                a = appearance.to(dev)
+                args.append(a[b_s] if a.shape[0] == B else a[:1].expand(P, a.shape[1]))
+            step = max(1, shade_chunk // N) if shade_chunk else P
+            if P > step:
+                c = torch.cat([shade_fn(*[t[s:s + step] for t in args]) for s in range(0, P, step)], 0)
+            else:
+                c = shade_fn(*args)
+            c = c.reshape(P * N, 3)
         else:
-            c = shade_fn(*args)
+            c = _shade_samples(shade_fn, xs, d_s, n_s, appearance, b_s, B, shade_chunk)
     with T("blend"):
         rgb_p = (w[..., None] * c.reshape(P, N, 3)).sum(1)  # [P,3]
         if bg_fn is None:
@@ -200,6 +205,23 @@ def render_mesh(
         "num_covered": P,
         "offset_weights": w,
     }
+
+
+def _shade_samples(shade_fn, xs, d_s, n_s, appearance, b_s, B: int, shade_chunk: int) -> torch.Tensor:
+    """Per-sample shading (``render_mesh`` with ``shade_pixels=False``): every argument expanded to the
+    P*N samples -> rgb [P*N,3]."""
+    P, N = xs.shape[0], xs.shape[1]
+    xq = xs.reshape(-1, 3)
+    dq = d_s[:, None].expand(P, N, 3).reshape(-1, 3)
+    nq = n_s[:, None].expand(P, N, 3).reshape(-1, 3)
+    args = [xq, dq, nq]
+    if appearance is not None:
+        a = appearance.to(xs.device)
+        a_s = a[b_s] if a.shape[0] == B else a[:1].expand(P, a.shape[1])
+        args.append(a_s[:, None].expand(P, N, a.shape[1]).reshape(P * N, a.shape[1]))
+    if shade_chunk and xq.shape[0] > shade_chunk:
+        return torch.cat([shade_fn(*[t[s:s + shade_chunk] for t in args]) for s in range(0, xq.shape[0], shade_chunk)], 0)
+    return shade_fn(*args)
 
 
 class EmptyMeshError(RuntimeError):

@@ -224,6 +224,18 @@ class AdeleFields(nn.Module):
             feat = torch.cat([feat, e.to(feat.dtype)], -1)
         return self.color_net(feat, view_dir, normal)
 
+    def shade_pixels(self, x: torch.Tensor, view_dir: torch.Tensor, normal: torch.Tensor, embedding=None) -> torch.Tensor:
+        """:meth:`shade` for ``x [P,N,3]``, N samples per pixel sharing the pixel's unit ``view_dir [P,3]``,
+        ``normal [P,3]`` and ``embedding`` ([P,E], [1,E] or None) -> rgb [P,N,3]. The direction encodings
+        run once per pixel (``ColorNetwork.forward_grouped``); the UniSDF appearance expands instead."""
+        P, N = x.shape[0], x.shape[1]
+        if self.unisdf:
+            e = self._embedding(P, embedding)
+            ex = (lambda t: t[:, None].expand(P, N, t.shape[-1]).reshape(P * N, t.shape[-1]))
+            return self.shade(x.reshape(-1, 3), ex(view_dir), ex(normal), None if e is None else ex(e)).reshape(P, N, 3)
+        _, feat = self.sdf_net(x.reshape(-1, 3))
+        return self.color_net.forward_grouped(feat.reshape(P, N, -1), view_dir, normal, self._embedding(P, embedding))
+
     def background(self, dirs: torch.Tensor) -> torch.Tensor:
         """Environment colour [M,3] for unit ray directions [M,3] (needs ``model.background_model=env``)."""
         return self.env(dirs)
@@ -597,9 +609,9 @@ class Trainer:
                     bg = torch.rand(len(idx), 3, device=self.dev, generator=self.gen)
                     gt = gt + (bg[:, None, None, :] - self.background) * (1.0 - gtm[..., None])
                 app = self.fields.embeddings(idx) if self.fields.embeddings is not None else None
-                out = render_mesh(verts_leaf, mesh.faces, cams, self.fields.shade, background=bg,
+                out = render_mesh(verts_leaf, mesh.faces, cams, self.fields.shade_pixels, background=bg,
                                   n_samples=n_off, sigma=self.fields.sigma(), antialias=r.antialias,
-                                  generator=self.gen, timers=T, appearance=app)
+                                  generator=self.gen, timers=T, appearance=app, shade_pixels=True)
                 with T("losses"):
                     l_photo = photo_l1(out["rgb"], gt)
                     l_mesh = t.lambda_photo * l_photo
@@ -777,9 +789,9 @@ class Trainer:
                 o = render_vertex_colors(mesh.verts, mesh.faces, cb, colors, bg,
                                          antialias=self.cfg.render.antialias)
             else:
-                o = render_mesh(mesh.verts, mesh.faces, cb, self.fields.shade, background=bg,
+                o = render_mesh(mesh.verts, mesh.faces, cb, self.fields.shade_pixels, background=bg,
                                 n_samples=n_samples, sigma=self.fields.sigma(), antialias=self.cfg.render.antialias,
-                                generator=None, shade_chunk=1 << 16, appearance=app)
+                                generator=None, shade_chunk=1 << 16, appearance=app, shade_pixels=True)
             outs.append({k: o[k] for k in ("rgb", "mask", "depth", "normal")})
         return {k: torch.cat([o[k] for o in outs], 0) for k in outs[0]}
 
