@@ -61,6 +61,9 @@ class ModelConfig:
     sphere_radius: float = 0.5
     color_hidden: int = 64
     color_layers: int = 2
+    # mesh-branch shading (SDF feature MLP + colour MLP at the offset samples): float32, or bfloat16 under
+    # torch.autocast (matmuls and activations in bf16, parameters and their gradients stay float32)
+    shade_precision: str = "float32"
     sh_degree: int = 4  # spherical-harmonics encoding of the normal
     view_sh_degree: int = 4  # encoding of the view direction
     normals: str = "analytic"  # analytic | fd

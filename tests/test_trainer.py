@@ -281,3 +281,32 @@ def test_shade_pixels_matches_per_sample_shading(extra):
     ref = fields.shade(x.reshape(-1, 3), ex(d), ex(n), None if emb is None else ex(emb)).reshape(P, N, 3)
     assert got.shape == (P, N, 3)
     assert torch.allclose(got, ref, atol=2e-6, rtol=0)
+
+
+def test_shade_precision_bfloat16_is_close_and_trains():
+    """model.shade_precision=bfloat16: the same fields shade within bf16 rounding of float32, the result
+    is float32, and gradients reach the hash table and the colour MLP in float32; bad values are refused."""
+    from adele.train.trainer import AdeleFields
+
+    torch.manual_seed(0)
+    f32 = AdeleFields(tiny_cfg())
+    with torch.no_grad():  # the geometric init zeroes the hash-feature columns (no table gradient at init)
+        f32.sdf_net.layers[0].weight_v.normal_()
+        f32.sdf_net.encoding.table.uniform_(-0.5, 0.5)
+    bf = AdeleFields(tiny_cfg("model.shade_precision=bfloat16"))
+    bf.load_state_dict(f32.state_dict())
+    P, N = 64, 2
+    x = torch.rand(P, N, 3) - 0.5
+    d = torch.nn.functional.normalize(torch.randn(P, 3), dim=-1)
+    n = torch.nn.functional.normalize(torch.randn(P, 3), dim=-1)
+    ref = f32.shade_pixels(x, d, n)
+    got = bf.shade_pixels(x, d, n)
+    assert got.dtype == torch.float32 and got.shape == (P, N, 3)
+    err = float((got - ref).detach().abs().max())
+    assert 0 < err < 2e-2, err  # differs (it is bf16), but only by rounding
+    got.sum().backward()
+    params = [p for p in bf.parameters() if p.grad is not None]
+    assert params and all(p.grad.dtype == torch.float32 for p in params)
+    assert bf.sdf_net.encoding.table.grad.abs().max() > 0
+    with pytest.raises(ValueError, match="shade_precision"):
+        AdeleFields(tiny_cfg("model.shade_precision=half"))

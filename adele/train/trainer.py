@@ -175,6 +175,9 @@ class AdeleFields(nn.Module):
 
             self.env = EnvironmentMap(m.env_levels, m.env_features, m.env_log2_hashmap_size, m.env_base_resolution,
                                       m.env_max_resolution, m.env_hidden, up=m.env_up)
+        if m.shade_precision not in ("float32", "bfloat16"):
+            raise ValueError(f"model.shade_precision must be float32 or bfloat16, got {m.shade_precision!r}")
+        self.shade_bf16 = m.shade_precision == "bfloat16"
         self.variance = F.NeuSVariance(m.inv_variance_init)
         self.offset_sigma = F.OffsetSigma(m.offset_sigma_init)
 
@@ -227,14 +230,19 @@ class AdeleFields(nn.Module):
     def shade_pixels(self, x: torch.Tensor, view_dir: torch.Tensor, normal: torch.Tensor, embedding=None) -> torch.Tensor:
         """:meth:`shade` for ``x [P,N,3]``, N samples per pixel sharing the pixel's unit ``view_dir [P,3]``,
         ``normal [P,3]`` and ``embedding`` ([P,E], [1,E] or None) -> rgb [P,N,3]. The direction encodings
-        run once per pixel (``ColorNetwork.forward_grouped``); the UniSDF appearance expands instead."""
+        run once per pixel (``ColorNetwork.forward_grouped``); the UniSDF appearance expands instead.
+        ``model.shade_precision=bfloat16`` runs it under ``torch.autocast`` (bf16 matmuls / activations);
+        the result is float32 either way."""
         P, N = x.shape[0], x.shape[1]
-        if self.unisdf:
+        with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=self.shade_bf16):
             e = self._embedding(P, embedding)
-            ex = (lambda t: t[:, None].expand(P, N, t.shape[-1]).reshape(P * N, t.shape[-1]))
-            return self.shade(x.reshape(-1, 3), ex(view_dir), ex(normal), None if e is None else ex(e)).reshape(P, N, 3)
-        _, feat = self.sdf_net(x.reshape(-1, 3))
-        return self.color_net.forward_grouped(feat.reshape(P, N, -1), view_dir, normal, self._embedding(P, embedding))
+            if self.unisdf:
+                ex = (lambda t: t[:, None].expand(P, N, t.shape[-1]).reshape(P * N, t.shape[-1]))
+                rgb = self.shade(x.reshape(-1, 3), ex(view_dir), ex(normal), None if e is None else ex(e))
+            else:
+                _, feat = self.sdf_net(x.reshape(-1, 3))
+                rgb = self.color_net.forward_grouped(feat.reshape(P, N, -1), view_dir, normal, e)
+        return rgb.float().reshape(P, N, 3)
 
     def background(self, dirs: torch.Tensor) -> torch.Tensor:
         """Environment colour [M,3] for unit ray directions [M,3] (needs ``model.background_model=env``)."""
