@@ -32,6 +32,8 @@ if [ "$what" = profile ] || [ "$what" = all ]; then
   }
   # hybrid phase, window over the rebuild at iteration 100 (Warp Delaunay with repair)
   prof hybrid_warpgrid --at 97 --warmup 2 --steps 6 --free-steps 4 --top ${TOP:-25} grid.backend=warp grid.repair=true
+  # the same with the shading MLPs in bf16
+  prof hybrid_bf16 --at 97 --warmup 2 --steps 3 --free-steps 4 grid.backend=warp grid.repair=true model.shade_precision=bfloat16
   # mesh-only phase (volumetric branch faded out)
   prof mesh_warpgrid --at 3100 --warmup 2 --steps 4 --free-steps 4 grid.backend=warp grid.repair=true
   # small-batch variant (1 image per batch, accumulation 4)
