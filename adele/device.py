@@ -105,3 +105,28 @@ def device_name(dev: Device) -> str:
     import platform
 
     return platform.processor() or platform.machine() or "cpu"
+
+
+def peak_memory(dev: torch.device) -> dict:
+    """High-water marks in MiB: ``torch_cuda_peak_mb`` (torch's CUDA allocator, since the last
+    ``torch.cuda.reset_peak_memory_stats``) and ``warp_mempool_peak_mb`` (Warp's CUDA mempool) on a CUDA
+    device, and ``process_peak_rss_mb`` (the process's peak resident set, Linux) everywhere."""
+    dev = torch.device(dev)
+    out = {}
+    if dev.type == "cuda":
+        out["torch_cuda_peak_mb"] = torch.cuda.max_memory_allocated(dev) / 2**20
+        try:
+            from adele.kernels._wp import wp
+
+            d = f"cuda:{dev.index or 0}"
+            if wp.is_mempool_enabled(d):
+                out["warp_mempool_peak_mb"] = wp.get_mempool_used_mem_high(d) / 2**20
+        except Exception:  # noqa: BLE001 - Warp missing or too old: torch's figure alone
+            pass
+    try:
+        import resource
+
+        out["process_peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    except Exception:  # noqa: BLE001 - not on Linux
+        pass
+    return out

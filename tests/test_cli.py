@@ -170,3 +170,12 @@ def test_module_entry_point_help():
     r = subprocess.run([sys.executable, "-m", "adele.train.cli", "--help"], capture_output=True, text=True, env=env,
                        cwd=repo, timeout=120)
     assert r.returncode == 0 and "--config" in r.stdout and "--resume" in r.stdout
+
+
+def test_max_minutes_validated(tiny, tmp_path, capsys):
+    out = str(tmp_path / "run")
+    assert cli.main(["--config", tiny, "--out", out, "--max-minutes", "0"]) == 2
+    assert "--max-minutes must be > 0" in capsys.readouterr().err
+    assert cli.main(["--config", tiny, "--out", out, "--max-minutes", "5", "--nproc", "2"]) == 2
+    assert "single-process" in capsys.readouterr().err
+    assert not os.path.exists(out)

@@ -198,6 +198,32 @@ def test_interrupt_writes_a_valid_checkpoint(scene, tmp_path, monkeypatch):
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
+def test_time_limit_stops_with_checkpoint_and_resumes(scene, tmp_path, monkeypatch):
+    """train(max_time_s=...) (adele-train --max-minutes): stops once the time is used, writes a
+    checkpoint, and --resume continues from it to the end."""
+    import adele.train.trainer as T
+
+    cfg = tiny_cfg("train.iterations=6", "render.volumetric=false")
+    clock = {"t": 0.0}
+    real = T.time.perf_counter
+
+    def fake():  # every call advances 1 s: the 3.5 s limit is hit after a few steps
+        clock["t"] += 1.0
+        return clock["t"]
+
+    monkeypatch.setattr(T.time, "perf_counter", fake)
+    res = T.train(cfg, scene, "cpu", str(tmp_path / "r"), progress=False, max_time_s=3.5)
+    monkeypatch.setattr(T.time, "perf_counter", real)
+    assert res.status == "interrupted" and 1 <= res.iteration < 6
+    cks = ckpt.list_checkpoints(str(tmp_path / "r" / "checkpoints"))
+    assert cks[-1][0] == res.iteration
+    rest = T.train(cfg, scene, "cpu", str(tmp_path / "r"), resume=str(tmp_path / "r"), progress=False,
+                   evaluate_at_end=False)
+    assert rest.status == "completed" and rest.iteration == 6
+    with pytest.raises(ValueError, match="single-process"):
+        T.train(cfg, scene, "cpu", None, progress=False, max_time_s=1.0, dist=type("D", (), {"enabled": True})())
+
+
 def test_atomic_checkpoint_write_never_leaves_a_partial_file(tmp_path, monkeypatch):
     d = str(tmp_path)
     ckpt.save_checkpoint(d, 5, {"x": torch.ones(3)})

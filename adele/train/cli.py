@@ -65,6 +65,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--force", action="store_true", help="delete an existing run directory --out and start over")
     p.add_argument("--nproc", type=int, default=1,
                    help="data-parallel processes on this machine (re-runs itself under torchrun; README)")
+    p.add_argument("--max-minutes", type=float, default=None,
+                   help="train at most this many minutes in this call, then write a checkpoint and exit "
+                   "(continue with --resume); for time-limited jobs")
     p.add_argument("--prepare-only", action="store_true", help="validate, load the scene, write the run directory; do not train")
     p.add_argument("overrides", nargs="*", metavar="section.key=value", help="config overrides")
     return p
@@ -209,6 +212,9 @@ def main(argv=None) -> int:
         cfg = load_config(cfg_path, args.overrides)
     except ConfigError as e:
         return fail(str(e))
+    if args.max_minutes is not None and (args.max_minutes <= 0 or args.nproc > 1 or "LOCAL_RANK" in os.environ):
+        return fail(f"--max-minutes must be > 0 and is for single-process runs, got {args.max_minutes} "
+                    f"with --nproc {args.nproc}")
     # 2. device (+ torch.distributed under torchrun / --nproc)
     if args.nproc > 1 and "LOCAL_RANK" not in os.environ:
         return _launch_torchrun(args.nproc, argv)
@@ -275,6 +281,8 @@ def main(argv=None) -> int:
     barrier(dist_ctx)  # the other ranks wait until the run directory (and a generated scene) exist
     try:
         kw = {"dist": dist_ctx} if dist_ctx.enabled else {}
+        if args.max_minutes is not None:
+            kw["max_time_s"] = 60.0 * args.max_minutes
         result = trainer.train(cfg, scene, device, out, resume=out if args.resume else None, **kw)
     except (trainer.TrainingError, trainer.EmptyMeshError) as e:
         print(f"adele-train: training failed: {e}", file=sys.stderr)

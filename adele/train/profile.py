@@ -37,24 +37,9 @@ STAGES = [
 
 
 def _peak_memory(dev) -> dict:
-    out = {}
-    if dev.type == "cuda":
-        out["torch_cuda_peak_mb"] = torch.cuda.max_memory_allocated(dev) / 2**20
-        try:
-            from adele.kernels._wp import wp
+    from adele.device import peak_memory
 
-            d = f"cuda:{dev.index or 0}"
-            if wp.is_mempool_enabled(d):
-                out["warp_mempool_peak_mb"] = wp.get_mempool_used_mem_high(d) / 2**20
-        except Exception:  # noqa: BLE001
-            pass
-    try:
-        import resource
-
-        out["process_peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    except Exception:  # noqa: BLE001
-        pass
-    return out
+    return peak_memory(dev)
 
 
 def format_table(summary: dict, step_ms: float) -> str:

@@ -1007,7 +1007,7 @@ class _SigintGuard:
 
 def train(cfg: Config, scene, device="cpu", run_dir: Optional[str] = None, resume: Optional[str] = None,
           progress: bool = True, timers: Optional[StageTimers] = None, max_steps: Optional[int] = None,
-          evaluate_at_end: bool = True, dist=None) -> TrainResult:
+          evaluate_at_end: bool = True, dist=None, max_time_s: Optional[float] = None) -> TrainResult:
     """Train ADELE on ``scene`` and write the run directory (module docstring).
 
     Args:
@@ -1022,10 +1022,15 @@ def train(cfg: Config, scene, device="cpu", run_dir: Optional[str] = None, resum
         evaluate_at_end: extract the mesh and write metrics after the last iteration.
         dist: :class:`adele.train.distributed.DistContext` under torchrun (None = one process); ranks other
             than 0 are called with ``run_dir=None`` (rank 0 alone writes outputs).
+        max_time_s: stop like a Ctrl-C (checkpoint, status "interrupted", continue with ``resume``) once
+            this call has trained for this many seconds, e.g. to split a long run over time-limited jobs.
+            Single process only (ranks could stop at different iterations).
     Returns a :class:`TrainResult`; NaN/inf losses raise :class:`NonFiniteLossError` after logging
     the last good checkpoint; an empty mesh with no volumetric branch raises :class:`EmptyMeshError`.
     """
     t_start = time.perf_counter()
+    if max_time_s is not None and dist is not None and getattr(dist, "enabled", False):
+        raise ValueError("train: max_time_s is for single-process runs (ranks could stop at different iterations)")
     if run_dir:
         for sub in ("checkpoints", "previews"):
             os.makedirs(os.path.join(run_dir, sub), exist_ok=True)
@@ -1033,7 +1038,7 @@ def train(cfg: Config, scene, device="cpu", run_dir: Optional[str] = None, resum
     handlers = _setup_logging(run_dir)
     try:
         return _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, evaluate_at_end, t_start,
-                      dist)
+                      dist, max_time_s)
     finally:
         lg = logging.getLogger("adele")
         for h in handlers:
@@ -1042,8 +1047,9 @@ def train(cfg: Config, scene, device="cpu", run_dir: Optional[str] = None, resum
             h.close()
 
 
-def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, evaluate_at_end, t_start, dist=None):
-    from adele.device import device_name
+def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, evaluate_at_end, t_start, dist=None,
+           max_time_s=None):
+    from adele.device import device_name, peak_memory
     from adele.train.previews import plot_curves
 
     if resume is True:  # adele-train --resume: the run directory's latest checkpoint
@@ -1103,10 +1109,13 @@ def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, eva
                     h["sigma"].append(st["sigma"])
                     h["inv_s"].append(st["inv_s"])
                     h["time_s"].append(tr.wall_time_s)
+                    mem = ""
+                    if tr.dev.type == "cuda":
+                        mem = f" gpu_peak {torch.cuda.max_memory_allocated(tr.dev) / 2**30:.2f}GB"
                     plog.info("it %d loss %.5f psnr %.2f points %d faces %d lambda_mesh %.3f lambda_vol %.3f "
-                              "sigma %.1f inv_s %.1f time %.1fs", done, st["loss"], st["psnr"], st["points"],
+                              "sigma %.1f inv_s %.1f time %.1fs%s", done, st["loss"], st["psnr"], st["points"],
                               st["faces"], st["lambda_mesh"], st["lambda_vol"], st["sigma"], st["inv_s"],
-                              tr.wall_time_s)
+                              tr.wall_time_s, mem)
                 if bar is not None:
                     bar.update(1)
                     if done % 5 == 0 or tr.iteration == end:
@@ -1118,6 +1127,11 @@ def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, eva
                 if run_dir and tr.schedule.checkpoint(tr.iteration):
                     last_ckpt = tr.save()
                 if guard.requested:
+                    status = "interrupted"
+                    break
+                if max_time_s is not None and time.perf_counter() - t0 >= max_time_s and tr.iteration < end:
+                    log.warning("time limit of %.1f min reached at iteration %d: writing a checkpoint",
+                                max_time_s / 60.0, tr.iteration)
                     status = "interrupted"
                     break
     finally:
@@ -1144,6 +1158,7 @@ def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, eva
         metrics["device"] = device_name(tr.device)
         metrics["device_spec"] = tr.device.name
         metrics["sigma"] = float(tr.fields.sigma().detach())
+        metrics["peak_memory"] = peak_memory(tr.dev)  # high-water marks of this process (this run's part)
         metrics["config_name"] = cfg.name
         if run_dir:
             with open(os.path.join(run_dir, "metrics.json.tmp"), "w") as f:
