@@ -282,6 +282,29 @@ def test_repair_from_scipy_tets_and_front_end():
     assert same_as_scipy(tri.points, tri.tets)
 
 
+@pytest.mark.parametrize("device", DEVICES)
+def test_repair_points_moved_out_of_their_star(device):
+    """Points moved by several spacings land in kept tets far from the cavity, which the refill leaves
+    them out of; the conflict-region pass inserts them (no star recomputation, same tets as scipy). With
+    that pass off, "auto" falls to the stars, and past max_star_fraction to a full rebuild."""
+    rng = np.random.default_rng(12)
+    n = 3000
+    p = rng.random((n, 3))
+    old = dw.triangulate_warp(p, device=device).tets
+    for k in (1.0, 4.0):
+        p2 = p.copy()
+        idx = rng.choice(n, 20, replace=False)
+        p2[idx] += k * spacing(n) * rng.normal(size=(20, 3))
+        res = dw.repair(p2, old, device=device)
+        assert res.repaired and res.fallback is None and res.certified
+        assert res.info["method"] == "cavity" and res.info["left_out_passes"] >= 1 and res.n_recomputed == 0
+        assert same_as_scipy(p2, res.tets)
+    stars = dw.repair(p2, old, device=device, max_left_out=0, max_star_fraction=1.0)
+    assert stars.fallback is None and stars.n_recomputed > 0 and same_as_scipy(p2, stars.tets)
+    full = dw.repair(p2, old, device=device, max_left_out=0, max_star_fraction=0.0)
+    assert not full.repaired and "full rebuild is cheaper" in full.fallback and same_as_scipy(p2, full.tets)
+
+
 def test_repair_with_unused_point_inserts_it():
     # previous tets that leave a point out: the repair inserts it (its star is recomputed)
     rng = np.random.default_rng(10)

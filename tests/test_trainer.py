@@ -336,3 +336,17 @@ def test_shade_precision_bfloat16_is_close_and_trains():
     assert bf.sdf_net.encoding.table.grad.abs().max() > 0
     with pytest.raises(ValueError, match="shade_precision"):
         AdeleFields(tiny_cfg("model.shade_precision=half"))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_resume_on_cuda(scene, tmp_path):
+    """A CUDA run resumes: the checkpoint is loaded with map_location=cuda, which moves the RNG states
+    (CPU ByteTensors) to the GPU; they are moved back before use (this failed on an H100 once)."""
+    from adele.train.trainer import train
+
+    cfg = tiny_cfg("train.iterations=4", "grid.rebuild_every=2")
+    part = train(cfg, scene, "cuda", str(tmp_path / "r"), progress=False, max_steps=2, evaluate_at_end=False)
+    assert part.iteration == 2
+    rest = train(cfg, scene, "cuda", str(tmp_path / "r"), resume=str(tmp_path / "r"), progress=False,
+                 evaluate_at_end=False)
+    assert rest.status == "completed" and rest.iteration == 4

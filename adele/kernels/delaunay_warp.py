@@ -1637,6 +1637,19 @@ def _k_boundary(nb: wp.array(dtype=wp.int32), tbad: wp.array(dtype=wp.int32), ve
 
 
 @wp.kernel
+def _k_conflict(tets: wp.array(dtype=wp.vec4i), Q: wp.array(dtype=wp.vec3d), pts: wp.array(dtype=wp.int32), n_pts: int,
+                tbad: wp.array(dtype=wp.int32)):
+    """tbad[t] = 1 if the circumsphere of tet t contains one of the points ``pts`` (exact, perturbed):
+    the Bowyer-Watson conflict region of points that a repaired complex left out."""
+    t = wp.tid()
+    tt = tets[t]
+    for u in range(n_pts):
+        if _insphere(tt[0], tt[1], tt[2], tt[3], pts[u], Q) > 0:
+            tbad[t] = 1
+            return
+
+
+@wp.kernel
 def _k_verify(tets: wp.array(dtype=wp.vec4i), idx: wp.array(dtype=wp.int32), Q: wp.array(dtype=wp.vec3d),
               cstart: wp.array(dtype=wp.int32), cpts: wp.array(dtype=wp.int32), blo: wp.array(dtype=wp.vec3d),
               bhi: wp.array(dtype=wp.vec3d), bcnt: wp.array(dtype=wp.int32), grid: _Grid,
@@ -2348,7 +2361,8 @@ def triangulate_dl(dl: WarpDelaunay, verify: bool = True, download: bool = True,
 
 def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, verify: bool = True,
            occupancy: float = 6.0, full_fallback: bool = True, download: bool = True,
-           prev_nb=None, method: str = "auto", flat_tol: float | None = None) -> WarpResult:
+           prev_nb=None, method: str = "auto", flat_tol: float | None = None, max_star_fraction: float = 0.1,
+           max_left_out: int = 65536) -> WarpResult:
     """Restore the Delaunay property of ``prev_tets`` (a triangulation of the same points before they
     moved: int [M,4] numpy / torch, a wp.vec4i array, or a previous :class:`WarpResult`, whose ``nb``
     is then reused) for the moved ``points`` float [N,3], recomputing only the stars of the vertices of
@@ -2359,6 +2373,13 @@ def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, v
     empty circumsphere (then every kept tet is Delaunay, by the walk argument of the Delaunay lemma)
     and refills it wave by wave from its open faces (one exact apex search per new tet); "stars"
     recomputes the stars as above; "auto" (default) tries the cavity first, then the stars.
+
+    A point that moved out of its old star into a kept tet far from the cavity is left out by the
+    refill (kept tets are only checked against their neighbours); up to ``max_left_out`` such points are
+    inserted by a second cavity pass over their conflict regions (every tet whose circumsphere contains
+    one of them, found by an exact test of every tet), up to 3 times. With "auto" the star recomputation
+    gives up for a full rebuild once it would recompute more than ``max_star_fraction`` of the stars (a full
+    build is cheaper then: on an H100 recomputing 98% of 1M stars took 10 s, a full build 1-2.6 s).
 
     Falls back to a full rebuild (``result.fallback`` says why, logged) when the closure does not
     converge within ``max_rounds``, the old tets are not a face-matched complex, or certification fails
@@ -2430,6 +2451,28 @@ def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, v
             if certified or not verify:
                 return _finish(dl, res_t, stages, t_start, download, flat_tol, certified=certified, repaired=True,
                                n_recomputed=0, rounds=cinfo["waves"], info=info)
+            t0 = time.perf_counter()
+            passes = 0
+            while (passes < 3 and vinfo["violations"] == 0 and vinfo["face_errors"] == 0
+                   and 0 < vinfo["unused"] <= max_left_out):
+                # points left out by the refill: a cavity over their conflict regions inserts them
+                passes += 1
+                mark_r, _, _, _, nb_r = dl.check(res_t, vinfo["nb"])
+                left = _compact_indices(mark_r, dev)
+                tb2 = wp.zeros(len(res_t), dtype=wp.int32, device=dev)
+                wp.launch(_k_conflict, dim=len(res_t), inputs=[res_t, dl.Q, left, len(left), tb2], device=dev)
+                res2, cinfo2 = _repair_cavity(dl, res_t, nb_r, tb2)
+                if res2 is None:
+                    break
+                res_t = res2
+                certified, vinfo = dl.certify(res_t)
+                info.update({"left_out_passes": passes, "left_out_inserted_tets": cinfo2["new_tets"]})
+                if certified:
+                    stages["left_out"] = time.perf_counter() - t0
+                    info.update(vinfo)
+                    return _finish(dl, res_t, stages, t_start, download, flat_tol, certified=True, repaired=True,
+                                   n_recomputed=0, rounds=cinfo["waves"], info=info)
+            stages["left_out"] = time.perf_counter() - t0
             why_cavity = f"cavity result failed certification ({ {k: v for k, v in vinfo.items() if k != 'nb'} })"
         else:
             why_cavity = cinfo
@@ -2453,6 +2496,10 @@ def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, v
         if len(add) == 0:
             converged = True
             break
+        n_star = int(ins_np.sum()) + len(add)
+        if method == "auto" and n_star > max_star_fraction * dl.n:
+            return fallback(f"the repair would recompute {n_star} of {dl.n} stars (more than "
+                            f"{max_star_fraction:.0%}); a full rebuild is cheaper")
         ins_np[add] = 1
         inS = wp.array(ins_np, dtype=wp.int32, device=dev)
         res = dl.stars(wp.array(add, dtype=wp.int32, device=dev), emit_all=True)

@@ -919,7 +919,7 @@ class TetGrid(nn.Module):
             setattr(self, k, state[k])
         self.center = tuple(state["center"])
         self._dirty = bool(state["dirty"])
-        self._generator.set_state(state["generator"])
+        self._generator.set_state(state["generator"].to("cpu", torch.uint8))  # map_location may have moved it
 
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
         """Exact restore of points, tets, cage, EMA, activity, counters and the densify generator.

@@ -113,13 +113,14 @@ def restore_rng(st: dict, np_rng: Optional[np.random.Generator] = None,
                 torch_gen: Optional[torch.Generator] = None) -> None:
     random.setstate(st["python"])
     np.random.set_state(st["numpy_global"])
-    torch.set_rng_state(st["torch_cpu"])
+    # RNG states are CPU ByteTensors; a checkpoint loaded with map_location="cuda" has moved them
+    torch.set_rng_state(st["torch_cpu"].to("cpu", torch.uint8))
     if "torch_cuda" in st and torch.cuda.is_available():
         try:
-            torch.cuda.set_rng_state_all(st["torch_cuda"])
+            torch.cuda.set_rng_state_all([s.to("cpu", torch.uint8) for s in st["torch_cuda"]])
         except RuntimeError:
             pass
     if np_rng is not None and "np_rng" in st:
         np_rng.bit_generator.state = st["np_rng"]
     if torch_gen is not None and "torch_gen" in st:
-        torch_gen.set_state(st["torch_gen"])
+        torch_gen.set_state(st["torch_gen"].to("cpu", torch.uint8))

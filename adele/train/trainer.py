@@ -764,7 +764,7 @@ class Trainer:
         self.ray_batch.load_state_dict(st["ray_batch"])
         self.views.load_state_dict(st["views"])
         ckpt.restore_rng(st["rng"], self.np_rng, None)
-        self.gen.set_state(st["torch_gen"])
+        self.gen.set_state(st["torch_gen"].to("cpu", torch.uint8))  # map_location may have moved it
         self.history = st["history"]
         self.wall_time_s = float(st.get("wall_time_s", 0.0))
         self._empty_warned = st.get("empty_warned", -10**9)
