@@ -5,6 +5,8 @@
 #   adele-train --config configs/bench_dtu_scale.yaml --device cuda --out runs/bench_dtu
 #   adele-profile --config configs/bench_dtu_scale.yaml --device cuda --steps 20
 # Small-batch variant of the paper's memory table: add train.batch_images=1 (accumulation stays 4).
+# A run longer than a job's time limit: --max-minutes M, then --resume --out RUN_DIR.
+# On a CPU-only machine use grid.backend=auto (tetgen / scipy) instead of the Warp Delaunay.
 name: bench_dtu_scale
 
 data:
@@ -18,8 +20,10 @@ data:
   use_masks: true
 
 grid:
-  backend: auto          # tetgen when installed (~9x faster than scipy at 1M points), else scipy
-  background_rebuild: true
+  # Warp Delaunay on the GPU, repairing the previous tets after optimiser moves (the H100 run in the
+  # README "Performance": 0.02-0.15 s per repair, 0.6-2.6 s per full build at 250k-1M points)
+  backend: warp
+  repair: true
 
 model:
   backend: warp            # Warp hash-grid kernels (README "Performance": ~2x faster step, 2.4x less memory on an H100)
