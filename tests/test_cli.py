@@ -179,3 +179,20 @@ def test_max_minutes_validated(tiny, tmp_path, capsys):
     assert cli.main(["--config", tiny, "--out", out, "--max-minutes", "5", "--nproc", "2"]) == 2
     assert "single-process" in capsys.readouterr().err
     assert not os.path.exists(out)
+
+
+def test_two_processes_exit_when_rank0_rejects_the_input(tiny, tmp_path):
+    """adele-train --nproc 2 with an input rank 0 rejects (an existing non-run directory as --out): both
+    ranks exit with status 2 instead of the other rank waiting for a run that never starts."""
+    out = tmp_path / "taken"
+    out.mkdir()
+    (out / "notes.txt").write_text("not a run")
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=os.pathsep.join(
+        [os.path.dirname(os.path.dirname(os.path.abspath(__file__)))] + [os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.run([sys.executable, "-m", "adele.train.cli", "--nproc", "2", "--config", tiny,
+                           "--device", "cpu", "--out", str(out)], env=env, capture_output=True, text=True,
+                          timeout=float(os.environ.get("ADELE_TEST_DIST_TIMEOUT", "180")))
+    assert proc.returncode != 0
+    assert "already exists" in proc.stderr
+    assert "rank 1: rank 0 stopped before training (exit 2)" in proc.stderr
+    assert snapshot(str(out)) == {"notes.txt": hashlib.sha1(b"not a run").hexdigest()}

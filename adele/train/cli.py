@@ -218,11 +218,43 @@ def main(argv=None) -> int:
     # 2. device (+ torch.distributed under torchrun / --nproc)
     if args.nproc > 1 and "LOCAL_RANK" not in os.environ:
         return _launch_torchrun(args.nproc, argv)
-    from .distributed import barrier, init_from_env
+    from .distributed import init_from_env, shutdown
 
     dist_ctx, args.device = init_from_env(args.device)
-    if not dist_ctx.is_main:
-        return _follower(cfg, args, dist_ctx)
+    try:
+        if not dist_ctx.is_main:
+            return _follower(cfg, args, dist_ctx)
+        return _main_setup_and_train(cfg, args, argv, dist_ctx, fail)
+    finally:
+        shutdown(dist_ctx)  # destroy the process group: gloo's threads otherwise abort the exit
+
+
+def _main_setup_and_train(cfg, args, argv, dist_ctx, fail_msg) -> int:
+    """Rank 0 (or the only process): validate, write the run directory, train. Under torchrun every
+    early exit first tells the other ranks (``share_setup_status``), so they leave instead of waiting."""
+    from .distributed import share_setup_status
+
+    told = False
+
+    def tell(code: int) -> None:
+        nonlocal told
+        if not told:
+            told = True
+            share_setup_status(dist_ctx, code)
+
+    def fail(msg: str) -> int:
+        rc = fail_msg(msg)
+        tell(rc)
+        return rc
+
+    try:
+        return _setup_and_train(cfg, args, argv, dist_ctx, fail, tell)
+    except BaseException:
+        tell(1)
+        raise
+
+
+def _setup_and_train(cfg, args, argv, dist_ctx, fail, tell) -> int:
     try:
         device = resolve_device(args.device)
     except DeviceError as e:
@@ -271,14 +303,16 @@ def main(argv=None) -> int:
     # 7. train
     if args.prepare_only:
         print("adele-train: --prepare-only: run directory written, not training")
+        tell(-1)  # the other ranks exit 0 (see _follower)
         return 0
     if trainer is None:
         print(
             f"adele-train: the trainer ({TRAINER_MODULE}) is not available in this build; "
             "the scene was loaded and the run directory written, nothing was trained"
         )
+        tell(-1)
         return 0
-    barrier(dist_ctx)  # the other ranks wait until the run directory (and a generated scene) exist
+    tell(0)  # the other ranks wait until the run directory (and a generated scene) exist
     try:
         kw = {"dist": dist_ctx} if dist_ctx.enabled else {}
         if args.max_minutes is not None:
@@ -331,9 +365,14 @@ def _launch_torchrun(nproc: int, argv) -> int:
 def _follower(cfg, args, ctx) -> int:
     """Ranks > 0: wait for rank 0 to validate and write the run directory, then train without writing."""
     from ..data import load_scene
-    from .distributed import barrier
+    from .distributed import share_setup_status
 
-    barrier(ctx)
+    code = share_setup_status(ctx)
+    if code != 0:  # rank 0 rejected the input (it printed why) or stopped before training
+        if code > 0:
+            print(f"adele-train: rank {ctx.rank}: rank 0 stopped before training (exit {code}); see its message",
+                  file=sys.stderr)
+        return max(code, 0)
     trainer = _find_trainer()
     scene = load_scene(cfg.data)
     resume = os.path.abspath(args.out) if args.resume and args.out else None

@@ -139,6 +139,18 @@ def barrier(ctx: DistContext) -> None:
         dist.barrier()
 
 
+def share_setup_status(ctx: DistContext, code: int | None = None) -> int:
+    """Rank 0 tells the other ranks how its setup ended: 0 = train, anything else = the exit code they
+    should leave with (bad input, --prepare-only). Rank 0 passes ``code``; the others pass nothing and get
+    it back. Replaces a plain barrier so that a rejected input never leaves ranks waiting for a run that
+    will not start. Single process: returns ``code`` (0 if None)."""
+    if not ctx.enabled:
+        return int(code or 0)
+    box = [int(code) if ctx.is_main else None]
+    dist.broadcast_object_list(box, src=0)
+    return int(box[0])
+
+
 def shutdown(ctx: DistContext) -> None:
     if ctx.enabled and dist.is_initialized():
         dist.destroy_process_group()
