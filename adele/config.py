@@ -140,6 +140,9 @@ class RenderConfig:
     offset_samples_min: int = 1
     offset_samples_max: int = 3
     antialias: bool = True
+    # recompute the mesh-branch shading (SDF feature + colour MLPs at the offset samples) in the backward
+    # pass instead of storing its activations (torch.utils.checkpoint): less peak memory, more compute
+    shade_checkpoint: bool = False
     near: float = 0.05
     far: float = 10.0
     # volumetric (NeuS) branch

@@ -350,3 +350,27 @@ def test_resume_on_cuda(scene, tmp_path):
     rest = train(cfg, scene, "cuda", str(tmp_path / "r"), resume=str(tmp_path / "r"), progress=False,
                  evaluate_at_end=False)
     assert rest.status == "completed" and rest.iteration == 4
+
+
+def test_shade_checkpoint_gives_the_same_step(scene, monkeypatch):
+    """render.shade_checkpoint=true (shading recomputed in the backward pass) trains like the default:
+    after two steps every parameter and the grid agree."""
+    import torch.utils.checkpoint as tuc
+
+    from adele.train.trainer import Trainer
+
+    calls = []
+    real = tuc.checkpoint
+    monkeypatch.setattr(tuc, "checkpoint", lambda *a, **k: calls.append(1) or real(*a, **k))
+    out = []
+    for flag in ("false", "true"):
+        torch.manual_seed(0)
+        tr = Trainer(tiny_cfg("train.deterministic=true", "render.volumetric=false",
+                              f"render.shade_checkpoint={flag}"), scene, "cpu")
+        losses = [tr.step()["loss"] for _ in range(2)]
+        out.append((losses, _params(tr)))
+    (la, pa), (lb, pb) = out
+    assert len(calls) >= 2  # the second trainer shaded through checkpoint (once per micro-batch)
+    assert la == pytest.approx(lb, rel=1e-5, abs=1e-7)
+    for k in pa:
+        assert torch.allclose(pa[k].double(), pb[k].double(), rtol=1e-5, atol=1e-6), k

@@ -91,6 +91,7 @@ def render_mesh(
     shade_chunk: int = 0,
     appearance: Optional[torch.Tensor] = None,
     shade_pixels: bool = False,
+    shade_checkpoint: bool = False,
 ) -> dict:
     """Render a mesh into every camera of ``cams``.
 
@@ -114,6 +115,10 @@ def render_mesh(
             normal [P,3][, appearance [P,E]]) -> rgb [P,N,3]`` (the N samples of a pixel share its view
             direction, normal and embedding, so a shader can encode those once per pixel:
             ``Fields.shade_pixels``); ``shade_chunk`` then counts pixels x N.
+        shade_checkpoint: when gradients are on, run ``shade_fn`` in chunks of ``shade_chunk`` samples
+            (default 2^20) under ``torch.utils.checkpoint``: a chunk's activations are recomputed in the
+            backward pass instead of stored, so at most one chunk's live at a time (``shade_fn`` must be
+            deterministic, as the fields' shading is).
 
     Returns dict with ``rgb`` [B,H,W,3] (antialiased, composited), ``mask`` [B,H,W] (antialiased
     coverage in [0,1]), ``depth`` [B,H,W] camera z (0 where empty), ``normal`` [B,H,W,3] unit world
@@ -162,6 +167,14 @@ def render_mesh(
             xs = (o_s + t0[:, None] * d_s)[:, None]  # [P,1,3]: the surface point on the pixel ray
             w = torch.ones(P, 1, dtype=verts.dtype, device=dev)
     N = xs.shape[1]
+    if shade_checkpoint and torch.is_grad_enabled():
+        from torch.utils.checkpoint import checkpoint
+
+        inner = shade_fn
+        shade_chunk = shade_chunk or (1 << 20)
+
+        def shade_fn(*a):  # noqa: F811 - the checkpointed shader
+            return checkpoint(inner, *a, use_reentrant=False)
     with T("color_mlp"):
         if shade_pixels:
             args = [xs, d_s, n_s]

@@ -619,7 +619,8 @@ class Trainer:
                 app = self.fields.embeddings(idx) if self.fields.embeddings is not None else None
                 out = render_mesh(verts_leaf, mesh.faces, cams, self.fields.shade_pixels, background=bg,
                                   n_samples=n_off, sigma=self.fields.sigma(), antialias=r.antialias,
-                                  generator=self.gen, timers=T, appearance=app, shade_pixels=True)
+                                  generator=self.gen, timers=T, appearance=app, shade_pixels=True,
+                                  shade_checkpoint=r.shade_checkpoint)
                 with T("losses"):
                     l_photo = photo_l1(out["rgb"], gt)
                     l_mesh = t.lambda_photo * l_photo
