@@ -307,6 +307,8 @@ def test_shade_pixels_matches_per_sample_shading(extra):
     ref = fields.shade(x.reshape(-1, 3), ex(d), ex(n), None if emb is None else ex(emb)).reshape(P, N, 3)
     assert got.shape == (P, N, 3)
     assert torch.allclose(got, ref, atol=2e-6, rtol=0)
+    empty = fields.shade_pixels(x[:0], d[:0], n[:0], None if emb is None else emb[:0])  # no covered pixel
+    assert empty.shape == (0, N, 3)
 
 
 def test_shade_precision_bfloat16_is_close_and_trains():

@@ -241,7 +241,7 @@ class AdeleFields(nn.Module):
                 rgb = self.shade(x.reshape(-1, 3), ex(view_dir), ex(normal), None if e is None else ex(e))
             else:
                 _, feat = self.sdf_net(x.reshape(-1, 3))
-                rgb = self.color_net.forward_grouped(feat.reshape(P, N, -1), view_dir, normal, e)
+                rgb = self.color_net.forward_grouped(feat.reshape(P, N, feat.shape[-1]), view_dir, normal, e)
         return rgb.float().reshape(P, N, 3)
 
     def background(self, dirs: torch.Tensor) -> torch.Tensor:
