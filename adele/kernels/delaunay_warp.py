@@ -1639,14 +1639,24 @@ def _k_boundary(nb: wp.array(dtype=wp.int32), tbad: wp.array(dtype=wp.int32), ve
 @wp.kernel
 def _k_conflict(tets: wp.array(dtype=wp.vec4i), Q: wp.array(dtype=wp.vec3d), pts: wp.array(dtype=wp.int32), n_pts: int,
                 tbad: wp.array(dtype=wp.int32)):
-    """tbad[t] = 1 if the circumsphere of tet t contains one of the points ``pts`` (exact, perturbed):
-    the Bowyer-Watson conflict region of points that a repaired complex left out."""
+    """tbad[t] = 1 if one of the points ``pts`` lies in the vertex box of tet t and (exact, perturbed
+    test) inside its circumsphere. This marks every tet containing such a point; the cavity grown from
+    these seeds (:func:`_repair_cavity`) then covers the Bowyer-Watson conflict region of the points
+    that a repaired complex left out. The box test keeps the exact test to the few tets near each point."""
     t = wp.tid()
     tt = tets[t]
+    a = Q[tt[0]]
+    b = Q[tt[1]]
+    c = Q[tt[2]]
+    d = Q[tt[3]]
+    lo = wp.min(wp.min(a, b), wp.min(c, d))
+    hi = wp.max(wp.max(a, b), wp.max(c, d))
     for u in range(n_pts):
-        if _insphere(tt[0], tt[1], tt[2], tt[3], pts[u], Q) > 0:
-            tbad[t] = 1
-            return
+        q = Q[pts[u]]
+        if q[0] >= lo[0] and q[0] <= hi[0] and q[1] >= lo[1] and q[1] <= hi[1] and q[2] >= lo[2] and q[2] <= hi[2]:
+            if _insphere(tt[0], tt[1], tt[2], tt[3], pts[u], Q) > 0:
+                tbad[t] = 1
+                return
 
 
 @wp.kernel
@@ -2362,7 +2372,7 @@ def triangulate_dl(dl: WarpDelaunay, verify: bool = True, download: bool = True,
 def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, verify: bool = True,
            occupancy: float = 6.0, full_fallback: bool = True, download: bool = True,
            prev_nb=None, method: str = "auto", flat_tol: float | None = None, max_star_fraction: float = 0.1,
-           max_left_out: int = 65536) -> WarpResult:
+           max_left_out: int = 4096) -> WarpResult:
     """Restore the Delaunay property of ``prev_tets`` (a triangulation of the same points before they
     moved: int [M,4] numpy / torch, a wp.vec4i array, or a previous :class:`WarpResult`, whose ``nb``
     is then reused) for the moved ``points`` float [N,3], recomputing only the stars of the vertices of
@@ -2376,8 +2386,8 @@ def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, v
 
     A point that moved out of its old star into a kept tet far from the cavity is left out by the
     refill (kept tets are only checked against their neighbours); up to ``max_left_out`` such points are
-    inserted by a second cavity pass over their conflict regions (every tet whose circumsphere contains
-    one of them, found by an exact test of every tet), up to 3 times. With "auto" the star recomputation
+    inserted by a second cavity pass over their conflict regions (seeded by the tets containing them:
+    a box test of every tet against every such point, then the exact insphere test), up to 3 times. With "auto" the star recomputation
     gives up for a full rebuild once it would recompute more than ``max_star_fraction`` of the stars (a full
     build is cheaper then: on an H100 recomputing 98% of 1M stars took 10 s, a full build 1-2.6 s).
 
