@@ -46,6 +46,40 @@ def test_export_ply_and_obj_from_any_checkpoint(run):
     assert main([run_dir, "--iteration", "7"]) == 2  # no such checkpoint
 
 
+def test_drop_small_components_keeps_the_rest_watertight():
+    """Two closed spheres (80 and 20 faces): min_faces=50 drops the small one only; the result is the
+    big sphere, still watertight; min_faces <= 1 is a no-op."""
+    import trimesh
+
+    from adele.eval.mesh_quality import drop_small_components, mesh_report
+
+    big = trimesh.creation.icosphere(subdivisions=1)  # 80 faces
+    small = trimesh.creation.icosahedron()  # 20 faces
+    v = np.concatenate([big.vertices, small.vertices * 0.1 + 3.0])
+    f = np.concatenate([big.faces, small.faces + len(big.vertices)])
+    assert mesh_report(v, f)["num_components"] == 2
+    v2, f2, n = drop_small_components(v, f, 50)
+    assert n == 1 and len(f2) == 80 and len(v2) == len(big.vertices)
+    rep = mesh_report(v2, f2)
+    assert rep["watertight"] and rep["num_components"] == 1
+    assert np.allclose(np.sort(v2, 0), np.sort(big.vertices, 0))
+    v3, f3, n3 = drop_small_components(v, f, 1)
+    assert n3 == 0 and len(f3) == 100
+    assert drop_small_components(v, f, 10_000)[1].shape == (0, 3)
+
+
+def test_export_min_component_faces(run, capsys):
+    from adele.eval.export import main
+
+    run_dir, _ = run
+    out = os.path.join(run_dir, "exp_comp.ply")
+    assert main([run_dir, "--out", out, "--no-albedo", "--min-component-faces", "2"]) == 0
+    assert "faces" in capsys.readouterr().out
+    assert main([run_dir, "--out", out, "--no-albedo", "--min-component-faces", "100000000"]) == 1
+    assert "removes every component" in capsys.readouterr().err
+    assert main([run_dir, "--min-component-faces", "-1"]) == 2
+
+
 def test_eval_cli_reports_all_metrics(run):
     from adele.eval.cli import main
 

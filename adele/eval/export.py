@@ -1,13 +1,14 @@
 """``adele-export``: extract the mesh (PLY or OBJ) from a checkpoint at any iteration.
 
     adele-export RUN_DIR [--iteration N | --checkpoint PATH] [--out mesh.ply] [--no-albedo]
-                 [--world] [--device cpu]
+                 [--world] [--min-component-faces K] [--device cpu]
 
 The mesh is marching tets of the checkpoint's SDF on its tet grid (cage forced positive, so it is
 closed), in normalised scene coordinates (docs/conventions.md) unless ``--world`` maps it back to the
 dataset's original coordinates (``Scene.normalization`` inverse; DTU: millimetres). Vertex colours are
 the diffuse albedo baked from the colour network (32 cosine-weighted hemisphere directions) unless
-``--no-albedo``.
+``--no-albedo``. ``--min-component-faces K`` drops connected components of fewer than K faces (small
+floaters; whole closed components go, so the result stays watertight).
 """
 
 from __future__ import annotations
@@ -69,8 +70,10 @@ def _stub_scene(cfg):
     return Scene("stub", v, v, torch.ones(3), torch.eye(4, dtype=torch.float64))
 
 
-def export_mesh(tr, path: str, albedo: bool = True, world: bool = False, normalization=None) -> dict:
-    """Extract and write the mesh of a loaded trainer; returns counts."""
+def export_mesh(tr, path: str, albedo: bool = True, world: bool = False, normalization=None,
+                min_component_faces: int = 0) -> dict:
+    """Extract and write the mesh of a loaded trainer; returns counts (``removed_components``: those
+    with fewer than ``min_component_faces`` faces, dropped before writing)."""
     from adele.eval.albedo import bake_albedo
     from adele.train.render import vertex_normals
     from adele.train.trainer import write_mesh
@@ -80,6 +83,15 @@ def export_mesh(tr, path: str, albedo: bool = True, world: bool = False, normali
         if mesh.num_faces == 0:
             raise RuntimeError("the checkpoint's SDF gives an empty mesh (one sign at every grid vertex)")
         v, f = mesh.verts.detach(), mesh.faces
+        removed = 0
+        if min_component_faces > 1:
+            from adele.eval.mesh_quality import drop_small_components
+
+            vn, fn, removed = drop_small_components(v, f, min_component_faces)
+            if len(fn) == 0:
+                raise RuntimeError(f"--min-component-faces {min_component_faces} removes every component")
+            v = torch.from_numpy(vn).to(v)
+            f = torch.from_numpy(fn).to(device=mesh.faces.device, dtype=mesh.faces.dtype)
         col = None
         if albedo:
             col = bake_albedo(v, vertex_normals(v, f), tr.fields.shade, n_dirs=tr.cfg.eval.albedo_directions).clamp(0, 1)
@@ -90,7 +102,8 @@ def export_mesh(tr, path: str, albedo: bool = True, world: bool = False, normali
             v = (v.double().cpu() @ inv[:3, :3].T + inv[:3, 3]).float()
     os.makedirs(os.path.dirname(os.path.abspath(path)) or ".", exist_ok=True)
     write_mesh(path, v, f, col)
-    return {"path": path, "num_vertices": int(v.shape[0]), "num_faces": int(f.shape[0])}
+    return {"path": path, "num_vertices": int(v.shape[0]), "num_faces": int(f.shape[0]),
+            "removed_components": removed}
 
 
 def main(argv=None) -> int:
@@ -102,8 +115,13 @@ def main(argv=None) -> int:
     p.add_argument("--out", "-o", default=None, help="output .ply or .obj (default: RUN_DIR/mesh_<iter>.ply)")
     p.add_argument("--no-albedo", action="store_true", help="no baked vertex colours")
     p.add_argument("--world", action="store_true", help="write in the dataset's original coordinates")
+    p.add_argument("--min-component-faces", type=int, default=0, metavar="K",
+                   help="drop connected components with fewer than K faces (floaters)")
     p.add_argument("--device", default="cpu")
     a = p.parse_args(argv)
+    if a.min_component_faces < 0:
+        print(f"adele-export: error: --min-component-faces must be >= 0, got {a.min_component_faces}", file=sys.stderr)
+        return 2
     try:
         cfg, scene, tr, path = load_run(a.run_dir, a.checkpoint, a.iteration, a.device, load_data=a.world)
     except (FileNotFoundError, RuntimeError, ValueError) as e:
@@ -115,12 +133,14 @@ def main(argv=None) -> int:
         return 2
     try:
         info = export_mesh(tr, out, albedo=not a.no_albedo, world=a.world,
-                           normalization=scene.normalization if a.world else None)
+                           normalization=scene.normalization if a.world else None,
+                           min_component_faces=a.min_component_faces)
     except RuntimeError as e:
         print(f"adele-export: error: {e}", file=sys.stderr)
         return 1
     print(f"adele-export: {path} (iteration {tr.iteration}) -> {info['path']}: "
-          f"{info['num_vertices']} vertices, {info['num_faces']} faces")
+          f"{info['num_vertices']} vertices, {info['num_faces']} faces"
+          + (f" ({info['removed_components']} small components removed)" if info["removed_components"] else ""))
     return 0
 
 

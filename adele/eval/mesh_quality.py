@@ -155,6 +155,22 @@ def remove_faces(verts, faces, keep_face: np.ndarray):
     return v[used], remap[f]
 
 
+def drop_small_components(verts, faces, min_faces: int):
+    """Remove the connected components (faces sharing vertices) with fewer than ``min_faces`` faces,
+    e.g. floaters; whole components go, so a watertight mesh stays watertight. Returns (v, f, n_removed)."""
+    v, f = _np_mesh(verts, faces)
+    if min_faces <= 1 or len(f) == 0:
+        return v, f, 0
+    a = np.concatenate([f[:, 0], f[:, 1]])
+    b = np.concatenate([f[:, 1], f[:, 2]])
+    comp = _components(len(v), a, b)[f[:, 0]]  # component of each face
+    sizes = np.bincount(comp)
+    keep = sizes[comp] >= int(min_faces)
+    n_removed = int((sizes >= 1).sum() - np.unique(comp[keep]).size)
+    v2, f2 = remove_faces(v, f, keep)
+    return v2, f2, n_removed
+
+
 def visibility_filter(verts, faces, view_counts: np.ndarray, min_views: int = 2):
     """App. C: triangles seen in < ``min_views`` views are unobserved; delete vertices whose incident
     triangles are all unobserved (and every face touching them). Returns (verts, faces)."""
