@@ -62,7 +62,8 @@ class ModelConfig:
     color_hidden: int = 64
     color_layers: int = 2
     # mesh-branch shading (SDF feature MLP + colour MLP at the offset samples): float32, or bfloat16 under
-    # torch.autocast (matmuls and activations in bf16, parameters and their gradients stay float32)
+    # torch.autocast (matmuls and activations in bf16, parameters and their gradients stay float32). At
+    # the paper's scale on an H100 bf16 was slower (280 vs 268 ms per step) with less memory (17 vs 24 GB)
     shade_precision: str = "float32"
     sh_degree: int = 4  # spherical-harmonics encoding of the normal
     view_sh_degree: int = 4  # encoding of the view direction
