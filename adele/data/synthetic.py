@@ -34,6 +34,7 @@ reductions). Output directory layout::
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -345,6 +346,30 @@ def sample_surface(n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
 # dataset writer / loader
 
 
+@contextlib.contextmanager
+def staged_directory(out_dir: str, prefix: str):
+    """Yield a temporary sibling directory of ``out_dir`` (normal permissions) to write a dataset into;
+    it is renamed to ``out_dir`` on success and deleted on any error, so a crash never leaves a
+    half-written scene behind. Torch runs single-threaded meanwhile (the generators issue many small
+    ops, which one thread does faster than a pool oversubscribed by other processes)."""
+    parent = os.path.dirname(os.path.abspath(out_dir))
+    os.makedirs(parent, exist_ok=True)
+    tmp = tempfile.mkdtemp(prefix=prefix, dir=parent)
+    umask = os.umask(0o022)
+    os.umask(umask)
+    os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it private
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield tmp
+        os.rename(tmp, out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    finally:
+        torch.set_num_threads(threads)
+
+
 def generate(out_dir: str, params: Optional[SyntheticParams] = None) -> str:
     """Render the demo scene into ``out_dir`` in Blender format (see module docstring). Returns out_dir.
 
@@ -359,16 +384,7 @@ def generate(out_dir: str, params: Optional[SyntheticParams] = None) -> str:
         raise DatasetError(f"invalid synthetic scene parameters: {p}")
     if os.path.exists(out_dir):
         raise DatasetError(f"synthetic scene directory already exists: {out_dir}")
-    parent = os.path.dirname(os.path.abspath(out_dir))
-    os.makedirs(parent, exist_ok=True)
-    tmp = tempfile.mkdtemp(prefix=".synthetic-", dir=parent)
-    umask = os.umask(0o022)
-    os.umask(umask)
-    os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it private; use normal permissions
-    threads = torch.get_num_threads()
-    # many small ops: one thread is much faster than a pool oversubscribed by other processes
-    torch.set_num_threads(1)
-    try:
+    with staged_directory(out_dir, ".synthetic-") as tmp:
         K = intrinsics(p)
         fov_x = 2 * math.atan(0.5 * p.width / float(K[0, 0]))
         g = torch.Generator().manual_seed(int(p.seed))
@@ -393,12 +409,6 @@ def generate(out_dir: str, params: Optional[SyntheticParams] = None) -> str:
         with open(os.path.join(tmp, "scene.json"), "w") as f:
             json.dump({"generator": "adele.data.synthetic", "version": GENERATOR_VERSION,
                        "params": dataclasses.asdict(p), "key": p.key()}, f, indent=1)
-        os.rename(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    finally:
-        torch.set_num_threads(threads)
     return out_dir
 
 

@@ -43,8 +43,6 @@ import dataclasses
 import json
 import math
 import os
-import shutil
-import tempfile
 from dataclasses import dataclass
 from typing import Optional
 
@@ -430,13 +428,7 @@ def generate(out_dir: str, params: Optional[UnboundedParams] = None) -> str:
         raise DatasetError(f"invalid unbounded scene parameters: {p}")
     if os.path.exists(out_dir):
         raise DatasetError(f"scene directory already exists: {out_dir}")
-    parent = os.path.dirname(os.path.abspath(out_dir))
-    os.makedirs(parent, exist_ok=True)
-    tmp = tempfile.mkdtemp(prefix=".unbounded-", dir=parent)
-    os.chmod(tmp, 0o755)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with demo.staged_directory(out_dir, ".unbounded-") as tmp:
         K = intrinsics(p)
         c2w = cameras(p)
         names = [f"view_{i:03d}.png" for i in range(p.views)]
@@ -471,12 +463,6 @@ def generate(out_dir: str, params: Optional[UnboundedParams] = None) -> str:
             json.dump({"generator": "adele.data.synthetic_unbounded", "version": GENERATOR_VERSION,
                        "params": dataclasses.asdict(p), "exposure_gains": gains.tolist(),
                        "base_mesh_faces": int(len(bf))}, f, indent=1)
-        os.rename(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    finally:
-        torch.set_num_threads(threads)
     return out_dir
 
 
