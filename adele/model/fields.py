@@ -491,14 +491,24 @@ class ColorNetwork(nn.Module):
             raise ValueError(f"feat: expected [..., {self.feature_dim}], got {list(feat.shape)}")
         if view_dir.shape[-1] != 3 or normal.shape[-1] != 3:
             raise ValueError(f"view_dir/normal: expected [..., 3], got {list(view_dir.shape)} / {list(normal.shape)}")
+        v, n = self._encode_directions(view_dir, normal)
+        dt = self.layers[0].bias.dtype
+        return self._after_first(self.layers[0](torch.cat([feat.to(dt), v.to(dt), n.to(dt)], -1)))
+
+    def _encode_directions(self, view_dir: torch.Tensor, normal: torch.Tensor):
+        """(view-direction encoding, SH encoding of the normal)."""
         if self.view_encoding == "sh":
             v = sh_encode(view_dir, self.view_degree)
         else:
             v = view_dir / view_dir.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        n = sh_encode(normal, self.normal_degree)
-        dt = self.layers[0].bias.dtype
-        h = torch.cat([feat.to(dt), v.to(dt), n.to(dt)], -1)
-        for layer in self.layers[:-1]:
+        return v, sh_encode(normal, self.normal_degree)
+
+    def _after_first(self, h: torch.Tensor) -> torch.Tensor:
+        """The layers after the first one, from the first layer's pre-activation ``h`` -> rgb."""
+        if len(self.layers) == 1:
+            return torch.sigmoid(h)
+        h = torch.relu(h)
+        for layer in self.layers[1:-1]:
             h = torch.relu(layer(h))
         return torch.sigmoid(self.layers[-1](h))
 
@@ -523,22 +533,13 @@ class ColorNetwork(nn.Module):
         if F1 + F2 != self.feature_dim:
             raise ValueError(f"forward_grouped: feat ({F1}) + pixel_feat ({F2}) columns must sum to "
                              f"feature_dim {self.feature_dim}")
-        if self.view_encoding == "sh":
-            v = sh_encode(view_dir, self.view_degree)
-        else:
-            v = view_dir / view_dir.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        n = sh_encode(normal, self.normal_degree)
+        v, n = self._encode_directions(view_dir, normal)
         first = self.layers[0]
         dt = first.bias.dtype
         per_pixel = [v.to(dt), n.to(dt)] if pixel_feat is None else [pixel_feat.to(dt), v.to(dt), n.to(dt)]
         W = first.effective_weight()
         h = Fnn.linear(feat.to(dt), W[:, :F1]) + Fnn.linear(torch.cat(per_pixel, -1), W[:, F1:], first.bias)[:, None]
-        if len(self.layers) == 1:
-            return torch.sigmoid(h)
-        h = torch.relu(h)
-        for layer in self.layers[1:-1]:
-            h = torch.relu(layer(h))
-        return torch.sigmoid(self.layers[-1](h))
+        return self._after_first(h)
 
 
 # ----------------------------------------------------------------------------------------------
