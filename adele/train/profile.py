@@ -36,12 +36,6 @@ STAGES = [
 ]
 
 
-def _peak_memory(dev) -> dict:
-    from adele.device import peak_memory
-
-    return peak_memory(dev)
-
-
 def format_table(summary: dict, step_ms: float) -> str:
     rows = [f"{'stage':<18}{'ms/step':>10}{'share':>8}{'calls':>8}"]
     known = [s for s, _ in STAGES if s in summary]
@@ -64,7 +58,7 @@ def profile(cfg, scene, device="cpu", steps: int = 20, warmup: int = 3, at: int 
     ``report["ops"]`` (a text table). ``free_steps > 0``: afterwards run that many more steps with the
     stage timers off (no per-stage synchronisation, as in training) and report their mean wall time as
     ``step_ms_free``."""
-    from adele.device import device_name, resolve_device
+    from adele.device import device_name, peak_memory, resolve_device
     from adele.train.timers import StageTimers
     from adele.train.trainer import Trainer
 
@@ -128,7 +122,7 @@ def profile(cfg, scene, device="cpu", steps: int = 20, warmup: int = 3, at: int 
         "device": device_name(dev), "device_spec": dev.name, "steps": steps, "start_iteration": start_it,
         "step_ms": step_ms, "stages_ms": {k: v[0] for k, v in summ.items()},
         "stage_calls": {k: v[1] for k, v in summ.items()}, "points": tr.grid.num_points,
-        "faces_mean": float(sum(faces) / max(len(faces), 1)), "memory": _peak_memory(dev.torch),
+        "faces_mean": float(sum(faces) / max(len(faces), 1)), "memory": peak_memory(dev.torch),
         "table": format_table(summ, step_ms), "trace": trace, "ops": ops,
         "free_steps": int(free_steps), "step_ms_free": step_ms_free,
     }
