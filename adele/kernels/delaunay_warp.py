@@ -2174,12 +2174,13 @@ class WarpDelaunay:
     def check(self, tets, nb=None):
         """Mark the vertices of non-positive tets, non-locally-Delaunay faces, reflex hull edges and
         unused points. Returns (mark int32 [N] wp.array, n_violations, n_face_errors, n_unused, nb); the
-        failing tets (tbad int32 [M]) are left in ``self.last_tbad``."""
+        failing tets (tbad int32 [M]) are left in ``self.last_tbad`` and the mark in ``self.last_mark`` (also
+        after :meth:`certify`, which returns only the counts)."""
         dev = self.device
         face_err = 0
         if nb is None:
             nb, face_err = self.adjacency(tets)
-        mark = wp.zeros(self.n, dtype=wp.int32, device=dev)
+        self.last_mark = mark = wp.zeros(self.n, dtype=wp.int32, device=dev)
         self.last_tbad = tbad = wp.zeros(max(len(tets), 1), dtype=wp.int32, device=dev)
         nviol = wp.zeros(1, dtype=wp.int32, device=dev)
         used = wp.zeros(self.n, dtype=wp.int32, device=dev)
@@ -2467,11 +2468,11 @@ def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, v
                    and 0 < vinfo["unused"] <= max_left_out):
                 # points left out by the refill: a cavity over their conflict regions inserts them
                 passes += 1
-                mark_r, _, _, _, nb_r = dl.check(res_t, vinfo["nb"])
-                left = _compact_indices(mark_r, dev)
+                # the certification's mark: with no violations, exactly the left-out points
+                left = _compact_indices(dl.last_mark, dev)
                 tb2 = wp.zeros(len(res_t), dtype=wp.int32, device=dev)
                 wp.launch(_k_conflict, dim=len(res_t), inputs=[res_t, dl.Q, left, len(left), tb2], device=dev)
-                res2, cinfo2 = _repair_cavity(dl, res_t, nb_r, tb2)
+                res2, cinfo2 = _repair_cavity(dl, res_t, vinfo["nb"], tb2)
                 if res2 is None:
                     break
                 res_t = res2
