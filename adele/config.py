@@ -48,6 +48,10 @@ class DataConfig:
 @dataclass
 class ModelConfig:
     backend: str = "torch"  # hash grid back end: torch | warp
+    # warp back end: recompute the hash grid's d(features)/dx in the backward instead of storing it for
+    # every point that needs a position gradient (offset samples: 384 B less per sample at 16 levels x 2
+    # features, identical results, slower backward); None = the kernel's per-device default
+    hashgrid_regather: Optional[bool] = None
     bound: float = 0.6  # hash grid domain [-bound, bound]^3 (ROI)
     n_levels: int = 16
     n_features_per_level: int = 2

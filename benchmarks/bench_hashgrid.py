@@ -54,7 +54,8 @@ from adele.model.hashgrid import HashGrid  # noqa: E402
 SIZES = {"small": [1 << 16], "large": [1 << 20], "both": [1 << 16, 1 << 20]}
 
 SWEEP = [dict(), dict(lpt=1), dict(lpt=2), dict(lpt=8), dict(lpt=16), dict(vec=0), dict(pair=0), dict(pair=3),
-         dict(block_dim=128), dict(block_dim=512), dict(lpt=2, pair=3), dict(lpt=8, block_dim=128)]
+         dict(block_dim=128), dict(block_dim=512), dict(lpt=2, pair=3), dict(lpt=8, block_dim=128),
+         dict(regather=1), dict(regather=1, lpt=2), dict(regather=1, lpt=8)]
 
 
 def _parse_config(text):

@@ -375,7 +375,8 @@ def test_double_backward_with_frozen_table():
 
 # (lpt 1 without vector rows shares its kernels with the unaligned-table test on CPU)
 WARP_VARIANTS = [dict(lpt=4, vec=True, pair=1), dict(lpt=1, vec=False, pair=0), dict(lpt=1, vec=True, pair=3),
-                 dict(lpt=7, vec=True, pair=1)]
+                 dict(lpt=7, vec=True, pair=1), dict(lpt=4, vec=True, pair=1, regather=True),
+                 dict(lpt=1, vec=False, pair=0, regather=True)]
 
 
 def _warp_step(g, x0, go, w):
@@ -392,7 +393,8 @@ def _warp_step(g, x0, go, w):
 
 
 @pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("variant", WARP_VARIANTS, ids=lambda v: "lpt{lpt}_vec{vec:d}_pair{pair}".format(**v))
+@pytest.mark.parametrize("variant", WARP_VARIANTS,
+                         ids=lambda v: "lpt{lpt}_vec{vec:d}_pair{pair}".format(**v) + ("_regather" if v.get("regather") else ""))
 def test_warp_variants_agree(device, variant, monkeypatch):
     # every kernel variant computes the same features bit for bit (only the level grouping / access
     # width changes) and the same gradients up to summation order as the device's default variant
@@ -415,6 +417,39 @@ def test_warp_variants_agree(device, variant, monkeypatch):
     for a, b in zip(got[1:], ref[1:]):
         assert (a - b).abs().max() <= 1e-6 * max(1.0, b.abs().max().item())
     assert ref[2].abs().max() > 1.0 and ref[3].abs().max() > 0  # not vacuous
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_warp_regather_same_bits_less_memory(device, monkeypatch):
+    # CONFIG["regather"]: the forward saves no dy/du ([L,3,P,F]) and the backward recomputes it from
+    # the table rows with the forward's operations -> the same x gradient bit for bit (the table
+    # gradient does not use dy/du; on CUDA its atomics may sum in another order)
+    from adele.kernels import hashgrid_warp as hw
+
+    gen = torch.Generator().manual_seed(12)
+    g = HashGrid(**MEDIUM, backend="warp").to(device)
+    with torch.no_grad():
+        g.table.copy_((torch.rand(g.table.shape, generator=gen) * 2 - 1).to(device))
+    x0 = _points(900, gen, -0.62, 0.62).to(device)
+    go = torch.randn(x0.shape[0], g.output_dim, generator=gen).to(device)
+    res, saved = {}, {}
+    for mode in (False, True):
+        monkeypatch.setitem(hw.CONFIG[device], "regather", mode)
+        x = x0.clone().requires_grad_(True)
+        g.table.grad = None
+        nbytes = []
+        with torch.autograd.graph.saved_tensors_hooks(lambda t: nbytes.append(t.numel() * t.element_size()) or t,
+                                                      lambda t: t):
+            out = g(x)
+        out.backward(go)
+        res[mode] = (out.detach(), x.grad.clone(), g.table.grad.clone())
+        saved[mode] = sum(nbytes)
+    assert torch.equal(res[True][0], res[False][0])
+    assert torch.equal(res[True][1], res[False][1]) and res[False][1].abs().max() > 1.0
+    tol = 0.0 if device == "cpu" else 1e-6 * res[False][2].abs().max().item()
+    assert (res[True][2] - res[False][2]).abs().max() <= tol
+    L, F = g.n_levels, g.n_features_per_level
+    assert saved[False] - saved[True] == L * 3 * x0.shape[0] * F * 4  # exactly the dy/du buffer
 
 
 @pytest.mark.parametrize("device", DEVICES)

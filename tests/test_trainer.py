@@ -340,6 +340,29 @@ def test_shade_precision_bfloat16_is_close_and_trains():
         AdeleFields(tiny_cfg("model.shade_precision=half"))
 
 
+def test_hashgrid_regather_gives_the_same_shading_gradients():
+    """model.hashgrid_regather=true reaches the Warp hash grid: the mesh-branch shading and its
+    gradients (positions, table, MLPs) are the same as with the stored d(features)/dx, bit for bit
+    on the CPU (serial atomics)."""
+    from adele.train.trainer import AdeleFields
+
+    res = []
+    for v in ("false", "true"):
+        torch.manual_seed(0)
+        f = AdeleFields(tiny_cfg("model.backend=warp", f"model.hashgrid_regather={v}"))
+        assert f.sdf_net.encoding.warp_regather is (v == "true")
+        with torch.no_grad():
+            f.sdf_net.layers[0].weight_v.normal_()
+            f.sdf_net.encoding.table.uniform_(-0.5, 0.5)
+        x = (torch.rand(40, 3, 3) - 0.5).requires_grad_()
+        d = torch.nn.functional.normalize(torch.randn(40, 3), dim=-1)
+        n = torch.nn.functional.normalize(torch.randn(40, 3), dim=-1)
+        f.shade_pixels(x, d, n).square().sum().backward()
+        res.append([x.grad] + [p.grad for p in f.parameters() if p.grad is not None])
+    assert len(res[0]) == len(res[1]) > 3 and res[0][0].abs().max() > 0
+    assert all(torch.equal(a, b) for a, b in zip(*res))
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_resume_on_cuda(scene, tmp_path):
     """A CUDA run resumes: the checkpoint is loaded with map_location=cuda, which moves the RNG states

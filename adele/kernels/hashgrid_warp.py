@@ -42,10 +42,12 @@ Autograd:
 
 - forward: no atomics (deterministic). When ``x`` needs a gradient the forward also writes
   ``d features / d u`` ([L, 3, P, F] float32, 24 bytes per point and level for F = 2; tcnn's
-  ``dy_dx``), saved for the backward; without it nothing extra is computed or stored.
+  ``dy_dx``), saved for the backward; without it nothing extra is computed or stored. With
+  ``CONFIG[dev]["regather"]`` it is not stored either: the backward gathers the corner rows again
+  and recomputes it with the same operations (same bits, less memory, more table reads).
 - backward (one kernel + one small reduction kernel): d/d table with float atomics (summation
   order, and therefore the last bits of the table gradient, may vary run to run on CUDA); d/dx =
-  per-point contraction of ``grad_output`` with the saved ``dy/du`` within each level group, then
+  per-point contraction of ``grad_output`` with the saved (or recomputed) ``dy/du`` within each level group, then
   the groups summed in fixed order and the normalisation chain rule applied (deterministic; on CPU
   the groups add into one buffer in launch order, which is serial, so also fixed).
 - double backward (``create_graph=True``, e.g. eikonal loss on analytic normals): the backward is
@@ -79,7 +81,7 @@ def _env_int(name, default):
     return default if v in (None, "") else int(v)
 
 
-def _device_config(lpt: int, pair: int, dev: str):
+def _device_config(lpt: int, pair: int, regather: int, dev: str):
     e = f"ADELE_HASHGRID_{dev.upper()}_"
     return {
         "lpt": _env_int(e + "LPT", _env_int("ADELE_HASHGRID_LPT", lpt)),
@@ -87,6 +89,7 @@ def _device_config(lpt: int, pair: int, dev: str):
         "pair": _env_int(e + "PAIR", _env_int("ADELE_HASHGRID_PAIR", pair)),
         "maxreg": _env_int(e + "MAXREG", _env_int("ADELE_HASHGRID_MAXREG", 0)),
         "block_dim": _env_int(e + "BLOCK", _env_int("ADELE_HASHGRID_BLOCK", 256)),
+        "regather": _env_int(e + "REGATHER", _env_int("ADELE_HASHGRID_REGATHER", regather)) != 0,
     }
 
 
@@ -94,11 +97,13 @@ def _device_config(lpt: int, pair: int, dev: str):
 #: change it): ``lpt`` levels per thread (1..16), ``vec`` vector row accesses / reductions,
 #: ``pair`` F = 2 x-pair merging (bit 1: gradient reductions, bit 2: forward gathers), ``maxreg``
 #: register cap of the forward / backward kernels (0: compiler's choice), ``block_dim`` threads
-#: per block (CUDA). CPU launches are serial: one level per thread keeps one level's table in
+#: per block (CUDA), ``regather``: the forward stores no ``dy_dx`` and the backward recomputes it from
+#: the table rows (24 bytes less activation memory per point and level for F = 2, one more gather
+#: pass in the backward; bit-identical gradients). CPU launches are serial: one level per thread keeps one level's table in
 #: cache, and pairing only adds an unpredictable branch there. Environment overrides:
-#: ``ADELE_HASHGRID_{LPT,VEC,PAIR,MAXREG,BLOCK}`` (both devices) and ``ADELE_HASHGRID_CUDA_LPT``,
+#: ``ADELE_HASHGRID_{LPT,VEC,PAIR,MAXREG,BLOCK,REGATHER}`` (both devices) and ``ADELE_HASHGRID_CUDA_LPT``,
 #: ``ADELE_HASHGRID_CPU_LPT``, ... (one device).
-CONFIG = {"cuda": _device_config(4, 1, "cuda"), "cpu": _device_config(1, 0, "cpu")}
+CONFIG = {"cuda": _device_config(4, 1, 0, "cuda"), "cpu": _device_config(1, 0, 0, "cpu")}
 
 _PRIME1 = wp.constant(wp.uint32(2654435761))
 _PRIME2 = wp.constant(wp.uint32(805459861))
@@ -433,13 +438,19 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, serial: bool =
 
         return fwd
 
-    def make_bwd(need_table: bool, need_u: bool):
-        name = "hashgrid_bwd" + ("_table" if need_table else "") + ("_x" if need_u else "")
+    def make_bwd(need_table: bool, need_u: bool, regather: bool):
+        # regather (the forward stored no dy/du): d/du is recomputed from the 8 gathered corner rows
+        # with the forward's exact operations, so both forms give bit-identical grad_x
+        stored_u = need_u and not regather
+        regather = need_u and regather
+        name = ("hashgrid_bwd" + ("_table" if need_table else "") + ("_x" if need_u else "")
+                + ("_regather" if regather else ""))
 
         @wp.kernel(name=name, **hot)
         def bwd(
             x: wp.array(dtype=wp.vec3),
             box: wp.array(dtype=wp.vec3),
+            table: wp.array(dtype=vecF),
             grad_out: wp.array(dtype=vecF),
             lv_scale: wp.array(dtype=wp.float32),
             lv_res: wp.array(dtype=wp.int32),
@@ -455,7 +466,8 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, serial: bool =
             # grad_table[row_c] += w_c * grad_out[p, l] (8 row reductions per point and level, x
             # pairs merged where possible); gu_part[g * P + p] = sum over the group's levels of
             # grad_out[p, l] . dydu[l, :, p] (``serial`` (CPU): gu_part[p] += instead -- the launch runs
-            # in index order, so still a fixed order -- a [P, 3] buffer rather than [G, P, 3]). All
+            # in index order, so still a fixed order -- a [P, 3] buffer rather than [G, P, 3]), dydu
+            # either loaded (stored by the forward) or recomputed from the table rows (regather). All
             # streaming loads (grad_out, dydu) of the group are issued first: the reductions are
             # volatile asm, which loads do not move across.
             i = wp.tid()
@@ -468,22 +480,18 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, serial: bool =
                 if l < n_levels:
                     go = ld(grad_out, p * n_levels + l)
                     gos[j] = go
-                    if wp.static(need_u):
+                    if wp.static(stored_u):
                         b = l * 3 * n_points + p
                         d += wp.vec3(wp.dot(go, ld(dydu, b)), wp.dot(go, ld(dydu, b + n_points)),
                                      wp.dot(go, ld(dydu, b + 2 * n_points)))
-            if wp.static(need_u):
-                if wp.static(serial):
-                    gu_part[p] += d
-                else:
-                    gu_part[i] = d
-            if wp.static(need_table):
+            if wp.static(need_table or regather):
                 u = normalize(x[p], box[0], box[1])
                 for j in range(wp.static(LPT)):
                     l = g * wp.static(LPT) + j
                     if l < n_levels:
                         go = gos[j]
-                        rows, f = level_rows(u, lv_scale[l], lv_res[l], lv_size[l], lv_off[l], lv_dense[l])
+                        s = lv_scale[l]
+                        rows, f = level_rows(u, s, lv_res[l], lv_size[l], lv_off[l], lv_dense[l])
                         fx = f[0]
                         fy = f[1]
                         fz = f[2]
@@ -494,10 +502,30 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, serial: bool =
                         w10 = fy * gz
                         w01 = gy * fz
                         w11 = fy * fz
-                        red_pair(grad_table, rows[0], (gx * w00) * go, rows[1], (fx * w00) * go)
-                        red_pair(grad_table, rows[2], (gx * w10) * go, rows[3], (fx * w10) * go)
-                        red_pair(grad_table, rows[4], (gx * w01) * go, rows[5], (fx * w01) * go)
-                        red_pair(grad_table, rows[6], (gx * w11) * go, rows[7], (fx * w11) * go)
+                        if wp.static(regather):
+                            # the forward's with_dydu arithmetic, operation for operation
+                            t0, t1 = ld_pair(table, rows[0], rows[1])
+                            t2, t3 = ld_pair(table, rows[2], rows[3])
+                            t4, t5 = ld_pair(table, rows[4], rows[5])
+                            t6, t7 = ld_pair(table, rows[6], rows[7])
+                            l00 = gx * t0 + fx * t1
+                            l10 = gx * t2 + fx * t3
+                            l01 = gx * t4 + fx * t5
+                            l11 = gx * t6 + fx * t7
+                            ax = (w00 * (t1 - t0) + w10 * (t3 - t2)) + (w01 * (t5 - t4) + w11 * (t7 - t6))
+                            ay = gz * (l10 - l00) + fz * (l11 - l01)
+                            az = gy * (l01 - l00) + fy * (l11 - l10)
+                            d += wp.vec3(wp.dot(go, ax * s), wp.dot(go, ay * s), wp.dot(go, az * s))
+                        if wp.static(need_table):
+                            red_pair(grad_table, rows[0], (gx * w00) * go, rows[1], (fx * w00) * go)
+                            red_pair(grad_table, rows[2], (gx * w10) * go, rows[3], (fx * w10) * go)
+                            red_pair(grad_table, rows[4], (gx * w01) * go, rows[5], (fx * w01) * go)
+                            red_pair(grad_table, rows[6], (gx * w11) * go, rows[7], (fx * w11) * go)
+            if wp.static(need_u):
+                if wp.static(serial):
+                    gu_part[p] += d
+                else:
+                    gu_part[i] = d
 
         return bwd
 
@@ -615,7 +643,9 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, serial: bool =
     k = _Kernels()
     k.vecF, k.lpt, k.key = vecF, lpt, mod
     k.fwd = {False: make_fwd(False), True: make_fwd(True)}
-    k.bwd = {(t, u): make_bwd(t, u) for t, u in ((True, True), (True, False), (False, True))}
+    k.bwd = {(t, u, r): make_bwd(t, u, r)
+             for t, u, r in ((True, True, False), (True, False, False), (False, True, False),
+                             (True, True, True), (False, True, True))}
     k.bwd2 = bwd2
     k.reduce = reduce_chain
     return k
@@ -709,16 +739,13 @@ def _launch_fwd(x, box, table, levels, need_dydu: bool):
 
 
 def _launch_bwd(x, box, table, grad_out, levels, dydu, need_x: bool, need_table: bool):
-    """(grad_x [P,3] or None, grad_table [N,F] or None) from the forward's ``dydu``."""
+    """(grad_x [P,3] or None, grad_table [N,F] or None) from the forward's ``dydu`` (None: d/dx is
+    recomputed from the table rows, the ``regather`` variant)."""
     F = table.shape[1]
     P, L = x.shape[0], levels.n_levels
     dev = x.device
     grad_table = torch.zeros_like(table) if need_table else None
-    grad_x = None
-    if need_x:
-        if dydu is None:
-            raise RuntimeError("hashgrid_warp: d/dx needs the forward's dy/du (x must require grad in the forward)")
-        grad_x = torch.empty((P, 3), dtype=torch.float32, device=dev)
+    grad_x = torch.empty((P, 3), dtype=torch.float32, device=dev) if need_x else None
     if P == 0 or not (need_x or need_table):
         return grad_x, grad_table
     if not _aligned(grad_out):
@@ -731,9 +758,9 @@ def _launch_bwd(x, box, table, grad_out, levels, dydu, need_x: bool, need_table:
         parts = (torch.zeros((P, 3), dtype=torch.float32, device=dev) if dev.type != "cuda"
                  else torch.empty((G * P, 3), dtype=torch.float32, device=dev))
     with launch_ctx(x):
-        wp.launch(K.bwd[(bool(need_table), bool(need_x))], dim=G * P, device=wp_device(x),
-                  block_dim=_config(x)["block_dim"],
-                  inputs=[to_wp(x, dtype=wp.vec3), to_wp(box, dtype=wp.vec3),
+        wp.launch(K.bwd[(bool(need_table), bool(need_x), bool(need_x and dydu is None))], dim=G * P,
+                  device=wp_device(x), block_dim=_config(x)["block_dim"],
+                  inputs=[to_wp(x, dtype=wp.vec3), to_wp(box, dtype=wp.vec3), to_wp(table, dtype=K.vecF),
                           to_wp(grad_out.view(-1, F), dtype=K.vecF), *levels.wp_args(), L, P,
                           _wp_opt(None if dydu is None else dydu.view(-1, F), K.vecF),
                           _wp_opt(grad_table, K.vecF), _wp_opt(parts, wp.vec3)])
@@ -746,9 +773,11 @@ def _launch_bwd(x, box, table, grad_out, levels, dydu, need_x: bool, need_table:
 
 class _HashGridWarpFn(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, x, table, levels, box):
+    def forward(ctx, x, table, levels, box, regather):
         F = _check_inputs(x, table, levels, box)
-        out, dydu = _launch_fwd(x, box, table, levels, need_dydu=ctx.needs_input_grad[0])
+        if regather is None:
+            regather = _config(x)["regather"]
+        out, dydu = _launch_fwd(x, box, table, levels, need_dydu=ctx.needs_input_grad[0] and not regather)
         ctx.save_for_backward(x, table, box, dydu)
         ctx.levels = levels
         return out.view(x.shape[0], levels.n_levels * F)
@@ -764,7 +793,7 @@ class _HashGridWarpFn(torch.autograd.Function):
                                                           need_x, need_table)
         else:
             grad_x, grad_table = _launch_bwd(x, box, table, grad_out, ctx.levels, dydu, need_x, need_table)
-        return grad_x, grad_table, None, None
+        return grad_x, grad_table, None, None, None
 
 
 class _HashGridWarpBwdFn(torch.autograd.Function):
@@ -834,7 +863,7 @@ def unit_box(device) -> torch.Tensor:
 
 
 def hashgrid_encode_warp(x: torch.Tensor, table: torch.Tensor, levels: WarpLevels,
-                         box: torch.Tensor | None = None) -> torch.Tensor:
+                         box: torch.Tensor | None = None, regather: bool | None = None) -> torch.Tensor:
     """Hash-grid features of points.
 
     Args:
@@ -846,10 +875,13 @@ def hashgrid_encode_warp(x: torch.Tensor, table: torch.Tensor, levels: WarpLevel
         box: optional float32 [2, 3] ``[lo, hi - lo]`` of the grid's box (``hi - lo`` computed in
             float32, as :meth:`HashGrid.normalize` does): ``u = clamp((x - lo) / (hi - lo), 0, 1)``
             is fused into the kernels (and its chain rule into the backward).
+        regather: when ``x`` needs a gradient, recompute ``dy/du`` in the backward instead of
+            storing it ([L,3,P,F] float32) -- same results, less memory, slower backward. None:
+            ``CONFIG[device]["regather"]``.
 
     Returns:
         float32 [P, L*F]; differentiable w.r.t. ``x`` and ``table``, twice (see module doc).
     """
     if box is None:
         box = unit_box(x.device)
-    return _HashGridWarpFn.apply(x, table, levels, box)
+    return _HashGridWarpFn.apply(x, table, levels, box, regather)

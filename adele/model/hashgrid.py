@@ -336,6 +336,10 @@ class HashGrid(nn.Module):
         aabb: optional explicit box, float [2,3] ``[lo, hi]`` (overrides ``bound``).
         backend: ``"torch"`` or ``"warp"``.
         init_range: table initialised ``U(-init_range, init_range)`` (tcnn: 1e-4).
+        warp_regather: Warp back end, points that need a gradient: recompute the kernel's ``dy/dx``
+            in the backward instead of storing it (24 bytes per point and level less activation
+            memory for F = 2, identical results, slower backward); None: the kernel module's
+            per-device default (``adele.kernels.hashgrid_warp.CONFIG``).
 
     ``forward(x)``: x float [..., 3] world points (docs/conventions.md) -> [..., L*F] in the table's
     dtype. The Warp back end needs float32 and a device Warp can use.
@@ -343,7 +347,8 @@ class HashGrid(nn.Module):
 
     def __init__(self, n_levels: int = 16, n_features_per_level: int = 2, log2_hashmap_size: int = 19,
                  base_resolution: int = 32, max_resolution: int = 2048, per_level_scale: float | None = None,
-                 bound: float = 0.6, aabb=None, backend: str = "torch", init_range: float = 1e-4):
+                 bound: float = 0.6, aabb=None, backend: str = "torch", init_range: float = 1e-4,
+                 warp_regather: bool | None = None):
         super().__init__()
         self.n_levels = int(n_levels)
         self.n_features_per_level = int(n_features_per_level)
@@ -357,6 +362,7 @@ class HashGrid(nn.Module):
         self.n_entries = self.levels[-1].offset + self.levels[-1].size
         self.table = nn.Parameter(torch.empty(self.n_entries, self.n_features_per_level))
         self.init_range = float(init_range)
+        self.warp_regather = None if warp_regather is None else bool(warp_regather)
         self.reset_parameters()
         if aabb is None:
             aabb = [[-bound] * 3, [bound] * 3]
@@ -443,7 +449,7 @@ class HashGrid(nn.Module):
             from ..kernels.hashgrid_warp import hashgrid_encode_warp
 
             self._check_warp()
-            return hashgrid_encode_warp(u, self.table, self._warp_levels())
+            return hashgrid_encode_warp(u, self.table, self._warp_levels(), regather=self.warp_regather)
         if backend != "torch":
             raise ValueError(f"HashGrid backend must be one of {BACKENDS}, got {backend!r}")
         return _HashGridTorchFn.apply(u, self.table, self._torch_levels())
@@ -460,7 +466,8 @@ class HashGrid(nn.Module):
             if x.device != self.table.device:
                 raise ValueError(f"input on {x.device} but hash table on {self.table.device}")
             self._check_warp()
-            out = hashgrid_encode_warp(x.contiguous(), self.table, self._warp_levels(), self._warp_box())
+            out = hashgrid_encode_warp(x.contiguous(), self.table, self._warp_levels(), self._warp_box(),
+                                       regather=self.warp_regather)
         else:
             out = self.encode_normalized(self.normalize(x), backend)
         return out.reshape(*lead, self.output_dim)

@@ -141,7 +141,7 @@ class AdeleFields(nn.Module):
         _choice(m.embedding_novel, ("mean", "zero"), "model.embedding_novel")
         enc = dict(n_levels=m.n_levels, n_features_per_level=m.n_features_per_level,
                    log2_hashmap_size=m.log2_hashmap_size, base_resolution=m.base_resolution,
-                   max_resolution=m.max_resolution)
+                   max_resolution=m.max_resolution, warp_regather=m.hashgrid_regather)
         box = dict(bound=m.bound) if roi is None or not cfg.grid.roi_from_cameras else dict(aabb=roi.aabb)
         net = dict(encoding=enc, backend=m.backend, hidden_dim=m.sdf_hidden, n_hidden_layers=m.sdf_layers,
                    feature_dim=m.geo_feat_dim, include_xyz=m.include_xyz, gradient_mode=m.normals, fd_eps=m.fd_eps)
