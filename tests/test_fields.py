@@ -4,6 +4,7 @@ import math
 
 import pytest
 import torch
+import torch.nn.functional as Fnn
 
 from adele.model.fields import (
     ColorNetwork,
@@ -376,3 +377,34 @@ def test_learnable_scalars():
     assert len(list(var.parameters())) == 1 and len(list(sig.parameters())) == 1
     with pytest.raises(ValueError):
         OffsetSigma(0.0)
+
+
+def test_softplus_linear_matches_torch_ops_and_saves_less():
+    """softplus_linear == linear(softplus(h)) (forward bit for bit), with gradients and second
+    derivatives checked by gradcheck / gradgradcheck in float64 (also beyond softplus's linear
+    threshold beta*h > 20), and it keeps one [P, H] activation less for the backward."""
+    from adele.model.fields import softplus_linear
+
+    gen = torch.Generator().manual_seed(3)
+    beta = 4.0
+    h = (torch.randn(6, 5, 8, generator=gen, dtype=torch.float64) * 3).requires_grad_()  # some beta*h > 20
+    assert (h * beta > 20).any() and (h * beta < -20).any()
+    W = torch.randn(3, 8, generator=gen, dtype=torch.float64).requires_grad_()
+    b = torch.randn(3, generator=gen, dtype=torch.float64).requires_grad_()
+    f = (lambda h, W, b: softplus_linear(h, W, b, beta))
+    assert torch.equal(f(h, W, b), Fnn.linear(Fnn.softplus(h, beta=beta), W, b))
+    assert torch.autograd.gradcheck(f, (h, W, b))
+    assert torch.autograd.gradgradcheck(f, (h, W, b))
+
+    def saved_bytes(fn):
+        n = []
+        x = torch.randn(1000, 64, requires_grad=True)
+        w = torch.randn(16, 64, requires_grad=True)
+        with torch.autograd.graph.saved_tensors_hooks(lambda t: n.append(t.numel() * t.element_size()) or t,
+                                                      lambda t: t):
+            fn(x, w)
+        return sum(n)
+
+    plain = saved_bytes(lambda x, w: Fnn.linear(Fnn.softplus(x, beta=beta), w))
+    fused = saved_bytes(lambda x, w: softplus_linear(x, w, None, beta))
+    assert plain - fused == 1000 * 64 * 4

@@ -53,6 +53,7 @@ from .sh import sh_encode
 
 __all__ = [
     "WNLinear",
+    "softplus_linear",
     "SDFNetwork",
     "ColorNetwork",
     "ResidualSDF",
@@ -184,6 +185,44 @@ class WNLinear(nn.Module):
 
     def extra_repr(self) -> str:
         return f"in={self.in_features}, out={self.out_features}, weight_norm={self.weight_norm}"
+
+
+class _SoftplusLinear(torch.autograd.Function):
+    """``linear(softplus(h, beta), weight, bias)`` that saves the pre-activation ``h`` only and
+    recomputes ``softplus(h)`` in the backward (for the weight gradient): one [..., H] activation
+    less per point than the two torch ops, which keep both ``h`` (softplus backward) and
+    ``softplus(h)`` (linear backward). The backward is written in differentiable torch ops, so
+    ``create_graph=True`` (eikonal loss on analytic normals) differentiates it once more."""
+
+    @staticmethod
+    def forward(ctx, h, weight, bias, beta):
+        ctx.save_for_backward(h, weight)
+        ctx.beta = beta
+        return Fnn.linear(Fnn.softplus(h, beta=beta), weight, bias)
+
+    @staticmethod
+    def backward(ctx, gy):
+        h, weight = ctx.saved_tensors
+        need_h, need_w, need_b = ctx.needs_input_grad[:3]
+        gh = gw = gb = None
+        g2 = gy.reshape(-1, gy.shape[-1])
+        if need_h:
+            # torch's own softplus derivative (threshold 20, as Fnn.softplus's default)
+            gh = torch.ops.aten.softplus_backward(gy @ weight, h, ctx.beta, 20.0)
+        if need_w:
+            gw = g2.t() @ Fnn.softplus(h, beta=ctx.beta).reshape(-1, h.shape[-1])
+        if need_b:
+            gb = g2.sum(0)
+        return gh, gw, gb, None
+
+
+def softplus_linear(h: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, beta: float) -> torch.Tensor:
+    """``Fnn.linear(Fnn.softplus(h, beta=beta), weight, bias)`` for ``h [..., in]``, ``weight [out, in]``:
+    the same forward, less saved memory (:class:`_SoftplusLinear`); under ``torch.autocast`` the two
+    plain ops (autocast picks their dtypes)."""
+    if torch.is_autocast_enabled(h.device.type):
+        return Fnn.linear(Fnn.softplus(h, beta=beta), weight, bias)
+    return _SoftplusLinear.apply(h, weight, bias, beta)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -357,11 +396,10 @@ class SDFNetwork(_SDFField):
         """x [..., 3] world points -> (sdf [...], geo_feat [..., feature_dim])."""
         if x.shape[-1] != 3:
             raise ValueError(f"x: expected [..., 3] points, got {list(x.shape)}")
-        h = self.mlp_input(x)
-        for layer in self.layers[:-1]:
-            h = Fnn.softplus(layer(h), beta=self.softplus_beta)
-        out = self.layers[-1](h)
-        return out[..., 0], out[..., 1:]
+        h = self.layers[0](self.mlp_input(x))  # pre-activation
+        for layer in self.layers[1:]:
+            h = softplus_linear(h, layer.effective_weight(), layer.bias, self.softplus_beta)
+        return h[..., 0], h[..., 1:]
 
 
 def sample_grid_trilinear(grid: torch.Tensor, aabb: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
