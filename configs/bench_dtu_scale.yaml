@@ -27,3 +27,7 @@ grid:
 
 model:
   backend: warp            # Warp hash-grid kernels (README "Performance": ~2x faster step, 2.4x less memory on an H100)
+  # recompute the hash grid's d(features)/dx in the backward instead of storing it per offset sample
+  # (384 B less per sample, identical results, a slower backward): the mesh-only phase's peak memory is
+  # mostly the shading activations of 4 x 1600x1200 pixels x up to 3 samples
+  hashgrid_regather: true
