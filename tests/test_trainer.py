@@ -217,9 +217,12 @@ def test_time_limit_stops_with_checkpoint_and_resumes(scene, tmp_path, monkeypat
     assert res.status == "interrupted" and 1 <= res.iteration < 6
     cks = ckpt.list_checkpoints(str(tmp_path / "r" / "checkpoints"))
     assert cks[-1][0] == res.iteration
-    rest = T.train(cfg, scene, "cpu", str(tmp_path / "r"), resume=str(tmp_path / "r"), progress=False,
-                   evaluate_at_end=False)
+    rest = T.train(cfg, scene, "cpu", str(tmp_path / "r"), resume=str(tmp_path / "r"), progress=False)
     assert rest.status == "completed" and rest.iteration == 6
+    # metrics.json: peak memory of the whole run = the max over both processes' parts
+    parts = rest.metrics["peak_memory_parts"]
+    assert [(p["from_iteration"], p["to_iteration"]) for p in parts] == [(0, res.iteration), (res.iteration, 6)]
+    assert rest.metrics["peak_memory"]["process_peak_rss_mb"] == max(p["process_peak_rss_mb"] for p in parts) > 0
     with pytest.raises(ValueError, match="single-process"):
         T.train(cfg, scene, "cpu", None, progress=False, max_time_s=1.0, dist=type("D", (), {"enabled": True})())
 

@@ -424,6 +424,17 @@ class Trainer:
         self.wall_time_s = 0.0
         self._empty_warned = -10**9
         self.last = {}
+        # memory high-water marks of the earlier processes of a resumed run (one dict per part)
+        self.memory_parts: list = []
+        self._part_start = 0
+
+    def memory_report(self) -> list:
+        """Peak memory of every part of the run (the earlier processes of a resumed run, then this one so
+        far): dicts with ``from_iteration``, ``to_iteration`` and :func:`adele.device.peak_memory`'s keys."""
+        from adele.device import peak_memory
+
+        now = dict(from_iteration=self._part_start, to_iteration=self.iteration, **peak_memory(self.dev))
+        return [dict(p) for p in self.memory_parts] + [now]
 
     # ---------------------------------------------------------------------------- helpers
     def tet_topology(self):
@@ -739,6 +750,7 @@ class Trainer:
             "history": self.history,
             "wall_time_s": self.wall_time_s,
             "empty_warned": self._empty_warned,
+            "memory_parts": self.memory_report(),
             "roi": {"kind": self.roi.kind, "center": list(self.roi.center), "half": self.roi.half},
         }
 
@@ -770,6 +782,8 @@ class Trainer:
         self.wall_time_s = float(st.get("wall_time_s", 0.0))
         self._empty_warned = st.get("empty_warned", -10**9)
         self.iteration = int(st["iteration"])
+        self.memory_parts = [dict(p) for p in st.get("memory_parts", [])]
+        self._part_start = self.iteration
         self.topology = None
 
     def save(self, keep_last: Optional[int] = None) -> Optional[str]:
@@ -1159,7 +1173,9 @@ def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, eva
         metrics["device"] = device_name(tr.device)
         metrics["device_spec"] = tr.device.name
         metrics["sigma"] = float(tr.fields.sigma().detach())
-        metrics["peak_memory"] = peak_memory(tr.dev)  # high-water marks of this process (this run's part)
+        parts = tr.memory_report()  # one entry per process of a resumed run
+        metrics["peak_memory"] = {k: max(p[k] for p in parts if k in p) for k in peak_memory(tr.dev)}
+        metrics["peak_memory_parts"] = parts
         metrics["config_name"] = cfg.name
         if run_dir:
             with open(os.path.join(run_dir, "metrics.json.tmp"), "w") as f:
