@@ -359,6 +359,23 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, serial: bool =
         return rows, wp.vec3(px - flx, py - fly, pz - flz)
 
     @wp.func
+    def level_dydu(t0: vecF, t1: vecF, t2: vecF, t3: vecF, t4: vecF, t5: vecF, t6: vecF, t7: vecF,
+                   fx: float, fy: float, fz: float, s: float):
+        # d features / d u (x, y, z) of one level from its 8 corner rows (corner c = bx + 2 by + 4 bz)
+        # and the fractional cell position; s = the level's scale (d frac / d u)
+        gx = 1.0 - fx
+        gy = 1.0 - fy
+        gz = 1.0 - fz
+        l00 = gx * t0 + fx * t1  # x-interpolated values of the four (y, z) edges
+        l10 = gx * t2 + fx * t3
+        l01 = gx * t4 + fx * t5
+        l11 = gx * t6 + fx * t7
+        ax = ((gy * gz) * (t1 - t0) + (fy * gz) * (t3 - t2)) + ((gy * fz) * (t5 - t4) + (fy * fz) * (t7 - t6))
+        ay = gz * (l10 - l00) + fz * (l11 - l01)
+        az = gy * (l01 - l00) + fy * (l11 - l10)
+        return ax * s, ay * s, az * s
+
+    @wp.func
     def normalize(x: wp.vec3, lo: wp.vec3, ext: wp.vec3):
         # HashGrid.normalize: clamp((x - lo) / (hi - lo), 0, 1), same float32 operations as torch
         return wp.vec3(wp.clamp((x[0] - lo[0]) / ext[0], 0.0, 1.0),
@@ -424,17 +441,11 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, serial: bool =
                     acc += ((gx * w01) * t4 + (fx * w01) * t5) + ((gx * w11) * t6 + (fx * w11) * t7)
                     st(out, p * n_levels + l, acc)
                     if wp.static(with_dydu):
-                        l00 = gx * t0 + fx * t1  # x-interpolated values of the four (y, z) edges
-                        l10 = gx * t2 + fx * t3
-                        l01 = gx * t4 + fx * t5
-                        l11 = gx * t6 + fx * t7
-                        ax = (w00 * (t1 - t0) + w10 * (t3 - t2)) + (w01 * (t5 - t4) + w11 * (t7 - t6))
-                        ay = gz * (l10 - l00) + fz * (l11 - l01)
-                        az = gy * (l01 - l00) + fy * (l11 - l10)
+                        ax, ay, az = level_dydu(t0, t1, t2, t3, t4, t5, t6, t7, fx, fy, fz, s)
                         b = l * 3 * n_points + p
-                        st(dydu, b, ax * s)
-                        st(dydu, b + n_points, ay * s)
-                        st(dydu, b + 2 * n_points, az * s)
+                        st(dydu, b, ax)
+                        st(dydu, b + n_points, ay)
+                        st(dydu, b + 2 * n_points, az)
 
         return fwd
 
@@ -503,19 +514,13 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, serial: bool =
                         w01 = gy * fz
                         w11 = fy * fz
                         if wp.static(regather):
-                            # the forward's with_dydu arithmetic, operation for operation
+                            # the forward's dy/du (same function, so the same bits)
                             t0, t1 = ld_pair(table, rows[0], rows[1])
                             t2, t3 = ld_pair(table, rows[2], rows[3])
                             t4, t5 = ld_pair(table, rows[4], rows[5])
                             t6, t7 = ld_pair(table, rows[6], rows[7])
-                            l00 = gx * t0 + fx * t1
-                            l10 = gx * t2 + fx * t3
-                            l01 = gx * t4 + fx * t5
-                            l11 = gx * t6 + fx * t7
-                            ax = (w00 * (t1 - t0) + w10 * (t3 - t2)) + (w01 * (t5 - t4) + w11 * (t7 - t6))
-                            ay = gz * (l10 - l00) + fz * (l11 - l01)
-                            az = gy * (l01 - l00) + fy * (l11 - l10)
-                            d += wp.vec3(wp.dot(go, ax * s), wp.dot(go, ay * s), wp.dot(go, az * s))
+                            ax, ay, az = level_dydu(t0, t1, t2, t3, t4, t5, t6, t7, fx, fy, fz, s)
+                            d += wp.vec3(wp.dot(go, ax), wp.dot(go, ay), wp.dot(go, az))
                         if wp.static(need_table):
                             red_pair(grad_table, rows[0], (gx * w00) * go, rows[1], (fx * w00) * go)
                             red_pair(grad_table, rows[2], (gx * w10) * go, rows[3], (fx * w10) * go)
