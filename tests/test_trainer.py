@@ -72,6 +72,34 @@ def test_schedule_hybrid_weights_and_ablations():
     assert s.lr_factor(cfg.train.iterations) == pytest.approx(0.1)
 
 
+def test_prune_ahead_matches_the_prune_events():
+    """Schedule.prune_ahead(it) is True exactly when some prune(j), it <= j < iterations, fires (the
+    trainer marks visibility only then), including prune_until and the pruning / mesh switches."""
+    for extra in ([], ["grid.prune_until=3200"], ["grid.prune_start=100", "grid.prune_every=700"],
+                  ["grid.prune=false"], ["render.mesh=false"]):
+        cfg = load_config(None, ["train.iterations=4500"] + extra)
+        s = Schedule(cfg)
+        events = [j for j in range(4500) if s.prune(j)]
+        got = [s.prune_ahead(i) for i in range(4500)]
+        assert got == [any(j >= i for j in events) for i in range(4500)], extra
+    assert Schedule(load_config(None)).prune_ahead(4000) and not Schedule(load_config(None)).prune_ahead(4001)
+
+
+def test_visible_faces_is_the_set_of_rasterized_ids():
+    from adele.train.render import visible_faces
+
+    gen = torch.Generator().manual_seed(0)
+    F = 5000  # more faces than pixels: some are not hit
+    ids = torch.randint(0, F + 1, (3, 40, 30), generator=gen).float()  # id + 1, 0 = background
+    ids[0, :5] = 0
+    got = visible_faces(ids, F)
+    ref = torch.zeros(F, dtype=torch.bool)
+    flat = ids.reshape(-1)
+    ref[torch.unique(flat[flat > 0].long() - 1)] = True
+    assert got.dtype == torch.bool and got.shape == (F,) and torch.equal(got, ref) and not got.all()
+    assert not visible_faces(torch.zeros(4, 4), F).any()
+
+
 # ------------------------------------------------------------------------------------- end to end
 
 

@@ -65,6 +65,15 @@ def vertex_normals(verts: torch.Tensor, faces: torch.Tensor, rel_eps: float = 1e
     return vn * torch.rsqrt(n2 + eps * eps)
 
 
+def visible_faces(tri_ids: torch.Tensor, num_faces: int) -> torch.Tensor:
+    """bool [num_faces]: the faces that cover at least one pixel, from the rasterizer's per-pixel
+    triangle id + 1 (``rast[..., 3]``, 0 = background; any shape). One scatter, no sort and no host
+    sync (all writes store True, so duplicates are deterministic)."""
+    hit = torch.zeros(num_faces + 1, dtype=torch.bool, device=tri_ids.device)
+    hit[tri_ids.reshape(-1).long()] = True
+    return hit[1:]
+
+
 def pixel_ray_dirs(cams: Cameras) -> torch.Tensor:
     """Unit world ray directions of every pixel centre [B,H,W,3] (docs/conventions.md)."""
     dev = cams.c2w.device

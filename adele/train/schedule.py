@@ -91,6 +91,19 @@ class Schedule:
             return False
         return self._every(it, g.prune_start, g.prune_every, g.prune_until)
 
+    def prune_ahead(self, it: int) -> bool:
+        """Whether a prune runs at iteration ``it`` or later in the schedule, i.e. whether the visibility
+        marked during iteration ``it`` (``TetGrid.mark_visible``) will still be used."""
+        g = self.cfg.grid
+        if not g.prune or not self.cfg.render.mesh or g.prune_every <= 0:
+            return False
+        start, every = int(g.prune_start), int(g.prune_every)
+        nxt = start if it <= start else start + -(-(it - start) // every) * every  # first prune >= it
+        end = int(self.cfg.train.iterations)
+        if g.prune_until is not None:
+            end = min(end, int(g.prune_until))
+        return nxt < end
+
     def rebuild(self, it: int) -> bool:
         """Delaunay re-triangulation of the moved grid points (not needed in the same iteration as a
         densify/prune, which rebuild anyway)."""

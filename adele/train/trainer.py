@@ -56,7 +56,7 @@ from torch import nn
 from adele.config import Config, save_config, to_dict
 from adele.train import checkpoint as ckpt
 from adele.train.losses import fairness, mask_mse, photo_l1
-from adele.train.render import EmptyMeshError, render_mesh, vertex_normals
+from adele.train.render import EmptyMeshError, render_mesh, vertex_normals, visible_faces
 from adele.train.schedule import Schedule
 from adele.train.distributed import SINGLE, average_gradients, broadcast_object, or_reduce_, shard, shard_rays
 from adele.train.timers import StageTimers
@@ -644,10 +644,8 @@ class Trainer:
                         mse = ((out["rgb"] - gt) ** 2).mean()
                         psnr_acc += float(-10 * torch.log10(mse.clamp_min(1e-12)))
                         n_psnr += 1
-                    if r.mesh and cfg.grid.prune:
-                        ids = out["rast"][..., 3].reshape(-1)
-                        ids = torch.unique(ids[ids > 0].long() - 1)
-                        self.grid.mark_visible(mesh.face_tet[ids])
+                    if r.mesh and self.schedule.prune_ahead(it):  # visibility for the next prune
+                        self.grid.mark_visible(mesh.face_tet[visible_faces(out["rast"][..., 3], mesh.num_faces)])
             if lam_vol > 0:
                 with T("volumetric"):
                     vl, vout = self.volumetric_loss(it, idx if mesh is not None else None)
