@@ -391,7 +391,7 @@ def test_softplus_linear_matches_torch_ops_and_saves_less():
     assert (h * beta > 20).any() and (h * beta < -20).any()
     W = torch.randn(3, 8, generator=gen, dtype=torch.float64).requires_grad_()
     b = torch.randn(3, generator=gen, dtype=torch.float64).requires_grad_()
-    f = (lambda h, W, b: softplus_linear(h, W, b, beta))
+    f = (lambda h, W, b: softplus_linear(h, W, b, beta, recompute=True))
     assert torch.equal(f(h, W, b), Fnn.linear(Fnn.softplus(h, beta=beta), W, b))
     assert torch.autograd.gradcheck(f, (h, W, b))
     assert torch.autograd.gradgradcheck(f, (h, W, b))
@@ -406,5 +406,23 @@ def test_softplus_linear_matches_torch_ops_and_saves_less():
         return sum(n)
 
     plain = saved_bytes(lambda x, w: Fnn.linear(Fnn.softplus(x, beta=beta), w))
-    fused = saved_bytes(lambda x, w: softplus_linear(x, w, None, beta))
+    fused = saved_bytes(lambda x, w: softplus_linear(x, w, None, beta, recompute=True))
     assert plain - fused == 1000 * 64 * 4
+    assert saved_bytes(lambda x, w: softplus_linear(x, w, None, beta)) == plain  # CPU default: the plain ops
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_softplus_linear_recomputes_by_default_on_cuda():
+    from adele.model.fields import softplus_linear
+
+    h = torch.randn(1000, 64, device="cuda", requires_grad=True)
+    w = torch.randn(16, 64, device="cuda", requires_grad=True)
+    n = []
+    with torch.autograd.graph.saved_tensors_hooks(lambda t: n.append(t.numel()) or t, lambda t: t):
+        y = softplus_linear(h, w, None, 100.0)
+    assert sum(n) == h.numel() + w.numel()  # the pre-activation and the weight only
+    ref = Fnn.linear(Fnn.softplus(h, beta=100.0), w)
+    assert torch.equal(y, ref)
+    go = torch.randn_like(y)
+    for a, r in zip(torch.autograd.grad(y, (h, w), go), torch.autograd.grad(ref, (h, w), go)):
+        assert torch.allclose(a, r, rtol=1e-5, atol=1e-6)

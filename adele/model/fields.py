@@ -216,11 +216,18 @@ class _SoftplusLinear(torch.autograd.Function):
         return gh, gw, gb, None
 
 
-def softplus_linear(h: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, beta: float) -> torch.Tensor:
-    """``Fnn.linear(Fnn.softplus(h, beta=beta), weight, bias)`` for ``h [..., in]``, ``weight [out, in]``:
-    the same forward, less saved memory (:class:`_SoftplusLinear`); under ``torch.autocast`` the two
-    plain ops (autocast picks their dtypes)."""
-    if torch.is_autocast_enabled(h.device.type):
+def softplus_linear(h: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, beta: float,
+                    recompute: bool | None = None) -> torch.Tensor:
+    """``Fnn.linear(Fnn.softplus(h, beta=beta), weight, bias)`` for ``h [..., in]``, ``weight [out, in]``.
+
+    ``recompute`` (default: on for CUDA tensors): :class:`_SoftplusLinear`, the same forward with one
+    activation less saved, at the cost of a second softplus in the backward pass -- a cheap
+    memory-bound pass on a GPU, where the saved activations set the peak memory, but ~10% of a CPU
+    training step (the demo on the 2-core VM: 214 -> 235 ms), whose transcendental functions are slow.
+    Otherwise, and under ``torch.autocast`` (which picks the ops' dtypes), the two plain torch ops."""
+    if recompute is None:
+        recompute = h.is_cuda
+    if not recompute or torch.is_autocast_enabled(h.device.type):
         return Fnn.linear(Fnn.softplus(h, beta=beta), weight, bias)
     return _SoftplusLinear.apply(h, weight, bias, beta)
 
