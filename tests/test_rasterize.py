@@ -302,10 +302,9 @@ def test_gradients_vs_float64_reference(device, grad_db):
     assert (g[..., 2] == 0).all()
 
 
-def test_backward_runs_and_plain_launch_path_agree(monkeypatch):
+def test_backward_run_length_changes_only_the_summation_order(monkeypatch):
     # the backward sums the gradients of consecutive pixels of one triangle before its atomics (_BWD_RUN pixels per
-    # thread): the run length only changes the summation order; and the plain wp.launch fallback of _FastKernel
-    # (Warp versions without the ctypes array descriptor) gives the same results
+    # thread): the run length only changes the summation order
     pos, tri = icosphere_scene(2)
     res = (24, 28)
     Wr, Wdb = _loss_weights((2, *res, 4), 5)
@@ -323,10 +322,6 @@ def test_backward_runs_and_plain_launch_path_agree(monkeypatch):
         r, db, g = run()
         assert torch.equal(r, r0) and torch.equal(db, db0)
         assert torch.allclose(g, g0, rtol=1e-5, atol=1e-5 * g0.abs().max().item())
-    monkeypatch.setattr(R, "_array_t_struct", None)
-    r, db, g = run()
-    assert torch.equal(r, r0) and torch.equal(db, db0)
-    assert torch.allclose(g, g0, rtol=1e-5, atol=1e-5 * g0.abs().max().item())
 
 
 def test_gradient_finite_differences():

@@ -20,6 +20,11 @@ from ..device import init_warp
 
 wp = init_warp()
 
+#: ctypes type of a Warp array kernel argument -- what ``wp.from_torch(t, return_ctype=True)`` returns and
+#: what a recorded ``wp.Launch`` takes in ``set_param_at_index_from_ctype``; taken from that public call
+#: rather than Warp's private ``warp._src.types`` (whose layout can move between Warp versions)
+ARRAY_T = type(wp.from_torch(torch.zeros(1), return_ctype=True))
+
 
 def wp_module():
     return wp

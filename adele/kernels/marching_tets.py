@@ -65,8 +65,7 @@ from typing import Any, NamedTuple
 import torch
 from torch.autograd.function import once_differentiable
 
-from warp._src.types import array_t as _array_t  # Warp's kernel-argument array descriptor (as wp.from_torch(return_ctype=True))
-
+from ._wp import ARRAY_T as _array_t  # Warp's kernel-argument array descriptor
 from ._wp import check, to_wp, torch_stream, wp, wp_device
 from .marching_tets_ref import NUM_TRIS, TET_EDGES, TRI_TABLE, tet_orientation_det
 

@@ -76,12 +76,9 @@ import threading
 
 import torch
 
-from ._wp import check, to_wp, torch_stream, wp, wp_device
+from ._wp import check, torch_stream, wp
 
-try:  # the ctypes descriptor of a Warp array (private in warp 1.19): lets _FastKernel skip wp.array objects
-    from warp._src.types import array_t as _array_t_struct
-except ImportError:  # pragma: no cover - other Warp versions: plain wp.launch
-    _array_t_struct = None
+from ._wp import ARRAY_T as _array_t_struct  # the ctypes descriptor of a Warp array: lets _FastKernel skip wp.array objects
 
 wp.set_module_options({"enable_backward": False, "default_grid_stride": False})  # lean launches: fewer registers
 
@@ -161,23 +158,7 @@ class _FastKernel:
             data=t.data_ptr(), grad=0, ndim=2, shape=(t.shape[0], t.shape[1]), strides=(t.stride(0) * es, es)
         )
 
-    def _slow(self, dim, args, dev: torch.device):
-        # plain wp.launch with non-owning wp.array views (for Warp versions without the private descriptor)
-        wargs = []
-        for a, sp, arg in zip(args, self.spec, self.kernel.adj.args):
-            if sp is None:
-                wargs.append(a)
-            elif sp[0] == 1:
-                n = a.numel() * a.element_size() // sp[1]
-                wargs.append(wp.array(ptr=a.data_ptr(), dtype=arg.type.dtype, shape=(n,), device=wp_device(a)))
-            else:
-                wargs.append(to_wp(a))
-        stream = torch_stream(dev)
-        wp.launch(self.kernel, dim=dim, inputs=wargs, device=wp_device(args[self._arr0]), stream=stream)
-
     def __call__(self, dim, args, dev: torch.device):
-        if _array_t_struct is None:
-            return self._slow(dim, args, dev)
         cmds = getattr(self._local, "cmds", None)
         if cmds is None:
             cmds = self._local.cmds = {}
