@@ -2,7 +2,7 @@
 # Runs on the GPU machine (README "Performance"): paper-scale profiles of configs/bench_dtu_scale.yaml
 # (1600x1200, 49 views) with the stage table, the top device ops and the timer-free step time, plus the
 # Warp Delaunay / TetGrid repair checks on CUDA. Output under $OUT (or ./out).
-# Usage: SCENE=<generated bench_dtu_scale scene dir> bash benchmarks/gpu_paper.sh [grid|sweep|profile|all]
+# Usage: SCENE=<generated bench_dtu_scale scene dir> bash benchmarks/gpu_paper.sh [grid|sweep|profile|copies|all]
 # (SCENE is optional: without it the scene is generated on the fly, ~1.5 min of CPU time).
 set -u
 what=${1:-all}
@@ -38,5 +38,12 @@ if [ "$what" = profile ] || [ "$what" = all ]; then
   prof mesh_warpgrid --at 3100 --warmup 2 --steps 4 --free-steps 4 grid.backend=warp grid.repair=true
   # small-batch variant (1 image per batch, accumulation 4)
   prof small_batch --at 97 --warmup 2 --steps 6 --free-steps 4 grid.backend=warp grid.repair=true train.batch_images=1
+fi
+if [ "$what" = copies ]; then
+  # bytes written by concatenations / copies per call site, one hybrid and one mesh-only step
+  for at in 97 3100; do
+    timeout ${PROFILE_TIMEOUT:-200} python3 benchmarks/diag_copies.py --config configs/bench_dtu_scale.yaml --device cuda \
+      --at $at --top 30 "${scene[@]}" 2>>"$out/paper.err" | tee -a "$out/copies.jsonl"
+  done
 fi
 tail -20 "$out/paper.err" 2>/dev/null
