@@ -9,6 +9,8 @@
   ``<repo>/../shared/data``); the test is skipped when it is absent. ``lego_dir`` / ``dtu_dir`` point at
   the two scenes in it (skipping when that scene is missing).
 - ``demo_scene_dir`` / ``demo_scene``: a small embedded synthetic scene generated once per session.
+- ``warp_repair_calls``: the ``prev_tets`` argument of every ``adele.kernels.delaunay_warp.repair`` call
+  made during the test (the repair itself still runs).
 """
 
 from __future__ import annotations
@@ -101,3 +103,18 @@ def demo_scene(demo_scene_dir):
         synthetic_gt_points=p["gt_points"],
     )
     return load_scene(cfg)
+
+
+@pytest.fixture
+def warp_repair_calls(monkeypatch):
+    from adele.kernels import delaunay_warp as dw
+
+    seen = []
+    real = dw.repair
+
+    def spy(points, prev_tets, **k):
+        seen.append(prev_tets)
+        return real(points, prev_tets, **k)
+
+    monkeypatch.setattr(dw, "repair", spy)
+    return seen

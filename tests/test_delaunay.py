@@ -198,7 +198,7 @@ def _scipy_set(p):
     return _tet_set(Delaunay(np.asarray(p, np.float64)).simplices)
 
 
-def test_repair_triangulation_chains_and_flags(monkeypatch):
+def test_repair_triangulation_chains_and_flags(warp_repair_calls):
     import pickle
 
     from adele.kernels import delaunay_warp as dw
@@ -208,14 +208,7 @@ def test_repair_triangulation_chains_and_flags(monkeypatch):
     full = triangulate(p, "warp")
     assert not full.repaired and isinstance(full.warp_result, dw.WarpResult)  # fast path keeps its WarpResult
     assert not triangulate(p).repaired and triangulate(p).warp_result is None  # scipy
-    seen = []
-    real = dw.repair
-
-    def spy(points, prev_tets, **k):
-        seen.append(prev_tets)
-        return real(points, prev_tets, **k)
-
-    monkeypatch.setattr(dw, "repair", spy)
+    seen = warp_repair_calls
     p2 = (p + 0.003 * rng.normal(size=p.shape)).astype(np.float32)
     assert _scipy_set(p2) != _tet_set(full.tets)  # the move changes the triangulation
     r1 = dl.repair_triangulation(p2, full)  # a previous Triangulation: its WarpResult is reused

@@ -702,17 +702,10 @@ def test_repair_from_config_and_state_dict():
     assert h.last_rebuild_path == "repair" and _tet_set(h.tets.numpy()) == _scipy_tets(h.points)
 
 
-def test_repair_chains_previous_warp_result(monkeypatch, caplog):
+def test_repair_chains_previous_warp_result(monkeypatch, caplog, warp_repair_calls):
     from adele.kernels import delaunay_warp as dw
 
-    seen = []
-    real = dw.repair
-
-    def spy(points, prev_tets, **k):
-        seen.append(prev_tets)
-        return real(points, prev_tets, **k)
-
-    monkeypatch.setattr(dw, "repair", spy)
+    seen, spy = warp_repair_calls, dw.repair  # the fixture's recording wrapper (restored after the failure case)
     g = _repair_grid(repair=True)
     lt = g.last_triangulation
     assert not lt.repaired and isinstance(lt.warp_result, dw.WarpResult)  # full warp build, kept for chaining
