@@ -144,7 +144,6 @@ class _FastKernel:
                 self.spec.append((a.type.ndim, wp.types.type_size_in_bytes(a.type.dtype)))
             else:
                 self.spec.append(None)
-        self._arr0 = next(i for i, sp in enumerate(self.spec) if sp is not None)
         self._local = threading.local()
 
     def _array_t(self, t: torch.Tensor, ndim: int, size: int):
