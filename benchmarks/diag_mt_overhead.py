@@ -4,7 +4,7 @@ On a one-tet grid (no device work): median ms of the forward alone, of ``.backwa
 synchronised forward), and a cProfile of N fwd+bwd calls (top functions by own time), so a host cost
 on CUDA that the CPU run does not show can be located.
 
-Usage: python benchmarks/diag_mt_overhead.py --device cuda [--calls 300]
+Usage: python benchmarks/diag_mt_overhead.py --device cuda [--calls 300] [--profile]
 """
 
 from __future__ import annotations
@@ -49,6 +49,9 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--calls", type=int, default=300)
+    ap.add_argument("--profile", action="store_true",
+                    help="also print torch.profiler's op table (self CPU time per op, all threads, incl. the "
+                         "autograd device thread that cProfile does not see) of --calls fwd+bwd")
     args = ap.parse_args()
     init_warp()
     dev = torch.device(args.device)
@@ -107,6 +110,16 @@ def main():
     buf = io.StringIO()
     pstats.Stats(pr, stream=buf).sort_stats("tottime").print_stats(18)
     print(buf.getvalue())
+    if args.profile:
+        from torch.profiler import ProfilerActivity, profile
+
+        acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if dev.type == "cuda" else [])
+        with profile(activities=acts) as prof:
+            for _ in range(args.calls):
+                marching_tets(v, topo, s, validate=False).verts.sum().backward()
+            sync()
+        print(f"torch.profiler, {args.calls} fwd+bwd calls (totals):")
+        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=25))
     print(json.dumps({"bench": "diag_mt_overhead", "device": args.device,
                       "fwd_ms": round(statistics.median(fwd), 4), "backward_ms": round(statistics.median(bwd), 4),
                       "autograd_grad_ms": round(statistics.median(bwd_nograd_acc), 4),

@@ -300,6 +300,7 @@ class _InterpolateFn(torch.autograd.Function):
             )
         ctx.save_for_backward(attr, rast, tri, db, da_idx)
         ctx.astride = astride
+        ctx.set_materialize_grads(False)  # backward takes None for outputs without a gradient
         if nda == 0:
             ctx.mark_non_differentiable(out_da)
         return out, out_da

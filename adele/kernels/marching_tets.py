@@ -837,6 +837,7 @@ class _MarchingTetsFn(torch.autograd.Function):
         verts, faces, face_tet, vert_edge = _mt_forward(vertices, sdf, topo)
         ctx.save_for_backward(vertices, sdf, vert_edge)
         ctx.mark_non_differentiable(faces, face_tet, vert_edge)
+        ctx.set_materialize_grads(False)  # no zero tensors for the three integer outputs' "gradients"
         return verts, faces, face_tet, vert_edge
 
     @staticmethod
@@ -846,8 +847,13 @@ class _MarchingTetsFn(torch.autograd.Function):
         # no host sync. g_verts is used with its strides (verts.sum() gives a stride-0 expand).
         vertices, sdf, vert_edge = ctx.saved_tensors
         want_v, want_s = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-        gv = torch.zeros_like(vertices) if want_v else None
-        gs = torch.zeros_like(sdf) if want_s else None
+        n = vertices.shape[0]
+        if want_v and want_s:  # one zeroed buffer (one allocation, one fill) split into both gradients
+            buf = torch.zeros(4 * n, dtype=vertices.dtype, device=vertices.device)
+            gv, gs = buf[: 3 * n].view(n, 3), buf[3 * n:]
+        else:
+            gv = torch.zeros_like(vertices) if want_v else None
+            gs = torch.zeros_like(sdf) if want_s else None
         k_n = vert_edge.shape[0]
         if g_verts is None or k_n == 0 or not (want_v or want_s):
             return gv, gs, None

@@ -208,6 +208,7 @@ class _OffsetSampleFn(torch.autograd.Function):
         ctx.save_for_backward(t0, normal, direction, sigma, u)
         ctx.n, ctx.nd_eps, ctx.alpha_eps = n, nd_eps, alpha_eps
         ctx.mark_non_differentiable(w)
+        ctx.set_materialize_grads(False)  # backward takes None for outputs without a gradient
         return x, t, w
 
     @staticmethod

@@ -1311,6 +1311,7 @@ class _RasterizeFn(torch.autograd.Function):
         rast, rast_db = _rasterize_fwd(pos, tri, H, W, B, V, T, rng, vstride, tmax)
         ctx.save_for_backward(pos, tri, rast)
         ctx.meta = (H, W, B, vstride, grad_db)
+        ctx.set_materialize_grads(False)  # backward takes None for outputs without a gradient
         if not grad_db:
             ctx.mark_non_differentiable(rast_db)
         return rast, rast_db
