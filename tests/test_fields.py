@@ -411,6 +411,43 @@ def test_softplus_linear_matches_torch_ops_and_saves_less():
     assert saved_bytes(lambda x, w: softplus_linear(x, w, None, beta)) == plain  # CPU default: the plain ops
 
 
+def test_split_first_matches_slicing_with_one_pass_backward():
+    """split_first(h) == (h[..., 0], h[..., 1:]): same values, the same (bit-identical) first and second
+    derivatives, also when only one output gets a gradient, and its backward runs one cat instead of
+    torch's zero-filled slice gradients, copies and sum."""
+    from torch.profiler import profile
+
+    from adele.model.fields import split_first
+
+    gen = torch.Generator().manual_seed(5)
+    x = torch.randn(7, 3, generator=gen, dtype=torch.float64, requires_grad=True)
+    W = torch.randn(3, 5, generator=gen, dtype=torch.float64)
+
+    def losses(split):
+        a, b = split(torch.tanh(x @ W))
+        return [a.sum() + (b ** 2).sum(), (a ** 3).sum(), (b * 2).sum()]
+
+    plain = lambda h: (h[..., 0], h[..., 1:])  # noqa: E731
+    for i in range(3):
+        g1, = torch.autograd.grad(losses(split_first)[i], x, create_graph=True)
+        g2, = torch.autograd.grad(losses(plain)[i], x, create_graph=True)
+        assert torch.equal(g1, g2)
+        gg1, = torch.autograd.grad((g1 ** 2).sum(), x)
+        gg2, = torch.autograd.grad((g2 ** 2).sum(), x)
+        assert torch.equal(gg1, gg2)
+    assert torch.autograd.gradcheck(lambda h: split_first(h), (torch.randn(4, 3, dtype=torch.float64, requires_grad=True),))
+
+    h = torch.randn(1000, 17, requires_grad=True)
+    for split, want in ((split_first, {"aten::cat"}), (plain, {"aten::slice_backward", "aten::select_backward"})):
+        a, b = split(h * 1.0)
+        loss = a.sum() + b.sum()
+        with profile() as prof:
+            loss.backward()
+        ops = {e.key for e in prof.key_averages()}
+        assert want <= ops
+        assert ("aten::slice_backward" in ops) == (split is plain)
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_softplus_linear_recomputes_by_default_on_cuda():
     from adele.model.fields import softplus_linear

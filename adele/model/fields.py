@@ -216,6 +216,33 @@ class _SoftplusLinear(torch.autograd.Function):
         return gh, gw, gb, None
 
 
+class _SplitFirst(torch.autograd.Function):
+    """``(h[..., 0], h[..., 1:])`` whose backward writes the input gradient once (one ``cat``; zeros
+    for an output that got no gradient) instead of torch's two full-size zero-filled slice
+    gradients, two copies and their sum. Differentiable again (``create_graph=True``)."""
+
+    @staticmethod
+    def forward(ctx, h):
+        ctx.set_materialize_grads(False)
+        ctx.shape = h.shape
+        return h[..., 0], h[..., 1:]
+
+    @staticmethod
+    def backward(ctx, g0, g1):
+        if g0 is None and g1 is None:
+            return None
+        if g0 is None:
+            g0 = g1.new_zeros(ctx.shape[:-1])
+        if g1 is None:
+            g1 = g0.new_zeros(ctx.shape[:-1] + (ctx.shape[-1] - 1,))
+        return torch.cat([g0.unsqueeze(-1), g1], -1)
+
+
+def split_first(h: torch.Tensor):
+    """``(h[..., 0], h[..., 1:])`` (views) with a one-pass backward (:class:`_SplitFirst`)."""
+    return _SplitFirst.apply(h)
+
+
 def softplus_linear(h: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, beta: float,
                     recompute: bool | None = None) -> torch.Tensor:
     """``Fnn.linear(Fnn.softplus(h, beta=beta), weight, bias)`` for ``h [..., in]``, ``weight [out, in]``.
@@ -406,7 +433,7 @@ class SDFNetwork(_SDFField):
         h = self.layers[0](self.mlp_input(x))  # pre-activation
         for layer in self.layers[1:]:
             h = softplus_linear(h, layer.effective_weight(), layer.bias, self.softplus_beta)
-        return h[..., 0], h[..., 1:]
+        return split_first(h)
 
 
 def sample_grid_trilinear(grid: torch.Tensor, aabb: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
