@@ -96,3 +96,94 @@ def test_normalisation_shapes_and_gradients():
             sh_encode(d, bad)
     with pytest.raises(ValueError):
         sh_encode(torch.zeros(3, 2), 4)
+
+
+# ---------------------------------------------------------------------------------------------
+# Warp kernel (adele.kernels.sh_encode) against the torch reference
+# ---------------------------------------------------------------------------------------------
+
+_DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+@pytest.mark.parametrize("device", _DEVICES)
+@pytest.mark.parametrize("degree", [1, 2, 3, 4, 5])
+@pytest.mark.parametrize("normalize", [True, False])
+def test_warp_kernel_matches_reference(device, degree, normalize):
+    """Values and d/d(direction) of the Warp kernel against the float64 torch reference (and, in
+    float32, bit for bit without normalisation: same operations in the same order)."""
+    from adele.kernels.sh_encode import sh_encode_warp
+    from adele.kernels.sh_ref import sh_encode_ref
+
+    g = torch.Generator().manual_seed(degree)
+    d = (torch.randn(3000, 3, generator=g) * 2).to(device)
+    d[0] = 0.0  # below eps: finite values and gradients
+    d[1] = torch.tensor([1e-14, 0.0, 0.0])
+    a = d.clone().requires_grad_()
+    y = sh_encode_warp(a, degree, normalize)
+    go = torch.randn(y.shape, generator=g).to(device)
+    (y * go).sum().backward()
+    b = d.double().requires_grad_()
+    ref = sh_encode_ref(b, degree, normalize)
+    assert y.shape == ref.shape == (3000, degree * degree) and y.dtype == torch.float32
+    # float32 rounding grows with the polynomial's magnitude |d|^(degree-1) when not normalised
+    scale = 1.0 if normalize else (1.0 + d.double().norm(dim=-1, keepdim=True)) ** (degree - 1)
+    err = ((y.double() - ref).abs() / scale).max()
+    assert err < 2e-6, err
+    assert torch.isfinite(a.grad).all()
+    if degree > 1:
+        (ref * go.double()).sum().backward()
+        rel = (a.grad.double() - b.grad).abs() / (b.grad.abs() + scale)
+        assert rel.max() < 1e-4, rel.max()
+        if not normalize:
+            c = d.clone().requires_grad_()
+            r32 = sh_encode_ref(c, degree, normalize)
+            (r32 * go).sum().backward()
+            assert torch.equal(y, r32) and torch.equal(a.grad, c.grad)
+    else:
+        assert (a.grad == 0).all()
+
+
+def test_warp_kernel_finite_differences_and_determinism():
+    from adele.kernels.sh_encode import sh_encode_warp
+
+    g = torch.Generator().manual_seed(7)
+    d = torch.randn(64, 3, generator=g)
+    go = torch.randn(64, 25, generator=g)
+    a = d.clone().requires_grad_()
+    (sh_encode_warp(a, 5) * go).sum().backward()
+    h = 1e-2  # float32 central differences: O(h^2) truncation, ~1e-5 rounding
+    fd = torch.zeros_like(d)
+    for k in range(3):
+        e = torch.zeros_like(d)
+        e[:, k] = h
+        fd[:, k] = ((sh_encode_warp(d + e, 5) - sh_encode_warp(d - e, 5)) * go).sum(-1) / (2 * h)
+    assert torch.allclose(a.grad, fd, rtol=2e-2, atol=2e-2), (a.grad - fd).abs().max()
+    a2 = d.clone().requires_grad_()
+    (sh_encode_warp(a2, 5) * go).sum().backward()
+    assert torch.equal(a.grad, a2.grad)
+
+
+def test_warp_kernel_shapes_errors_and_dispatch():
+    from adele.kernels.sh_encode import sh_encode_warp
+
+    d = _unit(6, 4, torch.float32).reshape(2, 3, 3)
+    y = sh_encode_warp(d.transpose(0, 1), 4)  # non-contiguous input
+    assert y.shape == (3, 2, 16)
+    assert torch.equal(y, sh_encode(d.transpose(0, 1), 4))  # auto: Warp for float32
+    assert sh_encode_warp(torch.zeros(0, 3), 4).shape == (0, 16)
+    for bad in (0, 6):
+        with pytest.raises(ValueError, match="degree"):
+            sh_encode_warp(d, bad)
+    with pytest.raises(ValueError, match=r"\[\.\.\., 3\]"):
+        sh_encode_warp(torch.zeros(4, 2), 4)
+    with pytest.raises(TypeError, match="float32"):
+        sh_encode_warp(d.double(), 4)
+    with pytest.raises(ValueError, match="backend"):
+        sh_encode(d, 4, backend="cuda")
+    x = d.clone().requires_grad_()
+    gx, = torch.autograd.grad(sh_encode_warp(x, 4).sum(), x, create_graph=True)
+    with pytest.raises(RuntimeError):  # once differentiable
+        gx.sum().backward()
+    # the torch back end stays twice differentiable in float32
+    gx, = torch.autograd.grad(sh_encode(x, 4, backend="torch").sum(), x, create_graph=True)
+    gx.sum().backward()
