@@ -163,13 +163,23 @@ def test_warp_kernel_finite_differences_and_determinism():
     assert torch.equal(a.grad, a2.grad)
 
 
-def test_warp_kernel_shapes_errors_and_dispatch():
+def test_warp_kernel_shapes_errors_and_dispatch(monkeypatch):
     from adele.kernels.sh_encode import sh_encode_warp
+    from adele.kernels.sh_ref import sh_encode_ref
+
+    monkeypatch.delenv("ADELE_SH_BACKEND", raising=False)
 
     d = _unit(6, 4, torch.float32).reshape(2, 3, 3)
     y = sh_encode_warp(d.transpose(0, 1), 4)  # non-contiguous input
     assert y.shape == (3, 2, 16)
     assert torch.equal(y, sh_encode(d.transpose(0, 1), 4))  # auto: Warp for float32
+    assert sh_encode(d, 4).grad_fn is None  # (no grad needed: plain tensors either way)
+    x = d.clone().requires_grad_()
+    assert type(sh_encode(x, 4).grad_fn).__name__ == "_SHEncodeFnBackward"
+    monkeypatch.setenv("ADELE_SH_BACKEND", "torch")
+    assert type(sh_encode(x, 4).grad_fn).__name__ == "StackBackward0"
+    assert torch.equal(sh_encode(d, 4), sh_encode_ref(d, 4))
+    monkeypatch.delenv("ADELE_SH_BACKEND")
     assert sh_encode_warp(torch.zeros(0, 3), 4).shape == (0, 16)
     for bad in (0, 6):
         with pytest.raises(ValueError, match="degree"):

@@ -17,6 +17,8 @@ because callers pass un-normalised SDF gradients as normals.
 
 from __future__ import annotations
 
+import os
+
 import torch
 
 from ..kernels.sh_encode import sh_encode_warp
@@ -40,7 +42,8 @@ def sh_encode(d: torch.Tensor, degree: int = 4, normalize: bool = True, eps: flo
         backend: ``"warp"`` (:func:`adele.kernels.sh_encode.sh_encode_warp`: one kernel forward and
             backward, float32 only, differentiable once), ``"torch"`` (the torch ops of
             :func:`adele.kernels.sh_ref.sh_encode_ref`: any dtype, any order of derivatives) or
-            ``"auto"``: Warp for float32, torch otherwise. The two agree to float rounding (bit for bit
+            ``"auto"``: Warp for float32, torch otherwise (the environment variable ``ADELE_SH_BACKEND=torch``
+            or ``warp`` overrides ``"auto"``, for A/B timings). The two agree to float rounding (bit for bit
             without ``normalize``). The Warp path is ~2x faster on a 2-core CPU (1M directions, degree
             4, fwd+bwd: 73 vs 153 ms) and keeps 12 instead of 140 bytes per direction for the backward.
 
@@ -49,6 +52,8 @@ def sh_encode(d: torch.Tensor, degree: int = 4, normalize: bool = True, eps: flo
     """
     if backend not in ("auto", "warp", "torch"):
         raise ValueError(f"sh_encode: backend must be 'auto', 'warp' or 'torch', got {backend!r}")
+    if backend == "auto":
+        backend = os.environ.get("ADELE_SH_BACKEND", "auto")
     if backend == "warp" or (backend == "auto" and d.dtype == torch.float32):
         return sh_encode_warp(d, degree, normalize, eps)
     return sh_encode_ref(d, degree, normalize, eps)
