@@ -161,6 +161,11 @@ def test_warp_kernel_finite_differences_and_determinism():
     a2 = d.clone().requires_grad_()
     (sh_encode_warp(a2, 5) * go).sum().backward()
     assert torch.equal(a.grad, a2.grad)
+    # a strided output gradient (the SH columns of a concatenation) is read in place, same result
+    a3 = d.clone().requires_grad_()
+    big = torch.cat([torch.zeros(64, 2), sh_encode_warp(a3, 5), torch.zeros(64, 3)], -1)
+    (big[:, 2:27] * go).sum().backward()
+    assert torch.equal(a.grad, a3.grad)
 
 
 def test_warp_kernel_shapes_errors_and_dispatch(monkeypatch):

@@ -122,7 +122,7 @@ class _SHEncodeFn(torch.autograd.Function):
         if g is None or not ctx.needs_input_grad[0]:
             return None, None, None, None
         p = d2.shape[0]
-        g2 = g.reshape(p, degree * degree).contiguous()
+        g2 = g.reshape(p, degree * degree)  # any strides (e.g. a column slice of a concatenation's gradient): no copy
         gd = torch.zeros_like(d2)
         if p:
             with launch_ctx(d2):

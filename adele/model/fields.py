@@ -594,7 +594,9 @@ class ColorNetwork(nn.Module):
 
         The first layer is split by input columns, ``W x = W_s feat + W_p [pixel_feat, enc(d), SH(n)]``,
         so the SH encodings and the per-pixel part of the product are computed once per pixel instead
-        of once per sample, and the [P*N, in_dim] input is never materialised."""
+        of once per sample, and the [P*N, in_dim] input is never materialised. The layers run once per
+        sample slot ``n`` (``N`` GEMM chains on [P, ...] instead of one on [P*N, ...]) so that the per-pixel
+        term is the GEMM's accumulator instead of a broadcast add over [P, N, hidden]."""
         if feat.dim() != 3 or view_dir.shape != (feat.shape[0], 3) or normal.shape != (feat.shape[0], 3):
             raise ValueError(f"forward_grouped: expected feat [P,N,F], view_dir/normal [P,3], got "
                              f"{list(feat.shape)}, {list(view_dir.shape)}, {list(normal.shape)}")
@@ -610,8 +612,13 @@ class ColorNetwork(nn.Module):
         dt = first.bias.dtype
         per_pixel = [v.to(dt), n.to(dt)] if pixel_feat is None else [pixel_feat.to(dt), v.to(dt), n.to(dt)]
         W = first.effective_weight()
-        h = Fnn.linear(feat.to(dt), W[:, :F1]) + Fnn.linear(torch.cat(per_pixel, -1), W[:, F1:], first.bias)[:, None]
-        return self._after_first(h)
+        c = Fnn.linear(torch.cat(per_pixel, -1), W[:, F1:], first.bias)  # [P, H]: once per pixel
+        wf = W[:, :F1].t()
+        # one GEMM per sample slot n with the per-pixel term as its accumulator (addmm, beta = 1): the
+        # broadcast add of c over [P, N, H] is never written; unbind (not indexing) so that the
+        # backward stacks the N slices' gradients in one pass
+        rgb = [self._after_first(torch.addmm(c, f, wf)) for f in feat.to(dt).unbind(1)]
+        return rgb[0][:, None] if len(rgb) == 1 else torch.stack(rgb, 1)
 
 
 # ----------------------------------------------------------------------------------------------
