@@ -463,3 +463,48 @@ def test_softplus_linear_recomputes_by_default_on_cuda():
     go = torch.randn_like(y)
     for a, r in zip(torch.autograd.grad(y, (h, w), go), torch.autograd.grad(ref, (h, w), go)):
         assert torch.allclose(a, r, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("backend", ["torch", "warp"])
+def test_sdf_first_layer_equals_concatenated_input(backend):
+    """SDFNetwork.first_layer (hash features and xyz in one buffer, permuted weight columns) ==
+    layers[0](mlp_input(x)) (the [xyz, hash] concatenation) up to float rounding, with the same
+    gradients, including the analytic normal's double backward; the Warp path builds no per-point
+    concatenation and copies no per-point gradient."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    from adele.model.fields import SDFNetwork
+
+    torch.manual_seed(0)
+    net = SDFNetwork(encoding=dict(n_levels=4, log2_hashmap_size=10, base_resolution=4, max_resolution=32),
+                     backend=backend)
+    with torch.no_grad():
+        net.encoding.table.uniform_(-0.1, 0.1)
+    x0 = torch.rand(400, 3) * 1.2 - 0.6
+    outs = []
+    for fused in (True, False):
+        net.zero_grad()
+        x = x0.clone().requires_grad_(True)
+        h = net.first_layer(x) if fused else net.layers[0](net.mlp_input(x))
+        sdf = h[:, 0]
+        n, = torch.autograd.grad(sdf.sum(), x, create_graph=True)
+        (((n.norm(dim=-1) - 1) ** 2).mean() + h.square().mean()).backward()
+        outs.append([h.detach(), n.detach(), x.grad] + [p.grad.clone() for p in net.parameters() if p.grad is not None])
+    assert len(outs[0]) == len(outs[1])
+    for a, b in zip(*outs):
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-6 * max(1.0, b.abs().max().item())), (a - b).abs().max()
+
+    big = []
+
+    class Sizes(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            out = func(*args, **(kwargs or {}))
+            if func.__name__.split(".")[0] in ("cat", "clone", "contiguous", "_to_copy") and \
+                    isinstance(out, torch.Tensor) and out.shape and out.shape[0] == x0.shape[0]:
+                big.append(func.__name__)
+            return out
+
+    x = x0.clone().requires_grad_(True)
+    with Sizes():
+        net.first_layer(x).square().sum().backward()
+    assert (big == []) if backend == "warp" else ("cat.default" in big)

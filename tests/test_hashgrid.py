@@ -505,3 +505,84 @@ def test_warp_partial_gradients(device):
     for a, b in zip(res["warp"], res["torch"]):
         assert (a - b).abs().max() <= 1e-5 * max(1.0, b.abs().max().item())
     assert res["torch"][1].abs().max() > 1.0
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("F", [2, 8])
+def test_encode_with_xyz_is_the_concatenation(device, backend, F, monkeypatch):
+    """encode_with_xyz == cat([features, (x - c) / s, zeros]) bit for bit, with the same first and
+    second derivatives (Warp: one buffer, the feature columns of its gradient read in place)."""
+    from adele.kernels import hashgrid_warp as hw
+
+    gen = torch.Generator().manual_seed(13)
+    g = HashGrid(**dict(MEDIUM, n_features_per_level=F), backend=backend).to(device)
+    with torch.no_grad():
+        g.table.copy_((torch.rand(g.table.shape, generator=gen) * 2 - 1).to(device))
+    c = torch.tensor([0.1, -0.2, 0.05]).to(device)
+    s = torch.tensor(0.7).to(device)
+    x0 = _points(700, gen, -0.65, 0.65).to(device)
+    W = g.output_dim + g.xyz_tail()
+    assert W % F == 0 and g.xyz_tail() >= 3
+    w = torch.randn(W, 4, generator=gen).to(device)
+    for regather in (False, True):
+        monkeypatch.setitem(hw.CONFIG[device], "regather", regather)
+        res = []
+        for fused in (True, False):
+            x = x0.clone().requires_grad_(True)
+            g.table.grad = None
+            if fused:
+                z = g.encode_with_xyz(x, c, s)
+            else:
+                h = g(x)
+                z = torch.cat([h, (x - c) / s, h.new_zeros(h.shape[0], W - g.output_dim - 3)], -1)
+            y = z @ w
+            gx, = torch.autograd.grad(y[:, 0].sum(), x, create_graph=True)  # eikonal-style double backward
+            ((gx ** 2).sum() + (y ** 2).sum()).backward()
+            res.append((z.detach(), x.grad.clone(), g.table.grad.clone(), gx.detach()))
+        assert torch.equal(res[0][0], res[1][0])  # the values: bit for bit
+        assert torch.equal(res[0][3], res[1][3]) or device != "cpu"  # first derivative d y0 / dx
+        for a, b in zip(res[0][1:], res[1][1:]):
+            # x collects several terms (both branches, first and second order): the autograd engine and
+            # the fused backward add them in different orders (and on CUDA the table atomics)
+            assert torch.allclose(a, b, rtol=1e-5, atol=1e-6 * b.abs().max().item()), (a - b).abs().max()
+    assert (res[0][0][:, g.output_dim + 3:] == 0).all()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_warp_backward_reads_a_column_slice_in_place(device):
+    """The gradient of features used through a concatenation arrives as a column slice: the Warp
+    backward reads it with its row stride (no copy) and gives the contiguous-gradient result."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    gen = torch.Generator().manual_seed(14)
+    g = HashGrid(**MEDIUM, backend="warp").to(device)
+    x0 = _points(500, gen).to(device)
+    extra = torch.randn(500, 6, generator=gen).to(device)
+    go = torch.randn(500, g.output_dim + 6, generator=gen).to(device)
+
+    class Copies(TorchDispatchMode):
+        def __init__(self):
+            super().__init__()
+            self.n = 0
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            if func.__name__.split(".")[0] in ("clone", "contiguous", "_to_copy", "copy_"):
+                self.n += 1
+            return func(*args, **(kwargs or {}))
+
+    grads = []
+    for sliced in (True, False):
+        x = x0.clone().requires_grad_(True)
+        g.table.grad = None
+        f = g(x)
+        if sliced:
+            y = torch.cat([extra, f], -1)  # f's gradient: columns 6: of a [P, L*F + 6] matrix
+            with Copies() as mode:
+                y.backward(go)
+            assert mode.n == 0
+        else:
+            f.backward(go[:, 6:].contiguous())
+        grads.append((x.grad.clone(), g.table.grad.clone()))
+    for a, b in zip(*grads):
+        assert torch.equal(a, b) if device == "cpu" else torch.allclose(a, b, rtol=1e-5, atol=1e-7)

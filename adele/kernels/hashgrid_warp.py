@@ -71,7 +71,7 @@ import torch
 
 from ._wp import check, launch_ctx, to_wp, wp, wp_device
 
-__all__ = ["hashgrid_encode_warp", "WarpLevels", "SUPPORTED_F", "CONFIG"]
+__all__ = ["hashgrid_encode_warp", "WarpLevels", "SUPPORTED_F", "CONFIG", "xyz_tail"]
 
 SUPPORTED_F = (1, 2, 4, 8)
 
@@ -406,6 +406,7 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, serial: bool =
             lv_dense: wp.array(dtype=wp.int32),
             n_levels: int,
             n_points: int,
+            row: int,
             out: wp.array(dtype=vecF),
             dydu: wp.array(dtype=vecF),
         ):
@@ -439,7 +440,7 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, serial: bool =
                     w11 = fy * fz
                     acc = ((gx * w00) * t0 + (fx * w00) * t1) + ((gx * w10) * t2 + (fx * w10) * t3)
                     acc += ((gx * w01) * t4 + (fx * w01) * t5) + ((gx * w11) * t6 + (fx * w11) * t7)
-                    st(out, p * n_levels + l, acc)
+                    st(out, p * row + l, acc)
                     if wp.static(with_dydu):
                         ax, ay, az = level_dydu(t0, t1, t2, t3, t4, t5, t6, t7, fx, fy, fz, s)
                         b = l * 3 * n_points + p
@@ -470,6 +471,7 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, serial: bool =
             lv_dense: wp.array(dtype=wp.int32),
             n_levels: int,
             n_points: int,
+            row: int,
             dydu: wp.array(dtype=vecF),
             grad_table: wp.array(dtype=vecF),
             gu_part: wp.array(dtype=wp.vec3),
@@ -489,7 +491,7 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, serial: bool =
             for j in range(wp.static(LPT)):
                 l = g * wp.static(LPT) + j
                 if l < n_levels:
-                    go = ld(grad_out, p * n_levels + l)
+                    go = ld(grad_out, p * row + l)
                     gos[j] = go
                     if wp.static(stored_u):
                         b = l * 3 * n_points + p
@@ -567,6 +569,7 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, serial: bool =
         lv_dense: wp.array(dtype=wp.int32),
         n_levels: int,
         n_points: int,
+        row: int,
         need_go: int,
         need_table: int,
         need_x: int,
@@ -596,7 +599,7 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, serial: bool =
         fx = f[0]
         fy = f[1]
         fz = f[2]
-        g = ld(grad_out, p * n_levels + l)
+        g = ld(grad_out, p * row + l)
         v = wp.vec3()
         if has_gg_x != 0:
             v = chain(xp, lo, ext, gg_x[p]) * s  # direction in fractional-cell coordinates
@@ -726,11 +729,40 @@ def _wp_opt(t, dtype):
     return None if t is None else to_wp(t, dtype=dtype)
 
 
-def _launch_fwd(x, box, table, levels, need_dydu: bool):
-    """(features [P, L, F], dydu [L, 3, P, F] or None)."""
+def _rows(t: torch.Tensor, F: int):
+    """``(flat, row)``: a [P, L*F] float32 tensor as one contiguous [M, F] span of its storage plus its
+    row stride ``row`` in F-vectors, so kernels index row ``p``, level ``l`` at ``p * row + l`` -- a column
+    slice of a wider matrix (e.g. the hash features inside the SDF input) is read in place. Tensors whose
+    rows are not F-aligned with unit column stride are copied first (then ``row = L``)."""
+    P, W = t.shape
+    if P and not (t.stride(1) == 1 and t.stride(0) >= W and t.stride(0) % F == 0):
+        t = t.contiguous()
+    if P <= 1 or t.is_contiguous():
+        return t.reshape(-1, F), W // F
+    span = (P - 1) * t.stride(0) + W
+    return torch.as_strided(t, (span // F, F), (F, 1)), t.stride(0) // F
+
+
+def _rows_aligned(grad_out: torch.Tensor, F: int, L: int):
+    """:func:`_rows` of an output gradient, copied when its base is not aligned to one F-row load (the
+    kernels load a gradient row with one 4F-byte access, at most 16 bytes; 16-byte alignment of the
+    other arrays is checked by :func:`_variant`)."""
+    go, row = _rows(grad_out, F)
+    if go.data_ptr() % min(16, 4 * F):
+        go, row = grad_out.clone(memory_format=torch.contiguous_format).view(-1, F), L
+    return go, row
+
+
+def _launch_fwd(x, box, table, levels, need_dydu: bool, width: int | None = None):
+    """(features [P, L, F], dydu [L, 3, P, F] or None). With ``width`` (a multiple of F, >= L*F) the
+    features are written into the first L*F columns of a new [P, width] tensor (returned as is; the
+    other columns are left uninitialised for the caller)."""
     F = table.shape[1]
     P, L = x.shape[0], levels.n_levels
-    out = torch.empty((P, L, F), dtype=torch.float32, device=x.device)
+    if width is None:
+        out, row = torch.empty((P, L, F), dtype=torch.float32, device=x.device), L
+    else:
+        out, row = torch.empty((P, width), dtype=torch.float32, device=x.device), width // F
     dydu = torch.empty((L, 3, P, F), dtype=torch.float32, device=x.device) if need_dydu else None
     if P > 0:
         K = _variant(F, table, out, dydu)
@@ -738,14 +770,15 @@ def _launch_fwd(x, box, table, levels, need_dydu: bool):
         with launch_ctx(x):
             wp.launch(K.fwd[bool(need_dydu)], dim=G * P, device=wp_device(x), block_dim=_config(x)["block_dim"],
                       inputs=[to_wp(x, dtype=wp.vec3), to_wp(box, dtype=wp.vec3), to_wp(table, dtype=K.vecF),
-                              *levels.wp_args(), L, P, to_wp(out.view(-1, F), dtype=K.vecF),
+                              *levels.wp_args(), L, P, row, to_wp(out.view(-1, F), dtype=K.vecF),
                               _wp_opt(None if dydu is None else dydu.view(-1, F), K.vecF)])
     return out, dydu
 
 
 def _launch_bwd(x, box, table, grad_out, levels, dydu, need_x: bool, need_table: bool):
     """(grad_x [P,3] or None, grad_table [N,F] or None) from the forward's ``dydu`` (None: d/dx is
-    recomputed from the table rows, the ``regather`` variant)."""
+    recomputed from the table rows, the ``regather`` variant). ``grad_out`` [P, L*F] may be a column
+    slice of a wider matrix (:func:`_rows`)."""
     F = table.shape[1]
     P, L = x.shape[0], levels.n_levels
     dev = x.device
@@ -753,9 +786,8 @@ def _launch_bwd(x, box, table, grad_out, levels, dydu, need_x: bool, need_table:
     grad_x = torch.empty((P, 3), dtype=torch.float32, device=dev) if need_x else None
     if P == 0 or not (need_x or need_table):
         return grad_x, grad_table
-    if not _aligned(grad_out):
-        grad_out = grad_out.clone()
-    K = _variant(F, table, grad_out, dydu, grad_table)
+    go, go_row = _rows_aligned(grad_out, F, L)
+    K = _variant(F, table, dydu, grad_table)
     G = -(-L // K.lpt)
     n_parts = 1 if dev.type != "cuda" else G  # CPU (serial launch): the groups add into one buffer
     parts = None
@@ -766,7 +798,7 @@ def _launch_bwd(x, box, table, grad_out, levels, dydu, need_x: bool, need_table:
         wp.launch(K.bwd[(bool(need_table), bool(need_x), bool(need_x and dydu is None))], dim=G * P,
                   device=wp_device(x), block_dim=_config(x)["block_dim"],
                   inputs=[to_wp(x, dtype=wp.vec3), to_wp(box, dtype=wp.vec3), to_wp(table, dtype=K.vecF),
-                          to_wp(grad_out.view(-1, F), dtype=K.vecF), *levels.wp_args(), L, P,
+                          to_wp(go, dtype=K.vecF), *levels.wp_args(), L, P, go_row,
                           _wp_opt(None if dydu is None else dydu.view(-1, F), K.vecF),
                           _wp_opt(grad_table, K.vecF), _wp_opt(parts, wp.vec3)])
         if need_x:
@@ -776,29 +808,45 @@ def _launch_bwd(x, box, table, grad_out, levels, dydu, need_x: bool, need_table:
     return grad_x, grad_table
 
 
+def xyz_tail(F: int) -> int:
+    """Columns after the L*F features in :func:`hashgrid_encode_warp`'s ``xyz`` layout: 3 for
+    ``(x - centre) / scale`` then zero padding so that rows stay F-aligned (4 for F <= 4, 8 for F = 8)."""
+    return 4 if 4 % F == 0 else F
+
+
 class _HashGridWarpFn(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, x, table, levels, box, regather):
+    def forward(ctx, x, table, levels, box, regather, xyz):
         F = _check_inputs(x, table, levels, box)
         if regather is None:
             regather = _config(x)["regather"]
-        out, dydu = _launch_fwd(x, box, table, levels, need_dydu=ctx.needs_input_grad[0] and not regather)
-        ctx.save_for_backward(x, table, box, dydu)
-        ctx.levels = levels
-        return out.view(x.shape[0], levels.n_levels * F)
+        LF = levels.n_levels * F
+        width = None if xyz is None else LF + xyz_tail(F)
+        out, dydu = _launch_fwd(x, box, table, levels, need_dydu=ctx.needs_input_grad[0] and not regather,
+                                width=width)
+        if xyz is not None:
+            # the same float32 operations as the torch path's (x - centre) / scale (docstring)
+            out[:, LF:LF + 3] = (x - xyz[0]) / xyz[1]
+            out[:, LF + 3:] = 0.0
+        ctx.save_for_backward(x, table, box, dydu, *(() if xyz is None else (xyz[1],)))
+        ctx.levels, ctx.lf = levels, LF
+        return out.view(x.shape[0], LF) if xyz is None else out
 
     @staticmethod
     def backward(ctx, grad_out):
-        x, table, box, dydu = ctx.saved_tensors
+        x, table, box, dydu, *scale = ctx.saved_tensors
         need_x, need_table = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-        grad_out = grad_out.contiguous().float()
+        grad_out = grad_out.float()
+        g_h = grad_out[:, :ctx.lf] if scale else grad_out  # read in place (row stride), no copy
         if torch.is_grad_enabled():
             # create_graph=True: make the backward itself differentiable (analytic-normal eikonal)
-            grad_x, grad_table = _HashGridWarpBwdFn.apply(grad_out, x, table, ctx.levels, box, dydu,
+            grad_x, grad_table = _HashGridWarpBwdFn.apply(g_h, x, table, ctx.levels, box, dydu,
                                                           need_x, need_table)
         else:
-            grad_x, grad_table = _launch_bwd(x, box, table, grad_out, ctx.levels, dydu, need_x, need_table)
-        return grad_x, grad_table, None, None, None
+            grad_x, grad_table = _launch_bwd(x, box, table, g_h, ctx.levels, dydu, need_x, need_table)
+        if scale and need_x:
+            grad_x = grad_x + grad_out[:, ctx.lf:ctx.lf + 3] / scale[0]  # d/dx of (x - centre) / scale
+        return grad_x, grad_table, None, None, None, None
 
 
 class _HashGridWarpBwdFn(torch.autograd.Function):
@@ -835,13 +883,14 @@ class _HashGridWarpBwdFn(torch.autograd.Function):
         d_x = torch.empty((P, 3), dtype=torch.float32, device=dev) if need_x else None
         d_u_lv = torch.empty((L * P, 3), dtype=torch.float32, device=dev) if need_x else None
         if P > 0:
-            K = _variant(F, table, grad_out, gg_t_c, d_go, d_table)
+            go, go_row = _rows_aligned(grad_out, F, L)
+            K = _variant(F, table, gg_t_c, d_go, d_table)
             with launch_ctx(x):
                 wp.launch(K.bwd2, dim=L * P, device=wp_device(x), block_dim=_config(x)["block_dim"],
                           inputs=[to_wp(x, dtype=wp.vec3), to_wp(box, dtype=wp.vec3), to_wp(table, dtype=K.vecF),
-                                  to_wp(grad_out.view(-1, F), dtype=K.vecF),
+                                  to_wp(go, dtype=K.vecF),
                                   _wp_opt(gg_x_c, wp.vec3), _wp_opt(gg_t_c, K.vecF),
-                                  int(has_gg_x), int(has_gg_table), *levels.wp_args(), L, P,
+                                  int(has_gg_x), int(has_gg_table), *levels.wp_args(), L, P, go_row,
                                   int(need_go), int(need_table), int(need_x),
                                   _wp_opt(None if d_go is None else d_go.view(-1, F), K.vecF),
                                   _wp_opt(d_table, K.vecF), _wp_opt(d_u_lv, wp.vec3)])
@@ -868,7 +917,8 @@ def unit_box(device) -> torch.Tensor:
 
 
 def hashgrid_encode_warp(x: torch.Tensor, table: torch.Tensor, levels: WarpLevels,
-                         box: torch.Tensor | None = None, regather: bool | None = None) -> torch.Tensor:
+                         box: torch.Tensor | None = None, regather: bool | None = None,
+                         xyz: tuple | None = None) -> torch.Tensor:
     """Hash-grid features of points.
 
     Args:
@@ -883,10 +933,19 @@ def hashgrid_encode_warp(x: torch.Tensor, table: torch.Tensor, levels: WarpLevel
         regather: when ``x`` needs a gradient, recompute ``dy/du`` in the backward instead of
             storing it ([L,3,P,F] float32) -- same results, less memory, slower backward. None:
             ``CONFIG[device]["regather"]``.
+        xyz: optional ``(centre [3], scale [])`` float32 tensors (no gradient): the output gets
+            :func:`xyz_tail` more columns, ``(x - centre) / scale`` then zeros, i.e. exactly
+            ``cat([features, (x - centre) / scale, zeros], -1)`` written in one buffer (the SDF
+            network's input without a concatenation, and its gradient read in place).
 
     Returns:
-        float32 [P, L*F]; differentiable w.r.t. ``x`` and ``table``, twice (see module doc).
+        float32 [P, L*F] (with ``xyz``: [P, L*F + xyz_tail(F)]); differentiable w.r.t. ``x`` and
+        ``table``, twice (see module doc).
     """
     if box is None:
         box = unit_box(x.device)
-    return _HashGridWarpFn.apply(x, table, levels, box, regather)
+    if xyz is not None:
+        centre, scale = xyz
+        check("xyz centre", centre, dtype=torch.float32, shape=(3,), device=x.device)
+        check("xyz scale", scale, dtype=torch.float32, shape=(), device=x.device)
+    return _HashGridWarpFn.apply(x, table, levels, box, regather, xyz)

@@ -420,17 +420,33 @@ class SDFNetwork(_SDFField):
         last.bias[0] = -self.sphere_radius
 
     def mlp_input(self, x: torch.Tensor) -> torch.Tensor:
+        """The first layer's input ``[p, hash(x)]`` with ``p = (x - centre) / scale`` (the column order of
+        ``layers[0].weight``); :meth:`first_layer` computes ``layers[0](mlp_input(x))`` without building it."""
         h = self.encoding(x)
         if self.include_xyz:
             p = (x - self.xyz_center.to(x.dtype)) / self.xyz_scale.to(x.dtype)
             h = torch.cat([p.to(h.dtype), h], -1)
         return h
 
+    def first_layer(self, x: torch.Tensor) -> torch.Tensor:
+        """``layers[0](mlp_input(x))`` (pre-activation [..., hidden]). With ``include_xyz`` the encoding
+        writes ``[hash(x), p, 0...]`` in one buffer (:meth:`HashGrid.encode_with_xyz`: no concatenation,
+        and the Warp hash grid reads its gradient in place) and the weight's columns are permuted to
+        match (a [hidden, in] copy per call); equal to the concatenation up to float rounding."""
+        first = self.layers[0]
+        if not self.include_xyz:
+            return first(self.encoding(x))
+        z = self.encoding.encode_with_xyz(x, self.xyz_center, self.xyz_scale)
+        W = first.effective_weight()
+        tail = z.shape[-1] - self.encoding.output_dim - 3
+        Wz = torch.cat([W[:, 3:], W[:, :3], W.new_zeros(W.shape[0], tail)], 1)
+        return Fnn.linear(z, Wz.to(z.dtype), first.bias)
+
     def forward(self, x: torch.Tensor):
         """x [..., 3] world points -> (sdf [...], geo_feat [..., feature_dim])."""
         if x.shape[-1] != 3:
             raise ValueError(f"x: expected [..., 3] points, got {list(x.shape)}")
-        h = self.layers[0](self.mlp_input(x))  # pre-activation
+        h = self.first_layer(x)  # pre-activation
         for layer in self.layers[1:]:
             h = softplus_linear(h, layer.effective_weight(), layer.bias, self.softplus_beta)
         return split_first(h)

@@ -454,6 +454,38 @@ class HashGrid(nn.Module):
             raise ValueError(f"HashGrid backend must be one of {BACKENDS}, got {backend!r}")
         return _HashGridTorchFn.apply(u, self.table, self._torch_levels())
 
+    def xyz_tail(self) -> int:
+        """Columns that :meth:`encode_with_xyz` appends to the ``output_dim`` features."""
+        from ..kernels.hashgrid_warp import xyz_tail
+
+        return xyz_tail(self.n_features_per_level)
+
+    def encode_with_xyz(self, x: torch.Tensor, centre: torch.Tensor, scale: torch.Tensor,
+                        backend: str | None = None) -> torch.Tensor:
+        """``cat([self(x), (x - centre) / scale, zeros], -1)``: x [..., 3] -> [..., output_dim + xyz_tail()]
+        (``centre`` [3], ``scale`` [] buffers, no gradient; zero padding keeps rows F-aligned). The Warp
+        back end writes it as one buffer (no concatenation; the backward reads the feature columns of
+        its gradient in place); values and gradients are those of the concatenation."""
+        if x.shape[-1] != 3:
+            raise ValueError(f"x: expected [..., 3] points, got {list(x.shape)}")
+        lead = x.shape[:-1]
+        x = x.reshape(-1, 3)
+        c, s = centre.to(x.dtype), scale.to(x.dtype)
+        width = self.output_dim + self.xyz_tail()
+        if (backend or self.backend) == "warp" and x.dtype == torch.float32 == self.aabb.dtype:
+            from ..kernels.hashgrid_warp import hashgrid_encode_warp
+
+            if x.device != self.table.device:
+                raise ValueError(f"input on {x.device} but hash table on {self.table.device}")
+            self._check_warp()
+            out = hashgrid_encode_warp(x.contiguous(), self.table, self._warp_levels(), self._warp_box(),
+                                       regather=self.warp_regather, xyz=(c.contiguous(), s.contiguous()))
+        else:
+            h = self.forward(x, backend)
+            p = (x - c) / s
+            out = torch.cat([h, p.to(h.dtype), h.new_zeros(h.shape[0], width - self.output_dim - 3)], -1)
+        return out.reshape(*lead, width)
+
     def forward(self, x: torch.Tensor, backend: str | None = None) -> torch.Tensor:
         if x.shape[-1] != 3:
             raise ValueError(f"x: expected [..., 3] points, got {list(x.shape)}")
