@@ -570,6 +570,7 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, serial: bool =
         n_levels: int,
         n_points: int,
         row: int,
+        dgo_row: int,
         need_go: int,
         need_table: int,
         need_x: int,
@@ -644,7 +645,7 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, serial: bool =
                 if has_gg_table != 0:
                     du += wp.dot(g, ld(gg_table, idx)) * dw
         if need_go != 0:
-            st(d_go, p * n_levels + l, dgo)
+            st(d_go, p * dgo_row + l, dgo)
         if need_x != 0:
             d_u_lv[i] = du * s
 
@@ -837,39 +838,48 @@ class _HashGridWarpFn(torch.autograd.Function):
         x, table, box, dydu, *scale = ctx.saved_tensors
         need_x, need_table = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         grad_out = grad_out.float()
-        g_h = grad_out[:, :ctx.lf] if scale else grad_out  # read in place (row stride), no copy
         if torch.is_grad_enabled():
             # create_graph=True: make the backward itself differentiable (analytic-normal eikonal)
-            grad_x, grad_table = _HashGridWarpBwdFn.apply(g_h, x, table, ctx.levels, box, dydu,
-                                                          need_x, need_table)
-        else:
-            grad_x, grad_table = _launch_bwd(x, box, table, g_h, ctx.levels, dydu, need_x, need_table)
+            lf, sc = (ctx.lf, scale[0]) if scale else (None, None)
+            grad_x, grad_table = _HashGridWarpBwdFn.apply(grad_out, x, table, ctx.levels, box, dydu,
+                                                          need_x, need_table, lf, sc)
+            return grad_x, grad_table, None, None, None, None
+        g_h = grad_out[:, :ctx.lf] if scale else grad_out  # read in place (row stride), no copy
+        grad_x, grad_table = _launch_bwd(x, box, table, g_h, ctx.levels, dydu, need_x, need_table)
         if scale and need_x:
             grad_x = grad_x + grad_out[:, ctx.lf:ctx.lf + 3] / scale[0]  # d/dx of (x - centre) / scale
         return grad_x, grad_table, None, None, None, None
 
 
 class _HashGridWarpBwdFn(torch.autograd.Function):
-    """(grad_out, x, table) -> (grad_x, grad_table); differentiable once more (see module doc)."""
+    """(grad_out, x, table) -> (grad_x, grad_table); differentiable once more (see module doc).
+
+    With ``lf`` / ``scale`` (the ``xyz`` layout of :func:`hashgrid_encode_warp`): ``grad_out`` is the
+    whole [P, W] gradient, its first ``lf`` columns are the features', columns ``lf:lf+3`` add
+    ``/ scale`` to ``grad_x``; the backward returns the [P, W] gradient w.r.t. it in one buffer (no
+    differentiable column slicing, whose backward would zero-fill and copy [P, W] tensors)."""
 
     @staticmethod
-    def forward(ctx, grad_out, x, table, levels, box, dydu, need_x, need_table):
-        grad_x, grad_table = _launch_bwd(x, box, table, grad_out, levels, dydu, need_x, need_table)
-        ctx.save_for_backward(grad_out, x, table, box)
-        ctx.levels = levels
+    def forward(ctx, grad_out, x, table, levels, box, dydu, need_x, need_table, lf, scale):
+        g_h = grad_out if lf is None else grad_out[:, :lf]
+        grad_x, grad_table = _launch_bwd(x, box, table, g_h, levels, dydu, need_x, need_table)
+        if lf is not None and grad_x is not None:
+            grad_x = grad_x + grad_out[:, lf:lf + 3] / scale
+        ctx.save_for_backward(grad_out, x, table, box, *(() if lf is None else (scale,)))
+        ctx.levels, ctx.lf = levels, lf
         ctx.need_table = need_table
         return grad_x, grad_table
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, gg_x, gg_table):
-        grad_out, x, table, box = ctx.saved_tensors
-        levels = ctx.levels
+        grad_out, x, table, box, *scale = ctx.saved_tensors
+        levels, lf = ctx.levels, ctx.lf
         F = table.shape[1]
         P, L = x.shape[0], levels.n_levels
         dev = x.device
         need_go, need_x, need_table = ctx.needs_input_grad[0], ctx.needs_input_grad[1], ctx.needs_input_grad[2]
-        none = (None,) * 8
+        none = (None,) * 10
         has_gg_x = gg_x is not None
         has_gg_table = ctx.need_table and gg_table is not None and gg_table.numel() > 0
         if not has_gg_x and not has_gg_table:
@@ -878,19 +888,20 @@ class _HashGridWarpBwdFn(torch.autograd.Function):
         gg_t_c = gg_table.contiguous().float() if has_gg_table else None
         if gg_t_c is not None and not _aligned(gg_t_c):
             gg_t_c = gg_t_c.clone()
-        d_go = torch.empty((P, L * F), dtype=torch.float32, device=dev) if need_go else None
+        width = L * F if lf is None else grad_out.shape[1]
+        d_go = torch.empty((P, width), dtype=torch.float32, device=dev) if need_go else None
         d_table = torch.zeros_like(table) if need_table else None
         d_x = torch.empty((P, 3), dtype=torch.float32, device=dev) if need_x else None
         d_u_lv = torch.empty((L * P, 3), dtype=torch.float32, device=dev) if need_x else None
         if P > 0:
-            go, go_row = _rows_aligned(grad_out, F, L)
+            go, go_row = _rows_aligned(grad_out if lf is None else grad_out[:, :lf], F, L)
             K = _variant(F, table, gg_t_c, d_go, d_table)
             with launch_ctx(x):
                 wp.launch(K.bwd2, dim=L * P, device=wp_device(x), block_dim=_config(x)["block_dim"],
                           inputs=[to_wp(x, dtype=wp.vec3), to_wp(box, dtype=wp.vec3), to_wp(table, dtype=K.vecF),
                                   to_wp(go, dtype=K.vecF),
                                   _wp_opt(gg_x_c, wp.vec3), _wp_opt(gg_t_c, K.vecF),
-                                  int(has_gg_x), int(has_gg_table), *levels.wp_args(), L, P, go_row,
+                                  int(has_gg_x), int(has_gg_table), *levels.wp_args(), L, P, go_row, width // F,
                                   int(need_go), int(need_table), int(need_x),
                                   _wp_opt(None if d_go is None else d_go.view(-1, F), K.vecF),
                                   _wp_opt(d_table, K.vecF), _wp_opt(d_u_lv, wp.vec3)])
@@ -900,7 +911,13 @@ class _HashGridWarpBwdFn(torch.autograd.Function):
                                       to_wp(d_u_lv, dtype=wp.vec3), L, P, to_wp(d_x, dtype=wp.vec3)])
         elif need_go:
             d_go.zero_()
-        return d_go, d_x, d_table, None, None, None, None, None
+        if need_go and lf is not None:  # d/d grad_out of the "+ grad_out[:, lf:lf+3] / scale" term
+            if has_gg_x:
+                d_go[:, lf:lf + 3] = gg_x_c / scale[0]
+            else:
+                d_go[:, lf:lf + 3] = 0.0
+            d_go[:, lf + 3:] = 0.0
+        return d_go, d_x, d_table, None, None, None, None, None, None, None
 
 
 _UNIT_BOX = {}
