@@ -508,3 +508,54 @@ def test_sdf_first_layer_equals_concatenated_input(backend):
     with Sizes():
         net.first_layer(x).square().sum().backward()
     assert (big == []) if backend == "warp" else ("cat.default" in big)
+
+
+@pytest.mark.parametrize("device", ["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
+def test_softplus_grad_kernel_matches_torch(device, monkeypatch):
+    """adele.kernels.softplus_grad (Warp) == aten.softplus_backward, with the same double backward (both
+    inputs, across the linear threshold), central differences of the kernel pair, and through
+    softplus_linear's eikonal-style second derivative."""
+    from adele.kernels.softplus_grad import softplus_grad, softplus_grad_ref, softplus_grad_warp
+    from adele.model.fields import softplus_linear
+
+    gen = torch.Generator().manual_seed(21)
+    beta = 100.0
+    h = (torch.randn(300, 16, generator=gen) * 0.15).to(device)
+    assert (h * beta > 20).any() and (h * beta < 20).any()
+    g0 = torch.randn(300, 16, generator=gen).to(device)
+    gg = torch.randn(300, 16, generator=gen).to(device)
+    res = []
+    for f in (softplus_grad_warp, softplus_grad_ref):
+        g, hh = g0.clone().requires_grad_(), h.clone().requires_grad_()
+        out = f(g, hh, beta)
+        res.append((out.detach(), *torch.autograd.grad(out, (g, hh), gg)))
+    for a, b in zip(*res):
+        assert torch.allclose(a, b, rtol=1e-5, atol=1e-6 * b.abs().max().item()), (a - b).abs().max()
+    # central differences of the forward kernel in h (away from the threshold kink), float32
+    m = (h * beta - 20).abs() > 0.5
+    e = 1e-4
+    fd = (softplus_grad_warp(g0, h + e, beta) - softplus_grad_warp(g0, h - e, beta)) / (2 * e)
+    g, hh = g0.clone().requires_grad_(), h.clone().requires_grad_()
+    dh, = torch.autograd.grad(softplus_grad_warp(g, hh, beta).sum(), hh)
+    assert torch.allclose(dh[m], fd[m], rtol=2e-2, atol=2e-2 * dh.abs().max().item())
+    with pytest.raises(TypeError):
+        softplus_grad_warp(g0.double(), h.double(), beta)
+    with pytest.raises(ValueError):
+        softplus_grad(g0, h, beta, backend="cuda")
+    gx = g0.clone().requires_grad_()
+    d1, = torch.autograd.grad(softplus_grad_warp(gx, h, beta).sum(), gx, create_graph=True)
+    with pytest.raises(RuntimeError):  # once differentiable
+        d1.sum().backward()
+    # through softplus_linear (recompute form) with the Warp derivative forced on
+    W = torch.randn(4, 16, generator=gen).to(device)
+    outs = []
+    for backend in ("warp", "torch"):
+        monkeypatch.setenv("ADELE_SOFTPLUS_GRAD", backend)
+        x = h.clone().requires_grad_()
+        Wp = W.clone().requires_grad_()
+        y = softplus_linear(x, Wp, None, beta, recompute=True)
+        gxx, = torch.autograd.grad(y[:, 0].sum(), x, create_graph=True)
+        (gxx.square().sum() + y.square().sum()).backward()
+        outs.append((gxx.detach(), x.grad, Wp.grad))
+    for a, b in zip(*outs):
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-5 * b.abs().max().item()), (a - b).abs().max()

@@ -48,6 +48,7 @@ import torch
 import torch.nn.functional as Fnn
 from torch import nn
 
+from ..kernels.softplus_grad import softplus_grad
 from .hashgrid import HashGrid
 from .sh import sh_encode
 
@@ -207,8 +208,9 @@ class _SoftplusLinear(torch.autograd.Function):
         gh = gw = gb = None
         g2 = gy.reshape(-1, gy.shape[-1])
         if need_h:
-            # torch's own softplus derivative (threshold 20, as Fnn.softplus's default)
-            gh = torch.ops.aten.softplus_backward(gy @ weight, h, ctx.beta, 20.0)
+            # torch's softplus derivative (threshold 20, as Fnn.softplus's default); on CUDA one Warp kernel
+            # with a one-kernel double backward (adele.kernels.softplus_grad)
+            gh = softplus_grad(gy @ weight, h, ctx.beta, 20.0)
         if need_w:
             gw = g2.t() @ Fnn.softplus(h, beta=ctx.beta).reshape(-1, h.shape[-1])
         if need_b:

@@ -1,0 +1,127 @@
+"""The softplus derivative ``g * d softplus(h) / dh`` as one Warp kernel, with a one-kernel backward.
+
+:func:`softplus_grad` ``(g, h, beta, threshold) -> g * sigmoid(beta h)`` (``g`` where ``beta h >
+threshold``) computes what torch's ``aten.softplus_backward`` computes -- the same formula,
+``g * z / (z + 1)`` with ``z = exp(beta h)`` -- and is its reference in the tests. It appears in the
+backward pass of the SDF network's softplus layers, and when that backward is itself differentiated
+(``create_graph=True``: analytic normals, the eikonal loss) torch's double backward of
+``softplus_backward`` runs ~7 elementwise kernels over the [points, hidden] activations (and a bool
+to float cast); here the double backward is one kernel that reads ``gg, g, h`` once and writes both
+gradients:
+
+- ``d/dg = gg * z / (z + 1)`` (``gg`` above the threshold);
+- ``d/dh = gg * g * beta * z / (z + 1)^2`` (0 above the threshold).
+
+float32 (contiguous or not; flattened), any device; deterministic (no atomics). Once differentiable:
+a third derivative raises.
+"""
+
+from __future__ import annotations
+
+import os
+
+import torch
+from torch.autograd.function import once_differentiable
+
+from ._wp import check, launch_ctx, to_wp, wp, wp_device
+
+__all__ = ["softplus_grad", "softplus_grad_warp", "softplus_grad_ref"]
+
+wp.set_module_options({"enable_backward": False, "fuse_fp": False})
+
+
+@wp.kernel
+def _spg_fwd(g: wp.array(dtype=float), h: wp.array(dtype=float), beta: float, thr: float,
+             out: wp.array(dtype=float)):
+    i = wp.tid()
+    x = h[i] * beta
+    r = g[i]
+    if x <= thr:
+        z = wp.exp(x)
+        r = r * z / (z + 1.0)
+    out[i] = r
+
+
+@wp.kernel
+def _spg_bwd(gg: wp.array(dtype=float), g: wp.array(dtype=float), h: wp.array(dtype=float), beta: float,
+             thr: float, need_g: int, need_h: int, dg: wp.array(dtype=float), dh: wp.array(dtype=float)):
+    i = wp.tid()
+    x = h[i] * beta
+    a = gg[i]
+    if x <= thr:
+        z = wp.exp(x)
+        q = 1.0 / (z + 1.0)
+        if need_g != 0:
+            dg[i] = a * z * q
+        if need_h != 0:
+            dh[i] = a * g[i] * beta * z * q * q
+    else:
+        if need_g != 0:
+            dg[i] = a
+        if need_h != 0:
+            dh[i] = 0.0
+
+
+def softplus_grad_ref(g: torch.Tensor, h: torch.Tensor, beta: float, threshold: float = 20.0) -> torch.Tensor:
+    """torch's own op (any dtype, differentiable any number of times): the reference."""
+    return torch.ops.aten.softplus_backward(g, h, beta, threshold)
+
+
+def _flat(t: torch.Tensor) -> torch.Tensor:
+    return t.contiguous().view(-1)
+
+
+class _SoftplusGradFn(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, g, h, beta, threshold):
+        out = torch.empty(h.shape, dtype=torch.float32, device=h.device)
+        gf, hf = _flat(g), _flat(h)
+        if hf.numel():
+            with launch_ctx(hf):
+                wp.launch(_spg_fwd, dim=hf.numel(), inputs=[to_wp(gf), to_wp(hf), float(beta), float(threshold)],
+                          outputs=[to_wp(out.view(-1))], device=wp_device(hf))
+        ctx.save_for_backward(gf, hf)
+        ctx.meta = (float(beta), float(threshold), h.shape)
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, gg):
+        gf, hf = ctx.saved_tensors
+        beta, thr, shape = ctx.meta
+        need_g, need_h = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        if gg is None or not (need_g or need_h):
+            return None, None, None, None
+        dg = torch.empty_like(hf) if need_g else None
+        dh = torch.empty_like(hf) if need_h else None
+        if hf.numel():
+            with launch_ctx(hf):
+                wp.launch(_spg_bwd, dim=hf.numel(),
+                          inputs=[to_wp(_flat(gg)), to_wp(gf), to_wp(hf), beta, thr, int(need_g), int(need_h)],
+                          outputs=[to_wp(dg if need_g else hf), to_wp(dh if need_h else hf)], device=wp_device(hf))
+        return (None if dg is None else dg.view(shape), None if dh is None else dh.view(shape), None, None)
+
+
+def softplus_grad_warp(g: torch.Tensor, h: torch.Tensor, beta: float, threshold: float = 20.0) -> torch.Tensor:
+    """``aten.softplus_backward(g, h, beta, threshold)`` for float32 ``g``, ``h`` of one shape and device."""
+    check("h", h, dtype=torch.float32, contiguous=False)
+    check("g", g, dtype=torch.float32, shape=tuple(h.shape), device=h.device, contiguous=False)
+    return _SoftplusGradFn.apply(g, h, beta, threshold)
+
+
+def softplus_grad(g: torch.Tensor, h: torch.Tensor, beta: float, threshold: float = 20.0,
+                  backend: str = "auto") -> torch.Tensor:
+    """``aten.softplus_backward(g, h, beta, threshold)`` by ``backend``: ``"warp"`` (float32 only),
+    ``"torch"``, or ``"auto"``: Warp for float32 CUDA tensors, torch otherwise -- on the 2-core CPU the
+    single-threaded kernel loses to torch's vectorised first derivative (2M x 64: 688 vs 213 ms) while
+    winning the double backward (1136 vs 2541 ms). ``ADELE_SOFTPLUS_GRAD=warp|torch`` overrides
+    ``"auto"``."""
+    if backend == "auto":
+        backend = os.environ.get("ADELE_SOFTPLUS_GRAD", "auto")
+    if backend not in ("auto", "warp", "torch"):
+        raise ValueError(f"softplus_grad: backend must be 'auto', 'warp' or 'torch', got {backend!r}")
+    if backend == "auto":
+        backend = "warp" if (h.is_cuda and g.dtype == h.dtype == torch.float32 and g.shape == h.shape) else "torch"
+    if backend == "warp":
+        return softplus_grad_warp(g, h, beta, threshold)
+    return softplus_grad_ref(g, h, beta, threshold)
