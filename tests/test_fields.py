@@ -282,6 +282,10 @@ def test_color_network_grouped_matches_expanded(layers, extra, view_encoding):
         net.forward_grouped(f[..., :14], v, n, e)
     with pytest.raises(ValueError, match="expected feat"):
         net.forward_grouped(f.reshape(P * N, 15), v, n, e)
+    # one and zero samples per pixel
+    one = net.forward_grouped(f[:, :1], v, n, e)
+    assert torch.allclose(one, got[:, :1], atol=1e-12, rtol=0)
+    assert net.forward_grouped(f[:, :0], v, n, e).shape == (P, 0, 3)
 
 
 def test_sdf_features_feed_color_network():

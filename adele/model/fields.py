@@ -636,6 +636,8 @@ class ColorNetwork(nn.Module):
         # broadcast add of c over [P, N, H] is never written; unbind (not indexing) so that the
         # backward stacks the N slices' gradients in one pass
         rgb = [self._after_first(torch.addmm(c, f, wf)) for f in feat.to(dt).unbind(1)]
+        if not rgb:  # N = 0 samples per pixel
+            return c.new_zeros(feat.shape[0], 0, 3)
         return rgb[0][:, None] if len(rgb) == 1 else torch.stack(rgb, 1)
 
 
