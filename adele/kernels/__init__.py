@@ -1,7 +1,8 @@
 """Warp kernels and their torch autograd wrappers (nothing else lives here).
 
 Conventions for every op: docs/conventions.md. Each op has a float64 torch reference beside it
-(``*_ref.py``) that the tests compare against.
+(``*_ref.py``; for the softplus derivative torch's own ``aten.softplus_backward``) that the tests
+compare against.
 """
 
 from .antialias import TopologyHash, antialias, antialias_construct_topology_hash
@@ -18,10 +19,12 @@ from .marching_tets import (
 )
 from .offset_sampling import offset_sample
 from .rasterize import RasterizeContext, RasterizeCudaContext, RasterizeGLContext, rasterize
+from .sh_encode import sh_encode_warp
+from .softplus_grad import softplus_grad
 
 __all__ = [
     "rasterize", "interpolate", "antialias", "antialias_construct_topology_hash", "TopologyHash",
     "RasterizeContext", "RasterizeCudaContext", "RasterizeGLContext",
     "marching_tets", "TetTopology", "MTMesh", "EdgeAdjacency", "mesh_edge_adjacency",
-    "check_tet_orientation", "orient_tets", "tets_of_faces", "offset_sample",
+    "check_tet_orientation", "orient_tets", "tets_of_faces", "offset_sample", "sh_encode_warp", "softplus_grad",
 ]
