@@ -11,6 +11,10 @@ backward). Passing already normalised points with ``box = [0, 1]`` is the identi
 
 Public entry point: :func:`hashgrid_encode_warp` ``(x [P,3] float32, table [N,F] float32, levels,
 box=None) -> features [P, L*F] float32`` (level ``l``, channel ``f`` at column ``l*F + f``, as tcnn).
+With ``xyz=(centre, scale)`` it returns ``[features, (x - centre) / scale, zeros]`` ([P, L*F +
+xyz_tail(F)], the SDF network's input) from one buffer. The kernels address feature rows as ``p * row +
+l`` (``row`` in F-vectors), so the forward can write into a wider matrix and the backward reads an output
+gradient that is a column slice of a wider one (e.g. of that concatenated input) without a copy.
 
 GPU design (2^20 points, 16 levels: the table gathers of the forward and the table atomics of the
 backward dominate -- the previous kernels spent 1.6 ms and 3.4 ms of 6.2 ms there on an H100 --
