@@ -819,6 +819,17 @@ def xyz_tail(F: int) -> int:
     return 4 if 4 % F == 0 else F
 
 
+def _backward_xyz(x, box, table, grad_out, levels, dydu, need_x: bool, need_table: bool, lf, scale):
+    """:func:`_launch_bwd` of ``grad_out`` [P, L*F], or with ``lf`` (the ``xyz`` layout) of its first ``lf``
+    columns (read in place with their row stride, no copy) plus ``grad_out[:, lf:lf+3] / scale``, the
+    derivative of the ``(x - centre) / scale`` columns, in ``grad_x``."""
+    g_h = grad_out if lf is None else grad_out[:, :lf]
+    grad_x, grad_table = _launch_bwd(x, box, table, g_h, levels, dydu, need_x, need_table)
+    if lf is not None and grad_x is not None:
+        grad_x = grad_x + grad_out[:, lf:lf + 3] / scale
+    return grad_x, grad_table
+
+
 class _HashGridWarpFn(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, table, levels, box, regather, xyz):
@@ -848,10 +859,8 @@ class _HashGridWarpFn(torch.autograd.Function):
             grad_x, grad_table = _HashGridWarpBwdFn.apply(grad_out, x, table, ctx.levels, box, dydu,
                                                           need_x, need_table, lf, sc)
             return grad_x, grad_table, None, None, None, None
-        g_h = grad_out[:, :ctx.lf] if scale else grad_out  # read in place (row stride), no copy
-        grad_x, grad_table = _launch_bwd(x, box, table, g_h, ctx.levels, dydu, need_x, need_table)
-        if scale and need_x:
-            grad_x = grad_x + grad_out[:, ctx.lf:ctx.lf + 3] / scale[0]  # d/dx of (x - centre) / scale
+        lf, sc = (ctx.lf, scale[0]) if scale else (None, None)
+        grad_x, grad_table = _backward_xyz(x, box, table, grad_out, ctx.levels, dydu, need_x, need_table, lf, sc)
         return grad_x, grad_table, None, None, None, None
 
 
@@ -865,10 +874,7 @@ class _HashGridWarpBwdFn(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, grad_out, x, table, levels, box, dydu, need_x, need_table, lf, scale):
-        g_h = grad_out if lf is None else grad_out[:, :lf]
-        grad_x, grad_table = _launch_bwd(x, box, table, g_h, levels, dydu, need_x, need_table)
-        if lf is not None and grad_x is not None:
-            grad_x = grad_x + grad_out[:, lf:lf + 3] / scale
+        grad_x, grad_table = _backward_xyz(x, box, table, grad_out, levels, dydu, need_x, need_table, lf, scale)
         ctx.save_for_backward(grad_out, x, table, box, *(() if lf is None else (scale,)))
         ctx.levels, ctx.lf = levels, lf
         ctx.need_table = need_table

@@ -437,6 +437,16 @@ class HashGrid(nn.Module):
         if self.table.dtype != torch.float32:
             raise TypeError("HashGrid warp back end needs a float32 table (use backend='torch' for float64)")
 
+    def _fused_warp(self, x: torch.Tensor, backend: str | None) -> bool:
+        """Whether world points ``x`` [P,3] go to the Warp kernels with the normalisation fused in (Warp
+        back end, float32 points and box); then also checks their device and the table's dtype."""
+        if not ((backend or self.backend) == "warp" and x.dtype == torch.float32 == self.aabb.dtype):
+            return False
+        if x.device != self.table.device:
+            raise ValueError(f"input on {x.device} but hash table on {self.table.device}")
+        self._check_warp()
+        return True
+
     def encode_normalized(self, u: torch.Tensor, backend: str | None = None) -> torch.Tensor:
         """u [P,3] in [0,1]^3 -> features [P, L*F]."""
         backend = backend or self.backend
@@ -472,12 +482,9 @@ class HashGrid(nn.Module):
         x = x.reshape(-1, 3)
         c, s = centre.to(x.dtype), scale.to(x.dtype)
         width = self.output_dim + self.xyz_tail()
-        if (backend or self.backend) == "warp" and x.dtype == torch.float32 == self.aabb.dtype:
+        if self._fused_warp(x, backend):
             from ..kernels.hashgrid_warp import hashgrid_encode_warp
 
-            if x.device != self.table.device:
-                raise ValueError(f"input on {x.device} but hash table on {self.table.device}")
-            self._check_warp()
             out = hashgrid_encode_warp(x.contiguous(), self.table, self._warp_levels(), self._warp_box(),
                                        regather=self.warp_regather, xyz=(c.contiguous(), s.contiguous()))
         else:
@@ -491,13 +498,10 @@ class HashGrid(nn.Module):
             raise ValueError(f"x: expected [..., 3] points, got {list(x.shape)}")
         lead = x.shape[:-1]
         x = x.reshape(-1, 3)
-        if (backend or self.backend) == "warp" and x.dtype == torch.float32 == self.aabb.dtype:
+        if self._fused_warp(x, backend):
             # normalisation fused into the kernels (same float32 operations as normalize())
             from ..kernels.hashgrid_warp import hashgrid_encode_warp
 
-            if x.device != self.table.device:
-                raise ValueError(f"input on {x.device} but hash table on {self.table.device}")
-            self._check_warp()
             out = hashgrid_encode_warp(x.contiguous(), self.table, self._warp_levels(), self._warp_box(),
                                        regather=self.warp_regather)
         else:
