@@ -187,6 +187,9 @@ class TrainConfig:
     lambda_fairness: float = 0.0  # App. D triangle fairness (paper: 0.01 when used)
     seed: int = 0
     deterministic: bool = False
+    # CUDA: float32 matmuls on TF32 tensor cores (torch.backends.cuda.matmul.allow_tf32; 10-bit mantissa
+    # products, float32 accumulation), mostly the 64-wide shading MLPs. Set by the trainer for its process
+    tf32: bool = False
     checkpoint_every: int = 500
     preview_every: int = 500
     log_every: int = 50

@@ -28,11 +28,18 @@ environment variables do the same); ``--sweep`` times the Warp back end for a li
 default, one JSON line each (``hashgrid_sweep``), with a check against the default variant
 (features bit-identical, gradients within 1e-6 relative: ``agrees``).
 
+``--points-kind coherent`` times points shaped like the trainer's offset samples instead of uniform
+random ones: the visible hemisphere of a sphere of radius 0.35 sampled on a square pixel grid
+(row-major, inside its silhouette), 3 samples per pixel 1e-3 apart along the view axis, pixel-major.
+Neighbouring samples then share hash-grid cells, which is where the table-gradient atomics contend
+(``agg`` in the kernel config aggregates them per warp).
+
 Usage::
 
     python benchmarks/bench_hashgrid.py --device cpu --size small
     python benchmarks/bench_hashgrid.py --device cuda --size large --backend both
     python benchmarks/bench_hashgrid.py --device cuda --size large --backend warp --sweep --no-mem
+    python benchmarks/bench_hashgrid.py --device cuda --size large --backend warp --points-kind coherent --sweep
 """
 
 from __future__ import annotations
@@ -55,7 +62,31 @@ SIZES = {"small": [1 << 16], "large": [1 << 20], "both": [1 << 16, 1 << 20]}
 
 SWEEP = [dict(), dict(lpt=1), dict(lpt=2), dict(lpt=8), dict(lpt=16), dict(vec=0), dict(pair=0), dict(pair=3),
          dict(block_dim=128), dict(block_dim=512), dict(lpt=2, pair=3), dict(lpt=8, block_dim=128),
-         dict(regather=1), dict(regather=1, lpt=2), dict(regather=1, lpt=8)]
+         dict(regather=1), dict(regather=1, lpt=2), dict(regather=1, lpt=8), dict(agg=0), dict(agg=0, regather=1)]
+
+
+def make_points(P: int, kind: str, gen: torch.Generator) -> torch.Tensor:
+    """float32 [P,3] benchmark points in the [-0.6, 0.6]^3 box: ``random`` (uniform) or ``coherent``
+    (offset-sample-like, see the module doc)."""
+    if kind == "random":
+        return (torch.rand(P, 3, generator=gen) * 2 - 1) * 0.6
+    if kind != "coherent":
+        raise SystemExit(f"--points-kind: expected random or coherent, got {kind!r}")
+    n_pix, r = -(-P // 3), 0.35
+    side = int((n_pix * 4 / 3.14159) ** 0.5) + 2
+    while True:
+        t = (torch.arange(side, dtype=torch.float64) + 0.5) / side * 2 * r - r
+        yy, xx = torch.meshgrid(t, t, indexing="ij")  # row-major pixels
+        inside = xx ** 2 + yy ** 2 < r * r
+        if int(inside.sum()) >= n_pix:
+            break
+        side += 1
+    xy = torch.stack([xx[inside], yy[inside]], 1)[:n_pix]
+    z = -(r * r - (xy ** 2).sum(1)).clamp_min(0).sqrt()
+    surf = torch.cat([xy, z[:, None]], 1)
+    off = torch.tensor([-1e-3, 0.0, 1e-3], dtype=torch.float64)
+    pts = surf[:, None, :] + off[None, :, None] * torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    return pts.reshape(-1, 3)[:P].float().contiguous()
 
 
 def _parse_config(text):
@@ -262,7 +293,7 @@ def _sweep(args, grid, dev, name, sizes, dev_type):
     grid.set_backend("warp")
     gen = torch.Generator(device="cpu").manual_seed(1)
     for P in sizes:
-        x0 = ((torch.rand(P, 3, generator=gen) * 2 - 1) * 0.6).to(dev.torch)
+        x0 = make_points(P, args.points_kind, gen).to(dev.torch)
         g = torch.randn(P, grid.output_dim, generator=gen).to(dev.torch)
         x, fwd, fwd_bwd = _steps(grid, x0, g)
 
@@ -283,6 +314,7 @@ def _sweep(args, grid, dev, name, sizes, dev_type):
                 f_med, f_min, _ = _time(fwd, dev, args.repeat, args.warmup)
                 b_med, b_min, _ = _time(fwd_bwd, dev, args.repeat, args.warmup)
                 print(json.dumps({"bench": "hashgrid_sweep", "device": dev.name, "device_name": name, "points": P,
+                                  "points_kind": args.points_kind,
                                   "variant": var, "warp_config": _warp_config(dev_type), "fwd_ms": round(f_med, 3),
                                   "fwd_ms_min": round(f_min, 3), "fwd_bwd_ms": round(b_med, 3),
                                   "fwd_bwd_ms_min": round(b_min, 3), "agrees": agrees}), flush=True)
@@ -301,6 +333,8 @@ def main(argv=None):
     ap.add_argument("--log2-hashmap-size", type=int, default=19)
     ap.add_argument("--base-resolution", type=int, default=32)
     ap.add_argument("--max-resolution", type=int, default=2048)
+    ap.add_argument("--points-kind", default="random", choices=["random", "coherent"],
+                    help="uniform random points or offset-sample-like coherent ones (module doc)")
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
@@ -327,7 +361,7 @@ def main(argv=None):
     gen = torch.Generator(device="cpu").manual_seed(0)
     results = {}
     for P in sizes:
-        x0 = ((torch.rand(P, 3, generator=gen) * 2 - 1) * 0.6).to(dev.torch)
+        x0 = make_points(P, args.points_kind, gen).to(dev.torch)
         g = torch.randn(P, grid.output_dim, generator=gen).to(dev.torch)
         w = torch.randn(grid.output_dim, generator=gen).to(dev.torch)
         for be in backends:
@@ -342,6 +376,7 @@ def main(argv=None):
                 ((gr.norm(dim=-1) - 1) ** 2).mean().backward()
 
             row = {"bench": "hashgrid", "device": dev.name, "device_name": name, "backend": be, "points": P,
+                   "points_kind": args.points_kind,
                    "levels": args.levels, "features": args.features, "log2_T": args.log2_hashmap_size,
                    "base_res": args.base_resolution, "max_res": args.max_resolution,
                    "torch_threads": torch.get_num_threads()}

@@ -376,7 +376,9 @@ def test_double_backward_with_frozen_table():
 # (lpt 1 without vector rows shares its kernels with the unaligned-table test on CPU)
 WARP_VARIANTS = [dict(lpt=4, vec=True, pair=1), dict(lpt=1, vec=False, pair=0), dict(lpt=1, vec=True, pair=3),
                  dict(lpt=7, vec=True, pair=1), dict(lpt=4, vec=True, pair=1, regather=True),
-                 dict(lpt=1, vec=False, pair=0, regather=True)]
+                 dict(lpt=1, vec=False, pair=0, regather=True),
+                 dict(lpt=4, vec=True, pair=1, agg=True), dict(lpt=1, vec=True, pair=0, agg=False),
+                 dict(lpt=2, vec=True, pair=0, agg=True)]
 
 
 def _warp_step(g, x0, go, w):
@@ -394,7 +396,8 @@ def _warp_step(g, x0, go, w):
 
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("variant", WARP_VARIANTS,
-                         ids=lambda v: "lpt{lpt}_vec{vec:d}_pair{pair}".format(**v) + ("_regather" if v.get("regather") else ""))
+                         ids=lambda v: "lpt{lpt}_vec{vec:d}_pair{pair}".format(**v) + ("_regather" if v.get("regather") else "")
+                         + ("" if "agg" not in v else f"_agg{v['agg']:d}"))
 def test_warp_variants_agree(device, variant, monkeypatch):
     # every kernel variant computes the same features bit for bit (only the level grouping / access
     # width changes) and the same gradients up to summation order as the device's default variant
@@ -417,6 +420,50 @@ def test_warp_variants_agree(device, variant, monkeypatch):
     for a, b in zip(got[1:], ref[1:]):
         assert (a - b).abs().max() <= 1e-6 * max(1.0, b.abs().max().item())
     assert ref[2].abs().max() > 1.0 and ref[3].abs().max() > 0  # not vacuous
+
+
+def _coherent_points(gen, n_pix=997, n_samples=3):
+    """Offset-sample-like points: pixels along a curve over a surface patch (neighbours close), each
+    with ``n_samples`` nearly (or exactly) coincident samples, pixel-major; an odd count leaves a
+    partial last warp."""
+    t = torch.linspace(0, 1, n_pix)[:, None]
+    base = torch.cat([0.5 * t - 0.25, 0.1 * torch.sin(6 * t), 0.05 * t], 1)
+    x = base[:, None, :] + 1e-5 * torch.randn(n_pix, n_samples, 3, generator=gen)
+    x[::5, 1] = x[::5, 0]  # exact repeats
+    return x.reshape(-1, 3)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("F", [1, 2, 4, 8])
+def test_warp_aggregated_scatter_coherent_points(device, F, monkeypatch):
+    # CONFIG["agg"]: a warp's lanes with the same 8 corner rows sum their table-gradient contributions
+    # (shuffles) before one lane scatters them (CUDA; on the CPU every lane scatters its own). Points
+    # in runs of near-identical samples -- the case the aggregation is for -- give the same
+    # features bit for bit and the same gradients up to summation order as the per-lane scatter, and as
+    # the torch back end; the run structure is not vacuous (coarse levels share cells).
+    from adele.kernels import hashgrid_warp as hw
+
+    gen = torch.Generator().manual_seed(21)
+    g = HashGrid(**MEDIUM, n_features_per_level=F).to(device)
+    with torch.no_grad():
+        g.table.copy_((torch.rand(g.table.shape, generator=gen) * 2 - 1).to(device))
+    x0 = _coherent_points(gen).to(device)
+    go = torch.randn(x0.shape[0], g.output_dim, generator=gen).to(device)
+    res = {}
+    for be, agg in (("torch", False), ("warp", False), ("warp", True)):
+        monkeypatch.setitem(hw.CONFIG[device], "agg", agg)
+        x = x0.clone().requires_grad_(True)
+        g.table.grad = None
+        out = g(x, backend=be)
+        out.backward(go)
+        res[(be, agg)] = (out.detach(), g.table.grad.clone(), x.grad.clone())
+    a, b, t = res[("warp", True)], res[("warp", False)], res[("torch", False)]
+    assert torch.equal(a[0], b[0])
+    assert torch.equal(a[2], b[2])  # x gradient: no atomics
+    scale = b[1].abs().max().item()
+    assert scale > 10.0  # many samples per coarse row
+    assert (a[1] - b[1]).abs().max() <= 1e-6 * scale
+    assert (a[1] - t[1]).abs().max() <= 1e-5 * scale and (a[2] - t[2]).abs().max() <= 1e-4 * t[2].abs().max()
 
 
 @pytest.mark.parametrize("device", DEVICES)

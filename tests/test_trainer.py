@@ -408,6 +408,23 @@ def test_resume_on_cuda(scene, tmp_path):
     assert rest.status == "completed" and rest.iteration == 4
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_tf32_flag_on_cuda(scene):
+    """train.tf32 sets torch's TF32 matmul flag for a CUDA trainer, and a trainer without it clears it
+    again (the flag is process-wide); a step runs with it on."""
+    from adele.train.trainer import Trainer
+
+    old = torch.backends.cuda.matmul.allow_tf32
+    try:
+        tr = Trainer(tiny_cfg("train.tf32=true"), scene, "cuda")
+        assert torch.backends.cuda.matmul.allow_tf32
+        assert math.isfinite(tr.step()["loss"])
+        Trainer(tiny_cfg(), scene, "cuda")
+        assert not torch.backends.cuda.matmul.allow_tf32
+    finally:
+        torch.backends.cuda.matmul.allow_tf32 = old
+
+
 def test_shade_checkpoint_gives_the_same_step(scene, monkeypatch):
     """render.shade_checkpoint=true (shading recomputed in the backward pass) trains like the default:
     after two steps every parameter and the grid agree."""

@@ -85,7 +85,7 @@ def _env_int(name, default):
     return default if v in (None, "") else int(v)
 
 
-def _device_config(lpt: int, pair: int, regather: int, dev: str):
+def _device_config(lpt: int, pair: int, regather: int, dev: str, agg: int = 0):
     e = f"ADELE_HASHGRID_{dev.upper()}_"
     return {
         "lpt": _env_int(e + "LPT", _env_int("ADELE_HASHGRID_LPT", lpt)),
@@ -94,6 +94,7 @@ def _device_config(lpt: int, pair: int, regather: int, dev: str):
         "maxreg": _env_int(e + "MAXREG", _env_int("ADELE_HASHGRID_MAXREG", 0)),
         "block_dim": _env_int(e + "BLOCK", _env_int("ADELE_HASHGRID_BLOCK", 256)),
         "regather": _env_int(e + "REGATHER", _env_int("ADELE_HASHGRID_REGATHER", regather)) != 0,
+        "agg": _env_int(e + "AGG", _env_int("ADELE_HASHGRID_AGG", agg)) != 0,
     }
 
 
@@ -103,11 +104,12 @@ def _device_config(lpt: int, pair: int, regather: int, dev: str):
 #: register cap of the forward / backward kernels (0: compiler's choice), ``block_dim`` threads
 #: per block (CUDA), ``regather``: the forward stores no ``dy_dx`` and the backward recomputes it from
 #: the table rows (24 bytes less activation memory per point and level for F = 2, one more gather
-#: pass in the backward; bit-identical gradients). CPU launches are serial: one level per thread keeps one level's table in
+#: pass in the backward; bit-identical gradients), ``agg``: warp-aggregated table-gradient scatter (see
+#: :func:`_red_cell_snippet`; CUDA only, needs ``vec``). CPU launches are serial: one level per thread keeps one level's table in
 #: cache, and pairing only adds an unpredictable branch there. Environment overrides:
-#: ``ADELE_HASHGRID_{LPT,VEC,PAIR,MAXREG,BLOCK,REGATHER}`` (both devices) and ``ADELE_HASHGRID_CUDA_LPT``,
+#: ``ADELE_HASHGRID_{LPT,VEC,PAIR,MAXREG,BLOCK,REGATHER,AGG}`` (both devices) and ``ADELE_HASHGRID_CUDA_LPT``,
 #: ``ADELE_HASHGRID_CPU_LPT``, ... (one device).
-CONFIG = {"cuda": _device_config(4, 1, 0, "cuda"), "cpu": _device_config(1, 0, 0, "cpu")}
+CONFIG = {"cuda": _device_config(4, 1, 0, "cuda", agg=1), "cpu": _device_config(1, 0, 0, "cpu")}
 
 _PRIME1 = wp.constant(wp.uint32(2654435761))
 _PRIME2 = wp.constant(wp.uint32(805459861))
@@ -117,7 +119,7 @@ _F2 = "struct alignas(8) hg_f2 { float x, y; };"
 _F4 = "struct alignas(16) hg_f4 { float x, y, z, w; };"
 
 
-def _row_ops(F: int, vec: bool, pair: int):
+def _row_ops(F: int, vec: bool, pair: int, agg: bool = False):
     """Row access functions ``(ld, st, red, ld_pair, red_pair)`` on ``a: array(vecF)``: ``ld(a,
     i)``, ``st(a, i, v)``, ``red(a, i, v)`` (atomic add) and the x-pair forms ``ld_pair(a, i0, i1)
     -> (a[i0], a[i1])``, ``red_pair(a, i0, v0, i1, v1)``.
@@ -126,7 +128,8 @@ def _row_ops(F: int, vec: bool, pair: int):
     aligned: the wrapper checks the base pointers) and adds with ``red.global.add.v2/v4.f32`` on
     sm_90+ (Warp's element-wise atomics on CPU and older GPUs); F = 1 uses Warp's own operations.
     The pair forms merge rows ``{2k, 2k+1}`` into one 16-byte access for F = 2 (``pair`` bit 1:
-    reductions, bit 2: loads)."""
+    reductions, bit 2: loads). With ``agg`` also ``red_cell(a, rows, w, go)`` (the 8 corner reductions
+    of one cell, warp-aggregated: :func:`_red_cell_snippet`), else None."""
     vecF = wp.types.vector(length=F, dtype=wp.float32)
     if not vec or F == 1:
         @wp.func
@@ -288,7 +291,108 @@ def _row_ops(F: int, vec: bool, pair: int):
             red(a, i0, v0)
             red(a, i1, v1)
 
-    return ld, st, red, ld_pair, red_pair
+    red_cell = None
+    if agg:
+        vec8f = wp.types.vector(length=8, dtype=wp.float32)
+        vec8i = wp.types.vector(length=8, dtype=wp.int32)
+
+        @wp.func_native(_red_cell_snippet(F, pair))
+        def red_cell(a: wp.array(dtype=vecF), rows: vec8i, w: vec8f, go: vecF): ...
+
+    return ld, st, red, ld_pair, red_pair, red_cell
+
+
+def _red_row_code(F: int, i: str, v: str) -> str:
+    """C++ adding the F floats ``v[0..F-1]`` to row ``i`` of ``a`` (sm_90+: vector reductions, else
+    Warp's element-wise atomics), for :func:`_red_cell_snippet`."""
+    if F == 2:
+        sm90 = (f'asm volatile("{{ .reg .u64 g; cvta.to.global.u64 g, %0; red.global.add.v2.f32 [g], {{%1, %2}}; }}"'
+                f' :: "l"(reinterpret_cast<float*>(wp::address(a, {i}))), "f"({v}[0]), "f"({v}[1]));')
+    else:
+        sm90 = (f'for (int k = 0; k < {F}; k += 4) asm volatile("{{ .reg .u64 g; cvta.to.global.u64 g, %0; '
+                f'red.global.add.v4.f32 [g], {{%1, %2, %3, %4}}; }}" :: "l"(reinterpret_cast<float*>(wp::address(a, {i})) + k), '
+                f'"f"({v}[k]), "f"({v}[k + 1]), "f"({v}[k + 2]), "f"({v}[k + 3]));')
+    return f"""{{
+#if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 900)
+        {sm90}
+#else
+        wp::vec_t<{F}, wp::float32> t;
+        for (int f = 0; f < {F}; ++f) t.c[f] = {v}[f];
+        wp::atomic_add(a, {i}, t);
+#endif
+        }}"""
+
+
+def _red_cell_snippet(F: int, pair: int) -> str:
+    """C++ body of ``red_cell(a, rows, w, go)``: ``a[rows[c]] += w[c] * go`` for the 8 corners of one
+    point's cell, with the contributions of a warp's lanes that share all 8 rows summed first.
+
+    Offset samples come in pixel order with a pixel's N samples adjacent and nearly coincident (and
+    neighbouring pixels share the coarse levels' cells), so many of a warp's 32 lanes scatter into the
+    same 8 rows: one float reduction per lane to one address serialises in L2. Here (CUDA) the lanes are
+    cut into runs: a lane starts a new run unless the previous lane is active and has the same 8 rows;
+    each run's contributions are summed by a segmented suffix sum (5 shuffle rounds; lane i adds lane
+    i + k's partial sum while that is inside its run) and only the run's first lane issues the 8 row
+    reductions (x pairs merged as :func:`_row_ops`' ``red_pair`` with ``pair`` bit 1). A warp without a
+    repeated cell skips the sums (one uniform branch). Equal rows, not equal cells, define a run, so a
+    hash collision cannot mis-add. The products ``w[c] * go[f]`` round as the element-wise path's; only
+    the summation order of the table gradient changes (it is not fixed with atomics anyway). On the CPU
+    every lane is its own run (same code for the reductions)."""
+    if F == 2 and pair & 1:
+        # rows {2k, 2k+1}: one 16-byte reduction of the swapped-or-not pair (as red_pair)
+        scatter = """
+    for (int c = 0; c < 8; c += 2) {
+        const int i0 = rows.c[c], i1 = rows.c[c + 1];
+        if ((i0 ^ i1) == 1) {
+            const bool sw = (i0 & 1) != 0;
+            // (value selects, not pointers into v, so that v stays in registers)
+            const float a0 = sw ? v[c + 1][0] : v[c][0], a1 = sw ? v[c + 1][1] : v[c][1];
+            const float b0 = sw ? v[c][0] : v[c + 1][0], b1 = sw ? v[c][1] : v[c + 1][1];
+            const int k = i0 & ~1;
+#if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 900)
+            asm volatile("{ .reg .u64 g; cvta.to.global.u64 g, %0; red.global.add.v4.f32 [g], {%1, %2, %3, %4}; }"
+                         :: "l"(reinterpret_cast<float*>(wp::address(a, k))), "f"(a0), "f"(a1), "f"(b0), "f"(b1));
+#else
+            wp::vec_t<2, wp::float32> t0, t1;
+            t0.c[0] = a0; t0.c[1] = a1; t1.c[0] = b0; t1.c[1] = b1;
+            wp::atomic_add(a, k, t0);
+            wp::atomic_add(a, k + 1, t1);
+#endif
+        } else {
+            """ + _red_row_code(F, "i0", "v[c]") + """
+            """ + _red_row_code(F, "i1", "v[c + 1]") + """
+        }
+    }"""
+    else:
+        scatter = """
+    for (int c = 0; c < 8; ++c) """ + _red_row_code(F, "rows.c[c]", "v[c]")
+    return f"""
+    float v[8][{F}];
+    for (int c = 0; c < 8; ++c)
+        for (int f = 0; f < {F}; ++f) v[c][f] = w.c[c] * go.c[f];
+    bool head = true;
+#if defined(__CUDA_ARCH__)
+    const unsigned mask = __activemask();
+    const int lane = threadIdx.x & 31;
+    bool same = lane > 0 && ((mask >> (lane - 1)) & 1u);
+    for (int c = 0; c < 8; ++c) same &= __shfl_up_sync(mask, rows.c[c], 1) == rows.c[c];
+    head = !same;
+    const unsigned heads = __ballot_sync(mask, head) | ~mask;  // inactive lanes end every run
+    if (heads != 0xffffffffu) {{
+        const unsigned later = lane == 31 ? 0u : heads & (0xffffffffu << (lane + 1));
+        const int end = later ? __ffs(later) - 2 : 31;  // last lane of this lane's run
+        for (int k = 1; k < 32; k <<= 1) {{
+            const bool take = lane + k <= end;
+            for (int c = 0; c < 8; ++c)
+                for (int f = 0; f < {F}; ++f) {{
+                    const float t = __shfl_down_sync(mask, v[c][f], k);
+                    if (take) v[c][f] += t;
+                }}
+        }}
+    }}
+#endif
+    if (!head) return;{scatter}
+"""
 
 
 class _Kernels:
@@ -296,16 +400,18 @@ class _Kernels:
 
 
 @functools.lru_cache(maxsize=None)
-def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, serial: bool = False) -> _Kernels:
+def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, serial: bool = False,
+             agg: bool = False) -> _Kernels:
     """Build (once per variant) the kernels of one Warp module."""
     if F not in SUPPORTED_F:
         raise ValueError(f"hashgrid_warp: n_features_per_level must be one of {SUPPORTED_F}, got {F}")
     if not 1 <= lpt <= 16:
         raise ValueError(f"hashgrid_warp: levels per thread must be in [1, 16], got {lpt}")
-    mod = f"adele_hashgrid_warp_f{F}_l{lpt}_v{int(vec)}_p{pair}_r{maxreg}{'_s' if serial else ''}"
+    mod = f"adele_hashgrid_warp_f{F}_l{lpt}_v{int(vec)}_p{pair}_r{maxreg}{'_a' if agg else ''}{'_s' if serial else ''}"
     wp.set_module_options({"fuse_fp": False, "enable_backward": False}, module=mod)
     vecF = wp.types.vector(length=F, dtype=wp.float32)
-    ld, st, red, ld_pair, red_pair = _row_ops(F, vec, pair)
+    ld, st, red, ld_pair, red_pair, red_cell = _row_ops(F, vec, pair, agg)
+    vec8f = wp.types.vector(length=8, dtype=wp.float32)
     LPT = lpt
     kopt = dict(module=mod, grid_stride=False)
     hot = dict(kopt, cuda_max_registers=maxreg) if maxreg > 0 else kopt
@@ -527,7 +633,10 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, serial: bool =
                             t6, t7 = ld_pair(table, rows[6], rows[7])
                             ax, ay, az = level_dydu(t0, t1, t2, t3, t4, t5, t6, t7, fx, fy, fz, s)
                             d += wp.vec3(wp.dot(go, ax), wp.dot(go, ay), wp.dot(go, az))
-                        if wp.static(need_table):
+                        if wp.static(need_table and agg):
+                            red_cell(grad_table, rows, vec8f(gx * w00, fx * w00, gx * w10, fx * w10,
+                                                             gx * w01, fx * w01, gx * w11, fx * w11), go)
+                        if wp.static(need_table and not agg):
                             red_pair(grad_table, rows[0], (gx * w00) * go, rows[1], (fx * w00) * go)
                             red_pair(grad_table, rows[2], (gx * w10) * go, rows[3], (fx * w10) * go)
                             red_pair(grad_table, rows[4], (gx * w01) * go, rows[5], (fx * w01) * go)
@@ -727,7 +836,7 @@ def _variant(F: int, *tensors) -> _Kernels:
     c = _config(tensors[0])
     vec = bool(c["vec"]) and F > 1 and _aligned(*tensors)
     return _kernels(F, int(c["lpt"]), vec, int(c["pair"]) if vec and F == 2 else 0, int(c["maxreg"]),
-                    tensors[0].device.type != "cuda")
+                    tensors[0].device.type != "cuda", bool(c.get("agg")) and vec)
 
 
 def _wp_opt(t, dtype):

@@ -380,6 +380,8 @@ class Trainer:
         self.gen = torch.Generator(device=dev).manual_seed(t.seed + 1)
         if t.deterministic:
             torch.use_deterministic_algorithms(True, warn_only=True)
+        if self.device.is_cuda:  # process-wide flag, so set it either way (no leak between trainers)
+            torch.backends.cuda.matmul.allow_tf32 = bool(t.tf32)
 
         tr = scene.train
         self.roi = scene_roi(cfg, tr.cameras)
