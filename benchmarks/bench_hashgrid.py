@@ -39,7 +39,8 @@ Usage::
     python benchmarks/bench_hashgrid.py --device cpu --size small
     python benchmarks/bench_hashgrid.py --device cuda --size large --backend both
     python benchmarks/bench_hashgrid.py --device cuda --size large --backend warp --sweep --no-mem
-    python benchmarks/bench_hashgrid.py --device cuda --size large --backend warp --points-kind coherent --sweep
+    python benchmarks/bench_hashgrid.py --device cuda --size large --backend warp --points-kind coherent --sweep \
+        --variants ";agg=0;regather=1;agg=0,regather=1" --no-mem
 """
 
 from __future__ import annotations
@@ -303,7 +304,7 @@ def _sweep(args, grid, dev, name, sizes, dev_type):
                 return grid(x0), grid.table.grad.clone(), x.grad.clone()
 
         ref = None
-        for var in SWEEP:
+        for var in ([_parse_config(v) for v in args.variants.split(";")] if args.variants else SWEEP):
             old = _apply_config(var, dev_type)
             try:
                 got = outputs()
@@ -343,6 +344,8 @@ def main(argv=None):
     ap.add_argument("--count", action="store_true", help="also print Warp launches / torch ops of one fwd+bwd step")
     ap.add_argument("--config", default="", help="Warp kernel variant, e.g. lpt=2,vec=1,pair=0,block_dim=128")
     ap.add_argument("--sweep", action="store_true", help="time the Warp back end for a list of kernel variants")
+    ap.add_argument("--variants", default="", help="with --sweep: this list instead of the built-in one, e.g. "
+                    "'agg=0;regather=1' (';' between variants; an empty item is the default variant)")
     ap.add_argument("--_mem-probe", dest="mem_probe", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.mem_probe:

@@ -2,7 +2,7 @@
 # Runs on the GPU machine (README "Performance"): paper-scale profiles of configs/bench_dtu_scale.yaml
 # (1600x1200, 49 views) with the stage table, the top device ops and the timer-free step time, plus the
 # Warp Delaunay / TetGrid repair checks on CUDA. Output under $OUT (or ./out).
-# Usage: SCENE=<generated bench_dtu_scale scene dir> bash benchmarks/gpu_paper.sh [grid|sweep|profile|copies|all]
+# Usage: SCENE=<generated bench_dtu_scale scene dir> bash benchmarks/gpu_paper.sh [grid|sweep|profile|ab|copies|all]
 # (SCENE is optional: without it the scene is generated on the fly, ~1.5 min of CPU time).
 set -u
 what=${1:-all}
@@ -38,6 +38,23 @@ if [ "$what" = profile ] || [ "$what" = all ]; then
   prof mesh_warpgrid --at 3100 --warmup 2 --steps 4 --free-steps 4 grid.backend=warp grid.repair=true
   # small-batch variant (1 image per batch, accumulation 4)
   prof small_batch --at 97 --warmup 2 --steps 6 --free-steps 4 grid.backend=warp grid.repair=true train.batch_images=1
+fi
+if [ "$what" = ab ]; then
+  # A/B of the sixth round's two step-time changes in one call, timer-free steps only (--free-steps):
+  # base = per-lane hash-grid scatter (ADELE_HASHGRID_AGG=0) and FP32 matmuls; agg = warp-aggregated
+  # scatter (the CUDA default); agg_tf32 = also train.tf32=true. Hybrid phase at 150, mesh only at 3100.
+  abprof() {  # name, env assignment (or -), adele-profile arguments
+    local n=$1 e=$2; shift 2
+    echo "## $n ($e): $*" | tee -a "$log"
+    env ${e/#-/ADELE_AB=1} timeout ${PROFILE_TIMEOUT:-200} python3 -m adele.train.profile --config configs/bench_dtu_scale.yaml \
+      --device cuda --json "$out/ab_$n.json" --warmup 2 --steps 1 "$@" "${scene[@]}" 2>&1 | grep -v "^\s*$" \
+      | tee -a "$log" | grep -E "step without|peak memory"
+  }
+  abprof hybrid_base ADELE_HASHGRID_AGG=0 --at 150 --free-steps 6
+  abprof hybrid_agg - --at 150 --free-steps 6
+  abprof hybrid_agg_tf32 - --at 150 --free-steps 6 train.tf32=true
+  abprof mesh_base ADELE_HASHGRID_AGG=0 --at 3100 --free-steps 6
+  abprof mesh_agg_tf32 - --at 3100 --free-steps 6 train.tf32=true
 fi
 if [ "$what" = copies ]; then
   # bytes written by concatenations / copies per call site, one hybrid and one mesh-only step
