@@ -42,7 +42,8 @@ fi
 if [ "$what" = ab ]; then
   # A/B of the sixth round's two step-time changes in one call, timer-free steps only (--free-steps):
   # base = per-lane hash-grid scatter (ADELE_HASHGRID_AGG=0) and FP32 matmuls; agg = warp-aggregated
-  # scatter (the CUDA default); agg_tf32 = also train.tf32=true. Hybrid phase at 150, mesh only at 3100.
+  # scatter (the CUDA default); agg_tf32 = also train.tf32=true. Hybrid phase at 150 (AB_MESH=1: also mesh
+  # only at 3100).
   abprof() {  # name, env assignment (or -), adele-profile arguments
     local n=$1 e=$2; shift 2
     echo "## $n ($e): $*" | tee -a "$log"
@@ -53,8 +54,10 @@ if [ "$what" = ab ]; then
   abprof hybrid_base ADELE_HASHGRID_AGG=0 --at 150 --free-steps 6
   abprof hybrid_agg - --at 150 --free-steps 6
   abprof hybrid_agg_tf32 - --at 150 --free-steps 6 train.tf32=true
-  abprof mesh_base ADELE_HASHGRID_AGG=0 --at 3100 --free-steps 6
-  abprof mesh_agg_tf32 - --at 3100 --free-steps 6 train.tf32=true
+  if [ -n "${AB_MESH:-}" ]; then
+    abprof mesh_base ADELE_HASHGRID_AGG=0 --at 3100 --free-steps 6
+    abprof mesh_agg_tf32 - --at 3100 --free-steps 6 train.tf32=true
+  fi
 fi
 if [ "$what" = copies ]; then
   # bytes written by concatenations / copies per call site, one hybrid and one mesh-only step
