@@ -462,7 +462,9 @@ def test_warp_aggregated_scatter_coherent_points(device, F, monkeypatch):
     assert torch.equal(a[2], b[2])  # x gradient: no atomics
     scale = b[1].abs().max().item()
     assert scale > 10.0  # many samples per coarse row
-    assert (a[1] - b[1]).abs().max() <= 1e-6 * scale
+    # float32 sums of ~10^3 contributions per coarse row in another order (the CUDA per-lane scatter
+    # alone differs run to run by ~1e-6 of the largest entry): 1e-5
+    assert (a[1] - b[1]).abs().max() <= 1e-5 * scale
     assert (a[1] - t[1]).abs().max() <= 1e-5 * scale and (a[2] - t[2]).abs().max() <= 1e-4 * t[2].abs().max()
 
 
