@@ -148,6 +148,9 @@ class RenderConfig:
     # recompute the mesh-branch shading (SDF feature + colour MLPs at the offset samples) in the backward
     # pass instead of storing its activations (torch.utils.checkpoint): less peak memory, more compute
     shade_checkpoint: bool = False
+    # store the shading activations of at most this many offset samples per micro-batch and recompute the
+    # rest as shade_checkpoint does (0 = no limit): bounds the peak of steps covering unusually many pixels
+    shade_budget: int = 0
     near: float = 0.05
     far: float = 10.0
     # volumetric (NeuS) branch

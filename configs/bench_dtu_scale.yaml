@@ -31,3 +31,14 @@ model:
   # (384 B less per sample, identical results, a slower backward): the mesh-only phase's peak memory is
   # mostly the shading activations of 4 x 1600x1200 pixels x up to 3 samples
   hashgrid_regather: true
+
+train:
+  # TF32 tensor-core matmuls (float32 accumulation) for the 64-wide MLPs: H100, one call at commit 30ccab6,
+  # hybrid step at iteration 150: 255 -> 242 ms (README "Performance", sixth round)
+  tf32: true
+
+render:
+  # keep the shading activations of at most 2^23 offset samples per micro-batch, recompute the rest in the
+  # backward pass: the first steps' sphere (radius 0.5 seen from distance 1) fills ~95% of every view, 4x the
+  # object's ~21%, and set the run's peak (26.4 GiB by iteration 50 on the H100); later steps stay below it
+  shade_budget: 8388608

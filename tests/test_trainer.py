@@ -447,3 +447,33 @@ def test_shade_checkpoint_gives_the_same_step(scene, monkeypatch):
     assert la == pytest.approx(lb, rel=1e-5, abs=1e-7)
     for k in pa:
         assert torch.allclose(pa[k].double(), pb[k].double(), rtol=1e-5, atol=1e-6), k
+
+
+def test_shade_budget_same_step_fewer_stored_activations(scene, monkeypatch):
+    """render.shade_budget: a step covering more offset samples than the budget stores only the budget's
+    shading activations (the excess is checkpointed), trains like the default, and keeps fewer bytes
+    for the backward pass."""
+    import torch.utils.checkpoint as tuc
+
+    from adele.train.trainer import Trainer
+
+    calls = []
+    real = tuc.checkpoint
+    monkeypatch.setattr(tuc, "checkpoint", lambda *a, **k: calls.append(1) or real(*a, **k))
+    out, saved = [], []
+    for budget in (0, 200):
+        torch.manual_seed(0)
+        tr = Trainer(tiny_cfg("train.deterministic=true", "render.volumetric=false",
+                              f"render.shade_budget={budget}"), scene, "cpu")
+        nbytes = []
+        with torch.autograd.graph.saved_tensors_hooks(
+                lambda t: nbytes.append(t.numel() * t.element_size()) or t, lambda t: t):
+            losses = [tr.step()["loss"] for _ in range(2)]
+        out.append((losses, _params(tr)))
+        saved.append(sum(nbytes))
+    (la, pa), (lb, pb) = out
+    assert len(calls) >= 2  # the budgeted trainer checkpointed the excess (once per micro-batch)
+    assert saved[1] < 0.7 * saved[0]
+    assert la == pytest.approx(lb, rel=1e-5, abs=1e-7)
+    for k in pa:
+        assert torch.allclose(pa[k].double(), pb[k].double(), rtol=1e-5, atol=1e-6), k

@@ -101,6 +101,7 @@ def render_mesh(
     appearance: Optional[torch.Tensor] = None,
     shade_pixels: bool = False,
     shade_checkpoint: bool = False,
+    shade_budget: int = 0,
 ) -> dict:
     """Render a mesh into every camera of ``cams``.
 
@@ -128,6 +129,11 @@ def render_mesh(
             (default 2^20) under ``torch.utils.checkpoint``: a chunk's activations are recomputed in the
             backward pass instead of stored, so at most one chunk's live at a time (``shade_fn`` must be
             deterministic, as the fields' shading is).
+        shade_budget: when gradients are on and the P x N samples exceed this many (0 = no limit), only
+            the first ``shade_budget`` samples' shading activations are stored; the rest are shaded as with
+            ``shade_checkpoint`` (recomputed in the backward pass, one chunk live at a time). This bounds
+            the shading memory of steps that cover unusually many pixels (the initial sphere fills most
+            of a close camera's view) at the price of recomputing only their excess. Same values either way.
 
     Returns dict with ``rgb`` [B,H,W,3] (antialiased, composited), ``mask`` [B,H,W] (antialiased
     coverage in [0,1]), ``depth`` [B,H,W] camera z (0 where empty), ``normal`` [B,H,W,3] unit world
@@ -176,28 +182,21 @@ def render_mesh(
             xs = (o_s + t0[:, None] * d_s)[:, None]  # [P,1,3]: the surface point on the pixel ray
             w = torch.ones(P, 1, dtype=verts.dtype, device=dev)
     N = xs.shape[1]
-    if shade_checkpoint and torch.is_grad_enabled():
-        from torch.utils.checkpoint import checkpoint
-
-        inner = shade_fn
-        shade_chunk = shade_chunk or (1 << 20)
-
-        def shade_fn(*a):  # noqa: F811 - the checkpointed shader
-            return checkpoint(inner, *a, use_reentrant=False)
+    stored = None  # samples whose shading activations are kept (None: all); the rest are checkpointed
+    if torch.is_grad_enabled():
+        if shade_checkpoint:
+            stored = 0
+        elif shade_budget and P * N > shade_budget:
+            stored = int(shade_budget)
     with T("color_mlp"):
         if shade_pixels:
             args = [xs, d_s, n_s]
             if appearance is not None:
                 a = appearance.to(dev)
                 args.append(a[b_s] if a.shape[0] == B else a[:1].expand(P, a.shape[1]))
-            step = max(1, shade_chunk // N) if shade_chunk else P
-            if P > step:
-                c = torch.cat([shade_fn(*[t[s:s + step] for t in args]) for s in range(0, P, step)], 0)
-            else:
-                c = shade_fn(*args)
-            c = c.reshape(P * N, 3)
+            c = _shade_rows(shade_fn, args, P, N, shade_chunk, stored).reshape(P * N, 3)
         else:
-            c = _shade_samples(shade_fn, xs, d_s, n_s, appearance, b_s, B, shade_chunk)
+            c = _shade_samples(shade_fn, xs, d_s, n_s, appearance, b_s, B, shade_chunk, stored)
     with T("blend"):
         rgb_p = (w[..., None] * c.reshape(P, N, 3)).sum(1)  # [P,3]
         if bg_fn is None:
@@ -229,9 +228,31 @@ def render_mesh(
     }
 
 
-def _shade_samples(shade_fn, xs, d_s, n_s, appearance, b_s, B: int, shade_chunk: int) -> torch.Tensor:
+def _shade_rows(shade_fn, args, rows: int, per_row: int, chunk: int, stored) -> torch.Tensor:
+    """``cat_r shade_fn(*[t[r] for t in args])`` over row ranges of the ``rows`` rows (``per_row`` samples
+    each; ``chunk`` and ``stored`` count samples): with ``stored`` None all rows plainly, in chunks of
+    ``chunk`` (0: one call); otherwise the first ``stored // per_row`` rows in one plain call (their
+    activations kept for the backward) and the rest in chunks of ``chunk`` (0: 2^20) under
+    ``torch.utils.checkpoint`` (recomputed in the backward pass)."""
+    per_row = max(int(per_row), 1)
+    if stored is None:
+        step = max(1, chunk // per_row) if chunk else rows
+        if rows <= step:
+            return shade_fn(*args)
+        return torch.cat([shade_fn(*[t[s:s + step] for t in args]) for s in range(0, rows, step)], 0)
+    from torch.utils.checkpoint import checkpoint
+
+    keep = min(int(stored) // per_row, rows)
+    step = max(1, (chunk or (1 << 20)) // per_row)
+    parts = [shade_fn(*[t[:keep] for t in args])] if keep > 0 else []
+    parts += [checkpoint(shade_fn, *[t[s:s + step] for t in args], use_reentrant=False)
+              for s in range(keep, rows, step)]
+    return parts[0] if len(parts) == 1 else torch.cat(parts, 0)
+
+
+def _shade_samples(shade_fn, xs, d_s, n_s, appearance, b_s, B: int, shade_chunk: int, stored=None) -> torch.Tensor:
     """Per-sample shading (``render_mesh`` with ``shade_pixels=False``): every argument expanded to the
-    P*N samples -> rgb [P*N,3]."""
+    P*N samples -> rgb [P*N,3]; ``shade_chunk`` / ``stored`` as :func:`_shade_rows`."""
     P, N = xs.shape[0], xs.shape[1]
     xq = xs.reshape(-1, 3)
     dq = d_s[:, None].expand(P, N, 3).reshape(-1, 3)
@@ -241,9 +262,7 @@ def _shade_samples(shade_fn, xs, d_s, n_s, appearance, b_s, B: int, shade_chunk:
         a = appearance.to(xs.device)
         a_s = a[b_s] if a.shape[0] == B else a[:1].expand(P, a.shape[1])
         args.append(a_s[:, None].expand(P, N, a.shape[1]).reshape(P * N, a.shape[1]))
-    if shade_chunk and xq.shape[0] > shade_chunk:
-        return torch.cat([shade_fn(*[t[s:s + shade_chunk] for t in args]) for s in range(0, xq.shape[0], shade_chunk)], 0)
-    return shade_fn(*args)
+    return _shade_rows(shade_fn, args, xq.shape[0], 1, shade_chunk, stored)
 
 
 class EmptyMeshError(RuntimeError):
