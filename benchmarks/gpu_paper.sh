@@ -42,13 +42,14 @@ fi
 if [ "$what" = ab ]; then
   # A/B of the sixth round's two step-time changes in one call, timer-free steps only (--free-steps):
   # base = per-lane hash-grid scatter (ADELE_HASHGRID_AGG=0) and FP32 matmuls; agg = warp-aggregated
-  # scatter (the CUDA default); agg_tf32 = also train.tf32=true. Hybrid phase at 150 (AB_MESH=1: also mesh
+  # scatter (the CUDA default); agg_tf32 = also train.tf32=true. TRAIN=K trains K real steps before the
+  # fast-forward (adele-profile --train; without it the window profiles the untrained sphere). Hybrid phase at 150 (AB_MESH=1: also mesh
   # only at 3100).
   abprof() {  # name, env assignment (or -), adele-profile arguments
     local n=$1 e=$2; shift 2
     echo "## $n ($e): $*" | tee -a "$log"
     env ${e/#-/ADELE_AB=1} timeout ${PROFILE_TIMEOUT:-200} python3 -m adele.train.profile --config configs/bench_dtu_scale.yaml \
-      --device cuda --json "$out/ab_$n.json" --warmup 2 --steps 1 "$@" "${scene[@]}" 2>&1 | grep -v "^\s*$" \
+      --device cuda --json "$out/ab_$n.json" --warmup 2 --steps 1 ${TRAIN:+--train $TRAIN} "$@" "${scene[@]}" 2>&1 | grep -v "^\s*$" \
       | tee -a "$log" | grep -E "step without|peak memory"
   }
   abprof hybrid_base ADELE_HASHGRID_AGG=0 --at 150 --free-steps 6

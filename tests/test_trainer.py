@@ -315,6 +315,16 @@ def test_profile_reports_stages_ops_and_free_step_time(scene, capsys):
     assert rep["free_steps"] == 2 and rep["step_ms_free"] > 0
     rep2 = prof.profile(cfg, scene, "cpu", steps=1, warmup=0)
     assert rep2["ops"] is None and rep2["step_ms_free"] is None
+    # --train K: K real steps, then the fast-forward to --at (the window starts there)
+    from adele.train.trainer import Trainer
+
+    seen, real = [], Trainer.step
+    Trainer.step = lambda self: seen.append(self.iteration) or real(self)
+    try:
+        rep3 = prof.profile(cfg, scene, "cpu", steps=1, warmup=1, at=7, train_steps=2)
+    finally:
+        Trainer.step = real
+    assert seen == [0, 1, 7, 8] and rep3["start_iteration"] == 8
     assert prof.main(["--steps", "0"] + TINY) == 2
     assert "--steps must be" in capsys.readouterr().err
 

@@ -13,8 +13,11 @@ the device, so the sum is the true step time; normal training runs with them off
 
 ``--at IT`` starts the profiled window at iteration IT of the schedule (e.g. after the volumetric
 branch has faded out) by fast-forwarding the iteration counter without training; useful to profile the
-mesh-only phase. ``--checkpoint RUN/checkpoints`` starts from a trained state instead (its iteration,
-unless ``--at`` is given). Peak memory: torch CUDA allocator high-water mark and Warp's mempool high-water mark on
+mesh-only phase. Fast-forwarding alone profiles the untrained initial sphere, which covers far more
+pixels than a trained surface (at the paper's scale ~95% of each view instead of the object's ~21%), so
+its shading stages are pessimistic; ``--train K`` first trains K real steps from iteration 0 (e.g. 300:
+object-shaped mesh, grown offset-sampling sigma), then applies ``--at``. ``--checkpoint RUN/checkpoints``
+starts from a trained state instead (its iteration, unless ``--at`` is given). Peak memory: torch CUDA allocator high-water mark and Warp's mempool high-water mark on
 CUDA; the process peak RSS on CPU. ``--trace`` writes a torch.profiler chrome trace of the profiled steps.
 """
 
@@ -50,7 +53,8 @@ def format_table(summary: dict, step_ms: float) -> str:
 
 
 def profile(cfg, scene, device="cpu", steps: int = 20, warmup: int = 3, at: int | None = None,
-            trace: str | None = None, checkpoint: str | None = None, top: int = 0, free_steps: int = 0) -> dict:
+            trace: str | None = None, checkpoint: str | None = None, top: int = 0, free_steps: int = 0,
+            train_steps: int = 0) -> dict:
     """Run ``warmup`` untimed then ``steps`` timed trainer steps; returns a JSON-able report.
     ``checkpoint``: start from this checkpoint (file or run/checkpoints directory) instead of the
     initial state, e.g. to profile a trained grid. ``top > 0``: run torch.profiler over the timed
@@ -69,6 +73,8 @@ def profile(cfg, scene, device="cpu", steps: int = 20, warmup: int = 3, at: int 
         from adele.train.checkpoint import load_checkpoint
 
         tr.load_state_dict(load_checkpoint(checkpoint, map_location=dev.torch))
+    for _ in range(int(train_steps)):  # real training before the fast-forward (module doc)
+        tr.step()
     if at:
         tr.iteration = int(at)
     for _ in range(warmup):
@@ -137,6 +143,7 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--at", type=int, default=None, help="schedule iteration to profile at (fast-forward)")
+    p.add_argument("--train", type=int, default=0, help="train this many real steps first (before --at)")
     p.add_argument("--trace", default=None, help="write a chrome trace (torch.profiler) here")
     p.add_argument("--checkpoint", default=None, help="start from this checkpoint (file or directory)")
     p.add_argument("--top", type=int, default=0,
@@ -155,10 +162,11 @@ def main(argv=None) -> int:
     from adele.data import load_scene
 
     scene = load_scene(cfg.data, a.work_dir)
-    if a.steps < 1 or a.warmup < 0 or a.top < 0 or a.free_steps < 0:
-        print("adele-profile: --steps must be >= 1 and --warmup, --top, --free-steps >= 0", file=sys.stderr)
+    if a.steps < 1 or a.warmup < 0 or a.top < 0 or a.free_steps < 0 or a.train < 0:
+        print("adele-profile: --steps must be >= 1 and --warmup, --top, --free-steps, --train >= 0", file=sys.stderr)
         return 2
-    rep = profile(cfg, scene, a.device, a.steps, a.warmup, a.at, a.trace, a.checkpoint, a.top, a.free_steps)
+    rep = profile(cfg, scene, a.device, a.steps, a.warmup, a.at, a.trace, a.checkpoint, a.top, a.free_steps,
+                  train_steps=a.train)
     print(f"adele-profile: {rep['steps']} steps from iteration {rep['start_iteration']} on {rep['device']} "
           f"({rep['points']} grid points, {rep['faces_mean']:.0f} triangles on average)")
     print(rep["table"])
