@@ -26,7 +26,10 @@ row accesses ``vec``, paired reductions ``pair``, register cap ``maxreg``, ``blo
 lpt=2,pair=0`` selects one for the whole run on the benchmarked device type (the ``ADELE_HASHGRID_*``
 environment variables do the same); ``--sweep`` times the Warp back end for a list of variants, one factor at a time from the
 default, one JSON line each (``hashgrid_sweep``), with a check against the default variant
-(features bit-identical, gradients within 1e-6 relative: ``agrees``).
+(features bit-identical, gradients within 1e-5 of the largest entry: ``agrees``; float32 table-gradient sums
+in another order differ by more than 1e-6 on coherent points -- 2^18 of them: 1.4e-5 of the largest entry
+from the float64 sums, 2e-6 between the CPU's two back ends -- so the H100 sweep of the sixth round, run
+with a 1e-6 bound, reported ``false`` for every coherent variant that changes the summation order).
 
 ``--points-kind coherent`` times points shaped like the trainer's offset samples instead of uniform
 random ones: the visible hemisphere of a sphere of radius 0.35 sampled on a square pixel grid
@@ -311,7 +314,7 @@ def _sweep(args, grid, dev, name, sizes, dev_type):
                 if ref is None:
                     ref = got
                 agrees = bool(torch.equal(got[0], ref[0])) and all(
-                    float((a - b).abs().max()) <= 1e-6 * max(1.0, float(b.abs().max())) for a, b in zip(got[1:], ref[1:]))
+                    float((a - b).abs().max()) <= 1e-5 * max(1.0, float(b.abs().max())) for a, b in zip(got[1:], ref[1:]))
                 f_med, f_min, _ = _time(fwd, dev, args.repeat, args.warmup)
                 b_med, b_min, _ = _time(fwd_bwd, dev, args.repeat, args.warmup)
                 print(json.dumps({"bench": "hashgrid_sweep", "device": dev.name, "device_name": name, "points": P,
