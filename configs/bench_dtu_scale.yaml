@@ -39,6 +39,6 @@ train:
 
 render:
   # keep the shading activations of at most 2^23 offset samples per micro-batch, recompute the rest in the
-  # backward pass: the first steps' sphere (radius 0.5 seen from distance 1) fills ~95% of every view, 4x the
+  # backward pass: the first steps' sphere (radius 0.5 seen from distance 1) covers 81% of every view, ~4x the
   # object's ~21%, and set the run's peak (26.4 GiB by iteration 50 on the H100); later steps stay below it
   shade_budget: 8388608

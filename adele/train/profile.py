@@ -14,7 +14,7 @@ the device, so the sum is the true step time; normal training runs with them off
 ``--at IT`` starts the profiled window at iteration IT of the schedule (e.g. after the volumetric
 branch has faded out) by fast-forwarding the iteration counter without training; useful to profile the
 mesh-only phase. Fast-forwarding alone profiles the untrained initial sphere, which covers far more
-pixels than a trained surface (at the paper's scale ~95% of each view instead of the object's ~21%), so
+pixels than a trained surface (at the paper's scale 81% of each view instead of the object's ~21%), so
 its shading stages are pessimistic; ``--train K`` first trains K real steps from iteration 0 (e.g. 300:
 object-shaped mesh, grown offset-sampling sigma), then applies ``--at``. ``--checkpoint RUN/checkpoints``
 starts from a trained state instead (its iteration, unless ``--at`` is given). Peak memory: torch CUDA allocator high-water mark and Warp's mempool high-water mark on
