@@ -121,6 +121,9 @@ def test_tiny_training_run_improves_loss_and_chamfer(scene, tmp_path):
     for k in ("chamfer", "accuracy", "completeness", "f_score", "psnr", "ssim", "num_points", "num_faces",
               "wall_time_s", "device"):
         assert k in json.load(open(run / "metrics.json"))
+    parts = h["eval_parts_s"]  # where the evaluation time went
+    assert list(parts) == ["extract", "albedo", "write_mesh", "mesh_report", "image_metrics", "previews", "chamfer"]
+    assert 0 < sum(parts.values()) <= h["eval_time_s"] + 1e-3
     for f in ("config.yaml", "mesh.ply", "metrics.json", "train.log", "previews/iter_0000020.png",
               "previews/final_test.png"):
         assert (run / f).exists(), f

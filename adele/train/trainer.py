@@ -881,10 +881,20 @@ def evaluate(trainer: Trainer, out_dir: Optional[str] = None, write_outputs: boo
     from adele.eval.mesh_quality import mesh_report
 
     cfg, scene = trainer.cfg, trainer.scene
+    parts, t_last = {}, [time.perf_counter()]
+
+    def mark(name):  # seconds per evaluation part (device synchronised), metrics["eval_parts_s"]
+        if trainer.dev.type == "cuda":
+            torch.cuda.synchronize(trainer.dev)
+        now = time.perf_counter()
+        parts[name] = round(now - t_last[0], 3)
+        t_last[0] = now
+
     mesh = trainer.extract_mesh(grad=False)
     verts, faces = mesh.verts.detach(), mesh.faces
     res = {"num_points": int(trainer.grid.num_points), "num_faces": int(mesh.num_faces),
-           "num_vertices": int(mesh.num_verts), "iteration": int(trainer.iteration)}
+           "num_vertices": int(mesh.num_verts), "iteration": int(trainer.iteration), "eval_parts_s": parts}
+    mark("extract")
     if mesh.num_faces == 0:
         log.error("final mesh is empty (the SDF has one sign at every grid vertex)")
         res.update(chamfer=math.inf, accuracy=math.inf, completeness=math.inf, f_score=0.0,
@@ -893,9 +903,12 @@ def evaluate(trainer: Trainer, out_dir: Optional[str] = None, write_outputs: boo
     with torch.no_grad():
         vn = vertex_normals(verts, faces)
         albedo = bake_albedo(verts, vn, trainer.fields.shade, n_dirs=cfg.eval.albedo_directions).clamp(0, 1)
+    mark("albedo")
     if write_outputs and out_dir:
         write_mesh(os.path.join(out_dir, "mesh.ply"), verts, faces, albedo)
+        mark("write_mesh")
     rep = mesh_report(verts, faces)
+    mark("mesh_report")
     res.update(watertight=rep["watertight"], manifold=rep["vertex_manifold"],
                num_components=rep["num_components"], mesh_quality=rep)
     # image metrics on the test views (falls back to training views when there are none)
@@ -907,6 +920,7 @@ def evaluate(trainer: Trainer, out_dir: Optional[str] = None, write_outputs: boo
                        supersample=cfg.eval.supersample, return_renders=True)
     renders = im.pop("_renders")
     res.update(im)
+    mark("image_metrics")
     if write_outputs and out_dir:
         from adele.train.previews import preview_grid, write_png
 
@@ -916,6 +930,7 @@ def evaluate(trainer: Trainer, out_dir: Optional[str] = None, write_outputs: boo
             for name, key in (("final_test.png", "native"), ("final_test_albedo.png", "albedo")):
                 write_png(os.path.join(out_dir, "previews", name),
                           preview_grid(gt[:k], {kk: v[:k] for kk, v in renders[key].items()}))
+            mark("previews")
     if scene.gt_points is not None:
         gv, gf = verts.cpu().numpy(), faces.cpu().numpy()
         if cfg.eval.visibility_filter or cfg.eval.cull_unseen:
@@ -940,6 +955,7 @@ def evaluate(trainer: Trainer, out_dir: Optional[str] = None, write_outputs: boo
             raise ValueError(f"eval.chamfer_crop: expected none or roi, got {cfg.eval.chamfer_crop!r}")
         res.update({k: c[k] for k in ("chamfer", "accuracy", "completeness", "precision", "recall", "f_score")})
         res["fscore_threshold"] = cfg.eval.fscore_threshold
+        mark("chamfer")
     else:
         res.update(chamfer=None, accuracy=None, completeness=None, f_score=None)
     em = (scene.meta.get("eval_masks") or {}).get(res["image_split"])
@@ -1169,6 +1185,8 @@ def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, eva
         metrics = evaluate(tr, run_dir, write_outputs=run_dir is not None)
         metrics["train_time_s"] = tr.wall_time_s
         metrics["eval_time_s"] = time.perf_counter() - t_eval
+        log.info("evaluation %.1f s: %s", metrics["eval_time_s"],
+                 ", ".join(f"{k} {v:.1f} s" for k, v in metrics.get("eval_parts_s", {}).items()))
         metrics["wall_time_s"] = wall0 + (time.perf_counter() - t_start)  # setup + training + eval (+ earlier runs)
         metrics["device"] = device_name(tr.device)
         metrics["device_spec"] = tr.device.name
