@@ -52,7 +52,11 @@ def edge_stats(faces):
     _, f = _np_mesh(np.zeros((0, 3)), faces)
     d = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], 0)
     u = np.sort(d, axis=1)
-    keys, inv, counts = np.unique(u, axis=0, return_inverse=True, return_counts=True)
+    # rows (lo, hi) as one int64 key lo * n + hi: a 1-D unique sorts ~10x faster than np.unique(axis=0),
+    # with the same (lexicographic) order
+    n = int(f.max()) + 1 if f.size else 1
+    ukeys, inv, counts = np.unique(u[:, 0] * n + u[:, 1], return_inverse=True, return_counts=True)
+    keys = np.stack([ukeys // n, ukeys % n], 1)
     # directed uses: an edge used twice must be used once in each direction
     fwd = (d[:, 0] < d[:, 1]).astype(np.int64)
     nfwd = np.bincount(inv.ravel(), weights=fwd, minlength=len(keys))
@@ -84,16 +88,18 @@ def mesh_report(verts, faces, angle_bins: int = 18) -> dict:
     nodes, inv = np.unique(np.concatenate([node_a, node_b]), return_inverse=True)
     comp = _components(len(nodes), inv[: len(node_a)], inv[len(node_a):])
     owner = nodes // nv
-    per_vertex = np.unique(np.stack([owner, comp], 1), axis=0)[:, 0]
+    # distinct (vertex, fan component) pairs, as one int64 key (1-D unique, as edge_stats)
+    per_vertex = np.unique(owner * len(nodes) + comp) // len(nodes)
     fans = np.bincount(per_vertex, minlength=nv)
-    vertex_manifold = bool(edge_manifold and (fans[np.unique(corner_v)] == 1).all())
+    used_v = np.flatnonzero(np.bincount(corner_v, minlength=nv))  # = np.unique(corner_v)
+    vertex_manifold = bool(edge_manifold and (fans[used_v] == 1).all())
     # connected components over faces via shared vertices
     fc = _components(nv, np.concatenate([f[:, 0], f[:, 1]]), np.concatenate([f[:, 1], f[:, 2]]))
-    ncomp = int(len(np.unique(fc[np.unique(corner_v)])))
+    ncomp = int(len(np.unique(fc[used_v])))
     ang = face_angles(v, f)
     area2 = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
     hist, edges = np.histogram(ang.ravel(), bins=angle_bins, range=(0.0, 180.0))
-    used = len(np.unique(corner_v))
+    used = len(used_v)
     rep.update(
         watertight=bool(boundary == 0 and oriented),
         edge_manifold=bool(edge_manifold),
