@@ -159,3 +159,15 @@ def test_albedo_bake_known_values():
     assert torch.allclose(cosv, torch.full_like(cosv, 2 / 3), atol=2e-3)
     dirs = hemisphere_directions(32)
     assert torch.all(dirs[:, 2] > 0) and torch.allclose(dirs.norm(dim=-1), torch.ones(32))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_image_metrics_on_cuda_match_cpu():
+    # a CUDA input moves the computation to the GPU (float64 there too): same PSNR / SSIM
+    gen = torch.Generator().manual_seed(3)
+    a = torch.rand(64, 80, 3, generator=gen)
+    b = (a + 0.1 * torch.randn(64, 80, 3, generator=gen)).clamp(0, 1)
+    assert metrics.psnr(a.cuda(), b) == pytest.approx(metrics.psnr(a, b), rel=1e-12)
+    assert metrics.ssim(a.cuda(), b) == pytest.approx(metrics.ssim(a, b), rel=1e-9)
+    m = torch.rand(64, 80, generator=gen) > 0.5
+    assert metrics.psnr(a, b.cuda(), mask=m) == pytest.approx(metrics.psnr(a, b, mask=m), rel=1e-12)

@@ -92,14 +92,14 @@ def image_metrics(tr, views, verts, faces, colors=None, native: bool = True, sca
                   torch.zeros(0, 2, dtype=torch.int32))
     out, renders = {}, {}
 
-    def score(img, key):
-        out[f"psnr{key}"] = float(np.mean([psnr(img[b].cpu(), gt[b]) for b in range(len(gt))]))
-        out[f"ssim{key}"] = float(np.mean([ssim(img[b].cpu(), gt[b]) for b in range(len(gt))]))
+    def score(img, key):  # on the render's device (metrics compute on the GPU for CUDA tensors)
+        out[f"psnr{key}"] = float(np.mean([psnr(img[b], gt[b]) for b in range(len(gt))]))
+        out[f"ssim{key}"] = float(np.mean([ssim(img[b], gt[b]) for b in range(len(gt))]))
 
     if native:
         r = tr.render_views(cams, mesh=mesh, n_samples=1)
         score(r["rgb"], "")
-        out["psnr_per_view"] = [float(psnr(r["rgb"][b].cpu(), gt[b])) for b in range(len(gt))]
+        out["psnr_per_view"] = [float(psnr(r["rgb"][b], gt[b])) for b in range(len(gt))]
         renders["native"] = r
         if views.masks is not None and scale == 1.0:
             a, b = r["mask"].cpu() > 0.5, views.masks > 0.5

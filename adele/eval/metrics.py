@@ -15,21 +15,29 @@ import numpy as np
 import torch
 
 
-def _as_tensor(x) -> torch.Tensor:
+def _as_tensor(x, device="cpu") -> torch.Tensor:
     if isinstance(x, torch.Tensor):
-        return x.detach().to("cpu", torch.float64)
-    return torch.as_tensor(np.asarray(x), dtype=torch.float64)
+        return x.detach().to(device, torch.float64)
+    return torch.as_tensor(np.asarray(x), dtype=torch.float64, device=device)
+
+
+def _pair(a, b):
+    """Both images as float64 tensors on one device: a CUDA one if either is a CUDA tensor (the image
+    metrics of a paper-scale evaluation then run on the GPU), else the CPU."""
+    dev = next((t.device for t in (a, b) if isinstance(t, torch.Tensor) and t.device.type == "cuda"), "cpu")
+    return _as_tensor(a, dev), _as_tensor(b, dev)
 
 
 def mse(a, b, mask=None) -> float:
-    """Mean squared error of two images [..., C]; ``mask`` [...] (bool/float) restricts the mean."""
-    a, b = _as_tensor(a), _as_tensor(b)
+    """Mean squared error of two images [..., C]; ``mask`` [...] (bool/float) restricts the mean. The
+    metrics here compute in float64, on the GPU when an input is a CUDA tensor (:func:`_pair`)."""
+    a, b = _pair(a, b)
     if a.shape != b.shape:
         raise ValueError(f"mse: image shapes differ: {tuple(a.shape)} vs {tuple(b.shape)}")
     d = (a - b) ** 2
     if mask is None:
         return float(d.mean())
-    m = _as_tensor(mask)
+    m = _as_tensor(mask, d.device)
     while m.dim() < d.dim():
         m = m.unsqueeze(-1)
     m = m.expand_as(d)
@@ -64,7 +72,7 @@ def ssim(a, b, max_val: float = 1.0, filter_size: int = 11, filter_sigma: float 
          k1: float = 0.01, k2: float = 0.03) -> float:
     """Structural similarity as in mip-NeRF (Gaussian window ``filter_size`` taps, sigma 1.5, valid
     convolution, per-channel, averaged over the map). ``a``, ``b`` [H,W,C] or [H,W]; identical -> 1."""
-    a, b = _as_tensor(a), _as_tensor(b)
+    a, b = _pair(a, b)
     if a.shape != b.shape:
         raise ValueError(f"ssim: image shapes differ: {tuple(a.shape)} vs {tuple(b.shape)}")
     if a.dim() == 2:
@@ -74,7 +82,7 @@ def ssim(a, b, max_val: float = 1.0, filter_size: int = 11, filter_sigma: float 
     H, W, C = a.shape
     if H < filter_size or W < filter_size:
         raise ValueError(f"ssim: image {H}x{W} smaller than the {filter_size}-tap window")
-    f = _gauss_filter(filter_size, filter_sigma)
+    f = _gauss_filter(filter_size, filter_sigma).to(a.device)
     fy = f.view(1, 1, -1, 1).repeat(C, 1, 1, 1)
     fx = f.view(1, 1, 1, -1).repeat(C, 1, 1, 1)
 
