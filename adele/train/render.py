@@ -167,8 +167,12 @@ def render_mesh(
 
     with T("offset_sampling"):
         dirs = pixel_ray_dirs(cams)  # [B,H,W,3], no grad
-        x_s = feat[..., 0:3].reshape(-1, 3)[flat]
-        n_s = feat[..., 3:6].reshape(-1, 3)[flat]
+        # one gather of both attributes (index_select: its backward is one index_add into a [B*H*W, 6]
+        # buffer -- pixel ids are unique, so deterministic -- instead of two sort-based advanced-indexing
+        # backwards, two zero-filled slice gradients and their sum over the whole image)
+        fs = torch.index_select(feat.reshape(-1, 6), 0, flat)  # [P,6]
+        x_s = fs[:, 0:3]
+        n_s = fs[:, 3:6]
         n_s = n_s / n_s.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         d_s = dirs.reshape(-1, 3)[flat]
         b_s = flat // (H * W)
