@@ -18,7 +18,7 @@ python3 -m adele.train.cli "${args[@]}" "$@" >>"$run.log" 2>&1
 rc=$?
 grep -E "adele_progress: it [0-9]*[05]00 |time limit|resumed|done:|rebuild #|Error|error" "$run.log" | tail -40
 cp "$run.log" "$out/run.log"
-[ -f "$run/train.log" ] && cp "$run/train.log" "$out/train.log"  # progress lines with gpu_peak per window
+[ -f "$run/train.log" ] && cp "$run/train.log" "$out/train.log"  # progress lines with gpu_peak (torch high-water mark of the process so far, GiB)
 [ -f "$run/metrics.json" ] && cp "$run/metrics.json" "$out/metrics.json"
 [ -f "$run/history.json" ] && cp "$run/history.json" "$out/history.json"
 echo "rc=$rc"

@@ -1142,7 +1142,7 @@ def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, eva
                     h["time_s"].append(tr.wall_time_s)
                     mem = ""
                     if tr.dev.type == "cuda":
-                        mem = f" gpu_peak {torch.cuda.max_memory_allocated(tr.dev) / 2**30:.2f}GB"
+                        mem = f" gpu_peak {torch.cuda.max_memory_allocated(tr.dev) / 2**30:.2f}GiB"  # since process start
                     plog.info("it %d loss %.5f psnr %.2f points %d faces %d lambda_mesh %.3f lambda_vol %.3f "
                               "sigma %.1f inv_s %.1f time %.1fs%s", done, st["loss"], st["psnr"], st["points"],
                               st["faces"], st["lambda_mesh"], st["lambda_vol"], st["sigma"], st["inv_s"],
