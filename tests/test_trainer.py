@@ -332,6 +332,21 @@ def test_profile_reports_stages_ops_and_free_step_time(scene, capsys):
     assert "--steps must be" in capsys.readouterr().err
 
 
+def test_profile_from_a_checkpoint(scene, tmp_path):
+    """adele-profile --checkpoint (gpu_run.sh PROFILE_CKPT): the window starts from the saved state --
+    its iteration and grid -- not from a fresh initialisation."""
+    from adele.train import profile as prof
+    from adele.train.trainer import Trainer
+
+    cfg = tiny_cfg()
+    tr = Trainer(cfg, scene, "cpu", run_dir=str(tmp_path))
+    for _ in range(3):
+        tr.step()
+    path = tr.save()
+    rep = prof.profile(cfg, scene, "cpu", steps=1, warmup=1, checkpoint=path)
+    assert rep["start_iteration"] == 4 and rep["points"] == tr.grid.num_points
+
+
 @pytest.mark.parametrize("extra", [[], ["model.embedding_dim=4"],
                                    ["model.appearance=unisdf", "model.embedding_dim=4"]])
 def test_shade_pixels_matches_per_sample_shading(extra):
