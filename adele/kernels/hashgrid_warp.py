@@ -35,6 +35,10 @@ so the kernels minimise and localise those):
   one aligned 16-byte block, added with one ``red.global.add.v4.f32`` (``CONFIG[dev]["pair"]``
   bit 1; bit 2 also gathers such pairs with one 16-byte load in the forward, predicated, off by
   default);
+- coherent points (offset samples: a pixel's samples adjacent and nearly coincident) make a warp's lanes
+  scatter into the same rows; ``CONFIG["cuda"]["agg"]`` (default on) sums the contributions of lanes with
+  the same 8 corner rows by warp shuffles first and lets one lane scatter them (:func:`_red_cell_snippet`;
+  H100, 2^20 offset-sample-like points, fwd+bwd 3.44 -> 1.95 ms; uniform random points unchanged);
 - static kernel variants: the forward computes and stores ``dy_dx`` only when ``x`` needs a
   gradient, the backward skips the table or ``x`` part when not needed; no grid-stride loop.
 
