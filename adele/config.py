@@ -151,6 +151,9 @@ class RenderConfig:
     # store the shading activations of at most this many offset samples per micro-batch and recompute the
     # rest as shade_checkpoint does (0 = no limit): bounds the peak of steps covering unusually many pixels
     shade_budget: int = 0
+    # training renders skip back-facing triangles (closed marching-tets meshes seen from outside: the same
+    # image, up to exact depth ties at silhouettes, for about half of the rasterizer's triangle work)
+    cull_backfaces: bool = False
     near: float = 0.05
     far: float = 10.0
     # volumetric (NeuS) branch

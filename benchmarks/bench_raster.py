@@ -153,7 +153,7 @@ def step(verts, tri, mvp, col, R, H, W, topo, timings=None):
     ph = torch.cat([pos, torch.ones_like(pos[:, :1])], 1)
     clip = torch.einsum("bij,vj->bvi", mvp, ph).contiguous()
     mark("mvp")
-    rast, _ = rasterize(None, clip, tri, (H, W))
+    rast, _ = rasterize(None, clip, tri, (H, W), cull=CULL)
     mark("rasterize")
     attr = torch.cat([col, pos], 1)
     out, _ = interpolate(attr, rast, tri)
@@ -167,6 +167,7 @@ def step(verts, tri, mvp, col, R, H, W, topo, timings=None):
 
 
 OVERRIDES: dict = {}
+CULL = 0  # --cull-backfaces: -1 (the workload's OpenGL cameras see front faces with positive orientation)
 _NO_KERNEL_OPS = {"empty", "empty_like", "empty_strided", "new_empty", "new_empty_strided", "detach", "lift_fresh"}
 
 
@@ -225,7 +226,8 @@ def run(subdiv, views, H, W, device, repeats, breakdown, count=False):
         line = {
             "bench": "raster",
             "config": {"subdiv": subdiv, "triangles": int(tri.shape[0]), "views": views, "height": H, "width": W,
-                       "attr_channels": 6, "aa_channels": 3, "topology": mode},
+                       "attr_channels": 6, "aa_channels": 3, "topology": mode,
+                       **({"cull": CULL} if CULL else {})},
             "device": dev_name,
             "torch_threads": torch.get_num_threads(),
             "ms_median": round(ms, 3),
@@ -287,9 +289,13 @@ def main():
     ap.add_argument("--count-launches", action="store_true")
     ap.add_argument("--set", action="append", default=[], metavar="module.NAME[.key]=value",
                     help="override a tuning constant of adele.kernels.<module> (repeatable)")
+    ap.add_argument("--cull-backfaces", action="store_true",
+                    help="rasterize(..., cull=-1): skip back faces (not the anchor's workload; the noisy sphere's "
+                         "few folded, visible back faces are dropped too)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    global OVERRIDES
+    global OVERRIDES, CULL
+    CULL = -1 if args.cull_backfaces else 0
     OVERRIDES = apply_overrides(args.set)
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():

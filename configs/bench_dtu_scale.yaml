@@ -42,3 +42,7 @@ render:
   # backward pass: the first steps' sphere (radius 0.5 seen from distance 1) covers 81% of every view, ~4x the
   # object's ~21%, and set the run's peak (26.4 GiB by iteration 50 on the H100); later steps stay below it
   shade_budget: 8388608
+  # skip back-facing triangles when rasterizing training views: the cameras (distance 1) are outside the
+  # grid (ROI radius 0.6), so the closed mesh's back faces are never visible (a CPU test gives identical
+  # steps); CPU, bench_raster 1.3M triangles at 512x512: rasterize 431 -> 297 ms; not yet timed on a GPU
+  cull_backfaces: true

@@ -430,3 +430,59 @@ def test_cpu_cuda_agreement():
     (rasterize(None, p1, tri, (40, 48))[0] * w).sum().backward()
     (rasterize(None, p2, tri.cuda(), (40, 48))[0] * w.cuda()).sum().backward()
     assert torch.allclose(p1.grad, p2.grad.cpu(), atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("queued", [False, True])
+def test_cull_drops_exactly_one_orientation(device, queued, monkeypatch):
+    # cull=+1 / -1 skips the triangles whose orientation det[(x, y, w)] is positive / negative, on the
+    # fixed-point path, on the queue path (``queued``: every triangle sent there) and for triangles with a
+    # vertex behind the camera (homogeneous orientation); cull=0 draws both; an invalid value is refused
+    if queued:
+        _queue_everything(monkeypatch, device, 0)
+    pos, tri = random_scene(2, 60, 30, seed=4)
+    X = torch.tensor([[-0.5, -0.3, 1.5], [0.5, -0.3, 1.5], [0.0, 0.5, -1.0]])  # one vertex behind the camera
+    pos = torch.cat([pos, to_clip(X)[None].expand(2, 3, 4)], 1).contiguous()
+    V = pos.shape[1]
+    tri = torch.cat([tri, torch.tensor([[V - 3, V - 2, V - 1]], dtype=torch.int32)])
+    tri = torch.cat([tri, tri[:, [0, 2, 1]]])  # every triangle in both windings
+    p = pos.double()
+    q = p[:, tri.long()]  # [B,T,3,4]
+    det = torch.linalg.det(q[..., [0, 1, 3]])  # [B,T]
+    pos_d, tri_d = pos.to(device), tri.to(device)
+    full, _ = rasterize(None, pos_d, tri_d, (48, 56))
+    for cull in (1, -1):
+        rast, _ = rasterize(None, pos_d, tri_d, (48, 56), cull=cull)
+        ids = rast[..., 3].long().cpu() - 1
+        for b in range(2):
+            seen = ids[b][ids[b] >= 0]
+            assert seen.numel() > 50
+            assert (torch.sign(det[b, seen]) != cull).all()  # nothing of the culled orientation drawn
+            # the kept orientation: as drawn alone (the culled twins occupy the same pixels)
+            keep = (torch.sign(det[b]) == -cull).nonzero().squeeze(1).to(torch.int32)
+            alone, _ = rasterize(None, pos_d[b:b + 1], tri_d[keep.long().to(device)], (48, 56))
+            got = rast[b, ..., 3].cpu()
+            exp = alone[0, ..., 3].cpu()
+            exp = torch.where(exp > 0, keep[(exp - 1).clamp_min(0).long()].float() + 1, exp)
+            assert torch.equal(got, exp)
+    assert (det > 0).any() and (det < 0).any()
+    assert torch.sign(det[:, -1]).abs().min() == 1  # the behind-camera twins have an orientation too
+    assert (full[..., 3] > 0).sum() > 0
+    with pytest.raises(ValueError, match="cull"):
+        rasterize(None, pos_d, tri_d, (48, 56), cull=2)
+
+
+def test_cull_closed_sphere_seen_from_outside_is_unchanged():
+    # a closed, smooth (noise-free) icosphere seen from outside: culling its back faces changes no pixel
+    import trimesh
+
+    m = trimesh.creation.icosphere(subdivisions=4)
+    v = torch.tensor(m.vertices, dtype=torch.float32) + torch.tensor([0.1, -0.1, 3.0])
+    f = torch.tensor(m.faces, dtype=torch.int32)
+    pos = to_clip(v)[None].contiguous()
+    full, db = rasterize(None, pos, f, (96, 128))
+    q = pos[0].double()[f.long()]
+    back = int(torch.sign(torch.linalg.det(q[..., [0, 1, 3]]))[int(full[0, 48, 64, 3]) - 1].item()) * -1
+    culled, db_c = rasterize(None, pos, f, (96, 128), cull=back)
+    assert (full[..., 3] > 0).sum() > 3000
+    assert torch.equal(culled, full) and torch.equal(db_c, db)

@@ -505,3 +505,26 @@ def test_shade_budget_same_step_fewer_stored_activations(scene, monkeypatch):
     assert la == pytest.approx(lb, rel=1e-5, abs=1e-7)
     for k in pa:
         assert torch.allclose(pa[k].double(), pb[k].double(), rtol=1e-5, atol=1e-6), k
+
+
+def test_cull_backfaces_gives_the_same_step(scene, monkeypatch):
+    """render.cull_backfaces=true (the rasterizer skips back faces of the closed marching-tets mesh) trains
+    exactly like the default: the cameras are outside, so no back face was ever visible."""
+    import importlib
+
+    from adele.train.trainer import Trainer
+
+    R = importlib.import_module("adele.kernels.rasterize")  # the module (the package re-exports the function)
+    culls, real = [], R.rasterize
+    monkeypatch.setattr(R, "rasterize", lambda *a, cull=0, **k: culls.append(cull) or real(*a, cull=cull, **k))
+    out = []
+    for flag in ("false", "true"):
+        torch.manual_seed(0)
+        tr = Trainer(tiny_cfg("train.deterministic=true", f"render.cull_backfaces={flag}"), scene, "cpu")
+        losses = [tr.step()["loss"] for _ in range(2)]
+        out.append((losses, _params(tr)))
+    (la, pa), (lb, pb) = out
+    assert 0 in culls and 1 in culls  # the flag reached the rasterizer
+    assert la == lb
+    for k in pa:
+        assert torch.equal(pa[k], pb[k]), k

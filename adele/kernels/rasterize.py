@@ -4,7 +4,8 @@ Conventions (see docs/conventions.md): ``pos`` is OpenGL-style homogeneous clip 
 depth; pixel (row i, column j) samples NDC ``((2j+1)/W - 1, (2i+1)/H - 1)``, so row 0 is at y_ndc = -1 (the top
 of adele's images) and the output needs no flip.
 
-``rasterize(ctx, pos, tri, resolution, ranges=None, grad_db=False) -> (rast, rast_db)``
+``rasterize(ctx, pos, tri, resolution, ranges=None, grad_db=False, cull=0) -> (rast, rast_db)`` (``cull``: optional
+back-face culling, see :func:`rasterize`)
 
 - ``pos``: float32 ``[B, V, 4]`` (instanced mode, every minibatch item draws all of ``tri``) or ``[V, 4]`` with
   ``ranges`` (range mode). ``tri``: int32 ``[T, 3]``. ``ranges``: int32 ``[B, 2]`` (first triangle, count), any device.
@@ -696,8 +697,35 @@ def _raster_queue(
                 _homog_pixel(s, x, y, W, H, zbuf, base + y * W + x, ti)
 
 
+@wp.func
+def _facing(pos: wp.array(dtype=wp.vec4), vb: int, tv: wp.vec3i) -> int:
+    # sign of det[(x, y, w) of the three clip vertices] in float64: the triangle's orientation as seen from the
+    # eye for any sign of w (for w > 0 everywhere, the sign of its doubled signed area in NDC / pixels)
+    a = pos[vb + tv[0]]
+    b = pos[vb + tv[1]]
+    c = pos[vb + tv[2]]
+    ax = wp.float64(a[0])
+    ay = wp.float64(a[1])
+    aw = wp.float64(a[3])
+    bx = wp.float64(b[0])
+    by = wp.float64(b[1])
+    bw = wp.float64(b[3])
+    cx = wp.float64(c[0])
+    cy = wp.float64(c[1])
+    cw = wp.float64(c[3])
+    d = ax * (by * cw - bw * cy) - ay * (bx * cw - bw * cx) + aw * (bx * cy - by * cx)
+    r = int(0)
+    if d > wp.float64(0.0):
+        r = 1
+    elif d < wp.float64(0.0):
+        r = -1
+    return r
+
+
 @wp.kernel
 def _raster_tris(
+    pos: wp.array(dtype=wp.vec4),
+    cull: int,
     vproj: wp.array(dtype=wp.vec4),
     tri: wp.array(dtype=wp.vec3i),
     ranges: wp.array(dtype=wp.vec2i),
@@ -739,6 +767,8 @@ def _raster_tris(
     if (c0 & c1 & c2 & 63) != 0:
         return  # whole triangle outside one clip plane
     if ((c0 | c1 | c2) & 64) != 0:
+        if cull != 0 and _facing(pos, vb, tv) == cull:
+            return  # culled (homogeneous orientation)
         _enqueue(queue, qcount, b * tmax + t)
         return
     X0 = _snap(p0[0])
@@ -747,6 +777,11 @@ def _raster_tris(
     Y0 = _snap(p0[1])
     Y1 = _snap(p1[1])
     Y2 = _snap(p2[1])
+    if cull != 0:
+        # orientation of the snapped vertices (exact in int64; the triangle drawn below is this one)
+        orient = (wp.int64(X1 - X0) * wp.int64(Y2 - Y0) - wp.int64(Y1 - Y0) * wp.int64(X2 - X0))
+        if (cull > 0 and orient > wp.int64(0)) or (cull < 0 and orient < wp.int64(0)):
+            return
     xmin = wp.min(X0, wp.min(X1, X2))
     xmax = wp.max(X0, wp.max(X1, X2))
     ymin = wp.min(Y0, wp.min(Y1, Y2))
@@ -1267,7 +1302,7 @@ _K_BWD = _FastKernel(_raster_bwd)
 _K_BWD_DB = _FastKernel(_raster_bwd_db)
 
 
-def _rasterize_fwd(pos, tri, H, W, B, V, T, rng, vstride, tmax):
+def _rasterize_fwd(pos, tri, H, W, B, V, T, rng, vstride, tmax, cull=0):
     dev = pos.device
     rast = torch.empty((B, H, W, 4), dtype=torch.float32, device=dev)
     rast_db = torch.empty((B, H, W, 4), dtype=torch.float32, device=dev)
@@ -1291,7 +1326,7 @@ def _rasterize_fwd(pos, tri, H, W, B, V, T, rng, vstride, tmax):
     big = BIG_TRIANGLE_PIXELS.get(kind)
     _K_TRIS(
         (B, tmax),
-        [vproj, tri, ranges, inst_T, vstride, V, H, W, tmax, int(big) if big else 0, _SPAN_MIN[kind], _EARLY_Z[kind],
+        [pos, int(cull), vproj, tri, ranges, inst_T, vstride, V, H, W, tmax, int(big) if big else 0, _SPAN_MIN[kind], _EARLY_Z[kind],
          zbuf, queue, qcount],
         dev,
     )
@@ -1307,8 +1342,8 @@ def _rasterize_fwd(pos, tri, H, W, B, V, T, rng, vstride, tmax):
 
 class _RasterizeFn(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, pos, tri, H, W, B, V, T, rng, vstride, tmax, grad_db):
-        rast, rast_db = _rasterize_fwd(pos, tri, H, W, B, V, T, rng, vstride, tmax)
+    def forward(ctx, pos, tri, H, W, B, V, T, rng, vstride, tmax, grad_db, cull):
+        rast, rast_db = _rasterize_fwd(pos, tri, H, W, B, V, T, rng, vstride, tmax, cull)
         ctx.save_for_backward(pos, tri, rast)
         ctx.meta = (H, W, B, vstride, grad_db)
         ctx.set_materialize_grads(False)  # backward takes None for outputs without a gradient
@@ -1321,11 +1356,11 @@ class _RasterizeFn(torch.autograd.Function):
         pos, tri, rast = ctx.saved_tensors
         H, W, B, vstride, use_db = ctx.meta
         if not ctx.needs_input_grad[0]:
-            return (None,) * 11
+            return (None,) * 12
         grad_pos = torch.zeros_like(pos)
         use_db = bool(use_db and grad_db is not None)
         if tri.shape[0] == 0 or (grad_rast is None and not use_db):
-            return (grad_pos,) + (None,) * 10
+            return (grad_pos,) + (None,) * 11
         if grad_rast is None:
             grad_rast = torch.zeros_like(rast)
         grad_rast = grad_rast.contiguous()
@@ -1334,10 +1369,10 @@ class _RasterizeFn(torch.autograd.Function):
         (_K_BWD_DB if use_db else _K_BWD)(
             (B, H, (W + run - 1) // run), [rast, grad_rast, gdb, pos, tri, vstride, H, W, run, grad_pos], pos.device
         )
-        return (grad_pos,) + (None,) * 10
+        return (grad_pos,) + (None,) * 11
 
 
-def rasterize(glctx, pos, tri, resolution, ranges=None, grad_db=False):
+def rasterize(glctx, pos, tri, resolution, ranges=None, grad_db=False, cull=0):
     """Rasterize triangles (nvdiffrast.torch.rasterize-compatible). See the module docstring.
 
     Args:
@@ -1348,11 +1383,19 @@ def rasterize(glctx, pos, tri, resolution, ranges=None, grad_db=False):
         resolution: ``(height, width)``.
         ranges: int32 ``[B, 2]`` (start, count) into ``tri``, range mode only.
         grad_db: propagate gradients of ``rast_db`` to ``pos``.
+        cull: 0 draws both windings (nvdiffrast); +1 / -1 skips triangles whose orientation -- the sign of
+            det[(x, y, w) of the clip vertices], i.e. of the signed area in NDC / pixel coordinates when every
+            w > 0 -- is positive / negative. For a closed surface seen from outside, back faces never win the
+            depth test, so culling them saves their work and leaves the image unchanged (up to exact depth ties
+            at silhouettes). Under docs/conventions.md, faces wound outward that face the camera have
+            negative orientation: outward-wound meshes cull with +1 (``render.cull_backfaces``).
 
     Returns:
         ``(rast, rast_db)``, both float32 ``[B, H, W, 4]`` on ``pos``'s device.
     """
     del glctx
+    if cull not in (-1, 0, 1):
+        raise ValueError(f"cull: expected -1, 0 or 1, got {cull!r}")
     pos, tri, H, W, B, V, T, rng, vstride, tmax = _parse_inputs(pos, tri, resolution, ranges)
-    return _RasterizeFn.apply(pos, tri, H, W, B, V, T, rng, vstride, tmax, bool(grad_db))
+    return _RasterizeFn.apply(pos, tri, H, W, B, V, T, rng, vstride, tmax, bool(grad_db), int(cull))
 

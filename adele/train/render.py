@@ -102,6 +102,7 @@ def render_mesh(
     shade_pixels: bool = False,
     shade_checkpoint: bool = False,
     shade_budget: int = 0,
+    cull_backfaces: bool = False,
 ) -> dict:
     """Render a mesh into every camera of ``cams``.
 
@@ -134,6 +135,10 @@ def render_mesh(
             ``shade_checkpoint`` (recomputed in the backward pass, one chunk live at a time). This bounds
             the shading memory of steps that cover unusually many pixels (the initial sphere fills most
             of a close camera's view) at the price of recomputing only their excess. Same values either way.
+        cull_backfaces: skip back-facing triangles in the rasterizer (``rasterize(..., cull=1)``: faces wound
+            outward, docs/conventions.md). For a closed mesh seen from outside -- marching tets' meshes, with
+            the cameras in free space -- back faces never win the depth test, so the image is unchanged up to
+            exact depth ties at silhouettes, and the rasterizer skips ~half of the triangles' work.
 
     Returns dict with ``rgb`` [B,H,W,3] (antialiased, composited), ``mask`` [B,H,W] (antialiased
     coverage in [0,1]), ``depth`` [B,H,W] camera z (0 where empty), ``normal`` [B,H,W,3] unit world
@@ -156,7 +161,7 @@ def render_mesh(
     with T("clip"):
         pos = cams.world_to_clip(verts)  # [B,K,4]
     with T("rasterize"):
-        rast, _ = rasterize(None, pos, faces, (H, W))
+        rast, _ = rasterize(None, pos, faces, (H, W), cull=1 if cull_backfaces else 0)
     with T("interpolate"):
         vn = vertex_normals(verts, faces)
         attr = torch.cat([verts, vn], -1).contiguous()  # [K,6]

@@ -633,7 +633,8 @@ class Trainer:
                 out = render_mesh(verts_leaf, mesh.faces, cams, self.fields.shade_pixels, background=bg,
                                   n_samples=n_off, sigma=self.fields.sigma(), antialias=r.antialias,
                                   generator=self.gen, timers=T, appearance=app, shade_pixels=True,
-                                  shade_checkpoint=r.shade_checkpoint, shade_budget=r.shade_budget)
+                                  shade_checkpoint=r.shade_checkpoint, shade_budget=r.shade_budget,
+                                  cull_backfaces=r.cull_backfaces)
                 with T("losses"):
                     l_photo = photo_l1(out["rgb"], gt)
                     l_mesh = t.lambda_photo * l_photo
