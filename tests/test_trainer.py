@@ -123,7 +123,7 @@ def test_tiny_training_run_improves_loss_and_chamfer(scene, tmp_path):
         assert k in json.load(open(run / "metrics.json"))
     parts = h["eval_parts_s"]  # where the evaluation time went
     assert list(parts) == ["extract", "albedo", "write_mesh", "mesh_report", "image_metrics", "previews", "chamfer"]
-    assert 0 < sum(parts.values()) <= h["eval_time_s"] + 1e-3
+    assert 0 < sum(parts.values()) <= h["eval_time_s"] + 0.5e-3 * len(parts)  # each part rounded to 1 ms
     for f in ("config.yaml", "mesh.ply", "metrics.json", "train.log", "previews/iter_0000020.png",
               "previews/final_test.png"):
         assert (run / f).exists(), f
