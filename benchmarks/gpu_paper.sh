@@ -40,24 +40,32 @@ if [ "$what" = profile ] || [ "$what" = all ]; then
   prof small_batch --at 97 --warmup 2 --steps 6 --free-steps 4 grid.backend=warp grid.repair=true train.batch_images=1
 fi
 if [ "$what" = ab ]; then
-  # A/B of the sixth round's two step-time changes in one call, timer-free steps only (--free-steps):
-  # base = per-lane hash-grid scatter (ADELE_HASHGRID_AGG=0) and FP32 matmuls; agg = warp-aggregated
-  # scatter (the CUDA default); agg_tf32 = also train.tf32=true. TRAIN=K trains K real steps before the
-  # fast-forward (adele-profile --train; without it the window profiles the untrained sphere). Hybrid phase at 150 (AB_MESH=1: also mesh
-  # only at 3100).
+  # A/B of the sixth round's step-time changes in one call, timer-free steps only (--free-steps). The
+  # sixth round's H100 figures (README) came from the first three variants at commit 30ccab6, where
+  # bench_dtu_scale.yaml did not yet set tf32 / shade_budget / cull_backfaces:
+  #   base       per-lane hash-grid scatter (ADELE_HASHGRID_AGG=0), FP32 matmuls, no culling, no budget
+  #   agg        + warp-aggregated scatter (the CUDA default)
+  #   agg_tf32   + train.tf32
+  #   default    bench_dtu_scale.yaml as it is (agg, tf32, shade budget, back-face culling)
+  # TRAIN=K trains K real steps before the fast-forward (adele-profile --train; without it the window
+  # profiles the untrained sphere). Hybrid phase at 150; AB_MESH=1: also base / default in the mesh-only
+  # phase at 3100. Everything goes to paper.log (stage tables, step times, peaks), keeping the outputs
+  # within the device tool's 8 files.
+  off="train.tf32=false render.cull_backfaces=false render.shade_budget=0"
   abprof() {  # name, env assignment (or -), adele-profile arguments
     local n=$1 e=$2; shift 2
     echo "## $n ($e): $*" | tee -a "$log"
     env ${e/#-/ADELE_AB=1} timeout ${PROFILE_TIMEOUT:-200} python3 -m adele.train.profile --config configs/bench_dtu_scale.yaml \
-      --device cuda --json "$out/ab_$n.json" --warmup 2 --steps 1 ${TRAIN:+--train $TRAIN} "$@" "${scene[@]}" 2>&1 | grep -v "^\s*$" \
+      --device cuda --warmup 2 --steps 1 ${TRAIN:+--train $TRAIN} "$@" "${scene[@]}" 2>&1 | grep -v "^\s*$" \
       | tee -a "$log" | grep -E "step without|peak memory"
   }
-  abprof hybrid_base ADELE_HASHGRID_AGG=0 --at 150 --free-steps 6
-  abprof hybrid_agg - --at 150 --free-steps 6
-  abprof hybrid_agg_tf32 - --at 150 --free-steps 6 train.tf32=true
+  abprof hybrid_base ADELE_HASHGRID_AGG=0 --at 150 --free-steps 6 $off
+  abprof hybrid_agg - --at 150 --free-steps 6 $off
+  abprof hybrid_agg_tf32 - --at 150 --free-steps 6 $off train.tf32=true
+  abprof hybrid_default - --at 150 --free-steps 6
   if [ -n "${AB_MESH:-}" ]; then
-    abprof mesh_base ADELE_HASHGRID_AGG=0 --at 3100 --free-steps 6
-    abprof mesh_agg_tf32 - --at 3100 --free-steps 6 train.tf32=true
+    abprof mesh_base ADELE_HASHGRID_AGG=0 --at 3100 --free-steps 6 $off
+    abprof mesh_default - --at 3100 --free-steps 6
   fi
 fi
 if [ "$what" = copies ]; then
