@@ -477,10 +477,11 @@ def test_shade_checkpoint_gives_the_same_step(scene, monkeypatch):
         assert torch.allclose(pa[k].double(), pb[k].double(), rtol=1e-5, atol=1e-6), k
 
 
-def test_shade_budget_same_step_fewer_stored_activations(scene, monkeypatch):
+@pytest.mark.parametrize("device", ["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
+def test_shade_budget_same_step_fewer_stored_activations(scene, monkeypatch, device):
     """render.shade_budget: a step covering more offset samples than the budget stores only the budget's
     shading activations (the excess is checkpointed), trains like the default, and keeps fewer bytes
-    for the backward pass."""
+    for the backward pass (CUDA too: the recomputation re-runs the Warp hash grid inside the backward)."""
     import torch.utils.checkpoint as tuc
 
     from adele.train.trainer import Trainer
@@ -492,7 +493,7 @@ def test_shade_budget_same_step_fewer_stored_activations(scene, monkeypatch):
     for budget in (0, 200):
         torch.manual_seed(0)
         tr = Trainer(tiny_cfg("train.deterministic=true", "render.volumetric=false",
-                              f"render.shade_budget={budget}"), scene, "cpu")
+                              f"render.shade_budget={budget}"), scene, device)
         nbytes = []
         with torch.autograd.graph.saved_tensors_hooks(
                 lambda t: nbytes.append(t.numel() * t.element_size()) or t, lambda t: t):
@@ -502,9 +503,11 @@ def test_shade_budget_same_step_fewer_stored_activations(scene, monkeypatch):
     (la, pa), (lb, pb) = out
     assert len(calls) >= 2  # the budgeted trainer checkpointed the excess (once per micro-batch)
     assert saved[1] < 0.7 * saved[0]
-    assert la == pytest.approx(lb, rel=1e-5, abs=1e-7)
+    tol = dict(rel=1e-5, abs=1e-7) if device == "cpu" else dict(rel=1e-4, abs=1e-6)  # CUDA: float atomics
+    assert la == pytest.approx(lb, **tol)
     for k in pa:
-        assert torch.allclose(pa[k].double(), pb[k].double(), rtol=1e-5, atol=1e-6), k
+        rt, at = (1e-5, 1e-6) if device == "cpu" else (1e-3, 1e-5)
+        assert torch.allclose(pa[k].double().cpu(), pb[k].double().cpu(), rtol=rt, atol=at), k
 
 
 def test_cull_backfaces_gives_the_same_step(scene, monkeypatch):
