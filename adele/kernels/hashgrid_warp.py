@@ -341,7 +341,8 @@ def _red_cell_snippet(F: int, pair: int) -> str:
     repeated cell skips the sums (one uniform branch). Equal rows, not equal cells, define a run, so a
     hash collision cannot mis-add. The products ``w[c] * go[f]`` round as the element-wise path's; only
     the summation order of the table gradient changes (it is not fixed with atomics anyway). On the CPU
-    every lane is its own run (same code for the reductions)."""
+    (and GPUs before sm_70, which lack the warp-synchronous intrinsics) every lane is its own run (same
+    code for the reductions)."""
     if F == 2 and pair & 1:
         # rows {2k, 2k+1}: one 16-byte reduction of the swapped-or-not pair (as red_pair)
         scatter = """
@@ -375,7 +376,7 @@ def _red_cell_snippet(F: int, pair: int) -> str:
     for (int c = 0; c < 8; ++c)
         for (int f = 0; f < {F}; ++f) v[c][f] = w.c[c] * go.c[f];
     bool head = true;
-#if defined(__CUDA_ARCH__)
+#if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 700)  // __activemask, *_sync shuffles
     const unsigned mask = __activemask();
     const int lane = threadIdx.x & 31;
     bool same = lane > 0 && ((mask >> (lane - 1)) & 1u);
