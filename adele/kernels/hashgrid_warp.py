@@ -119,6 +119,8 @@ _PRIME1 = wp.constant(wp.uint32(2654435761))
 _PRIME2 = wp.constant(wp.uint32(805459861))
 _INT32_MAX = 2 ** 31 - 1
 
+_VEC8I = wp.types.vector(length=8, dtype=wp.int32)  # the 8 corner rows of a cell
+_VEC8F = wp.types.vector(length=8, dtype=wp.float32)  # their trilinear weights
 _F2 = "struct alignas(8) hg_f2 { float x, y; };"
 _F4 = "struct alignas(16) hg_f4 { float x, y, z, w; };"
 
@@ -157,10 +159,6 @@ def _row_ops(F: int, vec: bool, pair: int, agg: bool = False):
     {_F2}
     hg_f2 t; t.x = v.c[0]; t.y = v.c[1];
     *reinterpret_cast<hg_f2*>(wp::address(a, i)) = t;"""
-            red_cuda = """
-    float* d = reinterpret_cast<float*>(wp::address(a, i));
-    asm volatile("{ .reg .u64 g; cvta.to.global.u64 g, %0; red.global.add.v2.f32 [g], {%1, %2}; }"
-                 :: "l"(d), "f"(v.c[0]), "f"(v.c[1]));"""
         else:
             ld_cuda = f"""{_F4}
     const hg_f4* s = reinterpret_cast<const hg_f4*>(wp::address(a, i));
@@ -175,24 +173,13 @@ def _row_ops(F: int, vec: bool, pair: int, agg: bool = False):
         hg_f4 t; t.x = v.c[4 * k]; t.y = v.c[4 * k + 1]; t.z = v.c[4 * k + 2]; t.w = v.c[4 * k + 3];
         s[k] = t;
     }}"""
-            red_cuda = f"""
-    float* d = reinterpret_cast<float*>(wp::address(a, i));
-    for (int k = 0; k < {F // 4}; ++k)
-        asm volatile("{{ .reg .u64 g; cvta.to.global.u64 g, %0; red.global.add.v4.f32 [g], {{%1, %2, %3, %4}}; }}"
-                     :: "l"(d + 4 * k),
-                     "f"(v.c[4 * k]), "f"(v.c[4 * k + 1]), "f"(v.c[4 * k + 2]), "f"(v.c[4 * k + 3]));"""
         # (plain C++: the same code runs on CPU, so the CPU tests cover it)
         ld_snip = f"""
     {T} r;{ld_cuda}
     return r;
 """
         st_snip = st_cuda
-        red_snip = f"""
-#if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 900){red_cuda}
-#else
-    wp::atomic_add(a, i, v);
-#endif
-"""
+        red_snip = _red_row_code(F, "i", "v.c")
 
         @wp.func_native(ld_snip)
         def ld(a: wp.array(dtype=vecF), i: int) -> vecF: ...
@@ -253,41 +240,8 @@ def _row_ops(F: int, vec: bool, pair: int, agg: bool = False):
             return ld(a, i0), ld(a, i1)
 
     if vec and F == 2 and pair & 1:
-        # rows {2k, 2k+1}: one 16-byte reduction of (row 2k, row 2k+1), swapped when i0 is odd.
-        # The CPU / pre-sm_90 branch adds the same swapped halves to the same rows (so the CPU
-        # tests cover the pairing logic; only the asm is CUDA-only).
-        red2_snip = """
-    if ((i0 ^ i1) == 1) {
-        const bool sw = (i0 & 1) != 0;
-        const float a0 = sw ? v1.c[0] : v0.c[0], a1 = sw ? v1.c[1] : v0.c[1];
-        const float b0 = sw ? v0.c[0] : v1.c[0], b1 = sw ? v0.c[1] : v1.c[1];
-        const int k = i0 & ~1;
-#if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 900)
-        float* d = reinterpret_cast<float*>(wp::address(a, k));
-        asm volatile("{ .reg .u64 g; cvta.to.global.u64 g, %0; red.global.add.v4.f32 [g], {%1, %2, %3, %4}; }"
-                     :: "l"(d), "f"(a0), "f"(a1), "f"(b0), "f"(b1));
-#else
-        wp::vec_t<2, wp::float32> lo, hi;
-        lo.c[0] = a0; lo.c[1] = a1; hi.c[0] = b0; hi.c[1] = b1;
-        wp::atomic_add(a, k, lo);
-        wp::atomic_add(a, k + 1, hi);
-#endif
-    } else {
-#if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 900)
-        float* d0 = reinterpret_cast<float*>(wp::address(a, i0));
-        float* d1 = reinterpret_cast<float*>(wp::address(a, i1));
-        asm volatile("{ .reg .u64 g; cvta.to.global.u64 g, %0; red.global.add.v2.f32 [g], {%1, %2}; }"
-                     :: "l"(d0), "f"(v0.c[0]), "f"(v0.c[1]));
-        asm volatile("{ .reg .u64 g; cvta.to.global.u64 g, %0; red.global.add.v2.f32 [g], {%1, %2}; }"
-                     :: "l"(d1), "f"(v1.c[0]), "f"(v1.c[1]));
-#else
-        wp::atomic_add(a, i0, v0);
-        wp::atomic_add(a, i1, v1);
-#endif
-    }
-"""
-
-        @wp.func_native(red2_snip)
+        # rows {2k, 2k+1}: one 16-byte reduction of the pair (_red_pair_code)
+        @wp.func_native(_red_pair_code("i0", "i1", "v0.c", "v1.c"))
         def red_pair(a: wp.array(dtype=vecF), i0: int, v0: vecF, i1: int, v1: vecF): ...
     else:
         @wp.func
@@ -297,11 +251,8 @@ def _row_ops(F: int, vec: bool, pair: int, agg: bool = False):
 
     red_cell = None
     if agg:
-        vec8f = wp.types.vector(length=8, dtype=wp.float32)
-        vec8i = wp.types.vector(length=8, dtype=wp.int32)
-
         @wp.func_native(_red_cell_snippet(F, pair))
-        def red_cell(a: wp.array(dtype=vecF), rows: vec8i, w: vec8f, go: vecF): ...
+        def red_cell(a: wp.array(dtype=vecF), rows: _VEC8I, w: _VEC8F, go: vecF): ...
 
     return ld, st, red, ld_pair, red_pair, red_cell
 
@@ -327,6 +278,34 @@ def _red_row_code(F: int, i: str, v: str) -> str:
         }}"""
 
 
+def _red_pair_code(i0: str, i1: str, v0: str, v1: str) -> str:
+    """C++ adding the F = 2 rows ``v0``, ``v1`` (indexable as ``v[0]``, ``v[1]``) to rows ``i0``, ``i1`` of
+    ``a``: when they are the two rows ``{2k, 2k+1}`` of one 16-byte block (``i0 ^ i1 == 1``), one
+    ``red.global.add.v4.f32`` of the pair, swapped when ``i0`` is odd (sm_90+; else the same swapped halves
+    added element-wise to the same rows, so the CPU tests cover the pairing logic); otherwise two
+    :func:`_red_row_code` rows. Shared by ``red_pair`` and :func:`_red_cell_snippet`."""
+    return f"""
+    if (({i0} ^ {i1}) == 1) {{
+        const bool sw = ({i0} & 1) != 0;
+        // (value selects, not pointers, so that local arrays of values stay in registers)
+        const float a0 = sw ? {v1}[0] : {v0}[0], a1 = sw ? {v1}[1] : {v0}[1];
+        const float b0 = sw ? {v0}[0] : {v1}[0], b1 = sw ? {v0}[1] : {v1}[1];
+        const int k = {i0} & ~1;
+#if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 900)
+        asm volatile("{{ .reg .u64 g; cvta.to.global.u64 g, %0; red.global.add.v4.f32 [g], {{%1, %2, %3, %4}}; }}"
+                     :: "l"(reinterpret_cast<float*>(wp::address(a, k))), "f"(a0), "f"(a1), "f"(b0), "f"(b1));
+#else
+        wp::vec_t<2, wp::float32> lo, hi;
+        lo.c[0] = a0; lo.c[1] = a1; hi.c[0] = b0; hi.c[1] = b1;
+        wp::atomic_add(a, k, lo);
+        wp::atomic_add(a, k + 1, hi);
+#endif
+    }} else {{
+        {_red_row_code(2, i0, v0)}
+        {_red_row_code(2, i1, v1)}
+    }}"""
+
+
 def _red_cell_snippet(F: int, pair: int) -> str:
     """C++ body of ``red_cell(a, rows, w, go)``: ``a[rows[c]] += w[c] * go`` for the 8 corners of one
     point's cell, with the contributions of a warp's lanes that share all 8 rows summed first.
@@ -347,26 +326,7 @@ def _red_cell_snippet(F: int, pair: int) -> str:
         # rows {2k, 2k+1}: one 16-byte reduction of the swapped-or-not pair (as red_pair)
         scatter = """
     for (int c = 0; c < 8; c += 2) {
-        const int i0 = rows.c[c], i1 = rows.c[c + 1];
-        if ((i0 ^ i1) == 1) {
-            const bool sw = (i0 & 1) != 0;
-            // (value selects, not pointers into v, so that v stays in registers)
-            const float a0 = sw ? v[c + 1][0] : v[c][0], a1 = sw ? v[c + 1][1] : v[c][1];
-            const float b0 = sw ? v[c][0] : v[c + 1][0], b1 = sw ? v[c][1] : v[c + 1][1];
-            const int k = i0 & ~1;
-#if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 900)
-            asm volatile("{ .reg .u64 g; cvta.to.global.u64 g, %0; red.global.add.v4.f32 [g], {%1, %2, %3, %4}; }"
-                         :: "l"(reinterpret_cast<float*>(wp::address(a, k))), "f"(a0), "f"(a1), "f"(b0), "f"(b1));
-#else
-            wp::vec_t<2, wp::float32> t0, t1;
-            t0.c[0] = a0; t0.c[1] = a1; t1.c[0] = b0; t1.c[1] = b1;
-            wp::atomic_add(a, k, t0);
-            wp::atomic_add(a, k + 1, t1);
-#endif
-        } else {
-            """ + _red_row_code(F, "i0", "v[c]") + """
-            """ + _red_row_code(F, "i1", "v[c + 1]") + """
-        }
+        const int i0 = rows.c[c], i1 = rows.c[c + 1];""" + _red_pair_code("i0", "i1", "v[c]", "v[c + 1]") + """
     }"""
     else:
         scatter = """
@@ -416,12 +376,12 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, serial: bool =
     wp.set_module_options({"fuse_fp": False, "enable_backward": False}, module=mod)
     vecF = wp.types.vector(length=F, dtype=wp.float32)
     ld, st, red, ld_pair, red_pair, red_cell = _row_ops(F, vec, pair, agg)
-    vec8f = wp.types.vector(length=8, dtype=wp.float32)
+    vec8f = _VEC8F
     LPT = lpt
     kopt = dict(module=mod, grid_stride=False)
     hot = dict(kopt, cuda_max_registers=maxreg) if maxreg > 0 else kopt
 
-    vec8i = wp.types.vector(length=8, dtype=wp.int32)
+    vec8i = _VEC8I
     matLF = wp.types.matrix(shape=(LPT, F), dtype=wp.float32)  # one grad_out row per level of a group
 
     @wp.func
@@ -967,13 +927,12 @@ class _HashGridWarpFn(torch.autograd.Function):
         x, table, box, dydu, *scale = ctx.saved_tensors
         need_x, need_table = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         grad_out = grad_out.float()
+        lf, sc = (ctx.lf, scale[0]) if scale else (None, None)
         if torch.is_grad_enabled():
             # create_graph=True: make the backward itself differentiable (analytic-normal eikonal)
-            lf, sc = (ctx.lf, scale[0]) if scale else (None, None)
             grad_x, grad_table = _HashGridWarpBwdFn.apply(grad_out, x, table, ctx.levels, box, dydu,
                                                           need_x, need_table, lf, sc)
             return grad_x, grad_table, None, None, None, None
-        lf, sc = (ctx.lf, scale[0]) if scale else (None, None)
         grad_x, grad_table = _backward_xyz(x, box, table, grad_out, ctx.levels, dydu, need_x, need_table, lf, sc)
         return grad_x, grad_table, None, None, None, None
 
