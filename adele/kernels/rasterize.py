@@ -777,11 +777,6 @@ def _raster_tris(
     Y0 = _snap(p0[1])
     Y1 = _snap(p1[1])
     Y2 = _snap(p2[1])
-    if cull != 0:
-        # orientation of the snapped vertices (exact in int64; the triangle drawn below is this one)
-        orient = (wp.int64(X1 - X0) * wp.int64(Y2 - Y0) - wp.int64(Y1 - Y0) * wp.int64(X2 - X0))
-        if (cull > 0 and orient > wp.int64(0)) or (cull < 0 and orient < wp.int64(0)):
-            return
     xmin = wp.min(X0, wp.min(X1, X2))
     xmax = wp.max(X0, wp.max(X1, X2))
     ymin = wp.min(Y0, wp.min(Y1, Y2))
@@ -794,6 +789,8 @@ def _raster_tris(
     if bx0 > bx1 or by0 > by1:
         return  # no pixel centre in the box (many sub-pixel triangles end here)
     if xmax - xmin > 32767 or ymax - ymin > 32767:
+        if cull != 0 and _facing(pos, vb, tv) == cull:
+            return  # culled (its int32 area below could overflow: the clip-space orientation instead)
         _enqueue(queue, qcount, b * tmax + t)
         return
     # edge k joins vertices i = k+1 -> j = k+2: E_k(P) = A_k (P_x - X_i) + B_k (P_y - Y_i), E_k(V_k) = 2 * area
@@ -806,6 +803,8 @@ def _raster_tris(
     area = A0 * (X0 - X1) + B0 * (Y0 - Y1)
     if area == 0:
         return
+    if cull != 0 and (area > 0) == (cull > 0):
+        return  # culled: the orientation of the snapped triangle drawn below (exact)
     nx = bx1 - bx0
     ny = by1 - by0
     if big_cost > 0:
