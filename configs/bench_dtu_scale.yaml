@@ -44,5 +44,5 @@ render:
   shade_budget: 8388608
   # skip back-facing triangles when rasterizing training views: the cameras (distance 1) are outside the
   # grid (ROI radius 0.6), so the closed mesh's back faces are never visible (a CPU test gives identical
-  # steps); CPU, bench_raster 1.3M triangles at 512x512: rasterize 431 -> 297 ms; not yet timed on a GPU
+  # steps); CPU, bench_raster 1.3M triangles at 512x512: rasterize 444-498 -> 261-290 ms; not yet timed on a GPU
   cull_backfaces: true

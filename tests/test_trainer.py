@@ -531,3 +531,22 @@ def test_cull_backfaces_gives_the_same_step(scene, monkeypatch):
     assert la == lb
     for k in pa:
         assert torch.equal(pa[k], pb[k]), k
+
+
+def test_shade_rows_checkpointed_empty_batch():
+    """render_mesh with shade_checkpoint (stored = 0) and no covered pixel: the shader runs once on the
+    empty batch instead of concatenating zero chunks."""
+    from adele.train.render import _shade_rows
+
+    calls = []
+
+    def fn(x):
+        calls.append(x.shape[0])
+        return x * 2
+
+    x = torch.zeros(0, 3, 3, requires_grad=True)
+    out = _shade_rows(fn, [x], 0, 3, 0, 0)
+    assert out.shape == (0, 3, 3) and calls == [0]
+    y = torch.ones(5, 3, 3, requires_grad=True)
+    out = _shade_rows(fn, [y], 5, 3, 6, 3)  # 1 stored row, the other 4 in checkpointed chunks of 2 rows
+    assert torch.equal(out, y * 2) and calls[1:3] == [1, 2]

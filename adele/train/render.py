@@ -244,7 +244,7 @@ def _shade_rows(shade_fn, args, rows: int, per_row: int, chunk: int, stored) -> 
     activations kept for the backward) and the rest in chunks of ``chunk`` (0: 2^20) under
     ``torch.utils.checkpoint`` (recomputed in the backward pass)."""
     per_row = max(int(per_row), 1)
-    if stored is None:
+    if stored is None or rows == 0:  # (nothing to checkpoint in an empty batch)
         step = max(1, chunk // per_row) if chunk else rows
         if rows <= step:
             return shade_fn(*args)
