@@ -882,14 +882,15 @@ def evaluate(trainer: Trainer, out_dir: Optional[str] = None, write_outputs: boo
     from adele.eval.mesh_quality import mesh_report
 
     cfg, scene = trainer.cfg, trainer.scene
-    parts, t_last = {}, [time.perf_counter()]
+    parts, t_last = {}, time.perf_counter()
 
     def mark(name):  # seconds per evaluation part (device synchronised), metrics["eval_parts_s"]
+        nonlocal t_last
         if trainer.dev.type == "cuda":
             torch.cuda.synchronize(trainer.dev)
         now = time.perf_counter()
-        parts[name] = round(now - t_last[0], 3)
-        t_last[0] = now
+        parts[name] = round(now - t_last, 3)
+        t_last = now
 
     mesh = trainer.extract_mesh(grad=False)
     verts, faces = mesh.verts.detach(), mesh.faces
