@@ -53,6 +53,21 @@ def init_warp(quiet: bool = True):
     return wp
 
 
+def choose_backend(backend: str, env_var: str, warp_ok: bool, what: str) -> str:
+    """``"warp"`` or ``"torch"`` for an op with both implementations: ``backend`` is ``"warp"``, ``"torch"``
+    or ``"auto"``; ``"auto"`` first takes the environment variable ``env_var`` (for A/B timings), and if
+    that is unset or ``"auto"`` too, Warp exactly when ``warp_ok`` (the inputs suit the Warp kernel).
+    Any other value -- passed or from the environment -- raises, naming ``what``."""
+    if backend == "auto":
+        backend = os.environ.get(env_var) or "auto"
+    if backend not in ("auto", "warp", "torch"):
+        raise ValueError(f"{what}: backend must be 'auto', 'warp' or 'torch' (argument or ${env_var}), "
+                         f"got {backend!r}")
+    if backend == "auto":
+        return "warp" if warp_ok else "torch"
+    return backend
+
+
 def resolve_device(spec: str | torch.device | Device | None = "cpu") -> Device:
     """Resolve ``cpu`` / ``cuda`` / ``cuda:N`` (or a torch device) into a :class:`Device`.
 

@@ -184,6 +184,9 @@ def test_warp_kernel_shapes_errors_and_dispatch(monkeypatch):
     monkeypatch.setenv("ADELE_SH_BACKEND", "torch")
     assert type(sh_encode(x, 4).grad_fn).__name__ == "StackBackward0"
     assert torch.equal(sh_encode(d, 4), sh_encode_ref(d, 4))
+    monkeypatch.setenv("ADELE_SH_BACKEND", "wrap")  # a misspelt override is refused, not ignored
+    with pytest.raises(ValueError, match="ADELE_SH_BACKEND"):
+        sh_encode(d, 4)
     monkeypatch.delenv("ADELE_SH_BACKEND")
     assert sh_encode_warp(torch.zeros(0, 3), 4).shape == (0, 16)
     for bad in (0, 6):

@@ -18,11 +18,10 @@ a third derivative raises.
 
 from __future__ import annotations
 
-import os
-
 import torch
 from torch.autograd.function import once_differentiable
 
+from ..device import choose_backend
 from ._wp import check, launch_ctx, to_wp, wp, wp_device
 
 __all__ = ["softplus_grad", "softplus_grad_warp", "softplus_grad_ref"]
@@ -116,12 +115,7 @@ def softplus_grad(g: torch.Tensor, h: torch.Tensor, beta: float, threshold: floa
     single-threaded kernel loses to torch's vectorised first derivative (2M x 64: 688 vs 213 ms) while
     winning the double backward (1136 vs 2541 ms). ``ADELE_SOFTPLUS_GRAD=warp|torch`` overrides
     ``"auto"``."""
-    if backend == "auto":
-        backend = os.environ.get("ADELE_SOFTPLUS_GRAD", "auto")
-    if backend not in ("auto", "warp", "torch"):
-        raise ValueError(f"softplus_grad: backend must be 'auto', 'warp' or 'torch', got {backend!r}")
-    if backend == "auto":
-        backend = "warp" if (h.is_cuda and g.dtype == h.dtype == torch.float32 and g.shape == h.shape) else "torch"
-    if backend == "warp":
+    warp_ok = h.is_cuda and g.dtype == h.dtype == torch.float32 and g.shape == h.shape
+    if choose_backend(backend, "ADELE_SOFTPLUS_GRAD", warp_ok, "softplus_grad") == "warp":
         return softplus_grad_warp(g, h, beta, threshold)
     return softplus_grad_ref(g, h, beta, threshold)

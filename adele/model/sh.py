@@ -17,10 +17,9 @@ because callers pass un-normalised SDF gradients as normals.
 
 from __future__ import annotations
 
-import os
-
 import torch
 
+from ..device import choose_backend
 from ..kernels.sh_encode import sh_encode_warp
 from ..kernels.sh_ref import MAX_DEGREE, sh_encode_ref
 
@@ -50,11 +49,7 @@ def sh_encode(d: torch.Tensor, degree: int = 4, normalize: bool = True, eps: flo
     Returns:
         [..., degree**2] tensor of d's dtype; differentiable.
     """
-    if backend not in ("auto", "warp", "torch"):
-        raise ValueError(f"sh_encode: backend must be 'auto', 'warp' or 'torch', got {backend!r}")
-    if backend == "auto":
-        backend = os.environ.get("ADELE_SH_BACKEND", "auto")
-    if backend == "warp" or (backend == "auto" and d.dtype == torch.float32):
+    if choose_backend(backend, "ADELE_SH_BACKEND", d.dtype == torch.float32, "sh_encode") == "warp":
         return sh_encode_warp(d, degree, normalize, eps)
     return sh_encode_ref(d, degree, normalize, eps)
 
