@@ -258,6 +258,32 @@ def test_time_limit_stops_with_checkpoint_and_resumes(scene, tmp_path, monkeypat
         T.train(cfg, scene, "cpu", None, progress=False, max_time_s=1.0, dist=type("D", (), {"enabled": True})())
 
 
+def test_wall_time_counts_every_process_setup(scene, tmp_path, monkeypatch):
+    """metrics wall_time_s of a resumed run = every process's setup + training, plus the eval: the
+    first process's setup (trainer build, first triangulation) is carried in the checkpoint."""
+    import adele.train.trainer as T
+
+    cfg = tiny_cfg("train.iterations=4", "render.volumetric=false")
+    offset = {"s": 0.0}
+    real = T.time.perf_counter
+    monkeypatch.setattr(T.time, "perf_counter", lambda: real() + offset["s"])
+    init = T.Trainer.__init__
+
+    def slow_init(self, *a, **k):  # the first process's setup "takes" 100 s more
+        init(self, *a, **k)
+        offset["s"] += 100.0
+
+    monkeypatch.setattr(T.Trainer, "__init__", slow_init)
+    first = T.train(cfg, scene, "cpu", str(tmp_path / "w"), progress=False, max_steps=2)
+    assert first.status == "completed" and first.iteration == 2
+    monkeypatch.setattr(T.Trainer, "__init__", init)
+    rest = T.train(cfg, scene, "cpu", str(tmp_path / "w"), resume=str(tmp_path / "w"), progress=False)
+    m = rest.metrics
+    assert rest.iteration == 4 and m["setup_time_s"] >= 100.0
+    assert m["train_time_s"] < 100.0  # the slow setup is not loop time
+    assert m["wall_time_s"] >= m["setup_time_s"] + m["train_time_s"] + m["eval_time_s"] - 1e-6
+
+
 def test_atomic_checkpoint_write_never_leaves_a_partial_file(tmp_path, monkeypatch):
     d = str(tmp_path)
     ckpt.save_checkpoint(d, 5, {"x": torch.ones(3)})

@@ -423,7 +423,8 @@ class Trainer:
         self.iteration = 0
         self.history = {k: [] for k in ("it", "loss", "psnr", "points", "faces", "lambda_mesh", "lambda_vol",
                                         "sigma", "inv_s", "time_s")}
-        self.wall_time_s = 0.0
+        self.wall_time_s = 0.0  # training-loop seconds, summed over the processes of a resumed run
+        self.setup_time_s = 0.0  # seconds before the loop (trainer build, first triangulation), summed likewise
         self._empty_warned = -10**9
         self.last = {}
         # memory high-water marks of the earlier processes of a resumed run (one dict per part)
@@ -750,6 +751,7 @@ class Trainer:
             "torch_gen": self.gen.get_state(),
             "history": self.history,
             "wall_time_s": self.wall_time_s,
+            "setup_time_s": self.setup_time_s,
             "empty_warned": self._empty_warned,
             "memory_parts": self.memory_report(),
             "roi": {"kind": self.roi.kind, "center": list(self.roi.center), "half": self.roi.half},
@@ -781,6 +783,7 @@ class Trainer:
         self.gen.set_state(st["torch_gen"].to("cpu", torch.uint8))  # map_location may have moved it
         self.history = st["history"]
         self.wall_time_s = float(st.get("wall_time_s", 0.0))
+        self.setup_time_s = float(st.get("setup_time_s", 0.0))
         self._empty_warned = st.get("empty_warned", -10**9)
         self.iteration = int(st["iteration"])
         self.memory_parts = [dict(p) for p in st.get("memory_parts", [])]
@@ -1116,6 +1119,8 @@ def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, eva
     status = "completed"
     wall0 = tr.wall_time_s
     t0 = time.perf_counter()
+    setup0 = tr.setup_time_s  # earlier processes' setup; this one's is added so a checkpoint carries the sum
+    tr.setup_time_s = setup0 + (t0 - t_start)
     last_ckpt = ckpt.latest_checkpoint(os.path.join(run_dir, "checkpoints")) if run_dir else None
     try:
         with _SigintGuard() as guard:
@@ -1189,7 +1194,9 @@ def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, eva
         metrics["eval_time_s"] = time.perf_counter() - t_eval
         log.info("evaluation %.1f s: %s", metrics["eval_time_s"],
                  ", ".join(f"{k} {v:.1f} s" for k, v in metrics.get("eval_parts_s", {}).items()))
-        metrics["wall_time_s"] = wall0 + (time.perf_counter() - t_start)  # setup + training + eval (+ earlier runs)
+        # this process's setup + training + eval, plus earlier processes' training and setup
+        metrics["wall_time_s"] = wall0 + setup0 + (time.perf_counter() - t_start)
+        metrics["setup_time_s"] = tr.setup_time_s
         metrics["device"] = device_name(tr.device)
         metrics["device_spec"] = tr.device.name
         metrics["sigma"] = float(tr.fields.sigma().detach())
