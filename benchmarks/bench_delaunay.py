@@ -55,6 +55,12 @@ def make_points(n: int, dist: str, seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
     if dist == "cube":
         return rng.random((n, 3))
+    if dist == "shell":  # a trained grid: most points in a band of width 0.02 around the surface
+        n_band = int(0.8 * n)
+        d = rng.normal(size=(n_band, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        band = d * (0.35 + 0.02 * rng.random(n_band))[:, None]
+        return np.concatenate([band, rng.random((n - n_band, 3)) - 0.5])
     n_cage = max(8, n // 50)
     d = rng.normal(size=(n, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
@@ -79,11 +85,13 @@ def main():
     ap.add_argument("--points", default=None, help="comma-separated point counts")
     ap.add_argument("--size", choices=["small", "large"], default="small",
                     help="default point counts: small = 20k,50k; large = 250k,1M")
-    ap.add_argument("--dist", choices=["cube", "ball"], default="cube")
+    ap.add_argument("--dist", choices=["cube", "ball", "shell"], default="cube",
+                    help="shell: 80%% of the points in a thin band around a sphere, as a trained grid's")
     ap.add_argument("--move", type=float, default=0.01, help="repair: Gaussian move in mean spacings (0: skip)")
     ap.add_argument("--adam-lr", type=float, default=0.0, help="repair: also an Adam-like step lr*sign(N(0,1))")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--occupancy", type=float, default=6.0, help="points per grid cell")
+    ap.add_argument("--adaptive", action="store_true", help="size the grid cells by the occupancy points see")
     ap.add_argument("--method", choices=["auto", "waves", "stars"], default="auto", help="full build method")
     ap.add_argument("--repair-method", choices=["auto", "cavity", "stars"], default="auto")
     ap.add_argument("--no-verify", action="store_true", help="skip the on-device certification")
@@ -103,13 +111,15 @@ def main():
     verify = not args.no_verify
     name = device_name(dev)
     base = {"bench": "delaunay", "device": args.device, "device_name": name, "dist": args.dist,
-            "occupancy": args.occupancy, "verify": verify, "method": args.method, "repair_method": args.repair_method}
+            "occupancy": args.occupancy, "adaptive": args.adaptive, "verify": verify, "method": args.method, "repair_method": args.repair_method}
+
+    gridkw = {"occupancy": args.occupancy, "adaptive": args.adaptive}
 
     def emit(rec):
         print(json.dumps({**base, **rec}), flush=True)
 
     # warm-up: compiles / loads the kernels
-    dw.triangulate_warp(make_points(2000, args.dist, 99), device=dev, occupancy=args.occupancy)
+    dw.triangulate_warp(make_points(2000, args.dist, 99), device=dev, **gridkw)
 
     def timed(fn):
         wp.synchronize_device(dev)
@@ -123,17 +133,18 @@ def main():
         h = mean_spacing(p)
         times, dtimes, res = [], [], None
         for _ in range(args.repeat):
-            res, ms = timed(lambda: dw.triangulate_warp(p, device=dev, verify=verify, occupancy=args.occupancy,
+            res, ms = timed(lambda: dw.triangulate_warp(p, device=dev, verify=verify, **gridkw,
                                                         method=args.method))
             times.append(ms)
         p_dev = wp.array(p, dtype=wp.vec3d, device=dev)
         for _ in range(args.repeat):
-            _, ms = timed(lambda: dw.triangulate_warp(p_dev, device=dev, verify=verify, occupancy=args.occupancy,
+            _, ms = timed(lambda: dw.triangulate_warp(p_dev, device=dev, verify=verify, **gridkw,
                                                       download=False, method=args.method))
             dtimes.append(ms)
         rec = {"op": "full", "points": n, "tets": int(len(res.tets)), "ms": statistics.median(times),
                "ms_min": min(times), "device_ms": statistics.median(dtimes), "certified": res.certified,
-               "info": {k: v for k, v in res.info.items() if k in ("seeds", "waves", "apex_searches", "waves_failed")},
+               "info": {k: v for k, v in res.info.items() if k in ("seeds", "waves", "apex_searches", "waves_failed",
+                                                                      "grid_dims", "grid_rounds")},
                "stage_ms": {k: round(v * 1e3, 2) for k, v in res.stage_seconds.items()},
                "mpoints_per_s": n / statistics.median(times) / 1e3}
         sc = None
@@ -156,7 +167,7 @@ def main():
         if args.adam_lr > 0:
             moves.append(("adam", args.adam_lr))
         rng = np.random.default_rng(args.seed + 1)
-        prev_dev = dw.triangulate_warp(p_dev, device=dev, verify=True, occupancy=args.occupancy, download=False)
+        prev_dev = dw.triangulate_warp(p_dev, device=dev, verify=True, **gridkw, download=False)
         old_set = tet_set(res.tets)
         for kind, amount in moves:
             if kind == "gauss":
@@ -168,11 +179,11 @@ def main():
             p2_dev = wp.array(p2, dtype=wp.vec3d, device=dev)
             times, dtimes = [], []
             for _ in range(args.repeat):
-                r, ms = timed(lambda: dw.repair(p2, res.tets, device=dev, verify=verify, occupancy=args.occupancy,
+                r, ms = timed(lambda: dw.repair(p2, res.tets, device=dev, verify=verify, **gridkw,
                                                 method=args.repair_method))
                 times.append(ms)
             for _ in range(args.repeat):
-                rd, ms = timed(lambda: dw.repair(p2_dev, prev_dev, device=dev, verify=verify, occupancy=args.occupancy,
+                rd, ms = timed(lambda: dw.repair(p2_dev, prev_dev, device=dev, verify=verify, **gridkw,
                                                  download=False, method=args.repair_method))
                 dtimes.append(ms)
             new_set = tet_set(r.tets)

@@ -376,3 +376,27 @@ def test_cpu_cuda_agree():
     ra, rb = dw.repair(p2, a, device="cpu"), dw.repair(p2, a, device="cuda:0")
     assert rb.certified and rb.info.get("method") == "cavity"
     np.testing.assert_array_equal(tet_set(ra.tets), tet_set(rb.tets))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_adaptive_grid_refines_crowded_cells_same_tets(device):
+    """adaptive=True shrinks the cells while the occupancy points see (point-weighted) is far above the
+    target -- points in a thin band around a sphere, as a trained grid's -- and the triangulation and its
+    repair are the same as with the bounding-box grid (and as scipy's)."""
+    rng = np.random.default_rng(3)
+    d = rng.normal(size=(3200, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    pts = np.concatenate([d * (0.35 + 0.01 * rng.random(3200))[:, None], rng.random((800, 3)) - 0.5])
+    a = dw.triangulate_warp(pts, device=device)
+    b = dw.triangulate_warp(pts, device=device, adaptive=True)
+    assert "grid_rounds" not in a.info
+    rounds = b.info["grid_rounds"]
+    assert len(rounds) >= 2 and rounds[0][2] > 3 * 7.0 and rounds[-1][2] < rounds[0][2] / 2
+    assert np.prod(b.info["grid_dims"]) > np.prod(a.info["grid_dims"])
+    assert a.certified and b.certified and same_as_scipy(pts, b.tets)
+    np.testing.assert_array_equal(tet_set(a.tets), tet_set(b.tets))
+    moved = pts + 2e-4 * rng.normal(size=pts.shape)
+    ra = dw.repair(moved, a.tets, device=device)
+    rb = dw.repair(moved, b.tets, device=device, adaptive=True)
+    assert ra.certified and rb.certified and same_as_scipy(moved, rb.tets)
+    np.testing.assert_array_equal(tet_set(ra.tets), tet_set(rb.tets))

@@ -1096,6 +1096,21 @@ def _k_cell_keys(Q: wp.array(dtype=wp.vec3d), grid: _Grid, keys: wp.array(dtype=
 
 
 @wp.kernel
+def _k_cell_load(Q: wp.array(dtype=wp.vec3d), grid: _Grid, counts: wp.array(dtype=wp.int32),
+                 sq: wp.array(dtype=wp.int64)):
+    """counts[cell] += 1 per point; sq[0] += the point's rank in its cell (integer atomics: the total,
+    sum over cells of c (c - 1) / 2, is order-independent)."""
+    i = wp.tid()
+    x = Q[i]
+    h = grid.hc
+    cx = wp.clamp(int(wp.floor(x[0] / h)), 0, grid.gx - 1)
+    cy = wp.clamp(int(wp.floor(x[1] / h)), 0, grid.gy - 1)
+    cz = wp.clamp(int(wp.floor(x[2] / h)), 0, grid.gz - 1)
+    r = wp.atomic_add(counts, (cz * grid.gy + cy) * grid.gx + cx, 1)
+    wp.atomic_add(sq, 0, wp.int64(r))
+
+
+@wp.kernel
 def _k_cell_start(keys: wp.array(dtype=wp.int32), n: int, cstart: wp.array(dtype=wp.int32)):
     c = wp.tid()
     lo = int(0)
@@ -2018,9 +2033,13 @@ class WarpDelaunay:
         points: float [N,3] (numpy, or a torch tensor), finite, 5 <= N <= MAX_POINTS.
         device: Warp device ("cpu", "cuda", "cuda:N"); default :func:`warp_device_default`.
         occupancy: target mean points per grid cell (6 is fastest on the CPU path; a benchmark knob).
+        adaptive: size the cells by the occupancy the points actually see (:meth:`_fit_grid`) instead of
+            by the mean over the bounding box; the triangulation is the same either way. Off by default:
+            on the CPU it cut a trained grid's occupancy 150 -> 7.6 with no speed-up (2.93 -> 3.03 s); a
+            benchmark knob (``bench_delaunay --adaptive``) for the GPU, where crowded cells are suspected.
     """
 
-    def __init__(self, points, device: str | None = None, occupancy: float = 6.0):
+    def __init__(self, points, device: str | None = None, occupancy: float = 6.0, adaptive: bool = False):
         t0 = time.perf_counter()
         self.device = dev = device or warp_device_default()
         self.P, lo, ext = _points_in(points, dev)
@@ -2041,19 +2060,8 @@ class WarpDelaunay:
                   device=dev)
         # grid: cubic cells of edge hc (snapped units) with ~occupancy points each
         qext = np.maximum(ext * self.scale, 1.0)
-        vol = float(np.prod(qext))
-        hc = (vol * occupancy / n) ** (1.0 / 3.0)
-        hc = max(hc, float(qext.max()) / 512.0, 1.0)
-        dims = [int(np.floor(e / hc)) + 1 for e in qext]
-        while dims[0] * dims[1] * dims[2] > 8 * n + 64:
-            hc *= 1.25
-            dims = [int(np.floor(e / hc)) + 1 for e in qext]
-        g = _Grid()
-        g.gx, g.gy, g.gz = dims
-        g.hc = hc
-        g.bs = BLOCK
-        g.bx, g.by, g.bz = [(d + BLOCK - 1) // BLOCK for d in dims]
-        g.hb = hc * BLOCK
+        g = self._fit_grid(qext, n, float(occupancy), bool(adaptive))
+        dims = [g.gx, g.gy, g.gz]
         self.grid = g
         self.dims = tuple(dims)
         ncell = dims[0] * dims[1] * dims[2]
@@ -2081,6 +2089,64 @@ class WarpDelaunay:
         wp.launch(_k_blocks, dim=nb, inputs=[self.Q, cstart, vals, g, self.blo, self.bhi, self.bcnt], device=dev)
         self.duplicates = np.flatnonzero(self.dup.numpy()).astype(np.int64) if self.n_dup else np.zeros(0, np.int64)
         self.seconds_setup = time.perf_counter() - t0
+
+    @staticmethod
+    def _grid(qext: np.ndarray, hc: float) -> _Grid:
+        dims = [int(np.floor(e / hc)) + 1 for e in qext]
+        g = _Grid()
+        g.gx, g.gy, g.gz = dims
+        g.hc = hc
+        g.bs = BLOCK
+        g.bx, g.by, g.bz = [(d + BLOCK - 1) // BLOCK for d in dims]
+        g.hb = hc * BLOCK
+        return g
+
+    def _fit_grid(self, qext: np.ndarray, n: int, occupancy: float, adaptive: bool) -> _Grid:
+        """Cell size: ``occupancy`` points per cell on average over the bounding box, at most 8 n + 64
+        cells. With ``adaptive``, then up to 4 refinements while the occupancy a point sees -- the
+        point-weighted mean ``sum_c count_c^2 / n``, ``occupancy + 1`` for uniform points -- exceeds 1.5x
+        that: a trained grid's points crowd into a band around the surface (the CPU demo's final grid:
+        22% of the cells hold every point, 105 points per cell as a point sees it), and every apex and
+        nearest-neighbour search scans a point's neighbouring cells. The cell edge shrinks by
+        ``sqrt(target / seen)`` per round (the band's occupancy scales with the area of a cell; a
+        volume-like crowd needs more rounds). One counting kernel and one 8-byte read-back per round."""
+        vol = float(np.prod(qext))
+        cap = 8 * n + 64
+
+        def ncell(hc):
+            return int(np.prod([int(np.floor(e / hc)) + 1 for e in qext]))
+
+        hc = (vol * occupancy / n) ** (1.0 / 3.0)
+        hc = max(hc, float(qext.max()) / 512.0, 1.0)
+        while ncell(hc) > cap:
+            hc *= 1.25
+        self.grid_rounds = []
+        if not adaptive:
+            return self._grid(qext, hc)
+        dev = self.device
+        target = occupancy + 1.0
+        counts = sq = None
+        for _ in range(4):
+            g = self._grid(qext, hc)
+            nc = g.gx * g.gy * g.gz
+            if counts is None or len(counts) < nc:
+                counts = wp.zeros(nc, dtype=wp.int32, device=dev)
+                sq = wp.zeros(1, dtype=wp.int64, device=dev)
+            else:
+                counts.zero_()
+                sq.zero_()
+            wp.launch(_k_cell_load, dim=n, inputs=[self.Q, g, counts, sq], device=dev)
+            seen = 1.0 + 2.0 * float(sq.numpy()[0]) / n
+            self.grid_rounds.append((round(hc, 3), nc, round(seen, 2)))
+            if seen <= 1.5 * target:
+                return g
+            h2 = max(hc * (target / seen) ** 0.5, float(qext.max()) / 512.0, 1.0)
+            while ncell(h2) > cap and h2 < hc:
+                h2 *= 1.1
+            if h2 >= hc * 0.95:  # at the cell cap
+                return g
+            hc = h2
+        return self._grid(qext, hc)
 
     # -- stars ---------------------------------------------------------------------------------
     def active_targets(self):
@@ -2297,6 +2363,9 @@ def _finish(dl, tets_wp, stages, t_start, download, flat_tol=None, **kw) -> Warp
         stages["download"] = time.perf_counter() - t0
     info = kw.pop("info", {})
     nb = info.pop("nb", None)
+    info.setdefault("grid_dims", dl.dims)
+    if dl.grid_rounds:
+        info.setdefault("grid_rounds", list(dl.grid_rounds))  # (cell edge, cells, occupancy seen) per round
     return WarpResult(tets=out, tets_wp=tets_wp, missing=dl.duplicates, device=dl.device,
                       seconds=time.perf_counter() - t_start, stage_seconds=stages, info=info, nb=nb, **kw)
 
@@ -2339,17 +2408,18 @@ def _full(dl: WarpDelaunay, verify: bool, stages: dict, method: str = "stars"):
 
 
 def triangulate_warp(points, device: str | None = None, verify: bool = True, occupancy: float = 6.0,
-                     download: bool = True, method: str = "auto") -> WarpResult:
+                     download: bool = True, method: str = "auto", adaptive: bool = False) -> WarpResult:
     """Delaunay tetrahedralisation of ``points`` float [N,3] (numpy or torch) on a Warp device.
 
     ``method``: "waves" grows the tets from the stars of one seed point per grid block by gift-wrapping
     waves (each tet found about once); "stars" computes the star of every point (each tet found four
     times, one kernel, no host round trips); "auto" (default) runs waves, and stars if they fail.
     Returns a :class:`WarpResult`. ``verify`` certifies the result on the device
-    (:meth:`WarpDelaunay.certify`). Raises :class:`WarpDelaunayError` on failure.
+    (:meth:`WarpDelaunay.certify`). ``occupancy`` / ``adaptive``: the point grid (:class:`WarpDelaunay`).
+    Raises :class:`WarpDelaunayError` on failure.
     """
     t_start = time.perf_counter()
-    dl = WarpDelaunay(points, device=device, occupancy=occupancy)
+    dl = WarpDelaunay(points, device=device, occupancy=occupancy, adaptive=adaptive)
     _sync(dl.device)
     return triangulate_dl(dl, verify=verify, download=download, method=method,
                           stages={"setup": time.perf_counter() - t_start}, t_start=t_start)
@@ -2373,7 +2443,7 @@ def triangulate_dl(dl: WarpDelaunay, verify: bool = True, download: bool = True,
 def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, verify: bool = True,
            occupancy: float = 6.0, full_fallback: bool = True, download: bool = True,
            prev_nb=None, method: str = "auto", flat_tol: float | None = None, max_star_fraction: float = 0.1,
-           max_left_out: int = 4096) -> WarpResult:
+           max_left_out: int = 4096, adaptive: bool = False) -> WarpResult:
     """Restore the Delaunay property of ``prev_tets`` (a triangulation of the same points before they
     moved: int [M,4] numpy / torch, a wp.vec4i array, or a previous :class:`WarpResult`, whose ``nb``
     is then reused) for the moved ``points`` float [N,3], recomputing only the stars of the vertices of
@@ -2395,13 +2465,14 @@ def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, v
     Falls back to a full rebuild (``result.fallback`` says why, logged) when the closure does not
     converge within ``max_rounds``, the old tets are not a face-matched complex, or certification fails
     (``full_fallback=False`` raises :class:`WarpDelaunayError` instead). With ``flat_tol`` the result's
-    ``info`` has ``real_nonpositive`` / ``real_flat`` as in :func:`triangulate_dl`.
+    ``info`` has ``real_nonpositive`` / ``real_flat`` as in :func:`triangulate_dl`. ``occupancy`` /
+    ``adaptive``: the point grid (:class:`WarpDelaunay`).
     """
     if method not in ("auto", "cavity", "stars"):
         raise ValueError(f"method must be 'auto', 'cavity' or 'stars', got {method!r}")
     t_start = time.perf_counter()
     stages = {}
-    dl = WarpDelaunay(points, device=device, occupancy=occupancy)
+    dl = WarpDelaunay(points, device=device, occupancy=occupancy, adaptive=adaptive)
     dev = dl.device
     _sync(dev)
     stages["setup"] = time.perf_counter() - t_start
