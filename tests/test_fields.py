@@ -482,9 +482,14 @@ def test_sdf_first_layer_equals_concatenated_input(backend):
     torch.manual_seed(0)
     net = SDFNetwork(encoding=dict(n_levels=4, log2_hashmap_size=10, base_resolution=4, max_resolution=32),
                      backend=backend)
+    # torch back end in float64: the two forms agree to ~1e-16, so the check is of the algebra; the Warp
+    # kernels are float32, where the weight-norm gradient's projection cancels (entries ~1e-3 of a
+    # 0.4 maximum differed by 6e-6 between the two summation orders)
+    dt, tol = (torch.float64, 1e-12) if backend == "torch" else (torch.float32, 2e-5)
+    net = net.to(dt)
     with torch.no_grad():
         net.encoding.table.uniform_(-0.1, 0.1)
-    x0 = torch.rand(400, 3) * 1.2 - 0.6
+    x0 = (torch.rand(400, 3) * 1.2 - 0.6).to(dt)
     outs = []
     for fused in (True, False):
         net.zero_grad()
@@ -496,7 +501,8 @@ def test_sdf_first_layer_equals_concatenated_input(backend):
         outs.append([h.detach(), n.detach(), x.grad] + [p.grad.clone() for p in net.parameters() if p.grad is not None])
     assert len(outs[0]) == len(outs[1])
     for a, b in zip(*outs):
-        assert torch.allclose(a, b, rtol=1e-4, atol=1e-6 * max(1.0, b.abs().max().item())), (a - b).abs().max()
+        assert torch.allclose(a, b, rtol=1e-4 if dt == torch.float32 else 1e-10,
+                              atol=tol * max(1.0, b.abs().max().item())), (a - b).abs().max()
 
     big = []
 
