@@ -198,6 +198,9 @@ class TrainConfig:
     tf32: bool = False
     checkpoint_every: int = 500
     preview_every: int = 500
+    # training previews (previews/iter_*.png) are rendered with their longer side scaled down to at most this
+    # many pixels (0 = full size); the final ones of the evaluation stay full size
+    preview_max_side: int = 800
     log_every: int = 50
     eval_every: int = 0  # 0: only at the end
     # appended by the trainer (issue 8): learning-rate schedule as instant-nsr-pl, which the paper builds on

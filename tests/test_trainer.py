@@ -122,8 +122,11 @@ def test_tiny_training_run_improves_loss_and_chamfer(scene, tmp_path):
               "wall_time_s", "device"):
         assert k in json.load(open(run / "metrics.json"))
     parts = h["eval_parts_s"]  # where the evaluation time went
-    assert list(parts) == ["extract", "albedo", "write_mesh", "mesh_report", "image_metrics", "previews", "chamfer"]
-    assert 0 < sum(parts.values()) <= h["eval_time_s"] + 0.5e-3 * len(parts)  # each part rounded to 1 ms
+    main = ["extract", "albedo", "image_metrics", "previews", "chamfer", "wait"]  # the evaluating thread's
+    workers = ["write_mesh", "mesh_report"]  # on worker threads meanwhile
+    assert sorted(parts) == sorted(main + workers)
+    assert 0 < sum(parts[k] for k in main) <= h["eval_time_s"] + 0.5e-3 * len(main)  # each rounded to 1 ms
+    assert all(0 < parts[k] <= h["eval_time_s"] for k in workers)
     for f in ("config.yaml", "mesh.ply", "metrics.json", "train.log", "previews/iter_0000020.png",
               "previews/final_test.png"):
         assert (run / f).exists(), f

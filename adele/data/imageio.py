@@ -85,19 +85,26 @@ def read_image(path: str) -> np.ndarray:
     return np.ascontiguousarray(arr)
 
 
-def write_image(path: str, img, bits: int = 8) -> None:
-    """Write float [H, W, C] (C = 1, 3, 4; values clipped to [0, 1]) as an integer image file.
+def write_image(path: str, img, bits: int = 8, png_compression: int | None = None) -> None:
+    """Write float [H, W, C] (C = 1, 3, 4; values clipped to [0, 1]) as an integer image file; a
+    uint8 array with ``bits=8`` is written as it is.
 
     ``bits`` 8 or 16 (16-bit needs a format that supports it, e.g. PNG/TIFF). RGBA is written with
-    straight (non-premultiplied) alpha, as PNG defines. The file is written atomically (temp + rename).
+    straight (non-premultiplied) alpha, as PNG defines. ``png_compression`` 0-9: zlib level of a PNG
+    (None: OpenImageIO's default, 6; 1 writes large images ~30% faster, ~20% bigger). The file is
+    written atomically (temp + rename).
     """
     oiio = _oiio()
-    arr = np.asarray(img, dtype=np.float32)
+    raw8 = bits == 8 and isinstance(img, np.ndarray) and img.dtype == np.uint8
+    arr = img if raw8 else np.asarray(img, dtype=np.float32)
     if arr.ndim == 2:
         arr = arr[:, :, None]
     if arr.ndim != 3 or arr.shape[2] not in (1, 2, 3, 4):
         raise ValueError(f"write_image {path}: expected [H,W,C] with C in 1..4, got shape {arr.shape}")
-    if bits == 8:
+    if raw8:
+        q = arr
+        fmt = oiio.UINT8
+    elif bits == 8:
         q = np.round(np.clip(arr, 0, 1) * 255.0).astype(np.uint8)
         fmt = oiio.UINT8
     elif bits == 16:
@@ -114,6 +121,10 @@ def write_image(path: str, img, bits: int = 8) -> None:
     if out is None:
         raise DatasetError(f"cannot create image writer for {path}: {oiio.geterror()}")
     spec = oiio.ImageSpec(w, h, c, fmt)
+    if png_compression is not None:
+        if not 0 <= int(png_compression) <= 9:
+            raise ValueError(f"write_image {path}: png_compression must be 0..9, got {png_compression}")
+        spec.attribute("png:compressionLevel", int(png_compression))
     if c == 4:
         spec.alpha_channel = 3
         # tell OIIO the pixels are straight alpha, so the PNG writer does not un-premultiply them

@@ -76,6 +76,30 @@ def save_checkpoint(ckpt_dir: str, iteration: int, state: dict, keep_last: int =
     return path
 
 
+def host_copy(obj):
+    """A copy of a (nested dict / list / tuple) state whose tensors are detached host-memory copies and
+    whose containers are new, so the state can be written on another thread while training goes on
+    (CPU tensors are cloned: training updates parameters in place)."""
+    if isinstance(obj, torch.Tensor):
+        t = obj.detach()
+        return t.clone() if t.device.type == "cpu" else t.to("cpu")
+    if isinstance(obj, dict):
+        out = {} if type(obj) is dict else type(obj)()
+        for k, v in obj.items():
+            out[k] = host_copy(v)
+        md = getattr(obj, "_metadata", None)  # a module state_dict's version info
+        if md is not None:
+            out._metadata = dict(md)
+        return out
+    if isinstance(obj, list):
+        return [host_copy(v) for v in obj]
+    if isinstance(obj, tuple):
+        return tuple(host_copy(v) for v in obj)
+    if isinstance(obj, np.ndarray):
+        return obj.copy()
+    return obj
+
+
 def load_checkpoint(path: str, map_location="cpu") -> dict:
     """Load a checkpoint written by :func:`save_checkpoint`; a damaged file raises ``RuntimeError``
     naming it."""

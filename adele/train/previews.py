@@ -2,9 +2,11 @@
 
 - :func:`preview_grid` -> float32 [rows*H, 5*W, 3] image: GT | render | normals | depth | mask per row
   (row 0 = image top, docs/conventions.md); normals are world-space unit vectors mapped n*0.5+0.5,
-  depth is normalised per row (near = bright), mask is grey.
-- :func:`write_png` writes an [H,W,3] float image in [0,1] as 8-bit PNG (adele.data.imageio when
-  present, else OpenImageIO, else Pillow).
+  depth is normalised per row (near = bright), mask is grey. :func:`preview_grid_u8`: the same as
+  uint8 on the render's device (torch ops: the GPU builds it).
+- :func:`write_png` writes an [H,W,3] float image in [0,1] or a uint8 image as 8-bit PNG
+  (adele.data.imageio / OpenImageIO, else Pillow); :class:`BackgroundWriter` runs such writes on a
+  worker thread.
 - :func:`plot_curves` writes ``curves.png`` (loss, PSNR, point and triangle counts over iterations)
   with matplotlib if installed; returns False (and writes nothing) without it.
 """
@@ -23,70 +25,128 @@ def _np(x):
     return np.asarray(x, dtype=np.float32)
 
 
-def write_png(path: str, img) -> None:
-    """Write ``img`` [H,W,3] or [H,W] float in [0,1] to ``path`` (8-bit PNG), atomically."""
-    a = np.clip(_np(img), 0.0, 1.0)
-    if a.ndim == 2:
-        a = a[..., None].repeat(3, -1)
-    a8 = (a * 255.0 + 0.5).astype(np.uint8)
+def write_png(path: str, img, compression: int | None = None) -> None:
+    """Write ``img`` [H,W,3] or [H,W] to ``path`` as an 8-bit PNG, atomically: float in [0,1]
+    (numpy or torch), or uint8 as it is (e.g. :func:`preview_grid_u8`). ``compression``: zlib level
+    0-9 (None: the writer's default)."""
+    if isinstance(img, torch.Tensor):
+        img = img.detach().cpu().numpy() if img.dtype == torch.uint8 else _np(img)
+    if isinstance(img, np.ndarray) and img.dtype == np.uint8:
+        a8 = img
+    else:
+        a8 = (np.clip(_np(img), 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+    if a8.ndim == 2:
+        a8 = a8[..., None].repeat(3, -1)
+    a8 = np.ascontiguousarray(a8)
+    try:
+        from adele.data import imageio as aio
+
+        aio.write_image(path, a8, png_compression=compression)
+        return
+    except ImportError:  # no OpenImageIO: Pillow
+        pass
+    from PIL import Image
+
     os.makedirs(os.path.dirname(os.path.abspath(path)) or ".", exist_ok=True)
     tmp = path + ".tmp.png"
-    try:
-        from adele.data import imageio as aio  # type: ignore
-
-        if hasattr(aio, "write_image"):
-            aio.write_image(tmp, a.astype(np.float32))
-            os.replace(tmp, path)
-            return
-    except Exception:  # noqa: BLE001 -- fall through to the plain writers
-        pass
-    try:
-        import OpenImageIO as oiio
-
-        out = oiio.ImageOutput.create(tmp)
-        if out is None:
-            raise RuntimeError(oiio.geterror())
-        spec = oiio.ImageSpec(a8.shape[1], a8.shape[0], a8.shape[2], oiio.UINT8)
-        out.open(tmp, spec)
-        out.write_image(a8)
-        out.close()
-    except ImportError:
-        from PIL import Image
-
-        Image.fromarray(a8).save(tmp, format="PNG")
+    Image.fromarray(a8).save(tmp, format="PNG", compress_level=6 if compression is None else int(compression))
     os.replace(tmp, path)
 
 
-def _depth_vis(depth: np.ndarray, mask: np.ndarray) -> np.ndarray:
+def _grid(gt, render: dict, max_rows: int) -> torch.Tensor:
+    """float32 [rows*H, 5*W, 3] in [0,1] on the render's device (see :func:`preview_grid`)."""
+    ref = next((v for v in render.values() if isinstance(v, torch.Tensor)), None)
+    dev = ref.device if ref is not None else torch.device("cpu")
+    gt = torch.as_tensor(gt).to(dev, torch.float32)
+    B, H, W, _ = gt.shape
+    k = min(B, max_rows)
+    gt = gt[:k]
+
+    def panel(key, shape):
+        v = render.get(key)
+        return None if v is None else torch.as_tensor(v)[:k].to(dev, torch.float32).reshape(shape)
+
+    zeros = torch.zeros(k, H, W, 3, device=dev)
+    rgb = panel("rgb", (k, H, W, 3))
+    rgb = zeros if rgb is None else rgb
+    mask = panel("mask", (k, H, W))
+    mask = torch.ones(k, H, W, device=dev) if mask is None else mask
     m = mask > 0.5
-    out = np.zeros(depth.shape + (3,), np.float32)
-    if m.any():
-        d = depth[m]
-        lo, hi = float(d.min()), float(d.max())
-        v = 1.0 - (depth - lo) / max(hi - lo, 1e-8)
-        v = np.clip(0.15 + 0.85 * v, 0, 1) * m
-        out[:] = v[..., None]
-    return out
+    nrm = panel("normal", (k, H, W, 3))
+    nrm = zeros if nrm is None else (nrm * 0.5 + 0.5) * m[..., None]
+    depth = panel("depth", (k, H, W))
+    if depth is None:
+        dep = zeros
+    else:  # per row: near = bright, over the covered pixels
+        inf = torch.tensor(float("inf"), device=dev)
+        lo = torch.where(m, depth, inf).amin((1, 2), keepdim=True)
+        hi = torch.where(m, depth, -inf).amax((1, 2), keepdim=True)
+        v = 1.0 - (depth - lo) / (hi - lo).clamp_min(1e-8)
+        v = torch.where(m, (0.15 + 0.85 * v).clamp(0, 1), torch.zeros((), device=dev))
+        dep = v[..., None].expand(k, H, W, 3)
+    msk = mask[..., None].expand(k, H, W, 3)
+    return torch.cat([gt, rgb, nrm, dep, msk], 2).reshape(k * H, 5 * W, 3).clamp(0, 1)
 
 
 def preview_grid(gt, render: dict, max_rows: int = 4) -> np.ndarray:
-    """Stack rows of GT | render | normals | depth | mask.
+    """Stack rows of GT | render | normals | depth | mask: float32 numpy [rows*H, 5*W, 3] in [0,1].
 
     ``gt`` [B,H,W,3]; ``render`` with ``rgb`` [B,H,W,3], optional ``normal`` [B,H,W,3], ``depth`` [B,H,W],
-    ``mask`` [B,H,W] (missing panels are black)."""
-    gt = _np(gt)
-    B, H, W, _ = gt.shape
-    rows = []
-    zeros3 = np.zeros((H, W, 3), np.float32)
-    for b in range(min(B, max_rows)):
-        rgb = _np(render["rgb"][b]) if "rgb" in render else zeros3
-        mask = _np(render["mask"][b]) if render.get("mask") is not None else np.ones((H, W), np.float32)
-        nrm = _np(render["normal"][b]) * 0.5 + 0.5 if render.get("normal") is not None else zeros3
-        nrm = nrm * (mask[..., None] > 0.5)
-        dep = _depth_vis(_np(render["depth"][b]), mask) if render.get("depth") is not None else zeros3
-        msk = np.repeat(mask[..., None], 3, -1)
-        rows.append(np.concatenate([gt[b], rgb, nrm, dep, msk], 1))
-    return np.clip(np.concatenate(rows, 0), 0, 1)
+    ``mask`` [B,H,W] (missing panels are black, a missing mask is all ones)."""
+    return _grid(gt, render, max_rows).cpu().numpy()
+
+
+def preview_grid_u8(gt, render: dict, max_rows: int = 4) -> torch.Tensor:
+    """:func:`preview_grid` quantised to uint8 ``round(255 x)`` on the render's device (a GPU does the
+    per-pixel work; the host gets a quarter of the float bytes), for :func:`write_png`."""
+    return (_grid(gt, render, max_rows) * 255.0 + 0.5).to(torch.uint8)
+
+
+def downscale_images(images: torch.Tensor, width: int, height: int) -> torch.Tensor:
+    """[B,H,W,C] images -> [B,height,width,C] by area averaging (box filter)."""
+    if images.shape[1] == height and images.shape[2] == width:
+        return images
+    x = images.permute(0, 3, 1, 2).float()
+    return torch.nn.functional.interpolate(x, size=(height, width), mode="area").permute(0, 2, 3, 1)
+
+
+class BackgroundWriter:
+    """Runs file writes (PNG encoding, mostly) on one worker thread, in submission order, so the
+    training loop does not wait for them. A failed write is logged, never raised into the caller.
+    :meth:`wait` blocks until everything submitted is written and returns the seconds it waited."""
+
+    def __init__(self):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self._ex = ThreadPoolExecutor(max_workers=1, thread_name_prefix="adele-writer")
+        self._futures = []
+
+    def submit(self, fn, *args, **kwargs) -> None:
+        self._futures = [f for f in self._futures if not f.done()]
+        self._futures.append(self._ex.submit(self._run, fn, args, kwargs))
+
+    @staticmethod
+    def _run(fn, args, kwargs):
+        try:
+            fn(*args, **kwargs)
+        except Exception as e:  # noqa: BLE001 -- a preview must never kill training
+            import logging
+
+            logging.getLogger("adele.train").warning("background write failed: %s: %s", type(e).__name__, e)
+
+    def wait(self) -> float:
+        import time
+
+        t0 = time.perf_counter()
+        for f in self._futures:
+            f.result()
+        self._futures = []
+        return time.perf_counter() - t0
+
+    def close(self) -> float:
+        waited = self.wait()
+        self._ex.shutdown(wait=True)
+        return waited
 
 
 def plot_curves(history: dict, path: str) -> bool:

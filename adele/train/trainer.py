@@ -617,7 +617,9 @@ class Trainer:
             with T("occupancy"):
                 self.occ.update(self.fields.sdf_net, self.fields.variance, it, generator=self.gen)
 
-        loss_sum, psnr_acc, n_psnr = 0.0, 0.0, 0
+        # loss and PSNR stay on the device until one host read after the micro-batches (a host read per
+        # micro-batch would stall the GPU queue each time)
+        loss_sum, psnr_acc, n_psnr = None, None, 0
         for _ in range(accum):
             loss = None
             if mesh is not None:
@@ -646,7 +648,8 @@ class Trainer:
                     loss = lam_mesh * l_mesh
                     with torch.no_grad():
                         mse = ((out["rgb"] - gt) ** 2).mean()
-                        psnr_acc += float(-10 * torch.log10(mse.clamp_min(1e-12)))
+                        p = -10 * torch.log10(mse.clamp_min(1e-12))
+                        psnr_acc = p if psnr_acc is None else psnr_acc + p
                         n_psnr += 1
                     if r.mesh and self.schedule.prune_ahead(it):  # visibility for the next prune
                         self.grid.mark_visible(mesh.face_tet[visible_faces(out["rast"][..., 3], mesh.num_faces)])
@@ -656,19 +659,16 @@ class Trainer:
                     stats["vol_samples"] = int(vout["num_samples"])
                     stats["vol_psnr"] = float(vl["psnr"])
                     if mesh is None:
-                        psnr_acc += float(vl["psnr"])
+                        p = torch.as_tensor(vl["psnr"], dtype=torch.float32, device=self.dev).detach()
+                        psnr_acc = p if psnr_acc is None else psnr_acc + p
                         n_psnr += 1
                     lv = lam_vol * vl["loss"]
                     loss = lv if loss is None else loss + lv
             if loss is None:
                 continue
-            lval = float(loss.detach())
-            if not math.isfinite(lval):
-                self.optimizer.zero_grad(set_to_none=True)
-                raise NonFiniteLossError(f"iteration {it}: loss is {lval}")
-            loss_sum += lval
+            loss_sum = loss.detach() if loss_sum is None else loss_sum + loss.detach()
             with T("backward"):
-                (loss / accum).backward()
+                (loss / accum).backward()  # a non-finite loss is caught below, before the optimiser step
         if mesh is not None and verts_leaf.grad is not None:
             with T("backward"):
                 g = verts_leaf.grad
@@ -681,9 +681,18 @@ class Trainer:
             for grp in self.optimizer.param_groups:
                 grp["lr"] = grp["base_lr"] * f
             average_gradients([p for grp in self.optimizer.param_groups for p in grp["params"]], self.dist)
-            if not self._grads_finite():
+            # one host read: loss, PSNR and whether the loss and every gradient are finite
+            z = torch.zeros((), device=self.dev)
+            lt = z if loss_sum is None else loss_sum.float()
+            pt = z if psnr_acc is None else psnr_acc.float()
+            lval, pval, gfin = torch.stack([lt, pt, self._grads_finite_t().float()]).tolist()
+            lval /= accum
+            if not math.isfinite(lval):
                 self.optimizer.zero_grad(set_to_none=True)
-                raise NonFiniteLossError(f"iteration {it}: a gradient is NaN/inf (loss {loss_sum / accum:.4g})")
+                raise NonFiniteLossError(f"iteration {it}: loss is {lval}")
+            if not gfin:
+                self.optimizer.zero_grad(set_to_none=True)
+                raise NonFiniteLossError(f"iteration {it}: a gradient is NaN/inf (loss {lval:.4g})")
             self.grid.accumulate_grad_stats()
             self.optimizer.step()
             self.optimizer.zero_grad(set_to_none=True)
@@ -709,9 +718,10 @@ class Trainer:
             if self.dist.enabled:
                 self._broadcast_grid(changed)
         self.iteration = it + 1
-        stats.update(loss=loss_sum / accum, psnr=psnr_acc / max(n_psnr, 1) if n_psnr else float("nan"),
-                     points=self.grid.num_points, sigma=float(self.fields.sigma().detach()),
-                     inv_s=float(self.fields.variance().detach()))
+        sig, inv_s = torch.stack([self.fields.sigma().detach().float().reshape(()),
+                                  self.fields.variance().detach().float().reshape(())]).tolist()
+        stats.update(loss=lval, psnr=pval / n_psnr if n_psnr else float("nan"),
+                     points=self.grid.num_points, sigma=sig, inv_s=inv_s)
         self.last = stats
         return stats
 
@@ -729,12 +739,16 @@ class Trainer:
             self.grid.attach_optimizer(self.optimizer)
         self.topology = None
 
-    def _grads_finite(self) -> bool:
+    def _grads_finite_t(self) -> torch.Tensor:
+        """bool tensor (on the device, no host read): every gradient is finite."""
         gs = [p.grad for grp in self.optimizer.param_groups for p in grp["params"] if p.grad is not None]
         if not gs:
-            return True
+            return torch.ones((), dtype=torch.bool, device=self.dev)
         norms = torch._foreach_norm(gs)
-        return bool(torch.isfinite(torch.stack(norms)).all())
+        return torch.isfinite(torch.stack(norms)).all()
+
+    def _grads_finite(self) -> bool:
+        return bool(self._grads_finite_t())
 
     # ---------------------------------------------------------------------------- state
     def state_dict(self) -> dict:
@@ -790,13 +804,19 @@ class Trainer:
         self._part_start = self.iteration
         self.topology = None
 
-    def save(self, keep_last: Optional[int] = None) -> Optional[str]:
+    def save(self, keep_last: Optional[int] = None, writer=None) -> Optional[str]:
+        """Write a checkpoint of the current state to ``<run>/checkpoints``; returns its path. With a
+        :class:`~adele.train.previews.BackgroundWriter`, the state is copied to host memory here and
+        written on the writer's thread (``writer.wait()`` before relying on the file)."""
         if self.run_dir is None:
             return None
         if keep_last is None:
             keep_last = int(self.cfg.train.keep_checkpoints)
-        return ckpt.save_checkpoint(os.path.join(self.run_dir, "checkpoints"), self.iteration, self.state_dict(),
-                                    keep_last=keep_last)
+        d = os.path.join(self.run_dir, "checkpoints")
+        if writer is None:
+            return ckpt.save_checkpoint(d, self.iteration, self.state_dict(), keep_last=keep_last)
+        writer.submit(ckpt.save_checkpoint, d, self.iteration, ckpt.host_copy(self.state_dict()), keep_last=keep_last)
+        return ckpt.checkpoint_path(d, self.iteration)
 
     # ---------------------------------------------------------------------------- rendering
     @torch.no_grad()
@@ -879,8 +899,14 @@ def write_mesh(path: str, verts, faces, colors=None) -> None:
 
 def evaluate(trainer: Trainer, out_dir: Optional[str] = None, write_outputs: bool = True) -> dict:
     """Final extraction + evaluation: mesh.ply with baked albedo, test PSNR/SSIM (neural-shaded mesh and
-    diffuse vertex albedo), Chamfer/F-score vs the scene's GT points, mesh-quality report."""
-    from adele.eval import metrics as M
+    diffuse vertex albedo), Chamfer/F-score vs the scene's GT points, mesh-quality report.
+
+    The host-only parts (writing mesh.ply, the mesh report, encoding the final preview PNGs) run on
+    worker threads while the device renders the test views and the Chamfer distance is computed;
+    ``eval_parts_s`` has each part's own seconds and ``wait``, the time spent waiting for the workers
+    at the end."""
+    from concurrent.futures import ThreadPoolExecutor
+
     from adele.eval.albedo import bake_albedo
     from adele.eval.mesh_quality import mesh_report
 
@@ -894,6 +920,12 @@ def evaluate(trainer: Trainer, out_dir: Optional[str] = None, write_outputs: boo
         now = time.perf_counter()
         parts[name] = round(now - t_last, 3)
         t_last = now
+
+    def timed(name, fn, *args):  # a worker part: its own duration
+        t0 = time.perf_counter()
+        out = fn(*args)
+        parts[name] = round(time.perf_counter() - t0, 3)
+        return out
 
     mesh = trainer.extract_mesh(grad=False)
     verts, faces = mesh.verts.detach(), mesh.faces
@@ -909,63 +941,79 @@ def evaluate(trainer: Trainer, out_dir: Optional[str] = None, write_outputs: boo
         vn = vertex_normals(verts, faces)
         albedo = bake_albedo(verts, vn, trainer.fields.shade, n_dirs=cfg.eval.albedo_directions).clamp(0, 1)
     mark("albedo")
-    if write_outputs and out_dir:
-        write_mesh(os.path.join(out_dir, "mesh.ply"), verts, faces, albedo)
-        mark("write_mesh")
-    rep = mesh_report(verts, faces)
-    mark("mesh_report")
+    gv, gf = verts.cpu().numpy(), faces.cpu().numpy()
+    with ThreadPoolExecutor(max_workers=2, thread_name_prefix="adele-eval") as pool:
+        jobs = []
+        if write_outputs and out_dir:
+            jobs.append(pool.submit(timed, "write_mesh", write_mesh, os.path.join(out_dir, "mesh.ply"), gv, gf,
+                                    albedo.cpu().numpy()))
+        rep_job = pool.submit(timed, "mesh_report", mesh_report, gv, gf)
+        # image metrics on the test views (falls back to training views when there are none)
+        from adele.eval.cli import image_metrics
+
+        views = scene.test if len(scene.test) else scene.train
+        res["image_split"] = "test" if len(scene.test) else "train"
+        im = image_metrics(trainer, views, verts, faces, albedo, native=True, scale=cfg.eval.render_scale,
+                           supersample=cfg.eval.supersample, return_renders=True)
+        renders = im.pop("_renders")
+        res.update(im)
+        mark("image_metrics")
+        if write_outputs and out_dir:
+            from adele.train.previews import preview_grid_u8, write_png
+
+            gt = views.images if cfg.eval.render_scale == 1.0 else None
+            if gt is not None:
+                k = min(4, len(gt))
+                for name, key in (("final_test.png", "native"), ("final_test_albedo.png", "albedo")):
+                    img = preview_grid_u8(gt[:k], {kk: v[:k] for kk, v in renders[key].items()}).cpu()
+                    jobs.append(pool.submit(write_png, os.path.join(out_dir, "previews", name), img, 1))
+                mark("previews")
+        res.update(_chamfer_metrics(trainer, scene, cfg, gv, gf))
+        if scene.gt_points is not None:
+            mark("chamfer")
+        t_wait = time.perf_counter()
+        rep = rep_job.result()
+        for j in jobs:
+            j.result()
+        parts["wait"] = round(time.perf_counter() - t_wait, 3)
     res.update(watertight=rep["watertight"], manifold=rep["vertex_manifold"],
                num_components=rep["num_components"], mesh_quality=rep)
-    # image metrics on the test views (falls back to training views when there are none)
-    from adele.eval.cli import image_metrics
-
-    views = scene.test if len(scene.test) else scene.train
-    res["image_split"] = "test" if len(scene.test) else "train"
-    im = image_metrics(trainer, views, verts, faces, albedo, native=True, scale=cfg.eval.render_scale,
-                       supersample=cfg.eval.supersample, return_renders=True)
-    renders = im.pop("_renders")
-    res.update(im)
-    mark("image_metrics")
-    if write_outputs and out_dir:
-        from adele.train.previews import preview_grid, write_png
-
-        gt = views.images if cfg.eval.render_scale == 1.0 else None
-        if gt is not None:
-            k = min(4, len(gt))
-            for name, key in (("final_test.png", "native"), ("final_test_albedo.png", "albedo")):
-                write_png(os.path.join(out_dir, "previews", name),
-                          preview_grid(gt[:k], {kk: v[:k] for kk, v in renders[key].items()}))
-            mark("previews")
-    if scene.gt_points is not None:
-        gv, gf = verts.cpu().numpy(), faces.cpu().numpy()
-        if cfg.eval.visibility_filter or cfg.eval.cull_unseen:
-            from adele.eval.mesh_quality import cull_unseen, triangle_view_counts, visibility_filter
-
-            if cfg.eval.visibility_filter:  # App. C: seen in <= 1 training view at 2x -> dropped
-                cnt = triangle_view_counts(gv, gf, scene.train.cameras, scale=2.0, device=trainer.dev)
-                gv, gf = visibility_filter(gv, gf, cnt, min_views=2)
-            if cfg.eval.cull_unseen:
-                cnt = triangle_view_counts(gv, gf, scene.train.cameras, scale=1.0, device=trainer.dev)
-                gv, gf = cull_unseen(gv, gf, cnt)
-            res["filtered_num_faces"] = int(len(gf))
-        if cfg.eval.chamfer_crop == "roi":
-            c = roi_chamfer(gv, gf, scene.gt_points.numpy(), trainer.roi, cfg.eval.crop_margin,
-                            n_samples=cfg.eval.chamfer_samples, threshold=cfg.eval.fscore_threshold)
-            res["chamfer_crop"] = {"roi": trainer.roi.aabb, "margin": cfg.eval.crop_margin,
-                                   "pred_points": c.pop("pred_points"), "gt_points": c.pop("gt_points")}
-        elif cfg.eval.chamfer_crop == "none":
-            c = M.mesh_chamfer(gv, gf, scene.gt_points.numpy(),
-                               n_samples=cfg.eval.chamfer_samples, threshold=cfg.eval.fscore_threshold)
-        else:
-            raise ValueError(f"eval.chamfer_crop: expected none or roi, got {cfg.eval.chamfer_crop!r}")
-        res.update({k: c[k] for k in ("chamfer", "accuracy", "completeness", "precision", "recall", "f_score")})
-        res["fscore_threshold"] = cfg.eval.fscore_threshold
-        mark("chamfer")
-    else:
-        res.update(chamfer=None, accuracy=None, completeness=None, f_score=None)
     em = (scene.meta.get("eval_masks") or {}).get(res["image_split"])
     if em is not None and cfg.eval.render_scale == 1.0:
         res.update(background_metrics(renders["native"]["rgb"].cpu(), views.images, em))
+    return res
+
+
+def _chamfer_metrics(trainer: Trainer, scene, cfg, gv: np.ndarray, gf: np.ndarray) -> dict:
+    """Chamfer / F-score of the mesh (numpy [V,3], [F,3]) against the scene's GT points, after the
+    configured visibility filtering and crop; None entries without GT points."""
+    from adele.eval import metrics as M
+
+    res = {}
+    if scene.gt_points is None:
+        return dict(chamfer=None, accuracy=None, completeness=None, f_score=None)
+    if cfg.eval.visibility_filter or cfg.eval.cull_unseen:
+        from adele.eval.mesh_quality import cull_unseen, triangle_view_counts, visibility_filter
+
+        if cfg.eval.visibility_filter:  # App. C: seen in <= 1 training view at 2x -> dropped
+            cnt = triangle_view_counts(gv, gf, scene.train.cameras, scale=2.0, device=trainer.dev)
+            gv, gf = visibility_filter(gv, gf, cnt, min_views=2)
+        if cfg.eval.cull_unseen:
+            cnt = triangle_view_counts(gv, gf, scene.train.cameras, scale=1.0, device=trainer.dev)
+            gv, gf = cull_unseen(gv, gf, cnt)
+        res["filtered_num_faces"] = int(len(gf))
+    if cfg.eval.chamfer_crop == "roi":
+        c = roi_chamfer(gv, gf, scene.gt_points.numpy(), trainer.roi, cfg.eval.crop_margin,
+                        n_samples=cfg.eval.chamfer_samples, threshold=cfg.eval.fscore_threshold)
+        res["chamfer_crop"] = {"roi": trainer.roi.aabb, "margin": cfg.eval.crop_margin,
+                               "pred_points": c.pop("pred_points"), "gt_points": c.pop("gt_points")}
+    elif cfg.eval.chamfer_crop == "none":
+        c = M.mesh_chamfer(gv, gf, scene.gt_points.numpy(),
+                           n_samples=cfg.eval.chamfer_samples, threshold=cfg.eval.fscore_threshold)
+    else:
+        raise ValueError(f"eval.chamfer_crop: expected none or roi, got {cfg.eval.chamfer_crop!r}")
+    res.update({k: c[k] for k in ("chamfer", "accuracy", "completeness", "precision", "recall", "f_score")})
+    res["fscore_threshold"] = cfg.eval.fscore_threshold
     return res
 
 
@@ -1086,7 +1134,7 @@ def train(cfg: Config, scene, device="cpu", run_dir: Optional[str] = None, resum
 def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, evaluate_at_end, t_start, dist=None,
            max_time_s=None):
     from adele.device import device_name, peak_memory
-    from adele.train.previews import plot_curves
+    from adele.train.previews import BackgroundWriter, plot_curves
 
     if resume is True:  # adele-train --resume: the run directory's latest checkpoint
         if not run_dir:
@@ -1117,6 +1165,7 @@ def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, eva
 
         bar = tqdm(total=total, initial=tr.iteration, dynamic_ncols=True, desc="adele", unit="it")
     status = "completed"
+    writer = BackgroundWriter() if run_dir else None  # previews and checkpoints, off the training thread
     wall0 = tr.wall_time_s
     t0 = time.perf_counter()
     setup0 = tr.setup_time_s  # earlier processes' setup; this one's is added so a checkpoint carries the sum
@@ -1161,9 +1210,9 @@ def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, eva
                                         tris=st["faces"], refresh=False)
                 if run_dir and pv_cams is not None and tr.schedule.preview(done) and tr.iteration < end:
                     _write_preview(tr, pv_cams, preview_views.images[pv_idx],
-                                   os.path.join(run_dir, "previews", f"iter_{done:07d}.png"))
+                                   os.path.join(run_dir, "previews", f"iter_{done:07d}.png"), writer)
                 if run_dir and tr.schedule.checkpoint(tr.iteration):
-                    last_ckpt = tr.save()
+                    last_ckpt = tr.save(writer=writer)
                 if guard.requested:
                     status = "interrupted"
                     break
@@ -1175,6 +1224,10 @@ def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, eva
     finally:
         if bar is not None:
             bar.close()
+        if writer is not None:
+            waited = writer.close()
+            if waited > 1.0:
+                log.info("waited %.1f s for background writes (previews, checkpoints)", waited)
     if run_dir and (status == "interrupted" or tr.iteration == end):
         last_ckpt = tr.save()
         log.info("checkpoint %s", last_ckpt)
@@ -1229,14 +1282,26 @@ def _json_default(o):
     return str(o)
 
 
-def _write_preview(tr: Trainer, cams, gt, path: str) -> None:
-    from adele.train.previews import preview_grid, write_png
+def _write_preview(tr: Trainer, cams, gt, path: str, writer=None) -> None:
+    """Render ``cams`` with the current mesh -- scaled down to ``train.preview_max_side`` pixels on the
+    longer side, ``gt`` [B,H,W,3] area-averaged to match -- and write the preview grid to ``path``: the
+    grid is built and quantised on the device, the PNG encoded on ``writer``'s thread when given."""
+    from adele.train.previews import downscale_images, preview_grid_u8, write_png
 
     try:
         mesh = tr.extract_mesh(grad=False)
         if mesh.num_faces == 0:
             return
+        cap = int(tr.cfg.train.preview_max_side)
+        side = max(cams.width, cams.height)
+        if cap > 0 and side > cap:
+            cams = cams.scaled(cap / side)
+            gt = downscale_images(gt, cams.width, cams.height)
         out = tr.render_views(cams, mesh=mesh, n_samples=1)
-        write_png(path, preview_grid(gt, out))
+        img = preview_grid_u8(gt, out).cpu()
+        if writer is None:
+            write_png(path, img, compression=1)
+        else:
+            writer.submit(write_png, path, img, compression=1)
     except Exception as e:  # noqa: BLE001 -- a preview must never kill training
         log.warning("preview failed: %s: %s", type(e).__name__, e)
