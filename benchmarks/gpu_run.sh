@@ -4,18 +4,42 @@
 # stops; the next call (same warm machine, same RUN) resumes it. The last call evaluates. Logs and the
 # final metrics go under $OUT (or ./out).
 # Usage: SCENE=<generated scene dir> RUN=/tmp/run_full MAXMIN=8.5 [PROFILE_CKPT=4000] bash benchmarks/gpu_run.sh [overrides...]
+# DETACH=1 (below): one detached training process instead, waited on by successive calls.
 set -u
 out=${OUT:-out}
 run=${RUN:-/tmp/run_full}
 mkdir -p "$out"
 export WARP_CACHE_PATH=${WARP_CACHE_PATH:-/tmp/warpcache} PYTHONUNBUFFERED=1
-args=(--config configs/bench_dtu_scale.yaml --device cuda --out "$run" --max-minutes "${MAXMIN:-8.5}")
+args=(--config "${CONFIG:-configs/bench_dtu_scale.yaml}" --device "${DEV:-cuda}" --out "$run" --max-minutes "${MAXMIN:-8.5}")
 [ -n "${SCENE:-}" ] && args+=("data.path=$SCENE")
 if ls "$run"/checkpoints/*.pt >/dev/null 2>&1; then
-  args=(--device cuda --out "$run" --resume --max-minutes "${MAXMIN:-8.5}")
+  args=(--device "${DEV:-cuda}" --out "$run" --resume --max-minutes "${MAXMIN:-8.5}")
 fi
-python3 -m adele.train.cli "${args[@]}" "$@" >>"$run.log" 2>&1
-rc=$?
+if [ "${DETACH:-0}" = 1 ]; then
+  # one training process for the whole run: the first call starts it in its own session (setsid: it
+  # outlives the call while the machine stays warm, ~30 s between calls) and every call, this one too,
+  # waits up to WAIT seconds for it; no --max-minutes, so no checkpoint / resume / second setup.
+  # Usage: DETACH=1 SCENE=... RUN=... WAIT=560 bash benchmarks/gpu_run.sh [overrides...]; again to wait on.
+  if [ ! -f "$run.pid" ]; then
+    dargs=(--config "${CONFIG:-configs/bench_dtu_scale.yaml}" --device "${DEV:-cuda}" --out "$run")
+    [ -n "${SCENE:-}" ] && dargs+=("data.path=$SCENE")
+    setsid nohup python3 -m adele.train.cli "${dargs[@]}" "$@" >>"$run.log" 2>&1 < /dev/null &
+    echo $! > "$run.pid"
+    echo "started pid $(cat "$run.pid")"
+  fi
+  pid=$(cat "$run.pid")
+  t0=$(date +%s)
+  while kill -0 "$pid" 2>/dev/null && [ $(( $(date +%s) - t0 )) -lt "${WAIT:-560}" ]; do sleep 5; done
+  if kill -0 "$pid" 2>/dev/null; then
+    rc=running
+    grep -E "adele_progress" "$run/train.log" 2>/dev/null | tail -2
+  else
+    rc=$(grep -q "outputs in" "$run.log" && echo 0 || echo failed)
+  fi
+else
+  python3 -m adele.train.cli "${args[@]}" "$@" >>"$run.log" 2>&1
+  rc=$?
+fi
 grep -E "adele_progress: it [0-9]*[05]00 |time limit|resumed|done:|rebuild #|Error|error" "$run.log" | tail -40
 cp "$run.log" "$out/run.log"
 [ -f "$run/train.log" ] && cp "$run/train.log" "$out/train.log"  # progress lines with gpu_peak (torch high-water mark of the process so far, GiB)
