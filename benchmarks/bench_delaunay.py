@@ -55,6 +55,16 @@ def make_points(n: int, dist: str, seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
     if dist == "cube":
         return rng.random((n, 3))
+    if dist == "densified":  # repeated densification near a surface: nested bands, each half as wide
+        n_uni = n // 4
+        parts = [rng.random((n_uni, 3)) - 0.5]
+        widths = [0.2, 0.1, 0.05, 0.025, 0.0125]
+        for k, w in enumerate(widths):
+            m = (n - n_uni) // len(widths) + (1 if k < (n - n_uni) % len(widths) else 0)
+            d = rng.normal(size=(m, 3))
+            d /= np.linalg.norm(d, axis=1, keepdims=True)
+            parts.append(d * (0.35 + w * (2 * rng.random(m) - 1))[:, None])
+        return np.concatenate(parts)
     if dist == "shell":  # a trained grid: most points in a band of width 0.02 around the surface
         n_band = int(0.8 * n)
         d = rng.normal(size=(n_band, 3))
@@ -67,6 +77,30 @@ def make_points(n: int, dist: str, seed: int) -> np.ndarray:
     inner = d[n_cage:] * 0.6 * rng.random(n - n_cage)[:, None] ** (1 / 3)
     cage = d[:n_cage] * 0.6 * (1.05 + 0.03 * rng.random(n_cage))[:, None]
     return np.concatenate([cage, inner]).astype(np.float32).astype(np.float64)
+
+
+def upsample_points(base: np.ndarray, n: int, seed: int) -> np.ndarray:
+    """``n`` points like ``base`` [M,3] refined about n/M times: base points first, then jittered copies
+    (Gaussian, 0.3 x each point's nearest-neighbour distance), so the density keeps its structure."""
+    from scipy.spatial import cKDTree
+
+    base = np.asarray(base, np.float64)
+    if n <= len(base):
+        return base[:n].copy()
+    rng = np.random.default_rng(seed)
+    nn = cKDTree(base).query(base, k=2)[0][:, 1]
+    idx = rng.integers(0, len(base), n - len(base))
+    extra = base[idx] + rng.normal(size=(len(idx), 3)) * (0.3 * nn[idx])[:, None]
+    return np.concatenate([base, extra])
+
+
+def load_points(path: str) -> np.ndarray:
+    """[N,3] points from a .npy file or an adele checkpoint (its grid points)."""
+    if path.endswith(".npy"):
+        return np.load(path).astype(np.float64)
+    import torch
+
+    return torch.load(path, map_location="cpu", weights_only=False)["grid"]["points"].double().numpy()
 
 
 def mean_spacing(p: np.ndarray) -> float:
@@ -85,13 +119,16 @@ def main():
     ap.add_argument("--points", default=None, help="comma-separated point counts")
     ap.add_argument("--size", choices=["small", "large"], default="small",
                     help="default point counts: small = 20k,50k; large = 250k,1M")
-    ap.add_argument("--dist", choices=["cube", "ball", "shell"], default="cube",
-                    help="shell: 80%% of the points in a thin band around a sphere, as a trained grid's")
+    ap.add_argument("--dist", choices=["cube", "ball", "shell", "densified"], default="cube",
+                    help="shell: 80%% of the points in a thin band around a sphere; densified: 75%% in nested "
+                         "bands of half-width 0.2 .. 0.0125 (like a grid after repeated densification)")
+    ap.add_argument("--points-file", default=None,
+                    help=".npy or adele checkpoint: its points, upsampled to each --points size (--dist ignored)")
     ap.add_argument("--move", type=float, default=0.01, help="repair: Gaussian move in mean spacings (0: skip)")
     ap.add_argument("--adam-lr", type=float, default=0.0, help="repair: also an Adam-like step lr*sign(N(0,1))")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--occupancy", type=float, default=6.0, help="points per grid cell")
-    ap.add_argument("--adaptive", action="store_true", help="size the grid cells by the occupancy points see")
+    ap.add_argument("--adaptive", action="store_true", help="size the grid cells by the occupancy points see (default: ADELE_DELAUNAY_ADAPTIVE)")
     ap.add_argument("--method", choices=["auto", "waves", "stars"], default="auto", help="full build method")
     ap.add_argument("--repair-method", choices=["auto", "cavity", "stars"], default="auto")
     ap.add_argument("--no-verify", action="store_true", help="skip the on-device certification")
@@ -113,13 +150,21 @@ def main():
     base = {"bench": "delaunay", "device": args.device, "device_name": name, "dist": args.dist,
             "occupancy": args.occupancy, "adaptive": args.adaptive, "verify": verify, "method": args.method, "repair_method": args.repair_method}
 
-    gridkw = {"occupancy": args.occupancy, "adaptive": args.adaptive}
+    gridkw = {"occupancy": args.occupancy, "adaptive": True if args.adaptive else None}  # None: the environment's
+    base["adaptive"] = bool(args.adaptive or dw._adaptive_default())
+
+    base_pts = load_points(args.points_file) if args.points_file else None
+    if base_pts is not None:
+        base["dist"] = "file:" + os.path.basename(args.points_file)
+
+    def make(n, seed):
+        return upsample_points(base_pts, n, seed) if base_pts is not None else make_points(n, args.dist, seed)
 
     def emit(rec):
         print(json.dumps({**base, **rec}), flush=True)
 
     # warm-up: compiles / loads the kernels
-    dw.triangulate_warp(make_points(2000, args.dist, 99), device=dev, **gridkw)
+    dw.triangulate_warp(make(2000, 99), device=dev, **gridkw)
 
     def timed(fn):
         wp.synchronize_device(dev)
@@ -129,7 +174,7 @@ def main():
         return out, (time.perf_counter() - t0) * 1e3
 
     for n in sizes:
-        p = make_points(n, args.dist, args.seed)
+        p = make(n, args.seed)
         h = mean_spacing(p)
         times, dtimes, res = [], [], None
         for _ in range(args.repeat):

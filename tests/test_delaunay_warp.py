@@ -387,7 +387,7 @@ def test_adaptive_grid_refines_crowded_cells_same_tets(device):
     d = rng.normal(size=(3200, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     pts = np.concatenate([d * (0.35 + 0.01 * rng.random(3200))[:, None], rng.random((800, 3)) - 0.5])
-    a = dw.triangulate_warp(pts, device=device)
+    a = dw.triangulate_warp(pts, device=device, adaptive=False)
     b = dw.triangulate_warp(pts, device=device, adaptive=True)
     assert "grid_rounds" not in a.info
     rounds = b.info["grid_rounds"]
@@ -396,7 +396,23 @@ def test_adaptive_grid_refines_crowded_cells_same_tets(device):
     assert a.certified and b.certified and same_as_scipy(pts, b.tets)
     np.testing.assert_array_equal(tet_set(a.tets), tet_set(b.tets))
     moved = pts + 2e-4 * rng.normal(size=pts.shape)
-    ra = dw.repair(moved, a.tets, device=device)
+    ra = dw.repair(moved, a.tets, device=device, adaptive=False)
     rb = dw.repair(moved, b.tets, device=device, adaptive=True)
     assert ra.certified and rb.certified and same_as_scipy(moved, rb.tets)
     np.testing.assert_array_equal(tet_set(ra.tets), tet_set(rb.tets))
+
+
+def test_adaptive_grid_environment_default(monkeypatch):
+    """ADELE_DELAUNAY_ADAPTIVE sets the default of every caller (the tet grid's rebuilds too); an explicit
+    argument wins; a bad value is refused by name."""
+    rng = np.random.default_rng(4)
+    d = rng.normal(size=(1500, 3))
+    pts = np.concatenate([d / np.linalg.norm(d, axis=1, keepdims=True) * 0.35, rng.random((300, 3)) - 0.5])
+    monkeypatch.setenv("ADELE_DELAUNAY_ADAPTIVE", "1")
+    assert len(dw.WarpDelaunay(pts, device="cpu").grid_rounds) >= 2
+    assert dw.WarpDelaunay(pts, device="cpu", adaptive=False).grid_rounds == []
+    monkeypatch.setenv("ADELE_DELAUNAY_ADAPTIVE", "0")
+    assert dw.WarpDelaunay(pts, device="cpu").grid_rounds == []
+    monkeypatch.setenv("ADELE_DELAUNAY_ADAPTIVE", "yes please")
+    with pytest.raises(ValueError, match="ADELE_DELAUNAY_ADAPTIVE"):
+        dw.WarpDelaunay(pts, device="cpu")

@@ -91,6 +91,17 @@ SCRATCH_EDGES = 1 << 25  # open-edge scratch entries per launch (batches the fir
 KF = 2  # fine rings before the block rings
 BLOCK = 4  # cells per block edge
 
+
+def _adaptive_default() -> bool:
+    """``ADELE_DELAUNAY_ADAPTIVE`` = 1 / 0: the default of ``adaptive`` (:class:`WarpDelaunay`) for every
+    caller, the tet grid's rebuilds included (unset: off); anything else is refused."""
+    import os
+
+    v = os.environ.get("ADELE_DELAUNAY_ADAPTIVE", "0").strip().lower()
+    if v not in ("0", "1", "true", "false", ""):
+        raise ValueError(f"ADELE_DELAUNAY_ADAPTIVE must be 0 or 1, got {v!r}")
+    return v in ("1", "true")
+
 # status bits of a star
 ST_NN = 1
 ST_PENCIL = 2
@@ -2034,12 +2045,14 @@ class WarpDelaunay:
         device: Warp device ("cpu", "cuda", "cuda:N"); default :func:`warp_device_default`.
         occupancy: target mean points per grid cell (6 is fastest on the CPU path; a benchmark knob).
         adaptive: size the cells by the occupancy the points actually see (:meth:`_fit_grid`) instead of
-            by the mean over the bounding box; the triangulation is the same either way. Off by default:
-            on the CPU it cut a trained grid's occupancy 150 -> 7.6 with no speed-up (2.93 -> 3.03 s); a
-            benchmark knob (``bench_delaunay --adaptive``) for the GPU, where crowded cells are suspected.
+            by the mean over the bounding box; the triangulation is the same either way. None: the
+            environment's ``ADELE_DELAUNAY_ADAPTIVE`` (default off). Not yet timed on a GPU; on the CPU it
+            helps a trained grid's points (``benchmarks/data/demo_grid_it1000.npy`` upsampled to 100k:
+            full build 6.9 -> 5.9 s, 38 -> 19 waves, 8x fewer points tested per apex search) and slows a
+            thin shell (more empty cells scanned).
     """
 
-    def __init__(self, points, device: str | None = None, occupancy: float = 6.0, adaptive: bool = False):
+    def __init__(self, points, device: str | None = None, occupancy: float = 6.0, adaptive: bool | None = None):
         t0 = time.perf_counter()
         self.device = dev = device or warp_device_default()
         self.P, lo, ext = _points_in(points, dev)
@@ -2060,7 +2073,7 @@ class WarpDelaunay:
                   device=dev)
         # grid: cubic cells of edge hc (snapped units) with ~occupancy points each
         qext = np.maximum(ext * self.scale, 1.0)
-        g = self._fit_grid(qext, n, float(occupancy), bool(adaptive))
+        g = self._fit_grid(qext, n, float(occupancy), _adaptive_default() if adaptive is None else bool(adaptive))
         dims = [g.gx, g.gy, g.gz]
         self.grid = g
         self.dims = tuple(dims)
@@ -2408,7 +2421,7 @@ def _full(dl: WarpDelaunay, verify: bool, stages: dict, method: str = "stars"):
 
 
 def triangulate_warp(points, device: str | None = None, verify: bool = True, occupancy: float = 6.0,
-                     download: bool = True, method: str = "auto", adaptive: bool = False) -> WarpResult:
+                     download: bool = True, method: str = "auto", adaptive: bool | None = None) -> WarpResult:
     """Delaunay tetrahedralisation of ``points`` float [N,3] (numpy or torch) on a Warp device.
 
     ``method``: "waves" grows the tets from the stars of one seed point per grid block by gift-wrapping
@@ -2443,7 +2456,7 @@ def triangulate_dl(dl: WarpDelaunay, verify: bool = True, download: bool = True,
 def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, verify: bool = True,
            occupancy: float = 6.0, full_fallback: bool = True, download: bool = True,
            prev_nb=None, method: str = "auto", flat_tol: float | None = None, max_star_fraction: float = 0.1,
-           max_left_out: int = 4096, adaptive: bool = False) -> WarpResult:
+           max_left_out: int = 4096, adaptive: bool | None = None) -> WarpResult:
     """Restore the Delaunay property of ``prev_tets`` (a triangulation of the same points before they
     moved: int [M,4] numpy / torch, a wp.vec4i array, or a previous :class:`WarpResult`, whose ``nb``
     is then reused) for the moved ``points`` float [N,3], recomputing only the stars of the vertices of
