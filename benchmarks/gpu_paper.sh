@@ -2,7 +2,7 @@
 # Runs on the GPU machine (README "Performance"): paper-scale profiles of configs/bench_dtu_scale.yaml
 # (1600x1200, 49 views) with the stage table, the top device ops and the timer-free step time, plus the
 # Warp Delaunay / TetGrid repair checks on CUDA. Output under $OUT (or ./out).
-# Usage: SCENE=<generated bench_dtu_scale scene dir> bash benchmarks/gpu_paper.sh [grid|sweep|profile|ab|copies|all]
+# Usage: SCENE=<generated bench_dtu_scale scene dir> bash benchmarks/gpu_paper.sh [grid|sweep|profile|ab|delaunay|copies|all]
 # (SCENE is optional: without it the scene is generated on the fly, ~1.5 min of CPU time).
 set -u
 what=${1:-all}
@@ -67,6 +67,20 @@ if [ "$what" = ab ]; then
     abprof mesh_base ADELE_HASHGRID_AGG=0 --at 3100 --free-steps 6 $off
     abprof mesh_default - --at 3100 --free-steps 6
   fi
+fi
+if [ "$what" = delaunay ]; then
+  # adaptive point grid A/B on a trained grid's density (benchmarks/data/demo_grid_it1000.npy upsampled to
+  # 1M points: the s7 run's builds took 2.2-3.6 s and repairs 1.1-1.3 s once its grid had crowded so), then
+  # the same for uniform points, and the search-work counters on the GPU
+  for a in "" --adaptive; do
+    timeout ${BENCH_TIMEOUT:-150} python3 benchmarks/bench_delaunay.py --device cuda --points 1000000 --repeat 2 \
+      --scipy-max 0 --adam-lr 1e-4 --points-file benchmarks/data/demo_grid_it1000.npy $a 2>>"$out/paper.err" \
+      | tee -a "$out/delaunay.jsonl"
+    timeout ${BENCH_TIMEOUT:-150} python3 benchmarks/bench_delaunay.py --device cuda --points 1000000 --repeat 2 \
+      --scipy-max 0 --adam-lr 1e-4 $a 2>>"$out/paper.err" | tee -a "$out/delaunay.jsonl"
+  done
+  timeout ${BENCH_TIMEOUT:-150} python3 benchmarks/diag_delaunay_cost.py --device cuda --dist cube --points 1000000 \
+    --points-file benchmarks/data/demo_grid_it1000.npy 2>>"$out/paper.err" | tee -a "$out/delaunay.jsonl"
 fi
 if [ "$what" = copies ]; then
   # bytes written by concatenations / copies per call site, one hybrid and one mesh-only step
