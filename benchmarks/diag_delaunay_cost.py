@@ -64,8 +64,9 @@ def _cost_cell(st: dw._Ap, cnt: wp.vec4i, cid: int, ia: int, ib: int, ic: int, a
 def _k_apex_cost(faces: wp.array(dtype=wp.vec3i), Q: wp.array(dtype=wp.vec3d), cstart: wp.array(dtype=wp.int32),
                  cpts: wp.array(dtype=wp.int32), blo: wp.array(dtype=wp.vec3d), bhi: wp.array(dtype=wp.vec3d),
                  bcnt: wp.array(dtype=wp.int32), grid: dw._Grid, out: wp.array(dtype=wp.vec4i),
-                 rings: wp.array(dtype=wp.int32)):
-    """dw._find_apex with counters (same traversal; rings[i] = fine rings + block rings visited)."""
+                 rings: wp.array(dtype=wp.int32), best: wp.array(dtype=wp.int32)):
+    """dw._find_apex with counters (same traversal; rings[i] = fine rings + block rings visited,
+    best[i] = the apex found, which tests compare with dw._find_apex's so the copy cannot drift)."""
     i = wp.tid()
     f = faces[i]
     ia = f[0]
@@ -168,6 +169,7 @@ def _k_apex_cost(faces: wp.array(dtype=wp.vec3i), Q: wp.array(dtype=wp.vec3d), c
         kk = kk + 1
     out[i] = cnt
     rings[i] = nring
+    best[i] = r.best
 
 
 def outward_faces(tets: np.ndarray) -> np.ndarray:
@@ -193,17 +195,23 @@ def checkpoint_points(path: str) -> np.ndarray:
     return g[key].detach().double().numpy()
 
 
+def apex_cost(dl, faces: np.ndarray):
+    """Counters [F,4] (cells, points, insphere tests, best updates), rings [F] and apex [F] of the apex
+    searches of ``faces`` [F,3] on the :class:`WarpDelaunay` ``dl``."""
+    dev = dl.device
+    fw = wp.array(np.ascontiguousarray(faces, np.int32), dtype=wp.vec3i, device=dev)
+    out = wp.zeros(len(faces), dtype=wp.vec4i, device=dev)
+    rings = wp.zeros(len(faces), dtype=wp.int32, device=dev)
+    best = wp.zeros(len(faces), dtype=wp.int32, device=dev)
+    wp.launch(_k_apex_cost, dim=len(faces), inputs=[fw, dl.Q, dl.cstart, dl.cpts, dl.blo, dl.bhi, dl.bcnt, dl.grid,
+                                                    out, rings, best], device=dev)
+    return out.numpy(), rings.numpy(), best.numpy()
+
+
 def stats(name: str, pts: np.ndarray, device: str, occupancy: float, adaptive: bool) -> dict:
     res = dw.triangulate_warp(pts, device=device, occupancy=occupancy, adaptive=adaptive)
     dl = dw.WarpDelaunay(pts, device=device, occupancy=occupancy, adaptive=adaptive)
-    faces = outward_faces(res.tets)
-    fw = wp.array(faces, dtype=wp.vec3i, device=device)
-    out = wp.zeros(len(faces), dtype=wp.vec4i, device=device)
-    rings = wp.zeros(len(faces), dtype=wp.int32, device=device)
-    wp.launch(_k_apex_cost, dim=len(faces), inputs=[fw, dl.Q, dl.cstart, dl.cpts, dl.blo, dl.bhi, dl.bcnt, dl.grid,
-                                                    out, rings], device=device)
-    c = out.numpy()
-    rg = rings.numpy()
+    c, rg, _ = apex_cost(dl, outward_faces(res.tets))
     rec = {"diag": "delaunay_cost", "dist": name, "n_points": int(len(pts)), "tets": int(len(res.tets)),
            "grid_dims": list(dl.dims), "adaptive": adaptive, "build_ms": round(res.seconds * 1e3, 1),
            "waves": res.info.get("waves")}

@@ -416,3 +416,27 @@ def test_adaptive_grid_environment_default(monkeypatch):
     monkeypatch.setenv("ADELE_DELAUNAY_ADAPTIVE", "yes please")
     with pytest.raises(ValueError, match="ADELE_DELAUNAY_ADAPTIVE"):
         dw.WarpDelaunay(pts, device="cpu")
+
+
+@pytest.mark.parametrize("adaptive", [False, True])
+def test_cost_diagnostic_replays_the_apex_search(adaptive):
+    """benchmarks/diag_delaunay_cost.py copies _find_apex's traversal with counters: it must find the
+    same apex for every face (the neighbour across each outward tet face, -1 on the hull), and its
+    counters must be consistent (at least one point tested per search that found one)."""
+    import os
+    import sys
+
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
+    import diag_delaunay_cost as dc_cost
+
+    rng = np.random.default_rng(5)
+    d = rng.normal(size=(1200, 3))
+    pts = np.concatenate([d / np.linalg.norm(d, axis=1, keepdims=True) * (0.35 + 0.01 * rng.random((1200, 1))),
+                          rng.random((400, 3)) - 0.5])
+    res = dw.triangulate_warp(pts, device="cpu", adaptive=adaptive)
+    dl = dw.WarpDelaunay(pts, device="cpu", adaptive=adaptive)
+    faces = dc_cost.outward_faces(res.tets)
+    cnt, rings, best = dc_cost.apex_cost(dl, faces)
+    np.testing.assert_array_equal(best, dl.apex(faces))
+    assert (best >= 0).mean() > 0.9 and (best == -1).any()  # interior faces and hull faces
+    assert (cnt[best >= 0, 1] >= 1).all() and (rings >= 1).all() and (cnt[:, 2] <= cnt[:, 1]).all()

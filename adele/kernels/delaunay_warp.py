@@ -1094,15 +1094,20 @@ def _k_quantize(p: wp.array(dtype=wp.vec3d), lo: wp.vec3d, scale: wp.float64, qm
                     wp.clamp(wp.rint(x[2]), wp.float64(0.0), qmax))
 
 
-@wp.kernel
-def _k_cell_keys(Q: wp.array(dtype=wp.vec3d), grid: _Grid, keys: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.int32)):
-    i = wp.tid()
-    x = Q[i]
+@wp.func
+def _cell_id(x: wp.vec3d, grid: _Grid) -> int:
+    """Linear index of the grid cell holding x (clamped to the grid)."""
     h = grid.hc
     cx = wp.clamp(int(wp.floor(x[0] / h)), 0, grid.gx - 1)
     cy = wp.clamp(int(wp.floor(x[1] / h)), 0, grid.gy - 1)
     cz = wp.clamp(int(wp.floor(x[2] / h)), 0, grid.gz - 1)
-    keys[i] = (cz * grid.gy + cy) * grid.gx + cx
+    return (cz * grid.gy + cy) * grid.gx + cx
+
+
+@wp.kernel
+def _k_cell_keys(Q: wp.array(dtype=wp.vec3d), grid: _Grid, keys: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    keys[i] = _cell_id(Q[i], grid)
     vals[i] = i
 
 
@@ -1112,12 +1117,7 @@ def _k_cell_load(Q: wp.array(dtype=wp.vec3d), grid: _Grid, counts: wp.array(dtyp
     """counts[cell] += 1 per point; sq[0] += the point's rank in its cell (integer atomics: the total,
     sum over cells of c (c - 1) / 2, is order-independent)."""
     i = wp.tid()
-    x = Q[i]
-    h = grid.hc
-    cx = wp.clamp(int(wp.floor(x[0] / h)), 0, grid.gx - 1)
-    cy = wp.clamp(int(wp.floor(x[1] / h)), 0, grid.gy - 1)
-    cz = wp.clamp(int(wp.floor(x[2] / h)), 0, grid.gz - 1)
-    r = wp.atomic_add(counts, (cz * grid.gy + cy) * grid.gx + cx, 1)
+    r = wp.atomic_add(counts, _cell_id(Q[i], grid), 1)
     wp.atomic_add(sq, 0, wp.int64(r))
 
 
