@@ -287,6 +287,30 @@ def test_wall_time_counts_every_process_setup(scene, tmp_path, monkeypatch):
     assert m["wall_time_s"] >= m["setup_time_s"] + m["train_time_s"] + m["eval_time_s"] - 1e-6
 
 
+def test_fused_adamw_trains_like_foreach_through_densify_and_resume(scene, tmp_path, monkeypatch):
+    """On CUDA the trainer uses torch's fused AdamW. Forced on here (the CPU has the kernel too): the grid's
+    optimiser-state remapping at densify/prune, checkpoints and resume work with its state, and the
+    losses follow the foreach optimiser's to float rounding."""
+    import adele.train.trainer as T
+
+    cfg = tiny_cfg("train.iterations=8", "render.volumetric=false", "grid.densify=true", "grid.densify_start=2",
+                   "grid.densify_every=3", "grid.densify_until=8", "grid.prune=true", "grid.prune_every=4",
+                   "grid.prune_start=3", "train.checkpoint_every=4")
+    ref = T.train(cfg, scene, "cpu", str(tmp_path / "a"), progress=False, evaluate_at_end=False)
+    real = T.build_optimizer
+    monkeypatch.setattr(T, "build_optimizer", lambda c, f, g: real(c, f, g, fused=True))
+    part = T.train(cfg, scene, "cpu", str(tmp_path / "b"), progress=False, max_steps=5, evaluate_at_end=False)
+    rest = T.train(cfg, scene, "cpu", str(tmp_path / "b"), resume=str(tmp_path / "b"), progress=False,
+                   evaluate_at_end=False)
+    assert part.iteration == 5 and rest.status == "completed" and rest.iteration == 8
+    st = ckpt.load_checkpoint(ckpt.latest_checkpoint(str(tmp_path / "b" / "checkpoints")))
+    assert any(g.get("fused") for g in st["optimizer"]["param_groups"])
+    la = json.load(open(tmp_path / "a" / "history.json"))
+    lb = json.load(open(tmp_path / "b" / "history.json"))
+    assert la["points"] == lb["points"] and la["points"][0] != la["points"][-1]  # densify / prune ran
+    np.testing.assert_allclose(lb["loss"], la["loss"], rtol=2e-3)
+
+
 def test_atomic_checkpoint_write_never_leaves_a_partial_file(tmp_path, monkeypatch):
     d = str(tmp_path)
     ckpt.save_checkpoint(d, 5, {"x": torch.ones(3)})

@@ -292,11 +292,11 @@ def clip_vertex_grads(g: torch.Tensor, factor: float) -> torch.Tensor:
     return g * (thr / n.clamp_min(1e-30)).clamp(max=1.0)[:, None]
 
 
-def build_optimizer(cfg: Config, fields: AdeleFields, grid) -> torch.optim.Optimizer:
+def build_optimizer(cfg: Config, fields: AdeleFields, grid, fused: Optional[bool] = None) -> torch.optim.Optimizer:
     """AdamW, betas (0.9, 0.99): grid positions lr ``grid.lr`` (1e-4, no decay), networks lr
     ``train.lr`` (1e-2) with ``train.weight_decay``, the two scalars without decay; the environment
     model (``train.lr_background``) and the per-image embeddings (``train.lr_embedding``, no decay) in
-    groups of their own when present."""
+    groups of their own when present. ``fused``: torch's fused AdamW kernels (None: on CUDA)."""
     t = cfg.train
     net_params = list(fields.sdf_net.parameters()) + list(fields.color_net.parameters())
     groups = [
@@ -315,7 +315,11 @@ def build_optimizer(cfg: Config, fields: AdeleFields, grid) -> torch.optim.Optim
                        "weight_decay": 0.0, "name": "embeddings"})
     for grp in groups:
         grp["base_lr"] = grp["lr"]
-    return torch.optim.AdamW(groups, betas=tuple(t.betas), eps=1e-15)
+    # on CUDA one fused kernel per parameter group instead of torch's foreach ops (~10 passes over every
+    # parameter and its moments per step; the hash table alone is 16.8M floats at the paper's size)
+    if fused is None:
+        fused = all(p.is_cuda for grp in groups for p in grp["params"])
+    return torch.optim.AdamW(groups, betas=tuple(t.betas), eps=1e-15, fused=True if fused else None)
 
 
 class ViewSampler:
