@@ -635,3 +635,14 @@ def test_warp_backward_reads_a_column_slice_in_place(device):
         grads.append((x.grad.clone(), g.table.grad.clone()))
     for a, b in zip(*grads):
         assert torch.equal(a, b) if device == "cpu" else torch.allclose(a, b, rtol=1e-5, atol=1e-7)
+
+
+def test_warp_config_environment_is_validated(monkeypatch):
+    """ADELE_HASHGRID_* switches are integers; a misspelt one is refused by name (not a bare int() error)."""
+    from adele.kernels import hashgrid_warp as hw
+
+    monkeypatch.setenv("ADELE_HASHGRID_AGG", "0")
+    assert hw._device_config(4, 1, 0, "cuda", agg=1)["agg"] is False
+    monkeypatch.setenv("ADELE_HASHGRID_AGG", "off")
+    with pytest.raises(ValueError, match="ADELE_HASHGRID_AGG must be an integer"):
+        hw._device_config(4, 1, 0, "cuda", agg=1)

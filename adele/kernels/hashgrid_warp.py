@@ -86,7 +86,12 @@ SUPPORTED_F = (1, 2, 4, 8)
 
 def _env_int(name, default):
     v = os.environ.get(name)
-    return default if v in (None, "") else int(v)
+    if v in (None, ""):
+        return default
+    try:
+        return int(v)
+    except ValueError:
+        raise ValueError(f"{name} must be an integer, got {v!r}") from None
 
 
 def _device_config(lpt: int, pair: int, regather: int, dev: str, agg: int = 0):
