@@ -4,7 +4,9 @@
 # stops; the next call (same warm machine, same RUN) resumes it. The last call evaluates. Logs and the
 # final metrics go under $OUT (or ./out).
 # Usage: SCENE=<generated scene dir> RUN=/tmp/run_full MAXMIN=8.5 [PROFILE_CKPT=4000] bash benchmarks/gpu_run.sh [overrides...]
-# DETACH=1 (below): one detached training process instead, waited on by successive calls.
+# DETACH=1 (below): one detached training process instead, waited on by successive calls; keep WAIT plus
+# the PROFILE_CKPT profile (up to PROFILE_TIMEOUT=150 s) inside a call's 600 s, or profile in a call of its
+# own with PROFILE_ONLY=1 PROFILE_CKPT=4000.
 set -u
 out=${OUT:-out}
 run=${RUN:-/tmp/run_full}
@@ -15,7 +17,9 @@ args=(--config "${CONFIG:-configs/bench_dtu_scale.yaml}" --device "${DEV:-cuda}"
 if ls "$run"/checkpoints/*.pt >/dev/null 2>&1; then
   args=(--device "${DEV:-cuda}" --out "$run" --resume --max-minutes "${MAXMIN:-8.5}")
 fi
-if [ "${DETACH:-0}" = 1 ]; then
+if [ "${PROFILE_ONLY:-0}" = 1 ]; then
+  rc=profile-only  # a finished run: only the PROFILE_CKPT profile below (its own call: ~1-2 min)
+elif [ "${DETACH:-0}" = 1 ]; then
   # one training process for the whole run: the first call starts it in its own session (setsid: it
   # outlives the call while the machine stays warm, ~30 s between calls) and every call, this one too,
   # waits up to WAIT seconds for it; no --max-minutes, so no checkpoint / resume / second setup.
@@ -49,7 +53,7 @@ cp "$run.log" "$out/run.log"
 # iteration (trained state: 1M points, ~1.9M triangles in the mesh phase), stage table + top device ops
 if [ -n "${PROFILE_CKPT:-}" ] && [ -f "$run/metrics.json" ]; then
   ck=$(printf "%s/checkpoints/ckpt_%07d.pt" "$run" "$PROFILE_CKPT")
-  timeout ${PROFILE_TIMEOUT:-150} python3 -m adele.train.profile --config "$run/config.yaml" --device cuda \
+  timeout ${PROFILE_TIMEOUT:-150} python3 -m adele.train.profile --config "$run/config.yaml" --device "${DEV:-cuda}" \
     --checkpoint "$ck" --warmup 1 --steps 3 --free-steps 4 --top 25 --json "$out/profile_ckpt.json" \
     ${SCENE:+data.path=$SCENE} > "$out/profile_ckpt.txt" 2>&1
   grep -E "^adele-profile|step without|peak memory" "$out/profile_ckpt.txt"
