@@ -142,3 +142,20 @@ def test_host_copy_is_a_snapshot():
     torch.testing.assert_close(c["fields"]["weight"], lin.weight.detach() - 1.0)
     assert c["hist"]["it"] == [0, 1] and c["a"][0] == 0 and c["t"][0].tolist() == [1.0, 1.0] and c["s"] == "x"
     torch.nn.Linear(3, 2).load_state_dict(c["fields"])
+
+
+def test_write_png_without_openimageio_uses_pillow(tmp_path, monkeypatch):
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_oiio(name, *a, **k):
+        if name == "OpenImageIO":
+            raise ImportError("no OpenImageIO here")
+        return real_import(name, *a, **k)
+
+    u = (np.arange(4 * 6 * 3) % 256).astype(np.uint8).reshape(4, 6, 3)
+    monkeypatch.setattr(builtins, "__import__", no_oiio)
+    P.write_png(str(tmp_path / "p.png"), u, compression=1)
+    monkeypatch.setattr(builtins, "__import__", real_import)
+    np.testing.assert_array_equal(np.round(read_image(str(tmp_path / "p.png")) * 255).astype(np.uint8), u)

@@ -39,12 +39,14 @@ def write_png(path: str, img, compression: int | None = None) -> None:
         a8 = a8[..., None].repeat(3, -1)
     a8 = np.ascontiguousarray(a8)
     try:
+        import OpenImageIO  # noqa: F401
+    except ImportError:  # Pillow below (e.g. a GPU machine with only the training dependencies)
+        pass
+    else:
         from adele.data import imageio as aio
 
         aio.write_image(path, a8, png_compression=compression)
         return
-    except ImportError:  # no OpenImageIO: Pillow
-        pass
     from PIL import Image
 
     os.makedirs(os.path.dirname(os.path.abspath(path)) or ".", exist_ok=True)
