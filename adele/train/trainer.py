@@ -751,9 +751,6 @@ class Trainer:
         norms = torch._foreach_norm(gs)
         return torch.isfinite(torch.stack(norms)).all()
 
-    def _grads_finite(self) -> bool:
-        return bool(self._grads_finite_t())
-
     # ---------------------------------------------------------------------------- state
     def state_dict(self) -> dict:
         return {
