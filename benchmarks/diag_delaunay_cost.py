@@ -22,9 +22,11 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from adele.kernels import delaunay_warp as dw  # noqa: E402
 from adele.kernels._wp import wp  # noqa: E402
+from bench_delaunay import load_points, make_points, upsample_points  # noqa: E402
 
 _KF = dw.KF
 
@@ -180,21 +182,6 @@ def outward_faces(tets: np.ndarray) -> np.ndarray:
     return np.concatenate([t[:, [0, 2, 1]], t[:, [0, 1, 3]], t[:, [1, 2, 3]], t[:, [0, 3, 2]]])
 
 
-def make_points(n: int, dist: str, seed: int) -> np.ndarray:
-    from bench_delaunay import make_points as mp
-
-    return mp(n, dist, seed)
-
-
-def checkpoint_points(path: str) -> np.ndarray:
-    import torch
-
-    st = torch.load(path, map_location="cpu", weights_only=False)
-    g = st["grid"]
-    key = next(k for k in ("points", "positions", "vertices", "verts") if k in g)
-    return g[key].detach().double().numpy()
-
-
 def apex_cost(dl, faces: np.ndarray):
     """Counters [F,4] (cells, points, insphere tests, best updates), rings [F] and apex [F] of the apex
     searches of ``faces`` [F,3] on the :class:`WarpDelaunay` ``dl``."""
@@ -238,12 +225,9 @@ def main():
     ap.add_argument("--adaptive", action="store_true")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     dev = "cuda:0" if args.device == "cuda" else args.device
     cases = [(d, make_points(args.points, d, args.seed)) for d in args.dist.split(",") if d]
-    cases += [(os.path.basename(p), checkpoint_points(p)) for p in args.checkpoint]
-    from bench_delaunay import load_points, upsample_points
-
+    cases += [(os.path.basename(p), load_points(p)) for p in args.checkpoint]
     cases += [(f"{os.path.basename(p)}@{args.points}", upsample_points(load_points(p), args.points, args.seed))
               for p in args.points_file]
     for name, pts in cases:

@@ -2104,8 +2104,13 @@ class WarpDelaunay:
         self.seconds_setup = time.perf_counter() - t0
 
     @staticmethod
+    def _grid_dims(qext: np.ndarray, hc: float) -> list:
+        """Cells per axis for cubic cells of edge ``hc`` over the snapped extent ``qext``."""
+        return [int(np.floor(e / hc)) + 1 for e in qext]
+
+    @staticmethod
     def _grid(qext: np.ndarray, hc: float) -> _Grid:
-        dims = [int(np.floor(e / hc)) + 1 for e in qext]
+        dims = WarpDelaunay._grid_dims(qext, hc)
         g = _Grid()
         g.gx, g.gy, g.gz = dims
         g.hc = hc
@@ -2127,7 +2132,7 @@ class WarpDelaunay:
         cap = 8 * n + 64
 
         def ncell(hc):
-            return int(np.prod([int(np.floor(e / hc)) + 1 for e in qext]))
+            return int(np.prod(self._grid_dims(qext, hc)))
 
         hc = (vol * occupancy / n) ** (1.0 / 3.0)
         hc = max(hc, float(qext.max()) / 512.0, 1.0)
