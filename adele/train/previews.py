@@ -13,7 +13,10 @@
 
 from __future__ import annotations
 
+import logging
 import os
+import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch
@@ -118,8 +121,6 @@ class BackgroundWriter:
     :meth:`wait` blocks until everything submitted is written and returns the seconds it waited."""
 
     def __init__(self):
-        from concurrent.futures import ThreadPoolExecutor
-
         self._ex = ThreadPoolExecutor(max_workers=1, thread_name_prefix="adele-writer")
         self._futures = []
 
@@ -132,13 +133,9 @@ class BackgroundWriter:
         try:
             fn(*args, **kwargs)
         except Exception as e:  # noqa: BLE001 -- a preview must never kill training
-            import logging
-
             logging.getLogger("adele.train").warning("background write failed: %s: %s", type(e).__name__, e)
 
     def wait(self) -> float:
-        import time
-
         t0 = time.perf_counter()
         for f in self._futures:
             f.result()
