@@ -2046,10 +2046,12 @@ class WarpDelaunay:
         occupancy: target mean points per grid cell (6 is fastest on the CPU path; a benchmark knob).
         adaptive: size the cells by the occupancy the points actually see (:meth:`_fit_grid`) instead of
             by the mean over the bounding box; the triangulation is the same either way. None: the
-            environment's ``ADELE_DELAUNAY_ADAPTIVE`` (default off). Not yet timed on a GPU; on the CPU it
-            helps a trained grid's points (``benchmarks/data/demo_grid_it1000.npy`` upsampled to 100k:
-            full build 6.9 -> 5.9 s, 38 -> 19 waves, 8x fewer points tested per apex search) and slows a
-            thin shell (more empty cells scanned).
+            environment's ``ADELE_DELAUNAY_ADAPTIVE`` (default off). On the CPU it helps a trained grid's
+            points (``benchmarks/data/demo_grid_it1000.npy`` upsampled to 100k: full build 6.9 -> 5.9 s,
+            38 -> 19 waves, 8x fewer points tested per apex search) and slows a thin shell (more empty
+            cells scanned). On an H100 it loses: that grid upsampled to 1M built in 6.81 s with it
+            (196x198x195 cells, 28 waves) against 1.26 s without (55x56x55 cells, 51 waves), 6,521,528
+            tets each (``benchmarks/results/h100_s9_delaunay_adaptive_ab.jsonl``). Keep it off on CUDA.
     """
 
     def __init__(self, points, device: str | None = None, occupancy: float = 6.0, adaptive: bool | None = None):
