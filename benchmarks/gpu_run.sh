@@ -7,6 +7,15 @@
 # DETACH=1 (below): one detached training process instead, waited on by successive calls; keep WAIT plus
 # the PROFILE_CKPT profile (up to PROFILE_TIMEOUT=150 s) inside a call's 600 s, or profile in a call of its
 # own with PROFILE_ONLY=1 PROFILE_CKPT=4000.
+#
+# Lease checklist (what the ninth round's lost lease taught; a lease is 30 min of device time in all):
+# - start the run in the call that installs the last wheel part, before any test or benchmark: the
+#   run needs ~17 min, and a cold `pytest -k cuda` alone took over 130 s there;
+# - copy the carried snapshot and scene to /tmp in that same call (`cp -r .snap /tmp/snap`): carried
+#   paths do not stay on the machine for later calls that do not name them again;
+# - wait with WAIT=280 or so rather than ~560: a call whose machine is taken back returns nothing, so
+#   shorter calls bring the logs (train.log, history.json) back more often;
+# - tests, profiles and benchmarks after the run has finished, in what device time is left.
 set -u
 out=${OUT:-out}
 run=${RUN:-/tmp/run_full}
