@@ -109,8 +109,27 @@ def mean_spacing(p: np.ndarray) -> float:
     return (ConvexHull(p).volume / len(p)) ** (1.0 / 3.0)
 
 
-def tet_set(t):
-    return np.unique(np.sort(np.asarray(t), 1), axis=0)
+def tet_keys(t) -> tuple[np.ndarray, np.ndarray]:
+    """Each tet [M,4] as two int64 keys of its sorted vertex ids (vertex ids < 2^31), for set comparisons
+    (``np.unique(..., axis=0)`` and ``np.intersect1d`` on row views took 18 s and 113 s for 6.5M tets on
+    the 2-core VM; this is one sort and a lexsort)."""
+    a = np.sort(np.asarray(t, dtype=np.int64), axis=1)
+    return (a[:, 0] << 32) | a[:, 1], (a[:, 2] << 32) | a[:, 3]
+
+
+def common_tets(ka, kb) -> int:
+    """How many tets two sets of distinct tets (:func:`tet_keys` of each) share: after sorting both together,
+    equal neighbours can only be one tet of each set."""
+    hi = np.concatenate([ka[0], kb[0]])
+    lo = np.concatenate([ka[1], kb[1]])
+    o = np.lexsort((lo, hi))
+    hi, lo = hi[o], lo[o]
+    return int(((hi[1:] == hi[:-1]) & (lo[1:] == lo[:-1])).sum())
+
+
+def same_tets(a, b) -> bool:
+    ka, kb = tet_keys(a), tet_keys(b)
+    return len(ka[0]) == len(kb[0]) == common_tets(ka, kb)
 
 
 def main():
@@ -199,7 +218,7 @@ def main():
             t0 = time.perf_counter()
             sc = Delaunay(p).simplices
             sms = (time.perf_counter() - t0) * 1e3
-            rec["same_as_scipy"] = bool(np.array_equal(tet_set(sc), tet_set(res.tets)))
+            rec["same_as_scipy"] = same_tets(sc, res.tets)
             emit({"op": "scipy", "points": n, "tets": int(len(sc)), "ms": sms, "device_name": cpu_name()})
         if args.validate:
             from adele.kernels.delaunay_check import check_triangulation
@@ -213,7 +232,7 @@ def main():
             moves.append(("adam", args.adam_lr))
         rng = np.random.default_rng(args.seed + 1)
         prev_dev = dw.triangulate_warp(p_dev, device=dev, verify=True, **gridkw, download=False)
-        old_set = tet_set(res.tets)
+        old_keys = tet_keys(res.tets)
         for kind, amount in moves:
             if kind == "gauss":
                 p2 = p + amount * h * rng.normal(size=p.shape)
@@ -231,9 +250,8 @@ def main():
                 rd, ms = timed(lambda: dw.repair(p2_dev, prev_dev, device=dev, verify=verify, **gridkw,
                                                  download=False, method=args.repair_method))
                 dtimes.append(ms)
-            new_set = tet_set(r.tets)
-            changed = len(old_set) + len(new_set) - 2 * len(
-                np.intersect1d(old_set.view([("", old_set.dtype)] * 4), new_set.view([("", new_set.dtype)] * 4)))
+            new_keys = tet_keys(r.tets)
+            changed = len(old_keys[0]) + len(new_keys[0]) - 2 * common_tets(old_keys, new_keys)
             rec = {"op": "repair", "move": kind, "amount": amount, "move_spacings": move_h, "points": n,
                    "tets": int(len(r.tets)), "ms": statistics.median(times), "ms_min": min(times),
                    "device_ms": statistics.median(dtimes), "repaired": r.repaired, "fallback": r.fallback,
@@ -244,7 +262,7 @@ def main():
             if n <= args.scipy_max:
                 from scipy.spatial import Delaunay
 
-                rec["same_as_scipy"] = bool(np.array_equal(tet_set(Delaunay(p2).simplices), new_set))
+                rec["same_as_scipy"] = same_tets(Delaunay(p2).simplices, r.tets)
             if args.validate:
                 from adele.kernels.delaunay_check import check_triangulation
 

@@ -440,3 +440,26 @@ def test_cost_diagnostic_replays_the_apex_search(adaptive):
     np.testing.assert_array_equal(best, dl.apex(faces))
     assert (best >= 0).mean() > 0.9 and (best == -1).any()  # interior faces and hull faces
     assert (cnt[best >= 0, 1] >= 1).all() and (rings >= 1).all() and (cnt[:, 2] <= cnt[:, 1]).all()
+
+
+def test_bench_tet_set_comparison_matches_python_sets():
+    """benchmarks/bench_delaunay.py counts changed tets and compares with scipy through packed sorted-row
+    keys (common_tets / same_tets): they must agree with Python sets of sorted tuples, whatever the vertex
+    order inside a tet or the row order, also for vertex ids above 2^16."""
+    import os
+    import sys
+
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
+    import bench_delaunay as bd
+
+    rng = np.random.default_rng(3)
+    for trial in range(10):
+        ids = rng.choice(2_000_000, 40, replace=False)
+        rows = {tuple(sorted(rng.choice(ids, 4, replace=False))) for _ in range(300)}
+        base = np.array(sorted(rows))
+        a = base[rng.random(len(base)) < 0.6]
+        b = base[rng.random(len(base)) < 0.6]
+        a_perm = np.array([rng.permutation(r) for r in a])[rng.permutation(len(a))]
+        want = len({tuple(r) for r in a} & {tuple(r) for r in b})
+        assert bd.common_tets(bd.tet_keys(a_perm), bd.tet_keys(b)) == want, trial
+    assert bd.same_tets(a_perm, a) and not bd.same_tets(a, a[1:]) and not bd.same_tets(a, b)
