@@ -135,6 +135,20 @@ def test_tiny_training_run_improves_loss_and_chamfer(scene, tmp_path):
 
     m = trimesh.load(run / "mesh.ply", process=False)
     assert len(m.faces) == h["num_faces"] and m.visual.vertex_colors.shape[0] == len(m.vertices)
+    # benchmarks/run_timeline.py reads this train.log: its progress and grid-event lines must parse
+    import sys
+
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
+    import run_timeline as rt
+
+    with open(run / "train.log") as f:
+        prog, ev = rt.parse(f)
+    its = [p[1] for p in prog]
+    assert len(its) >= 10 and its == sorted(its) and its[-1] >= 39
+    assert sum(1 for e in ev if e[1] in ("full", "repair")) >= 4  # the first build + every 10 iterations
+    rows = rt.phases(rt.windows(prog, ev), 20)
+    assert rows[0]["phase"].startswith("hybrid") and rows[-1]["phase"] == "mesh only"
+    assert sum(r["iterations"] for r in rows) == its[-1] - its[0]
 
 
 def _params(tr):

@@ -1,0 +1,44 @@
+"""benchmarks/run_timeline.py: grid events land in the logging window whose timestamps enclose them, the
+phases split at the volumetric weight and the first densification, and the 500-iteration bump is the
+excess of the windows that follow a preview iteration."""
+import os
+import sys
+
+import pytest
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
+import run_timeline as rt  # noqa: E402
+
+
+def _progress(sec, it, points, lam_vol, train_s):
+    return (f"2026-12-13 05:00:{sec:06.3f}".replace(".", ",") + f" INFO adele_progress: it {it} loss 0.1 psnr 30.00 "
+            f"points {points} faces 10 lambda_mesh 0.500 lambda_vol {lam_vol:.3f} sigma 1.0 inv_s 1.0 "
+            f"time {train_s:.1f}s gpu_peak 1.00GiB\n")
+
+
+def test_events_phases_and_bumps():
+    lines = [
+        _progress(0.0, 0, 1000, 0.5, 0.0),
+        _progress(10.0, 500, 1000, 0.5, 10.0),
+        "2026-12-13 05:00:12,000 INFO adele.tetgrid: tetgrid rebuild #2 (sync, warp, repair): 1000 points (10 cage)"
+        " -> 6000 tets in 0.500 s (repair 0.490 s)\n",
+        _progress(22.0, 1000, 1000, 0.5, 22.0),  # window [500, 1000): 12 s, 0.5 s of it the repair
+        "2026-12-13 05:00:23,000 INFO adele.tetgrid: tetgrid densify #1: +500 points (1000 -> 1500; 10 of 20 tets "
+        "had weight) in 0.250 s\n",
+        "2026-12-13 05:00:24,000 INFO adele.tetgrid: tetgrid rebuild #3 (sync, warp, full): 1500 points (10 cage)"
+        " -> 9000 tets in 1.000 s (triangulate 0.990 s)\n",
+        _progress(35.0, 1500, 1500, 0.0, 35.0),
+        _progress(45.0, 2000, 1500, 0.0, 45.0),
+    ]
+    prog, ev = rt.parse(lines)
+    assert [p[1] for p in prog] == [0, 500, 1000, 1500, 2000]
+    assert [(e[1], e[2]) for e in ev] == [("repair", 0.5), ("densify", 0.25), ("full", 1.0)]
+    ws = rt.windows(prog, ev)
+    assert [w["repair"] for w in ws] == [0, 0.5, 0, 0] and ws[2]["full"] == 1.0 and ws[2]["densify"] == 0.25
+    assert ws[1]["other"] == pytest.approx(11.5) and ws[2]["other"] == pytest.approx(11.75)
+    rows = rt.phases(ws, every=500)
+    assert [r["phase"] for r in rows] == ["hybrid, 1000 initial points", "mesh only"]
+    # hybrid: windows [0,500) 10 s and [500,1000) 11.5 s of other; median 10.75 s per 500 iterations; only the
+    # window that begins at iteration 500 (after its previews) counts as a bump: 11.5 - 10.75
+    assert rows[0]["iterations"] == 1000 and rows[0]["bump_s"] == pytest.approx(0.75)
+    assert rows[1]["full_s"] == 1.0 and rows[1]["iterations"] == 1000 and rows[1]["wall_s"] == pytest.approx(23.0)
