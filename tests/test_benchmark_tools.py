@@ -1,6 +1,5 @@
-"""benchmarks/run_timeline.py: grid events land in the logging window whose timestamps enclose them, the
-phases split at the volumetric weight and the first densification, and the 500-iteration bump is the
-excess of the windows that follow a preview iteration."""
+"""Benchmark tools that report figures: benchmarks/run_timeline.py (a run's time split from its train.log)
+and benchmarks/bench_shading_mlp.py (the per-sample MLPs in plain torch)."""
 import os
 import sys
 
@@ -17,6 +16,9 @@ def _progress(sec, it, points, lam_vol, train_s):
 
 
 def test_events_phases_and_bumps():
+    """run_timeline: grid events land in the logging window whose timestamps enclose them, the phases split
+    at the volumetric weight and the first densification, and the 500-iteration bump is the excess of the
+    windows that follow a preview iteration."""
     lines = [
         _progress(0.0, 0, 1000, 0.5, 0.0),
         _progress(10.0, 500, 1000, 0.5, 10.0),
@@ -42,3 +44,18 @@ def test_events_phases_and_bumps():
     # window that begins at iteration 500 (after its previews) counts as a bump: 11.5 - 10.75
     assert rows[0]["iterations"] == 1000 and rows[0]["bump_s"] == pytest.approx(0.75)
     assert rows[1]["full_s"] == 1.0 and rows[1]["iterations"] == 1000 and rows[1]["wall_s"] == pytest.approx(23.0)
+
+
+def test_bench_shading_mlp_runs_on_cpu(capsys):
+    """benchmarks/bench_shading_mlp.py (pure torch, meant for a GPU machine before Warp is installed) runs
+    and reports both MLPs with their layer shapes and the fused-kernel I/O bytes."""
+    import json
+
+    import bench_shading_mlp as bs
+
+    bs.main(["--device", "cpu", "--samples", "512", "--repeat", "2", "--tf32", "off"])
+    recs = [json.loads(ln) for ln in capsys.readouterr().out.splitlines()]
+    assert [r["net"] for r in recs] == ["sdf_mlp", "color_mlp"]
+    assert recs[0]["dims"] == [35, 64, 16] and recs[1]["dims"] == [47, 64, 64, 3]
+    assert all(r["ms"] > 0 and r["samples"] == 512 for r in recs)
+    assert recs[1]["bytes_io"] == 2 * 4 * 512 * (47 + 3)
