@@ -16,7 +16,7 @@
 # - wait with WAIT=280 or so rather than ~560: a call whose machine is taken back returns nothing, so
 #   shorter calls bring the logs (train.log, history.json) back more often;
 # - tests, profiles and benchmarks after the run has finished, in what device time is left; but the
-#   wheel-part calls before the install can run pure-torch work at no extra lease cost, e.g.
+#   wheel-part calls before the install can run pure-torch work, costing only its own run time, e.g.
 #   `python3 benchmarks/bench_shading_mlp.py --device cuda` (the per-sample MLPs alone, no Warp needed).
 set -u
 out=${OUT:-out}
