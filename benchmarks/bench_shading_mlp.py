@@ -12,8 +12,8 @@ The layer shapes follow adele's defaults (``adele/config.py``; paper App. A):
 ``--samples`` defaults to 4 x 1600 x 1200 x 21% x 3 ~ 4.84M: one micro-batch of ``bench_dtu_scale`` late in
 training (4 views, the object covers ~21% of each, up to 3 offset samples per pixel). One timed op is
 forward + backward (loss = sum of the outputs; gradients for the inputs and every parameter). JSON lines:
-device name, TF32 on/off (CUDA matmuls only), ms (median of warm, synchronised repeats), samples/s, and ``bytes_io`` (inputs,
-outputs and their gradients, float32: what a fully fused kernel would still move).
+device name, TF32 on/off (CUDA matmuls only), ms (median of warm, synchronised repeats), samples/s, and
+``bytes_io`` (inputs, outputs and their gradients, float32: what a fully fused kernel would still move).
 
     python benchmarks/bench_shading_mlp.py --device cuda
     python benchmarks/bench_shading_mlp.py --device cpu --samples 65536
