@@ -94,11 +94,14 @@ def test_background_writer_writes_in_order_and_logs_failures(tmp_path, caplog):
 
 
 def test_downscale_images_area_average():
+    """The training previews scale their GT images with the data loader's area filter."""
+    from adele.data.scene import downscale_images
+
     x = torch.rand(2, 8, 12, 3)
-    y = P.downscale_images(x, 6, 4)
+    y = downscale_images(x, (4, 6))
     ref = x.reshape(2, 4, 2, 6, 2, 3).mean((2, 4))
     torch.testing.assert_close(y, ref)
-    assert P.downscale_images(x, 12, 8) is x
+    assert torch.equal(downscale_images(x, (8, 12)), x)
 
 
 def test_training_previews_are_capped_and_final_ones_full_size(tmp_path):

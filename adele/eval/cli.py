@@ -85,8 +85,9 @@ def image_metrics(tr, views, verts, faces, colors=None, native: bool = True, sca
     cams = views.cameras if scale == 1.0 else views.cameras.scaled(scale)
     gt = views.images
     if scale != 1.0:
-        gt = torch.nn.functional.interpolate(gt.permute(0, 3, 1, 2), size=(cams.height, cams.width),
-                                             mode="area").permute(0, 2, 3, 1)
+        from adele.data.scene import downscale_images
+
+        gt = downscale_images(gt, (cams.height, cams.width))
     dev = tr.dev
     mesh = MTMesh(verts.to(dev), faces.to(dev).to(torch.int32), torch.zeros(0, dtype=torch.int32),
                   torch.zeros(0, 2, dtype=torch.int32))

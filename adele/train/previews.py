@@ -107,14 +107,6 @@ def preview_grid_u8(gt, render: dict, max_rows: int = 4) -> torch.Tensor:
     return (_grid(gt, render, max_rows) * 255.0 + 0.5).to(torch.uint8)
 
 
-def downscale_images(images: torch.Tensor, width: int, height: int) -> torch.Tensor:
-    """[B,H,W,C] images -> [B,height,width,C] by area averaging (box filter)."""
-    if images.shape[1] == height and images.shape[2] == width:
-        return images
-    x = images.permute(0, 3, 1, 2).float()
-    return torch.nn.functional.interpolate(x, size=(height, width), mode="area").permute(0, 2, 3, 1)
-
-
 class BackgroundWriter:
     """Runs file writes (PNG encoding, mostly) on one worker thread, in submission order, so the
     training loop does not wait for them. A failed write is logged, never raised into the caller.

@@ -1287,7 +1287,8 @@ def _write_preview(tr: Trainer, cams, gt, path: str, writer=None) -> None:
     """Render ``cams`` with the current mesh -- scaled down to ``train.preview_max_side`` pixels on the
     longer side, ``gt`` [B,H,W,3] area-averaged to match -- and write the preview grid to ``path``: the
     grid is built and quantised on the device, the PNG encoded on ``writer``'s thread when given."""
-    from adele.train.previews import downscale_images, preview_grid_u8, write_png
+    from adele.data.scene import downscale_images
+    from adele.train.previews import preview_grid_u8, write_png
 
     try:
         mesh = tr.extract_mesh(grad=False)
@@ -1297,7 +1298,7 @@ def _write_preview(tr: Trainer, cams, gt, path: str, writer=None) -> None:
         side = max(cams.width, cams.height)
         if cap > 0 and side > cap:
             cams = cams.scaled(cap / side)
-            gt = downscale_images(gt, cams.width, cams.height)
+            gt = downscale_images(gt, (cams.height, cams.width))
         out = tr.render_views(cams, mesh=mesh, n_samples=1)
         img = preview_grid_u8(gt, out).cpu()
         if writer is None:
