@@ -167,10 +167,9 @@ def main():
     verify = not args.no_verify
     name = device_name(dev)
     base = {"bench": "delaunay", "device": args.device, "device_name": name, "dist": args.dist,
-            "occupancy": args.occupancy, "adaptive": args.adaptive, "verify": verify, "method": args.method, "repair_method": args.repair_method}
-
+            "occupancy": args.occupancy, "adaptive": bool(args.adaptive or dw._adaptive_default()), "verify": verify,
+            "method": args.method, "repair_method": args.repair_method}
     gridkw = {"occupancy": args.occupancy, "adaptive": True if args.adaptive else None}  # None: the environment's
-    base["adaptive"] = bool(args.adaptive or dw._adaptive_default())
 
     base_pts = load_points(args.points_file) if args.points_file else None
     if base_pts is not None:

@@ -23,8 +23,9 @@ out=${OUT:-out}
 run=${RUN:-/tmp/run_full}
 mkdir -p "$out"
 export WARP_CACHE_PATH=${WARP_CACHE_PATH:-/tmp/warpcache} PYTHONUNBUFFERED=1
-args=(--config "${CONFIG:-configs/bench_dtu_scale.yaml}" --device "${DEV:-cuda}" --out "$run" --max-minutes "${MAXMIN:-8.5}")
-[ -n "${SCENE:-}" ] && args+=("data.path=$SCENE")
+fresh=(--config "${CONFIG:-configs/bench_dtu_scale.yaml}" --device "${DEV:-cuda}" --out "$run")  # a new run
+[ -n "${SCENE:-}" ] && fresh+=("data.path=$SCENE")
+args=("${fresh[@]}" --max-minutes "${MAXMIN:-8.5}")
 if ls "$run"/checkpoints/*.pt >/dev/null 2>&1; then
   args=(--device "${DEV:-cuda}" --out "$run" --resume --max-minutes "${MAXMIN:-8.5}")
 fi
@@ -36,9 +37,7 @@ elif [ "${DETACH:-0}" = 1 ]; then
   # waits up to WAIT seconds for it; no --max-minutes, so no checkpoint / resume / second setup.
   # Usage: DETACH=1 SCENE=... RUN=... WAIT=560 bash benchmarks/gpu_run.sh [overrides...]; again to wait on.
   if [ ! -f "$run.pid" ]; then
-    dargs=(--config "${CONFIG:-configs/bench_dtu_scale.yaml}" --device "${DEV:-cuda}" --out "$run")
-    [ -n "${SCENE:-}" ] && dargs+=("data.path=$SCENE")
-    setsid nohup python3 -m adele.train.cli "${dargs[@]}" "$@" >>"$run.log" 2>&1 < /dev/null &
+    setsid nohup python3 -m adele.train.cli "${fresh[@]}" "$@" >>"$run.log" 2>&1 < /dev/null &
     echo $! > "$run.pid"
     echo "started pid $(cat "$run.pid")"
   fi
