@@ -141,8 +141,12 @@ def test_tiny_training_run_improves_loss_and_chamfer(scene, tmp_path):
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
     import run_timeline as rt
 
-    with open(run / "train.log") as f:
-        prog, ev = rt.parse(f)
+    log_text = (run / "train.log").read_text()
+    # the training thread's time in the iteration-20 preview and checkpoint (the 500-it bumps of a long run)
+    side = [ln for ln in log_text.splitlines() if "on the training thread" in ln]
+    assert sum("preview" in ln for ln in side) == 2 and sum("checkpoint" in ln for ln in side) == 2, side
+    assert "after iteration 20: preview" in log_text and "after iteration 39: checkpoint" in log_text
+    prog, ev = rt.parse(log_text.splitlines(True))
     its = [p[1] for p in prog]
     assert len(its) >= 10 and its == sorted(its) and its[-1] >= 39
     assert sum(1 for e in ev if e[1] in ("full", "repair")) >= 4  # the first build + every 10 iterations
