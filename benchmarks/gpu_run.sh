@@ -9,6 +9,8 @@
 # own with PROFILE_ONLY=1 PROFILE_CKPT=4000.
 #
 # Lease checklist (what the ninth round's lost lease taught; a lease is 30 min of device time in all):
+# - carry the wheels as the 2 parts of benchmarks/pack_device_site.sh (the scene travels with part 0),
+#   not the 4 of carry-warp.sh: fewer calls before the run can start;
 # - start the run in the call that installs the last wheel part, before any test or benchmark: the
 #   run needs ~17 min, and a cold `pytest -k cuda` alone took over 130 s there;
 # - copy the carried snapshot and scene to /tmp in that same call (`cp -r .snap /tmp/snap`): carried
