@@ -2,9 +2,10 @@
 
 Reads ``<run>/train.log`` (the ``adele_progress`` lines every ``log_every`` iterations and the tet-grid
 lines: ``tetgrid rebuild #k (sync, backend, full|repair) ... in S s``, ``densify #k ... in S s``, ``prune #k
-... in S s``) and, when present, ``metrics.json`` (setup / training / evaluation seconds). Every grid event is
+... in S s``; ``after iteration N: preview S s, checkpoint S s on the training thread``) and, when present, ``metrics.json`` (setup / training / evaluation seconds). Every grid event is
 placed in the logging window (between two progress lines) whose timestamps enclose it. Per window:
-wall = the progress lines' training clock difference; ``other`` = wall - rebuilds - densify/prune; the
+wall = the progress lines' training clock difference; ``other`` = wall - rebuilds - densify/prune -
+previews/checkpoints (their training-thread seconds; logs of runs before that line have none); the
 phases below split the run by the volumetric weight (``lambda_vol > 0``: hybrid) and, in the hybrid part,
 at the first change of the grid's point count (densification).
 
@@ -13,9 +14,10 @@ Prints JSON lines (one per phase, then one total) and a markdown table::
     python benchmarks/run_timeline.py benchmarks/results/h100_s7_run_bench_dtu_full_train.log \\
         --metrics benchmarks/results/h100_s7_run_bench_dtu_full_metrics.json
 
-``bump_s``: the windows that begin at a multiple of ``--every`` (500: the previews and checkpoint written
-after that iteration), minus the phase's median ``other`` per iteration over their iterations, summed (the
-cost of those events, roughly).
+``bump_s``: the windows that begin at a multiple of ``--every`` (500: the preview written after that
+iteration), minus the phase's median ``other`` per iteration over their iterations, summed: in logs with the
+preview / checkpoint lines, what those lines' own seconds leave unexplained (e.g. slower steps after a
+preview); in older logs, the cost of the previews and checkpoints, roughly.
 """
 from __future__ import annotations
 
@@ -29,6 +31,9 @@ _TS = r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) "
 _PROGRESS = re.compile(_TS + r".*adele_progress: it (\d+) .*?points (\d+) .*?lambda_vol ([\d.]+) .*?time ([\d.]+)s")
 _REBUILD = re.compile(_TS + r".*tetgrid rebuild #\d+ \((\w+), [\w-]+, (\w+)\).* in ([\d.]+) s")
 _EVENT = re.compile(_TS + r".*tetgrid (densify|prune) #\d+: .* in ([\d.]+) s")
+_SIDE = re.compile(_TS + r".*after iteration \d+: (.*) on the training thread")
+_SIDE_PART = re.compile(r"(preview|checkpoint) ([\d.]+) s")
+KINDS = ("full", "repair", "densify", "prune", "preview", "checkpoint")
 
 
 def _t(s: str) -> float:
@@ -37,7 +42,8 @@ def _t(s: str) -> float:
 
 def parse(lines):
     """-> (progress [(ts, it, points, lambda_vol, train_s)], events [(ts, kind, seconds)]); kind is
-    ``full`` / ``repair`` (rebuilds; a background swap counts as ``full``) or ``densify`` / ``prune``."""
+    ``full`` / ``repair`` (rebuilds; a background swap counts as ``full``), ``densify`` / ``prune`` or
+    ``preview`` / ``checkpoint`` (the training thread's share)."""
     prog, ev = [], []
     for ln in lines:
         m = _PROGRESS.match(ln)
@@ -51,6 +57,10 @@ def parse(lines):
         m = _EVENT.match(ln)
         if m:
             ev.append((_t(m[1]), m[2], float(m[3])))
+            continue
+        m = _SIDE.match(ln)
+        if m:
+            ev.extend((_t(m[1]), kind, float(sec)) for kind, sec in _SIDE_PART.findall(m[2]))
     return prog, ev
 
 
@@ -62,13 +72,13 @@ def windows(prog, ev):
         if i1 <= i0:  # a resumed run logs its first iteration again
             continue
         densified = densified or pts != prog[0][2]
-        w = {"it_from": i0, "it_to": i1, "wall": s1 - s0, "full": 0.0, "repair": 0.0, "densify": 0.0,
-             "prune": 0.0, "phase": "mesh only" if lv == 0 else
+        w = {"it_from": i0, "it_to": i1, "wall": s1 - s0, **{k: 0.0 for k in KINDS},
+             "phase": "mesh only" if lv == 0 else
              "hybrid, " + ("grid densified / pruned" if densified else f"{prog[0][2]} initial points")}
         for te, kind, sec in ev:
             if t0 < te <= t1:
                 w[kind] += sec
-        w["other"] = w["wall"] - w["full"] - w["repair"] - w["densify"] - w["prune"]
+        w["other"] = w["wall"] - sum(w[k] for k in KINDS)
         out.append(w)
     return out
 
@@ -91,7 +101,7 @@ def phases(ws, every: int):
                    if every > 0 and w["it_from"] > 0 and (w["it_to"] - 1) // every > (w["it_from"] - 1) // every)
         r = {"phase": name, "it_from": g[0]["it_from"], "it_to": g[-1]["it_to"], "iterations": its,
              "wall_s": sum(w["wall"] for w in g)}
-        for k in ("full", "repair", "densify", "prune", "other"):
+        for k in KINDS + ("other",):
             r[k + "_s"] = sum(w[k] for w in g)
         r.update({"other_ms_per_it_median": 1e3 * med, "bump_s": bump})
         rows.append({k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()})
@@ -113,7 +123,7 @@ def main(argv=None):
         print(json.dumps({"bench": "run_timeline", **r}))
     total = {"bench": "run_timeline", "phase": "all logged windows", "it_from": rows[0]["it_from"],
              "it_to": rows[-1]["it_to"]}
-    for k in ("iterations", "wall_s", "full_s", "repair_s", "densify_s", "prune_s", "other_s", "bump_s"):
+    for k in ("iterations", "wall_s") + tuple(k + "_s" for k in KINDS) + ("other_s", "bump_s"):
         total[k] = round(sum(r[k] for r in rows), 3)
     total["before_first_window_s"] = round(prog[0][4], 3)
     if args.metrics:
@@ -123,13 +133,14 @@ def main(argv=None):
             if k in m:
                 total[k] = m[k]
     print(json.dumps(total))
-    print("\n| phase | iterations | wall s | full builds s | repairs s | densify + prune s | rest s | rest ms / it "
-          "(median window) | 500-it bumps s |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("\n| phase | iterations | wall s | full builds s | repairs s | densify + prune s | previews + checkpoints s "
+          "| rest s | rest ms / it (median window) | 500-it bumps s |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in rows + [total]:
         med = r.get("other_ms_per_it_median")
         print(f"| {r['phase']} (its {r['it_from']}-{r['it_to']}) | {r['iterations']} | {r['wall_s']:.1f} | "
-              f"{r['full_s']:.1f} | {r['repair_s']:.1f} | {r['densify_s'] + r['prune_s']:.1f} | {r['other_s']:.1f} | "
+              f"{r['full_s']:.1f} | {r['repair_s']:.1f} | {r['densify_s'] + r['prune_s']:.1f} | "
+              f"{r['preview_s'] + r['checkpoint_s']:.1f} | {r['other_s']:.1f} | "
               f"{'' if med is None else f'{med:.0f}'} | {r['bump_s']:.1f} |")
 
 

@@ -46,6 +46,31 @@ def test_events_phases_and_bumps():
     assert rows[1]["full_s"] == 1.0 and rows[1]["iterations"] == 1000 and rows[1]["wall_s"] == pytest.approx(23.0)
 
 
+def test_preview_and_checkpoint_lines():
+    """The trainer's ``after iteration N: ... on the training thread`` lines are events of their window: they
+    leave ``other`` and the bump, and show up per phase (one line may name both kinds)."""
+    lines = [
+        _progress(0.0, 0, 1000, 0.5, 0.0),
+        "2026-12-13 05:00:09,000 INFO adele.train: after iteration 499: checkpoint 0.40 s on the training thread\n",
+        _progress(10.0, 500, 1000, 0.5, 10.0),
+        "2026-12-13 05:00:11,000 INFO adele.train: after iteration 500: preview 1.25 s on the training thread\n",
+        _progress(22.0, 1000, 1000, 0.5, 22.0),
+        "2026-12-13 05:00:23,000 INFO adele.train: after iteration 1000: preview 0.50 s, checkpoint 0.25 s on the "
+        "training thread\n",
+        _progress(32.0, 1500, 1000, 0.5, 32.0),
+    ]
+    prog, ev = rt.parse(lines)
+    assert [(e[1], e[2]) for e in ev] == [("checkpoint", 0.4), ("preview", 1.25), ("preview", 0.5),
+                                          ("checkpoint", 0.25)]
+    ws = rt.windows(prog, ev)
+    assert [w["preview"] for w in ws] == [0, 1.25, 0.5] and [w["checkpoint"] for w in ws] == [0.4, 0, 0.25]
+    assert [w["other"] for w in ws] == pytest.approx([9.6, 10.75, 9.25])
+    (row,) = rt.phases(ws, every=500)
+    assert row["preview_s"] == pytest.approx(1.75) and row["checkpoint_s"] == pytest.approx(0.65)
+    # median other 9.6 s per 500 iterations; bumps: windows from 500 and 1000: 1.15 + (-0.35)
+    assert row["bump_s"] == pytest.approx(0.8)
+
+
 def test_bench_shading_mlp_runs_on_cpu(capsys):
     """benchmarks/bench_shading_mlp.py (pure torch, meant for a GPU machine before Warp is installed) runs
     and reports both MLPs with their layer shapes and the fused-kernel I/O bytes."""

@@ -150,6 +150,7 @@ def test_tiny_training_run_improves_loss_and_chamfer(scene, tmp_path):
     its = [p[1] for p in prog]
     assert len(its) >= 10 and its == sorted(its) and its[-1] >= 39
     assert sum(1 for e in ev if e[1] in ("full", "repair")) >= 4  # the first build + every 10 iterations
+    assert [e[1] for e in ev].count("preview") == 2 and [e[1] for e in ev].count("checkpoint") == 2
     rows = rt.phases(rt.windows(prog, ev), 20)
     assert rows[0]["phase"].startswith("hybrid") and rows[-1]["phase"] == "mesh only"
     assert sum(r["iterations"] for r in rows) == its[-1] - its[0]
