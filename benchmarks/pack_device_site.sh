@@ -23,7 +23,7 @@ ls .devwheels/*/part.* >/dev/null 2>&1 || { echo "no .devwheels/*/part.*: run ..
 tmp=$(mktemp -d)
 trap 'rm -rf "$tmp"' EXIT
 mkdir "$tmp/whl" "$tmp/stage"
-cat $(ls .devwheels/*/part.* | sort -t. -k2 -n) | tar -x -C "$tmp/whl"
+cat $(ls .devwheels/*/part.* | sort -V) | tar -x -C "$tmp/whl"
 for w in "$tmp"/whl/*.whl; do  # unzip keeps the files' modes; python's zipfile does not
   if command -v unzip >/dev/null; then unzip -q -o "$w" -d "$tmp/stage"; else python3 -m zipfile -e "$w" "$tmp/stage"; fi
 done

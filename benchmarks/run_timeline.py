@@ -1,8 +1,9 @@
 """Where a finished training run's wall time went, from its own logs (no device needed).
 
-Reads ``<run>/train.log`` (the ``adele_progress`` lines every ``log_every`` iterations and the tet-grid
+Reads ``<run>/train.log`` (the ``adele_progress`` lines every ``log_every`` iterations, the tet-grid
 lines: ``tetgrid rebuild #k (sync, backend, full|repair) ... in S s``, ``densify #k ... in S s``, ``prune #k
-... in S s``; ``after iteration N: preview S s, checkpoint S s on the training thread``) and, when present, ``metrics.json`` (setup / training / evaluation seconds). Every grid event is
+... in S s``, and the trainer's ``after iteration N: preview S s, checkpoint S s on the training thread``)
+and, when present, ``metrics.json`` (setup / training / evaluation seconds). Every grid event is
 placed in the logging window (between two progress lines) whose timestamps enclose it. Per window:
 wall = the progress lines' training clock difference; ``other`` = wall - rebuilds - densify/prune -
 previews/checkpoints (their training-thread seconds; logs of runs before that line have none); the

@@ -142,7 +142,8 @@ def test_tiny_training_run_improves_loss_and_chamfer(scene, tmp_path):
     import run_timeline as rt
 
     log_text = (run / "train.log").read_text()
-    # the training thread's time in each preview (iterations 0, 20) and checkpoint (19, 39): the 500-it bumps of a long run
+    # the training thread's time in each preview (iterations 0, 20) and checkpoint (19, 39): in a long run,
+    # the 500-iteration bumps
     side = [ln for ln in log_text.splitlines() if "on the training thread" in ln]
     assert sum("preview" in ln for ln in side) == 2 and sum("checkpoint" in ln for ln in side) == 2, side
     assert "after iteration 20: preview" in log_text and "after iteration 39: checkpoint" in log_text
