@@ -38,9 +38,9 @@ import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from adele.kernels._wp import wp  # noqa: E402
 from adele.kernels.marching_tets import TetTopology, marching_tets, orient_tets  # noqa: E402
 from adele.kernels.marching_tets_ref import marching_tets_ref  # noqa: E402
+from _timing import sync, timeit  # noqa: E402
 
 
 def make_grid(points: int, seed: int = 0, backend: str = "scipy"):
@@ -67,26 +67,6 @@ def make_grid(points: int, seed: int = 0, backend: str = "scipy"):
     tets = orient_tets(torch.from_numpy(p), torch.from_numpy(tets)).numpy()
     np.savez(path, pts=p, tets=tets)
     return p, tets, dt
-
-
-def sync(device):
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-    wp.synchronize_device("cpu" if device.type == "cpu" else f"cuda:{device.index or 0}")
-
-
-def timeit(fn, device, repeats, warmup=2):
-    for _ in range(warmup):
-        fn()
-    sync(device)
-    ts = []
-    for _ in range(repeats):
-        sync(device)
-        t0 = time.perf_counter()
-        fn()
-        sync(device)
-        ts.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(ts), min(ts)
 
 
 def breakdown(fwd, loss_of, device, repeats, warmup=2):
@@ -216,8 +196,8 @@ def main():
         delaunay_s=round(delaunay_s, 2) if delaunay_s else "cached",
         delaunay_backend=args.backend,
     )
-    w_fwd, w_fwd_min = timeit(warp_fwd, device, args.repeats)
-    w_step, w_step_min = timeit(warp_step, device, args.repeats)
+    w_fwd, w_fwd_min = timeit(warp_fwd, device, args.repeats, warmup=2)
+    w_step, w_step_min = timeit(warp_step, device, args.repeats, warmup=2)
     m = out["m"]
     rec = dict(base, impl="warp", faces=m.num_faces, mesh_verts=m.num_verts, topology_ms=round(topo_ms, 2),
                fwd_ms=round(w_fwd, 3), fwd_bwd_ms=round(w_step, 3),
@@ -233,8 +213,8 @@ def main():
         print(json.dumps(dict(bench="marching_tets_overhead", device=base["device"], **overhead(device, 200))),
               flush=True)
     if not args.no_ref:
-        r_fwd, r_fwd_min = timeit(ref_fwd, device, args.repeats)
-        r_step, r_step_min = timeit(ref_step, device, args.repeats)
+        r_fwd, r_fwd_min = timeit(ref_fwd, device, args.repeats, warmup=2)
+        r_step, r_step_min = timeit(ref_step, device, args.repeats, warmup=2)
         r = out["r"]
         assert r[1].shape[0] == m.num_faces, "reference and warp disagree on the face count"
         print(json.dumps(dict(base, impl="torch_ref", faces=int(r[1].shape[0]), fwd_ms=round(r_fwd, 3),

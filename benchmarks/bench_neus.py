@@ -29,7 +29,6 @@ import argparse
 import json
 import os
 import platform
-import statistics
 import sys
 import time
 
@@ -39,8 +38,8 @@ import torch.nn.functional as F
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from adele.kernels._wp import wp  # noqa: E402
 from adele.model.neus import OccupancyGrid, neus_losses, render_rays  # noqa: E402
+from _timing import sync, timeit  # noqa: E402
 
 
 class TinySDF(nn.Module):
@@ -77,25 +76,6 @@ def make_field(kind, device):
         return TinySDF().to(device), TinyColor().to(device), note
     c = torch.tensor([0.5, 0.5, 0.5], device=device, requires_grad=True)
     return (lambda x: (x.norm(dim=-1) - 0.5, x)), (lambda f, d, n: c.expand(f.shape[0], 3)), note
-
-
-def sync(device):
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-    wp.synchronize_device("cpu" if device.type == "cpu" else f"cuda:{device.index or 0}")
-
-
-def timeit(fn, device, repeats, warmup=2):
-    for _ in range(warmup):
-        fn()
-    ts = []
-    for _ in range(repeats):
-        sync(device)
-        t0 = time.perf_counter()
-        fn()
-        sync(device)
-        ts.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(ts)
 
 
 def main():
@@ -148,8 +128,8 @@ def main():
         L["loss"].backward()
         state["S"] = out["num_samples"]
 
-    march_ms = timeit(march, device, args.repeats)
-    ms = timeit(step, device, args.repeats)
+    march_ms = timeit(march, device, args.repeats, warmup=2)[0]
+    ms = timeit(step, device, args.repeats, warmup=2)[0]
     S = state["S"]
     rec = dict(
         bench="neus_step", device=args.device, device_name=device_name(dev), host=platform.node(), rays=R, field=args.field,

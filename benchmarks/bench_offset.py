@@ -16,36 +16,15 @@ import argparse
 import json
 import os
 import platform
-import statistics
 import sys
-import time
 
 import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from adele.kernels._wp import wp  # noqa: E402
 from adele.kernels.offset_sampling import offset_sample  # noqa: E402
 from adele.kernels.offset_sampling_ref import offset_sample_ref  # noqa: E402
-
-
-def sync(device):
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-    wp.synchronize_device("cpu" if device.type == "cpu" else f"cuda:{device.index or 0}")
-
-
-def timeit(fn, device, repeats, warmup=1):
-    for _ in range(warmup):
-        fn()
-    ts = []
-    for _ in range(repeats):
-        sync(device)
-        t0 = time.perf_counter()
-        fn()
-        sync(device)
-        ts.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(ts), min(ts)
+from _timing import sync, timeit  # noqa: E402
 
 
 def device_name(device):

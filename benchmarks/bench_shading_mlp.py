@@ -1,6 +1,7 @@
 """Benchmark: the mesh branch's per-sample MLPs alone, in plain torch, at the paper's sample count.
 
-Pure torch on purpose (no adele / Warp import), so it runs on a GPU machine before Warp is installed.
+Pure torch on purpose (no adele / Warp import; the timing loop is ``_timing.timeit``), so it runs on a GPU
+machine before Warp is installed.
 The layer shapes follow adele's defaults (``adele/config.py``; paper App. A):
 
 * SDF feature MLP: [hash features 16 x 2 = 32, xyz 3] -> 64 -> softplus(beta 100) -> 1 + 15
@@ -22,16 +23,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
-import time
 
 import torch
 import torch.nn.functional as F
 
-
-def _sync(dev):
-    if dev.type == "cuda":
-        torch.cuda.synchronize(dev)
+from _timing import sync_torch, timeit  # no Warp import
 
 
 def sdf_mlp(params, x):
@@ -52,18 +48,6 @@ def make(dims, dev, gen):
         ps.append((torch.randn(o, i, generator=gen) / i ** 0.5).to(dev).requires_grad_())
         ps.append(torch.zeros(o).to(dev).requires_grad_())
     return ps
-
-
-def time_op(fn, dev, repeat):
-    fn()  # warm-up (allocator, cuBLAS heuristics)
-    ts = []
-    for _ in range(repeat):
-        _sync(dev)
-        t0 = time.perf_counter()
-        fn()
-        _sync(dev)
-        ts.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(ts), min(ts)
 
 
 def main(argv=None):
@@ -100,8 +84,9 @@ def main(argv=None):
                 for p in params:
                     p.grad = None
 
-            ms_f, _ = time_op(fwd, dev, args.repeat)
-            ms, ms_min = time_op(fwd_bwd, dev, args.repeat)
+            # one warm-up call each (allocator, cuBLAS heuristics)
+            ms_f, _ = timeit(fwd, dev, args.repeat, sync_fn=sync_torch)
+            ms, ms_min = timeit(fwd_bwd, dev, args.repeat, sync_fn=sync_torch)
             rec = {"bench": "shading_mlp", "net": key, "dims": dims, "device": str(dev), "device_name": name,
                    "tf32": tf32, "samples": S, "ms_fwd": round(ms_f, 3), "ms": round(ms, 3),
                    "ms_min": round(ms_min, 3), "msamples_per_s": round(S / ms / 1e3, 2),
