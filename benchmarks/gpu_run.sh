@@ -13,8 +13,9 @@
 #   not the 4 of carry-warp.sh: fewer calls before the run can start;
 # - start the run in the call that installs the last wheel part, before any test or benchmark: the
 #   run needs ~17 min, and a cold `pytest -k cuda` alone took over 130 s there;
-# - copy the carried snapshot and scene to /tmp in that same call (`cp -r .snap /tmp/snap`): carried
-#   paths do not stay on the machine for later calls that do not name them again;
+# - copy the code and the scene to /tmp in that same call (`cp -r adele benchmarks configs /tmp/snap`,
+#   `cp -r .scene_dtu /tmp/scene`) and run from there: the working tree is copied afresh into every call,
+#   and carried paths do not stay on the machine for later calls that do not name them again;
 # - wait with WAIT=280 or so rather than ~560: a call whose machine is taken back returns nothing, so
 #   shorter calls bring the logs (train.log, history.json) back more often;
 # - tests, profiles and benchmarks after the run has finished, in what device time is left; but the

@@ -1209,16 +1209,16 @@ def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, eva
                     if done % 5 == 0 or tr.iteration == end:
                         bar.set_postfix(loss=f"{st['loss']:.3f}", psnr=f"{st['psnr']:.2f}", pts=st["points"],
                                         tris=st["faces"], refresh=False)
-                t_side = time.perf_counter()
                 side = []
                 if run_dir and pv_cams is not None and tr.schedule.preview(done) and tr.iteration < end:
+                    t_side = time.perf_counter()
                     _write_preview(tr, pv_cams, preview_views.images[pv_idx],
                                    os.path.join(run_dir, "previews", f"iter_{done:07d}.png"), writer)
                     side.append(f"preview {time.perf_counter() - t_side:.2f} s")
                 if run_dir and tr.schedule.checkpoint(tr.iteration):
-                    t_ck = time.perf_counter()
+                    t_side = time.perf_counter()
                     last_ckpt = tr.save(writer=writer)
-                    side.append(f"checkpoint {time.perf_counter() - t_ck:.2f} s")
+                    side.append(f"checkpoint {time.perf_counter() - t_side:.2f} s")
                 if side:  # the training thread's share (PNG encoding and file writes run on the writer thread)
                     log.info("after iteration %d: %s on the training thread", done, ", ".join(side))
                 if guard.requested:
