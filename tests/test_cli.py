@@ -32,6 +32,7 @@ train:
 @pytest.fixture
 def tiny(tmp_path, monkeypatch):
     monkeypatch.setenv("ADELE_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("ADELE_KERNEL_PRELOAD", "0")  # on in test_kernel_preload_finishes_before_the_trainer
     p = tmp_path / "tiny.yaml"
     p.write_text(TINY)
     return str(p)
@@ -53,8 +54,8 @@ def fake_trainer(monkeypatch):
     mod = types.ModuleType(cli.TRAINER_MODULE)
     mod.__spec__ = importlib.machinery.ModuleSpec(cli.TRAINER_MODULE, None)
 
-    def train(cfg, scene, device, run_dir, resume=None):
-        calls.append(dict(cfg=cfg, scene=scene, device=device, run_dir=run_dir, resume=resume))
+    def train(cfg, scene, device, run_dir, resume=None, **kw):
+        calls.append(dict(cfg=cfg, scene=scene, device=device, run_dir=run_dir, resume=resume, **kw))
         with open(os.path.join(run_dir, "trained.txt"), "w") as f:
             f.write("ok")
 
@@ -92,6 +93,35 @@ def test_trainer_plug_in_and_resume(tiny, tmp_path, fake_trainer):
     assert fake_trainer[1]["resume"] == os.path.abspath(out) and fake_trainer[1]["cfg"].train.iterations == 5
     assert os.path.isfile(os.path.join(out, "config.prev.yaml"))
     assert os.path.isfile(os.path.join(out, "trained.txt"))  # resume keeps the directory
+
+
+def test_kernel_preload_finishes_before_the_trainer(tiny, tmp_path, fake_trainer, monkeypatch, capsys):
+    """adele-train compiles the run's Warp modules while it loads the scene and waits for them before it
+    calls the trainer, which gets the start time of the setup (its wall time includes the scene)."""
+    import time
+
+    import warp as wp
+
+    from adele.train.kernel_preload import kernel_modules
+
+    monkeypatch.setenv("ADELE_KERNEL_PRELOAD", "1")
+    seen = {}
+    inner = sys.modules[cli.TRAINER_MODULE].train
+
+    def train(cfg, scene, device, run_dir, resume=None, **kw):
+        names = kernel_modules(cfg, device)
+        seen["loaded"] = {n: any(wp.get_module(n).execs) for n in names}
+        seen["now"] = time.perf_counter()
+        return inner(cfg, scene, device, run_dir, resume, **kw)
+
+    monkeypatch.setattr(sys.modules[cli.TRAINER_MODULE], "train", train)
+    t0 = time.perf_counter()
+    assert cli.main(["--config", tiny, "--out", str(tmp_path / "run")]) == 0
+    assert seen["loaded"] and all(seen["loaded"].values()), seen["loaded"]
+    (call,) = fake_trainer
+    assert t0 <= call["started_at"] <= seen["now"]
+    out = capsys.readouterr().out
+    assert f"kernels: {len(seen['loaded'])} Warp modules ready on cpu" in out
 
 
 def test_missing_trainer_is_reported(tiny, tmp_path, monkeypatch, capsys):

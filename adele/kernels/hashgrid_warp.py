@@ -79,7 +79,7 @@ import torch
 
 from ._wp import check, launch_ctx, to_wp, wp, wp_device
 
-__all__ = ["hashgrid_encode_warp", "WarpLevels", "SUPPORTED_F", "CONFIG", "xyz_tail"]
+__all__ = ["hashgrid_encode_warp", "WarpLevels", "SUPPORTED_F", "CONFIG", "xyz_tail", "warp_module_name"]
 
 SUPPORTED_F = (1, 2, 4, 8)
 
@@ -800,13 +800,25 @@ def _config(t: torch.Tensor) -> dict:
     return CONFIG["cuda" if t.device.type == "cuda" else "cpu"]
 
 
+def _variant_of(F: int, device_type: str, aligned: bool) -> _Kernels:
+    c = CONFIG["cuda" if device_type == "cuda" else "cpu"]
+    vec = bool(c["vec"]) and F > 1 and aligned
+    return _kernels(F, int(c["lpt"]), vec, int(c["pair"]) if vec and F == 2 else 0, int(c["maxreg"]),
+                    device_type != "cuda", bool(c.get("agg")) and vec)
+
+
 def _variant(F: int, *tensors) -> _Kernels:
     """Kernels of the current :data:`CONFIG` of the tensors' device (vector row accesses only when
     every row is aligned). ``tensors[0]`` must not be None."""
-    c = _config(tensors[0])
-    vec = bool(c["vec"]) and F > 1 and _aligned(*tensors)
-    return _kernels(F, int(c["lpt"]), vec, int(c["pair"]) if vec and F == 2 else 0, int(c["maxreg"]),
-                    tensors[0].device.type != "cuda", bool(c.get("agg")) and vec)
+    return _variant_of(F, tensors[0].device.type, _aligned(*tensors))
+
+
+def warp_module_name(F: int, device_type: str) -> str:
+    """Name of the Warp module that :func:`hashgrid_encode_warp` launches for ``F`` features per level
+    on a ``device_type`` ("cpu" | "cuda") tensor with aligned rows (what torch allocates), under the
+    current :data:`CONFIG`. Defines the kernels (codegen is lazy; nothing is compiled), so the module
+    can be compiled ahead of the first launch (:mod:`adele.train.kernel_preload`)."""
+    return _variant_of(F, device_type, True).key
 
 
 def _wp_opt(t, dtype):

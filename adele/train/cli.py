@@ -10,15 +10,18 @@ Order of work (nothing is written before everything is validated):
 3. run directory state: an existing non-empty directory is refused unless ``--resume`` (continue
    it) or ``--force`` (replace it; only directories that look like adele runs, i.e. contain
    ``config.yaml``, are ever deleted);
-4. the scene is loaded and validated (:func:`adele.data.load_scene`);
+4. the scene is loaded and validated (:func:`adele.data.load_scene`), while the Warp kernels the run
+   will launch compile on a background thread (:mod:`adele.train.kernel_preload`;
+   ``adele-train`` waits for them before it calls the trainer);
 5. the trainer module is imported;
 6. only then the run directory is written: ``config.yaml`` (resolved config), ``scene_summary.json``,
    ``run.json`` (command line, device, versions) and, for the synthetic demo, a copy of the
    generated scene in ``scene/`` (images, cameras, GT points). A fresh run directory is assembled in
    a temporary sibling and renamed into place.
-7. ``adele.train.trainer.train(cfg, scene, device, run_dir, resume=run_dir or None)`` runs
+7. ``adele.train.trainer.train(cfg, scene, device, run_dir, resume=run_dir or None, started_at=t)`` runs
    (``resume`` is the run directory with ``--resume``, whose latest checkpoint the trainer loads, else
-   None); skipped with ``--prepare-only`` or while that module does not exist.
+   None; ``t`` is ``time.perf_counter()`` at step 2, so the run's wall time includes loading the scene);
+   skipped with ``--prepare-only`` or while that module does not exist.
 
 Exit status: 0 on success, 2 on bad input (config, device, data, run directory), 1 on a failure
 during training.
@@ -255,6 +258,7 @@ def _main_setup_and_train(cfg, args, argv, dist_ctx, fail_msg) -> int:
 
 
 def _setup_and_train(cfg, args, argv, dist_ctx, fail, tell) -> int:
+    t_setup = time.perf_counter()
     try:
         device = resolve_device(args.device)
     except DeviceError as e:
@@ -266,9 +270,14 @@ def _setup_and_train(cfg, args, argv, dist_ctx, fail, tell) -> int:
         mode = check_run_dir(out, args.resume, args.force)
     except RunDirError as e:
         return fail(str(e))
-    # 4. scene
+    # 4. scene, while the run's Warp kernels compile on a background thread (adele.train.kernel_preload)
     from ..data import DatasetError, load_scene
 
+    preload = None
+    if not args.prepare_only and importlib.util.find_spec(TRAINER_MODULE) is not None:
+        from .kernel_preload import start_preload
+
+        preload = start_preload(cfg, device)
     try:
         scene = load_scene(cfg.data)
     except DatasetError as e:
@@ -313,11 +322,15 @@ def _setup_and_train(cfg, args, argv, dist_ctx, fail, tell) -> int:
         tell(-1)
         return 0
     tell(0)  # the other ranks wait until the run directory (and a generated scene) exist
+    if preload is not None:  # no kernel launch while a module may still be compiling
+        preload.wait()
+        print(f"  kernels: {preload.summary()}")
     try:
         kw = {"dist": dist_ctx} if dist_ctx.enabled else {}
         if args.max_minutes is not None:
             kw["max_time_s"] = 60.0 * args.max_minutes
-        result = trainer.train(cfg, scene, device, out, resume=out if args.resume else None, **kw)
+        result = trainer.train(cfg, scene, device, out, resume=out if args.resume else None, started_at=t_setup,
+                               **kw)
     except (trainer.TrainingError, trainer.EmptyMeshError) as e:
         print(f"adele-train: training failed: {e}", file=sys.stderr)
         return 1

@@ -1092,7 +1092,8 @@ class _SigintGuard:
 
 def train(cfg: Config, scene, device="cpu", run_dir: Optional[str] = None, resume: Optional[str] = None,
           progress: bool = True, timers: Optional[StageTimers] = None, max_steps: Optional[int] = None,
-          evaluate_at_end: bool = True, dist=None, max_time_s: Optional[float] = None) -> TrainResult:
+          evaluate_at_end: bool = True, dist=None, max_time_s: Optional[float] = None,
+          started_at: Optional[float] = None) -> TrainResult:
     """Train ADELE on ``scene`` and write the run directory (module docstring).
 
     Args:
@@ -1110,10 +1111,12 @@ def train(cfg: Config, scene, device="cpu", run_dir: Optional[str] = None, resum
         max_time_s: stop like a Ctrl-C (checkpoint, status "interrupted", continue with ``resume``) once
             this call has trained for this many seconds, e.g. to split a long run over time-limited jobs.
             Single process only (ranks could stop at different iterations).
+        started_at: ``time.perf_counter()`` when the caller began this run (``adele-train``: before it loaded
+            the scene), so ``setup_time_s`` and ``wall_time_s`` include that work; default: now.
     Returns a :class:`TrainResult`; NaN/inf losses raise :class:`NonFiniteLossError` after logging
     the last good checkpoint; an empty mesh with no volumetric branch raises :class:`EmptyMeshError`.
     """
-    t_start = time.perf_counter()
+    t_start = time.perf_counter() if started_at is None else float(started_at)
     if max_time_s is not None and dist is not None and getattr(dist, "enabled", False):
         raise ValueError("train: max_time_s is for single-process runs (ranks could stop at different iterations)")
     if run_dir:

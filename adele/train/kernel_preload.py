@@ -1,0 +1,132 @@
+"""Compile the Warp kernels a run will launch before it launches them, in parallel, off the main thread.
+
+Warp compiles a module (one Python file of kernels, or one hash-grid variant) the first time one of its
+kernels is launched on a device, and keeps the binary in the kernel cache (``WARP_CACHE_PATH``, see
+:func:`adele.device.init_warp`). On a machine whose cache is empty that happens one module at a time in
+the middle of the first training steps: on a 2-core CPU here the modules of ``configs/demo.yaml`` take
+~30 s in a row, and on an H100 the Warp Delaunay module alone took ~18 s inside the first grid build.
+
+:class:`KernelPreload` starts ``wp.force_load`` for the modules :func:`kernel_modules` names, with
+several worker threads, while ``adele-train`` loads the scene; ``adele-train`` calls
+:meth:`KernelPreload.wait` before it calls the trainer, so no kernel is launched while a module is still
+compiling, and prints :meth:`KernelPreload.summary`. With a warm
+cache it costs well under a second (each module's hash is checked, nothing is compiled).
+
+Set ``ADELE_KERNEL_PRELOAD=0`` to turn it off (the modules then compile on first launch, as before).
+"""
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+
+log = logging.getLogger("adele.train")
+
+#: kernel files every run with the mesh branch launches (rasterize, antialias, interpolate,
+#: marching tets, offset sampling, SH encoding, the SDF MLP's softplus derivative)
+_CORE = ("rasterize", "antialias", "interpolate", "marching_tets", "offset_sampling", "sh_encode",
+         "softplus_grad")
+
+
+def kernel_modules(cfg, device) -> list[str]:
+    """Names of the Warp modules a run of ``cfg`` on ``device`` (torch.device or str) launches.
+
+    The core mesh-branch kernels, the occupancy grid when the volumetric branch is on, the Warp
+    Delaunay when ``grid.backend`` is ``warp``, and the hash-grid variant of ``model.backend: warp``
+    for this device type (:func:`adele.kernels.hashgrid_warp.warp_module_name`)."""
+    dev_type = _warp_device(device).split(":")[0]
+    names = [f"adele.kernels.{m}" for m in _CORE]
+    if cfg.render.volumetric and int(cfg.train.joint_iterations) > 0:
+        names.append("adele.kernels.occupancy")
+    if cfg.grid.backend == "warp":
+        names.append("adele.kernels.delaunay_warp")
+    if cfg.model.backend == "warp":
+        from ..kernels.hashgrid_warp import warp_module_name
+
+        names.append(warp_module_name(int(cfg.model.n_features_per_level), dev_type))
+    return names
+
+
+def _warp_device(device) -> str:
+    """Warp device string of an :class:`adele.device.Device`, a torch.device or a string."""
+    w = getattr(device, "warp", None)
+    if isinstance(w, str):
+        return w
+    s = str(device)
+    return "cuda:0" if s == "cuda" else s
+
+
+class KernelPreload:
+    """Compile ``modules`` for ``device`` on a background thread (:meth:`start`, :meth:`wait`).
+
+    ``max_workers`` threads compile modules side by side (default: ``min(8, os.cpu_count())``).
+    A failure is logged and swallowed: the module then compiles (and reports its error) at its first
+    launch, as without a preload."""
+
+    def __init__(self, modules: list[str], device, max_workers: int | None = None):
+        self.modules = list(modules)
+        self.device = _warp_device(device)
+        self.max_workers = max_workers if max_workers is not None else min(8, os.cpu_count() or 1)
+        self.seconds: float | None = None
+        self.waited = 0.0
+        self.error: BaseException | None = None
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> "KernelPreload":
+        from ..device import init_warp
+
+        init_warp()  # on the calling thread: wp.init() once, before any other thread touches Warp
+        self._thread = threading.Thread(target=self._run, name="adele-kernel-preload", daemon=True)
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        t0 = time.perf_counter()
+        try:
+            import importlib
+
+            import warp as wp
+
+            mods = []
+            for name in self.modules:
+                if name.startswith("adele.kernels."):
+                    importlib.import_module(name)  # defines the module's kernels
+                mods.append(wp.get_module(name))
+            wp.force_load(device=self.device, modules=mods, max_workers=self.max_workers)
+        except BaseException as e:  # noqa: BLE001 -- reported by wait(); first launches compile instead
+            self.error = e
+        self.seconds = time.perf_counter() - t0
+
+    def wait(self) -> tuple[float, float]:
+        """Block until the preload is done. Returns (its seconds, seconds spent waiting here); a failure
+        is logged as a warning (the modules then compile at their first launch)."""
+        t0 = time.perf_counter()
+        if self._thread is not None:
+            self._thread.join()
+        self.waited = time.perf_counter() - t0
+        if self.error is not None:
+            log.warning("kernel preload failed (%s: %s); modules compile at first launch instead",
+                        type(self.error).__name__, self.error)
+        return self.seconds or 0.0, self.waited
+
+    def summary(self) -> str:
+        if self.error is not None:
+            return f"preload failed ({type(self.error).__name__}: {self.error}); compiled at first launch"
+        return (f"{len(self.modules)} Warp modules ready on {self.device} in {self.seconds or 0.0:.1f} s "
+                f"({self.max_workers} threads, while the scene loaded; waited {self.waited:.1f} s)")
+
+
+def preload_enabled() -> bool:
+    return os.environ.get("ADELE_KERNEL_PRELOAD", "1").strip().lower() not in ("0", "false", "no", "off")
+
+
+def start_preload(cfg, device) -> KernelPreload | None:
+    """Start compiling ``cfg``'s kernels for ``device`` (None when disabled by ``ADELE_KERNEL_PRELOAD=0``)."""
+    if not preload_enabled():
+        return None
+    try:
+        return KernelPreload(kernel_modules(cfg, device), device).start()
+    except Exception as e:  # noqa: BLE001 -- never fail a run over a preload
+        log.warning("kernel preload not started (%s: %s)", type(e).__name__, e)
+        return None
