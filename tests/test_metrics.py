@@ -77,6 +77,20 @@ def test_chamfer_point_sets_exact():
     assert c["precision"] == 0.5 and c["recall"] == 0.5 and c["f_score"] == pytest.approx(0.5)
 
 
+@pytest.mark.parametrize("offset", [0.0, 0.5])
+def test_nn_distance_matches_brute_force(offset):
+    """Exact nearest-neighbour distances from points near and far (offset) from a sampled surface, the
+    case the tree settings are chosen for (see nn_distance)."""
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(3000, 3))
+    surf = a / np.linalg.norm(a, axis=1, keepdims=True) * 0.3  # samples of a sphere
+    q = rng.uniform(-0.3 - offset, 0.3 + offset, size=(700, 3))
+    ref = np.sqrt(((q[:, None, :] - surf[None]) ** 2).sum(-1)).min(1)
+    for workers in (1, -1):
+        np.testing.assert_allclose(metrics.nn_distance(q, surf, workers=workers), ref, rtol=0, atol=1e-12)
+    assert np.isinf(metrics.nn_distance(q, np.zeros((0, 3)))).all()
+
+
 def test_sample_mesh_is_area_uniform():
     # two triangles, the second with 3x the area of the first
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [10, 0, 0], [13, 0, 0], [10, 1, 0]], float)

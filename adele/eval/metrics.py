@@ -149,15 +149,22 @@ def sample_mesh_density(verts, faces, density: float, seed: int = 0) -> np.ndarr
     return np.concatenate(pts, 0)
 
 
-def nn_distance(src, dst, workers: int = 1) -> np.ndarray:
-    """Distance [len(src)] from every point of ``src`` [P,3] to its nearest neighbour in ``dst`` [Q,3]."""
+def nn_distance(src, dst, workers: int = -1) -> np.ndarray:
+    """Distance [len(src)] from every point of ``src`` [P,3] to its nearest neighbour in ``dst`` [Q,3]
+    (exact; ``workers`` query threads, -1 = all cores).
+
+    The tree splits at the midpoint of each cell's bounding box (``balanced_tree=False``) without
+    shrinking cells to their points (``compact_nodes=False``). With scipy's defaults, querying points
+    far from a surface-like ``dst`` (the GT points against the samples of a poor early mesh: 200k of each,
+    a 30-iteration demo run) took 45 s on one core here; with these settings 0.6 s per 20k instead of 5 s,
+    and the same time (~0.04 s per 20k) when the sets are close."""
     from scipy.spatial import cKDTree
 
     src = np.asarray(src, dtype=np.float64)
     dst = np.asarray(dst, dtype=np.float64)
     if len(dst) == 0:
         return np.full(len(src), np.inf)
-    d, _ = cKDTree(dst).query(src, k=1, workers=workers)
+    d, _ = cKDTree(dst, balanced_tree=False, compact_nodes=False).query(src, k=1, workers=workers)
     return d
 
 
