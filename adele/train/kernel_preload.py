@@ -30,12 +30,13 @@ _CORE = ("rasterize", "antialias", "interpolate", "marching_tets", "offset_sampl
 
 
 def kernel_modules(cfg, device) -> list[str]:
-    """Names of the Warp modules a run of ``cfg`` on ``device`` (torch.device or str) launches.
+    """Names of the Warp modules a run of ``cfg`` on ``device`` (:class:`adele.device.Device`, torch.device
+    or str) launches.
 
     The core mesh-branch kernels, the occupancy grid when the volumetric branch is on, the Warp
     Delaunay when ``grid.backend`` is ``warp``, and the hash-grid variant of ``model.backend: warp``
     for this device type (:func:`adele.kernels.hashgrid_warp.warp_module_name`)."""
-    dev_type = _warp_device(device).split(":")[0]
+    dev_type = str(getattr(device, "name", device)).split(":")[0]  # no CUDA needed: names only
     names = [f"adele.kernels.{m}" for m in _CORE]
     if cfg.render.volumetric and int(cfg.train.joint_iterations) > 0:
         names.append("adele.kernels.occupancy")
@@ -48,13 +49,6 @@ def kernel_modules(cfg, device) -> list[str]:
     return names
 
 
-def _warp_device(device) -> str:
-    """Warp device string of an :class:`adele.device.Device`, a torch.device or a string."""
-    w = getattr(device, "warp", None)
-    if isinstance(w, str):
-        return w
-    s = str(device)
-    return "cuda:0" if s == "cuda" else s
 
 
 class KernelPreload:
@@ -66,7 +60,9 @@ class KernelPreload:
 
     def __init__(self, modules: list[str], device, max_workers: int | None = None):
         self.modules = list(modules)
-        self.device = _warp_device(device)
+        from ..device import resolve_device
+
+        self.device = resolve_device(device).warp
         self.max_workers = max_workers if max_workers is not None else min(8, os.cpu_count() or 1)
         self.seconds: float | None = None
         self.waited = 0.0
