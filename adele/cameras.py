@@ -6,7 +6,8 @@ torch and work on any device/dtype; batch dimensions broadcast.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Optional
 
 import torch
 
@@ -115,6 +116,8 @@ class Cameras:
     height: int
     near: float = 0.05
     far: float = 10.0
+    # {"proj": [N,4,4] full_proj(), "Kinv": [N,3,3]} once :meth:`precompute` ran; subsets keep their rows
+    _derived: Optional[dict] = field(default=None, repr=False, compare=False)
 
     def __len__(self) -> int:
         return self.c2w.shape[0]
@@ -122,10 +125,23 @@ class Cameras:
     def __getitem__(self, idx) -> "Cameras":
         if isinstance(idx, int):
             idx = [idx]
-        return Cameras(self.c2w[idx], self.K[idx], self.width, self.height, self.near, self.far)
+        der = None if self._derived is None else {k: v[idx] for k, v in self._derived.items()}
+        return Cameras(self.c2w[idx], self.K[idx], self.width, self.height, self.near, self.far, der)
 
     def to(self, device) -> "Cameras":
         return Cameras(self.c2w.to(device), self.K.to(device), self.width, self.height, self.near, self.far)
+
+    def precompute(self) -> "Cameras":
+        """These cameras with their world -> clip matrices and inverse intrinsics computed once; subsets
+        (``cams[idx]``) gather their rows instead of recomputing them (the trainer's per-micro-batch cameras:
+        ~100 small torch ops fewer per micro-batch). The cameras must not be modified in place afterwards."""
+        der = {"proj": projection_matrix(self.K, self.width, self.height, self.near, self.far) @ self.w2c(),
+               "Kinv": torch.linalg.inv_ex(self.K).inverse}
+        return Cameras(self.c2w, self.K, self.width, self.height, self.near, self.far, der)
+
+    def K_inv(self) -> torch.Tensor:
+        """[N,3,3] inverse intrinsics (no host sync: ``inv_ex``, whose error flag is not read)."""
+        return self._derived["Kinv"] if self._derived is not None else torch.linalg.inv_ex(self.K).inverse
 
     @property
     def centers(self) -> torch.Tensor:
@@ -136,6 +152,8 @@ class Cameras:
 
     def full_proj(self) -> torch.Tensor:
         """[N,4,4] world -> clip matrices (P @ w2c)."""
+        if self._derived is not None:
+            return self._derived["proj"]
         return projection_matrix(self.K, self.width, self.height, self.near, self.far) @ self.w2c()
 
     def world_to_clip(self, X: torch.Tensor) -> torch.Tensor:

@@ -84,3 +84,49 @@ def test_bench_shading_mlp_runs_on_cpu(capsys):
     assert recs[0]["dims"] == [35, 64, 16] and recs[1]["dims"] == [47, 64, 64, 3]
     assert all(r["ms"] > 0 and r["samples"] == 512 for r in recs)
     assert recs[1]["bytes_io"] == 2 * 4 * 512 * (47 + 3)
+
+
+def test_diag_gpu_idle_charges_gaps_to_the_launching_stage():
+    """diag_gpu_idle.analyse_trace: device busy time is the union of kernel intervals in the window; each idle
+    gap goes to the stage and op whose host code launched the kernel that ends it (by correlation id); host
+    waits are grouped by the stage and op around them; nested ranges resolve to the innermost."""
+    import diag_gpu_idle as dg
+
+    def x(name, cat, ts, dur, tid=1, **args):
+        return {"ph": "X", "name": name, "cat": cat, "ts": ts, "dur": dur, "tid": tid, "args": args}
+
+    ev = [
+        x("diag_window", "user_annotation", 0, 1000),
+        x("color_mlp", "user_annotation", 0, 400),
+        x("backward", "user_annotation", 500, 500),
+        x("aten::mm", "cpu_op", 10, 20),
+        x("cudaLaunchKernel", "cuda_runtime", 15, 5, correlation=1),
+        x("aten::nonzero", "cpu_op", 100, 250),
+        x("aten::_local_scalar_dense", "cpu_op", 110, 200),  # nested in nonzero: the innermost wins
+        x("cudaStreamSynchronize", "cuda_runtime", 120, 150),
+        x("aten::mm", "cpu_op", 600, 30, tid=2),  # backward thread
+        x("cudaLaunchKernel", "cuda_runtime", 610, 5, tid=2, correlation=2),
+        x("gemm", "kernel", 20, 100, tid=7, correlation=1),  # busy [20, 120)
+        x("gemm", "kernel", 100, 60, tid=7, correlation=3),  # overlaps: busy [20, 160)
+        x("gemm_bwd", "kernel", 700, 100, tid=7, correlation=2),  # busy [700, 800)
+    ]
+    rep = dg.analyse_trace(ev, steps=2)
+    assert rep["wall_ms"] == pytest.approx(0.5)
+    assert rep["gpu_busy_ms"] == pytest.approx(0.240 / 2)  # (140 + 100) us over 2 steps
+    assert rep["gpu_idle_ms"] == pytest.approx((1000 - 240) / 1e3 / 2)
+    # gaps: [0, 20) -> launched in color_mlp by aten::mm; [160, 700) -> backward / aten::mm on thread 2;
+    # the tail [800, 1000) has no launch
+    assert rep["idle_by_stage"]["color_mlp"] == pytest.approx(0.020 / 2)
+    assert rep["idle_by_stage"]["backward"] == pytest.approx(0.540 / 2)
+    assert rep["idle_by_stage"]["(after the last device op)"] == pytest.approx(0.200 / 2)
+    assert rep["idle_by_op"]["aten::mm"] == pytest.approx(0.560 / 2)
+    assert rep["host_waits"] == [{"where": "color_mlp | aten::_local_scalar_dense | cudaStreamSynchronize",
+                                  "per_step": 0.5, "ms": pytest.approx(0.075)}]
+    assert list(rep["top_kernels"]) == ["gemm", "gemm_bwd"]
+
+
+def test_innermost_interval_sweep():
+    import diag_gpu_idle as dg
+
+    iv = [(0, 100, "a"), (10, 20, "b"), (30, 60, "c"), (40, 50, "d"), (200, 300, "e")]
+    assert dg.innermost(iv, [5, 15, 25, 45, 55, 150, 250, 400]) == ["a", "b", "a", "d", "c", "(none)", "e", "(none)"]

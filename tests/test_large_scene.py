@@ -459,3 +459,43 @@ def test_large_scene_base_sdf_from_tsdf_depth(unbounded_dir):
     assert pts.shape[0] > 100 and float(tr.fields.sdf_net.base(pts).abs().median()) < 0.05
     st = tr.step()
     assert math.isfinite(st["loss"])
+
+
+def test_render_mesh_shared_vertex_attr_gives_the_same_vertex_gradient():
+    """The trainer computes [verts, vertex normals] once per step as a leaf (render_mesh(vertex_attr=...)),
+    accumulates its gradient over the micro-batches and propagates it once; the vertex gradient must match
+    rendering each micro-batch with its own vertex-normal graph (up to float32 summation order), and the
+    precomputed cameras (Cameras.precompute, subsets gather their rows) must give the same renders."""
+    from adele.cameras import Cameras, look_at
+    from adele.train.render import render_mesh, vertex_normals
+
+    v, f = _icosphere(0.3, 2)
+    faces = torch.tensor(f, dtype=torch.int32)
+    base = (torch.tensor(v) * (1 + 0.05 * torch.sin(7 * torch.tensor(v)[:, :1]))).float()
+    c2w = torch.stack([look_at((0, -1.2, 0.2), (0, 0, 0), up=(0, 0, 1)), look_at((1.2, 0, 0), (0, 0, 0), up=(0, 0, 1)),
+                       look_at((0, 0.3, 1.2), (0, 0, 0), up=(0, 1, 0))]).float()
+    K = torch.tensor([[30.0, 0, 16], [0, 30.0, 12], [0, 0, 1]], dtype=torch.float32).expand(3, 3, 3).contiguous()
+    cams = Cameras(c2w, K, 32, 24)
+    pre = cams.precompute()
+
+    def shade(x, d, n):
+        return torch.sigmoid(3 * x + n + 0.5 * d)
+
+    batches = [[0, 1], [2], [1, 2]]
+    bg = torch.ones(3)
+    ref = base.clone().requires_grad_(True)
+    for b in batches:
+        render_mesh(ref, faces, cams[b], shade, background=bg)["rgb"].square().sum().backward()
+    leaf = base.clone().requires_grad_(True)
+    full = torch.cat([leaf, vertex_normals(leaf, faces)], -1)
+    attr = full.detach().requires_grad_(True)
+    for b in batches:
+        out = render_mesh(leaf, faces, pre[torch.tensor(b)], shade, background=bg, vertex_attr=attr)
+        want = render_mesh(base, faces, cams[b], shade, background=bg)
+        assert torch.allclose(out["rgb"], want["rgb"], atol=1e-6, rtol=0)
+        out["rgb"].square().sum().backward()
+    full.backward(attr.grad)
+    assert ref.grad.abs().max() > 0
+    assert torch.allclose(leaf.grad, ref.grad, atol=1e-5 * float(ref.grad.abs().max()), rtol=1e-4)
+    with pytest.raises(ValueError, match="vertex_attr must be"):
+        render_mesh(leaf, faces, cams[[0]], shade, background=bg, vertex_attr=attr[:-1])

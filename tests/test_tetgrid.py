@@ -768,3 +768,25 @@ def test_repair_on_cuda_stays_on_device(monkeypatch):
         assert pts.is_cuda and prev_in is prev and kw["download"] is False and g.last_triangulation.tets is None
         assert g.tets.is_cuda and g.tets.dtype == torch.int32
         assert _tet_set(g.tets.cpu().numpy()) == _scipy_tets(g.points.cpu())
+
+
+def test_mark_visible_with_a_mask_equals_marking_the_selected_tets():
+    """mark_visible(ids, mask=m) (the trainer's sync-free form: no compaction) marks exactly the corners of
+    ids[m], ignoring negative and out-of-range ids, and accumulates over calls."""
+    g = small_grid(1200)
+    gen = torch.Generator().manual_seed(3)
+    ids = torch.randint(-3, g.num_tets + 3, (500,), generator=gen)
+    m = torch.rand(500, generator=gen) < 0.3
+    g.mark_visible(ids, mask=m)
+    sel = ids[m]
+    sel = sel[(sel >= 0) & (sel < g.num_tets)]
+    want = torch.zeros(g.num_points, dtype=torch.bool)
+    want[g.tets[sel].long().reshape(-1)] = True
+    assert torch.equal(g.vertex_active, want) and want.any()
+    g.mark_visible(torch.tensor([0, 1]), mask=torch.tensor([False, True]))
+    want[g.tets[1].long()] = True
+    assert torch.equal(g.vertex_active, want)
+    g.mark_visible(ids, mask=torch.zeros(500, dtype=torch.bool))  # nothing selected: unchanged
+    assert torch.equal(g.vertex_active, want)
+    with pytest.raises(ValueError, match="mask has 3 elements"):
+        g.mark_visible(ids, mask=torch.ones(3, dtype=torch.bool))

@@ -85,6 +85,34 @@ def test_prune_ahead_matches_the_prune_events():
     assert Schedule(load_config(None)).prune_ahead(4000) and not Schedule(load_config(None)).prune_ahead(4001)
 
 
+def test_clip_vertex_grads_matches_the_compacting_median():
+    """clip_vertex_grads computes the median of the nonzero row norms without compacting them (no host
+    sync); it must equal the plain ``n[n > 0].median()`` form for odd and even counts, ties, all-zero and
+    empty gradients, and ignore NaN rows as that form does."""
+    from adele.train.trainer import clip_vertex_grads
+
+    def ref(g, factor):
+        n = g.norm(dim=1)
+        nz = n[n > 0]
+        if nz.numel() == 0:
+            return g
+        return g * (factor * nz.median() / n.clamp_min(1e-30)).clamp(max=1.0)[:, None]
+
+    gen = torch.Generator().manual_seed(1)
+    for rows, zeros in ((101, 0), (100, 7), (64, 33), (10, 9), (5, 5), (1, 0)):
+        g = torch.randn(rows, 3, generator=gen) * torch.rand(rows, 1, generator=gen) ** 4 * 50
+        g[torch.randperm(rows, generator=gen)[:zeros]] = 0
+        for factor in (1.0, 3.0):
+            assert torch.equal(clip_vertex_grads(g, factor), ref(g, factor)), (rows, zeros, factor)
+    g = torch.ones(6, 3)  # all norms tied
+    assert torch.equal(clip_vertex_grads(g, 0.5), ref(g, 0.5))
+    g = torch.randn(20, 3, generator=gen)
+    g[3] = float("nan")
+    got, want = clip_vertex_grads(g, 2.0), ref(g, 2.0)
+    assert torch.equal(got[torch.arange(20) != 3], want[torch.arange(20) != 3])
+    assert clip_vertex_grads(torch.zeros(0, 3), 2.0).shape == (0, 3)
+
+
 def test_visible_faces_is_the_set_of_rasterized_ids():
     from adele.train.render import visible_faces
 

@@ -451,7 +451,7 @@ def march_rays(
     with launch_ctx(rays_o):
         wp.launch(_march_kernel, dim=R, inputs=common + [0, counts_w, offsets_w, to_wp(dummy_i), to_wp(dummy_f), to_wp(dummy_f)], device=wdev)
         wp.utils.array_scan(counts_w, offsets_w, inclusive=False)
-    total = int(offsets[-1].item()) + int(counts[-1].item())  # one device->host sync
+    total = int((offsets[-1] + counts[-1]).item())  # the one device->host sync (one read, not two)
     ray_idx = torch.empty(total, dtype=torch.int32, device=dev)
     t = torch.empty(total, dtype=torch.float32, device=dev)
     dt = torch.empty(total, dtype=torch.float32, device=dev)

@@ -629,7 +629,8 @@ def neus_losses(out: dict, gt_rgb: torch.Tensor, gt_mask: torch.Tensor | None = 
     """Volumetric loss (App. A): ``loss = 10 * mean|rgb - gt| + 1 * mean((opacity - mask)^2) + 0.1 * eikonal``.
 
     gt_rgb float [R,3], gt_mask float/bool [R] or [R,1] or None (mask term skipped). Returns dict with
-    ``loss`` (weighted total), ``photo``, ``mask``, ``eikonal`` (unweighted) and ``psnr`` (float, of rgb)."""
+    ``loss`` (weighted total), ``photo``, ``mask``, ``eikonal`` (unweighted) and ``psnr`` (of rgb; a detached
+    0-dim tensor, so that reading it is the caller's choice of host sync)."""
     photo = (out["rgb"] - gt_rgb).abs().mean()
     if gt_mask is not None:
         m = gt_mask.reshape(-1).to(out["opacity"].dtype)
@@ -640,7 +641,7 @@ def neus_losses(out: dict, gt_rgb: torch.Tensor, gt_mask: torch.Tensor | None = 
     loss = lambda_photo * photo + lambda_mask * mask + lambda_eik * eik
     with torch.no_grad():
         mse = ((out["rgb"] - gt_rgb) ** 2).mean().clamp_min(1e-12)
-        psnr = float(-10.0 * torch.log10(mse))
+        psnr = -10.0 * torch.log10(mse)  # a tensor: float() here would wait for the device every micro-batch
     return dict(loss=loss, photo=photo, mask=mask, eikonal=eik, psnr=psnr)
 
 

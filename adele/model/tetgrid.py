@@ -57,7 +57,7 @@ Typical training-loop use::
     for it in range(iters):
         sdf = grid.force_cage_positive(field(grid.points))
         mesh = marching_tets(grid.points, grid.tets, sdf)        # adele.kernels.marching_tets
-        ...rasterize...; grid.mark_visible(mesh.face_tet[visible_face_ids])
+        ...rasterize...; grid.mark_visible(mesh.face_tet, mask=visible_faces(rast[..., 3], mesh.num_faces))
         loss.backward(); grid.accumulate_grad_stats(); opt.step(); opt.zero_grad(); grid.clamp_()
         if densify_now: grid.densify(0.5, max_points=1_000_000)
         if prune_now: grid.prune()
@@ -845,17 +845,27 @@ class TetGrid(nn.Module):
 
     # ------------------------------------------------------------------ pruning
     @torch.no_grad()
-    def mark_visible(self, face_tet_ids: torch.Tensor) -> None:
-        """Mark the 4 corners of the given tets (int tensor, any shape; negative ids ignored) active.
+    def mark_visible(self, face_tet_ids: torch.Tensor, mask: torch.Tensor | None = None) -> None:
+        """Mark the 4 corners of the given tets (int tensor, any shape; negative or out-of-range ids
+        ignored) active; with ``mask`` (bool, same number of elements) only the tets where it is True.
 
-        Pass ``mesh.face_tet[visible_face_ids]`` (or :func:`adele.kernels.marching_tets.tets_of_faces`)
-        for the faces rasterized in a training view; ids refer to the *current* ``tets``, so call it in
-        the same iteration, before :meth:`maybe_rebuild`.
+        Pass ``mesh.face_tet`` with ``mask=`` the faces rasterized in a training view
+        (:func:`adele.train.render.visible_faces`), or ``mesh.face_tet[visible_face_ids]``; ids refer to
+        the *current* ``tets``, so call it in the same iteration, before :meth:`maybe_rebuild`. No host
+        sync: the selection is a 0/1 weight of an integer scatter (deterministic), not a compaction.
         """
         ids = face_tet_ids.reshape(-1).to(self.device).long()
-        ids = ids[(ids >= 0) & (ids < self.num_tets)]
-        if ids.numel():
-            self.vertex_active[self.tets[ids].long().reshape(-1)] = True
+        if ids.numel() == 0 or self.num_tets == 0:
+            return
+        keep = (ids >= 0) & (ids < self.num_tets)
+        if mask is not None:
+            if mask.numel() != ids.numel():
+                raise ValueError(f"mark_visible: mask has {mask.numel()} elements, face_tet_ids {ids.numel()}")
+            keep &= mask.reshape(-1).to(self.device, torch.bool)
+        corners = self.tets[torch.where(keep, ids, 0)].long().reshape(-1)  # [4n]
+        hits = torch.zeros(self.num_points, dtype=torch.int32, device=self.device)
+        hits.scatter_add_(0, corners, keep.to(torch.int32).repeat_interleave(4))
+        self.vertex_active |= hits > 0
 
     def prune_mask(self) -> torch.Tensor:
         """bool [N] of the vertices :meth:`prune` would keep: active + their 1-ring + cage."""

@@ -70,7 +70,9 @@ def visible_faces(tri_ids: torch.Tensor, num_faces: int) -> torch.Tensor:
     triangle id + 1 (``rast[..., 3]``, 0 = background; any shape). One scatter, no sort and no host
     sync (all writes store True, so duplicates are deterministic)."""
     hit = torch.zeros(num_faces + 1, dtype=torch.bool, device=tri_ids.device)
-    hit[tri_ids.reshape(-1).long()] = True
+    # index_fill_ takes the value as a kernel argument; ``hit[ids] = True`` copies a host scalar to the device
+    # and waits for it
+    hit.index_fill_(0, tri_ids.reshape(-1).long(), True)
     return hit[1:]
 
 
@@ -79,7 +81,7 @@ def pixel_ray_dirs(cams: Cameras) -> torch.Tensor:
     dev = cams.c2w.device
     uv = pixel_centers(cams.height, cams.width, device=dev)  # [H,W,2]
     ones = torch.ones_like(uv[..., :1])
-    Kinv = torch.linalg.inv(cams.K)  # [B,3,3]
+    Kinv = cams.K_inv()  # [B,3,3] (no host sync, unlike torch.linalg.inv)
     d_cam = torch.einsum("bij,hwj->bhwi", Kinv, torch.cat([uv, ones], -1))
     d = torch.einsum("bij,bhwj->bhwi", cams.c2w[:, :3, :3], d_cam)
     return d / d.norm(dim=-1, keepdim=True)
@@ -103,6 +105,8 @@ def render_mesh(
     shade_checkpoint: bool = False,
     shade_budget: int = 0,
     cull_backfaces: bool = False,
+    vertex_attr: Optional[torch.Tensor] = None,
+    depth_normal: bool = True,
 ) -> dict:
     """Render a mesh into every camera of ``cams``.
 
@@ -139,10 +143,16 @@ def render_mesh(
             outward, docs/conventions.md). For a closed mesh seen from outside -- marching tets' meshes, with
             the cameras in free space -- back faces never win the depth test, so the image is unchanged up to
             exact depth ties at silhouettes, and the rasterizer skips ~half of the triangles' work.
+        vertex_attr: optional [K,6] ``cat([verts, vertex_normals(verts, faces)], -1)`` computed by the caller
+            (the trainer computes it once per step for all its micro-batches, as a leaf whose gradient it
+            accumulates and then propagates once); None: computed here from ``verts``.
+        depth_normal: also return the ``depth`` and ``normal`` images (False: the training steps, which use
+            neither, skip their two image-sized scatters).
 
     Returns dict with ``rgb`` [B,H,W,3] (antialiased, composited), ``mask`` [B,H,W] (antialiased
-    coverage in [0,1]), ``depth`` [B,H,W] camera z (0 where empty), ``normal`` [B,H,W,3] unit world
-    normals (0 where empty), ``rast`` [B,H,W,4], ``num_covered`` (int tensor), ``pos`` [B,K,4].
+    coverage in [0,1]), ``depth`` [B,H,W] camera z (0 where empty) and ``normal`` [B,H,W,3] unit world
+    normals (0 where empty) unless ``depth_normal=False``, ``rast`` [B,H,W,4], ``num_covered`` (int),
+    ``pos`` [B,K,4], ``offset_weights`` [P,N].
     """
     from adele.kernels.antialias import antialias as aa_op
     from adele.kernels.interpolate import interpolate
@@ -163,15 +173,21 @@ def render_mesh(
     with T("rasterize"):
         rast, _ = rasterize(None, pos, faces, (H, W), cull=1 if cull_backfaces else 0)
     with T("interpolate"):
-        vn = vertex_normals(verts, faces)
-        attr = torch.cat([verts, vn], -1).contiguous()  # [K,6]
+        if vertex_attr is None:
+            attr = torch.cat([verts, vertex_normals(verts, faces)], -1).contiguous()  # [K,6]
+        else:
+            if vertex_attr.shape != (verts.shape[0], 6):
+                raise ValueError(f"render_mesh: vertex_attr must be [{verts.shape[0]}, 6], got {list(vertex_attr.shape)}")
+            attr = vertex_attr.contiguous()
         feat, _ = interpolate(attr, rast, faces)  # [B,H,W,6]
-    cover = rast[..., 3] > 0  # [B,H,W]
-    flat = cover.reshape(-1).nonzero().squeeze(1)  # covered pixel ids into B*H*W
-    P = flat.numel()
-
     with T("offset_sampling"):
+        # everything that does not depend on the covered pixels is queued before the nonzero below, which
+        # waits for the device: after it the host issues only the covered pixels' ops before the shading
         dirs = pixel_ray_dirs(cams)  # [B,H,W,3], no grad
+        origins = cams.c2w[:, :3, 3]
+        cover = rast[..., 3] > 0  # [B,H,W]
+        flat = cover.reshape(-1).nonzero().squeeze(1)  # covered pixel ids into B*H*W (host sync)
+        P = flat.numel()
         # one gather of both attributes (index_select: its backward is one index_add into a [B*H*W, 6]
         # buffer -- pixel ids are unique, so deterministic -- instead of two sort-based advanced-indexing
         # backwards, two zero-filled slice gradients and their sum over the whole image)
@@ -181,7 +197,7 @@ def render_mesh(
         n_s = n_s / n_s.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         d_s = dirs.reshape(-1, 3)[flat]
         b_s = flat // (H * W)
-        o_s = cams.c2w[:, :3, 3][b_s]
+        o_s = origins[b_s]
         t0 = ((x_s - o_s) * d_s).sum(-1)
         if n_samples > 1:
             from adele.kernels.offset_sampling import offset_sample
@@ -220,21 +236,23 @@ def render_mesh(
     if antialias:
         with T("antialias"):
             img = aa_op(img, rast, pos, faces)
-    with torch.no_grad():
-        fwd = cams.c2w[:, :3, 2][b_s]
-        depth = torch.zeros(B * H * W, dtype=verts.dtype, device=dev)
-        depth[flat] = ((x_s - o_s) * fwd).sum(-1)
-    normal = torch.zeros(B * H * W, 3, dtype=verts.dtype, device=dev).index_put((flat,), n_s)
-    return {
+    out = {
         "rgb": img[..., 0:3],
         "mask": img[..., 3],
-        "depth": depth.reshape(B, H, W),
-        "normal": normal.reshape(B, H, W, 3),
         "rast": rast,
         "pos": pos,
         "num_covered": P,
         "offset_weights": w,
     }
+    if depth_normal:
+        with torch.no_grad():
+            fwd = cams.c2w[:, :3, 2][b_s]
+            depth = torch.zeros(B * H * W, dtype=verts.dtype, device=dev)
+            depth[flat] = ((x_s - o_s) * fwd).sum(-1)
+        normal = torch.zeros(B * H * W, 3, dtype=verts.dtype, device=dev).index_put((flat,), n_s)
+        out["depth"] = depth.reshape(B, H, W)
+        out["normal"] = normal.reshape(B, H, W, 3)
+    return out
 
 
 def _shade_rows(shade_fn, args, rows: int, per_row: int, chunk: int, stored) -> torch.Tensor:

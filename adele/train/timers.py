@@ -3,7 +3,9 @@
 ``timers = StageTimers(enabled=False)`` costs one attribute check per stage and never synchronises.
 With ``enabled=True`` every stage boundary synchronises the device (``torch.cuda.synchronize`` +
 ``wp.synchronize_device`` on CUDA; nothing on CPU) so the wall times are attributable, and each stage is
-also a ``torch.profiler.record_function`` range so a chrome trace shows the same names.
+also a ``torch.profiler.record_function`` range so a chrome trace shows the same names. ``sync=False``
+keeps the ranges without the synchronisation (``benchmarks/diag_gpu_idle.py``: where a real step leaves
+the GPU idle).
 
 Nested stages are allowed; a stage's time includes its children (``profile`` reports both).
 """
@@ -18,15 +20,19 @@ import torch
 
 
 class StageTimers:
-    def __init__(self, enabled: bool = False, device: torch.device | str = "cpu"):
+    def __init__(self, enabled: bool = False, device: torch.device | str = "cpu", sync: bool = True):
         self.enabled = enabled
         self.device = torch.device(device)
+        # sync=False: label-only mode -- every stage is still a record_function range (so a torch.profiler
+        # trace of real, unsynchronised steps shows the stage names) and its host time is summed, but no
+        # boundary waits for the device, so the times are host enqueue times, not device times
+        self.sync = bool(sync)
         self.totals = defaultdict(float)  # seconds
         self.counts = defaultdict(int)
         self._stack = []
 
     def _sync(self):
-        if self.device.type == "cuda":
+        if self.sync and self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
             try:
                 from adele.kernels._wp import wp

@@ -284,11 +284,18 @@ def clip_vertex_grads(g: torch.Tensor, factor: float) -> torch.Tensor:
     """Scale rows of the mesh-vertex gradient [K,3] whose norm exceeds ``factor`` x the median of the
     nonzero row norms down to that bound (a guard against isolated spikes from near-degenerate
     marching-tets triangles; typical steps have max/median ~1e2, q99/median ~30)."""
-    n = g.norm(dim=1)
-    nz = n[n > 0]
-    if nz.numel() == 0:
+    if g.shape[0] == 0:
         return g
-    thr = factor * nz.median()
+    n = g.norm(dim=1)
+    # the median of the nonzero norms without compacting them (a host sync): sorted ascending, the c
+    # nonzero norms are the last c entries, and torch.median's lower middle of those is entry K - c + (c-1)//2.
+    # NaN rows count as zero here (as n > 0 is False for them); a NaN gradient stops the step later anyway
+    n0 = torch.nan_to_num(n, nan=0.0)
+    c = (n0 > 0).sum()
+    k = n0.numel() - c + torch.div(c - 1, 2, rounding_mode="floor")
+    med = torch.sort(n0).values.gather(0, k.clamp(0, max(n0.numel() - 1, 0)).reshape(1)).reshape(())
+    thr = factor * med
+    # no nonzero row (c = 0): thr = 0, and every row is zero, so g comes back unchanged
     return g * (thr / n.clamp_min(1e-30)).clamp(max=1.0)[:, None]
 
 
@@ -415,8 +422,8 @@ class Trainer:
         # data on the device
         self.images = tr.images.to(dev)
         self.masks = tr.masks.to(dev) if (tr.masks is not None and cfg.data.use_masks) else None
-        self.cams = tr.cameras.to(dev)
-        self.Kinv = torch.linalg.inv(self.cams.K)
+        self.cams = tr.cameras.to(dev).precompute()  # micro-batch subsets gather their clip matrices
+        self.Kinv = self.cams.K_inv()
         self.background = scene.background.to(dev, torch.float32)
         # data.background=random (with masks): every training image / ray gets a fresh random background
         # colour, GT recomposited as img + (b - background) (1 - mask) (instant-nsr-pl's NeRF-synthetic
@@ -588,6 +595,15 @@ class Trainer:
         self.ray_batch.update(out["num_samples"], n)
         return losses, out
 
+    def _device_index(self, idx: list) -> torch.Tensor:
+        """The view ids ``idx`` as a long tensor on the training device, copied without a host sync (CUDA:
+        from pinned memory, non-blocking; indexing a CUDA tensor with a Python list instead copies the list
+        and waits for the device once per indexed tensor)."""
+        t = torch.as_tensor(idx, dtype=torch.long)
+        if self.dev.type == "cuda":
+            return t.pin_memory().to(self.dev, non_blocking=True)
+        return t.to(self.dev)
+
     # ---------------------------------------------------------------------------- one step
     def step(self) -> dict:
         """One optimiser step at ``self.iteration`` (then increments it). Returns float stats."""
@@ -615,6 +631,12 @@ class Trainer:
                 mesh = None
             else:
                 verts_leaf = mesh.verts.detach().requires_grad_(True)
+                # positions + vertex normals, shared by the micro-batches: a leaf whose gradient they
+                # accumulate, propagated to verts_leaf once after them (instead of a vertex-normal graph per
+                # micro-batch: ~60 small ops each, over all faces)
+                with T("interpolate"):
+                    attr_full = torch.cat([verts_leaf, vertex_normals(verts_leaf, mesh.faces)], -1).contiguous()
+                    attr_leaf = attr_full.detach().requires_grad_(True)
         stats["faces"] = mesh.num_faces if mesh is not None else 0
 
         if lam_vol > 0:
@@ -623,15 +645,17 @@ class Trainer:
 
         # loss and PSNR stay on the device until one host read after the micro-batches (a host read per
         # micro-batch would stall the GPU queue each time)
-        loss_sum, psnr_acc, n_psnr = None, None, 0
+        loss_sum, psnr_acc, n_psnr, vol_psnr = None, None, 0, None
+        seen = None  # faces rasterized in any micro-batch (for the next prune)
         for _ in range(accum):
             loss = None
             if mesh is not None:
                 with T("data"):
                     idx = shard(self.views.next(int(t.batch_images)), self.dist)  # this rank's views
-                    cams = self.cams[idx]
-                    gt = self.images[idx]
-                    gtm = self.masks[idx] if self.masks is not None else None
+                    idx_t = self._device_index(idx)  # (indexing with the list would sync once per tensor)
+                    cams = self.cams[idx_t]
+                    gt = self.images[idx_t]
+                    gtm = self.masks[idx_t] if self.masks is not None else None
                 bg = self.fields.background if self.fields.env is not None else self.background
                 if self.random_bg:
                     bg = torch.rand(len(idx), 3, device=self.dev, generator=self.gen)
@@ -641,7 +665,7 @@ class Trainer:
                                   n_samples=n_off, sigma=self.fields.sigma(), antialias=r.antialias,
                                   generator=self.gen, timers=T, appearance=app, shade_pixels=True,
                                   shade_checkpoint=r.shade_checkpoint, shade_budget=r.shade_budget,
-                                  cull_backfaces=r.cull_backfaces)
+                                  cull_backfaces=r.cull_backfaces, vertex_attr=attr_leaf, depth_normal=False)
                 with T("losses"):
                     l_photo = photo_l1(out["rgb"], gt)
                     l_mesh = t.lambda_photo * l_photo
@@ -656,14 +680,15 @@ class Trainer:
                         psnr_acc = p if psnr_acc is None else psnr_acc + p
                         n_psnr += 1
                     if r.mesh and self.schedule.prune_ahead(it):  # visibility for the next prune
-                        self.grid.mark_visible(mesh.face_tet[visible_faces(out["rast"][..., 3], mesh.num_faces)])
+                        vis = visible_faces(out["rast"][..., 3], mesh.num_faces)
+                        seen = vis if seen is None else seen | vis
             if lam_vol > 0:
                 with T("volumetric"):
                     vl, vout = self.volumetric_loss(it, idx if mesh is not None else None)
                     stats["vol_samples"] = int(vout["num_samples"])
-                    stats["vol_psnr"] = float(vl["psnr"])
+                    vol_psnr = torch.as_tensor(vl["psnr"], dtype=torch.float32, device=self.dev).detach()
                     if mesh is None:
-                        p = torch.as_tensor(vl["psnr"], dtype=torch.float32, device=self.dev).detach()
+                        p = vol_psnr
                         psnr_acc = p if psnr_acc is None else psnr_acc + p
                         n_psnr += 1
                     lv = lam_vol * vl["loss"]
@@ -673,6 +698,12 @@ class Trainer:
             loss_sum = loss.detach() if loss_sum is None else loss_sum + loss.detach()
             with T("backward"):
                 (loss / accum).backward()  # a non-finite loss is caught below, before the optimiser step
+        if seen is not None:
+            with T("losses"):
+                self.grid.mark_visible(mesh.face_tet, mask=seen)
+        if mesh is not None and attr_leaf.grad is not None:
+            with T("backward"):
+                attr_full.backward(attr_leaf.grad)  # into verts_leaf.grad (positions and normals)
         if mesh is not None and verts_leaf.grad is not None:
             with T("backward"):
                 g = verts_leaf.grad
@@ -685,11 +716,15 @@ class Trainer:
             for grp in self.optimizer.param_groups:
                 grp["lr"] = grp["base_lr"] * f
             average_gradients([p for grp in self.optimizer.param_groups for p in grp["params"]], self.dist)
-            # one host read: loss, PSNR and whether the loss and every gradient are finite
+            # one host read: loss, PSNR (and the volumetric branch's) and whether the loss and every gradient
+            # are finite
             z = torch.zeros((), device=self.dev)
             lt = z if loss_sum is None else loss_sum.float()
             pt = z if psnr_acc is None else psnr_acc.float()
-            lval, pval, gfin = torch.stack([lt, pt, self._grads_finite_t().float()]).tolist()
+            vt = z if vol_psnr is None else vol_psnr.reshape(())
+            lval, pval, gfin, vpsnr = torch.stack([lt, pt, self._grads_finite_t().float(), vt]).tolist()
+            if vol_psnr is not None:
+                stats["vol_psnr"] = vpsnr  # the last micro-batch's
             lval /= accum
             if not math.isfinite(lval):
                 self.optimizer.zero_grad(set_to_none=True)
