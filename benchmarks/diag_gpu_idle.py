@@ -14,6 +14,9 @@ synchronisation (``StageTimers(sync=False)``). From the chrome trace it reports 
 - ``host_waits``: host calls that block on the device (stream / device / event synchronisation, device-to-host
   copies) by the op and stage around them: count and ms per step;
 - ``top_kernels``: device time per step of the most expensive kernels;
+- ``host_api``: every host CUDA runtime / driver call (launches, allocations, copies, syncs): count and ms per
+  step; ``host_ops_per_step``: torch ops recorded on the host; ``allocator``: the caching allocator's device
+  allocations, frees and retries during the window (CUDA);
 - ``torch_syncs``: the Python call sites (innermost ``adele/`` frame) of the synchronising torch calls of one
   more step, from ``torch.cuda.set_sync_debug_mode`` (CUDA only; Warp's own host reads are not seen there but
   are in ``host_waits``).
@@ -134,6 +137,14 @@ def analyse_trace(events: list, steps: int, window=None, top: int = 20) -> dict:
         k = f"{st} | {op} | {e['name']}"
         waits[k][0] += 1
         waits[k][1] += e["dur"] / 1e3
+    api = collections.defaultdict(lambda: [0, 0.0])  # every host CUDA API call: count, ms
+    for e in xs:
+        if e.get("cat") in ("cuda_runtime", "cuda_driver") and w0 <= e["ts"] <= w1:
+            api[e["name"]][0] += 1
+            api[e["name"]][1] += e["dur"] / 1e3
+    rep["host_api"] = {k: {"per_step": n / steps, "ms": round(ms / steps, 3)}
+                       for k, (n, ms) in sorted(api.items(), key=lambda kv: -kv[1][1])[:top]}
+    rep["host_ops_per_step"] = sum(len(v) for v in op_iv.values()) / steps
     rep["host_waits"] = sorted(({"where": k, "per_step": n / steps, "ms": ms / steps}
                                 for k, (n, ms) in waits.items()), key=lambda d: -d["ms"])[:top]
     rep["host_wait_ms"] = sum(ms for _, ms in waits.values()) / steps
@@ -254,6 +265,7 @@ def main(argv=None) -> int:
             torch.cuda.synchronize(dev.torch)
         timers.enabled = True
         faces = []
+        mem0 = torch.cuda.memory_stats(dev.torch) if dev.is_cuda else {}
         with profile(activities=acts) as prof:
             with record_function("diag_window"):
                 for _ in range(a.steps):
@@ -267,6 +279,10 @@ def main(argv=None) -> int:
             with open(path) as f:
                 events = json.load(f)["traceEvents"]
         rep = analyse_trace(events, a.steps, top=a.top)
+        if dev.is_cuda:  # the caching allocator's device allocations / frees / retries in the window
+            mem1 = torch.cuda.memory_stats(dev.torch)
+            rep["allocator"] = {k: mem1.get(k, 0) - mem0.get(k, 0)
+                                for k in ("num_device_alloc", "num_device_free", "num_alloc_retries", "num_sync_all_streams")}
         rep.update({"diag": "gpu_idle", "device": device_name(dev), "config": a.config, "start_iteration": start,
                     "steps": a.steps, "points": tr.grid.num_points, "faces_mean": sum(faces) / max(len(faces), 1)})
         if dev.is_cuda:

@@ -123,6 +123,8 @@ def test_diag_gpu_idle_charges_gaps_to_the_launching_stage():
     assert rep["host_waits"] == [{"where": "color_mlp | aten::_local_scalar_dense | cudaStreamSynchronize",
                                   "per_step": 0.5, "ms": pytest.approx(0.075)}]
     assert list(rep["top_kernels"]) == ["gemm", "gemm_bwd"]
+    assert rep["host_api"]["cudaLaunchKernel"] == {"per_step": 1.0, "ms": pytest.approx(0.005)}
+    assert rep["host_api"]["cudaStreamSynchronize"]["per_step"] == 0.5 and rep["host_ops_per_step"] == 2.0
 
 
 def test_innermost_interval_sweep():
