@@ -33,7 +33,6 @@ On the CPU there is no device timeline: only ``wall_ms`` and the host-side table
 
 from __future__ import annotations
 
-import argparse
 import bisect
 import collections
 import json
@@ -47,6 +46,7 @@ import warnings
 import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DEVICE_CATS = ("kernel", "gpu_memcpy", "gpu_memset")
@@ -219,43 +219,21 @@ def torch_sync_sites(step_fn) -> dict:
 
 
 def main(argv=None) -> int:
-    from adele.config import load_config
-    from adele.data import load_scene
-    from adele.device import device_name, resolve_device
+    from _diag_setup import trainer_for, window_parser, windows
+    from adele.device import device_name
     from adele.train.timers import StageTimers
-    from adele.train.trainer import Trainer
     from torch.profiler import ProfilerActivity, profile, record_function
 
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--config", default="configs/demo.yaml")
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--train", type=int, default=0, help="real training steps from iteration 0 first")
-    p.add_argument("--at", default="", help="comma-separated schedule iterations to profile at (default: where "
-                                           "the training stopped)")
-    p.add_argument("--warmup", type=int, default=2)
-    p.add_argument("--steps", type=int, default=4)
-    p.add_argument("--top", type=int, default=20)
-    p.add_argument("--checkpoint", default=None, help="start from this checkpoint (file or run/checkpoints directory)")
-    p.add_argument("--work-dir", default=None)
-    p.add_argument("overrides", nargs="*")
-    a = p.parse_args(argv)
-    cfg = load_config(a.config, a.overrides)
-    scene = load_scene(cfg.data, a.work_dir)
-    dev = resolve_device(a.device)
-    timers = StageTimers(enabled=False, device=dev.torch, sync=False)
+    a = window_parser(__doc__.split("\n\n")[0], warmup=2, top=20)
+    a.add_argument("--steps", type=int, default=4, help="profiled steps per window")
+    a = a.parse_args(argv)
     t0 = time.perf_counter()
-    tr = Trainer(cfg, scene, dev, run_dir=None, timers=timers, build_grid=a.checkpoint is None)
-    if a.checkpoint:
-        from adele.train.checkpoint import load_checkpoint
-
-        tr.load_state_dict(load_checkpoint(a.checkpoint, map_location=dev.torch))
-    for _ in range(a.train):
-        tr.step()
+    timers = StageTimers(enabled=False, sync=False)
+    tr, dev = trainer_for(a, timers)
     print(json.dumps({"diag": "setup", "device": device_name(dev), "train_steps": a.train,
                       "setup_and_train_s": round(time.perf_counter() - t0, 1)}), flush=True)
     acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if dev.is_cuda else [])
-    ats = [int(s) for s in a.at.split(",") if s.strip()] or [None]
-    for at in ats:
+    for at in windows(a):
         if at is not None:
             tr.iteration = at
         for _ in range(a.warmup):

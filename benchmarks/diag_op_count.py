@@ -16,7 +16,6 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import collections
 import json
 import os
@@ -26,6 +25,7 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 
 class _Count(TorchDispatchMode):
@@ -41,30 +41,13 @@ class _Count(TorchDispatchMode):
 
 
 def main(argv=None) -> int:
-    from adele.config import load_config
-    from adele.data import load_scene
-    from adele.device import resolve_device
+    from _diag_setup import trainer_for, window_parser, windows
     from adele.kernels._wp import wp
     from adele.train.timers import StageTimers
-    from adele.train.trainer import Trainer
 
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--config", default="configs/demo.yaml")
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--train", type=int, default=0)
-    p.add_argument("--at", default="")
-    p.add_argument("--warmup", type=int, default=1)
-    p.add_argument("--top", type=int, default=25)
-    p.add_argument("--work-dir", default=None)
-    p.add_argument("overrides", nargs="*")
-    a = p.parse_args(argv)
-    cfg = load_config(a.config, a.overrides)
-    scene = load_scene(cfg.data, a.work_dir)
-    dev = resolve_device(a.device)
-    timers = StageTimers(enabled=True, device=dev.torch, sync=False)
-    tr = Trainer(cfg, scene, dev, run_dir=None, timers=timers)
-    for _ in range(a.train):
-        tr.step()
+    a = window_parser(__doc__.split("\n\n")[0], warmup=1, top=25).parse_args(argv)
+    timers = StageTimers(enabled=True, sync=False)
+    tr, _dev = trainer_for(a, timers)
     launches = collections.Counter()
     real_launch = wp.launch
 
@@ -72,7 +55,7 @@ def main(argv=None) -> int:
         launches[timers._stack[-1] if timers._stack else "(none)"] += 1
         return real_launch(*args, **kw)
 
-    for at in [int(s) for s in a.at.split(",") if s.strip()] or [None]:
+    for at in windows(a):
         if at is not None:
             tr.iteration = at
         for _ in range(a.warmup):
