@@ -499,3 +499,16 @@ def test_render_mesh_shared_vertex_attr_gives_the_same_vertex_gradient():
     assert torch.allclose(leaf.grad, ref.grad, atol=1e-5 * float(ref.grad.abs().max()), rtol=1e-4)
     with pytest.raises(ValueError, match="vertex_attr must be"):
         render_mesh(leaf, faces, cams[[0]], shade, background=bg, vertex_attr=attr[:-1])
+
+
+def test_covered_pixel_ids_equal_nonzero():
+    """covered_pixel_ids (the sync-free replacement of nonzero in shade_views) gives nonzero's ids, in order,
+    for random, empty and full coverage."""
+    from adele.train.render import covered_pixel_ids
+
+    gen = torch.Generator().manual_seed(5)
+    for cover in (torch.rand(3, 17, 11, generator=gen) < 0.3, torch.zeros(2, 5, 4, dtype=torch.bool),
+                  torch.ones(2, 5, 4, dtype=torch.bool), torch.rand(1, 1, 9, generator=gen) < 0.9):
+        want = cover.reshape(-1).nonzero().squeeze(1)
+        got = covered_pixel_ids(cover, int(cover.sum()))
+        assert got.dtype == torch.int64 and torch.equal(got, want)

@@ -16,11 +16,15 @@ Given a triangle mesh (marching-tets output), cameras and a shading function it 
    gradients of the mask loss.
 
 Everything stays on the device of the mesh; the only host syncs are the ones inside the kernels
-(variable-size outputs) and ``nonzero`` on the coverage.
+(variable-size outputs) and the read of the number of covered pixels. That read waits for an event behind
+the rasterization only: :func:`rasterize_views` (steps 1-3) queues it, :func:`shade_views` (4-6) reads it,
+so a caller can queue other work in between (the trainer rasterizes its next micro-batch there) and the
+device stays busy while the host waits; :func:`render_mesh` is the two in a row.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Callable, Optional
 
 import torch
@@ -154,20 +158,73 @@ def render_mesh(
     normals (0 where empty) unless ``depth_normal=False``, ``rast`` [B,H,W,4], ``num_covered`` (int),
     ``pos`` [B,K,4], ``offset_weights`` [P,N].
     """
-    from adele.kernels.antialias import antialias as aa_op
+    rp = rasterize_views(verts, faces, cams, timers=timers, cull_backfaces=cull_backfaces, vertex_attr=vertex_attr)
+    return shade_views(rp, shade_fn, background=background, n_samples=n_samples, sigma=sigma, antialias=antialias,
+                       generator=generator, timers=timers, shade_chunk=shade_chunk, appearance=appearance,
+                       shade_pixels=shade_pixels, shade_checkpoint=shade_checkpoint, shade_budget=shade_budget,
+                       depth_normal=depth_normal)
+
+
+class _PendingCount:
+    """A device integer read on the host later: on CUDA copied to pinned memory without blocking, with an event
+    behind the copy; :meth:`value` waits for that event only, not for the work queued after it."""
+
+    def __init__(self, t: torch.Tensor):
+        if t.is_cuda:
+            self._host = torch.empty((), dtype=t.dtype, pin_memory=True)
+            self._host.copy_(t, non_blocking=True)
+            self._event = torch.cuda.Event()
+            self._event.record()
+        else:
+            self._host, self._event = t, None
+
+    def value(self) -> int:
+        if self._event is not None:
+            self._event.synchronize()
+        return int(self._host)
+
+
+def covered_pixel_ids(cover: torch.Tensor, count: int) -> torch.Tensor:
+    """The flat ids (int64 [count], ascending) of the True entries of ``cover`` (any shape), given their
+    number: equal to ``cover.reshape(-1).nonzero().squeeze(1)`` without the host sync of ``nonzero`` (an
+    inclusive cumsum gives each True entry its slot; the False entries all go to one spare slot, dropped)."""
+    m = cover.reshape(-1)
+    slot = torch.where(m, torch.cumsum(m, 0) - 1, count)
+    buf = torch.empty(count + 1, dtype=torch.int64, device=m.device)
+    buf.scatter_(0, slot, torch.arange(m.numel(), device=m.device))
+    return buf[:count]
+
+
+@dataclass
+class RasterPass:
+    """The first half of :func:`render_mesh` (:func:`rasterize_views`): everything before the covered pixels
+    are known. ``count`` is their number, queued for a host read that waits only for this pass's own work,
+    so a caller can queue more work (the next micro-batch's rasterization) before :func:`shade_views` reads
+    it."""
+
+    cams: Cameras
+    faces: torch.Tensor  # [F,3] int32
+    dtype: torch.dtype
+    pos: torch.Tensor  # [B,K,4] clip coordinates
+    rast: torch.Tensor  # [B,H,W,4]
+    feat: torch.Tensor  # [B,H,W,6] interpolated positions and normals
+    dirs: torch.Tensor  # [B,H,W,3] unit pixel ray directions
+    cover: torch.Tensor  # [B,H,W] bool
+    count: _PendingCount
+
+
+def rasterize_views(verts: torch.Tensor, faces: torch.Tensor, cams: Cameras, *, timers=None,
+                    cull_backfaces: bool = False, vertex_attr: Optional[torch.Tensor] = None) -> RasterPass:
+    """Clip, rasterize and interpolate ``verts`` / ``faces`` into ``cams`` (arguments as :func:`render_mesh`);
+    no host sync."""
     from adele.kernels.interpolate import interpolate
     from adele.kernels.rasterize import rasterize
 
     T = timers if timers is not None else _nullctx
-    B, H, W = len(cams), cams.height, cams.width
-    dev = verts.device
-    bg_fn = background if callable(background) and not isinstance(background, torch.Tensor) else None
-    if bg_fn is None:
-        bg = background.to(device=dev, dtype=verts.dtype).reshape(-1, 1, 1, 3)  # [3] or one per view [B,3]
+    H, W = cams.height, cams.width
     faces = faces.to(torch.int32).contiguous()
     if faces.shape[0] == 0:
         raise EmptyMeshError("render_mesh: the mesh has no faces (SDF has no zero crossing in the grid)")
-
     with T("clip"):
         pos = cams.world_to_clip(verts)  # [B,K,4]
     with T("rasterize"):
@@ -181,13 +238,32 @@ def render_mesh(
             attr = vertex_attr.contiguous()
         feat, _ = interpolate(attr, rast, faces)  # [B,H,W,6]
     with T("offset_sampling"):
-        # everything that does not depend on the covered pixels is queued before the nonzero below, which
-        # waits for the device: after it the host issues only the covered pixels' ops before the shading
         dirs = pixel_ray_dirs(cams)  # [B,H,W,3], no grad
-        origins = cams.c2w[:, :3, 3]
         cover = rast[..., 3] > 0  # [B,H,W]
-        flat = cover.reshape(-1).nonzero().squeeze(1)  # covered pixel ids into B*H*W (host sync)
-        P = flat.numel()
+        count = _PendingCount(cover.sum())
+    return RasterPass(cams, faces, verts.dtype, pos, rast, feat, dirs, cover, count)
+
+
+def shade_views(rp: RasterPass, shade_fn: ShadeFn, *, background: torch.Tensor, n_samples: int = 1,
+                sigma: Optional[torch.Tensor] = None, antialias: bool = True,
+                generator: Optional[torch.Generator] = None, timers=None, shade_chunk: int = 0,
+                appearance: Optional[torch.Tensor] = None, shade_pixels: bool = False,
+                shade_checkpoint: bool = False, shade_budget: int = 0, depth_normal: bool = True) -> dict:
+    """The second half of :func:`render_mesh` (arguments and result as there): reads the covered-pixel
+    count, then offset sampling, shading, blending, antialias."""
+    from adele.kernels.antialias import antialias as aa_op
+
+    T = timers if timers is not None else _nullctx
+    cams, faces, rast, pos, feat, dirs, cover = rp.cams, rp.faces, rp.rast, rp.pos, rp.feat, rp.dirs, rp.cover
+    B, H, W = len(cams), cams.height, cams.width
+    dtype, dev = rp.dtype, rast.device
+    bg_fn = background if callable(background) and not isinstance(background, torch.Tensor) else None
+    if bg_fn is None:
+        bg = background.to(device=dev, dtype=dtype).reshape(-1, 1, 1, 3)  # [3] or one per view [B,3]
+
+    with T("offset_sampling"):
+        P = rp.count.value()  # waits for the rasterization only
+        flat = covered_pixel_ids(cover, P)  # covered pixel ids into B*H*W
         # one gather of both attributes (index_select: its backward is one index_add into a [B*H*W, 6]
         # buffer -- pixel ids are unique, so deterministic -- instead of two sort-based advanced-indexing
         # backwards, two zero-filled slice gradients and their sum over the whole image)
@@ -197,7 +273,7 @@ def render_mesh(
         n_s = n_s / n_s.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         d_s = dirs.reshape(-1, 3)[flat]
         b_s = flat // (H * W)
-        o_s = origins[b_s]
+        o_s = cams.c2w[:, :3, 3][b_s]
         t0 = ((x_s - o_s) * d_s).sum(-1)
         if n_samples > 1:
             from adele.kernels.offset_sampling import offset_sample
@@ -205,7 +281,7 @@ def render_mesh(
             xs, _ts, w = offset_sample(t0, n_s, o_s, d_s, sigma, n_samples, generator=generator)
         else:
             xs = (o_s + t0[:, None] * d_s)[:, None]  # [P,1,3]: the surface point on the pixel ray
-            w = torch.ones(P, 1, dtype=verts.dtype, device=dev)
+            w = torch.ones(P, 1, dtype=dtype, device=dev)
     N = xs.shape[1]
     stored = None  # samples whose shading activations are kept (None: all); the rest are checkpointed
     if torch.is_grad_enabled():
@@ -228,10 +304,10 @@ def render_mesh(
             img = bg.expand(B, H, W, 3).reshape(-1, 3)
         else:  # background model at the uncovered pixels only
             empty = (~cover).reshape(-1).nonzero().squeeze(1)
-            img = torch.zeros(B * H * W, 3, dtype=verts.dtype, device=dev)
-            img = img.index_put((empty,), bg_fn(dirs.reshape(-1, 3)[empty]).to(verts.dtype))
+            img = torch.zeros(B * H * W, 3, dtype=dtype, device=dev)
+            img = img.index_put((empty,), bg_fn(dirs.reshape(-1, 3)[empty]).to(dtype))
         img = img.index_put((flat,), rgb_p)  # out-of-place: differentiable scatter
-        alpha = cover.to(verts.dtype)[..., None]
+        alpha = cover.to(dtype)[..., None]
         img = torch.cat([img.reshape(B, H, W, 3), alpha], -1).contiguous()
     if antialias:
         with T("antialias"):
@@ -247,12 +323,14 @@ def render_mesh(
     if depth_normal:
         with torch.no_grad():
             fwd = cams.c2w[:, :3, 2][b_s]
-            depth = torch.zeros(B * H * W, dtype=verts.dtype, device=dev)
+            depth = torch.zeros(B * H * W, dtype=dtype, device=dev)
             depth[flat] = ((x_s - o_s) * fwd).sum(-1)
-        normal = torch.zeros(B * H * W, 3, dtype=verts.dtype, device=dev).index_put((flat,), n_s)
+        normal = torch.zeros(B * H * W, 3, dtype=dtype, device=dev).index_put((flat,), n_s)
         out["depth"] = depth.reshape(B, H, W)
         out["normal"] = normal.reshape(B, H, W, 3)
     return out
+
+
 
 
 def _shade_rows(shade_fn, args, rows: int, per_row: int, chunk: int, stored) -> torch.Tensor:

@@ -56,7 +56,8 @@ from torch import nn
 from adele.config import Config, save_config, to_dict
 from adele.train import checkpoint as ckpt
 from adele.train.losses import fairness, mask_mse, photo_l1
-from adele.train.render import EmptyMeshError, render_mesh, vertex_normals, visible_faces
+from adele.train.render import (EmptyMeshError, rasterize_views, render_mesh, shade_views, vertex_normals,
+                                visible_faces)
 from adele.train.schedule import Schedule
 from adele.train.distributed import SINGLE, average_gradients, broadcast_object, or_reduce_, shard, shard_rays
 from adele.train.timers import StageTimers
@@ -647,13 +648,25 @@ class Trainer:
         # micro-batch would stall the GPU queue each time)
         loss_sum, psnr_acc, n_psnr, vol_psnr = None, None, 0, None
         seen = None  # faces rasterized in any micro-batch (for the next prune)
-        for _ in range(accum):
+
+        def rasterize_next():  # views, their device ids and the rasterization of the next micro-batch
+            with T("data"):
+                ids = shard(self.views.next(int(t.batch_images)), self.dist)  # this rank's views
+                ids_t = self._device_index(ids)  # (indexing with the list would sync once per tensor)
+            rp = rasterize_views(verts_leaf, mesh.faces, self.cams[ids_t], timers=T,
+                                 cull_backfaces=r.cull_backfaces, vertex_attr=attr_leaf)
+            return ids, ids_t, rp
+
+        # micro-batch k + 1 is rasterized before micro-batch k is shaded: the covered-pixel count of k that
+        # shade_views reads then waits for k's rasterization only, while the device works on k + 1's (the
+        # torch RNG draws keep their order: rasterization draws none)
+        pending = rasterize_next() if mesh is not None else None
+        for k in range(accum):
             loss = None
             if mesh is not None:
+                idx, idx_t, rp = pending
+                pending = rasterize_next() if k + 1 < accum else None
                 with T("data"):
-                    idx = shard(self.views.next(int(t.batch_images)), self.dist)  # this rank's views
-                    idx_t = self._device_index(idx)  # (indexing with the list would sync once per tensor)
-                    cams = self.cams[idx_t]
                     gt = self.images[idx_t]
                     gtm = self.masks[idx_t] if self.masks is not None else None
                 bg = self.fields.background if self.fields.env is not None else self.background
@@ -661,11 +674,11 @@ class Trainer:
                     bg = torch.rand(len(idx), 3, device=self.dev, generator=self.gen)
                     gt = gt + (bg[:, None, None, :] - self.background) * (1.0 - gtm[..., None])
                 app = self.fields.embeddings(idx) if self.fields.embeddings is not None else None
-                out = render_mesh(verts_leaf, mesh.faces, cams, self.fields.shade_pixels, background=bg,
-                                  n_samples=n_off, sigma=self.fields.sigma(), antialias=r.antialias,
-                                  generator=self.gen, timers=T, appearance=app, shade_pixels=True,
-                                  shade_checkpoint=r.shade_checkpoint, shade_budget=r.shade_budget,
-                                  cull_backfaces=r.cull_backfaces, vertex_attr=attr_leaf, depth_normal=False)
+                out = shade_views(rp, self.fields.shade_pixels, background=bg, n_samples=n_off,
+                                  sigma=self.fields.sigma(), antialias=r.antialias, generator=self.gen, timers=T,
+                                  appearance=app, shade_pixels=True, shade_checkpoint=r.shade_checkpoint,
+                                  shade_budget=r.shade_budget, depth_normal=False)
+                del rp
                 with T("losses"):
                     l_photo = photo_l1(out["rgb"], gt)
                     l_mesh = t.lambda_photo * l_photo
