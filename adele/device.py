@@ -145,3 +145,26 @@ def peak_memory(dev: torch.device) -> dict:
     except Exception:  # noqa: BLE001 - not on Linux
         pass
     return out
+
+
+class PendingInt:
+    """A device integer (0-dim tensor) to read on the host later without draining the queue: on CUDA it is
+    copied to pinned memory without blocking, with an event recorded behind the copy on the current stream;
+    :meth:`value` waits for that event only, not for the work queued after it (on the CPU the value is
+    already there). Used where a variable-size output needs its size while the device still has other
+    queued work to do: the mesh renderer's covered-pixel count, the ray marcher's sample total."""
+
+    def __init__(self, t: torch.Tensor):
+        if t.is_cuda:
+            self._host = torch.empty((), dtype=t.dtype, pin_memory=True)
+            self._host.copy_(t, non_blocking=True)
+            self._event = torch.cuda.Event()
+            self._event.record()
+        else:
+            self._host, self._event = t, None
+
+    def value(self) -> int:
+        if self._event is not None:
+            self._event.synchronize()
+        return int(self._host)
+

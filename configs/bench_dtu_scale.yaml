@@ -46,3 +46,6 @@ render:
   # grid (ROI radius 0.6), so the closed mesh's back faces are never visible (a CPU test gives identical
   # steps); CPU, bench_raster 1.3M triangles at 512x512: rasterize 444-498 -> 261-290 ms; not yet timed on a GPU
   cull_backfaces: true
+  # queue each micro-batch's NeuS ray march before its mesh shading (hybrid phase), so the march's host read
+  # does not drain the GPU queue; changes only the order of the random draws. Not yet timed on a GPU
+  overlap_volumetric_march: true

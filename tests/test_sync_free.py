@@ -24,13 +24,14 @@ def no_sync():
 
 
 def test_cuda_covered_pixel_ids_and_pending_count():
-    from adele.train.render import _PendingCount, covered_pixel_ids
+    from adele.device import PendingInt
+    from adele.train.render import covered_pixel_ids
 
     gen = torch.Generator(device="cuda").manual_seed(0)
     cover = torch.rand(4, 120, 160, device="cuda", generator=gen) < 0.2
     want = cover.reshape(-1).nonzero().squeeze(1)
     with no_sync():
-        pc = _PendingCount(cover.sum())
+        pc = PendingInt(cover.sum())
     n = pc.value()  # an event wait, outside the check
     with no_sync():
         got = covered_pixel_ids(cover, n)
@@ -80,3 +81,21 @@ def test_cuda_vertex_clip_and_visibility_marks():
     want = torch.zeros(grid.num_points, dtype=torch.bool, device="cuda")
     want[grid.tets[face_tet[mask].long()].long().reshape(-1)] = True
     assert torch.equal(grid.vertex_active, want)
+
+
+def test_cuda_march_start_does_not_sync_and_finishes_like_march_rays():
+    pytest.importorskip("warp")
+    from adele.kernels.occupancy import GridSpec, march_rays, march_rays_start
+
+    spec = GridSpec.around_roi(0.6, 32)
+    gen = torch.Generator(device="cuda").manual_seed(1)
+    o = torch.tensor([0.0, -1.5, 0.1], device="cuda").expand(512, 3).contiguous()
+    d = torch.nn.functional.normalize(torch.randn(512, 3, device="cuda", generator=gen) * 0.2
+                                      + torch.tensor([0.0, 1.0, 0.0], device="cuda"), dim=-1)
+    jit = torch.rand(512, device="cuda", generator=gen)
+    with no_sync():
+        st = march_rays_start(o, d, spec, None, 0.01, 0.0, 10.0, 512, jit)
+    got, want = st.finish(), march_rays(o, d, spec, None, 0.01, 0.0, 10.0, 512, jit)
+    assert got.num_samples == want.num_samples > 0
+    for k in ("ray_idx", "t", "dt", "ray_start", "ray_count"):
+        assert torch.equal(getattr(got, k), getattr(want, k)), k

@@ -651,3 +651,26 @@ def test_shade_rows_checkpointed_empty_batch():
     y = torch.ones(5, 3, 3, requires_grad=True)
     out = _shade_rows(fn, [y], 5, 3, 6, 3)  # 1 stored row, the other 4 in checkpointed chunks of 2 rows
     assert torch.equal(out, y * 2) and calls[1:3] == [1, 2]
+
+
+def test_started_volumetric_march_gives_the_same_loss(scene):
+    """Trainer.volumetric_start (the rays, jitter and queued march of render.overlap_volumetric_march) followed
+    by volumetric_loss(started=...) computes what volumetric_loss does by itself from the same RNG state; and
+    training with the option on runs through the hybrid phase."""
+    from adele.train.trainer import Trainer
+
+    tr = Trainer(tiny_cfg("train.deterministic=true"), scene, "cpu")
+    tr.occ.update(tr.fields.sdf_net, tr.fields.variance, 0, generator=tr.gen)
+    state = tr.gen.get_state()
+    nrays = tr.ray_batch.num_rays
+    plain, pout = tr.volumetric_loss(0)
+    tr.gen.set_state(state)
+    tr.ray_batch.num_rays = nrays
+    st = tr.volumetric_start()
+    started, sout = tr.volumetric_loss(0, started=st)
+    assert pout["num_samples"] == sout["num_samples"] > 0
+    for k in ("loss", "photo", "mask", "eikonal"):
+        assert torch.equal(plain[k], started[k]), k
+    tr2 = Trainer(tiny_cfg("render.overlap_volumetric_march=true"), scene, "cpu")
+    stats = [tr2.step() for _ in range(3)]
+    assert stats[-1]["lambda_vol"] > 0 and all(math.isfinite(s["loss"]) for s in stats)

@@ -407,7 +407,8 @@ def march_rays(
     max_samples: int = MAX_SAMPLES_DEFAULT,
     jitter: torch.Tensor | None = None,
 ) -> PackedSamples:
-    """Constant-step ray marching through the occupancy grid (see module docstring for the rules).
+    """Constant-step ray marching through the occupancy grid (see module docstring for the rules):
+    ``march_rays_start(...).finish()``.
 
     Args:
         rays_o, rays_d: float32 [R,3] world-space origins and unit directions (docs/conventions.md).
@@ -421,6 +422,41 @@ def march_rays(
     Returns:
         :class:`PackedSamples` on the rays' device.
     """
+    return march_rays_start(rays_o, rays_d, spec, bits, step, near, far, max_samples, jitter).finish()
+
+
+class MarchStart:
+    """The first pass of :func:`march_rays` (the per-ray sample counts and their exclusive scan) queued, with
+    the total queued for a host read (:class:`adele.device.PendingInt`); :meth:`finish` reads it -- waiting
+    only for this pass, not for work queued after it -- and emits the samples. The rays, jitter and
+    occupancy bits must not change in between (the second pass marches them again)."""
+
+    def __init__(self, dev, R, counts, offsets, common, wdev, total=None):
+        self.dev, self.R, self.counts, self.offsets = dev, R, counts, offsets
+        self._common, self._wdev, self._total = common, wdev, total
+
+    def finish(self) -> PackedSamples:
+        dev, counts, offsets = self.dev, self.counts, self.offsets
+        if self.R == 0:
+            e = torch.zeros(0, dtype=torch.float32, device=dev)
+            return PackedSamples(torch.zeros(0, dtype=torch.int32, device=dev), e, e.clone(), offsets, counts)
+        total = self._total.value()  # the one device->host read
+        ray_idx = torch.empty(total, dtype=torch.int32, device=dev)
+        t = torch.empty(total, dtype=torch.float32, device=dev)
+        dt = torch.empty(total, dtype=torch.float32, device=dev)
+        if total > 0:
+            with launch_ctx(counts):
+                wp.launch(_march_kernel, dim=self.R, inputs=self._common + [1, to_wp(counts), to_wp(offsets),
+                                                                            to_wp(ray_idx), to_wp(t), to_wp(dt)],
+                          device=self._wdev)
+        return PackedSamples(ray_idx, t, dt, offsets, counts)
+
+
+def march_rays_start(rays_o, rays_d, spec: GridSpec, bits, step: float, near: float = 0.0, far: float = 1e10,
+                     max_samples: int = MAX_SAMPLES_DEFAULT, jitter=None) -> MarchStart:
+    """:func:`march_rays` up to its host read (arguments as there); no host sync."""
+    from adele.device import PendingInt
+
     _check_rays(rays_o, rays_d)
     dev = rays_o.device
     if not (step > 0.0 and math.isfinite(step)):
@@ -437,8 +473,7 @@ def march_rays(
     dummy_i = torch.zeros(1, dtype=torch.int32, device=dev)
     dummy_f = torch.zeros(1, dtype=torch.float32, device=dev)
     if R == 0:
-        e = torch.zeros(0, dtype=torch.float32, device=dev)
-        return PackedSamples(torch.zeros(0, dtype=torch.int32, device=dev), e, e.clone(), offsets, counts)
+        return MarchStart(dev, 0, counts, offsets, None, None)
     wdev = wp_device(rays_o)
     bits_w = to_wp(bits if bits is not None else dummy_i, wp.uint32)
     jit_w = to_wp(jitter if jitter is not None else dummy_f)
@@ -451,14 +486,10 @@ def march_rays(
     with launch_ctx(rays_o):
         wp.launch(_march_kernel, dim=R, inputs=common + [0, counts_w, offsets_w, to_wp(dummy_i), to_wp(dummy_f), to_wp(dummy_f)], device=wdev)
         wp.utils.array_scan(counts_w, offsets_w, inclusive=False)
-    total = int((offsets[-1] + counts[-1]).item())  # the one device->host sync (one read, not two)
-    ray_idx = torch.empty(total, dtype=torch.int32, device=dev)
-    t = torch.empty(total, dtype=torch.float32, device=dev)
-    dt = torch.empty(total, dtype=torch.float32, device=dev)
-    if total > 0:
-        with launch_ctx(rays_o):
-            wp.launch(_march_kernel, dim=R, inputs=common + [1, counts_w, offsets_w, to_wp(ray_idx), to_wp(t), to_wp(dt)], device=wdev)
-    return PackedSamples(ray_idx, t, dt, offsets, counts)
+    # the arrays behind ``common`` (rays, jitter, bits) stay referenced by the MarchStart until finish()
+    st = MarchStart(dev, R, counts, offsets, common, wdev, PendingInt(offsets[-1] + counts[-1]))
+    st._keep = (rays_o, rays_d, jitter, bits, dummy_i, dummy_f)
+    return st
 
 
 def cells_to_points(cells: torch.Tensor, u: torch.Tensor, spec: GridSpec) -> torch.Tensor:

@@ -68,6 +68,7 @@ from ..kernels.occupancy import (
     cells_to_points,
     ema_update,
     march_rays,
+    march_rays_start,
     pack_bits,
     query_occupancy,
     unpack_bits,
@@ -328,9 +329,16 @@ class OccupancyGrid(nn.Module):
     def sample(self, rays_o, rays_d, step_size: float | None = None, near: float = 0.0, far: float = 1e10,
                max_samples: int = MAX_SAMPLES_DEFAULT, jitter: torch.Tensor | None = None, use_grid: bool = True) -> PackedSamples:
         """Constant-step samples of occupied cells inside the ROI (:func:`adele.kernels.occupancy.march_rays`)."""
+        return self.sample_start(rays_o, rays_d, step_size, near, far, max_samples, jitter, use_grid).finish()
+
+    def sample_start(self, rays_o, rays_d, step_size: float | None = None, near: float = 0.0, far: float = 1e10,
+                     max_samples: int = MAX_SAMPLES_DEFAULT, jitter: torch.Tensor | None = None,
+                     use_grid: bool = True):
+        """:meth:`sample` up to its host read (:func:`adele.kernels.occupancy.march_rays_start`); ``.finish()``
+        gives the samples. The grid must not be updated in between."""
         step = float(step_size) if step_size is not None else self.step_size
-        return march_rays(rays_o.contiguous(), rays_d.contiguous(), self.spec, self.bits if use_grid else None,
-                          step, near, far, max_samples, jitter)
+        return march_rays_start(rays_o.contiguous(), rays_d.contiguous(), self.spec, self.bits if use_grid else None,
+                                step, near, far, max_samples, jitter)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -482,6 +490,7 @@ def render_rays(
     create_graph: bool | None = None,
     ray_z: torch.Tensor | None = None,
     spec: GridSpec | None = None,
+    samples=None,
 ) -> dict:
     """NeuS volume rendering of rays through the occupancy grid.
 
@@ -503,6 +512,9 @@ def render_rays(
         create_graph: build the graph through the SDF gradient (eikonal / normals trainable). Default:
             ``torch.is_grad_enabled()``.
         ray_z: optional float32 [R] = d_cam . e_z per ray; then ``depth`` (camera z) is also returned.
+        samples: the march of these rays already started by the caller (``occ_grid.sample_start(rays_o,
+            rays_d, step_size, near, far, max_samples, jitter)``, same arguments): its ``finish()`` is used
+            instead of marching here, so the caller can queue other work before its host read.
     Returns dict:
         rgb [R,3], opacity [R], depth_t [R] (expected t = sum w t, not normalised by opacity),
         depth [R] (only with ray_z), normal [R,3] (sum of w * unit normal, world space),
@@ -525,7 +537,11 @@ def render_rays(
     rays_o = rays_o.contiguous()
     rays_d = rays_d.contiguous()
     with torch.no_grad():
-        if occ_grid is not None:
+        if samples is not None:
+            smp = samples.finish()
+            if smp.num_rays != R:
+                raise ValueError(f"render_rays: samples were marched for {smp.num_rays} rays, got {R}")
+        elif occ_grid is not None:
             smp = occ_grid.sample(rays_o, rays_d, step_size, near, far, max_samples, jitter)
         else:
             smp = march_rays(rays_o.detach(), rays_d.detach(), spec, None, float(step_size), near, far, max_samples, jitter)
@@ -692,21 +708,26 @@ def volumetric_step(field, color_fn, inv_s, occ_grid: OccupancyGrid, batch: dict
                     cos_anneal_end: int = 0, bg_color=None, lambda_photo: float = 10.0, lambda_mask: float = 1.0,
                     lambda_eik: float = 0.1, early_stop_eps: float = 0.0, jitter: bool = True, near: float = 0.0,
                     far: float = 1e10, max_samples: int = MAX_SAMPLES_DEFAULT, update_grid: bool = True,
-                    generator: torch.Generator | None = None) -> tuple[dict, dict]:
+                    generator: torch.Generator | None = None, samples=None) -> tuple[dict, dict]:
     """One NeuS branch step without the optimizer: grid update (every ``occ_grid.update_every``, once per
     iteration; ``update_grid=False`` skips it), jittered render of ``batch`` (dict: rays_o, rays_d float32
     [R,3]; rgb [R,3]; optional mask [R], bg_color), losses (mask term only when ``batch`` has "mask"),
     and the dynamic-batch update. Returns ``(losses, out)``; the caller backpropagates
     ``lambda_vol * losses["loss"]``. Grid updates evaluate the field under no_grad; ``generator`` drives
-    the grid's cell sampling and the ray jitter."""
+    the grid's cell sampling and the ray jitter. ``jitter``: True (drawn here), False, or the float32 [R]
+    offsets themselves; ``samples``: the march of ``batch``'s rays already started with those offsets
+    (:func:`render_rays`; then ``update_grid`` must be False)."""
     if update_grid:
         occ_grid.update(field, inv_s, iteration, step_size, generator=generator)
     bg = batch.get("bg_color", bg_color)
     R = batch["rays_o"].shape[0]
-    jit = torch.rand(R, device=batch["rays_o"].device, generator=generator) if jitter else None
+    if isinstance(jitter, torch.Tensor):
+        jit = jitter
+    else:
+        jit = torch.rand(R, device=batch["rays_o"].device, generator=generator) if jitter else None
     out = render_rays(batch["rays_o"], batch["rays_d"], field, color_fn, inv_s, occ_grid, step_size=step_size,
                       bg_color=bg, cos_anneal_ratio=cos_anneal_ratio(iteration, cos_anneal_end), jitter=jit,
-                      early_stop_eps=early_stop_eps, near=near, far=far, max_samples=max_samples)
+                      early_stop_eps=early_stop_eps, near=near, far=far, max_samples=max_samples, samples=samples)
     losses = neus_losses(out, batch["rgb"], batch.get("mask"), lambda_photo, lambda_mask, lambda_eik)
     if ray_batch is not None:
         ray_batch.update(out["num_samples"], R)

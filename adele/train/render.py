@@ -30,6 +30,7 @@ from typing import Callable, Optional
 import torch
 
 from adele.cameras import Cameras, pixel_centers
+from adele.device import PendingInt
 
 ShadeFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -165,25 +166,6 @@ def render_mesh(
                        depth_normal=depth_normal)
 
 
-class _PendingCount:
-    """A device integer read on the host later: on CUDA copied to pinned memory without blocking, with an event
-    behind the copy; :meth:`value` waits for that event only, not for the work queued after it."""
-
-    def __init__(self, t: torch.Tensor):
-        if t.is_cuda:
-            self._host = torch.empty((), dtype=t.dtype, pin_memory=True)
-            self._host.copy_(t, non_blocking=True)
-            self._event = torch.cuda.Event()
-            self._event.record()
-        else:
-            self._host, self._event = t, None
-
-    def value(self) -> int:
-        if self._event is not None:
-            self._event.synchronize()
-        return int(self._host)
-
-
 def covered_pixel_ids(cover: torch.Tensor, count: int) -> torch.Tensor:
     """The flat ids (int64 [count], ascending) of the True entries of ``cover`` (any shape), given their
     number: equal to ``cover.reshape(-1).nonzero().squeeze(1)`` without the host sync of ``nonzero`` (an
@@ -210,7 +192,7 @@ class RasterPass:
     feat: torch.Tensor  # [B,H,W,6] interpolated positions and normals
     dirs: torch.Tensor  # [B,H,W,3] unit pixel ray directions
     cover: torch.Tensor  # [B,H,W] bool
-    count: _PendingCount
+    count: PendingInt
 
 
 def rasterize_views(verts: torch.Tensor, faces: torch.Tensor, cams: Cameras, *, timers=None,
@@ -240,7 +222,7 @@ def rasterize_views(verts: torch.Tensor, faces: torch.Tensor, cams: Cameras, *, 
     with T("offset_sampling"):
         dirs = pixel_ray_dirs(cams)  # [B,H,W,3], no grad
         cover = rast[..., 3] > 0  # [B,H,W]
-        count = _PendingCount(cover.sum())
+        count = PendingInt(cover.sum())
     return RasterPass(cams, faces, verts.dtype, pos, rast, feat, dirs, cover, count)
 
 

@@ -549,25 +549,43 @@ class Trainer:
             out["view"] = v
         return out
 
-    def volumetric_loss(self, it: int, views=None):
+    def volumetric_start(self) -> Optional[dict]:
+        """The start of the next micro-batch's NeuS branch: its rays and jitter drawn and its ray march queued
+        up to the march's host read (:meth:`OccupancyGrid.sample_start`), for :meth:`volumetric_loss`
+        (``started=``). The step queues mesh-branch work before that read, so it does not drain the device
+        queue. None with per-image embeddings (their rays are rendered view by view)."""
+        if self.fields.embeddings is not None:
+            return None
+        r = self.cfg.render
+        batch = shard_rays(self.sample_rays(self.ray_batch.num_rays), self.dist)
+        jit = torch.rand(batch["rays_o"].shape[0], device=batch["rays_o"].device, generator=self.gen)
+        start = self.occ.sample_start(batch["rays_o"], batch["rays_d"], None, self.cams.near, self.cams.far,
+                                      r.max_samples_per_ray, jit)
+        return {"batch": batch, "jitter": jit, "samples": start}
+
+    def volumetric_loss(self, it: int, views=None, started: Optional[dict] = None):
         """NeuS branch of one micro-batch -> (losses, out) (:func:`adele.model.neus.volumetric_step`).
 
         Rays are drawn from all training views; with per-image appearance embeddings they are drawn
         from this micro-batch's ``views`` instead and rendered view by view (the colour function of a
         NeuS render takes no per-ray input, so each view's render binds its own embedding). The
-        background is the environment model when there is one."""
+        background is the environment model when there is one. ``started``: this micro-batch's
+        :meth:`volumetric_start` (its rays, jitter and queued march; the same random draws in the same
+        order as without it)."""
         from adele.model.neus import cos_anneal_ratio, neus_losses, render_rays, volumetric_step
 
         t, r = self.cfg.train, self.cfg.render
         bg = self.fields.background if self.fields.env is not None else self.background
         common = dict(near=self.cams.near, far=self.cams.far, max_samples=r.max_samples_per_ray)
         if self.fields.embeddings is None:
-            batch = shard_rays(self.sample_rays(self.ray_batch.num_rays), self.dist)
+            if started is None:
+                started = self.volumetric_start()
             return volumetric_step(
-                self.fields, self.fields.color, self.fields.variance, self.occ, batch, it,
+                self.fields, self.fields.color, self.fields.variance, self.occ, started["batch"], it,
                 ray_batch=self.ray_batch, cos_anneal_end=r.cos_anneal_end, bg_color=bg,
                 lambda_photo=t.lambda_photo, lambda_mask=t.lambda_mask, lambda_eik=t.lambda_eik,
-                update_grid=False, generator=self.gen, **common)
+                update_grid=False, generator=self.gen, jitter=started["jitter"], samples=started["samples"],
+                **common)
         if views is None:
             views = shard(self.views.next(int(t.batch_images)), self.dist)
         n = max(self.ray_batch.num_rays // max(self.dist.world_size, 1), 1)
@@ -663,6 +681,12 @@ class Trainer:
         pending = rasterize_next() if mesh is not None else None
         for k in range(accum):
             loss = None
+            # render.overlap_volumetric_march: the NeuS rays of this micro-batch and their march, queued before
+            # the mesh shading so that the march's host read (in volumetric_loss) finds the device busy with
+            # that shading instead of draining its queue (torch RNG order: these rays and jitter, then the
+            # offset samples; without it the other way round)
+            vol_started = (self.volumetric_start() if lam_vol > 0 and mesh is not None and r.overlap_volumetric_march
+                           else None)
             if mesh is not None:
                 idx, idx_t, rp = pending
                 pending = rasterize_next() if k + 1 < accum else None
@@ -697,7 +721,7 @@ class Trainer:
                         seen = vis if seen is None else seen | vis
             if lam_vol > 0:
                 with T("volumetric"):
-                    vl, vout = self.volumetric_loss(it, idx if mesh is not None else None)
+                    vl, vout = self.volumetric_loss(it, idx if mesh is not None else None, started=vol_started)
                     stats["vol_samples"] = int(vout["num_samples"])
                     vol_psnr = torch.as_tensor(vl["psnr"], dtype=torch.float32, device=self.dev).detach()
                     if mesh is None:
