@@ -569,3 +569,42 @@ def test_softplus_grad_kernel_matches_torch(device, monkeypatch):
         outs.append((gxx.detach(), x.grad, Wp.grad))
     for a, b in zip(*outs):
         assert torch.allclose(a, b, rtol=1e-4, atol=1e-5 * b.abs().max().item()), (a - b).abs().max()
+
+
+@pytest.mark.parametrize("backend", ["torch", "warp"])
+def test_shared_weights_give_the_same_parameter_gradients(backend):
+    """SDFNetwork.share_weights: the weight-normalised (and permuted) weights built once as leaves, used by
+    several calls with their own backward passes (one of them through the analytic gradient, as the eikonal
+    loss does), then SharedWeights.finish: the parameters get the gradients of unshared calls (up to float
+    summation order), and none before finish; discard leaves them untouched and stops sharing."""
+    torch.manual_seed(0)
+    net = SDFNetwork(encoding=SMALL_ENC, backend=backend, n_hidden_layers=2)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    gen = torch.Generator().manual_seed(1)
+    xs = [torch.rand(300, 3, generator=gen) - 0.5 for _ in range(3)]
+
+    def passes():
+        s, f = net(xs[0])
+        (s.square().sum() + f.sum()).backward()
+        s, f = net(xs[1])
+        (s * xs[1][:, 0]).sum().backward()
+        s, _f, g = net.forward_with_gradient(xs[2], create_graph=True)
+        (((g.norm(dim=-1) - 1) ** 2).mean() + s.mean()).backward()
+
+    passes()
+    ref = {k: p.grad.clone() for k, p in net.named_parameters()}
+    net.zero_grad(set_to_none=True)
+    sw = net.share_weights()
+    passes()
+    assert net.layers[0].weight_v.grad is None and net.layers[-1].weight_g.grad is None  # held by the leaves
+    sw.finish()
+    assert net.shared_first is None and all(l.shared_weight is None for l in net.layers)
+    for k, p in net.named_parameters():
+        assert torch.allclose(p.grad, ref[k], rtol=1e-4, atol=1e-6 * float(ref[k].abs().max())), k
+    net.zero_grad(set_to_none=True)
+    sw = net.share_weights()
+    net(xs[0])[0].sum().backward()
+    sw.discard()
+    assert net.layers[0].weight_v.grad is None and net.layers[0].shared_weight is None

@@ -165,8 +165,14 @@ class WNLinear(nn.Module):
             self.bias = nn.Parameter(torch.empty(out_features).uniform_(-bound, bound))
         else:
             self.register_parameter("bias", None)
+        self.shared_weight = None  # set by SharedWeights: the effective weight as a leaf shared by many calls
 
     def effective_weight(self) -> torch.Tensor:
+        if self.shared_weight is not None:
+            return self.shared_weight
+        return self.compute_effective_weight()
+
+    def compute_effective_weight(self) -> torch.Tensor:
         if self.weight_norm:
             return self.weight_g.unsqueeze(1) * self.weight_v / self.weight_v.norm(dim=1, keepdim=True).clamp_min(1e-12)
         return self.weight
@@ -434,15 +440,28 @@ class SDFNetwork(_SDFField):
         """``layers[0](mlp_input(x))`` (pre-activation [..., hidden]). With ``include_xyz`` the encoding
         writes ``[hash(x), p, 0...]`` in one buffer (:meth:`HashGrid.encode_with_xyz`: no concatenation,
         and the Warp hash grid reads its gradient in place) and the weight's columns are permuted to
-        match (a [hidden, in] copy per call); equal to the concatenation up to float rounding."""
+        match (a [hidden, in] copy per call, or once per :class:`SharedWeights`); equal to the
+        concatenation up to float rounding."""
         first = self.layers[0]
         if not self.include_xyz:
             return first(self.encoding(x))
         z = self.encoding.encode_with_xyz(x, self.xyz_center, self.xyz_scale)
-        W = first.effective_weight()
-        tail = z.shape[-1] - self.encoding.output_dim - 3
-        Wz = torch.cat([W[:, 3:], W[:, :3], W.new_zeros(W.shape[0], tail)], 1)
+        Wz = self.shared_first if self.shared_first is not None else self.permuted_first_weight(first.effective_weight())
         return Fnn.linear(z, Wz.to(z.dtype), first.bias)
+
+    shared_first = None  # the permuted first-layer weight while a SharedWeights is open
+
+    def permuted_first_weight(self, W: torch.Tensor) -> torch.Tensor:
+        """The first layer's weight [hidden, 3 + L*F] with its columns in the encoder's ``[hash(x), p, 0...]``
+        order [hidden, L*F + 3 + tail]."""
+        tail = self.encoding.xyz_tail() - 3  # zero columns after [hash(x), p] (encode_with_xyz's width)
+        return torch.cat([W[:, 3:], W[:, :3], W.new_zeros(W.shape[0], tail)], 1)
+
+    def share_weights(self) -> "SharedWeights":
+        """Compute the effective (weight-normalised, permuted) weights once, as leaves that every call uses
+        until :meth:`SharedWeights.finish` propagates their accumulated gradients to the parameters in
+        one backward pass (a training step: instead of a weight-norm graph per call)."""
+        return SharedWeights(self)
 
     def forward(self, x: torch.Tensor):
         """x [..., 3] world points -> (sdf [...], geo_feat [..., feature_dim])."""
@@ -452,6 +471,49 @@ class SDFNetwork(_SDFField):
         for layer in self.layers[1:]:
             h = softplus_linear(h, layer.effective_weight(), layer.bias, self.softplus_beta)
         return split_first(h)
+
+
+class SharedWeights:
+    """The effective weights of an :class:`SDFNetwork` computed once and used, as leaf tensors, by every call
+    until :meth:`finish` (or :meth:`discard`). A training step evaluates the network many times (grid
+    vertices, each micro-batch's samples, the NeuS samples with their gradients); each call would otherwise
+    rebuild ``g * v / |v|`` and the first layer's column permutation, and its backward pass would go
+    through them again (~40 small ops per call). :meth:`finish` propagates the gradients that the leaves
+    accumulated to ``weight_g`` / ``weight_v`` in one backward pass: the same gradients up to float
+    summation order. Use as ``sw = net.share_weights(); ...; sw.finish()``."""
+
+    def __init__(self, net: "SDFNetwork"):
+        self.net = net
+        self.pairs = []  # (computed, leaf)
+        layers = list(net.layers)
+        for layer in layers:
+            full = layer.compute_effective_weight()
+            leaf = full.detach().requires_grad_(full.requires_grad)
+            layer.shared_weight = leaf
+            self.pairs.append((full, leaf))
+        if net.include_xyz:
+            full = net.permuted_first_weight(self.pairs[0][0])
+            leaf = full.detach().requires_grad_(full.requires_grad)
+            net.shared_first = leaf
+            self.pairs.append((full, leaf))
+
+    def _clear(self):
+        for layer in self.net.layers:
+            layer.shared_weight = None
+        self.net.shared_first = None
+
+    def finish(self) -> None:
+        """Stop sharing and add the leaves' gradients into the parameters' ``.grad``."""
+        self._clear()
+        outs = [(full, leaf.grad) for full, leaf in self.pairs if leaf.grad is not None and full.requires_grad]
+        self.pairs = []
+        if outs:
+            torch.autograd.backward([o for o, _ in outs], [g for _, g in outs])
+
+    def discard(self) -> None:
+        """Stop sharing without touching the parameters' gradients (a failed step)."""
+        self._clear()
+        self.pairs = []
 
 
 def sample_grid_trilinear(grid: torch.Tensor, aabb: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -519,6 +581,10 @@ class ResidualSDF(_SDFField):
     def set_backend(self, backend: str):
         self.residual.set_backend(backend)
         return self
+
+    def share_weights(self) -> "SharedWeights":
+        """:meth:`SDFNetwork.share_weights` of the residual network."""
+        return self.residual.share_weights()
 
     @torch.no_grad()
     def set_base_grid(self, grid: torch.Tensor):

@@ -633,120 +633,133 @@ class Trainer:
         stats = {"lambda_mesh": lam_mesh, "lambda_vol": lam_vol, "n_offset": n_off}
         accum = max(int(t.grad_accum), 1)
 
-        # -- SDF at the tet vertices -> marching tets (shared by the micro-batches)
-        mesh, verts_leaf = None, None
-        if lam_mesh > 0:
-            mesh = self.extract_mesh(grad=True)
-            if mesh.num_faces == 0:
-                if lam_vol <= 0:
-                    raise EmptyMeshError(
-                        f"iteration {it}: marching tets produced an empty mesh (the SDF has the same sign at "
-                        "every grid vertex) and the volumetric branch is off, so nothing can recover it. Turn "
-                        "on render.volumetric, check the scene normalisation, or raise model.sphere_radius.")
-                if it - self._empty_warned >= 100:
-                    log.warning("iteration %d: empty mesh; training the volumetric branch only until the "
-                                "surface reappears", it)
-                    self._empty_warned = it
-                mesh = None
-            else:
-                verts_leaf = mesh.verts.detach().requires_grad_(True)
-                # positions + vertex normals, shared by the micro-batches: a leaf whose gradient they
-                # accumulate, propagated to verts_leaf once after them (instead of a vertex-normal graph per
-                # micro-batch: ~60 small ops each, over all faces)
-                with T("interpolate"):
-                    attr_full = torch.cat([verts_leaf, vertex_normals(verts_leaf, mesh.faces)], -1).contiguous()
-                    attr_leaf = attr_full.detach().requires_grad_(True)
-        stats["faces"] = mesh.num_faces if mesh is not None else 0
+        # the SDF network's weight-normalised weights are built once for all of this step's evaluations (grid
+        # vertices, micro-batches, NeuS samples) and their gradients propagated once, before the optimiser
+        shared = self.fields.sdf_net.share_weights() if hasattr(self.fields.sdf_net, "share_weights") else None
+        try:
+            # -- SDF at the tet vertices -> marching tets (shared by the micro-batches)
+            mesh, verts_leaf = None, None
+            if lam_mesh > 0:
+                mesh = self.extract_mesh(grad=True)
+                if mesh.num_faces == 0:
+                    if lam_vol <= 0:
+                        raise EmptyMeshError(
+                            f"iteration {it}: marching tets produced an empty mesh (the SDF has the same sign at "
+                            "every grid vertex) and the volumetric branch is off, so nothing can recover it. Turn "
+                            "on render.volumetric, check the scene normalisation, or raise model.sphere_radius.")
+                    if it - self._empty_warned >= 100:
+                        log.warning("iteration %d: empty mesh; training the volumetric branch only until the "
+                                    "surface reappears", it)
+                        self._empty_warned = it
+                    mesh = None
+                else:
+                    verts_leaf = mesh.verts.detach().requires_grad_(True)
+                    # positions + vertex normals, shared by the micro-batches: a leaf whose gradient they
+                    # accumulate, propagated to verts_leaf once after them (instead of a vertex-normal graph per
+                    # micro-batch: ~60 small ops each, over all faces)
+                    with T("interpolate"):
+                        attr_full = torch.cat([verts_leaf, vertex_normals(verts_leaf, mesh.faces)], -1).contiguous()
+                        attr_leaf = attr_full.detach().requires_grad_(True)
+            stats["faces"] = mesh.num_faces if mesh is not None else 0
 
-        if lam_vol > 0:
-            with T("occupancy"):
-                self.occ.update(self.fields.sdf_net, self.fields.variance, it, generator=self.gen)
-
-        # loss and PSNR stay on the device until one host read after the micro-batches (a host read per
-        # micro-batch would stall the GPU queue each time)
-        loss_sum, psnr_acc, n_psnr, vol_psnr = None, None, 0, None
-        seen = None  # faces rasterized in any micro-batch (for the next prune)
-
-        def rasterize_next():  # views, their device ids and the rasterization of the next micro-batch
-            with T("data"):
-                ids = shard(self.views.next(int(t.batch_images)), self.dist)  # this rank's views
-                ids_t = self._device_index(ids)  # (indexing with the list would sync once per tensor)
-            rp = rasterize_views(verts_leaf, mesh.faces, self.cams[ids_t], timers=T,
-                                 cull_backfaces=r.cull_backfaces, vertex_attr=attr_leaf)
-            return ids, ids_t, rp
-
-        # micro-batch k + 1 is rasterized before micro-batch k is shaded: the covered-pixel count of k that
-        # shade_views reads then waits for k's rasterization only, while the device works on k + 1's (the
-        # torch RNG draws keep their order: rasterization draws none)
-        pending = rasterize_next() if mesh is not None else None
-        for k in range(accum):
-            loss = None
-            # render.overlap_volumetric_march: the NeuS rays of this micro-batch and their march, queued before
-            # the mesh shading so that the march's host read (in volumetric_loss) finds the device busy with
-            # that shading instead of draining its queue (torch RNG order: these rays and jitter, then the
-            # offset samples; without it the other way round)
-            vol_started = (self.volumetric_start() if lam_vol > 0 and mesh is not None and r.overlap_volumetric_march
-                           else None)
-            if mesh is not None:
-                idx, idx_t, rp = pending
-                pending = rasterize_next() if k + 1 < accum else None
-                with T("data"):
-                    gt = self.images[idx_t]
-                    gtm = self.masks[idx_t] if self.masks is not None else None
-                bg = self.fields.background if self.fields.env is not None else self.background
-                if self.random_bg:
-                    bg = torch.rand(len(idx), 3, device=self.dev, generator=self.gen)
-                    gt = gt + (bg[:, None, None, :] - self.background) * (1.0 - gtm[..., None])
-                app = self.fields.embeddings(idx) if self.fields.embeddings is not None else None
-                out = shade_views(rp, self.fields.shade_pixels, background=bg, n_samples=n_off,
-                                  sigma=self.fields.sigma(), antialias=r.antialias, generator=self.gen, timers=T,
-                                  appearance=app, shade_pixels=True, shade_checkpoint=r.shade_checkpoint,
-                                  shade_budget=r.shade_budget, depth_normal=False)
-                del rp
-                with T("losses"):
-                    l_photo = photo_l1(out["rgb"], gt)
-                    l_mesh = t.lambda_photo * l_photo
-                    if gtm is not None and t.lambda_mask > 0:
-                        l_mesh = l_mesh + t.lambda_mask * mask_mse(out["mask"], gtm)
-                    if t.lambda_fairness > 0:
-                        l_mesh = l_mesh + t.lambda_fairness * fairness(verts_leaf, mesh.faces)
-                    loss = lam_mesh * l_mesh
-                    with torch.no_grad():
-                        mse = ((out["rgb"] - gt) ** 2).mean()
-                        p = -10 * torch.log10(mse.clamp_min(1e-12))
-                        psnr_acc = p if psnr_acc is None else psnr_acc + p
-                        n_psnr += 1
-                    if r.mesh and self.schedule.prune_ahead(it):  # visibility for the next prune
-                        vis = visible_faces(out["rast"][..., 3], mesh.num_faces)
-                        seen = vis if seen is None else seen | vis
             if lam_vol > 0:
-                with T("volumetric"):
-                    vl, vout = self.volumetric_loss(it, idx if mesh is not None else None, started=vol_started)
-                    stats["vol_samples"] = int(vout["num_samples"])
-                    vol_psnr = torch.as_tensor(vl["psnr"], dtype=torch.float32, device=self.dev).detach()
-                    if mesh is None:
-                        p = vol_psnr
-                        psnr_acc = p if psnr_acc is None else psnr_acc + p
-                        n_psnr += 1
-                    lv = lam_vol * vl["loss"]
-                    loss = lv if loss is None else loss + lv
-            if loss is None:
-                continue
-            loss_sum = loss.detach() if loss_sum is None else loss_sum + loss.detach()
+                with T("occupancy"):
+                    self.occ.update(self.fields.sdf_net, self.fields.variance, it, generator=self.gen)
+
+            # loss and PSNR stay on the device until one host read after the micro-batches (a host read per
+            # micro-batch would stall the GPU queue each time)
+            loss_sum, psnr_acc, n_psnr, vol_psnr = None, None, 0, None
+            seen = None  # faces rasterized in any micro-batch (for the next prune)
+
+            def rasterize_next():  # views, their device ids and the rasterization of the next micro-batch
+                with T("data"):
+                    ids = shard(self.views.next(int(t.batch_images)), self.dist)  # this rank's views
+                    ids_t = self._device_index(ids)  # (indexing with the list would sync once per tensor)
+                rp = rasterize_views(verts_leaf, mesh.faces, self.cams[ids_t], timers=T,
+                                     cull_backfaces=r.cull_backfaces, vertex_attr=attr_leaf)
+                return ids, ids_t, rp
+
+            # micro-batch k + 1 is rasterized before micro-batch k is shaded: the covered-pixel count of k that
+            # shade_views reads then waits for k's rasterization only, while the device works on k + 1's (the
+            # torch RNG draws keep their order: rasterization draws none)
+            pending = rasterize_next() if mesh is not None else None
+            for k in range(accum):
+                loss = None
+                # render.overlap_volumetric_march: the NeuS rays of this micro-batch and their march, queued before
+                # the mesh shading so that the march's host read (in volumetric_loss) finds the device busy with
+                # that shading instead of draining its queue (torch RNG order: these rays and jitter, then the
+                # offset samples; without it the other way round)
+                vol_started = None
+                if lam_vol > 0 and mesh is not None and r.overlap_volumetric_march:
+                    with T("volumetric"):
+                        vol_started = self.volumetric_start()
+                if mesh is not None:
+                    idx, idx_t, rp = pending
+                    pending = rasterize_next() if k + 1 < accum else None
+                    with T("data"):
+                        gt = self.images[idx_t]
+                        gtm = self.masks[idx_t] if self.masks is not None else None
+                    bg = self.fields.background if self.fields.env is not None else self.background
+                    if self.random_bg:
+                        bg = torch.rand(len(idx), 3, device=self.dev, generator=self.gen)
+                        gt = gt + (bg[:, None, None, :] - self.background) * (1.0 - gtm[..., None])
+                    app = self.fields.embeddings(idx) if self.fields.embeddings is not None else None
+                    out = shade_views(rp, self.fields.shade_pixels, background=bg, n_samples=n_off,
+                                      sigma=self.fields.sigma(), antialias=r.antialias, generator=self.gen, timers=T,
+                                      appearance=app, shade_pixels=True, shade_checkpoint=r.shade_checkpoint,
+                                      shade_budget=r.shade_budget, depth_normal=False)
+                    del rp
+                    with T("losses"):
+                        l_photo = photo_l1(out["rgb"], gt)
+                        l_mesh = t.lambda_photo * l_photo
+                        if gtm is not None and t.lambda_mask > 0:
+                            l_mesh = l_mesh + t.lambda_mask * mask_mse(out["mask"], gtm)
+                        if t.lambda_fairness > 0:
+                            l_mesh = l_mesh + t.lambda_fairness * fairness(verts_leaf, mesh.faces)
+                        loss = lam_mesh * l_mesh
+                        with torch.no_grad():
+                            mse = ((out["rgb"] - gt) ** 2).mean()
+                            p = -10 * torch.log10(mse.clamp_min(1e-12))
+                            psnr_acc = p if psnr_acc is None else psnr_acc + p
+                            n_psnr += 1
+                        if r.mesh and self.schedule.prune_ahead(it):  # visibility for the next prune
+                            vis = visible_faces(out["rast"][..., 3], mesh.num_faces)
+                            seen = vis if seen is None else seen | vis
+                if lam_vol > 0:
+                    with T("volumetric"):
+                        vl, vout = self.volumetric_loss(it, idx if mesh is not None else None, started=vol_started)
+                        stats["vol_samples"] = int(vout["num_samples"])
+                        vol_psnr = torch.as_tensor(vl["psnr"], dtype=torch.float32, device=self.dev).detach()
+                        if mesh is None:
+                            p = vol_psnr
+                            psnr_acc = p if psnr_acc is None else psnr_acc + p
+                            n_psnr += 1
+                        lv = lam_vol * vl["loss"]
+                        loss = lv if loss is None else loss + lv
+                if loss is None:
+                    continue
+                loss_sum = loss.detach() if loss_sum is None else loss_sum + loss.detach()
+                with T("backward"):
+                    (loss / accum).backward()  # a non-finite loss is caught below, before the optimiser step
+            if seen is not None:
+                with T("losses"):
+                    self.grid.mark_visible(mesh.face_tet, mask=seen)
+            if mesh is not None and attr_leaf.grad is not None:
+                with T("backward"):
+                    attr_full.backward(attr_leaf.grad)  # into verts_leaf.grad (positions and normals)
+            if mesh is not None and verts_leaf.grad is not None:
+                with T("backward"):
+                    g = verts_leaf.grad
+                    if t.vertex_grad_clip > 0:
+                        g = clip_vertex_grads(g, t.vertex_grad_clip)
+                    mesh.verts.backward(g)
+        except BaseException:
+            if shared is not None:
+                shared.discard()
+            raise
+        if shared is not None:
             with T("backward"):
-                (loss / accum).backward()  # a non-finite loss is caught below, before the optimiser step
-        if seen is not None:
-            with T("losses"):
-                self.grid.mark_visible(mesh.face_tet, mask=seen)
-        if mesh is not None and attr_leaf.grad is not None:
-            with T("backward"):
-                attr_full.backward(attr_leaf.grad)  # into verts_leaf.grad (positions and normals)
-        if mesh is not None and verts_leaf.grad is not None:
-            with T("backward"):
-                g = verts_leaf.grad
-                if t.vertex_grad_clip > 0:
-                    g = clip_vertex_grads(g, t.vertex_grad_clip)
-                mesh.verts.backward(g)
+                shared.finish()
 
         with T("optimizer"):
             f = self.schedule.lr_factor(it)
