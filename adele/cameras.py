@@ -135,9 +135,17 @@ class Cameras:
         """These cameras with their world -> clip matrices and inverse intrinsics computed once; subsets
         (``cams[idx]``) gather their rows instead of recomputing them (the trainer's per-micro-batch cameras:
         ~100 small torch ops fewer per micro-batch). The cameras must not be modified in place afterwards."""
+        kinv = torch.linalg.inv_ex(self.K).inverse
         der = {"proj": projection_matrix(self.K, self.width, self.height, self.near, self.far) @ self.w2c(),
-               "Kinv": torch.linalg.inv_ex(self.K).inverse}
+               "Kinv": kinv, "pix2dir": self.c2w[:, :3, :3] @ kinv}
         return Cameras(self.c2w, self.K, self.width, self.height, self.near, self.far, der)
+
+    def pixel_to_direction(self) -> torch.Tensor:
+        """[N,3,3] ``R @ K^-1``: maps homogeneous pixel coordinates ``(u, v, 1)`` to (unnormalised) world ray
+        directions (docs/conventions.md)."""
+        if self._derived is not None:
+            return self._derived["pix2dir"]
+        return self.c2w[:, :3, :3] @ self.K_inv()
 
     def K_inv(self) -> torch.Tensor:
         """[N,3,3] inverse intrinsics (no host sync: ``inv_ex``, whose error flag is not read)."""

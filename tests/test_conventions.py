@@ -122,6 +122,30 @@ def test_pixel_centres_and_row_order():
     assert torch.allclose(d, torch.tensor([[0.0, 0.0, 1.0]]))
 
 
+def test_pixel_ray_dirs_match_pixel_rays():
+    """adele.train.render.pixel_ray_dirs (one batched R K^-1 matmul over a cached pixel grid, the mesh
+    renderer's rays) gives pixel_rays' unit directions through every pixel centre, for plain and
+    precomputed camera subsets, and projecting a point along a ray lands on its pixel centre."""
+    from adele.cameras import Cameras, look_at
+    from adele.train.render import pixel_ray_dirs
+
+    H, W = 6, 9
+    c2w = torch.stack([look_at((0.2, -1.5, 0.3), (0, 0, 0), up=(0, 0, 1)), look_at((1.4, 0.2, -0.1), (0, 0, 0), up=(0, 0, 1))])
+    K = torch.tensor([[[12.0, 0.3, 4.1], [0, 11.0, 3.2], [0, 0, 1]], [[9.0, 0, 4.5], [0, 9.5, 3.0], [0, 0, 1]]])
+    cams = Cameras(c2w, K, W, H)
+    uv = pixel_centers(H, W).reshape(-1, 2)
+    for sub, order in ((cams, [0, 1]), (cams.precompute()[torch.tensor([1, 0])], [1, 0])):
+        got = pixel_ray_dirs(sub)
+        assert got.shape == (2, H, W, 3)
+        for b, cb in enumerate(order):
+            o, d = pixel_rays(c2w[cb].double(), K[cb].double(), uv.double())
+            assert torch.allclose(got[b].reshape(-1, 3).double(), d, atol=1e-6)
+            X = (o + 2.0 * d)[:, None, :]  # 2 units along each ray, back into the camera
+            w2c = torch.linalg.inv(c2w[cb].double())
+            Xc = (w2c[:3, :3] @ X[:, 0].T).T + w2c[:3, 3]
+            assert torch.allclose(project(K[cb].double(), Xc), uv.double(), atol=1e-6)
+
+
 def test_blender_gl_to_cv():
     g = torch.Generator().manual_seed(3)
     c2w_gl = torch.eye(4, dtype=D)

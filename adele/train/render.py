@@ -81,15 +81,29 @@ def visible_faces(tri_ids: torch.Tensor, num_faces: int) -> torch.Tensor:
     return hit[1:]
 
 
+_PIXELS_H: dict = {}  # (H, W, device) -> [1, H*W, 3] homogeneous pixel centres (u, v, 1)
+
+
+def _homogeneous_pixels(height: int, width: int, device) -> torch.Tensor:
+    key = (int(height), int(width), str(device))
+    t = _PIXELS_H.get(key)
+    if t is None:
+        uv = pixel_centers(height, width, device=device)  # [H,W,2]
+        t = torch.cat([uv, torch.ones_like(uv[..., :1])], -1).reshape(1, height * width, 3)
+        if len(_PIXELS_H) >= 8:
+            _PIXELS_H.clear()
+        _PIXELS_H[key] = t
+    return t
+
+
 def pixel_ray_dirs(cams: Cameras) -> torch.Tensor:
-    """Unit world ray directions of every pixel centre [B,H,W,3] (docs/conventions.md)."""
-    dev = cams.c2w.device
-    uv = pixel_centers(cams.height, cams.width, device=dev)  # [H,W,2]
-    ones = torch.ones_like(uv[..., :1])
-    Kinv = cams.K_inv()  # [B,3,3] (no host sync, unlike torch.linalg.inv)
-    d_cam = torch.einsum("bij,hwj->bhwi", Kinv, torch.cat([uv, ones], -1))
-    d = torch.einsum("bij,bhwj->bhwi", cams.c2w[:, :3, :3], d_cam)
-    return d / d.norm(dim=-1, keepdim=True)
+    """Unit world ray directions of every pixel centre [B,H,W,3] (docs/conventions.md): ``normalise(R K^-1 (u,
+    v, 1))``, one batched matmul with the cameras' ``R K^-1`` (:meth:`Cameras.pixel_to_direction`) over the
+    pixel grid, which is built once per image size and device."""
+    B, H, W = len(cams), cams.height, cams.width
+    uv1 = _homogeneous_pixels(H, W, cams.c2w.device)
+    d = torch.bmm(uv1.expand(B, -1, -1), cams.pixel_to_direction().transpose(1, 2))  # [B,H*W,3]
+    return (d / d.norm(dim=-1, keepdim=True)).reshape(B, H, W, 3)
 
 
 def render_mesh(
