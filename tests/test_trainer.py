@@ -337,26 +337,32 @@ def test_wall_time_counts_every_process_setup(scene, tmp_path, monkeypatch):
 
 def test_fused_adamw_trains_like_foreach_through_densify_and_resume(scene, tmp_path, monkeypatch):
     """On CUDA the trainer uses torch's fused AdamW. Forced on here (the CPU has the kernel too): the grid's
-    optimiser-state remapping at densify/prune, checkpoints and resume work with its state, and the
-    losses follow the foreach optimiser's to float rounding."""
+    optimiser-state remapping at densify/prune, checkpoints and resume work with its state -- a fused run
+    resumed at iteration 5 repeats the uninterrupted fused run exactly -- and through the first densify and
+    prune the fused run follows the foreach one to float rounding. Later the two runs part: a rounding-level
+    difference in the SDF flips the sign of a grid vertex near the surface, marching tets then emits other
+    triangles and the visibility for the next prune changes (at 36c70ab: losses equal to 1e-6 for 5 steps,
+    then 0.02% apart at step 5 and 0.7% at step 7; 17619 against 17634 points after the second prune), so
+    they are not compared there."""
     import adele.train.trainer as T
 
     cfg = tiny_cfg("train.iterations=8", "render.volumetric=false", "grid.densify=true", "grid.densify_start=2",
                    "grid.densify_every=3", "grid.densify_until=8", "grid.prune=true", "grid.prune_every=4",
                    "grid.prune_start=3", "train.checkpoint_every=4")
-    ref = T.train(cfg, scene, "cpu", str(tmp_path / "a"), progress=False, evaluate_at_end=False)
+    T.train(cfg, scene, "cpu", str(tmp_path / "a"), progress=False, evaluate_at_end=False)
     real = T.build_optimizer
     monkeypatch.setattr(T, "build_optimizer", lambda c, f, g: real(c, f, g, fused=True))
+    T.train(cfg, scene, "cpu", str(tmp_path / "f"), progress=False, evaluate_at_end=False)
     part = T.train(cfg, scene, "cpu", str(tmp_path / "b"), progress=False, max_steps=5, evaluate_at_end=False)
     rest = T.train(cfg, scene, "cpu", str(tmp_path / "b"), resume=str(tmp_path / "b"), progress=False,
                    evaluate_at_end=False)
     assert part.iteration == 5 and rest.status == "completed" and rest.iteration == 8
     st = ckpt.load_checkpoint(ckpt.latest_checkpoint(str(tmp_path / "b" / "checkpoints")))
     assert any(g.get("fused") for g in st["optimizer"]["param_groups"])
-    la = json.load(open(tmp_path / "a" / "history.json"))
-    lb = json.load(open(tmp_path / "b" / "history.json"))
-    assert la["points"] == lb["points"] and la["points"][0] != la["points"][-1]  # densify / prune ran
-    np.testing.assert_allclose(lb["loss"], la["loss"], rtol=2e-3)
+    la, lf, lb = (json.load(open(tmp_path / n / "history.json")) for n in ("a", "f", "b"))
+    assert lb["loss"] == lf["loss"] and lb["points"] == lf["points"]  # resume with fused state: exact
+    assert la["points"][:5] == lf["points"][:5] and la["points"][0] != la["points"][4]  # densify / prune ran
+    np.testing.assert_allclose(lf["loss"][:5], la["loss"][:5], rtol=1e-5)
 
 
 def test_atomic_checkpoint_write_never_leaves_a_partial_file(tmp_path, monkeypatch):
