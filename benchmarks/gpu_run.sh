@@ -20,7 +20,11 @@
 #   shorter calls bring the logs (train.log, history.json) back more often;
 # - tests, profiles and benchmarks after the run has finished, in what device time is left; but the
 #   wheel-part calls before the install can run pure-torch work, costing only its own run time, e.g.
-#   `python3 benchmarks/bench_shading_mlp.py --device cuda` (the per-sample MLPs alone, no Warp needed).
+#   `python3 benchmarks/bench_shading_mlp.py --device cuda` (the per-sample MLPs alone, no Warp needed) or
+#   `python3 -m pytest -q tests/test_sync_free.py` (its Warp-free tests check that the step's sync-free
+#   replacements do not synchronise; ~10 s);
+# - after the run, `benchmarks/diag_gpu_idle.py --config RUN/config.yaml --device cuda --checkpoint
+#   RUN/checkpoints/ckpt_0004000.pt data.path=SCENE` shows where a trained step still leaves the GPU idle.
 set -u
 out=${OUT:-out}
 run=${RUN:-/tmp/run_full}
