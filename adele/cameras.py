@@ -135,9 +135,8 @@ class Cameras:
         """These cameras with their world -> clip matrices and inverse intrinsics computed once; subsets
         (``cams[idx]``) gather their rows instead of recomputing them (the trainer's per-micro-batch cameras:
         ~100 small torch ops fewer per micro-batch). The cameras must not be modified in place afterwards."""
-        kinv = torch.linalg.inv_ex(self.K).inverse
-        der = {"proj": projection_matrix(self.K, self.width, self.height, self.near, self.far) @ self.w2c(),
-               "Kinv": kinv, "pix2dir": self.c2w[:, :3, :3] @ kinv}
+        der = {"proj": self.full_proj(), "Kinv": self.K_inv()}
+        der["pix2dir"] = self.c2w[:, :3, :3] @ der["Kinv"]  # pixel_to_direction(), reusing the inverse
         return Cameras(self.c2w, self.K, self.width, self.height, self.near, self.far, der)
 
     def pixel_to_direction(self) -> torch.Tensor:

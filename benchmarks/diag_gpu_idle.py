@@ -33,7 +33,6 @@ On the CPU there is no device timeline: only ``wall_ms`` and the host-side table
 
 from __future__ import annotations
 
-import bisect
 import collections
 import json
 import os
@@ -159,11 +158,10 @@ def analyse_trace(events: list, steps: int, window=None, top: int = 20) -> dict:
     first_at = {}
     for e in dev:
         first_at.setdefault(e["ts"], e)
-    starts = sorted(first_at)
     gaps, prev_end = [], w0  # (gap us, launch event or None, device start)
     for s, e in busy:
         if s - prev_end > 0:
-            ev = first_at.get(s) or first_at[starts[bisect.bisect_left(starts, s)]]
+            ev = first_at[s]  # a gap ends where a device event starts (s > w0: not clamped)
             gaps.append((s - prev_end, launches.get((ev.get("args") or {}).get("correlation")), s))
         prev_end = e
     tail = w1 - prev_end

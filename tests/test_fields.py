@@ -608,3 +608,8 @@ def test_shared_weights_give_the_same_parameter_gradients(backend):
     net(xs[0])[0].sum().backward()
     sw.discard()
     assert net.layers[0].weight_v.grad is None and net.layers[0].shared_weight is None
+    with pytest.raises(RuntimeError, match="step failed"):  # the trainer's form: an exception discards
+        with net.share_weights():
+            assert net.layers[0].shared_weight is not None
+            raise RuntimeError("step failed")
+    assert net.shared_first is None and all(l.shared_weight is None for l in net.layers)

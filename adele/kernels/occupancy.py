@@ -38,6 +38,7 @@ from dataclasses import dataclass
 
 import torch
 
+from ..device import PendingInt
 from ._wp import check, launch_ctx, to_wp, wp, wp_device
 
 wp.set_module_options({"enable_backward": False})
@@ -431,9 +432,10 @@ class MarchStart:
     only for this pass, not for work queued after it -- and emits the samples. The rays, jitter and
     occupancy bits must not change in between (the second pass marches them again)."""
 
-    def __init__(self, dev, R, counts, offsets, common, wdev, total=None):
+    def __init__(self, dev, R, counts, offsets, common=None, wdev=None, total=None, keep=()):
         self.dev, self.R, self.counts, self.offsets = dev, R, counts, offsets
         self._common, self._wdev, self._total = common, wdev, total
+        self._keep = keep  # the tensors behind ``common`` (rays, jitter, bits), alive until finish()
 
     def finish(self) -> PackedSamples:
         dev, counts, offsets = self.dev, self.counts, self.offsets
@@ -455,8 +457,6 @@ class MarchStart:
 def march_rays_start(rays_o, rays_d, spec: GridSpec, bits, step: float, near: float = 0.0, far: float = 1e10,
                      max_samples: int = MAX_SAMPLES_DEFAULT, jitter=None) -> MarchStart:
     """:func:`march_rays` up to its host read (arguments as there); no host sync."""
-    from adele.device import PendingInt
-
     _check_rays(rays_o, rays_d)
     dev = rays_o.device
     if not (step > 0.0 and math.isfinite(step)):
@@ -473,7 +473,7 @@ def march_rays_start(rays_o, rays_d, spec: GridSpec, bits, step: float, near: fl
     dummy_i = torch.zeros(1, dtype=torch.int32, device=dev)
     dummy_f = torch.zeros(1, dtype=torch.float32, device=dev)
     if R == 0:
-        return MarchStart(dev, 0, counts, offsets, None, None)
+        return MarchStart(dev, 0, counts, offsets)
     wdev = wp_device(rays_o)
     bits_w = to_wp(bits if bits is not None else dummy_i, wp.uint32)
     jit_w = to_wp(jitter if jitter is not None else dummy_f)
@@ -486,10 +486,8 @@ def march_rays_start(rays_o, rays_d, spec: GridSpec, bits, step: float, near: fl
     with launch_ctx(rays_o):
         wp.launch(_march_kernel, dim=R, inputs=common + [0, counts_w, offsets_w, to_wp(dummy_i), to_wp(dummy_f), to_wp(dummy_f)], device=wdev)
         wp.utils.array_scan(counts_w, offsets_w, inclusive=False)
-    # the arrays behind ``common`` (rays, jitter, bits) stay referenced by the MarchStart until finish()
-    st = MarchStart(dev, R, counts, offsets, common, wdev, PendingInt(offsets[-1] + counts[-1]))
-    st._keep = (rays_o, rays_d, jitter, bits, dummy_i, dummy_f)
-    return st
+    return MarchStart(dev, R, counts, offsets, common, wdev, PendingInt(offsets[-1] + counts[-1]),
+                      keep=(rays_o, rays_d, jitter, bits, dummy_i, dummy_f))
 
 
 def cells_to_points(cells: torch.Tensor, u: torch.Tensor, spec: GridSpec) -> torch.Tensor:

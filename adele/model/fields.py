@@ -480,13 +480,13 @@ class SharedWeights:
     rebuild ``g * v / |v|`` and the first layer's column permutation, and its backward pass would go
     through them again (~40 small ops per call). :meth:`finish` propagates the gradients that the leaves
     accumulated to ``weight_g`` / ``weight_v`` in one backward pass: the same gradients up to float
-    summation order. Use as ``sw = net.share_weights(); ...; sw.finish()``."""
+    summation order. Use as ``with net.share_weights() as sw: ...; sw.finish()``: leaving the block without
+    :meth:`finish` (an exception) discards."""
 
     def __init__(self, net: "SDFNetwork"):
         self.net = net
         self.pairs = []  # (computed, leaf)
-        layers = list(net.layers)
-        for layer in layers:
+        for layer in net.layers:
             full = layer.compute_effective_weight()
             leaf = full.detach().requires_grad_(full.requires_grad)
             layer.shared_weight = leaf
@@ -514,6 +514,13 @@ class SharedWeights:
         """Stop sharing without touching the parameters' gradients (a failed step)."""
         self._clear()
         self.pairs = []
+
+    def __enter__(self) -> "SharedWeights":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.pairs:  # not finished
+            self.discard()
 
 
 def sample_grid_trilinear(grid: torch.Tensor, aabb: torch.Tensor, x: torch.Tensor) -> torch.Tensor:

@@ -327,8 +327,6 @@ def shade_views(rp: RasterPass, shade_fn: ShadeFn, *, background: torch.Tensor, 
     return out
 
 
-
-
 def _shade_rows(shade_fn, args, rows: int, per_row: int, chunk: int, stored) -> torch.Tensor:
     """``cat_r shade_fn(*[t[r] for t in args])`` over row ranges of the ``rows`` rows (``per_row`` samples
     each; ``chunk`` and ``stored`` count samples): with ``stored`` None all rows plainly, in chunks of

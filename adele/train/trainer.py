@@ -635,8 +635,7 @@ class Trainer:
 
         # the SDF network's weight-normalised weights are built once for all of this step's evaluations (grid
         # vertices, micro-batches, NeuS samples) and their gradients propagated once, before the optimiser
-        shared = self.fields.sdf_net.share_weights() if hasattr(self.fields.sdf_net, "share_weights") else None
-        try:
+        with self.fields.sdf_net.share_weights() as shared:  # discarded if the step fails before finish()
             # -- SDF at the tet vertices -> marching tets (shared by the micro-batches)
             mesh, verts_leaf = None, None
             if lam_mesh > 0:
@@ -729,7 +728,7 @@ class Trainer:
                     with T("volumetric"):
                         vl, vout = self.volumetric_loss(it, idx if mesh is not None else None, started=vol_started)
                         stats["vol_samples"] = int(vout["num_samples"])
-                        vol_psnr = torch.as_tensor(vl["psnr"], dtype=torch.float32, device=self.dev).detach()
+                        vol_psnr = vl["psnr"].float()  # a detached device scalar, read with the step's one host read
                         if mesh is None:
                             p = vol_psnr
                             psnr_acc = p if psnr_acc is None else psnr_acc + p
@@ -753,11 +752,6 @@ class Trainer:
                     if t.vertex_grad_clip > 0:
                         g = clip_vertex_grads(g, t.vertex_grad_clip)
                     mesh.verts.backward(g)
-        except BaseException:
-            if shared is not None:
-                shared.discard()
-            raise
-        if shared is not None:
             with T("backward"):
                 shared.finish()
 
