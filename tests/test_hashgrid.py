@@ -634,7 +634,10 @@ def test_warp_backward_reads_a_column_slice_in_place(device):
             f.backward(go[:, 6:].contiguous())
         grads.append((x.grad.clone(), g.table.grad.clone()))
     for a, b in zip(*grads):
-        assert torch.equal(a, b) if device == "cpu" else torch.allclose(a, b, rtol=1e-5, atol=1e-7)
+        # on CUDA the table gradient is summed with float atomics in an arbitrary order (an H200 run
+        # saw one entry of ~0.07 differ by 1.2e-6), so the tolerance scales with the largest entry
+        assert torch.equal(a, b) if device == "cpu" else torch.allclose(
+            a, b, rtol=1e-5, atol=1e-6 * b.abs().max().item()), (a - b).abs().max()
 
 
 def test_warp_config_environment_is_validated(monkeypatch):
