@@ -15,8 +15,10 @@ if [ "$what" = bench ] || [ "$what" = all ]; then
   b="$out/bench_cuda.jsonl"
   run() { echo "## $*" >&2; timeout ${BENCH_TIMEOUT:-150} python3 "$@" 2>>"$out/bench_cuda.err" | tee -a "$b"; }
   run benchmarks/bench_raster.py --device cuda --size large
-  run benchmarks/bench_marching_tets.py --device cuda --points 1000000 --backend tetgen --breakdown --overhead
-  run benchmarks/bench_marching_tets.py --device cuda --points 250000 --backend tetgen --breakdown
+  # the grid's triangulation: tetgen when installed (optional extra), else scipy (~85 s for 1M points on the
+  # H200 host, cached in /tmp for later calls); MT_BACKEND=tetgen to insist
+  run benchmarks/bench_marching_tets.py --device cuda --points 1000000 --backend "${MT_BACKEND:-auto}" --breakdown --overhead
+  run benchmarks/bench_marching_tets.py --device cuda --points 250000 --backend "${MT_BACKEND:-auto}" --breakdown
   run benchmarks/bench_offset.py --device cuda --size large
   run benchmarks/bench_hashgrid.py --device cuda --backend both --size both
   [ -n "${SWEEP:-}" ] && run benchmarks/bench_hashgrid.py --device cuda --backend warp --size large --sweep --no-mem --count
