@@ -72,7 +72,7 @@ if [ "$what" = delaunay ]; then
   # adaptive point grid A/B on a trained grid's density (benchmarks/data/demo_grid_it1000.npy upsampled to
   # 1M points: the s7 run's builds took 2.2-3.6 s and repairs 1.1-1.3 s once its grid had crowded so), then
   # the same for uniform points, and the search-work counters on the GPU. Ninth round, H100, trained grid at
-  # 1M: full build 1.26 s off, 6.81 s on (README "Performance"); the repairs were not timed then
+  # 1M: full build 1.26 s off, 6.81 s on (docs/performance.md); the repairs were not timed then
   for a in "" --adaptive; do
     timeout ${BENCH_TIMEOUT:-150} python3 benchmarks/bench_delaunay.py --device cuda --points 1000000 --repeat 2 \
       --scipy-max 0 --adam-lr 1e-4 --points-file benchmarks/data/demo_grid_it1000.npy $a 2>>"$out/paper.err" \
