@@ -422,6 +422,68 @@ def test_warp_variants_agree(device, variant, monkeypatch):
     assert ref[2].abs().max() > 1.0 and ref[3].abs().max() > 0  # not vacuous
 
 
+@pytest.mark.parametrize("variant", [dict(lpt=1), dict(lpt=4), dict(lpt=1, regather=True), dict(lpt=2, vec=False)],
+                         ids=lambda v: "_".join(f"{k}{int(x)}" for k, x in v.items()))
+def test_cpu_level_split_is_bit_identical(variant, monkeypatch):
+    # CPU launches split by level range over threads (forward, backward, double backward) give the
+    # same bits as one launch, for any thread count: each level writes its own columns and table rows
+    from adele.kernels import _wp
+    from adele.kernels import hashgrid_warp as hw
+
+    for k, v in variant.items():
+        monkeypatch.setitem(hw.CONFIG["cpu"], k, v)
+    monkeypatch.setattr(hw, "_CPU_SPLIT_MIN", 1)
+    gen = torch.Generator().manual_seed(21)
+    g = HashGrid(**MEDIUM)
+    with torch.no_grad():
+        g.table.copy_(torch.rand(g.table.shape, generator=gen) * 2 - 1)
+    x0 = _points(900, gen, -0.62, 0.62)
+    go = torch.randn(x0.shape[0], g.output_dim, generator=gen)
+    w = torch.randn(g.output_dim, generator=gen)
+    calls = []
+    real = _wp.run_parallel
+
+    def spy(tasks, key=None):
+        calls.append((len(tasks), key in _wp._WARM))
+        return real(tasks, key)
+
+    monkeypatch.setattr(hw, "run_parallel", spy)
+    monkeypatch.setenv("ADELE_CPU_LAUNCH_THREADS", "1")
+    ref = _warp_step(g, x0, go, w)
+    assert all(n == 1 for n, _ in calls)
+    for threads in ("2", "3", "16"):
+        calls.clear()
+        monkeypatch.setenv("ADELE_CPU_LAUNCH_THREADS", threads)
+        got = _warp_step(g, x0, go, w)
+        for a, b in zip(got, ref):
+            assert torch.equal(a, b)
+        # forward / backward: up to one part per lpt-level group; double backward: per level
+        assert max(n for n, _ in calls) == min(int(threads), 6)
+    assert any(n > 1 and warm for n, warm in calls)  # concurrent launches, not the serial warm-up
+    assert ref[2].abs().max() > 1.0 and ref[3].abs().max() > 0  # not vacuous
+
+
+def test_level_chunks_cover_the_levels_in_whole_groups(monkeypatch):
+    from adele.kernels import hashgrid_warp as hw
+
+    g = HashGrid(n_levels=12, log2_hashmap_size=12, base_resolution=4, max_resolution=256)
+    levels = g._warp_levels()
+    for threads in (1, 2, 3, 5, 20):
+        monkeypatch.setenv("ADELE_CPU_LAUNCH_THREADS", str(threads))
+        for lpt in (1, 3, 5):
+            ch = hw._level_chunks(levels, lpt, 10 ** 6, torch.device("cpu"))
+            assert ch[0][0] == 0 and ch[-1][1] == 12
+            assert all(a < b and a % lpt == 0 for a, b in ch)
+            assert all(ch[i][1] == ch[i + 1][0] for i in range(len(ch) - 1))
+            assert len(ch) == min(threads, -(-12 // lpt))
+            sizes = [-(-(b - a) // lpt) for a, b in ch]  # groups per part: as equal as possible
+            assert max(sizes) - min(sizes) <= 1
+        assert hw._level_chunks(levels, 1, 100, torch.device("cpu")) == [(0, 12)]  # too small to split
+    with pytest.raises(ValueError, match="ADELE_CPU_LAUNCH_THREADS"):
+        monkeypatch.setenv("ADELE_CPU_LAUNCH_THREADS", "0")
+        hw._level_chunks(levels, 1, 10 ** 6, torch.device("cpu"))
+
+
 def _coherent_points(gen, n_pix=997, n_samples=3):
     """Offset-sample-like points: pixels along a curve over a surface patch (neighbours close), each
     with ``n_samples`` nearly (or exactly) coincident samples, pixel-major; an odd count leaves a

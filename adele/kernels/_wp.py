@@ -6,6 +6,9 @@
 - :func:`torch_stream` is the (cached) Warp stream wrapping torch's current CUDA stream of a device.
 - :func:`launch_ctx` is a context manager that makes Warp launch on torch's current CUDA stream
   (no-op on CPU), so kernels order correctly with torch work.
+- :func:`cpu_launch_threads` / :func:`run_parallel` split CPU work over threads: Warp runs a CPU launch
+  serially on the calling thread but releases the GIL inside the kernel, so launches over disjoint parts
+  of a problem, issued from several threads, run on several cores.
 
 Conventions: see docs/conventions.md.
 """
@@ -13,6 +16,9 @@ Conventions: see docs/conventions.md.
 from __future__ import annotations
 
 import contextlib
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import torch
 
@@ -90,3 +96,60 @@ def launch_ctx(t: torch.Tensor):
             yield
     else:
         yield
+
+
+def cpu_launch_threads() -> int:
+    """Threads for CPU Warp launches that :func:`run_parallel` may split: ``ADELE_CPU_LAUNCH_THREADS``,
+    an integer >= 1 (default 1: no splitting). Opt-in because it is unproven end to end: on the 2-core
+    development VM the split hash-grid forward of 2^16 points ran in 57-58 ms instead of 103-132 ms
+    (minima of repeated runs), but four demo trainings with the split were as fast as four without it,
+    within that VM's run-to-run spread of about 8%, with or without ``OMP_WAIT_POLICY=PASSIVE`` (torch's
+    OpenMP threads spin after each op by default, taking the cores the split threads need)."""
+    v = os.environ.get("ADELE_CPU_LAUNCH_THREADS", "")
+    if v == "":
+        return 1
+    try:
+        n = int(v)
+    except ValueError:
+        raise ValueError(f"ADELE_CPU_LAUNCH_THREADS must be an integer >= 1, got {v!r}") from None
+    if n < 1:
+        raise ValueError(f"ADELE_CPU_LAUNCH_THREADS must be an integer >= 1, got {v!r}")
+    return n
+
+
+_POOL: ThreadPoolExecutor | None = None
+_POOL_LOCK = threading.Lock()
+_WARM: set = set()
+
+
+def run_parallel(tasks, key=None) -> None:
+    """Run callables ``tasks`` (CPU Warp launches over disjoint outputs) concurrently: the first on the
+    calling thread, the others on a shared pool; returns when all are done and re-raises the first
+    error. ``key`` names the kernels involved: the first call with a new key runs the tasks one after
+    the other (the first launch of a Warp module loads it, which is not done from two threads)."""
+    if len(tasks) <= 1 or (key is not None and key not in _WARM):
+        for t in tasks:
+            t()
+        if key is not None:
+            _WARM.add(key)
+        return
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is None or _POOL._max_workers < len(tasks) - 1:
+            if _POOL is not None:
+                _POOL.shutdown(wait=False)
+            _POOL = ThreadPoolExecutor(max_workers=len(tasks) - 1, thread_name_prefix="adele-cpu-launch")
+        pool = _POOL
+    futures = [pool.submit(t) for t in tasks[1:]]
+    err = None
+    try:
+        tasks[0]()
+    except BaseException as e:  # noqa: BLE001 -- wait for the others before raising
+        err = e
+    for f in futures:
+        try:
+            f.result()
+        except BaseException as e:  # noqa: BLE001
+            err = err or e
+    if err is not None:
+        raise err

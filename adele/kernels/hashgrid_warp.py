@@ -56,8 +56,14 @@ Autograd:
 - backward (one kernel + one small reduction kernel): d/d table with float atomics (summation
   order, and therefore the last bits of the table gradient, may vary run to run on CUDA); d/dx =
   per-point contraction of ``grad_output`` with the saved (or recomputed) ``dy/du`` within each level group, then
-  the groups summed in fixed order and the normalisation chain rule applied (deterministic; on CPU
-  the groups add into one buffer in launch order, which is serial, so also fixed).
+  the groups summed in fixed order and the normalisation chain rule applied (deterministic).
+- CPU: a Warp CPU launch runs serially on one core, so every launch here can be split by levels over
+  :func:`adele.kernels._wp.cpu_launch_threads` threads (``ADELE_CPU_LAUNCH_THREADS``, default 1: opt-in,
+  see there) (:func:`_level_chunks`: contiguous ranges of
+  about equally many levels; problems under ``_CPU_SPLIT_MIN`` point-levels stay in one launch).
+  Each level owns its feature columns, its ``dy_dx`` block and its table rows, so the parts write
+  disjoint memory (the table "atomics" are plain adds on CPU) and every value is summed in the same
+  order as in one launch: the results are bit-identical for any thread count.
 - double backward (``create_graph=True``, e.g. eikonal loss on analytic normals): the backward is
   itself an autograd Function whose backward is a hand-written kernel giving the exact second-order
   terms w.r.t. ``grad_output``, ``table`` (atomics again) and ``x`` (the mixed second derivatives of
@@ -77,7 +83,7 @@ import os
 
 import torch
 
-from ._wp import check, launch_ctx, to_wp, wp, wp_device
+from ._wp import check, cpu_launch_threads, launch_ctx, run_parallel, to_wp, wp, wp_device
 
 __all__ = ["hashgrid_encode_warp", "WarpLevels", "SUPPORTED_F", "CONFIG", "xyz_tail", "warp_module_name"]
 
@@ -114,7 +120,8 @@ def _device_config(lpt: int, pair: int, regather: int, dev: str, agg: int = 0):
 #: per block (CUDA), ``regather``: the forward stores no ``dy_dx`` and the backward recomputes it from
 #: the table rows (24 bytes less activation memory per point and level for F = 2, one more gather
 #: pass in the backward; bit-identical gradients), ``agg``: warp-aggregated table-gradient scatter (see
-#: :func:`_red_cell_snippet`; CUDA only, needs ``vec``). CPU launches are serial: one level per thread keeps one level's table in
+#: :func:`_red_cell_snippet`; CUDA only, needs ``vec``). A CPU launch is serial (split by level over threads, see
+#: the module docstring): one level per thread keeps one level's table in
 #: cache, and pairing only adds an unpredictable branch there. Environment overrides:
 #: ``ADELE_HASHGRID_{LPT,VEC,PAIR,MAXREG,BLOCK,REGATHER,AGG}`` (both devices) and ``ADELE_HASHGRID_CUDA_LPT``,
 #: ``ADELE_HASHGRID_CPU_LPT``, ... (one device).
@@ -370,14 +377,13 @@ class _Kernels:
 
 
 @functools.lru_cache(maxsize=None)
-def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, serial: bool = False,
-             agg: bool = False) -> _Kernels:
+def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, agg: bool = False) -> _Kernels:
     """Build (once per variant) the kernels of one Warp module."""
     if F not in SUPPORTED_F:
         raise ValueError(f"hashgrid_warp: n_features_per_level must be one of {SUPPORTED_F}, got {F}")
     if not 1 <= lpt <= 16:
         raise ValueError(f"hashgrid_warp: levels per thread must be in [1, 16], got {lpt}")
-    mod = f"adele_hashgrid_warp_f{F}_l{lpt}_v{int(vec)}_p{pair}_r{maxreg}{'_a' if agg else ''}{'_s' if serial else ''}"
+    mod = f"adele_hashgrid_warp_f{F}_l{lpt}_v{int(vec)}_p{pair}_r{maxreg}{'_a' if agg else ''}"
     wp.set_module_options({"fuse_fp": False, "enable_backward": False}, module=mod)
     vecF = wp.types.vector(length=F, dtype=wp.float32)
     ld, st, red, ld_pair, red_pair, red_cell = _row_ops(F, vec, pair, agg)
@@ -558,8 +564,7 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, serial: bool =
         ):
             # grad_table[row_c] += w_c * grad_out[p, l] (8 row reductions per point and level, x
             # pairs merged where possible); gu_part[g * P + p] = sum over the group's levels of
-            # grad_out[p, l] . dydu[l, :, p] (``serial`` (CPU): gu_part[p] += instead -- the launch runs
-            # in index order, so still a fixed order -- a [P, 3] buffer rather than [G, P, 3]), dydu
+            # grad_out[p, l] . dydu[l, :, p], dydu
             # either loaded (stored by the forward) or recomputed from the table rows (regather). All
             # streaming loads (grad_out, dydu) of the group are issued first: the reductions are
             # volatile asm, which loads do not move across.
@@ -612,10 +617,7 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, serial: bool =
                             red_pair(grad_table, rows[4], (gx * w01) * go, rows[5], (fx * w01) * go)
                             red_pair(grad_table, rows[6], (gx * w11) * go, rows[7], (fx * w11) * go)
             if wp.static(need_u):
-                if wp.static(serial):
-                    gu_part[p] += d
-                else:
-                    gu_part[i] = d
+                gu_part[i] = d
 
         return bwd
 
@@ -750,18 +752,27 @@ class WarpLevels:
     ``dense`` int32); ``n_entries`` is the table row count. The Warp views of the tables are made
     once (:meth:`wp_args`)."""
 
-    __slots__ = ("scale", "res", "size", "offset", "dense", "n_entries", "_wp")
+    __slots__ = ("scale", "res", "size", "offset", "dense", "n_entries", "_wp", "_wp_parts")
 
     def __init__(self, scale, res, size, offset, dense, n_entries: int):
         self.scale, self.res, self.size, self.offset, self.dense = scale, res, size, offset, dense
         self.n_entries = int(n_entries)
         self._wp = None
+        self._wp_parts = {}
 
     @property
     def n_levels(self) -> int:
         return int(self.scale.shape[0])
 
-    def wp_args(self):
+    def wp_args(self, l0: int = 0, l1: int | None = None):
+        """Warp views of the five tables, of levels ``l0 .. l1 - 1`` (default all)."""
+        if l0 != 0 or (l1 is not None and l1 != self.n_levels):
+            a = self._wp_parts.get((l0, l1))
+            if a is None:
+                a = self._wp_parts[(l0, l1)] = [
+                    to_wp(t[l0:l1], dtype=wp.float32 if t.dtype == torch.float32 else wp.int32)
+                    for t in (self.scale, self.res, self.size, self.offset, self.dense)]
+            return a
         if self._wp is None:
             self._wp = [
                 to_wp(self.scale, dtype=wp.float32),
@@ -804,7 +815,7 @@ def _variant_of(F: int, device_type: str, aligned: bool) -> _Kernels:
     c = CONFIG["cuda" if device_type == "cuda" else "cpu"]
     vec = bool(c["vec"]) and F > 1 and aligned
     return _kernels(F, int(c["lpt"]), vec, int(c["pair"]) if vec and F == 2 else 0, int(c["maxreg"]),
-                    device_type != "cuda", bool(c.get("agg")) and vec)
+                    bool(c.get("agg")) and vec)
 
 
 def _variant(F: int, *tensors) -> _Kernels:
@@ -849,6 +860,37 @@ def _rows_aligned(grad_out: torch.Tensor, F: int, L: int):
     return go, row
 
 
+#: fewest point-levels per part of a split CPU launch (smaller problems: one launch)
+_CPU_SPLIT_MIN = 1 << 15
+
+
+def _level_chunks(levels: WarpLevels, lpt: int, P: int, device: torch.device) -> list:
+    """``[(l0, l1), ...]``: the level ranges of the launches that make one logical launch over ``P``
+    points -- one range on CUDA; on the CPU up to :func:`cpu_launch_threads` contiguous ranges of whole
+    ``lpt``-level groups, as equal as the group count allows (a CPU level costs about the same whether
+    dense or hashed: 1.9-2.4 ms per 30k random points for every level of the paper's 16-level, 2^19
+    grid on the development VM)."""
+    L = levels.n_levels
+    groups = -(-L // lpt)
+    n = 1 if device.type == "cuda" else min(cpu_launch_threads(), groups, (P * L) // _CPU_SPLIT_MIN)
+    if n <= 1:
+        return [(0, L)]
+    cuts = [groups * k // n for k in range(n + 1)]
+    return [(a * lpt, min(b * lpt, L)) for a, b in zip(cuts, cuts[1:])]
+
+
+def _launch_levels(x: torch.Tensor, kernel, key: str, chunks: list, dim_of, inputs_of) -> None:
+    """Launch ``kernel`` once per level range of ``chunks`` (``dim_of(l0, l1)`` threads, arguments
+    ``inputs_of(l0, l1)``), the CPU parts concurrently (:func:`run_parallel`), on torch's stream."""
+    dev, bd = wp_device(x), _config(x)["block_dim"]
+
+    def part(l0, l1):
+        wp.launch(kernel, dim=dim_of(l0, l1), device=dev, block_dim=bd, inputs=inputs_of(l0, l1))
+
+    with launch_ctx(x):  # key per kernel: its first launch (module load, kernel lookup) runs alone
+        run_parallel([functools.partial(part, a, b) for a, b in chunks], key=(key, getattr(kernel, "key", id(kernel))))
+
+
 def _launch_fwd(x, box, table, levels, need_dydu: bool, width: int | None = None):
     """(features [P, L, F], dydu [L, 3, P, F] or None). With ``width`` (a multiple of F, >= L*F) the
     features are written into the first L*F columns of a new [P, width] tensor (returned as is; the
@@ -862,12 +904,14 @@ def _launch_fwd(x, box, table, levels, need_dydu: bool, width: int | None = None
     dydu = torch.empty((L, 3, P, F), dtype=torch.float32, device=x.device) if need_dydu else None
     if P > 0:
         K = _variant(F, table, out, dydu)
-        G = -(-L // K.lpt)
-        with launch_ctx(x):
-            wp.launch(K.fwd[bool(need_dydu)], dim=G * P, device=wp_device(x), block_dim=_config(x)["block_dim"],
-                      inputs=[to_wp(x, dtype=wp.vec3), to_wp(box, dtype=wp.vec3), to_wp(table, dtype=K.vecF),
-                              *levels.wp_args(), L, P, row, to_wp(out.view(-1, F), dtype=K.vecF),
-                              _wp_opt(None if dydu is None else dydu.view(-1, F), K.vecF)])
+        fixed = [to_wp(x, dtype=wp.vec3), to_wp(box, dtype=wp.vec3), to_wp(table, dtype=K.vecF)]
+        out_f = out.view(-1, F)  # row p, level l at p * row + l: a level range is a suffix view
+        dy_f = None if dydu is None else dydu.view(-1, F)  # [L, 3, P] rows: level l from l * 3P
+        _launch_levels(
+            x, K.fwd[bool(need_dydu)], K.key, _level_chunks(levels, K.lpt, P, x.device),
+            lambda l0, l1: -(-(l1 - l0) // K.lpt) * P,
+            lambda l0, l1: [*fixed, *levels.wp_args(l0, l1), l1 - l0, P, row, to_wp(out_f[l0:], dtype=K.vecF),
+                            _wp_opt(None if dy_f is None else dy_f[l0 * 3 * P:], K.vecF)])
     return out, dydu
 
 
@@ -885,22 +929,22 @@ def _launch_bwd(x, box, table, grad_out, levels, dydu, need_x: bool, need_table:
     go, go_row = _rows_aligned(grad_out, F, L)
     K = _variant(F, table, dydu, grad_table)
     G = -(-L // K.lpt)
-    n_parts = 1 if dev.type != "cuda" else G  # CPU (serial launch): the groups add into one buffer
-    parts = None
-    if need_x:
-        parts = (torch.zeros((P, 3), dtype=torch.float32, device=dev) if dev.type != "cuda"
-                 else torch.empty((G * P, 3), dtype=torch.float32, device=dev))
+    parts = torch.empty((G * P, 3), dtype=torch.float32, device=dev) if need_x else None  # [G, P, 3]
+    fixed = [to_wp(x, dtype=wp.vec3), to_wp(box, dtype=wp.vec3), to_wp(table, dtype=K.vecF)]
+    dy_f = None if dydu is None else dydu.view(-1, F)
+    gt_w = _wp_opt(grad_table, K.vecF)  # level l's rows only: the level ranges scatter into disjoint rows
+    _launch_levels(
+        x, K.bwd[(bool(need_table), bool(need_x), bool(need_x and dydu is None))], K.key,
+        _level_chunks(levels, K.lpt, P, dev),
+        lambda l0, l1: -(-(l1 - l0) // K.lpt) * P,
+        lambda l0, l1: [*fixed, to_wp(go[l0:], dtype=K.vecF), *levels.wp_args(l0, l1), l1 - l0, P, go_row,
+                        _wp_opt(None if dy_f is None else dy_f[l0 * 3 * P:], K.vecF), gt_w,
+                        _wp_opt(None if parts is None else parts[(l0 // K.lpt) * P:], wp.vec3)])
     with launch_ctx(x):
-        wp.launch(K.bwd[(bool(need_table), bool(need_x), bool(need_x and dydu is None))], dim=G * P,
-                  device=wp_device(x), block_dim=_config(x)["block_dim"],
-                  inputs=[to_wp(x, dtype=wp.vec3), to_wp(box, dtype=wp.vec3), to_wp(table, dtype=K.vecF),
-                          to_wp(go, dtype=K.vecF), *levels.wp_args(), L, P, go_row,
-                          _wp_opt(None if dydu is None else dydu.view(-1, F), K.vecF),
-                          _wp_opt(grad_table, K.vecF), _wp_opt(parts, wp.vec3)])
         if need_x:
             wp.launch(K.reduce, dim=P, device=wp_device(x),
                       inputs=[to_wp(x, dtype=wp.vec3), to_wp(box, dtype=wp.vec3), to_wp(parts, dtype=wp.vec3),
-                              n_parts, P, to_wp(grad_x, dtype=wp.vec3)])
+                              G, P, to_wp(grad_x, dtype=wp.vec3)])
     return grad_x, grad_table
 
 
@@ -996,15 +1040,19 @@ class _HashGridWarpBwdFn(torch.autograd.Function):
         if P > 0:
             go, go_row = _rows_aligned(grad_out if lf is None else grad_out[:, :lf], F, L)
             K = _variant(F, table, gg_t_c, d_go, d_table)
+            fixed = [to_wp(x, dtype=wp.vec3), to_wp(box, dtype=wp.vec3), to_wp(table, dtype=K.vecF)]
+            gg = [_wp_opt(gg_x_c, wp.vec3), _wp_opt(gg_t_c, K.vecF), int(has_gg_x), int(has_gg_table)]
+            d_go_f = None if d_go is None else d_go.view(-1, F)
+            d_table_w = _wp_opt(d_table, K.vecF)
+            # one thread per (level, point), level slow: level ranges write disjoint d_go columns,
+            # d_table rows and d_u_lv blocks
+            _launch_levels(
+                x, K.bwd2, K.key, _level_chunks(levels, 1, P, dev), lambda l0, l1: (l1 - l0) * P,
+                lambda l0, l1: [*fixed, to_wp(go[l0:], dtype=K.vecF), *gg, *levels.wp_args(l0, l1), l1 - l0, P,
+                                go_row, width // F, int(need_go), int(need_table), int(need_x),
+                                _wp_opt(None if d_go_f is None else d_go_f[l0:], K.vecF), d_table_w,
+                                _wp_opt(None if d_u_lv is None else d_u_lv[l0 * P:], wp.vec3)])
             with launch_ctx(x):
-                wp.launch(K.bwd2, dim=L * P, device=wp_device(x), block_dim=_config(x)["block_dim"],
-                          inputs=[to_wp(x, dtype=wp.vec3), to_wp(box, dtype=wp.vec3), to_wp(table, dtype=K.vecF),
-                                  to_wp(go, dtype=K.vecF),
-                                  _wp_opt(gg_x_c, wp.vec3), _wp_opt(gg_t_c, K.vecF),
-                                  int(has_gg_x), int(has_gg_table), *levels.wp_args(), L, P, go_row, width // F,
-                                  int(need_go), int(need_table), int(need_x),
-                                  _wp_opt(None if d_go is None else d_go.view(-1, F), K.vecF),
-                                  _wp_opt(d_table, K.vecF), _wp_opt(d_u_lv, wp.vec3)])
                 if need_x:
                     wp.launch(K.reduce, dim=P, device=wp_device(x),
                               inputs=[to_wp(x, dtype=wp.vec3), to_wp(box, dtype=wp.vec3),
