@@ -17,12 +17,14 @@ def test_kernel_modules_follow_the_config():
     assert "adele.kernels.marching_tets" in base and "adele.kernels.rasterize" in base
     assert "adele.kernels.occupancy" in base  # demo: volumetric branch on
     assert "adele.kernels.delaunay_warp" not in base  # demo: scipy Delaunay
-    assert any(n.startswith("adele_hashgrid_warp_f2_") and n.endswith("_s") for n in base)  # CPU variant
+    from adele.kernels import hashgrid_warp as hw
+
+    assert hw.warp_module_name(2, "cpu") in base  # the CPU variant (levels per thread etc. of CONFIG["cpu"])
     assert "adele.kernels.occupancy" not in kp.kernel_modules(cfg_of("render.volumetric=false"), "cpu")
     assert "adele.kernels.delaunay_warp" in kp.kernel_modules(cfg_of("grid.backend=warp"), "cpu")
     assert not any(n.startswith("adele_hashgrid") for n in kp.kernel_modules(cfg_of("model.backend=torch"), "cpu"))
     cuda = kp.kernel_modules(cfg_of(), "cuda")  # names only: nothing is compiled
-    assert any(n.startswith("adele_hashgrid_warp_f2_") and not n.endswith("_s") for n in cuda)
+    assert hw.warp_module_name(2, "cuda") in cuda and hw.warp_module_name(2, "cpu") not in cuda
 
 
 def test_preload_compiles_the_modules():
