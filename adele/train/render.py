@@ -299,7 +299,7 @@ def shade_views(rp: RasterPass, shade_fn: ShadeFn, *, background: torch.Tensor, 
         if bg_fn is None:
             img = bg.expand(B, H, W, 3).reshape(-1, 3)
         else:  # background model at the uncovered pixels only
-            empty = (~cover).reshape(-1).nonzero().squeeze(1)
+            empty = covered_pixel_ids(~cover, B * H * W - P)  # the uncovered ids, without nonzero's sync
             img = torch.zeros(B * H * W, 3, dtype=dtype, device=dev)
             img = img.index_put((empty,), bg_fn(dirs.reshape(-1, 3)[empty]).to(dtype))
         img = img.index_put((flat,), rgb_p)  # out-of-place: differentiable scatter
