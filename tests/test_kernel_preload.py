@@ -21,7 +21,11 @@ def test_kernel_modules_follow_the_config():
 
     assert hw.warp_module_name(2, "cpu") in base  # the CPU variant (levels per thread etc. of CONFIG["cpu"])
     assert "adele.kernels.occupancy" not in kp.kernel_modules(cfg_of("render.volumetric=false"), "cpu")
-    assert "adele.kernels.delaunay_warp" in kp.kernel_modules(cfg_of("grid.backend=warp"), "cpu")
+    from adele.kernels.delaunay_warp import WARP_MODULES
+
+    dl = kp.kernel_modules(cfg_of("grid.backend=warp"), "cpu")
+    assert len(WARP_MODULES) > 1 and WARP_MODULES[0] == "adele.kernels.delaunay_warp"
+    assert dl[:len(WARP_MODULES)] == list(WARP_MODULES)  # the file's module first, then its parts
     assert not any(n.startswith("adele_hashgrid") for n in kp.kernel_modules(cfg_of("model.backend=torch"), "cpu"))
     cuda = kp.kernel_modules(cfg_of(), "cuda")  # names only: nothing is compiled
     assert hw.warp_module_name(2, "cuda") in cuda and hw.warp_module_name(2, "cpu") not in cuda
@@ -53,3 +57,16 @@ def test_preload_switch(monkeypatch, value, on):
     assert (p is not None) == on
     if p is not None:
         p.wait()
+
+
+def test_delaunay_modules_each_hold_kernels():
+    """The Warp Delaunay's kernels are spread over several modules (parallel cold compile); every name in
+    WARP_MODULES must hold kernels, or the preload would compile an empty module and the real one would
+    still compile at its first launch."""
+    import warp as wp
+
+    from adele.kernels import delaunay_warp as dw
+
+    counts = {n: len(wp.get_module(n).kernels) for n in dw.WARP_MODULES}
+    assert all(c > 0 for c in counts.values()), counts
+    assert dw._k_star.module.name == dw._M_STAR and dw._k_quantize.module.name == dw.WARP_MODULES[0]

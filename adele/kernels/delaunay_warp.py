@@ -62,7 +62,9 @@ Algorithm
 Limits: at most ``MAX_POINTS`` = 2^21 - 1 points (face keys pack 3 x 21 bits); a star whose link needs
 more than ``LINK_CAP_BIG`` open edges fails the build (reported; :mod:`adele.model.delaunay` then falls
 back to scipy). Exact duplicates after snapping are reported as ``missing`` (the front end jitters them).
-Cold compile of this module: ~5-15 s on the CPU (LLVM), ~20 s for sm_90 (NVRTC); cached afterwards.
+Cold compile: ~5-15 s on the CPU (LLVM), ~20 s for sm_90 (NVRTC) when the kernels were one Warp module; they
+are now spread over the modules of :data:`WARP_MODULES`, compiled side by side by the kernel preload; cached
+afterwards.
 """
 
 from __future__ import annotations
@@ -80,7 +82,21 @@ logger = logging.getLogger("adele.tetgrid")
 __all__ = ["WarpDelaunay", "WarpResult", "WarpDelaunayError", "triangulate_warp", "triangulate_dl", "repair",
            "warp_device_default", "MAX_POINTS", "QBITS"]
 
-wp.set_module_options({"enable_backward": False, "max_unroll": 1})
+_OPTIONS = {"enable_backward": False, "max_unroll": 1}
+wp.set_module_options(_OPTIONS)
+
+# The kernels are spread over five Warp modules (the rest stays in this file's module) so that a cold
+# compile runs in parallel (adele.train.kernel_preload): one module took ~20 s for sm_90 and 8-12 s on
+# the development VM's CPU, split 3.5 s (the rest) / 4.1 s (star) / 2.2 s (apex) / 2.3 s (check) /
+# 1.0 s (waves) there. Functions are compiled into each module that calls them; the kernels are the same.
+_M_STAR = "adele_delaunay_star"  # the gift-wrapping star kernel
+_M_APEX = "adele_delaunay_apex"  # apex searches: single faces, waves, hull proofs, conflict regions
+_M_CHECK = "adele_delaunay_check"  # exact predicate checks of a triangulation and the face matchings
+_M_WAVES = "adele_delaunay_waves"  # the wave bookkeeping (keys, de-duplication, open faces)
+#: every Warp module holding this file's kernels (compile them all before the first build)
+WARP_MODULES = (__name__, _M_STAR, _M_APEX, _M_CHECK, _M_WAVES)
+for _m in WARP_MODULES[1:]:
+    wp.set_module_options(_OPTIONS, module=_m)
 
 QBITS = 50
 MAX_POINTS = (1 << 21) - 1
@@ -947,7 +963,7 @@ def _emit(t: wp.vec4i, p: int, i: int, cnt: int, emit_all: int, cap: int, slots:
     return cnt
 
 
-@wp.kernel
+@wp.kernel(module=_M_STAR)
 def _k_star(Q: wp.array(dtype=wp.vec3d), cstart: wp.array(dtype=wp.int32), cpts: wp.array(dtype=wp.int32),
             blo: wp.array(dtype=wp.vec3d), bhi: wp.array(dtype=wp.vec3d), bcnt: wp.array(dtype=wp.int32),
             grid: _Grid, rows: wp.array(dtype=wp.int32), targets: wp.array(dtype=wp.int32), emit_all: int, cap: int,
@@ -1252,7 +1268,7 @@ def _k_face_keys(tets: wp.array(dtype=wp.vec4i), keys: wp.array(dtype=wp.uint64)
     vals[i] = i
 
 
-@wp.kernel
+@wp.kernel(module=_M_CHECK)
 def _k_face_match(keys: wp.array(dtype=wp.uint64), vals: wp.array(dtype=wp.int32), n: int,
                   tets: wp.array(dtype=wp.vec4i), nb: wp.array(dtype=wp.int32), err: wp.array(dtype=wp.int32)):
     """nb[tet*4 + f] = the other (tet*4 + f') sharing the face, or -1 on the hull; err[0] counts bad faces."""
@@ -1283,7 +1299,7 @@ def _k_face_match(keys: wp.array(dtype=wp.uint64), vals: wp.array(dtype=wp.int32
         nb[other] = me
 
 
-@wp.kernel
+@wp.kernel(module=_M_CHECK)
 def _k_check(tets: wp.array(dtype=wp.vec4i), nb: wp.array(dtype=wp.int32), Q: wp.array(dtype=wp.vec3d),
              mark: wp.array(dtype=wp.int32), tbad: wp.array(dtype=wp.int32), nviol: wp.array(dtype=wp.int32)):
     """Per tet: exact orientation; per face shared with a higher slot: insphere of the opposite apex;
@@ -1485,7 +1501,7 @@ def _k_closure_keys(oldt: wp.array(dtype=wp.vec4i), old_idx: wp.array(dtype=wp.i
         vals[i] = i
 
 
-@wp.kernel
+@wp.kernel(module=_M_CHECK)
 def _k_closure_match(keys: wp.array(dtype=wp.uint64), vals: wp.array(dtype=wp.int32), n: int, n_old: int,
                      oldt: wp.array(dtype=wp.vec4i), old_idx: wp.array(dtype=wp.int32), nwt: wp.array(dtype=wp.vec4i),
                      new_idx: wp.array(dtype=wp.int32), inS: wp.array(dtype=wp.int32), mark: wp.array(dtype=wp.int32),
@@ -1554,7 +1570,7 @@ def _k_set_prod(targets: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int
         prod[o + k] = p
 
 
-@wp.kernel
+@wp.kernel(module=_M_CHECK)
 def _k_pred(Q: wp.array(dtype=wp.vec3d), idx: wp.array(dtype=wp.int32, ndim=2), mode: int, out: wp.array(dtype=wp.int32)):
     """Test hook: mode 0 orientation sign of rows idx[i, :4]; 1 symbolic insphere of idx[i, :5];
     2 unperturbed insphere determinant sign; 3 exact orientation without the float filter."""
@@ -1569,7 +1585,7 @@ def _k_pred(Q: wp.array(dtype=wp.vec3d), idx: wp.array(dtype=wp.int32, ndim=2), 
         out[i] = _orient_exact(Q[idx[i, 0]], Q[idx[i, 1]], Q[idx[i, 2]], Q[idx[i, 3]])
 
 
-@wp.kernel
+@wp.kernel(module=_M_APEX)
 def _k_apex(Q: wp.array(dtype=wp.vec3d), cstart: wp.array(dtype=wp.int32), cpts: wp.array(dtype=wp.int32),
             blo: wp.array(dtype=wp.vec3d), bhi: wp.array(dtype=wp.vec3d), bcnt: wp.array(dtype=wp.int32), grid: _Grid,
             faces: wp.array(dtype=wp.vec3i), out: wp.array(dtype=wp.int32)):
@@ -1628,7 +1644,7 @@ def _sphere_has_point(t: wp.vec4i, grid: _Grid, Q: wp.array(dtype=wp.vec3d), cst
     return found
 
 
-@wp.kernel
+@wp.kernel(module=_M_APEX)
 def _k_hull_verify(tets: wp.array(dtype=wp.vec4i), nb: wp.array(dtype=wp.int32), Q: wp.array(dtype=wp.vec3d),
                    cstart: wp.array(dtype=wp.int32), cpts: wp.array(dtype=wp.int32), blo: wp.array(dtype=wp.vec3d),
                    bhi: wp.array(dtype=wp.vec3d), bcnt: wp.array(dtype=wp.int32), grid: _Grid,
@@ -1647,7 +1663,7 @@ def _k_hull_verify(tets: wp.array(dtype=wp.vec4i), nb: wp.array(dtype=wp.int32),
             wp.atomic_add(ngrow, 0, 1)
 
 
-@wp.kernel
+@wp.kernel(module=_M_WAVES)
 def _k_boundary(nb: wp.array(dtype=wp.int32), tbad: wp.array(dtype=wp.int32), verified: wp.array(dtype=wp.int32),
                 need: wp.array(dtype=wp.int32)):
     """need[t] = 1 for a kept, not yet verified tet with a face on the cavity."""
@@ -1662,7 +1678,7 @@ def _k_boundary(nb: wp.array(dtype=wp.int32), tbad: wp.array(dtype=wp.int32), ve
     need[t] = r
 
 
-@wp.kernel
+@wp.kernel(module=_M_APEX)
 def _k_conflict(tets: wp.array(dtype=wp.vec4i), Q: wp.array(dtype=wp.vec3d), pts: wp.array(dtype=wp.int32), n_pts: int,
                 tbad: wp.array(dtype=wp.int32)):
     """tbad[t] = 1 if one of the points ``pts`` lies in the vertex box of tet t and (exact, perturbed
@@ -1685,7 +1701,7 @@ def _k_conflict(tets: wp.array(dtype=wp.vec4i), Q: wp.array(dtype=wp.vec3d), pts
                 return
 
 
-@wp.kernel
+@wp.kernel(module=_M_CHECK)
 def _k_verify(tets: wp.array(dtype=wp.vec4i), idx: wp.array(dtype=wp.int32), Q: wp.array(dtype=wp.vec3d),
               cstart: wp.array(dtype=wp.int32), cpts: wp.array(dtype=wp.int32), blo: wp.array(dtype=wp.vec3d),
               bhi: wp.array(dtype=wp.vec3d), bcnt: wp.array(dtype=wp.int32), grid: _Grid,
@@ -1699,7 +1715,7 @@ def _k_verify(tets: wp.array(dtype=wp.vec4i), idx: wp.array(dtype=wp.int32), Q: 
         wp.atomic_add(ngrow, 0, 1)
 
 
-@wp.kernel
+@wp.kernel(module=_M_WAVES)
 def _k_open_flags(nb: wp.array(dtype=wp.int32), tbad: wp.array(dtype=wp.int32), flags: wp.array(dtype=wp.int32)):
     """Face slot 4t+f of a kept tet whose neighbour is in the cavity: an open face of the regrowth."""
     s = wp.tid()
@@ -1712,14 +1728,14 @@ def _k_open_flags(nb: wp.array(dtype=wp.int32), tbad: wp.array(dtype=wp.int32), 
     flags[s] = r
 
 
-@wp.kernel
+@wp.kernel(module=_M_WAVES)
 def _k_slot_faces(tets: wp.array(dtype=wp.vec4i), slots: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.vec3i)):
     i = wp.tid()
     s = slots[i]
     out[i] = _face_of(tets[s / 4], s % 4)
 
 
-@wp.kernel
+@wp.kernel(module=_M_APEX)
 def _k_wave_apex(faces: wp.array(dtype=wp.vec3i), Q: wp.array(dtype=wp.vec3d), cstart: wp.array(dtype=wp.int32),
                  cpts: wp.array(dtype=wp.int32), blo: wp.array(dtype=wp.vec3d), bhi: wp.array(dtype=wp.vec3d),
                  bcnt: wp.array(dtype=wp.int32), grid: _Grid, apex: wp.array(dtype=wp.int32),
@@ -1735,7 +1751,7 @@ def _k_wave_apex(faces: wp.array(dtype=wp.vec3i), Q: wp.array(dtype=wp.vec3d), c
     vals[i] = i
 
 
-@wp.kernel
+@wp.kernel(module=_M_WAVES)
 def _k_wave_unique(keys: wp.array(dtype=wp.uint64), vals: wp.array(dtype=wp.int32), faces: wp.array(dtype=wp.vec3i),
                    apex: wp.array(dtype=wp.int32), first: wp.array(dtype=wp.int32)):
     """first[i] = 1 for the first sorted entry of each distinct new tet (tets found from several faces)."""
@@ -1761,7 +1777,7 @@ def _k_wave_unique(keys: wp.array(dtype=wp.uint64), vals: wp.array(dtype=wp.int3
     first[i] = r
 
 
-@wp.kernel
+@wp.kernel(module=_M_WAVES)
 def _k_wave_tets(keys_idx: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.int32), faces: wp.array(dtype=wp.vec3i),
                  apex: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.vec4i)):
     i = wp.tid()
@@ -1770,7 +1786,7 @@ def _k_wave_tets(keys_idx: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.int
     out[i] = wp.vec4i(f[0], f[1], f[2], apex[v])
 
 
-@wp.kernel
+@wp.kernel(module=_M_WAVES)
 def _k_wave_face_keys(faces: wp.array(dtype=wp.vec3i), n_open: int, nwt: wp.array(dtype=wp.vec4i),
                       keys: wp.array(dtype=wp.uint64), vals: wp.array(dtype=wp.int32)):
     i = wp.tid()
@@ -1790,7 +1806,7 @@ def _wave_face(v: int, n_open: int, faces: wp.array(dtype=wp.vec3i), nwt: wp.arr
     return _face_of(nwt[j / 4], j % 4)
 
 
-@wp.kernel
+@wp.kernel(module=_M_CHECK)
 def _k_wave_match(keys: wp.array(dtype=wp.uint64), vals: wp.array(dtype=wp.int32), n: int, n_open: int,
                   faces: wp.array(dtype=wp.vec3i), apex: wp.array(dtype=wp.int32), nwt: wp.array(dtype=wp.vec4i),
                   newopen: wp.array(dtype=wp.int32), err: wp.array(dtype=wp.int32)):
@@ -1826,14 +1842,14 @@ def _k_wave_match(keys: wp.array(dtype=wp.uint64), vals: wp.array(dtype=wp.int32
             wp.atomic_add(err, 0, 1)
 
 
-@wp.kernel
+@wp.kernel(module=_M_WAVES)
 def _k_open_from_new(slots: wp.array(dtype=wp.int32), nwt: wp.array(dtype=wp.vec4i), out: wp.array(dtype=wp.vec3i)):
     i = wp.tid()
     s = slots[i]
     out[i] = _face_of(nwt[s / 4], s % 4)
 
 
-@wp.kernel
+@wp.kernel(module=_M_WAVES)
 def _k_block_seed(bcnt: wp.array(dtype=wp.int32), cstart: wp.array(dtype=wp.int32), cpts: wp.array(dtype=wp.int32),
                   grid: _Grid, stride: int, flags: wp.array(dtype=wp.int32), seed: wp.array(dtype=wp.int32)):
     """One seed point (the first one) per non-empty block whose block coordinates are multiples of stride."""
@@ -1854,7 +1870,7 @@ def _k_block_seed(bcnt: wp.array(dtype=wp.int32), cstart: wp.array(dtype=wp.int3
     flags[b] = int(r >= 0)
 
 
-@wp.kernel
+@wp.kernel(module=_M_WAVES)
 def _k_face_cells(faces: wp.array(dtype=wp.vec3i), Q: wp.array(dtype=wp.vec3d), grid: _Grid,
                   keys: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.int32)):
     i = wp.tid()
@@ -1868,20 +1884,20 @@ def _k_face_cells(faces: wp.array(dtype=wp.vec3i), Q: wp.array(dtype=wp.vec3d), 
     vals[i] = i
 
 
-@wp.kernel
+@wp.kernel(module=_M_WAVES)
 def _k_gather_faces(src: wp.array(dtype=wp.vec3i), idx: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.vec3i)):
     i = wp.tid()
     out[i] = src[idx[i]]
 
 
-@wp.kernel
+@wp.kernel(module=_M_WAVES)
 def _k_tet_keys(tets: wp.array(dtype=wp.vec4i), keys: wp.array(dtype=wp.uint64), vals: wp.array(dtype=wp.int32)):
     i = wp.tid()
     keys[i] = _tet_hash(tets[i])
     vals[i] = i
 
 
-@wp.kernel
+@wp.kernel(module=_M_WAVES)
 def _k_tet_unique(keys: wp.array(dtype=wp.uint64), vals: wp.array(dtype=wp.int32), tets: wp.array(dtype=wp.vec4i),
                   first: wp.array(dtype=wp.int32)):
     i = wp.tid()
@@ -1900,7 +1916,7 @@ def _k_tet_unique(keys: wp.array(dtype=wp.uint64), vals: wp.array(dtype=wp.int32
     first[i] = r
 
 
-@wp.kernel
+@wp.kernel(module=_M_WAVES)
 def _k_gather_sorted(src: wp.array(dtype=wp.vec4i), idx: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.int32),
                      out: wp.array(dtype=wp.vec4i)):
     i = wp.tid()
@@ -1911,7 +1927,7 @@ def _k_gather_sorted(src: wp.array(dtype=wp.vec4i), idx: wp.array(dtype=wp.int32
 # checks on the unsnapped input (front-end parity: adele.model.delaunay)
 
 
-@wp.kernel
+@wp.kernel(module=_M_CHECK)
 def _k_real_orient(P: wp.array(dtype=wp.vec3d), tets: wp.array(dtype=wp.vec4i), flat_tol: wp.float64,
                    nbad: wp.array(dtype=wp.int32)):
     """det[b-a, c-a, d-a] of the input positions: nbad[0] counts det <= 0, nbad[1] flat tets
@@ -1932,7 +1948,7 @@ def _k_real_orient(P: wp.array(dtype=wp.vec3d), tets: wp.array(dtype=wp.vec4i), 
             wp.atomic_add(nbad, 1, 1)
 
 
-@wp.kernel
+@wp.kernel(module=_M_WAVES)
 def _k_near_dups(P: wp.array(dtype=wp.vec3d), Q: wp.array(dtype=wp.vec3d), cstart: wp.array(dtype=wp.int32),
                  cpts: wp.array(dtype=wp.int32), grid: _Grid, tol: wp.float64, tol_q: wp.float64,
                  n: wp.array(dtype=wp.int32)):

@@ -34,14 +34,18 @@ def kernel_modules(cfg, device) -> list[str]:
     or str) launches.
 
     The core mesh-branch kernels, the occupancy grid when the volumetric branch is on, the Warp
-    Delaunay when ``grid.backend`` is ``warp``, and the hash-grid variant of ``model.backend: warp``
-    for this device type (:func:`adele.kernels.hashgrid_warp.warp_module_name`)."""
+    Delaunay's modules (:data:`adele.kernels.delaunay_warp.WARP_MODULES`) when ``grid.backend`` is
+    ``warp``, and the hash-grid variant of ``model.backend: warp`` for this device type
+    (:func:`adele.kernels.hashgrid_warp.warp_module_name`)."""
     dev_type = str(getattr(device, "name", device)).split(":")[0]  # no CUDA needed: names only
-    names = [f"adele.kernels.{m}" for m in _CORE]
+    names = []
+    if cfg.grid.backend == "warp":  # first: the longest compiles start first when modules outnumber threads
+        from ..kernels.delaunay_warp import WARP_MODULES
+
+        names.extend(WARP_MODULES)  # the file's own module first: importing it defines the others
+    names += [f"adele.kernels.{m}" for m in _CORE]
     if cfg.render.volumetric and int(cfg.train.joint_iterations) > 0:
         names.append("adele.kernels.occupancy")
-    if cfg.grid.backend == "warp":
-        names.append("adele.kernels.delaunay_warp")
     if cfg.model.backend == "warp":
         from ..kernels.hashgrid_warp import warp_module_name
 
