@@ -452,3 +452,25 @@ def test_colmap_loader_with_stub_pycolmap(tmp_path, monkeypatch):
     Camera.params = [25.0, W / 2, H / 2, 0.1]  # real distortion: refused
     with pytest.raises(DatasetError, match="distorted camera model SIMPLE_RADIAL"):
         load_scene(DataConfig(format="colmap", path=str(root)))
+
+
+def test_views_decoded_on_threads_match_one_thread(tmp_path, monkeypatch):
+    """load_split decodes the views side by side (ADELE_DECODE_THREADS); every view lands in its own row,
+    so the result is the same for any thread count, and a bad value of the variable is named."""
+    root = _make_neus(str(tmp_path / "n"), n=6)
+    for i in range(6):  # a different image per view, so a misplaced row would show
+        img = np.full((16, 20, 3), 0.1 + 0.1 * i, np.float32)
+        img[4:12, 5:15] = [0.9, 0.5 - 0.05 * i, 0.1]
+        write_image(os.path.join(root, "image", f"{i:06d}.png"), img)
+    scenes = {}
+    for k in ("1", "4"):
+        monkeypatch.setenv("ADELE_DECODE_THREADS", k)
+        scenes[k] = load_scene(_neus_cfg(root, test_every=0))
+    a, b = scenes["1"], scenes["4"]
+    assert a.train.names == b.train.names
+    assert torch.equal(a.train.images, b.train.images) and torch.equal(a.train.masks, b.train.masks)
+    assert not torch.equal(a.train.images[0], a.train.images[5])
+    for bad in ("0", "two"):
+        monkeypatch.setenv("ADELE_DECODE_THREADS", bad)
+        with pytest.raises(DatasetError, match="ADELE_DECODE_THREADS"):
+            load_scene(_neus_cfg(root, test_every=0))

@@ -17,6 +17,8 @@ meshes can be mapped back to dataset world coordinates for evaluation.
 from __future__ import annotations
 
 import contextlib
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Optional, Sequence
 
@@ -482,6 +484,19 @@ def load_split(
         return _load_split(raw, T, background, downscale, use_masks, mask_images, roi_radius, split)
 
 
+def _decode_workers(n: int) -> int:
+    """Threads decoding the images of a split: ``ADELE_DECODE_THREADS`` (default ``min(8, cpu count)``);
+    OpenImageIO's decode and the torch / numpy ops below release the GIL."""
+    v = os.environ.get("ADELE_DECODE_THREADS", "")
+    try:
+        k = int(v) if v else min(8, os.cpu_count() or 1)
+    except ValueError:
+        raise DatasetError(f"ADELE_DECODE_THREADS must be an integer >= 1, got {v!r}") from None
+    if k < 1:
+        raise DatasetError(f"ADELE_DECODE_THREADS must be an integer >= 1, got {v!r}")
+    return max(1, min(k, n))
+
+
 def _load_split(raw, T, background, downscale, use_masks, mask_images, roi_radius, split) -> Views:
     from .imageio import read_image
 
@@ -490,8 +505,10 @@ def _load_split(raw, T, background, downscale, use_masks, mask_images, roi_radiu
     masks_files = raw.mask_paths if use_masks else None
     images = torch.empty(n, H, W, 3)
     masks = torch.empty(n, H, W) if use_masks else None
-    have_alpha = True
-    for i, p in enumerate(raw.image_paths):
+
+    def decode(i: int) -> bool:
+        """Decode view ``i`` into ``images[i]`` (and ``masks[i]``); False when it has no mask source."""
+        p = raw.image_paths[i]
         img = read_image(p)
         if not np.all(np.isfinite(img)):
             raise DatasetError(f"image {p} contains NaN or inf values")
@@ -508,11 +525,20 @@ def _load_split(raw, T, background, downscale, use_masks, mask_images, roi_radiu
                 rgb_t = rgb_t * m[..., None] + background * (1 - m[..., None])
         elif alpha is not None:
             m = torch.from_numpy(np.ascontiguousarray(alpha))
-        else:
-            have_alpha = False
         images[i] = rgb_t.clamp(0, 1)
         if masks is not None and m is not None:
             masks[i] = m.clamp(0, 1)
+        return m is not None
+
+    # views decoded side by side, each into its own rows (the result does not depend on the thread count);
+    # map() re-raises the error of the first failing view in view order
+    k = _decode_workers(n)
+    if k == 1:
+        have = [decode(i) for i in range(n)]
+    else:
+        with ThreadPoolExecutor(max_workers=k, thread_name_prefix="adele-decode") as ex:
+            have = list(ex.map(decode, range(n)))
+    have_alpha = all(have)
     if masks is not None and not have_alpha:
         masks = None  # no mask source for (some) views: masks unavailable
 
