@@ -128,6 +128,9 @@ class GridConfig:
     prune: bool = True
     prune_start: int = 2000
     prune_every: int = 500
+    # apply each prune together with the next densification when one comes before the next prune: the
+    # pruned vertices stay (unrendered, see TetGrid.prune) until then and one Delaunay rebuild replaces two
+    prune_with_densify: bool = False
     lr: float = 1e-4  # learning rate of the grid vertex positions
     seed: int = 0
     # appended by the trainer (issue 8): last iteration (exclusive) at which pruning may run (None = no limit)

@@ -24,6 +24,11 @@ grid:
   # README "Performance": 0.02-0.15 s per repair, 0.6-2.6 s per full build at 250k-1M points)
   backend: warp
   repair: true
+  # each prune (2000, 2500, ... 4000) only marks its vertices; the densification 200 iterations later
+  # removes them and inserts in one update, so one full Delaunay build follows instead of two (the H100
+  # run in docs/performance.md, fourteenth round: full builds of 2.4-3.9 s after each prune and each refill
+  # at ~1M points; the scheduled rebuild at the prune is then a repair, 1.1-1.3 s). Not yet timed on a GPU
+  prune_with_densify: true
 
 model:
   backend: warp            # Warp hash-grid kernels (README "Performance": ~2x faster step, 2.4x less memory on an H100)

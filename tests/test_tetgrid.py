@@ -790,3 +790,82 @@ def test_mark_visible_with_a_mask_equals_marking_the_selected_tets():
     assert torch.equal(g.vertex_active, want)
     with pytest.raises(ValueError, match="mask has 3 elements"):
         g.mark_visible(ids, mask=torch.ones(3, dtype=torch.bool))
+
+
+# ----------------------------------------------------------------------------------------- deferred prune
+
+
+def _tets_with_active_corner(points, tets, active):
+    """Set of tets (as sorted corner-position tuples) with at least one active corner."""
+    p = points.detach().double().numpy()
+    t = tets.long()
+    sel = t[active[t].any(1)].numpy()
+    return {tuple(sorted(tuple(x) for x in p[row].tolist())) for row in sel}
+
+
+def test_deferred_prune_keeps_the_active_tets_and_matches_an_immediate_prune():
+    """prune(defer=True) only marks the vertices; the next densify removes them and inserts its points into
+    tets of kept vertices in one update. The tets around the active vertices are the same as after an
+    immediate prune (removal only re-triangulates the removed vertices' stars)."""
+    a, b = small_grid(1500, seed=4), small_grid(1500, seed=4)
+    vis = torch.arange(0, a.num_tets, 400)
+    for g in (a, b):
+        g.mark_visible(vis)
+    active = a.vertex_active.clone()
+    before = _tets_with_active_corner(a.points, a.tets, active)
+    ua = a.prune()  # immediate: the reference
+    assert ua.n_removed > 0.2 * ua.n_before
+    n = b.num_points
+    ub = b.prune(defer=True)
+    assert ub.kind == "none" and b.num_points == n and not b.needs_rebuild
+    assert b.pending_prune_count() == n - ua.n_after and not b.vertex_active.any()
+    assert torch.equal(torch.nonzero(~b.prune_pending).squeeze(1), ua.index)  # the same vertices stay
+    # the pruned grid's tets with an active corner are the ones of before the prune
+    a_active = active[ua.index]
+    assert _tets_with_active_corner(a.points, a.tets, a_active) == before
+    # densify: one update removes the pending vertices and inserts into tets whose corners all stay
+    k_cap = ua.n_after + 200
+    old_tets, old_pts, pending = b.tets.long().clone(), b.points.detach().clone(), b.prune_pending.clone()
+    ud = b.densify(0.5, max_points=k_cap, rebuild=False)
+    assert b.num_points == k_cap and b.pending_prune_count() == 0 and b.n_prune == 1 and b.needs_rebuild
+    assert not pending[old_tets[ud.parent_tet]].any()
+    assert torch.equal(b.points.detach()[: ua.n_after], old_pts[ua.index])  # kept rows first, in order
+    assert torch.equal(b.points.detach()[: ua.n_after], a.points.detach())
+    b.rebuild()
+    assert torch.unique(b.tets).numel() == b.num_points and (tet_signed_volumes6(b.points, b.tets) > 0).all()
+
+
+def test_deferred_prune_without_insertions_and_revived_vertices():
+    g = small_grid(1200, seed=6)
+    g.mark_visible(torch.arange(0, g.num_tets, 400))
+    g.prune(defer=True)
+    pend = g.pending_prune_count()
+    assert pend > 0.2 * g.num_points
+    # a pending vertex that becomes active again before the densify stays (with its 1-ring)
+    v = int(torch.nonzero(g.prune_pending)[0])
+    g.mark_visible(torch.nonzero((g.tets.long() == v).any(1)).squeeze(1)[:1])
+    n = g.num_points
+    upd = g.densify(0.5, max_points=0, rebuild=False)  # nothing to insert: the removal alone
+    assert upd.kind == "prune" and g.pending_prune_count() == 0
+    assert g.num_points == upd.n_after and n - pend < upd.n_after < n
+    # an explicit (non-deferred) prune also removes what is pending
+    h = small_grid(1200, seed=6)
+    h.mark_visible(torch.arange(0, h.num_tets, 400))
+    h.prune(defer=True)
+    pend = h.pending_prune_count()
+    upd = h.prune()  # no marks since: removes the pending vertices
+    assert upd.kind == "prune" and upd.n_before - upd.n_after == pend and h.pending_prune_count() == 0
+
+
+def test_deferred_prune_survives_a_checkpoint_and_old_checkpoints_load():
+    g = small_grid(900, seed=2)
+    g.mark_visible(torch.arange(0, g.num_tets, 400))
+    g.prune(defer=True)
+    st = g.state_dict()
+    h = TetGrid(50, seed=9, cage_points=40, build=False)
+    h.load_state_dict(st)
+    assert torch.equal(h.prune_pending, g.prune_pending) and h.pending_prune_count() > 0
+    old = {k: v for k, v in st.items() if k != "prune_pending"}  # a checkpoint from before this buffer
+    h2 = TetGrid(50, seed=9, cage_points=40, build=False)
+    h2.load_state_dict(old)
+    assert h2.prune_pending.shape == (g.num_points,) and h2.pending_prune_count() == 0

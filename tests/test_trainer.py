@@ -85,6 +85,50 @@ def test_prune_ahead_matches_the_prune_events():
     assert Schedule(load_config(None)).prune_ahead(4000) and not Schedule(load_config(None)).prune_ahead(4001)
 
 
+def test_densify_before_next_prune_matches_the_events():
+    """Schedule.densify_before_next_prune(it): some densify(j) fires with it < j < the next prune after it
+    (and before the end of training) -- when grid.prune_with_densify defers the prune of ``it``."""
+    for extra in ([], ["grid.densify_until=3300"], ["grid.prune_until=3200"], ["grid.densify=false"],
+                  ["grid.densify_start=100", "grid.densify_every=700", "grid.prune_every=300"]):
+        cfg = load_config(None, ["train.iterations=4500"] + extra)
+        s = Schedule(cfg)
+        dens = [j for j in range(4500) if s.densify(j)]
+        prunes = [j for j in range(4500) if s.prune(j)]
+        for i in prunes:
+            nxt = min([j for j in prunes if j > i] + [4500])
+            assert s.densify_before_next_prune(i) == any(i < j < nxt for j in dens), (extra, i)
+    s = Schedule(load_config(None))
+    assert [s.densify_before_next_prune(i) for i in (2000, 2500, 3000, 3500, 4000)] == [True] * 5
+    assert not Schedule(load_config(None, ["grid.densify_until=4100"])).densify_before_next_prune(4000)
+
+
+def test_prune_with_densify_defers_and_resumes(scene, tmp_path):
+    """grid.prune_with_densify: a prune followed by a densify before the next prune only marks vertices,
+    the densify removes them and inserts in one update (one Delaunay rebuild instead of two); the pending
+    marks survive a checkpoint / resume exactly."""
+    import adele.train.trainer as T
+
+    base = ("train.iterations=8", "render.volumetric=false", "grid.densify=true", "grid.densify_start=5",
+            "grid.densify_every=3", "grid.densify_until=8", "grid.prune=true", "grid.prune_every=10",
+            "grid.prune_start=3", "grid.max_points=2600", "train.checkpoint_every=4")
+    cfg = tiny_cfg(*base, "grid.prune_with_densify=true")
+    ref = T.train(tiny_cfg(*base), scene, "cpu", str(tmp_path / "ref"), progress=False, evaluate_at_end=False)
+    full = T.train(cfg, scene, "cpu", str(tmp_path / "a"), progress=False, evaluate_at_end=False)
+    part = T.train(cfg, scene, "cpu", str(tmp_path / "b"), progress=False, max_steps=4, evaluate_at_end=False)
+    st = ckpt.load_checkpoint(ckpt.latest_checkpoint(str(tmp_path / "b" / "checkpoints")))
+    assert int(st["grid"]["prune_pending"].sum()) > 0  # marked at 3, not yet removed at the checkpoint of 4
+    rest = T.train(cfg, scene, "cpu", str(tmp_path / "b"), resume=str(tmp_path / "b"), progress=False,
+                   evaluate_at_end=False)
+    assert part.iteration == 4 and rest.iteration == 8
+    ha, hb, hr = (json.load(open(tmp_path / n / "history.json")) for n in ("a", "b", "ref"))
+    assert ha["loss"] == hb["loss"] and ha["points"] == hb["points"]
+    # the reference prunes at 3 (fewer points from iteration 3 on); the deferred run keeps them until the
+    # densify of 5, and both refill to max_points there
+    assert hr["points"][3] < hr["points"][2] and ha["points"][3] == ha["points"][2]
+    assert ha["points"][5] == hr["points"][5] == 2600  # max_points counts the cage
+    assert full.iteration == 8 and ref.iteration == 8
+
+
 def test_clip_vertex_grads_matches_the_compacting_median():
     """clip_vertex_grads computes the median of the nonzero row norms without compacting them (no host
     sync); it must equal the plain ``n[n > 0].median()`` form for odd and even counts, ties, all-zero and

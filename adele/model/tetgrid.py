@@ -310,6 +310,8 @@ class TetGrid(nn.Module):
         self.register_buffer("tets", torch.zeros((0, 4), dtype=torch.int32, device=device))
         self.register_buffer("grad_ema", torch.zeros(n, dtype=torch.float32, device=device))
         self.register_buffer("vertex_active", torch.zeros(n, dtype=torch.bool, device=device))
+        # vertices a deferred prune (prune(defer=True)) removes at the next densify (True = remove)
+        self.register_buffer("prune_pending", torch.zeros(n, dtype=torch.bool, device=device))
         self._generator = torch.Generator(device="cpu").manual_seed(seed)
         # counters (checkpointed through get_extra_state)
         self.tets_version = 0
@@ -475,6 +477,7 @@ class TetGrid(nn.Module):
 
         self.grad_ema = remap(self.grad_ema)
         self.vertex_active = remap(self.vertex_active)
+        self.prune_pending = remap(self.prune_pending)
         self._set_points(new_points)
         for opt in {id(o): o for o in (optimizer, self._optimizer) if o is not None}.values():
             remap_optimizer_state(opt, old, self.points, index)
@@ -815,12 +818,30 @@ class TetGrid(nn.Module):
         self._ensure_tets("densify")
         g = generator if generator is not None else self._generator
         n = self.num_points
-        m = self.num_tets
-        k = min(int(round(fraction * m)), int(max_points) - n)
-        if k <= 0:
-            logger.info("tetgrid densify: nothing to insert (N=%d, max_points=%d, fraction=%.3f)", n, max_points, fraction)
-            return GridUpdate(torch.arange(n, device=self.device), "none", n, n)
         tets = self.tets.long()
+        pending = self.pending_prune_count()
+        if pending:
+            pending = self._refresh_pending()
+        if pending:
+            # a deferred prune (prune(defer=True)) is applied in this same update: the kept vertices are
+            # those not pending, and the new points go into tets of kept vertices only (the pruned grid's
+            # tets around the active region are these same tets: removing a vertex only re-triangulates its
+            # own star, which has no active vertex, see prune()), so one rebuild follows instead of two
+            kept = ~self.prune_pending
+            eligible = torch.nonzero(kept[tets].all(1)).squeeze(1)
+            n_base = n - pending
+        else:
+            kept, eligible, n_base = None, None, n
+        m = self.num_tets if eligible is None else int(eligible.shape[0])
+        k = max(0, min(int(round(fraction * m)), int(max_points) - n_base))
+        if k <= 0:
+            logger.info("tetgrid densify: nothing to insert (N=%d, max_points=%d, fraction=%.3f)", n_base, max_points,
+                        fraction)
+            if pending:
+                return self._apply_pending_prune(optimizer, t0, rebuild)
+            return GridUpdate(torch.arange(n, device=self.device), "none", n, n)
+        if eligible is not None:
+            tets = tets[eligible]
         w = self.grad_ema[tets].mean(1)
         sel = sample_weighted(w, k, g)
         n_pos = int((w > 0).sum())
@@ -831,14 +852,24 @@ class TetGrid(nn.Module):
         sel_d = sel.to(self.device)
         corners = self.points.detach()[tets[sel_d]].to(torch.float64)  # [k,4,3]
         newp = (b.to(self.device)[:, :, None] * corners).sum(1).to(self.points.dtype)
-        index = torch.cat([torch.arange(n, device=self.device), torch.full((k,), -1, dtype=torch.int64, device=self.device)])
-        self._apply_update(torch.cat([self.points.detach(), newp], 0), index, optimizer)
-        self._project_rows_(torch.arange(n, n + k, device=self.device))
+        base = torch.arange(n, device=self.device) if kept is None else torch.nonzero(kept).squeeze(1)
+        index = torch.cat([base, torch.full((k,), -1, dtype=torch.int64, device=self.device)])
+        self._apply_update(torch.cat([self.points.detach()[base], newp], 0), index, optimizer)
+        self._project_rows_(torch.arange(n_base, n_base + k, device=self.device))
+        if pending:
+            self.n_prune += 1
         self.n_densify += 1
-        upd = GridUpdate(index, "densify", n, n + k, parent_tet=sel_d, barycentric=b.to(torch.float32).to(self.device))
+        parent = sel_d if eligible is None else eligible[sel_d]  # ids in the tets of before this update
+        upd = GridUpdate(index, "densify", n, n_base + k, parent_tet=parent,
+                         barycentric=b.to(torch.float32).to(self.device))
         dt = time.perf_counter() - t0
-        logger.info("tetgrid densify #%d: +%d points (%d -> %d; %d of %d tets had weight) in %.3f s",
-                    self.n_densify, k, n, n + k, n_pos, m, dt)
+        if pending:
+            logger.info("tetgrid prune #%d (deferred) + densify #%d: -%d +%d points (%d -> %d; %d of %d tets of "
+                        "kept vertices had weight) in %.3f s", self.n_prune, self.n_densify, pending, k, n,
+                        n_base + k, n_pos, m, dt)
+        else:
+            logger.info("tetgrid densify #%d: +%d points (%d -> %d; %d of %d tets had weight) in %.3f s",
+                        self.n_densify, k, n, n + k, n_pos, m, dt)
         if rebuild:
             self.rebuild()
         return upd
@@ -873,13 +904,24 @@ class TetGrid(nn.Module):
         keep[: self.n_cage] = True
         return keep
 
+    def pending_prune_count(self) -> int:
+        """Vertices a deferred prune will remove at the next :meth:`densify` (0: none pending; a host read)."""
+        return int(self.prune_pending.sum()) if self.prune_pending.numel() else 0
+
     @torch.no_grad()
-    def prune(self, optimizer=None, rebuild: bool = True, reset: bool = True) -> GridUpdate:
+    def prune(self, optimizer=None, rebuild: bool = True, reset: bool = True, defer: bool = False) -> GridUpdate:
         """Remove passive vertices except the 1-ring neighbours of active ones; never the cage.
 
         Skipped (logged) when no vertex was marked active since the last prune. ``reset`` clears the
         activity marks afterwards. Returns a :class:`GridUpdate`; with ``rebuild`` the grid is
         re-triangulated right away.
+
+        ``defer``: only mark the vertices (``prune_pending``); the next :meth:`densify` removes them in
+        the same update as its insertions (one Delaunay rebuild for both; an explicit ``prune()`` without
+        ``defer`` removes them too). Rendering does not see them meanwhile: a removed vertex has no
+        active neighbour, so it is in no tet with an active corner, and removing points from a Delaunay
+        tetrahedralisation only re-triangulates their stars (empty spheres stay empty), so the tets of the
+        active vertices are the same with or without them.
         """
         t0 = time.perf_counter()
         self._ensure_tets("prune")
@@ -888,8 +930,17 @@ class TetGrid(nn.Module):
         if n_active == 0:
             logger.warning("tetgrid prune: no vertex marked active since the last prune (mark_visible never "
                            "called?); skipping")
+            if not defer and self.pending_prune_count():
+                return self._apply_pending_prune(optimizer, t0, rebuild)
             return GridUpdate(torch.arange(n, device=self.device), "none", n, n)
-        keep = self.prune_mask()
+        keep = self.prune_mask() & ~self.prune_pending
+        if defer:
+            self.prune_pending |= ~keep
+            if reset:
+                self.vertex_active.zero_()
+            logger.info("tetgrid prune (deferred): %d of %d vertices marked for removal at the next densify "
+                        "(%d active)", self.pending_prune_count(), n, n_active)
+            return GridUpdate(torch.arange(n, device=self.device), "none", n, n)
         index = torch.nonzero(keep).squeeze(1)
         n_after = int(index.shape[0])
         if n_after == n:
@@ -904,6 +955,29 @@ class TetGrid(nn.Module):
         dt = time.perf_counter() - t0
         logger.info("tetgrid prune #%d: removed %d of %d vertices (%d active, %d kept) in %.3f s",
                     self.n_prune, n - n_after, n, n_active, n_after, dt)
+        if rebuild:
+            self.rebuild()
+        return GridUpdate(index, "prune", n, n_after)
+
+    def _refresh_pending(self) -> int:
+        """Keep the pending vertices that became active, or neighbours of active ones, since the deferred
+        prune marked them (the activity marks collected since then); returns how many stay pending."""
+        if bool(self.vertex_active.any()):
+            self.prune_pending &= ~one_ring_mask(self.tets, self.vertex_active)
+        self.prune_pending[: self.n_cage] = False
+        return self.pending_prune_count()
+
+    def _apply_pending_prune(self, optimizer, t0: float, rebuild: bool) -> GridUpdate:
+        """Remove the vertices of a deferred prune (no insertion)."""
+        n = self.num_points
+        if not self._refresh_pending():
+            return GridUpdate(torch.arange(n, device=self.device), "none", n, n)
+        index = torch.nonzero(~self.prune_pending).squeeze(1)
+        n_after = int(index.shape[0])
+        self._apply_update(self.points.detach()[index].clone(), index, optimizer)
+        self.n_prune += 1
+        logger.info("tetgrid prune #%d (deferred): removed %d of %d vertices (%d kept) in %.3f s",
+                    self.n_prune, n - n_after, n, n_after, time.perf_counter() - t0)
         if rebuild:
             self.rebuild()
         return GridUpdate(index, "prune", n, n_after)
@@ -945,7 +1019,10 @@ class TetGrid(nn.Module):
             self.n_cage = int(extra["n_cage"])
         if "points" in state_dict:
             self._set_points(state_dict["points"].detach().to(dev, torch.float32).clone())
-        for name in ("cage_positions", "tets", "grad_ema", "vertex_active"):
+        if "prune_pending" not in state_dict and "vertex_active" in state_dict:  # checkpoints before deferred prunes
+            state_dict = dict(state_dict)
+            state_dict["prune_pending"] = torch.zeros_like(state_dict["vertex_active"])
+        for name in ("cage_positions", "tets", "grad_ema", "vertex_active", "prune_pending"):
             if name in state_dict:
                 setattr(self, name, torch.empty_like(state_dict[name], device=dev))
         out = super().load_state_dict(state_dict, strict=strict, assign=assign)

@@ -104,6 +104,26 @@ class Schedule:
             end = min(end, int(g.prune_until))
         return nxt < end
 
+    def densify_before_next_prune(self, it: int) -> bool:
+        """Whether a densification runs after iteration ``it`` and before the next prune (and the end of
+        training): the condition under which ``grid.prune_with_densify`` defers the prune of ``it`` to it."""
+        g = self.cfg.grid
+        if not g.densify or not self.cfg.render.mesh or g.densify_every <= 0:
+            return False
+
+        def first_after(start: int, every: int) -> int:
+            return start if it < start else start + ((it - start) // every + 1) * every
+
+        d = first_after(int(g.densify_start), int(g.densify_every))
+        end = int(self.cfg.train.iterations)
+        if g.densify_until is not None:
+            end = min(end, int(g.densify_until))
+        if g.prune and g.prune_every > 0:
+            p_next = first_after(int(g.prune_start), int(g.prune_every))
+            if g.prune_until is None or p_next < int(g.prune_until):
+                end = min(end, p_next)
+        return d < end
+
     def rebuild(self, it: int) -> bool:
         """Delaunay re-triangulation of the moved grid points (not needed in the same iteration as a
         densify/prune, which rebuild anyway)."""

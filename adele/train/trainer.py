@@ -793,7 +793,8 @@ class Trainer:
                     self.grid.densify(g.densify_fraction, max_points=g.max_points, rebuild=False)
                     changed = True
                 if self.schedule.prune(it):
-                    self.grid.prune(rebuild=False)
+                    defer = bool(g.prune_with_densify) and self.schedule.densify_before_next_prune(it)
+                    self.grid.prune(rebuild=False, defer=defer)
                     changed = True
         with T("rebuild"):
             if (r.mesh or self.grid.needs_rebuild) and self.dist.is_main:
