@@ -855,6 +855,15 @@ def test_deferred_prune_without_insertions_and_revived_vertices():
     pend = h.pending_prune_count()
     upd = h.prune()  # no marks since: removes the pending vertices
     assert upd.kind == "prune" and upd.n_before - upd.n_after == pend and h.pending_prune_count() == 0
+    # ... and keeps a pending vertex that is active again by then
+    q = small_grid(1200, seed=6)
+    q.mark_visible(torch.arange(0, q.num_tets, 400))
+    q.prune(defer=True)
+    v = int(torch.nonzero(q.prune_pending)[0])
+    p_v = q.points.detach()[v].clone()
+    q.mark_visible(torch.nonzero((q.tets.long() == v).any(1)).squeeze(1)[:1])
+    q.prune()
+    assert (q.points.detach() == p_v).all(1).any() and q.pending_prune_count() == 0
 
 
 def test_deferred_prune_survives_a_checkpoint_and_old_checkpoints_load():

@@ -933,6 +933,8 @@ class TetGrid(nn.Module):
             if not defer and self.pending_prune_count():
                 return self._apply_pending_prune(optimizer, t0, rebuild)
             return GridUpdate(torch.arange(n, device=self.device), "none", n, n)
+        if self.pending_prune_count():
+            self._refresh_pending()  # vertices marked by an earlier deferred prune that are active again stay
         keep = self.prune_mask() & ~self.prune_pending
         if defer:
             self.prune_pending |= ~keep
