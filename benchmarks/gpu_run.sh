@@ -10,7 +10,10 @@
 #
 # Lease checklist (what the ninth round's lost lease taught; a lease is 30 min of device time in all):
 # - the goal names an H100, but the eleventh to thirteenth rounds ran on H200s (named H100 starts failed,
-#   calls without a kind got H200s): name nvidia-h100-x1 in the first call (a failed start costs ~90 s);
+#   calls without a kind got H200s): name nvidia-h100-x1 in the first call (a failed start costs ~90 s; in
+#   the fourteenth round the first one failed and a second one ~10 min later came);
+# - a run whose time goal is missed needs its per-stage profile table: PROFILE_CKPT=4000 in the waiting
+#   call that sees the run end (adele-profile on the trained state, up to PROFILE_TIMEOUT=150 s);
 # - carry the wheels as the 2 parts of benchmarks/pack_device_site.sh (the scene travels with part 0),
 #   not the 4 of carry-warp.sh: fewer calls before the run can start;
 # - start the run in the call that installs the last wheel part, before any test or benchmark: the
