@@ -396,18 +396,29 @@ class Trainer:
             torch.backends.cuda.matmul.allow_tf32 = bool(t.tf32)
 
         tr = scene.train
+        # seconds of each part of the build, logged at the end (the H100 run's log shows 6-8 s between the
+        # first triangulation and the first step that nothing else accounts for)
+        clock, parts = [time.perf_counter()], []
+
+        def lap(name):
+            clock.append(time.perf_counter())
+            parts.append(f"{name} {clock[-1] - clock[-2]:.2f} s")
+
         self.roi = scene_roi(cfg, tr.cameras)
         self.fields = AdeleFields(cfg, self.roi, num_images=len(tr)).to(dev)
+        lap("fields")
         # build_grid=False skips the initial triangulation (a checkpoint is loaded next)
         roi_kw = {}
         if cfg.grid.roi_from_cameras:
             roi_kw = dict(roi="cube", radius=self.roi.half, half_extent=self.roi.half, center=self.roi.center)
             log.info("ROI: cube of half side %.4f around (%.4f, %.4f, %.4f)", self.roi.half, *self.roi.center)
         self.grid = TetGrid.from_config(cfg.grid, device=dev, build=build_grid, **roi_kw)
+        lap("grid")
         self.topology = None
         self._topo_version = -1
         self.optimizer = build_optimizer(cfg, self.fields, self.grid)
         self.grid.attach_optimizer(self.optimizer)
+        lap("optimizer")
         r = cfg.render
         roi_r = self.roi.half if cfg.grid.roi_from_cameras else cfg.grid.radius
         step = r.step_size if r.step_size is not None else default_step_size(roi_r)
@@ -420,12 +431,15 @@ class Trainer:
             _cover_roi_clip_planes(scene, self.roi)
         if build_grid and cfg.model.residual_sdf:
             self.init_base_sdf()
+        lap("occupancy grid and base SDF")
         # data on the device
         self.images = tr.images.to(dev)
         self.masks = tr.masks.to(dev) if (tr.masks is not None and cfg.data.use_masks) else None
         self.cams = tr.cameras.to(dev).precompute()  # micro-batch subsets gather their clip matrices
         self.Kinv = self.cams.K_inv()
         self.background = scene.background.to(dev, torch.float32)
+        lap("images to the device")
+        log.info("trainer build %.2f s: %s", clock[-1] - clock[0], ", ".join(parts))
         # data.background=random (with masks): every training image / ray gets a fresh random background
         # colour, GT recomposited as img + (b - background) (1 - mask) (instant-nsr-pl's NeRF-synthetic
         # setting; keeps the colour network from saturating towards a constant background colour)
