@@ -226,14 +226,3 @@ def test_two_processes_exit_when_rank0_rejects_the_input(tiny, tmp_path):
     assert "already exists" in proc.stderr
     assert "rank 1: rank 0 stopped before training (exit 2)" in proc.stderr
     assert snapshot(str(out)) == {"notes.txt": hashlib.sha1(b"not a run").hexdigest()}
-
-
-def test_warm_imports_thread_imports_dynamo():
-    """adele-train imports torch._dynamo on a thread while the scene loads (the optimiser would otherwise
-    import it inside the trainer build)."""
-    import subprocess
-
-    code = ("import sys, adele.train.cli as c; assert 'torch._dynamo' not in sys.modules; "
-            "t = c._warm_imports(); t.join(120); assert not t.is_alive() and 'torch._dynamo' in sys.modules")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=180)
-    assert r.returncode == 0, r.stderr

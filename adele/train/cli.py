@@ -12,8 +12,7 @@ Order of work (nothing is written before everything is validated):
    ``config.yaml``, are ever deleted);
 4. the scene is loaded and validated (:func:`adele.data.load_scene`), while the Warp kernels the run
    will launch compile on a background thread (:mod:`adele.train.kernel_preload`;
-   ``adele-train`` waits for them before it calls the trainer) and another imports ``torch._dynamo``
-   (which the optimiser's constructor would import, :func:`_warm_imports`);
+   ``adele-train`` waits for them before it calls the trainer);
 5. the trainer module is imported;
 6. only then the run directory is written: ``config.yaml`` (resolved config), ``scene_summary.json``,
    ``run.json`` (command line, device, versions) and, for the synthetic demo, a copy of the
@@ -40,7 +39,6 @@ import platform
 import shutil
 import sys
 import tempfile
-import threading
 import time
 from typing import Optional
 
@@ -259,23 +257,6 @@ def _main_setup_and_train(cfg, args, argv, dist_ctx, fail_msg) -> int:
         raise
 
 
-def _warm_imports() -> threading.Thread:
-    """Import ``torch._dynamo`` on a daemon thread while the scene loads: every torch optimiser's constructor
-    imports it on first use (torch wraps the optimiser methods to keep them out of compilation), which took
-    2.75 s of the first trainer build in the tests on the 2-core VM. adele imports nothing else of its module
-    set, so the two threads import disjoint modules. A failure is ignored (the optimiser imports it then)."""
-
-    def run():
-        try:
-            import torch._dynamo  # noqa: F401
-        except Exception:  # noqa: BLE001 -- the optimiser's own import reports a real problem
-            pass
-
-    th = threading.Thread(target=run, name="adele-warm-imports", daemon=True)
-    th.start()
-    return th
-
-
 def _setup_and_train(cfg, args, argv, dist_ctx, fail, tell) -> int:
     t_setup = time.perf_counter()
     try:
@@ -292,12 +273,11 @@ def _setup_and_train(cfg, args, argv, dist_ctx, fail, tell) -> int:
     # 4. scene, while the run's Warp kernels compile on a background thread (adele.train.kernel_preload)
     from ..data import DatasetError, load_scene
 
-    preload = warm = None
+    preload = None
     if not args.prepare_only and importlib.util.find_spec(TRAINER_MODULE) is not None:
         from .kernel_preload import start_preload
 
         preload = start_preload(cfg, device)
-        warm = _warm_imports()
     try:
         scene = load_scene(cfg.data)
     except DatasetError as e:
@@ -345,8 +325,6 @@ def _setup_and_train(cfg, args, argv, dist_ctx, fail, tell) -> int:
     if preload is not None:  # no kernel launch while a module may still be compiling
         preload.wait()
         print(f"  kernels: {preload.summary()}")
-    if warm is not None:
-        warm.join()
     try:
         kw = {"dist": dist_ctx} if dist_ctx.enabled else {}
         if args.max_minutes is not None:
