@@ -14,6 +14,9 @@
 #   the fourteenth round the first one failed and a second one ~10 min later came);
 # - a run whose time goal is missed needs its per-stage profile table: PROFILE_CKPT=4000 in the waiting
 #   call that sees the run end (adele-profile on the trained state, up to PROFILE_TIMEOUT=150 s);
+# - the fourteenth round's run waited 19.4 s for its cold kernel compile: build the sm_90 kernel cache here
+#   first (benchmarks/pack_kernel_cache.sh, no GPU needed), carry .devsite/k with call 1 and unpack it into
+#   $WARP_CACHE_PATH before the run starts; report the run as one with a warm kernel cache;
 # - carry the wheels as the 2 parts of benchmarks/pack_device_site.sh (the scene travels with part 0),
 #   not the 4 of carry-warp.sh: fewer calls before the run can start;
 # - start the run in the call that installs the last wheel part, before any test or benchmark: the

@@ -70,3 +70,21 @@ def test_delaunay_modules_each_hold_kernels():
     counts = {n: len(wp.get_module(n).kernels) for n in dw.WARP_MODULES}
     assert all(c > 0 for c in counts.values()), counts
     assert dw._k_star.module.name == dw._M_STAR and dw._k_quantize.module.name == dw.WARP_MODULES[0]
+
+
+def test_compile_ahead_writes_sm90_binaries_without_a_gpu(monkeypatch, capsys):
+    """adele-kernels compiles a config's CUDA modules for a given architecture on a CPU-only machine (NVRTC
+    ships in warp-lang) into the kernel cache, where a GPU run of that architecture finds them."""
+    import glob
+    import os
+
+    import warp as wp
+
+    monkeypatch.setattr(kp, "kernel_modules", lambda cfg, device: ["adele.kernels.softplus_grad"])
+    assert kp.main(["--config", "configs/demo.yaml", "--arch", "90"]) == 0
+    out = capsys.readouterr().out
+    assert "compiling for sm_90" in out and "1 Warp modules" in out
+    found = glob.glob(os.path.join(wp.config.kernel_cache_dir, "wp_adele.kernels.softplus_grad_*", "*.sm90.cubin"))
+    assert found, os.listdir(wp.config.kernel_cache_dir)
+    assert kp.main(["--config", "configs/demo.yaml", "--arch", "9"]) == 2  # not a compute capability
+    assert kp.main(["--config", "configs/no_such.yaml", "--arch", "90"]) == 2

@@ -13,11 +13,16 @@ compiling, and prints :meth:`KernelPreload.summary`. With a warm
 cache it costs well under a second (each module's hash is checked, nothing is compiled).
 
 Set ``ADELE_KERNEL_PRELOAD=0`` to turn it off (the modules then compile on first launch, as before).
+
+Ahead of time, on a machine without a GPU: ``adele-kernels --config CONFIG --arch 90`` (:func:`compile_ahead`)
+compiles the CUDA kernels of a config for one GPU architecture into the kernel cache (warp-lang bundles
+the NVRTC compiler), e.g. on a cluster's login node before the GPU job, whose preload then only loads them.
 """
 from __future__ import annotations
 
 import logging
 import os
+import sys
 import threading
 import time
 
@@ -130,3 +135,66 @@ def start_preload(cfg, device) -> KernelPreload | None:
     except Exception as e:  # noqa: BLE001 -- never fail a run over a preload
         log.warning("kernel preload not started (%s: %s)", type(e).__name__, e)
         return None
+
+
+def compile_ahead(cfg, arch: int, log=print) -> list[tuple[str, float]]:
+    """Compile the CUDA kernels a run of ``cfg`` launches for GPU architecture ``arch`` (e.g. 90 for the
+    H100 / H200, 89 for Ada, 86 for Ampere consumer cards), into the Warp kernel cache
+    (``WARP_CACHE_PATH``), on any machine: warp-lang bundles NVRTC, so no GPU or driver is needed. A later
+    run on a GPU of that architecture, with the same Warp version and the same adele code, finds the
+    binaries there and compiles nothing (its preload then takes well under a second).
+
+    Writes CUBIN, the format Warp picks when the driver's CUDA version is older than its bundled NVRTC
+    (the case on the H100 / H200 machines used here); a newer driver makes Warp prefer PTX, which
+    ``WARP_CUDA_OUTPUT=ptx`` here produces instead. Returns ``[(module, seconds)]``."""
+    import importlib
+
+    from ..device import init_warp
+
+    wp = init_warp()
+    use_ptx = os.environ.get("WARP_CUDA_OUTPUT", "cubin").strip().lower() == "ptx"
+    done = []
+    for name in kernel_modules(cfg, "cuda"):
+        if name.startswith("adele.kernels."):
+            importlib.import_module(name)  # defines the module's kernels
+        t0 = time.perf_counter()
+        wp.compile_aot_module(wp.get_module(name), arch=int(arch), use_ptx=use_ptx)
+        done.append((name, time.perf_counter() - t0))
+        log(f"  {name}: {done[-1][1]:.1f} s")
+    return done
+
+
+def main(argv=None) -> int:
+    """``adele-kernels --config CONFIG --arch 90 [key=value ...]``: :func:`compile_ahead`."""
+    import argparse
+
+    from ..config import ConfigError, load_config
+
+    ap = argparse.ArgumentParser(
+        prog="adele-kernels",
+        description="Compile the CUDA kernels of a config for a GPU architecture ahead of time (no GPU needed) "
+                    "into the Warp kernel cache ($WARP_CACHE_PATH, default ~/.cache/adele/warp).")
+    ap.add_argument("--config", required=True, help="the run's config (its modules: grid back end, hash grid, ...)")
+    ap.add_argument("--arch", type=int, required=True,
+                    help="compute capability without the dot: 90 (H100, H200), 89, 86, 80, ...")
+    ap.add_argument("overrides", nargs="*", help="section.key=value, as for adele-train")
+    args = ap.parse_args(argv)
+    if not 50 <= args.arch <= 200:
+        print(f"adele-kernels: --arch: expected a compute capability such as 90, got {args.arch}", file=sys.stderr)
+        return 2
+    try:
+        cfg = load_config(args.config, list(args.overrides))
+    except (ConfigError, OSError) as e:
+        print(f"adele-kernels: {e}", file=sys.stderr)
+        return 2
+    from ..device import default_cache_dir
+
+    print(f"adele-kernels: compiling for sm_{args.arch} into {default_cache_dir()}")
+    t0 = time.perf_counter()
+    done = compile_ahead(cfg, args.arch)
+    print(f"adele-kernels: {len(done)} Warp modules in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
