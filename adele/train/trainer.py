@@ -799,8 +799,10 @@ class Trainer:
         g = cfg.grid
         with T("densify_prune"):
             changed = False
-            if self.schedule.prune(it):
-                or_reduce_(self.grid.vertex_active, self.dist)  # a vertex seen by any rank is active
+            if self.schedule.prune(it) or (g.prune_with_densify and self.schedule.densify(it)):
+                # a vertex seen by any rank is active (at a densify: for the pending vertices of a deferred
+                # prune that became active again since, TetGrid._refresh_pending)
+                or_reduce_(self.grid.vertex_active, self.dist)
             if self.dist.is_main:  # grid events run on rank 0; the result is broadcast below
                 # the Delaunay rebuild after an insert/remove is left to maybe_rebuild (one per iteration)
                 if self.schedule.densify(it):
