@@ -15,8 +15,9 @@
 # - a run whose time goal is missed needs its per-stage profile table: PROFILE_CKPT=4000 in the waiting
 #   call that sees the run end (adele-profile on the trained state, up to PROFILE_TIMEOUT=150 s);
 # - the fourteenth round's run waited 19.4 s for its cold kernel compile: build the sm_90 kernel cache here
-#   first (benchmarks/pack_kernel_cache.sh, no GPU needed), carry .devsite/k with call 1 and unpack it into
-#   $WARP_CACHE_PATH before the run starts; report the run as one with a warm kernel cache;
+#   first (benchmarks/pack_kernel_cache.sh, no GPU needed), carry .devsite/k with call 1 and pass
+#   KCACHE=.devsite/k/kcache.tar.xz there (unpacked into $WARP_CACHE_PATH before the run starts; DETACH=1
+#   only); report the run as one with a warm kernel cache ("kernels: ... ready in" in run.log says);
 # - carry the wheels as the 2 parts of benchmarks/pack_device_site.sh (the scene travels with part 0),
 #   not the 4 of carry-warp.sh: fewer calls before the run can start;
 # - start the run in the call that installs the last wheel part, before any test or benchmark: the
@@ -52,6 +53,10 @@ elif [ "${DETACH:-0}" = 1 ]; then
   # waits up to WAIT seconds for it; no --max-minutes, so no checkpoint / resume / second setup.
   # Usage: DETACH=1 SCENE=... RUN=... WAIT=560 bash benchmarks/gpu_run.sh [overrides...]; again to wait on.
   if [ ! -f "$run.pid" ]; then
+    if [ -n "${KCACHE:-}" ]; then  # KCACHE=.devsite/k/kcache.tar.xz (pack_kernel_cache.sh): a warm kernel cache
+      python3 -c "import sys, tarfile; tarfile.open(sys.argv[1]).extractall(sys.argv[2])" "$KCACHE" "$WARP_CACHE_PATH" \
+        && echo "kernel cache $KCACHE unpacked into $WARP_CACHE_PATH"
+    fi
     setsid nohup python3 -m adele.train.cli "${fresh[@]}" "$@" >>"$run.log" 2>&1 < /dev/null &
     echo $! > "$run.pid"
     echo "started pid $(cat "$run.pid")"
