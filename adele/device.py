@@ -53,6 +53,21 @@ def init_warp(quiet: bool = True):
     return wp
 
 
+def env_thread_count(name: str, default: int) -> int:
+    """The thread count in environment variable ``name`` (unset or empty: ``default``); anything but an
+    integer >= 1 raises ``ValueError`` naming the variable."""
+    v = os.environ.get(name, "")
+    if v == "":
+        return default
+    try:
+        n = int(v)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+    return n
+
+
 def choose_backend(backend: str, env_var: str, warp_ok: bool, what: str) -> str:
     """``"warp"`` or ``"torch"`` for an op with both implementations: ``backend`` is ``"warp"``, ``"torch"``
     or ``"auto"``; ``"auto"`` first takes the environment variable ``env_var`` (for A/B timings), and if

@@ -127,6 +127,16 @@ def test_prune_with_densify_defers_and_resumes(scene, tmp_path):
     assert hr["points"][3] < hr["points"][2] and ha["points"][3] == ha["points"][2]
     assert ha["points"][5] == hr["points"][5] == 2600  # max_points counts the cage
     assert full.iteration == 8 and ref.iteration == 8
+    # benchmarks/run_timeline.py still counts the combined update (a densify event, in the "densify #k" form)
+    import sys
+
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
+    import run_timeline as rt
+
+    log_text = (tmp_path / "a" / "train.log").read_text()
+    assert "of deferred prune #1" in log_text
+    _, ev = rt.parse(log_text.splitlines(True))
+    assert [e[1] for e in ev].count("densify") == 1
 
 
 def test_clip_vertex_grads_matches_the_compacting_median():

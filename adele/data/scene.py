@@ -27,6 +27,7 @@ import torch
 import torch.nn.functional as F
 
 from ..cameras import Cameras
+from ..device import env_thread_count
 
 ROI_RADIUS = 0.6
 
@@ -487,13 +488,10 @@ def load_split(
 def _decode_workers(n: int) -> int:
     """Threads decoding the images of a split: ``ADELE_DECODE_THREADS`` (default ``min(8, cpu count)``);
     OpenImageIO's decode and the torch / numpy ops below release the GIL."""
-    v = os.environ.get("ADELE_DECODE_THREADS", "")
     try:
-        k = int(v) if v else min(8, os.cpu_count() or 1)
-    except ValueError:
-        raise DatasetError(f"ADELE_DECODE_THREADS must be an integer >= 1, got {v!r}") from None
-    if k < 1:
-        raise DatasetError(f"ADELE_DECODE_THREADS must be an integer >= 1, got {v!r}")
+        k = env_thread_count("ADELE_DECODE_THREADS", min(8, os.cpu_count() or 1))
+    except ValueError as e:
+        raise DatasetError(str(e)) from None
     return max(1, min(k, n))
 
 

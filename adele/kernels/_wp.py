@@ -16,13 +16,12 @@ Conventions: see docs/conventions.md.
 from __future__ import annotations
 
 import contextlib
-import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import torch
 
-from ..device import init_warp
+from ..device import env_thread_count, init_warp
 
 wp = init_warp()
 
@@ -105,16 +104,7 @@ def cpu_launch_threads() -> int:
     (minima of repeated runs), but four demo trainings with the split were as fast as four without it,
     within that VM's run-to-run spread of about 8%, with or without ``OMP_WAIT_POLICY=PASSIVE`` (torch's
     OpenMP threads spin after each op by default, taking the cores the split threads need)."""
-    v = os.environ.get("ADELE_CPU_LAUNCH_THREADS", "")
-    if v == "":
-        return 1
-    try:
-        n = int(v)
-    except ValueError:
-        raise ValueError(f"ADELE_CPU_LAUNCH_THREADS must be an integer >= 1, got {v!r}") from None
-    if n < 1:
-        raise ValueError(f"ADELE_CPU_LAUNCH_THREADS must be an integer >= 1, got {v!r}")
-    return n
+    return env_thread_count("ADELE_CPU_LAUNCH_THREADS", 1)
 
 
 _POOL: ThreadPoolExecutor | None = None

@@ -837,8 +837,8 @@ class TetGrid(nn.Module):
         if k <= 0:
             logger.info("tetgrid densify: nothing to insert (N=%d, max_points=%d, fraction=%.3f)", n_base, max_points,
                         fraction)
-            if pending:
-                return self._apply_pending_prune(optimizer, t0, rebuild)
+            if pending:  # the removal of the deferred prune alone
+                return self._remove(torch.nonzero(kept).squeeze(1), optimizer, t0, rebuild, "deferred")
             return GridUpdate(torch.arange(n, device=self.device), "none", n, n)
         if eligible is not None:
             tets = tets[eligible]
@@ -863,13 +863,10 @@ class TetGrid(nn.Module):
         upd = GridUpdate(index, "densify", n, n_base + k, parent_tet=parent,
                          barycentric=b.to(torch.float32).to(self.device))
         dt = time.perf_counter() - t0
-        if pending:
-            logger.info("tetgrid prune #%d (deferred) + densify #%d: -%d +%d points (%d -> %d; %d of %d tets of "
-                        "kept vertices had weight) in %.3f s", self.n_prune, self.n_densify, pending, k, n,
-                        n_base + k, n_pos, m, dt)
-        else:
-            logger.info("tetgrid densify #%d: +%d points (%d -> %d; %d of %d tets had weight) in %.3f s",
-                        self.n_densify, k, n, n + k, n_pos, m, dt)
+        # (the "densify #k: ... in S s" form that benchmarks/run_timeline.py reads)
+        removed = f", -{pending} of deferred prune #{self.n_prune}" if pending else ""
+        logger.info("tetgrid densify #%d: +%d points%s (%d -> %d; %d of %d tets%s had weight) in %.3f s",
+                    self.n_densify, k, removed, n, n_base + k, n_pos, m, " of kept vertices" if pending else "", dt)
         if rebuild:
             self.rebuild()
         return upd
@@ -930,8 +927,8 @@ class TetGrid(nn.Module):
         if n_active == 0:
             logger.warning("tetgrid prune: no vertex marked active since the last prune (mark_visible never "
                            "called?); skipping")
-            if not defer and self.pending_prune_count():
-                return self._apply_pending_prune(optimizer, t0, rebuild)
+            if not defer and self.pending_prune_count():  # no new marks: the pending vertices alone
+                return self._remove(torch.nonzero(~self.prune_pending).squeeze(1), optimizer, t0, rebuild, "deferred")
             return GridUpdate(torch.arange(n, device=self.device), "none", n, n)
         if self.pending_prune_count():
             self._refresh_pending()  # vertices marked by an earlier deferred prune that are active again stay
@@ -944,19 +941,24 @@ class TetGrid(nn.Module):
                         "(%d active)", self.pending_prune_count(), n, n_active)
             return GridUpdate(torch.arange(n, device=self.device), "none", n, n)
         index = torch.nonzero(keep).squeeze(1)
-        n_after = int(index.shape[0])
-        if n_after == n:
+        if int(index.shape[0]) == n:
             logger.info("tetgrid prune: all %d vertices active or 1-ring neighbours; nothing removed", n)
             if reset:
                 self.vertex_active.zero_()
             return GridUpdate(torch.arange(n, device=self.device), "none", n, n)
+        return self._remove(index, optimizer, t0, rebuild, f"{n_active} active", reset=reset)
+
+    def _remove(self, index: torch.Tensor, optimizer, t0: float, rebuild: bool, why: str,
+                reset: bool = False) -> GridUpdate:
+        """Keep only the vertices ``index`` (sorted ids): the removal of a prune, immediate or deferred; one
+        ``prune #k: removed ...`` log line (``why``: its parenthesis, e.g. how many vertices were active)."""
+        n, n_after = self.num_points, int(index.shape[0])
         self._apply_update(self.points.detach()[index].clone(), index, optimizer)
         if reset:
             self.vertex_active.zero_()
         self.n_prune += 1
-        dt = time.perf_counter() - t0
-        logger.info("tetgrid prune #%d: removed %d of %d vertices (%d active, %d kept) in %.3f s",
-                    self.n_prune, n - n_after, n, n_active, n_after, dt)
+        logger.info("tetgrid prune #%d: removed %d of %d vertices (%s, %d kept) in %.3f s",
+                    self.n_prune, n - n_after, n, why, n_after, time.perf_counter() - t0)
         if rebuild:
             self.rebuild()
         return GridUpdate(index, "prune", n, n_after)
@@ -966,23 +968,7 @@ class TetGrid(nn.Module):
         prune marked them (the activity marks collected since then); returns how many stay pending."""
         if bool(self.vertex_active.any()):
             self.prune_pending &= ~one_ring_mask(self.tets, self.vertex_active)
-        self.prune_pending[: self.n_cage] = False
         return self.pending_prune_count()
-
-    def _apply_pending_prune(self, optimizer, t0: float, rebuild: bool) -> GridUpdate:
-        """Remove the vertices of a deferred prune (no insertion)."""
-        n = self.num_points
-        if not self._refresh_pending():
-            return GridUpdate(torch.arange(n, device=self.device), "none", n, n)
-        index = torch.nonzero(~self.prune_pending).squeeze(1)
-        n_after = int(index.shape[0])
-        self._apply_update(self.points.detach()[index].clone(), index, optimizer)
-        self.n_prune += 1
-        logger.info("tetgrid prune #%d (deferred): removed %d of %d vertices (%d kept) in %.3f s",
-                    self.n_prune, n - n_after, n, n_after, time.perf_counter() - t0)
-        if rebuild:
-            self.rebuild()
-        return GridUpdate(index, "prune", n, n_after)
 
     # ------------------------------------------------------------------ checkpointing
     def get_extra_state(self):
