@@ -212,7 +212,16 @@ def test_tiny_training_run_improves_loss_and_chamfer(scene, tmp_path):
     for f in ("config.yaml", "mesh.ply", "metrics.json", "train.log", "previews/iter_0000020.png",
               "previews/final_test.png"):
         assert (run / f).exists(), f
+    # the last checkpoint and curves.png are written on the writer thread during the evaluation: both are
+    # on disk when train() returns
     assert [i for i, _ in ckpt.list_checkpoints(str(run / "checkpoints"))] == [20, 40]
+    assert ckpt.load_checkpoint(str(run / "checkpoints" / "ckpt_0000040.pt"))["iteration"] == 40
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        pass
+    else:
+        assert (run / "curves.png").stat().st_size > 0
     import trimesh
 
     m = trimesh.load(run / "mesh.ply", process=False)

@@ -1234,7 +1234,7 @@ def train(cfg: Config, scene, device="cpu", run_dir: Optional[str] = None, resum
 def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, evaluate_at_end, t_start, dist=None,
            max_time_s=None):
     from adele.device import device_name, peak_memory
-    from adele.train.previews import BackgroundWriter, plot_curves
+    from adele.train.previews import BackgroundWriter
 
     if resume is True:  # adele-train --resume: the run directory's latest checkpoint
         if not run_dir:
@@ -1328,28 +1328,39 @@ def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, eva
                                 max_time_s / 60.0, tr.iteration)
                     status = "interrupted"
                     break
+    except BaseException:
+        _close_writer(writer)  # what was submitted is still written
+        raise
     finally:
         if bar is not None:
             bar.close()
-        if writer is not None:
-            waited = writer.close()
-            if waited > 1.0:
-                log.info("waited %.1f s for background writes (previews, checkpoints)", waited)
-    if run_dir and (status == "interrupted" or tr.iteration == end):
-        last_ckpt = tr.save()
+    will_eval = evaluate_at_end and tr.iteration >= total and status != "interrupted"
+    try:
+        # the last checkpoint and curves.png are written on the writer thread; after a completed run they
+        # overlap the evaluation (the fourteenth H100 run spent 3.3 s on them between training and evaluation)
+        if run_dir and (status == "interrupted" or tr.iteration == end):
+            last_ckpt = tr.save(writer=writer)
+        if run_dir:
+            with open(os.path.join(run_dir, "history.json"), "w") as f:
+                json.dump(tr.history, f)
+            writer.submit(_write_curves, dict(tr.history), os.path.join(run_dir, "curves.png"))
+        if not will_eval:
+            _close_writer(writer)
+            writer = None
+            if run_dir and (status == "interrupted" or tr.iteration == end):
+                log.info("checkpoint %s", last_ckpt)
+        if status == "interrupted":
+            log.warning("stopped at iteration %d; resume with --resume", tr.iteration)
+            return TrainResult("interrupted", tr.iteration, run_dir)
+        metrics = None
+        if will_eval:
+            t_eval = time.perf_counter()
+            metrics = evaluate(tr, run_dir, write_outputs=run_dir is not None)
+    finally:
+        _close_writer(writer)
+    if will_eval and run_dir:
         log.info("checkpoint %s", last_ckpt)
-    if run_dir:
-        with open(os.path.join(run_dir, "history.json"), "w") as f:
-            json.dump(tr.history, f)
-        if plot_curves(tr.history, os.path.join(run_dir, "curves.png")) is False:
-            log.info("curves.png skipped (matplotlib not installed)")
-    if status == "interrupted":
-        log.warning("stopped at iteration %d; resume with --resume", tr.iteration)
-        return TrainResult("interrupted", tr.iteration, run_dir)
-    metrics = None
-    if evaluate_at_end and tr.iteration >= total:
-        t_eval = time.perf_counter()
-        metrics = evaluate(tr, run_dir, write_outputs=run_dir is not None)
+    if will_eval:
         metrics["train_time_s"] = tr.wall_time_s
         metrics["eval_time_s"] = time.perf_counter() - t_eval
         log.info("evaluation %.1f s: %s", metrics["eval_time_s"],
@@ -1387,6 +1398,22 @@ def _json_default(o):
     if isinstance(o, torch.Tensor):
         return o.tolist()
     return str(o)
+
+
+def _close_writer(writer) -> None:
+    """Waits for a :class:`~adele.train.previews.BackgroundWriter`'s queued writes and stops it (None: nothing)."""
+    if writer is None:
+        return
+    waited = writer.close()
+    if waited > 1.0:
+        log.info("waited %.1f s for background writes (previews, checkpoints, curves)", waited)
+
+
+def _write_curves(history: dict, path: str) -> None:
+    from adele.train.previews import plot_curves
+
+    if plot_curves(history, path) is False:
+        log.info("curves.png skipped (matplotlib not installed)")
 
 
 def _write_preview(tr: Trainer, cams, gt, path: str, writer=None) -> None:
