@@ -138,6 +138,31 @@ def test_dtu_steps_on_synthetic_stand_in():
     assert out4["accuracy"] < 0.45
 
 
+def _vertex_manifold_reference(f) -> bool:
+    """Every undirected edge in at most two faces and, at every used vertex, its faces one connected set
+    when two faces are joined by a shared edge through that vertex (slow, per vertex)."""
+    edges = {}
+    for t in f:
+        for j in range(3):
+            e = tuple(sorted((int(t[j]), int(t[(j + 1) % 3]))))
+            edges[e] = edges.get(e, 0) + 1
+    if max(edges.values()) > 2:
+        return False
+    for vtx in np.unique(f):
+        inc = [i for i, t in enumerate(f) if vtx in t]
+        seen, todo = {inc[0]}, [inc[0]]
+        while todo:
+            i = todo.pop()
+            for k in inc:
+                shared = set(map(int, f[i])) & set(map(int, f[k]))
+                if k not in seen and vtx in shared and len(shared) >= 2:
+                    seen.add(k)
+                    todo.append(k)
+        if len(seen) != len(inc):
+            return False
+    return True
+
+
 def test_mesh_report_and_filters():
     v, f = _sphere_mesh(2)
     r = mesh_report(v, f)
@@ -153,6 +178,15 @@ def test_mesh_report_and_filters():
     tf = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3], [0, 4, 5], [0, 6, 4], [0, 5, 6], [4, 6, 5]])
     r3 = mesh_report(tv, tf)
     assert r3["watertight"] and not r3["vertex_manifold"]
+    # the fan count against a per-vertex flood fill over the faces at the vertex that share an edge there
+    rng = np.random.default_rng(3)
+    for trial in range(40):
+        nv = int(rng.integers(4, 12))
+        ff = np.stack([rng.choice(nv, 3, replace=False) for _ in range(int(rng.integers(1, 14)))])
+        if trial % 2:  # a closed mesh with extra faces glued on: edge-manifold or not, often one fan
+            ff = np.concatenate([tf, ff % 7])
+        assert mesh_report(tv if trial % 2 else rng.normal(size=(nv, 3)), ff)["vertex_manifold"] == \
+            _vertex_manifold_reference(ff)
     # visibility filtering
     counts = np.zeros(len(f), int)
     counts[: len(f) // 2] = 3

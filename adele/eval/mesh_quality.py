@@ -39,29 +39,42 @@ def face_angles(verts, faces) -> np.ndarray:
     return out
 
 
-def _components(n_nodes: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def _components_n(n_nodes: int, a: np.ndarray, b: np.ndarray):
+    """(number of components, component label [n_nodes]) of the undirected graph with edges a[k] - b[k]."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
     g = coo_matrix((np.ones(len(a)), (a, b)), shape=(n_nodes, n_nodes))
-    return connected_components(g, directed=False)[1]
+    return connected_components(g, directed=False)
 
 
-def edge_stats(faces):
-    """(undirected edge keys [E,2], use count [E], directed-duplicate flag [E]) of a face array."""
-    _, f = _np_mesh(np.zeros((0, 3)), faces)
+def _components(n_nodes: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return _components_n(n_nodes, a, b)[1]
+
+
+def _edge_table(f: np.ndarray):
+    """(undirected edge keys [E,2], use count [E], directed-duplicate flag [E], edge of each face side
+    [3F]) of an int64 face array; face side j of face i (vertices f[i, j] -> f[i, (j + 1) % 3]) is entry
+    j * F + i."""
     d = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], 0)
     u = np.sort(d, axis=1)
     # rows (lo, hi) as one int64 key lo * n + hi: a 1-D unique sorts ~10x faster than np.unique(axis=0),
     # with the same (lexicographic) order
     n = int(f.max()) + 1 if f.size else 1
     ukeys, inv, counts = np.unique(u[:, 0] * n + u[:, 1], return_inverse=True, return_counts=True)
+    inv = inv.ravel()
     keys = np.stack([ukeys // n, ukeys % n], 1)
     # directed uses: an edge used twice must be used once in each direction
     fwd = (d[:, 0] < d[:, 1]).astype(np.int64)
-    nfwd = np.bincount(inv.ravel(), weights=fwd, minlength=len(keys))
+    nfwd = np.bincount(inv, weights=fwd, minlength=len(keys))
     bad_dir = (counts == 2) & (nfwd != 1)
-    return keys, counts, bad_dir
+    return keys, counts, bad_dir, inv
+
+
+def edge_stats(faces):
+    """(undirected edge keys [E,2], use count [E], directed-duplicate flag [E]) of a face array."""
+    _, f = _np_mesh(np.zeros((0, 3)), faces)
+    return _edge_table(f)[:3]
 
 
 def mesh_report(verts, faces, angle_bins: int = 18) -> dict:
@@ -73,24 +86,27 @@ def mesh_report(verts, faces, angle_bins: int = 18) -> dict:
                    num_components=0, euler_characteristic=int(len(v)), boundary_edges=0,
                    nonmanifold_edges=0, degenerate_faces=0, angle_hist_deg={"edges": [], "counts": []})
         return rep
-    keys, counts, bad_dir = edge_stats(f)
+    keys, counts, bad_dir, side_edge = _edge_table(f)
     boundary = int((counts == 1).sum())
     nonman = int((counts > 2).sum())
     edge_manifold = nonman == 0
     oriented = bool(edge_manifold and not bad_dir.any())
-    # vertex manifoldness: the link of every used vertex must be one connected fan
+    # vertex manifoldness: the link of every used vertex must be one connected fan. A fan node is a (vertex,
+    # incident edge) pair, numbered 2 e + (the vertex is edge e's higher end); the corner of face i at vertex
+    # f[i, j] joins its two edges' nodes: side j (to the next vertex) and side j - 1 (from the previous one)
+    nv, nf = len(v), len(f)
+    corner_v = f.T.reshape(-1)  # corner j * F + i = f[i, j]
+    e_next = side_edge
+    e_prev = side_edge.reshape(3, nf)[[2, 0, 1]].reshape(-1)
+    node_a = 2 * e_next + (corner_v == keys[e_next, 1])
+    node_b = 2 * e_prev + (corner_v == keys[e_prev, 1])
+    n_comp, comp = _components_n(2 * len(keys), node_a, node_b)
+    owner = keys.reshape(-1)  # node 2 e + s belongs to keys[e, s]
+    # every edge's two ends are used vertices, so each fan has nodes, and all of them have one owner
+    comp_owner = np.empty(n_comp, np.int64)
+    comp_owner[comp] = owner
+    fans = np.bincount(comp_owner, minlength=nv)
     corner_v = f.reshape(-1)
-    a_nb = np.roll(f, -1, axis=1).reshape(-1)
-    b_nb = np.roll(f, -2, axis=1).reshape(-1)
-    nv = len(v)
-    node_a = corner_v * nv + a_nb
-    node_b = corner_v * nv + b_nb
-    nodes, inv = np.unique(np.concatenate([node_a, node_b]), return_inverse=True)
-    comp = _components(len(nodes), inv[: len(node_a)], inv[len(node_a):])
-    owner = nodes // nv
-    # distinct (vertex, fan component) pairs, as one int64 key (1-D unique, as edge_stats)
-    per_vertex = np.unique(owner * len(nodes) + comp) // len(nodes)
-    fans = np.bincount(per_vertex, minlength=nv)
     used_v = np.flatnonzero(np.bincount(corner_v, minlength=nv))  # = np.unique(corner_v)
     vertex_manifold = bool(edge_manifold and (fans[used_v] == 1).all())
     # connected components over faces via shared vertices
