@@ -11,7 +11,10 @@
 # Lease checklist (what the ninth round's lost lease taught; a lease is 30 min of device time in all):
 # - the goal names an H100, but the eleventh to thirteenth rounds ran on H200s (named H100 starts failed,
 #   calls without a kind got H200s): name nvidia-h100-x1 in the first call (a failed start costs ~90 s; in
-#   the fourteenth round the first one failed and a second one ~10 min later came);
+#   the fourteenth round the first one failed and a second one ~10 min later came; in the fifteenth, six
+#   H100 and five H200 starts failed over two hours, 90-105 s of device time each for an H100 and 180-195 s
+#   for an H200, and the run no longer fitted: it needs ~1,050 s with its install, so stop asking for it
+#   once less than that plus one failed start is left);
 # - a run whose time goal is missed needs its per-stage profile table: PROFILE_CKPT=4000 in the waiting
 #   call that sees the run end (adele-profile on the trained state, up to PROFILE_TIMEOUT=150 s);
 # - the fourteenth round's run waited 19.4 s for its cold kernel compile: build the sm_90 kernel cache here
