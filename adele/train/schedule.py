@@ -79,6 +79,11 @@ class Schedule:
             return False
         return (it - start) % every == 0
 
+    @staticmethod
+    def _first_event(start: int, every: int, k: int) -> int:
+        """The first iteration >= ``k`` of the series ``start, start + every, ...`` (``every`` > 0; no end)."""
+        return start if k <= start else start + -(-(k - start) // every) * every
+
     def densify(self, it: int) -> bool:
         g = self.cfg.grid
         if not g.densify or not self.cfg.render.mesh:
@@ -97,8 +102,7 @@ class Schedule:
         g = self.cfg.grid
         if not g.prune or not self.cfg.render.mesh or g.prune_every <= 0:
             return False
-        start, every = int(g.prune_start), int(g.prune_every)
-        nxt = start if it <= start else start + -(-(it - start) // every) * every  # first prune >= it
+        nxt = self._first_event(int(g.prune_start), int(g.prune_every), it)
         end = int(self.cfg.train.iterations)
         if g.prune_until is not None:
             end = min(end, int(g.prune_until))
@@ -110,16 +114,12 @@ class Schedule:
         g = self.cfg.grid
         if not g.densify or not self.cfg.render.mesh or g.densify_every <= 0:
             return False
-
-        def first_after(start: int, every: int) -> int:
-            return start if it < start else start + ((it - start) // every + 1) * every
-
-        d = first_after(int(g.densify_start), int(g.densify_every))
+        d = self._first_event(int(g.densify_start), int(g.densify_every), it + 1)
         end = int(self.cfg.train.iterations)
         if g.densify_until is not None:
             end = min(end, int(g.densify_until))
         if g.prune and g.prune_every > 0:
-            p_next = first_after(int(g.prune_start), int(g.prune_every))
+            p_next = self._first_event(int(g.prune_start), int(g.prune_every), it + 1)
             if g.prune_until is None or p_next < int(g.prune_until):
                 end = min(end, p_next)
         return d < end
