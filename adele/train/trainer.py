@@ -1335,31 +1335,27 @@ def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, eva
         if bar is not None:
             bar.close()
     will_eval = evaluate_at_end and tr.iteration >= total and status != "interrupted"
+    save_last = bool(run_dir) and (status == "interrupted" or tr.iteration == end)
+    metrics = None
     try:
         # the last checkpoint and curves.png are written on the writer thread; after a completed run they
         # overlap the evaluation (the fourteenth H100 run spent 3.3 s on them between training and evaluation)
-        if run_dir and (status == "interrupted" or tr.iteration == end):
+        if save_last:
             last_ckpt = tr.save(writer=writer)
         if run_dir:
             with open(os.path.join(run_dir, "history.json"), "w") as f:
                 json.dump(tr.history, f)
             writer.submit(_write_curves, dict(tr.history), os.path.join(run_dir, "curves.png"))
-        if not will_eval:
-            _close_writer(writer)
-            writer = None
-            if run_dir and (status == "interrupted" or tr.iteration == end):
-                log.info("checkpoint %s", last_ckpt)
-        if status == "interrupted":
-            log.warning("stopped at iteration %d; resume with --resume", tr.iteration)
-            return TrainResult("interrupted", tr.iteration, run_dir)
-        metrics = None
         if will_eval:
             t_eval = time.perf_counter()
             metrics = evaluate(tr, run_dir, write_outputs=run_dir is not None)
     finally:
-        _close_writer(writer)
-    if will_eval and run_dir:
+        _close_writer(writer)  # the checkpoint and curves are on disk from here on
+    if save_last:
         log.info("checkpoint %s", last_ckpt)
+    if status == "interrupted":
+        log.warning("stopped at iteration %d; resume with --resume", tr.iteration)
+        return TrainResult("interrupted", tr.iteration, run_dir)
     if will_eval:
         metrics["train_time_s"] = tr.wall_time_s
         metrics["eval_time_s"] = time.perf_counter() - t_eval
