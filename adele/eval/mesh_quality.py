@@ -39,17 +39,13 @@ def face_angles(verts, faces) -> np.ndarray:
     return out
 
 
-def _components_n(n_nodes: int, a: np.ndarray, b: np.ndarray):
+def _components(n_nodes: int, a: np.ndarray, b: np.ndarray):
     """(number of components, component label [n_nodes]) of the undirected graph with edges a[k] - b[k]."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
     g = coo_matrix((np.ones(len(a)), (a, b)), shape=(n_nodes, n_nodes))
     return connected_components(g, directed=False)
-
-
-def _components(n_nodes: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return _components_n(n_nodes, a, b)[1]
 
 
 def _edge_table(f: np.ndarray):
@@ -100,17 +96,16 @@ def mesh_report(verts, faces, angle_bins: int = 18) -> dict:
     e_prev = side_edge.reshape(3, nf)[[2, 0, 1]].reshape(-1)
     node_a = 2 * e_next + (corner_v == keys[e_next, 1])
     node_b = 2 * e_prev + (corner_v == keys[e_prev, 1])
-    n_comp, comp = _components_n(2 * len(keys), node_a, node_b)
+    n_comp, comp = _components(2 * len(keys), node_a, node_b)
     owner = keys.reshape(-1)  # node 2 e + s belongs to keys[e, s]
     # every edge's two ends are used vertices, so each fan has nodes, and all of them have one owner
     comp_owner = np.empty(n_comp, np.int64)
     comp_owner[comp] = owner
     fans = np.bincount(comp_owner, minlength=nv)
-    corner_v = f.reshape(-1)
     used_v = np.flatnonzero(np.bincount(corner_v, minlength=nv))  # = np.unique(corner_v)
     vertex_manifold = bool(edge_manifold and (fans[used_v] == 1).all())
     # connected components over faces via shared vertices
-    fc = _components(nv, np.concatenate([f[:, 0], f[:, 1]]), np.concatenate([f[:, 1], f[:, 2]]))
+    fc = _components(nv, np.concatenate([f[:, 0], f[:, 1]]), np.concatenate([f[:, 1], f[:, 2]]))[1]
     ncomp = int(len(np.unique(fc[used_v])))
     ang = face_angles(v, f)
     area2 = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
@@ -185,7 +180,7 @@ def drop_small_components(verts, faces, min_faces: int):
         return v, f, 0
     a = np.concatenate([f[:, 0], f[:, 1]])
     b = np.concatenate([f[:, 1], f[:, 2]])
-    comp = _components(len(v), a, b)[f[:, 0]]  # component of each face
+    comp = _components(len(v), a, b)[1][f[:, 0]]  # component of each face
     sizes = np.bincount(comp)
     keep = sizes[comp] >= int(min_faces)
     n_removed = int((sizes >= 1).sum() - np.unique(comp[keep]).size)
