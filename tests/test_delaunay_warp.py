@@ -282,6 +282,26 @@ def test_repair_from_scipy_tets_and_front_end():
     assert same_as_scipy(tri.points, tri.tets)
 
 
+def test_warp_log_lines_name_stages_and_counts(caplog):
+    # a slow rebuild in a training log must say where its time went: the stages and the counts behind them
+    import re
+
+    rng = np.random.default_rng(4)
+    n = 800
+    p = rng.random((n, 3))
+    with caplog.at_level(logging.INFO, logger="adele.tetgrid"):
+        tri = triangulate(p, "warp")
+        p2 = p + 0.05 * spacing(n) * rng.normal(size=p.shape)
+        rep = repair_triangulation(p2, tri)
+    assert rep.repaired
+    full = [r.getMessage() for r in caplog.records if r.getMessage().startswith("triangulate[warp]: 800 points")]
+    fix = [r.getMessage() for r in caplog.records if r.getMessage().startswith("repair_triangulation[warp]")]
+    assert len(full) == 1 and len(fix) == 1, caplog.text
+    assert re.search(r"; (\w+ [0-9.]+, )*waves [0-9.]+.*waves \d+, apex_searches \d+.*grid \d+x\d+x\d+\)$", full[0]), full[0]
+    assert re.search(r"; setup [0-9.]+.*check [0-9.]+.*waves \d+.*removed_tets \d+, new_tets \d+.*grid \d+x\d+x\d+\)$",
+                     fix[0]), fix[0]
+
+
 @pytest.mark.parametrize("device", DEVICES)
 def test_repair_points_moved_out_of_their_star(device):
     """Points moved by several spacings land in kept tets far from the cavity, which the refill leaves

@@ -2834,6 +2834,7 @@ def _repair_cavity(dl: WarpDelaunay, old, nb, tbad, max_waves: int = 64):
     ki = _compact_indices(keep, dev)
     if len(ki) == 0 or len(faces) == 0:
         return None, "nothing to keep"
+    t_refill = time.perf_counter()  # the compactions above read their counts back: the device is idle here
     new_t, waves, n_search = _regrow(dl, faces, max_waves)
     if new_t is None:
         return None, waves
@@ -2843,7 +2844,8 @@ def _repair_cavity(dl: WarpDelaunay, old, nb, tbad, max_waves: int = 64):
     if len(new_t):
         wp.copy(res_t, new_t, dest_offset=len(ki), src_offset=0, count=len(new_t))
     return res_t, {"method": "cavity", "removed_tets": m - len(ki), "new_tets": len(new_t), "waves": waves,
-                   "verified_tets": n_verified, "hull_removed": int(nhull.numpy()[0]), "apex_searches": n_search}
+                   "verified_tets": n_verified, "hull_removed": int(nhull.numpy()[0]), "apex_searches": n_search,
+                   "refill_s": round(time.perf_counter() - t_refill, 4)}
 
 
 def _concat(chunks, dtype, device):

@@ -375,6 +375,18 @@ def _warp_validate(points: np.ndarray, tets: np.ndarray) -> None:
     (logger.info if rep.ok else logger.warning)("triangulate[warp] validation: %s", rep.summary())
 
 
+def _warp_summary(res) -> str:
+    """One log fragment for a :class:`~adele.kernels.delaunay_warp.WarpResult`: the seconds of its stages
+    and the counts that explain them (waves, apex searches, cavity tets, the cavity refill's seconds, grid cells),
+    e.g. ``"setup 0.021, check 0.048, cavity 1.02; waves 22, apex_searches 91234, grid 55x56x55"``."""
+    st = ", ".join(f"{k} {v:.3f}" for k, v in res.stage_seconds.items())
+    keys = ("waves", "apex_searches", "removed_tets", "new_tets", "verified_tets", "refill_s", "left_out_passes")
+    cnt = [f"{k} {res.info[k]}" for k in keys if k in res.info]
+    if "grid_dims" in res.info:
+        cnt.append("grid " + "x".join(str(int(d)) for d in res.info["grid_dims"]))
+    return "; ".join(x for x in (st, ", ".join(cnt)) if x)
+
+
 def _triangulate_warp_fast(p: np.ndarray, diag: float, dup_tol: float, flat_tol: float, t_start: float,
                            stages: dict) -> Triangulation | None:
     """One warp run with the front end's checks done on the device: returns the result when there is
@@ -410,8 +422,8 @@ def _triangulate_warp_fast(p: np.ndarray, diag: float, dup_tol: float, flat_tol:
     stages.update(backend=backend_seconds, orient=0.0, finish=0.0)
     stages.update({f"warp_{k}": v for k, v in res.stage_seconds.items()})
     seconds = time.perf_counter() - t_start
-    logger.info("triangulate[warp]: %d points -> %d tets in %.3f s (back end %.3f s on %s, checks on the device)",
-                len(p), len(tets), seconds, backend_seconds, res.device)
+    logger.info("triangulate[warp]: %d points -> %d tets in %.3f s (back end %.3f s on %s, checks on the device; %s)",
+                len(p), len(tets), seconds, backend_seconds, res.device, _warp_summary(res))
     return Triangulation(tets=tets, points=p, backend="warp", seconds=seconds, backend_seconds=backend_seconds,
                          attempts=1, stage_seconds=stages, warp_result=res)
 
@@ -768,9 +780,9 @@ def repair_triangulation(points, prev_tets, backend: str = "warp", download: boo
         _warp_validate(p if p is not None else p_in.double().cpu().numpy(),
                        tets if tets is not None else res.tets_wp.numpy().reshape(-1, 4))
     seconds = time.perf_counter() - t_start
-    logger.info("repair_triangulation[warp]: %d points -> %d tets in %.3f s (%d stars recomputed in %d round(s)%s)",
+    logger.info("repair_triangulation[warp]: %d points -> %d tets in %.3f s (%d stars recomputed in %d round(s)%s; %s)",
                 len(p_in), len(res.tets_wp), seconds, res.n_recomputed, res.rounds,
-                "" if tets is not None else ", tets left on " + str(res.device))
+                "" if tets is not None else ", tets left on " + str(res.device), _warp_summary(res))
     return Triangulation(tets=tets, points=p if p is not None else p_in.clone(), backend="warp", seconds=seconds,
                          backend_seconds=res.seconds, stage_seconds=dict(res.stage_seconds),
                          repaired=bool(res.repaired), warp_result=res)
