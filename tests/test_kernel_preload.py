@@ -88,3 +88,24 @@ def test_compile_ahead_writes_sm90_binaries_without_a_gpu(monkeypatch, capsys):
     assert found, os.listdir(wp.config.kernel_cache_dir)
     assert kp.main(["--config", "configs/demo.yaml", "--arch", "9"]) == 2  # not a compute capability
     assert kp.main(["--config", "configs/no_such.yaml", "--arch", "90"]) == 2
+
+
+def test_preload_imports_what_the_optimizer_would():
+    # a fresh interpreter: torch._dynamo is imported by the preload thread, so the trainer's first
+    # torch.optim constructor no longer pays for it in the trainer build
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, time, torch\n"
+        "assert 'torch._dynamo' not in sys.modules\n"
+        "from adele.train import kernel_preload as kp\n"
+        "p = kp.KernelPreload([], 'cpu').start(); p.wait()\n"
+        "assert p.error is None and 'torch._dynamo' in sys.modules, p.summary()\n"
+        "t = time.perf_counter(); torch.optim.AdamW([torch.nn.Parameter(torch.zeros(2))], lr=1e-3)\n"
+        "print(p.import_seconds, time.perf_counter() - t, p.summary())\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    imp, adam, summary = out.stdout.split(maxsplit=2)
+    assert float(imp) > float(adam) and "torch._dynamo imported in" in summary

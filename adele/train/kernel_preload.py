@@ -10,7 +10,9 @@ the middle of the first training steps: on a 2-core CPU here the modules of ``co
 several worker threads, while ``adele-train`` loads the scene; ``adele-train`` calls
 :meth:`KernelPreload.wait` before it calls the trainer, so no kernel is launched while a module is still
 compiling, and prints :meth:`KernelPreload.summary`. With a warm
-cache it costs well under a second (each module's hash is checked, nothing is compiled).
+cache it costs well under a second (each module's hash is checked, nothing is compiled). The same thread
+then imports ``torch._dynamo``, which the trainer's first ``torch.optim`` constructor would otherwise
+import in the trainer build (1.3-1.7 s on the 2-core CPU).
 
 Set ``ADELE_KERNEL_PRELOAD=0`` to turn it off (the modules then compile on first launch, as before).
 
@@ -75,6 +77,7 @@ class KernelPreload:
         self.max_workers = max_workers if max_workers is not None else min(8, os.cpu_count() or 1)
         self.seconds: float | None = None
         self.waited = 0.0
+        self.import_seconds = 0.0  # torch._dynamo, imported after the kernels (see _run)
         self.error: BaseException | None = None
         self._thread: threading.Thread | None = None
 
@@ -87,10 +90,10 @@ class KernelPreload:
         return self
 
     def _run(self) -> None:
+        import importlib
+
         t0 = time.perf_counter()
         try:
-            import importlib
-
             import warp as wp
 
             mods = []
@@ -102,6 +105,14 @@ class KernelPreload:
         except BaseException as e:  # noqa: BLE001 -- reported by wait(); first launches compile instead
             self.error = e
         self.seconds = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        try:
+            # the trainer's first torch.optim constructor imports torch._dynamo (~800 modules: 1.3-1.7 s on
+            # the 2-core CPU, all of it in the trainer build otherwise); here it overlaps the scene load
+            importlib.import_module("torch._dynamo")
+        except Exception:  # noqa: BLE001 -- the optimizer then imports it itself, as without this
+            pass
+        self.import_seconds = time.perf_counter() - t1
 
     def wait(self) -> tuple[float, float]:
         """Block until the preload is done. Returns (its seconds, seconds spent waiting here); a failure
@@ -119,7 +130,8 @@ class KernelPreload:
         if self.error is not None:
             return f"preload failed ({type(self.error).__name__}: {self.error}); compiled at first launch"
         return (f"{len(self.modules)} Warp modules ready on {self.device} in {self.seconds or 0.0:.1f} s "
-                f"({self.max_workers} threads, while the scene loaded; waited {self.waited:.1f} s)")
+                f"({self.max_workers} threads, while the scene loaded, then torch._dynamo imported in "
+                f"{self.import_seconds:.1f} s; waited {self.waited:.1f} s)")
 
 
 def preload_enabled() -> bool:
