@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Runs on the GPU machine (see README "Performance"): the test suite with CUDA enabled, then the
 # kernel benchmarks on the same card, one after the other. Output: JSON lines and logs under $OUT
-# (or ./out). Usage: bash benchmarks/gpu_suite.sh [tests|bench|all|profile]
+# (or ./out). Usage: bash benchmarks/gpu_suite.sh [tests|bench|all|profile|demo]
+# tests: PYTEST_ARGS (e.g. "-k cuda") narrows the run and PYTEST_LOG names its log (default pytest_cuda.log);
+# demo: configs/demo.yaml with --device cuda (its own scene, generated there), metrics.json -> demo_cuda_metrics.json
 set -u
 what=${1:-all}
 out=${OUT:-out}
@@ -9,7 +11,7 @@ mkdir -p "$out"
 export WARP_CACHE_PATH=${WARP_CACHE_PATH:-/tmp/warpcache} PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$out/gpu.txt"
 if [ "$what" = tests ] || [ "$what" = all ]; then
-  timeout ${TEST_TIMEOUT:-330} python3 -m pytest -q -p no:cacheprovider -x --durations=15 tests ${PYTEST_ARGS:-} 2>&1 | tee "$out/pytest_cuda.log" | tail -40
+  timeout ${TEST_TIMEOUT:-330} python3 -m pytest -q -p no:cacheprovider -x --durations=15 tests ${PYTEST_ARGS:-} 2>&1 | tee "$out/${PYTEST_LOG:-pytest_cuda.log}" | tail -40
 fi
 if [ "$what" = bench ] || [ "$what" = all ]; then
   b="$out/bench_cuda.jsonl"
@@ -35,4 +37,9 @@ if [ "$what" = profile ]; then
   prof hashgrid --backend warp
   prof hashgrid --backend torch --rows 15
   prof mt --points 1000000 --backend tetgen
+fi
+if [ "$what" = demo ]; then
+  timeout ${DEMO_TIMEOUT:-300} python3 -m adele.train.cli --config configs/demo.yaml --device cuda --out /tmp/demo_cuda --force \
+    2>&1 | tee "$out/demo_cuda.log" | grep -v '%|' | tail -25
+  cp /tmp/demo_cuda/metrics.json "$out/demo_cuda_metrics.json" 2>/dev/null || echo "no metrics.json (run did not finish)"
 fi
