@@ -27,7 +27,8 @@ grid:
   # each prune (2000, 2500, ... 4000) only marks its vertices; the densification 200 iterations later
   # removes them and inserts in one update, so one full Delaunay build follows instead of two (the H100
   # run in docs/performance.md, fourteenth round: full builds of 2.4-3.9 s after each prune and each refill
-  # at ~1M points; the scheduled rebuild at the prune is then a repair, 1.1-1.3 s). Not yet timed on a GPU
+  # at ~1M points; the scheduled rebuild at the prune is then a repair, 1.1-1.3 s). On in the seventeenth
+  # round's H100 run (795 s in all, docs/performance.md); its own saving not A/B-timed on a GPU
   prune_with_densify: true
 
 model:
@@ -49,8 +50,10 @@ render:
   shade_budget: 8388608
   # skip back-facing triangles when rasterizing training views: the cameras (distance 1) are outside the
   # grid (ROI radius 0.6), so the closed mesh's back faces are never visible (a CPU test gives identical
-  # steps); CPU, bench_raster 1.3M triangles at 512x512: rasterize 444-498 -> 261-290 ms; not yet timed on a GPU
+  # steps); CPU, bench_raster 1.3M triangles at 512x512: rasterize 444-498 -> 261-290 ms; on in the GPU runs
+  # since the seventh round, not A/B-timed on a GPU
   cull_backfaces: true
   # queue each micro-batch's NeuS ray march before its mesh shading (hybrid phase), so the march's host read
-  # does not drain the GPU queue; changes only the order of the random draws. Not yet timed on a GPU
+  # does not drain the GPU queue; changes only the order of the random draws. On in the
+  # thirteenth, fourteenth and seventeenth rounds' GPU runs, not A/B-timed on a GPU
   overlap_volumetric_march: true
