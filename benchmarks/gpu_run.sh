@@ -30,6 +30,9 @@
 #   and carried paths do not stay on the machine for later calls that do not name them again;
 # - wait with WAIT=280 or so rather than ~560: a call whose machine is taken back returns nothing, so
 #   shorter calls bring the logs (train.log, history.json) back more often;
+# - copy what each call brings back (files_at) into benchmarks/results/ right away and commit it: the
+#   seventeenth round's H100 run (795 s) came back, but the VM was restarted during the next call and its
+#   files were lost before they were copied, so only the figures read in the output survived;
 # - tests, profiles and benchmarks after the run has finished, in what device time is left; but the
 #   wheel-part calls before the install can run pure-torch work, costing only its own run time, e.g.
 #   `python3 benchmarks/bench_shading_mlp.py --device cuda` (the per-sample MLPs alone, no Warp needed) or
