@@ -39,6 +39,7 @@ if [ "$what" = profile ]; then
   prof mt --points 1000000 --backend tetgen
 fi
 if [ "$what" = demo ]; then
+  rm -rf /tmp/demo_cuda  # a run that fails before --force replaces the directory must not hand back old metrics
   timeout ${DEMO_TIMEOUT:-300} python3 -m adele.train.cli --config configs/demo.yaml --device cuda --out /tmp/demo_cuda --force \
     2>&1 | tee "$out/demo_cuda.log" | grep -v '%|' | tail -25
   cp /tmp/demo_cuda/metrics.json "$out/demo_cuda_metrics.json" 2>/dev/null || echo "no metrics.json (run did not finish)"
