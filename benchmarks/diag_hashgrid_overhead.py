@@ -7,9 +7,9 @@ count (paper config: 16 levels, F = 2, T = 2^19, resolutions 32..2048, uniform r
 - ``wall``: the benchmark's step (``table.grad = None; x.grad = None; grid(x).backward(g)``), synchronised;
 - ``device_span``: CUDA events recorded on torch's stream before and after that step (the device timeline
   from the first to the last op, idle gaps included) and ``kernel_sum``: the device time of the step's
-  kernels from torch.profiler (no gaps);
+  kernels from torch.profiler (no gaps; also for the ``table_only`` and ``fwd`` variants);
 - ``host``: process CPU time of the step (all threads: the autograd engine runs CUDA backward nodes on
-  its own device thread);
+  its own device thread; on CUDA it includes the synchronisation's spin-wait, so it is near the wall time);
 - variants of the step: ``accumulate`` (the table gradient is kept and added to, no new zeroed
   buffer), ``table_only`` (``x`` needs no gradient), ``autograd_grad`` (``torch.autograd.grad`` instead of
   ``.backward()``), ``fwd`` (no-grad forward) and ``raw`` (the forward and backward launch functions called
@@ -193,8 +193,8 @@ def main():
             w, wmin, h, sp = _measure(fn, tdev, args.repeat)
             row = {"bench": "diag_hashgrid_overhead", "device": name, "points": P, "variant": vname,
                    "wall_ms": w, "wall_min_ms": wmin, "host_cpu_ms": h, "device_span_ms": sp}
-            if vname == "step":
-                ks, per = _kernel_sum(step, tdev)
+            if vname in ("step", "table_only", "fwd"):
+                ks, per = _kernel_sum(fn, tdev)
                 row["kernel_sum_ms"] = ks
                 row["kernels_ms_10_steps"] = per
             print(json.dumps(row), flush=True)
