@@ -134,7 +134,7 @@ def _config_rows(args, step, tdev, name, P):
                           "kernels_ms_10_steps": per}), flush=True)
 
 
-def main():
+def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--repeat", type=int, default=30)
@@ -143,7 +143,7 @@ def main():
     ap.add_argument("--configs", default=None, help="';'-separated Warp kernel variants (k=v,k=v): step only")
     ap.add_argument("--points-kind", default="random", choices=["random", "coherent"],
                     help="uniform random points, or bench_hashgrid.py's offset-sample-like ones")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     init_warp()
     dev = resolve_device(args.device)
     tdev = dev.torch

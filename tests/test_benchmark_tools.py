@@ -132,3 +132,28 @@ def test_innermost_interval_sweep():
 
     iv = [(0, 100, "a"), (10, 20, "b"), (30, 60, "c"), (40, 50, "d"), (200, 300, "e")]
     assert dg.innermost(iv, [5, 15, 25, 45, 55, 150, 250, 400]) == ["a", "b", "a", "d", "c", "(none)", "e", "(none)"]
+
+
+def test_diag_hashgrid_overhead_reports_every_variant_on_cpu(capsys):
+    """benchmarks/diag_hashgrid_overhead.py (it calls the Warp hash grid's private launch functions, so it
+    breaks if they change) prints one line per step variant, and with --configs one per kernel variant,
+    restoring the default kernel config afterwards; an unknown config key is refused by name."""
+    import json
+
+    import diag_hashgrid_overhead as dh
+
+    from adele.kernels import hashgrid_warp as hw
+
+    before = dict(hw.CONFIG["cpu"])
+    dh.main(["--device", "cpu", "--sizes", "64", "--repeat", "1"])
+    recs = [json.loads(ln) for ln in capsys.readouterr().out.splitlines() if ln.startswith("{")]
+    assert [r["variant"] for r in recs] == ["step", "accumulate", "table_only", "autograd_grad", "fwd", "raw"]
+    assert all(r["points"] == 64 and r["wall_ms"] > 0 and r["device_span_ms"] is None for r in recs)
+    dh.main(["--device", "cpu", "--sizes", "64", "--repeat", "1", "--points-kind", "coherent",
+             "--configs", ";lpt=2"])
+    recs = [json.loads(ln) for ln in capsys.readouterr().out.splitlines() if ln.startswith("{")]
+    assert [(r["config"], r["points_kind"]) for r in recs] == [("default", "coherent"), ("lpt=2", "coherent")]
+    assert hw.CONFIG["cpu"] == before
+    with pytest.raises(SystemExit, match="nope"):
+        dh.main(["--device", "cpu", "--sizes", "64", "--repeat", "1", "--configs", "nope=1"])
+    assert hw.CONFIG["cpu"] == before
