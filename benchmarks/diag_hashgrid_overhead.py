@@ -32,18 +32,17 @@ import statistics
 import sys
 import time
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(HERE, ".."))
+sys.path.insert(0, HERE)
 
 import torch  # noqa: E402
 
 from adele.device import device_name, init_warp, resolve_device  # noqa: E402
 from adele.kernels import hashgrid_warp as hw  # noqa: E402
 from adele.model.hashgrid import HashGrid  # noqa: E402
-
-
-def _sync(dev):
-    if dev.type == "cuda":
-        torch.cuda.synchronize(dev)
+from bench_hashgrid import _apply_config, _parse_config, make_points  # noqa: E402
+from profile_kernels import _sync  # noqa: E402
 
 
 def _measure(fn, dev, repeat, warmup=3):
@@ -71,7 +70,7 @@ def _measure(fn, dev, repeat, warmup=3):
 
 
 def _kernel_sum(fn, dev, steps=10):
-    """Median over steps of the summed device time (ms) of the step's kernels and memsets, and the
+    """Mean over ``steps`` of the summed device time (ms) of the step's kernels and memsets, and the
     per-kernel totals of all steps (name -> ms), from torch.profiler."""
     from torch.profiler import ProfilerActivity, profile
 
@@ -87,9 +86,6 @@ def _kernel_sum(fn, dev, steps=10):
     per_kernel: dict = {}
     total = 0.0
     for ev in prof.key_averages():
-        dt = getattr(ev, "device_time_total", None)
-        if dt is None:
-            dt = getattr(ev, "cuda_time_total", 0.0)
         self_dt = getattr(ev, "self_device_time_total", None)
         if self_dt is None:
             self_dt = getattr(ev, "self_cuda_time_total", 0.0)
@@ -100,34 +96,16 @@ def _kernel_sum(fn, dev, steps=10):
     return round(total / steps, 4), per_kernel
 
 
-def _points(P, kind, gen):
-    if kind == "random":
-        return (torch.rand(P, 3, generator=gen) * 2 - 1) * 0.6
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    from bench_hashgrid import make_points
-
-    return make_points(P, kind, gen)
-
-
 def _config_rows(args, step, tdev, name, P):
     """One JSON line per kernel variant of ``args.configs``: wall, device span and kernel sum of ``step``."""
     dev_type = "cuda" if tdev.type == "cuda" else "cpu"
-    default = dict(hw.CONFIG[dev_type])
     for text in args.configs.split(";"):
-        cfg = {}
-        for item in filter(None, (t.strip() for t in text.split(","))):
-            k, _, v = item.partition("=")
-            if k not in default:
-                raise SystemExit(f"--configs: unknown key {k!r} (one of {sorted(default)})")
-            cfg[k] = bool(int(v)) if k == "vec" else int(v)
-        hw.CONFIG[dev_type].clear()
-        hw.CONFIG[dev_type].update(default, **cfg)
+        old = _apply_config(_parse_config(text), dev_type)
         try:
             w, wmin, _, sp = _measure(step, tdev, args.repeat)
             ks, per = _kernel_sum(step, tdev)
         finally:
-            hw.CONFIG[dev_type].clear()
-            hw.CONFIG[dev_type].update(default)
+            hw.CONFIG[dev_type].update(old)
         print(json.dumps({"bench": "diag_hashgrid_config", "device": name, "points": P,
                           "points_kind": args.points_kind, "config": text or "default", "wall_ms": w,
                           "wall_min_ms": wmin, "device_span_ms": sp, "kernel_sum_ms": ks,
@@ -140,7 +118,8 @@ def main(argv=None):
     ap.add_argument("--repeat", type=int, default=30)
     ap.add_argument("--sizes", default="1024,65536,1048576")
     ap.add_argument("--table", action="store_true", help="also print torch.profiler's table for each size")
-    ap.add_argument("--configs", default=None, help="';'-separated Warp kernel variants (k=v,k=v): step only")
+    ap.add_argument("--configs", default=None,
+                    help="';'-separated Warp kernel variants, each as bench_hashgrid.py --config (k=v,k=v): step only")
     ap.add_argument("--points-kind", default="random", choices=["random", "coherent"],
                     help="uniform random points, or bench_hashgrid.py's offset-sample-like ones")
     args = ap.parse_args(argv)
@@ -151,7 +130,7 @@ def main(argv=None):
     grid = HashGrid(16, 2, 19, 32, 2048, backend="warp").to(tdev)
     gen = torch.Generator().manual_seed(0)
     for P in (int(s) for s in args.sizes.split(",")):
-        x0 = _points(P, args.points_kind, gen).to(tdev)
+        x0 = make_points(P, args.points_kind, gen).to(tdev)
         g = torch.randn(P, grid.output_dim, generator=gen).to(tdev)
         x = x0.clone().requires_grad_(True)
 
@@ -175,10 +154,9 @@ def main(argv=None):
             with torch.no_grad():
                 grid(x0)
 
-        levels = grid._warp_levels() if hasattr(grid, "_warp_levels") else None
+        levels, box = grid._warp_levels(), grid._warp_box()
 
         def raw():
-            box = grid._warp_box() if hasattr(grid, "_warp_box") else None
             out, dydu = hw._launch_fwd(x0, box, grid.table.detach(), levels, need_dydu=True)
             hw._launch_bwd(x0, box, grid.table.detach(), g, levels, dydu, True, True)
 
@@ -186,9 +164,7 @@ def main(argv=None):
             _config_rows(args, step, tdev, name, P)
             continue
         variants = dict(step=step, accumulate=accumulate, table_only=table_only, autograd_grad=autograd_grad,
-                        fwd=fwd)
-        if levels is not None and hasattr(grid, "_warp_box"):
-            variants["raw"] = raw
+                        fwd=fwd, raw=raw)
         for vname, fn in variants.items():
             w, wmin, h, sp = _measure(fn, tdev, args.repeat)
             row = {"bench": "diag_hashgrid_overhead", "device": name, "points": P, "variant": vname,
