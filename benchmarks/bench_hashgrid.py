@@ -6,7 +6,10 @@ CPU time (all threads; ``*_cpu_time_ms``), which tells contention on a shared ma
 CPU launches use one core; the torch back end uses ``--threads`` (default: torch's choice).
 
 - fwd: ``features = grid(x)`` under ``torch.no_grad()``.
-- fwd_bwd: forward + ``features.backward(g)`` with gradients for the table and for x.
+- fwd_bwd: forward + ``features.backward(g)`` with gradients for the table and for x, each step
+  synchronised (``fwd_bwd_ms``: latency, the host's launch work included), and ``fwd_bwd_pipelined_ms``:
+  ``--repeat`` steps issued back to back with one synchronisation at the end (throughput, the host's
+  work overlapping the device's as in a training loop; median of 3 such runs).
 - (``--double``) eikonal-style double backward: ``grad = autograd.grad(sum(feat @ w), x,
   create_graph=True)`` then ``((|grad|-1)^2).mean().backward()``.
 
@@ -163,6 +166,22 @@ def _time(fn, dev, repeat, warmup):
         ts.append((time.perf_counter() - t0) * 1e3)
         cs.append((time.process_time() - c0) * 1e3)
     return statistics.median(ts), min(ts), statistics.median(cs)
+
+
+def _pipelined(fn, sync, repeat, warmup=3):
+    """Median over 3 runs of the ms per step of ``repeat`` calls of ``fn`` issued back to back, with one
+    ``sync()`` at the end (the host queues the next step while the device runs the last one, as in training)."""
+    for _ in range(warmup):
+        fn()
+    runs = []
+    for _ in range(3):
+        sync()
+        t0 = time.perf_counter()
+        for _ in range(repeat):
+            fn()
+        sync()
+        runs.append((time.perf_counter() - t0) * 1e3 / repeat)
+    return round(statistics.median(runs), 4)
 
 
 def _peak_mem_mb(fn, dev):
@@ -394,7 +413,8 @@ def main(argv=None):
                 row["fwd_cpu_time_ms"] = round(cpu, 1)
             med, mn, cpu = _time(fwd_bwd, dev, args.repeat, args.warmup)
             row.update(fwd_bwd_ms=round(med, 3), fwd_bwd_ms_min=round(mn, 3),
-                       fwd_bwd_mpts_per_s=round(P / med / 1e3, 3))
+                       fwd_bwd_mpts_per_s=round(P / med / 1e3, 3),
+                       fwd_bwd_pipelined_ms=round(_pipelined(fwd_bwd, lambda: _sync(dev), args.repeat, args.warmup), 3))
             if not dev.is_cuda:
                 row["fwd_bwd_cpu_time_ms"] = round(cpu, 1)
             if args.double:

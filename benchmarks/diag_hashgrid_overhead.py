@@ -5,6 +5,8 @@
 count (paper config: 16 levels, F = 2, T = 2^19, resolutions 32..2048, uniform random points):
 
 - ``wall``: the benchmark's step (``table.grad = None; x.grad = None; grid(x).backward(g)``), synchronised;
+- ``pipelined`` (``--configs`` rows): ms per step of ``repeat`` steps issued back to back with one
+  synchronisation (the host's launch work overlaps the device's, as in a training loop);
 - ``device_span``: CUDA events recorded on torch's stream before and after that step (the device timeline
   from the first to the last op, idle gaps included) and ``kernel_sum``: the device time of the step's
   kernels from torch.profiler (no gaps; also for the ``table_only`` and ``fwd`` variants);
@@ -41,7 +43,7 @@ import torch  # noqa: E402
 from adele.device import device_name, init_warp, resolve_device  # noqa: E402
 from adele.kernels import hashgrid_warp as hw  # noqa: E402
 from adele.model.hashgrid import HashGrid  # noqa: E402
-from bench_hashgrid import _apply_config, _parse_config, make_points  # noqa: E402
+from bench_hashgrid import _apply_config, _parse_config, _pipelined, make_points  # noqa: E402
 from profile_kernels import _sync  # noqa: E402
 
 
@@ -103,12 +105,13 @@ def _config_rows(args, step, tdev, name, P):
         old = _apply_config(_parse_config(text), dev_type)
         try:
             w, wmin, _, sp = _measure(step, tdev, args.repeat)
+            pipe = _pipelined(step, lambda: _sync(tdev), args.repeat)
             ks, per = _kernel_sum(step, tdev)
         finally:
             hw.CONFIG[dev_type].update(old)
         print(json.dumps({"bench": "diag_hashgrid_config", "device": name, "points": P,
-                          "points_kind": args.points_kind, "config": text or "default", "wall_ms": w,
-                          "wall_min_ms": wmin, "device_span_ms": sp, "kernel_sum_ms": ks,
+                          "points_kind": args.points_kind, "log2_T": args.log2_table, "config": text or "default",
+                          "wall_ms": w, "wall_min_ms": wmin, "pipelined_ms": pipe, "device_span_ms": sp, "kernel_sum_ms": ks,
                           "kernels_ms_10_steps": per}), flush=True)
 
 
@@ -122,12 +125,14 @@ def main(argv=None):
                     help="';'-separated Warp kernel variants, each as bench_hashgrid.py --config (k=v,k=v): step only")
     ap.add_argument("--points-kind", default="random", choices=["random", "coherent"],
                     help="uniform random points, or bench_hashgrid.py's offset-sample-like ones")
+    ap.add_argument("--log2-table", type=int, default=19,
+                    help="log2 of the table size T (19: the paper's; a small T keeps every level in L2)")
     args = ap.parse_args(argv)
     init_warp()
     dev = resolve_device(args.device)
     tdev = dev.torch
     name = device_name(dev)
-    grid = HashGrid(16, 2, 19, 32, 2048, backend="warp").to(tdev)
+    grid = HashGrid(16, 2, args.log2_table, 32, 2048, backend="warp").to(tdev)
     gen = torch.Generator().manual_seed(0)
     for P in (int(s) for s in args.sizes.split(",")):
         x0 = make_points(P, args.points_kind, gen).to(tdev)

@@ -150,9 +150,10 @@ def test_diag_hashgrid_overhead_reports_every_variant_on_cpu(capsys):
     assert [r["variant"] for r in recs] == ["step", "accumulate", "table_only", "autograd_grad", "fwd", "raw"]
     assert all(r["points"] == 64 and r["wall_ms"] > 0 and r["device_span_ms"] is None for r in recs)
     dh.main(["--device", "cpu", "--sizes", "64", "--repeat", "1", "--points-kind", "coherent",
-             "--configs", ";lpt=2"])
+             "--configs", ";lpt=2", "--log2-table", "12"])
     recs = [json.loads(ln) for ln in capsys.readouterr().out.splitlines() if ln.startswith("{")]
     assert [(r["config"], r["points_kind"]) for r in recs] == [("default", "coherent"), ("lpt=2", "coherent")]
+    assert all(r["log2_T"] == 12 and r["pipelined_ms"] > 0 for r in recs)
     assert hw.CONFIG["cpu"] == before
     with pytest.raises(SystemExit, match="nope"):
         dh.main(["--device", "cpu", "--sizes", "64", "--repeat", "1", "--configs", "nope=1"])

@@ -378,7 +378,8 @@ WARP_VARIANTS = [dict(lpt=4, vec=True, pair=1), dict(lpt=1, vec=False, pair=0), 
                  dict(lpt=7, vec=True, pair=1), dict(lpt=4, vec=True, pair=1, regather=True),
                  dict(lpt=1, vec=False, pair=0, regather=True),
                  dict(lpt=4, vec=True, pair=1, agg=True), dict(lpt=1, vec=True, pair=0, agg=False),
-                 dict(lpt=2, vec=True, pair=0, agg=True)]
+                 dict(lpt=2, vec=True, pair=0, agg=True), dict(lpt=4, vec=True, pair=1, agg=True, hint=7),
+                 dict(lpt=1, vec=True, pair=0, agg=False, hint=1)]
 
 
 def _warp_step(g, x0, go, w):
@@ -397,7 +398,7 @@ def _warp_step(g, x0, go, w):
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("variant", WARP_VARIANTS,
                          ids=lambda v: "lpt{lpt}_vec{vec:d}_pair{pair}".format(**v) + ("_regather" if v.get("regather") else "")
-                         + ("" if "agg" not in v else f"_agg{v['agg']:d}"))
+                         + ("" if "agg" not in v else f"_agg{v['agg']:d}") + (f"_hint{v['hint']}" if v.get("hint") else ""))
 def test_warp_variants_agree(device, variant, monkeypatch):
     # every kernel variant computes the same features bit for bit (only the level grouping / access
     # width changes) and the same gradients up to summation order as the device's default variant

@@ -110,6 +110,7 @@ def _device_config(lpt: int, pair: int, regather: int, dev: str, agg: int = 0):
         "block_dim": _env_int(e + "BLOCK", _env_int("ADELE_HASHGRID_BLOCK", 256)),
         "regather": _env_int(e + "REGATHER", _env_int("ADELE_HASHGRID_REGATHER", regather)) != 0,
         "agg": _env_int(e + "AGG", _env_int("ADELE_HASHGRID_AGG", agg)) != 0,
+        "hint": _env_int(e + "HINT", _env_int("ADELE_HASHGRID_HINT", 0)),
     }
 
 
@@ -137,7 +138,78 @@ _F2 = "struct alignas(8) hg_f2 { float x, y; };"
 _F4 = "struct alignas(16) hg_f4 { float x, y, z, w; };"
 
 
-def _row_ops(F: int, vec: bool, pair: int, agg: bool = False):
+def _hint_ld_code(F: int, hint: int, ptr: str, dst: str) -> str:
+    """CUDA C++ (inside ``#if __CUDA_ARCH__ >= 800``) loading the F floats at ``ptr`` (8/16-byte aligned)
+    into ``dst[0..F-1]`` with cache hints: ``hint`` bit 2 ``.L1::no_allocate`` (no L1 line), bit 4 an L2
+    evict-last policy (``createpolicy`` + ``.L2::cache_hint``), for table gathers; bit 1 alone (streams)
+    ``.cs`` (evict first in L1 and L2)."""
+    qual = ""
+    if hint & 2:
+        qual += ".L1::no_allocate"
+    if hint & 4:
+        qual += ".L2::cache_hint"
+    if hint & 1 and not hint & 6:
+        qual = ".cs"
+    pre = ".reg .b64 pol; createpolicy.fractional.L2::evict_last.b64 pol, 1.0; " if hint & 4 else ""
+    tail = ", pol" if hint & 4 else ""
+    if F == 2:
+        return (f'asm("{{ .reg .u64 g; {pre}cvta.to.global.u64 g, %2; ld.global{qual}.v2.f32 {{%0, %1}}, [g]{tail}; }}"'
+                f' : "=f"({dst}[0]), "=f"({dst}[1]) : "l"({ptr}));')
+    return (f'for (int k = 0; k < {F}; k += 4) asm("{{ .reg .u64 g; {pre}cvta.to.global.u64 g, %4; '
+            f'ld.global{qual}.v4.f32 {{%0, %1, %2, %3}}, [g]{tail}; }}" : "=f"({dst}[k]), "=f"({dst}[k + 1]), '
+            f'"=f"({dst}[k + 2]), "=f"({dst}[k + 3]) : "l"({ptr} + k));')
+
+
+def _hinted_rw(F: int, hint: int):
+    """``(ld_t, ld_s, st_s)``: the table-gather load and the streaming load / store (``grad_out``,
+    ``dy_dx``, features) with the cache hints of ``CONFIG["hint"]`` on sm_80+ (plain C++ accesses
+    elsewhere, so the CPU runs the same code path); None for a hint that leaves an access unchanged."""
+    vecF = wp.types.vector(length=F, dtype=wp.float32)
+    T = f"wp::vec_t<{F}, wp::float32>"
+    plain_ld = f"""for (int f = 0; f < {F}; ++f) r.c[f] = reinterpret_cast<const float*>(wp::address(a, i))[f];"""
+
+    def load(h):
+        return f"""
+    {T} r;
+#if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 800)
+    {_hint_ld_code(F, h, "reinterpret_cast<const float*>(wp::address(a, i))", "r.c")}
+#else
+    {plain_ld}
+#endif
+    return r;
+"""
+    ld_t = ld_s = st_s = None
+    ld_t_snip, ld_s_snip = load(hint & 6), load(1)
+    if hint & 6:
+        @wp.func_native(ld_t_snip)
+        def ld_t(a: wp.array(dtype=vecF), i: int) -> vecF: ...
+    if hint & 1:
+        @wp.func_native(ld_s_snip)
+        def ld_s(a: wp.array(dtype=vecF), i: int) -> vecF: ...
+
+        if F == 2:
+            st_asm = ('asm volatile("{ .reg .u64 g; cvta.to.global.u64 g, %0; st.global.cs.v2.f32 [g], {%1, %2}; }"'
+                      ' :: "l"(p), "f"(v.c[0]), "f"(v.c[1]) : "memory");')
+        else:
+            st_asm = (f'for (int k = 0; k < {F}; k += 4) asm volatile("{{ .reg .u64 g; cvta.to.global.u64 g, %0; '
+                      'st.global.cs.v4.f32 [g], {%1, %2, %3, %4}; }" :: "l"(p + k), "f"(v.c[k]), "f"(v.c[k + 1]), '
+                      '"f"(v.c[k + 2]), "f"(v.c[k + 3]) : "memory");')
+
+        st_snip = f"""
+    float* p = reinterpret_cast<float*>(wp::address(a, i));
+#if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 800)
+    {st_asm}
+#else
+    for (int f = 0; f < {F}; ++f) p[f] = v.c[f];
+#endif
+"""
+
+        @wp.func_native(st_snip)
+        def st_s(a: wp.array(dtype=vecF), i: int, v: vecF): ...
+    return ld_t, ld_s, st_s
+
+
+def _row_ops(F: int, vec: bool, pair: int, agg: bool = False, hint: int = 0):
     """Row access functions ``(ld, st, red, ld_pair, red_pair)`` on ``a: array(vecF)``: ``ld(a,
     i)``, ``st(a, i, v)``, ``red(a, i, v)`` (atomic add) and the x-pair forms ``ld_pair(a, i0, i1)
     -> (a[i0], a[i1])``, ``red_pair(a, i0, v0, i1, v1)``.
@@ -147,8 +219,13 @@ def _row_ops(F: int, vec: bool, pair: int, agg: bool = False):
     sm_90+ (Warp's element-wise atomics on CPU and older GPUs); F = 1 uses Warp's own operations.
     The pair forms merge rows ``{2k, 2k+1}`` into one 16-byte access for F = 2 (``pair`` bit 1:
     reductions, bit 2: loads). With ``agg`` also ``red_cell(a, rows, w, go)`` (the 8 corner reductions
-    of one cell, warp-aggregated: :func:`_red_cell_snippet`), else None."""
+    of one cell, warp-aggregated: :func:`_red_cell_snippet`), else None. Then ``ld_s``, ``st_s``: the
+    streaming-row load / store (``grad_out``, ``dy_dx``, features; ``.cs`` with ``hint`` bit 1, else
+    ``ld`` / ``st``); ``hint`` bits 2 / 4 put ``.L1::no_allocate`` / an L2 evict-last policy on the table
+    gathers of ``ld_pair`` (without ``pair`` bit 2), bit 4 also on the reductions (:func:`_hinted_rw`)."""
     vecF = wp.types.vector(length=F, dtype=wp.float32)
+    hint = hint if vec and F > 1 else 0
+    ld_t, ld_s, st_s = _hinted_rw(F, hint) if hint else (None, None, None)
     if not vec or F == 1:
         @wp.func
         def ld(a: wp.array(dtype=vecF), i: int):
@@ -191,7 +268,7 @@ def _row_ops(F: int, vec: bool, pair: int, agg: bool = False):
     return r;
 """
         st_snip = st_cuda
-        red_snip = _red_row_code(F, "i", "v.c")
+        red_snip = _red_row_code(F, "i", "v.c", bool(hint & 4))
 
         @wp.func_native(ld_snip)
         def ld(a: wp.array(dtype=vecF), i: int) -> vecF: ...
@@ -247,13 +324,15 @@ def _row_ops(F: int, vec: bool, pair: int, agg: bool = False):
             r = ld2_v4(a, i0, i1)
             return vecF(r[0], r[1]), vecF(r[2], r[3])
     else:
+        ldt = ld_t if ld_t is not None else ld
+
         @wp.func
         def ld_pair(a: wp.array(dtype=vecF), i0: int, i1: int):
-            return ld(a, i0), ld(a, i1)
+            return ldt(a, i0), ldt(a, i1)
 
     if vec and F == 2 and pair & 1:
         # rows {2k, 2k+1}: one 16-byte reduction of the pair (_red_pair_code)
-        @wp.func_native(_red_pair_code("i0", "i1", "v0.c", "v1.c"))
+        @wp.func_native(_red_pair_code("i0", "i1", "v0.c", "v1.c", bool(hint & 4)))
         def red_pair(a: wp.array(dtype=vecF), i0: int, v0: vecF, i1: int, v1: vecF): ...
     else:
         @wp.func
@@ -263,21 +342,22 @@ def _row_ops(F: int, vec: bool, pair: int, agg: bool = False):
 
     red_cell = None
     if agg:
-        @wp.func_native(_red_cell_snippet(F, pair))
+        @wp.func_native(_red_cell_snippet(F, pair, bool(hint & 4)))
         def red_cell(a: wp.array(dtype=vecF), rows: _VEC8I, w: _VEC8F, go: vecF): ...
 
-    return ld, st, red, ld_pair, red_pair, red_cell
+    return ld, st, red, ld_pair, red_pair, red_cell, ld_s or ld, st_s or st
 
 
-def _red_row_code(F: int, i: str, v: str) -> str:
-    """C++ adding the F floats ``v[0..F-1]`` to row ``i`` of ``a`` (sm_90+: vector reductions, else
-    Warp's element-wise atomics), for :func:`_red_cell_snippet`."""
+def _red_row_code(F: int, i: str, v: str, pol: bool = False) -> str:
+    """C++ adding the F floats ``v[0..F-1]`` to row ``i`` of ``a`` (sm_90+: vector reductions, with
+    ``pol`` under an L2 evict-last policy; else Warp's element-wise atomics), for :func:`_red_cell_snippet`."""
+    q, pre, tail = _red_hint(pol)
     if F == 2:
-        sm90 = (f'asm volatile("{{ .reg .u64 g; cvta.to.global.u64 g, %0; red.global.add.v2.f32 [g], {{%1, %2}}; }}"'
+        sm90 = (f'asm volatile("{{ .reg .u64 g; {pre}cvta.to.global.u64 g, %0; red.global.add{q}.v2.f32 [g], {{%1, %2}}{tail}; }}"'
                 f' :: "l"(reinterpret_cast<float*>(wp::address(a, {i}))), "f"({v}[0]), "f"({v}[1]));')
     else:
-        sm90 = (f'for (int k = 0; k < {F}; k += 4) asm volatile("{{ .reg .u64 g; cvta.to.global.u64 g, %0; '
-                f'red.global.add.v4.f32 [g], {{%1, %2, %3, %4}}; }}" :: "l"(reinterpret_cast<float*>(wp::address(a, {i})) + k), '
+        sm90 = (f'for (int k = 0; k < {F}; k += 4) asm volatile("{{ .reg .u64 g; {pre}cvta.to.global.u64 g, %0; '
+                f'red.global.add{q}.v4.f32 [g], {{%1, %2, %3, %4}}{tail}; }}" :: "l"(reinterpret_cast<float*>(wp::address(a, {i})) + k), '
                 f'"f"({v}[k]), "f"({v}[k + 1]), "f"({v}[k + 2]), "f"({v}[k + 3]));')
     return f"""{{
 #if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 900)
@@ -290,12 +370,20 @@ def _red_row_code(F: int, i: str, v: str) -> str:
         }}"""
 
 
-def _red_pair_code(i0: str, i1: str, v0: str, v1: str) -> str:
+def _red_hint(pol: bool):
+    """(qualifier, policy set-up, operand tail) of a reduction under an L2 evict-last policy, or empty."""
+    if not pol:
+        return "", "", ""
+    return ".L2::cache_hint", ".reg .b64 pol; createpolicy.fractional.L2::evict_last.b64 pol, 1.0; ", ", pol"
+
+
+def _red_pair_code(i0: str, i1: str, v0: str, v1: str, pol: bool = False) -> str:
     """C++ adding the F = 2 rows ``v0``, ``v1`` (indexable as ``v[0]``, ``v[1]``) to rows ``i0``, ``i1`` of
     ``a``: when they are the two rows ``{2k, 2k+1}`` of one 16-byte block (``i0 ^ i1 == 1``), one
     ``red.global.add.v4.f32`` of the pair, swapped when ``i0`` is odd (sm_90+; else the same swapped halves
     added element-wise to the same rows, so the CPU tests cover the pairing logic); otherwise two
     :func:`_red_row_code` rows. Shared by ``red_pair`` and :func:`_red_cell_snippet`."""
+    q, pre, tail = _red_hint(pol)
     return f"""
     if (({i0} ^ {i1}) == 1) {{
         const bool sw = ({i0} & 1) != 0;
@@ -304,7 +392,7 @@ def _red_pair_code(i0: str, i1: str, v0: str, v1: str) -> str:
         const float b0 = sw ? {v0}[0] : {v1}[0], b1 = sw ? {v0}[1] : {v1}[1];
         const int k = {i0} & ~1;
 #if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 900)
-        asm volatile("{{ .reg .u64 g; cvta.to.global.u64 g, %0; red.global.add.v4.f32 [g], {{%1, %2, %3, %4}}; }}"
+        asm volatile("{{ .reg .u64 g; {pre}cvta.to.global.u64 g, %0; red.global.add{q}.v4.f32 [g], {{%1, %2, %3, %4}}{tail}; }}"
                      :: "l"(reinterpret_cast<float*>(wp::address(a, k))), "f"(a0), "f"(a1), "f"(b0), "f"(b1));
 #else
         wp::vec_t<2, wp::float32> lo, hi;
@@ -313,12 +401,12 @@ def _red_pair_code(i0: str, i1: str, v0: str, v1: str) -> str:
         wp::atomic_add(a, k + 1, hi);
 #endif
     }} else {{
-        {_red_row_code(2, i0, v0)}
-        {_red_row_code(2, i1, v1)}
+        {_red_row_code(2, i0, v0, pol)}
+        {_red_row_code(2, i1, v1, pol)}
     }}"""
 
 
-def _red_cell_snippet(F: int, pair: int) -> str:
+def _red_cell_snippet(F: int, pair: int, pol: bool = False) -> str:
     """C++ body of ``red_cell(a, rows, w, go)``: ``a[rows[c]] += w[c] * go`` for the 8 corners of one
     point's cell, with the contributions of a warp's lanes that share all 8 rows summed first.
 
@@ -338,11 +426,11 @@ def _red_cell_snippet(F: int, pair: int) -> str:
         # rows {2k, 2k+1}: one 16-byte reduction of the swapped-or-not pair (as red_pair)
         scatter = """
     for (int c = 0; c < 8; c += 2) {
-        const int i0 = rows.c[c], i1 = rows.c[c + 1];""" + _red_pair_code("i0", "i1", "v[c]", "v[c + 1]") + """
+        const int i0 = rows.c[c], i1 = rows.c[c + 1];""" + _red_pair_code("i0", "i1", "v[c]", "v[c + 1]", pol) + """
     }"""
     else:
         scatter = """
-    for (int c = 0; c < 8; ++c) """ + _red_row_code(F, "rows.c[c]", "v[c]")
+    for (int c = 0; c < 8; ++c) """ + _red_row_code(F, "rows.c[c]", "v[c]", pol)
     return f"""
     float v[8][{F}];
     for (int c = 0; c < 8; ++c)
@@ -377,16 +465,18 @@ class _Kernels:
 
 
 @functools.lru_cache(maxsize=None)
-def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, agg: bool = False) -> _Kernels:
+def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, agg: bool = False, hint: int = 0) -> _Kernels:
     """Build (once per variant) the kernels of one Warp module."""
     if F not in SUPPORTED_F:
         raise ValueError(f"hashgrid_warp: n_features_per_level must be one of {SUPPORTED_F}, got {F}")
     if not 1 <= lpt <= 16:
         raise ValueError(f"hashgrid_warp: levels per thread must be in [1, 16], got {lpt}")
-    mod = f"adele_hashgrid_warp_f{F}_l{lpt}_v{int(vec)}_p{pair}_r{maxreg}{'_a' if agg else ''}"
+    if not 0 <= hint <= 7:
+        raise ValueError(f"hashgrid_warp: hint must be a bit mask in [0, 7], got {hint}")
+    mod = f"adele_hashgrid_warp_f{F}_l{lpt}_v{int(vec)}_p{pair}_r{maxreg}{'_a' if agg else ''}{f'_h{hint}' if hint else ''}"
     wp.set_module_options({"fuse_fp": False, "enable_backward": False}, module=mod)
     vecF = wp.types.vector(length=F, dtype=wp.float32)
-    ld, st, red, ld_pair, red_pair, red_cell = _row_ops(F, vec, pair, agg)
+    ld, st, red, ld_pair, red_pair, red_cell, ld_s, st_s = _row_ops(F, vec, pair, agg, hint)
     vec8f = _VEC8F
     LPT = lpt
     kopt = dict(module=mod, grid_stride=False)
@@ -526,13 +616,13 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, agg: bool = Fa
                     w11 = fy * fz
                     acc = ((gx * w00) * t0 + (fx * w00) * t1) + ((gx * w10) * t2 + (fx * w10) * t3)
                     acc += ((gx * w01) * t4 + (fx * w01) * t5) + ((gx * w11) * t6 + (fx * w11) * t7)
-                    st(out, p * row + l, acc)
+                    st_s(out, p * row + l, acc)
                     if wp.static(with_dydu):
                         ax, ay, az = level_dydu(t0, t1, t2, t3, t4, t5, t6, t7, fx, fy, fz, s)
                         b = l * 3 * n_points + p
-                        st(dydu, b, ax)
-                        st(dydu, b + n_points, ay)
-                        st(dydu, b + 2 * n_points, az)
+                        st_s(dydu, b, ax)
+                        st_s(dydu, b + n_points, ay)
+                        st_s(dydu, b + 2 * n_points, az)
 
         return fwd
 
@@ -576,12 +666,12 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, agg: bool = Fa
             for j in range(wp.static(LPT)):
                 l = g * wp.static(LPT) + j
                 if l < n_levels:
-                    go = ld(grad_out, p * row + l)
+                    go = ld_s(grad_out, p * row + l)
                     gos[j] = go
                     if wp.static(stored_u):
                         b = l * 3 * n_points + p
-                        d += wp.vec3(wp.dot(go, ld(dydu, b)), wp.dot(go, ld(dydu, b + n_points)),
-                                     wp.dot(go, ld(dydu, b + 2 * n_points)))
+                        d += wp.vec3(wp.dot(go, ld_s(dydu, b)), wp.dot(go, ld_s(dydu, b + n_points)),
+                                     wp.dot(go, ld_s(dydu, b + 2 * n_points)))
             if wp.static(need_table or regather):
                 u = normalize(x[p], box[0], box[1])
                 for j in range(wp.static(LPT)):
@@ -815,7 +905,7 @@ def _variant_of(F: int, device_type: str, aligned: bool) -> _Kernels:
     c = CONFIG["cuda" if device_type == "cuda" else "cpu"]
     vec = bool(c["vec"]) and F > 1 and aligned
     return _kernels(F, int(c["lpt"]), vec, int(c["pair"]) if vec and F == 2 else 0, int(c["maxreg"]),
-                    bool(c.get("agg")) and vec)
+                    bool(c.get("agg")) and vec, int(c.get("hint", 0)) if vec else 0)
 
 
 def _variant(F: int, *tensors) -> _Kernels:
