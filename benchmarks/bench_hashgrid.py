@@ -72,13 +72,29 @@ SWEEP = [dict(), dict(lpt=1), dict(lpt=2), dict(lpt=8), dict(lpt=16), dict(vec=0
          dict(regather=1), dict(regather=1, lpt=2), dict(regather=1, lpt=8), dict(agg=0), dict(agg=0, regather=1)]
 
 
+def morton_codes(x: torch.Tensor, lo: float = -0.6, hi: float = 0.6, bits: int = 10) -> torch.Tensor:
+    """int64 [P] Morton (Z-order) codes of points ``x`` [P,3] in the box [lo, hi]^3 on a 2^bits grid
+    per axis (bits <= 10: 30-bit codes; x in bit 0, y in bit 1, z in bit 2 of each triple)."""
+    q = ((x - lo) / (hi - lo) * (1 << bits)).long().clamp_(0, (1 << bits) - 1)
+
+    def spread(v):  # bit k of v -> bit 3k
+        v = (v | (v << 16)) & 0x030000FF
+        v = (v | (v << 8)) & 0x0300F00F
+        v = (v | (v << 4)) & 0x030C30C3
+        return (v | (v << 2)) & 0x09249249
+
+    return spread(q[:, 0]) | (spread(q[:, 1]) << 1) | (spread(q[:, 2]) << 2)
+
+
 def make_points(P: int, kind: str, gen: torch.Generator) -> torch.Tensor:
-    """float32 [P,3] benchmark points in the [-0.6, 0.6]^3 box: ``random`` (uniform) or ``coherent``
+    """float32 [P,3] benchmark points in the [-0.6, 0.6]^3 box: ``random`` (uniform), ``sorted`` (the
+    same uniform points in Morton order: neighbours in a warp share coarse cells) or ``coherent``
     (offset-sample-like, see the module doc)."""
-    if kind == "random":
-        return (torch.rand(P, 3, generator=gen) * 2 - 1) * 0.6
+    if kind in ("random", "sorted"):
+        x = (torch.rand(P, 3, generator=gen) * 2 - 1) * 0.6
+        return x if kind == "random" else x[torch.argsort(morton_codes(x))].contiguous()
     if kind != "coherent":
-        raise SystemExit(f"--points-kind: expected random or coherent, got {kind!r}")
+        raise SystemExit(f"--points-kind: expected random, sorted or coherent, got {kind!r}")
     n_pix, r = -(-P // 3), 0.35
     side = int((n_pix * 4 / 3.14159) ** 0.5) + 2
     while True:
@@ -356,7 +372,7 @@ def main(argv=None):
     ap.add_argument("--log2-hashmap-size", type=int, default=19)
     ap.add_argument("--base-resolution", type=int, default=32)
     ap.add_argument("--max-resolution", type=int, default=2048)
-    ap.add_argument("--points-kind", default="random", choices=["random", "coherent"],
+    ap.add_argument("--points-kind", default="random", choices=["random", "sorted", "coherent"],
                     help="uniform random points or offset-sample-like coherent ones (module doc)")
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--warmup", type=int, default=2)

@@ -43,7 +43,7 @@ import torch  # noqa: E402
 from adele.device import device_name, init_warp, resolve_device  # noqa: E402
 from adele.kernels import hashgrid_warp as hw  # noqa: E402
 from adele.model.hashgrid import HashGrid  # noqa: E402
-from bench_hashgrid import _apply_config, _parse_config, _pipelined, make_points  # noqa: E402
+from bench_hashgrid import _apply_config, _parse_config, _pipelined, make_points, morton_codes  # noqa: E402
 from profile_kernels import _sync  # noqa: E402
 
 
@@ -123,8 +123,10 @@ def main(argv=None):
     ap.add_argument("--table", action="store_true", help="also print torch.profiler's table for each size")
     ap.add_argument("--configs", default=None,
                     help="';'-separated Warp kernel variants, each as bench_hashgrid.py --config (k=v,k=v): step only")
-    ap.add_argument("--points-kind", default="random", choices=["random", "coherent"],
-                    help="uniform random points, or bench_hashgrid.py's offset-sample-like ones")
+    ap.add_argument("--points-kind", default="random", choices=["random", "sorted", "coherent"],
+                    help="uniform random points, the same in Morton order, or bench_hashgrid.py's offset-sample-like ones")
+    ap.add_argument("--sort-cost", action="store_true",
+                    help="also time putting the points in Morton order on the device (codes, argsort, gather)")
     ap.add_argument("--log2-table", type=int, default=19,
                     help="log2 of the table size T (19: the paper's; a small T keeps every level in L2)")
     args = ap.parse_args(argv)
@@ -165,6 +167,14 @@ def main(argv=None):
             out, dydu = hw._launch_fwd(x0, box, grid.table.detach(), levels, need_dydu=True)
             hw._launch_bwd(x0, box, grid.table.detach(), g, levels, dydu, True, True)
 
+        if args.sort_cost:
+            def order():
+                return x0[torch.argsort(morton_codes(x0))]
+
+            w, wmin, _, sp = _measure(order, tdev, args.repeat)
+            ks, per = _kernel_sum(order, tdev)
+            print(json.dumps({"bench": "diag_hashgrid_sort", "device": name, "points": P, "wall_ms": w,
+                              "wall_min_ms": wmin, "device_span_ms": sp, "kernel_sum_ms": ks}), flush=True)
         if args.configs is not None:
             _config_rows(args, step, tdev, name, P)
             continue

@@ -379,7 +379,8 @@ WARP_VARIANTS = [dict(lpt=4, vec=True, pair=1), dict(lpt=1, vec=False, pair=0), 
                  dict(lpt=1, vec=False, pair=0, regather=True),
                  dict(lpt=4, vec=True, pair=1, agg=True), dict(lpt=1, vec=True, pair=0, agg=False),
                  dict(lpt=2, vec=True, pair=0, agg=True), dict(lpt=4, vec=True, pair=1, agg=True, hint=7),
-                 dict(lpt=1, vec=True, pair=0, agg=False, hint=1)]
+                 dict(lpt=1, vec=True, pair=0, agg=False, hint=1), dict(lpt=4, vec=True, pair=1, agg=True, hint=8),
+                 dict(lpt=3, vec=True, pair=1, hint=9)]
 
 
 def _warp_step(g, x0, go, w):

@@ -178,8 +178,24 @@ def _hinted_rw(F: int, hint: int):
 #endif
     return r;
 """
-    ld_t = ld_s = st_s = None
+    ld_t = ld_s = st_s = st_pair = None
     ld_t_snip, ld_s_snip = load(hint & 6), load(1)
+    if hint & 8 and F == 2:
+        # rows i, i + 1 (two levels of one point) with one 16-byte store when the address allows it
+        st_pair_snip = f"""
+    {_F4}
+    float* p = reinterpret_cast<float*>(wp::address(a, i));
+    if (both && (reinterpret_cast<unsigned long long>(p) & 15) == 0) {{
+        hg_f4 t; t.x = v0.c[0]; t.y = v0.c[1]; t.z = v1.c[0]; t.w = v1.c[1];
+        *reinterpret_cast<hg_f4*>(p) = t;
+    }} else {{
+        p[0] = v0.c[0]; p[1] = v0.c[1];
+        if (both) {{ p[2] = v1.c[0]; p[3] = v1.c[1]; }}
+    }}
+"""
+
+        @wp.func_native(st_pair_snip)
+        def st_pair(a: wp.array(dtype=vecF), i: int, v0: vecF, v1: vecF, both: bool): ...
     if hint & 6:
         @wp.func_native(ld_t_snip)
         def ld_t(a: wp.array(dtype=vecF), i: int) -> vecF: ...
@@ -206,7 +222,7 @@ def _hinted_rw(F: int, hint: int):
 
         @wp.func_native(st_snip)
         def st_s(a: wp.array(dtype=vecF), i: int, v: vecF): ...
-    return ld_t, ld_s, st_s
+    return ld_t, ld_s, st_s, st_pair
 
 
 def _row_ops(F: int, vec: bool, pair: int, agg: bool = False, hint: int = 0):
@@ -225,7 +241,7 @@ def _row_ops(F: int, vec: bool, pair: int, agg: bool = False, hint: int = 0):
     gathers of ``ld_pair`` (without ``pair`` bit 2), bit 4 also on the reductions (:func:`_hinted_rw`)."""
     vecF = wp.types.vector(length=F, dtype=wp.float32)
     hint = hint if vec and F > 1 else 0
-    ld_t, ld_s, st_s = _hinted_rw(F, hint) if hint else (None, None, None)
+    ld_t, ld_s, st_s, st_pair = _hinted_rw(F, hint) if hint else (None, None, None, None)
     if not vec or F == 1:
         @wp.func
         def ld(a: wp.array(dtype=vecF), i: int):
@@ -345,7 +361,7 @@ def _row_ops(F: int, vec: bool, pair: int, agg: bool = False, hint: int = 0):
         @wp.func_native(_red_cell_snippet(F, pair, bool(hint & 4)))
         def red_cell(a: wp.array(dtype=vecF), rows: _VEC8I, w: _VEC8F, go: vecF): ...
 
-    return ld, st, red, ld_pair, red_pair, red_cell, ld_s or ld, st_s or st
+    return ld, st, red, ld_pair, red_pair, red_cell, ld_s or ld, st_s or st, st_pair
 
 
 def _red_row_code(F: int, i: str, v: str, pol: bool = False) -> str:
@@ -471,12 +487,13 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, agg: bool = Fa
         raise ValueError(f"hashgrid_warp: n_features_per_level must be one of {SUPPORTED_F}, got {F}")
     if not 1 <= lpt <= 16:
         raise ValueError(f"hashgrid_warp: levels per thread must be in [1, 16], got {lpt}")
-    if not 0 <= hint <= 7:
-        raise ValueError(f"hashgrid_warp: hint must be a bit mask in [0, 7], got {hint}")
+    if not 0 <= hint <= 15:
+        raise ValueError(f"hashgrid_warp: hint must be a bit mask in [0, 15], got {hint}")
     mod = f"adele_hashgrid_warp_f{F}_l{lpt}_v{int(vec)}_p{pair}_r{maxreg}{'_a' if agg else ''}{f'_h{hint}' if hint else ''}"
     wp.set_module_options({"fuse_fp": False, "enable_backward": False}, module=mod)
     vecF = wp.types.vector(length=F, dtype=wp.float32)
-    ld, st, red, ld_pair, red_pair, red_cell, ld_s, st_s = _row_ops(F, vec, pair, agg, hint)
+    ld, st, red, ld_pair, red_pair, red_cell, ld_s, st_s, st_pair = _row_ops(F, vec, pair, agg, hint)
+    ST2 = st_pair is not None and lpt >= 2  # features of level pairs stored together (hint bit 8)
     vec8f = _VEC8F
     LPT = lpt
     kopt = dict(module=mod, grid_stride=False)
@@ -594,6 +611,7 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, agg: bool = Fa
             g = i // n_points
             p = i - g * n_points
             u = normalize(x[p], box[0], box[1])
+            accs = matLF()
             for j in range(wp.static(LPT)):
                 l = g * wp.static(LPT) + j
                 if l < n_levels:
@@ -616,13 +634,22 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, agg: bool = Fa
                     w11 = fy * fz
                     acc = ((gx * w00) * t0 + (fx * w00) * t1) + ((gx * w10) * t2 + (fx * w10) * t3)
                     acc += ((gx * w01) * t4 + (fx * w01) * t5) + ((gx * w11) * t6 + (fx * w11) * t7)
-                    st_s(out, p * row + l, acc)
+                    if wp.static(ST2):
+                        accs[j] = acc
+                    else:
+                        st_s(out, p * row + l, acc)
                     if wp.static(with_dydu):
                         ax, ay, az = level_dydu(t0, t1, t2, t3, t4, t5, t6, t7, fx, fy, fz, s)
                         b = l * 3 * n_points + p
                         st_s(dydu, b, ax)
                         st_s(dydu, b + n_points, ay)
                         st_s(dydu, b + 2 * n_points, az)
+            if wp.static(ST2):
+                for j2 in range(wp.static((LPT + 1) // 2)):
+                    l = g * wp.static(LPT) + 2 * j2
+                    if l < n_levels:
+                        st_pair(out, p * row + l, accs[2 * j2], accs[wp.static(min(2 * j2 + 1, LPT - 1))],
+                                l + 1 < n_levels and 2 * j2 + 1 < wp.static(LPT))
 
         return fwd
 
