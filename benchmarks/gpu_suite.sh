@@ -3,8 +3,9 @@
 # kernel benchmarks on the same card, one after the other. Output: JSON lines and logs under $OUT
 # (or ./out). Usage: bash benchmarks/gpu_suite.sh [tests|bench|all|profile|demo|hashgrid]
 # hashgrid: the Warp hash grid's kernel variants by device time (HG_CONFIGS, diag_hashgrid_overhead.py
-# --configs) on random points, with a small table (every level in L2) and on coherent points, then
-# bench_hashgrid.py and, when Nsight Compute is installed, its memory sections of the two kernels
+# --configs) on random and coherent points (HG_T14=1: also with a 2^14 table, every level in L2), the
+# step's host/device split at three sizes, bench_hashgrid.py, and (HG_NCU=1) Nsight Compute's
+# throughput and memory sections of the hash-grid kernels
 # tests: PYTEST_ARGS (e.g. "-k cuda") narrows the run and PYTEST_LOG names its log (default pytest_cuda.log);
 # demo: configs/demo.yaml with --device cuda (its own scene, generated there), metrics.json -> demo_cuda_metrics.json
 set -u
@@ -42,22 +43,21 @@ if [ "$what" = profile ]; then
   prof mt --points 1000000 --backend tetgen
 fi
 if [ "$what" = hashgrid ]; then
-  d() { echo "## $*" >&2; timeout ${BENCH_TIMEOUT:-150} python3 benchmarks/diag_hashgrid_overhead.py --device cuda --sizes 1048576 --repeat 20 "$@"; }
-  cfgs=${HG_CONFIGS:-";hint=1;hint=2;hint=4;hint=5;hint=6;hint=7;"}
-  d --configs "$cfgs" > "$out/hg_configs_random.jsonl"
-  d --configs "$cfgs" --log2-table 14 > "$out/hg_configs_t14.jsonl"
-  d --configs "${HG_COHERENT:-;hint=5;hint=7}" --points-kind coherent > "$out/hg_configs_coherent.jsonl"
+  d() { echo "## $*" >&2; timeout ${BENCH_TIMEOUT:-150} python3 benchmarks/diag_hashgrid_overhead.py --device cuda --repeat 20 "$@"; }
+  cfgs=${HG_CONFIGS:-"rowpair=0;;rowpair=1;rowpair=2;rowpair=0"}
+  d --sizes 1048576 --configs "$cfgs" > "$out/hg_configs_random.jsonl"
+  d --sizes 1048576 --configs "${HG_COHERENT:-rowpair=0;}" --points-kind coherent > "$out/hg_configs_coherent.jsonl"
+  [ -n "${HG_T14:-}" ] && d --sizes 1048576 --configs "$cfgs" --log2-table 14 > "$out/hg_configs_t14.jsonl"
+  d --sizes 1024,65536,1048576 > "$out/hg_overhead.jsonl"
   timeout ${BENCH_TIMEOUT:-150} python3 benchmarks/bench_hashgrid.py --device cuda --backend both --size both \
     ${HG_BENCH_CONFIG:+--config "$HG_BENCH_CONFIG"} > "$out/hg_bench.jsonl"
-  ncu=$(command -v ncu || ls /usr/local/cuda*/bin/ncu /opt/nvidia/nsight-compute/*/ncu 2>/dev/null | head -1)
-  if [ -n "$ncu" ]; then
+  if [ -n "${HG_NCU:-}" ]; then
+    ncu=$(command -v ncu || ls /usr/local/cuda*/bin/ncu /opt/nvidia/nsight-compute/*/ncu 2>/dev/null | head -1)
     timeout 200 "$ncu" --kernel-name regex:hashgrid_ --launch-skip 4 --launch-count 4 --section SpeedOfLight \
       --section MemoryWorkloadAnalysis_Tables python3 benchmarks/bench_hashgrid.py --device cuda --backend warp \
       --size large --repeat 1 --warmup 1 --no-mem > "$out/hg_ncu.txt" 2>&1
-  else
-    echo "no ncu on this machine" > "$out/hg_ncu.txt"
   fi
-  tail -3 "$out"/hg_*.jsonl
+  tail -n 3 "$out"/hg_*.jsonl
 fi
 if [ "$what" = demo ]; then
   rm -rf /tmp/demo_cuda  # a run that fails before --force replaces the directory must not hand back old metrics

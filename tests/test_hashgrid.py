@@ -378,9 +378,9 @@ WARP_VARIANTS = [dict(lpt=4, vec=True, pair=1), dict(lpt=1, vec=False, pair=0), 
                  dict(lpt=7, vec=True, pair=1), dict(lpt=4, vec=True, pair=1, regather=True),
                  dict(lpt=1, vec=False, pair=0, regather=True),
                  dict(lpt=4, vec=True, pair=1, agg=True), dict(lpt=1, vec=True, pair=0, agg=False),
-                 dict(lpt=2, vec=True, pair=0, agg=True), dict(lpt=4, vec=True, pair=1, agg=True, hint=7),
-                 dict(lpt=1, vec=True, pair=0, agg=False, hint=1), dict(lpt=4, vec=True, pair=1, agg=True, hint=8),
-                 dict(lpt=3, vec=True, pair=1, hint=9)]
+                 dict(lpt=2, vec=True, pair=0, agg=True), dict(lpt=4, vec=True, pair=1, agg=True, rowpair=3),
+                 dict(lpt=3, vec=True, pair=1, rowpair=3), dict(lpt=2, vec=True, pair=0, rowpair=1),
+                 dict(lpt=4, vec=True, pair=1, rowpair=2)]
 
 
 def _warp_step(g, x0, go, w):
@@ -399,7 +399,8 @@ def _warp_step(g, x0, go, w):
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("variant", WARP_VARIANTS,
                          ids=lambda v: "lpt{lpt}_vec{vec:d}_pair{pair}".format(**v) + ("_regather" if v.get("regather") else "")
-                         + ("" if "agg" not in v else f"_agg{v['agg']:d}") + (f"_hint{v['hint']}" if v.get("hint") else ""))
+                         + ("" if "agg" not in v else f"_agg{v['agg']:d}")
+                         + (f"_rowpair{v['rowpair']}" if v.get("rowpair") else ""))
 def test_warp_variants_agree(device, variant, monkeypatch):
     # every kernel variant computes the same features bit for bit (only the level grouping / access
     # width changes) and the same gradients up to summation order as the device's default variant
@@ -660,6 +661,35 @@ def test_encode_with_xyz_is_the_concatenation(device, backend, F, monkeypatch):
             # the fused backward add them in different orders (and on CUDA the table atomics)
             assert torch.allclose(a, b, rtol=1e-5, atol=1e-6 * b.abs().max().item()), (a - b).abs().max()
     assert (res[0][0][:, g.output_dim + 3:] == 0).all()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_warp_rowpair_with_an_odd_row_stride(device, monkeypatch):
+    """CONFIG["rowpair"] (two levels' feature rows per 16-byte store / grad_out load where aligned) gives
+    the unpaired kernels' results when the row stride is odd (5 levels + the xyz tail: 7 F = 2 rows, so
+    every other point's pairs are misaligned and take the 8-byte path) and the last group is partial."""
+    from adele.kernels import hashgrid_warp as hw
+
+    gen = torch.Generator().manual_seed(21)
+    g = HashGrid(**dict(MEDIUM, n_levels=5), backend="warp").to(device)
+    with torch.no_grad():
+        g.table.copy_((torch.rand(g.table.shape, generator=gen) * 2 - 1).to(device))
+    c, s = torch.tensor([0.1, -0.2, 0.05]).to(device), torch.tensor(0.7).to(device)
+    x0 = _points(300, gen).to(device)
+    assert (g.output_dim + g.xyz_tail()) // 2 % 2 == 1
+    go = torch.randn(300, g.output_dim + g.xyz_tail(), generator=gen).to(device)
+    monkeypatch.setitem(hw.CONFIG[device], "lpt", 4)
+    res = []
+    for rp in (0, 3):
+        monkeypatch.setitem(hw.CONFIG[device], "rowpair", rp)
+        x = x0.clone().requires_grad_(True)
+        g.table.grad = None
+        z = g.encode_with_xyz(x, c, s)
+        z.backward(go)
+        res.append((z.detach(), x.grad.clone(), g.table.grad.clone()))
+    assert torch.equal(res[0][0], res[1][0])
+    for a, b in zip(res[0][1:], res[1][1:]):
+        assert torch.equal(a, b) if device == "cpu" else torch.allclose(a, b, rtol=1e-5, atol=1e-6 * b.abs().max().item())
 
 
 @pytest.mark.parametrize("device", DEVICES)

@@ -31,6 +31,36 @@ wp = init_warp()
 ARRAY_T = type(wp.from_torch(torch.zeros(1), return_ctype=True))
 
 
+def array_desc(t: torch.Tensor, inner: int = 0):
+    """Warp array descriptor of tensor ``t`` without a ``wp.array`` (fast path for cached launches).
+
+    ``inner=0``: an array with ``t``'s shape and strides (any strides); ``inner=k``: a 1-D array of
+    length-k vectors over ``t`` [N,k] whose rows are contiguous. Holds no reference to ``t``: only
+    for arguments of a launch issued while ``t`` is alive (stream order does the rest on CUDA)."""
+    a = _new_array_t(ARRAY_T)  # ctypes zero-fills: grad = 0, flags = 0
+    a.data = t.data_ptr()
+    es = t.element_size()
+    if inner:
+        a.ndim = 1
+        a.shape[0] = t.shape[0]
+        a.strides[0] = t.stride(0) * es
+    else:
+        nd = a.ndim = t.dim()
+        shape, strides, sh, st = t.shape, t.stride(), a.shape, a.strides
+        for i in range(nd):
+            sh[i] = shape[i]
+            st[i] = strides[i] * es
+    return a
+
+
+_new_array_t = ARRAY_T.__new__
+
+
+def null_array_desc():
+    """Descriptor of a null (None) array argument."""
+    return ARRAY_T(0, 0, 1, (0,), (0,))
+
+
 def wp_module():
     return wp
 

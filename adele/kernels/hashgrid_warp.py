@@ -80,10 +80,13 @@ levels; larger batches raise).
 
 import functools
 import os
+import threading
+from typing import Any, NamedTuple
 
 import torch
 
-from ._wp import check, cpu_launch_threads, launch_ctx, run_parallel, to_wp, wp, wp_device
+from ._wp import (ARRAY_T, array_desc, check, cpu_launch_threads, launch_ctx, null_array_desc, run_parallel,
+                  to_wp, torch_stream, wp, wp_device)
 
 __all__ = ["hashgrid_encode_warp", "WarpLevels", "SUPPORTED_F", "CONFIG", "xyz_tail", "warp_module_name"]
 
@@ -100,7 +103,7 @@ def _env_int(name, default):
         raise ValueError(f"{name} must be an integer, got {v!r}") from None
 
 
-def _device_config(lpt: int, pair: int, regather: int, dev: str, agg: int = 0):
+def _device_config(lpt: int, pair: int, regather: int, dev: str, agg: int = 0, rowpair: int = 0):
     e = f"ADELE_HASHGRID_{dev.upper()}_"
     return {
         "lpt": _env_int(e + "LPT", _env_int("ADELE_HASHGRID_LPT", lpt)),
@@ -110,7 +113,7 @@ def _device_config(lpt: int, pair: int, regather: int, dev: str, agg: int = 0):
         "block_dim": _env_int(e + "BLOCK", _env_int("ADELE_HASHGRID_BLOCK", 256)),
         "regather": _env_int(e + "REGATHER", _env_int("ADELE_HASHGRID_REGATHER", regather)) != 0,
         "agg": _env_int(e + "AGG", _env_int("ADELE_HASHGRID_AGG", agg)) != 0,
-        "hint": _env_int(e + "HINT", _env_int("ADELE_HASHGRID_HINT", 0)),
+        "rowpair": _env_int(e + "ROWPAIR", _env_int("ADELE_HASHGRID_ROWPAIR", rowpair)),
     }
 
 
@@ -126,7 +129,7 @@ def _device_config(lpt: int, pair: int, regather: int, dev: str, agg: int = 0):
 #: cache, and pairing only adds an unpredictable branch there. Environment overrides:
 #: ``ADELE_HASHGRID_{LPT,VEC,PAIR,MAXREG,BLOCK,REGATHER,AGG}`` (both devices) and ``ADELE_HASHGRID_CUDA_LPT``,
 #: ``ADELE_HASHGRID_CPU_LPT``, ... (one device).
-CONFIG = {"cuda": _device_config(4, 1, 0, "cuda", agg=1), "cpu": _device_config(1, 0, 0, "cpu")}
+CONFIG = {"cuda": _device_config(4, 1, 0, "cuda", agg=1, rowpair=3), "cpu": _device_config(1, 0, 0, "cpu")}
 
 _PRIME1 = wp.constant(wp.uint32(2654435761))
 _PRIME2 = wp.constant(wp.uint32(805459861))
@@ -138,94 +141,7 @@ _F2 = "struct alignas(8) hg_f2 { float x, y; };"
 _F4 = "struct alignas(16) hg_f4 { float x, y, z, w; };"
 
 
-def _hint_ld_code(F: int, hint: int, ptr: str, dst: str) -> str:
-    """CUDA C++ (inside ``#if __CUDA_ARCH__ >= 800``) loading the F floats at ``ptr`` (8/16-byte aligned)
-    into ``dst[0..F-1]`` with cache hints: ``hint`` bit 2 ``.L1::no_allocate`` (no L1 line), bit 4 an L2
-    evict-last policy (``createpolicy`` + ``.L2::cache_hint``), for table gathers; bit 1 alone (streams)
-    ``.cs`` (evict first in L1 and L2)."""
-    qual = ""
-    if hint & 2:
-        qual += ".L1::no_allocate"
-    if hint & 4:
-        qual += ".L2::cache_hint"
-    if hint & 1 and not hint & 6:
-        qual = ".cs"
-    pre = ".reg .b64 pol; createpolicy.fractional.L2::evict_last.b64 pol, 1.0; " if hint & 4 else ""
-    tail = ", pol" if hint & 4 else ""
-    if F == 2:
-        return (f'asm("{{ .reg .u64 g; {pre}cvta.to.global.u64 g, %2; ld.global{qual}.v2.f32 {{%0, %1}}, [g]{tail}; }}"'
-                f' : "=f"({dst}[0]), "=f"({dst}[1]) : "l"({ptr}));')
-    return (f'for (int k = 0; k < {F}; k += 4) asm("{{ .reg .u64 g; {pre}cvta.to.global.u64 g, %4; '
-            f'ld.global{qual}.v4.f32 {{%0, %1, %2, %3}}, [g]{tail}; }}" : "=f"({dst}[k]), "=f"({dst}[k + 1]), '
-            f'"=f"({dst}[k + 2]), "=f"({dst}[k + 3]) : "l"({ptr} + k));')
-
-
-def _hinted_rw(F: int, hint: int):
-    """``(ld_t, ld_s, st_s)``: the table-gather load and the streaming load / store (``grad_out``,
-    ``dy_dx``, features) with the cache hints of ``CONFIG["hint"]`` on sm_80+ (plain C++ accesses
-    elsewhere, so the CPU runs the same code path); None for a hint that leaves an access unchanged."""
-    vecF = wp.types.vector(length=F, dtype=wp.float32)
-    T = f"wp::vec_t<{F}, wp::float32>"
-    plain_ld = f"""for (int f = 0; f < {F}; ++f) r.c[f] = reinterpret_cast<const float*>(wp::address(a, i))[f];"""
-
-    def load(h):
-        return f"""
-    {T} r;
-#if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 800)
-    {_hint_ld_code(F, h, "reinterpret_cast<const float*>(wp::address(a, i))", "r.c")}
-#else
-    {plain_ld}
-#endif
-    return r;
-"""
-    ld_t = ld_s = st_s = st_pair = None
-    ld_t_snip, ld_s_snip = load(hint & 6), load(1)
-    if hint & 8 and F == 2:
-        # rows i, i + 1 (two levels of one point) with one 16-byte store when the address allows it
-        st_pair_snip = f"""
-    {_F4}
-    float* p = reinterpret_cast<float*>(wp::address(a, i));
-    if (both && (reinterpret_cast<unsigned long long>(p) & 15) == 0) {{
-        hg_f4 t; t.x = v0.c[0]; t.y = v0.c[1]; t.z = v1.c[0]; t.w = v1.c[1];
-        *reinterpret_cast<hg_f4*>(p) = t;
-    }} else {{
-        p[0] = v0.c[0]; p[1] = v0.c[1];
-        if (both) {{ p[2] = v1.c[0]; p[3] = v1.c[1]; }}
-    }}
-"""
-
-        @wp.func_native(st_pair_snip)
-        def st_pair(a: wp.array(dtype=vecF), i: int, v0: vecF, v1: vecF, both: bool): ...
-    if hint & 6:
-        @wp.func_native(ld_t_snip)
-        def ld_t(a: wp.array(dtype=vecF), i: int) -> vecF: ...
-    if hint & 1:
-        @wp.func_native(ld_s_snip)
-        def ld_s(a: wp.array(dtype=vecF), i: int) -> vecF: ...
-
-        if F == 2:
-            st_asm = ('asm volatile("{ .reg .u64 g; cvta.to.global.u64 g, %0; st.global.cs.v2.f32 [g], {%1, %2}; }"'
-                      ' :: "l"(p), "f"(v.c[0]), "f"(v.c[1]) : "memory");')
-        else:
-            st_asm = (f'for (int k = 0; k < {F}; k += 4) asm volatile("{{ .reg .u64 g; cvta.to.global.u64 g, %0; '
-                      'st.global.cs.v4.f32 [g], {%1, %2, %3, %4}; }" :: "l"(p + k), "f"(v.c[k]), "f"(v.c[k + 1]), '
-                      '"f"(v.c[k + 2]), "f"(v.c[k + 3]) : "memory");')
-
-        st_snip = f"""
-    float* p = reinterpret_cast<float*>(wp::address(a, i));
-#if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 800)
-    {st_asm}
-#else
-    for (int f = 0; f < {F}; ++f) p[f] = v.c[f];
-#endif
-"""
-
-        @wp.func_native(st_snip)
-        def st_s(a: wp.array(dtype=vecF), i: int, v: vecF): ...
-    return ld_t, ld_s, st_s, st_pair
-
-
-def _row_ops(F: int, vec: bool, pair: int, agg: bool = False, hint: int = 0):
+def _row_ops(F: int, vec: bool, pair: int, agg: bool = False):
     """Row access functions ``(ld, st, red, ld_pair, red_pair)`` on ``a: array(vecF)``: ``ld(a,
     i)``, ``st(a, i, v)``, ``red(a, i, v)`` (atomic add) and the x-pair forms ``ld_pair(a, i0, i1)
     -> (a[i0], a[i1])``, ``red_pair(a, i0, v0, i1, v1)``.
@@ -235,13 +151,8 @@ def _row_ops(F: int, vec: bool, pair: int, agg: bool = False, hint: int = 0):
     sm_90+ (Warp's element-wise atomics on CPU and older GPUs); F = 1 uses Warp's own operations.
     The pair forms merge rows ``{2k, 2k+1}`` into one 16-byte access for F = 2 (``pair`` bit 1:
     reductions, bit 2: loads). With ``agg`` also ``red_cell(a, rows, w, go)`` (the 8 corner reductions
-    of one cell, warp-aggregated: :func:`_red_cell_snippet`), else None. Then ``ld_s``, ``st_s``: the
-    streaming-row load / store (``grad_out``, ``dy_dx``, features; ``.cs`` with ``hint`` bit 1, else
-    ``ld`` / ``st``); ``hint`` bits 2 / 4 put ``.L1::no_allocate`` / an L2 evict-last policy on the table
-    gathers of ``ld_pair`` (without ``pair`` bit 2), bit 4 also on the reductions (:func:`_hinted_rw`)."""
+    of one cell, warp-aggregated: :func:`_red_cell_snippet`), else None."""
     vecF = wp.types.vector(length=F, dtype=wp.float32)
-    hint = hint if vec and F > 1 else 0
-    ld_t, ld_s, st_s, st_pair = _hinted_rw(F, hint) if hint else (None, None, None, None)
     if not vec or F == 1:
         @wp.func
         def ld(a: wp.array(dtype=vecF), i: int):
@@ -284,7 +195,7 @@ def _row_ops(F: int, vec: bool, pair: int, agg: bool = False, hint: int = 0):
     return r;
 """
         st_snip = st_cuda
-        red_snip = _red_row_code(F, "i", "v.c", bool(hint & 4))
+        red_snip = _red_row_code(F, "i", "v.c")
 
         @wp.func_native(ld_snip)
         def ld(a: wp.array(dtype=vecF), i: int) -> vecF: ...
@@ -340,15 +251,13 @@ def _row_ops(F: int, vec: bool, pair: int, agg: bool = False, hint: int = 0):
             r = ld2_v4(a, i0, i1)
             return vecF(r[0], r[1]), vecF(r[2], r[3])
     else:
-        ldt = ld_t if ld_t is not None else ld
-
         @wp.func
         def ld_pair(a: wp.array(dtype=vecF), i0: int, i1: int):
-            return ldt(a, i0), ldt(a, i1)
+            return ld(a, i0), ld(a, i1)
 
     if vec and F == 2 and pair & 1:
         # rows {2k, 2k+1}: one 16-byte reduction of the pair (_red_pair_code)
-        @wp.func_native(_red_pair_code("i0", "i1", "v0.c", "v1.c", bool(hint & 4)))
+        @wp.func_native(_red_pair_code("i0", "i1", "v0.c", "v1.c"))
         def red_pair(a: wp.array(dtype=vecF), i0: int, v0: vecF, i1: int, v1: vecF): ...
     else:
         @wp.func
@@ -358,22 +267,21 @@ def _row_ops(F: int, vec: bool, pair: int, agg: bool = False, hint: int = 0):
 
     red_cell = None
     if agg:
-        @wp.func_native(_red_cell_snippet(F, pair, bool(hint & 4)))
+        @wp.func_native(_red_cell_snippet(F, pair))
         def red_cell(a: wp.array(dtype=vecF), rows: _VEC8I, w: _VEC8F, go: vecF): ...
 
-    return ld, st, red, ld_pair, red_pair, red_cell, ld_s or ld, st_s or st, st_pair
+    return ld, st, red, ld_pair, red_pair, red_cell
 
 
-def _red_row_code(F: int, i: str, v: str, pol: bool = False) -> str:
-    """C++ adding the F floats ``v[0..F-1]`` to row ``i`` of ``a`` (sm_90+: vector reductions, with
-    ``pol`` under an L2 evict-last policy; else Warp's element-wise atomics), for :func:`_red_cell_snippet`."""
-    q, pre, tail = _red_hint(pol)
+def _red_row_code(F: int, i: str, v: str) -> str:
+    """C++ adding the F floats ``v[0..F-1]`` to row ``i`` of ``a`` (sm_90+: vector reductions, else
+    Warp's element-wise atomics), for :func:`_red_cell_snippet`."""
     if F == 2:
-        sm90 = (f'asm volatile("{{ .reg .u64 g; {pre}cvta.to.global.u64 g, %0; red.global.add{q}.v2.f32 [g], {{%1, %2}}{tail}; }}"'
+        sm90 = (f'asm volatile("{{ .reg .u64 g; cvta.to.global.u64 g, %0; red.global.add.v2.f32 [g], {{%1, %2}}; }}"'
                 f' :: "l"(reinterpret_cast<float*>(wp::address(a, {i}))), "f"({v}[0]), "f"({v}[1]));')
     else:
-        sm90 = (f'for (int k = 0; k < {F}; k += 4) asm volatile("{{ .reg .u64 g; {pre}cvta.to.global.u64 g, %0; '
-                f'red.global.add{q}.v4.f32 [g], {{%1, %2, %3, %4}}{tail}; }}" :: "l"(reinterpret_cast<float*>(wp::address(a, {i})) + k), '
+        sm90 = (f'for (int k = 0; k < {F}; k += 4) asm volatile("{{ .reg .u64 g; cvta.to.global.u64 g, %0; '
+                f'red.global.add.v4.f32 [g], {{%1, %2, %3, %4}}; }}" :: "l"(reinterpret_cast<float*>(wp::address(a, {i})) + k), '
                 f'"f"({v}[k]), "f"({v}[k + 1]), "f"({v}[k + 2]), "f"({v}[k + 3]));')
     return f"""{{
 #if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 900)
@@ -386,20 +294,12 @@ def _red_row_code(F: int, i: str, v: str, pol: bool = False) -> str:
         }}"""
 
 
-def _red_hint(pol: bool):
-    """(qualifier, policy set-up, operand tail) of a reduction under an L2 evict-last policy, or empty."""
-    if not pol:
-        return "", "", ""
-    return ".L2::cache_hint", ".reg .b64 pol; createpolicy.fractional.L2::evict_last.b64 pol, 1.0; ", ", pol"
-
-
-def _red_pair_code(i0: str, i1: str, v0: str, v1: str, pol: bool = False) -> str:
+def _red_pair_code(i0: str, i1: str, v0: str, v1: str) -> str:
     """C++ adding the F = 2 rows ``v0``, ``v1`` (indexable as ``v[0]``, ``v[1]``) to rows ``i0``, ``i1`` of
     ``a``: when they are the two rows ``{2k, 2k+1}`` of one 16-byte block (``i0 ^ i1 == 1``), one
     ``red.global.add.v4.f32`` of the pair, swapped when ``i0`` is odd (sm_90+; else the same swapped halves
     added element-wise to the same rows, so the CPU tests cover the pairing logic); otherwise two
     :func:`_red_row_code` rows. Shared by ``red_pair`` and :func:`_red_cell_snippet`."""
-    q, pre, tail = _red_hint(pol)
     return f"""
     if (({i0} ^ {i1}) == 1) {{
         const bool sw = ({i0} & 1) != 0;
@@ -408,7 +308,7 @@ def _red_pair_code(i0: str, i1: str, v0: str, v1: str, pol: bool = False) -> str
         const float b0 = sw ? {v0}[0] : {v1}[0], b1 = sw ? {v0}[1] : {v1}[1];
         const int k = {i0} & ~1;
 #if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 900)
-        asm volatile("{{ .reg .u64 g; {pre}cvta.to.global.u64 g, %0; red.global.add{q}.v4.f32 [g], {{%1, %2, %3, %4}}{tail}; }}"
+        asm volatile("{{ .reg .u64 g; cvta.to.global.u64 g, %0; red.global.add.v4.f32 [g], {{%1, %2, %3, %4}}; }}"
                      :: "l"(reinterpret_cast<float*>(wp::address(a, k))), "f"(a0), "f"(a1), "f"(b0), "f"(b1));
 #else
         wp::vec_t<2, wp::float32> lo, hi;
@@ -417,12 +317,12 @@ def _red_pair_code(i0: str, i1: str, v0: str, v1: str, pol: bool = False) -> str
         wp::atomic_add(a, k + 1, hi);
 #endif
     }} else {{
-        {_red_row_code(2, i0, v0, pol)}
-        {_red_row_code(2, i1, v1, pol)}
+        {_red_row_code(2, i0, v0)}
+        {_red_row_code(2, i1, v1)}
     }}"""
 
 
-def _red_cell_snippet(F: int, pair: int, pol: bool = False) -> str:
+def _red_cell_snippet(F: int, pair: int) -> str:
     """C++ body of ``red_cell(a, rows, w, go)``: ``a[rows[c]] += w[c] * go`` for the 8 corners of one
     point's cell, with the contributions of a warp's lanes that share all 8 rows summed first.
 
@@ -442,11 +342,11 @@ def _red_cell_snippet(F: int, pair: int, pol: bool = False) -> str:
         # rows {2k, 2k+1}: one 16-byte reduction of the swapped-or-not pair (as red_pair)
         scatter = """
     for (int c = 0; c < 8; c += 2) {
-        const int i0 = rows.c[c], i1 = rows.c[c + 1];""" + _red_pair_code("i0", "i1", "v[c]", "v[c + 1]", pol) + """
+        const int i0 = rows.c[c], i1 = rows.c[c + 1];""" + _red_pair_code("i0", "i1", "v[c]", "v[c + 1]") + """
     }"""
     else:
         scatter = """
-    for (int c = 0; c < 8; ++c) """ + _red_row_code(F, "rows.c[c]", "v[c]", pol)
+    for (int c = 0; c < 8; ++c) """ + _red_row_code(F, "rows.c[c]", "v[c]")
     return f"""
     float v[8][{F}];
     for (int c = 0; c < 8; ++c)
@@ -476,24 +376,76 @@ def _red_cell_snippet(F: int, pair: int, pol: bool = False) -> str:
 """
 
 
+def _level_pair_ops(F: int):
+    """``(st2, ld2)`` for F = 2 feature rows of two consecutive levels of one point (rows ``i``, ``i + 1``
+    of ``a``, 16 contiguous bytes): ``st2(a, i, v0, v1, both)`` stores both rows (only ``v0`` unless
+    ``both``), ``ld2(a, i, both) -> (a[i], a[i + 1])`` loads them (``a[i + 1]`` only if ``both``, else
+    zero). One 16-byte access when the address is 16-byte aligned, two 8-byte ones otherwise (the same
+    code on the CPU). A warp's lanes are 32 points, a feature row apart (``row`` F-vectors), so each
+    8-byte access of a lane is its own L2 sector request; pairing levels halves the requests of the
+    forward's feature stores and the backward's ``grad_out`` loads (``CONFIG["rowpair"]``)."""
+    vecF = wp.types.vector(length=F, dtype=wp.float32)
+    st2_snip = f"""
+    {_F4}
+    float* p = reinterpret_cast<float*>(wp::address(a, i));
+    if (both && (reinterpret_cast<unsigned long long>(p) & 15) == 0) {{
+        hg_f4 t; t.x = v0.c[0]; t.y = v0.c[1]; t.z = v1.c[0]; t.w = v1.c[1];
+        *reinterpret_cast<hg_f4*>(p) = t;
+    }} else {{
+        p[0] = v0.c[0]; p[1] = v0.c[1];
+        if (both) {{ p[2] = v1.c[0]; p[3] = v1.c[1]; }}
+    }}
+"""
+    ld2_snip = f"""
+    {_F4}
+    const float* p = reinterpret_cast<const float*>(wp::address(a, i));
+    wp::vec_t<4, wp::float32> r;
+    if (both && (reinterpret_cast<unsigned long long>(p) & 15) == 0) {{
+        const hg_f4 t = *reinterpret_cast<const hg_f4*>(p);
+        r.c[0] = t.x; r.c[1] = t.y; r.c[2] = t.z; r.c[3] = t.w;
+    }} else {{
+        r.c[0] = p[0]; r.c[1] = p[1];
+        r.c[2] = both ? p[2] : 0.0f; r.c[3] = both ? p[3] : 0.0f;
+    }}
+    return r;
+"""
+
+    @wp.func_native(st2_snip)
+    def st2(a: wp.array(dtype=vecF), i: int, v0: vecF, v1: vecF, both: bool): ...
+
+    @wp.func_native(ld2_snip)
+    def ld2_v4(a: wp.array(dtype=vecF), i: int, both: bool) -> wp.vec4: ...
+
+    @wp.func
+    def ld2(a: wp.array(dtype=vecF), i: int, both: bool):
+        r = ld2_v4(a, i, both)
+        return vecF(r[0], r[1]), vecF(r[2], r[3])
+
+    return st2, ld2
+
+
 class _Kernels:
     __slots__ = ("vecF", "fwd", "bwd", "bwd2", "reduce", "lpt", "key")
 
 
 @functools.lru_cache(maxsize=None)
-def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, agg: bool = False, hint: int = 0) -> _Kernels:
+def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, agg: bool = False, rowpair: int = 0) -> _Kernels:
     """Build (once per variant) the kernels of one Warp module."""
     if F not in SUPPORTED_F:
         raise ValueError(f"hashgrid_warp: n_features_per_level must be one of {SUPPORTED_F}, got {F}")
     if not 1 <= lpt <= 16:
         raise ValueError(f"hashgrid_warp: levels per thread must be in [1, 16], got {lpt}")
-    if not 0 <= hint <= 15:
-        raise ValueError(f"hashgrid_warp: hint must be a bit mask in [0, 15], got {hint}")
-    mod = f"adele_hashgrid_warp_f{F}_l{lpt}_v{int(vec)}_p{pair}_r{maxreg}{'_a' if agg else ''}{f'_h{hint}' if hint else ''}"
+    if not 0 <= rowpair <= 3:
+        raise ValueError(f"hashgrid_warp: rowpair must be a bit mask in [0, 3], got {rowpair}")
+    rowpair = rowpair if F == 2 and vec and lpt >= 2 else 0
+    mod = (f"adele_hashgrid_warp_f{F}_l{lpt}_v{int(vec)}_p{pair}_r{maxreg}{'_a' if agg else ''}"
+           f"{f'_w{rowpair}' if rowpair else ''}")
     wp.set_module_options({"fuse_fp": False, "enable_backward": False}, module=mod)
     vecF = wp.types.vector(length=F, dtype=wp.float32)
-    ld, st, red, ld_pair, red_pair, red_cell, ld_s, st_s, st_pair = _row_ops(F, vec, pair, agg, hint)
-    ST2 = st_pair is not None and lpt >= 2  # features of level pairs stored together (hint bit 8)
+    ld, st, red, ld_pair, red_pair, red_cell = _row_ops(F, vec, pair, agg)
+    st2, ld2 = _level_pair_ops(F) if rowpair else (None, None)
+    ST2, LD2 = bool(rowpair & 1), bool(rowpair & 2)  # paired feature stores (forward) / grad_out loads
+    NPAIR = (lpt + 1) // 2
     vec8f = _VEC8F
     LPT = lpt
     kopt = dict(module=mod, grid_stride=False)
@@ -637,19 +589,20 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, agg: bool = Fa
                     if wp.static(ST2):
                         accs[j] = acc
                     else:
-                        st_s(out, p * row + l, acc)
+                        st(out, p * row + l, acc)
                     if wp.static(with_dydu):
                         ax, ay, az = level_dydu(t0, t1, t2, t3, t4, t5, t6, t7, fx, fy, fz, s)
                         b = l * 3 * n_points + p
-                        st_s(dydu, b, ax)
-                        st_s(dydu, b + n_points, ay)
-                        st_s(dydu, b + 2 * n_points, az)
+                        st(dydu, b, ax)
+                        st(dydu, b + n_points, ay)
+                        st(dydu, b + 2 * n_points, az)
             if wp.static(ST2):
-                for j2 in range(wp.static((LPT + 1) // 2)):
+                # the group's features, two levels per store (after all gathers: nothing waits on them)
+                for j2 in range(wp.static(NPAIR)):
                     l = g * wp.static(LPT) + 2 * j2
                     if l < n_levels:
-                        st_pair(out, p * row + l, accs[2 * j2], accs[wp.static(min(2 * j2 + 1, LPT - 1))],
-                                l + 1 < n_levels and 2 * j2 + 1 < wp.static(LPT))
+                        st2(out, p * row + l, accs[2 * j2], accs[wp.static(min(2 * j2 + 1, LPT - 1))],
+                            l + 1 < n_levels and 2 * j2 + 1 < wp.static(LPT))
 
         return fwd
 
@@ -690,15 +643,26 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, agg: bool = Fa
             p = i - g * n_points
             gos = matLF()
             d = wp.vec3()
+            if wp.static(LD2):
+                for j2 in range(wp.static(NPAIR)):
+                    l = g * wp.static(LPT) + 2 * j2
+                    if l < n_levels:
+                        go0, go1 = ld2(grad_out, p * row + l, l + 1 < n_levels and 2 * j2 + 1 < wp.static(LPT))
+                        gos[2 * j2] = go0
+                        if wp.static(2 * j2 + 1 < LPT):
+                            gos[wp.static(min(2 * j2 + 1, LPT - 1))] = go1
             for j in range(wp.static(LPT)):
                 l = g * wp.static(LPT) + j
                 if l < n_levels:
-                    go = ld_s(grad_out, p * row + l)
-                    gos[j] = go
+                    if wp.static(LD2):
+                        go = gos[j]
+                    else:
+                        go = ld(grad_out, p * row + l)
+                        gos[j] = go
                     if wp.static(stored_u):
                         b = l * 3 * n_points + p
-                        d += wp.vec3(wp.dot(go, ld_s(dydu, b)), wp.dot(go, ld_s(dydu, b + n_points)),
-                                     wp.dot(go, ld_s(dydu, b + 2 * n_points)))
+                        d += wp.vec3(wp.dot(go, ld(dydu, b)), wp.dot(go, ld(dydu, b + n_points)),
+                                     wp.dot(go, ld(dydu, b + 2 * n_points)))
             if wp.static(need_table or regather):
                 u = normalize(x[p], box[0], box[1])
                 for j in range(wp.static(LPT)):
@@ -869,13 +833,15 @@ class WarpLevels:
     ``dense`` int32); ``n_entries`` is the table row count. The Warp views of the tables are made
     once (:meth:`wp_args`)."""
 
-    __slots__ = ("scale", "res", "size", "offset", "dense", "n_entries", "_wp", "_wp_parts")
+    __slots__ = ("scale", "res", "size", "offset", "dense", "n_entries", "_wp", "_wp_parts", "_ct", "checked")
 
     def __init__(self, scale, res, size, offset, dense, n_entries: int):
         self.scale, self.res, self.size, self.offset, self.dense = scale, res, size, offset, dense
         self.n_entries = int(n_entries)
         self._wp = None
         self._wp_parts = {}
+        self._ct = None
+        self.checked = None  # the device on which _check_inputs last validated the five tables
 
     @property
     def n_levels(self) -> int:
@@ -900,6 +866,12 @@ class WarpLevels:
             ]
         return self._wp
 
+    def ct_args(self):
+        """Warp array descriptors of the five (whole) tables, for cached launches (:func:`_launch_cuda`)."""
+        if self._ct is None:
+            self._ct = [array_desc(t) for t in (self.scale, self.res, self.size, self.offset, self.dense)]
+        return self._ct
+
 
 def _check_inputs(x: torch.Tensor, table: torch.Tensor, levels: WarpLevels, box: torch.Tensor):
     check("x", x, dtype=torch.float32, shape=(None, 3))
@@ -910,10 +882,12 @@ def _check_inputs(x: torch.Tensor, table: torch.Tensor, levels: WarpLevels, box:
     F = table.shape[1]
     if F not in SUPPORTED_F:
         raise ValueError(f"table: n_features_per_level must be one of {SUPPORTED_F}, got {F}")
-    for name in ("scale", "res", "size", "offset", "dense"):
-        t = getattr(levels, name)
-        check(f"levels.{name}", t, dtype=torch.float32 if name == "scale" else torch.int32,
-              shape=(levels.n_levels,), device=x.device)
+    if levels.checked != x.device:  # the tables never change after construction: checked once per device
+        for name in ("scale", "res", "size", "offset", "dense"):
+            t = getattr(levels, name)
+            check(f"levels.{name}", t, dtype=torch.float32 if name == "scale" else torch.int32,
+                  shape=(levels.n_levels,), device=x.device)
+        levels.checked = x.device
     if x.shape[0] * levels.n_levels * 3 > _INT32_MAX:
         raise ValueError(f"x: at most {_INT32_MAX // (3 * levels.n_levels)} points per call with "
                          f"{levels.n_levels} levels (int32 indexing), got {x.shape[0]}; split the batch")
@@ -932,7 +906,7 @@ def _variant_of(F: int, device_type: str, aligned: bool) -> _Kernels:
     c = CONFIG["cuda" if device_type == "cuda" else "cpu"]
     vec = bool(c["vec"]) and F > 1 and aligned
     return _kernels(F, int(c["lpt"]), vec, int(c["pair"]) if vec and F == 2 else 0, int(c["maxreg"]),
-                    bool(c.get("agg")) and vec, int(c.get("hint", 0)) if vec else 0)
+                    bool(c.get("agg")) and vec, int(c.get("rowpair", 0)))
 
 
 def _variant(F: int, *tensors) -> _Kernels:
@@ -947,10 +921,6 @@ def warp_module_name(F: int, device_type: str) -> str:
     current :data:`CONFIG`. Defines the kernels (codegen is lazy; nothing is compiled), so the module
     can be compiled ahead of the first launch (:mod:`adele.train.kernel_preload`)."""
     return _variant_of(F, device_type, True).key
-
-
-def _wp_opt(t, dtype):
-    return None if t is None else to_wp(t, dtype=dtype)
 
 
 def _rows(t: torch.Tensor, F: int):
@@ -996,13 +966,66 @@ def _level_chunks(levels: WarpLevels, lpt: int, P: int, device: torch.device) ->
     return [(a * lpt, min(b * lpt, L)) for a, b in zip(cuts, cuts[1:])]
 
 
+class _T(NamedTuple):
+    """A kernel's array argument: tensor ``t`` (or None) as a 1-D Warp array of ``dtype`` (a vector type
+    over ``t``'s contiguous rows, or a scalar type)."""
+    t: Any
+    dtype: Any
+
+
+def _wp_inputs(args: list) -> list:
+    """Launch inputs with every :class:`_T` as a ``wp.array`` view (or None)."""
+    return [(None if a.t is None else to_wp(a.t, dtype=a.dtype)) if isinstance(a, _T) else a for a in args]
+
+
+_NULL = null_array_desc()
+_LAUNCHES: dict = {}  # (kernel, device, block_dim) -> [wp.Launch, its dim]
+_LAUNCH_LOCK = threading.Lock()
+
+
+def _launch_cuda(kernel, dim: int, args: list, x: torch.Tensor) -> None:
+    """Launch ``kernel`` on ``x``'s CUDA device, on torch's current stream, from a cached ``wp.Launch``
+    whose arguments are replaced in place: arrays as descriptors made from the tensors
+    (:func:`adele.kernels._wp.array_desc`, no ``wp.array``), ints as they are, ``wp.array`` views (the
+    level tables) by their descriptor. Costs a fraction of a generic ``wp.launch`` with ``wp.from_torch``
+    arguments (host time, which a step of many small launches pays in full)."""
+    dev, bd = wp_device(x), _config(x)["block_dim"]
+    key = (kernel, dev, bd)
+    with _LAUNCH_LOCK:
+        rec = _LAUNCHES.get(key)
+        if rec is None:  # recorded with this call's arrays (descriptors: None), all replaced below
+            inputs = [None if isinstance(a, ARRAY_T) else a for a in _wp_inputs(args)]
+            rec = _LAUNCHES[key] = [wp.launch(kernel, dim=dim, inputs=inputs, device=dev, block_dim=bd,
+                                              record_cmd=True), dim]
+        launch = rec[0]
+        if rec[1] != dim:
+            launch.set_dim(dim)
+            rec[1] = dim
+        for i, a in enumerate(args):
+            if isinstance(a, _T):
+                a = _NULL if a.t is None else array_desc(a.t, getattr(a.dtype, "_length_", 0))
+            launch.set_param_at_index_from_ctype(i, a)
+        launch.launch(torch_stream(x.device))
+
+
+def _levels_args(levels: "WarpLevels", x: torch.Tensor, l0: int, l1: int) -> list:
+    """The five level tables of levels ``l0 .. l1 - 1`` as launch arguments (CUDA: the whole tables'
+    descriptors, one launch covers all levels)."""
+    return levels.ct_args() if x.device.type == "cuda" else levels.wp_args(l0, l1)
+
+
 def _launch_levels(x: torch.Tensor, kernel, key: str, chunks: list, dim_of, inputs_of) -> None:
     """Launch ``kernel`` once per level range of ``chunks`` (``dim_of(l0, l1)`` threads, arguments
-    ``inputs_of(l0, l1)``), the CPU parts concurrently (:func:`run_parallel`), on torch's stream."""
+    ``inputs_of(l0, l1)``, :class:`_T` for tensors): on CUDA one cached launch on torch's stream
+    (:func:`_launch_cuda`), on the CPU the parts concurrently (:func:`run_parallel`)."""
+    if x.device.type == "cuda":
+        for a, b in chunks:
+            _launch_cuda(kernel, dim_of(a, b), inputs_of(a, b), x)
+        return
     dev, bd = wp_device(x), _config(x)["block_dim"]
 
     def part(l0, l1):
-        wp.launch(kernel, dim=dim_of(l0, l1), device=dev, block_dim=bd, inputs=inputs_of(l0, l1))
+        wp.launch(kernel, dim=dim_of(l0, l1), device=dev, block_dim=bd, inputs=_wp_inputs(inputs_of(l0, l1)))
 
     with launch_ctx(x):  # key per kernel: its first launch (module load, kernel lookup) runs alone
         run_parallel([functools.partial(part, a, b) for a, b in chunks], key=(key, getattr(kernel, "key", id(kernel))))
@@ -1021,14 +1044,14 @@ def _launch_fwd(x, box, table, levels, need_dydu: bool, width: int | None = None
     dydu = torch.empty((L, 3, P, F), dtype=torch.float32, device=x.device) if need_dydu else None
     if P > 0:
         K = _variant(F, table, out, dydu)
-        fixed = [to_wp(x, dtype=wp.vec3), to_wp(box, dtype=wp.vec3), to_wp(table, dtype=K.vecF)]
+        fixed = [_T(x, wp.vec3), _T(box, wp.vec3), _T(table, K.vecF)]
         out_f = out.view(-1, F)  # row p, level l at p * row + l: a level range is a suffix view
         dy_f = None if dydu is None else dydu.view(-1, F)  # [L, 3, P] rows: level l from l * 3P
         _launch_levels(
             x, K.fwd[bool(need_dydu)], K.key, _level_chunks(levels, K.lpt, P, x.device),
             lambda l0, l1: -(-(l1 - l0) // K.lpt) * P,
-            lambda l0, l1: [*fixed, *levels.wp_args(l0, l1), l1 - l0, P, row, to_wp(out_f[l0:], dtype=K.vecF),
-                            _wp_opt(None if dy_f is None else dy_f[l0 * 3 * P:], K.vecF)])
+            lambda l0, l1: [*fixed, *_levels_args(levels, x, l0, l1), l1 - l0, P, row, _T(out_f[l0:], K.vecF),
+                            _T(None if dy_f is None else dy_f[l0 * 3 * P:], K.vecF)])
     return out, dydu
 
 
@@ -1047,21 +1070,20 @@ def _launch_bwd(x, box, table, grad_out, levels, dydu, need_x: bool, need_table:
     K = _variant(F, table, dydu, grad_table)
     G = -(-L // K.lpt)
     parts = torch.empty((G * P, 3), dtype=torch.float32, device=dev) if need_x else None  # [G, P, 3]
-    fixed = [to_wp(x, dtype=wp.vec3), to_wp(box, dtype=wp.vec3), to_wp(table, dtype=K.vecF)]
+    fixed = [_T(x, wp.vec3), _T(box, wp.vec3), _T(table, K.vecF)]
     dy_f = None if dydu is None else dydu.view(-1, F)
-    gt_w = _wp_opt(grad_table, K.vecF)  # level l's rows only: the level ranges scatter into disjoint rows
+    gt_w = _T(grad_table, K.vecF)  # level l's rows only: the level ranges scatter into disjoint rows
     _launch_levels(
         x, K.bwd[(bool(need_table), bool(need_x), bool(need_x and dydu is None))], K.key,
         _level_chunks(levels, K.lpt, P, dev),
         lambda l0, l1: -(-(l1 - l0) // K.lpt) * P,
-        lambda l0, l1: [*fixed, to_wp(go[l0:], dtype=K.vecF), *levels.wp_args(l0, l1), l1 - l0, P, go_row,
-                        _wp_opt(None if dy_f is None else dy_f[l0 * 3 * P:], K.vecF), gt_w,
-                        _wp_opt(None if parts is None else parts[(l0 // K.lpt) * P:], wp.vec3)])
-    with launch_ctx(x):
-        if need_x:
-            wp.launch(K.reduce, dim=P, device=wp_device(x),
-                      inputs=[to_wp(x, dtype=wp.vec3), to_wp(box, dtype=wp.vec3), to_wp(parts, dtype=wp.vec3),
-                              G, P, to_wp(grad_x, dtype=wp.vec3)])
+        lambda l0, l1: [*fixed, _T(go[l0:], K.vecF), *_levels_args(levels, x, l0, l1), l1 - l0, P, go_row,
+                        _T(None if dy_f is None else dy_f[l0 * 3 * P:], K.vecF), gt_w,
+                        _T(None if parts is None else parts[(l0 // K.lpt) * P:], wp.vec3)])
+    if need_x:
+        _launch_levels(x, K.reduce, K.key, [(0, L)], lambda l0, l1: P,
+                       lambda l0, l1: [_T(x, wp.vec3), _T(box, wp.vec3), _T(parts, wp.vec3), G, P,
+                                       _T(grad_x, wp.vec3)])
     return grad_x, grad_table
 
 
@@ -1157,23 +1179,22 @@ class _HashGridWarpBwdFn(torch.autograd.Function):
         if P > 0:
             go, go_row = _rows_aligned(grad_out if lf is None else grad_out[:, :lf], F, L)
             K = _variant(F, table, gg_t_c, d_go, d_table)
-            fixed = [to_wp(x, dtype=wp.vec3), to_wp(box, dtype=wp.vec3), to_wp(table, dtype=K.vecF)]
-            gg = [_wp_opt(gg_x_c, wp.vec3), _wp_opt(gg_t_c, K.vecF), int(has_gg_x), int(has_gg_table)]
+            fixed = [_T(x, wp.vec3), _T(box, wp.vec3), _T(table, K.vecF)]
+            gg = [_T(gg_x_c, wp.vec3), _T(gg_t_c, K.vecF), int(has_gg_x), int(has_gg_table)]
             d_go_f = None if d_go is None else d_go.view(-1, F)
-            d_table_w = _wp_opt(d_table, K.vecF)
+            d_table_w = _T(d_table, K.vecF)
             # one thread per (level, point), level slow: level ranges write disjoint d_go columns,
             # d_table rows and d_u_lv blocks
             _launch_levels(
                 x, K.bwd2, K.key, _level_chunks(levels, 1, P, dev), lambda l0, l1: (l1 - l0) * P,
-                lambda l0, l1: [*fixed, to_wp(go[l0:], dtype=K.vecF), *gg, *levels.wp_args(l0, l1), l1 - l0, P,
+                lambda l0, l1: [*fixed, _T(go[l0:], K.vecF), *gg, *_levels_args(levels, x, l0, l1), l1 - l0, P,
                                 go_row, width // F, int(need_go), int(need_table), int(need_x),
-                                _wp_opt(None if d_go_f is None else d_go_f[l0:], K.vecF), d_table_w,
-                                _wp_opt(None if d_u_lv is None else d_u_lv[l0 * P:], wp.vec3)])
-            with launch_ctx(x):
-                if need_x:
-                    wp.launch(K.reduce, dim=P, device=wp_device(x),
-                              inputs=[to_wp(x, dtype=wp.vec3), to_wp(box, dtype=wp.vec3),
-                                      to_wp(d_u_lv, dtype=wp.vec3), L, P, to_wp(d_x, dtype=wp.vec3)])
+                                _T(None if d_go_f is None else d_go_f[l0:], K.vecF), d_table_w,
+                                _T(None if d_u_lv is None else d_u_lv[l0 * P:], wp.vec3)])
+            if need_x:
+                _launch_levels(x, K.reduce, K.key, [(0, L)], lambda l0, l1: P,
+                               lambda l0, l1: [_T(x, wp.vec3), _T(box, wp.vec3), _T(d_u_lv, wp.vec3), L, P,
+                                               _T(d_x, wp.vec3)])
         elif need_go:
             d_go.zero_()
         if need_go and lf is not None:  # d/d grad_out of the "+ grad_out[:, lf:lf+3] / scale" term

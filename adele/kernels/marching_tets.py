@@ -65,7 +65,8 @@ from typing import Any, NamedTuple
 import torch
 from torch.autograd.function import once_differentiable
 
-from ._wp import ARRAY_T as _array_t  # Warp's kernel-argument array descriptor
+from ._wp import array_desc as _arr  # Warp array descriptor of a tensor, for cached launches
+from ._wp import null_array_desc as _null_arr
 from ._wp import check, to_wp, torch_stream, wp, wp_device
 from .marching_tets_ref import NUM_TRIS, TET_EDGES, TRI_TABLE, tet_orientation_det
 
@@ -412,35 +413,6 @@ for _dt, (_s, _v) in _F.items():
 _PACK_SDF = 0
 _EMIT_VERTICES, _EMIT_SDF, _EMIT_VERTS, _EMIT_VERT_EDGE, _EMIT_FACES, _EMIT_FACE_TET = 10, 11, 12, 13, 14, 15
 _BWD_VERT_EDGE, _BWD_VERTICES, _BWD_SDF, _BWD_GRAD, _BWD_WANT_V, _BWD_WANT_S, _BWD_GV, _BWD_GS = 0, 1, 2, 3, 5, 6, 7, 8
-
-
-def _arr(t: torch.Tensor, inner: int = 0):
-    """Warp array descriptor of tensor ``t`` without a ``wp.array`` (fast path for cached launches).
-
-    ``inner=0``: an array with ``t``'s shape and strides (any strides); ``inner=k``: a 1-D array of
-    length-k vectors over ``t`` [N,k] whose rows are contiguous. Holds no reference to ``t``: only
-    for arguments of a launch issued while ``t`` is alive (stream order does the rest on CUDA)."""
-    a = _new_array_t(_array_t)  # ctypes zero-fills: grad = 0, flags = 0
-    a.data = t.data_ptr()
-    es = t.element_size()
-    if inner:
-        a.ndim = 1
-        a.shape[0] = t.shape[0]
-        a.strides[0] = t.stride(0) * es
-    else:
-        nd = a.ndim = t.dim()
-        shape, strides, sh, st = t.shape, t.stride(), a.shape, a.strides
-        for i in range(nd):
-            sh[i] = shape[i]
-            st[i] = strides[i] * es
-    return a
-
-
-_new_array_t = _array_t.__new__
-
-
-def _null_arr():
-    return _array_t(0, 0, 1, (0,), (0,))
 
 
 # ----------------------------------------------------------------------------------------------
