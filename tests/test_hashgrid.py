@@ -378,9 +378,9 @@ WARP_VARIANTS = [dict(lpt=4, vec=True, pair=1), dict(lpt=1, vec=False, pair=0), 
                  dict(lpt=7, vec=True, pair=1), dict(lpt=4, vec=True, pair=1, regather=True),
                  dict(lpt=1, vec=False, pair=0, regather=True),
                  dict(lpt=4, vec=True, pair=1, agg=True), dict(lpt=1, vec=True, pair=0, agg=False),
-                 dict(lpt=2, vec=True, pair=0, agg=True), dict(lpt=4, vec=True, pair=1, agg=True, rowpair=3),
-                 dict(lpt=3, vec=True, pair=1, rowpair=3), dict(lpt=2, vec=True, pair=0, rowpair=1),
-                 dict(lpt=4, vec=True, pair=1, rowpair=2)]
+                 dict(lpt=2, vec=True, pair=0, agg=True), dict(lpt=4, vec=True, pair=1, agg=True, rowpair=True),
+                 dict(lpt=3, vec=True, pair=1, rowpair=True), dict(lpt=2, vec=True, pair=0, rowpair=True),
+                 dict(lpt=4, vec=True, pair=1, rowpair=False)]
 
 
 def _warp_step(g, x0, go, w):
@@ -400,7 +400,7 @@ def _warp_step(g, x0, go, w):
 @pytest.mark.parametrize("variant", WARP_VARIANTS,
                          ids=lambda v: "lpt{lpt}_vec{vec:d}_pair{pair}".format(**v) + ("_regather" if v.get("regather") else "")
                          + ("" if "agg" not in v else f"_agg{v['agg']:d}")
-                         + (f"_rowpair{v['rowpair']}" if v.get("rowpair") else ""))
+                         + ("" if "rowpair" not in v else f"_rowpair{v['rowpair']:d}"))
 def test_warp_variants_agree(device, variant, monkeypatch):
     # every kernel variant computes the same features bit for bit (only the level grouping / access
     # width changes) and the same gradients up to summation order as the device's default variant
@@ -665,7 +665,7 @@ def test_encode_with_xyz_is_the_concatenation(device, backend, F, monkeypatch):
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_warp_rowpair_with_an_odd_row_stride(device, monkeypatch):
-    """CONFIG["rowpair"] (two levels' feature rows per 16-byte store / grad_out load where aligned) gives
+    """CONFIG["rowpair"] (two levels' feature rows per 16-byte store where aligned) gives
     the unpaired kernels' results when the row stride is odd (5 levels + the xyz tail: 7 F = 2 rows, so
     every other point's pairs are misaligned and take the 8-byte path) and the last group is partial."""
     from adele.kernels import hashgrid_warp as hw
@@ -680,7 +680,7 @@ def test_warp_rowpair_with_an_odd_row_stride(device, monkeypatch):
     go = torch.randn(300, g.output_dim + g.xyz_tail(), generator=gen).to(device)
     monkeypatch.setitem(hw.CONFIG[device], "lpt", 4)
     res = []
-    for rp in (0, 3):
+    for rp in (False, True):
         monkeypatch.setitem(hw.CONFIG[device], "rowpair", rp)
         x = x0.clone().requires_grad_(True)
         g.table.grad = None

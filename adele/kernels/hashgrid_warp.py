@@ -113,7 +113,7 @@ def _device_config(lpt: int, pair: int, regather: int, dev: str, agg: int = 0, r
         "block_dim": _env_int(e + "BLOCK", _env_int("ADELE_HASHGRID_BLOCK", 256)),
         "regather": _env_int(e + "REGATHER", _env_int("ADELE_HASHGRID_REGATHER", regather)) != 0,
         "agg": _env_int(e + "AGG", _env_int("ADELE_HASHGRID_AGG", agg)) != 0,
-        "rowpair": _env_int(e + "ROWPAIR", _env_int("ADELE_HASHGRID_ROWPAIR", rowpair)),
+        "rowpair": _env_int(e + "ROWPAIR", _env_int("ADELE_HASHGRID_ROWPAIR", rowpair)) != 0,
     }
 
 
@@ -129,7 +129,7 @@ def _device_config(lpt: int, pair: int, regather: int, dev: str, agg: int = 0, r
 #: cache, and pairing only adds an unpredictable branch there. Environment overrides:
 #: ``ADELE_HASHGRID_{LPT,VEC,PAIR,MAXREG,BLOCK,REGATHER,AGG}`` (both devices) and ``ADELE_HASHGRID_CUDA_LPT``,
 #: ``ADELE_HASHGRID_CPU_LPT``, ... (one device).
-CONFIG = {"cuda": _device_config(4, 1, 0, "cuda", agg=1, rowpair=3), "cpu": _device_config(1, 0, 0, "cpu")}
+CONFIG = {"cuda": _device_config(4, 1, 0, "cuda", agg=1, rowpair=1), "cpu": _device_config(1, 0, 0, "cpu")}
 
 _PRIME1 = wp.constant(wp.uint32(2654435761))
 _PRIME2 = wp.constant(wp.uint32(805459861))
@@ -376,14 +376,13 @@ def _red_cell_snippet(F: int, pair: int) -> str:
 """
 
 
-def _level_pair_ops(F: int):
-    """``(st2, ld2)`` for F = 2 feature rows of two consecutive levels of one point (rows ``i``, ``i + 1``
-    of ``a``, 16 contiguous bytes): ``st2(a, i, v0, v1, both)`` stores both rows (only ``v0`` unless
-    ``both``), ``ld2(a, i, both) -> (a[i], a[i + 1])`` loads them (``a[i + 1]`` only if ``both``, else
-    zero). One 16-byte access when the address is 16-byte aligned, two 8-byte ones otherwise (the same
-    code on the CPU). A warp's lanes are 32 points, a feature row apart (``row`` F-vectors), so each
-    8-byte access of a lane is its own L2 sector request; pairing levels halves the requests of the
-    forward's feature stores and the backward's ``grad_out`` loads (``CONFIG["rowpair"]``)."""
+def _level_pair_store(F: int):
+    """``st2(a, i, v0, v1, both)`` for F = 2: stores the feature rows of two consecutive levels of one
+    point (rows ``i``, ``i + 1`` of ``a``, 16 contiguous bytes; only ``v0`` unless ``both``) with one
+    16-byte store when the address is 16-byte aligned, two 8-byte ones otherwise (the same code on the
+    CPU). A warp's 32 lanes are 32 points a feature row apart, so each lane's store is its own partial
+    L2 sector write: pairing levels halves them (``CONFIG["rowpair"]``; H100, 2^20 random points: the
+    forward 1.25 -> 0.84 ms; the same pairing of the backward's ``grad_out`` loads measured no gain)."""
     vecF = wp.types.vector(length=F, dtype=wp.float32)
     st2_snip = f"""
     {_F4}
@@ -396,32 +395,10 @@ def _level_pair_ops(F: int):
         if (both) {{ p[2] = v1.c[0]; p[3] = v1.c[1]; }}
     }}
 """
-    ld2_snip = f"""
-    {_F4}
-    const float* p = reinterpret_cast<const float*>(wp::address(a, i));
-    wp::vec_t<4, wp::float32> r;
-    if (both && (reinterpret_cast<unsigned long long>(p) & 15) == 0) {{
-        const hg_f4 t = *reinterpret_cast<const hg_f4*>(p);
-        r.c[0] = t.x; r.c[1] = t.y; r.c[2] = t.z; r.c[3] = t.w;
-    }} else {{
-        r.c[0] = p[0]; r.c[1] = p[1];
-        r.c[2] = both ? p[2] : 0.0f; r.c[3] = both ? p[3] : 0.0f;
-    }}
-    return r;
-"""
-
     @wp.func_native(st2_snip)
     def st2(a: wp.array(dtype=vecF), i: int, v0: vecF, v1: vecF, both: bool): ...
 
-    @wp.func_native(ld2_snip)
-    def ld2_v4(a: wp.array(dtype=vecF), i: int, both: bool) -> wp.vec4: ...
-
-    @wp.func
-    def ld2(a: wp.array(dtype=vecF), i: int, both: bool):
-        r = ld2_v4(a, i, both)
-        return vecF(r[0], r[1]), vecF(r[2], r[3])
-
-    return st2, ld2
+    return st2
 
 
 class _Kernels:
@@ -429,22 +406,19 @@ class _Kernels:
 
 
 @functools.lru_cache(maxsize=None)
-def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, agg: bool = False, rowpair: int = 0) -> _Kernels:
+def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, agg: bool = False, rowpair: bool = False) -> _Kernels:
     """Build (once per variant) the kernels of one Warp module."""
     if F not in SUPPORTED_F:
         raise ValueError(f"hashgrid_warp: n_features_per_level must be one of {SUPPORTED_F}, got {F}")
     if not 1 <= lpt <= 16:
         raise ValueError(f"hashgrid_warp: levels per thread must be in [1, 16], got {lpt}")
-    if not 0 <= rowpair <= 3:
-        raise ValueError(f"hashgrid_warp: rowpair must be a bit mask in [0, 3], got {rowpair}")
-    rowpair = rowpair if F == 2 and vec and lpt >= 2 else 0
-    mod = (f"adele_hashgrid_warp_f{F}_l{lpt}_v{int(vec)}_p{pair}_r{maxreg}{'_a' if agg else ''}"
-           f"{f'_w{rowpair}' if rowpair else ''}")
+    rowpair = bool(rowpair) and F == 2 and vec and lpt >= 2
+    mod = f"adele_hashgrid_warp_f{F}_l{lpt}_v{int(vec)}_p{pair}_r{maxreg}{'_a' if agg else ''}{'_w' if rowpair else ''}"
     wp.set_module_options({"fuse_fp": False, "enable_backward": False}, module=mod)
     vecF = wp.types.vector(length=F, dtype=wp.float32)
     ld, st, red, ld_pair, red_pair, red_cell = _row_ops(F, vec, pair, agg)
-    st2, ld2 = _level_pair_ops(F) if rowpair else (None, None)
-    ST2, LD2 = bool(rowpair & 1), bool(rowpair & 2)  # paired feature stores (forward) / grad_out loads
+    st2 = _level_pair_store(F) if rowpair else None
+    ST2 = rowpair  # the forward stores the features two levels at a time
     NPAIR = (lpt + 1) // 2
     vec8f = _VEC8F
     LPT = lpt
@@ -643,22 +617,11 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, agg: bool = Fa
             p = i - g * n_points
             gos = matLF()
             d = wp.vec3()
-            if wp.static(LD2):
-                for j2 in range(wp.static(NPAIR)):
-                    l = g * wp.static(LPT) + 2 * j2
-                    if l < n_levels:
-                        go0, go1 = ld2(grad_out, p * row + l, l + 1 < n_levels and 2 * j2 + 1 < wp.static(LPT))
-                        gos[2 * j2] = go0
-                        if wp.static(2 * j2 + 1 < LPT):
-                            gos[wp.static(min(2 * j2 + 1, LPT - 1))] = go1
             for j in range(wp.static(LPT)):
                 l = g * wp.static(LPT) + j
                 if l < n_levels:
-                    if wp.static(LD2):
-                        go = gos[j]
-                    else:
-                        go = ld(grad_out, p * row + l)
-                        gos[j] = go
+                    go = ld(grad_out, p * row + l)
+                    gos[j] = go
                     if wp.static(stored_u):
                         b = l * 3 * n_points + p
                         d += wp.vec3(wp.dot(go, ld(dydu, b)), wp.dot(go, ld(dydu, b + n_points)),
@@ -906,7 +869,7 @@ def _variant_of(F: int, device_type: str, aligned: bool) -> _Kernels:
     c = CONFIG["cuda" if device_type == "cuda" else "cpu"]
     vec = bool(c["vec"]) and F > 1 and aligned
     return _kernels(F, int(c["lpt"]), vec, int(c["pair"]) if vec and F == 2 else 0, int(c["maxreg"]),
-                    bool(c.get("agg")) and vec, int(c.get("rowpair", 0)))
+                    bool(c.get("agg")) and vec, bool(c.get("rowpair")))
 
 
 def _variant(F: int, *tensors) -> _Kernels:
