@@ -164,9 +164,8 @@ def main(argv=None):
         levels, box = grid._warp_levels(), grid._warp_box()
 
         def raw():
-            out, dydu, perm = hw._launch_fwd(x0, box, grid.table.detach(), levels, need_dydu=True,
-                                             sort=hw._sorts(x0))
-            hw._launch_bwd(x0, box, grid.table.detach(), g, levels, dydu, True, True, perm)
+            out, dydu = hw._launch_fwd(x0, box, grid.table.detach(), levels, need_dydu=True)
+            hw._launch_bwd(x0, box, grid.table.detach(), g, levels, dydu, True, True)
 
         if args.sort_cost:
             def order():

@@ -380,8 +380,7 @@ WARP_VARIANTS = [dict(lpt=4, vec=True, pair=1), dict(lpt=1, vec=False, pair=0), 
                  dict(lpt=4, vec=True, pair=1, agg=True), dict(lpt=1, vec=True, pair=0, agg=False),
                  dict(lpt=2, vec=True, pair=0, agg=True), dict(lpt=4, vec=True, pair=1, agg=True, rowpair=True),
                  dict(lpt=3, vec=True, pair=1, rowpair=True), dict(lpt=2, vec=True, pair=0, rowpair=True),
-                 dict(lpt=4, vec=True, pair=1, rowpair=False), dict(lpt=4, vec=True, pair=1, agg=True, rowpair=True, sort=1),
-                 dict(lpt=1, vec=False, pair=0, regather=True, sort=1)]
+                 dict(lpt=4, vec=True, pair=1, rowpair=False)]
 
 
 def _warp_step(g, x0, go, w):
@@ -401,7 +400,7 @@ def _warp_step(g, x0, go, w):
 @pytest.mark.parametrize("variant", WARP_VARIANTS,
                          ids=lambda v: "lpt{lpt}_vec{vec:d}_pair{pair}".format(**v) + ("_regather" if v.get("regather") else "")
                          + ("" if "agg" not in v else f"_agg{v['agg']:d}")
-                         + ("" if "rowpair" not in v else f"_rowpair{v['rowpair']:d}") + ("_sort" if v.get("sort") else ""))
+                         + ("" if "rowpair" not in v else f"_rowpair{v['rowpair']:d}"))
 def test_warp_variants_agree(device, variant, monkeypatch):
     # every kernel variant computes the same features bit for bit (only the level grouping / access
     # width changes) and the same gradients up to summation order as the device's default variant
@@ -662,30 +661,6 @@ def test_encode_with_xyz_is_the_concatenation(device, backend, F, monkeypatch):
             # the fused backward add them in different orders (and on CUDA the table atomics)
             assert torch.allclose(a, b, rtol=1e-5, atol=1e-6 * b.abs().max().item()), (a - b).abs().max()
     assert (res[0][0][:, g.output_dim + 3:] == 0).all()
-
-
-@pytest.mark.parametrize("device", DEVICES)
-def test_warp_zorder_is_a_morton_sort(device):
-    """The point order of CONFIG["sort"] is a permutation that sorts the points' 30-bit Morton codes
-    (normalised coordinates on a 1024^3 grid, x in the lowest bit of each triple), clamped points included."""
-    import numpy as np
-
-    from adele.kernels import hashgrid_warp as hw
-
-    gen = torch.Generator().manual_seed(22)
-    g = HashGrid(**MEDIUM, backend="warp").to(device)
-    x = torch.cat([_points(3000, gen, -0.9, 0.9), torch.tensor([[0.0, 0.0, 0.0], [5.0, -5.0, 0.99], [-1.3, 1.3, 0.2]])]).to(device)
-    perm = hw._zorder(x, g._warp_box(), hw._variant(2, g.table)).cpu().numpy()
-    assert sorted(perm.tolist()) == list(range(x.shape[0]))
-    box = g._warp_box().cpu().numpy().astype(np.float32)
-    u = np.clip((x.cpu().numpy() - box[0]) / box[1], 0.0, 1.0)
-    q = np.minimum((u * 1024.0).astype(np.int64), 1023)
-    code = np.zeros(len(q), dtype=np.int64)
-    for b in range(10):
-        for a in range(3):
-            code |= ((q[:, a] >> b) & 1) << (3 * b + a)
-    assert (np.diff(code[perm]) >= 0).all()
-    assert len(np.unique(code)) > 2500  # the codes do separate the points (some clamp to the box)
 
 
 @pytest.mark.parametrize("device", DEVICES)

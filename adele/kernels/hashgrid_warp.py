@@ -114,7 +114,6 @@ def _device_config(lpt: int, pair: int, regather: int, dev: str, agg: int = 0, r
         "regather": _env_int(e + "REGATHER", _env_int("ADELE_HASHGRID_REGATHER", regather)) != 0,
         "agg": _env_int(e + "AGG", _env_int("ADELE_HASHGRID_AGG", agg)) != 0,
         "rowpair": _env_int(e + "ROWPAIR", _env_int("ADELE_HASHGRID_ROWPAIR", rowpair)) != 0,
-        "sort": _env_int(e + "SORT", _env_int("ADELE_HASHGRID_SORT", 0)),
     }
 
 
@@ -403,7 +402,7 @@ def _level_pair_store(F: int):
 
 
 class _Kernels:
-    __slots__ = ("vecF", "fwd", "bwd", "bwd2", "reduce", "zorder", "lpt", "key")
+    __slots__ = ("vecF", "fwd", "bwd", "bwd2", "reduce", "lpt", "key")
 
 
 @functools.lru_cache(maxsize=None)
@@ -529,21 +528,15 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, agg: bool = Fa
             row: int,
             out: wp.array(dtype=vecF),
             dydu: wp.array(dtype=vecF),
-            perm: wp.array(dtype=wp.int32),
-            has_perm: int,
         ):
             # thread i = (group g, point p), g slow. out[p * L + l] = features of level l; with_dydu
             # (static: no dy_dx arithmetic or stores otherwise) also dydu[(l * 3 + k) * P + p] =
             # d features / d u_k (tcnn's dy_dx). Per level: 8 rows, then the 8 gathers issued
-            # together (no branch or store between them), then the arithmetic. With has_perm, thread
-            # point p is input point q = perm[p] (Z-order: a warp's points share coarse cells).
+            # together (no branch or store between them), then the arithmetic.
             i = wp.tid()
             g = i // n_points
             p = i - g * n_points
-            q = p
-            if has_perm != 0:
-                q = perm[p]
-            u = normalize(x[q], box[0], box[1])
+            u = normalize(x[p], box[0], box[1])
             accs = matLF()
             for j in range(wp.static(LPT)):
                 l = g * wp.static(LPT) + j
@@ -570,7 +563,7 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, agg: bool = Fa
                     if wp.static(ST2):
                         accs[j] = acc
                     else:
-                        st(out, q * row + l, acc)
+                        st(out, p * row + l, acc)
                     if wp.static(with_dydu):
                         ax, ay, az = level_dydu(t0, t1, t2, t3, t4, t5, t6, t7, fx, fy, fz, s)
                         b = l * 3 * n_points + p
@@ -582,7 +575,7 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, agg: bool = Fa
                 for j2 in range(wp.static(NPAIR)):
                     l = g * wp.static(LPT) + 2 * j2
                     if l < n_levels:
-                        st2(out, q * row + l, accs[2 * j2], accs[wp.static(min(2 * j2 + 1, LPT - 1))],
+                        st2(out, p * row + l, accs[2 * j2], accs[wp.static(min(2 * j2 + 1, LPT - 1))],
                             l + 1 < n_levels and 2 * j2 + 1 < wp.static(LPT))
 
         return fwd
@@ -612,8 +605,6 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, agg: bool = Fa
             dydu: wp.array(dtype=vecF),
             grad_table: wp.array(dtype=vecF),
             gu_part: wp.array(dtype=wp.vec3),
-            perm: wp.array(dtype=wp.int32),
-            has_perm: int,
         ):
             # grad_table[row_c] += w_c * grad_out[p, l] (8 row reductions per point and level, x
             # pairs merged where possible); gu_part[g * P + p] = sum over the group's levels of
@@ -623,23 +614,20 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, agg: bool = Fa
             # volatile asm, which loads do not move across.
             i = wp.tid()
             g = i // n_points
-            p = i - g * n_points  # dydu and gu_part in thread order, x and grad_out of point q
-            q = p
-            if has_perm != 0:
-                q = perm[p]
+            p = i - g * n_points
             gos = matLF()
             d = wp.vec3()
             for j in range(wp.static(LPT)):
                 l = g * wp.static(LPT) + j
                 if l < n_levels:
-                    go = ld(grad_out, q * row + l)
+                    go = ld(grad_out, p * row + l)
                     gos[j] = go
                     if wp.static(stored_u):
                         b = l * 3 * n_points + p
                         d += wp.vec3(wp.dot(go, ld(dydu, b)), wp.dot(go, ld(dydu, b + n_points)),
                                      wp.dot(go, ld(dydu, b + 2 * n_points)))
             if wp.static(need_table or regather):
-                u = normalize(x[q], box[0], box[1])
+                u = normalize(x[p], box[0], box[1])
                 for j in range(wp.static(LPT)):
                     l = g * wp.static(LPT) + j
                     if l < n_levels:
@@ -685,38 +673,13 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, agg: bool = Fa
         n_parts: int,
         n_points: int,
         grad_x: wp.array(dtype=wp.vec3),
-        perm: wp.array(dtype=wp.int32),
-        has_perm: int,
     ):
-        # grad_x[q] = chain(sum_k parts[k * P + p]) (fixed order: deterministic), q = perm[p] or p
+        # grad_x[p] = chain(sum_k parts[k * P + p]) (fixed order: deterministic)
         p = wp.tid()
         acc = wp.vec3()
         for k in range(n_parts):
             acc += parts[k * n_points + p]
-        q = p
-        if has_perm != 0:
-            q = perm[p]
-        grad_x[q] = chain(x[q], box[0], box[1], acc)
-
-    @wp.func
-    def spread10(v: wp.uint32):
-        # bit k of a 10-bit v -> bit 3k
-        v = (v | (v << wp.uint32(16))) & wp.uint32(0x030000FF)
-        v = (v | (v << wp.uint32(8))) & wp.uint32(0x0300F00F)
-        v = (v | (v << wp.uint32(4))) & wp.uint32(0x030C30C3)
-        return (v | (v << wp.uint32(2))) & wp.uint32(0x09249249)
-
-    @wp.kernel(name="hashgrid_zorder_keys", **kopt)
-    def zorder_keys(x: wp.array(dtype=wp.vec3), box: wp.array(dtype=wp.vec3), keys: wp.array(dtype=wp.int32),
-                    vals: wp.array(dtype=wp.int32)):
-        # keys[p] = 30-bit Morton code of the normalised point on a 1024^3 grid, vals[p] = p
-        p = wp.tid()
-        u = normalize(x[p], box[0], box[1])
-        c = wp.uint32(0)
-        for a in range(3):
-            c = c | (spread10(wp.uint32(wp.min(int(u[a] * 1024.0), 1023))) << wp.uint32(a))
-        keys[p] = wp.int32(c)
-        vals[p] = p
+        grad_x[p] = chain(x[p], box[0], box[1], acc)
 
     @wp.kernel(name="hashgrid_bwd2", **kopt)
     def bwd2(
@@ -823,7 +786,6 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, agg: bool = Fa
                              (True, True, True), (False, True, True))}
     k.bwd2 = bwd2
     k.reduce = reduce_chain
-    k.zorder = zorder_keys
     return k
 
 
@@ -1032,34 +994,10 @@ def _launch_levels(x: torch.Tensor, kernel, key: str, chunks: list, dim_of, inpu
         run_parallel([functools.partial(part, a, b) for a, b in chunks], key=(key, getattr(kernel, "key", id(kernel))))
 
 
-def _zorder(x: torch.Tensor, box: torch.Tensor, K: "_Kernels") -> torch.Tensor:
-    """int32 [P]: the points' indices in Z (Morton) order of their normalised coordinates on a 1024^3
-    grid (one key kernel, then Warp's radix sort of the 30-bit keys on torch's stream)."""
-    P = x.shape[0]
-    keys = torch.empty(2 * P, dtype=torch.int32, device=x.device)  # radix_sort_pairs: 2P of scratch
-    vals = torch.empty(2 * P, dtype=torch.int32, device=x.device)
-    _launch_levels(x, K.zorder, K.key, [(0, 1)], lambda l0, l1: P,
-                   lambda l0, l1: [_T(x, wp.vec3), _T(box, wp.vec3), _T(keys, wp.int32), _T(vals, wp.int32)])
-    with launch_ctx(x):
-        wp.utils.radix_sort_pairs(to_wp(keys), to_wp(vals), P, 0, 30)
-    return vals[:P]
-
-
-def _sorts(x: torch.Tensor) -> bool:
-    """Whether this call puts its points in Z order: ``CONFIG[device]["sort"]`` is a point count (0:
-    never) at or above which the kernels visit the points in Morton order."""
-    n = int(_config(x)["sort"])
-    return 0 < n <= x.shape[0]
-
-
-def _launch_fwd(x, box, table, levels, need_dydu: bool, width: int | None = None, sort: bool = False):
-    """(features [P, L, F], dydu [L, 3, P, F] or None, perm [P] int32 or None). With ``width`` (a
-    multiple of F, >= L*F) the features are written into the first L*F columns of a new [P, width]
-    tensor (returned as is; the other columns are left uninitialised for the caller). With ``sort`` the
-    kernels' threads visit the points in Z order (``perm``, :func:`_zorder`): neighbouring threads then
-    share cells of the coarse levels, so a warp's gathers and reductions hit fewer L2 sectors; the
-    features are stored at the points' own rows (the same values), ``dydu`` in thread order (``perm``
-    goes to the backward with it)."""
+def _launch_fwd(x, box, table, levels, need_dydu: bool, width: int | None = None):
+    """(features [P, L, F], dydu [L, 3, P, F] or None). With ``width`` (a multiple of F, >= L*F) the
+    features are written into the first L*F columns of a new [P, width] tensor (returned as is; the
+    other columns are left uninitialised for the caller)."""
     F = table.shape[1]
     P, L = x.shape[0], levels.n_levels
     if width is None:
@@ -1067,11 +1005,8 @@ def _launch_fwd(x, box, table, levels, need_dydu: bool, width: int | None = None
     else:
         out, row = torch.empty((P, width), dtype=torch.float32, device=x.device), width // F
     dydu = torch.empty((L, 3, P, F), dtype=torch.float32, device=x.device) if need_dydu else None
-    perm = None
     if P > 0:
         K = _variant(F, table, out, dydu)
-        perm = _zorder(x, box, K) if sort else None
-        tail = [_T(perm, wp.int32), int(perm is not None)]
         fixed = [_T(x, wp.vec3), _T(box, wp.vec3), _T(table, K.vecF)]
         out_f = out.view(-1, F)  # row p, level l at p * row + l: a level range is a suffix view
         dy_f = None if dydu is None else dydu.view(-1, F)  # [L, 3, P] rows: level l from l * 3P
@@ -1079,14 +1014,14 @@ def _launch_fwd(x, box, table, levels, need_dydu: bool, width: int | None = None
             x, K.fwd[bool(need_dydu)], K.key, _level_chunks(levels, K.lpt, P, x.device),
             lambda l0, l1: -(-(l1 - l0) // K.lpt) * P,
             lambda l0, l1: [*fixed, *_levels_args(levels, x, l0, l1), l1 - l0, P, row, _T(out_f[l0:], K.vecF),
-                            _T(None if dy_f is None else dy_f[l0 * 3 * P:], K.vecF), *tail])
-    return out, dydu, perm
+                            _T(None if dy_f is None else dy_f[l0 * 3 * P:], K.vecF)])
+    return out, dydu
 
 
-def _launch_bwd(x, box, table, grad_out, levels, dydu, need_x: bool, need_table: bool, perm=None):
+def _launch_bwd(x, box, table, grad_out, levels, dydu, need_x: bool, need_table: bool):
     """(grad_x [P,3] or None, grad_table [N,F] or None) from the forward's ``dydu`` (None: d/dx is
-    recomputed from the table rows, the ``regather`` variant) and ``perm`` (its point order, or None).
-    ``grad_out`` [P, L*F] may be a column slice of a wider matrix (:func:`_rows`)."""
+    recomputed from the table rows, the ``regather`` variant). ``grad_out`` [P, L*F] may be a column
+    slice of a wider matrix (:func:`_rows`)."""
     F = table.shape[1]
     P, L = x.shape[0], levels.n_levels
     dev = x.device
@@ -1099,7 +1034,6 @@ def _launch_bwd(x, box, table, grad_out, levels, dydu, need_x: bool, need_table:
     G = -(-L // K.lpt)
     parts = torch.empty((G * P, 3), dtype=torch.float32, device=dev) if need_x else None  # [G, P, 3]
     fixed = [_T(x, wp.vec3), _T(box, wp.vec3), _T(table, K.vecF)]
-    tail = [_T(perm, wp.int32), int(perm is not None)]
     dy_f = None if dydu is None else dydu.view(-1, F)
     gt_w = _T(grad_table, K.vecF)  # level l's rows only: the level ranges scatter into disjoint rows
     _launch_levels(
@@ -1108,11 +1042,11 @@ def _launch_bwd(x, box, table, grad_out, levels, dydu, need_x: bool, need_table:
         lambda l0, l1: -(-(l1 - l0) // K.lpt) * P,
         lambda l0, l1: [*fixed, _T(go[l0:], K.vecF), *_levels_args(levels, x, l0, l1), l1 - l0, P, go_row,
                         _T(None if dy_f is None else dy_f[l0 * 3 * P:], K.vecF), gt_w,
-                        _T(None if parts is None else parts[(l0 // K.lpt) * P:], wp.vec3), *tail])
+                        _T(None if parts is None else parts[(l0 // K.lpt) * P:], wp.vec3)])
     if need_x:
         _launch_levels(x, K.reduce, K.key, [(0, L)], lambda l0, l1: P,
                        lambda l0, l1: [_T(x, wp.vec3), _T(box, wp.vec3), _T(parts, wp.vec3), G, P,
-                                       _T(grad_x, wp.vec3), *tail])
+                                       _T(grad_x, wp.vec3)])
     return grad_x, grad_table
 
 
@@ -1122,12 +1056,12 @@ def xyz_tail(F: int) -> int:
     return 4 if 4 % F == 0 else F
 
 
-def _backward_xyz(x, box, table, grad_out, levels, dydu, need_x: bool, need_table: bool, lf, scale, perm=None):
+def _backward_xyz(x, box, table, grad_out, levels, dydu, need_x: bool, need_table: bool, lf, scale):
     """:func:`_launch_bwd` of ``grad_out`` [P, L*F], or with ``lf`` (the ``xyz`` layout) of its first ``lf``
     columns (read in place with their row stride, no copy) plus ``grad_out[:, lf:lf+3] / scale``, the
     derivative of the ``(x - centre) / scale`` columns, in ``grad_x``."""
     g_h = grad_out if lf is None else grad_out[:, :lf]
-    grad_x, grad_table = _launch_bwd(x, box, table, g_h, levels, dydu, need_x, need_table, perm)
+    grad_x, grad_table = _launch_bwd(x, box, table, g_h, levels, dydu, need_x, need_table)
     if lf is not None and grad_x is not None:
         grad_x = grad_x + grad_out[:, lf:lf + 3] / scale
     return grad_x, grad_table
@@ -1141,29 +1075,28 @@ class _HashGridWarpFn(torch.autograd.Function):
             regather = _config(x)["regather"]
         LF = levels.n_levels * F
         width = None if xyz is None else LF + xyz_tail(F)
-        out, dydu, perm = _launch_fwd(x, box, table, levels, need_dydu=ctx.needs_input_grad[0] and not regather,
-                                      width=width, sort=_sorts(x))
+        out, dydu = _launch_fwd(x, box, table, levels, need_dydu=ctx.needs_input_grad[0] and not regather,
+                                width=width)
         if xyz is not None:
             # the same float32 operations as the torch path's (x - centre) / scale (docstring)
             out[:, LF:LF + 3] = (x - xyz[0]) / xyz[1]
             out[:, LF + 3:] = 0.0
-        ctx.save_for_backward(x, table, box, dydu, perm, *(() if xyz is None else (xyz[1],)))
+        ctx.save_for_backward(x, table, box, dydu, *(() if xyz is None else (xyz[1],)))
         ctx.levels, ctx.lf = levels, LF
         return out.view(x.shape[0], LF) if xyz is None else out
 
     @staticmethod
     def backward(ctx, grad_out):
-        x, table, box, dydu, perm, *scale = ctx.saved_tensors
+        x, table, box, dydu, *scale = ctx.saved_tensors
         need_x, need_table = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         grad_out = grad_out.float()
         lf, sc = (ctx.lf, scale[0]) if scale else (None, None)
         if torch.is_grad_enabled():
             # create_graph=True: make the backward itself differentiable (analytic-normal eikonal)
             grad_x, grad_table = _HashGridWarpBwdFn.apply(grad_out, x, table, ctx.levels, box, dydu,
-                                                          need_x, need_table, lf, sc, perm)
+                                                          need_x, need_table, lf, sc)
             return grad_x, grad_table, None, None, None, None
-        grad_x, grad_table = _backward_xyz(x, box, table, grad_out, ctx.levels, dydu, need_x, need_table, lf, sc,
-                                           perm)
+        grad_x, grad_table = _backward_xyz(x, box, table, grad_out, ctx.levels, dydu, need_x, need_table, lf, sc)
         return grad_x, grad_table, None, None, None, None
 
 
@@ -1176,9 +1109,8 @@ class _HashGridWarpBwdFn(torch.autograd.Function):
     differentiable column slicing, whose backward would zero-fill and copy [P, W] tensors)."""
 
     @staticmethod
-    def forward(ctx, grad_out, x, table, levels, box, dydu, need_x, need_table, lf, scale, perm):
-        grad_x, grad_table = _backward_xyz(x, box, table, grad_out, levels, dydu, need_x, need_table, lf, scale,
-                                           perm)
+    def forward(ctx, grad_out, x, table, levels, box, dydu, need_x, need_table, lf, scale):
+        grad_x, grad_table = _backward_xyz(x, box, table, grad_out, levels, dydu, need_x, need_table, lf, scale)
         ctx.save_for_backward(grad_out, x, table, box, *(() if lf is None else (scale,)))
         ctx.levels, ctx.lf = levels, lf
         ctx.need_table = need_table
@@ -1193,7 +1125,7 @@ class _HashGridWarpBwdFn(torch.autograd.Function):
         P, L = x.shape[0], levels.n_levels
         dev = x.device
         need_go, need_x, need_table = ctx.needs_input_grad[0], ctx.needs_input_grad[1], ctx.needs_input_grad[2]
-        none = (None,) * 11
+        none = (None,) * 10
         has_gg_x = gg_x is not None
         has_gg_table = ctx.need_table and gg_table is not None and gg_table.numel() > 0
         if not has_gg_x and not has_gg_table:
@@ -1225,7 +1157,7 @@ class _HashGridWarpBwdFn(torch.autograd.Function):
             if need_x:
                 _launch_levels(x, K.reduce, K.key, [(0, L)], lambda l0, l1: P,
                                lambda l0, l1: [_T(x, wp.vec3), _T(box, wp.vec3), _T(d_u_lv, wp.vec3), L, P,
-                                               _T(d_x, wp.vec3), _T(None, wp.int32), 0])
+                                               _T(d_x, wp.vec3)])
         elif need_go:
             d_go.zero_()
         if need_go and lf is not None:  # d/d grad_out of the "+ grad_out[:, lf:lf+3] / scale" term
@@ -1234,7 +1166,7 @@ class _HashGridWarpBwdFn(torch.autograd.Function):
             else:
                 d_go[:, lf:lf + 3] = 0.0
             d_go[:, lf + 3:] = 0.0
-        return d_go, d_x, d_table, None, None, None, None, None, None, None, None
+        return d_go, d_x, d_table, None, None, None, None, None, None, None
 
 
 _UNIT_BOX = {}
