@@ -158,3 +158,31 @@ def test_diag_hashgrid_overhead_reports_every_variant_on_cpu(capsys):
     with pytest.raises(SystemExit, match="nope"):
         dh.main(["--device", "cpu", "--sizes", "64", "--repeat", "1", "--configs", "nope=1"])
     assert hw.CONFIG["cpu"] == before
+
+
+def test_bench_hashgrid_morton_points(capsys):
+    """bench_hashgrid.py's ``sorted`` points are its ``random`` points in Morton order (codes checked on
+    hand cases: x in bit 0, y in bit 1, z in bit 2 of each triple; the box corners give 0 and 2^30 - 1),
+    and diag_hashgrid_overhead.py --sort-cost times that ordering."""
+    import json
+
+    import torch
+
+    import bench_hashgrid as bh
+    import diag_hashgrid_overhead as dh
+
+    cell = 1.2 / 1024
+    x = torch.tensor([[-0.6, -0.6, -0.6], [0.6, 0.6, 0.6], [-0.6 + 1.5 * cell, -0.6, -0.6],
+                      [-0.6, -0.6 + 1.5 * cell, -0.6], [-0.6, -0.6, -0.6 + 1.5 * cell],
+                      [-0.6 + 2.5 * cell, -0.6, -0.6]])
+    assert bh.morton_codes(x).tolist() == [0, (1 << 30) - 1, 1, 2, 4, 8]
+    rnd = bh.make_points(2000, "random", torch.Generator().manual_seed(3))
+    srt = bh.make_points(2000, "sorted", torch.Generator().manual_seed(3))
+    codes = bh.morton_codes(srt)
+    assert bool((codes[1:] >= codes[:-1]).all())
+    assert torch.equal(torch.sort(rnd, dim=0).values, torch.sort(srt, dim=0).values)
+    dh.main(["--device", "cpu", "--sizes", "64", "--repeat", "1", "--points-kind", "sorted", "--sort-cost",
+             "--configs", ""])
+    recs = [json.loads(ln) for ln in capsys.readouterr().out.splitlines() if ln.startswith("{")]
+    assert [r["bench"] for r in recs] == ["diag_hashgrid_sort", "diag_hashgrid_config"]
+    assert recs[0]["wall_ms"] > 0 and recs[1]["points_kind"] == "sorted"

@@ -39,8 +39,23 @@ so the kernels minimise and localise those):
   scatter into the same rows; ``CONFIG["cuda"]["agg"]`` (default on) sums the contributions of lanes with
   the same 8 corner rows by warp shuffles first and lets one lane scatter them (:func:`_red_cell_snippet`;
   H100, 2^20 offset-sample-like points, fwd+bwd 3.44 -> 1.95 ms; uniform random points unchanged);
+- F = 2, ``lpt >= 2``: the forward stores a point's features two levels at a time (one 16-byte store
+  where aligned, :func:`_level_pair_store`; ``CONFIG[dev]["rowpair"]``, default on for CUDA): a warp's
+  lanes are points a feature row apart, so every lane's store is its own partial L2 sector write;
 - static kernel variants: the forward computes and stores ``dy_dx`` only when ``x`` needs a
-  gradient, the backward skips the table or ``x`` part when not needed; no grid-stride loop.
+  gradient, the backward skips the table or ``x`` part when not needed; no grid-stride loop;
+- CUDA launches replay cached ``wp.Launch`` objects whose arguments are replaced by descriptors made
+  from the tensors (:func:`_launch_cuda`): no ``wp.array`` and no generic ``wp.launch`` per call.
+
+Where the time goes (H100, 2^20 uniform random points, 16 levels x 2 features, T = 2^19; Nsight
+Compute, twenty-first round): the forward (0.84 ms) runs at 96% and the backward (1.31 ms) at 94% of the
+L2 cache's peak throughput. The forward's L2 traffic is the table gathers (~5 sectors per point and
+level: the four x-pairs, three in four of them within one 32-byte sector), the backward's the reductions
+(~6 per point and level: one per x-pair in one 16-byte block, two otherwise). A 2^14 table, with
+every level resident in L2, is only 4% faster, and L1/L2 cache-policy hints changed nothing, so
+these kernels are bound by the number of L2 operations, which the row layout and float32 fix.
+Visiting the points in Z order cuts the coarse levels' operations (kernels 2.19 -> 1.84 ms for
+pre-sorted points) but sorting inside the op cost more than it saved (a net loss measured on an H200).
 
 ``CONFIG[dev]["vec"] = False`` falls back to Warp's element-wise row code. The native row snippets
 are plain C++ except the sm_90 reductions (element-wise atomics on CPU and older GPUs), so the CPU
@@ -124,10 +139,11 @@ def _device_config(lpt: int, pair: int, regather: int, dev: str, agg: int = 0, r
 #: per block (CUDA), ``regather``: the forward stores no ``dy_dx`` and the backward recomputes it from
 #: the table rows (24 bytes less activation memory per point and level for F = 2, one more gather
 #: pass in the backward; bit-identical gradients), ``agg``: warp-aggregated table-gradient scatter (see
-#: :func:`_red_cell_snippet`; CUDA only, needs ``vec``). A CPU launch is serial (split by level over threads, see
-#: the module docstring): one level per thread keeps one level's table in
-#: cache, and pairing only adds an unpredictable branch there. Environment overrides:
-#: ``ADELE_HASHGRID_{LPT,VEC,PAIR,MAXREG,BLOCK,REGATHER,AGG}`` (both devices) and ``ADELE_HASHGRID_CUDA_LPT``,
+#: :func:`_red_cell_snippet`; CUDA only, needs ``vec``), ``rowpair``: the forward stores two levels'
+#: features per 16-byte store (F = 2, ``vec``, ``lpt >= 2``; :func:`_level_pair_store`). A CPU launch is
+#: serial (split by level over threads, see the module docstring): one level per thread keeps one level's
+#: table in cache, and pairing only adds an unpredictable branch there. Environment overrides:
+#: ``ADELE_HASHGRID_{LPT,VEC,PAIR,MAXREG,BLOCK,REGATHER,AGG,ROWPAIR}`` (both devices) and ``ADELE_HASHGRID_CUDA_LPT``,
 #: ``ADELE_HASHGRID_CPU_LPT``, ... (one device).
 CONFIG = {"cuda": _device_config(4, 1, 0, "cuda", agg=1, rowpair=1), "cpu": _device_config(1, 0, 0, "cpu")}
 
