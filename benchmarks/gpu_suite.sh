@@ -44,7 +44,7 @@ if [ "$what" = profile ]; then
 fi
 if [ "$what" = hashgrid ]; then
   d() { echo "## $*" >&2; timeout ${BENCH_TIMEOUT:-150} python3 benchmarks/diag_hashgrid_overhead.py --device cuda --repeat 20 "$@"; }
-  cfgs=${HG_CONFIGS:-"rowpair=0;;rowpair=1;rowpair=2;rowpair=0"}
+  cfgs=${HG_CONFIGS:-"rowpair=0;;rowpair=0;"}
   d --sizes 1048576 --configs "$cfgs" > "$out/hg_configs_random.jsonl"
   d --sizes 1048576 --configs "${HG_COHERENT:-rowpair=0;}" --points-kind coherent > "$out/hg_configs_coherent.jsonl"
   [ -n "${HG_T14:-}" ] && d --sizes 1048576 --configs "$cfgs" --log2-table 14 > "$out/hg_configs_t14.jsonl"

@@ -433,8 +433,7 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, agg: bool = Fa
     wp.set_module_options({"fuse_fp": False, "enable_backward": False}, module=mod)
     vecF = wp.types.vector(length=F, dtype=wp.float32)
     ld, st, red, ld_pair, red_pair, red_cell = _row_ops(F, vec, pair, agg)
-    st2 = _level_pair_store(F) if rowpair else None
-    ST2 = rowpair  # the forward stores the features two levels at a time
+    st2 = _level_pair_store(F) if rowpair else None  # the forward stores features two levels at a time
     NPAIR = (lpt + 1) // 2
     vec8f = _VEC8F
     LPT = lpt
@@ -576,7 +575,7 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, agg: bool = Fa
                     w11 = fy * fz
                     acc = ((gx * w00) * t0 + (fx * w00) * t1) + ((gx * w10) * t2 + (fx * w10) * t3)
                     acc += ((gx * w01) * t4 + (fx * w01) * t5) + ((gx * w11) * t6 + (fx * w11) * t7)
-                    if wp.static(ST2):
+                    if wp.static(rowpair):
                         accs[j] = acc
                     else:
                         st(out, p * row + l, acc)
@@ -586,7 +585,7 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, agg: bool = Fa
                         st(dydu, b, ax)
                         st(dydu, b + n_points, ay)
                         st(dydu, b + 2 * n_points, az)
-            if wp.static(ST2):
+            if wp.static(rowpair):
                 # the group's features, two levels per store (after all gathers: nothing waits on them)
                 for j2 in range(wp.static(NPAIR)):
                     l = g * wp.static(LPT) + 2 * j2
@@ -964,16 +963,16 @@ _LAUNCH_LOCK = threading.Lock()
 
 def _launch_cuda(kernel, dim: int, args: list, x: torch.Tensor) -> None:
     """Launch ``kernel`` on ``x``'s CUDA device, on torch's current stream, from a cached ``wp.Launch``
-    whose arguments are replaced in place: arrays as descriptors made from the tensors
-    (:func:`adele.kernels._wp.array_desc`, no ``wp.array``), ints as they are, ``wp.array`` views (the
-    level tables) by their descriptor. Costs a fraction of a generic ``wp.launch`` with ``wp.from_torch``
-    arguments (host time, which a step of many small launches pays in full)."""
+    whose arguments are replaced in place: :class:`_T` tensors as descriptors made from them
+    (:func:`adele.kernels._wp.array_desc`, no ``wp.array``), ready descriptors (the level tables,
+    :meth:`WarpLevels.ct_args`) and ints as they are. Costs a fraction of a generic ``wp.launch`` with
+    ``wp.from_torch`` arguments (host time, which a step of many small launches pays in full)."""
     dev, bd = wp_device(x), _config(x)["block_dim"]
     key = (kernel, dev, bd)
     with _LAUNCH_LOCK:
         rec = _LAUNCHES.get(key)
-        if rec is None:  # recorded with this call's arrays (descriptors: None), all replaced below
-            inputs = [None if isinstance(a, ARRAY_T) else a for a in _wp_inputs(args)]
+        if rec is None:  # recorded with null arrays: every argument is set below
+            inputs = [None if isinstance(a, (_T, ARRAY_T)) else a for a in args]
             rec = _LAUNCHES[key] = [wp.launch(kernel, dim=dim, inputs=inputs, device=dev, block_dim=bd,
                                               record_cmd=True), dim]
         launch = rec[0]
