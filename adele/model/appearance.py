@@ -7,7 +7,7 @@ grid) and optional per-image embedding ``e``:
 
 - ``omega_r = d - 2 (d . n) n`` (:func:`reflect`, the mirror direction of ``d`` about the surface),
 - ``c_cam = f_cam(p, SH(d), SH(n), xi, e)`` and ``c_ref = f_ref(p, SH(omega_r), SH(n), xi, e)``: MLPs with
-  2 x 64 ReLU hidden layers and sigmoid RGB outputs,
+  2 x 64 ReLU hidden layers and sigmoid-with-linear-tails RGB outputs (:func:`adele.model.fields.rgb_activation`),
 - ``w = sigmoid(f_w(p, SH(n), xi))``: 1 x 64 hidden layer (the blend weight is a material property, so
   the per-image embedding, which models exposure / white balance, is not an input of ``f_w``),
 - ``c = w c_ref + (1 - w) c_cam``, evaluated per sample (before volume integration / offset-sample
@@ -26,6 +26,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from .fields import rgb_activation
 from .sh import sh_encode
 
 __all__ = ["reflect", "UniSDFAppearance", "AppearanceEmbeddings"]
@@ -89,8 +90,8 @@ class UniSDFAppearance(nn.Module):
             emb = [embedding.to(dt)]
         else:
             emb = []
-        c_cam = torch.sigmoid(self.f_cam(torch.cat(base + [sh_d, sh_n] + tail + emb, -1)))
-        c_ref = torch.sigmoid(self.f_ref(torch.cat(base + [sh_r, sh_n] + tail + emb, -1)))
+        c_cam = rgb_activation(self.f_cam(torch.cat(base + [sh_d, sh_n] + tail + emb, -1)))
+        c_ref = rgb_activation(self.f_ref(torch.cat(base + [sh_r, sh_n] + tail + emb, -1)))
         w = torch.sigmoid(self.f_w(torch.cat(base + [sh_n] + tail, -1)))
         rgb = w * c_ref + (1.0 - w) * c_cam
         return (rgb, c_cam, c_ref, w) if return_parts else rgb

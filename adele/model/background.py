@@ -24,6 +24,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from .fields import rgb_activation
 from .hashgrid import PRIMES, per_level_scale_from_resolutions
 
 __all__ = ["sphere_uv", "uv_to_direction", "HashGrid2D", "EnvironmentMap"]
@@ -136,7 +137,7 @@ class HashGrid2D(nn.Module):
 
 
 class EnvironmentMap(nn.Module):
-    """Background colour as a function of the view direction: ``rgb = sigmoid(MLP(hash2d(sphere_uv(d))))``.
+    """Background colour as a function of the view direction: ``rgb = rgb_activation(MLP(hash2d(sphere_uv(d))))`` (a sigmoid with linear tails).
 
     Args: ``n_levels``, ``n_features_per_level``, ``log2_hashmap_size``, ``base_resolution``,
     ``max_resolution`` (paper: 12, 2, -, 16, 338), ``hidden_dim`` (64, one hidden ReLU layer),
@@ -157,4 +158,4 @@ class EnvironmentMap(nn.Module):
         if d.shape[-1] != 3:
             raise ValueError(f"d: expected [..., 3] directions, got {list(d.shape)}")
         h = self.encoding(sphere_uv(d.detach().to(torch.float32), self.up))
-        return torch.sigmoid(self.mlp(h))
+        return rgb_activation(self.mlp(h))

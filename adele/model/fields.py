@@ -14,7 +14,8 @@ Architecture (paper App. A, following instant-nsr-pl):
   (the xyz input, in [-1,1] inside the ROI) to ``(sdf, geo_feat)``. ``geo_feat`` (15 dims by default)
   is the appearance feature used by the colour network. One grid serves SDF and appearance.
 - :class:`ColorNetwork`: MLP 2 x 64 (ReLU) on ``[geo_feat, SH_4(view_dir), SH_4(normal)]`` ->
-  sigmoid RGB in [0, 1] (SH_4 = 16 real spherical harmonics, :mod:`adele.model.sh`).
+  RGB by :func:`rgb_activation`, a sigmoid continued linearly beyond |h| = 3 (SH_4 = 16 real spherical
+  harmonics, :mod:`adele.model.sh`).
 
 Sphere initialisation (``init="sphere"``): the SDF starts as ``|x - centre| - sphere_radius``
 (paper: radius 0.5). IDR-style random geometric init with only 64 hidden units is a poor sphere
@@ -619,8 +620,30 @@ class ResidualSDF(_SDFField):
 # ----------------------------------------------------------------------------------------------
 
 
+#: |h| beyond which :func:`rgb_activation` continues the sigmoid linearly (slope sigmoid'(3) = 0.045)
+RGB_TAIL = 3.0
+
+
+def rgb_activation(h: torch.Tensor, tail: float = RGB_TAIL) -> torch.Tensor:
+    """Colour output of the colour networks: ``sigmoid(h)`` for ``|h| <= tail``, continued linearly beyond
+    (value and slope match at ``+-tail``), so ``d rgb / d h >= sigmoid'(tail)`` everywhere.
+
+    Why not a plain sigmoid: its derivative vanishes as ``e^-|h|`` and, in float32, is exactly 0 once
+    ``sigmoid(h)`` rounds to 1 (``h > ~17``). Early in training the colour head cannot tell the object from
+    the background (the initial sphere covers most of every view of a small object), so with a constant
+    background colour the L1 loss pushes all its outputs towards that colour at full strength (the L1
+    gradient does not fade near the target); Adam's momentum then carries the pre-activation far past it
+    (to ``h ~ 40`` on a Blender scene on white), where no gradient is left to bring it back and every render
+    stays white while the geometry converges (issue 33). With the linear tails the way back has the same
+    gradient as the way out. 0 and 1 are reached at ``h = -+4.05``; values slightly outside [0, 1] are
+    possible during training (the loss pulls them back) and images for people are clamped."""
+    core = h.clamp(-tail, tail)
+    s = 1.0 / (1.0 + math.exp(-tail))
+    return torch.sigmoid(core) + (s * (1.0 - s)) * (h - core)
+
+
 class ColorNetwork(nn.Module):
-    """Eq. 1: ``c = MLP_col(Phi_app(x), enc(d), SH(n))`` -> RGB in [0, 1].
+    """Eq. 1: ``c = MLP_col(Phi_app(x), enc(d), SH(n))`` -> RGB (:func:`rgb_activation`: a sigmoid with linear tails, ~[0, 1]).
 
     Args:
         feature_dim: size of the appearance feature (``SDFNetwork.feature_dim``).
@@ -669,11 +692,11 @@ class ColorNetwork(nn.Module):
     def _after_first(self, h: torch.Tensor) -> torch.Tensor:
         """The layers after the first one, from the first layer's pre-activation ``h`` -> rgb."""
         if len(self.layers) == 1:
-            return torch.sigmoid(h)
+            return rgb_activation(h)
         h = torch.relu(h)
         for layer in self.layers[1:-1]:
             h = torch.relu(layer(h))
-        return torch.sigmoid(self.layers[-1](h))
+        return rgb_activation(self.layers[-1](h))
 
     def forward_grouped(self, feat: torch.Tensor, view_dir: torch.Tensor, normal: torch.Tensor,
                         pixel_feat: torch.Tensor | None = None) -> torch.Tensor:

@@ -919,7 +919,8 @@ class Trainer:
     @torch.no_grad()
     def render_views(self, cams, mesh=None, n_samples: int = 1, colors: Optional[torch.Tensor] = None) -> dict:
         """Render cameras one at a time with the current mesh (no grad). With ``colors`` [K,3] the
-        mesh is drawn with those vertex colours (no network), else neural-shaded. Backgrounds: the
+        mesh is drawn with those vertex colours (no network), else neural-shaded; colours are clamped to
+        [0, 1]. Backgrounds: the
         environment model when there is one; appearance embeddings: the novel-view code (the
         cameras are treated as views not in the training set)."""
         if mesh is None:
@@ -936,6 +937,7 @@ class Trainer:
                 o = render_mesh(mesh.verts, mesh.faces, cb, self.fields.shade_pixels, background=bg,
                                 n_samples=n_samples, sigma=self.fields.sigma(), antialias=self.cfg.render.antialias,
                                 generator=None, shade_chunk=1 << 16, appearance=app, shade_pixels=True)
+            o["rgb"] = o["rgb"].clamp(0.0, 1.0)  # the colour head's linear tails may leave [0, 1] slightly
             outs.append({k: o[k] for k in ("rgb", "mask", "depth", "normal")})
         return {k: torch.cat([o[k] for o in outs], 0) for k in outs[0]}
 
