@@ -47,7 +47,7 @@ class DataConfig:
 
 @dataclass
 class ModelConfig:
-    backend: str = "torch"  # hash grid back end: torch | warp
+    backend: str = "warp"  # hash grid back end: warp (Warp kernels, the fast path) | torch (pure-torch reference)
     # warp back end: recompute the hash grid's d(features)/dx in the backward instead of storing it for
     # every point that needs a position gradient (offset samples: 384 B less per sample at 16 levels x 2
     # features, identical results, slower backward); None = the kernel's per-device default
@@ -111,13 +111,17 @@ class GridConfig:
     roi: str = "sphere"  # sphere | cube
     radius: float = 0.6
     cage_points: int = 2000  # fixed outer layer, sdf forced positive
-    backend: str = "scipy"  # scipy | tetgen | auto
+    # Delaunay back end: auto (the Warp Delaunay on the GPU when training on CUDA, scipy on the CPU) | scipy |
+    # tetgen | warp. Delaunay tets are unique for points in general position, so every back end gives the same
+    # tets (tests/test_delaunay_warp.py checks it on a trained grid); auto picks the fastest for the device
+    backend: str = "auto"
     rebuild_every: int = 100
     background_rebuild: bool = False
-    # backend=warp only: rebuilds that only follow optimiser moves (vertex set unchanged since the last
-    # triangulation) repair the previous tets incrementally on the Warp device instead of a full
-    # triangulation (full fallback on failure); such rebuilds run synchronously even with background_rebuild
-    repair: bool = False
+    # Warp Delaunay only (backend warp, or auto on CUDA): rebuilds that only follow optimiser moves (vertex set
+    # unchanged since the last triangulation) repair the previous tets incrementally on the Warp device instead
+    # of a full triangulation (full fallback on failure; the repaired tets are certified Delaunay, so the same
+    # tets); such rebuilds run synchronously even with background_rebuild
+    repair: bool = True
     densify: bool = True
     densify_start: int = 2000
     densify_every: int = 200
@@ -130,7 +134,7 @@ class GridConfig:
     prune_every: int = 500
     # apply each prune together with the next densification when one comes before the next prune: the
     # pruned vertices stay (unrendered, see TetGrid.prune) until then and one Delaunay rebuild replaces two
-    prune_with_densify: bool = False
+    prune_with_densify: bool = True
     lr: float = 1e-4  # learning rate of the grid vertex positions
     seed: int = 0
     # appended by the trainer (issue 8): last iteration (exclusive) at which pruning may run (None = no limit)
@@ -153,10 +157,8 @@ class RenderConfig:
     shade_checkpoint: bool = False
     # store the shading activations of at most this many offset samples per micro-batch and recompute the
     # rest as shade_checkpoint does (0 = no limit): bounds the peak of steps covering unusually many pixels
-    shade_budget: int = 0
-    # training renders skip back-facing triangles (closed marching-tets meshes seen from outside: the same
-    # image, up to exact depth ties at silhouettes, for about half of the rasterizer's triangle work)
-    cull_backfaces: bool = False
+    # (the initial sphere seen from a close camera); the same values either way
+    shade_budget: int = 8_388_608
     near: float = 0.05
     far: float = 10.0
     # volumetric (NeuS) branch
@@ -234,6 +236,13 @@ class EvalConfig:
     supersample: int = 3
     chamfer_crop: str = "none"  # none | roi: Chamfer of the mesh and GT points inside the ROI shrunk by crop_margin
     crop_margin: float = 0.05
+    # ground-truth mesh in the dataset's own frame (relative paths also tried below data.path); None: data.path/
+    # gt_mesh.ply when it exists. Scored in that frame (adele.eval.gt_mesh), F-score at gt_mesh_fscore world units
+    gt_mesh: Optional[str] = None
+    gt_mesh_fscore: float = 0.005
+    # extract the final mesh by marching tets on a dense n^3 lattice over the ROI instead of the tet grid (0 = the
+    # tet grid): for runs whose grid never adapted, e.g. the NeuS-only ablation (adele.eval.dense)
+    dense_extraction: int = 0
 
 
 @dataclass

@@ -11,6 +11,3 @@ data:
   use_masks: true
   background: white
   test_every: 0
-
-model:
-  backend: warp            # Warp hash-grid kernels (README "Performance": ~2x faster step, 2.4x less memory on an H100)

@@ -17,7 +17,6 @@ data:
   background: white
 
 model:
-  backend: warp            # Warp hash-grid kernels (faster than the torch back end on CPU)
   log2_hashmap_size: 16
   n_levels: 12
   base_resolution: 16

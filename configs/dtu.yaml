@@ -16,6 +16,3 @@ data:
 
 eval:
   visibility_filter: true
-
-model:
-  backend: warp            # Warp hash-grid kernels (README "Performance": ~2x faster step, 2.4x less memory on an H100)

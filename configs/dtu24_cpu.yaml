@@ -17,7 +17,6 @@ data:
   background: random        # training: fresh random background per image through the masks (test: white)
 
 model:
-  backend: warp
   log2_hashmap_size: 17
   n_levels: 12
   base_resolution: 16

@@ -13,7 +13,6 @@ data:
   test_every: 8
 
 model:
-  backend: warp             # Warp hash-grid kernels (as large_scene_cpu.yaml, which was run)
   residual_sdf: true        # s = s0 + 0.1 s_res (randomly initialised residual hash grid)
   lambda_res: 0.1
   base_grid_resolution: 64  # static 64^3 grid of exact signed distances

@@ -14,7 +14,6 @@ data:
 
 model:
   base_mesh: base_mesh.ply  # relative to data.path (written by the generator)
-  backend: warp
   log2_hashmap_size: 16
   n_levels: 12
   base_resolution: 16

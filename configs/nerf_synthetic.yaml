@@ -10,6 +10,3 @@ data:
   background: white                # RGBA composited on white; masks from alpha
   use_masks: true
   downscale: 1.0
-
-model:
-  backend: warp            # Warp hash-grid kernels (README "Performance": ~2x faster step, 2.4x less memory on an H100)

@@ -687,10 +687,10 @@ def test_repair_from_config_and_state_dict():
     from adele.config import GridConfig
 
     cfg = GridConfig(n_init=300, cage_points=200, backend="warp", repair=True)
-    assert GridConfig().repair is False
+    assert GridConfig().repair is True  # the default: repair whenever the Warp Delaunay is the back end
     g = TetGrid.from_config(cfg)
     assert g.repair and g.can_repair()
-    h = TetGrid.from_config(GridConfig(n_init=300, cage_points=200, backend="warp"), build=False)
+    h = TetGrid.from_config(GridConfig(n_init=300, cage_points=200, backend="warp", repair=False), build=False)
     assert not h.repair
     sd = g.state_dict()
     assert set(sd) == set(h.state_dict()) and "repair" not in sd["_extra_state"]  # checkpoint format unchanged

@@ -112,7 +112,8 @@ def test_prune_with_densify_defers_and_resumes(scene, tmp_path):
             "grid.densify_every=3", "grid.densify_until=8", "grid.prune=true", "grid.prune_every=10",
             "grid.prune_start=3", "grid.max_points=2600", "train.checkpoint_every=4")
     cfg = tiny_cfg(*base, "grid.prune_with_densify=true")
-    ref = T.train(tiny_cfg(*base), scene, "cpu", str(tmp_path / "ref"), progress=False, evaluate_at_end=False)
+    ref = T.train(tiny_cfg(*base, "grid.prune_with_densify=false"), scene, "cpu", str(tmp_path / "ref"), progress=False,
+                  evaluate_at_end=False)
     full = T.train(cfg, scene, "cpu", str(tmp_path / "a"), progress=False, evaluate_at_end=False)
     part = T.train(cfg, scene, "cpu", str(tmp_path / "b"), progress=False, max_steps=4, evaluate_at_end=False)
     st = ckpt.load_checkpoint(ckpt.latest_checkpoint(str(tmp_path / "b" / "checkpoints")))
@@ -681,8 +682,9 @@ def test_shade_budget_same_step_fewer_stored_activations(scene, monkeypatch, dev
 
 
 def test_cull_backfaces_gives_the_same_step(scene, monkeypatch):
-    """render.cull_backfaces=true (the rasterizer skips back faces of the closed marching-tets mesh) trains
-    exactly like the default: the cameras are outside, so no back face was ever visible."""
+    """Training renders cull back faces when every camera is outside the grid (the trainer decides:
+    ``Trainer.cull_backfaces``); that trains exactly like not culling: the cameras are outside the closed
+    marching-tets mesh, so no back face was ever visible."""
     import importlib
 
     from adele.train.trainer import Trainer
@@ -691,9 +693,11 @@ def test_cull_backfaces_gives_the_same_step(scene, monkeypatch):
     culls, real = [], R.rasterize
     monkeypatch.setattr(R, "rasterize", lambda *a, cull=0, **k: culls.append(cull) or real(*a, cull=cull, **k))
     out = []
-    for flag in ("false", "true"):
+    for flag in (False, True):
         torch.manual_seed(0)
-        tr = Trainer(tiny_cfg("train.deterministic=true", f"render.cull_backfaces={flag}"), scene, "cpu")
+        tr = Trainer(tiny_cfg("train.deterministic=true"), scene, "cpu")
+        assert tr.cull_backfaces  # the demo cameras are outside the grid
+        tr.cull_backfaces = flag
         losses = [tr.step()["loss"] for _ in range(2)]
         out.append((losses, _params(tr)))
     (la, pa), (lb, pb) = out
@@ -701,6 +705,17 @@ def test_cull_backfaces_gives_the_same_step(scene, monkeypatch):
     assert la == lb
     for k in pa:
         assert torch.equal(pa[k], pb[k]), k
+
+
+def test_no_culling_with_a_camera_inside_the_grid(scene):
+    """A camera inside the grid's hull (large scenes) may see back faces: the trainer does not cull then."""
+    from adele.train.trainer import Trainer
+
+    tr = Trainer(tiny_cfg(), scene, "cpu")
+    c = scene.train.cameras.centers[:2].clone()
+    assert bool(tr.grid.outside_hull(c).all())
+    c[1] = torch.tensor([0.1, 0.0, 0.0])
+    assert tr.grid.outside_hull(c).tolist() == [True, False]
 
 
 def test_shade_rows_checkpointed_empty_batch():

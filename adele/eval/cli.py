@@ -1,7 +1,7 @@
 """``adele-eval``: evaluate a trained run (or any mesh) -- images, geometry, DTU protocol, mesh quality.
 
     adele-eval RUN_DIR [--iteration N | --checkpoint PATH] [--mesh MESH.ply [--mesh-world]]
-               [--gt GT.ply|GT.npy [--gt-world]] [--dtu-gt-dir DIR [--scan N]]
+               [--gt GT.ply|GT.npy [--gt-world]] [--gt-mesh GT_MESH.ply] [--dtu-gt-dir DIR [--scan N]]
                [--visibility-filter] [--cull-unseen] [--no-images] [--device cpu] [--out eval.json]
                [section.key=value ...]
 
@@ -23,6 +23,9 @@ Reported (JSON, also printed):
   configs) mesh samples and GT points are both cropped to the run's ROI box shrunk by ``eval.crop_margin``
   (:func:`adele.eval.crop.roi_chamfer`, the trainer's crop; the box is in normalised coordinates, world
   GT is mapped into them for the crop) and ``chamfer_crop`` records the box, margin and point counts.
+- ``gt_mesh``: Chamfer / accuracy / completeness / F-score at ``eval.gt_mesh_fscore`` (0.005) against a GT
+  *mesh* in the dataset's own frame (``--gt-mesh``, ``eval.gt_mesh``, or ``DATA_PATH/gt_mesh.ply``), both
+  surfaces sampled by area (:mod:`adele.eval.gt_mesh`), in world units.
 - ``dtu``: the official DTU protocol (:mod:`adele.eval.dtu`) in DTU world millimetres, when
   ``--dtu-gt-dir`` points at the DTU ground truth (ObsMask/, Points/stl/); ``--scan`` defaults to the
   number in the data path (``scan24`` -> 24).
@@ -138,6 +141,9 @@ def main(argv=None) -> int:
     p.add_argument("--mesh-world", action="store_true", help="--mesh is in the dataset's original coordinates")
     p.add_argument("--gt", default=None, help="GT mesh / point cloud (.ply/.obj/.npy)")
     p.add_argument("--gt-world", action="store_true", help="--gt is in the dataset's original coordinates")
+    p.add_argument("--gt-mesh", default=None,
+                   help="GT mesh in the dataset's own frame, scored there (F-score at eval.gt_mesh_fscore); default: "
+                   "eval.gt_mesh or DATA_PATH/gt_mesh.ply when present")
     p.add_argument("--dtu-gt-dir", default=None, help="DTU ground truth root (ObsMask/, Points/stl/)")
     p.add_argument("--scan", type=int, default=None)
     p.add_argument("--visibility-filter", action="store_true")
@@ -224,6 +230,12 @@ def main(argv=None) -> int:
             c = M.mesh_chamfer(ev, gf, gt_pts, n_samples=cfg.eval.chamfer_samples, threshold=thr)
         res.update({k: c[k] for k in ("chamfer", "accuracy", "completeness", "precision", "recall", "f_score")})
         res["chamfer_units"] = "dataset world" if world else "normalised"
+    from .gt_mesh import find_gt_mesh, gt_mesh_metrics
+
+    gt_mesh = a.gt_mesh or find_gt_mesh(cfg)
+    if gt_mesh:
+        res["gt_mesh"] = gt_mesh_metrics(gv, gf, norm.numpy(), gt_mesh, n_samples=cfg.eval.chamfer_samples,
+                                         threshold=cfg.eval.gt_mesh_fscore)
     if a.dtu_gt_dir:
         from .dtu import dtu_evaluate_mesh
 
@@ -243,6 +255,8 @@ def main(argv=None) -> int:
     short["num_faces"] = res["mesh_quality"]["num_faces"]
     if "dtu" in res:
         short["dtu_chamfer_mm"] = res["dtu"]["chamfer"]
+    if "gt_mesh" in res:
+        short.update({f"gt_mesh_{k}": res["gt_mesh"][k] for k in ("chamfer", "accuracy", "completeness", "f_score")})
     print(json.dumps(short, default=lambda o: None if (isinstance(o, float) and not math.isfinite(o)) else o))
     print(f"adele-eval: wrote {out}")
     return 0

@@ -25,7 +25,7 @@ Back ends
     silently merges duplicate points and renumbers its output nodes; input is de-duplicated here
     first and any remaining renumbering is mapped back by position. The TetGen extension holds the
     GIL, so background rebuilds with it should use a worker process.
-``"warp"`` (optional, GPU; never the default)
+``"warp"`` (GPU; what ``"auto"`` picks for a CUDA training device, :func:`resolve_backend`)
     :mod:`adele.kernels.delaunay_warp`: exact-predicate Delaunay (symbolic perturbation; seed stars and
     gift-wrapping waves) in NVIDIA Warp on ``ADELE_WARP_DELAUNAY_DEVICE`` (default: ``cuda:0`` when Warp
     sees a GPU, else the -- serial, slow -- Warp CPU path). It triangulates the points snapped to a 2^50
@@ -452,6 +452,19 @@ def _run_warp(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 BACKENDS = ("scipy", "tetgen", "warp")
 
 
+def resolve_backend(backend: str, device) -> str:
+    """The concrete back end for ``backend`` on a training ``device`` (torch.device, str or
+    :class:`adele.device.Device`): ``"auto"`` is the Warp Delaunay for a CUDA device and scipy otherwise
+    (the Warp CPU path is serial, and scipy's Qhull beats it there); any other name is returned as given
+    (validated). Both give the same tets for points in general position (Delaunay tets are unique)."""
+    if backend == "auto":
+        dev = getattr(device, "torch", device)
+        return "warp" if str(dev).startswith("cuda") else "scipy"
+    if backend not in BACKENDS:
+        raise TriangulationError(f"unknown triangulation back end {backend!r}; choose from {BACKENDS} or 'auto'")
+    return backend
+
+
 def available_backends() -> list[str]:
     """Names of the back ends usable in this environment (scipy always; tetgen if its probe passes;
     warp when NVIDIA Warp is installed -- on a machine without CUDA it runs the slow serial CPU path)."""
@@ -541,8 +554,9 @@ def triangulate(
 
     Args:
         points: float [N,3] array (numpy or torch, any device; copied to float64 on the CPU), N >= 5.
-        backend: "scipy" (default), "tetgen" (optional, see :func:`tetgen_status`), "warp" (optional,
-            GPU, see the module docstring) or "auto" (tetgen when usable, else scipy; never warp yet).
+        backend: "scipy" (default), "tetgen" (optional, see :func:`tetgen_status`), "warp" (GPU, see the
+            module docstring) or "auto" (:func:`resolve_backend` for the device of ``points``: warp for a CUDA
+            tensor, else scipy).
         repair: what to do with near-duplicate points, flat tets and points a back end left out:
             "jitter" (move them by ``jitter`` x bbox diagonal and re-run), "drop" (keep going without
             them; they are reported as unused) or "raise" (:class:`TriangulationError`).
@@ -560,10 +574,7 @@ def triangulate(
         logger ``adele.tetgrid``. Raises :class:`TriangulationError` on bad input or back end failure.
     """
     t_start = time.perf_counter()
-    if backend == "auto":
-        backend = "tetgen" if tetgen_status()["usable"] else "scipy"
-    if backend not in BACKENDS:
-        raise TriangulationError(f"unknown triangulation back end {backend!r}; choose from {BACKENDS} or 'auto'")
+    backend = resolve_backend(backend, getattr(points, "device", "cpu"))  # torch: its device; numpy: the CPU
     if repair not in ("jitter", "drop", "raise"):
         raise TriangulationError(f"repair must be 'jitter', 'drop' or 'raise', got {repair!r}")
     p, was_f32 = _as_points(points)

@@ -242,7 +242,9 @@ class TetGrid(nn.Module):
             as area / (cage_spacing * h)^2 (at least 128).
         cage_margin: cage distance outside the ROI, relative to radius / half_extent.
         cage_spacing: cage point spacing relative to h (when ``cage_points`` is None).
-        backend: triangulation back end "scipy" | "tetgen" | "auto" (:mod:`adele.model.delaunay`).
+        backend: triangulation back end "auto" | "scipy" | "tetgen" | "warp" (:mod:`adele.model.delaunay`);
+            "auto" is resolved for ``device`` here (:func:`adele.model.delaunay.resolve_backend`: warp on
+            CUDA, scipy on the CPU).
         rebuild_every: :meth:`maybe_rebuild` re-triangulates every this many iterations (0 = never).
         background: None/False (synchronous), True/"auto" (thread for scipy, process for tetgen, whose
             extension holds the GIL), "thread" or "process".
@@ -292,7 +294,7 @@ class TetGrid(nn.Module):
         self.half_extent = float(half_extent if half_extent is not None else radius)
         self.center = tuple(float(c) for c in center)
         self.cage_margin = float(cage_margin)
-        self.backend = backend
+        self.backend = _dl.resolve_backend(backend, device)
         self.rebuild_every = int(rebuild_every)
         self.background = background or None
         self.repair = bool(repair)
@@ -408,6 +410,18 @@ class TetGrid(nn.Module):
         )
         args.update(kw)
         return cls(**args)
+
+    def outside_hull(self, x: torch.Tensor) -> torch.Tensor:
+        """bool [P]: the points ``x`` [P,3] lie outside a ball (sphere ROI) or cube (cube ROI) around the ROI
+        centre that holds every cage point, hence outside the grid's convex hull and so in free space for any
+        marching-tets mesh of the grid (the cage's SDF is forced positive). From there the closed mesh shows no
+        back face, which lets training renders cull them (:class:`adele.train.trainer.Trainer`)."""
+        c = torch.tensor(self.center, dtype=torch.float64)
+        cage = self.cage_positions.detach().double().cpu() - c
+        q = x.detach().double().cpu().reshape(-1, 3) - c
+        if self.roi == "sphere":
+            return q.norm(dim=-1) > float(cage.norm(dim=-1).max())
+        return q.abs().amax(dim=-1) > float(cage.abs().max())
 
     # ------------------------------------------------------------------ basic properties
     @property
@@ -985,7 +999,9 @@ class TetGrid(nn.Module):
         }
 
     def set_extra_state(self, state) -> None:
-        for k in ("roi", "radius", "half_extent", "cage_margin", "n_cage", "backend", "rebuild_every",
+        # (the back end is not restored: it is how, not what -- the config and device decide it, and every
+        # back end gives the same tets)
+        for k in ("roi", "radius", "half_extent", "cage_margin", "n_cage", "rebuild_every",
                   "background", "grad_ema_decay", "seed", "tets_version", "n_rebuilds", "n_densify",
                   "n_prune", "n_grad_accum", "last_rebuild_iteration"):
             setattr(self, k, state[k])

@@ -436,6 +436,10 @@ class Trainer:
         self.images = tr.images.to(dev)
         self.masks = tr.masks.to(dev) if (tr.masks is not None and cfg.data.use_masks) else None
         self.cams = tr.cameras.to(dev).precompute()  # micro-batch subsets gather their clip matrices
+        # training renders skip back faces when every training camera is outside the grid's hull: a closed
+        # marching-tets mesh seen from free space shows none, so the images are the same (up to exact depth
+        # ties at silhouettes) for about half the rasterizer's triangle work
+        self.cull_backfaces = bool(self.grid.outside_hull(tr.cameras.centers).all())
         self.Kinv = self.cams.K_inv()
         self.background = scene.background.to(dev, torch.float32)
         lap("images to the device")
@@ -689,7 +693,7 @@ class Trainer:
                     ids = shard(self.views.next(int(t.batch_images)), self.dist)  # this rank's views
                     ids_t = self._device_index(ids)  # (indexing with the list would sync once per tensor)
                 rp = rasterize_views(verts_leaf, mesh.faces, self.cams[ids_t], timers=T,
-                                     cull_backfaces=r.cull_backfaces, vertex_attr=attr_leaf)
+                                     cull_backfaces=self.cull_backfaces, vertex_attr=attr_leaf)
                 return ids, ids_t, rp
 
             # micro-batch k + 1 is rasterized before micro-batch k is shaded: the covered-pixel count of k that
@@ -1007,6 +1011,7 @@ def evaluate(trainer: Trainer, out_dir: Optional[str] = None, write_outputs: boo
     from concurrent.futures import ThreadPoolExecutor
 
     from adele.eval.albedo import bake_albedo
+    from adele.eval.gt_mesh import find_gt_mesh, gt_mesh_metrics
     from adele.eval.mesh_quality import mesh_report
 
     cfg, scene = trainer.cfg, trainer.scene
@@ -1026,10 +1031,17 @@ def evaluate(trainer: Trainer, out_dir: Optional[str] = None, write_outputs: boo
         parts[name] = round(time.perf_counter() - t0, 3)
         return out
 
-    mesh = trainer.extract_mesh(grad=False)
+    if cfg.eval.dense_extraction > 0:  # a dense lattice instead of the tet grid (adele.eval.dense)
+        from adele.eval.dense import extract_dense
+
+        mesh = extract_dense(trainer.fields.sdf_chunked, int(cfg.eval.dense_extraction), trainer.roi, device=trainer.dev)
+    else:
+        mesh = trainer.extract_mesh(grad=False)
     verts, faces = mesh.verts.detach(), mesh.faces
     res = {"num_points": int(trainer.grid.num_points), "num_faces": int(mesh.num_faces),
            "num_vertices": int(mesh.num_verts), "iteration": int(trainer.iteration), "eval_parts_s": parts}
+    if cfg.eval.dense_extraction > 0:
+        res["extraction"] = {"lattice": int(cfg.eval.dense_extraction), "points": int(cfg.eval.dense_extraction) ** 3}
     mark("extract")
     if mesh.num_faces == 0:
         log.error("final mesh is empty (the SDF has one sign at every grid vertex)")
@@ -1070,6 +1082,15 @@ def evaluate(trainer: Trainer, out_dir: Optional[str] = None, write_outputs: boo
         res.update(_chamfer_metrics(trainer, scene, cfg, gv, gf))
         if scene.gt_points is not None:
             mark("chamfer")
+        gt_mesh = find_gt_mesh(cfg)
+        if gt_mesh is not None:  # world-frame geometry against a GT mesh (adele.eval.gt_mesh)
+            res["gt_mesh"] = gt_mesh_metrics(gv, gf, scene.normalization.numpy(), gt_mesh,
+                                             n_samples=cfg.eval.chamfer_samples, threshold=cfg.eval.gt_mesh_fscore)
+            if scene.gt_points is None:  # the run's headline geometry figures
+                res.update({k: res["gt_mesh"][k] for k in ("chamfer", "accuracy", "completeness", "precision",
+                                                            "recall", "f_score")})
+                res["fscore_threshold"] = cfg.eval.gt_mesh_fscore
+            mark("gt_mesh")
         t_wait = time.perf_counter()
         rep = rep_job.result()
         for j in jobs:
