@@ -173,11 +173,6 @@ class RenderConfig:
     rays_min: int = 64
     target_samples: int = 262_144
     cos_anneal_end: int = 0  # NeuS cosine annealing end iteration (0 = off)
-    # hybrid phase: draw each micro-batch's NeuS rays and queue their ray march before the mesh shading, so the
-    # march's host read finds the GPU busy instead of draining its queue. Same computation, but the torch RNG
-    # draws come in another order (rays + jitter before the offset samples), so a run differs from one without
-    # it by its random stream (off by default: the tests' and the demo's figures are from the old order)
-    overlap_volumetric_march: bool = False
 
 
 @dataclass

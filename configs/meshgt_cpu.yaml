@@ -25,12 +25,12 @@ grid:
   rebuild_every: 50
   densify_start: 300
   densify_every: 150
-  densify_until: 500        # densify at 300 and 450
+  densify_until: 700        # densify at 300, 450 and 600
   densify_fraction: 0.5
   max_points: 80000
   prune_start: 250
   prune_every: 300
-  prune_until: 600          # prune at 250 and 550
+  prune_until: 600          # prune at 250 and 550, each applied with the next densification (the grid refills)
 
 render:
   occ_resolution: 48

@@ -738,7 +738,7 @@ def test_shade_rows_checkpointed_empty_batch():
 
 
 def test_started_volumetric_march_gives_the_same_loss(scene):
-    """Trainer.volumetric_start (the rays, jitter and queued march of render.overlap_volumetric_march) followed
+    """Trainer.volumetric_start (the rays, jitter and queued march that the hybrid step starts early) followed
     by volumetric_loss(started=...) computes what volumetric_loss does by itself from the same RNG state; and
     training with the option on runs through the hybrid phase."""
     from adele.train.trainer import Trainer
@@ -755,6 +755,6 @@ def test_started_volumetric_march_gives_the_same_loss(scene):
     assert pout["num_samples"] == sout["num_samples"] > 0
     for k in ("loss", "photo", "mask", "eikonal"):
         assert torch.equal(plain[k], started[k]), k
-    tr2 = Trainer(tiny_cfg("render.overlap_volumetric_march=true"), scene, "cpu")
+    tr2 = Trainer(tiny_cfg(), scene, "cpu")
     stats = [tr2.step() for _ in range(3)]
     assert stats[-1]["lambda_vol"] > 0 and all(math.isfinite(s["loss"]) for s in stats)
