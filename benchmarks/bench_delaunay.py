@@ -1,4 +1,4 @@
-"""Benchmark: Warp Delaunay tetrahedralisation (adele.kernels.delaunay_warp), full build and repair
+"""Benchmark: Warp Delaunay tetrahedralisation (adele.delaunay.warp), full build and repair
 after a small move, with scipy (Qhull) on the same points for reference. JSON lines on stdout.
 
 Per point count (``--points``, comma-separated):
@@ -18,7 +18,7 @@ Per point count (``--points``, comma-separated):
   when scipy ran.
 * ``op=scipy``: ``scipy.spatial.Delaunay`` on the same points (skipped above ``--scipy-max`` points).
 
-``--validate`` runs the float64 checker (adele.kernels.delaunay_check) on the results (slow at 1M).
+``--validate`` runs the float64 checker (adele.delaunay.check) on the results (slow at 1M).
 
 Usage::
 
@@ -156,7 +156,7 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
 
-    from adele.kernels import delaunay_warp as dw
+    from adele.delaunay import warp as dw
     from adele.kernels._wp import wp
 
     dev = "cuda:0" if args.device == "cuda" else args.device
@@ -220,7 +220,7 @@ def main():
             rec["same_as_scipy"] = same_tets(sc, res.tets)
             emit({"op": "scipy", "points": n, "tets": int(len(sc)), "ms": sms, "device_name": cpu_name()})
         if args.validate:
-            from adele.kernels.delaunay_check import check_triangulation
+            from adele.delaunay.check import check_triangulation
 
             rec["check"] = check_triangulation(p, res.tets).summary()
         emit(rec)
@@ -263,7 +263,7 @@ def main():
 
                 rec["same_as_scipy"] = same_tets(Delaunay(p2).simplices, r.tets)
             if args.validate:
-                from adele.kernels.delaunay_check import check_triangulation
+                from adele.delaunay.check import check_triangulation
 
                 rec["check"] = check_triangulation(p2, r.tets).summary()
             emit(rec)

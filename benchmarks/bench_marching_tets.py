@@ -60,7 +60,7 @@ def make_grid(points: int, seed: int = 0, backend: str = "scipy"):
     if backend == "scipy":
         tets = Delaunay(p).simplices.astype(np.int32)
     else:  # same points, tetgen (optional extra): faster on big grids, identical Delaunay tets in general position
-        from adele.model.delaunay import triangulate
+        from adele.delaunay import triangulate
 
         tets = triangulate(p, backend=backend).tets.astype(np.int32)
     dt = time.perf_counter() - t0

@@ -2,7 +2,7 @@
 
 Two parts, each printing JSON lines (config, device name, ms, throughput):
 
-* ``triangulate``: :func:`adele.model.delaunay.triangulate` (front end incl. validation, near-duplicate
+* ``triangulate``: :func:`adele.delaunay.triangulate` (front end incl. validation, near-duplicate
   check, orientation fix) on ``--sizes`` points uniform in the ball of radius 0.6 (float32) plus a
   2k-point cage, for every back end in ``--backends``. Each (size, back end) runs in a fresh
   subprocess (``--no-isolate`` to disable) after a small warm-up triangulation, so ``peak_rss_mb`` is
@@ -71,7 +71,7 @@ def ball(n: int, seed: int) -> np.ndarray:
 
 
 def run_triangulate_one(n: int, backend: str, seed: int) -> dict:
-    from adele.model.delaunay import triangulate
+    from adele.delaunay import triangulate
     from adele.model.tetgrid import _fibonacci_sphere
 
     triangulate(ball(2000, seed + 1).astype(np.float32), backend)  # warm-up (imports, probe)
@@ -93,7 +93,7 @@ def run_triangulate_one(n: int, backend: str, seed: int) -> dict:
 
 
 def part_triangulate(args) -> None:
-    from adele.model.delaunay import available_backends, tetgen_status
+    from adele.delaunay import available_backends, tetgen_status
 
     backends = args.backends.split(",") if args.backends else available_backends()
     for b in backends:
@@ -199,7 +199,7 @@ def _tet_hash(tets):
 def part_repair(args) -> None:
     import torch
 
-    from adele.model import delaunay as dlm
+    from adele.delaunay import frontend as dlm
     from adele.model.tetgrid import TetGrid
 
     dev = torch.device(args.device)

@@ -1,6 +1,6 @@
 """Work per apex search of the Warp Delaunay back end, by point distribution (diagnostic; JSON lines).
 
-A gift-wrapping wave (``adele/kernels/delaunay_warp.py``) runs one exact apex search per open face; on a
+A gift-wrapping wave (``adele/delaunay/warp.py``) runs one exact apex search per open face; on a
 GPU a wave lasts about as long as its slowest searches. This replays the search of :func:`_find_apex`
 with counters -- grid cells scanned, points tested, insphere tests, best-sphere updates -- for the
 outward faces of every tet of a finished triangulation (the searches a wave makes to find each
@@ -24,7 +24,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from adele.kernels import delaunay_warp as dw  # noqa: E402
+from adele.delaunay import warp as dw  # noqa: E402
 from adele.kernels._wp import wp  # noqa: E402
 from bench_delaunay import load_points, make_points, upsample_points  # noqa: E402
 

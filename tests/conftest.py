@@ -9,7 +9,7 @@
   ``<repo>/../shared/data``); the test is skipped when it is absent. ``lego_dir`` / ``dtu_dir`` point at
   the two scenes in it (skipping when that scene is missing).
 - ``demo_scene_dir`` / ``demo_scene``: a small embedded synthetic scene generated once per session.
-- ``warp_repair_calls``: the ``prev_tets`` argument of every ``adele.kernels.delaunay_warp.repair`` call
+- ``warp_repair_calls``: the ``prev_tets`` argument of every ``adele.delaunay.warp.repair`` call
   made during the test (the repair itself still runs).
 """
 
@@ -107,7 +107,7 @@ def demo_scene(demo_scene_dir):
 
 @pytest.fixture
 def warp_repair_calls(monkeypatch):
-    from adele.kernels import delaunay_warp as dw
+    from adele.delaunay import warp as dw
 
     seen = []
     real = dw.repair

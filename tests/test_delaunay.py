@@ -1,4 +1,4 @@
-"""Tests of adele.model.delaunay: clean, positively oriented Delaunay output for every back end and
+"""Tests of adele.delaunay: clean, positively oriented Delaunay output for every back end and
 clear errors / logged repairs on bad input (conventions: docs/conventions.md)."""
 
 import logging
@@ -8,8 +8,8 @@ import pytest
 import torch
 from scipy.spatial import ConvexHull, cKDTree
 
-from adele.model import delaunay as dl
-from adele.model.delaunay import TriangulationError, tet_signed_volumes6, triangulate
+from adele.delaunay import frontend as dl
+from adele.delaunay import TriangulationError, tet_signed_volumes6, triangulate
 
 TETGEN = dl.tetgen_status()
 BACKENDS = ["scipy"] + (["tetgen"] if TETGEN["usable"] else [])
@@ -201,7 +201,7 @@ def _scipy_set(p):
 def test_repair_triangulation_chains_and_flags(warp_repair_calls):
     import pickle
 
-    from adele.kernels import delaunay_warp as dw
+    from adele.delaunay import warp as dw
 
     rng = np.random.default_rng(21)
     p = ball_points(600, seed=21)

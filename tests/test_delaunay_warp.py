@@ -1,5 +1,5 @@
-"""Tests of the Warp Delaunay back end (adele.kernels.delaunay_warp) and its checker
-(adele.kernels.delaunay_check): exact predicates vs Python-integer references, agreement with scipy on
+"""Tests of the Warp Delaunay back end (adele.delaunay.warp) and its checker
+(adele.delaunay.check): exact predicates vs Python-integer references, agreement with scipy on
 random / clustered input, valid output on exactly co-spherical lattices and near-duplicates, incremental
 repair vs a fresh scipy triangulation, and checks that the checker and the certification can fail.
 Conventions: docs/conventions.md (tets positively oriented, det[b-a, c-a, d-a] > 0)."""
@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from adele.kernels import delaunay_check as dc
-from adele.kernels import delaunay_warp as dw
-from adele.model.delaunay import repair_triangulation, tet_signed_volumes6, triangulate
+from adele.delaunay import check as dc
+from adele.delaunay import warp as dw
+from adele.delaunay import repair_triangulation, tet_signed_volumes6, triangulate
 
 DEVICES = ["cpu"] + (["cuda:0"] if torch.cuda.is_available() else [])
 needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
@@ -194,7 +194,7 @@ def test_near_duplicates_and_duplicates(caplog):
 
 
 def test_front_end_fast_path_checks_on_device():
-    from adele.model import delaunay as dlm
+    from adele.delaunay import frontend as dlm
 
     rng = np.random.default_rng(13)
     p = rng.random((1000, 3))

@@ -18,7 +18,7 @@ import torch
 from conftest import DEVICES, REPO_ROOT, requires_cuda
 
 from adele.config import load_config
-from adele.model import delaunay as dl
+from adele.delaunay import frontend as dl
 from adele.model.tetgrid import TetGrid
 
 CONFIGS = sorted(glob.glob(os.path.join(REPO_ROOT, "configs", "*.yaml")))

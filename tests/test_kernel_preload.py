@@ -16,15 +16,15 @@ def test_kernel_modules_follow_the_config():
     base = kp.kernel_modules(cfg_of(), "cpu")
     assert "adele.kernels.marching_tets" in base and "adele.kernels.rasterize" in base
     assert "adele.kernels.occupancy" in base  # demo: volumetric branch on
-    assert "adele.kernels.delaunay_warp" not in base  # demo: scipy Delaunay
+    assert "adele.delaunay.warp" not in base  # demo: scipy Delaunay
     from adele.kernels import hashgrid_warp as hw
 
     assert hw.warp_module_name(2, "cpu") in base  # the CPU variant (levels per thread etc. of CONFIG["cpu"])
     assert "adele.kernels.occupancy" not in kp.kernel_modules(cfg_of("render.volumetric=false"), "cpu")
-    from adele.kernels.delaunay_warp import WARP_MODULES
+    from adele.delaunay.warp import WARP_MODULES
 
     dl = kp.kernel_modules(cfg_of("grid.backend=warp"), "cpu")
-    assert len(WARP_MODULES) > 1 and WARP_MODULES[0] == "adele.kernels.delaunay_warp"
+    assert len(WARP_MODULES) > 1 and WARP_MODULES[0] == "adele.delaunay.warp"
     assert dl[:len(WARP_MODULES)] == list(WARP_MODULES)  # the file's module first, then its parts
     assert not any(n.startswith("adele_hashgrid") for n in kp.kernel_modules(cfg_of("model.backend=torch"), "cpu"))
     cuda = kp.kernel_modules(cfg_of(), "cuda")  # names only: nothing is compiled
@@ -65,7 +65,7 @@ def test_delaunay_modules_each_hold_kernels():
     still compile at its first launch."""
     import warp as wp
 
-    from adele.kernels import delaunay_warp as dw
+    from adele.delaunay import warp as dw
 
     counts = {n: len(wp.get_module(n).kernels) for n in dw.WARP_MODULES}
     assert all(c > 0 for c in counts.values()), counts

@@ -12,7 +12,7 @@ import pytest
 import torch
 from scipy.spatial import ConvexHull
 
-from adele.model import delaunay as dl
+from adele.delaunay import frontend as dl
 from adele.model.tetgrid import (
     GridUpdate,
     TetGrid,
@@ -703,7 +703,7 @@ def test_repair_from_config_and_state_dict():
 
 
 def test_repair_chains_previous_warp_result(monkeypatch, caplog, warp_repair_calls):
-    from adele.kernels import delaunay_warp as dw
+    from adele.delaunay import warp as dw
 
     seen, spy = warp_repair_calls, dw.repair  # the fixture's recording wrapper (restored after the failure case)
     g = _repair_grid(repair=True)
@@ -744,7 +744,7 @@ def test_repair_chains_previous_warp_result(monkeypatch, caplog, warp_repair_cal
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_repair_on_cuda_stays_on_device(monkeypatch):
-    from adele.kernels import delaunay_warp as dw
+    from adele.delaunay import warp as dw
 
     seen = []
     real = dw.repair

@@ -4,7 +4,6 @@ The model never launches Warp kernels directly; it calls the autograd wrappers i
 :mod:`adele.kernels`. Conventions: docs/conventions.md.
 """
 
-from .delaunay import Triangulation, TriangulationError, available_backends, tetgen_status, triangulate
 from .fields import ColorNetwork, NeuSVariance, OffsetSigma, ResidualSDF, SDFNetwork
 from .hashgrid import HashGrid
 from .sh import SHEncoding, sh_encode
@@ -13,5 +12,4 @@ from .tetgrid import GridUpdate, TetGrid, remap_optimizer_state
 __all__ = [
     "HashGrid", "SDFNetwork", "ColorNetwork", "ResidualSDF", "NeuSVariance", "OffsetSigma",
     "SHEncoding", "sh_encode", "TetGrid", "GridUpdate", "remap_optimizer_state",
-    "triangulate", "Triangulation", "TriangulationError", "available_backends", "tetgen_status",
 ]

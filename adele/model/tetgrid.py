@@ -17,7 +17,7 @@ paper: AdamW, lr 1e-4):
   :meth:`TetGrid.clamp_`. Densified points are appended at the end; pruning keeps row order.
 
 Connectivity ``tets`` (int32 [M,4], positively oriented) is rebuilt by Delaunay triangulation
-(:mod:`adele.model.delaunay`, scipy or tetgen) every ``rebuild_every`` iterations
+(:mod:`adele.delaunay`, scipy or tetgen) every ``rebuild_every`` iterations
 (:meth:`TetGrid.maybe_rebuild`) and right after every densify/prune; optionally in the background
 (a worker thread or process triangulates a snapshot while training goes on; the result is swapped in
 only if all its tets are still positively oriented for the moved points, else a synchronous rebuild
@@ -26,10 +26,10 @@ runs). ``tets_version`` increases with every new connectivity (cache marching-te
 With ``repair=True`` and ``backend="warp"`` a rebuild of an unchanged vertex set (one that only follows
 optimiser moves; not the first one after construction, densify, prune or a checkpoint load of a dirty
 grid) restores the Delaunay property of the previous tets for the moved points with
-:func:`adele.model.delaunay.repair_triangulation` (local repair on the Warp device, certified there)
+:func:`adele.delaunay.repair_triangulation` (local repair on the Warp device, certified there)
 instead of a full triangulation; on any failure, or when a repaired tet is flat / non-positive for the
 current positions, the full path runs (logged; ``last_rebuild_path`` says "repair" or "full"). Repairs
-chain on the Warp device: the last :class:`~adele.model.delaunay.Triangulation`'s ``warp_result`` (a repair's,
+chain on the Warp device: the last :class:`~adele.delaunay.Triangulation`'s ``warp_result`` (a repair's,
 or a full warp build's) is the next repair's input (its face adjacency reused), and on a CUDA grid whose
 device is the Warp device the points go in and the tets come back as device tensors (no host copies).
 Scheduled rebuilds then run synchronously even with ``background`` set: the repair is cheap (H100, 1M
@@ -78,8 +78,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from adele.model import delaunay as _dl
-from adele.model.delaunay import Triangulation, TriangulationError, triangulate
+from adele.delaunay import frontend as _dl
+from adele.delaunay import Triangulation, TriangulationError, triangulate
 
 logger = logging.getLogger("adele.tetgrid")
 
@@ -242,14 +242,14 @@ class TetGrid(nn.Module):
             as area / (cage_spacing * h)^2 (at least 128).
         cage_margin: cage distance outside the ROI, relative to radius / half_extent.
         cage_spacing: cage point spacing relative to h (when ``cage_points`` is None).
-        backend: triangulation back end "auto" | "scipy" | "tetgen" | "warp" (:mod:`adele.model.delaunay`);
-            "auto" is resolved for ``device`` here (:func:`adele.model.delaunay.resolve_backend`: warp on
+        backend: triangulation back end "auto" | "scipy" | "tetgen" | "warp" (:mod:`adele.delaunay`);
+            "auto" is resolved for ``device`` here (:func:`adele.delaunay.resolve_backend`: warp on
             CUDA, scipy on the CPU).
         rebuild_every: :meth:`maybe_rebuild` re-triangulates every this many iterations (0 = never).
         background: None/False (synchronous), True/"auto" (thread for scipy, process for tetgen, whose
             extension holds the GIL), "thread" or "process".
         repair: with ``backend="warp"``, rebuild an unchanged vertex set by incremental repair of the
-            previous tets (:func:`adele.model.delaunay.repair_triangulation`) with a full-triangulation
+            previous tets (:func:`adele.delaunay.repair_triangulation`) with a full-triangulation
             fallback; scheduled rebuilds then stay synchronous (see the module docstring).
         grad_ema_decay: EMA decay of |dL/dv_i| (ema = decay * ema + (1 - decay) * |g|).
         seed: seeds the initial sampling, the cage, the densify generator and the triangulation jitter.
@@ -623,7 +623,7 @@ class TetGrid(nn.Module):
         With ``repair`` (see :meth:`can_repair`) the previous tets are repaired for the moved points
         first; any failure falls back to a full triangulation. Jittered (near-duplicate) points are
         written back into ``points``. Cancels (ignores) an in-flight background rebuild. Returns the
-        :class:`~adele.model.delaunay.Triangulation`.
+        :class:`~adele.delaunay.Triangulation`.
         """
         t0 = time.perf_counter()
         self._drop_background("superseded by a synchronous rebuild")

@@ -41,15 +41,15 @@ def kernel_modules(cfg, device) -> list[str]:
     or str) launches.
 
     The core mesh-branch kernels, the occupancy grid when the volumetric branch is on, the Warp
-    Delaunay's modules (:data:`adele.kernels.delaunay_warp.WARP_MODULES`) when ``grid.backend`` resolves to
-    ``warp`` for this device (:func:`adele.model.delaunay.resolve_backend`), and the hash-grid variant of ``model.backend: warp`` for this device type
+    Delaunay's modules (:data:`adele.delaunay.warp.WARP_MODULES`) when ``grid.backend`` resolves to
+    ``warp`` for this device (:func:`adele.delaunay.resolve_backend`), and the hash-grid variant of ``model.backend: warp`` for this device type
     (:func:`adele.kernels.hashgrid_warp.warp_module_name`)."""
     dev_type = str(getattr(device, "name", device)).split(":")[0]  # no CUDA needed: names only
     names = []
-    from ..model.delaunay import resolve_backend
+    from ..delaunay import resolve_backend
 
     if resolve_backend(cfg.grid.backend, dev_type) == "warp":  # first: the longest compiles start first when modules outnumber threads
-        from ..kernels.delaunay_warp import WARP_MODULES
+        from ..delaunay.warp import WARP_MODULES
 
         names.extend(WARP_MODULES)  # the file's own module first: importing it defines the others
     names += [f"adele.kernels.{m}" for m in _CORE]
@@ -100,7 +100,7 @@ class KernelPreload:
 
             mods = []
             for name in self.modules:
-                if name.startswith("adele.kernels."):
+                if name.startswith(("adele.kernels.", "adele.delaunay.")):
                     importlib.import_module(name)  # defines the module's kernels
                 mods.append(wp.get_module(name))
             wp.force_load(device=self.device, modules=mods, max_workers=self.max_workers)

@@ -60,7 +60,7 @@ Algorithm
   regrown, hence their order, not the set).
 
 Limits: at most ``MAX_POINTS`` = 2^21 - 1 points (face keys pack 3 x 21 bits); a star whose link needs
-more than ``LINK_CAP_BIG`` open edges fails the build (reported; :mod:`adele.model.delaunay` then falls
+more than ``LINK_CAP_BIG`` open edges fails the build (reported; :mod:`adele.delaunay` then falls
 back to scipy). Exact duplicates after snapping are reported as ``missing`` (the front end jitters them).
 Cold compile: ~5-15 s on the CPU (LLVM), ~20 s for sm_90 (NVRTC) when the kernels were one Warp module; they
 are now spread over the modules of :data:`WARP_MODULES`, compiled side by side by the kernel preload; cached
@@ -1924,7 +1924,7 @@ def _k_gather_sorted(src: wp.array(dtype=wp.vec4i), idx: wp.array(dtype=wp.int32
 
 
 # ------------------------------------------------------------------------------------------------
-# checks on the unsnapped input (front-end parity: adele.model.delaunay)
+# checks on the unsnapped input (front-end parity: adele.delaunay)
 
 
 @wp.kernel(module=_M_CHECK)

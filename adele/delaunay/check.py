@@ -17,7 +17,7 @@ end's validation mode, its tests and the benchmark):
   (equal only for points in general position; co-spherical input has several valid answers).
 
 The ``*_exact`` functions evaluate orientation / insphere signs with Python integers on integer
-coordinates (the snapped points of :mod:`adele.kernels.delaunay_warp`), with the same symbolic
+coordinates (the snapped points of :mod:`adele.delaunay.warp`), with the same symbolic
 perturbation as the kernels; they are slow references for the tests.
 """
 

@@ -26,7 +26,7 @@ Back ends
     first and any remaining renumbering is mapped back by position. The TetGen extension holds the
     GIL, so background rebuilds with it should use a worker process.
 ``"warp"`` (GPU; what ``"auto"`` picks for a CUDA training device, :func:`resolve_backend`)
-    :mod:`adele.kernels.delaunay_warp`: exact-predicate Delaunay (symbolic perturbation; seed stars and
+    :mod:`adele.delaunay.warp`: exact-predicate Delaunay (symbolic perturbation; seed stars and
     gift-wrapping waves) in NVIDIA Warp on ``ADELE_WARP_DELAUNAY_DEVICE`` (default: ``cuda:0`` when Warp
     sees a GPU, else the -- serial, slow -- Warp CPU path). It triangulates the points snapped to a 2^50
     lattice over their bounding box (8.9e-16 x extent); tets that come out non-positive for the unsnapped
@@ -34,7 +34,7 @@ Back ends
     which the front end jitters like Qhull's flat tets. Exactly co-spherical input (lattices) gives no
     flat tets. On a failure (reported by the kernels or by the on-device
     certification) it falls back to scipy with a warning. ``ADELE_DELAUNAY_VALIDATE=1`` additionally runs
-    :func:`adele.kernels.delaunay_check.check_triangulation` against scipy and logs the report.
+    :func:`adele.delaunay.check.check_triangulation` against scipy and logs the report.
     :func:`repair_triangulation` restores the Delaunay property after the points moved, reusing the
     previous tets (falls back to a full rebuild; ``Triangulation.repaired`` says which ran); passing the
     previous :class:`Triangulation` chains on the device (its ``warp_result``: tets and face adjacency
@@ -114,7 +114,7 @@ class Triangulation:
         stage_seconds: wall time per front-end stage ("check", "dedup", "backend", "orient", "finish").
         repaired: True only when :func:`repair_triangulation`'s incremental repair produced the result
             (False for every full triangulation, including the one it runs when the repair cannot be used).
-        warp_result: the :class:`adele.kernels.delaunay_warp.WarpResult` behind the result (device tets
+        warp_result: the :class:`adele.delaunay.warp.WarpResult` behind the result (device tets
             ``tets_wp`` and their certified face adjacency ``nb``) when the Warp back end produced it in
             one run on the unchanged input (``triangulate(backend="warp")``'s fast path, or a repair), else
             None. Pass the Triangulation (or this) to the next :func:`repair_triangulation` to reuse it.
@@ -355,7 +355,7 @@ def _run_tetgen(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _warp_device() -> str:
-    from adele.kernels import delaunay_warp as dw
+    from adele.delaunay import warp as dw
 
     return os.environ.get("ADELE_WARP_DELAUNAY_DEVICE") or dw.warp_device_default()
 
@@ -369,14 +369,14 @@ def _warp_inverted(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
 def _warp_validate(points: np.ndarray, tets: np.ndarray) -> None:
     if os.environ.get("ADELE_DELAUNAY_VALIDATE", "0") in ("", "0"):
         return
-    from adele.kernels.delaunay_check import check_triangulation
+    from adele.delaunay.check import check_triangulation
 
     rep = check_triangulation(points, tets, compare_scipy=True)
     (logger.info if rep.ok else logger.warning)("triangulate[warp] validation: %s", rep.summary())
 
 
 def _warp_summary(res) -> str:
-    """One log fragment for a :class:`~adele.kernels.delaunay_warp.WarpResult`: the seconds of its stages
+    """One log fragment for a :class:`~adele.delaunay.warp.WarpResult`: the seconds of its stages
     and the counts that explain them (waves, apex searches, cavity tets, the cavity refill's seconds, grid cells),
     e.g. ``"setup 0.021, check 0.048, cavity 1.02; waves 22, apex_searches 91234, grid 55x56x55"``."""
     st = ", ".join(f"{k} {v:.3f}" for k, v in res.stage_seconds.items())
@@ -393,7 +393,7 @@ def _triangulate_warp_fast(p: np.ndarray, diag: float, dup_tol: float, flat_tol:
     nothing to repair (no near-duplicate, no snapped duplicate, no flat or non-positive tet for the
     input positions), else None (the generic loop then runs, with its jitter / drop / raise handling)."""
     try:
-        from adele.kernels import delaunay_warp as dw
+        from adele.delaunay import warp as dw
     except Exception:  # pragma: no cover
         return None
     t0 = time.perf_counter()
@@ -430,7 +430,7 @@ def _triangulate_warp_fast(p: np.ndarray, diag: float, dup_tol: float, flat_tol:
 
 def _run_warp(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     try:
-        from adele.kernels import delaunay_warp as dw
+        from adele.delaunay import warp as dw
     except Exception as e:  # pragma: no cover (warp missing / broken)
         raise TriangulationError(f"warp back end unusable: {type(e).__name__}: {e}") from e
     dev = _warp_device()
@@ -708,9 +708,9 @@ def _check_points_tensor(t) -> None:
 
 
 def _prev_for_repair(prev_tets, device: str):
-    """What :func:`adele.kernels.delaunay_warp.repair` takes as previous tets: a WarpResult (adjacency
+    """What :func:`adele.delaunay.warp.repair` takes as previous tets: a WarpResult (adjacency
     reused) when one on ``device`` is at hand, else its device tets, else the array as given."""
-    from adele.kernels import delaunay_warp as dw
+    from adele.delaunay import warp as dw
 
     if isinstance(prev_tets, Triangulation):
         if prev_tets.warp_result is not None:
@@ -731,7 +731,7 @@ def repair_triangulation(points, prev_tets, backend: str = "warp", download: boo
                          **kwargs) -> Triangulation:
     """Delaunay tets of the moved ``points`` float [N,3] from the previous triangulation ``prev_tets`` of the
     same point set (same row order), by local repair on the Warp device
-    (:func:`adele.kernels.delaunay_warp.repair`: only the stars of vertices of failing tets / faces /
+    (:func:`adele.delaunay.warp.repair`: only the stars of vertices of failing tets / faces /
     hull edges are recomputed; certified on the device).
 
     Args:
@@ -739,7 +739,7 @@ def repair_triangulation(points, prev_tets, backend: str = "warp", download: boo
             host round trip (validated there: shape, N >= 5, finite).
         prev_tets: int [M,4] numpy / torch (CUDA tensors are viewed on the device), a wp.vec4i array, a
             previous :class:`Triangulation` (its ``warp_result`` when set, else its ``tets``) or a
-            :class:`~adele.kernels.delaunay_warp.WarpResult`; from a WarpResult on the same Warp device
+            :class:`~adele.delaunay.warp.WarpResult`; from a WarpResult on the same Warp device
             the certified face adjacency is reused (no sort) and the tets are read on the device.
         backend: must be "warp".
         download: copy the tets (and CUDA points) to the host. ``False`` on a CUDA Warp device returns
@@ -768,7 +768,7 @@ def repair_triangulation(points, prev_tets, backend: str = "warp", download: boo
     why = None
     res = None
     try:
-        from adele.kernels import delaunay_warp as dw
+        from adele.delaunay import warp as dw
 
         dev = _warp_device()
         down = bool(download) or not str(dev).startswith("cuda")
