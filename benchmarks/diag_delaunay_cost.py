@@ -1,6 +1,6 @@
 """Work per apex search of the Warp Delaunay back end, by point distribution (diagnostic; JSON lines).
 
-A gift-wrapping wave (``adele/delaunay/warp.py``) runs one exact apex search per open face; on a
+A gift-wrapping wave (``adele/delaunay/waves.py``) runs one exact apex search per open face; on a
 GPU a wave lasts about as long as its slowest searches. This replays the search of :func:`_find_apex`
 with counters -- grid cells scanned, points tested, insphere tests, best-sphere updates -- for the
 outward faces of every tet of a finished triangulation (the searches a wave makes to find each
@@ -24,18 +24,20 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
+from adele.delaunay import predicates as dp  # noqa: E402
+from adele.delaunay import search as ds  # noqa: E402
 from adele.delaunay import warp as dw  # noqa: E402
 from adele.kernels._wp import wp  # noqa: E402
 from bench_delaunay import load_points, make_points, upsample_points  # noqa: E402
 
-_KF = dw.KF
+_KF = ds.KF
 
 
 @wp.func
-def _cost_cell(st: dw._Ap, cnt: wp.vec4i, cid: int, ia: int, ib: int, ic: int, a: wp.vec3d, b: wp.vec3d,
+def _cost_cell(st: ds._Ap, cnt: wp.vec4i, cid: int, ia: int, ib: int, ic: int, a: wp.vec3d, b: wp.vec3d,
                c: wp.vec3d, nh: wp.vec3d, g: wp.vec3d, Q: wp.array(dtype=wp.vec3d),
                cstart: wp.array(dtype=wp.int32), cpts: wp.array(dtype=wp.int32)):
-    """dw._ap_cell with counters: cnt = (cells, points, insphere tests, best updates)."""
+    """ds._ap_cell with counters: cnt = (cells, points, insphere tests, best updates)."""
     r = st
     k = cnt
     k[0] = k[0] + 1
@@ -49,26 +51,26 @@ def _cost_cell(st: dw._Ap, cnt: wp.vec4i, cid: int, ia: int, ib: int, ic: int, a
             dd = x - r.cen
             if wp.dot(dd, dd) > r.r2:
                 continue
-        if dw._orient(a, b, c, x) <= 0:
+        if dp._orient(a, b, c, x) <= 0:
             continue
         better = int(1)
         if r.best >= 0:
             k[2] = k[2] + 1
-            better = int(dw._insphere(ia, ib, ic, r.best, j, Q) > 0)
+            better = int(dp._insphere(ia, ib, ic, r.best, j, Q) > 0)
         if better == 1:
             k[3] = k[3] + 1
             r.best = j
-            r = dw._ap_sphere(r, a, b, c, x, nh, g)
+            r = ds._ap_sphere(r, a, b, c, x, nh, g)
     return r, k
 
 
 @wp.kernel
 def _k_apex_cost(faces: wp.array(dtype=wp.vec3i), Q: wp.array(dtype=wp.vec3d), cstart: wp.array(dtype=wp.int32),
                  cpts: wp.array(dtype=wp.int32), blo: wp.array(dtype=wp.vec3d), bhi: wp.array(dtype=wp.vec3d),
-                 bcnt: wp.array(dtype=wp.int32), grid: dw._Grid, out: wp.array(dtype=wp.vec4i),
+                 bcnt: wp.array(dtype=wp.int32), grid: ds._Grid, out: wp.array(dtype=wp.vec4i),
                  rings: wp.array(dtype=wp.int32), best: wp.array(dtype=wp.int32)):
-    """dw._find_apex with counters (same traversal; rings[i] = fine rings + block rings visited,
-    best[i] = the apex found, which tests compare with dw._find_apex's so the copy cannot drift)."""
+    """ds._find_apex with counters (same traversal; rings[i] = fine rings + block rings visited,
+    best[i] = the apex found, which tests compare with ds._find_apex's so the copy cannot drift)."""
     i = wp.tid()
     f = faces[i]
     ia = f[0]
@@ -84,7 +86,7 @@ def _k_apex_cost(faces: wp.array(dtype=wp.vec3i), Q: wp.array(dtype=wp.vec3d), c
     nh = n / nl
     hlim = wp.dot(n, a) - wp.float64(3.0e-4) * (wp.length(v) * wp.length(w) + nl)
     g = (a + b + c) / wp.float64(3.0)
-    r = dw._Ap()
+    r = ds._Ap()
     r.best = -1
     r.pref = 0
     r.rho = wp.float64(1.0e300)
@@ -98,7 +100,7 @@ def _k_apex_cost(faces: wp.array(dtype=wp.vec3i), Q: wp.array(dtype=wp.vec3d), c
     k = int(0)
     while k <= _KF and done == 0:
         if k > 0:
-            if dw._cover(g, cx, cy, cz, k - 1, h, grid.gx, grid.gy, grid.gz) >= r.rho:
+            if ds._cover(g, cx, cy, cz, k - 1, h, grid.gx, grid.gy, grid.gz) >= r.rho:
                 done = 1
         if done == 0:
             nring = nring + 1
@@ -116,13 +118,13 @@ def _k_apex_cost(faces: wp.array(dtype=wp.vec3i), Q: wp.array(dtype=wp.vec3d), c
                                 x = cx + dx
                                 if x >= 0 and x < grid.gx:
                                     lo = wp.vec3d(wp.float64(x) * h, wp.float64(y) * h, wp.float64(z) * h)
-                                    if dw._box_ok(1, n, hlim, r.pref, r.cen, r.rad, lo, lo + wp.vec3d(h, h, h)) == 1:
+                                    if ds._box_ok(1, n, hlim, r.pref, r.cen, r.rad, lo, lo + wp.vec3d(h, h, h)) == 1:
                                         r, cnt = _cost_cell(r, cnt, (z * grid.gy + y) * grid.gx + x, ia, ib, ic, a, b,
                                                             c, nh, g, Q, cstart, cpts)
                                 dx = dx + step
         k = k + 1
     if done == 0:
-        if dw._cover(g, cx, cy, cz, _KF, h, grid.gx, grid.gy, grid.gz) >= r.rho:
+        if ds._cover(g, cx, cy, cz, _KF, h, grid.gx, grid.gy, grid.gz) >= r.rho:
             done = 1
     bs = grid.bs
     hb = grid.hb
@@ -134,7 +136,7 @@ def _k_apex_cost(faces: wp.array(dtype=wp.vec3i), Q: wp.array(dtype=wp.vec3d), c
     kk = int(0)
     while kk <= kmax and done == 0:
         if kk > 0:
-            if dw._cover(g, bxi, byi, bzi, kk - 1, hb, grid.bx, grid.by, grid.bz) >= r.rho:
+            if ds._cover(g, bxi, byi, bzi, kk - 1, hb, grid.bx, grid.by, grid.bz) >= r.rho:
                 done = 1
         if done == 0:
             nring = nring + 1
@@ -153,7 +155,7 @@ def _k_apex_cost(faces: wp.array(dtype=wp.vec3i), Q: wp.array(dtype=wp.vec3d), c
                                 if bx >= 0 and bx < grid.bx:
                                     bid = (bz * grid.by + by) * grid.bx + bx
                                     if bcnt[bid] > 0:
-                                        if dw._box_ok(1, n, hlim, r.pref, r.cen, r.rad, blo[bid], bhi[bid]) == 1:
+                                        if ds._box_ok(1, n, hlim, r.pref, r.cen, r.rad, blo[bid], bhi[bid]) == 1:
                                             for z in range(bz * bs, wp.min(bz * bs + bs, grid.gz)):
                                                 for y in range(by * bs, wp.min(by * bs + bs, grid.gy)):
                                                     for x in range(bx * bs, wp.min(bx * bs + bs, grid.gx)):
@@ -162,7 +164,7 @@ def _k_apex_cost(faces: wp.array(dtype=wp.vec3i), Q: wp.array(dtype=wp.vec3d), c
                                                         if not inner:
                                                             lo = wp.vec3d(wp.float64(x) * h, wp.float64(y) * h,
                                                                           wp.float64(z) * h)
-                                                            if dw._box_ok(1, n, hlim, r.pref, r.cen, r.rad, lo,
+                                                            if ds._box_ok(1, n, hlim, r.pref, r.cen, r.rad, lo,
                                                                           lo + wp.vec3d(h, h, h)) == 1:
                                                                 r, cnt = _cost_cell(r, cnt, (z * grid.gy + y) * grid.gx
                                                                                     + x, ia, ib, ic, a, b, c, nh, g,

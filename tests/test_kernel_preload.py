@@ -65,11 +65,33 @@ def test_delaunay_modules_each_hold_kernels():
     still compile at its first launch."""
     import warp as wp
 
+    from adele.delaunay import search, star
     from adele.delaunay import warp as dw
 
     counts = {n: len(wp.get_module(n).kernels) for n in dw.WARP_MODULES}
     assert all(c > 0 for c in counts.values()), counts
-    assert dw._k_star.module.name == dw._M_STAR and dw._k_quantize.module.name == dw.WARP_MODULES[0]
+    assert star._k_star.module.name == "adele_delaunay_star" and search._k_quantize.module.name == dw.WARP_MODULES[0]
+    assert dw.WARP_MODULES[0] == dw.__name__  # the host module: importing it defines the others
+
+
+def test_every_delaunay_kernel_is_in_a_preloaded_module():
+    """Every kernel of adele/delaunay/ names one of WARP_MODULES in its decorator: a bare @wp.kernel in a
+    file other than warp.py would open a Warp module of its own (named after the file), which the preload
+    does not compile."""
+    import importlib
+    import pkgutil
+
+    import warp as wp
+
+    import adele.delaunay as pkg
+    from adele.delaunay.warp import WARP_MODULES
+
+    kernels = {}
+    for info in pkgutil.iter_modules(pkg.__path__):
+        mod = importlib.import_module(f"{pkg.__name__}.{info.name}")
+        kernels.update({k.key: k for k in vars(mod).values() if isinstance(k, wp.Kernel)})
+    assert len(kernels) == sum(len(wp.get_module(n).kernels) for n in WARP_MODULES)
+    assert {k.module.name for k in kernels.values()} == set(WARP_MODULES)
 
 
 def test_compile_ahead_writes_sm90_binaries_without_a_gpu(monkeypatch, capsys):
