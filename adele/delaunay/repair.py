@@ -10,9 +10,10 @@
   by the waves (:func:`adele.delaunay.waves._regrow`) from its open faces (one exact apex search per
   new tet). Points the refill left out are inserted by a second cavity over their conflict regions
   (``_k_conflict``).
-* **Star closure** (second path, also for points the old tets left out): the vertices of failing
-  elements form a set S whose stars are recomputed; kept tets (no vertex in S) and new star tets are
-  merged once the stars agree on every vertex outside S (else those vertices join S, repeat).
+* **Star closure** (:func:`_star_closure`; second path, also for points the old tets left out): the
+  vertices of failing elements form a set S whose stars are recomputed; kept tets (no vertex in S) and
+  new star tets are merged once the stars agree on every vertex outside S (else those vertices join S,
+  repeat).
 
 The result is certified (:mod:`.certify`); otherwise a full rebuild runs (logged).
 
@@ -24,9 +25,11 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
+
 from adele.kernels._wp import wp
 
-from ._common import _M_APEX, _M_CHECK, _M_HOST, _M_WAVES, _OPTIONS, _compact_indices
+from ._common import _M_APEX, _M_CHECK, _M_HOST, _M_WAVES, _OPTIONS, _compact_indices, _concat
 from .certify import _face_of
 from .predicates import _insphere
 from .search import _Grid, _find_apex, _sphere_has_point
@@ -326,3 +329,74 @@ def _repair_cavity(dl, old, nb, tbad, max_waves: int = 64):
     return res_t, {"method": "cavity", "removed_tets": m - len(ki), "new_tets": len(new_t), "waves": waves,
                    "verified_tets": n_verified, "hull_removed": int(nhull.numpy()[0]), "apex_searches": n_search,
                    "refill_s": round(time.perf_counter() - t_refill, 4)}
+
+
+def _star_closure(dl, old, mark, method: str, max_rounds: int, max_star_fraction: float):
+    """Star closure: recompute the stars of the marked points (``mark`` int32 [N]: the vertices of the
+    failing tets / faces / hull edges of ``old`` and the points it leaves out) -- the set S; the kept old
+    tets (no vertex in S) and the canonical new star tets must agree on every vertex outside S, else
+    those vertices join S and their stars are recomputed too, up to ``max_rounds`` times. With ``method``
+    "auto", gives up once more than ``max_star_fraction`` of the stars would be recomputed.
+    Returns (tets wp.vec4i, info: recomputed, rounds, new_tets, kept_tets) or (None, why)."""
+    dev = dl.device
+    m_old = len(old)
+    ins_np = np.zeros(dl.n, np.int32)
+    inS = wp.zeros(dl.n, dtype=wp.int32, device=dev)
+    new_chunks = []  # (tets, prod)
+    mark_np = mark.numpy()
+    rounds = 0
+    touch = wp.empty(m_old, dtype=wp.int32, device=dev)
+    ext_old = wp.empty(m_old, dtype=wp.int32, device=dev)
+    keep = wp.empty(m_old, dtype=wp.int32, device=dev)
+    converged = False
+    while rounds < max_rounds:
+        rounds += 1
+        add = np.flatnonzero(mark_np).astype(np.int32)
+        if len(add) == 0:
+            converged = True
+            break
+        n_star = int(ins_np.sum()) + len(add)
+        if method == "auto" and n_star > max_star_fraction * dl.n:
+            return None, (f"the repair would recompute {n_star} of {dl.n} stars (more than "
+                          f"{max_star_fraction:.0%}); a full rebuild is cheaper")
+        ins_np[add] = 1
+        inS = wp.array(ins_np, dtype=wp.int32, device=dev)
+        res = dl.stars(wp.array(add, dtype=wp.int32, device=dev), emit_all=True)
+        if res.n_bad:
+            return None, f"{res.n_bad} star(s) failed during repair"
+        new_chunks.append((res.tets, res.prod))
+        # closure: canonical new tets with a vertex outside S <-> old tets touching S and outside S
+        new_t = _concat([c[0] for c in new_chunks], wp.vec4i, dev)
+        new_p = _concat([c[1] for c in new_chunks], wp.int32, dev)
+        canon = wp.empty(max(len(new_t), 1), dtype=wp.int32, device=dev)
+        ext_new = wp.empty(max(len(new_t), 1), dtype=wp.int32, device=dev)
+        if len(new_t):
+            wp.launch(_k_new_flags, dim=len(new_t), inputs=[new_t, new_p, inS, canon, ext_new], device=dev)
+        wp.launch(_k_old_flags, dim=m_old, inputs=[old, inS, touch, ext_old, keep], device=dev)
+        oi = _compact_indices(ext_old, dev)
+        ni = _compact_indices(ext_new[: len(new_t)], dev)
+        n_o, n_n = len(oi), len(ni)
+        mark = wp.zeros(dl.n, dtype=wp.int32, device=dev)
+        if n_o + n_n:
+            keys = wp.empty(2 * (n_o + n_n), dtype=wp.uint64, device=dev)
+            vals = wp.empty(2 * (n_o + n_n), dtype=wp.int32, device=dev)
+            wp.launch(_k_closure_keys, dim=n_o + n_n, inputs=[old, oi, new_t, ni, n_o, keys, vals], device=dev)
+            wp.utils.radix_sort_pairs(keys, vals, n_o + n_n)
+            nmark = wp.zeros(1, dtype=wp.int32, device=dev)
+            wp.launch(_k_closure_match, dim=n_o + n_n, inputs=[keys, vals, n_o + n_n, n_o, old, oi, new_t, ni, inS, mark,
+                                                                nmark], device=dev)
+        mark_np = mark.numpy()
+        mark_np[ins_np == 1] = 0
+    if not converged:
+        return None, f"closure did not converge in {max_rounds} rounds"
+    # assemble: old tets not touching S (flags of the last round) + canonical new tets
+    ki = _compact_indices(keep, dev)
+    ci = _compact_indices(canon[: len(new_t)], dev)
+    total = len(ki) + len(ci)
+    res_t = wp.empty(max(total, 1), dtype=wp.vec4i, device=dev)
+    if len(ki):
+        wp.launch(_k_gather_tets, dim=len(ki), inputs=[old, ki, res_t, 0], device=dev)
+    if len(ci):
+        wp.launch(_k_gather_tets, dim=len(ci), inputs=[new_t, ci, res_t, len(ki)], device=dev)
+    res_t = res_t[:total]
+    return res_t, {"recomputed": int(ins_np.sum()), "rounds": rounds, "new_tets": len(ci), "kept_tets": len(ki)}

@@ -39,13 +39,10 @@ import numpy as np
 
 from adele.kernels._wp import wp
 
-from ._common import WARP_MODULES, WarpDelaunayError, _compact_indices, _concat, _exclusive_scan, _sync, _total
+from ._common import WARP_MODULES, WarpDelaunayError, _compact_indices, _exclusive_scan, _sync, _total
 from .certify import _k_check, _k_face_keys, _k_face_match, _k_near_dups, _k_real_orient, _k_unused_mark, _k_used
 from .predicates import _k_pred
-from .repair import (
-    _k_closure_keys, _k_closure_match, _k_conflict, _k_gather_tets, _k_new_flags, _k_old_flags, _k_range,
-    _repair_cavity,
-)
+from .repair import _k_conflict, _k_range, _repair_cavity, _star_closure
 from .search import (
     BLOCK, _Grid, _k_apex, _k_blocks, _k_cell_keys, _k_cell_load, _k_cell_start, _k_dup_keys, _k_dups, _k_quantize,
 )
@@ -659,71 +656,15 @@ def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, v
     if why_cavity and method == "auto":
         logger.info("warp delaunay repair: cavity regrowth not used (%s); recomputing stars", why_cavity)
     t0 = time.perf_counter()
-    ins_np = np.zeros(dl.n, np.int32)
-    inS = wp.zeros(dl.n, dtype=wp.int32, device=dev)
-    new_chunks = []  # (tets, prod)
-    mark_np = mark.numpy()
-    rounds = 0
-    touch = wp.empty(m_old, dtype=wp.int32, device=dev)
-    ext_old = wp.empty(m_old, dtype=wp.int32, device=dev)
-    keep = wp.empty(m_old, dtype=wp.int32, device=dev)
-    converged = False
-    while rounds < max_rounds:
-        rounds += 1
-        add = np.flatnonzero(mark_np).astype(np.int32)
-        if len(add) == 0:
-            converged = True
-            break
-        n_star = int(ins_np.sum()) + len(add)
-        if method == "auto" and n_star > max_star_fraction * dl.n:
-            return fallback(f"the repair would recompute {n_star} of {dl.n} stars (more than "
-                            f"{max_star_fraction:.0%}); a full rebuild is cheaper")
-        ins_np[add] = 1
-        inS = wp.array(ins_np, dtype=wp.int32, device=dev)
-        res = dl.stars(wp.array(add, dtype=wp.int32, device=dev), emit_all=True)
-        if res.n_bad:
-            return fallback(f"{res.n_bad} star(s) failed during repair")
-        new_chunks.append((res.tets, res.prod))
-        # closure: canonical new tets with a vertex outside S <-> old tets touching S and outside S
-        new_t = _concat([c[0] for c in new_chunks], wp.vec4i, dev)
-        new_p = _concat([c[1] for c in new_chunks], wp.int32, dev)
-        canon = wp.empty(max(len(new_t), 1), dtype=wp.int32, device=dev)
-        ext_new = wp.empty(max(len(new_t), 1), dtype=wp.int32, device=dev)
-        if len(new_t):
-            wp.launch(_k_new_flags, dim=len(new_t), inputs=[new_t, new_p, inS, canon, ext_new], device=dev)
-        wp.launch(_k_old_flags, dim=m_old, inputs=[old, inS, touch, ext_old, keep], device=dev)
-        oi = _compact_indices(ext_old, dev)
-        ni = _compact_indices(ext_new[: len(new_t)], dev)
-        n_o, n_n = len(oi), len(ni)
-        mark = wp.zeros(dl.n, dtype=wp.int32, device=dev)
-        if n_o + n_n:
-            keys = wp.empty(2 * (n_o + n_n), dtype=wp.uint64, device=dev)
-            vals = wp.empty(2 * (n_o + n_n), dtype=wp.int32, device=dev)
-            wp.launch(_k_closure_keys, dim=n_o + n_n, inputs=[old, oi, new_t, ni, n_o, keys, vals], device=dev)
-            wp.utils.radix_sort_pairs(keys, vals, n_o + n_n)
-            nmark = wp.zeros(1, dtype=wp.int32, device=dev)
-            wp.launch(_k_closure_match, dim=n_o + n_n, inputs=[keys, vals, n_o + n_n, n_o, old, oi, new_t, ni, inS, mark,
-                                                                nmark], device=dev)
-        mark_np = mark.numpy()
-        mark_np[ins_np == 1] = 0
-    if not converged:
-        return fallback(f"closure did not converge in {max_rounds} rounds")
-    # assemble: old tets not touching S (flags of the last round) + canonical new tets
-    ki = _compact_indices(keep, dev)
-    ci = _compact_indices(canon[: len(new_t)], dev)
-    total = len(ki) + len(ci)
-    res_t = wp.empty(max(total, 1), dtype=wp.vec4i, device=dev)
-    if len(ki):
-        wp.launch(_k_gather_tets, dim=len(ki), inputs=[old, ki, res_t, 0], device=dev)
-    if len(ci):
-        wp.launch(_k_gather_tets, dim=len(ci), inputs=[new_t, ci, res_t, len(ki)], device=dev)
-    res_t = res_t[:total]
-    n_s = int(ins_np.sum())
+    res_t, sinfo = _star_closure(dl, old, mark, method, max_rounds, max_star_fraction)
+    if res_t is None:
+        return fallback(sinfo)
+    n_s, rounds = sinfo["recomputed"], sinfo["rounds"]
     _sync(dev)
     stages["repair"] = time.perf_counter() - t0
     certified = None
     info = {"recomputed": n_s, "rounds": rounds, "violations_before": nviol, "unused_before": nun,
-            "new_tets": len(ci), "kept_tets": len(ki)}
+            "new_tets": sinfo["new_tets"], "kept_tets": sinfo["kept_tets"]}
     if verify:
         t0 = time.perf_counter()
         certified, cinfo = dl.certify(res_t)
