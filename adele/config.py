@@ -11,12 +11,15 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import math
 import os
 import typing
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
 import yaml
+
+from .config_rules import check_config, check_field
 
 
 class ConfigError(ValueError):
@@ -43,6 +46,8 @@ class DataConfig:
     synthetic_gt_points: int = 200_000
     # COLMAP: resample images of distorted cameras (SIMPLE_RADIAL, RADIAL, OPENCV, FULL_OPENCV) to pinhole
     undistort: bool = False
+    # image / mask paths of the camera files may point outside data.path (../x.png, absolute paths)
+    allow_outside_paths: bool = False
 
 
 @dataclass
@@ -281,7 +286,7 @@ def _coerce(value: Any, typ, where: str):
             f = float(value)
         except (TypeError, ValueError):
             raise ConfigError(f"{where}: expected an integer, got {value!r}") from None
-        if f != int(f):
+        if not math.isfinite(f) or f != int(f):
             raise ConfigError(f"{where}: expected an integer, got {value!r}")
         return int(f)
     if typ is float:
@@ -298,7 +303,10 @@ def _coerce(value: Any, typ, where: str):
             value = yaml.safe_load(value)
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{where}: expected a list, got {value!r}")
-        return tuple(float(v) for v in value)
+        try:
+            return tuple(float(v) for v in value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{where}: expected a list of numbers, got {value!r}") from None
     return value
 
 
@@ -318,7 +326,7 @@ def apply_dict(cfg: Config, d: dict, source: str = "<dict>") -> Config:
         if sec not in top:
             raise ConfigError(f"{source}: unknown config section {sec!r}{_suggest(sec, top)}")
         if sec not in SECTIONS:
-            setattr(cfg, sec, _coerce(val, top[sec], f"{source}: {sec}"))
+            setattr(cfg, sec, _checked(sec, _coerce(val, top[sec], f"{source}: {sec}"), source))
             continue
         if val is None:
             continue
@@ -329,8 +337,16 @@ def apply_dict(cfg: Config, d: dict, source: str = "<dict>") -> Config:
         for k, v in val.items():
             if k not in types:
                 raise ConfigError(f"{source}: unknown key {sec}.{k}{_suggest(k, types)}")
-            setattr(obj, k, _coerce(v, types[k], f"{source}: {sec}.{k}"))
+            setattr(obj, k, _checked(f"{sec}.{k}", _coerce(v, types[k], f"{source}: {sec}.{k}"), source))
     return cfg
+
+
+def _checked(key: str, value, source: str):
+    """``value`` if it satisfies the rule of ``key`` (:data:`adele.config_rules.RULES`), else ConfigError."""
+    msg = check_field(key, value)
+    if msg:
+        raise ConfigError(f"{source}: {key}: {msg}")
+    return value
 
 
 def load_yaml(path: str, cfg: Optional[Config] = None, _seen=None) -> Config:
@@ -343,12 +359,16 @@ def load_yaml(path: str, cfg: Optional[Config] = None, _seen=None) -> Config:
     _seen.add(path)
     if not os.path.isfile(path):
         raise ConfigError(f"config file not found: {path}")
-    with open(path) as f:
+    with open(path, encoding="utf-8") as f:
         try:
             d = yaml.safe_load(f) or {}
         except yaml.YAMLError as e:
             raise ConfigError(f"{path}: invalid YAML: {e}") from None
+        except UnicodeDecodeError:
+            raise ConfigError(f"{path}: not a text (UTF-8 YAML) file") from None
     if isinstance(d, dict) and d.get("base"):
+        if not isinstance(d["base"], str):
+            raise ConfigError(f"{path}: base: expected a file name, got {d['base']!r}")
         load_yaml(os.path.join(os.path.dirname(path), d["base"]), cfg, _seen)
     return apply_dict(cfg, d, source=path)
 
@@ -361,7 +381,7 @@ def apply_overrides(cfg: Config, overrides) -> Config:
         key, raw = item.split("=", 1)
         parts = key.strip().split(".")
         if len(parts) == 1 and parts[0] == "name":
-            cfg.name = raw
+            apply_dict(cfg, {"name": raw}, source=f"override {item!r}")
             continue
         if len(parts) != 2:
             raise ConfigError(f"override {item!r}: expected section.key=value (e.g. train.iterations=100)")
@@ -375,9 +395,14 @@ def apply_overrides(cfg: Config, overrides) -> Config:
 
 
 def load_config(path: Optional[str] = None, overrides=None) -> Config:
-    """Paper defaults <- YAML file (optional) <- CLI overrides."""
+    """Paper defaults <- YAML file (optional) <- CLI overrides; then the relations between fields
+    (:data:`adele.config_rules.CROSS_RULES`)."""
     cfg = load_yaml(path) if path else Config()
-    return apply_overrides(cfg, overrides)
+    cfg = apply_overrides(cfg, overrides)
+    msg = check_config(lambda key: getattr(getattr(cfg, key.split(".")[0]), key.split(".")[1]))
+    if msg:
+        raise ConfigError(f"{path or 'defaults'}{' + overrides' if overrides else ''}: {msg}")
+    return cfg
 
 
 def to_dict(cfg: Config) -> dict:
