@@ -446,8 +446,11 @@ def test_atomic_checkpoint_write_never_leaves_a_partial_file(tmp_path, monkeypat
     assert torch.equal(ckpt.load_checkpoint(d)["x"], torch.ones(3))
     with open(os.path.join(d, "ckpt_0000007.pt"), "wb") as f:
         f.write(b"garbage")
-    with pytest.raises(RuntimeError, match="ckpt_0000007.pt"):
-        ckpt.load_checkpoint(d)
+    with pytest.raises(ckpt.CorruptCheckpointError, match="ckpt_0000007.pt"):
+        ckpt.load_checkpoint(os.path.join(d, "ckpt_0000007.pt"))
+    found = ckpt.find_checkpoint(d)  # a directory: the newest readable checkpoint, the damaged one reported
+    assert found.iteration == 5 and [os.path.basename(p) for p, _ in found.skipped] == ["ckpt_0000007.pt"]
+    assert torch.equal(ckpt.load_checkpoint(d)["x"], torch.ones(3))
 
 
 def test_random_background_recomposites_gt(scene):

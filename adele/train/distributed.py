@@ -23,12 +23,13 @@ require; set the variable yourself to override.
 
 from __future__ import annotations
 
-import io
 import os
 from dataclasses import dataclass
 
 import torch
 import torch.distributed as dist
+
+from adele.train import tensorfile
 
 
 @dataclass(frozen=True)
@@ -112,13 +113,12 @@ def or_reduce_(mask: torch.Tensor, ctx: DistContext) -> torch.Tensor:
 
 
 def broadcast_object(obj, ctx: DistContext, src: int = 0):
-    """Broadcast a picklable object (tensors included, moved to CPU) from ``src``; returns it on every rank."""
+    """Broadcast tensors and plain data (:mod:`adele.train.tensorfile`; tensors arrive on the CPU) from
+    ``src``; returns the object on every rank."""
     if not ctx.enabled:
         return obj
     if ctx.rank == src:
-        buf = io.BytesIO()
-        torch.save(obj, buf)
-        data = torch.frombuffer(bytearray(buf.getvalue()), dtype=torch.uint8)
+        data = torch.frombuffer(bytearray(tensorfile.to_bytes(obj)), dtype=torch.uint8)
         size = torch.tensor([data.numel()], dtype=torch.int64)
     else:
         size = torch.zeros(1, dtype=torch.int64)
@@ -131,7 +131,7 @@ def broadcast_object(obj, ctx: DistContext, src: int = 0):
     dist.broadcast(data, src)
     if ctx.rank == src:
         return obj
-    return torch.load(io.BytesIO(data.cpu().numpy().tobytes()), map_location="cpu", weights_only=False)
+    return tensorfile.from_bytes(data.cpu().numpy().tobytes(), map_location="cpu")
 
 
 def barrier(ctx: DistContext) -> None:

@@ -1245,11 +1245,16 @@ def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, eva
     tr = Trainer(cfg, scene, device, run_dir, timers=timers, build_grid=not resume, dist=dist)
     if resume:
         path = resume
-        if os.path.isdir(resume):
-            path = ckpt.latest_checkpoint(resume) or ckpt.latest_checkpoint(os.path.join(resume, "checkpoints"))
-            if path is None:
+        if os.path.isdir(resume):  # the newest readable checkpoint (adele.train.checkpoint.find_checkpoint)
+            d = resume if ckpt.list_checkpoints(resume) else os.path.join(resume, "checkpoints")
+            if not ckpt.list_checkpoints(d):
                 raise TrainingError(f"--resume: no checkpoint found in {resume}")
-        st = ckpt.load_checkpoint(path, map_location=tr.dev)
+            found = ckpt.find_checkpoint(d, map_location=tr.dev)
+            for p, why in found.skipped:
+                log.warning("%s; resuming from an earlier checkpoint", why)
+            path, st = found.path, found.state
+        else:
+            st = ckpt.load_checkpoint(path, map_location=tr.dev)
         tr.load_state_dict(st)
         log.info("resumed from %s at iteration %d", path, tr.iteration)
     else:
