@@ -12,6 +12,7 @@ from __future__ import annotations
 import difflib
 from typing import Optional
 
+from .paths import check_model_files
 from .scene import ROI_RADIUS, DatasetError, MissingFileError, Scene, Views
 
 FORMATS = ("synthetic", "blender", "neus", "colmap")
@@ -47,4 +48,5 @@ def load_scene(data_cfg, work_dir: Optional[str] = None, roi_radius: float = ROI
     raise DatasetError(f"data.format: unknown dataset format {data_cfg.format!r} (expected one of {', '.join(FORMATS)}){hint}")
 
 
-__all__ = ["load_scene", "Scene", "Views", "DatasetError", "MissingFileError", "ROI_RADIUS", "FORMATS"]
+__all__ = ["load_scene", "check_model_files", "Scene", "Views", "DatasetError", "MissingFileError", "ROI_RADIUS",
+           "FORMATS"]

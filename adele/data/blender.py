@@ -39,6 +39,7 @@ from .scene import (
     select_views,
 )
 from .imageio import is_image_file
+from .paths import inside_root
 
 _GL_TO_CV = GL_TO_CV.double().numpy()
 
@@ -58,8 +59,10 @@ def _read_json(path: str) -> dict:
     return d
 
 
-def _resolve_image(root: str, file_path: str, json_path: str) -> str:
-    p = os.path.normpath(os.path.join(root, file_path))
+def _resolve_image(root: str, file_path: str, json_path: str, what: str, allow_outside: bool = False) -> str:
+    if not isinstance(file_path, str) or not file_path:
+        raise DatasetError(f"{what}: file_path must be a non-empty string, got {file_path!r}")
+    p = inside_root(root, file_path, what, allow_outside)
     if os.path.isfile(p):
         return p
     if not is_image_file(p):
@@ -104,8 +107,22 @@ def _intrinsics_fn(d: dict, json_path: str):
     return K_of
 
 
-def read_split(root: str, json_name: str) -> RawSplit:
-    """Parse one ``transforms_*.json`` into a :class:`RawSplit` (no pixels decoded). OpenCV c2w."""
+def _size(d: dict, key: str, json_path: str) -> Optional[int]:
+    v = d.get(key)
+    if v is None:
+        return None
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        raise DatasetError(f"{json_path}: '{key}' must be an image size in pixels, got {v!r}") from None
+    if not math.isfinite(f) or f != int(f) or f < 1:
+        raise DatasetError(f"{json_path}: '{key}' must be a positive whole number of pixels, got {v!r}")
+    return int(f)
+
+
+def read_split(root: str, json_name: str, allow_outside: bool = False) -> RawSplit:
+    """Parse one ``transforms_*.json`` into a :class:`RawSplit` (no pixels decoded). OpenCV c2w.
+    Image paths must stay inside ``root`` unless ``allow_outside`` (``data.allow_outside_paths``)."""
     json_path = os.path.join(root, json_name)
     d = _read_json(json_path)
     paths, c2ws, names = [], [], []
@@ -118,11 +135,11 @@ def read_split(root: str, json_name: str) -> RawSplit:
             raise DatasetError(f"{json_path}: frame {i} ({fr['file_path']}): transform_matrix is not numeric") from None
         what = f"{json_path} (frame {i}, {fr['file_path']})"
         check_rigid(M, what)
-        paths.append(_resolve_image(root, fr["file_path"], json_path))
+        paths.append(_resolve_image(root, fr["file_path"], json_path, what, allow_outside))
         c2ws.append(M @ _GL_TO_CV)
         names.append(os.path.splitext(os.path.basename(fr["file_path"]))[0])
-    w, h = d.get("w"), d.get("h")
-    expected = (int(w), int(h)) if w is not None and h is not None else None
+    w, h = _size(d, "w", json_path), _size(d, "h", json_path)
+    expected = (w, h) if w is not None and h is not None else None
     c2w = np.stack(c2ws) if c2ws else np.zeros((0, 4, 4))
     return RawSplit(paths, None, c2w, None, names, json_path, expected, _intrinsics_fn(d, json_path))
 
@@ -151,7 +168,8 @@ def load_blender(data_cfg, path: Optional[str] = None, roi_radius: float = ROI_R
     if not os.path.isdir(root):
         raise MissingFileError(f"data.path: dataset directory not found: {root}")
     bg = background_color(data_cfg.background)
-    train_raw = read_split(root, "transforms_train.json")
+    outside = bool(getattr(data_cfg, "allow_outside_paths", False))
+    train_raw = read_split(root, "transforms_train.json", outside)
     if len(train_raw.image_paths) == 0:
         raise DatasetError(f"empty split: train has no frames in {train_raw.source}")
     test_name = None
@@ -160,7 +178,7 @@ def load_blender(data_cfg, path: Optional[str] = None, roi_radius: float = ROI_R
             test_name = cand
             break
     want_test = data_cfg.max_test_views is None or data_cfg.max_test_views > 0
-    test_raw = read_split(root, test_name) if test_name else None
+    test_raw = read_split(root, test_name, outside) if test_name else None
     if want_test and test_raw is None:
         raise MissingFileError(
             f"camera file not found: {os.path.join(root, 'transforms_test.json')} (nor transforms_val.json); "

@@ -36,6 +36,7 @@ import torch
 
 from .imageio import IMAGE_EXTENSIONS
 from .neus import split_indices
+from .paths import inside_root
 from .scene import (
     ROI_RADIUS,
     DatasetError,
@@ -381,7 +382,7 @@ def load_colmap(data_cfg, path: Optional[str] = None, roi_radius: float = ROI_RA
         Ks.append(K)
         dists.append(dist)
         c2ws.append(_c2w(w2c, what))
-        paths.append(os.path.join(img_dir, im_name))
+        paths.append(inside_root(img_dir, im_name, what, getattr(data_cfg, "allow_outside_paths", False)))
         names.append(os.path.splitext(os.path.basename(im_name))[0])
         sizes.add((int(w), int(h)))
     if len(sizes) != 1:

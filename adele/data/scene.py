@@ -17,6 +17,7 @@ meshes can be mapped back to dataset world coordinates for evaluation.
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -495,10 +496,37 @@ def _decode_workers(n: int) -> int:
     return max(1, min(k, n))
 
 
+def duplicate_views(raw: RawSplit) -> list:
+    """[(i, j, why)] for views ``j`` that repeat an earlier view ``i`` of the split: the same image file,
+    or the same camera (pose equal to 1e-9, so duplicated frames of a camera file show up)."""
+    out, seen_path, seen_pose = [], {}, {}
+    for j in range(len(raw.image_paths)):
+        p = os.path.normcase(os.path.abspath(raw.image_paths[j]))
+        key = np.round(np.asarray(raw.c2w[j], dtype=np.float64), 9).tobytes()
+        if p in seen_path:
+            out.append((seen_path[p], j, "the same image file"))
+        elif key in seen_pose:
+            out.append((seen_pose[key], j, "identical cameras"))
+        seen_path.setdefault(p, j)
+        seen_pose.setdefault(key, j)
+    return out
+
+
+def _warn_duplicates(raw: RawSplit, split: str) -> None:
+    dup = duplicate_views(raw)
+    if dup:
+        pairs = ", ".join(f"{raw.names[i]} = {raw.names[j]} ({why})" for i, j, why in dup[:5])
+        more = f" and {len(dup) - 5} more" if len(dup) > 5 else ""
+        logging.getLogger("adele.data").warning(
+            "%s: %d %s view(s) repeat another view: %s%s (duplicated frames?)", raw.source, len(dup), split,
+            pairs, more)
+
+
 def _load_split(raw, T, background, downscale, use_masks, mask_images, roi_radius, split) -> Views:
     from .imageio import read_image
 
     W, H, K = probe_split(raw, use_masks, split)
+    _warn_duplicates(raw, split)
     n = len(raw.image_paths)
     masks_files = raw.mask_paths if use_masks else None
     images = torch.empty(n, H, W, 3)

@@ -54,6 +54,7 @@ import torch
 from torch import nn
 
 from adele.config import Config, save_config, to_dict
+from adele.data.paths import near_data
 from adele.train import checkpoint as ckpt
 from adele.train.losses import fairness, mask_mse, photo_l1
 from adele.train.render import (EmptyMeshError, rasterize_views, render_mesh, shade_views, vertex_normals,
@@ -257,14 +258,6 @@ class AdeleFields(nn.Module):
         if x.shape[0] == 0:
             return x[:, 0]
         return torch.cat([self.sdf(x[s:s + chunk]) for s in range(0, x.shape[0], chunk)], 0)
-
-
-def _resolve_data_path(path: str, data_path: Optional[str]) -> str:
-    """``path`` as given, or relative to ``data.path`` when it does not exist as given."""
-    if os.path.exists(path) or os.path.isabs(path) or not data_path:
-        return path
-    cand = os.path.join(data_path, path)
-    return cand if os.path.exists(cand) else path
 
 
 def _cover_roi_clip_planes(scene, roi: ROI) -> None:
@@ -501,7 +494,7 @@ class Trainer:
         T = scene.normalization.double()
         t0 = time.perf_counter()
         if m.base_mesh:
-            path = _resolve_data_path(m.base_mesh, self.cfg.data.path)
+            path = near_data(m.base_mesh, self.cfg.data.path)
             v, f = load_mesh(path)
             if m.base_mesh_space == "original":
                 v = v @ T[:3, :3].numpy().T + T[:3, 3].numpy()
@@ -513,7 +506,7 @@ class Trainer:
         elif m.base_depth:
             from adele.data.tsdf import load_depth_maps, tsdf_fusion
 
-            path = _resolve_data_path(m.base_depth, self.cfg.data.path)
+            path = near_data(m.base_depth, self.cfg.data.path)
             depth, conf = load_depth_maps(path, scene.train.names)
             scale = float(torch.linalg.det(T[:3, :3]).abs() ** (1.0 / 3.0))  # dataset units -> normalised
             lo, hi = np.asarray(self.roi.aabb)
