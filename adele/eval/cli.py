@@ -30,6 +30,11 @@ Reported (JSON, also printed):
   unobserved, vertices with only unobserved triangles are removed) and ``--cull-unseen`` (ORB-style:
   triangles seen in no training view are removed) apply before the geometric metrics.
 - ``mesh_quality``: watertight, manifold, counts, angle histogram (:mod:`adele.eval.mesh_quality`).
+
+Bad input exits with status 2 and a message naming the option and file before any work and before
+``--out`` is written: a missing, empty or unreadable ``--mesh`` / ``--gt``, a ``--dtu-gt-dir`` without
+the scan's files, ``--out`` in a missing directory, a run directory, config or checkpoint that cannot be
+used (checkpoints are read as ``adele-export`` reads them, ``--trust-legacy-checkpoint`` included).
 """
 
 from __future__ import annotations
@@ -45,29 +50,51 @@ import numpy as np
 import torch
 
 
-def _load_points(path: str) -> np.ndarray:
-    if path.endswith(".npy"):
-        return np.load(path).astype(np.float64).reshape(-1, 3)
-    import trimesh
-
-    m = trimesh.load(path, process=False)
-    if hasattr(m, "faces") and len(getattr(m, "faces", [])):
-        from .metrics import sample_mesh
-
-        return sample_mesh(m.vertices, m.faces, 200_000, seed=0)
-    return np.asarray(m.vertices, dtype=np.float64)
+class InputError(ValueError):
+    """A file argument cannot be read as what it should be; the message names the option and the file."""
 
 
-def _load_mesh(path: str):
-    import trimesh
+def _load_points(path: str, option: str = "--gt") -> np.ndarray:
+    """[P,3] float64 points of a .npy array or of a mesh / point-cloud file (a mesh is sampled by area)."""
+    try:
+        if path.endswith(".npy"):
+            pts = np.load(path, allow_pickle=False).astype(np.float64).reshape(-1, 3)
+        else:
+            import trimesh
 
-    m = trimesh.load(path, process=False, force="mesh")
+            m = trimesh.load(path, process=False)
+            if hasattr(m, "faces") and len(getattr(m, "faces", [])):
+                from .metrics import sample_mesh
+
+                pts = sample_mesh(m.vertices, m.faces, 200_000, seed=0)
+            else:
+                pts = np.asarray(m.vertices, dtype=np.float64).reshape(-1, 3)
+    except Exception as e:  # noqa: BLE001 - any parser failure is a bad input file
+        raise InputError(f"{option}: cannot read points from {path} ({type(e).__name__}: {e})") from None
+    if len(pts) == 0 or not np.isfinite(pts).all():
+        raise InputError(f"{option}: {path} holds no points or non-finite ones")
+    return pts
+
+
+def _load_mesh(path: str, option: str = "--mesh"):
+    """(verts [K,3] float32, faces [F,3] int32, vertex colours [K,3] in [0,1] or None) of a mesh file."""
+    try:
+        import trimesh
+
+        m = trimesh.load(path, process=False, force="mesh")
+        verts = np.asarray(m.vertices, dtype=np.float32).reshape(-1, 3)
+        faces = np.asarray(m.faces, dtype=np.int32).reshape(-1, 3)
+        vc = getattr(getattr(m, "visual", None), "vertex_colors", None)
+    except Exception as e:  # noqa: BLE001 - any parser failure is a bad input file
+        raise InputError(f"{option}: cannot read a mesh from {path} ({type(e).__name__}: {e})") from None
+    if len(faces) == 0:
+        raise InputError(f"{option}: {path} has no triangles")
+    if not np.isfinite(verts).all() or faces.min() < 0 or faces.max() >= len(verts):
+        raise InputError(f"{option}: {path} has non-finite vertices or face indices out of range")
     col = None
-    vc = getattr(m.visual, "vertex_colors", None)
-    if vc is not None and len(vc) == len(m.vertices):
+    if vc is not None and len(vc) == len(verts):
         col = torch.from_numpy(np.asarray(vc)[:, :3].astype(np.float32) / 255.0)
-    return (torch.from_numpy(np.asarray(m.vertices, dtype=np.float32)),
-            torch.from_numpy(np.asarray(m.faces, dtype=np.int32)), col)
+    return torch.from_numpy(verts), torch.from_numpy(faces), col
 
 
 def image_metrics(tr, views, verts, faces, colors=None, native: bool = True, scale: float = 1.0,
@@ -145,30 +172,56 @@ def main(argv=None) -> int:
     p.add_argument("--no-images", action="store_true", help="skip the image metrics")
     p.add_argument("--device", default="cpu")
     p.add_argument("--out", default=None, help="JSON output (default: RUN_DIR/eval.json)")
+    p.add_argument("--trust-legacy-checkpoint", action="store_true",
+                   help="accept a checkpoint of an older adele (pickled numpy arrays; only if you wrote it "
+                   "yourself) and rewrite it in the safe format")
     p.add_argument("overrides", nargs="*", metavar="section.key=value",
                    help="config overrides, e.g. eval.chamfer_crop=roi eval.crop_margin=0.1")
     a = p.parse_intermixed_args(argv)  # overrides may follow options: RUN_DIR --no-images eval.x=y
 
+    from adele.cliargs import input_dir, input_file, output_file
+
     from . import metrics as M
     from .albedo import bake_albedo
     from .crop import roi_chamfer
+    from .dtu import gt_files
     from .mesh_quality import cull_unseen, mesh_report, triangle_view_counts, visibility_filter
 
+    def fail(msg: str) -> int:
+        print(f"adele-eval: error: {msg}", file=sys.stderr)
+        return 2
+
+    # file arguments first (cheap), then the run (config, checkpoint, scene), then the work
+    checks = [input_file(a.mesh, "--mesh") if a.mesh else None, input_file(a.gt, "--gt") if a.gt else None,
+              input_dir(a.dtu_gt_dir, "--dtu-gt-dir") if a.dtu_gt_dir else None,
+              output_file(a.out, "--out") if a.out else None]
+    if any(checks):
+        return fail(next(c for c in checks if c))
     try:
-        cfg, scene, tr, ck = load_run(a.run_dir, a.checkpoint, a.iteration, a.device, overrides=a.overrides)
+        user_mesh = _load_mesh(a.mesh) if a.mesh else None
+        gt_file_pts = _load_points(a.gt) if a.gt else None
+    except InputError as e:
+        return fail(str(e))
+    try:
+        cfg, scene, tr, ck = load_run(a.run_dir, a.checkpoint, a.iteration, a.device, overrides=a.overrides,
+                                      trust_legacy=a.trust_legacy_checkpoint,
+                                      warn=lambda m: print(f"adele-eval: warning: {m}", file=sys.stderr))
     except (FileNotFoundError, RuntimeError, ValueError) as e:  # (ConfigError is a ValueError)
-        print(f"adele-eval: error: {e}", file=sys.stderr)
-        return 2
-    if cfg.eval.chamfer_crop not in ("none", "roi"):
-        print(f"adele-eval: error: eval.chamfer_crop: expected none or roi, got {cfg.eval.chamfer_crop!r}",
-              file=sys.stderr)
-        return 2
+        return fail(str(e))
+    scan = None
+    if a.dtu_gt_dir:
+        scan = a.scan if a.scan is not None else _scan_from_path(cfg.data.path)
+        if scan is None:
+            return fail("--scan is needed (not found in data.path)")
+        missing = [f for f in gt_files(a.dtu_gt_dir, scan) if not os.path.isfile(f)]
+        if missing:
+            return fail(f"--dtu-gt-dir: DTU ground-truth file missing for scan {scan}: {missing[0]}")
     norm = scene.normalization.to(torch.float64)
     inv = torch.linalg.inv(norm)
     res = {"run_dir": os.path.abspath(a.run_dir), "checkpoint": ck, "iteration": tr.iteration}
     colors = None
     if a.mesh:
-        verts, faces, colors = _load_mesh(a.mesh)
+        verts, faces, colors = user_mesh
         if a.mesh_world:
             verts = (verts.double() @ norm[:3, :3].T + norm[:3, 3]).float()
         res["mesh"] = os.path.abspath(a.mesh)
@@ -204,7 +257,7 @@ def main(argv=None) -> int:
     gt_pts = None
     world = False
     if a.gt:
-        gt_pts = _load_points(a.gt)
+        gt_pts = gt_file_pts
         world = a.gt_world
     elif scene.gt_points is not None:
         gt_pts = scene.gt_points.numpy().astype(np.float64)
@@ -227,11 +280,10 @@ def main(argv=None) -> int:
     if a.dtu_gt_dir:
         from .dtu import dtu_evaluate_mesh
 
-        scan = a.scan or _scan_from_path(cfg.data.path)
-        if scan is None:
-            print("adele-eval: error: --scan is needed (not found in data.path)", file=sys.stderr)
-            return 2
-        res["dtu"] = dtu_evaluate_mesh(gv, gf, scan, a.dtu_gt_dir, scale_mat=inv.numpy())
+        try:
+            res["dtu"] = dtu_evaluate_mesh(gv, gf, scan, a.dtu_gt_dir, scale_mat=inv.numpy())
+        except (OSError, ValueError, KeyError) as e:  # unreadable ground-truth files
+            return fail(f"--dtu-gt-dir: cannot read the DTU ground truth of scan {scan} in {a.dtu_gt_dir}: {e}")
     out = a.out or os.path.join(a.run_dir, "eval.json")
     tmp = out + ".tmp"
     with open(tmp, "w") as f:

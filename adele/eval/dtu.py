@@ -102,14 +102,21 @@ def _load_mat(path: str) -> dict:
     return loadmat(path)
 
 
+def gt_files(dtu_gt_dir: str, scan: int) -> tuple[str, str, str]:
+    """The observation mask, ground plane and GT point cloud files of ``scan`` (module docstring)."""
+    return (os.path.join(dtu_gt_dir, "ObsMask", f"ObsMask{scan}_10.mat"),
+            os.path.join(dtu_gt_dir, "ObsMask", f"Plane{scan}.mat"),
+            os.path.join(dtu_gt_dir, "Points", "stl", f"stl{scan:03d}_total.ply"))
+
+
 def load_dtu_gt(dtu_gt_dir: str, scan: int):
     """Load (obs_mask [X,Y,Z] bool, bb [2,3], res float, plane [4], stl [P,3]) for ``scan``."""
     import trimesh
 
-    m = _load_mat(os.path.join(dtu_gt_dir, "ObsMask", f"ObsMask{scan}_10.mat"))
+    mask_path, plane_path, stl_path = gt_files(dtu_gt_dir, scan)
+    m = _load_mat(mask_path)
     obs, bb, res = m["ObsMask"].astype(bool), m["BB"].astype(np.float64), float(np.asarray(m["Res"]).ravel()[0])
-    plane = _load_mat(os.path.join(dtu_gt_dir, "ObsMask", f"Plane{scan}.mat"))["P"].astype(np.float64).ravel()
-    stl_path = os.path.join(dtu_gt_dir, "Points", "stl", f"stl{scan:03d}_total.ply")
+    plane = _load_mat(plane_path)["P"].astype(np.float64).ravel()
     if not os.path.isfile(stl_path):
         raise FileNotFoundError(f"DTU ground-truth file missing: {stl_path}")
     stl = np.asarray(trimesh.load(stl_path, process=False).vertices, dtype=np.float64)

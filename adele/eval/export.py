@@ -1,7 +1,7 @@
 """``adele-export``: extract the mesh (PLY or OBJ) from a checkpoint at any iteration.
 
     adele-export RUN_DIR [--iteration N | --checkpoint PATH] [--out mesh.ply] [--no-albedo]
-                 [--world] [--min-component-faces K] [--device cpu]
+                 [--world] [--min-component-faces K] [--device cpu] [--trust-legacy-checkpoint]
 
 The mesh is marching tets of the checkpoint's SDF on its tet grid (cage forced positive, so it is
 closed), in normalised scene coordinates (docs/conventions.md) unless ``--world`` maps it back to the
@@ -9,41 +9,50 @@ dataset's original coordinates (``Scene.normalization`` inverse; DTU: millimetre
 the diffuse albedo baked from the colour network (32 cosine-weighted hemisphere directions) unless
 ``--no-albedo``. ``--min-component-faces K`` drops connected components of fewer than K faces (small
 floaters; whole closed components go, so the result stays watertight).
+
+Checkpoints are read without running code (:mod:`adele.train.checkpoint`): without ``--iteration`` /
+``--checkpoint`` the newest readable one is used (a truncated newer one is reported and skipped); a
+file that pickles Python objects is refused, an older adele's checkpoint only loads with
+``--trust-legacy-checkpoint``, which also rewrites it in the safe format. Bad arguments exit with
+status 2 and a message naming the file; a checkpoint whose mesh is empty exits with status 1.
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import sys
 
 import torch
 
+log = logging.getLogger("adele.eval")
+
 
 def load_run(run_dir: str, checkpoint: str | None = None, iteration: int | None = None, device="cpu",
-             load_data: bool = True, overrides=None):
-    """(cfg, scene or None, trainer with the checkpoint loaded, checkpoint path) for a run directory."""
+             load_data: bool = True, overrides=None, trust_legacy: bool = False, warn=None):
+    """(cfg, scene or None, trainer with the checkpoint loaded, checkpoint path) for a run directory.
+
+    The checkpoint (``checkpoint``: a file or directory; else ``run_dir/checkpoints``, of ``iteration`` or
+    the newest readable) is read before the scene; ``warn(message)`` (default: a logged warning) hears of
+    skipped unreadable checkpoints and of a trusted legacy checkpoint rewritten in the safe format. Raises
+    ``FileNotFoundError``, ``ValueError`` (config, data) or ``RuntimeError`` (checkpoint) naming the file."""
     from adele.config import load_config
     from adele.train import checkpoint as ckpt
     from adele.train.trainer import Trainer
 
+    warn = warn or log.warning
+    if not os.path.isdir(run_dir):
+        raise FileNotFoundError(f"run directory not found: {run_dir}")
     cfg_path = os.path.join(run_dir, "config.yaml")
     if not os.path.isfile(cfg_path):
         raise FileNotFoundError(f"{run_dir} is not an adele run directory (no config.yaml)")
     cfg = load_config(cfg_path, overrides)
-    ck_dir = os.path.join(run_dir, "checkpoints")
-    if checkpoint is None:
-        cks = ckpt.list_checkpoints(ck_dir)
-        if not cks:
-            raise FileNotFoundError(f"no checkpoints in {ck_dir}")
-        if iteration is None:
-            checkpoint = cks[-1][1]
-        else:
-            match = [p for i, p in cks if i == iteration]
-            if not match:
-                raise FileNotFoundError(f"no checkpoint for iteration {iteration} in {ck_dir} "
-                                        f"(available: {', '.join(str(i) for i, _ in cks)})")
-            checkpoint = match[0]
+    found = ckpt.open_checkpoint(checkpoint if checkpoint is not None else os.path.join(run_dir, "checkpoints"),
+                                 iteration if checkpoint is None else None, trust_legacy=trust_legacy)
+    for _, why in found.skipped:
+        warn(f"{why}; using an earlier checkpoint")
+    checkpoint = found.path
     scene = None
     if load_data:
         from adele.data import load_scene
@@ -55,8 +64,10 @@ def load_run(run_dir: str, checkpoint: str | None = None, iteration: int | None 
     else:
         scene = _stub_scene(cfg)
     tr = Trainer(cfg, scene, device, run_dir=None, build_grid=False)
-    st = ckpt.load_checkpoint(checkpoint, map_location=tr.dev)
-    tr.load_state_dict(st)
+    tr.load_state_dict(found.state)
+    if found.legacy:  # loaded fine: rewrite it so that it needs no trust next time
+        ckpt.migrate_legacy(found)
+        warn(f"rewrote {found.path} in the safe checkpoint format ({ckpt.FORMAT})")
     return cfg, scene, tr, checkpoint
 
 
@@ -118,19 +129,31 @@ def main(argv=None) -> int:
     p.add_argument("--min-component-faces", type=int, default=0, metavar="K",
                    help="drop connected components with fewer than K faces (floaters)")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--trust-legacy-checkpoint", action="store_true",
+                   help="accept a checkpoint of an older adele (pickled numpy arrays; only if you wrote it "
+                   "yourself) and rewrite it in the safe format")
     a = p.parse_args(argv)
+    from adele.cliargs import output_file
+
+    def fail(msg: str) -> int:
+        print(f"adele-export: error: {msg}", file=sys.stderr)
+        return 2
+
     if a.min_component_faces < 0:
-        print(f"adele-export: error: --min-component-faces must be >= 0, got {a.min_component_faces}", file=sys.stderr)
-        return 2
+        return fail(f"--min-component-faces must be >= 0, got {a.min_component_faces}")
+    if a.out is not None:
+        if os.path.splitext(a.out)[1].lower() not in (".ply", ".obj"):
+            return fail(f"--out must end in .ply or .obj, got {a.out}")
+        msg = output_file(a.out, "--out", make_parents=True)
+        if msg:
+            return fail(msg)
     try:
-        cfg, scene, tr, path = load_run(a.run_dir, a.checkpoint, a.iteration, a.device, load_data=a.world)
+        cfg, scene, tr, path = load_run(a.run_dir, a.checkpoint, a.iteration, a.device, load_data=a.world,
+                                        trust_legacy=a.trust_legacy_checkpoint,
+                                        warn=lambda m: print(f"adele-export: warning: {m}", file=sys.stderr))
     except (FileNotFoundError, RuntimeError, ValueError) as e:
-        print(f"adele-export: error: {e}", file=sys.stderr)
-        return 2
+        return fail(str(e))
     out = a.out or os.path.join(a.run_dir, f"mesh_{tr.iteration:07d}.ply")
-    if os.path.splitext(out)[1].lower() not in (".ply", ".obj"):
-        print("adele-export: error: --out must end in .ply or .obj", file=sys.stderr)
-        return 2
     try:
         info = export_mesh(tr, out, albedo=not a.no_albedo, world=a.world,
                            normalization=scene.normalization if a.world else None,

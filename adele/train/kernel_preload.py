@@ -197,7 +197,7 @@ def main(argv=None) -> int:
     try:
         cfg = load_config(args.config, list(args.overrides))
     except (ConfigError, OSError) as e:
-        print(f"adele-kernels: {e}", file=sys.stderr)
+        print(f"adele-kernels: error: {e}", file=sys.stderr)
         return 2
     from ..device import default_cache_dir
 

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 
@@ -53,11 +54,11 @@ def format_table(summary: dict, step_ms: float) -> str:
 
 
 def profile(cfg, scene, device="cpu", steps: int = 20, warmup: int = 3, at: int | None = None,
-            trace: str | None = None, checkpoint: str | None = None, top: int = 0, free_steps: int = 0,
+            trace: str | None = None, checkpoint: str | dict | None = None, top: int = 0, free_steps: int = 0,
             train_steps: int = 0) -> dict:
     """Run ``warmup`` untimed then ``steps`` timed trainer steps; returns a JSON-able report.
-    ``checkpoint``: start from this checkpoint (file or run/checkpoints directory) instead of the
-    initial state, e.g. to profile a trained grid. ``top > 0``: run torch.profiler over the timed
+    ``checkpoint``: start from this checkpoint (file or run/checkpoints directory, or its loaded
+    state) instead of the initial state, e.g. to profile a trained grid. ``top > 0``: run torch.profiler over the timed
     steps and add its ``top`` most expensive ops (device time on CUDA, CPU time otherwise) as
     ``report["ops"]`` (a text table). ``free_steps > 0``: afterwards run that many more steps with the
     stage timers off (no per-stage synchronisation, as in training) and report their mean wall time as
@@ -72,7 +73,8 @@ def profile(cfg, scene, device="cpu", steps: int = 20, warmup: int = 3, at: int 
     if checkpoint:
         from adele.train.checkpoint import load_checkpoint
 
-        tr.load_state_dict(load_checkpoint(checkpoint, map_location=dev.torch))
+        st = checkpoint if isinstance(checkpoint, dict) else load_checkpoint(checkpoint, map_location=dev.torch)
+        tr.load_state_dict(st)
     for _ in range(int(train_steps)):  # real training before the fast-forward (module doc)
         tr.step()
     if at:
@@ -153,19 +155,57 @@ def main(argv=None) -> int:
     p.add_argument("--json", default=None, help="also write the report as JSON here")
     p.add_argument("--work-dir", default=None, help="where the synthetic scene is generated (default: cache)")
     p.add_argument("overrides", nargs="*", help="section.key=value overrides")
+    p.add_argument("--trust-legacy-checkpoint", action="store_true",
+                   help="accept a --checkpoint of an older adele (pickled numpy arrays; only if you wrote it "
+                   "yourself) and rewrite it in the safe format")
     a = p.parse_args(argv)
+    from adele.cliargs import output_file
+    from adele.device import DeviceError, resolve_device
+
+    def fail(msg: str) -> int:
+        print(f"adele-profile: error: {msg}", file=sys.stderr)
+        return 2
+
+    # everything that can be checked before work starts: numbers, config, device, files, checkpoint, scene
+    if a.steps < 1 or a.warmup < 0 or a.top < 0 or a.free_steps < 0 or a.train < 0 or (a.at is not None and a.at < 0):
+        return fail("--steps must be >= 1 and --warmup, --top, --free-steps, --train, --at >= 0")
     try:
         cfg = load_config(a.config, a.overrides)
     except ConfigError as e:
-        print(f"adele-profile: {e}", file=sys.stderr)
-        return 2
-    from adele.data import load_scene
+        return fail(str(e))
+    try:
+        resolve_device(a.device)
+    except DeviceError as e:
+        return fail(f"--device: {e}")
+    for path, opt in ((a.trace, "--trace"), (a.json, "--json")):
+        msg = output_file(path, opt) if path else None
+        if msg:
+            return fail(msg)
+    if a.work_dir and os.path.exists(a.work_dir) and not os.path.isdir(a.work_dir):
+        return fail(f"--work-dir: {a.work_dir} is not a directory")
+    state = None
+    if a.checkpoint:
+        from adele.train.checkpoint import CheckpointError, open_checkpoint
 
-    scene = load_scene(cfg.data, a.work_dir)
-    if a.steps < 1 or a.warmup < 0 or a.top < 0 or a.free_steps < 0 or a.train < 0:
-        print("adele-profile: --steps must be >= 1 and --warmup, --top, --free-steps, --train >= 0", file=sys.stderr)
-        return 2
-    rep = profile(cfg, scene, a.device, a.steps, a.warmup, a.at, a.trace, a.checkpoint, a.top, a.free_steps,
+        try:
+            found = open_checkpoint(a.checkpoint, trust_legacy=a.trust_legacy_checkpoint)
+        except (FileNotFoundError, CheckpointError) as e:
+            return fail(f"--checkpoint: {e}")
+        for _, why in found.skipped:
+            print(f"adele-profile: warning: {why}; using an earlier checkpoint", file=sys.stderr)
+        state = found.state
+    from adele.data import DatasetError, load_scene
+
+    try:
+        scene = load_scene(cfg.data, a.work_dir)
+    except DatasetError as e:
+        return fail(str(e))
+    if state is not None and found.legacy:  # trusted: rewrite it so that it needs no trust next time
+        from adele.train.checkpoint import FORMAT, migrate_legacy
+
+        migrate_legacy(found)
+        print(f"adele-profile: rewrote {found.path} in the safe checkpoint format ({FORMAT})", file=sys.stderr)
+    rep = profile(cfg, scene, a.device, a.steps, a.warmup, a.at, a.trace, state, a.top, a.free_steps,
                   train_steps=a.train)
     print(f"adele-profile: {rep['steps']} steps from iteration {rep['start_iteration']} on {rep['device']} "
           f"({rep['points']} grid points, {rep['faces_mean']:.0f} triangles on average)")
