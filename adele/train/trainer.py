@@ -44,6 +44,7 @@ import json
 import logging
 import math
 import os
+import random
 import signal
 import time
 from dataclasses import dataclass
@@ -381,6 +382,7 @@ class Trainer:
         t = cfg.train
         torch.manual_seed(t.seed)
         np.random.seed(t.seed % (2**32))
+        random.seed(t.seed)  # checkpointed with the others: two fresh runs of one config hold the same state
         self.np_rng = np.random.default_rng(t.seed)
         self.gen = torch.Generator(device=dev).manual_seed(t.seed + 1)
         if t.deterministic:
