@@ -80,7 +80,7 @@ def test_prepare_only_writes_run_dir(tiny, tmp_path, capsys):
     assert not [f for f in os.listdir(tmp_path) if f.startswith(".run.tmp")]  # no staging leftovers
 
 
-def test_trainer_plug_in_and_resume(tiny, tmp_path, fake_trainer):
+def test_trainer_plug_in_and_resume(tiny, tmp_path, fake_trainer, capsys):
     out = str(tmp_path / "run")
     assert cli.main(["--config", tiny, "--out", out]) == 0
     (call,) = fake_trainer
@@ -88,9 +88,11 @@ def test_trainer_plug_in_and_resume(tiny, tmp_path, fake_trainer):
     assert call["device"].name == "cpu" and call["cfg"].name == "tiny" and len(call["scene"].train) == 3
     assert isinstance(call["scene"].train.images, torch.Tensor)
     assert os.path.isfile(os.path.join(out, "trained.txt"))
-    # --resume without --config reads the run's config.yaml; overrides still apply
+    # --resume without --config reads the run's config.yaml; overrides still apply; the trainer gets the
+    # checkpoint to continue from, None while the run has none (this trainer writes none)
     assert cli.main(["--out", out, "--resume", "train.iterations=5"]) == 0
-    assert fake_trainer[1]["resume"] == os.path.abspath(out) and fake_trainer[1]["cfg"].train.iterations == 5
+    assert fake_trainer[1]["resume"] is None and fake_trainer[1]["cfg"].train.iterations == 5
+    assert "has no checkpoint yet; training starts at iteration 0" in capsys.readouterr().out
     assert os.path.isfile(os.path.join(out, "config.prev.yaml"))
     assert os.path.isfile(os.path.join(out, "trained.txt"))  # resume keeps the directory
 
@@ -139,14 +141,20 @@ def test_existing_run_dir_refused_then_forced(tiny, tmp_path, capsys):
     before = snapshot(out)
     assert cli.main(["--config", tiny, "--out", out, "--prepare-only"]) == 2
     assert "already exists" in capsys.readouterr().err and snapshot(out) == before
+    # --force deletes only what adele writes: a file of the user's makes it refuse, naming the file
+    assert cli.main(["--config", tiny, "--out", out, "--prepare-only", "--force"]) == 2
+    assert "marker.txt" in capsys.readouterr().err and snapshot(out) == before
+    os.remove(os.path.join(out, "marker.txt"))
+    (tmp_path / "run" / "mesh.ply").write_text("an old result")
     assert cli.main(["--config", tiny, "--out", out, "--prepare-only", "--force"]) == 0
-    assert not os.path.exists(os.path.join(out, "marker.txt")) and os.path.isfile(os.path.join(out, "config.yaml"))
-    # --force never deletes a directory that is not an adele run
+    assert not os.path.exists(os.path.join(out, "mesh.ply")) and os.path.isfile(os.path.join(out, "config.yaml"))
+    # --force never deletes a directory that is not an adele run (no signed run.json), config.yaml or not
     other = tmp_path / "precious"
     other.mkdir()
     (other / "thesis.tex").write_text("keep me")
+    (other / "config.yaml").write_text("foo: bar\n")
     assert cli.main(["--config", tiny, "--out", str(other), "--force", "--prepare-only"]) == 2
-    assert "not an adele run directory" in capsys.readouterr().err
+    assert "not a run directory made by adele" in capsys.readouterr().err
     assert (other / "thesis.tex").read_text() == "keep me"
     assert cli.main(["--out", str(tmp_path / "nothing"), "--resume"]) == 2
 

@@ -1,27 +1,36 @@
 """``adele-train``: train ADELE on one scene.
 
-    adele-train --config configs/demo.yaml --device cpu [--out DIR] [--resume | --force]
-                [--prepare-only] [section.key=value ...]
+    adele-train --config configs/demo.yaml --device cpu [--out DIR] [--resume | --resume-from N | --force]
+                [--trust-legacy-checkpoint] [--prepare-only] [section.key=value ...]
 
 Order of work (nothing is written before everything is validated):
 1. config file + ``section.key=value`` overrides (:func:`adele.config.load_config`; unknown keys fail
-   with the closest valid key suggested);
+   with the closest valid key suggested, values outside their rule in :mod:`adele.config_rules` name
+   the key);
 2. device (:func:`adele.device.resolve_device`; ``cuda`` without a GPU fails);
-3. run directory state: an existing non-empty directory is refused unless ``--resume`` (continue
-   it) or ``--force`` (replace it; only directories that look like adele runs, i.e. contain
-   ``config.yaml``, are ever deleted);
-4. the scene is loaded and validated (:func:`adele.data.load_scene`), while the Warp kernels the run
-   will launch compile on a background thread (:mod:`adele.train.kernel_preload`;
-   ``adele-train`` waits for them before it calls the trainer);
-5. the trainer module is imported;
-6. only then the run directory is written: ``config.yaml`` (resolved config), ``scene_summary.json``,
-   ``run.json`` (command line, device, versions) and, for the synthetic demo, a copy of the
+3. run directory state (:func:`adele.train.rundir.check_run_dir`): an existing non-empty directory is
+   refused unless ``--resume`` (continue it) or ``--force`` (replace it: only a directory adele made,
+   signed by its ``run.json``, that holds nothing but what adele writes is ever deleted, see
+   :mod:`adele.train.rundir`); with ``--resume`` the checkpoint is chosen and read
+   (:func:`adele.train.resume.plan_resume`: ``--resume-from N`` or the newest readable one; a file that
+   pickles Python objects is refused, an older adele's only with ``--trust-legacy-checkpoint``);
+4. the scene is loaded and validated (:func:`adele.data.load_scene`) and the files the config names
+   besides the dataset (``model.base_mesh``, ``model.base_depth``) are checked, while the Warp kernels the
+   run will launch compile on a background thread (:mod:`adele.train.kernel_preload`; ``adele-train``
+   waits for them before it calls the trainer);
+5. the trainer module is imported; with ``--resume`` the checkpoint is loaded into a CPU trainer of the
+   config (:func:`adele.train.resume.check_fits`), so a checkpoint that does not fit fails here;
+6. only then the run directory is written: ``config.yaml`` (resolved config; with ``--resume`` the
+   previous one is kept as ``config.prev.yaml``), ``scene_summary.json``, ``run.json`` (the signature
+   ``"format": "adele-run/1"``, command line, device, versions) and, for the synthetic demo, a copy of the
    generated scene in ``scene/`` (images, cameras, GT points). A fresh run directory is assembled in
-   a temporary sibling and renamed into place.
-7. ``adele.train.trainer.train(cfg, scene, device, run_dir, resume=run_dir or None, started_at=t)`` runs
-   (``resume`` is the run directory with ``--resume``, whose latest checkpoint the trainer loads, else
-   None; ``t`` is ``time.perf_counter()`` at step 2, so the run's wall time includes loading the scene);
-   skipped with ``--prepare-only`` or while that module does not exist.
+   a temporary sibling and renamed into place. With ``--resume`` the checkpoints directory is tidied
+   first (:func:`adele.train.resume.apply_plan`: stale temp files removed, newer checkpoints than the
+   chosen one renamed aside, a trusted legacy checkpoint rewritten in the safe format).
+7. ``adele.train.trainer.train(cfg, scene, device, run_dir, resume=path or None, started_at=t)`` runs
+   (``resume`` is the chosen checkpoint file with ``--resume``, None for a fresh run or a run without a
+   checkpoint yet; ``t`` is ``time.perf_counter()`` at step 2, so the run's wall time includes loading
+   the scene); skipped with ``--prepare-only`` or while that module does not exist.
 
 Exit status: 0 on success, 2 on bad input (config, device, data, run directory), 1 on a failure
 during training.
@@ -45,12 +54,10 @@ from typing import Optional
 from .. import __version__
 from ..config import ConfigError, load_config, save_config
 from ..device import DeviceError, resolve_device
+from . import rundir
+from .rundir import RunDirError, check_run_dir
 
 TRAINER_MODULE = "adele.train.trainer"
-
-
-class RunDirError(ValueError):
-    """The requested run directory cannot be used (exists without --resume/--force, ...)."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -64,8 +71,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", "-d", default="cpu", help="cpu | cuda | cuda:N (default: cpu)")
     p.add_argument("--out", "-o", help="run directory (default: runs/<name>_<YYYYmmdd-HHMMSS>)")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--resume", action="store_true", help="continue the run in --out (latest checkpoint)")
-    g.add_argument("--force", action="store_true", help="delete an existing run directory --out and start over")
+    g.add_argument("--resume", action="store_true",
+                   help="continue the run in --out (its newest readable checkpoint)")
+    p.add_argument("--resume-from", type=int, default=None, metavar="N",
+                   help="continue the run in --out from its checkpoint of iteration N (implies --resume; newer "
+                   "checkpoints are renamed ckpt_*.pt.superseded-<time>)")
+    g.add_argument("--force", action="store_true",
+                   help="delete the run directory --out and start over (only a directory adele made that holds "
+                   "nothing but adele's files)")
+    p.add_argument("--trust-legacy-checkpoint", action="store_true",
+                   help="with --resume: accept a checkpoint of an older adele (pickled numpy arrays; only if you "
+                   "wrote it yourself) and rewrite it in the safe format")
     p.add_argument("--nproc", type=int, default=1,
                    help="data-parallel processes on this machine (re-runs itself under torchrun; README)")
     p.add_argument("--max-minutes", type=float, default=None,
@@ -74,32 +90,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--prepare-only", action="store_true", help="validate, load the scene, write the run directory; do not train")
     p.add_argument("overrides", nargs="*", metavar="section.key=value", help="config overrides")
     return p
-
-
-def _is_run_dir(d: str) -> bool:
-    return os.path.isfile(os.path.join(d, "config.yaml"))
-
-
-def check_run_dir(out: str, resume: bool, force: bool) -> str:
-    """Decide what to do with ``out``: 'create', 'resume' or 'replace'. Raises :class:`RunDirError`."""
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise RunDirError(f"run directory {out} exists and is not a directory")
-    exists = os.path.isdir(out)
-    nonempty = exists and bool(os.listdir(out))
-    if resume:
-        if not exists or not _is_run_dir(out):
-            raise RunDirError(f"--resume: {out} is not an existing run directory (no {os.path.join(out, 'config.yaml')})")
-        return "resume"
-    if nonempty:
-        if not force:
-            raise RunDirError(
-                f"run directory {out} already exists; pass --resume to continue it, --force to replace it, "
-                "or choose another --out"
-            )
-        if not _is_run_dir(out):
-            raise RunDirError(f"--force: {out} is not an adele run directory (no config.yaml); refusing to delete it")
-        return "replace"
-    return "create"
 
 
 def _umask() -> int:
@@ -151,6 +141,7 @@ def _write_run_files(d: str, cfg, scene, device, argv, mode: str) -> None:
     with open(os.path.join(d, "scene_summary.json"), "w") as f:
         json.dump(scene.summary(), f, indent=1)
     info = {
+        "format": rundir.RUN_FORMAT,
         "argv": list(argv),
         "mode": mode,
         "device": device.name,
@@ -203,6 +194,16 @@ def main(argv=None) -> int:
     def fail(msg: str) -> int:
         print(f"adele-train: error: {msg}", file=sys.stderr)
         return 2
+
+    if args.resume_from is not None:
+        if args.force:
+            return fail("--resume-from continues a run; --force replaces it: choose one")
+        if args.resume_from < 0:
+            return fail(f"--resume-from: expected an iteration >= 0, got {args.resume_from}")
+        args.resume = True
+
+    if args.trust_legacy_checkpoint and not args.resume:
+        return fail("--trust-legacy-checkpoint is for --resume (adele-export and adele-eval take it too)")
 
     # 1. config
     cfg_path = args.config
@@ -270,8 +271,18 @@ def _setup_and_train(cfg, args, argv, dist_ctx, fail, tell) -> int:
         mode = check_run_dir(out, args.resume, args.force)
     except RunDirError as e:
         return fail(str(e))
+    plan = None
+    if mode == "resume":
+        from .resume import ResumeError, plan_resume
+
+        try:
+            plan = plan_resume(out, args.resume_from, args.trust_legacy_checkpoint)
+        except ResumeError as e:
+            return fail(str(e))
+        for p, why in plan.skipped:
+            print(f"adele-train: warning: {why}; resuming from an earlier checkpoint", file=sys.stderr)
     # 4. scene, while the run's Warp kernels compile on a background thread (adele.train.kernel_preload)
-    from ..data import DatasetError, load_scene
+    from ..data import DatasetError, check_model_files, load_scene
 
     preload = None
     if not args.prepare_only and importlib.util.find_spec(TRAINER_MODULE) is not None:
@@ -280,15 +291,27 @@ def _setup_and_train(cfg, args, argv, dist_ctx, fail, tell) -> int:
         preload = start_preload(cfg, device)
     try:
         scene = load_scene(cfg.data)
+        check_model_files(cfg)
     except DatasetError as e:
         return fail(str(e))
-    # 5. trainer (import errors surface before anything is written)
+    # 5. trainer (import errors surface before anything is written); does the checkpoint fit the config?
     trainer = None
     if not args.prepare_only:
         trainer = _find_trainer()
+    if plan is not None:
+        from .resume import ResumeError, check_fits
+
+        try:
+            check_fits(cfg, scene, plan)
+        except ResumeError as e:
+            return fail(str(e))
     # 6. run directory
     try:
         if mode == "resume":
+            from .resume import apply_plan
+
+            for note in apply_plan(plan):
+                print(f"adele-train: {note}")
             _write_run_files(out, cfg, scene, device, argv, mode)
         else:
             parent = os.path.dirname(out)
@@ -299,13 +322,15 @@ def _setup_and_train(cfg, args, argv, dist_ctx, fail, tell) -> int:
                 _write_run_files(stage, cfg, scene, device, argv, mode)
                 if os.path.isdir(out):
                     if mode == "replace":
-                        shutil.rmtree(out)
+                        rundir.remove(out)  # checks again that adele owns it
                     else:
                         os.rmdir(out)  # exists but empty (checked above)
                 os.rename(stage, out)
             except BaseException:
                 shutil.rmtree(stage, ignore_errors=True)
                 raise
+    except RunDirError as e:
+        return fail(str(e))
     except OSError as e:
         return fail(f"cannot write run directory {out}: {e}")
     print_summary(scene, device, out)
@@ -329,8 +354,10 @@ def _setup_and_train(cfg, args, argv, dist_ctx, fail, tell) -> int:
         kw = {"dist": dist_ctx} if dist_ctx.enabled else {}
         if args.max_minutes is not None:
             kw["max_time_s"] = 60.0 * args.max_minutes
-        result = trainer.train(cfg, scene, device, out, resume=out if args.resume else None, started_at=t_setup,
-                               **kw)
+        if plan is not None and plan.path is None:
+            print(f"adele-train: --resume: {plan.ckpt_dir} has no checkpoint yet; training starts at iteration 0")
+        result = trainer.train(cfg, scene, device, out, resume=plan.path if plan is not None else None,
+                               started_at=t_setup, **kw)
     except (trainer.TrainingError, trainer.EmptyMeshError) as e:
         print(f"adele-train: training failed: {e}", file=sys.stderr)
         return 1
