@@ -98,9 +98,9 @@ def load_points(path: str) -> np.ndarray:
     """[N,3] points from a .npy file or an adele checkpoint (its grid points)."""
     if path.endswith(".npy"):
         return np.load(path).astype(np.float64)
-    import torch
+    from adele.train.checkpoint import read_checkpoint
 
-    return torch.load(path, map_location="cpu", weights_only=False)["grid"]["points"].double().numpy()
+    return read_checkpoint(path)["grid"]["points"].double().numpy()
 
 
 def mean_spacing(p: np.ndarray) -> float:

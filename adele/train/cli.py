@@ -415,7 +415,12 @@ def _follower(cfg, args, ctx) -> int:
         return max(code, 0)
     trainer = _find_trainer()
     scene = load_scene(cfg.data)
-    resume = os.path.abspath(args.out) if args.resume and args.out else None
+    resume = None
+    if args.resume and args.out:  # rank 0 has set the checkpoints aside that are newer than the chosen one
+        from .checkpoint import list_checkpoints
+
+        out = os.path.abspath(args.out)
+        resume = out if list_checkpoints(os.path.join(out, "checkpoints")) else None
     trainer.train(cfg, scene, resolve_device(args.device), None, resume=resume, progress=False,
                   evaluate_at_end=False, dist=ctx)
     return 0
