@@ -213,10 +213,10 @@ def _other_config(c):
 
 
 def _crafted(path: str, victim: str) -> None:
-    torch.save({"iteration": 4, "payload": _CreatesFile(victim)}, path)
+    torch.save({"iteration": 4, "payload": CreatesFile(victim)}, path)
 
 
-class _CreatesFile:
+class CreatesFile:
     """Unpickling this runs ``open(path, "w")``: the file appears if the pickle is ever executed."""
 
     def __init__(self, path):
@@ -291,6 +291,9 @@ TRAIN_CASES = [
                               words=["model.base_mesh", "nowhere.ply"])),
     T("base-depth-missing", _v("model.residual_sdf=true", "model.base_depth=nodepth",
                                words=["model.base_depth", "nodepth"])),
+    T("base-depth-incomplete", lambda c: (os.makedirs(c.path("depth")) or c.write("depth/r_0.npy", b"x") and
+                                          c.train_argv("model.residual_sdf=true", f"model.base_depth={c.path('depth')}"),
+                                          ["model.base_depth", "r_1.npy"])),
     # run directory
     T("out-is-file", lambda c: (c.train_argv(out=os.path.basename(c.write("afile", "x"))),
                                 ["exists and is not a directory"])),

@@ -11,25 +11,31 @@ import numpy as np
 import pytest
 import torch
 
+from test_bad_inputs import CreatesFile
+
 from adele.train import checkpoint as ckpt
 from adele.train import tensorfile
 
 
-def _equal(a, b, where="state"):
+def assert_same_state(a, b, where="state", skip=lambda where, key: False):
+    """Two (checkpoint) states equal: types, tensors and numpy arrays bit for bit (dtype, shape, values),
+    dict keys in order and a module state_dict's ``_metadata``; ``skip(where, key)`` leaves dict entries
+    out (e.g. timings)."""
     assert type(a) is type(b), (where, type(a), type(b))
     if isinstance(a, torch.Tensor):
         assert a.dtype == b.dtype and a.shape == b.shape and torch.equal(a, b), where
     elif isinstance(a, np.ndarray):
         assert a.dtype == b.dtype and np.array_equal(a, b), where
     elif isinstance(a, dict):
-        assert list(a) == list(b), where
+        keys = [k for k in a if not skip(where, k)]
+        assert keys == [k for k in b if not skip(where, k)], where
         assert getattr(a, "_metadata", None) == getattr(b, "_metadata", None), where
-        for k in a:
-            _equal(a[k], b[k], f"{where}[{k!r}]")
+        for k in keys:
+            assert_same_state(a[k], b[k], f"{where}[{k!r}]", skip)
     elif isinstance(a, (list, tuple)):
         assert len(a) == len(b), where
         for i, (x, y) in enumerate(zip(a, b)):
-            _equal(x, y, f"{where}[{i}]")
+            assert_same_state(x, y, f"{where}[{i}]", skip)
     else:
         assert a == b or (a != a and b != b), (where, a, b)
 
@@ -57,7 +63,7 @@ def test_trainer_state_round_trips_bit_exactly_through_weights_only(trainer_stat
     raw = torch.load(p, weights_only=True)  # plain torch, nothing allow-listed
     assert raw["format"] == ckpt.FORMAT and tensorfile.unsafe_globals(p) == []
     back = ckpt.load_checkpoint(p)
-    _equal(dict(st, iteration=2, format=ckpt.FORMAT), back)
+    assert_same_state(dict(st, iteration=2, format=ckpt.FORMAT), back)
     # restoring the RNGs from the file continues every stream exactly
     gen = np.random.default_rng(123)
     ckpt.restore_rng(back["rng"], gen, None)
@@ -88,26 +94,16 @@ def test_legacy_checkpoint_needs_trust_then_is_migrated(trainer_state, tmp_path)
     assert e.value.legacy and e.value.path == p
     found = ckpt.find_checkpoint(d, trust_legacy=True)
     assert found.legacy and found.path == p
-    _equal(dict(trainer_state, iteration=2), found.state)
+    assert_same_state(dict(trainer_state, iteration=2), found.state)
     ckpt.migrate_legacy(found)
     assert tensorfile.unsafe_globals(p) == [] and not found.legacy
-    _equal(dict(trainer_state, iteration=2, format=ckpt.FORMAT), ckpt.load_checkpoint(p))
-
-
-class _Creates:
-    """Unpickling this runs ``open(path, "w")``: the file appears when the pickle is executed."""
-
-    def __init__(self, path):
-        self.path = path
-
-    def __reduce__(self):
-        return (open, (self.path, "w"))
+    assert_same_state(dict(trainer_state, iteration=2, format=ckpt.FORMAT), ckpt.load_checkpoint(p))
 
 
 def test_crafted_pickle_is_refused_even_when_trusted(tmp_path):
     victim = tmp_path / "pwned"
     p = ckpt.checkpoint_path(str(tmp_path), 3)
-    torch.save({"iteration": 3, "x": _Creates(str(victim))}, p)
+    torch.save({"iteration": 3, "x": CreatesFile(str(victim))}, p)
     for trust in (False, True):
         with pytest.raises(ckpt.UnsafeCheckpointError, match="open") as e:
             ckpt.find_checkpoint(str(tmp_path), trust_legacy=trust)

@@ -14,6 +14,7 @@ import sys
 import pytest
 import torch
 from test_bad_inputs import DEMO, SMALL
+from test_checkpoint_format import assert_same_state
 
 from adele.train import checkpoint as ckpt
 from adele.train import cli
@@ -23,25 +24,8 @@ RUN = [*SMALL, "train.iterations=6", "train.joint_iterations=3", "train.anneal_s
 TIMING = {"wall_time_s", "setup_time_s", "memory_parts"}  # differ between processes by nature
 
 
-def same_state(a, b, where="state"):
-    """Every tensor and value of two checkpoint states equal, timings aside."""
-    assert type(a) is type(b), where
-    if isinstance(a, torch.Tensor):
-        assert a.dtype == b.dtype and torch.equal(a, b), where
-    elif isinstance(a, dict):
-        skip = TIMING | ({"time_s"} if where.endswith("['history']") else set())
-        keys = [k for k in a if k not in skip]
-        assert keys == [k for k in b if k not in skip], where
-        for k in keys:
-            same_state(a[k], b[k], f"{where}[{k!r}]")
-    elif isinstance(a, (list, tuple)):
-        assert len(a) == len(b), where
-        for i, (x, y) in enumerate(zip(a, b)):
-            same_state(x, y, f"{where}[{i}]")
-    elif hasattr(a, "dtype") and hasattr(a, "shape"):  # numpy
-        assert a.dtype == b.dtype and (a == b).all(), where
-    else:
-        assert a == b or (a != a and b != b), (where, a, b)
+def _timing(where: str, key) -> bool:
+    return key in TIMING or (where.endswith("['history']") and key == "time_s")
 
 
 def final_results(run_dir: str):
@@ -54,7 +38,7 @@ def assert_same_run(a: str, b: str) -> None:
     sa, ma = final_results(a)
     sb, mb = final_results(b)
     assert sa["iteration"] == sb["iteration"] == 6
-    same_state(sa, sb)
+    assert_same_state(sa, sb, skip=_timing)
     assert ma == mb
 
 

@@ -37,9 +37,10 @@ def near_data(path: str, data_path: Optional[str]) -> str:
     return cand if os.path.exists(cand) else path
 
 
-def check_model_files(cfg) -> None:
-    """With ``model.residual_sdf``: ``model.base_mesh`` is a non-empty file and ``model.base_depth`` a
-    directory (each looked up with :func:`near_data`); raises :class:`MissingFileError` naming the key."""
+def check_model_files(cfg, scene=None) -> None:
+    """With ``model.residual_sdf``: ``model.base_mesh`` is a non-empty file, or ``model.base_depth`` a
+    directory holding ``<name>.npy`` for every training view of ``scene`` (when given), each looked up with
+    :func:`near_data`; raises :class:`MissingFileError` naming the key."""
     m = cfg.model
     if not m.residual_sdf:
         return
@@ -53,3 +54,6 @@ def check_model_files(cfg) -> None:
         p = near_data(m.base_depth, cfg.data.path)
         if not os.path.isdir(p):
             raise MissingFileError(f"model.base_depth: depth map directory not found: {p}")
+        for name in (scene.train.names if scene is not None else []):  # adele.data.tsdf.load_depth_maps
+            if not os.path.isfile(os.path.join(p, f"{name}.npy")):
+                raise MissingFileError(f"model.base_depth: depth map not found: {os.path.join(p, name + '.npy')}")

@@ -291,7 +291,7 @@ def _setup_and_train(cfg, args, argv, dist_ctx, fail, tell) -> int:
         preload = start_preload(cfg, device)
     try:
         scene = load_scene(cfg.data)
-        check_model_files(cfg)
+        check_model_files(cfg, scene)
     except DatasetError as e:
         return fail(str(e))
     # 5. trainer (import errors surface before anything is written); does the checkpoint fit the config?
