@@ -19,6 +19,8 @@ from test_checkpoint_format import assert_same_state
 from adele.train import checkpoint as ckpt
 from adele.train import cli
 
+pytestmark = pytest.mark.slow  # each test trains (a reference run, then a resumed one), 5-60 s on 2 cores
+
 RUN = [*SMALL, "train.iterations=6", "train.joint_iterations=3", "train.anneal_start=0", "train.anneal_end=3",
        "train.checkpoint_every=2", "train.deterministic=true", "grid.rebuild_every=3"]
 TIMING = {"wall_time_s", "setup_time_s", "memory_parts"}  # differ between processes by nature
@@ -116,7 +118,6 @@ sys.exit(main(sys.argv[1:]))
 """
 
 
-@pytest.mark.slow
 def test_kill_9_during_a_checkpoint_write_then_resume_is_bit_identical(tmp_path):
     env = dict(os.environ, ADELE_CACHE=str(tmp_path / "cache"), ADELE_KERNEL_PRELOAD="0")
 
