@@ -44,6 +44,7 @@ import json
 import logging
 import math
 import os
+import random
 import signal
 import time
 from dataclasses import dataclass
@@ -54,6 +55,7 @@ import torch
 from torch import nn
 
 from adele.config import Config, save_config, to_dict
+from adele.data.paths import near_data
 from adele.train import checkpoint as ckpt
 from adele.train.losses import fairness, mask_mse, photo_l1
 from adele.train.render import (EmptyMeshError, rasterize_views, render_mesh, shade_views, vertex_normals,
@@ -259,14 +261,6 @@ class AdeleFields(nn.Module):
         return torch.cat([self.sdf(x[s:s + chunk]) for s in range(0, x.shape[0], chunk)], 0)
 
 
-def _resolve_data_path(path: str, data_path: Optional[str]) -> str:
-    """``path`` as given, or relative to ``data.path`` when it does not exist as given."""
-    if os.path.exists(path) or os.path.isabs(path) or not data_path:
-        return path
-    cand = os.path.join(data_path, path)
-    return cand if os.path.exists(cand) else path
-
-
 def _cover_roi_clip_planes(scene, roi: ROI) -> None:
     """Raise the far plane of both splits' cameras (in place) so it covers the whole ROI cube from every
     camera (the loaders size near/far for the ball of radius 0.6 around the origin)."""
@@ -388,6 +382,7 @@ class Trainer:
         t = cfg.train
         torch.manual_seed(t.seed)
         np.random.seed(t.seed % (2**32))
+        random.seed(t.seed)  # checkpointed with the others: two fresh runs of one config hold the same state
         self.np_rng = np.random.default_rng(t.seed)
         self.gen = torch.Generator(device=dev).manual_seed(t.seed + 1)
         if t.deterministic:
@@ -505,7 +500,7 @@ class Trainer:
         T = scene.normalization.double()
         t0 = time.perf_counter()
         if m.base_mesh:
-            path = _resolve_data_path(m.base_mesh, self.cfg.data.path)
+            path = near_data(m.base_mesh, self.cfg.data.path)
             v, f = load_mesh(path)
             if m.base_mesh_space == "original":
                 v = v @ T[:3, :3].numpy().T + T[:3, 3].numpy()
@@ -517,7 +512,7 @@ class Trainer:
         elif m.base_depth:
             from adele.data.tsdf import load_depth_maps, tsdf_fusion
 
-            path = _resolve_data_path(m.base_depth, self.cfg.data.path)
+            path = near_data(m.base_depth, self.cfg.data.path)
             depth, conf = load_depth_maps(path, scene.train.names)
             scale = float(torch.linalg.det(T[:3, :3]).abs() ** (1.0 / 3.0))  # dataset units -> normalised
             lo, hi = np.asarray(self.roi.aabb)
@@ -1266,11 +1261,16 @@ def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, eva
     tr = Trainer(cfg, scene, device, run_dir, timers=timers, build_grid=not resume, dist=dist)
     if resume:
         path = resume
-        if os.path.isdir(resume):
-            path = ckpt.latest_checkpoint(resume) or ckpt.latest_checkpoint(os.path.join(resume, "checkpoints"))
-            if path is None:
+        if os.path.isdir(resume):  # the newest readable checkpoint (adele.train.checkpoint.find_checkpoint)
+            d = resume if ckpt.list_checkpoints(resume) else os.path.join(resume, "checkpoints")
+            if not ckpt.list_checkpoints(d):
                 raise TrainingError(f"--resume: no checkpoint found in {resume}")
-        st = ckpt.load_checkpoint(path, map_location=tr.dev)
+            found = ckpt.find_checkpoint(d, map_location=tr.dev)
+            for p, why in found.skipped:
+                log.warning("%s; resuming from an earlier checkpoint", why)
+            path, st = found.path, found.state
+        else:
+            st = ckpt.load_checkpoint(path, map_location=tr.dev)
         tr.load_state_dict(st)
         log.info("resumed from %s at iteration %d", path, tr.iteration)
     else:
