@@ -237,7 +237,6 @@ RULES: dict[str, Rule] = {
     "render.antialias": flag(),
     "render.shade_checkpoint": flag(),
     "render.shade_budget": integer(0),
-    "render.cull_backfaces": flag(),
     "render.near": positive(),
     "render.far": positive(),
     "render.volumetric": flag(),
@@ -251,7 +250,6 @@ RULES: dict[str, Rule] = {
     "render.rays_min": integer(1),
     "render.target_samples": integer(1),
     "render.cos_anneal_end": integer(0),
-    "render.overlap_volumetric_march": flag(),
     # train
     "train.iterations": integer(1),
     "train.joint_iterations": integer(0),
@@ -297,6 +295,9 @@ RULES: dict[str, Rule] = {
     "eval.supersample": integer(1),
     "eval.chamfer_crop": one_of("none", "roi"),
     "eval.crop_margin": number(0.0),
+    "eval.gt_mesh": text(optional=True),
+    "eval.gt_mesh_fscore": positive(),
+    "eval.dense_extraction": integer(0, 1290),  # n^3 lattice points must stay below 2^31
 }
 
 
