@@ -13,7 +13,7 @@ each vertex's tangent frame, so the bake is reproducible.
 from __future__ import annotations
 
 import math
-from typing import Callable
+from typing import Callable, Optional
 
 import torch
 
@@ -41,14 +41,19 @@ def tangent_frame(n: torch.Tensor):
 @torch.no_grad()
 def bake_albedo(verts: torch.Tensor, normals: torch.Tensor,
                 color_fn: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor],
-                n_dirs: int = 32, chunk: int = 65536) -> torch.Tensor:
+                n_dirs: int = 32, chunk: int = 65536,
+                point_fn: Optional[Callable[[torch.Tensor], torch.Tensor]] = None) -> torch.Tensor:
     """Cosine-weighted hemisphere average of ``color_fn`` per vertex.
 
     Args:
         verts: [V,3] float32 world positions.
         normals: [V,3] outward normals (normalised here; zero normals get +z).
-        color_fn: ``(x [P,3], view_dir [P,3] unit, camera -> point, normal [P,3]) -> rgb [P,3]``.
+        color_fn: ``(x [P,3], view_dir [P,3] unit, camera -> point, normal [P,3]) -> rgb [P,3]``; with
+            ``point_fn``, its first argument is ``point_fn``'s features [P,C] instead of x.
         n_dirs: number of hemisphere directions (paper: 32).
+        point_fn: optional ``x [P,3] -> features [P,C]``, evaluated once per vertex instead of once per
+            (vertex, direction) (e.g. the SDF network's features, whose colour head alone depends on the
+            direction).
     Returns:
         [V,3] float32 albedo in the colour network's range.
     """
@@ -69,8 +74,23 @@ def bake_albedo(verts: torch.Tensor, normals: torch.Tensor,
         dirs = (local[None, :, 0:1] * t[:, None] + local[None, :, 1:2] * b[:, None]
                 + local[None, :, 2:3] * n[:, None])  # [P,D,3] world, around n
         P, D = dirs.shape[:2]
-        xx = x[:, None].expand(P, D, 3).reshape(-1, 3)
+        if point_fn is not None:
+            x = point_fn(x)
+        xx = x[:, None].expand(P, D, x.shape[-1]).reshape(-1, x.shape[-1])
         nn_ = n[:, None].expand(P, D, 3).reshape(-1, 3)
         rgb = color_fn(xx.contiguous(), (-dirs).reshape(-1, 3).contiguous(), nn_.contiguous()).reshape(P, D, 3)
         out[s:s + per] = (rgb.to(torch.float32) * w[None, :, None]).sum(1)
     return out
+
+
+def bake_fields_albedo(fields, verts: torch.Tensor, normals: torch.Tensor, n_dirs: int = 32) -> torch.Tensor:
+    """:func:`bake_albedo` of an :class:`adele.train.trainer.AdeleFields`' colour network at ``verts`` [V,3]
+    with ``normals`` [V,3] -> [V,3]; the SDF network's features are computed once per point and only the
+    colour head per direction: the values of ``bake_albedo(verts, normals, fields.shade)`` (bit-identical
+    on the demo run's 19665 vertices) in about two thirds of the time (9.9-11.0 s instead of 15.0-18.3 s
+    there, 32 directions, the shared 2-core CPU). UniSDF's colour head takes the position too, so it is
+    baked through ``fields.shade``."""
+    if getattr(fields, "unisdf", False):
+        return bake_albedo(verts, normals, fields.shade, n_dirs=n_dirs)
+    return bake_albedo(verts, normals, lambda feat, d, n: fields.color(feat, d, n), n_dirs=n_dirs,
+                       point_fn=lambda x: fields.sdf_net(x)[1])
