@@ -118,3 +118,21 @@ def warp_repair_calls(monkeypatch):
 
     monkeypatch.setattr(dw, "repair", spy)
     return seen
+
+
+@pytest.fixture(scope="session")
+def finished_run(tmp_path_factory):
+    """A finished 60-iteration run of the tiny test configuration (tests/test_trainer.py's TINY, 32x32 px)
+    with checkpoints at iterations 30 and 60, ``mesh.ply`` and ``metrics.json``: one per test session,
+    shared by the viewer, video and export tests. Returns the run directory."""
+    from test_trainer import tiny_cfg
+
+    from adele.data import load_scene
+    from adele.train.trainer import train
+
+    run = str(tmp_path_factory.mktemp("finished") / "run")
+    cfg = tiny_cfg("train.iterations=60", "train.joint_iterations=40", "train.anneal_start=10",
+                   "train.anneal_end=40", "train.checkpoint_every=30")
+    scene = load_scene(cfg.data, run)  # the scene inside the run directory, as adele-train does
+    assert train(cfg, scene, "cpu", run, progress=False).status == "completed"
+    return run

@@ -1,7 +1,7 @@
-"""``adele-export``: extract the mesh (PLY or OBJ) from a checkpoint at any iteration.
+"""``adele-export``: extract the mesh (PLY, OBJ or GLB) from a checkpoint at any iteration.
 
-    adele-export RUN_DIR [--iteration N | --checkpoint PATH] [--out mesh.ply] [--no-albedo]
-                 [--world] [--min-component-faces K] [--device cpu]
+    adele-export RUN_DIR [--iteration N | --checkpoint PATH] [--out mesh.ply] [--format ply|obj|glb]
+                 [--texture SIZE] [--no-albedo] [--world] [--min-component-faces K] [--device cpu]
 
 The mesh is marching tets of the checkpoint's SDF on its tet grid (cage forced positive, so it is
 closed), in normalised scene coordinates (docs/conventions.md) unless ``--world`` maps it back to the
@@ -9,6 +9,11 @@ dataset's original coordinates (``Scene.normalization`` inverse; DTU: millimetre
 the diffuse albedo baked from the colour network (32 cosine-weighted hemisphere directions) unless
 ``--no-albedo``. ``--min-component-faces K`` drops connected components of fewer than K faces (small
 floaters; whole closed components go, so the result stays watertight).
+
+``--format`` (default: the extension of ``--out``, else ply): GLB is written by trimesh with the albedo as
+vertex colours (glTF COLOR_0). ``--texture SIZE`` (GLB or OBJ, needs the ``[texture]`` extra) instead
+unwraps the mesh with xatlas and bakes the albedo into a SIZE x SIZE texture (:mod:`adele.eval.texture`):
+a GLB with a PBR baseColorTexture, or an OBJ with ``<stem>.mtl`` and ``<stem>_albedo.png`` beside it.
 """
 
 from __future__ import annotations
@@ -18,6 +23,9 @@ import os
 import sys
 
 import torch
+
+FORMATS = ("ply", "obj", "glb")
+MIN_TEXTURE, MAX_TEXTURE = 16, 16384
 
 
 def load_run(run_dir: str, checkpoint: str | None = None, iteration: int | None = None, device="cpu",
@@ -71,9 +79,11 @@ def _stub_scene(cfg):
 
 
 def export_mesh(tr, path: str, albedo: bool = True, world: bool = False, normalization=None,
-                min_component_faces: int = 0) -> dict:
-    """Extract and write the mesh of a loaded trainer; returns counts (``removed_components``: those
-    with fewer than ``min_component_faces`` faces, dropped before writing)."""
+                min_component_faces: int = 0, texture: int = 0, progress: bool = False) -> dict:
+    """Extract and write the mesh of a loaded trainer (format by ``path``'s extension: .ply, .obj, .glb);
+    returns counts (``removed_components``: those with fewer than ``min_component_faces`` faces, dropped
+    before writing). ``texture`` > 0: a ``texture`` x ``texture`` baked albedo texture instead of vertex
+    colours (.glb or .obj; ``files`` lists what was written)."""
     from adele.eval.albedo import bake_albedo
     from adele.train.render import vertex_normals
     from adele.train.trainer import write_mesh
@@ -92,55 +102,97 @@ def export_mesh(tr, path: str, albedo: bool = True, world: bool = False, normali
                 raise RuntimeError(f"--min-component-faces {min_component_faces} removes every component")
             v = torch.from_numpy(vn).to(v)
             f = torch.from_numpy(fn).to(device=mesh.faces.device, dtype=mesh.faces.dtype)
+        if world and normalization is None:
+            raise ValueError("--world needs the scene normalisation")
+        inv = torch.linalg.inv(normalization.to(torch.float64)) if world else None
+
+        def to_world(x):  # normalised -> the dataset's coordinates ([N,3] tensor)
+            return (x.double().cpu() @ inv[:3, :3].T + inv[:3, 3]).float()
+
+        if texture:
+            from adele.eval.texture import bake_texture, write_textured
+
+            tm = bake_texture(tr, v, f, size=int(texture), progress=progress)
+            if world:
+                tm.verts = to_world(torch.from_numpy(tm.verts)).numpy()
+            files = write_textured(path, tm)
+            return {"path": path, "num_vertices": int(len(tm.verts)), "num_faces": int(len(tm.faces)),
+                    "removed_components": removed, "files": files}
         col = None
         if albedo:
             col = bake_albedo(v, vertex_normals(v, f), tr.fields.shade, n_dirs=tr.cfg.eval.albedo_directions).clamp(0, 1)
         if world:
-            if normalization is None:
-                raise ValueError("--world needs the scene normalisation")
-            inv = torch.linalg.inv(normalization.to(torch.float64))
-            v = (v.double().cpu() @ inv[:3, :3].T + inv[:3, 3]).float()
+            v = to_world(v)
     os.makedirs(os.path.dirname(os.path.abspath(path)) or ".", exist_ok=True)
     write_mesh(path, v, f, col)
     return {"path": path, "num_vertices": int(v.shape[0]), "num_faces": int(f.shape[0]),
-            "removed_components": removed}
+            "removed_components": removed, "files": [path]}
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="adele-export", description="Export the mesh of an adele checkpoint (PLY/OBJ).")
+    p = argparse.ArgumentParser(prog="adele-export",
+                                description="Export the mesh of an adele checkpoint (PLY/OBJ/GLB, optionally textured).")
     p.add_argument("run_dir", help="run directory (with config.yaml and checkpoints/)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--iteration", "-i", type=int, default=None, help="checkpoint iteration (default: latest)")
     g.add_argument("--checkpoint", default=None, help="explicit checkpoint file")
-    p.add_argument("--out", "-o", default=None, help="output .ply or .obj (default: RUN_DIR/mesh_<iter>.ply)")
+    p.add_argument("--out", "-o", default=None,
+                   help="output .ply, .obj or .glb (default: RUN_DIR/mesh_<iter>.<format>)")
+    p.add_argument("--format", "-f", default=None, choices=FORMATS,
+                   help="mesh format (default: --out's extension, else ply)")
+    p.add_argument("--texture", type=int, default=0, metavar="SIZE",
+                   help="bake the albedo into a SIZE x SIZE texture (xatlas UVs; glb or obj)")
     p.add_argument("--no-albedo", action="store_true", help="no baked vertex colours")
     p.add_argument("--world", action="store_true", help="write in the dataset's original coordinates")
     p.add_argument("--min-component-faces", type=int, default=0, metavar="K",
                    help="drop connected components with fewer than K faces (floaters)")
     p.add_argument("--device", default="cpu")
     a = p.parse_args(argv)
-    if a.min_component_faces < 0:
-        print(f"adele-export: error: --min-component-faces must be >= 0, got {a.min_component_faces}", file=sys.stderr)
+
+    def fail(msg: str) -> int:
+        print(f"adele-export: error: {msg}", file=sys.stderr)
         return 2
+
+    if a.min_component_faces < 0:
+        return fail(f"--min-component-faces must be >= 0, got {a.min_component_faces}")
+    ext = os.path.splitext(a.out)[1].lower().lstrip(".") if a.out else None
+    if ext is not None and ext not in FORMATS:
+        return fail(f"--out {a.out}: expected a {'/'.join('.' + f for f in FORMATS)} file")
+    if ext and a.format and ext != a.format:
+        return fail(f"--out {a.out} does not match --format {a.format}")
+    fmt = a.format or ext or "ply"
+    if a.texture:
+        if not MIN_TEXTURE <= a.texture <= MAX_TEXTURE:
+            return fail(f"--texture must be in {MIN_TEXTURE}..{MAX_TEXTURE}, got {a.texture}")
+        if fmt not in ("glb", "obj"):
+            return fail(f"--texture needs --format glb or obj, got {fmt}")
+        if a.no_albedo:
+            return fail("--texture bakes the albedo; it cannot be combined with --no-albedo")
+        try:
+            from adele.eval.texture import require_xatlas
+
+            require_xatlas()
+        except ImportError as e:
+            return fail(str(e))
     try:
         cfg, scene, tr, path = load_run(a.run_dir, a.checkpoint, a.iteration, a.device, load_data=a.world)
     except (FileNotFoundError, RuntimeError, ValueError) as e:
         print(f"adele-export: error: {e}", file=sys.stderr)
         return 2
-    out = a.out or os.path.join(a.run_dir, f"mesh_{tr.iteration:07d}.ply")
-    if os.path.splitext(out)[1].lower() not in (".ply", ".obj"):
-        print("adele-export: error: --out must end in .ply or .obj", file=sys.stderr)
-        return 2
+    out = a.out or os.path.join(a.run_dir, f"mesh_{tr.iteration:07d}.{fmt}")
     try:
         info = export_mesh(tr, out, albedo=not a.no_albedo, world=a.world,
                            normalization=scene.normalization if a.world else None,
-                           min_component_faces=a.min_component_faces)
+                           min_component_faces=a.min_component_faces, texture=a.texture, progress=True)
     except RuntimeError as e:
         print(f"adele-export: error: {e}", file=sys.stderr)
         return 1
     print(f"adele-export: {path} (iteration {tr.iteration}) -> {info['path']}: "
           f"{info['num_vertices']} vertices, {info['num_faces']} faces"
-          + (f" ({info['removed_components']} small components removed)" if info["removed_components"] else ""))
+          + (f" ({info['removed_components']} small components removed)" if info["removed_components"] else "")
+          + (f", {a.texture}x{a.texture} texture" if a.texture else ""))
+    if len(info["files"]) > 1:
+        print("adele-export: wrote " + ", ".join(info["files"]))
     return 0
 
 
