@@ -219,6 +219,11 @@ class TrainConfig:
     vertex_grad_clip: float = 100.0  # clip per-mesh-vertex gradient norms to this x their median (0 = off)
     lr_background: Optional[float] = None  # environment model (paper App. B: 0.05); None: same as lr
     lr_embedding: Optional[float] = None  # per-image appearance embeddings; None: same as lr
+    # issue 36: live web viewer (adele.view, needs the [viewer] extra) served during training on 127.0.0.1
+    viewer: bool = False
+    viewer_every: int = 100  # send the current mesh to the viewer every this many iterations
+    viewer_port: int = 8080  # first port tried (the next free one is taken when it is busy)
+    viewer_host: str = "127.0.0.1"  # bind address; 0.0.0.0 exposes the viewer to the network
 
 
 @dataclass

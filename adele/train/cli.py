@@ -215,6 +215,15 @@ def main(argv=None) -> int:
         cfg = load_config(cfg_path, args.overrides)
     except ConfigError as e:
         return fail(str(e))
+    if cfg.train.viewer:  # the web viewer (issue 36): its problems stop the run before anything is written
+        from ..view import require_viser
+
+        try:
+            require_viser()
+        except ImportError as e:
+            return fail(f"train.viewer=true: {e}")
+        if cfg.train.viewer_every < 1:
+            return fail(f"train.viewer_every must be >= 1, got {cfg.train.viewer_every}")
     if args.max_minutes is not None and (args.max_minutes <= 0 or args.nproc > 1 or "LOCAL_RANK" in os.environ):
         return fail(f"--max-minutes must be > 0 and is for single-process runs, got {args.max_minutes} "
                     f"with --nproc {args.nproc}")

@@ -1273,6 +1273,11 @@ def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, eva
     setup0 = tr.setup_time_s  # earlier processes' setup; this one's is added so a checkpoint carries the sum
     tr.setup_time_s = setup0 + (t0 - t_start)
     last_ckpt = ckpt.latest_checkpoint(os.path.join(run_dir, "checkpoints")) if run_dir else None
+    viewer = None  # train.viewer: the web viewer (adele.view.live), rank 0 only
+    if cfg.train.viewer and tr.dist.is_main:
+        from adele.view.live import LiveViewer
+
+        viewer = LiveViewer(tr, scene)
     try:
         with _SigintGuard() as guard:
             while tr.iteration < end:
@@ -1322,6 +1327,8 @@ def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, eva
                     side.append(f"checkpoint {time.perf_counter() - t_side:.2f} s")
                 if side:  # the training thread's share (PNG encoding and file writes run on the writer thread)
                     log.info("after iteration %d: %s on the training thread", done, ", ".join(side))
+                if viewer is not None:
+                    viewer.after_step(tr, end)
                 if guard.requested:
                     status = "interrupted"
                     break
@@ -1336,6 +1343,8 @@ def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, eva
     finally:
         if bar is not None:
             bar.close()
+        if viewer is not None:
+            viewer.close()
     will_eval = evaluate_at_end and tr.iteration >= total and status != "interrupted"
     save_last = bool(run_dir) and (status == "interrupted" or tr.iteration == end)
     metrics = None
