@@ -93,6 +93,7 @@ def test_baked_texture_renders_like_the_colour_function(tmp_path):
     assert sorted(os.listdir(d)) == ["t.glb", "t.mtl", "t.obj", "t_albedo.png"]
 
 
+@pytest.mark.slow  # (the shared finished run takes ~40 s to train)
 def test_export_glb_with_vertex_colours(finished_run):
     import trimesh
 
@@ -109,6 +110,7 @@ def test_export_glb_with_vertex_colours(finished_run):
     assert np.asarray(g.visual.vertex_colors)[:, :3].std() > 1  # not a constant default colour
 
 
+@pytest.mark.slow
 def test_export_rejects_bad_format_options(finished_run, tmp_path, monkeypatch, capsys):
     from adele.eval.export import main
 

@@ -121,6 +121,7 @@ class LiveViewer:
 
     def close(self) -> None:
         wall = time.perf_counter() - self._t0
-        log.info("viewer: %d mesh updates, %.2f s on the training thread (%.1f%% of the %.1f s it served)",
-                 self.updates, self.hook_s, 100.0 * self.hook_s / max(wall, 1e-9), wall)
         self.viewer.close()
+        log.info("viewer: %d mesh updates, %.2f s on the training thread (%.1f%% of the %.1f s it served), "
+                 "%.2f CPU s on its own thread", self.updates, self.hook_s, 100.0 * self.hook_s / max(wall, 1e-9),
+                 wall, self.viewer.worker_cpu_s)

@@ -32,6 +32,7 @@ import io
 import logging
 import math
 import threading
+import time
 from typing import Optional
 
 import numpy as np
@@ -113,6 +114,7 @@ class MeshViewer:
         self._done = 0
         self._stop = False
         self.errors: list = []
+        self.worker_cpu_s = 0.0  # CPU seconds of the worker thread (encoding and sending meshes and images)
 
         up = scene_up(train_cams).tolist()
         self.server.scene.set_up_direction(tuple(up))
@@ -213,12 +215,14 @@ class MeshViewer:
                 if self._stop:
                     return
                 target = self._requested
+            t0 = time.thread_time()
             try:
                 self._apply()
             except Exception as e:  # noqa: BLE001 -- keep serving; the error is shown and kept
                 log.warning("viewer update failed: %s: %s", type(e).__name__, e)
                 self.errors.append(e)
                 self.gui_info.content = f"update failed: {type(e).__name__}: {e}"
+            self.worker_cpu_s += time.thread_time() - t0
             with self._cv:
                 self._done = max(self._done, target)
                 self._cv.notify_all()
