@@ -93,7 +93,7 @@ def test_baked_texture_renders_like_the_colour_function(tmp_path):
     assert sorted(os.listdir(d)) == ["t.glb", "t.mtl", "t.obj", "t_albedo.png"]
 
 
-@pytest.mark.slow  # (the shared finished run takes ~40 s to train)
+@pytest.mark.slow  # (the shared finished run trains 60 iterations first)
 def test_export_glb_with_vertex_colours(finished_run):
     import trimesh
 

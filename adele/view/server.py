@@ -74,6 +74,11 @@ def thumbnails(images: torch.Tensor, max_side: int = THUMBNAIL_MAX_SIDE) -> np.n
     return to_uint8(images)
 
 
+def vertical_fov(cams) -> float:
+    """Vertical field of view in radians of the first of ``cams`` (2 atan(H / 2 fy))."""
+    return 2.0 * math.atan(cams.height / (2.0 * float(cams.K[0, 1, 1])))
+
+
 def check_bindable(host: str) -> None:
     """OSError naming ``host`` unless a TCP socket can bind to it (viser would retry ports forever)."""
     import socket
@@ -124,7 +129,7 @@ class MeshViewer:
         cam.position = tuple((INITIAL_DISTANCE * c0.norm() * torch.nn.functional.normalize(d0, dim=0)).tolist())
         cam.look_at = (0.0, 0.0, 0.0)
         cam.up = tuple(up)
-        cam.fov = 2.0 * math.atan(train_cams.height / (2.0 * float(train_cams.K[0, 1, 1])))
+        cam.fov = vertical_fov(train_cams)
         self._frustums = self._add_frustums(viser, train_cams, train_images)
         self._build_gui()
         self._thread = threading.Thread(target=self._loop, name="adele-viewer", daemon=True)
@@ -144,7 +149,7 @@ class MeshViewer:
     def _add_frustums(self, viser, cams, images) -> list:
         dist = cams.centers.norm(dim=-1).mean().item()
         thumbs = thumbnails(images) if images is not None else None
-        fov = 2.0 * math.atan(cams.height / (2.0 * float(cams.K[0, 1, 1])))
+        fov = vertical_fov(cams)
         out = []
         for i in range(len(cams)):
             c2w = cams.c2w[i].double().numpy()
