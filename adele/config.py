@@ -5,6 +5,11 @@ Sections: ``data``, ``model``, ``grid``, ``render``, ``train``, ``eval``. Defaul
 hyperparameters (ADELE, Appendix A) so that ``configs/*.yaml`` only state what differs.
 Unknown keys fail with the closest valid key suggested (:class:`ConfigError`).
 A YAML file may say ``base: other.yaml`` (path relative to itself) to inherit from another file.
+
+The shipped configs live in the package (``adele/configs/*.yaml``; the checkout's ``configs/`` is a link
+to it): a config name that is not an existing file -- ``demo``, ``demo.yaml`` or ``configs/demo.yaml`` --
+resolves to the packaged file (:func:`resolve_config_path`), and so does a ``base:`` that is not a file
+next to the YAML that names it.
 """
 
 from __future__ import annotations
@@ -333,23 +338,53 @@ def apply_dict(cfg: Config, d: dict, source: str = "<dict>") -> Config:
     return cfg
 
 
+CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "configs")  # packaged configs
+
+
+def packaged_configs() -> dict:
+    """{name: path} of the packaged configs (``adele/configs/*.yaml``), sorted by name."""
+    if not os.path.isdir(CONFIG_DIR):
+        return {}
+    names = sorted(f for f in os.listdir(CONFIG_DIR) if f.endswith(".yaml") and not f.startswith("."))
+    return {f[: -len(".yaml")]: os.path.join(CONFIG_DIR, f) for f in names}
+
+
+def resolve_config_path(name: str, relative_to: Optional[str] = None) -> str:
+    """The config file ``name`` means: an existing file (relative to the directory ``relative_to`` when
+    given, else to the working directory) wins; otherwise a packaged config named ``name`` (``demo``,
+    ``demo.yaml``, ``configs/demo.yaml``). Raises :class:`ConfigError` naming both when neither exists."""
+    path = os.path.abspath(os.path.join(relative_to, name) if relative_to else name)
+    if os.path.isfile(path):
+        return path
+    parent, base = os.path.split(os.path.normpath(str(name)))
+    stem = base[: -len(".yaml")] if base.endswith(".yaml") else base
+    cfgs = packaged_configs()
+    if parent in ("", "configs") and stem in cfgs:
+        return cfgs[stem]
+    raise ConfigError(f"config file not found: {path} (nor a packaged config of that name; packaged: "
+                      f"{', '.join(cfgs) or 'none'}; adele-train --list-configs)")
+
+
 def load_yaml(path: str, cfg: Optional[Config] = None, _seen=None) -> Config:
-    """Load YAML ``path`` (following ``base:`` inheritance) on top of ``cfg`` (default: paper defaults)."""
+    """Load YAML ``path`` (following ``base:`` inheritance) on top of ``cfg`` (default: paper defaults).
+    ``path`` may name a packaged config (:func:`resolve_config_path`)."""
     cfg = cfg if cfg is not None else Config()
     _seen = _seen or set()
-    path = os.path.abspath(path)
-    if path in _seen:
+    path = resolve_config_path(path)
+    if os.path.realpath(path) in _seen:
         raise ConfigError(f"{path}: circular 'base:' inheritance")
-    _seen.add(path)
-    if not os.path.isfile(path):
-        raise ConfigError(f"config file not found: {path}")
+    _seen.add(os.path.realpath(path))
     with open(path) as f:
         try:
             d = yaml.safe_load(f) or {}
         except yaml.YAMLError as e:
             raise ConfigError(f"{path}: invalid YAML: {e}") from None
     if isinstance(d, dict) and d.get("base"):
-        load_yaml(os.path.join(os.path.dirname(path), d["base"]), cfg, _seen)
+        try:
+            base = resolve_config_path(str(d["base"]), relative_to=os.path.dirname(path))
+        except ConfigError as e:
+            raise ConfigError(f"{path}: base: {e}") from None
+        load_yaml(base, cfg, _seen)
     return apply_dict(cfg, d, source=path)
 
 

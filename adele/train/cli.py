@@ -1,7 +1,10 @@
 """``adele-train``: train ADELE on one scene.
 
-    adele-train --config configs/demo.yaml --device cpu [--out DIR] [--resume | --force]
+    adele-train --config demo --device cpu [--out DIR] [--resume | --force]
                 [--prepare-only] [section.key=value ...]
+    adele-train --list-configs | --show-config [--config CONFIG] [section.key=value ...]
+
+``--config`` takes a YAML file or the name of a packaged config (:func:`adele.config.resolve_config_path`).
 
 Order of work (nothing is written before everything is validated):
 1. config file + ``section.key=value`` overrides (:func:`adele.config.load_config`; unknown keys fail
@@ -60,7 +63,12 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Overrides: section.key=value with sections data, model, grid, render, train, eval "
         "(e.g. train.iterations=200 data.downscale=2). See README.md and configs/.",
     )
-    p.add_argument("--config", "-c", help="YAML config (configs/*.yaml); with --resume defaults to DIR/config.yaml")
+    p.add_argument("--config", "-c", help="YAML config file, or the name of a packaged config (demo, dtu, ...: "
+                   "--list-configs); with --resume defaults to DIR/config.yaml")
+    p.add_argument("--list-configs", action="store_true", help="list the packaged configs and exit")
+    p.add_argument("--show-config", action="store_true",
+                   help="print the resolved config (file + overrides; paper defaults without --config) with each "
+                   "field's help, and exit")
     p.add_argument("--device", "-d", default="cpu", help="cpu | cuda | cuda:N (default: cpu)")
     p.add_argument("--out", "-o", help="run directory (default: runs/<name>_<YYYYmmdd-HHMMSS>)")
     g = p.add_mutually_exclusive_group()
@@ -204,17 +212,27 @@ def main(argv=None) -> int:
         print(f"adele-train: error: {msg}", file=sys.stderr)
         return 2
 
+    if args.list_configs:
+        from ..config_help import list_configs
+
+        print(list_configs(), end="")
+        return 0
     # 1. config
     cfg_path = args.config
     if cfg_path is None:
         if args.resume and args.out:
             cfg_path = os.path.join(args.out, "config.yaml")
-        else:
-            return fail("--config is required (e.g. --config configs/demo.yaml)")
+        elif not args.show_config:
+            return fail("--config is required (e.g. --config demo, or a YAML file; --list-configs)")
     try:
         cfg = load_config(cfg_path, args.overrides)
     except ConfigError as e:
         return fail(str(e))
+    if args.show_config:
+        from ..config_help import show_config
+
+        print(show_config(cfg, " ".join([cfg_path or "paper defaults"] + list(args.overrides))), end="")
+        return 0
     if args.max_minutes is not None and (args.max_minutes <= 0 or args.nproc > 1 or "LOCAL_RANK" in os.environ):
         return fail(f"--max-minutes must be > 0 and is for single-process runs, got {args.max_minutes} "
                     f"with --nproc {args.nproc}")
