@@ -30,14 +30,14 @@ class ConfigError(ValueError):
 
 @dataclass
 class DataConfig:
-    format: str = "synthetic"  # synthetic | blender | neus | colmap
+    format: str = "synthetic"  # synthetic | blender | neus | colmap | nerfstudio
     path: Optional[str] = None  # dataset root (None for synthetic: generated into the run directory)
     downscale: float = 1.0  # image downscale factor (2 = half resolution); intrinsics scaled consistently
     background: str = "white"  # white | black | random (Blender RGBA compositing and render background)
     use_masks: bool = True
     max_train_views: Optional[int] = None  # subsample training views (CPU-sized runs)
     max_test_views: Optional[int] = None
-    test_every: int = 8  # neus/colmap formats: every k-th view is held out (0 = none)
+    test_every: int = 8  # neus/colmap/nerfstudio formats: every k-th view is held out (0 = none)
     normalize: bool = True  # recentre/rescale scene (optical-axis intersection; nearest camera at 1)
     # synthetic (embedded demo scene)
     synthetic_views: int = 24
@@ -46,7 +46,7 @@ class DataConfig:
     synthetic_height: int = 96
     synthetic_seed: int = 0
     synthetic_gt_points: int = 200_000
-    # COLMAP: resample images of distorted cameras (SIMPLE_RADIAL, RADIAL, OPENCV, FULL_OPENCV) to pinhole
+    # COLMAP / nerfstudio: resample images of distorted cameras (SIMPLE_RADIAL, RADIAL, OPENCV, FULL_OPENCV) to pinhole
     undistort: bool = False
 
 

@@ -2,7 +2,8 @@
 
 Formats (``data.format``): ``synthetic`` (embedded demo scene, generated on demand), ``blender``
 (NeRF-synthetic ``transforms_*.json``), ``neus`` (NeuS/IDR ``cameras_sphere.npz``: DTU, BlendedMVS;
-aliases ``dtu``, ``idr``, ``bmvs``), ``colmap`` (sparse model via the optional pycolmap).
+aliases ``dtu``, ``idr``, ``bmvs``), ``colmap`` (sparse model via the optional pycolmap), ``nerfstudio``
+(``transforms.json`` of ``ns-process-data``).
 Coordinates follow docs/conventions.md; scenes are normalised as described in
 :mod:`adele.data.scene`.
 """
@@ -14,8 +15,8 @@ from typing import Optional
 
 from .scene import ROI_RADIUS, DatasetError, MissingFileError, Scene, Views
 
-FORMATS = ("synthetic", "blender", "neus", "colmap")
-_ALIASES = {"nerf_synthetic": "blender", "dtu": "neus", "idr": "neus", "bmvs": "neus", "blendedmvs": "neus"}
+FORMATS = ("synthetic", "blender", "neus", "colmap", "nerfstudio")
+_ALIASES = {"nerf_synthetic": "blender", "ns": "nerfstudio", "dtu": "neus", "idr": "neus", "bmvs": "neus", "blendedmvs": "neus"}
 
 
 def load_scene(data_cfg, work_dir: Optional[str] = None, roi_radius: float = ROI_RADIUS) -> Scene:
@@ -42,6 +43,10 @@ def load_scene(data_cfg, work_dir: Optional[str] = None, roi_radius: float = ROI
         from .colmap import load_colmap
 
         return load_colmap(data_cfg, roi_radius=roi_radius)
+    if fmt == "nerfstudio":
+        from .nerfstudio import load_nerfstudio
+
+        return load_nerfstudio(data_cfg, roi_radius=roi_radius)
     close = difflib.get_close_matches(fmt, FORMATS + tuple(_ALIASES), n=1, cutoff=0.4)
     hint = f"; did you mean {close[0]!r}?" if close else ""
     raise DatasetError(f"data.format: unknown dataset format {data_cfg.format!r} (expected one of {', '.join(FORMATS)}){hint}")

@@ -317,6 +317,21 @@ def undistort_images(images: torch.Tensor, K: torch.Tensor, dist) -> tuple[torch
     return (out[..., 0] if squeeze else out), (outside / total if total else 0.0)
 
 
+def undistort_splits(splits, dists) -> dict:
+    """:func:`undistort_images` on the images and masks of every ``(views, indices)`` pair of ``splits``
+    (in place; ``dists[indices[j]]`` is view j's distortion) -> the ``meta['undistort']`` record."""
+    share = 0.0
+    for views, ids in splits:
+        if not ids:
+            continue
+        dl = [dists[i] for i in ids]
+        views.images, s = undistort_images(views.images, views.cameras.K, dl)
+        if views.masks is not None:
+            views.masks, _ = undistort_images(views.masks, views.cameras.K, dl)
+        share = max(share, s)
+    return {"models": sorted({d[0] for d in dists if d is not None}), "outside_share": share}
+
+
 def _c2w(w2c: np.ndarray, what: str) -> np.ndarray:
     if not np.all(np.isfinite(w2c)):
         raise DatasetError(f"{what}: camera pose contains NaN or inf values:\n{w2c}")
@@ -426,17 +441,7 @@ def load_colmap(data_cfg, path: Optional[str] = None, roi_radius: float = ROI_RA
     }
     split_ids = {"train": tr, "test": te if te else []}
     if any(d is not None for d in dists):
-        share = 0.0
-        for split, views in (("train", train), ("test", test)):
-            ids = split_ids[split]
-            if not ids:
-                continue
-            dl = [dists[i] for i in ids]
-            views.images, s = undistort_images(views.images, views.cameras.K, dl)
-            if views.masks is not None:
-                views.masks, _ = undistort_images(views.masks, views.cameras.K, dl)
-            share = max(share, s)
-        meta["undistort"] = {"models": sorted({d[0] for d in dists if d is not None}), "outside_share": share}
+        meta["undistort"] = undistort_splits(((train, tr), (test, te)), dists)
     fg_dir = os.path.join(root, "fg_masks")
     if os.path.isdir(fg_dir):
         em = {}
