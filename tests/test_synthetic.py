@@ -134,3 +134,19 @@ def test_load_scene_generates_into_work_dir_and_reuses(tmp_path):
         load_scene(cfg)
     assert (other / "precious.txt").read_text() == "keep"
     np.testing.assert_allclose(s.train.cameras.centers.norm(dim=-1).numpy(), 1.0, atol=1e-6)
+
+
+def test_albedo_detail_is_opt_in():
+    """detail=0 (the demo) keeps the smooth albedo and the cache key; detail > 0 adds fine texture in
+    [-1, 1] that is continuous and changes within a few hundredths of a unit (SfM photos, adele-process)."""
+    assert S.SyntheticParams().key() == S.SyntheticParams(detail=0.0).key() != S.SyntheticParams(detail=0.5).key()
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(4000, 3, generator=g, dtype=torch.float64) - 0.5
+    n = torch.nn.functional.normalize(torch.rand(4000, 3, generator=g, dtype=torch.float64) - 0.5, dim=-1)
+    assert torch.equal(S.shade(x, n), S.shade(x, n, 0.0))
+    d = S.albedo_detail(x)
+    assert float(d.min()) >= -1 and float(d.max()) <= 1 and float(d.std()) > 0.3
+    assert float((S.albedo_detail(x + 1e-6) - d).abs().max()) < 1e-3  # continuous
+    assert float((S.albedo_detail(x + 0.03) - d).abs().mean()) > 0.3  # fine: decorrelated over 0.03 units
+    assert torch.equal(S.albedo_detail(x), d)  # deterministic
+    assert not torch.equal(S.shade(x, n, 0.6), S.shade(x, n))

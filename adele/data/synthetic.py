@@ -77,9 +77,14 @@ class SyntheticParams:
     supersample: int = 3
     camera_distance: float = 1.2
     fov_deg: float = 50.0
+    # fine albedo detail (:func:`albedo_detail`, relative amplitude; 0 = the demo's smooth albedo): photos for
+    # structure from motion, which finds ~35 SIFT keypoints per view of the smooth albedo, too few to start
+    detail: float = 0.0
 
     def key(self) -> str:
         d = dataclasses.asdict(self)
+        if not d["detail"]:  # the smooth scene keeps the cache key it had before the field existed
+            del d["detail"]
         d["version"] = GENERATOR_VERSION
         return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
 
@@ -130,12 +135,49 @@ def albedo(x: torch.Tensor) -> torch.Tensor:
     return c.clamp(0.05, 0.95)
 
 
-def shade(x: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
-    """Colour at surface points x with normals n (both [...,3]): albedo * fixed hemispherical light."""
+def _lattice_hash(i: torch.Tensor) -> torch.Tensor:
+    """Integer lattice points [...,3] (int64) -> pseudo-random values [...] in [-1, 1] (deterministic)."""
+    n = (i[..., 0] * 73856093) ^ (i[..., 1] * 19349663) ^ (i[..., 2] * 83492791)
+    n = n & 0xFFFFFFFF
+    n = ((n ^ (n >> 15)) * 0x2C1B3C6D) & 0xFFFFFFFF
+    n = ((n ^ (n >> 12)) * 0x297A2D39) & 0xFFFFFFFF
+    n = n ^ (n >> 15)
+    return (n & 0xFFFF).to(torch.float64) / 32767.5 - 1.0
+
+
+def value_noise(x: torch.Tensor, cell: float) -> torch.Tensor:
+    """3D value noise at points x [...,3]: hashed lattice values (spacing ``cell``) blended with smoothstep
+    weights -> [...] in [-1, 1], continuous in x."""
+    g = x.to(torch.float64) / cell
+    i0 = torch.floor(g)
+    f = g - i0
+    w = f * f * (3 - 2 * f)
+    i0 = i0.to(torch.int64)
+    out = torch.zeros(x.shape[:-1], dtype=torch.float64, device=x.device)
+    for c in range(8):
+        o = torch.tensor([(c >> 2) & 1, (c >> 1) & 1, c & 1], dtype=torch.int64, device=x.device)
+        wc = torch.where(o.bool(), w, 1 - w).prod(-1)
+        out = out + wc * _lattice_hash(i0 + o)
+    return out.to(x.dtype)
+
+
+def albedo_detail(x: torch.Tensor) -> torch.Tensor:
+    """Fine texture [...] in [-1, 1] at points x [...,3]: value noise of cell sizes 0.02, 0.04 and 0.08 scene
+    units (a few pixels at the demo's camera distance and a few hundred pixels of image side)."""
+    v = 0.5 * value_noise(x, 0.02) + 0.3 * value_noise(x + 7.3, 0.04) + 0.2 * value_noise(x - 3.1, 0.08)
+    return torch.tanh(4.0 * v)
+
+
+def shade(x: torch.Tensor, n: torch.Tensor, detail: float = 0.0) -> torch.Tensor:
+    """Colour at surface points x with normals n (both [...,3]): albedo (times ``1 + detail *``
+    :func:`albedo_detail` when ``detail`` > 0) * fixed hemispherical light."""
     L = _t(LIGHT_DIR, x)
     L = L / L.norm()
     light = 0.35 + 0.65 * (0.5 + 0.5 * (n * L).sum(-1, keepdim=True))
-    return (albedo(x) * light).clamp(0, 1)
+    a = albedo(x)
+    if detail:
+        a = (a * (1 + detail * albedo_detail(x))[..., None]).clamp(0.02, 0.98)
+    return (a * light).clamp(0, 1)
 
 
 # ------------------------------------------------------------------------------------------
@@ -228,7 +270,7 @@ def intrinsics(p: SyntheticParams) -> torch.Tensor:
     return torch.tensor([[f, 0, p.width / 2], [0, f, p.height / 2], [0, 0, 1]], dtype=torch.float64)
 
 
-def _trace_shade(c2w: torch.Tensor, Kinv: torch.Tensor, uv: torch.Tensor):
+def _trace_shade(c2w: torch.Tensor, Kinv: torch.Tensor, uv: torch.Tensor, detail: float = 0.0):
     """Trace and shade rays through pixel coordinates uv [R,2] (float64) -> (hit [R], rgb [R,3] float32)."""
     uv1 = torch.cat([uv, torch.ones_like(uv[:, :1])], -1)
     d = uv1 @ Kinv.T @ c2w[:3, :3].T
@@ -240,11 +282,12 @@ def _trace_shade(c2w: torch.Tensor, Kinv: torch.Tensor, uv: torch.Tensor):
     if hit.any():
         xh = x[hit]
         n[hit] = sdf_normals(xh)
-        rgb[hit] = shade(xh, n[hit])
+        rgb[hit] = shade(xh, n[hit], detail)
     return hit, rgb, n
 
 
-def render_view(c2w: torch.Tensor, K: torch.Tensor, width: int, height: int, ss: int = 3) -> torch.Tensor:
+def render_view(c2w: torch.Tensor, K: torch.Tensor, width: int, height: int, ss: int = 3,
+                detail: float = 0.0) -> torch.Tensor:
     """Render one view -> straight-alpha RGBA [H,W,4] float32 (row 0 = top, docs/conventions.md).
 
     Adaptive supersampling: every pixel centre (j + 0.5, i + 0.5) is traced first; pixels whose 3x3
@@ -252,13 +295,13 @@ def render_view(c2w: torch.Tensor, K: torch.Tensor, width: int, height: int, ss:
     are re-rendered with an ss x ss grid of sub-pixel rays through
     (u, v) = (j + (a + 0.5)/ss, i + (b + 0.5)/ss) and box filtered (alpha = covered fraction, colour =
     mean colour of the covered sub-samples). Rays are generated in float64 and traced/shaded in
-    float32 (hit tolerance 2e-5 scene units)."""
+    float32 (hit tolerance 2e-5 scene units). ``detail``: see :func:`shade`."""
     c2w = c2w.to(torch.float64)
     Kinv = torch.linalg.inv(K.to(torch.float64))
     from ..cameras import pixel_centers
 
     uv = pixel_centers(height, width, dtype=torch.float64).reshape(-1, 2)
-    hit, rgb, n = _trace_shade(c2w, Kinv, uv)
+    hit, rgb, n = _trace_shade(c2w, Kinv, uv, detail)
     alpha = hit.float().reshape(height, width)
     color = rgb.reshape(height, width, 3)
     if ss > 1:
@@ -278,7 +321,7 @@ def render_view(c2w: torch.Tensor, K: torch.Tensor, width: int, height: int, ss:
             sub = torch.stack([oa.reshape(-1), ob.reshape(-1)], -1)  # [ss*ss, 2] (u, v) offsets
             corner = uv[idx] - 0.5
             suv = (corner[:, None, :] + sub[None]).reshape(-1, 2)
-            h2, rgb2, _ = _trace_shade(c2w, Kinv, suv)
+            h2, rgb2, _ = _trace_shade(c2w, Kinv, suv, detail)
             h2 = h2.float().reshape(-1, ss * ss)
             rgb2 = rgb2.reshape(-1, ss * ss, 3)
             cover = h2.sum(1)
@@ -397,7 +440,7 @@ def generate(out_dir: str, params: Optional[SyntheticParams] = None) -> str:
             os.makedirs(os.path.join(tmp, split))
             frames = []
             for i, c2w in enumerate(c2ws):
-                rgba = render_view(c2w, K, p.width, p.height, p.supersample)
+                rgba = render_view(c2w, K, p.width, p.height, p.supersample, p.detail)
                 write_image(os.path.join(tmp, split, f"r_{i}.png"), rgba.numpy())
                 c2w_gl = c2w @ GL_TO_CV.double()
                 frames.append({"file_path": f"./{split}/r_{i}", "transform_matrix": c2w_gl.tolist()})
