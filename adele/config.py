@@ -224,6 +224,9 @@ class TrainConfig:
     vertex_grad_clip: float = 100.0  # clip per-mesh-vertex gradient norms to this x their median (0 = off)
     lr_background: Optional[float] = None  # environment model (paper App. B: 0.05); None: same as lr
     lr_embedding: Optional[float] = None  # per-image appearance embeddings; None: same as lr
+    # experiment logger: none | tensorboard | wandb (extras [tensorboard] / [wandb]): the log_every scalars, test
+    # PSNR (eval_every), the previews and the final metrics (adele.train.loggers)
+    logger: str = "none"
 
 
 @dataclass

@@ -115,10 +115,10 @@ def test_training_previews_are_capped_and_final_ones_full_size(tmp_path):
     res = train(cfg, scene, "cpu", str(tmp_path / "run"), progress=False)
     assert res.status == "completed"
     it2 = read_image(str(tmp_path / "run" / "previews" / "iter_0000002.png"))
-    assert it2.shape == (2 * 16, 5 * 16, 3)  # 2 test views, 32x32 scaled to 16x16
-    assert it2[:, 16:32].max() > 0  # the render panel is not empty
+    assert it2.shape == (P.LABEL_HEIGHT + 2 * 16, 5 * 16, 3)  # label strip, 2 test views, 32x32 scaled to 16x16
+    assert it2[P.LABEL_HEIGHT:, 16:32].max() > 0  # the render panel is not empty
     fin = read_image(str(tmp_path / "run" / "previews" / "final_test.png"))
-    assert fin.shape == (2 * 32, 5 * 32, 3)
+    assert fin.shape == (P.LABEL_HEIGHT + 2 * 32, 5 * 32, 3)
     from adele.train import checkpoint as ckpt
 
     cks = ckpt.list_checkpoints(str(tmp_path / "run" / "checkpoints"))
@@ -162,3 +162,32 @@ def test_write_png_without_openimageio_uses_pillow(tmp_path, monkeypatch):
     P.write_png(str(tmp_path / "p.png"), u, compression=1)
     monkeypatch.setattr(builtins, "__import__", real_import)
     np.testing.assert_array_equal(np.round(read_image(str(tmp_path / "p.png")) * 255).astype(np.uint8), u)
+
+
+def test_labelled_grid_has_the_panel_names_above_it():
+    gt, r = make_render(W=60)
+    u = P.preview_grid_u8(gt, r)
+    lab = P.preview_grid_u8(gt, r, labels=P.PANEL_LABELS)
+    assert lab.shape == (P.LABEL_HEIGHT + u.shape[0], u.shape[1], 3)
+    assert torch.equal(lab[P.LABEL_HEIGHT:], u)
+    strip = lab[:P.LABEL_HEIGHT].numpy()
+    for i in range(5):  # every panel's cell has its white text, centred: the cell's edges stay background
+        cell = strip[:, 60 * i:60 * (i + 1)]
+        assert (cell.max(-1) > 200).sum() > 5 and (cell[:, :2] == 48).all() and (cell[:, -2:] == 48).all()
+    a, b = P.label_strip(60, ("GT",) * 5), P.label_strip(60, ("mask",) * 5)
+    assert not np.array_equal(a, b)
+    assert P.label_strip(30).shape == (P.LABEL_HEIGHT, 150, 3)  # a label wider than its panel is clipped to it
+
+
+def test_curves_show_the_test_psnr(tmp_path, monkeypatch):
+    import matplotlib.axes
+
+    calls = []
+    real = matplotlib.axes.Axes.plot
+    monkeypatch.setattr(matplotlib.axes.Axes, "plot", lambda self, *a, **k: calls.append((a, k)) or real(self, *a, **k))
+    h = {"it": [0, 10, 20], "loss": [3.0, 2.0, 1.0], "psnr": [10.0, 12.0, 14.0], "points": [5, 5, 6],
+         "faces": [9, 8, 7], "test_it": [9, 19], "test_psnr": [11.0, 13.0]}
+    assert P.plot_curves(h, str(tmp_path / "c.png")) and (tmp_path / "c.png").stat().st_size > 1000
+    test = [(a, k) for a, k in calls if k.get("label") == "test"]
+    assert len(test) == 1 and list(test[0][0][0]) == [9, 19] and list(test[0][0][1]) == [11.0, 13.0]
+    assert P.plot_curves({"it": []}, str(tmp_path / "e.png")) is False and not (tmp_path / "e.png").exists()

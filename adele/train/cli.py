@@ -233,6 +233,12 @@ def main(argv=None) -> int:
 
         print(show_config(cfg, " ".join([cfg_path or "paper defaults"] + list(args.overrides))), end="")
         return 0
+    from .loggers import LoggerError, check_logger
+
+    try:
+        check_logger(cfg.train.logger)  # an optional package missing fails here, before anything is written
+    except LoggerError as e:
+        return fail(str(e))
     if args.max_minutes is not None and (args.max_minutes <= 0 or args.nproc > 1 or "LOCAL_RANK" in os.environ):
         return fail(f"--max-minutes must be > 0 and is for single-process runs, got {args.max_minutes} "
                     f"with --nproc {args.nproc}")

@@ -3,12 +3,13 @@
 - :func:`preview_grid` -> float32 [rows*H, 5*W, 3] image: GT | render | normals | depth | mask per row
   (row 0 = image top, docs/conventions.md); normals are world-space unit vectors mapped n*0.5+0.5,
   depth is normalised per row (near = bright), mask is grey. :func:`preview_grid_u8`: the same as
-  uint8 on the render's device (torch ops: the GPU builds it).
+  uint8 on the render's device (torch ops: the GPU builds it), optionally under a strip of
+  :data:`LABEL_HEIGHT` rows naming the panels (:func:`label_strip`; the trainer's previews have it).
 - :func:`write_png` writes an [H,W,3] float image in [0,1] or a uint8 image as 8-bit PNG
   (adele.data.imageio / OpenImageIO, else Pillow); :class:`BackgroundWriter` runs such writes on a
   worker thread.
-- :func:`plot_curves` writes ``curves.png`` (loss, PSNR, point and triangle counts over iterations)
-  with matplotlib if installed; returns False (and writes nothing) without it.
+- :func:`plot_curves` writes ``curves.png`` (loss, train and test PSNR, point and triangle counts over
+  iterations) with matplotlib.
 """
 
 from __future__ import annotations
@@ -18,8 +19,14 @@ import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 
+from functools import lru_cache
+from typing import Optional, Sequence
+
 import numpy as np
 import torch
+
+PANEL_LABELS = ("GT", "render", "normals", "depth", "mask")  # the panels of a preview row, left to right
+LABEL_HEIGHT = 16  # rows of the label strip above a labelled preview grid
 
 
 def _np(x):
@@ -101,10 +108,38 @@ def preview_grid(gt, render: dict, max_rows: int = 4) -> np.ndarray:
     return _grid(gt, render, max_rows).cpu().numpy()
 
 
-def preview_grid_u8(gt, render: dict, max_rows: int = 4) -> torch.Tensor:
+def preview_grid_u8(gt, render: dict, max_rows: int = 4, labels: Optional[Sequence[str]] = None) -> torch.Tensor:
     """:func:`preview_grid` quantised to uint8 ``round(255 x)`` on the render's device (a GPU does the
-    per-pixel work; the host gets a quarter of the float bytes), for :func:`write_png`."""
-    return (_grid(gt, render, max_rows) * 255.0 + 0.5).to(torch.uint8)
+    per-pixel work; the host gets a quarter of the float bytes), for :func:`write_png`. ``labels`` (e.g.
+    :data:`PANEL_LABELS`): one name per panel, drawn in a :func:`label_strip` above the grid
+    ([LABEL_HEIGHT + rows*H, 5*W, 3])."""
+    g = (_grid(gt, render, max_rows) * 255.0 + 0.5).to(torch.uint8)
+    if labels is None:
+        return g
+    strip = torch.tensor(label_strip(g.shape[1] // len(labels), tuple(labels)), device=g.device)
+    return torch.cat([strip, g], 0)
+
+
+@lru_cache(maxsize=16)
+def label_strip(panel_width: int, labels: tuple = PANEL_LABELS, height: int = LABEL_HEIGHT) -> np.ndarray:
+    """uint8 [height, len(labels) * panel_width, 3]: dark grey with each label in white, centred over its
+    panel and clipped to it (Pillow's default font)."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    try:
+        font = ImageFont.load_default(size=height - 4)
+    except TypeError:  # Pillow < 10.1: the fixed bitmap font
+        font = ImageFont.load_default()
+    strip = np.full((height, len(labels) * panel_width, 3), 48, np.uint8)
+    for i, text in enumerate(labels):
+        cell = Image.new("RGB", (panel_width, height), (48, 48, 48))
+        d = ImageDraw.Draw(cell)
+        x0, y0, x1, y1 = d.textbbox((0, 0), text, font=font)
+        d.text(((panel_width - (x1 - x0)) / 2 - x0, (height - (y1 - y0)) / 2 - y0), text, fill=(255, 255, 255),
+               font=font)
+        strip[:, i * panel_width:(i + 1) * panel_width] = np.asarray(cell)
+    strip.setflags(write=False)  # shared by the cache
+    return strip
 
 
 class BackgroundWriter:
@@ -141,15 +176,14 @@ class BackgroundWriter:
 
 
 def plot_curves(history: dict, path: str) -> bool:
-    """Plot ``history`` lists (keys ``it``, ``loss``, ``psnr``, ``points``, ``faces``) to ``path``.
-    Returns False without writing when matplotlib is missing or the history is empty."""
-    try:
-        import matplotlib
+    """Plot ``history`` lists (keys ``it``, ``loss``, ``psnr``, ``points``, ``faces``; ``test_it`` /
+    ``test_psnr``: test-view PSNR, drawn on the PSNR panel) to ``path``. Returns False without writing when
+    the history is empty."""
+    import matplotlib
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        return False
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
     it = history.get("it", [])
     if not it:
         return False
@@ -160,7 +194,12 @@ def plot_curves(history: dict, path: str) -> bool:
         y = history.get(k, [])
         n = min(len(it), len(y))
         if n:
-            ax.plot(it[:n], y[:n], lw=1.2)
+            ax.plot(it[:n], y[:n], lw=1.2, label="train")
+        if k == "psnr" and history.get("test_psnr"):
+            tx, ty = history.get("test_it", []), history["test_psnr"]
+            m = min(len(tx), len(ty))
+            ax.plot(tx[:m], ty[:m], "o-", ms=4, lw=1.2, label="test")
+            ax.legend(loc="lower right", fontsize=8)
         ax.set_xlabel("iteration")
         ax.set_title(label)
         if logy and n and min(y[:n]) > 0:

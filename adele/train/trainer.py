@@ -60,6 +60,7 @@ from adele.train.render import (EmptyMeshError, rasterize_views, render_mesh, sh
                                 visible_faces)
 from adele.train.schedule import Schedule
 from adele.train.distributed import SINGLE, average_gradients, broadcast_object, or_reduce_, shard, shard_rays
+from adele.train.loggers import open_logger, training_scalars
 from adele.train.timers import StageTimers
 from adele.eval.crop import roi_chamfer
 
@@ -682,7 +683,11 @@ class Trainer:
             # loss and PSNR stay on the device until one host read after the micro-batches (a host read per
             # micro-batch would stall the GPU queue each time)
             loss_sum, psnr_acc, n_psnr, vol_psnr = None, None, 0, None
+            terms = {}  # loss terms (detached device scalars summed over the micro-batches): stats["loss_<term>"]
             seen = None  # faces rasterized in any micro-batch (for the next prune)
+
+            def add_term(name, v):
+                terms[name] = v.detach() if name not in terms else terms[name] + v.detach()
 
             def rasterize_next():  # views, their device ids and the rasterization of the next micro-batch
                 with T("data"):
@@ -725,10 +730,15 @@ class Trainer:
                     with T("losses"):
                         l_photo = photo_l1(out["rgb"], gt)
                         l_mesh = t.lambda_photo * l_photo
+                        add_term("mesh_photo", l_photo)
                         if gtm is not None and t.lambda_mask > 0:
-                            l_mesh = l_mesh + t.lambda_mask * mask_mse(out["mask"], gtm)
+                            l_mask = mask_mse(out["mask"], gtm)
+                            l_mesh = l_mesh + t.lambda_mask * l_mask
+                            add_term("mesh_mask", l_mask)
                         if t.lambda_fairness > 0:
-                            l_mesh = l_mesh + t.lambda_fairness * fairness(verts_leaf, mesh.faces)
+                            l_fair = fairness(verts_leaf, mesh.faces)
+                            l_mesh = l_mesh + t.lambda_fairness * l_fair
+                            add_term("mesh_fairness", l_fair)
                         loss = lam_mesh * l_mesh
                         with torch.no_grad():
                             mse = ((out["rgb"] - gt) ** 2).mean()
@@ -747,6 +757,9 @@ class Trainer:
                             p = vol_psnr
                             psnr_acc = p if psnr_acc is None else psnr_acc + p
                             n_psnr += 1
+                        for name in ("photo", "mask", "eikonal"):
+                            if torch.is_tensor(vl.get(name)):
+                                add_term(f"vol_{name}", vl[name])
                         lv = lam_vol * vl["loss"]
                         loss = lv if loss is None else loss + lv
                 if loss is None:
@@ -780,7 +793,9 @@ class Trainer:
             lt = z if loss_sum is None else loss_sum.float()
             pt = z if psnr_acc is None else psnr_acc.float()
             vt = z if vol_psnr is None else vol_psnr.reshape(())
-            lval, pval, gfin, vpsnr = torch.stack([lt, pt, self._grads_finite_t().float(), vt]).tolist()
+            lval, pval, gfin, vpsnr, *tvals = torch.stack(
+                [lt, pt, self._grads_finite_t().float(), vt] + [v.float().reshape(()) for v in terms.values()]).tolist()
+            stats.update({f"loss_{k}": v / accum for k, v in zip(terms, tvals)})  # per micro-batch, unweighted
             if vol_psnr is not None:
                 stats["vol_psnr"] = vpsnr  # the last micro-batch's
             lval /= accum
@@ -1058,13 +1073,14 @@ def evaluate(trainer: Trainer, out_dir: Optional[str] = None, write_outputs: boo
         res.update(im)
         mark("image_metrics")
         if write_outputs and out_dir:
-            from adele.train.previews import preview_grid_u8, write_png
+            from adele.train.previews import PANEL_LABELS, preview_grid_u8, write_png
 
             gt = views.images if cfg.eval.render_scale == 1.0 else None
             if gt is not None:
                 k = min(4, len(gt))
                 for name, key in (("final_test.png", "native"), ("final_test_albedo.png", "albedo")):
-                    img = preview_grid_u8(gt[:k], {kk: v[:k] for kk, v in renders[key].items()}).cpu()
+                    labels = PANEL_LABELS if key == "native" else ("GT", "albedo") + PANEL_LABELS[2:]
+                    img = preview_grid_u8(gt[:k], {kk: v[:k] for kk, v in renders[key].items()}, labels=labels).cpu()
                     jobs.append(pool.submit(write_png, os.path.join(out_dir, "previews", name), img, 1))
                 mark("previews")
         res.update(_chamfer_metrics(trainer, scene, cfg, gv, gf))
@@ -1268,6 +1284,8 @@ def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, eva
         bar = tqdm(total=total, initial=tr.iteration, dynamic_ncols=True, desc="adele", unit="it")
     status = "completed"
     writer = BackgroundWriter() if run_dir else None  # previews and checkpoints, off the training thread
+    rlog = open_logger(cfg, run_dir, tr.iteration)  # train.logger (adele.train.loggers); a no-op without run_dir
+    last_log = (tr.iteration, tr.wall_time_s)  # (iteration, training seconds) of the previous log, for step_ms
     wall0 = tr.wall_time_s
     t0 = time.perf_counter()
     setup0 = tr.setup_time_s  # earlier processes' setup; this one's is added so a checkpoint carries the sum
@@ -1305,6 +1323,9 @@ def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, eva
                               "sigma %.1f inv_s %.1f time %.1fs%s", done, st["loss"], st["psnr"], st["points"],
                               st["faces"], st["lambda_mesh"], st["lambda_vol"], st["sigma"], st["inv_s"],
                               tr.wall_time_s, mem)
+                    step_ms = 1e3 * (tr.wall_time_s - last_log[1]) / max(tr.iteration - last_log[0], 1)
+                    rlog.log_scalars(done, training_scalars(st, step_ms, peak_memory(tr.dev)))
+                    last_log = (tr.iteration, tr.wall_time_s)
                 if bar is not None:
                     bar.update(1)
                     if done % 5 == 0 or tr.iteration == end:
@@ -1314,8 +1335,14 @@ def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, eva
                 if run_dir and pv_cams is not None and tr.schedule.preview(done) and tr.iteration < end:
                     t_side = time.perf_counter()
                     _write_preview(tr, pv_cams, preview_views.images[pv_idx],
-                                   os.path.join(run_dir, "previews", f"iter_{done:07d}.png"), writer)
+                                   os.path.join(run_dir, "previews", f"iter_{done:07d}.png"), writer,
+                                   lambda img, s=done: rlog.log_image(s, "previews/iter", img))
                     side.append(f"preview {time.perf_counter() - t_side:.2f} s")
+                ev = int(cfg.train.eval_every)
+                if run_dir and ev > 0 and tr.iteration % ev == 0 and tr.iteration < end and len(scene.test):
+                    t_side = time.perf_counter()
+                    _log_test_psnr(tr, scene.test, done, rlog)
+                    side.append(f"test PSNR {time.perf_counter() - t_side:.2f} s")
                 if run_dir and tr.schedule.checkpoint(tr.iteration):
                     t_side = time.perf_counter()
                     last_ckpt = tr.save(writer=writer)
@@ -1332,6 +1359,7 @@ def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, eva
                     break
     except BaseException:
         _close_writer(writer)  # what was submitted is still written
+        rlog.close()
         raise
     finally:
         if bar is not None:
@@ -1347,15 +1375,25 @@ def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, eva
         if run_dir:
             with open(os.path.join(run_dir, "history.json"), "w") as f:
                 json.dump(tr.history, f)
-            writer.submit(_write_curves, dict(tr.history), os.path.join(run_dir, "curves.png"))
         if will_eval:
             t_eval = time.perf_counter()
             metrics = evaluate(tr, run_dir, write_outputs=run_dir is not None)
+            if run_dir and math.isfinite(metrics.get("psnr", math.nan)) and metrics.get("image_split") == "test":
+                tr.history.setdefault("test_it", []).append(tr.iteration - 1)  # the final test PSNR on the curve
+                tr.history.setdefault("test_psnr", []).append(float(metrics["psnr"]))
+                with open(os.path.join(run_dir, "history.json"), "w") as f:
+                    json.dump(tr.history, f)
+    except BaseException:
+        rlog.close()
+        raise
     finally:
+        if run_dir:  # plotted after the evaluation, whose test PSNR it shows
+            writer.submit(_write_curves, dict(tr.history), os.path.join(run_dir, "curves.png"))
         _close_writer(writer)  # the checkpoint and curves are on disk from here on
     if save_last:
         log.info("checkpoint %s", last_ckpt)
     if status == "interrupted":
+        rlog.close()
         log.warning("stopped at iteration %d; resume with --resume", tr.iteration)
         return TrainResult("interrupted", tr.iteration, run_dir)
     if will_eval:
@@ -1377,12 +1415,14 @@ def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, eva
             with open(os.path.join(run_dir, "metrics.json.tmp"), "w") as f:
                 json.dump(metrics, f, indent=2, default=_json_default)
             os.replace(os.path.join(run_dir, "metrics.json.tmp"), os.path.join(run_dir, "metrics.json"))
+            rlog.log_final(tr.iteration - 1, metrics, run_dir)
         log.info("done: chamfer %s, PSNR %.2f dB (supersampled %.2f, albedo %.2f), SSIM %.4f, %d faces, "
                  "watertight %s, %.1f s",
                  _fmt(metrics.get("chamfer")), metrics.get("psnr", float("nan")),
                  metrics.get("psnr_ss", float("nan")), metrics.get("psnr_albedo", float("nan")),
                  metrics.get("ssim", float("nan")),
                  metrics["num_faces"], metrics.get("watertight"), metrics["wall_time_s"])
+    rlog.close()
     return TrainResult(status, tr.iteration, run_dir, metrics)
 
 
@@ -1411,15 +1451,16 @@ def _write_curves(history: dict, path: str) -> None:
     from adele.train.previews import plot_curves
 
     if plot_curves(history, path) is False:
-        log.info("curves.png skipped (matplotlib not installed)")
+        log.info("curves.png skipped (no iteration logged)")
 
 
-def _write_preview(tr: Trainer, cams, gt, path: str, writer=None) -> None:
+def _write_preview(tr: Trainer, cams, gt, path: str, writer=None, also=None) -> None:
     """Render ``cams`` with the current mesh -- scaled down to ``train.preview_max_side`` pixels on the
-    longer side, ``gt`` [B,H,W,3] area-averaged to match -- and write the preview grid to ``path``: the
-    grid is built and quantised on the device, the PNG encoded on ``writer``'s thread when given."""
+    longer side, ``gt`` [B,H,W,3] area-averaged to match -- and write the labelled preview grid to ``path``:
+    the grid is built and quantised on the device, the PNG encoded on ``writer``'s thread when given, where
+    ``also(image)`` (e.g. the run logger) gets the uint8 grid too."""
     from adele.data.scene import downscale_images
-    from adele.train.previews import preview_grid_u8, write_png
+    from adele.train.previews import PANEL_LABELS, preview_grid_u8, write_png
 
     try:
         mesh = tr.extract_mesh(grad=False)
@@ -1431,10 +1472,40 @@ def _write_preview(tr: Trainer, cams, gt, path: str, writer=None) -> None:
             cams = cams.scaled(cap / side)
             gt = downscale_images(gt, (cams.height, cams.width))
         out = tr.render_views(cams, mesh=mesh, n_samples=1)
-        img = preview_grid_u8(gt, out).cpu()
+        img = preview_grid_u8(gt, out, labels=PANEL_LABELS).cpu()
         if writer is None:
             write_png(path, img, compression=1)
+            if also is not None:
+                also(img)
         else:
             writer.submit(write_png, path, img, compression=1)
+            if also is not None:
+                writer.submit(also, img)
     except Exception as e:  # noqa: BLE001 -- a preview must never kill training
         log.warning("preview failed: %s: %s", type(e).__name__, e)
+
+
+def _log_test_psnr(tr: Trainer, views, it: int, rlog) -> None:
+    """Mean PSNR of the current mesh's renders (one offset sample, as the previews) of the test ``views``, four
+    at a time: appended to the history (``test_it`` / ``test_psnr``, the test curve of curves.png) and logged
+    as ``test/psnr``."""
+    from adele.eval.metrics import mean_psnr, psnr
+
+    try:
+        mesh = tr.extract_mesh(grad=False)
+        if mesh.num_faces == 0:
+            return
+        per_view = []
+        with torch.no_grad():
+            for i in range(0, len(views), 4):
+                idx = list(range(i, min(i + 4, len(views))))
+                rgb = tr.render_views(views.cameras[idx], mesh=mesh, n_samples=1)["rgb"].float().cpu().clamp(0, 1)
+                per_view += [psnr(rgb[j], views.images[i + j]) for j in range(len(idx))]
+        value = mean_psnr(per_view)
+    except Exception as e:  # noqa: BLE001 -- a test metric must never kill training
+        log.warning("test PSNR failed: %s: %s", type(e).__name__, e)
+        return
+    tr.history.setdefault("test_it", []).append(it)
+    tr.history.setdefault("test_psnr", []).append(value)
+    rlog.log_scalars(it, {"test/psnr": value})
+    log.info("iteration %d: test PSNR %.2f dB (%d views)", it, value, len(views))
