@@ -43,7 +43,8 @@ from .imageio import is_image_file
 _GL_TO_CV = GL_TO_CV.double().numpy()
 
 
-def _read_json(path: str) -> dict:
+def read_transforms_json(path: str) -> dict:
+    """A transforms JSON (Blender / instant-ngp / nerfstudio): an object with a ``frames`` list; errors name ``path``."""
     if not os.path.isfile(path):
         raise MissingFileError(f"camera file not found: {path}")
     try:
@@ -70,22 +71,23 @@ def _resolve_image(root: str, file_path: str, json_path: str) -> str:
     raise MissingFileError(f"image file not found: {p} (listed in {json_path})")
 
 
+def json_number(src: dict, key: str, what: str) -> Optional[float]:
+    """``src[key]`` as a finite float (None when absent); :class:`DatasetError` naming ``what`` and the key."""
+    v = src.get(key)
+    if v is None:
+        return None
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        raise DatasetError(f"{what}: '{key}' must be a number, got {v!r}") from None
+    if not math.isfinite(v):
+        raise DatasetError(f"{what}: '{key}' is NaN or inf")
+    return v
+
+
 def _intrinsics_fn(d: dict, json_path: str):
     """K as a function of the stored image size (W, H), from the JSON's camera keys."""
-
-    def num(key):
-        v = d.get(key)
-        if v is None:
-            return None
-        try:
-            v = float(v)
-        except (TypeError, ValueError):
-            raise DatasetError(f"{json_path}: '{key}' must be a number, got {v!r}") from None
-        if not math.isfinite(v):
-            raise DatasetError(f"{json_path}: '{key}' is NaN or inf")
-        return v
-
-    ax, ay, flx, fly, cx, cy = (num(k) for k in ("camera_angle_x", "camera_angle_y", "fl_x", "fl_y", "cx", "cy"))
+    ax, ay, flx, fly, cx, cy = (json_number(d, k, json_path) for k in ("camera_angle_x", "camera_angle_y", "fl_x", "fl_y", "cx", "cy"))
     if ax is None and flx is None:
         raise DatasetError(f"{json_path}: needs 'camera_angle_x' (or 'fl_x') for the focal length")
     if ax is not None and not (0 < ax < math.pi):
@@ -107,7 +109,7 @@ def _intrinsics_fn(d: dict, json_path: str):
 def read_split(root: str, json_name: str) -> RawSplit:
     """Parse one ``transforms_*.json`` into a :class:`RawSplit` (no pixels decoded). OpenCV c2w."""
     json_path = os.path.join(root, json_name)
-    d = _read_json(json_path)
+    d = read_transforms_json(json_path)
     paths, c2ws, names = [], [], []
     for i, fr in enumerate(d["frames"]):
         if not isinstance(fr, dict) or "file_path" not in fr or "transform_matrix" not in fr:

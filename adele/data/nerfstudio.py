@@ -30,14 +30,13 @@ Normalisation: optical axes (:mod:`adele.data.scene`).
 
 from __future__ import annotations
 
-import json
-import math
 import os
 from typing import Optional
 
 import numpy as np
 
 from ..cameras import GL_TO_CV
+from .blender import json_number, read_transforms_json
 from .colmap import undistort_splits
 from .neus import split_indices
 from .scene import (
@@ -73,34 +72,15 @@ def _json_path(path: str) -> str:
 
 
 def _read(json_path: str) -> dict:
-    try:
-        with open(json_path) as f:
-            d = json.load(f)
-    except json.JSONDecodeError as e:
-        raise DatasetError(f"{json_path}: invalid JSON: {e}") from None
-    if not isinstance(d, dict) or not isinstance(d.get("frames"), list):
-        raise DatasetError(f"{json_path}: expected an object with a 'frames' list")
+    d = read_transforms_json(json_path)
     if not d["frames"]:
         raise DatasetError(f"empty split: {json_path} has no frames")
     return d
 
 
-def _num(src: dict, key: str, what: str) -> Optional[float]:
-    v = src.get(key)
-    if v is None:
-        return None
-    try:
-        v = float(v)
-    except (TypeError, ValueError):
-        raise DatasetError(f"{what}: '{key}' must be a number, got {v!r}") from None
-    if not math.isfinite(v):
-        raise DatasetError(f"{what}: '{key}' is NaN or inf")
-    return v
-
-
 def _camera(d: dict, fr: dict, what: str, undistort: bool, size_of) -> tuple:
     """(K [3,3], (w, h), distortion (COLMAP model, coefficients) or None) of one frame."""
-    v = {k: _num(fr, k, what) if k in fr else _num(d, k, what) for k in _INTRINSIC_KEYS}
+    v = {k: json_number(fr, k, what) if k in fr else json_number(d, k, what) for k in _INTRINSIC_KEYS}
     if v["fl_x"] is None:
         raise DatasetError(f"{what}: needs 'fl_x' (focal length in pixels), at the top level or in the frame")
     w, h = v["w"], v["h"]
