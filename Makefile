@@ -8,7 +8,7 @@
 PYTHON ?= python3
 VENV ?= .venv
 TORCH ?= torch==2.13.0
-EXTRAS ?= dev,plot
+EXTRAS ?= dev,colmap,video,tensorboard  # the optional features the tests exercise (wandb's test skips without it)
 DEVICE ?= cpu
 ARGS ?=
 PYTEST_ARGS ?=

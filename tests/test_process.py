@@ -55,7 +55,7 @@ def demo_photos(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("photos")
     syn = ensure_scene(SyntheticParams(views=40, test_views=0, width=512, height=512, gt_points=100, supersample=2,
-                                       detail=0.6))
+                                       detail=1.0))
     frames = json.load(open(os.path.join(syn, "transforms_train.json")))["frames"]
     os.makedirs(root / "jpg")
     os.makedirs(root / "masks")

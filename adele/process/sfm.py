@@ -123,8 +123,9 @@ def reconstruct(image_dir: str, names: list, work_dir: str, opts: SfmOptions) ->
     with _stage(opts, "incremental mapping", times):
         bar, recs = _MappingBar(len(names)), {}
         try:
-            recs = pycolmap.incremental_mapping(db, image_dir, models_dir, pycolmap.IncrementalPipelineOptions(),
-                                                next_image_callback=bar.step)
+            mapping = pycolmap.IncrementalPipelineOptions()
+            mapping.random_seed = 0  # fixed RANSAC draws (multi-threaded matching and BA still vary the model slightly)
+            recs = pycolmap.incremental_mapping(db, image_dir, models_dir, mapping, next_image_callback=bar.step)
         finally:
             bar.close(max((r.num_reg_images() for r in recs.values()), default=0))
     recs = {k: r for k, r in recs.items() if r.num_reg_images() >= 3}
