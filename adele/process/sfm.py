@@ -7,8 +7,9 @@ what :mod:`adele.data.colmap` loads as it is; :func:`undistort_masks` applies th
 images (``pycolmap.undistort_image`` with the same options).
 
 Feature options (``features``): ``affine`` (default) estimates affine-covariant SIFT frames with
-domain-size pooling and matches with guided matching -- on 40 views of the demo solid spread over a sphere
-(~30 degrees between neighbours) it registered all 40 views where ``plain`` (COLMAP's defaults) registered 10.
+domain-size pooling and matches with guided matching -- on 40 views (512 px, albedo detail 0.6) of the demo
+solid on a sphere (~30 degrees between neighbours) it registered all 40 views where ``plain`` (COLMAP's
+defaults) registered 10.
 
 Sequential matching pairs each image with the next ``sequential_overlap`` ones (and quadratically farther
 ones), without COLMAP's loop detection (it needs a vocabulary tree file): a video that comes back to its
