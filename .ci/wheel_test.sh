@@ -8,7 +8,8 @@ PY=${1:-python3}
 TORCH=${2:-torch==2.13.0}
 REPO=$(cd "$(dirname "$0")/.." && pwd)
 TMP=$(mktemp -d "${TMPDIR:-/tmp}/adele-wheel-test.XXXXXX")
-trap 'rm -rf "$TMP"' EXIT
+cleanup() { local t=$(date +%s); rm -rf "$TMP"; echo "wheel-test: cleanup $(($(date +%s) - t)) s"; }
+trap cleanup EXIT
 t0=$(date +%s)
 ISOLATION=
 "$PY" -c "import setuptools" 2>/dev/null && ISOLATION=--no-build-isolation  # else pip fetches setuptools
@@ -23,8 +24,9 @@ assert "adele/configs/demo.yaml" in cfgs, f"{sys.argv[1]}: no adele/configs/demo
 print(f"wheel-test: {sys.argv[1].rsplit('/', 1)[-1]}: {len(names)} files, {len(cfgs)} packaged configs")
 PYEOF
 "$PY" -m venv "$TMP/venv"
-"$TMP/venv/bin/python" -m pip install --quiet $TORCH
-"$TMP/venv/bin/python" -m pip install --quiet "$WHEEL"
+# --no-compile: no .pyc for the thousands of modules of torch & co. (they compile on import, as needed)
+"$TMP/venv/bin/python" -m pip install --quiet --no-compile $TORCH
+"$TMP/venv/bin/python" -m pip install --quiet --no-compile "$WHEEL"
 t1=$(date +%s)
 mkdir "$TMP/empty"
 cd "$TMP/empty"
@@ -32,6 +34,7 @@ cd "$TMP/empty"
 export ADELE_CACHE="$TMP/empty/cache"
 "$TMP/venv/bin/python" -c "import adele, sys; p = adele.__file__; assert p.startswith('$TMP/venv/'), p; print('wheel-test: adele from', p)"
 "$TMP/venv/bin/adele-train" --list-configs | grep -q "^  demo "
+"$TMP/venv/bin/adele-process" --help > /dev/null
 "$TMP/venv/bin/adele-train" --config demo --device cpu --out "$TMP/empty/run" train.iterations=5
 for f in config.yaml mesh.ply metrics.json curves.png; do
     test -s "$TMP/empty/run/$f" || { echo "wheel-test: $TMP/empty/run/$f missing" >&2; exit 1; }
