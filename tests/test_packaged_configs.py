@@ -77,7 +77,7 @@ def test_field_help_comes_from_the_comments_in_config_py():
     assert h[("ModelConfig", "backend")].inline == "hash grid back end: torch | warp"
     assert h[("ModelConfig", "hashgrid_regather")].above[0].startswith("warp back end: recompute")
     assert h[("DataConfig", "use_masks")].text == ""
-    assert h[("DataConfig", "undistort")].text.startswith("COLMAP: resample")
+    assert h[("DataConfig", "undistort")].text.startswith("COLMAP / nerfstudio: resample")
     # a field spread over several lines gets its trailing comments, and a comment above stops at code
     src = ("class X:\n    a: int = 1  # one\n\n    # about b\n    # more\n    b: tuple = (\n        1,  # first\n"
            "    )  # second\n    c: int = 0\n")
