@@ -285,6 +285,11 @@ RULES: dict[str, Rule] = {
     "train.vertex_grad_clip": number(0.0),
     "train.lr_background": positive(optional=True),
     "train.lr_embedding": positive(optional=True),
+    "train.viewer": flag(),
+    "train.viewer_every": integer(1),
+    "train.viewer_port": integer(0, 65535),
+    "train.viewer_host": text(),
+    "train.logger": one_of("none", "tensorboard", "wandb"),
     # eval
     "eval.chamfer_samples": integer(1),
     "eval.fscore_threshold": positive(),
