@@ -376,7 +376,7 @@ EXPORT_CASES = [
     X("run-missing", lambda c: ([c.path("norun")], ["norun"])),
     X("checkpoint-missing", lambda c: ([c.run(), "--checkpoint", c.path("ck.pt")], ["ck.pt"])),
     X("iteration-missing", lambda c: ([c.run(), "--iteration", "3"], ["iteration 3"])),
-    X("out-extension", lambda c: ([c.run(), "--out", c.path("m.stl")], ["--out", ".ply or .obj"])),
+    X("out-extension", lambda c: ([c.run(), "--out", c.path("m.stl")], ["--out", ".ply/.obj/.glb"])),
     X("out-is-directory", lambda c: (os.makedirs(c.path("m.ply")) or [c.run(), "--out", c.path("m.ply")],
                                      ["--out", "is a directory"])),
     X("out-under-a-file", lambda c: (c.write("f", "x") and [c.run(), "--out", c.path("f", "m.ply")],

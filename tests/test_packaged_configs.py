@@ -74,7 +74,7 @@ def test_field_help_comes_from_the_comments_in_config_py():
         cls = type(getattr(C.Config(), sec))
         for f in dataclasses.fields(cls):
             assert (cls.__name__, f.name) in h, (sec, f.name)
-    assert h[("ModelConfig", "backend")].inline == "hash grid back end: torch | warp"
+    assert h[("ModelConfig", "backend")].inline.startswith("hash grid back end: warp")
     assert h[("ModelConfig", "hashgrid_regather")].above[0].startswith("warp back end: recompute")
     assert h[("DataConfig", "use_masks")].text == ""
     assert h[("DataConfig", "undistort")].text.startswith("COLMAP / nerfstudio: resample")
@@ -95,7 +95,7 @@ def test_show_config_reads_back_and_lists_help(tmp_path, monkeypatch, capsys):
     lines = out.splitlines()
     assert "  iterations: 5  # [default: 4500]" in lines
     assert "  betas: [0.8, 0.9]  # [default: [0.9, 0.99]]" in lines
-    assert "  backend: warp  # hash grid back end: torch | warp [default: torch]" in lines
+    assert "  backend: warp  # hash grid back end: warp (Warp kernels, the fast path) | torch (pure-torch reference)" in lines
     assert "  use_masks: true" in lines
     (tmp_path / "shown.yaml").write_text(out)
     want = load_config("demo", ["train.iterations=5", "train.betas=[0.8,0.9]"])
