@@ -131,7 +131,7 @@ def vector(n: int, element: Rule, nonzero: bool = False) -> Rule:
 SEED = integer(0, 2**32 - 1)
 FRACTION = number(0.0, 1.0, lo_open=True)  # (0, 1]
 HASH_LOG2 = integer(1, 30)  # adele.model.hashgrid
-SH_DEGREE = integer(1, 5)  # adele.kernels.sh_ref.MAX_DEGREE
+SH_DEGREE = integer(1, 5)  # adele.ops.sh_ref.MAX_DEGREE
 
 #: every field of :class:`adele.config.Config`, keyed by "section.key" ("name" for the top level)
 RULES: dict[str, Rule] = {
@@ -331,7 +331,7 @@ def _some_branch(get) -> Optional[str]:
 
 def _warp_features(get) -> Optional[str]:
     f = get("model.n_features_per_level")
-    if get("model.backend") != "warp" or f in (1, 2, 4, 8):  # adele.kernels.hashgrid_warp.SUPPORTED_F
+    if get("model.backend") != "warp" or f in (1, 2, 4, 8):  # adele.ops.hashgrid_warp.SUPPORTED_F
         return None
     return f"model.n_features_per_level ({f}) must be 1, 2, 4 or 8 with model.backend=warp"
 

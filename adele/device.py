@@ -146,7 +146,7 @@ def peak_memory(dev: torch.device) -> dict:
     if dev.type == "cuda":
         out["torch_cuda_peak_mb"] = torch.cuda.max_memory_allocated(dev) / 2**20
         try:
-            from adele.kernels._wp import wp
+            from adele.ops._wp import wp
 
             d = f"cuda:{dev.index or 0}"
             if wp.is_mempool_enabled(d):

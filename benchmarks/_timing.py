@@ -19,7 +19,7 @@ def sync_torch(device: torch.device) -> None:
 
 def sync(device: torch.device) -> None:
     """Wait for torch's and Warp's queued work on ``device`` (Warp's CPU device for a CPU one)."""
-    from adele.kernels._wp import wp
+    from adele.ops._wp import wp
 
     sync_torch(device)
     wp.synchronize_device("cpu" if device.type == "cpu" else f"cuda:{device.index or 0}")

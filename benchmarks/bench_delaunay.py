@@ -45,7 +45,7 @@ from adele.device import cpu_name  # noqa: E402
 
 def device_name(device: str) -> str:
     if device.startswith("cuda"):
-        from adele.kernels._wp import wp
+        from adele.ops._wp import wp
 
         return wp.get_device(device).name
     return cpu_name()
@@ -157,7 +157,7 @@ def main():
     args = ap.parse_args()
 
     from adele.delaunay import warp as dw
-    from adele.kernels._wp import wp
+    from adele.ops._wp import wp
 
     dev = "cuda:0" if args.device == "cuda" else args.device
     sizes = ([int(float(s)) for s in args.points.split(",")] if args.points else

@@ -24,7 +24,7 @@ it): peak resident set size during one call minus the RSS before it (Linux VmHWM
 autograd backward; ``torch_compute_ops`` leaves out views/metadata ops such as view/reshape/permute/
 detach, ``torch_alloc_ops`` counts empty/zeros allocations).
 
-Warp kernel variants (:data:`adele.kernels.hashgrid_warp.CONFIG`: levels per thread ``lpt``, vector
+Warp kernel variants (:data:`adele.ops.hashgrid_warp.CONFIG`: levels per thread ``lpt``, vector
 row accesses ``vec``, paired reductions ``pair``, register cap ``maxreg``, ``block_dim``): ``--config
 lpt=2,pair=0`` selects one for the whole run on the benchmarked device type (the ``ADELE_HASHGRID_*``
 environment variables do the same); ``--sweep`` times the Warp back end for a list of variants, one factor at a time from the
@@ -123,7 +123,7 @@ def _parse_config(text):
 def _apply_config(cfg, dev_type):
     """Set the Warp kernel variant of device type ``dev_type`` ("cpu" / "cuda"); returns the
     previous values (for restoring)."""
-    from adele.kernels import hashgrid_warp as hw
+    from adele.ops import hashgrid_warp as hw
 
     conf = hw.CONFIG[dev_type]
     old = dict(conf)
@@ -135,7 +135,7 @@ def _apply_config(cfg, dev_type):
 
 
 def _warp_config(dev_type):
-    from adele.kernels import hashgrid_warp as hw
+    from adele.ops import hashgrid_warp as hw
 
     return {k: (int(v) if isinstance(v, bool) else v) for k, v in hw.CONFIG[dev_type].items()}
 
@@ -143,7 +143,7 @@ def _warp_config(dev_type):
 def _sync(dev):
     if dev.is_cuda:
         torch.cuda.synchronize(dev.torch)
-    from adele.kernels._wp import wp
+    from adele.ops._wp import wp
 
     if dev.is_cuda:
         wp.synchronize_device(dev.warp)
@@ -227,7 +227,7 @@ def _count_step(fn):
     """(warp launches by kernel name, all aten ops, compute ops, allocation ops) of one call of fn."""
     from torch.utils._python_dispatch import TorchDispatchMode
 
-    from adele.kernels._wp import wp
+    from adele.ops._wp import wp
 
     launches = {}
     ops = []

@@ -1,4 +1,4 @@
-"""Benchmark: Warp marching tets (adele.kernels.marching_tets) vs the vectorised torch reference.
+"""Benchmark: Warp marching tets (adele.ops.marching_tets) vs the vectorised torch reference.
 
 Workload (as /work/shared/anchors/marching_tets_h100.md): ``points`` uniform in the ball of radius
 0.6 plus the 8 corners of [-1,1]^3, scipy Delaunay; SDF = |x| - 0.4 + 0.01 sin(20 x_0) (``x_0`` the
@@ -38,8 +38,8 @@ import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from adele.kernels.marching_tets import TetTopology, marching_tets, orient_tets  # noqa: E402
-from adele.kernels.marching_tets_ref import marching_tets_ref  # noqa: E402
+from adele.ops.marching_tets import TetTopology, marching_tets, orient_tets  # noqa: E402
+from adele.ops.marching_tets_ref import marching_tets_ref  # noqa: E402
 from _timing import sync, timeit  # noqa: E402
 
 

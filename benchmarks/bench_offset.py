@@ -1,4 +1,4 @@
-"""Benchmark: depth-offset sampling (adele.kernels.offset_sampling) forward + backward.
+"""Benchmark: depth-offset sampling (adele.ops.offset_sampling) forward + backward.
 
 Workload: ``--views`` x H x W pixels (default large: 4 x 1600 x 1200, small: 1 x 400 x 300), N
 samples per pixel (default 3), random unit rays / front-facing normals / t0 in [1, 3], learnable
@@ -22,8 +22,8 @@ import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from adele.kernels.offset_sampling import offset_sample  # noqa: E402
-from adele.kernels.offset_sampling_ref import offset_sample_ref  # noqa: E402
+from adele.ops.offset_sampling import offset_sample  # noqa: E402
+from adele.ops.offset_sampling_ref import offset_sample_ref  # noqa: E402
 from _timing import sync, timeit  # noqa: E402
 
 

@@ -1,4 +1,4 @@
-"""Benchmark: Warp rasterize + interpolate + antialias, forward + backward (adele.kernels.rasterize & co).
+"""Benchmark: Warp rasterize + interpolate + antialias, forward + backward (adele.ops.rasterize & co).
 
 Workload (exactly as /work/shared/anchors/nvdiffrast_h100.md, so the figures compare with nvdiffrast's):
 
@@ -26,7 +26,7 @@ Usage::
     python benchmarks/bench_raster.py --device cpu --subdiv 8 --views 1 --height 512 --width 512 --breakdown
     python benchmarks/bench_raster.py --device cuda --size large --set rasterize.BIG_TRIANGLE_PIXELS.cuda=128
 
-``--set module.NAME[.key]=value`` (repeatable) overrides a tuning constant of adele.kernels.<module> (rasterize,
+``--set module.NAME[.key]=value`` (repeatable) overrides a tuning constant of adele.ops.<module> (rasterize,
 interpolate, antialias) for the run, e.g. ``rasterize._QUEUE_THREADS.cuda=32`` or ``interpolate._BWD_RUN=8``; the
 overrides are echoed in each JSON line.
 """
@@ -48,10 +48,10 @@ import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from adele.kernels._wp import wp  # noqa: E402
-from adele.kernels.antialias import antialias, antialias_construct_topology_hash  # noqa: E402
-from adele.kernels.interpolate import interpolate  # noqa: E402
-from adele.kernels.rasterize import rasterize  # noqa: E402
+from adele.ops._wp import wp  # noqa: E402
+from adele.ops.antialias import antialias, antialias_construct_topology_hash  # noqa: E402
+from adele.ops.interpolate import interpolate  # noqa: E402
+from adele.ops.rasterize import rasterize  # noqa: E402
 
 SMALL = [(6, 1, 256, 256)]  # (subdivisions, views, height, width)
 LARGE = [(6, 4, 1024, 1024), (8, 4, 1024, 1024), (8, 4, 1200, 1600), (8, 1, 1200, 1600), (9, 4, 1200, 1600)]
@@ -256,16 +256,16 @@ def run(subdiv, views, H, W, device, repeats, breakdown, count=False):
 
 
 def apply_overrides(items):
-    """Apply ``module.NAME[.key]=value`` overrides to adele.kernels modules; returns them as a dict."""
+    """Apply ``module.NAME[.key]=value`` overrides to adele.ops modules; returns them as a dict."""
     done = {}
     for item in items:
         lhs, _, rhs = item.partition("=")
         parts = lhs.strip().split(".")
         if not rhs or len(parts) not in (2, 3) or parts[0] not in ("rasterize", "interpolate", "antialias"):
             raise SystemExit(f"--set {item!r}: expected module.NAME=value or module.NAME.key=value")
-        mod = importlib.import_module("adele.kernels." + parts[0])
+        mod = importlib.import_module("adele.ops." + parts[0])
         if not hasattr(mod, parts[1]):
-            raise SystemExit(f"--set {item!r}: adele.kernels.{parts[0]} has no {parts[1]}")
+            raise SystemExit(f"--set {item!r}: adele.ops.{parts[0]} has no {parts[1]}")
         value = ast.literal_eval(rhs.strip())
         if len(parts) == 2:
             setattr(mod, parts[1], value)
@@ -288,7 +288,7 @@ def main():
     ap.add_argument("--breakdown", action="store_true")
     ap.add_argument("--count-launches", action="store_true")
     ap.add_argument("--set", action="append", default=[], metavar="module.NAME[.key]=value",
-                    help="override a tuning constant of adele.kernels.<module> (repeatable)")
+                    help="override a tuning constant of adele.ops.<module> (repeatable)")
     ap.add_argument("--cull-backfaces", action="store_true",
                     help="rasterize(..., cull=-1): skip back faces (not the anchor's workload; the noisy sphere's "
                          "few folded, visible back faces are dropped too)")

@@ -208,7 +208,7 @@ def part_repair(args) -> None:
         if dev.type == "cuda":
             torch.cuda.synchronize(dev)
         try:
-            from adele.kernels._wp import wp
+            from adele.ops._wp import wp
 
             wp.synchronize()
         except Exception:  # pragma: no cover

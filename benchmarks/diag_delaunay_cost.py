@@ -27,7 +27,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from adele.delaunay import predicates as dp  # noqa: E402
 from adele.delaunay import search as ds  # noqa: E402
 from adele.delaunay import warp as dw  # noqa: E402
-from adele.kernels._wp import wp  # noqa: E402
+from adele.ops._wp import wp  # noqa: E402
 from bench_delaunay import load_points, make_points, upsample_points  # noqa: E402
 
 _KF = ds.KF

@@ -18,7 +18,7 @@ count (paper config: 16 levels, F = 2, T = 2^19, resolutions 32..2048, uniform r
   directly, no autograd).
 
 With ``--configs "lpt=1;regather=1;..."`` it instead times only the benchmark's step for each Warp kernel
-variant (:data:`adele.kernels.hashgrid_warp.CONFIG` keys, applied on top of the default; an empty entry
+variant (:data:`adele.ops.hashgrid_warp.CONFIG` keys, applied on top of the default; an empty entry
 is the default), so variants can be compared by device time (``kernel_sum``) as well as wall time.
 
 Usage: python benchmarks/diag_hashgrid_overhead.py --device cuda [--repeat 30] [--table]
@@ -41,7 +41,7 @@ sys.path.insert(0, HERE)
 import torch  # noqa: E402
 
 from adele.device import device_name, init_warp, resolve_device  # noqa: E402
-from adele.kernels import hashgrid_warp as hw  # noqa: E402
+from adele.ops import hashgrid_warp as hw  # noqa: E402
 from adele.model.hashgrid import HashGrid  # noqa: E402
 from bench_hashgrid import _apply_config, _parse_config, _pipelined, make_points, morton_codes  # noqa: E402
 from profile_kernels import _sync  # noqa: E402

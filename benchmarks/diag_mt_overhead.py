@@ -26,8 +26,8 @@ import torch  # noqa: E402
 from adele.device import init_warp  # noqa: E402
 import importlib  # noqa: E402
 
-mtmod = importlib.import_module("adele.kernels.marching_tets")
-from adele.kernels.marching_tets import TetTopology, marching_tets  # noqa: E402
+mtmod = importlib.import_module("adele.ops.marching_tets")
+from adele.ops.marching_tets import TetTopology, marching_tets  # noqa: E402
 
 _INNER = []  # Python-level duration of _MarchingTetsFn.backward (whatever thread autograd runs it on)
 

@@ -42,7 +42,7 @@ class _Count(TorchDispatchMode):
 
 def main(argv=None) -> int:
     from _diag_setup import trainer_for, window_parser, windows
-    from adele.kernels._wp import wp
+    from adele.ops._wp import wp
     from adele.train.timers import StageTimers
 
     a = window_parser(__doc__.split("\n\n")[0], warmup=1, top=25).parse_args(argv)

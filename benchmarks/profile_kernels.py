@@ -39,7 +39,7 @@ def _sync(device):
 
 def build_raster(args, device):
     import bench_raster as br
-    from adele.kernels import antialias_construct_topology_hash
+    from adele.ops import antialias_construct_topology_hash
 
     verts, tri, mvp, col, R = br.make_workload(args.subdiv, args.views, args.height, args.width, device)
     topo = antialias_construct_topology_hash(tri)
@@ -49,7 +49,7 @@ def build_raster(args, device):
 
 def build_mt(args, device):
     import bench_marching_tets as bm
-    from adele.kernels.marching_tets import TetTopology, marching_tets
+    from adele.ops.marching_tets import TetTopology, marching_tets
 
     p, tets_np, _ = bm.make_grid(args.points, 0, args.backend)
     verts = torch.from_numpy(p).float().to(device)

@@ -1,4 +1,4 @@
-"""Tests for adele.kernels.antialias (conventions: docs/conventions.md): topology, forward / gradients vs the
+"""Tests for adele.ops.antialias (conventions: docs/conventions.md): topology, forward / gradients vs the
 float64 reference, and the geometric properties of nvdiffrast's analytic antialiasing."""
 
 from __future__ import annotations
@@ -10,10 +10,10 @@ import pytest
 import torch
 from conftest import DEVICES, requires_cuda
 
-from adele.kernels.antialias import TopologyHash, antialias, antialias_construct_topology_hash
-from adele.kernels.interpolate import interpolate
-from adele.kernels.raster_ref import antialias_ref, topology_ref
-from adele.kernels.rasterize import rasterize
+from adele.ops.antialias import TopologyHash, antialias, antialias_construct_topology_hash
+from adele.ops.interpolate import interpolate
+from adele.ops.raster_ref import antialias_ref, topology_ref
+from adele.ops.rasterize import rasterize
 
 NEAR, FAR = 0.1, 10.0
 
@@ -106,7 +106,7 @@ def test_topology_from_edges(device):
         assert torch.equal(got[manifold], ref[manifold])
         assert (got[~mask] == -1).all() and (got[dup] == -1).all()
     try:
-        from adele.kernels.marching_tets import mesh_edge_adjacency
+        from adele.ops.marching_tets import mesh_edge_adjacency
     except ImportError:
         return
     f = icosphere(2)[1]

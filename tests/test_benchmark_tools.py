@@ -142,7 +142,7 @@ def test_diag_hashgrid_overhead_reports_every_variant_on_cpu(capsys):
 
     import diag_hashgrid_overhead as dh
 
-    from adele.kernels import hashgrid_warp as hw
+    from adele.ops import hashgrid_warp as hw
 
     before = dict(hw.CONFIG["cpu"])
     dh.main(["--device", "cpu", "--sizes", "64", "--repeat", "1"])

@@ -1,10 +1,10 @@
-"""adele.kernels._wp.run_parallel / cpu_launch_threads: the CPU launch splitting glue."""
+"""adele.ops._wp.run_parallel / cpu_launch_threads: the CPU launch splitting glue."""
 
 import threading
 
 import pytest
 
-from adele.kernels import _wp
+from adele.ops import _wp
 
 
 def test_tasks_run_concurrently_once_the_key_is_warm():

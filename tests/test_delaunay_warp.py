@@ -376,7 +376,7 @@ def test_checker_and_certification_detect_corruption():
 
 
 def wp_tets(t, dl):
-    from adele.kernels._wp import wp
+    from adele.ops._wp import wp
 
     return wp.array(np.ascontiguousarray(t, dtype=np.int32), dtype=wp.vec4i, device=dl.device)
 

@@ -522,10 +522,10 @@ def test_sdf_first_layer_equals_concatenated_input(backend):
 
 @pytest.mark.parametrize("device", ["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
 def test_softplus_grad_kernel_matches_torch(device, monkeypatch):
-    """adele.kernels.softplus_grad (Warp) == aten.softplus_backward, with the same double backward (both
+    """adele.ops.softplus_grad (Warp) == aten.softplus_backward, with the same double backward (both
     inputs, across the linear threshold), central differences of the kernel pair, and through
     softplus_linear's eikonal-style second derivative."""
-    from adele.kernels.softplus_grad import softplus_grad, softplus_grad_ref, softplus_grad_warp
+    from adele.ops.softplus_grad import softplus_grad, softplus_grad_ref, softplus_grad_warp
     from adele.model.fields import softplus_linear
 
     gen = torch.Generator().manual_seed(21)

@@ -255,7 +255,7 @@ def test_warp_double_backward_matches_float64_reference(device):
         if backend == "ref":
             f = encode_reference(u, table, g.levels)
         else:
-            from adele.kernels.hashgrid_warp import WarpLevels, hashgrid_encode_warp
+            from adele.ops.hashgrid_warp import WarpLevels, hashgrid_encode_warp
 
             lv = WarpLevels(g._lv_scale, g._lv_res, g._lv_size, g._lv_off, g._lv_dense, g.n_entries)
             f = hashgrid_encode_warp(u.contiguous(), table, lv)
@@ -306,7 +306,7 @@ def test_validation_errors():
         HashGrid(**MEDIUM, aabb=[[0, 0, 0], [1, -1, 1]])
     with pytest.raises(TypeError, match="float32"):
         g.double()(torch.zeros(3, 3, dtype=torch.float64), backend="warp")
-    from adele.kernels.hashgrid_warp import WarpLevels, hashgrid_encode_warp
+    from adele.ops.hashgrid_warp import WarpLevels, hashgrid_encode_warp
 
     g = HashGrid(**MEDIUM)
     lv = WarpLevels(g._lv_scale, g._lv_res, g._lv_size, g._lv_off, g._lv_dense, g.n_entries)
@@ -406,7 +406,7 @@ def test_warp_variants_agree(device, variant, monkeypatch):
     # width changes) and the same gradients up to summation order as the device's default variant
     # (CUDA: lpt 4 with paired reductions, CPU: lpt 1 without); 6 levels: lpt 4 leaves a partial
     # group, lpt 7 a single one
-    from adele.kernels import hashgrid_warp as hw
+    from adele.ops import hashgrid_warp as hw
 
     gen = torch.Generator().manual_seed(9)
     g = HashGrid(**MEDIUM).to(device)
@@ -430,8 +430,8 @@ def test_warp_variants_agree(device, variant, monkeypatch):
 def test_cpu_level_split_is_bit_identical(variant, monkeypatch):
     # CPU launches split by level range over threads (forward, backward, double backward) give the
     # same bits as one launch, for any thread count: each level writes its own columns and table rows
-    from adele.kernels import _wp
-    from adele.kernels import hashgrid_warp as hw
+    from adele.ops import _wp
+    from adele.ops import hashgrid_warp as hw
 
     for k, v in variant.items():
         monkeypatch.setitem(hw.CONFIG["cpu"], k, v)
@@ -467,7 +467,7 @@ def test_cpu_level_split_is_bit_identical(variant, monkeypatch):
 
 
 def test_level_chunks_cover_the_levels_in_whole_groups(monkeypatch):
-    from adele.kernels import hashgrid_warp as hw
+    from adele.ops import hashgrid_warp as hw
 
     g = HashGrid(n_levels=12, log2_hashmap_size=12, base_resolution=4, max_resolution=256)
     levels = g._warp_levels()
@@ -506,7 +506,7 @@ def test_warp_aggregated_scatter_coherent_points(device, F, monkeypatch):
     # in runs of near-identical samples -- the case the aggregation is for -- give the same
     # features bit for bit and the same gradients up to summation order as the per-lane scatter, and as
     # the torch back end; the run structure is not vacuous (coarse levels share cells).
-    from adele.kernels import hashgrid_warp as hw
+    from adele.ops import hashgrid_warp as hw
 
     gen = torch.Generator().manual_seed(21)
     g = HashGrid(**MEDIUM, n_features_per_level=F).to(device)
@@ -538,7 +538,7 @@ def test_warp_regather_same_bits_less_memory(device, monkeypatch):
     # CONFIG["regather"]: the forward saves no dy/du ([L,3,P,F]) and the backward recomputes it from
     # the table rows with the forward's operations -> the same x gradient bit for bit (the table
     # gradient does not use dy/du; on CUDA its atomics may sum in another order)
-    from adele.kernels import hashgrid_warp as hw
+    from adele.ops import hashgrid_warp as hw
 
     gen = torch.Generator().manual_seed(12)
     g = HashGrid(**MEDIUM, backend="warp").to(device)
@@ -570,7 +570,7 @@ def test_warp_regather_same_bits_less_memory(device, monkeypatch):
 def test_warp_fused_normalisation_and_unaligned_table(device):
     # world points through the fused normalisation == normalize() then the unit-cube entry point,
     # bit for bit; a table view that is not 16-byte aligned takes the element-wise kernels
-    from adele.kernels.hashgrid_warp import hashgrid_encode_warp
+    from adele.ops.hashgrid_warp import hashgrid_encode_warp
 
     gen = torch.Generator().manual_seed(10)
     g = HashGrid(**MEDIUM, aabb=[[-0.7, -0.5, -0.6], [0.5, 0.7, 0.6]], backend="warp").to(device)
@@ -627,7 +627,7 @@ def test_warp_partial_gradients(device):
 def test_encode_with_xyz_is_the_concatenation(device, backend, F, monkeypatch):
     """encode_with_xyz == cat([features, (x - c) / s, zeros]) bit for bit, with the same first and
     second derivatives (Warp: one buffer, the feature columns of its gradient read in place)."""
-    from adele.kernels import hashgrid_warp as hw
+    from adele.ops import hashgrid_warp as hw
 
     gen = torch.Generator().manual_seed(13)
     g = HashGrid(**dict(MEDIUM, n_features_per_level=F), backend=backend).to(device)
@@ -668,7 +668,7 @@ def test_warp_rowpair_with_an_odd_row_stride(device, monkeypatch):
     """CONFIG["rowpair"] (two levels' feature rows per 16-byte store where aligned) gives
     the unpaired kernels' results when the row stride is odd (5 levels + the xyz tail: 7 F = 2 rows, so
     every other point's pairs are misaligned and take the 8-byte path) and the last group is partial."""
-    from adele.kernels import hashgrid_warp as hw
+    from adele.ops import hashgrid_warp as hw
 
     gen = torch.Generator().manual_seed(21)
     g = HashGrid(**dict(MEDIUM, n_levels=5), backend="warp").to(device)
@@ -736,7 +736,7 @@ def test_warp_backward_reads_a_column_slice_in_place(device):
 
 def test_warp_config_environment_is_validated(monkeypatch):
     """ADELE_HASHGRID_* switches are integers; a misspelt one is refused by name (not a bare int() error)."""
-    from adele.kernels import hashgrid_warp as hw
+    from adele.ops import hashgrid_warp as hw
 
     monkeypatch.setenv("ADELE_HASHGRID_AGG", "0")
     assert hw._device_config(4, 1, 0, "cuda", agg=1)["agg"] is False

@@ -1,4 +1,4 @@
-"""Tests for adele.kernels.interpolate (conventions: docs/conventions.md) against the float64 reference and
+"""Tests for adele.ops.interpolate (conventions: docs/conventions.md) against the float64 reference and
 finite differences."""
 
 from __future__ import annotations
@@ -9,9 +9,9 @@ import pytest
 import torch
 from conftest import DEVICES, requires_cuda
 
-from adele.kernels.interpolate import interpolate
-from adele.kernels.raster_ref import barycentrics_ref, interpolate_ref
-from adele.kernels.rasterize import rasterize
+from adele.ops.interpolate import interpolate
+from adele.ops.raster_ref import barycentrics_ref, interpolate_ref
+from adele.ops.rasterize import rasterize
 
 
 def scene(B=2, V=30, T=40, seed=0, res=(20, 24), min_cover=0.5):
@@ -72,7 +72,7 @@ def test_gradients_vs_reference(device):
 def test_backward_run_length(monkeypatch):
     """The attribute gradients of consecutive pixels of one triangle are summed before the atomics (_BWD_RUN
     pixels per thread): the run length only changes the summation order."""
-    I = importlib.import_module("adele.kernels.interpolate")
+    I = importlib.import_module("adele.ops.interpolate")
     pos, tri, rast, db = scene(seed=2)
     g = torch.Generator().manual_seed(4)
     attr = torch.randn(2, pos.shape[1], 3, generator=g)

@@ -14,13 +14,13 @@ def cfg_of(*overrides):
 
 def test_kernel_modules_follow_the_config():
     base = kp.kernel_modules(cfg_of(), "cpu")
-    assert "adele.kernels.marching_tets" in base and "adele.kernels.rasterize" in base
-    assert "adele.kernels.occupancy" in base  # demo: volumetric branch on
+    assert "adele.ops.marching_tets" in base and "adele.ops.rasterize" in base
+    assert "adele.ops.occupancy" in base  # demo: volumetric branch on
     assert "adele.delaunay.warp" not in base  # demo: scipy Delaunay
-    from adele.kernels import hashgrid_warp as hw
+    from adele.ops import hashgrid_warp as hw
 
     assert hw.warp_module_name(2, "cpu") in base  # the CPU variant (levels per thread etc. of CONFIG["cpu"])
-    assert "adele.kernels.occupancy" not in kp.kernel_modules(cfg_of("render.volumetric=false"), "cpu")
+    assert "adele.ops.occupancy" not in kp.kernel_modules(cfg_of("render.volumetric=false"), "cpu")
     from adele.delaunay.warp import WARP_MODULES
 
     dl = kp.kernel_modules(cfg_of("grid.backend=warp"), "cpu")
@@ -34,7 +34,7 @@ def test_kernel_modules_follow_the_config():
 def test_preload_compiles_the_modules():
     import warp as wp
 
-    names = ["adele.kernels.softplus_grad", "adele.kernels.sh_encode"]
+    names = ["adele.ops.softplus_grad", "adele.ops.sh_encode"]
     p = kp.KernelPreload(names, "cpu", max_workers=2).start()
     sec, waited = p.wait()
     assert p.error is None and sec >= 0.0 and waited >= 0.0
@@ -43,7 +43,7 @@ def test_preload_compiles_the_modules():
 
 
 def test_a_failed_preload_is_a_warning(caplog):
-    p = kp.KernelPreload(["adele.kernels.no_such_module"], "cpu").start()
+    p = kp.KernelPreload(["adele.ops.no_such_module"], "cpu").start()
     with caplog.at_level(logging.WARNING, logger="adele.train"):
         p.wait()
     assert isinstance(p.error, ModuleNotFoundError)
@@ -102,11 +102,11 @@ def test_compile_ahead_writes_sm90_binaries_without_a_gpu(monkeypatch, capsys):
 
     import warp as wp
 
-    monkeypatch.setattr(kp, "kernel_modules", lambda cfg, device: ["adele.kernels.softplus_grad"])
+    monkeypatch.setattr(kp, "kernel_modules", lambda cfg, device: ["adele.ops.softplus_grad"])
     assert kp.main(["--config", "configs/demo.yaml", "--arch", "90"]) == 0
     out = capsys.readouterr().out
     assert "compiling for sm_90" in out and "1 Warp modules" in out
-    found = glob.glob(os.path.join(wp.config.kernel_cache_dir, "wp_adele.kernels.softplus_grad_*", "*.sm90.cubin"))
+    found = glob.glob(os.path.join(wp.config.kernel_cache_dir, "wp_adele.ops.softplus_grad_*", "*.sm90.cubin"))
     assert found, os.listdir(wp.config.kernel_cache_dir)
     assert kp.main(["--config", "configs/demo.yaml", "--arch", "9"]) == 2  # not a compute capability
     assert kp.main(["--config", "configs/no_such.yaml", "--arch", "90"]) == 2

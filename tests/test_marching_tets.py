@@ -1,4 +1,4 @@
-"""Tests of adele.kernels.marching_tets (Warp) against geometry and the torch reference (CPU; CUDA
+"""Tests of adele.ops.marching_tets (Warp) against geometry and the torch reference (CPU; CUDA
 cases run when a GPU is present). Conventions: docs/conventions.md."""
 
 from __future__ import annotations
@@ -11,11 +11,11 @@ import pytest
 import torch
 from scipy.spatial import Delaunay
 
-from adele.kernels._wp import to_wp, wp
+from adele.ops._wp import to_wp, wp
 import importlib
 
-mtmod = importlib.import_module("adele.kernels.marching_tets")  # the module (the package exports the function)
-from adele.kernels.marching_tets import (
+mtmod = importlib.import_module("adele.ops.marching_tets")  # the module (the package exports the function)
+from adele.ops.marching_tets import (
     MTMesh,
     TetTopology,
     check_tet_orientation,
@@ -24,7 +24,7 @@ from adele.kernels.marching_tets import (
     orient_tets,
     tets_of_faces,
 )
-from adele.kernels.marching_tets_ref import NUM_TRIS, TET_EDGES, marching_tets_ref, tet_orientation_det
+from adele.ops.marching_tets_ref import NUM_TRIS, TET_EDGES, marching_tets_ref, tet_orientation_det
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 

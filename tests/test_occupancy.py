@@ -1,5 +1,5 @@
-"""Occupancy grid kernels and the ray-marching sampler (adele.kernels.occupancy) vs the float64 numpy
-reference (adele.kernels.occupancy_ref), invariants, and the OccupancyGrid update on an analytic sphere."""
+"""Occupancy grid kernels and the ray-marching sampler (adele.ops.occupancy) vs the float64 numpy
+reference (adele.ops.occupancy_ref), invariants, and the OccupancyGrid update on an analytic sphere."""
 
 import math
 
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from adele.kernels.occupancy import (
+from adele.ops.occupancy import (
     ROI_BALL,
     ROI_CUBE,
     GridSpec,
@@ -19,7 +19,7 @@ from adele.kernels.occupancy import (
     roi_intervals,
     unpack_bits,
 )
-from adele.kernels.occupancy_ref import ref_cell_index, ref_march, ref_pack_bits, ref_roi_interval
+from adele.ops.occupancy_ref import ref_cell_index, ref_march, ref_pack_bits, ref_roi_interval
 from adele.model.neus import OccupancyGrid
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])

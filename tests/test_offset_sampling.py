@@ -1,4 +1,4 @@
-"""Tests of adele.kernels.offset_sampling (Warp) against the float64 torch reference, finite
+"""Tests of adele.ops.offset_sampling (Warp) against the float64 torch reference, finite
 differences and the model's defining properties (paper App. A; docs/conventions.md)."""
 
 from __future__ import annotations
@@ -8,10 +8,10 @@ import math
 import pytest
 import torch
 
-from adele.kernels import offset_sampling as osm
-from adele.kernels._wp import to_wp, wp
-from adele.kernels.offset_sampling import ALPHA_EPS, ND_EPS, offset_sample
-from adele.kernels.offset_sampling_ref import offset_sample_ref
+from adele.ops import offset_sampling as osm
+from adele.ops._wp import to_wp, wp
+from adele.ops.offset_sampling import ALPHA_EPS, ND_EPS, offset_sample
+from adele.ops.offset_sampling_ref import offset_sample_ref
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 

@@ -1,5 +1,5 @@
-"""Tests for adele.kernels.rasterize (conventions: docs/conventions.md) against the float64 brute-force
-reference in adele.kernels.raster_ref."""
+"""Tests for adele.ops.rasterize (conventions: docs/conventions.md) against the float64 brute-force
+reference in adele.ops.raster_ref."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ from conftest import DEVICES, requires_cuda
 
 import importlib
 
-R = importlib.import_module("adele.kernels.rasterize")  # the module (the package exports the function)
-from adele.kernels.raster_ref import barycentrics_ref, rasterize_ref
-from adele.kernels.rasterize import rasterize
+R = importlib.import_module("adele.ops.rasterize")  # the module (the package exports the function)
+from adele.ops.raster_ref import barycentrics_ref, rasterize_ref
+from adele.ops.rasterize import rasterize
 
 NEAR, FAR = 0.1, 10.0
 

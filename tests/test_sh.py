@@ -99,7 +99,7 @@ def test_normalisation_shapes_and_gradients():
 
 
 # ---------------------------------------------------------------------------------------------
-# Warp kernel (adele.kernels.sh_encode) against the torch reference
+# Warp kernel (adele.ops.sh_encode) against the torch reference
 # ---------------------------------------------------------------------------------------------
 
 _DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
@@ -111,8 +111,8 @@ _DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 def test_warp_kernel_matches_reference(device, degree, normalize):
     """Values and d/d(direction) of the Warp kernel against the float64 torch reference (and, in
     float32, bit for bit without normalisation: same operations in the same order)."""
-    from adele.kernels.sh_encode import sh_encode_warp
-    from adele.kernels.sh_ref import sh_encode_ref
+    from adele.ops.sh_encode import sh_encode_warp
+    from adele.ops.sh_ref import sh_encode_ref
 
     g = torch.Generator().manual_seed(degree)
     d = (torch.randn(3000, 3, generator=g) * 2).to(device)
@@ -144,7 +144,7 @@ def test_warp_kernel_matches_reference(device, degree, normalize):
 
 
 def test_warp_kernel_finite_differences_and_determinism():
-    from adele.kernels.sh_encode import sh_encode_warp
+    from adele.ops.sh_encode import sh_encode_warp
 
     g = torch.Generator().manual_seed(7)
     d = torch.randn(64, 3, generator=g)
@@ -169,8 +169,8 @@ def test_warp_kernel_finite_differences_and_determinism():
 
 
 def test_warp_kernel_shapes_errors_and_dispatch(monkeypatch):
-    from adele.kernels.sh_encode import sh_encode_warp
-    from adele.kernels.sh_ref import sh_encode_ref
+    from adele.ops.sh_encode import sh_encode_warp
+    from adele.ops.sh_ref import sh_encode_ref
 
     monkeypatch.delenv("ADELE_SH_BACKEND", raising=False)
 

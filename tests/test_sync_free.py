@@ -85,7 +85,7 @@ def test_cuda_vertex_clip_and_visibility_marks():
 
 def test_cuda_march_start_does_not_sync_and_finishes_like_march_rays():
     pytest.importorskip("warp")
-    from adele.kernels.occupancy import GridSpec, march_rays, march_rays_start
+    from adele.ops.occupancy import GridSpec, march_rays, march_rays_start
 
     spec = GridSpec.around_roi(0.6, 32)
     gen = torch.Generator(device="cuda").manual_seed(1)

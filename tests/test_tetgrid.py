@@ -26,7 +26,7 @@ from adele.model.tetgrid import (
 )
 
 try:  # pure-torch reference marching tets (another helper's file); local fallback below
-    from adele.kernels.marching_tets_ref import marching_tets_ref as _mt_ref
+    from adele.ops.marching_tets_ref import marching_tets_ref as _mt_ref
 except Exception:  # pragma: no cover
     _mt_ref = None
 
@@ -366,7 +366,7 @@ def test_prune_keeps_active_ring_and_cage(caplog):
 
 
 def _mt_local(v, t, s):
-    """Tiny numpy marching tets (fallback when adele.kernels.marching_tets_ref is missing)."""
+    """Tiny numpy marching tets (fallback when adele.ops.marching_tets_ref is missing)."""
     v, t, s = v.double().numpy(), t.long().numpy(), s.double().numpy()
     edges = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
     verts, faces, ftet, vid = [], [], [], {}
@@ -400,7 +400,7 @@ def _mt_local(v, t, s):
 
 def _mt(v, t, s, impl):
     if impl == "warp":
-        from adele.kernels.marching_tets import marching_tets
+        from adele.ops.marching_tets import marching_tets
 
         m = marching_tets(v.float(), t, s.float())
         return m.verts, m.faces, m.face_tet, m.vert_edge
@@ -431,9 +431,9 @@ def _mesh_signature(points, tets, sdf, impl):
 def test_pruning_invariance_marching_tets(mt):
     """Removing vertices whose whole star has one SDF sign leaves the marching-tets mesh unchanged."""
     if mt == "ref" and _mt_ref is None:
-        pytest.skip("adele.kernels.marching_tets_ref not available")
+        pytest.skip("adele.ops.marching_tets_ref not available")
     if mt == "warp":
-        pytest.importorskip("adele.kernels.marching_tets")
+        pytest.importorskip("adele.ops.marching_tets")
     g = small_grid(3000 if mt == "ref" else 1500, seed=5)
     sdf_fn = lambda x: x.double().norm(dim=1) - 0.33  # noqa: E731
     sdf = g.force_cage_positive(sdf_fn(g.points.detach()))

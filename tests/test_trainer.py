@@ -692,7 +692,7 @@ def test_cull_backfaces_gives_the_same_step(scene, monkeypatch):
 
     from adele.train.trainer import Trainer
 
-    R = importlib.import_module("adele.kernels.rasterize")  # the module (the package re-exports the function)
+    R = importlib.import_module("adele.ops.rasterize")  # the module (the package re-exports the function)
     culls, real = [], R.rasterize
     monkeypatch.setattr(R, "rasterize", lambda *a, cull=0, **k: culls.append(cull) or real(*a, cull=cull, **k))
     out = []

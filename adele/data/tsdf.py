@@ -13,7 +13,7 @@ farther behind the surface are left unchanged (unobserved). Pixels with depth <=
 invalid; with a confidence map only the ``keep_fraction`` most confident valid pixels of each view are
 used (per-view quantile).
 
-Mesh extraction (:func:`grid_to_mesh`): marching tetrahedra (:func:`adele.kernels.marching_tets`) on a
+Mesh extraction (:func:`grid_to_mesh`): marching tetrahedra (:func:`adele.ops.marching_tets`) on a
 Kuhn (6 tets per cube) decomposition of the grid; cells with an unobserved corner are skipped, so the
 surface ends where the observations end (the result is generally open).
 """
@@ -160,7 +160,7 @@ def grid_to_mesh(values, aabb, valid=None):
     values: [X,Y,Z] float (node (i,j,k) at ``lo + (i,j,k) (hi - lo) / (shape - 1)``); aabb: [2,3];
     valid: optional bool [X,Y,Z], tets with an invalid corner are skipped. Returns (verts [V,3]
     float64, faces [F,3] int64), faces wound outward (towards positive values)."""
-    from ..kernels.marching_tets import marching_tets, orient_tets
+    from ..ops.marching_tets import marching_tets, orient_tets
 
     vals = torch.as_tensor(np.asarray(values) if not isinstance(values, torch.Tensor) else values).double().cpu()
     if vals.dim() != 3 or min(vals.shape) < 2:

@@ -14,7 +14,7 @@ Every module gets the same options (:data:`_OPTIONS`): set them here only.
 
 from __future__ import annotations
 
-from adele.kernels._wp import wp
+from adele.ops._wp import wp
 
 _OPTIONS = {"enable_backward": False, "max_unroll": 1}
 

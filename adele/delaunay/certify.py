@@ -12,7 +12,7 @@ The same checks find the failing tets a repair starts from (:mod:`.repair`).
 
 from __future__ import annotations
 
-from adele.kernels._wp import wp
+from adele.ops._wp import wp
 
 from ._common import _M_CHECK, _M_HOST, _M_WAVES, _OPTIONS
 from .predicates import _insphere, _orient

@@ -24,7 +24,7 @@ The float64 constants below are shared with the searches (:mod:`.search`). ``_k_
 
 from __future__ import annotations
 
-from adele.kernels._wp import wp
+from adele.ops._wp import wp
 
 from ._common import _M_CHECK, _OPTIONS
 

@@ -27,7 +27,7 @@ import time
 
 import numpy as np
 
-from adele.kernels._wp import wp
+from adele.ops._wp import wp
 
 from ._common import _M_APEX, _M_CHECK, _M_HOST, _M_WAVES, _OPTIONS, _compact_indices, _concat
 from .certify import _face_of

@@ -14,7 +14,7 @@
 
 from __future__ import annotations
 
-from adele.kernels._wp import wp
+from adele.ops._wp import wp
 
 from ._common import _M_APEX, _M_HOST, _OPTIONS
 from .predicates import (

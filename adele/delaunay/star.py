@@ -16,7 +16,7 @@ retries the stars that overflowed and compacts their tets (``_k_compact``, ``_k_
 
 from __future__ import annotations
 
-from adele.kernels._wp import wp
+from adele.ops._wp import wp
 
 from ._common import _M_HOST, _M_STAR, _OPTIONS
 from .predicates import _F_E4, _F_HUGE

@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from adele.kernels._wp import wp
+from adele.ops._wp import wp
 
 from ._common import WARP_MODULES, WarpDelaunayError, _compact_indices, _exclusive_scan, _sync, _total
 from .certify import _k_check, _k_face_keys, _k_face_match, _k_near_dups, _k_real_orient, _k_unused_mark, _k_used

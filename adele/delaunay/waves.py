@@ -15,7 +15,7 @@ imports this file, not the other way round).
 
 from __future__ import annotations
 
-from adele.kernels._wp import wp
+from adele.ops._wp import wp
 
 from ._common import _M_APEX, _M_CHECK, _M_HOST, _M_WAVES, _OPTIONS, WarpDelaunayError, _compact_indices, _concat
 from .certify import _face_key, _face_of, _face_parity

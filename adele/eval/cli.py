@@ -108,7 +108,7 @@ def image_metrics(tr, views, verts, faces, colors=None, native: bool = True, sca
     ``supersample`` > 1 adds ``psnr_ss`` / ``ssim_ss``: native rendering at ``supersample`` x the
     resolution, box-filtered down to it. ``return_renders`` adds the native / albedo renders
     (key ``_renders``)."""
-    from adele.kernels.marching_tets import MTMesh
+    from adele.ops.marching_tets import MTMesh
 
     from .metrics import psnr, ssim
 

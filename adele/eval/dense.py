@@ -4,7 +4,7 @@ For runs whose tet grid says nothing about the field's resolution -- the NeuS-on
 (``render.mesh=false``) trains on the static initial grid -- the SDF is sampled on an ``n^3`` lattice of
 points spanning the ROI's bounding cube, each lattice cube is split into the 6 tets of the Kuhn
 (Freudenthal) subdivision along its main diagonal (the tets of neighbouring cubes share faces, so the
-lattice is a conforming tet grid), and :func:`adele.kernels.marching_tets.marching_tets` extracts the zero
+lattice is a conforming tet grid), and :func:`adele.ops.marching_tets.marching_tets` extracts the zero
 level set, as for the trained grid. Lattice points outside the ROI (the ball of ``radius`` for a sphere
 ROI) get their SDF clamped to be positive, so the mesh stays closed inside the ROI like the trained grid's
 (whose cage is forced positive). With ``n`` lattice points per side the mesh resolves features down to
@@ -62,8 +62,8 @@ def lattice(n: int, center, half: float, device="cpu") -> tuple[torch.Tensor, to
 def extract_dense(sdf_fn, n: int, roi, device="cpu", chunk: int = 1 << 18):
     """Marching tets of ``sdf_fn`` (points [P,3] -> SDF [P]) on the ``n^3`` lattice over ``roi``
     (:class:`adele.train.trainer.ROI`: ``kind`` sphere / cube, ``center``, ``half``). Returns the
-    :class:`~adele.kernels.marching_tets.MTMesh` (vertices in the same normalised frame as the grid's)."""
-    from adele.kernels.marching_tets import TetTopology, marching_tets
+    :class:`~adele.ops.marching_tets.MTMesh` (vertices in the same normalised frame as the grid's)."""
+    from adele.ops.marching_tets import TetTopology, marching_tets
 
     pts, tets = lattice(n, roi.center, roi.half, device=device)
     sdf = torch.cat([sdf_fn(pts[s:s + chunk]).reshape(-1).float() for s in range(0, pts.shape[0], chunk)])

@@ -138,8 +138,8 @@ def triangle_view_counts(verts, faces, cameras, scale: float = 2.0, device="cpu"
     """Number of views [F] (int64) in which each triangle covers at least one pixel centre.
 
     ``cameras``: :class:`adele.cameras.Cameras`; rendered at ``scale`` x their resolution with the
-    adele rasterizer (``adele.kernels.rasterize``)."""
-    from adele.kernels.rasterize import rasterize
+    adele rasterizer (``adele.ops.rasterize``)."""
+    from adele.ops.rasterize import rasterize
 
     dev = torch.device(device)
     v = torch.as_tensor(np.asarray(_np_mesh(verts, faces)[0]), dtype=torch.float32, device=dev)

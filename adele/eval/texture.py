@@ -104,8 +104,8 @@ def bake_texture(tr, verts: torch.Tensor, faces: torch.Tensor, size: int = 2048,
     albedo of trainer ``tr``'s colour network into a ``size`` x ``size`` texture (module docstring);
     ``n_dirs`` defaults to ``eval.albedo_directions``, ``dilate_px`` to ``padding + 2``."""
     from adele.eval.albedo import bake_fields_albedo
-    from adele.kernels.interpolate import interpolate
-    from adele.kernels.rasterize import rasterize
+    from adele.ops.interpolate import interpolate
+    from adele.ops.rasterize import rasterize
     from adele.train.render import vertex_normals
 
     dev = verts.device
@@ -209,9 +209,9 @@ def render_textured(tm: TexturedMesh, cams, background, antialias: bool = True, 
     """Rasterize ``tm`` for ``cams`` with its texture looked up (bilinear, ``grid_sample``) at the
     perspective-correct interpolated UVs; ``background`` [3] or a callable of the pixel ray directions
     (as :func:`adele.train.trainer.render_vertex_colors`). Returns ``rgb`` [B,H,W,3] and ``mask`` [B,H,W]."""
-    from adele.kernels.antialias import antialias as aa_op
-    from adele.kernels.interpolate import interpolate
-    from adele.kernels.rasterize import rasterize
+    from adele.ops.antialias import antialias as aa_op
+    from adele.ops.interpolate import interpolate
+    from adele.ops.rasterize import rasterize
 
     cams = cams.to(device)
     verts = torch.from_numpy(tm.verts).to(device)

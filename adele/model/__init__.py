@@ -1,7 +1,7 @@
 """Torch modules: hash grid, SDF / colour networks, tetrahedral grid, NeuS renderer.
 
 The model never launches Warp kernels directly; it calls the autograd wrappers in
-:mod:`adele.kernels`. Conventions: docs/conventions.md.
+:mod:`adele.ops`. Conventions: docs/conventions.md.
 """
 
 from .fields import ColorNetwork, NeuSVariance, OffsetSigma, ResidualSDF, SDFNetwork

@@ -49,7 +49,7 @@ import torch
 import torch.nn.functional as Fnn
 from torch import nn
 
-from ..kernels.softplus_grad import softplus_grad
+from ..ops.softplus_grad import softplus_grad
 from .hashgrid import HashGrid
 from .sh import sh_encode
 
@@ -216,7 +216,7 @@ class _SoftplusLinear(torch.autograd.Function):
         g2 = gy.reshape(-1, gy.shape[-1])
         if need_h:
             # torch's softplus derivative (threshold 20, as Fnn.softplus's default); on CUDA one Warp kernel
-            # with a one-kernel double backward (adele.kernels.softplus_grad)
+            # with a one-kernel double backward (adele.ops.softplus_grad)
             gh = softplus_grad(gy @ weight, h, ctx.beta, 20.0)
         if need_w:
             gw = g2.t() @ Fnn.softplus(h, beta=ctx.beta).reshape(-1, h.shape[-1])

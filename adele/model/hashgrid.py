@@ -37,7 +37,7 @@ Back ends (``backend=`` constructor argument or :meth:`HashGrid.set_backend`), i
   so any order of derivative is exact. It saves indices, weights and (when x needs a gradient) the
   gathered corner values for the backward: about ``8 L (8 + 4 F)`` bytes per point (2 KB with the
   paper config). Works on CPU and CUDA, float32 and float64 (gradcheck).
-- ``"warp"``: :mod:`adele.kernels.hashgrid_warp` kernels (float32 only), with an exact hand-written
+- ``"warp"``: :mod:`adele.ops.hashgrid_warp` kernels (float32 only), with an exact hand-written
   double backward as well. :meth:`HashGrid.forward` on float32 points fuses the normalisation into
   the kernels (bit-identical to :meth:`HashGrid.normalize`, including its gradient), so a fwd+bwd is
   3 Warp launches and no torch elementwise ops. It saves ``x``, the table and, when ``x`` needs a
@@ -339,7 +339,7 @@ class HashGrid(nn.Module):
         warp_regather: Warp back end, points that need a gradient: recompute the kernel's ``dy/dx``
             in the backward instead of storing it (24 bytes per point and level less activation
             memory for F = 2, identical results, slower backward); None: the kernel module's
-            per-device default (``adele.kernels.hashgrid_warp.CONFIG``).
+            per-device default (``adele.ops.hashgrid_warp.CONFIG``).
 
     ``forward(x)``: x float [..., 3] world points (docs/conventions.md) -> [..., L*F] in the table's
     dtype. The Warp back end needs float32 and a device Warp can use.
@@ -415,8 +415,8 @@ class HashGrid(nn.Module):
         return c
 
     def _warp_levels(self):
-        """Cached :class:`~adele.kernels.hashgrid_warp.WarpLevels` of the current level buffers."""
-        from ..kernels.hashgrid_warp import WarpLevels
+        """Cached :class:`~adele.ops.hashgrid_warp.WarpLevels` of the current level buffers."""
+        from ..ops.hashgrid_warp import WarpLevels
 
         c = self._warp_levels_cache
         if c is None or c.scale is not self._lv_scale:
@@ -456,7 +456,7 @@ class HashGrid(nn.Module):
             raise ValueError(f"input on {u.device} but hash table on {self.table.device}")
         u = u.to(self.table.dtype).contiguous()
         if backend == "warp":
-            from ..kernels.hashgrid_warp import hashgrid_encode_warp
+            from ..ops.hashgrid_warp import hashgrid_encode_warp
 
             self._check_warp()
             return hashgrid_encode_warp(u, self.table, self._warp_levels(), regather=self.warp_regather)
@@ -466,7 +466,7 @@ class HashGrid(nn.Module):
 
     def xyz_tail(self) -> int:
         """Columns that :meth:`encode_with_xyz` appends to the ``output_dim`` features."""
-        from ..kernels.hashgrid_warp import xyz_tail
+        from ..ops.hashgrid_warp import xyz_tail
 
         return xyz_tail(self.n_features_per_level)
 
@@ -483,7 +483,7 @@ class HashGrid(nn.Module):
         c, s = centre.to(x.dtype), scale.to(x.dtype)
         width = self.output_dim + self.xyz_tail()
         if self._fused_warp(x, backend):
-            from ..kernels.hashgrid_warp import hashgrid_encode_warp
+            from ..ops.hashgrid_warp import hashgrid_encode_warp
 
             out = hashgrid_encode_warp(x.contiguous(), self.table, self._warp_levels(), self._warp_box(),
                                        regather=self.warp_regather, xyz=(c.contiguous(), s.contiguous()))
@@ -500,7 +500,7 @@ class HashGrid(nn.Module):
         x = x.reshape(-1, 3)
         if self._fused_warp(x, backend):
             # normalisation fused into the kernels (same float32 operations as normalize())
-            from ..kernels.hashgrid_warp import hashgrid_encode_warp
+            from ..ops.hashgrid_warp import hashgrid_encode_warp
 
             out = hashgrid_encode_warp(x.contiguous(), self.table, self._warp_levels(), self._warp_box(),
                                        regather=self.warp_regather)

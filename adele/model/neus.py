@@ -1,5 +1,5 @@
 """Volumetric NeuS branch of ADELE (paper §3.3 "Volumetric Rendering", App. A "Volumetric Rendering
-Details"): occupancy grid, constant-step ray marching (Warp, :mod:`adele.kernels.occupancy`), NeuS alpha
+Details"): occupancy grid, constant-step ray marching (Warp, :mod:`adele.ops.occupancy`), NeuS alpha
 compositing with cosine annealing, eikonal loss, dynamic ray batch and a volumetric-only training loop.
 
 Conventions (docs/conventions.md): world space; rays ``X = o + t d`` with unit ``d``; the SDF is
@@ -59,7 +59,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ..kernels.occupancy import (
+from ..ops.occupancy import (
     MAX_SAMPLES_DEFAULT,
     ROI_BALL,
     ROI_CUBE,
@@ -219,7 +219,7 @@ class OccupancyGrid(nn.Module):
         eval_chunk: points per SDF call during updates.
 
     Buffers (saved in ``state_dict``): ``occs`` float32 [res^3] (EMA occupancy values),
-    ``bits`` int32 [ceil(res^3/32)] (bit-packed binary grid, layout in :mod:`adele.kernels.occupancy`).
+    ``bits`` int32 [ceil(res^3/32)] (bit-packed binary grid, layout in :mod:`adele.ops.occupancy`).
     A new grid (``occs`` = 0, every bit set) is fully occupied until its first update, so rendering
     before the first update is correct (just slow).
     """
@@ -328,13 +328,13 @@ class OccupancyGrid(nn.Module):
 
     def sample(self, rays_o, rays_d, step_size: float | None = None, near: float = 0.0, far: float = 1e10,
                max_samples: int = MAX_SAMPLES_DEFAULT, jitter: torch.Tensor | None = None, use_grid: bool = True) -> PackedSamples:
-        """Constant-step samples of occupied cells inside the ROI (:func:`adele.kernels.occupancy.march_rays`)."""
+        """Constant-step samples of occupied cells inside the ROI (:func:`adele.ops.occupancy.march_rays`)."""
         return self.sample_start(rays_o, rays_d, step_size, near, far, max_samples, jitter, use_grid).finish()
 
     def sample_start(self, rays_o, rays_d, step_size: float | None = None, near: float = 0.0, far: float = 1e10,
                      max_samples: int = MAX_SAMPLES_DEFAULT, jitter: torch.Tensor | None = None,
                      use_grid: bool = True):
-        """:meth:`sample` up to its host read (:func:`adele.kernels.occupancy.march_rays_start`); ``.finish()``
+        """:meth:`sample` up to its host read (:func:`adele.ops.occupancy.march_rays_start`); ``.finish()``
         gives the samples. The grid must not be updated in between."""
         step = float(step_size) if step_size is not None else self.step_size
         return march_rays_start(rays_o.contiguous(), rays_d.contiguous(), self.spec, self.bits if use_grid else None,

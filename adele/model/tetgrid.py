@@ -56,7 +56,7 @@ Typical training-loop use::
     grid.attach_optimizer(opt)
     for it in range(iters):
         sdf = grid.force_cage_positive(field(grid.points))
-        mesh = marching_tets(grid.points, grid.tets, sdf)        # adele.kernels.marching_tets
+        mesh = marching_tets(grid.points, grid.tets, sdf)        # adele.ops.marching_tets
         ...rasterize...; grid.mark_visible(mesh.face_tet, mask=visible_faces(rast[..., 3], mesh.num_faces))
         loss.backward(); grid.accumulate_grad_stats(); opt.step(); opt.zero_grad(); grid.clamp_()
         if densify_now: grid.densify(0.5, max_points=1_000_000)
@@ -457,9 +457,9 @@ class TetGrid(nn.Module):
                 f"n_tets={self.num_tets}, backend={self.backend}")
 
     def topology(self):
-        """:class:`adele.kernels.marching_tets.TetTopology` of the current ``tets`` (built once per
+        """:class:`adele.ops.marching_tets.TetTopology` of the current ``tets`` (built once per
         connectivity, i.e. per ``tets_version`` and vertex count; imports the Warp kernels lazily)."""
-        from adele.kernels.marching_tets import TetTopology
+        from adele.ops.marching_tets import TetTopology
 
         key = (self.tets_version, self.num_points, self.num_tets)
         if self._topo is None or self._topo[0] != key:
@@ -570,7 +570,7 @@ class TetGrid(nn.Module):
         if self.device.type != "cuda":
             return False
         try:
-            from adele.kernels._wp import wp
+            from adele.ops._wp import wp
 
             wdev = wp.get_device(_dl._warp_device())
         except Exception:  # warp missing / broken: the repair itself reports it (host path)
@@ -606,7 +606,7 @@ class TetGrid(nn.Module):
         if tri.tets is not None:
             tets = torch.from_numpy(tri.tets).to(self.device)
         else:  # CUDA: the repaired tets stay on the device (own copy: the WarpResult is chained next time)
-            from adele.kernels._wp import wp
+            from adele.ops._wp import wp
 
             tets = wp.to_torch(tri.warp_result.tets_wp).to(self.device, torch.int32).clone()
         # flat tets (|det| < flat_tol x edge^3) were already checked on the Warp device; this re-checks

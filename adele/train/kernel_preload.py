@@ -43,7 +43,7 @@ def kernel_modules(cfg, device) -> list[str]:
     The core mesh-branch kernels, the occupancy grid when the volumetric branch is on, the Warp
     Delaunay's modules (:data:`adele.delaunay.warp.WARP_MODULES`) when ``grid.backend`` resolves to
     ``warp`` for this device (:func:`adele.delaunay.resolve_backend`), and the hash-grid variant of ``model.backend: warp`` for this device type
-    (:func:`adele.kernels.hashgrid_warp.warp_module_name`)."""
+    (:func:`adele.ops.hashgrid_warp.warp_module_name`)."""
     dev_type = str(getattr(device, "name", device)).split(":")[0]  # no CUDA needed: names only
     names = []
     from ..delaunay import resolve_backend
@@ -52,11 +52,11 @@ def kernel_modules(cfg, device) -> list[str]:
         from ..delaunay.warp import WARP_MODULES
 
         names.extend(WARP_MODULES)  # the file's own module first: importing it defines the others
-    names += [f"adele.kernels.{m}" for m in _CORE]
+    names += [f"adele.ops.{m}" for m in _CORE]
     if cfg.render.volumetric and int(cfg.train.joint_iterations) > 0:
-        names.append("adele.kernels.occupancy")
+        names.append("adele.ops.occupancy")
     if cfg.model.backend == "warp":
-        from ..kernels.hashgrid_warp import warp_module_name
+        from ..ops.hashgrid_warp import warp_module_name
 
         names.append(warp_module_name(int(cfg.model.n_features_per_level), dev_type))
     return names
@@ -100,7 +100,7 @@ class KernelPreload:
 
             mods = []
             for name in self.modules:
-                if name.startswith(("adele.kernels.", "adele.delaunay.")):
+                if name.startswith(("adele.ops.", "adele.delaunay.")):
                     importlib.import_module(name)  # defines the module's kernels
                 mods.append(wp.get_module(name))
             wp.force_load(device=self.device, modules=mods, max_workers=self.max_workers)
@@ -169,7 +169,7 @@ def compile_ahead(cfg, arch: int, log=print) -> list[tuple[str, float]]:
     use_ptx = os.environ.get("WARP_CUDA_OUTPUT", "cubin").strip().lower() == "ptx"
     done = []
     for name in kernel_modules(cfg, "cuda"):
-        if name.startswith("adele.kernels."):
+        if name.startswith("adele.ops."):
             importlib.import_module(name)  # defines the module's kernels
         t0 = time.perf_counter()
         wp.compile_aot_module(wp.get_module(name), arch=int(arch), use_ptx=use_ptx)

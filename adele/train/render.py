@@ -3,16 +3,16 @@
 Given a triangle mesh (marching-tets output), cameras and a shading function it renders, per view:
 
 1. clip coordinates of all mesh vertices for all views (``Cameras.world_to_clip``),
-2. rasterization (``adele.kernels.rasterize``), one layer, pixel centres (docs/conventions.md),
-3. interpolation of world position and area-weighted vertex normals (``adele.kernels.interpolate``),
+2. rasterization (``adele.ops.rasterize``), one layer, pixel centres (docs/conventions.md),
+3. interpolation of world position and area-weighted vertex normals (``adele.ops.interpolate``),
 4. depth-offset sampling: N points per covered pixel around the surface along the pixel ray, with
-   weights T_{i+1} - T_i (``adele.kernels.offset_sampling``); N = 1 puts the single sample on the
+   weights T_{i+1} - T_i (``adele.ops.offset_sampling``); N = 1 puts the single sample on the
    surface,
 5. shading of every sample by ``shade_fn(x, view_dir, normal)`` (or ``shade_fn(x, view_dir, normal,
    appearance)`` with per-view appearance embeddings) and blending C = sum_i w_i c_i,
 6. compositing over the background -- a constant colour, one per view, or (large scenes) a function of
    the pixel ray direction evaluated at the uncovered pixels (the environment model) -- and
-   antialiasing colour + coverage together (``adele.kernels.antialias``), which gives the silhouette
+   antialiasing colour + coverage together (``adele.ops.antialias``), which gives the silhouette
    gradients of the mask loss.
 
 Everything stays on the device of the mesh; the only host syncs are the ones inside the kernels
@@ -213,8 +213,8 @@ def rasterize_views(verts: torch.Tensor, faces: torch.Tensor, cams: Cameras, *, 
                     cull_backfaces: bool = False, vertex_attr: Optional[torch.Tensor] = None) -> RasterPass:
     """Clip, rasterize and interpolate ``verts`` / ``faces`` into ``cams`` (arguments as :func:`render_mesh`);
     no host sync."""
-    from adele.kernels.interpolate import interpolate
-    from adele.kernels.rasterize import rasterize
+    from adele.ops.interpolate import interpolate
+    from adele.ops.rasterize import rasterize
 
     T = timers if timers is not None else _nullctx
     H, W = cams.height, cams.width
@@ -247,7 +247,7 @@ def shade_views(rp: RasterPass, shade_fn: ShadeFn, *, background: torch.Tensor, 
                 shade_checkpoint: bool = False, shade_budget: int = 0, depth_normal: bool = True) -> dict:
     """The second half of :func:`render_mesh` (arguments and result as there): reads the covered-pixel
     count, then offset sampling, shading, blending, antialias."""
-    from adele.kernels.antialias import antialias as aa_op
+    from adele.ops.antialias import antialias as aa_op
 
     T = timers if timers is not None else _nullctx
     cams, faces, rast, pos, feat, dirs, cover = rp.cams, rp.faces, rp.rast, rp.pos, rp.feat, rp.dirs, rp.cover
@@ -272,7 +272,7 @@ def shade_views(rp: RasterPass, shade_fn: ShadeFn, *, background: torch.Tensor, 
         o_s = cams.c2w[:, :3, 3][b_s]
         t0 = ((x_s - o_s) * d_s).sum(-1)
         if n_samples > 1:
-            from adele.kernels.offset_sampling import offset_sample
+            from adele.ops.offset_sampling import offset_sample
 
             xs, _ts, w = offset_sample(t0, n_s, o_s, d_s, sigma, n_samples, generator=generator)
         else:

@@ -35,7 +35,7 @@ class StageTimers:
         if self.sync and self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
             try:
-                from adele.kernels._wp import wp
+                from adele.ops._wp import wp
 
                 wp.synchronize_device(f"cuda:{self.device.index or 0}")
             except Exception:  # noqa: BLE001

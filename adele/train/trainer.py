@@ -467,7 +467,7 @@ class Trainer:
 
     # ---------------------------------------------------------------------------- helpers
     def tet_topology(self):
-        from adele.kernels.marching_tets import TetTopology
+        from adele.ops.marching_tets import TetTopology
 
         if self.topology is None or self._topo_version != self.grid.tets_version or self.grid.needs_rebuild:
             if self.grid.needs_rebuild or self.grid.num_tets == 0:
@@ -478,7 +478,7 @@ class Trainer:
 
     def extract_mesh(self, grad: bool = True):
         """SDF at the grid vertices (cage forced positive) -> marching tets. Returns MTMesh."""
-        from adele.kernels.marching_tets import marching_tets
+        from adele.ops.marching_tets import marching_tets
 
         T = self.timers
         topo = self.tet_topology()
@@ -960,9 +960,9 @@ class Trainer:
 def render_vertex_colors(verts, faces, cams, colors, background, antialias: bool = True) -> dict:
     """Rasterize a mesh with per-vertex colours [K,3] (the extracted-mesh / diffuse-albedo protocol);
     ``background`` [3] or a callable of the pixel ray directions (as :func:`render_mesh`)."""
-    from adele.kernels.antialias import antialias as aa_op
-    from adele.kernels.interpolate import interpolate
-    from adele.kernels.rasterize import rasterize
+    from adele.ops.antialias import antialias as aa_op
+    from adele.ops.interpolate import interpolate
+    from adele.ops.rasterize import rasterize
 
     faces = faces.to(torch.int32).contiguous()
     pos = cams.world_to_clip(verts)

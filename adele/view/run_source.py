@@ -91,7 +91,7 @@ class RunSource:
             return self._cached(self._meshes, iteration, make)
 
     def render(self, iteration: int, k: int) -> np.ndarray:
-        from adele.kernels.marching_tets import MTMesh
+        from adele.ops.marching_tets import MTMesh
 
         snap = self.mesh(iteration)
         with self._lock:

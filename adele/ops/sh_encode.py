@@ -1,7 +1,7 @@
 """Real spherical-harmonics encoding of directions as one Warp kernel (convention: :mod:`adele.model.sh`).
 
 :func:`sh_encode_warp` ``(d [..., 3] float32, degree, normalize, eps) -> [..., degree**2] float32`` computes
-what :func:`adele.kernels.sh_ref.sh_encode_ref` computes -- the same polynomials in the same operation
+what :func:`adele.ops.sh_ref.sh_encode_ref` computes -- the same polynomials in the same operation
 order, FMA contraction off -- in one pass per direction: it reads 12 bytes and writes ``4 degree**2``
 bytes per direction, where the torch ops run ~40 elementwise kernels forward (and keep ~15 intermediate
 [...] tensors for the backward) and ~80 backward at degree 4.
@@ -137,6 +137,6 @@ def sh_encode_warp(d: torch.Tensor, degree: int = 4, normalize: bool = True, eps
     """Real SH basis of directions ``d`` [..., 3] float32 (any device) -> [..., degree**2] float32.
 
     Same arguments and values (up to float rounding of the normalisation) as
-    :func:`adele.kernels.sh_ref.sh_encode_ref`; differentiable once w.r.t. ``d``."""
+    :func:`adele.ops.sh_ref.sh_encode_ref`; differentiable once w.r.t. ``d``."""
     _check(d, degree)
     return _SHEncodeFn.apply(d, int(degree), bool(normalize), float(eps))

@@ -1,6 +1,6 @@
 """Slow, obviously-correct float64 torch references for the rasterization stack (tests only).
 
-Mirrors :mod:`adele.kernels.rasterize`, :mod:`adele.kernels.interpolate` and :mod:`adele.kernels.antialias`;
+Mirrors :mod:`adele.ops.rasterize`, :mod:`adele.ops.interpolate` and :mod:`adele.ops.antialias`;
 conventions in docs/conventions.md (pixel (i, j) samples NDC ((2j+1)/W - 1, (2i+1)/H - 1), row 0 at y_ndc = -1,
 clip space (x, y, z, w) with w = camera depth).
 
@@ -198,7 +198,7 @@ def topology_ref(tri):
 
 
 def antialias_ref(color, rast, pos, tri, opp, pos_gradient_boost=1.0):
-    """float64 nvdiffrast-style analytic antialiasing (same method as :mod:`adele.kernels.antialias`, vectorised
+    """float64 nvdiffrast-style analytic antialiasing (same method as :mod:`adele.ops.antialias`, vectorised
     over pixel pairs): differentiable w.r.t. ``color`` and ``pos`` through torch autograd."""
     C = color.double()
     B, H, W, _ = C.shape

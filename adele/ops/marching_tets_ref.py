@@ -1,6 +1,6 @@
 """Pure-torch reference marching tetrahedra (DMTet / nvdiffrec style, vectorised).
 
-This is the slow-but-obviously-correct reference of :func:`adele.kernels.marching_tets.marching_tets`
+This is the slow-but-obviously-correct reference of :func:`adele.ops.marching_tets.marching_tets`
 and the baseline it is benchmarked against. Everything is plain torch, differentiable through torch
 autograd; call it with float64 tensors for a reference and with float32 for a fair speed baseline.
 Unique edges are recomputed every call (as DMTet does).

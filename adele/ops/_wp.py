@@ -1,4 +1,4 @@
-"""Torch <-> Warp glue shared by every kernel wrapper in :mod:`adele.kernels`.
+"""Torch <-> Warp glue shared by every kernel wrapper in :mod:`adele.ops`.
 
 - :func:`wp_module` returns the initialised ``warp`` module (one ``wp.init``).
 - :func:`check` validates a tensor argument and raises ``ValueError``/``TypeError`` naming it.

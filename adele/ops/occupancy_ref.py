@@ -1,6 +1,6 @@
-"""Slow, obviously-correct float64 numpy references for :mod:`adele.kernels.occupancy` (tests only).
+"""Slow, obviously-correct float64 numpy references for :mod:`adele.ops.occupancy` (tests only).
 
-Same grid layout and marching rules as documented in :mod:`adele.kernels.occupancy`; world space as in
+Same grid layout and marching rules as documented in :mod:`adele.ops.occupancy`; world space as in
 docs/conventions.md.
 """
 

@@ -31,7 +31,7 @@ Per step (all on the input tensors' device, on torch's current stream), over chu
    face's mesh vertex ids come the same way from each edge's chunk. No atomic counters, so the
    output (order included) is deterministic: mesh vertices are the crossing edges in lexicographic
    ``(a, b)`` order, faces are ordered by tet then table slot, exactly as
-   :func:`adele.kernels.marching_tets_ref.marching_tets_ref`.
+   :func:`adele.ops.marching_tets_ref.marching_tets_ref`.
 
 The chunk-major copies (CUDA), the bit table and the per-chunk buffers (4 x C int64) live in the
 topology's workspace (built on the first call, reused); the launches are recorded once per topology

@@ -1,6 +1,6 @@
 """Warp attribute interpolation over a rasterized image (nvdiffrast.torch.interpolate-compatible).
 
-Conventions: docs/conventions.md; ``rast`` comes from :func:`adele.kernels.rasterize.rasterize`
+Conventions: docs/conventions.md; ``rast`` comes from :func:`adele.ops.rasterize.rasterize`
 ((u, v, z/w, triangle_id + 1) per pixel, u / v weighting the triangle's vertices 0 / 1, vertex 2 getting
 1 - u - v).
 
@@ -18,7 +18,7 @@ through :func:`rasterize` to the clip positions. The attribute gradient is scatt
 (serial and deterministic on CPU; on CUDA the summation order of the last bits may vary); each backward thread
 takes a run of ``_BWD_RUN`` pixels of a row and first sums the contributions of consecutive pixels of the same
 triangle, so large triangles do not send every pixel's atomics to the same three vertices. The forward pass
-is a gather (deterministic). Launches go through :class:`adele.kernels.rasterize._FastKernel` (recorded Warp
+is a gather (deterministic). Launches go through :class:`adele.ops.rasterize._FastKernel` (recorded Warp
 launches on torch's current stream).
 """
 

@@ -1,7 +1,7 @@
 """Pure-torch reference of the real spherical-harmonics encoding (convention: :mod:`adele.model.sh`).
 
 :func:`sh_encode_ref` writes the Cartesian polynomials out as torch ops (any dtype, differentiable any
-number of times); the Warp kernel in :mod:`adele.kernels.sh_encode` computes the same expressions in the
+number of times); the Warp kernel in :mod:`adele.ops.sh_encode` computes the same expressions in the
 same order and is tested against this in float64. The constants ``C_l^m`` are the normalisations of
 the Cartesian polynomials (orthonormal basis, Condon-Shortley phase kept, tcnn's signs).
 """

@@ -1,6 +1,6 @@
 """Pure-torch float64 reference of depth-offset sampling (paper App. A "Depth Offset Sampling").
 
-Reference for :func:`adele.kernels.offset_sampling.offset_sample`; see that docstring for the full
+Reference for :func:`adele.ops.offset_sampling.offset_sample`; see that docstring for the full
 definition (indexing, epsilons). Conventions: docs/conventions.md (rays ``X = o + t d``, ``t`` the
 distance along the unit direction, SDF negative inside, outward unit normals).
 """

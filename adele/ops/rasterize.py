@@ -58,7 +58,7 @@ the three vertices; one thread takes a run of ``_BWD_RUN`` pixels of a row, sums
 of the same triangle and ``atomic_add``s the 9 sums into ``grad_pos`` (float atomics: on CUDA the summation order, hence the
 last bits, can vary between runs; CPU launches are serial and deterministic). As in nvdiffrast, z/w
 (``rast[..., 2]``) and the triangle id carry no gradient, and the clamping of (u, v) is ignored by the gradient.
-Coverage changes (silhouette gradients) come from :func:`adele.kernels.antialias.antialias`.
+Coverage changes (silhouette gradients) come from :func:`adele.ops.antialias.antialias`.
 
 Empty meshes (T = 0) give an all-zero ``rast`` and zero gradients. Scratch per call: the z-buffer (8 bytes per
 pixel), projected vertices (16 bytes per vertex and image) and the queue (4 bytes per (image, triangle) pair, so it

@@ -5,7 +5,7 @@ Coordinate conventions: world space as in docs/conventions.md (rays ``X = o + t 
 distance along the *unit* direction ``d``; the region of interest (ROI) is the ball of radius 0.6 at
 the origin, or an axis-aligned cube).
 
-Occupancy grid layout (shared by every kernel here and by :mod:`adele.kernels.occupancy_ref`):
+Occupancy grid layout (shared by every kernel here and by :mod:`adele.ops.occupancy_ref`):
 
 - The grid covers the axis-aligned box ``[lo, lo + res * cell]`` with ``res^3`` cubic cells.
 - Cell ``(i, j, k)`` (``i`` along x) has flat index ``(i * res + j) * res + k``.

@@ -73,7 +73,7 @@ Autograd:
   per-point contraction of ``grad_output`` with the saved (or recomputed) ``dy/du`` within each level group, then
   the groups summed in fixed order and the normalisation chain rule applied (deterministic).
 - CPU: a Warp CPU launch runs serially on one core, so every launch here can be split by levels over
-  :func:`adele.kernels._wp.cpu_launch_threads` threads (``ADELE_CPU_LAUNCH_THREADS``, default 1: opt-in,
+  :func:`adele.ops._wp.cpu_launch_threads` threads (``ADELE_CPU_LAUNCH_THREADS``, default 1: opt-in,
   see there) (:func:`_level_chunks`: contiguous ranges of
   about equally many levels; problems under ``_CPU_SPLIT_MIN`` point-levels stay in one launch).
   Each level owns its feature columns, its ``dy_dx`` block and its table rows, so the parts write
@@ -964,7 +964,7 @@ _LAUNCH_LOCK = threading.Lock()
 def _launch_cuda(kernel, dim: int, args: list, x: torch.Tensor) -> None:
     """Launch ``kernel`` on ``x``'s CUDA device, on torch's current stream, from a cached ``wp.Launch``
     whose arguments are replaced in place: :class:`_T` tensors as descriptors made from them
-    (:func:`adele.kernels._wp.array_desc`, no ``wp.array``), ready descriptors (the level tables,
+    (:func:`adele.ops._wp.array_desc`, no ``wp.array``), ready descriptors (the level tables,
     :meth:`WarpLevels.ct_args`) and ints as they are. Costs a fraction of a generic ``wp.launch`` with
     ``wp.from_torch`` arguments (host time, which a step of many small launches pays in full)."""
     dev, bd = wp_device(x), _config(x)["block_dim"]
