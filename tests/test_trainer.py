@@ -507,7 +507,7 @@ def test_profile_reports_stages_ops_and_free_step_time(scene, capsys):
 
 
 def test_profile_from_a_checkpoint(scene, tmp_path):
-    """adele-profile --checkpoint (gpu_run.sh PROFILE_CKPT): the window starts from the saved state --
+    """adele-profile --checkpoint: the window starts from the saved state --
     its iteration and grid -- not from a fresh initialisation."""
     from adele.train import profile as prof
     from adele.train.trainer import Trainer
