@@ -131,7 +131,7 @@ def vector(n: int, element: Rule, nonzero: bool = False) -> Rule:
 SEED = integer(0, 2**32 - 1)
 FRACTION = number(0.0, 1.0, lo_open=True)  # (0, 1]
 HASH_LOG2 = integer(1, 30)  # adele.model.hashgrid
-SH_DEGREE = integer(1, 5)  # adele.ops.sh_ref.MAX_DEGREE
+SH_DEGREE = integer(1, 5)  # adele.ops.reference.sh_encode.MAX_DEGREE
 
 #: every field of :class:`adele.config.Config`, keyed by "section.key" ("name" for the top level)
 RULES: dict[str, Rule] = {

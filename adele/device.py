@@ -53,36 +53,6 @@ def init_warp(quiet: bool = True):
     return wp
 
 
-def env_thread_count(name: str, default: int) -> int:
-    """The thread count in environment variable ``name`` (unset or empty: ``default``); anything but an
-    integer >= 1 raises ``ValueError`` naming the variable."""
-    v = os.environ.get(name, "")
-    if v == "":
-        return default
-    try:
-        n = int(v)
-    except ValueError:
-        n = 0
-    if n < 1:
-        raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
-    return n
-
-
-def choose_backend(backend: str, env_var: str, warp_ok: bool, what: str) -> str:
-    """``"warp"`` or ``"torch"`` for an op with both implementations: ``backend`` is ``"warp"``, ``"torch"``
-    or ``"auto"``; ``"auto"`` first takes the environment variable ``env_var`` (for A/B timings), and if
-    that is unset or ``"auto"`` too, Warp exactly when ``warp_ok`` (the inputs suit the Warp kernel).
-    Any other value -- passed or from the environment -- raises, naming ``what``."""
-    if backend == "auto":
-        backend = os.environ.get(env_var) or "auto"
-    if backend not in ("auto", "warp", "torch"):
-        raise ValueError(f"{what}: backend must be 'auto', 'warp' or 'torch' (argument or ${env_var}), "
-                         f"got {backend!r}")
-    if backend == "auto":
-        return "warp" if warp_ok else "torch"
-    return backend
-
-
 def resolve_device(spec: str | torch.device | Device | None = "cpu") -> Device:
     """Resolve ``cpu`` / ``cuda`` / ``cuda:N`` (or a torch device) into a :class:`Device`.
 
@@ -146,8 +116,7 @@ def peak_memory(dev: torch.device) -> dict:
     if dev.type == "cuda":
         out["torch_cuda_peak_mb"] = torch.cuda.max_memory_allocated(dev) / 2**20
         try:
-            from adele.ops._wp import wp
-
+            wp = init_warp()
             d = f"cuda:{dev.index or 0}"
             if wp.is_mempool_enabled(d):
                 out["warp_mempool_peak_mb"] = wp.get_mempool_used_mem_high(d) / 2**20

@@ -123,9 +123,9 @@ def _parse_config(text):
 def _apply_config(cfg, dev_type):
     """Set the Warp kernel variant of device type ``dev_type`` ("cpu" / "cuda"); returns the
     previous values (for restoring)."""
-    from adele.ops import hashgrid_warp as hw
+    from adele.ops import tuning
 
-    conf = hw.CONFIG[dev_type]
+    conf = tuning.HASHGRID[dev_type]
     old = dict(conf)
     for k, v in cfg.items():
         if k not in conf:
@@ -135,9 +135,9 @@ def _apply_config(cfg, dev_type):
 
 
 def _warp_config(dev_type):
-    from adele.ops import hashgrid_warp as hw
+    from adele.ops import tuning
 
-    return {k: (int(v) if isinstance(v, bool) else v) for k, v in hw.CONFIG[dev_type].items()}
+    return {k: (int(v) if isinstance(v, bool) else v) for k, v in tuning.HASHGRID[dev_type].items()}
 
 
 def _sync(dev):

@@ -24,18 +24,16 @@ Usage::
     python benchmarks/bench_raster.py --device cuda --size large   # the anchor table's configurations
     python benchmarks/bench_raster.py --device cpu --subdiv 6 --views 4 --height 1024 --width 1024
     python benchmarks/bench_raster.py --device cpu --subdiv 8 --views 1 --height 512 --width 512 --breakdown
-    python benchmarks/bench_raster.py --device cuda --size large --set rasterize.BIG_TRIANGLE_PIXELS.cuda=128
+    python benchmarks/bench_raster.py --device cuda --size large --set rasterize.big_triangle_pixels.cuda=128
 
-``--set module.NAME[.key]=value`` (repeatable) overrides a tuning constant of adele.ops.<module> (rasterize,
-interpolate, antialias) for the run, e.g. ``rasterize._QUEUE_THREADS.cuda=32`` or ``interpolate._BWD_RUN=8``; the
-overrides are echoed in each JSON line.
+``--set OP.KEY[.DEVICE]=value`` (repeatable) overrides an entry of the tuning tables in adele.ops.tuning
+(``rasterize``, ``interpolate``; DEVICE omitted: every device type) for the run, e.g.
+``rasterize.queue_threads.cuda=32`` or ``interpolate.bwd_run=8``; the overrides are echoed in each JSON line.
 """
 
 from __future__ import annotations
 
 import argparse
-import ast
-import importlib
 import json
 import math
 import os
@@ -48,6 +46,7 @@ import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
+from adele.ops import tuning  # noqa: E402
 from adele.ops._wp import wp  # noqa: E402
 from adele.ops.antialias import antialias, antialias_construct_topology_hash  # noqa: E402
 from adele.ops.interpolate import interpolate  # noqa: E402
@@ -256,22 +255,14 @@ def run(subdiv, views, H, W, device, repeats, breakdown, count=False):
 
 
 def apply_overrides(items):
-    """Apply ``module.NAME[.key]=value`` overrides to adele.ops modules; returns them as a dict."""
+    """Apply ``OP.KEY[.DEVICE]=value`` overrides to the tables of adele.ops.tuning; returns them as a dict."""
     done = {}
     for item in items:
-        lhs, _, rhs = item.partition("=")
-        parts = lhs.strip().split(".")
-        if not rhs or len(parts) not in (2, 3) or parts[0] not in ("rasterize", "interpolate", "antialias"):
-            raise SystemExit(f"--set {item!r}: expected module.NAME=value or module.NAME.key=value")
-        mod = importlib.import_module("adele.ops." + parts[0])
-        if not hasattr(mod, parts[1]):
-            raise SystemExit(f"--set {item!r}: adele.ops.{parts[0]} has no {parts[1]}")
-        value = ast.literal_eval(rhs.strip())
-        if len(parts) == 2:
-            setattr(mod, parts[1], value)
-        else:
-            getattr(mod, parts[1])[parts[2]] = value
-        done[lhs.strip()] = value
+        try:
+            lhs, value = tuning.override(item)
+        except ValueError as e:
+            raise SystemExit(f"--set {e}") from None
+        done[lhs] = value
     return done
 
 
@@ -287,8 +278,8 @@ def main():
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (Warp CPU kernels are serial)")
     ap.add_argument("--breakdown", action="store_true")
     ap.add_argument("--count-launches", action="store_true")
-    ap.add_argument("--set", action="append", default=[], metavar="module.NAME[.key]=value",
-                    help="override a tuning constant of adele.ops.<module> (repeatable)")
+    ap.add_argument("--set", action="append", default=[], metavar="OP.KEY[.DEVICE]=value",
+                    help="override an entry of adele.ops.tuning's tables (repeatable)")
     ap.add_argument("--cull-backfaces", action="store_true",
                     help="rasterize(..., cull=-1): skip back faces (not the anchor's workload; the noisy sphere's "
                          "few folded, visible back faces are dropped too)")

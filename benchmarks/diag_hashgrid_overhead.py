@@ -42,6 +42,7 @@ import torch  # noqa: E402
 
 from adele.device import device_name, init_warp, resolve_device  # noqa: E402
 from adele.ops import hashgrid_warp as hw  # noqa: E402
+from adele.ops import tuning  # noqa: E402
 from adele.model.hashgrid import HashGrid  # noqa: E402
 from bench_hashgrid import _apply_config, _parse_config, _pipelined, make_points, morton_codes  # noqa: E402
 from profile_kernels import _sync  # noqa: E402
@@ -108,7 +109,7 @@ def _config_rows(args, step, tdev, name, P):
             pipe = _pipelined(step, lambda: _sync(tdev), args.repeat)
             ks, per = _kernel_sum(step, tdev)
         finally:
-            hw.CONFIG[dev_type].update(old)
+            tuning.HASHGRID[dev_type].update(old)
         print(json.dumps({"bench": "diag_hashgrid_config", "device": name, "points": P,
                           "points_kind": args.points_kind, "log2_T": args.log2_table, "config": text or "default",
                           "wall_ms": w, "wall_min_ms": wmin, "pipelined_ms": pipe, "device_span_ms": sp, "kernel_sum_ms": ks,

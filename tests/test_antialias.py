@@ -12,7 +12,7 @@ from conftest import DEVICES, requires_cuda
 
 from adele.ops.antialias import TopologyHash, antialias, antialias_construct_topology_hash
 from adele.ops.interpolate import interpolate
-from adele.ops.raster_ref import antialias_ref, topology_ref
+from adele.ops.reference.antialias import antialias_ref, topology_ref
 from adele.ops.rasterize import rasterize
 
 NEAR, FAR = 0.1, 10.0

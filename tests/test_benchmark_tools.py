@@ -142,9 +142,9 @@ def test_diag_hashgrid_overhead_reports_every_variant_on_cpu(capsys):
 
     import diag_hashgrid_overhead as dh
 
-    from adele.ops import hashgrid_warp as hw
+    from adele.ops import tuning
 
-    before = dict(hw.CONFIG["cpu"])
+    before = dict(tuning.HASHGRID["cpu"])
     dh.main(["--device", "cpu", "--sizes", "64", "--repeat", "1"])
     recs = [json.loads(ln) for ln in capsys.readouterr().out.splitlines() if ln.startswith("{")]
     assert [r["variant"] for r in recs] == ["step", "accumulate", "table_only", "autograd_grad", "fwd", "raw"]
@@ -154,10 +154,10 @@ def test_diag_hashgrid_overhead_reports_every_variant_on_cpu(capsys):
     recs = [json.loads(ln) for ln in capsys.readouterr().out.splitlines() if ln.startswith("{")]
     assert [(r["config"], r["points_kind"]) for r in recs] == [("default", "coherent"), ("lpt=2", "coherent")]
     assert all(r["log2_T"] == 12 and r["pipelined_ms"] > 0 for r in recs)
-    assert hw.CONFIG["cpu"] == before
+    assert tuning.HASHGRID["cpu"] == before
     with pytest.raises(SystemExit, match="nope"):
         dh.main(["--device", "cpu", "--sizes", "64", "--repeat", "1", "--configs", "nope=1"])
-    assert hw.CONFIG["cpu"] == before
+    assert tuning.HASHGRID["cpu"] == before
 
 
 def test_bench_hashgrid_morton_points(capsys):

@@ -525,7 +525,8 @@ def test_softplus_grad_kernel_matches_torch(device, monkeypatch):
     """adele.ops.softplus_grad (Warp) == aten.softplus_backward, with the same double backward (both
     inputs, across the linear threshold), central differences of the kernel pair, and through
     softplus_linear's eikonal-style second derivative."""
-    from adele.ops.softplus_grad import softplus_grad, softplus_grad_ref, softplus_grad_warp
+    from adele.ops.reference.softplus_grad import softplus_grad_ref
+    from adele.ops.softplus_grad import softplus_grad, softplus_grad_warp
     from adele.model.fields import softplus_linear
 
     gen = torch.Generator().manual_seed(21)

@@ -6,14 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from adele.model.hashgrid import (
-    HashGrid,
-    _corner_indices,
-    _HashGridTorchFn,
-    encode_reference,
-    grid_levels,
-    per_level_scale_from_resolutions,
-)
+from adele.model.hashgrid import HashGrid, _corner_indices, _HashGridTorchFn
+from adele.ops import tuning
+from adele.ops.reference.hashgrid import encode_reference, grid_levels, per_level_scale_from_resolutions
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 BACKENDS = ["torch", "warp"]
@@ -417,7 +412,7 @@ def test_warp_variants_agree(device, variant, monkeypatch):
     w = torch.randn(g.output_dim, generator=gen).to(device)
     ref = _warp_step(g, x0, go, w)  # default CONFIG
     for k, v in variant.items():
-        monkeypatch.setitem(hw.CONFIG[device], k, v)
+        monkeypatch.setitem(tuning.HASHGRID[device], k, v)
     got = _warp_step(g, x0, go, w)
     assert torch.equal(got[0], ref[0])
     for a, b in zip(got[1:], ref[1:]):
@@ -430,12 +425,12 @@ def test_warp_variants_agree(device, variant, monkeypatch):
 def test_cpu_level_split_is_bit_identical(variant, monkeypatch):
     # CPU launches split by level range over threads (forward, backward, double backward) give the
     # same bits as one launch, for any thread count: each level writes its own columns and table rows
-    from adele.ops import _wp
+    from adele.ops import _launch
     from adele.ops import hashgrid_warp as hw
 
     for k, v in variant.items():
-        monkeypatch.setitem(hw.CONFIG["cpu"], k, v)
-    monkeypatch.setattr(hw, "_CPU_SPLIT_MIN", 1)
+        monkeypatch.setitem(tuning.HASHGRID["cpu"], k, v)
+    monkeypatch.setattr(tuning, "HASHGRID_CPU_SPLIT_MIN", 1)
     gen = torch.Generator().manual_seed(21)
     g = HashGrid(**MEDIUM)
     with torch.no_grad():
@@ -444,10 +439,10 @@ def test_cpu_level_split_is_bit_identical(variant, monkeypatch):
     go = torch.randn(x0.shape[0], g.output_dim, generator=gen)
     w = torch.randn(g.output_dim, generator=gen)
     calls = []
-    real = _wp.run_parallel
+    real = _launch.run_parallel
 
     def spy(tasks, key=None):
-        calls.append((len(tasks), key in _wp._WARM))
+        calls.append((len(tasks), key in _launch._WARM))
         return real(tasks, key)
 
     monkeypatch.setattr(hw, "run_parallel", spy)
@@ -516,7 +511,7 @@ def test_warp_aggregated_scatter_coherent_points(device, F, monkeypatch):
     go = torch.randn(x0.shape[0], g.output_dim, generator=gen).to(device)
     res = {}
     for be, agg in (("torch", False), ("warp", False), ("warp", True)):
-        monkeypatch.setitem(hw.CONFIG[device], "agg", agg)
+        monkeypatch.setitem(tuning.HASHGRID[device], "agg", agg)
         x = x0.clone().requires_grad_(True)
         g.table.grad = None
         out = g(x, backend=be)
@@ -548,7 +543,7 @@ def test_warp_regather_same_bits_less_memory(device, monkeypatch):
     go = torch.randn(x0.shape[0], g.output_dim, generator=gen).to(device)
     res, saved = {}, {}
     for mode in (False, True):
-        monkeypatch.setitem(hw.CONFIG[device], "regather", mode)
+        monkeypatch.setitem(tuning.HASHGRID[device], "regather", mode)
         x = x0.clone().requires_grad_(True)
         g.table.grad = None
         nbytes = []
@@ -640,7 +635,7 @@ def test_encode_with_xyz_is_the_concatenation(device, backend, F, monkeypatch):
     assert W % F == 0 and g.xyz_tail() >= 3
     w = torch.randn(W, 4, generator=gen).to(device)
     for regather in (False, True):
-        monkeypatch.setitem(hw.CONFIG[device], "regather", regather)
+        monkeypatch.setitem(tuning.HASHGRID[device], "regather", regather)
         res = []
         for fused in (True, False):
             x = x0.clone().requires_grad_(True)
@@ -678,10 +673,10 @@ def test_warp_rowpair_with_an_odd_row_stride(device, monkeypatch):
     x0 = _points(300, gen).to(device)
     assert (g.output_dim + g.xyz_tail()) // 2 % 2 == 1
     go = torch.randn(300, g.output_dim + g.xyz_tail(), generator=gen).to(device)
-    monkeypatch.setitem(hw.CONFIG[device], "lpt", 4)
+    monkeypatch.setitem(tuning.HASHGRID[device], "lpt", 4)
     res = []
     for rp in (False, True):
-        monkeypatch.setitem(hw.CONFIG[device], "rowpair", rp)
+        monkeypatch.setitem(tuning.HASHGRID[device], "rowpair", rp)
         x = x0.clone().requires_grad_(True)
         g.table.grad = None
         z = g.encode_with_xyz(x, c, s)
@@ -735,11 +730,13 @@ def test_warp_backward_reads_a_column_slice_in_place(device):
 
 
 def test_warp_config_environment_is_validated(monkeypatch):
-    """ADELE_HASHGRID_* switches are integers; a misspelt one is refused by name (not a bare int() error)."""
-    from adele.ops import hashgrid_warp as hw
-
+    """ADELE_HASHGRID_* switches are integers, the per-device ones win over the shared ones; a misspelt one is
+    refused by name (not a bare int() error)."""
     monkeypatch.setenv("ADELE_HASHGRID_AGG", "0")
-    assert hw._device_config(4, 1, 0, "cuda", agg=1)["agg"] is False
+    assert tuning._hashgrid_defaults("cuda", 4, 1, 0, agg=1)["agg"] is False
+    monkeypatch.setenv("ADELE_HASHGRID_CUDA_AGG", "1")
+    assert tuning._hashgrid_defaults("cuda", 4, 1, 0, agg=1)["agg"] is True
+    assert tuning._hashgrid_defaults("cpu", 1, 0, 0, agg=1)["agg"] is False
     monkeypatch.setenv("ADELE_HASHGRID_AGG", "off")
     with pytest.raises(ValueError, match="ADELE_HASHGRID_AGG must be an integer"):
-        hw._device_config(4, 1, 0, "cuda", agg=1)
+        tuning._hashgrid_defaults("cpu", 1, 0, 0)

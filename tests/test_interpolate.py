@@ -3,14 +3,14 @@ finite differences."""
 
 from __future__ import annotations
 
-import importlib
-
 import pytest
 import torch
 from conftest import DEVICES, requires_cuda
 
+from adele.ops import tuning
 from adele.ops.interpolate import interpolate
-from adele.ops.raster_ref import barycentrics_ref, interpolate_ref
+from adele.ops.reference.interpolate import interpolate_ref
+from adele.ops.reference.rasterize import barycentrics_ref
 from adele.ops.rasterize import rasterize
 
 
@@ -70,9 +70,8 @@ def test_gradients_vs_reference(device):
 
 
 def test_backward_run_length(monkeypatch):
-    """The attribute gradients of consecutive pixels of one triangle are summed before the atomics (_BWD_RUN
+    """The attribute gradients of consecutive pixels of one triangle are summed before the atomics (bwd_run
     pixels per thread): the run length only changes the summation order."""
-    I = importlib.import_module("adele.ops.interpolate")
     pos, tri, rast, db = scene(seed=2)
     g = torch.Generator().manual_seed(4)
     attr = torch.randn(2, pos.shape[1], 3, generator=g)
@@ -86,7 +85,7 @@ def test_backward_run_length(monkeypatch):
 
     ref = run()
     for n in (1, 5, 32):
-        monkeypatch.setattr(I, "_BWD_RUN", n)
+        monkeypatch.setitem(tuning.INTERPOLATE["cpu"], "bwd_run", n)
         for x, y in zip(run(), ref):
             assert torch.allclose(x, y, rtol=1e-5, atol=1e-6)
 

@@ -24,7 +24,7 @@ from adele.ops.marching_tets import (
     orient_tets,
     tets_of_faces,
 )
-from adele.ops.marching_tets_ref import NUM_TRIS, TET_EDGES, marching_tets_ref, tet_orientation_det
+from adele.ops.reference.marching_tets import NUM_TRIS, TET_EDGES, marching_tets_ref, tet_orientation_det
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
@@ -508,7 +508,7 @@ def test_step_launches_and_host_reads(del6k, monkeypatch):
     s = sphere_sdf(v).float().requires_grad_()
     marching_tets(vv, topo, s).verts.sum().backward()  # warm: records the launches
     counts = {"launch": 0, "host": 0}
-    launch_cls = type(topo._workspace().launches(topo, torch.float32)[0])
+    launch_cls = wp.Launch  # the recorded launches of adele.ops._launch.Kernel
     orig = launch_cls.launch
 
     def counting(self, *a, **k):

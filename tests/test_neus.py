@@ -25,7 +25,7 @@ from adele.model.neus import (
     segment_sum,
     train_volumetric,
 )
-from adele.model.neus_ref import ref_alpha, ref_composite
+from adele.ops.reference.neus import neus_alpha_ref, composite_ref
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 RADIUS = 0.4
@@ -126,12 +126,12 @@ def test_alpha_and_weights_match_float64_reference(device, ratio):
     inv_s = 60.0
     dv = lambda t: t.to(device)  # noqa: E731
     a = neus_alpha(dv(sdf), dv(grad), dv(dirs), dv(dt), torch.tensor(inv_s, device=device), ratio)
-    a_ref = ref_alpha(sdf.double().numpy(), grad.double().numpy(), dirs.double().numpy(), dt.double().numpy(), inv_s, ratio)
+    a_ref = neus_alpha_ref(sdf.double().numpy(), grad.double().numpy(), dirs.double().numpy(), dt.double().numpy(), inv_s, ratio)
     np.testing.assert_allclose(a.cpu().numpy(), a_ref, atol=2e-6)
     assert a_ref.min() < 0.05 and a_ref.max() > 0.5  # a non-trivial range was exercised
     w = composite_weights(a, dv(ri), dv(start))
     sums = segment_sum(w[:, None] * dv(vals), dv(start), dv(cnt))
-    w_ref, sums_ref, op_ref = ref_composite(a.double().cpu().numpy(), cnt.numpy(), vals.double().numpy())
+    w_ref, sums_ref, op_ref = composite_ref(a.double().cpu().numpy(), cnt.numpy(), vals.double().numpy())
     np.testing.assert_allclose(w.cpu().numpy(), w_ref, atol=1e-6)
     np.testing.assert_allclose(sums.cpu().numpy(), sums_ref, atol=1e-5)
     np.testing.assert_allclose(segment_sum(w, dv(start), dv(cnt)).cpu().numpy(), op_ref, atol=1e-6)

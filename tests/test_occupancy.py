@@ -1,5 +1,5 @@
 """Occupancy grid kernels and the ray-marching sampler (adele.ops.occupancy) vs the float64 numpy
-reference (adele.ops.occupancy_ref), invariants, and the OccupancyGrid update on an analytic sphere."""
+reference (adele.ops.reference.occupancy), invariants, and the OccupancyGrid update on an analytic sphere."""
 
 import math
 
@@ -19,7 +19,7 @@ from adele.ops.occupancy import (
     roi_intervals,
     unpack_bits,
 )
-from adele.ops.occupancy_ref import ref_cell_index, ref_march, ref_pack_bits, ref_roi_interval
+from adele.ops.reference.occupancy import cell_index_ref, march_ref, pack_bits_ref, roi_interval_ref
 from adele.model.neus import OccupancyGrid
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
@@ -62,7 +62,7 @@ def test_roi_intervals_match_reference(device, roi_kind):
     spec = GridSpec.around_roi(0.6, 8, roi_kind)
     iv = roi_intervals(o.to(device), d.to(device), spec, near=0.05).cpu().numpy()
     for r in range(o.shape[0]):
-        ta, tb = ref_roi_interval(o[r].numpy(), d[r].numpy(), spec, near=0.05)
+        ta, tb = roi_interval_ref(o[r].numpy(), d[r].numpy(), spec, near=0.05)
         if tb > ta + 1e-5:
             assert iv[r, 1] > iv[r, 0]
             np.testing.assert_allclose(iv[r], [ta, tb], atol=2e-5)
@@ -76,12 +76,12 @@ def test_march_matches_reference(device, roi_kind):
     gen = torch.Generator().manual_seed(2)
     spec = GridSpec.around_roi(0.6, 8, roi_kind)
     occ = torch.rand(spec.num_cells, generator=gen) < 0.5
-    bits = torch.from_numpy(ref_pack_bits(occ.numpy(), spec))
+    bits = torch.from_numpy(pack_bits_ref(occ.numpy(), spec))
     o, d = random_rays(400, gen)
     jit = torch.rand(400, generator=gen)
     step = 0.0137
     smp = march_rays(o.to(device), d.to(device), spec, bits.to(device), step, near=0.0, max_samples=40, jitter=jit.to(device))
-    ri_ref, t_ref, _, cnt_ref = ref_march(o.numpy(), d.numpy(), spec, occ.numpy(), step, max_samples=40, jitter=jit.numpy())
+    ri_ref, t_ref, _, cnt_ref = march_ref(o.numpy(), d.numpy(), spec, occ.numpy(), step, max_samples=40, jitter=jit.numpy())
     cnt = smp.ray_count.cpu().numpy()
     start = smp.ray_start.cpu().numpy()
     t = smp.t.cpu().numpy()
@@ -148,11 +148,11 @@ def test_pack_unpack_query(device):
     spec = GridSpec.around_roi(0.6, 7)  # 343 cells: last word partially used
     occs = torch.rand(spec.num_cells, generator=gen)
     bits = pack_bits(occs.to(device), 0.3, spec)
-    np.testing.assert_array_equal(bits.cpu().numpy(), ref_pack_bits((occs > 0.3).numpy(), spec))
+    np.testing.assert_array_equal(bits.cpu().numpy(), pack_bits_ref((occs > 0.3).numpy(), spec))
     assert torch.equal(unpack_bits(bits, spec).cpu().reshape(-1), occs > 0.3)
     x = (torch.rand(2000, 3, generator=gen) - 0.5) * 1.5  # some points outside the grid
     q = query_occupancy(x.to(device), bits, spec).cpu().numpy()
-    c = ref_cell_index(x.numpy(), spec)
+    c = cell_index_ref(x.numpy(), spec)
     want = np.where(c >= 0, (occs > 0.3).numpy()[np.maximum(c, 0)], False)
     assert (q == want).mean() > 0.999 and (c < 0).any()
 
@@ -172,7 +172,7 @@ def test_ema_update_and_cells_to_points(device):
     torch.testing.assert_close(got.cpu(), want, rtol=1e-6, atol=1e-7)
     u = torch.rand(150, 3, generator=gen)
     x = cells_to_points(cells.to(device), u.to(device), spec).cpu()
-    np.testing.assert_array_equal(ref_cell_index(x.double().numpy() , spec)[(u > 1e-3).all(1) & (u < 1 - 1e-3).all(1)],
+    np.testing.assert_array_equal(cell_index_ref(x.double().numpy() , spec)[(u > 1e-3).all(1) & (u < 1 - 1e-3).all(1)],
                                   cells.numpy()[(u > 1e-3).all(1) & (u < 1 - 1e-3).all(1)])
 
 

@@ -11,7 +11,7 @@ import torch
 from adele.ops import offset_sampling as osm
 from adele.ops._wp import to_wp, wp
 from adele.ops.offset_sampling import ALPHA_EPS, ND_EPS, offset_sample
-from adele.ops.offset_sampling_ref import offset_sample_ref
+from adele.ops.reference.offset_sampling import offset_sample_ref
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 

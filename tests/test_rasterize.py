@@ -1,5 +1,5 @@
 """Tests for adele.ops.rasterize (conventions: docs/conventions.md) against the float64 brute-force
-reference in adele.ops.raster_ref."""
+reference in adele.ops.reference.rasterize."""
 
 from __future__ import annotations
 
@@ -12,7 +12,8 @@ from conftest import DEVICES, requires_cuda
 import importlib
 
 R = importlib.import_module("adele.ops.rasterize")  # the module (the package exports the function)
-from adele.ops.raster_ref import barycentrics_ref, rasterize_ref
+from adele.ops import tuning
+from adele.ops.reference.rasterize import barycentrics_ref, rasterize_ref
 from adele.ops.rasterize import rasterize
 
 NEAR, FAR = 0.1, 10.0
@@ -101,12 +102,12 @@ _REF_CACHE = {}
 def _queue_everything(monkeypatch, device, cost):
     """Send every triangle whose estimated cost exceeds ``cost`` pixels to the shared-thread queue kernel, with
     several threads per triangle and several groups (so the lane / group striding is exercised on CPU too)."""
-    kind = torch.device(device).type
-    monkeypatch.setitem(R.BIG_TRIANGLE_PIXELS, kind, cost)
-    monkeypatch.setitem(R._PREP_CLEARS, kind, not R._PREP_CLEARS[kind])  # the other z-buffer clear too
-    monkeypatch.setitem(R._EARLY_Z, kind, 1 - R._EARLY_Z[kind])  # and the other depth-test variant
-    monkeypatch.setitem(R._QUEUE_THREADS, kind, 3)
-    monkeypatch.setitem(R._QUEUE_GROUPS, kind, 2)
+    t = tuning.RASTERIZE[torch.device(device).type]
+    monkeypatch.setitem(t, "big_triangle_pixels", cost)
+    monkeypatch.setitem(t, "prep_clears", not t["prep_clears"])  # the other z-buffer clear too
+    monkeypatch.setitem(t, "early_z", 1 - t["early_z"])  # and the other depth-test variant
+    monkeypatch.setitem(t, "queue_threads", 3)
+    monkeypatch.setitem(t, "queue_groups", 2)
 
 
 def test_range_mode_matches_instanced():
@@ -303,7 +304,7 @@ def test_gradients_vs_float64_reference(device, grad_db):
 
 
 def test_backward_run_length_changes_only_the_summation_order(monkeypatch):
-    # the backward sums the gradients of consecutive pixels of one triangle before its atomics (_BWD_RUN pixels per
+    # the backward sums the gradients of consecutive pixels of one triangle before its atomics (bwd_run pixels per
     # thread): the run length only changes the summation order
     pos, tri = icosphere_scene(2)
     res = (24, 28)
@@ -318,7 +319,7 @@ def test_backward_run_length_changes_only_the_summation_order(monkeypatch):
 
     r0, db0, g0 = run()
     for n in (1, 7):
-        monkeypatch.setattr(R, "_BWD_RUN", n)
+        monkeypatch.setitem(tuning.RASTERIZE["cpu"], "bwd_run", n)
         r, db, g = run()
         assert torch.equal(r, r0) and torch.equal(db, db0)
         assert torch.allclose(g, g0, rtol=1e-5, atol=1e-5 * g0.abs().max().item())

@@ -112,7 +112,7 @@ def test_warp_kernel_matches_reference(device, degree, normalize):
     """Values and d/d(direction) of the Warp kernel against the float64 torch reference (and, in
     float32, bit for bit without normalisation: same operations in the same order)."""
     from adele.ops.sh_encode import sh_encode_warp
-    from adele.ops.sh_ref import sh_encode_ref
+    from adele.ops.reference.sh_encode import sh_encode_ref
 
     g = torch.Generator().manual_seed(degree)
     d = (torch.randn(3000, 3, generator=g) * 2).to(device)
@@ -170,7 +170,7 @@ def test_warp_kernel_finite_differences_and_determinism():
 
 def test_warp_kernel_shapes_errors_and_dispatch(monkeypatch):
     from adele.ops.sh_encode import sh_encode_warp
-    from adele.ops.sh_ref import sh_encode_ref
+    from adele.ops.reference.sh_encode import sh_encode_ref
 
     monkeypatch.delenv("ADELE_SH_BACKEND", raising=False)
 

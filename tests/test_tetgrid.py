@@ -26,7 +26,7 @@ from adele.model.tetgrid import (
 )
 
 try:  # pure-torch reference marching tets (another helper's file); local fallback below
-    from adele.ops.marching_tets_ref import marching_tets_ref as _mt_ref
+    from adele.ops.reference.marching_tets import marching_tets_ref as _mt_ref
 except Exception:  # pragma: no cover
     _mt_ref = None
 
@@ -366,7 +366,7 @@ def test_prune_keeps_active_ring_and_cage(caplog):
 
 
 def _mt_local(v, t, s):
-    """Tiny numpy marching tets (fallback when adele.ops.marching_tets_ref is missing)."""
+    """Tiny numpy marching tets (fallback when adele.ops.reference.marching_tets is missing)."""
     v, t, s = v.double().numpy(), t.long().numpy(), s.double().numpy()
     edges = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
     verts, faces, ftet, vid = [], [], [], {}
@@ -431,7 +431,7 @@ def _mesh_signature(points, tets, sdf, impl):
 def test_pruning_invariance_marching_tets(mt):
     """Removing vertices whose whole star has one SDF sign leaves the marching-tets mesh unchanged."""
     if mt == "ref" and _mt_ref is None:
-        pytest.skip("adele.ops.marching_tets_ref not available")
+        pytest.skip("adele.ops.reference.marching_tets not available")
     if mt == "warp":
         pytest.importorskip("adele.ops.marching_tets")
     g = small_grid(3000 if mt == "ref" else 1500, seed=5)

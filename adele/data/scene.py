@@ -27,8 +27,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from .. import envvars
 from ..cameras import Cameras
-from ..device import env_thread_count
 
 ROI_RADIUS = 0.6
 
@@ -490,7 +490,7 @@ def _decode_workers(n: int) -> int:
     """Threads decoding the images of a split: ``ADELE_DECODE_THREADS`` (default ``min(8, cpu count)``);
     OpenImageIO's decode and the torch / numpy ops below release the GIL."""
     try:
-        k = env_thread_count("ADELE_DECODE_THREADS", min(8, os.cpu_count() or 1))
+        k = envvars.get("ADELE_DECODE_THREADS") or min(8, os.cpu_count() or 1)
     except ValueError as e:
         raise DatasetError(str(e)) from None
     return max(1, min(k, n))

@@ -48,6 +48,7 @@ from typing import Optional
 import numpy as np
 import torch
 
+from .. import envvars
 from ..cameras import GL_TO_CV, look_at
 from .scene import ROI_RADIUS, DatasetError, Scene
 
@@ -468,7 +469,7 @@ def params_from_config(data_cfg) -> SyntheticParams:
 
 def cache_root() -> str:
     """Where generated demo scenes are cached: ``$ADELE_CACHE/synthetic`` or ``~/.cache/adele/synthetic``."""
-    base = os.environ.get("ADELE_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "adele")
+    base = envvars.get("ADELE_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "adele")
     return os.path.join(base, "synthetic")
 
 

@@ -68,13 +68,14 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from adele import envvars
 
 logger = logging.getLogger("adele.tetgrid")
 
@@ -304,7 +305,7 @@ def tetgen_status(refresh: bool = False) -> dict:
     except Exception as e:  # pragma: no cover
         _TETGEN_STATUS = {"usable": False, "method": None, "version": None, "reason": f"find_spec failed: {e}"}
         return _TETGEN_STATUS
-    if os.environ.get("ADELE_TETGEN_PROBE", "1") == "0":
+    if not envvars.get("ADELE_TETGEN_PROBE"):
         import tetgen  # noqa: F401
 
         _TETGEN_STATUS = {"usable": True, "method": "lowlevel", "version": getattr(tetgen, "__version__", None),
@@ -357,7 +358,7 @@ def _run_tetgen(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def _warp_device() -> str:
     from adele.delaunay import warp as dw
 
-    return os.environ.get("ADELE_WARP_DELAUNAY_DEVICE") or dw.warp_device_default()
+    return envvars.get("ADELE_WARP_DELAUNAY_DEVICE") or dw.warp_device_default()
 
 
 def _warp_inverted(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
@@ -367,7 +368,7 @@ def _warp_inverted(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
 
 
 def _warp_validate(points: np.ndarray, tets: np.ndarray) -> None:
-    if os.environ.get("ADELE_DELAUNAY_VALIDATE", "0") in ("", "0"):
+    if not envvars.get("ADELE_DELAUNAY_VALIDATE"):
         return
     from adele.delaunay.check import check_triangulation
 
@@ -787,7 +788,7 @@ def repair_triangulation(points, prev_tets, backend: str = "warp", download: boo
     tets = None if res.tets is None else np.ascontiguousarray(res.tets, dtype=np.int32)
     if on_device and tets is not None:  # host result requested: the positions too (float64, as triangulate)
         p = p_in.double().cpu().numpy()
-    if os.environ.get("ADELE_DELAUNAY_VALIDATE", "0") not in ("", "0"):
+    if envvars.get("ADELE_DELAUNAY_VALIDATE"):
         _warp_validate(p if p is not None else p_in.double().cpu().numpy(),
                        tets if tets is not None else res.tets_wp.numpy().reshape(-1, 4))
     seconds = time.perf_counter() - t_start

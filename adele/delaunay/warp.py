@@ -65,12 +65,9 @@ SCRATCH_EDGES = 1 << 25  # open-edge scratch entries per launch (batches the fir
 def _adaptive_default() -> bool:
     """``ADELE_DELAUNAY_ADAPTIVE`` = 1 / 0: the default of ``adaptive`` (:class:`WarpDelaunay`) for every
     caller, the tet grid's rebuilds included (unset: off); anything else is refused."""
-    import os
+    from adele import envvars
 
-    v = os.environ.get("ADELE_DELAUNAY_ADAPTIVE", "0").strip().lower()
-    if v not in ("0", "1", "true", "false", ""):
-        raise ValueError(f"ADELE_DELAUNAY_ADAPTIVE must be 0 or 1, got {v!r}")
-    return v in ("1", "true")
+    return envvars.get("ADELE_DELAUNAY_ADAPTIVE")
 
 
 def warp_device_default() -> str:

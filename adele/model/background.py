@@ -24,8 +24,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..ops.reference.hashgrid import PRIMES, per_level_scale_from_resolutions
 from .fields import rgb_activation
-from .hashgrid import PRIMES, per_level_scale_from_resolutions
 
 __all__ = ["sphere_uv", "uv_to_direction", "HashGrid2D", "EnvironmentMap"]
 
@@ -66,7 +66,7 @@ class HashGrid2D(nn.Module):
     """2-D multi-resolution hash encoding (tcnn's GridEncoding semantics in two dimensions), pure torch.
 
     Level ``l`` has scale ``s_l = base * b^l - 1`` (``b`` from ``max_resolution``, as
-    :func:`adele.model.hashgrid.grid_levels`), ``res_l = ceil(s_l) + 1`` vertices per axis, table rows
+    :func:`adele.ops.reference.hashgrid.grid_levels`), ``res_l = ceil(s_l) + 1`` vertices per axis, table rows
     ``min(next_multiple_of_8(res_l^2), T)``; dense indexing ``c_x + c_y res_l`` when ``res_l^2 <= T``,
     else the spatial hash ``(c_x * 1 XOR c_y * 2654435761) mod T``. ``pos = u * s_l + 0.5``, bilinear
     weights. With the paper's settings (12 levels, 16..338, T = 2^19) every level is dense.

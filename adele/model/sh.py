@@ -19,9 +19,9 @@ from __future__ import annotations
 
 import torch
 
-from ..device import choose_backend
 from ..ops.sh_encode import sh_encode_warp
-from ..ops.sh_ref import MAX_DEGREE, sh_encode_ref
+from ..ops.tuning import choose_backend
+from ..ops.reference.sh_encode import MAX_DEGREE, sh_encode_ref
 
 __all__ = ["sh_encode", "sh_dim", "SHEncoding"]
 
@@ -40,7 +40,7 @@ def sh_encode(d: torch.Tensor, degree: int = 4, normalize: bool = True, eps: flo
         normalize: divide ``d`` by its norm (clamped below by ``eps``) first.
         backend: ``"warp"`` (:func:`adele.ops.sh_encode.sh_encode_warp`: one kernel forward and
             backward, float32 only, differentiable once), ``"torch"`` (the torch ops of
-            :func:`adele.ops.sh_ref.sh_encode_ref`: any dtype, any order of derivatives) or
+            :func:`adele.ops.reference.sh_encode.sh_encode_ref`: any dtype, any order of derivatives) or
             ``"auto"``: Warp for float32, torch otherwise (the environment variable ``ADELE_SH_BACKEND=torch``
             or ``warp`` overrides ``"auto"``, for A/B timings). The two agree to float rounding (bit for bit
             without ``normalize``). The Warp path is ~2x faster on a 2-core CPU (1M directions, degree

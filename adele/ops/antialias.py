@@ -33,8 +33,8 @@ from dataclasses import dataclass
 
 import torch
 
+from ._launch import Kernel, workspace
 from ._wp import check, wp
-from .rasterize import _FastKernel, _workspace
 
 wp.set_module_options({"enable_backward": False, "default_grid_stride": False})  # lean launches: fewer registers
 
@@ -592,15 +592,15 @@ def _aa_bwd(
                     _edge_grad(pos, grad_pos, ia, ib, cx, cy, d, H, W, -dd * boost)
 
 
-_K_EDGE_COUNT = _FastKernel(_edge_count)
-_K_EDGE_FILL = _FastKernel(_edge_fill)
-_K_EDGE_LOOKUP = _FastKernel(_edge_lookup)
-_K_TOPO_COUNT = _FastKernel(_topo_count)
-_K_TOPO_FILL = _FastKernel(_topo_fill)
-_K_TOPO_LOOKUP = _FastKernel(_topo_lookup)
-_K_ANALYZE = _FastKernel(_aa_analyze)
-_K_FWD = _FastKernel(_aa_fwd)
-_K_BWD = _FastKernel(_aa_bwd)
+_K_EDGE_COUNT = Kernel(_edge_count)
+_K_EDGE_FILL = Kernel(_edge_fill)
+_K_EDGE_LOOKUP = Kernel(_edge_lookup)
+_K_TOPO_COUNT = Kernel(_topo_count)
+_K_TOPO_FILL = Kernel(_topo_fill)
+_K_TOPO_LOOKUP = Kernel(_topo_lookup)
+_K_ANALYZE = Kernel(_aa_analyze)
+_K_FWD = Kernel(_aa_fwd)
+_K_BWD = Kernel(_aa_bwd)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -644,13 +644,13 @@ class TopologyHash:
             return cls(opp)
         V = int(max(int(tri.max()), int(edges.max()))) + 1 if num_vertices is None else int(num_vertices)
         dev = tri.device
-        count = _workspace("edge_count", (V,), torch.int32, dev).zero_()
+        count = workspace("edge_count", (V,), torch.int32, dev).zero_()
         _K_EDGE_COUNT(E, [edges, V, count], dev)
-        offsets = _workspace("edge_offsets", (V,), torch.int32, dev)
+        offsets = workspace("edge_offsets", (V,), torch.int32, dev)
         torch.cumsum(count, 0, dtype=torch.int32, out=offsets)
         offsets -= count
-        cursor = _workspace("edge_cursor", (V,), torch.int32, dev).zero_()
-        inc = _workspace("edge_inc", (int(E),), torch.int32, dev)
+        cursor = workspace("edge_cursor", (V,), torch.int32, dev).zero_()
+        inc = workspace("edge_inc", (int(E),), torch.int32, dev)
         _K_EDGE_FILL(E, [edges, V, offsets, cursor, inc], dev)
         _K_EDGE_LOOKUP(T, [tri, V, edges, edge_opp, offsets, count, inc, opp], dev)
         return cls(opp)
@@ -671,13 +671,13 @@ def antialias_construct_topology_hash(tri: torch.Tensor, num_vertices: int | Non
     if V <= 0:
         return TopologyHash(opp)
     dev = tri.device
-    count = _workspace("topo_count", (V,), torch.int32, dev).zero_()
+    count = workspace("topo_count", (V,), torch.int32, dev).zero_()
     _K_TOPO_COUNT(T, [tri, V, count], dev)
-    offsets = _workspace("topo_offsets", (V,), torch.int32, dev)
+    offsets = workspace("topo_offsets", (V,), torch.int32, dev)
     torch.cumsum(count, 0, dtype=torch.int32, out=offsets)
     offsets -= count
-    cursor = _workspace("topo_cursor", (V,), torch.int32, dev).zero_()
-    inc = _workspace("topo_inc", (3 * T, 4), torch.int32, dev)
+    cursor = workspace("topo_cursor", (V,), torch.int32, dev).zero_()
+    inc = workspace("topo_inc", (3 * T, 4), torch.int32, dev)
     _K_TOPO_FILL(T, [tri, V, offsets, cursor, inc], dev)
     _K_TOPO_LOOKUP(V, [offsets, count, inc, opp], dev)
     return TopologyHash(opp)

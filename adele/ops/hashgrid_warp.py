@@ -94,58 +94,17 @@ levels; larger batches raise).
 """
 
 import functools
-import os
-import threading
-from typing import Any, NamedTuple
 
 import torch
 
-from ._wp import (ARRAY_T, array_desc, check, cpu_launch_threads, launch_ctx, null_array_desc, run_parallel,
-                  to_wp, torch_stream, wp, wp_device)
+from . import tuning
+from ._launch import Kernel, array_desc, cpu_launch_threads, run_parallel
+from ._wp import check, wp
 
-__all__ = ["hashgrid_encode_warp", "WarpLevels", "SUPPORTED_F", "CONFIG", "xyz_tail", "warp_module_name"]
+__all__ = ["hashgrid_encode_warp", "WarpLevels", "SUPPORTED_F", "xyz_tail", "warp_module_name"]
 
 SUPPORTED_F = (1, 2, 4, 8)
 
-
-def _env_int(name, default):
-    v = os.environ.get(name)
-    if v in (None, ""):
-        return default
-    try:
-        return int(v)
-    except ValueError:
-        raise ValueError(f"{name} must be an integer, got {v!r}") from None
-
-
-def _device_config(lpt: int, pair: int, regather: int, dev: str, agg: int = 0, rowpair: int = 0):
-    e = f"ADELE_HASHGRID_{dev.upper()}_"
-    return {
-        "lpt": _env_int(e + "LPT", _env_int("ADELE_HASHGRID_LPT", lpt)),
-        "vec": _env_int(e + "VEC", _env_int("ADELE_HASHGRID_VEC", 1)) != 0,
-        "pair": _env_int(e + "PAIR", _env_int("ADELE_HASHGRID_PAIR", pair)),
-        "maxreg": _env_int(e + "MAXREG", _env_int("ADELE_HASHGRID_MAXREG", 0)),
-        "block_dim": _env_int(e + "BLOCK", _env_int("ADELE_HASHGRID_BLOCK", 256)),
-        "regather": _env_int(e + "REGATHER", _env_int("ADELE_HASHGRID_REGATHER", regather)) != 0,
-        "agg": _env_int(e + "AGG", _env_int("ADELE_HASHGRID_AGG", agg)) != 0,
-        "rowpair": _env_int(e + "ROWPAIR", _env_int("ADELE_HASHGRID_ROWPAIR", rowpair)) != 0,
-    }
-
-
-#: Kernel variant used by new launches, per device type (read on every call, so benchmarks can
-#: change it): ``lpt`` levels per thread (1..16), ``vec`` vector row accesses / reductions,
-#: ``pair`` F = 2 x-pair merging (bit 1: gradient reductions, bit 2: forward gathers), ``maxreg``
-#: register cap of the forward / backward kernels (0: compiler's choice), ``block_dim`` threads
-#: per block (CUDA), ``regather``: the forward stores no ``dy_dx`` and the backward recomputes it from
-#: the table rows (24 bytes less activation memory per point and level for F = 2, one more gather
-#: pass in the backward; bit-identical gradients), ``agg``: warp-aggregated table-gradient scatter (see
-#: :func:`_red_cell_snippet`; CUDA only, needs ``vec``), ``rowpair``: the forward stores two levels'
-#: features per 16-byte store (F = 2, ``vec``, ``lpt >= 2``; :func:`_level_pair_store`). A CPU launch is
-#: serial (split by level over threads, see the module docstring): one level per thread keeps one level's
-#: table in cache, and pairing only adds an unpredictable branch there. Environment overrides:
-#: ``ADELE_HASHGRID_{LPT,VEC,PAIR,MAXREG,BLOCK,REGATHER,AGG,ROWPAIR}`` (both devices) and ``ADELE_HASHGRID_CUDA_LPT``,
-#: ``ADELE_HASHGRID_CPU_LPT``, ... (one device).
-CONFIG = {"cuda": _device_config(4, 1, 0, "cuda", agg=1, rowpair=1), "cpu": _device_config(1, 0, 0, "cpu")}
 
 _PRIME1 = wp.constant(wp.uint32(2654435761))
 _PRIME2 = wp.constant(wp.uint32(805459861))
@@ -795,12 +754,12 @@ def _kernels(F: int, lpt: int, vec: bool, pair: int, maxreg: int, agg: bool = Fa
 
     k = _Kernels()
     k.vecF, k.lpt, k.key = vecF, lpt, mod
-    k.fwd = {False: make_fwd(False), True: make_fwd(True)}
-    k.bwd = {(t, u, r): make_bwd(t, u, r)
+    k.fwd = {False: Kernel(make_fwd(False)), True: Kernel(make_fwd(True))}
+    k.bwd = {(t, u, r): Kernel(make_bwd(t, u, r))
              for t, u, r in ((True, True, False), (True, False, False), (False, True, False),
                              (True, True, True), (False, True, True))}
-    k.bwd2 = bwd2
-    k.reduce = reduce_chain
+    k.bwd2 = Kernel(bwd2)
+    k.reduce = Kernel(reduce_chain)
     return k
 
 
@@ -808,47 +767,30 @@ class WarpLevels:
     """Per-level tables for the kernels: int32/float32 tensors [L] on one device.
 
     Built by :class:`adele.model.hashgrid.HashGrid` (``scale`` float32, ``res``/``size``/``offset``/
-    ``dense`` int32); ``n_entries`` is the table row count. The Warp views of the tables are made
-    once (:meth:`wp_args`)."""
+    ``dense`` int32); ``n_entries`` is the table row count. The launch descriptors of the tables are made
+    once per level range (:meth:`descs`)."""
 
-    __slots__ = ("scale", "res", "size", "offset", "dense", "n_entries", "_wp", "_wp_parts", "_ct", "checked")
+    __slots__ = ("scale", "res", "size", "offset", "dense", "n_entries", "_descs", "checked")
 
     def __init__(self, scale, res, size, offset, dense, n_entries: int):
         self.scale, self.res, self.size, self.offset, self.dense = scale, res, size, offset, dense
         self.n_entries = int(n_entries)
-        self._wp = None
-        self._wp_parts = {}
-        self._ct = None
+        self._descs = {}
         self.checked = None  # the device on which _check_inputs last validated the five tables
 
     @property
     def n_levels(self) -> int:
         return int(self.scale.shape[0])
 
-    def wp_args(self, l0: int = 0, l1: int | None = None):
-        """Warp views of the five tables, of levels ``l0 .. l1 - 1`` (default all)."""
-        if l0 != 0 or (l1 is not None and l1 != self.n_levels):
-            a = self._wp_parts.get((l0, l1))
-            if a is None:
-                a = self._wp_parts[(l0, l1)] = [
-                    to_wp(t[l0:l1], dtype=wp.float32 if t.dtype == torch.float32 else wp.int32)
-                    for t in (self.scale, self.res, self.size, self.offset, self.dense)]
-            return a
-        if self._wp is None:
-            self._wp = [
-                to_wp(self.scale, dtype=wp.float32),
-                to_wp(self.res, dtype=wp.int32),
-                to_wp(self.size, dtype=wp.int32),
-                to_wp(self.offset, dtype=wp.int32),
-                to_wp(self.dense, dtype=wp.int32),
-            ]
-        return self._wp
-
-    def ct_args(self):
-        """Warp array descriptors of the five (whole) tables, for cached launches (:func:`_launch_cuda`)."""
-        if self._ct is None:
-            self._ct = [array_desc(t) for t in (self.scale, self.res, self.size, self.offset, self.dense)]
-        return self._ct
+    def descs(self, l0: int = 0, l1: int | None = None) -> list:
+        """Array descriptors (:func:`adele.ops._launch.array_desc`) of the five tables' levels ``l0 .. l1 - 1``
+        (default all), as launch arguments; they point into the tables, which this object keeps alive."""
+        key = (l0, self.n_levels if l1 is None else l1)
+        d = self._descs.get(key)
+        if d is None:
+            d = self._descs[key] = [array_desc(t[key[0]:key[1]])
+                                    for t in (self.scale, self.res, self.size, self.offset, self.dense)]
+        return d
 
 
 def _check_inputs(x: torch.Tensor, table: torch.Tensor, levels: WarpLevels, box: torch.Tensor):
@@ -877,11 +819,11 @@ def _aligned(*tensors) -> bool:
 
 
 def _config(t: torch.Tensor) -> dict:
-    return CONFIG["cuda" if t.device.type == "cuda" else "cpu"]
+    return tuning.HASHGRID["cuda" if t.device.type == "cuda" else "cpu"]
 
 
 def _variant_of(F: int, device_type: str, aligned: bool) -> _Kernels:
-    c = CONFIG["cuda" if device_type == "cuda" else "cpu"]
+    c = tuning.HASHGRID["cuda" if device_type == "cuda" else "cpu"]
     vec = bool(c["vec"]) and F > 1 and aligned
     return _kernels(F, int(c["lpt"]), vec, int(c["pair"]) if vec and F == 2 else 0, int(c["maxreg"]),
                     bool(c.get("agg")) and vec, bool(c.get("rowpair")))
@@ -925,10 +867,6 @@ def _rows_aligned(grad_out: torch.Tensor, F: int, L: int):
     return go, row
 
 
-#: fewest point-levels per part of a split CPU launch (smaller problems: one launch)
-_CPU_SPLIT_MIN = 1 << 15
-
-
 def _level_chunks(levels: WarpLevels, lpt: int, P: int, device: torch.device) -> list:
     """``[(l0, l1), ...]``: the level ranges of the launches that make one logical launch over ``P``
     points -- one range on CUDA; on the CPU up to :func:`cpu_launch_threads` contiguous ranges of whole
@@ -937,76 +875,25 @@ def _level_chunks(levels: WarpLevels, lpt: int, P: int, device: torch.device) ->
     grid on the development VM)."""
     L = levels.n_levels
     groups = -(-L // lpt)
-    n = 1 if device.type == "cuda" else min(cpu_launch_threads(), groups, (P * L) // _CPU_SPLIT_MIN)
+    n = 1 if device.type == "cuda" else min(cpu_launch_threads(), groups, (P * L) // tuning.HASHGRID_CPU_SPLIT_MIN)
     if n <= 1:
         return [(0, L)]
     cuts = [groups * k // n for k in range(n + 1)]
     return [(a * lpt, min(b * lpt, L)) for a, b in zip(cuts, cuts[1:])]
 
 
-class _T(NamedTuple):
-    """A kernel's array argument: tensor ``t`` (or None) as a 1-D Warp array of ``dtype`` (a vector type
-    over ``t``'s contiguous rows, or a scalar type)."""
-    t: Any
-    dtype: Any
-
-
-def _wp_inputs(args: list) -> list:
-    """Launch inputs with every :class:`_T` as a ``wp.array`` view (or None)."""
-    return [(None if a.t is None else to_wp(a.t, dtype=a.dtype)) if isinstance(a, _T) else a for a in args]
-
-
-_NULL = null_array_desc()
-_LAUNCHES: dict = {}  # (kernel, device, block_dim) -> [wp.Launch, its dim]
-_LAUNCH_LOCK = threading.Lock()
-
-
-def _launch_cuda(kernel, dim: int, args: list, x: torch.Tensor) -> None:
-    """Launch ``kernel`` on ``x``'s CUDA device, on torch's current stream, from a cached ``wp.Launch``
-    whose arguments are replaced in place: :class:`_T` tensors as descriptors made from them
-    (:func:`adele.ops._wp.array_desc`, no ``wp.array``), ready descriptors (the level tables,
-    :meth:`WarpLevels.ct_args`) and ints as they are. Costs a fraction of a generic ``wp.launch`` with
-    ``wp.from_torch`` arguments (host time, which a step of many small launches pays in full)."""
-    dev, bd = wp_device(x), _config(x)["block_dim"]
-    key = (kernel, dev, bd)
-    with _LAUNCH_LOCK:
-        rec = _LAUNCHES.get(key)
-        if rec is None:  # recorded with null arrays: every argument is set below
-            inputs = [None if isinstance(a, (_T, ARRAY_T)) else a for a in args]
-            rec = _LAUNCHES[key] = [wp.launch(kernel, dim=dim, inputs=inputs, device=dev, block_dim=bd,
-                                              record_cmd=True), dim]
-        launch = rec[0]
-        if rec[1] != dim:
-            launch.set_dim(dim)
-            rec[1] = dim
-        for i, a in enumerate(args):
-            if isinstance(a, _T):
-                a = _NULL if a.t is None else array_desc(a.t, getattr(a.dtype, "_length_", 0))
-            launch.set_param_at_index_from_ctype(i, a)
-        launch.launch(torch_stream(x.device))
-
-
-def _levels_args(levels: "WarpLevels", x: torch.Tensor, l0: int, l1: int) -> list:
-    """The five level tables of levels ``l0 .. l1 - 1`` as launch arguments (CUDA: the whole tables'
-    descriptors, one launch covers all levels)."""
-    return levels.ct_args() if x.device.type == "cuda" else levels.wp_args(l0, l1)
-
-
-def _launch_levels(x: torch.Tensor, kernel, key: str, chunks: list, dim_of, inputs_of) -> None:
+def _launch_levels(x: torch.Tensor, kernel: Kernel, key: str, chunks: list, dim_of, inputs_of) -> None:
     """Launch ``kernel`` once per level range of ``chunks`` (``dim_of(l0, l1)`` threads, arguments
-    ``inputs_of(l0, l1)``, :class:`_T` for tensors): on CUDA one cached launch on torch's stream
-    (:func:`_launch_cuda`), on the CPU the parts concurrently (:func:`run_parallel`)."""
-    if x.device.type == "cuda":
+    ``inputs_of(l0, l1)``) on ``x``'s device with the block size of :data:`adele.ops.tuning.HASHGRID`: on
+    CUDA one launch on torch's stream, on the CPU the parts concurrently (:func:`run_parallel`)."""
+    dev, bd = x.device, _config(x)["block_dim"]
+    if dev.type == "cuda":
         for a, b in chunks:
-            _launch_cuda(kernel, dim_of(a, b), inputs_of(a, b), x)
+            kernel(dim_of(a, b), inputs_of(a, b), dev, bd)
         return
-    dev, bd = wp_device(x), _config(x)["block_dim"]
-
-    def part(l0, l1):
-        wp.launch(kernel, dim=dim_of(l0, l1), device=dev, block_dim=bd, inputs=_wp_inputs(inputs_of(l0, l1)))
-
-    with launch_ctx(x):  # key per kernel: its first launch (module load, kernel lookup) runs alone
-        run_parallel([functools.partial(part, a, b) for a, b in chunks], key=(key, getattr(kernel, "key", id(kernel))))
+    # key per kernel: its first launch (module load, launch recording) runs alone
+    run_parallel([functools.partial(kernel, dim_of(a, b), inputs_of(a, b), dev, bd) for a, b in chunks],
+                 key=(key, kernel.key))
 
 
 def _launch_fwd(x, box, table, levels, need_dydu: bool, width: int | None = None):
@@ -1022,14 +909,14 @@ def _launch_fwd(x, box, table, levels, need_dydu: bool, width: int | None = None
     dydu = torch.empty((L, 3, P, F), dtype=torch.float32, device=x.device) if need_dydu else None
     if P > 0:
         K = _variant(F, table, out, dydu)
-        fixed = [_T(x, wp.vec3), _T(box, wp.vec3), _T(table, K.vecF)]
+        fixed = [x, box, table]
         out_f = out.view(-1, F)  # row p, level l at p * row + l: a level range is a suffix view
         dy_f = None if dydu is None else dydu.view(-1, F)  # [L, 3, P] rows: level l from l * 3P
         _launch_levels(
             x, K.fwd[bool(need_dydu)], K.key, _level_chunks(levels, K.lpt, P, x.device),
             lambda l0, l1: -(-(l1 - l0) // K.lpt) * P,
-            lambda l0, l1: [*fixed, *_levels_args(levels, x, l0, l1), l1 - l0, P, row, _T(out_f[l0:], K.vecF),
-                            _T(None if dy_f is None else dy_f[l0 * 3 * P:], K.vecF)])
+            lambda l0, l1: [*fixed, *levels.descs(l0, l1), l1 - l0, P, row, out_f[l0:],
+                            None if dy_f is None else dy_f[l0 * 3 * P:]])
     return out, dydu
 
 
@@ -1048,20 +935,18 @@ def _launch_bwd(x, box, table, grad_out, levels, dydu, need_x: bool, need_table:
     K = _variant(F, table, dydu, grad_table)
     G = -(-L // K.lpt)
     parts = torch.empty((G * P, 3), dtype=torch.float32, device=dev) if need_x else None  # [G, P, 3]
-    fixed = [_T(x, wp.vec3), _T(box, wp.vec3), _T(table, K.vecF)]
+    fixed = [x, box, table]
     dy_f = None if dydu is None else dydu.view(-1, F)
-    gt_w = _T(grad_table, K.vecF)  # level l's rows only: the level ranges scatter into disjoint rows
     _launch_levels(
         x, K.bwd[(bool(need_table), bool(need_x), bool(need_x and dydu is None))], K.key,
         _level_chunks(levels, K.lpt, P, dev),
         lambda l0, l1: -(-(l1 - l0) // K.lpt) * P,
-        lambda l0, l1: [*fixed, _T(go[l0:], K.vecF), *_levels_args(levels, x, l0, l1), l1 - l0, P, go_row,
-                        _T(None if dy_f is None else dy_f[l0 * 3 * P:], K.vecF), gt_w,
-                        _T(None if parts is None else parts[(l0 // K.lpt) * P:], wp.vec3)])
+        lambda l0, l1: [*fixed, go[l0:], *levels.descs(l0, l1), l1 - l0, P, go_row,
+                        None if dy_f is None else dy_f[l0 * 3 * P:], grad_table,  # level ranges: disjoint rows
+                        None if parts is None else parts[(l0 // K.lpt) * P:]])
     if need_x:
         _launch_levels(x, K.reduce, K.key, [(0, L)], lambda l0, l1: P,
-                       lambda l0, l1: [_T(x, wp.vec3), _T(box, wp.vec3), _T(parts, wp.vec3), G, P,
-                                       _T(grad_x, wp.vec3)])
+                       lambda l0, l1: [x, box, parts, G, P, grad_x])
     return grad_x, grad_table
 
 
@@ -1157,22 +1042,22 @@ class _HashGridWarpBwdFn(torch.autograd.Function):
         if P > 0:
             go, go_row = _rows_aligned(grad_out if lf is None else grad_out[:, :lf], F, L)
             K = _variant(F, table, gg_t_c, d_go, d_table)
-            fixed = [_T(x, wp.vec3), _T(box, wp.vec3), _T(table, K.vecF)]
-            gg = [_T(gg_x_c, wp.vec3), _T(gg_t_c, K.vecF), int(has_gg_x), int(has_gg_table)]
+            fixed = [x, box, table]
+            gg = [gg_x_c, gg_t_c, int(has_gg_x), int(has_gg_table)]
             d_go_f = None if d_go is None else d_go.view(-1, F)
-            d_table_w = _T(d_table, K.vecF)
+            d_table_w = d_table
             # one thread per (level, point), level slow: level ranges write disjoint d_go columns,
             # d_table rows and d_u_lv blocks
             _launch_levels(
                 x, K.bwd2, K.key, _level_chunks(levels, 1, P, dev), lambda l0, l1: (l1 - l0) * P,
-                lambda l0, l1: [*fixed, _T(go[l0:], K.vecF), *gg, *_levels_args(levels, x, l0, l1), l1 - l0, P,
+                lambda l0, l1: [*fixed, go[l0:], *gg, *levels.descs(l0, l1), l1 - l0, P,
                                 go_row, width // F, int(need_go), int(need_table), int(need_x),
-                                _T(None if d_go_f is None else d_go_f[l0:], K.vecF), d_table_w,
-                                _T(None if d_u_lv is None else d_u_lv[l0 * P:], wp.vec3)])
+                                None if d_go_f is None else d_go_f[l0:], d_table_w,
+                                None if d_u_lv is None else d_u_lv[l0 * P:]])
             if need_x:
                 _launch_levels(x, K.reduce, K.key, [(0, L)], lambda l0, l1: P,
-                               lambda l0, l1: [_T(x, wp.vec3), _T(box, wp.vec3), _T(d_u_lv, wp.vec3), L, P,
-                                               _T(d_x, wp.vec3)])
+                               lambda l0, l1: [x, box, d_u_lv, L, P,
+                                               d_x])
         elif need_go:
             d_go.zero_()
         if need_go and lf is not None:  # d/d grad_out of the "+ grad_out[:, lf:lf+3] / scale" term

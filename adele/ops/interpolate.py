@@ -26,8 +26,9 @@ from __future__ import annotations
 
 import torch
 
+from . import tuning
+from ._launch import Kernel
 from ._wp import check, wp
-from .rasterize import _FastKernel
 
 wp.set_module_options({"enable_backward": False, "default_grid_stride": False})  # lean launches: fewer registers
 
@@ -228,9 +229,8 @@ def _interp_bwd(
             _flush_attr(grad_attr, tri[cur], (((row * W + x0) // HW) * astride), c, s0, s1, s2)
 
 
-_K_FWD = _FastKernel(_interp_fwd)
-_K_BWD = _FastKernel(_interp_bwd)
-_BWD_RUN = 4  # pixels of a row per backward thread (<= 32; attribute gradients of one triangle summed first)
+_K_FWD = Kernel(_interp_fwd)
+_K_BWD = Kernel(_interp_bwd)
 _DA_IDX: dict = {}
 
 
@@ -332,7 +332,7 @@ class _InterpolateFn(torch.autograd.Function):
         ga = grad_attr if grad_attr is not None else torch.zeros((1, C), dtype=torch.float32, device=dev)
         gr = grad_rast if grad_rast is not None else torch.empty_like(rast)
         gd = grad_db if grad_db is not None else (torch.empty_like(rast) if nda > 0 else rast.new_empty((1, 4)))
-        run = _BWD_RUN
+        run = tuning.INTERPOLATE[dev.type]["bwd_run"]
         _K_BWD(
             (B * H, (W + run - 1) // run),
             [rast, tri, attr.reshape(-1, C), ctx.astride, H * W, W, run, db, da_idx, grad_out.view(B * H * W, C),

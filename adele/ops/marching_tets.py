@@ -31,7 +31,7 @@ Per step (all on the input tensors' device, on torch's current stream), over chu
    face's mesh vertex ids come the same way from each edge's chunk. No atomic counters, so the
    output (order included) is deterministic: mesh vertices are the crossing edges in lexicographic
    ``(a, b)`` order, faces are ordered by tet then table slot, exactly as
-   :func:`adele.ops.marching_tets_ref.marching_tets_ref`.
+   :func:`adele.ops.reference.marching_tets.marching_tets_ref`.
 
 The chunk-major copies (CUDA), the bit table and the per-chunk buffers (4 x C int64) live in the
 topology's workspace (built on the first call, reused); the launches are recorded once per topology
@@ -57,7 +57,6 @@ Dtypes: ``vertices`` / ``sdf`` float32 (training) or float64 (tests, gradcheck);
 from __future__ import annotations
 
 import itertools
-import os
 import threading
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
@@ -65,10 +64,10 @@ from typing import Any, NamedTuple
 import torch
 from torch.autograd.function import once_differentiable
 
-from ._wp import array_desc as _arr  # Warp array descriptor of a tensor, for cached launches
-from ._wp import null_array_desc as _null_arr
-from ._wp import check, to_wp, torch_stream, wp, wp_device
-from .marching_tets_ref import NUM_TRIS, TET_EDGES, TRI_TABLE, tet_orientation_det
+from .. import envvars
+from ._launch import Kernel, array_desc
+from ._wp import check, wp
+from .reference.marching_tets import NUM_TRIS, TET_EDGES, TRI_TABLE, tet_orientation_det
 
 __all__ = [
     "DENOM_EPS",
@@ -85,7 +84,6 @@ __all__ = [
 #: Clamp of ``|s_a - s_b|`` in the sdf gradient (see module docstring).
 DENOM_EPS = 1e-10
 
-_DEBUG = os.environ.get("ADELE_DEBUG", "0") not in ("", "0", "false", "False")
 _uid = itertools.count(1)
 
 # ----------------------------------------------------------------------------------------------
@@ -409,10 +407,10 @@ for _dt, (_s, _v) in _F.items():
         ),
     )
 
-# argument positions of the per-call arrays (set on cached Launch objects)
-_PACK_SDF = 0
-_EMIT_VERTICES, _EMIT_SDF, _EMIT_VERTS, _EMIT_VERT_EDGE, _EMIT_FACES, _EMIT_FACE_TET = 10, 11, 12, 13, 14, 15
-_BWD_VERT_EDGE, _BWD_VERTICES, _BWD_SDF, _BWD_GRAD, _BWD_WANT_V, _BWD_WANT_S, _BWD_GV, _BWD_GS = 0, 1, 2, 3, 5, 6, 7, 8
+# the launches of the op (adele.ops._launch), per torch dtype
+_L = {dt: {name: Kernel(k[name]) for name in ("pack_inside", "emit_chunks", "emit_elems", "verts_backward")}
+      for dt, k in _K.items()}
+_L_CLASSIFY = Kernel(_classify)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -505,9 +503,9 @@ class _Workspace:
     Chunk c (C = ceil(M / CHUNK_TETS) chunks) owns tets [8c, 8c+8) and edges [ce c, ce c + ce) with
     ``ce`` the smallest even number >= E / C (<= 48, as E <= 6 M). Holds the packed inside bits
     ``bits`` [nw] (vertex v at word ``v & (nw - 1)``, bit ``v >> log2(nw)``, nw a power of two),
-    four per-chunk int64 buffers ``cnt``, ``scan``, ``codes``, ``emask`` [C], the case tables, and
-    per dtype the recorded pack / classify / emit launches whose topology arguments are bound once (only the per-call tensors are
-    set each call; the recorded launches keep the last call's raw pointers, so they are private).
+    four per-chunk int64 buffers ``cnt``, ``scan``, ``codes``, ``emask`` [C], the case tables, and the
+    launch descriptors of these and of the topology's arrays (:meth:`bound`, made once: only the per-call
+    tensors are described at each call).
 
     ``chunk_major`` (default: on for CUDA) selects the GPU layout: chunk-major copies of the tets and
     edges (``tets_t`` [8 C] vec4i, ``edges_t`` [ce C] vec2i, element (i, c) at i C + c, zero padded;
@@ -522,7 +520,6 @@ class _Workspace:
     def __init__(self, topo: TetTopology, chunk_major: bool | None = None):
         dev, m, e = topo.device, topo.num_tets, topo.num_edges
         self.device = dev
-        self.wdev = wp_device(topo.tets)
         self.chunk_major = dev.type == "cuda" if chunk_major is None else bool(chunk_major)
         c = self.n_chunks = max(1, (m + CHUNK_TETS - 1) // CHUNK_TETS)
         ce = max(1, (e + c - 1) // c)
@@ -552,49 +549,19 @@ class _Workspace:
         self.codes, self.emask = torch.zeros(c, **i64), torch.zeros(c, **i64)
         self.tri = torch.tensor(TRI_TABLE, dtype=torch.int32, device=dev)
         self.num = torch.tensor(NUM_TRIS, dtype=torch.int32, device=dev)
-        self._launches: dict = {}
+        self._bound = None
         self.lock = threading.Lock()
 
-    def launches(self, t: TetTopology, dtype: torch.dtype):
-        """(pack, classify, emit) :class:`warp.Launch` objects of topology ``t`` (the owner of this
-        workspace; passed in so that no reference cycle delays freeing) for ``dtype``."""
-        ls = self._launches.get(dtype)
-        if ls is None:
-            k = _K[dtype]
-            w = dict(
-                tets_p=to_wp(self.tets_t, dtype=wp.vec4i),
-                edges_p=to_wp(self.edges_t, dtype=wp.vec2i),
-                edges=to_wp(t.edges, dtype=wp.vec2i),
-                tet_edges=to_wp(t.tet_edges),
-                tri=to_wp(self.tri),
-                num=to_wp(self.num),
-                bits=to_wp(self.bits, dtype=wp.uint32),
-                cnt=to_wp(self.cnt),
-                scan=to_wp(self.scan),
-                codes=to_wp(self.codes),
-                emask=to_wp(self.emask),
-            )
-            pack = wp.launch(k["pack_inside"], dim=self.nw, inputs=[None, t.num_vertices, self.nw, w["bits"]],
-                             device=self.wdev, record_cmd=True)
-            classify = wp.launch(
-                _classify,
-                dim=self.n_chunks,
-                inputs=[w["tets_p"], w["edges_p"], w["num"], t.num_tets, t.num_edges, self.ce, *self.strides,
-                        w["bits"], self.nw - 1, self.lg, w["cnt"], w["codes"], w["emask"]],
-                device=self.wdev,
-                record_cmd=True,
-            )
-            fixed = [w["edges"], w["tet_edges"], w["tri"], w["num"], w["cnt"], w["scan"], w["codes"], w["emask"],
-                     self.ce]
-            if self.chunk_major:
-                n_slots = self.n_chunks * CHUNK_TETS
-                emit = wp.launch(k["emit_elems"], dim=n_slots + t.num_edges, inputs=[*fixed, n_slots] + [None] * 6,
-                                 device=self.wdev, record_cmd=True)
-            else:
-                emit = wp.launch(k["emit_chunks"], dim=self.n_chunks, inputs=[*fixed, t.num_tets] + [None] * 6,
-                                 device=self.wdev, record_cmd=True)
-            ls = self._launches[dtype] = (pack, classify, emit, w)  # w keeps the views alive
-        return ls[:3]
+    def bound(self, t: TetTopology) -> dict:
+        """Descriptors (:func:`adele.ops._launch.array_desc`) of the fixed launch arguments of topology ``t``
+        (the owner of this workspace, passed in so that no reference cycle delays freeing; it keeps the
+        arrays alive)."""
+        if self._bound is None:
+            d = array_desc
+            self._bound = dict(tets_p=d(self.tets_t, 4), edges_p=d(self.edges_t, 2), edges=d(t.edges, 2),
+                               tet_edges=d(t.tet_edges), tri=d(self.tri), num=d(self.num), bits=d(self.bits),
+                               cnt=d(self.cnt), scan=d(self.scan), codes=d(self.codes), emask=d(self.emask))
+        return self._bound
 
 
 _LAST_TOPO: list = [None, None, None, None]  # [tets tensor, version, num_vertices, topology]
@@ -761,12 +728,12 @@ def _mt_forward(vertices: torch.Tensor, sdf: torch.Tensor, topo: TetTopology):
         return _empty_outputs(vertices)
     dev = vertices.device
     ws = topo._workspace()
-    pack, classify, emit = ws.launches(topo, vertices.dtype)
-    stream = torch_stream(vertices.device)
+    a = ws.bound(topo)
+    k = _L[vertices.dtype]
     with ws.lock:
-        pack.set_param_at_index_from_ctype(_PACK_SDF, _arr(sdf))
-        pack.launch(stream)
-        classify.launch(stream)
+        k["pack_inside"](ws.nw, [sdf, topo.num_vertices, ws.nw, a["bits"]], dev)
+        _L_CLASSIFY(ws.n_chunks, [a["tets_p"], a["edges_p"], a["num"], topo.num_tets, topo.num_edges, ws.ce,
+                                  *ws.strides, a["bits"], ws.nw - 1, ws.lg, a["cnt"], a["codes"], a["emask"]], dev)
         torch.cumsum(ws.cnt, 0, out=ws.scan)
         total = ws.scan[-1].item()  # the one host sync: (#mesh vertices << 32) | #faces
         k_n, f_n = total >> 32, total & 0xFFFFFFFF
@@ -775,32 +742,15 @@ def _mt_forward(vertices: torch.Tensor, sdf: torch.Tensor, topo: TetTopology):
         faces = torch.empty(f_n, 3, dtype=torch.int32, device=dev)
         face_tet = torch.empty(f_n, dtype=torch.int32, device=dev)
         if k_n or f_n:
-            emit.set_param_at_index_from_ctype(_EMIT_VERTICES, _arr(vertices, 3))
-            emit.set_param_at_index_from_ctype(_EMIT_SDF, _arr(sdf))
-            emit.set_param_at_index_from_ctype(_EMIT_VERTS, _arr(verts, 3))
-            emit.set_param_at_index_from_ctype(_EMIT_VERT_EDGE, _arr(vert_edge, 2))
-            emit.set_param_at_index_from_ctype(_EMIT_FACES, _arr(faces, 3))
-            emit.set_param_at_index_from_ctype(_EMIT_FACE_TET, _arr(face_tet))
-            emit.launch(stream)
+            fixed = [a["edges"], a["tet_edges"], a["tri"], a["num"], a["cnt"], a["scan"], a["codes"], a["emask"],
+                     ws.ce]
+            out = [vertices, sdf, verts, vert_edge, faces, face_tet]
+            if ws.chunk_major:  # one thread per tet slot and one per edge
+                n_slots = ws.n_chunks * CHUNK_TETS
+                k["emit_elems"](n_slots + topo.num_edges, [*fixed, n_slots, *out], dev)
+            else:  # one thread per chunk
+                k["emit_chunks"](ws.n_chunks, [*fixed, topo.num_tets, *out], dev)
     return verts, faces, face_tet, vert_edge
-
-
-_BWD: dict = {}
-_BWD_LOCK = threading.Lock()
-
-
-def _backward_launch(wdev: str, dtype: torch.dtype):
-    key = (wdev, dtype)
-    if key not in _BWD:
-        scal, _ = _F[dtype]
-        _BWD[key] = wp.launch(
-            _K[dtype]["verts_backward"],
-            dim=1,
-            inputs=[None, None, None, None, scal(DENOM_EPS**2), 0, 0, None, None],
-            device=wdev,
-            record_cmd=True,
-        )
-    return _BWD[key]
 
 
 class _MarchingTetsFn(torch.autograd.Function):
@@ -829,19 +779,8 @@ class _MarchingTetsFn(torch.autograd.Function):
         k_n = vert_edge.shape[0]
         if g_verts is None or k_n == 0 or not (want_v or want_s):
             return gv, gs, None
-        launch = _backward_launch(wp_device(vertices), vertices.dtype)
-        stream = torch_stream(vertices.device)
-        with _BWD_LOCK:
-            launch.set_dim(k_n)
-            launch.set_param_at_index_from_ctype(_BWD_VERT_EDGE, _arr(vert_edge, 2))
-            launch.set_param_at_index_from_ctype(_BWD_VERTICES, _arr(vertices, 3))
-            launch.set_param_at_index_from_ctype(_BWD_SDF, _arr(sdf))
-            launch.set_param_at_index_from_ctype(_BWD_GRAD, _arr(g_verts))
-            launch.set_param_at_index_from_ctype(_BWD_WANT_V, int(want_v))
-            launch.set_param_at_index_from_ctype(_BWD_WANT_S, int(want_s))
-            launch.set_param_at_index_from_ctype(_BWD_GV, _arr(gv, 3) if want_v else _null_arr())
-            launch.set_param_at_index_from_ctype(_BWD_GS, _arr(gs) if want_s else _null_arr())
-            launch.launch(stream)
+        _L[vertices.dtype]["verts_backward"](
+            k_n, [vert_edge, vertices, sdf, g_verts, DENOM_EPS**2, int(want_v), int(want_s), gv, gs], vertices.device)
         return gv, gs, None
 
 
@@ -855,7 +794,7 @@ def marching_tets(vertices: torch.Tensor, tets, sdf: torch.Tensor, validate: boo
         sdf: [N] (or [N,1]) SDF at the grid vertices, same dtype and device as ``vertices``;
             negative inside; ``sdf == 0`` counts as outside.
         validate: check tet orientation (raises ``ValueError`` on negative tets; costs a pass over
-            all tets and a host sync). Default: on iff the environment variable ``ADELE_DEBUG`` is set.
+            all tets and a host sync). Default: the switch ``ADELE_DEBUG`` (:mod:`adele.envvars`, off).
 
     Returns:
         :class:`MTMesh`. ``verts`` carries gradients to ``vertices`` and ``sdf``. Orientation is
@@ -875,7 +814,7 @@ def marching_tets(vertices: torch.Tensor, tets, sdf: torch.Tensor, validate: boo
         raise ValueError(f"tets: topology is on {topo.device}, vertices on {vertices.device}")
     if topo.num_vertices != n:
         raise ValueError(f"tets: topology was built for {topo.num_vertices} vertices, got {n}")
-    if _DEBUG if validate is None else validate:
+    if envvars.get("ADELE_DEBUG") if validate is None else validate:
         check_tet_orientation(vertices, topo.tets)
     verts, faces, face_tet, vert_edge = _MarchingTetsFn.apply(vertices, sdf, topo)
     return MTMesh(verts=verts, faces=faces, face_tet=face_tet, vert_edge=vert_edge, topology=topo)

@@ -5,7 +5,7 @@ Coordinate conventions: world space as in docs/conventions.md (rays ``X = o + t 
 distance along the *unit* direction ``d``; the region of interest (ROI) is the ball of radius 0.6 at
 the origin, or an axis-aligned cube).
 
-Occupancy grid layout (shared by every kernel here and by :mod:`adele.ops.occupancy_ref`):
+Occupancy grid layout (shared by every kernel here and by :mod:`adele.ops.reference.occupancy`):
 
 - The grid covers the axis-aligned box ``[lo, lo + res * cell]`` with ``res^3`` cubic cells.
 - Cell ``(i, j, k)`` (``i`` along x) has flat index ``(i * res + j) * res + k``.
@@ -39,7 +39,8 @@ from dataclasses import dataclass
 import torch
 
 from ..device import PendingInt
-from ._wp import check, launch_ctx, to_wp, wp, wp_device
+from ._launch import Kernel, launch_ctx
+from ._wp import check, to_wp, wp
 
 wp.set_module_options({"enable_backward": False})
 
@@ -297,6 +298,17 @@ def _query_kernel(
             out[n] = wp.uint8(1)
 
 
+_K_MARCH = Kernel(_march_kernel)
+_K_ROI = Kernel(_roi_interval_kernel)
+_K_CELLS = Kernel(_cells_to_points_kernel)
+_K_MARK = Kernel(_mark_cells_kernel)
+_K_DECAY = Kernel(_decay_marked_kernel)
+_K_SCATTER_MAX = Kernel(_scatter_max_kernel)
+_K_BINARIZE = Kernel(_binarize_kernel)
+_K_UNPACK = Kernel(_unpack_kernel)
+_K_QUERY = Kernel(_query_kernel)
+
+
 # ----------------------------------------------------------------------------------------------
 # Python wrappers
 # ----------------------------------------------------------------------------------------------
@@ -359,17 +371,8 @@ def roi_intervals(rays_o: torch.Tensor, rays_d: torch.Tensor, spec: GridSpec, ne
     out = torch.empty(R, 2, dtype=torch.float32, device=rays_o.device)
     if R == 0:
         return out
-    with launch_ctx(rays_o):
-        wp.launch(
-            _roi_interval_kernel,
-            dim=R,
-            inputs=[
-                to_wp(rays_o, wp.vec3), to_wp(rays_d, wp.vec3), spec.roi_kind, _vec3(spec.roi_center),
-                float(spec.roi_radius), _vec3(spec.lo), _vec3(spec.hi), float(near), float(far),
-            ],
-            outputs=[to_wp(out, wp.vec2)],
-            device=wp_device(rays_o),
-        )
+    _K_ROI(R, [rays_o, rays_d, int(spec.roi_kind), _vec3(spec.roi_center), float(spec.roi_radius), _vec3(spec.lo),
+               _vec3(spec.hi), float(near), float(far), out], rays_o.device)
     return out
 
 
@@ -432,10 +435,9 @@ class MarchStart:
     only for this pass, not for work queued after it -- and emits the samples. The rays, jitter and
     occupancy bits must not change in between (the second pass marches them again)."""
 
-    def __init__(self, dev, R, counts, offsets, common=None, wdev=None, total=None, keep=()):
+    def __init__(self, dev, R, counts, offsets, common=None, total=None):
         self.dev, self.R, self.counts, self.offsets = dev, R, counts, offsets
-        self._common, self._wdev, self._total = common, wdev, total
-        self._keep = keep  # the tensors behind ``common`` (rays, jitter, bits), alive until finish()
+        self._common, self._total = common, total  # the first pass's arguments (tensors kept alive) and total
 
     def finish(self) -> PackedSamples:
         dev, counts, offsets = self.dev, self.counts, self.offsets
@@ -447,10 +449,7 @@ class MarchStart:
         t = torch.empty(total, dtype=torch.float32, device=dev)
         dt = torch.empty(total, dtype=torch.float32, device=dev)
         if total > 0:
-            with launch_ctx(counts):
-                wp.launch(_march_kernel, dim=self.R, inputs=self._common + [1, to_wp(counts), to_wp(offsets),
-                                                                            to_wp(ray_idx), to_wp(t), to_wp(dt)],
-                          device=self._wdev)
+            _K_MARCH(self.R, self._common + [1, counts, offsets, ray_idx, t, dt], dev)
         return PackedSamples(ray_idx, t, dt, offsets, counts)
 
 
@@ -474,20 +473,16 @@ def march_rays_start(rays_o, rays_d, spec: GridSpec, bits, step: float, near: fl
     dummy_f = torch.zeros(1, dtype=torch.float32, device=dev)
     if R == 0:
         return MarchStart(dev, 0, counts, offsets)
-    wdev = wp_device(rays_o)
-    bits_w = to_wp(bits if bits is not None else dummy_i, wp.uint32)
-    jit_w = to_wp(jitter if jitter is not None else dummy_f)
     common = [
-        to_wp(rays_o, wp.vec3), to_wp(rays_d, wp.vec3), jit_w, int(jitter is not None), bits_w, int(bits is not None),
-        int(spec.res), _vec3(spec.lo), _vec3(spec.hi), float(1.0 / spec.cell), int(spec.roi_kind),
-        _vec3(spec.roi_center), float(spec.roi_radius), float(near), float(far), float(step), int(max_samples),
+        rays_o, rays_d, jitter if jitter is not None else dummy_f, int(jitter is not None),
+        bits if bits is not None else dummy_i, int(bits is not None), int(spec.res), _vec3(spec.lo), _vec3(spec.hi),
+        float(1.0 / spec.cell), int(spec.roi_kind), _vec3(spec.roi_center), float(spec.roi_radius), float(near),
+        float(far), float(step), int(max_samples),
     ]
-    counts_w, offsets_w = to_wp(counts), to_wp(offsets)
+    _K_MARCH(R, common + [0, counts, offsets, dummy_i, dummy_f, dummy_f], dev)
     with launch_ctx(rays_o):
-        wp.launch(_march_kernel, dim=R, inputs=common + [0, counts_w, offsets_w, to_wp(dummy_i), to_wp(dummy_f), to_wp(dummy_f)], device=wdev)
-        wp.utils.array_scan(counts_w, offsets_w, inclusive=False)
-    return MarchStart(dev, R, counts, offsets, common, wdev, PendingInt(offsets[-1] + counts[-1]),
-                      keep=(rays_o, rays_d, jitter, bits, dummy_i, dummy_f))
+        wp.utils.array_scan(to_wp(counts), to_wp(offsets), inclusive=False)
+    return MarchStart(dev, R, counts, offsets, common, PendingInt(offsets[-1] + counts[-1]))
 
 
 def cells_to_points(cells: torch.Tensor, u: torch.Tensor, spec: GridSpec) -> torch.Tensor:
@@ -498,14 +493,7 @@ def cells_to_points(cells: torch.Tensor, u: torch.Tensor, spec: GridSpec) -> tor
     out = torch.empty(cells.shape[0], 3, dtype=torch.float32, device=cells.device)
     if cells.shape[0] == 0:
         return out
-    with launch_ctx(cells):
-        wp.launch(
-            _cells_to_points_kernel,
-            dim=cells.shape[0],
-            inputs=[to_wp(cells), to_wp(u, wp.vec3), int(spec.res), _vec3(spec.lo), float(spec.cell)],
-            outputs=[to_wp(out, wp.vec3)],
-            device=wp_device(cells),
-        )
+    _K_CELLS(cells.shape[0], [cells, u, int(spec.res), _vec3(spec.lo), float(spec.cell), out], cells.device)
     return out
 
 
@@ -519,13 +507,11 @@ def ema_update(occs: torch.Tensor, cells: torch.Tensor, values: torch.Tensor, de
     check("values", values, dtype=torch.float32, shape=(cells.shape[0],), device=occs.device)
     if cells.shape[0] == 0:
         return
-    flag = torch.zeros(occs.shape[0], dtype=torch.uint8, device=occs.device)
-    wdev = wp_device(occs)
-    with launch_ctx(occs):
-        cw, fw, ow = to_wp(cells), to_wp(flag), to_wp(occs)
-        wp.launch(_mark_cells_kernel, dim=cells.shape[0], inputs=[cw, fw], device=wdev)
-        wp.launch(_decay_marked_kernel, dim=occs.shape[0], inputs=[fw, ow, float(decay)], device=wdev)
-        wp.launch(_scatter_max_kernel, dim=cells.shape[0], inputs=[cw, to_wp(values), ow], device=wdev)
+    dev = occs.device
+    flag = torch.zeros(occs.shape[0], dtype=torch.uint8, device=dev)
+    _K_MARK(cells.shape[0], [cells, flag], dev)
+    _K_DECAY(occs.shape[0], [flag, occs, float(decay)], dev)
+    _K_SCATTER_MAX(cells.shape[0], [cells, values, occs], dev)
 
 
 def pack_bits(occs: torch.Tensor, thre: float, spec: GridSpec, bits: torch.Tensor | None = None) -> torch.Tensor:
@@ -534,14 +520,7 @@ def pack_bits(occs: torch.Tensor, thre: float, spec: GridSpec, bits: torch.Tenso
     if bits is None:
         bits = torch.empty(spec.num_words, dtype=torch.int32, device=occs.device)
     _check_bits(bits, spec, occs.device)
-    with launch_ctx(occs):
-        wp.launch(
-            _binarize_kernel,
-            dim=spec.num_words,
-            inputs=[to_wp(occs), float(thre), int(spec.num_cells)],
-            outputs=[to_wp(bits, wp.uint32)],
-            device=wp_device(occs),
-        )
+    _K_BINARIZE(spec.num_words, [occs, float(thre), int(spec.num_cells), bits], occs.device)
     return bits
 
 
@@ -549,8 +528,7 @@ def unpack_bits(bits: torch.Tensor, spec: GridSpec) -> torch.Tensor:
     """Bool [res,res,res] occupancy (index [i,j,k], i along x) from the bit-packed words."""
     _check_bits(bits, spec, bits.device)
     out = torch.empty(spec.num_cells, dtype=torch.uint8, device=bits.device)
-    with launch_ctx(bits):
-        wp.launch(_unpack_kernel, dim=spec.num_cells, inputs=[to_wp(bits, wp.uint32)], outputs=[to_wp(out)], device=wp_device(bits))
+    _K_UNPACK(spec.num_cells, [bits, out], bits.device)
     return out.view(spec.res, spec.res, spec.res).bool()
 
 
@@ -561,12 +539,5 @@ def query_occupancy(x: torch.Tensor, bits: torch.Tensor, spec: GridSpec) -> torc
     out = torch.empty(x.shape[0], dtype=torch.uint8, device=x.device)
     if x.shape[0] == 0:
         return out.bool()
-    with launch_ctx(x):
-        wp.launch(
-            _query_kernel,
-            dim=x.shape[0],
-            inputs=[to_wp(x, wp.vec3), to_wp(bits, wp.uint32), int(spec.res), _vec3(spec.lo), float(1.0 / spec.cell)],
-            outputs=[to_wp(out)],
-            device=wp_device(x),
-        )
+    _K_QUERY(x.shape[0], [x, bits, int(spec.res), _vec3(spec.lo), float(1.0 / spec.cell), out], x.device)
     return out.bool()

@@ -40,8 +40,9 @@ from typing import Any
 import torch
 from torch.autograd.function import once_differentiable
 
-from ._wp import check, launch_ctx, to_wp, wp, wp_device
-from .offset_sampling_ref import ALPHA_EPS, ND_EPS
+from ._launch import Kernel
+from ._wp import check, wp
+from .reference.offset_sampling import ALPHA_EPS, ND_EPS
 
 __all__ = ["ALPHA_EPS", "ND_EPS", "offset_sample"]
 
@@ -161,21 +162,21 @@ def _offset_bwd(
 
 
 _F = {torch.float32: (wp.float32, wp.vec3f), torch.float64: (wp.float64, wp.vec3d)}
-# concrete overloads per torch dtype (launching these skips Warp's per-launch overload inference)
+# concrete overloads per torch dtype, launched through adele.ops._launch
 _K: dict = {}
 for _dt, (_s, _v) in _F.items():
     _a, _a2, _av, _av2 = wp.array(dtype=_s), wp.array2d(dtype=_s), wp.array(dtype=_v), wp.array2d(dtype=_v)
     _K[_dt] = dict(
-        fwd=wp.overload(
+        fwd=Kernel(wp.overload(
             _offset_fwd,
             dict(t0=_a, normal=_av, origin=_av, direction=_av, sigma=_a, u=_a2, nd_eps=_s, alpha_eps=_s,
                  x=_av2, t=_a2, w=_a2),
-        ),
-        bwd=wp.overload(
+        )),
+        bwd=Kernel(wp.overload(
             _offset_bwd,
             dict(t0=_a, normal=_av, direction=_av, sigma=_a, u=_a2, nd_eps=_s, alpha_eps=_s, gx=_av2, gt=_a2,
                  g_t0=_a, g_normal=_av, g_origin=_av, g_direction=_av, g_sigma=_a),
-        ),
+        )),
     )
 
 
@@ -190,21 +191,12 @@ class _OffsetSampleFn(torch.autograd.Function):
     @staticmethod
     def forward(ctx, t0, normal, origin, direction, sigma, u, n, nd_eps, alpha_eps):
         p = t0.shape[0]
-        scal, vec = _F[t0.dtype]
         dev = t0.device
         x = torch.empty(p, n, 3, dtype=t0.dtype, device=dev)
         t = torch.empty(p, n, dtype=t0.dtype, device=dev)
         w = torch.empty(p, n, dtype=t0.dtype, device=dev)
         if p:
-            with launch_ctx(t0):
-                wp.launch(
-                    _K[t0.dtype]["fwd"],
-                    dim=p,
-                    inputs=[to_wp(t0), to_wp(normal, dtype=vec), to_wp(origin, dtype=vec), to_wp(direction, dtype=vec),
-                            to_wp(sigma), to_wp(u), n, scal(nd_eps), scal(alpha_eps),
-                            to_wp(x, dtype=vec), to_wp(t), to_wp(w)],
-                    device=wp_device(t0),
-                )
+            _K[t0.dtype]["fwd"](p, [t0, normal, origin, direction, sigma, u, n, nd_eps, alpha_eps, x, t, w], dev)
         ctx.save_for_backward(t0, normal, direction, sigma, u)
         ctx.n, ctx.nd_eps, ctx.alpha_eps = n, nd_eps, alpha_eps
         ctx.mark_non_differentiable(w)
@@ -217,7 +209,6 @@ class _OffsetSampleFn(torch.autograd.Function):
         t0, normal, direction, sigma, u = ctx.saved_tensors
         n = ctx.n
         p = t0.shape[0]
-        scal, vec = _F[t0.dtype]
         gx = torch.zeros(p, n, 3, dtype=t0.dtype, device=t0.device) if gx is None else gx.contiguous()
         gt = torch.zeros(p, n, dtype=t0.dtype, device=t0.device) if gt is None else gt.contiguous()
         g_t0 = torch.empty_like(t0)
@@ -226,16 +217,8 @@ class _OffsetSampleFn(torch.autograd.Function):
         g_d = torch.empty_like(direction)
         g_s = torch.empty_like(t0)
         if p:
-            with launch_ctx(t0):
-                wp.launch(
-                    _K[t0.dtype]["bwd"],
-                    dim=p,
-                    inputs=[to_wp(t0), to_wp(normal, dtype=vec), to_wp(direction, dtype=vec), to_wp(sigma), to_wp(u), n,
-                            scal(ctx.nd_eps), scal(ctx.alpha_eps), to_wp(gx, dtype=vec), to_wp(gt),
-                            to_wp(g_t0), to_wp(g_n, dtype=vec), to_wp(g_o, dtype=vec), to_wp(g_d, dtype=vec),
-                            to_wp(g_s)],
-                    device=wp_device(t0),
-                )
+            _K[t0.dtype]["bwd"](p, [t0, normal, direction, sigma, u, n, ctx.nd_eps, ctx.alpha_eps, gx, gt, g_t0, g_n,
+                                    g_o, g_d, g_s], t0.device)
         need = ctx.needs_input_grad
         g_sigma = g_s.sum().reshape(sigma.shape) if need[4] else None
         return (g_t0 if need[0] else None, g_n if need[1] else None, g_o if need[2] else None,

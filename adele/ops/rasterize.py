@@ -73,13 +73,11 @@ which matters for small workloads. The tuning constants below (``BIG_TRIANGLE_PI
 
 from __future__ import annotations
 
-import threading
-
 import torch
 
-from ._wp import check, torch_stream, wp
-
-from ._wp import ARRAY_T as _array_t_struct  # the ctypes descriptor of a Warp array: lets _FastKernel skip wp.array objects
+from . import tuning
+from ._launch import Kernel, workspace
+from ._wp import check, wp
 
 wp.set_module_options({"enable_backward": False, "default_grid_stride": False})  # lean launches: fewer registers
 
@@ -90,115 +88,7 @@ GUARD_PIXELS = float(2**21)  # projected |coordinate| limit of the fixed-point p
 EMPTY_KEY = 0xFFFFFFFFFFFFFFFF
 MAX_TRIANGLES = 2**24 - 2  # ids are stored as float32 (tri_id + 1 must be exact)
 
-# Estimated cost (lines walked + covered pixels) above which a triangle goes to the queue kernel (shared by
-# _QUEUE_THREADS threads) instead of being drawn by its own thread; None: no limit. Tests may change these.
-BIG_TRIANGLE_PIXELS = {"cpu": None, "cuda": 512}
-_QUEUE_GROUPS = {"cpu": 1, "cuda": 1024}  # thread groups of the queue kernel (grid-stride over the queue)
-_QUEUE_THREADS = {"cpu": 1, "cuda": 128}  # threads sharing one queued triangle
-# _prep clears the z-buffer (one launch less on CUDA; on CPU torch's fill is faster than a serial Warp loop)
-_PREP_CLEARS = {"cpu": False, "cuda": True}
-# early depth test (read before the atomic) in _raster_tris: saves atomics on CUDA; a mispredicted branch on CPU
-_EARLY_Z = {"cpu": 0, "cuda": 1}
-_SPAN_MIN = {"cpu": 4, "cuda": 4}  # lines of fewer pixels + 1 are tested pixel by pixel, without span bounds
-_BWD_RUN = 4  # pixels of a row per backward thread (gradients of one triangle summed before the atomics)
 _FORCE_HOMOGENEOUS = False  # testing hook: send every triangle through the homogeneous (float64) path
-
-
-_WS = threading.local()
-
-
-def _workspace(name: str, shape, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    """Scratch tensor for temporaries of one call (contents undefined). On CPU the memory is kept per thread
-    and reused across calls: fresh multi-megabyte allocations cost ~0.3 ms/MB in page faults. On CUDA torch's
-    caching allocator already does this, so a plain ``torch.empty`` is returned."""
-    n = 1
-    for d in shape:
-        n *= int(d)
-    if device.type != "cpu" or n * torch.empty((), dtype=dtype).element_size() > (256 << 20):
-        return torch.empty(shape, dtype=dtype, device=device)
-    cache = getattr(_WS, "bufs", None)
-    if cache is None:
-        cache = _WS.bufs = {}
-    buf = cache.get((name, dtype))
-    if buf is None or buf.numel() < n:
-        buf = torch.empty(max(n, 1), dtype=dtype)
-        cache[(name, dtype)] = buf
-    return buf[:n].view(shape)
-
-
-class _FastKernel:
-    """Launches a Warp kernel from torch tensors with little host overhead: the launch is recorded once per thread
-    and device (``wp.launch(..., record_cmd=True)``) and replayed with its parameters set from raw ctypes array
-    descriptors built from the tensors (no ``wp.array`` objects, no argument re-packing, no stream scope); on
-    CUDA it runs on torch's current stream. ``wp.launch`` with ``wp.from_torch`` views costs ~10x more host time
-    per launch, which bounds small workloads.
-
-    ``args`` follow the kernel signature: contiguous tensors for array parameters (reinterpreted as the
-    parameter's dtype, e.g. a float32 ``[N, 4]`` tensor for ``wp.array(dtype=wp.vec4)``; a 2D parameter takes a
-    2D tensor of scalars), Python numbers for scalars."""
-
-    def __init__(self, kernel):
-        self.kernel = kernel
-        self.spec = []  # per parameter: None (scalar) or (ndim, bytes per element)
-        for a in kernel.adj.args:
-            if wp.types.is_array(a.type):
-                self.spec.append((a.type.ndim, wp.types.type_size_in_bytes(a.type.dtype)))
-            else:
-                self.spec.append(None)
-        self._local = threading.local()
-
-    def _array_t(self, t: torch.Tensor, ndim: int, size: int):
-        if not t.is_contiguous():
-            raise ValueError(f"{self.kernel.key}: array argument must be contiguous")
-        if ndim == 1:
-            nbytes = t.numel() * t.element_size()
-            return _array_t_struct(data=t.data_ptr(), grad=0, ndim=1, shape=(nbytes // size,), strides=(size,))
-        es = t.element_size()
-        return _array_t_struct(
-            data=t.data_ptr(), grad=0, ndim=2, shape=(t.shape[0], t.shape[1]), strides=(t.stride(0) * es, es)
-        )
-
-    def __call__(self, dim, args, dev: torch.device):
-        cmds = getattr(self._local, "cmds", None)
-        if cmds is None:
-            cmds = self._local.cmds = {}
-        key = (dev.type, dev.index or 0)
-        entry = cmds.get(key)
-        if entry is None:  # record with wp.array views of this call's tensors
-            wdev = "cpu" if dev.type == "cpu" else f"cuda:{dev.index or 0}"
-            wargs = []
-            for a, sp, arg in zip(args, self.spec, self.kernel.adj.args):
-                if sp is None:
-                    wargs.append(a)
-                    continue
-                c = self._array_t(a, *sp)
-                shape = tuple(c.shape[i] for i in range(sp[0]))
-                strides = tuple(c.strides[i] for i in range(sp[0]))
-                wargs.append(wp.array(ptr=c.data, dtype=arg.type.dtype, shape=shape, strides=strides, device=wdev))
-            cmd = wp.launch(self.kernel, dim=dim, inputs=wargs, device=wdev, record_cmd=True)
-            entry = cmds[key] = [cmd, dim, [None] * len(args)]
-        cmd, last_dim, last = entry
-        if dim != last_dim:
-            cmd.set_dim(dim)
-            entry[1] = dim
-        # only parameters that changed since the previous launch are re-set (torch's caching allocators often
-        # hand out the same buffers again)
-        for i, (a, sp) in enumerate(zip(args, self.spec)):
-            if sp is None:
-                if a != last[i]:
-                    cmd.set_param_at_index_from_ctype(i, a)
-                    last[i] = a
-            else:
-                if not a.is_contiguous():
-                    raise ValueError(f"{self.kernel.key}: array argument must be contiguous")
-                k = (a.data_ptr(), a.numel(), a.shape[-1] if sp[0] == 2 else 0, a.element_size())
-                if k != last[i]:
-                    cmd.set_param_at_index_from_ctype(i, self._array_t(a, *sp))
-                    last[i] = k
-        if dev.type == "cuda":
-            cmd.launch(torch_stream(dev))
-        else:
-            cmd.launch()
 
 
 class RasterizeContext:
@@ -1293,12 +1183,12 @@ def _parse_inputs(pos, tri, resolution, ranges):
     return pos, tri, H, W, B, V, T, rng, vstride, tmax
 
 
-_K_PREP = _FastKernel(_prep)
-_K_TRIS = _FastKernel(_raster_tris)
-_K_QUEUE = _FastKernel(_raster_queue)
-_K_RESOLVE = _FastKernel(_resolve)
-_K_BWD = _FastKernel(_raster_bwd)
-_K_BWD_DB = _FastKernel(_raster_bwd_db)
+_K_PREP = Kernel(_prep)
+_K_TRIS = Kernel(_raster_tris)
+_K_QUEUE = Kernel(_raster_queue)
+_K_RESOLVE = Kernel(_resolve)
+_K_BWD = Kernel(_raster_bwd)
+_K_BWD_DB = Kernel(_raster_bwd_db)
 
 
 def _rasterize_fwd(pos, tri, H, W, B, V, T, rng, vstride, tmax, cull=0):
@@ -1312,24 +1202,25 @@ def _rasterize_fwd(pos, tri, H, W, B, V, T, rng, vstride, tmax, cull=0):
     kind = dev.type
     npix = B * H * W
     nv = pos.numel() // 4
-    zbuf = _workspace("zbuf", (npix,), torch.int64, dev)
-    vproj = _workspace("vproj", (nv, 4), torch.float32, dev)
-    queue = _workspace("queue", (B * tmax,), torch.int32, dev)
-    qcount = _workspace("qcount", (1,), torch.int32, dev)
+    zbuf = workspace("zbuf", (npix,), torch.int64, dev)
+    vproj = workspace("vproj", (nv, 4), torch.float32, dev)
+    queue = workspace("queue", (B * tmax,), torch.int32, dev)
+    qcount = workspace("qcount", (1,), torch.int32, dev)
     ranges = rng if rng is not None else _dummy_ranges(dev)
     inst_T = T if rng is None else -1
-    clear = _PREP_CLEARS[kind]
+    tune = tuning.RASTERIZE[kind]
+    clear = tune["prep_clears"]
     if not clear:
         zbuf.fill_(-1)  # EMPTY_KEY (all bits set)
     _K_PREP(nv + (npix if clear else 0), [pos, nv, H, W, int(_FORCE_HOMOGENEOUS), vproj, zbuf, qcount], dev)
-    big = BIG_TRIANGLE_PIXELS.get(kind)
+    big = tune["big_triangle_pixels"]
     _K_TRIS(
         (B, tmax),
-        [pos, int(cull), vproj, tri, ranges, inst_T, vstride, V, H, W, tmax, int(big) if big else 0, _SPAN_MIN[kind], _EARLY_Z[kind],
+        [pos, int(cull), vproj, tri, ranges, inst_T, vstride, V, H, W, tmax, int(big) if big else 0, tune["span_min"], tune["early_z"],
          zbuf, queue, qcount],
         dev,
     )
-    groups, threads = _QUEUE_GROUPS[kind], _QUEUE_THREADS[kind]
+    groups, threads = tune["queue_groups"], tune["queue_threads"]
     _K_QUEUE(
         groups * threads,
         [pos, vproj, tri, ranges, inst_T, vstride, H, W, tmax, zbuf, queue, qcount, groups, threads],
@@ -1364,7 +1255,7 @@ class _RasterizeFn(torch.autograd.Function):
             grad_rast = torch.zeros_like(rast)
         grad_rast = grad_rast.contiguous()
         gdb = grad_db.contiguous() if use_db else grad_rast
-        run = _BWD_RUN
+        run = tuning.RASTERIZE[pos.device.type]["bwd_run"]
         (_K_BWD_DB if use_db else _K_BWD)(
             (B, H, (W + run - 1) // run), [rast, grad_rast, gdb, pos, tri, vstride, H, W, run, grad_pos], pos.device
         )

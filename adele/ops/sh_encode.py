@@ -1,7 +1,7 @@
 """Real spherical-harmonics encoding of directions as one Warp kernel (convention: :mod:`adele.model.sh`).
 
 :func:`sh_encode_warp` ``(d [..., 3] float32, degree, normalize, eps) -> [..., degree**2] float32`` computes
-what :func:`adele.ops.sh_ref.sh_encode_ref` computes -- the same polynomials in the same operation
+what :func:`adele.ops.reference.sh_encode.sh_encode_ref` computes -- the same polynomials in the same operation
 order, FMA contraction off -- in one pass per direction: it reads 12 bytes and writes ``4 degree**2``
 bytes per direction, where the torch ops run ~40 elementwise kernels forward (and keep ~15 intermediate
 [...] tensors for the backward) and ~80 backward at degree 4.
@@ -21,8 +21,9 @@ from __future__ import annotations
 import torch
 from torch.autograd.function import once_differentiable
 
-from ._wp import check, launch_ctx, to_wp, wp, wp_device
-from .sh_ref import (MAX_DEGREE, _C00, _C1, _C2_0, _C2_2, _C2_2b, _C3_0, _C3_1, _C3_2, _C3_2b, _C3_3, _C4_0, _C4_1,
+from ._launch import Kernel
+from ._wp import check, wp
+from .reference.sh_encode import (MAX_DEGREE, _C00, _C1, _C2_0, _C2_2, _C2_2b, _C3_0, _C3_1, _C3_2, _C3_2b, _C3_3, _C4_0, _C4_1,
                      _C4_2, _C4_2b, _C4_3, _C4_4, _C4_4b)
 
 __all__ = ["sh_encode_warp"]
@@ -91,6 +92,10 @@ def _sh_fwd(d: wp.array(dtype=wp.vec3), degree: int, normalize: int, eps: float,
             out[i, 24] = C4_4B * ((xx * xx - (6.0 * xx) * yy) + yy * yy)
 
 
+_K_FWD = Kernel(_sh_fwd)
+_K_ADJ = Kernel(_sh_fwd, adjoint=True)  # its generated adjoint: the backward
+
+
 def _check(d: torch.Tensor, degree: int):
     check("d", d, dtype=torch.float32, contiguous=False)
     if d.dim() < 1 or d.shape[-1] != 3:
@@ -106,9 +111,7 @@ class _SHEncodeFn(torch.autograd.Function):
         p, k = d2.shape[0], degree * degree
         out = torch.empty(p, k, dtype=torch.float32, device=d.device)
         if p:
-            with launch_ctx(d2):
-                wp.launch(_sh_fwd, dim=p, inputs=[to_wp(d2, dtype=wp.vec3), degree, int(normalize), float(eps),
-                                                  to_wp(out)], device=wp_device(d2))
+            _K_FWD(p, [d2, degree, int(normalize), float(eps), out], d2.device)
         ctx.save_for_backward(d2)
         ctx.meta = (degree, int(normalize), float(eps), d.shape)
         ctx.set_materialize_grads(False)
@@ -125,11 +128,8 @@ class _SHEncodeFn(torch.autograd.Function):
         g2 = g.reshape(p, degree * degree)  # any strides (e.g. a column slice of a concatenation's gradient): no copy
         gd = torch.zeros_like(d2)
         if p:
-            with launch_ctx(d2):
-                wd, wg = to_wp(d2, dtype=wp.vec3), to_wp(g2)
-                # the primal `out` slot is never written by the adjoint (stores are not replayed): g2 fills it
-                wp.launch(_sh_fwd, dim=p, inputs=[wd, degree, normalize, eps, wg],
-                          adj_inputs=[to_wp(gd, dtype=wp.vec3), 0, 0, 0.0, wg], adjoint=True, device=wp_device(d2))
+            # the primal `out` slot is never written by the adjoint (stores are not replayed): g2 fills it
+            _K_ADJ(p, [d2, degree, normalize, eps, g2, gd, 0, 0, 0.0, g2], d2.device)
         return gd.view(shape), None, None, None
 
 
@@ -137,6 +137,6 @@ def sh_encode_warp(d: torch.Tensor, degree: int = 4, normalize: bool = True, eps
     """Real SH basis of directions ``d`` [..., 3] float32 (any device) -> [..., degree**2] float32.
 
     Same arguments and values (up to float rounding of the normalisation) as
-    :func:`adele.ops.sh_ref.sh_encode_ref`; differentiable once w.r.t. ``d``."""
+    :func:`adele.ops.reference.sh_encode.sh_encode_ref`; differentiable once w.r.t. ``d``."""
     _check(d, degree)
     return _SHEncodeFn.apply(d, int(degree), bool(normalize), float(eps))

@@ -2,7 +2,8 @@
 
 :func:`softplus_grad` ``(g, h, beta, threshold) -> g * sigmoid(beta h)`` (``g`` where ``beta h >
 threshold``) computes what torch's ``aten.softplus_backward`` computes -- the same formula,
-``g * z / (z + 1)`` with ``z = exp(beta h)`` -- and is its reference in the tests. It appears in the
+``g * z / (z + 1)`` with ``z = exp(beta h)`` -- and is its reference in the tests
+(:mod:`adele.ops.reference.softplus_grad`). It appears in the
 backward pass of the SDF network's softplus layers, and when that backward is itself differentiated
 (``create_graph=True``: analytic normals, the eikonal loss) torch's double backward of
 ``softplus_backward`` runs ~7 elementwise kernels over the [points, hidden] activations (and a bool
@@ -21,10 +22,11 @@ from __future__ import annotations
 import torch
 from torch.autograd.function import once_differentiable
 
-from ..device import choose_backend
-from ._wp import check, launch_ctx, to_wp, wp, wp_device
+from ._launch import Kernel
+from ._wp import check, wp
+from .tuning import choose_backend
 
-__all__ = ["softplus_grad", "softplus_grad_warp", "softplus_grad_ref"]
+__all__ = ["softplus_grad", "softplus_grad_warp"]
 
 wp.set_module_options({"enable_backward": False, "fuse_fp": False})
 
@@ -61,9 +63,8 @@ def _spg_bwd(gg: wp.array(dtype=float), g: wp.array(dtype=float), h: wp.array(dt
             dh[i] = 0.0
 
 
-def softplus_grad_ref(g: torch.Tensor, h: torch.Tensor, beta: float, threshold: float = 20.0) -> torch.Tensor:
-    """torch's own op (any dtype, differentiable any number of times): the reference."""
-    return torch.ops.aten.softplus_backward(g, h, beta, threshold)
+_K_FWD = Kernel(_spg_fwd)
+_K_BWD = Kernel(_spg_bwd)
 
 
 def _flat(t: torch.Tensor) -> torch.Tensor:
@@ -76,9 +77,7 @@ class _SoftplusGradFn(torch.autograd.Function):
         out = torch.empty(h.shape, dtype=torch.float32, device=h.device)
         gf, hf = _flat(g), _flat(h)
         if hf.numel():
-            with launch_ctx(hf):
-                wp.launch(_spg_fwd, dim=hf.numel(), inputs=[to_wp(gf), to_wp(hf), float(beta), float(threshold)],
-                          outputs=[to_wp(out.view(-1))], device=wp_device(hf))
+            _K_FWD(hf.numel(), [gf, hf, float(beta), float(threshold), out.view(-1)], hf.device)
         ctx.save_for_backward(gf, hf)
         ctx.meta = (float(beta), float(threshold), h.shape)
         return out
@@ -94,10 +93,8 @@ class _SoftplusGradFn(torch.autograd.Function):
         dg = torch.empty_like(hf) if need_g else None
         dh = torch.empty_like(hf) if need_h else None
         if hf.numel():
-            with launch_ctx(hf):
-                wp.launch(_spg_bwd, dim=hf.numel(),
-                          inputs=[to_wp(_flat(gg)), to_wp(gf), to_wp(hf), beta, thr, int(need_g), int(need_h)],
-                          outputs=[to_wp(dg if need_g else hf), to_wp(dh if need_h else hf)], device=wp_device(hf))
+            _K_BWD(hf.numel(), [_flat(gg), gf, hf, beta, thr, int(need_g), int(need_h), dg if need_g else hf,
+                                dh if need_h else hf], hf.device)
         return (None if dg is None else dg.view(shape), None if dh is None else dh.view(shape), None, None)
 
 
@@ -118,4 +115,4 @@ def softplus_grad(g: torch.Tensor, h: torch.Tensor, beta: float, threshold: floa
     warp_ok = h.is_cuda and g.dtype == h.dtype == torch.float32 and g.shape == h.shape
     if choose_backend(backend, "ADELE_SOFTPLUS_GRAD", warp_ok, "softplus_grad") == "warp":
         return softplus_grad_warp(g, h, beta, threshold)
-    return softplus_grad_ref(g, h, beta, threshold)
+    return torch.ops.aten.softplus_backward(g, h, beta, threshold)

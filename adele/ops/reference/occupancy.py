@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .occupancy import ROI_BALL, GridSpec
+from ..occupancy import ROI_BALL, GridSpec
 
 
-def ref_roi_interval(o, d, spec: GridSpec, near=0.0, far=1e10):
+def roi_interval_ref(o, d, spec: GridSpec, near=0.0, far=1e10):
     """(t_a, t_b) for one ray (float64); empty when t_a >= t_b."""
     o = np.asarray(o, np.float64)
     d = np.asarray(d, np.float64)
@@ -37,7 +37,7 @@ def ref_roi_interval(o, d, spec: GridSpec, near=0.0, far=1e10):
     return t0, t1
 
 
-def ref_cell_index(x, spec: GridSpec):
+def cell_index_ref(x, spec: GridSpec):
     """Flat cell index per point (float64 [N,3]) or -1 outside the grid box."""
     x = np.atleast_2d(np.asarray(x, np.float64))
     f = (x - np.asarray(spec.lo, np.float64)) / spec.cell
@@ -47,7 +47,7 @@ def ref_cell_index(x, spec: GridSpec):
     return np.where(inside, idx, -1)
 
 
-def ref_pack_bits(occ_bool, spec: GridSpec):
+def pack_bits_ref(occ_bool, spec: GridSpec):
     """int32 words of the bit-packed boolean grid (flat index order)."""
     flat = np.asarray(occ_bool, bool).reshape(-1)
     words = np.zeros(spec.num_words, np.uint64)
@@ -56,14 +56,14 @@ def ref_pack_bits(occ_bool, spec: GridSpec):
     return words.astype(np.uint32).view(np.int32)
 
 
-def ref_march(rays_o, rays_d, spec: GridSpec, occ_bool, step, near=0.0, far=1e10, max_samples=1280, jitter=None):
+def march_ref(rays_o, rays_d, spec: GridSpec, occ_bool, step, near=0.0, far=1e10, max_samples=1280, jitter=None):
     """Reference sampler. Returns (ray_idx int64 [S], t float64 [S], dt float64 [S], count int64 [R])."""
     rays_o = np.asarray(rays_o, np.float64)
     rays_d = np.asarray(rays_d, np.float64)
     flat = None if occ_bool is None else np.asarray(occ_bool, bool).reshape(-1)
     ri, ts, counts = [], [], []
     for r in range(rays_o.shape[0]):
-        ta, tb = ref_roi_interval(rays_o[r], rays_d[r], spec, near, far)
+        ta, tb = roi_interval_ref(rays_o[r], rays_d[r], spec, near, far)
         if not tb > ta:
             counts.append(0)
             continue
@@ -74,7 +74,7 @@ def ref_march(rays_o, rays_d, spec: GridSpec, occ_bool, step, near=0.0, far=1e10
         ok = a + step <= tb
         tm = a[ok] + 0.5 * step
         if flat is not None and tm.size:
-            c = ref_cell_index(rays_o[r] + tm[:, None] * rays_d[r], spec)
+            c = cell_index_ref(rays_o[r] + tm[:, None] * rays_d[r], spec)
             keep = c >= 0
             keep[keep] = flat[c[keep]]
             tm = tm[keep]

@@ -14,7 +14,7 @@ def _sig(x):
     return 1.0 / (1.0 + math.exp(-x)) if x >= 0 else math.exp(x) / (1.0 + math.exp(x))
 
 
-def ref_alpha(sdf, grad, dirs, dt, inv_s, ratio):
+def neus_alpha_ref(sdf, grad, dirs, dt, inv_s, ratio):
     """NeuS alpha per sample, float64 numpy [S]."""
     out = np.zeros(len(sdf))
     for i in range(len(sdf)):
@@ -26,7 +26,7 @@ def ref_alpha(sdf, grad, dirs, dt, inv_s, ratio):
     return out
 
 
-def ref_composite(alpha, ray_count, values):
+def composite_ref(alpha, ray_count, values):
     """Weights w_i = alpha_i prod_{j<i}(1 - alpha_j) per ray and per-ray sums of w * values.
 
     alpha [S], ray_count [R] (samples packed in ray order), values [S,C]. Returns (w [S], sums [R,C],
