@@ -62,7 +62,7 @@ def _hashgrid_defaults(dev: str, lpt: int, pair: int, regather: int, agg: int = 
     return c
 
 
-#: :func:`adele.ops.hashgrid.hashgrid_encode_warp`, the kernel variant of new launches per device type:
+#: :func:`adele.ops.hashgrid_warp.hashgrid_encode_warp`, the kernel variant of new launches per device type:
 #: ``lpt`` levels per thread (1..16), ``vec`` vector row accesses / reductions, ``pair`` F = 2 x-pair
 #: merging (bit 1: gradient reductions, bit 2: forward gathers), ``maxreg`` register cap of the forward /
 #: backward kernels (0: the compiler's choice), ``block_dim`` threads per block (CUDA), ``regather`` (the
@@ -71,7 +71,7 @@ def _hashgrid_defaults(dev: str, lpt: int, pair: int, regather: int, agg: int = 
 #: (warp-aggregated table-gradient scatter; CUDA only, needs ``vec``), ``rowpair`` (the forward stores two
 #: levels' features per 16-byte store; F = 2, ``vec``, ``lpt >= 2``). A CPU launch is serial (split by level
 #: over threads, ``ADELE_CPU_LAUNCH_THREADS``): one level per thread keeps one level's table in cache, and
-#: pairing only adds an unpredictable branch there. :mod:`adele.ops._hashgrid_kernels` explains each.
+#: pairing only adds an unpredictable branch there. :mod:`adele.ops.hashgrid_warp` explains each.
 HASHGRID = {"cuda": _hashgrid_defaults("cuda", 4, 1, 0, agg=1, rowpair=1), "cpu": _hashgrid_defaults("cpu", 1, 0, 0)}
 
 #: fewest point-levels per part of a hash-grid CPU launch split over threads (smaller problems: one launch)
