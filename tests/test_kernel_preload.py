@@ -14,12 +14,12 @@ def cfg_of(*overrides):
 
 def test_kernel_modules_follow_the_config():
     base = kp.kernel_modules(cfg_of(), "cpu")
-    assert "adele.ops.marching_tets" in base and "adele.ops.rasterize" in base
+    assert "adele.ops._marching_tets_kernels" in base and "adele.ops._rasterize_forward" in base
     assert "adele.ops.occupancy" in base  # demo: volumetric branch on
     assert "adele.delaunay.warp" not in base  # demo: scipy Delaunay
     from adele.ops import hashgrid_warp as hw
 
-    assert hw.warp_module_name(2, "cpu") in base  # the CPU variant (levels per thread etc. of CONFIG["cpu"])
+    assert hw.warp_module_name(2, "cpu") in base  # the CPU variant (levels per thread etc. of tuning.HASHGRID["cpu"])
     assert "adele.ops.occupancy" not in kp.kernel_modules(cfg_of("render.volumetric=false"), "cpu")
     from adele.delaunay.warp import WARP_MODULES
 

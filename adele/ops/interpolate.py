@@ -16,9 +16,9 @@ Conventions: docs/conventions.md; ``rast`` comes from :func:`adele.ops.rasterize
 Gradients go to ``attr``, to ``rast[..., 0:2]`` (u, v) and, when ``diff_attrs`` is used, to ``rast_db``; hence
 through :func:`rasterize` to the clip positions. The attribute gradient is scattered with float ``atomic_add``
 (serial and deterministic on CPU; on CUDA the summation order of the last bits may vary); each backward thread
-takes a run of ``_BWD_RUN`` pixels of a row and first sums the contributions of consecutive pixels of the same
+takes a run of ``bwd_run`` (:data:`adele.ops.tuning.INTERPOLATE`) pixels of a row and first sums the contributions of consecutive pixels of the same
 triangle, so large triangles do not send every pixel's atomics to the same three vertices. The forward pass
-is a gather (deterministic). Launches go through :class:`adele.ops.rasterize._FastKernel` (recorded Warp
+is a gather (deterministic). Launches go through :class:`adele.ops._launch.Kernel` (recorded Warp
 launches on torch's current stream).
 """
 

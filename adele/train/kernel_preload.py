@@ -30,10 +30,10 @@ import time
 
 log = logging.getLogger("adele.train")
 
-#: kernel files every run with the mesh branch launches (rasterize, antialias, interpolate,
-#: marching tets, offset sampling, SH encoding, the SDF MLP's softplus derivative)
-_CORE = ("rasterize", "antialias", "interpolate", "marching_tets", "offset_sampling", "sh_encode",
-         "softplus_grad")
+#: kernel files (Warp modules) every run with the mesh branch launches (rasterize's forward and backward,
+#: antialias, interpolate, marching tets, offset sampling, SH encoding, the SDF MLP's softplus derivative)
+_CORE = ("_rasterize_forward", "_rasterize_backward", "antialias", "interpolate", "_marching_tets_kernels",
+         "offset_sampling", "sh_encode", "softplus_grad")
 
 
 def kernel_modules(cfg, device) -> list[str]:
