@@ -28,6 +28,8 @@ import sys
 import threading
 import time
 
+from .. import envvars
+
 log = logging.getLogger("adele.train")
 
 #: kernel files (Warp modules) every run with the mesh branch launches (rasterize's forward and backward,
@@ -137,7 +139,7 @@ class KernelPreload:
 
 
 def preload_enabled() -> bool:
-    return os.environ.get("ADELE_KERNEL_PRELOAD", "1").strip().lower() not in ("0", "false", "no", "off")
+    return envvars.get("ADELE_KERNEL_PRELOAD")
 
 
 def start_preload(cfg, device) -> KernelPreload | None:
