@@ -1,8 +1,9 @@
 """Warp kernels and their torch autograd wrappers (nothing else lives here).
 
-Conventions for every op: docs/conventions.md. Each op has a float64 torch reference beside it
-(``*_ref.py``; for the softplus derivative torch's own ``aten.softplus_backward``) that the tests
-compare against.
+One module per op; the contract every op follows and how to add one: docs/development.md. Each op has a
+float64 reference in :mod:`adele.ops.reference` (``reference/<op>.py``) that the tests compare against.
+Launches go through :mod:`adele.ops._launch`, per-device tuning lives in :mod:`adele.ops.tuning`.
+Conventions: docs/conventions.md.
 """
 
 from .antialias import TopologyHash, antialias, antialias_construct_topology_hash
