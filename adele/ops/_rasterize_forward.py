@@ -1,8 +1,5 @@
-"""Forward kernels of :func:`adele.ops.rasterize.rasterize`: ``_prep`` (vertex projection), ``_raster_tris``
-(one thread per triangle), ``_raster_queue`` (queued triangles, shared by several threads) and ``_resolve`` (per
-pixel barycentrics and their derivatives). The algorithm is described in :mod:`adele.ops.rasterize`; the launches
-and the tuning that picks their arguments live there too.
-"""
+"""Forward kernels of :func:`adele.ops.rasterize.rasterize` (the algorithm and the launches are there):
+``_prep``, ``_raster_tris``, ``_raster_queue`` and ``_resolve``, steps 0-3 of that module's docstring."""
 
 from __future__ import annotations
 
