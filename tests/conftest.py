@@ -4,7 +4,7 @@
   kernels persist between test runs.
 - ``DEVICES``: ``["cpu"]`` plus ``"cuda"`` when torch sees a GPU; ``parametrize_devices`` is the
   matching ``pytest.mark.parametrize("device", DEVICES)`` and the ``devices`` fixture returns the list.
-  Import them with ``from conftest import DEVICES, parametrize_devices``.
+  Import them with ``from tests.conftest import DEVICES, parametrize_devices``.
 - ``shared_data``: path of the shared real data (``$ADELE_SHARED_DATA``, ``/work/shared/data`` or
   ``<repo>/../shared/data``); the test is skipped when it is absent. ``lego_dir`` / ``dtu_dir`` point at
   the two scenes in it (skipping when that scene is missing).
@@ -16,7 +16,6 @@
 from __future__ import annotations
 
 import os
-import sys
 
 os.environ.setdefault("WARP_CACHE_PATH", os.path.join(os.path.expanduser("~"), ".cache", "adele", "warp"))
 
@@ -24,8 +23,6 @@ import pytest  # noqa: E402
 import torch  # noqa: E402
 
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-if REPO_ROOT not in sys.path:
-    sys.path.insert(0, REPO_ROOT)
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 parametrize_devices = pytest.mark.parametrize("device", DEVICES)
@@ -122,10 +119,10 @@ def warp_repair_calls(monkeypatch):
 
 @pytest.fixture(scope="session")
 def finished_run(tmp_path_factory):
-    """A finished 60-iteration run of the tiny test configuration (tests/test_trainer.py's TINY, 32x32 px)
+    """A finished 60-iteration run of the tiny test configuration (tests/train/test_trainer.py's TINY, 32x32 px)
     with checkpoints at iterations 30 and 60, ``mesh.ply`` and ``metrics.json``: one per test session,
     shared by the viewer, video and export tests. Returns the run directory."""
-    from test_trainer import tiny_cfg
+    from tests.train.test_trainer import tiny_cfg
 
     from adele.data import load_scene
     from adele.train.trainer import train

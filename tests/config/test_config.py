@@ -7,7 +7,7 @@ import pytest
 
 from adele.config import Config, ConfigError, load_config, load_yaml, save_config
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 CONFIGS = ["demo", "nerf_synthetic", "dtu", "bmvs"]
 
 

@@ -11,7 +11,7 @@ import pytest
 from adele import config as C
 from adele.config_rules import CROSS_RULES, RULES, check_field
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 _KINDS = {int: "int", float: "float", bool: "bool", str: "str", tuple: "vector"}
 
 

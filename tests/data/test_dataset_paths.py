@@ -7,7 +7,7 @@ import os
 import shutil
 
 import pytest
-from test_data import _edit_json, _make_blender
+from tests.data.test_data import _edit_json, _make_blender
 
 from adele.config import load_config
 from adele.data import DatasetError, MissingFileError, check_model_files, load_scene

@@ -25,7 +25,7 @@ from adele.train import checkpoint as ckpt
 from adele.train import cli as train_cli
 from adele.train import kernel_preload, profile
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 DEMO = os.path.join(REPO, "configs", "demo.yaml")
 # configs/demo.yaml shrunk to a few seconds: small scene, hash grid, tet grid, ray batches
 SMALL = [

@@ -12,7 +12,7 @@ from adele.config import ConfigError, load_config, load_yaml
 from adele.config_help import field_help, show_config
 from adele.train import cli
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
 def asdict(cfg):

@@ -13,8 +13,8 @@ import sys
 
 import pytest
 import torch
-from test_bad_inputs import DEMO, SMALL
-from test_checkpoint_format import assert_same_state
+from tests.e2e.test_bad_inputs import DEMO, SMALL
+from tests.train.test_checkpoint_format import assert_same_state
 
 from adele.train import checkpoint as ckpt
 from adele.train import cli

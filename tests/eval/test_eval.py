@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from test_trainer import tiny_cfg
+from tests.train.test_trainer import tiny_cfg
 
 
 @pytest.fixture(scope="module")

@@ -408,7 +408,7 @@ def _tiny(unbounded_dir, *extra):
           "train.grad_accum=1", "train.lr_warmup=2", "train.checkpoint_every=0", "train.preview_every=0",
           "eval.chamfer_samples=20000", "eval.supersample=1", "eval.albedo_directions=4", "train.iterations=4",
           "train.joint_iterations=3"]
-    return load_config(os.path.join(os.path.dirname(__file__), "..", "configs", "large_scene_cpu.yaml"), ov + list(extra))
+    return load_config(os.path.join(os.path.dirname(__file__), "..", "..", "configs", "large_scene_cpu.yaml"), ov + list(extra))
 
 
 def test_large_scene_training_smoke_and_checkpoint(unbounded_dir, tmp_path):

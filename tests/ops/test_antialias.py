@@ -8,7 +8,7 @@ import math
 
 import pytest
 import torch
-from conftest import DEVICES, requires_cuda
+from tests.conftest import DEVICES, requires_cuda
 
 from adele.ops.antialias import TopologyHash, antialias, antialias_construct_topology_hash
 from adele.ops.interpolate import interpolate

@@ -7,7 +7,7 @@ import importlib
 
 import pytest
 import torch
-from conftest import DEVICES, requires_cuda
+from tests.conftest import DEVICES, requires_cuda
 
 from adele.ops.interpolate import interpolate
 from adele.ops.raster_ref import barycentrics_ref, interpolate_ref

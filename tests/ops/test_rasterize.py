@@ -7,7 +7,7 @@ import math
 
 import pytest
 import torch
-from conftest import DEVICES, requires_cuda
+from tests.conftest import DEVICES, requires_cuda
 
 import importlib
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from test_bad_inputs import CreatesFile
+from tests.e2e.test_bad_inputs import CreatesFile
 
 from adele.train import checkpoint as ckpt
 from adele.train import tensorfile
@@ -43,7 +43,7 @@ def assert_same_state(a, b, where="state", skip=lambda where, key: False):
 @pytest.fixture(scope="module")
 def trainer_state():
     """A real trainer's state after two steps (config, fields, grid, AdamW moments, every RNG)."""
-    from test_trainer import tiny_cfg
+    from tests.train.test_trainer import tiny_cfg
 
     from adele.data import load_scene
     from adele.train.trainer import Trainer

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import DEVICES, REPO_ROOT, requires_cuda
+from tests.conftest import DEVICES, REPO_ROOT, requires_cuda
 
 from adele.config import load_config
 from adele.delaunay import frontend as dl

@@ -89,7 +89,7 @@ def test_tensorboard_events_of_a_30_iteration_demo_run(tmp_path):
 def test_wandb_offline_run_and_resume(tmp_path, monkeypatch):
     monkeypatch.setenv("WANDB_MODE", "offline")
     monkeypatch.setenv("WANDB_SILENT", "true")
-    from test_trainer import tiny_cfg
+    from tests.train.test_trainer import tiny_cfg
 
     from adele.data import load_scene
     from adele.train.trainer import train

@@ -66,7 +66,7 @@ def test_side_by_side_and_thumbnails():
 def test_live_source_keeps_a_bounded_spread_of_snapshots():
     from adele.data.scene import Views
     from adele.view.live import LiveSource
-    from test_video import ring_cameras
+    from tests.eval.test_video import ring_cameras
 
     cams = ring_cameras(n=2)
     src = LiveSource(Views(torch.rand(2, 30, 40, 3), None, cams, ["a", "b"]), max_snapshots=4)
@@ -174,7 +174,7 @@ def test_adele_view_page_in_headless_chromium(finished_run):
     pw_api = pytest.importorskip("playwright.sync_api")
     import trimesh
 
-    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     env = dict(os.environ, PYTHONPATH=repo + os.pathsep + os.environ.get("PYTHONPATH", ""))
     proc = subprocess.Popen([sys.executable, "-m", "adele.view.cli", finished_run, "--port", "0"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
@@ -226,7 +226,7 @@ def test_train_viewer_updates_during_training(tmp_path, monkeypatch, capsys):
     """train.viewer=true: the URL is printed, snapshots arrive every viewer_every iterations and after
     the last, and the served mesh follows the newest one."""
     pytest.importorskip("viser")
-    from test_trainer import tiny_cfg
+    from tests.train.test_trainer import tiny_cfg
 
     from adele.data import load_scene
     from adele.train.trainer import train
