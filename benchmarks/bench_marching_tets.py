@@ -40,7 +40,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 from adele.ops.marching_tets import TetTopology, marching_tets, orient_tets  # noqa: E402
 from adele.ops.marching_tets_ref import marching_tets_ref  # noqa: E402
-from _timing import sync, timeit  # noqa: E402
+from benchmarks._timing import sync, timeit  # noqa: E402
 
 
 def make_grid(points: int, seed: int = 0, backend: str = "scipy"):

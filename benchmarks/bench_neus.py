@@ -39,7 +39,7 @@ import torch.nn.functional as F
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from adele.model.neus import OccupancyGrid, neus_losses, render_rays  # noqa: E402
-from _timing import sync, timeit  # noqa: E402
+from benchmarks._timing import sync, timeit  # noqa: E402
 
 
 class TinySDF(nn.Module):

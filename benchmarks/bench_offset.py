@@ -24,7 +24,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 from adele.ops.offset_sampling import offset_sample  # noqa: E402
 from adele.ops.offset_sampling_ref import offset_sample_ref  # noqa: E402
-from _timing import sync, timeit  # noqa: E402
+from benchmarks._timing import sync, timeit  # noqa: E402
 
 
 def device_name(device):

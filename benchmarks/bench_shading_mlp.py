@@ -23,11 +23,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import sys
 
 import torch
 import torch.nn.functional as F
 
-from _timing import sync_torch, timeit  # no Warp import
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from benchmarks._timing import sync_torch, timeit  # noqa: E402  (no Warp import)
 
 
 def sdf_mlp(params, x):

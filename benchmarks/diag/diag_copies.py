@@ -12,8 +12,8 @@ each node's forward stack).
 
 Usage::
 
-    python benchmarks/diag_copies.py --config configs/demo.yaml --device cpu --at 300 [--anomaly]
-    python benchmarks/diag_copies.py --config configs/bench_dtu_scale.yaml --device cuda --at 3100 data.path=SCENE
+    python benchmarks/diag/diag_copies.py --config configs/demo.yaml --device cpu --at 300 [--anomaly]
+    python benchmarks/diag/diag_copies.py --config configs/bench_dtu_scale.yaml --device cuda --at 3100 data.path=SCENE
 
 Prints one JSON line per (op, site), most bytes first (``--top``), then a summary line.
 """
@@ -32,13 +32,13 @@ import traceback
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".."))
 
 COPY_OPS = {"cat", "stack", "copy_", "clone", "_to_copy", "index_select", "index", "index_put", "index_add",
             "slice_backward", "expand_copy", "mul", "add", "sub", "div", "where", "sum"}
 
 
-_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 _FRAME = re.compile(r'File "([^"]+)", line (\d+), in (\S+)')
 
 

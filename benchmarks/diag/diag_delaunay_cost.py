@@ -8,7 +8,7 @@ neighbour), and prints their mean, quantiles and maximum, so distributions can b
 tails (the seventh-round H100 run: builds 3x and repairs 10x slower per wave once the grid's points
 crowded into a band around the surface; the CPU's total time hardly changed).
 
-Usage: python benchmarks/diag_delaunay_cost.py [--points 100000] [--dist cube,shell]
+Usage: python benchmarks/diag/diag_delaunay_cost.py [--points 100000] [--dist cube,shell]
        [--checkpoint ckpt.pt] [--points-file benchmarks/data/demo_grid_it1000.npy] [--adaptive] [--occupancy 6]
 """
 
@@ -21,14 +21,13 @@ import sys
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".."))
 
 from adele.delaunay import predicates as dp  # noqa: E402
 from adele.delaunay import search as ds  # noqa: E402
 from adele.delaunay import warp as dw  # noqa: E402
 from adele.ops._wp import wp  # noqa: E402
-from bench_delaunay import load_points, make_points, upsample_points  # noqa: E402
+from benchmarks.bench_delaunay import load_points, make_points, upsample_points  # noqa: E402
 
 _KF = ds.KF
 

@@ -23,9 +23,9 @@ synchronisation (``StageTimers(sync=False)``). From the chrome trace it reports 
 
 Usage (GPU machine)::
 
-    python benchmarks/diag_gpu_idle.py --config configs/bench_dtu_scale.yaml --device cuda --train 150 \\
+    python benchmarks/diag/diag_gpu_idle.py --config configs/bench_dtu_scale.yaml --device cuda --train 150 \\
         --at 150,3100 data.path=SCENE
-    python benchmarks/diag_gpu_idle.py --config RUN/config.yaml --device cuda \\
+    python benchmarks/diag/diag_gpu_idle.py --config RUN/config.yaml --device cuda \\
         --checkpoint RUN/checkpoints/ckpt_0004000.pt data.path=SCENE      # a trained state
 
 On the CPU there is no device timeline: only ``wall_ms`` and the host-side tables are reported.
@@ -44,10 +44,9 @@ import warnings
 
 import torch
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".."))
 
-_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 DEVICE_CATS = ("kernel", "gpu_memcpy", "gpu_memset")
 # host API calls that wait for the device (runtime and driver spellings)
 WAIT_CALLS = ("cudaStreamSynchronize", "cudaDeviceSynchronize", "cudaEventSynchronize", "cudaMemcpy",
@@ -217,7 +216,7 @@ def torch_sync_sites(step_fn) -> dict:
 
 
 def main(argv=None) -> int:
-    from _diag_setup import trainer_for, window_parser, windows
+    from benchmarks.diag._diag_setup import trainer_for, window_parser, windows
     from adele.device import device_name
     from adele.train.timers import StageTimers
     from torch.profiler import ProfilerActivity, profile, record_function

@@ -21,8 +21,8 @@ With ``--configs "lpt=1;regather=1;..."`` it instead times only the benchmark's 
 variant (:data:`adele.ops.hashgrid_warp.CONFIG` keys, applied on top of the default; an empty entry
 is the default), so variants can be compared by device time (``kernel_sum``) as well as wall time.
 
-Usage: python benchmarks/diag_hashgrid_overhead.py --device cuda [--repeat 30] [--table]
-       python benchmarks/diag_hashgrid_overhead.py --device cuda --sizes 1048576 --configs ";lpt=1;lpt=8"
+Usage: python benchmarks/diag/diag_hashgrid_overhead.py --device cuda [--repeat 30] [--table]
+       python benchmarks/diag/diag_hashgrid_overhead.py --device cuda --sizes 1048576 --configs ";lpt=1;lpt=8"
 """
 
 from __future__ import annotations
@@ -34,17 +34,15 @@ import statistics
 import sys
 import time
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, os.path.join(HERE, ".."))
-sys.path.insert(0, HERE)
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".."))
 
 import torch  # noqa: E402
 
 from adele.device import device_name, init_warp, resolve_device  # noqa: E402
 from adele.ops import hashgrid_warp as hw  # noqa: E402
 from adele.model.hashgrid import HashGrid  # noqa: E402
-from bench_hashgrid import _apply_config, _parse_config, _pipelined, make_points, morton_codes  # noqa: E402
-from profile_kernels import _sync  # noqa: E402
+from benchmarks.bench_hashgrid import _apply_config, _parse_config, _pipelined, make_points, morton_codes  # noqa: E402
+from benchmarks.diag.profile_kernels import _sync  # noqa: E402
 
 
 def _measure(fn, dev, repeat, warmup=3):

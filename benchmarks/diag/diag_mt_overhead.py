@@ -4,7 +4,7 @@ On a one-tet grid (no device work): median ms of the forward alone, of ``.backwa
 synchronised forward), and a cProfile of N fwd+bwd calls (top functions by own time), so a host cost
 on CUDA that the CPU run does not show can be located.
 
-Usage: python benchmarks/diag_mt_overhead.py --device cuda [--calls 300] [--profile]
+Usage: python benchmarks/diag/diag_mt_overhead.py --device cuda [--calls 300] [--profile]
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import statistics
 import sys
 import time
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".."))
 
 import torch  # noqa: E402
 

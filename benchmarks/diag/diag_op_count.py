@@ -10,7 +10,7 @@ trainer's stage (``StageTimers(sync=False)`` labels), and prints one JSON line p
 
 Usage::
 
-    python benchmarks/diag_op_count.py --config configs/bench_dtu_scale.yaml --at 150,3100 \\
+    python benchmarks/diag/diag_op_count.py --config configs/bench_dtu_scale.yaml --at 150,3100 \\
         data.synthetic_width=160 data.synthetic_height=120 data.synthetic_views=8 grid.n_init=20000 grid.backend=auto
 """
 
@@ -24,8 +24,7 @@ import sys
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".."))
 
 
 class _Count(TorchDispatchMode):
@@ -41,7 +40,7 @@ class _Count(TorchDispatchMode):
 
 
 def main(argv=None) -> int:
-    from _diag_setup import trainer_for, window_parser, windows
+    from benchmarks.diag._diag_setup import trainer_for, window_parser, windows
     from adele.ops._wp import wp
     from adele.train.timers import StageTimers
 

@@ -7,9 +7,9 @@ torch's stream show up under their Warp names (``<kernel>_cuda_kernel_forward`` 
 
 Usage::
 
-    python benchmarks/profile_kernels.py raster --device cuda --subdiv 8 --views 4 --height 1200 --width 1600
-    python benchmarks/profile_kernels.py mt --device cuda --points 1000000
-    python benchmarks/profile_kernels.py hashgrid --device cuda --points 1048576
+    python benchmarks/diag/profile_kernels.py raster --device cuda --subdiv 8 --views 4 --height 1200 --width 1600
+    python benchmarks/diag/profile_kernels.py mt --device cuda --points 1000000
+    python benchmarks/diag/profile_kernels.py hashgrid --device cuda --points 1048576
 
 Prints the table (text) and one JSON line with the wall-clock median of the profiled steps and the
 number of device kernels and host<->device copies per step.
@@ -24,9 +24,7 @@ import statistics
 import sys
 import time
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, os.path.join(HERE, ".."))
-sys.path.insert(0, HERE)
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".."))
 
 import torch  # noqa: E402
 from torch.profiler import ProfilerActivity, profile  # noqa: E402
@@ -38,7 +36,7 @@ def _sync(device):
 
 
 def build_raster(args, device):
-    import bench_raster as br
+    from benchmarks import bench_raster as br
     from adele.ops import antialias_construct_topology_hash
 
     verts, tri, mvp, col, R = br.make_workload(args.subdiv, args.views, args.height, args.width, device)
@@ -48,7 +46,7 @@ def build_raster(args, device):
 
 
 def build_mt(args, device):
-    import bench_marching_tets as bm
+    from benchmarks import bench_marching_tets as bm
     from adele.ops.marching_tets import TetTopology, marching_tets
 
     p, tets_np, _ = bm.make_grid(args.points, 0, args.backend)

@@ -1,12 +1,8 @@
 """Benchmark tools that report figures: benchmarks/run_timeline.py (a run's time split from its train.log)
 and benchmarks/bench_shading_mlp.py (the per-sample MLPs in plain torch)."""
-import os
-import sys
-
 import pytest
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
-import run_timeline as rt  # noqa: E402
+from benchmarks import run_timeline as rt
 
 
 def _progress(sec, it, points, lam_vol, train_s):
@@ -76,7 +72,7 @@ def test_bench_shading_mlp_runs_on_cpu(capsys):
     and reports both MLPs with their layer shapes and the fused-kernel I/O bytes."""
     import json
 
-    import bench_shading_mlp as bs
+    from benchmarks import bench_shading_mlp as bs
 
     bs.main(["--device", "cpu", "--samples", "512", "--repeat", "2", "--tf32", "off"])
     recs = [json.loads(ln) for ln in capsys.readouterr().out.splitlines()]
@@ -90,7 +86,7 @@ def test_diag_gpu_idle_charges_gaps_to_the_launching_stage():
     """diag_gpu_idle.analyse_trace: device busy time is the union of kernel intervals in the window; each idle
     gap goes to the stage and op whose host code launched the kernel that ends it (by correlation id); host
     waits are grouped by the stage and op around them; nested ranges resolve to the innermost."""
-    import diag_gpu_idle as dg
+    from benchmarks.diag import diag_gpu_idle as dg
 
     def x(name, cat, ts, dur, tid=1, **args):
         return {"ph": "X", "name": name, "cat": cat, "ts": ts, "dur": dur, "tid": tid, "args": args}
@@ -128,19 +124,19 @@ def test_diag_gpu_idle_charges_gaps_to_the_launching_stage():
 
 
 def test_innermost_interval_sweep():
-    import diag_gpu_idle as dg
+    from benchmarks.diag import diag_gpu_idle as dg
 
     iv = [(0, 100, "a"), (10, 20, "b"), (30, 60, "c"), (40, 50, "d"), (200, 300, "e")]
     assert dg.innermost(iv, [5, 15, 25, 45, 55, 150, 250, 400]) == ["a", "b", "a", "d", "c", "(none)", "e", "(none)"]
 
 
 def test_diag_hashgrid_overhead_reports_every_variant_on_cpu(capsys):
-    """benchmarks/diag_hashgrid_overhead.py (it calls the Warp hash grid's private launch functions, so it
+    """benchmarks/diag/diag_hashgrid_overhead.py (it calls the Warp hash grid's private launch functions, so it
     breaks if they change) prints one line per step variant, and with --configs one per kernel variant,
     restoring the default kernel config afterwards; an unknown config key is refused by name."""
     import json
 
-    import diag_hashgrid_overhead as dh
+    from benchmarks.diag import diag_hashgrid_overhead as dh
 
     from adele.ops import hashgrid_warp as hw
 
@@ -168,8 +164,8 @@ def test_bench_hashgrid_morton_points(capsys):
 
     import torch
 
-    import bench_hashgrid as bh
-    import diag_hashgrid_overhead as dh
+    from benchmarks import bench_hashgrid as bh
+    from benchmarks.diag import diag_hashgrid_overhead as dh
 
     cell = 1.2 / 1024
     x = torch.tensor([[-0.6, -0.6, -0.6], [0.6, 0.6, 0.6], [-0.6 + 1.5 * cell, -0.6, -0.6],

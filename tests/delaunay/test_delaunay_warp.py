@@ -440,14 +440,10 @@ def test_adaptive_grid_environment_default(monkeypatch):
 
 @pytest.mark.parametrize("adaptive", [False, True])
 def test_cost_diagnostic_replays_the_apex_search(adaptive):
-    """benchmarks/diag_delaunay_cost.py copies _find_apex's traversal with counters: it must find the
+    """benchmarks/diag/diag_delaunay_cost.py copies _find_apex's traversal with counters: it must find the
     same apex for every face (the neighbour across each outward tet face, -1 on the hull), and its
     counters must be consistent (at least one point tested per search that found one)."""
-    import os
-    import sys
-
-    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
-    import diag_delaunay_cost as dc_cost
+    from benchmarks.diag import diag_delaunay_cost as dc_cost
 
     rng = np.random.default_rng(5)
     d = rng.normal(size=(1200, 3))
@@ -466,11 +462,7 @@ def test_bench_tet_set_comparison_matches_python_sets():
     """benchmarks/bench_delaunay.py counts changed tets and compares with scipy through packed sorted-row
     keys (common_tets / same_tets): they must agree with Python sets of sorted tuples, whatever the vertex
     order inside a tet or the row order, also for vertex ids above 2^16."""
-    import os
-    import sys
-
-    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
-    import bench_delaunay as bd
+    from benchmarks import bench_delaunay as bd
 
     rng = np.random.default_rng(3)
     for trial in range(10):

@@ -129,10 +129,7 @@ def test_prune_with_densify_defers_and_resumes(scene, tmp_path):
     assert ha["points"][5] == hr["points"][5] == 2600  # max_points counts the cage
     assert full.iteration == 8 and ref.iteration == 8
     # benchmarks/run_timeline.py still counts the combined update (a densify event, in the "densify #k" form)
-    import sys
-
-    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
-    import run_timeline as rt
+    from benchmarks import run_timeline as rt
 
     log_text = (tmp_path / "a" / "train.log").read_text()
     assert "of deferred prune #1" in log_text
@@ -228,10 +225,7 @@ def test_tiny_training_run_improves_loss_and_chamfer(scene, tmp_path):
     m = trimesh.load(run / "mesh.ply", process=False)
     assert len(m.faces) == h["num_faces"] and m.visual.vertex_colors.shape[0] == len(m.vertices)
     # benchmarks/run_timeline.py reads this train.log: its progress and grid-event lines must parse
-    import sys
-
-    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
-    import run_timeline as rt
+    from benchmarks import run_timeline as rt
 
     log_text = (run / "train.log").read_text()
     # the training thread's time in each preview (iterations 0, 20) and checkpoint (19, 39): in a long run,
