@@ -1,7 +1,7 @@
 # Fresh-machine entry points (see README.md):
 #   make demo   create .venv on first use, install, train the embedded demo scene on the CPU
 #   make test   create .venv on first use, install, run the test suite
-#   make test-fast  the same without the slow tests (pytest -m "not slow")
+#   make test-fast  the same without the tests marked slow
 #   make wheel-test  build the wheel, install it into a fresh venv, run the demo from an empty directory
 # CPU machines pin torch==2.13.0 (CPU build). For CUDA, install a CUDA torch build into the venv
 # first (make TORCH="torch==2.13.0 --index-url <your CUDA wheel index>" install), or see README.md.
