@@ -130,6 +130,7 @@ def test_innermost_interval_sweep():
     assert dg.innermost(iv, [5, 15, 25, 45, 55, 150, 250, 400]) == ["a", "b", "a", "d", "c", "(none)", "e", "(none)"]
 
 
+@pytest.mark.slow
 def test_diag_hashgrid_overhead_reports_every_variant_on_cpu(capsys):
     """benchmarks/diag/diag_hashgrid_overhead.py (it calls the Warp hash grid's private launch functions, so it
     breaks if they change) prints one line per step variant, and with --configs one per kernel variant,

@@ -198,6 +198,7 @@ def _scipy_set(p):
     return _tet_set(Delaunay(np.asarray(p, np.float64)).simplices)
 
 
+@pytest.mark.slow
 def test_repair_triangulation_chains_and_flags(warp_repair_calls):
     import pickle
 

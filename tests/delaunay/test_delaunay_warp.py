@@ -438,7 +438,7 @@ def test_adaptive_grid_environment_default(monkeypatch):
         dw.WarpDelaunay(pts, device="cpu")
 
 
-@pytest.mark.parametrize("adaptive", [False, True])
+@pytest.mark.parametrize("adaptive", [pytest.param(False, marks=pytest.mark.slow), True])
 def test_cost_diagnostic_replays_the_apex_search(adaptive):
     """benchmarks/diag/diag_delaunay_cost.py copies _find_apex's traversal with counters: it must find the
     same apex for every face (the neighbour across each outward tet face, -1 on the hull), and its

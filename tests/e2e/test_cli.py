@@ -219,6 +219,7 @@ def test_max_minutes_validated(tiny, tmp_path, capsys):
     assert not os.path.exists(out)
 
 
+@pytest.mark.slow
 def test_two_processes_exit_when_rank0_rejects_the_input(tiny, tmp_path):
     """adele-train --nproc 2 with an input rank 0 rejects (an existing non-run directory as --out): both
     ranks exit with status 2 instead of the other rank waiting for a run that never starts."""

@@ -383,6 +383,7 @@ def test_learnable_scalars():
         OffsetSigma(0.0)
 
 
+@pytest.mark.slow
 def test_softplus_linear_matches_torch_ops_and_saves_less():
     """softplus_linear == linear(softplus(h)) (forward bit for bit), with gradients and second
     derivatives checked by gradcheck / gradgradcheck in float64 (also beyond softplus's linear

@@ -106,6 +106,7 @@ def test_sign_robust_to_holes_and_inward_winding():
     assert abs(float(w[0]) - 1) < 1e-4 and abs(float(w[1])) < 1e-4
 
 
+@pytest.mark.slow
 def test_residual_sdf_starts_at_the_base_grid_and_trains_the_residual():
     from adele.model.fields import ResidualSDF, sample_grid_trilinear
 
@@ -170,6 +171,7 @@ def test_hashgrid2d_levels_interpolation_and_gradient():
     assert torch.autograd.gradcheck(lambda t: small(x), (small.table,))
 
 
+@pytest.mark.slow
 def test_environment_map_fits_a_two_colour_sky():
     torch.manual_seed(0)
     env = EnvironmentMap(n_levels=6, log2_hashmap_size=14, base_resolution=8, max_resolution=64, hidden_dim=32)
@@ -411,6 +413,7 @@ def _tiny(unbounded_dir, *extra):
     return load_config(os.path.join(os.path.dirname(__file__), "..", "..", "configs", "large_scene_cpu.yaml"), ov + list(extra))
 
 
+@pytest.mark.slow
 def test_large_scene_training_smoke_and_checkpoint(unbounded_dir, tmp_path):
     from adele.data import load_scene
     from adele.train.trainer import Trainer, train
@@ -444,6 +447,7 @@ def test_large_scene_training_smoke_and_checkpoint(unbounded_dir, tmp_path):
         assert torch.equal(tr2.fields.shade(x, d, n), tr.fields.shade(x, d, n))
 
 
+@pytest.mark.slow
 def test_large_scene_base_sdf_from_tsdf_depth(unbounded_dir):
     from adele.data import load_scene
     from adele.train.trainer import Trainer

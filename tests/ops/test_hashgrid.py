@@ -374,12 +374,16 @@ def test_double_backward_with_frozen_table():
 # ---------------------------------------------------------------------------------------------
 
 # (lpt 1 without vector rows shares its kernels with the unaligned-table test on CPU)
-WARP_VARIANTS = [dict(lpt=4, vec=True, pair=1), dict(lpt=1, vec=False, pair=0), dict(lpt=1, vec=True, pair=3),
-                 dict(lpt=7, vec=True, pair=1), dict(lpt=4, vec=True, pair=1, regather=True),
+_SLOW = pytest.mark.slow  # the variants that take over ~5 s on a 2-core CPU
+WARP_VARIANTS = [pytest.param(dict(lpt=4, vec=True, pair=1), marks=_SLOW), dict(lpt=1, vec=False, pair=0),
+                 dict(lpt=1, vec=True, pair=3),
+                 pytest.param(dict(lpt=7, vec=True, pair=1), marks=_SLOW), dict(lpt=4, vec=True, pair=1, regather=True),
                  dict(lpt=1, vec=False, pair=0, regather=True),
-                 dict(lpt=4, vec=True, pair=1, agg=True), dict(lpt=1, vec=True, pair=0, agg=False),
-                 dict(lpt=2, vec=True, pair=0, agg=True), dict(lpt=4, vec=True, pair=1, agg=True, rowpair=True),
-                 dict(lpt=3, vec=True, pair=1, rowpair=True), dict(lpt=2, vec=True, pair=0, rowpair=True),
+                 pytest.param(dict(lpt=4, vec=True, pair=1, agg=True), marks=_SLOW),
+                 dict(lpt=1, vec=True, pair=0, agg=False), dict(lpt=2, vec=True, pair=0, agg=True),
+                 pytest.param(dict(lpt=4, vec=True, pair=1, agg=True, rowpair=True), marks=_SLOW),
+                 pytest.param(dict(lpt=3, vec=True, pair=1, rowpair=True), marks=_SLOW),
+                 pytest.param(dict(lpt=2, vec=True, pair=0, rowpair=True), marks=_SLOW),
                  dict(lpt=4, vec=True, pair=1, rowpair=False)]
 
 
@@ -425,7 +429,8 @@ def test_warp_variants_agree(device, variant, monkeypatch):
     assert ref[2].abs().max() > 1.0 and ref[3].abs().max() > 0  # not vacuous
 
 
-@pytest.mark.parametrize("variant", [dict(lpt=1), dict(lpt=4), dict(lpt=1, regather=True), dict(lpt=2, vec=False)],
+@pytest.mark.parametrize("variant", [dict(lpt=1), pytest.param(dict(lpt=4), marks=_SLOW), dict(lpt=1, regather=True),
+                                     pytest.param(dict(lpt=2, vec=False), marks=_SLOW)],
                          ids=lambda v: "_".join(f"{k}{int(x)}" for k, x in v.items()))
 def test_cpu_level_split_is_bit_identical(variant, monkeypatch):
     # CPU launches split by level range over threads (forward, backward, double backward) give the
@@ -499,7 +504,7 @@ def _coherent_points(gen, n_pix=997, n_samples=3):
 
 
 @pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("F", [1, 2, 4, 8])
+@pytest.mark.parametrize("F", [1, 2, pytest.param(4, marks=_SLOW), pytest.param(8, marks=_SLOW)])
 def test_warp_aggregated_scatter_coherent_points(device, F, monkeypatch):
     # CONFIG["agg"]: a warp's lanes with the same 8 corner rows sum their table-gradient contributions
     # (shuffles) before one lane scatters them (CUDA; on the CPU every lane scatters its own). Points
@@ -664,6 +669,7 @@ def test_encode_with_xyz_is_the_concatenation(device, backend, F, monkeypatch):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.slow
 def test_warp_rowpair_with_an_odd_row_stride(device, monkeypatch):
     """CONFIG["rowpair"] (two levels' feature rows per 16-byte store where aligned) gives
     the unpaired kernels' results when the row stride is odd (5 levels + the xyz tail: 7 F = 2 rows, so

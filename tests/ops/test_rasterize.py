@@ -77,7 +77,7 @@ def compare(rast, ref, amb, uv_tol=1e-5):
 
 
 @pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("path", ["fixed", "homogeneous", "big"])
+@pytest.mark.parametrize("path", [pytest.param("fixed", marks=pytest.mark.slow), "homogeneous", "big"])
 def test_visibility_and_barycentrics_vs_reference(device, path, monkeypatch):
     if path == "homogeneous":
         monkeypatch.setattr(R, "_FORCE_HOMOGENEOUS", True)

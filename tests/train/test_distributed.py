@@ -10,6 +10,8 @@ import torch.multiprocessing as mp
 
 from adele.config import load_config
 
+pytestmark = pytest.mark.slow  # two gloo processes train each time: 10-30 s on 2 cores
+
 TINY = [
     "data.synthetic_views=8", "data.synthetic_test_views=2", "data.synthetic_width=24",
     "data.synthetic_height=24", "data.synthetic_gt_points=5000",

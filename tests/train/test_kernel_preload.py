@@ -112,6 +112,7 @@ def test_compile_ahead_writes_sm90_binaries_without_a_gpu(monkeypatch, capsys):
     assert kp.main(["--config", "configs/no_such.yaml", "--arch", "90"]) == 2
 
 
+@pytest.mark.slow
 def test_preload_imports_what_the_optimizer_would():
     # a fresh interpreter: torch._dynamo is imported by the preload thread, so the trainer's first
     # torch.optim constructor no longer pays for it in the trainer build

@@ -102,6 +102,7 @@ def test_densify_before_next_prune_matches_the_events():
     assert not Schedule(load_config(None, ["grid.densify_until=4100"])).densify_before_next_prune(4000)
 
 
+@pytest.mark.slow
 def test_prune_with_densify_defers_and_resumes(scene, tmp_path):
     """grid.prune_with_densify: a prune followed by a densify before the next prune only marks vertices,
     the densify removes them and inserts in one update (one Delaunay rebuild instead of two); the pending
@@ -183,6 +184,7 @@ def test_visible_faces_is_the_set_of_rasterized_ids():
 # ------------------------------------------------------------------------------------- end to end
 
 
+@pytest.mark.slow
 def test_tiny_training_run_improves_loss_and_chamfer(scene, tmp_path):
     from adele.train.trainer import Trainer, train
 
@@ -250,6 +252,7 @@ def _params(tr):
     return out
 
 
+@pytest.mark.slow
 def test_resume_is_bit_identical(scene, tmp_path):
     from adele.train.trainer import Trainer, train
 
@@ -393,6 +396,7 @@ def test_wall_time_counts_every_process_setup(scene, tmp_path, monkeypatch):
     assert m["wall_time_s"] >= m["setup_time_s"] + m["train_time_s"] + m["eval_time_s"] - 1e-6
 
 
+@pytest.mark.slow
 def test_fused_adamw_trains_like_foreach_through_densify_and_resume(scene, tmp_path, monkeypatch):
     """On CUDA the trainer uses torch's fused AdamW. Forced on here (the CPU has the kernel too): the grid's
     optimiser-state remapping at densify/prune, checkpoints and resume work with its state -- a fused run
@@ -470,6 +474,7 @@ def test_random_background_recomposites_gt(scene):
 # ---------------------------------------------------------------------------------------- profiler
 
 
+@pytest.mark.slow
 def test_profile_reports_stages_ops_and_free_step_time(scene, capsys):
     """adele-profile's report: the stage table sums to about the step, the torch.profiler op table
     (``top``) and the timer-free step time (``free_steps``) are present; bad arguments are refused."""
