@@ -14,6 +14,7 @@ import yaml
 
 from adele.config import load_yaml
 from adele.train import cli
+from tests.conftest import REPO_ROOT
 
 TINY = """
 name: tiny
@@ -203,7 +204,7 @@ def test_missing_config(tmp_path, capsys):
 
 
 def test_module_entry_point_help():
-    repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    repo = REPO_ROOT
     env = dict(os.environ, PYTHONPATH=repo + os.pathsep + os.environ.get("PYTHONPATH", ""))
     r = subprocess.run([sys.executable, "-m", "adele.train.cli", "--help"], capture_output=True, text=True, env=env,
                        cwd=repo, timeout=120)
@@ -227,7 +228,7 @@ def test_two_processes_exit_when_rank0_rejects_the_input(tiny, tmp_path):
     out.mkdir()
     (out / "notes.txt").write_text("not a run")
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=os.pathsep.join(
-        [os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))] + [os.environ.get("PYTHONPATH", "")]))
+        [REPO_ROOT] + [os.environ.get("PYTHONPATH", "")]))
     proc = subprocess.run([sys.executable, "-m", "adele.train.cli", "--nproc", "2", "--config", tiny,
                            "--device", "cpu", "--out", str(out)], env=env, capture_output=True, text=True,
                           timeout=float(os.environ.get("ADELE_TEST_DIST_TIMEOUT", "180")))
