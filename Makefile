@@ -9,7 +9,8 @@
 PYTHON ?= python3
 VENV ?= .venv
 TORCH ?= torch==2.13.0
-EXTRAS ?= dev,colmap,video,tensorboard  # the optional features the tests exercise (wandb's test skips without it)
+# the optional features the tests exercise (wandb's test skips without it)
+EXTRAS ?= dev,colmap,video,tensorboard
 DEVICE ?= cpu
 ARGS ?=
 PYTEST_ARGS ?=
