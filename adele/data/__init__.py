@@ -14,7 +14,8 @@ import difflib
 from typing import Optional
 
 from .paths import check_model_files
-from .scene import ROI_RADIUS, DatasetError, MissingFileError, Scene, Views
+from .errors import DatasetError, MissingFileError
+from .scene import ROI_RADIUS, Scene, Views
 
 FORMATS = ("synthetic", "blender", "neus", "colmap", "nerfstudio")
 _ALIASES = {"nerf_synthetic": "blender", "ns": "nerfstudio", "dtu": "neus", "idr": "neus", "bmvs": "neus", "blendedmvs": "neus"}

@@ -21,10 +21,9 @@ from typing import Optional
 import numpy as np
 
 from ..cameras import GL_TO_CV
+from .errors import DatasetError, MissingFileError
 from .scene import (
     ROI_RADIUS,
-    DatasetError,
-    MissingFileError,
     RawSplit,
     Scene,
     background_color,

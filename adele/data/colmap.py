@@ -37,10 +37,9 @@ import torch
 from .imageio import IMAGE_EXTENSIONS
 from .neus import split_indices
 from .paths import inside_root
+from .errors import DatasetError, MissingFileError
 from .scene import (
     ROI_RADIUS,
-    DatasetError,
-    MissingFileError,
     RawSplit,
     Scene,
     background_color,

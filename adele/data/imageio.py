@@ -12,7 +12,7 @@ import os
 
 import numpy as np
 
-from .scene import DatasetError, MissingFileError
+from .errors import DatasetError, MissingFileError
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".exr", ".tif", ".tiff", ".bmp", ".hdr", ".webp")
 

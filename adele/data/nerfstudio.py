@@ -39,10 +39,9 @@ from ..cameras import GL_TO_CV
 from .blender import json_number, read_transforms_json
 from .colmap import undistort_splits
 from .neus import split_indices
+from .errors import DatasetError, MissingFileError
 from .scene import (
     ROI_RADIUS,
-    DatasetError,
-    MissingFileError,
     RawSplit,
     Scene,
     background_color,

@@ -28,10 +28,9 @@ from typing import Optional
 import numpy as np
 
 from .imageio import is_image_file
+from .errors import DatasetError, MissingFileError
 from .scene import (
     ROI_RADIUS,
-    DatasetError,
-    MissingFileError,
     RawSplit,
     Scene,
     background_color,

@@ -13,7 +13,7 @@ from __future__ import annotations
 import os
 from typing import Optional
 
-from .scene import DatasetError, MissingFileError
+from .errors import DatasetError, MissingFileError
 
 
 def inside_root(root: str, rel: str, what: str, allow_outside: bool = False) -> str:

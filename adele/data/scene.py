@@ -29,16 +29,10 @@ import torch.nn.functional as F
 
 from ..cameras import Cameras
 from ..device import env_thread_count
+from .errors import DatasetError, MissingFileError
+from .imageio import image_info, read_image
 
 ROI_RADIUS = 0.6
-
-
-class DatasetError(ValueError):
-    """Malformed or inconsistent dataset; the message names the offending file (or key)."""
-
-
-class MissingFileError(DatasetError, FileNotFoundError):
-    """A file the dataset refers to (image, mask, camera file) does not exist."""
 
 
 @dataclass
@@ -430,8 +424,6 @@ def probe_split(raw: RawSplit, use_masks: bool, split: str):
     Fails fast, naming the file, on: empty split, NaN/inf cameras, missing image or mask files,
     images whose size differs from each other or from the size the camera file declares, masks
     whose size differs from the images, intrinsics whose principal point is outside the image."""
-    from .imageio import image_info
-
     n = len(raw.image_paths)
     if n == 0:
         raise DatasetError(f"empty split: {split} has no views in {raw.source}")
@@ -523,8 +515,6 @@ def _warn_duplicates(raw: RawSplit, split: str) -> None:
 
 
 def _load_split(raw, T, background, downscale, use_masks, mask_images, roi_radius, split) -> Views:
-    from .imageio import read_image
-
     W, H, K = probe_split(raw, use_masks, split)
     _warn_duplicates(raw, split)
     n = len(raw.image_paths)

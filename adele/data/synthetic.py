@@ -49,7 +49,8 @@ import numpy as np
 import torch
 
 from ..cameras import GL_TO_CV, look_at
-from .scene import ROI_RADIUS, DatasetError, Scene
+from .errors import DatasetError
+from .scene import ROI_RADIUS, Scene
 
 GENERATOR_VERSION = 2  # bump whenever the rendered output changes (cache key)
 

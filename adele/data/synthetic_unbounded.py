@@ -51,7 +51,7 @@ import torch
 
 from ..cameras import look_at, pixel_centers
 from . import synthetic as demo
-from .scene import DatasetError
+from .errors import DatasetError
 
 GENERATOR_VERSION = 1
 

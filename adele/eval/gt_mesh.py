@@ -20,7 +20,7 @@ from typing import Optional
 
 import numpy as np
 
-from adele.data.scene import DatasetError, MissingFileError
+from adele.data.errors import DatasetError, MissingFileError
 
 #: file name looked up in ``data.path`` when ``eval.gt_mesh`` is not set
 GT_MESH_NAME = "gt_mesh.ply"

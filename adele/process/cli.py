@@ -121,7 +121,7 @@ def match_masks(mask_dir: str, names: list, size: tuple) -> dict:
     """{photo name: mask file} (``<name>.png`` or ``<stem>.<ext>``, as :mod:`adele.data.colmap` matches them)."""
     from ..data.colmap import _mask_for
     from ..data.imageio import image_info
-    from ..data.scene import MissingFileError
+    from ..data.errors import MissingFileError
 
     if not os.path.isdir(mask_dir):
         raise InputError(f"mask folder not found: {mask_dir}")
