@@ -1,4 +1,5 @@
-"""Torch modules: hash grid, SDF / colour networks, tetrahedral grid, NeuS renderer.
+"""Torch modules: hash grid, SDF / colour networks, tetrahedral grid; the ROI, the assembled fields of a
+run and the model bundle (:mod:`adele.model.bundle`).
 
 The model never launches Warp kernels directly; it calls the autograd wrappers in
 :mod:`adele.ops`. Conventions: docs/conventions.md.
@@ -7,7 +8,8 @@ The model never launches Warp kernels directly; it calls the autograd wrappers i
 from .fields import ColorNetwork, NeuSVariance, OffsetSigma, ResidualSDF, SDFNetwork
 from .hashgrid import HashGrid
 from .sh import SHEncoding, sh_encode
-from .tetgrid import GridUpdate, TetGrid, remap_optimizer_state
+from .tetgrid import TetGrid
+from .tetmesh import GridUpdate, remap_optimizer_state
 
 __all__ = [
     "HashGrid", "SDFNetwork", "ColorNetwork", "ResidualSDF", "NeuSVariance", "OffsetSigma",
