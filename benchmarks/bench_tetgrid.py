@@ -58,6 +58,8 @@ from adele.device import cpu_name  # noqa: E402
 def device_name(device: str) -> str:
     import torch
 
+    from adele.strategy import refine
+
     if device.startswith("cuda"):
         return torch.cuda.get_device_name(torch.device(device))
     return cpu_name()
@@ -139,7 +141,7 @@ def part_densify_prune(args) -> None:
     g.attach_optimizer(opt)
     gen = torch.Generator(device=dev).manual_seed(0)
     g.points.grad = torch.randn(g.points.shape, generator=gen, device=dev)
-    g.accumulate_grad_stats()
+    refine.accumulate_grad_stats(g)
     opt.step()
     opt.zero_grad()
 
@@ -148,7 +150,7 @@ def part_densify_prune(args) -> None:
     sync()
     t0 = time.perf_counter()
     c0 = time.process_time()
-    upd = g.densify(0.5, max_points=max_points, rebuild=False)
+    upd = refine.densify(g, 0.5, max_points=max_points, rebuild=False)
     sync()
     dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     print(json.dumps({**base, "stage": "densify", "points_before": n0, "tets_before": m0, "inserted": upd.n_inserted,
@@ -165,12 +167,12 @@ def part_densify_prune(args) -> None:
     sdf = g.points.detach().norm(dim=1) - 0.4
     inside = (sdf < 0)[g.tets.long()]
     crossing = torch.nonzero(inside.any(1) & ~inside.all(1)).squeeze(1)
-    g.mark_visible(crossing)
+    refine.mark_visible(g, crossing)
     sync()
     dt_mark = time.perf_counter() - t0
     n1 = g.num_points
     t0, c0 = time.perf_counter(), time.process_time()
-    upd = g.prune(rebuild=False)
+    upd = refine.prune(g, rebuild=False)
     sync()
     dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     print(json.dumps({**base, "stage": "prune", "points_before": n1, "visible_tets": int(crossing.numel()),

@@ -10,6 +10,8 @@ import contextlib
 import pytest
 import torch
 
+from adele.strategy import refine
+
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 
 
@@ -25,7 +27,7 @@ def no_sync():
 
 def test_cuda_covered_pixel_ids_and_pending_count():
     from adele.device import PendingInt
-    from adele.train.render import covered_pixel_ids
+    from adele.render.mesh import covered_pixel_ids
 
     gen = torch.Generator(device="cuda").manual_seed(0)
     cover = torch.rand(4, 120, 160, device="cuda", generator=gen) < 0.2
@@ -40,7 +42,7 @@ def test_cuda_covered_pixel_ids_and_pending_count():
 
 def test_cuda_visible_faces_cameras_and_view_ids():
     from adele.cameras import Cameras, look_at
-    from adele.train.render import pixel_ray_dirs, visible_faces
+    from adele.render.mesh import pixel_ray_dirs, visible_faces
 
     ids = torch.randint(0, 500, (4, 30, 40), device="cuda").float()
     c2w = torch.stack([look_at((0, -1.2, 0.2), (0, 0, 0), up=(0, 0, 1)), look_at((1.2, 0, 0), (0, 0, 0), up=(0, 0, 1))])
@@ -61,7 +63,7 @@ def test_cuda_visible_faces_cameras_and_view_ids():
 
 def test_cuda_vertex_clip_and_visibility_marks():
     pytest.importorskip("warp")
-    from adele.train.trainer import clip_vertex_grads
+    from adele.train.optim import clip_vertex_grads
 
     g = torch.randn(1000, 3, device="cuda")
     g[::7] = 0
@@ -77,7 +79,7 @@ def test_cuda_vertex_clip_and_visibility_marks():
     face_tet = torch.randint(0, grid.num_tets, (3000,), device="cuda", dtype=torch.int32)
     mask = torch.rand(3000, device="cuda") < 0.3
     with no_sync():
-        grid.mark_visible(face_tet, mask=mask)
+        refine.mark_visible(grid, face_tet, mask=mask)
     want = torch.zeros(grid.num_points, dtype=torch.bool, device="cuda")
     want[grid.tets[face_tet[mask].long()].long().reshape(-1)] = True
     assert torch.equal(grid.vertex_active, want)

@@ -13,17 +13,11 @@ import torch
 from scipy.spatial import ConvexHull
 
 from adele.delaunay import frontend as dl
-from adele.model.tetgrid import (
-    GridUpdate,
-    TetGrid,
-    TriangulationError,
-    is_scheduled,
-    one_ring_mask,
-    remap_optimizer_state,
-    sample_weighted,
-    tet_signed_volumes6,
-    vertex_adjacency,
-)
+from adele.model.tetgrid import TetGrid, TriangulationError
+from adele.model.tetmesh import GridUpdate, one_ring_mask, remap_optimizer_state, tet_signed_volumes6, vertex_adjacency
+from adele.strategy import refine
+from adele.strategy.refine import sample_weighted
+from adele.strategy.schedule import is_scheduled
 
 try:  # pure-torch reference marching tets (another helper's file); local fallback below
     from adele.ops.marching_tets_ref import marching_tets_ref as _mt_ref
@@ -159,7 +153,7 @@ def test_rebuild_schedule():
     assert did == [None, None, None, None, None, "sync", None, None, None, None, "sync"]
     assert g.tets_version == v0 + 2 and g.last_rebuild_iteration == 10
     g.grad_ema.fill_(1.0)
-    g.densify(0.1, rebuild=False)
+    refine.densify(g, 0.1, rebuild=False)
     assert g.needs_rebuild
     assert g.maybe_rebuild(11) == "sync" and not g.needs_rebuild
     assert torch.unique(g.tets).numel() == g.num_points
@@ -227,7 +221,7 @@ def test_background_rebuild_thread_swap_and_fallback(caplog):
     # vertex-set change while in flight -> result discarded, grid rebuilt synchronously by densify
     assert g.start_background_rebuild()
     g.grad_ema.fill_(1.0)
-    g.densify(0.05)
+    refine.densify(g, 0.05)
     assert not g.background_in_flight and (tet_signed_volumes6(g.points, g.tets) > 0).all()
     g.close()
 
@@ -253,7 +247,7 @@ def test_grad_ema():
         w = torch.randn(g.num_points, 3, generator=gen)
         g.points.grad = None
         (g.points * w).sum().backward()
-        g.accumulate_grad_stats()
+        refine.accumulate_grad_stats(g)
         mag = w.norm(dim=1)
         mag[: g.n_cage] = 0
         ref = 0.75 * ref + 0.25 * mag
@@ -288,7 +282,7 @@ def test_densify_inside_and_count():
     t_old = g.tets.long().clone()
     w = g.grad_ema[t_old].mean(1)
     n0, m0 = g.num_points, g.num_tets
-    upd = g.densify(fraction=0.2, max_points=10 ** 6, generator=torch.Generator().manual_seed(0), rebuild=False)
+    upd = refine.densify(g, fraction=0.2, max_points=10 ** 6, generator=torch.Generator().manual_seed(0), rebuild=False)
     k = round(0.2 * m0)
     assert isinstance(upd, GridUpdate) and upd.kind == "densify"
     assert upd.n_before == n0 and upd.n_after == n0 + k == g.num_points and upd.n_inserted == k
@@ -314,9 +308,9 @@ def test_densify_inside_and_count():
 def test_densify_max_points_and_uniform_fallback():
     g = small_grid(500)
     n0 = g.num_points
-    upd = g.densify(fraction=0.5, max_points=n0 + 17)  # no gradient statistics yet: uniform
+    upd = refine.densify(g, fraction=0.5, max_points=n0 + 17)  # no gradient statistics yet: uniform
     assert upd.n_inserted == 17 and g.num_points == n0 + 17
-    upd = g.densify(fraction=0.5, max_points=n0 + 17)
+    upd = refine.densify(g, fraction=0.5, max_points=n0 + 17)
     assert upd.kind == "none" and g.num_points == n0 + 17
 
 
@@ -345,17 +339,17 @@ def test_one_ring_and_adjacency_bruteforce():
 def test_prune_keeps_active_ring_and_cage(caplog):
     g = small_grid(1200)
     with caplog.at_level(logging.WARNING, logger="adele.tetgrid"):
-        upd = g.prune()
+        upd = refine.prune(g)
     assert upd.kind == "none" and "no vertex marked active" in caplog.text
     vis = torch.arange(0, g.num_tets, 37)
-    g.mark_visible(torch.cat([vis, torch.tensor([-1, -5])]))
+    refine.mark_visible(g, torch.cat([vis, torch.tensor([-1, -5])]))
     active = torch.zeros(g.num_points, dtype=torch.bool)
     active[g.tets[vis].long().reshape(-1)] = True
     assert torch.equal(g.vertex_active, active)
     expected = one_ring_mask(g.tets, active)
     expected[: g.n_cage] = True
     pts_old = g.points.detach().clone()
-    upd = g.prune()
+    upd = refine.prune(g)
     assert upd.kind == "prune" and upd.n_after == int(expected.sum()) < upd.n_before
     assert torch.equal(upd.index, torch.nonzero(expected).squeeze(1))
     assert torch.equal(g.points.detach(), pts_old[expected])
@@ -441,8 +435,8 @@ def test_pruning_invariance_marching_tets(mt):
     sig0, nf0 = _mesh_signature(g.points.detach(), tets, sdf, mt)
     assert nf0 > 100
     _, _, face_tet, _ = _mt(g.points.detach(), tets, sdf, mt)
-    g.mark_visible(face_tet)  # every MT face visible
-    upd = g.prune()
+    refine.mark_visible(g, face_tet)  # every MT face visible
+    upd = refine.prune(g)
     assert upd.n_removed > 0.2 * upd.n_before  # plenty of single-sign stars removed
     sdf1 = g.force_cage_positive(sdf_fn(g.points.detach()))
     tets = g.topology() if mt == "warp" else g.tets
@@ -463,7 +457,7 @@ def _adam_steps(g, opt, steps, seed):
         w = torch.randn(g.num_points, 3, generator=gen)
         opt.zero_grad()
         (g.points * w).sum().backward()
-        g.accumulate_grad_stats()
+        refine.accumulate_grad_stats(g)
         opt.step()
         g.clamp_()
 
@@ -478,7 +472,7 @@ def test_optimizer_moments_follow_points():
     key = lambda p: [tuple(r) for r in p.tolist()]  # noqa: E731
     before = {k: (a.clone(), b.clone()) for k, a, b in zip(key(g.points.detach()), st["exp_avg"], st["exp_avg_sq"])}
     step = st["step"].clone()
-    upd = g.densify(0.3)
+    upd = refine.densify(g, 0.3)
     assert opt.param_groups[0]["params"][0] is g.points and opt.param_groups[1]["params"][0] is other
     st = opt.state[g.points]
     assert st["exp_avg"].shape == g.points.shape and torch.equal(st["step"], step)
@@ -490,8 +484,8 @@ def test_optimizer_moments_follow_points():
     _adam_steps(g, opt, 2, 1)
     st = opt.state[g.points]
     before = {k: (a.clone(), b.clone()) for k, a, b in zip(key(g.points.detach()), st["exp_avg"], st["exp_avg_sq"])}
-    g.mark_visible(torch.arange(0, g.num_tets, 50))
-    upd = g.prune()
+    refine.mark_visible(g, torch.arange(0, g.num_tets, 50))
+    upd = refine.prune(g)
     assert upd.kind == "prune" and upd.n_removed > 0
     st = opt.state[g.points]
     assert st["exp_avg"].shape == g.points.shape and {id(p) for p in opt.state} == {id(g.points)}
@@ -524,10 +518,10 @@ def test_checkpoint_round_trip_exact():
     opt = torch.optim.AdamW(g.param_groups())
     g.attach_optimizer(opt)
     _adam_steps(g, opt, 2, 0)
-    g.densify(0.2)
-    g.mark_visible(torch.arange(0, g.num_tets, 3))
-    g.prune()
-    g.mark_visible(torch.arange(0, g.num_tets, 11))
+    refine.densify(g, 0.2)
+    refine.mark_visible(g, torch.arange(0, g.num_tets, 3))
+    refine.prune(g)
+    refine.mark_visible(g, torch.arange(0, g.num_tets, 11))
     _adam_steps(g, opt, 1, 1)
     g.maybe_rebuild(100)
     buf = io.BytesIO()
@@ -550,7 +544,7 @@ def test_checkpoint_round_trip_exact():
     _adam_steps(g, opt, 1, 7)
     _adam_steps(h, opt_h, 1, 7)
     assert torch.equal(g.points, h.points)
-    ug, uh = g.densify(0.1), h.densify(0.1)
+    ug, uh = refine.densify(g, 0.1), refine.densify(h, 0.1)
     assert torch.equal(ug.parent_tet, uh.parent_tet) and torch.equal(g.points, h.points)
     assert torch.equal(g.tets, h.tets)
 
@@ -626,15 +620,15 @@ def test_repair_not_used_after_densify_or_prune(caplog):
     g.grad_ema.fill_(1.0)
     caplog.clear()  # the repair above may already be captured when another test raised the log level
     with caplog.at_level(logging.INFO, logger="adele.tetgrid"):
-        g.densify(0.05)  # vertex set changed -> full triangulation
+        refine.densify(g, 0.05)  # vertex set changed -> full triangulation
     assert g.last_rebuild_path == "full" and "(sync, warp, full)" in caplog.text
     assert "repair_triangulation" not in caplog.text
     assert _tet_set(g.tets.numpy()) == _scipy_tets(g.points)
-    g.densify(0.05, rebuild=False)
+    refine.densify(g, 0.05, rebuild=False)
     assert not g.can_repair()
     assert g.maybe_rebuild(1) == "sync" and g.last_rebuild_path == "full"
-    g.mark_visible(torch.arange(0, g.num_tets, 97))
-    assert g.prune().kind == "prune"
+    refine.mark_visible(g, torch.arange(0, g.num_tets, 97))
+    assert refine.prune(g).kind == "prune"
     assert g.last_rebuild_path == "full" and _tet_set(g.tets.numpy()) == _scipy_tets(g.points)
     _move(g, 0.005, 4)
     g.rebuild()
@@ -777,19 +771,19 @@ def test_mark_visible_with_a_mask_equals_marking_the_selected_tets():
     gen = torch.Generator().manual_seed(3)
     ids = torch.randint(-3, g.num_tets + 3, (500,), generator=gen)
     m = torch.rand(500, generator=gen) < 0.3
-    g.mark_visible(ids, mask=m)
+    refine.mark_visible(g, ids, mask=m)
     sel = ids[m]
     sel = sel[(sel >= 0) & (sel < g.num_tets)]
     want = torch.zeros(g.num_points, dtype=torch.bool)
     want[g.tets[sel].long().reshape(-1)] = True
     assert torch.equal(g.vertex_active, want) and want.any()
-    g.mark_visible(torch.tensor([0, 1]), mask=torch.tensor([False, True]))
+    refine.mark_visible(g, torch.tensor([0, 1]), mask=torch.tensor([False, True]))
     want[g.tets[1].long()] = True
     assert torch.equal(g.vertex_active, want)
-    g.mark_visible(ids, mask=torch.zeros(500, dtype=torch.bool))  # nothing selected: unchanged
+    refine.mark_visible(g, ids, mask=torch.zeros(500, dtype=torch.bool))  # nothing selected: unchanged
     assert torch.equal(g.vertex_active, want)
     with pytest.raises(ValueError, match="mask has 3 elements"):
-        g.mark_visible(ids, mask=torch.ones(3, dtype=torch.bool))
+        refine.mark_visible(g, ids, mask=torch.ones(3, dtype=torch.bool))
 
 
 # ----------------------------------------------------------------------------------------- deferred prune
@@ -810,15 +804,15 @@ def test_deferred_prune_keeps_the_active_tets_and_matches_an_immediate_prune():
     a, b = small_grid(1500, seed=4), small_grid(1500, seed=4)
     vis = torch.arange(0, a.num_tets, 400)
     for g in (a, b):
-        g.mark_visible(vis)
+        refine.mark_visible(g, vis)
     active = a.vertex_active.clone()
     before = _tets_with_active_corner(a.points, a.tets, active)
-    ua = a.prune()  # immediate: the reference
+    ua = refine.prune(a)  # immediate: the reference
     assert ua.n_removed > 0.2 * ua.n_before
     n = b.num_points
-    ub = b.prune(defer=True)
+    ub = refine.prune(b, defer=True)
     assert ub.kind == "none" and b.num_points == n and not b.needs_rebuild
-    assert b.pending_prune_count() == n - ua.n_after and not b.vertex_active.any()
+    assert refine.pending_prune_count(b) == n - ua.n_after and not b.vertex_active.any()
     assert torch.equal(torch.nonzero(~b.prune_pending).squeeze(1), ua.index)  # the same vertices stay
     # the pruned grid's tets with an active corner are the ones of before the prune
     a_active = active[ua.index]
@@ -826,8 +820,8 @@ def test_deferred_prune_keeps_the_active_tets_and_matches_an_immediate_prune():
     # densify: one update removes the pending vertices and inserts into tets whose corners all stay
     k_cap = ua.n_after + 200
     old_tets, old_pts, pending = b.tets.long().clone(), b.points.detach().clone(), b.prune_pending.clone()
-    ud = b.densify(0.5, max_points=k_cap, rebuild=False)
-    assert b.num_points == k_cap and b.pending_prune_count() == 0 and b.n_prune == 1 and b.needs_rebuild
+    ud = refine.densify(b, 0.5, max_points=k_cap, rebuild=False)
+    assert b.num_points == k_cap and refine.pending_prune_count(b) == 0 and b.n_prune == 1 and b.needs_rebuild
     assert not pending[old_tets[ud.parent_tet]].any()
     assert torch.equal(b.points.detach()[: ua.n_after], old_pts[ua.index])  # kept rows first, in order
     assert torch.equal(b.points.detach()[: ua.n_after], a.points.detach())
@@ -837,44 +831,44 @@ def test_deferred_prune_keeps_the_active_tets_and_matches_an_immediate_prune():
 
 def test_deferred_prune_without_insertions_and_revived_vertices():
     g = small_grid(1200, seed=6)
-    g.mark_visible(torch.arange(0, g.num_tets, 400))
-    g.prune(defer=True)
-    pend = g.pending_prune_count()
+    refine.mark_visible(g, torch.arange(0, g.num_tets, 400))
+    refine.prune(g, defer=True)
+    pend = refine.pending_prune_count(g)
     assert pend > 0.2 * g.num_points
     # a pending vertex that becomes active again before the densify stays (with its 1-ring)
     v = int(torch.nonzero(g.prune_pending)[0])
-    g.mark_visible(torch.nonzero((g.tets.long() == v).any(1)).squeeze(1)[:1])
+    refine.mark_visible(g, torch.nonzero((g.tets.long() == v).any(1)).squeeze(1)[:1])
     n = g.num_points
-    upd = g.densify(0.5, max_points=0, rebuild=False)  # nothing to insert: the removal alone
-    assert upd.kind == "prune" and g.pending_prune_count() == 0
+    upd = refine.densify(g, 0.5, max_points=0, rebuild=False)  # nothing to insert: the removal alone
+    assert upd.kind == "prune" and refine.pending_prune_count(g) == 0
     assert g.num_points == upd.n_after and n - pend < upd.n_after < n
     # an explicit (non-deferred) prune also removes what is pending
     h = small_grid(1200, seed=6)
-    h.mark_visible(torch.arange(0, h.num_tets, 400))
-    h.prune(defer=True)
-    pend = h.pending_prune_count()
-    upd = h.prune()  # no marks since: removes the pending vertices
-    assert upd.kind == "prune" and upd.n_before - upd.n_after == pend and h.pending_prune_count() == 0
+    refine.mark_visible(h, torch.arange(0, h.num_tets, 400))
+    refine.prune(h, defer=True)
+    pend = refine.pending_prune_count(h)
+    upd = refine.prune(h)  # no marks since: removes the pending vertices
+    assert upd.kind == "prune" and upd.n_before - upd.n_after == pend and refine.pending_prune_count(h) == 0
     # ... and keeps a pending vertex that is active again by then
     q = small_grid(1200, seed=6)
-    q.mark_visible(torch.arange(0, q.num_tets, 400))
-    q.prune(defer=True)
+    refine.mark_visible(q, torch.arange(0, q.num_tets, 400))
+    refine.prune(q, defer=True)
     v = int(torch.nonzero(q.prune_pending)[0])
     p_v = q.points.detach()[v].clone()
-    q.mark_visible(torch.nonzero((q.tets.long() == v).any(1)).squeeze(1)[:1])
-    q.prune()
-    assert (q.points.detach() == p_v).all(1).any() and q.pending_prune_count() == 0
+    refine.mark_visible(q, torch.nonzero((q.tets.long() == v).any(1)).squeeze(1)[:1])
+    refine.prune(q)
+    assert (q.points.detach() == p_v).all(1).any() and refine.pending_prune_count(q) == 0
 
 
 def test_deferred_prune_survives_a_checkpoint_and_old_checkpoints_load():
     g = small_grid(900, seed=2)
-    g.mark_visible(torch.arange(0, g.num_tets, 400))
-    g.prune(defer=True)
+    refine.mark_visible(g, torch.arange(0, g.num_tets, 400))
+    refine.prune(g, defer=True)
     st = g.state_dict()
     h = TetGrid(50, seed=9, cage_points=40, build=False)
     h.load_state_dict(st)
-    assert torch.equal(h.prune_pending, g.prune_pending) and h.pending_prune_count() > 0
+    assert torch.equal(h.prune_pending, g.prune_pending) and refine.pending_prune_count(h) > 0
     old = {k: v for k, v in st.items() if k != "prune_pending"}  # a checkpoint from before this buffer
     h2 = TetGrid(50, seed=9, cage_points=40, build=False)
     h2.load_state_dict(old)
-    assert h2.prune_pending.shape == (g.num_points,) and h2.pending_prune_count() == 0
+    assert h2.prune_pending.shape == (g.num_points,) and refine.pending_prune_count(h2) == 0

@@ -37,19 +37,16 @@ points: 0.32 s), and running Warp kernels (and their first-use compile) from a w
 the training's own Warp / CUDA launches is not validated here. Rebuilds that cannot repair (the grid
 just densified / pruned) still use the background worker as before.
 
-Densification (:meth:`TetGrid.densify`): per-vertex EMA of |dL/dv_i| (:meth:`accumulate_grad_stats`
-after each backward), tets sampled without replacement with probability proportional to the mean EMA
-of their 4 corners, one new point per sampled tet at Dirichlet(1,1,1,1) barycentric coordinates.
-Pruning (:meth:`TetGrid.prune`): vertices of tets that produced a visible face since the last prune
-(:meth:`mark_visible`) are active; passive vertices are removed except the 1-ring (tet-graph)
-neighbours of active vertices; the cage is never pruned.
+Refinement: the grid stores the per-vertex statistics of :mod:`adele.strategy` -- ``grad_ema`` (EMA of
+|dL/dv_i|), ``vertex_active`` (seen since the last prune) and ``prune_pending`` (marked by a deferred
+prune) -- so that they follow every insert/remove, checkpoint and rank-0 broadcast; which points to add
+or remove, and when, is the strategy's (:mod:`adele.strategy.refine`, :class:`adele.strategy.GridStrategy`).
+Every insert/remove (:meth:`TetGrid.apply_update`) is described by a :class:`~adele.model.tetmesh.GridUpdate` whose ``index``
+maps new rows to old rows (-1 = new point); :func:`~adele.model.tetmesh.remap_optimizer_state` (or passing ``optimizer=`` /
+:meth:`attach_optimizer`) moves the optimiser state (AdamW ``exp_avg``/``exp_avg_sq``, any per-row
+tensor) along with the points; new points start with zero moments, ``step`` is kept.
 
-Every insert/remove is described by a :class:`GridUpdate` whose ``index`` maps new rows to old rows
-(-1 = new point); :func:`remap_optimizer_state` (or passing ``optimizer=`` / :meth:`attach_optimizer`)
-moves the optimiser state (AdamW ``exp_avg``/``exp_avg_sq``, any per-row tensor) along with the points;
-new points start with zero moments, ``step`` is kept.
-
-Typical training-loop use::
+Typical training-loop use (the trainer: :class:`adele.train.trainer.Trainer`)::
 
     grid = TetGrid(n_init=250_000, device="cuda")
     opt = torch.optim.AdamW(grid.param_groups(lr=1e-4) + other_groups, betas=(0.9, 0.99))
@@ -57,13 +54,13 @@ Typical training-loop use::
     for it in range(iters):
         sdf = grid.force_cage_positive(field(grid.points))
         mesh = marching_tets(grid.points, grid.tets, sdf)        # adele.ops.marching_tets
-        ...rasterize...; grid.mark_visible(mesh.face_tet, mask=visible_faces(rast[..., 3], mesh.num_faces))
-        loss.backward(); grid.accumulate_grad_stats(); opt.step(); opt.zero_grad(); grid.clamp_()
-        if densify_now: grid.densify(0.5, max_points=1_000_000)
-        if prune_now: grid.prune()
+        ...rasterize, loss.backward()...
+        opt.step(); opt.zero_grad(); grid.clamp_()
+        ...densify / prune (adele.strategy.refine)...
         grid.maybe_rebuild(it)
 
-All log lines (rebuild timings, jitter/repair events, densify/prune counts) go to logger ``adele.tetgrid``.
+All log lines (rebuild timings, jitter/repair events; the strategy's densify/prune counts too) go to logger
+``adele.tetgrid``.
 """
 
 from __future__ import annotations
@@ -72,7 +69,6 @@ import logging
 import math
 import time
 from concurrent.futures import Future
-from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -80,145 +76,11 @@ from torch import nn
 
 from adele.delaunay import frontend as _dl
 from adele.delaunay import Triangulation, TriangulationError, triangulate
+from adele.model.tetmesh import remap_optimizer_state, tet_signed_volumes6
 
 logger = logging.getLogger("adele.tetgrid")
 
-__all__ = ["TetGrid", "GridUpdate", "remap_optimizer_state", "tet_signed_volumes6", "one_ring_mask",
-           "vertex_adjacency", "is_scheduled", "sample_weighted", "Triangulation", "TriangulationError"]
-
-_TET_EDGES = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
-
-
-# --------------------------------------------------------------------------------------------------
-# free helpers
-
-
-def tet_signed_volumes6(points: torch.Tensor, tets: torch.Tensor, chunk: int = 1 << 20) -> torch.Tensor:
-    """float64 [M] 6 x signed volume det[b-a, c-a, d-a] (docs/conventions.md) of tets [M,4] over points [N,3]."""
-    p = points.detach().to(torch.float64)
-    t = tets.long() if tets.device == p.device else tets.to(p.device).long()
-    out = torch.empty(t.shape[0], dtype=torch.float64, device=p.device)
-    for s in range(0, t.shape[0], chunk):
-        q = p[t[s : s + chunk]]  # [m,4,3]
-        e = q[:, 1:] - q[:, :1]
-        out[s : s + chunk] = (e[:, 0] * torch.linalg.cross(e[:, 1], e[:, 2])).sum(1)
-    return out
-
-
-def one_ring_mask(tets: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """``mask`` (bool [N]) plus every vertex sharing a tet with a masked vertex (1-ring in the tet graph).
-
-    tets: int [M,4]. Returns bool [N]. (In a tet every vertex pair is an edge, so this is the edge 1-ring.)
-    """
-    t = tets.long()
-    hit = mask[t].any(1)
-    out = mask.clone()
-    out[t[hit].reshape(-1)] = True
-    return out
-
-
-def vertex_adjacency(tets: torch.Tensor, num_vertices: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Vertex 1-ring graph of a tet mesh in CSR form (vectorised).
-
-    Returns (indptr int64 [N+1], indices int64 [2E]): the neighbours of vertex i are
-    ``indices[indptr[i]:indptr[i+1]]`` (sorted, unique).
-    """
-    t = tets.long()
-    e = torch.cat([t[:, [i, j]] for i, j in _TET_EDGES], 0)
-    e = torch.cat([e, e.flip(1)], 0)
-    key = torch.unique(e[:, 0] * num_vertices + e[:, 1])
-    src, dst = key // num_vertices, key % num_vertices
-    counts = torch.bincount(src, minlength=num_vertices)
-    indptr = torch.zeros(num_vertices + 1, dtype=torch.int64, device=t.device)
-    indptr[1:] = torch.cumsum(counts, 0)
-    return indptr, dst
-
-
-@dataclass
-class GridUpdate:
-    """What an insert/remove did to the vertex array.
-
-    index: int64 [N_after] old row of every new row, -1 for inserted points (zero optimiser moments).
-    kind: "densify" | "prune" | "none".
-    n_before, n_after: vertex counts.
-    parent_tet: densify only, int64 [K] tet (of the connectivity before the insert) each new point
-        was sampled in; the new points are rows ``n_before + arange(K)``.
-    barycentric: densify only, float32 [K,4] barycentric coordinates used (before ROI clamping).
-    """
-
-    index: torch.Tensor
-    kind: str
-    n_before: int
-    n_after: int
-    parent_tet: torch.Tensor | None = None
-    barycentric: torch.Tensor | None = None
-
-    @property
-    def n_inserted(self) -> int:
-        return int((self.index < 0).sum())
-
-    @property
-    def n_removed(self) -> int:
-        return self.n_before - (self.n_after - self.n_inserted)
-
-
-def remap_optimizer_state(optimizer: torch.optim.Optimizer, old_param: torch.Tensor, new_param: torch.Tensor,
-                          index: torch.Tensor) -> None:
-    """Replace ``old_param`` by ``new_param`` in ``optimizer`` and re-index its per-row state.
-
-    index: int64 [N_new]; row i of the new parameter continues old row ``index[i]``, or starts fresh
-    (zero moments) where ``index[i] < 0``. Every state tensor shaped like ``old_param`` (AdamW exp_avg,
-    exp_avg_sq, max_exp_avg_sq; SGD momentum_buffer) is gathered; other entries (``step``) are kept.
-    """
-    n_old = old_param.shape[0]
-    found = False
-    for group in optimizer.param_groups:
-        for k, p in enumerate(group["params"]):
-            if p is old_param:
-                group["params"][k] = new_param
-                found = True
-    if not found:
-        raise ValueError("remap_optimizer_state: old_param is not in the optimizer's param groups")
-    state = optimizer.state.pop(old_param, None)
-    if not state:
-        return
-    index = index.to(old_param.device).long()
-    keep = index >= 0
-    src = index[keep]
-    new_state = {}
-    for key, v in state.items():
-        if torch.is_tensor(v) and v.dim() >= 1 and v.shape[0] == n_old and v.shape[1:] == old_param.shape[1:]:
-            nv = torch.zeros((index.shape[0],) + tuple(v.shape[1:]), dtype=v.dtype, device=v.device)
-            nv[keep] = v[src]
-            new_state[key] = nv
-        else:
-            new_state[key] = v
-    optimizer.state[new_param] = new_state
-
-
-def sample_weighted(weights: torch.Tensor, k: int, generator: torch.Generator | None = None) -> torch.Tensor:
-    """k distinct indices drawn without replacement with probability proportional to ``weights`` [M].
-
-    Efraimidis-Spirakis: smallest k of E_j / w_j, E_j ~ Exp(1) (for k = 1 exactly P(j) = w_j / sum w).
-    Zero-weight entries are taken only when fewer than k entries have weight (uniformly then).
-    Runs on the CPU with ``generator`` (a CPU torch.Generator); returns sorted int64 [k] on the CPU.
-    """
-    w = weights.detach().to("cpu", torch.float64).reshape(-1)
-    m = w.shape[0]
-    if not 0 <= k <= m:
-        raise ValueError(f"cannot draw {k} distinct indices from {m}")
-    if torch.any(w < 0) or not torch.all(torch.isfinite(w)):
-        raise ValueError("weights must be finite and >= 0")
-    e = torch.empty(m, dtype=torch.float64).exponential_(generator=generator)
-    pos = w > 0
-    key = torch.where(pos, e / w.clamp_min(1e-300), math.inf)
-    if int(pos.sum()) < k:  # zero-weight entries rank after every positive one, in random order
-        key = torch.where(pos, key, 1e300 * (1.0 + e))
-    if k == m:
-        return torch.arange(m)
-    sel = torch.topk(key, k, largest=False, sorted=False).indices
-    return torch.sort(sel).values
-
+__all__ = ["TetGrid", "Triangulation", "TriangulationError"]
 
 def _fibonacci_sphere(n: int) -> np.ndarray:
     i = np.arange(n) + 0.5
@@ -314,7 +176,7 @@ class TetGrid(nn.Module):
         self.register_buffer("vertex_active", torch.zeros(n, dtype=torch.bool, device=device))
         # vertices a deferred prune (prune(defer=True)) removes at the next densify (True = remove)
         self.register_buffer("prune_pending", torch.zeros(n, dtype=torch.bool, device=device))
-        self._generator = torch.Generator(device="cpu").manual_seed(seed)
+        self.generator = torch.Generator(device="cpu").manual_seed(seed)
         # counters (checkpointed through get_extra_state)
         self.tets_version = 0
         self.n_rebuilds = 0
@@ -478,7 +340,7 @@ class TetGrid(nn.Module):
         """Remember ``optimizer``: densify/prune then keep its state aligned automatically."""
         self._optimizer = optimizer
 
-    def _apply_update(self, new_points: torch.Tensor, index: torch.Tensor, optimizer=None) -> None:
+    def apply_update(self, new_points: torch.Tensor, index: torch.Tensor, optimizer=None) -> None:
         """Install the new vertex array and re-index every per-vertex tensor (+ optimiser state)."""
         old = self.points
         keep = index >= 0
@@ -523,7 +385,7 @@ class TetGrid(nn.Module):
         p[: self.n_cage] = self.cage_positions
         return self
 
-    def _project_rows_(self, rows: torch.Tensor) -> None:
+    def project_rows_(self, rows: torch.Tensor) -> None:
         """Clamp the given free rows into the ROI (used for freshly inserted points)."""
         p = self.points.data
         c = torch.tensor(self.center, dtype=p.dtype, device=p.device)
@@ -796,193 +658,15 @@ class TetGrid(nn.Module):
         except Exception:
             pass
 
-    # ------------------------------------------------------------------ densification
-    @torch.no_grad()
-    def accumulate_grad_stats(self, grad: torch.Tensor | None = None) -> None:
-        """Update the EMA of |dL/dv_i| from ``points.grad`` (or ``grad`` [N,3]); call after backward."""
-        g = self.points.grad if grad is None else grad
-        if g is None:
-            return
-        mag = g.detach().norm(dim=1).to(self.grad_ema.dtype)
-        mag[: self.n_cage] = 0
-        self.grad_ema.mul_(self.grad_ema_decay).add_(mag, alpha=1.0 - self.grad_ema_decay)
-        self.n_grad_accum += 1
-
-    def _ensure_tets(self, what: str) -> None:
+    # ------------------------------------------------------------------ refinement support
+    def ensure_tets(self, what: str) -> None:
+        """Make ``tets`` describe the current vertex set before ``what`` (a refinement) uses them: a finished
+        background rebuild is installed, a stale connectivity rebuilt (logged)."""
         if self._bg is not None:
             self.poll_background_rebuild()
         if self._dirty or self.num_tets == 0:
             logger.info("tetgrid: %s needs current connectivity; rebuilding first", what)
             self.rebuild()
-
-    @torch.no_grad()
-    def densify(self, fraction: float = 0.5, max_points: int = 1_000_000, generator: torch.Generator | None = None,
-                optimizer=None, rebuild: bool = True, min_barycentric: float = 1e-3) -> GridUpdate:
-        """Insert one point into each of K sampled tets, K = min(round(fraction * M), max_points - N).
-
-        Tets are sampled without replacement with probability proportional to the mean ``grad_ema`` of
-        their corners (Efraimidis-Spirakis keys; zero-weight tets only fill up when fewer than K tets
-        have weight, uniformly then). Each new point is ``sum_k b_k v_k`` with b ~ Dirichlet(1,1,1,1)
-        (normalised Exp(1) draws, floored at ``min_barycentric`` and renormalised so points are strictly
-        inside their tet), clamped into the ROI, with zero EMA, zero activity and zero optimiser
-        moments. ``generator``: a CPU torch.Generator (default: the grid's own, seeded and checkpointed).
-        Returns a :class:`GridUpdate`; with ``rebuild`` the grid is re-triangulated right away.
-        """
-        t0 = time.perf_counter()
-        self._ensure_tets("densify")
-        g = generator if generator is not None else self._generator
-        n = self.num_points
-        tets = self.tets.long()
-        pending = self.pending_prune_count()
-        if pending:
-            pending = self._refresh_pending()
-        if pending:
-            # a deferred prune (prune(defer=True)) is applied in this same update: the kept vertices are
-            # those not pending, and the new points go into tets of kept vertices only (the pruned grid's
-            # tets around the active region are these same tets: removing a vertex only re-triangulates its
-            # own star, which has no active vertex, see prune()), so one rebuild follows instead of two
-            kept = ~self.prune_pending
-            eligible = torch.nonzero(kept[tets].all(1)).squeeze(1)
-            n_base = n - pending
-        else:
-            kept, eligible, n_base = None, None, n
-        m = self.num_tets if eligible is None else int(eligible.shape[0])
-        k = max(0, min(int(round(fraction * m)), int(max_points) - n_base))
-        if k <= 0:
-            logger.info("tetgrid densify: nothing to insert (N=%d, max_points=%d, fraction=%.3f)", n_base, max_points,
-                        fraction)
-            if pending:  # the removal of the deferred prune alone
-                return self._remove(torch.nonzero(kept).squeeze(1), optimizer, t0, rebuild, "deferred")
-            return GridUpdate(torch.arange(n, device=self.device), "none", n, n)
-        if eligible is not None:
-            tets = tets[eligible]
-        w = self.grad_ema[tets].mean(1)
-        sel = sample_weighted(w, k, g)
-        n_pos = int((w > 0).sum())
-        b = torch.empty((k, 4), dtype=torch.float64).exponential_(generator=g)
-        b = b / b.sum(1, keepdim=True)
-        b = b.clamp_min(min_barycentric)
-        b = b / b.sum(1, keepdim=True)
-        sel_d = sel.to(self.device)
-        corners = self.points.detach()[tets[sel_d]].to(torch.float64)  # [k,4,3]
-        newp = (b.to(self.device)[:, :, None] * corners).sum(1).to(self.points.dtype)
-        base = torch.arange(n, device=self.device) if kept is None else torch.nonzero(kept).squeeze(1)
-        index = torch.cat([base, torch.full((k,), -1, dtype=torch.int64, device=self.device)])
-        self._apply_update(torch.cat([self.points.detach()[base], newp], 0), index, optimizer)
-        self._project_rows_(torch.arange(n_base, n_base + k, device=self.device))
-        if pending:
-            self.n_prune += 1
-        self.n_densify += 1
-        parent = sel_d if eligible is None else eligible[sel_d]  # ids in the tets of before this update
-        upd = GridUpdate(index, "densify", n, n_base + k, parent_tet=parent,
-                         barycentric=b.to(torch.float32).to(self.device))
-        dt = time.perf_counter() - t0
-        # (the "densify #k: ... in S s" form that benchmarks/run_timeline.py reads)
-        removed = f", -{pending} of deferred prune #{self.n_prune}" if pending else ""
-        logger.info("tetgrid densify #%d: +%d points%s (%d -> %d; %d of %d tets%s had weight) in %.3f s",
-                    self.n_densify, k, removed, n, n_base + k, n_pos, m, " of kept vertices" if pending else "", dt)
-        if rebuild:
-            self.rebuild()
-        return upd
-
-    # ------------------------------------------------------------------ pruning
-    @torch.no_grad()
-    def mark_visible(self, face_tet_ids: torch.Tensor, mask: torch.Tensor | None = None) -> None:
-        """Mark the 4 corners of the given tets (int tensor, any shape; negative or out-of-range ids
-        ignored) active; with ``mask`` (bool, same number of elements) only the tets where it is True.
-
-        Pass ``mesh.face_tet`` with ``mask=`` the faces rasterized in a training view
-        (:func:`adele.train.render.visible_faces`), or ``mesh.face_tet[visible_face_ids]``; ids refer to
-        the *current* ``tets``, so call it in the same iteration, before :meth:`maybe_rebuild`. No host
-        sync: the selection is a 0/1 weight of an integer scatter (deterministic), not a compaction.
-        """
-        ids = face_tet_ids.reshape(-1).to(self.device).long()
-        if ids.numel() == 0 or self.num_tets == 0:
-            return
-        keep = (ids >= 0) & (ids < self.num_tets)
-        if mask is not None:
-            if mask.numel() != ids.numel():
-                raise ValueError(f"mark_visible: mask has {mask.numel()} elements, face_tet_ids {ids.numel()}")
-            keep &= mask.reshape(-1).to(self.device, torch.bool)
-        corners = self.tets[torch.where(keep, ids, 0)].long().reshape(-1)  # [4n]
-        hits = torch.zeros(self.num_points, dtype=torch.int32, device=self.device)
-        hits.scatter_add_(0, corners, keep.to(torch.int32).repeat_interleave(4))
-        self.vertex_active |= hits > 0
-
-    def prune_mask(self) -> torch.Tensor:
-        """bool [N] of the vertices :meth:`prune` would keep: active + their 1-ring + cage."""
-        keep = one_ring_mask(self.tets, self.vertex_active)
-        keep[: self.n_cage] = True
-        return keep
-
-    def pending_prune_count(self) -> int:
-        """Vertices a deferred prune will remove at the next :meth:`densify` (0: none pending; a host read)."""
-        return int(self.prune_pending.sum()) if self.prune_pending.numel() else 0
-
-    @torch.no_grad()
-    def prune(self, optimizer=None, rebuild: bool = True, reset: bool = True, defer: bool = False) -> GridUpdate:
-        """Remove passive vertices except the 1-ring neighbours of active ones; never the cage.
-
-        Skipped (logged) when no vertex was marked active since the last prune. ``reset`` clears the
-        activity marks afterwards. Returns a :class:`GridUpdate`; with ``rebuild`` the grid is
-        re-triangulated right away.
-
-        ``defer``: only mark the vertices (``prune_pending``); the next :meth:`densify` removes them in
-        the same update as its insertions (one Delaunay rebuild for both; an explicit ``prune()`` without
-        ``defer`` removes them too). Rendering does not see them meanwhile: a removed vertex has no
-        active neighbour, so it is in no tet with an active corner, and removing points from a Delaunay
-        tetrahedralisation only re-triangulates their stars (empty spheres stay empty), so the tets of the
-        active vertices are the same with or without them.
-        """
-        t0 = time.perf_counter()
-        self._ensure_tets("prune")
-        n = self.num_points
-        n_active = int(self.vertex_active.sum())
-        if n_active == 0:
-            logger.warning("tetgrid prune: no vertex marked active since the last prune (mark_visible never "
-                           "called?); skipping")
-            if not defer and self.pending_prune_count():  # no new marks: the pending vertices alone
-                return self._remove(torch.nonzero(~self.prune_pending).squeeze(1), optimizer, t0, rebuild, "deferred")
-            return GridUpdate(torch.arange(n, device=self.device), "none", n, n)
-        if self.pending_prune_count():
-            self._refresh_pending()  # vertices marked by an earlier deferred prune that are active again stay
-        keep = self.prune_mask() & ~self.prune_pending
-        if defer:
-            self.prune_pending |= ~keep
-            if reset:
-                self.vertex_active.zero_()
-            logger.info("tetgrid prune (deferred): %d of %d vertices marked for removal at the next densify "
-                        "(%d active)", self.pending_prune_count(), n, n_active)
-            return GridUpdate(torch.arange(n, device=self.device), "none", n, n)
-        index = torch.nonzero(keep).squeeze(1)
-        if int(index.shape[0]) == n:
-            logger.info("tetgrid prune: all %d vertices active or 1-ring neighbours; nothing removed", n)
-            if reset:
-                self.vertex_active.zero_()
-            return GridUpdate(torch.arange(n, device=self.device), "none", n, n)
-        return self._remove(index, optimizer, t0, rebuild, f"{n_active} active", reset=reset)
-
-    def _remove(self, index: torch.Tensor, optimizer, t0: float, rebuild: bool, why: str,
-                reset: bool = False) -> GridUpdate:
-        """Keep only the vertices ``index`` (sorted ids): the removal of a prune, immediate or deferred; one
-        ``prune #k: removed ...`` log line (``why``: its parenthesis, e.g. how many vertices were active)."""
-        n, n_after = self.num_points, int(index.shape[0])
-        self._apply_update(self.points.detach()[index].clone(), index, optimizer)
-        if reset:
-            self.vertex_active.zero_()
-        self.n_prune += 1
-        logger.info("tetgrid prune #%d: removed %d of %d vertices (%s, %d kept) in %.3f s",
-                    self.n_prune, n - n_after, n, why, n_after, time.perf_counter() - t0)
-        if rebuild:
-            self.rebuild()
-        return GridUpdate(index, "prune", n, n_after)
-
-    def _refresh_pending(self) -> int:
-        """Keep the pending vertices that became active, or neighbours of active ones, since the deferred
-        prune marked them (the activity marks collected since then); returns how many stay pending."""
-        if bool(self.vertex_active.any()):
-            self.prune_pending &= ~one_ring_mask(self.tets, self.vertex_active)
-        return self.pending_prune_count()
 
     # ------------------------------------------------------------------ checkpointing
     def get_extra_state(self):
@@ -995,7 +679,7 @@ class TetGrid(nn.Module):
             "tets_version": self.tets_version, "n_rebuilds": self.n_rebuilds, "n_densify": self.n_densify,
             "n_prune": self.n_prune, "n_grad_accum": self.n_grad_accum,
             "last_rebuild_iteration": self.last_rebuild_iteration, "dirty": self._dirty,
-            "generator": self._generator.get_state(),
+            "generator": self.generator.get_state(),
         }
 
     def set_extra_state(self, state) -> None:
@@ -1007,7 +691,7 @@ class TetGrid(nn.Module):
             setattr(self, k, state[k])
         self.center = tuple(state["center"])
         self._dirty = bool(state["dirty"])
-        self._generator.set_state(state["generator"].to("cpu", torch.uint8))  # map_location may have moved it
+        self.generator.set_state(state["generator"].to("cpu", torch.uint8))  # map_location may have moved it
 
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
         """Exact restore of points, tets, cage, EMA, activity, counters and the densify generator.
@@ -1033,11 +717,4 @@ class TetGrid(nn.Module):
         self.last_triangulation = None
         self.unused_vertices = torch.zeros(0, dtype=torch.int64)
         return out
-
-
-def is_scheduled(iteration: int, start: int, every: int, until: int | None = None) -> bool:
-    """True at iterations start, start+every, ... (< until if given); every <= 0 means never."""
-    if every <= 0 or iteration < start or (until is not None and iteration >= until):
-        return False
-    return (iteration - start) % every == 0
 
