@@ -1,4 +1,4 @@
-"""Benchmark: one NeuS volumetric-branch training step (adele.model.neus).
+"""Benchmark: one NeuS volumetric-branch training step (adele.render.neus).
 
 Timed step = Warp ray marching through the occupancy grid + field (SDF, analytic gradient with
 create_graph, colour MLP) + NeuS alpha / compositing + losses, forward and backward. ``march_ms`` is
@@ -38,7 +38,7 @@ import torch.nn.functional as F
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from adele.model.neus import OccupancyGrid, neus_losses, render_rays  # noqa: E402
+from adele.render.neus import OccupancyGrid, neus_losses, render_rays  # noqa: E402
 from _timing import sync, timeit  # noqa: E402
 
 

@@ -123,11 +123,11 @@ def test_pixel_centres_and_row_order():
 
 
 def test_pixel_ray_dirs_match_pixel_rays():
-    """adele.train.render.pixel_ray_dirs (one batched R K^-1 matmul over a cached pixel grid, the mesh
+    """adele.render.mesh.pixel_ray_dirs (one batched R K^-1 matmul over a cached pixel grid, the mesh
     renderer's rays) gives pixel_rays' unit directions through every pixel centre, for plain and
     precomputed camera subsets, and projecting a point along a ray lands on its pixel centre."""
     from adele.cameras import Cameras, look_at
-    from adele.train.render import pixel_ray_dirs
+    from adele.render.mesh import pixel_ray_dirs
 
     H, W = 6, 9
     c2w = torch.stack([look_at((0.2, -1.5, 0.3), (0, 0, 0), up=(0, 0, 1)), look_at((1.4, 0.2, -0.1), (0, 0, 0), up=(0, 0, 1))])

@@ -1,4 +1,4 @@
-"""NeuS volumetric branch (adele.model.neus): sphere rendering vs analytic silhouette/depth, alpha and
+"""NeuS volumetric branch (adele.render.neus): sphere rendering vs analytic silhouette/depth, alpha and
 compositing vs the float64 reference and finite differences, eikonal, dynamic ray batch, field forms,
 and a tiny volumetric-only training run."""
 
@@ -10,7 +10,7 @@ import torch
 import torch.nn as nn
 
 from adele.cameras import look_at, pixel_centers, pixel_rays
-from adele.model.neus import (
+from adele.render.neus import (
     DynamicRayBatch,
     OccupancyGrid,
     VarianceNetwork,
@@ -23,8 +23,8 @@ from adele.model.neus import (
     render_rays_chunked,
     segment_exclusive_cumsum,
     segment_sum,
-    train_volumetric,
 )
+from adele.render.volumetric import train_volumetric
 from adele.model.neus_ref import ref_alpha, ref_composite
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])

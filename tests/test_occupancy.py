@@ -20,7 +20,7 @@ from adele.ops.occupancy import (
     unpack_bits,
 )
 from adele.ops.occupancy_ref import ref_cell_index, ref_march, ref_pack_bits, ref_roi_interval
-from adele.model.neus import OccupancyGrid
+from adele.render.neus import OccupancyGrid
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 

@@ -18,7 +18,7 @@ Baking (:func:`bake_texture`):
    times, so bilinear lookups at chart borders do not blend in the background of the atlas.
 
 :func:`render_textured` draws such a mesh through the rasterizer path of
-:func:`adele.train.trainer.render_vertex_colors`, with the colour looked up in the texture at the
+:func:`adele.render.mesh.render_vertex_colors`, with the colour looked up in the texture at the
 interpolated UVs (bilinear) instead of interpolated vertex colours.
 """
 
@@ -106,7 +106,7 @@ def bake_texture(tr, verts: torch.Tensor, faces: torch.Tensor, size: int = 2048,
     from adele.eval.albedo import bake_fields_albedo
     from adele.ops.interpolate import interpolate
     from adele.ops.rasterize import rasterize
-    from adele.train.render import vertex_normals
+    from adele.render.mesh import vertex_normals
 
     dev = verts.device
     n_dirs = int(n_dirs if n_dirs is not None else tr.cfg.eval.albedo_directions)
@@ -208,7 +208,7 @@ def load_textured(path: str) -> TexturedMesh:
 def render_textured(tm: TexturedMesh, cams, background, antialias: bool = True, device="cpu") -> dict:
     """Rasterize ``tm`` for ``cams`` with its texture looked up (bilinear, ``grid_sample``) at the
     perspective-correct interpolated UVs; ``background`` [3] or a callable of the pixel ray directions
-    (as :func:`adele.train.trainer.render_vertex_colors`). Returns ``rgb`` [B,H,W,3] and ``mask`` [B,H,W]."""
+    (as :func:`adele.render.mesh.render_vertex_colors`). Returns ``rgb`` [B,H,W,3] and ``mask`` [B,H,W]."""
     from adele.ops.antialias import antialias as aa_op
     from adele.ops.interpolate import interpolate
     from adele.ops.rasterize import rasterize
@@ -226,7 +226,7 @@ def render_textured(tm: TexturedMesh, cams, background, antialias: bool = True, 
                                           padding_mode="border", align_corners=False).permute(0, 2, 3, 1)
     cover = (rast[..., 3:4] > 0).to(col.dtype)
     if callable(background) and not isinstance(background, torch.Tensor):
-        from adele.train.render import pixel_ray_dirs
+        from adele.render.mesh import pixel_ray_dirs
 
         d = pixel_ray_dirs(cams)
         bg = background(d.reshape(-1, 3)).to(col.dtype).reshape(d.shape)

@@ -139,7 +139,7 @@ def main(argv=None) -> int:
         colors = None
         if a.albedo:
             from adele.eval.albedo import bake_albedo
-            from adele.train.render import vertex_normals
+            from adele.render.mesh import vertex_normals
 
             v = mesh.verts.detach()
             colors = bake_albedo(v, vertex_normals(v, mesh.faces), tr.fields.shade,

@@ -1,4 +1,4 @@
-"""Slow float64 references of the NeuS alpha and compositing of :mod:`adele.model.neus` (tests only).
+"""Slow float64 references of the NeuS alpha and compositing of :mod:`adele.render.neus` (tests only).
 
 Plain per-ray Python loops over packed samples (ray after ray); world space as in docs/conventions.md.
 """

@@ -28,7 +28,7 @@ Ray marching (:func:`march_rays`), per ray ``r``:
    so the result is deterministic and identical on CPU and CUDA up to float rounding.
 
 All kernels are forward-only (no adjoints): nothing here is differentiable; gradients of the NeuS branch
-flow through the torch compositing in :mod:`adele.model.neus` at the sample positions.
+flow through the torch compositing in :mod:`adele.render.neus` at the sample positions.
 """
 
 from __future__ import annotations

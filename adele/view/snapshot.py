@@ -72,7 +72,7 @@ def take_snapshot(tr, n_dirs: int, mesh=None) -> MeshSnapshot:
     (:func:`adele.eval.albedo.bake_fields_albedo`), copied to the host. An empty mesh gives a snapshot
     with no vertices."""
     from adele.eval.albedo import bake_fields_albedo
-    from adele.train.render import vertex_normals
+    from adele.render.mesh import vertex_normals
 
     if mesh is None:
         mesh = tr.extract_mesh(grad=False)

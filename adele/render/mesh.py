@@ -1,4 +1,4 @@
-"""The mesh-branch renderer shared by the trainer and the evaluation (ADELE §3.3-3.4, App. A).
+"""The mesh branch of the renderer, shared by the trainer and the evaluation (ADELE §3.3-3.4, App. A).
 
 Given a triangle mesh (marching-tets output), cameras and a shading function it renders, per view:
 
@@ -20,24 +20,35 @@ Everything stays on the device of the mesh; the only host syncs are the ones ins
 the rasterization only: :func:`rasterize_views` (steps 1-3) queues it, :func:`shade_views` (4-6) reads it,
 so a caller can queue other work in between (the trainer rasterizes its next micro-batch there) and the
 device stays busy while the host waits; :func:`render_mesh` is the two in a row.
+
+:func:`render_vertex_colors` draws a mesh with fixed per-vertex colours instead (the extracted-mesh /
+diffuse-albedo protocol of the evaluation).
 """
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 from typing import Callable, Optional
 
 import torch
+from torch.utils import checkpoint as tuc
 
 from adele.cameras import Cameras, pixel_centers
 from adele.device import PendingInt
+from adele.ops.antialias import antialias as aa_op
+from adele.ops.interpolate import interpolate
+from adele.ops.offset_sampling import offset_sample
+from adele.ops.rasterize import rasterize
 
 ShadeFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 
 
-def _nullctx(_name):
-    import contextlib
+class EmptyMeshError(RuntimeError):
+    """Marching tets produced no triangles (the SDF is positive -- or negative -- everywhere)."""
 
+
+def _nullctx(_name):
     return contextlib.nullcontext()
 
 
@@ -213,9 +224,6 @@ def rasterize_views(verts: torch.Tensor, faces: torch.Tensor, cams: Cameras, *, 
                     cull_backfaces: bool = False, vertex_attr: Optional[torch.Tensor] = None) -> RasterPass:
     """Clip, rasterize and interpolate ``verts`` / ``faces`` into ``cams`` (arguments as :func:`render_mesh`);
     no host sync."""
-    from adele.ops.interpolate import interpolate
-    from adele.ops.rasterize import rasterize
-
     T = timers if timers is not None else _nullctx
     H, W = cams.height, cams.width
     faces = faces.to(torch.int32).contiguous()
@@ -247,8 +255,6 @@ def shade_views(rp: RasterPass, shade_fn: ShadeFn, *, background: torch.Tensor, 
                 shade_checkpoint: bool = False, shade_budget: int = 0, depth_normal: bool = True) -> dict:
     """The second half of :func:`render_mesh` (arguments and result as there): reads the covered-pixel
     count, then offset sampling, shading, blending, antialias."""
-    from adele.ops.antialias import antialias as aa_op
-
     T = timers if timers is not None else _nullctx
     cams, faces, rast, pos, feat, dirs, cover = rp.cams, rp.faces, rp.rast, rp.pos, rp.feat, rp.dirs, rp.cover
     B, H, W = len(cams), cams.height, cams.width
@@ -272,8 +278,6 @@ def shade_views(rp: RasterPass, shade_fn: ShadeFn, *, background: torch.Tensor, 
         o_s = cams.c2w[:, :3, 3][b_s]
         t0 = ((x_s - o_s) * d_s).sum(-1)
         if n_samples > 1:
-            from adele.ops.offset_sampling import offset_sample
-
             xs, _ts, w = offset_sample(t0, n_s, o_s, d_s, sigma, n_samples, generator=generator)
         else:
             xs = (o_s + t0[:, None] * d_s)[:, None]  # [P,1,3]: the surface point on the pixel ray
@@ -339,12 +343,10 @@ def _shade_rows(shade_fn, args, rows: int, per_row: int, chunk: int, stored) -> 
         if rows <= step:
             return shade_fn(*args)
         return torch.cat([shade_fn(*[t[s:s + step] for t in args]) for s in range(0, rows, step)], 0)
-    from torch.utils.checkpoint import checkpoint
-
     keep = min(int(stored) // per_row, rows)
     step = max(1, (chunk or (1 << 20)) // per_row)
     parts = [shade_fn(*[t[:keep] for t in args])] if keep > 0 else []
-    parts += [checkpoint(shade_fn, *[t[s:s + step] for t in args], use_reentrant=False)
+    parts += [tuc.checkpoint(shade_fn, *[t[s:s + step] for t in args], use_reentrant=False)
               for s in range(keep, rows, step)]
     return parts[0] if len(parts) == 1 else torch.cat(parts, 0)
 
@@ -364,5 +366,32 @@ def _shade_samples(shade_fn, xs, d_s, n_s, appearance, b_s, B: int, shade_chunk:
     return _shade_rows(shade_fn, args, xq.shape[0], 1, shade_chunk, stored)
 
 
-class EmptyMeshError(RuntimeError):
-    """Marching tets produced no triangles (the SDF is positive -- or negative -- everywhere)."""
+
+@torch.no_grad()
+def render_vertex_colors(verts: torch.Tensor, faces: torch.Tensor, cams: Cameras, colors: torch.Tensor, background,
+                         antialias: bool = True) -> dict:
+    """Rasterize a mesh (``verts`` [K,3], ``faces`` [F,3]) into ``cams`` with per-vertex colours ``colors``
+    [K,3] (the extracted-mesh / diffuse-albedo protocol); ``background`` [3] or a callable of the pixel ray
+    directions (as :func:`render_mesh`). Returns ``rgb`` [B,H,W,3], ``mask`` [B,H,W] (antialiased),
+    ``depth`` [B,H,W] camera z and ``normal`` [B,H,W,3] unit world normals (0 where empty)."""
+    faces = faces.to(torch.int32).contiguous()
+    pos = cams.world_to_clip(verts)
+    rast, _ = rasterize(None, pos, faces, (cams.height, cams.width))
+    vn = vertex_normals(verts, faces)
+    attr = torch.cat([colors.to(verts.dtype), vn, verts], -1).contiguous()
+    feat, _ = interpolate(attr, rast, faces)
+    cover = (rast[..., 3:4] > 0).to(verts.dtype)
+    if callable(background) and not isinstance(background, torch.Tensor):
+        d = pixel_ray_dirs(cams)
+        bg = background(d.reshape(-1, 3)).to(verts.dtype).reshape(d.shape)
+    else:
+        bg = background.to(verts.dtype).reshape(1, 1, 1, 3)
+    img = torch.cat([feat[..., 0:3] * cover + bg * (1 - cover), cover], -1).contiguous()
+    if antialias:
+        img = aa_op(img, rast, pos, faces)
+    o = cams.c2w[:, None, None, :3, 3]
+    fwd = cams.c2w[:, None, None, :3, 2]
+    depth = ((feat[..., 6:9] - o) * fwd).sum(-1) * cover[..., 0]
+    n = feat[..., 3:6]
+    n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    return {"rgb": img[..., 0:3], "mask": img[..., 3], "depth": depth, "normal": n * cover}

@@ -1,6 +1,8 @@
-"""Volumetric NeuS branch of ADELE (paper §3.3 "Volumetric Rendering", App. A "Volumetric Rendering
-Details"): occupancy grid, constant-step ray marching (Warp, :mod:`adele.ops.occupancy`), NeuS alpha
-compositing with cosine annealing, eikonal loss, dynamic ray batch and a volumetric-only training loop.
+"""NeuS volume rendering, the volumetric branch of ADELE (paper §3.3 "Volumetric Rendering", App. A
+"Volumetric Rendering Details"): occupancy grid, constant-step ray marching (Warp,
+:mod:`adele.ops.occupancy`), NeuS alpha compositing with cosine annealing, eikonal loss and the dynamic
+ray batch. :mod:`adele.render.volumetric` drives it in training (one step, the trainer's branch, a
+volumetric-only training loop).
 
 Conventions (docs/conventions.md): world space; rays ``X = o + t d`` with unit ``d``; the SDF is
 negative inside; normals are ``grad f / |grad f|`` (outward). The ROI is the ball of radius 0.6 at the
@@ -32,9 +34,9 @@ Typical hybrid-trainer use::
         (lambda_vol * losses["loss"]).backward()
         batch.update(out["num_samples"])
 
-or :func:`volumetric_step` (all of the above in one call) / :func:`train_volumetric` (standalone
-volumetric-only mode, the paper's "w/o mesh-based rendering" ablation; mesh extraction by marching tets
-afterwards is the caller's, see its docstring).
+or :func:`adele.render.volumetric.volumetric_step` (all of the above in one call) /
+:func:`adele.render.volumetric.train_volumetric` (standalone volumetric-only mode, the paper's "w/o
+mesh-based rendering" ablation; mesh extraction by marching tets afterwards is the caller's).
 
 Notes
 - Occupancy grid: one 128^3 level over the ROI's bounding cube (nerfacc/instant-nsr-pl semantics: EMA
@@ -89,8 +91,6 @@ __all__ = [
     "render_rays_chunked",
     "neus_losses",
     "eikonal_loss",
-    "volumetric_step",
-    "train_volumetric",
 ]
 
 
@@ -696,105 +696,3 @@ class DynamicRayBatch:
 
     def load_state_dict(self, d: dict) -> None:
         self.num_rays = int(d["num_rays"])
-
-
-# ----------------------------------------------------------------------------------------------
-# One volumetric step and the standalone volumetric-only training loop
-# ----------------------------------------------------------------------------------------------
-
-
-def volumetric_step(field, color_fn, inv_s, occ_grid: OccupancyGrid, batch: dict, iteration: int, *,
-                    ray_batch: DynamicRayBatch | None = None, step_size: float | None = None,
-                    cos_anneal_end: int = 0, bg_color=None, lambda_photo: float = 10.0, lambda_mask: float = 1.0,
-                    lambda_eik: float = 0.1, early_stop_eps: float = 0.0, jitter: bool = True, near: float = 0.0,
-                    far: float = 1e10, max_samples: int = MAX_SAMPLES_DEFAULT, update_grid: bool = True,
-                    generator: torch.Generator | None = None, samples=None) -> tuple[dict, dict]:
-    """One NeuS branch step without the optimizer: grid update (every ``occ_grid.update_every``, once per
-    iteration; ``update_grid=False`` skips it), jittered render of ``batch`` (dict: rays_o, rays_d float32
-    [R,3]; rgb [R,3]; optional mask [R], bg_color), losses (mask term only when ``batch`` has "mask"),
-    and the dynamic-batch update. Returns ``(losses, out)``; the caller backpropagates
-    ``lambda_vol * losses["loss"]``. Grid updates evaluate the field under no_grad; ``generator`` drives
-    the grid's cell sampling and the ray jitter. ``jitter``: True (drawn here), False, or the float32 [R]
-    offsets themselves; ``samples``: the march of ``batch``'s rays already started with those offsets
-    (:func:`render_rays`; then ``update_grid`` must be False)."""
-    if update_grid:
-        occ_grid.update(field, inv_s, iteration, step_size, generator=generator)
-    bg = batch.get("bg_color", bg_color)
-    R = batch["rays_o"].shape[0]
-    if isinstance(jitter, torch.Tensor):
-        jit = jitter
-    else:
-        jit = torch.rand(R, device=batch["rays_o"].device, generator=generator) if jitter else None
-    out = render_rays(batch["rays_o"], batch["rays_d"], field, color_fn, inv_s, occ_grid, step_size=step_size,
-                      bg_color=bg, cos_anneal_ratio=cos_anneal_ratio(iteration, cos_anneal_end), jitter=jit,
-                      early_stop_eps=early_stop_eps, near=near, far=far, max_samples=max_samples, samples=samples)
-    losses = neus_losses(out, batch["rgb"], batch.get("mask"), lambda_photo, lambda_mask, lambda_eik)
-    if ray_batch is not None:
-        ray_batch.update(out["num_samples"], R)
-    return losses, out
-
-
-def _params(*mods):
-    ps = []
-    for m in mods:
-        if isinstance(m, nn.Module):
-            ps += [p for p in m.parameters() if p.requires_grad]
-        elif isinstance(m, torch.Tensor) and m.requires_grad:
-            ps.append(m)
-        elif isinstance(m, (tuple, list)):
-            ps += _params(*m)
-        else:
-            owner = getattr(m, "__self__", None)  # bound method of a module
-            if isinstance(owner, nn.Module):
-                ps += [p for p in owner.parameters() if p.requires_grad]
-    seen, out = set(), []
-    for p in ps:
-        if id(p) not in seen:
-            seen.add(id(p))
-            out.append(p)
-    return out
-
-
-def train_volumetric(field, color_fn, inv_s, get_batch: Callable, iterations: int, *, occ_grid: OccupancyGrid | None = None,
-                     optimizer: torch.optim.Optimizer | None = None, lr: float = 1e-2, ray_batch: DynamicRayBatch | None = None,
-                     step_size: float | None = None, cos_anneal_end: int = 0, bg_color=None, lambda_photo: float = 10.0,
-                     lambda_mask: float = 1.0, lambda_eik: float = 0.1, early_stop_eps: float = 0.0, start_iteration: int = 0,
-                     callback: Callable | None = None, **step_kwargs) -> list[dict]:
-    """Standalone volumetric-only NeuS training (the paper's "w/o mesh-based rendering" ablation).
-
-    ``get_batch(num_rays, iteration) -> dict(rays_o, rays_d, rgb[, mask, bg_color])`` supplies random
-    training rays (float32, world space, docs/conventions.md). The optimizer defaults to AdamW(betas
-    0.9, 0.99, lr) over the parameters of ``field``, ``color_fn`` and ``inv_s`` (modules / tensors /
-    bound methods of modules). ``callback(iteration, losses, out)`` runs after each step; returning True
-    stops early. ``step_kwargs`` go to :func:`volumetric_step` (near, far, max_samples, jitter,
-    generator). Returns the per-iteration history (loss, photo, mask, eikonal, psnr, num_rays,
-    num_samples). Afterwards the caller extracts the mesh from the trained SDF (paper: marching tets on
-    the adaptive Delaunay grid, done by the trainer).
-    """
-    if occ_grid is None:
-        occ_grid = OccupancyGrid(step_size=step_size)
-    if ray_batch is None:
-        ray_batch = DynamicRayBatch()
-    if optimizer is None:
-        params = _params(field, color_fn, inv_s)
-        if not params:
-            raise ValueError("train_volumetric: no trainable parameters found in field / color_fn / inv_s")
-        optimizer = torch.optim.AdamW(params, lr=lr, betas=(0.9, 0.99))
-    hist = []
-    for it in range(start_iteration, start_iteration + iterations):
-        n = ray_batch.num_rays
-        batch = get_batch(n, it)
-        optimizer.zero_grad(set_to_none=True)
-        losses, out = volumetric_step(field, color_fn, inv_s, occ_grid, batch, it, ray_batch=ray_batch,
-                                      step_size=step_size, cos_anneal_end=cos_anneal_end, bg_color=bg_color,
-                                      lambda_photo=lambda_photo, lambda_mask=lambda_mask, lambda_eik=lambda_eik,
-                                      early_stop_eps=early_stop_eps, **step_kwargs)
-        if losses["loss"].requires_grad:
-            losses["loss"].backward()
-            optimizer.step()
-        rec = {k: (float(v.detach()) if isinstance(v, torch.Tensor) else float(v)) for k, v in losses.items()}
-        rec.update(iteration=it, num_rays=n, num_samples=out["num_samples"])
-        hist.append(rec)
-        if callback is not None and callback(it, losses, out):
-            break
-    return hist
