@@ -84,7 +84,7 @@ def bake_albedo(verts: torch.Tensor, normals: torch.Tensor,
 
 
 def bake_fields_albedo(fields, verts: torch.Tensor, normals: torch.Tensor, n_dirs: int = 32) -> torch.Tensor:
-    """:func:`bake_albedo` of an :class:`adele.train.trainer.AdeleFields`' colour network at ``verts`` [V,3]
+    """:func:`bake_albedo` of an :class:`adele.model.assembly.AdeleFields`' colour network at ``verts`` [V,3]
     with ``normals`` [V,3] -> [V,3]; the SDF network's features are computed once per point and only the
     colour head per direction: the values of ``bake_albedo(verts, normals, fields.shade)`` (bit-identical
     on the demo run's 19665 vertices) in about two thirds of the time (9.9-11.0 s instead of 15.0-18.3 s

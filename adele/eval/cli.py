@@ -235,7 +235,7 @@ def main(argv=None) -> int:
         mesh = tr.extract_mesh(grad=False)
         verts, faces = mesh.verts.detach().cpu(), mesh.faces.cpu()
         if mesh.num_faces:
-            from adele.train.render import vertex_normals
+            from adele.render.mesh import vertex_normals
 
             v_d, f_d = mesh.verts.detach(), mesh.faces
             colors = bake_albedo(v_d, vertex_normals(v_d, f_d), tr.fields.shade,

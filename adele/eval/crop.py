@@ -3,10 +3,10 @@
 ``eval.chamfer_crop=roi`` evaluates Chamfer / F-score only inside the run's ROI box shrunk by
 ``eval.crop_margin`` on every side: the marching-tets surface closes at the ROI boundary and geometry
 outside the ROI is not modelled, so neither the mesh samples nor the GT points outside it count.
-Used by both :func:`adele.train.trainer.evaluate` and ``adele-eval`` (:mod:`adele.eval.cli`).
+Used by both :func:`adele.eval.final.evaluate` and ``adele-eval`` (:mod:`adele.eval.cli`).
 
 Coordinates: normalised world space (docs/conventions.md); the ROI is any object with an ``aabb``
-property ``[[lo_x, lo_y, lo_z], [hi_x, hi_y, hi_z]]`` (:class:`adele.train.trainer.ROI`; a ball ROI is
+property ``[[lo_x, lo_y, lo_z], [hi_x, hi_y, hi_z]]`` (:class:`adele.model.roi.ROI`; a ball ROI is
 cropped to its bounding cube).
 """
 

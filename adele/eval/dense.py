@@ -61,7 +61,7 @@ def lattice(n: int, center, half: float, device="cpu") -> tuple[torch.Tensor, to
 @torch.no_grad()
 def extract_dense(sdf_fn, n: int, roi, device="cpu", chunk: int = 1 << 18):
     """Marching tets of ``sdf_fn`` (points [P,3] -> SDF [P]) on the ``n^3`` lattice over ``roi``
-    (:class:`adele.train.trainer.ROI`: ``kind`` sphere / cube, ``center``, ``half``). Returns the
+    (:class:`adele.model.roi.ROI`: ``kind`` sphere / cube, ``center``, ``half``). Returns the
     :class:`~adele.ops.marching_tets.MTMesh` (vertices in the same normalised frame as the grid's)."""
     from adele.ops.marching_tets import TetTopology, marching_tets
 

@@ -30,7 +30,20 @@ import logging
 import os
 import sys
 
+import numpy as np
 import torch
+import trimesh
+
+from adele.cameras import Cameras, look_at
+from adele.config import load_config
+from adele.data import load_scene
+from adele.data.scene import Scene, Views
+from adele.eval.albedo import bake_albedo
+from adele.eval.mesh_quality import drop_small_components
+from adele.eval.texture import bake_texture, write_textured
+from adele.model.bundle import ModelBundle
+from adele.render.mesh import vertex_normals
+from adele.train import checkpoint as ckpt
 
 log = logging.getLogger("adele.eval")
 FORMATS = ("ply", "obj", "glb")
@@ -39,16 +52,13 @@ MIN_TEXTURE, MAX_TEXTURE = 16, 16384
 
 def load_run(run_dir: str, checkpoint: str | None = None, iteration: int | None = None, device="cpu",
              load_data: bool = True, overrides=None, trust_legacy: bool = False, warn=None):
-    """(cfg, scene or None, trainer with the checkpoint loaded, checkpoint path) for a run directory.
+    """(cfg, scene or a stub, the checkpoint's :class:`~adele.model.bundle.ModelBundle`, checkpoint path) for a
+    run directory (no trainer is built: :meth:`ModelBundle.for_scene`).
 
     The checkpoint (``checkpoint``: a file or directory; else ``run_dir/checkpoints``, of ``iteration`` or
     the newest readable) is read before the scene; ``warn(message)`` (default: a logged warning) hears of
     skipped unreadable checkpoints and of a trusted legacy checkpoint rewritten in the safe format. Raises
     ``FileNotFoundError``, ``ValueError`` (config, data) or ``RuntimeError`` (checkpoint) naming the file."""
-    from adele.config import load_config
-    from adele.train import checkpoint as ckpt
-    from adele.train.trainer import Trainer
-
     warn = warn or log.warning
     if not os.path.isdir(run_dir):
         raise FileNotFoundError(f"run directory not found: {run_dir}")
@@ -63,42 +73,48 @@ def load_run(run_dir: str, checkpoint: str | None = None, iteration: int | None 
     checkpoint = found.path
     scene = None
     if load_data:
-        from adele.data import load_scene
-
         scene_dir = os.path.join(run_dir, "scene")
         if cfg.data.format == "synthetic" and os.path.isdir(scene_dir) and not cfg.data.path:
             cfg.data.path = scene_dir
         scene = load_scene(cfg.data)
     else:
         scene = _stub_scene(cfg)
-    tr = Trainer(cfg, scene, device, run_dir=None, build_grid=False)
-    tr.load_state_dict(found.state)
+    model = ModelBundle.for_scene(cfg, scene, found.state, device)
     if found.legacy:  # loaded fine: rewrite it so that it needs no trust next time
         ckpt.migrate_legacy(found)
         warn(f"rewrote {found.path} in the safe checkpoint format ({ckpt.FORMAT})")
-    return cfg, scene, tr, checkpoint
+    return cfg, scene, model, checkpoint
 
 
 def _stub_scene(cfg):
     """A one-view placeholder scene (for mesh export without the dataset on disk)."""
-    from adele.cameras import Cameras, look_at
-    from adele.data.scene import Scene, Views
-
     cams = Cameras(look_at((0, 0, 1.0), (0, 0, 0))[None], torch.tensor([[[8.0, 0, 4], [0, 8.0, 4], [0, 0, 1]]]), 8, 8)
     v = Views(torch.zeros(1, 8, 8, 3), None, cams, ["stub"])
     return Scene("stub", v, v, torch.ones(3), torch.eye(4, dtype=torch.float64))
 
 
+def write_mesh(path: str, verts, faces, colors=None) -> None:
+    """Write a PLY/OBJ (by extension) atomically; ``colors`` [K,3] float in [0,1] -> uint8 vertex colours."""
+    v = verts.detach().cpu().numpy() if isinstance(verts, torch.Tensor) else np.asarray(verts)
+    f = faces.detach().cpu().numpy() if isinstance(faces, torch.Tensor) else np.asarray(faces)
+    kw = {}
+    if colors is not None:
+        c = colors.detach().cpu().numpy() if isinstance(colors, torch.Tensor) else np.asarray(colors)
+        c8 = (np.clip(c, 0, 1) * 255 + 0.5).astype(np.uint8)
+        kw["vertex_colors"] = np.concatenate([c8, np.full((len(c8), 1), 255, np.uint8)], 1)
+    m = trimesh.Trimesh(vertices=v.astype(np.float64), faces=f.astype(np.int64), process=False, **kw)
+    ext = os.path.splitext(path)[1].lower().lstrip(".") or "ply"
+    tmp = f"{path}.tmp.{ext}"
+    m.export(tmp, file_type=ext)
+    os.replace(tmp, path)
+
+
 def export_mesh(tr, path: str, albedo: bool = True, world: bool = False, normalization=None,
                 min_component_faces: int = 0, texture: int = 0, progress: bool = False) -> dict:
-    """Extract and write the mesh of a loaded trainer (format by ``path``'s extension: .ply, .obj, .glb);
+    """Extract and write the mesh of a loaded model (``tr``: a :class:`~adele.model.bundle.ModelBundle`) (format by ``path``'s extension: .ply, .obj, .glb);
     returns counts (``removed_components``: those with fewer than ``min_component_faces`` faces, dropped
     before writing). ``texture`` > 0: a ``texture`` x ``texture`` baked albedo texture instead of vertex
     colours (.glb or .obj; ``files`` lists what was written)."""
-    from adele.eval.albedo import bake_albedo
-    from adele.train.render import vertex_normals
-    from adele.train.trainer import write_mesh
-
     with torch.no_grad():
         mesh = tr.extract_mesh(grad=False)
         if mesh.num_faces == 0:
@@ -106,8 +122,6 @@ def export_mesh(tr, path: str, albedo: bool = True, world: bool = False, normali
         v, f = mesh.verts.detach(), mesh.faces
         removed = 0
         if min_component_faces > 1:
-            from adele.eval.mesh_quality import drop_small_components
-
             vn, fn, removed = drop_small_components(v, f, min_component_faces)
             if len(fn) == 0:
                 raise RuntimeError(f"--min-component-faces {min_component_faces} removes every component")
@@ -121,8 +135,6 @@ def export_mesh(tr, path: str, albedo: bool = True, world: bool = False, normali
             return (x.double().cpu() @ inv[:3, :3].T + inv[:3, 3]).float()
 
         if texture:
-            from adele.eval.texture import bake_texture, write_textured
-
             tm = bake_texture(tr, v, f, size=int(texture), progress=progress)
             if world:
                 tm.verts = to_world(torch.from_numpy(tm.verts)).numpy()
