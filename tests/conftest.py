@@ -128,7 +128,7 @@ def finished_run(tmp_path_factory):
     from test_trainer import tiny_cfg
 
     from adele.data import load_scene
-    from adele.train.trainer import train
+    from adele.train.loop import train
 
     run = str(tmp_path_factory.mktemp("finished") / "run")
     cfg = tiny_cfg("train.iterations=60", "train.joint_iterations=40", "train.anneal_start=10",

@@ -14,7 +14,7 @@ from test_trainer import tiny_cfg
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     from adele.data import load_scene
-    from adele.train.trainer import train
+    from adele.train.loop import train
 
     root = tmp_path_factory.mktemp("evalrun")
     cfg = tiny_cfg("train.iterations=12", "train.joint_iterations=6", "train.anneal_start=0",
@@ -171,10 +171,10 @@ def _box_and_blob(center, far):
 def test_roi_chamfer_ignores_geometry_outside_the_roi():
     from adele.eval.crop import inside_roi, roi_chamfer
     from adele.eval.metrics import mesh_chamfer
-    from adele.train import trainer
-    from adele.train.trainer import ROI
+    from adele.eval import final
+    from adele.model.roi import ROI
 
-    assert trainer.roi_chamfer is roi_chamfer  # the trainer's evaluate uses this very function
+    assert final.roi_chamfer is roi_chamfer  # the final evaluation uses this very function
     roi = ROI("cube", (0.3, -0.2, 0.1), 0.5)
     c = np.array(roi.center)
     v, f, gt = _box_and_blob(c, c + [2.0, 0.0, 0.0])

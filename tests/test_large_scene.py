@@ -311,7 +311,7 @@ def test_grid_to_mesh_closed_sphere():
 
 def test_render_mesh_with_environment_background_and_embeddings():
     from adele.cameras import Cameras, look_at
-    from adele.train.render import pixel_ray_dirs, render_mesh
+    from adele.render.mesh import pixel_ray_dirs, render_mesh
 
     v, f = _icosphere(0.3, 2)
     verts, faces = torch.tensor(v, dtype=torch.float32), torch.tensor(f, dtype=torch.int32)
@@ -340,7 +340,7 @@ def test_render_mesh_with_environment_background_and_embeddings():
 def test_scene_roi_from_cameras():
     from adele.cameras import Cameras, look_at
     from adele.config import load_config
-    from adele.train.trainer import scene_roi
+    from adele.model.roi import scene_roi
 
     cfg = load_config(None, ["grid.roi_from_cameras=true", "grid.roi_scale=1.5"])
     eyes = [(2 * math.cos(a), 2 * math.sin(a), 0.5) for a in np.linspace(0, 2 * math.pi, 8, endpoint=False)]
@@ -383,7 +383,7 @@ def test_synthetic_unbounded_scene(unbounded_dir):
     import json
 
     gains = json.load(open(os.path.join(unbounded_dir, "scene.json")))["exposure_gains"]
-    from adele.train.render import pixel_ray_dirs
+    from adele.render.mesh import pixel_ray_dirs
 
     cams = s.test.cameras
     dirs = pixel_ray_dirs(cams).double()
@@ -413,7 +413,8 @@ def _tiny(unbounded_dir, *extra):
 
 def test_large_scene_training_smoke_and_checkpoint(unbounded_dir, tmp_path):
     from adele.data import load_scene
-    from adele.train.trainer import Trainer, train
+    from adele.train.loop import train
+    from adele.train.trainer import Trainer
 
     cfg = _tiny(unbounded_dir)
     scene = load_scene(cfg.data)
@@ -467,7 +468,7 @@ def test_render_mesh_shared_vertex_attr_gives_the_same_vertex_gradient():
     rendering each micro-batch with its own vertex-normal graph (up to float32 summation order), and the
     precomputed cameras (Cameras.precompute, subsets gather their rows) must give the same renders."""
     from adele.cameras import Cameras, look_at
-    from adele.train.render import render_mesh, vertex_normals
+    from adele.render.mesh import render_mesh, vertex_normals
 
     v, f = _icosphere(0.3, 2)
     faces = torch.tensor(f, dtype=torch.int32)
@@ -504,7 +505,7 @@ def test_render_mesh_shared_vertex_attr_gives_the_same_vertex_gradient():
 def test_covered_pixel_ids_equal_nonzero():
     """covered_pixel_ids (the sync-free replacement of nonzero in shade_views) gives nonzero's ids, in order,
     for random, empty and full coverage."""
-    from adele.train.render import covered_pixel_ids
+    from adele.render.mesh import covered_pixel_ids
 
     gen = torch.Generator().manual_seed(5)
     for cover in (torch.rand(3, 17, 11, generator=gen) < 0.3, torch.zeros(2, 5, 4, dtype=torch.bool),

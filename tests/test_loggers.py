@@ -92,7 +92,7 @@ def test_wandb_offline_run_and_resume(tmp_path, monkeypatch):
     from test_trainer import tiny_cfg
 
     from adele.data import load_scene
-    from adele.train.trainer import train
+    from adele.train.loop import train
 
     cfg = tiny_cfg("train.iterations=4", "train.log_every=1", "train.logger=wandb", "train.checkpoint_every=2",
                    "train.preview_every=2", "eval.chamfer_samples=2000")

@@ -106,7 +106,7 @@ def test_downscale_images_area_average():
 
 def test_training_previews_are_capped_and_final_ones_full_size(tmp_path):
     from adele.data import load_scene
-    from adele.train.trainer import train
+    from adele.train.loop import train
     from test_trainer import tiny_cfg
 
     cfg = tiny_cfg("train.iterations=4", "render.volumetric=false", "train.preview_every=2",

@@ -60,7 +60,7 @@ def test_baked_texture_renders_like_the_colour_function(tmp_path):
     import trimesh
 
     from adele.eval.texture import bake_texture, load_textured, render_textured, write_textured
-    from adele.train.trainer import render_vertex_colors
+    from adele.render.mesh import render_vertex_colors
 
     m = trimesh.creation.icosphere(subdivisions=3, radius=0.5)
     v = torch.tensor(m.vertices, dtype=torch.float32)

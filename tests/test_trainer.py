@@ -12,6 +12,8 @@ import torch
 
 from adele.config import load_config
 from adele.train import checkpoint as ckpt
+from adele.strategy import GridSchedule
+from adele.train.optim import lr_factor
 from adele.train.schedule import Schedule
 
 TINY = [
@@ -59,66 +61,68 @@ def test_schedule_hybrid_weights_and_ablations():
     cfg.render.volumetric = False
     assert s.weights(0) == (1.0, 0.0)
     cfg.render.volumetric, cfg.render.mesh = True, False
-    assert s.weights(4000) == (0.0, 1.0) and not s.densify(2000)
+    gs = GridSchedule(cfg)
+    assert s.weights(4000) == (0.0, 1.0) and not gs.densify(2000)
     cfg.render.mesh = True
-    assert s.densify(2000) and s.densify(2200) and not s.densify(2100) and not s.densify(4600)
+    assert gs.densify(2000) and gs.densify(2200) and not gs.densify(2100) and not gs.densify(4600)
     rng = np.random.default_rng(0)
     ns = {s.offset_samples(rng) for _ in range(200)}
     assert ns == {1, 2, 3}
     cfg.render.offset_sampling = False
     assert s.offset_samples(rng) == 1
     cfg.train.lr_warmup, cfg.train.lr_final_factor = 100, 0.1
-    assert s.lr_factor(0) == pytest.approx(0.01) and s.lr_factor(100) == pytest.approx(1.0)
-    assert s.lr_factor(cfg.train.iterations) == pytest.approx(0.1)
+    assert lr_factor(cfg, 0) == pytest.approx(0.01) and lr_factor(cfg, 100) == pytest.approx(1.0)
+    assert lr_factor(cfg, cfg.train.iterations) == pytest.approx(0.1)
 
 
 def test_prune_ahead_matches_the_prune_events():
-    """Schedule.prune_ahead(it) is True exactly when some prune(j), it <= j < iterations, fires (the
+    """GridSchedule.prune_ahead(it) is True exactly when some prune(j), it <= j < iterations, fires (the
     trainer marks visibility only then), including prune_until and the pruning / mesh switches."""
     for extra in ([], ["grid.prune_until=3200"], ["grid.prune_start=100", "grid.prune_every=700"],
                   ["grid.prune=false"], ["render.mesh=false"]):
         cfg = load_config(None, ["train.iterations=4500"] + extra)
-        s = Schedule(cfg)
+        s = GridSchedule(cfg)
         events = [j for j in range(4500) if s.prune(j)]
         got = [s.prune_ahead(i) for i in range(4500)]
         assert got == [any(j >= i for j in events) for i in range(4500)], extra
-    assert Schedule(load_config(None)).prune_ahead(4000) and not Schedule(load_config(None)).prune_ahead(4001)
+    assert GridSchedule(load_config(None)).prune_ahead(4000) and not GridSchedule(load_config(None)).prune_ahead(4001)
 
 
 def test_densify_before_next_prune_matches_the_events():
-    """Schedule.densify_before_next_prune(it): some densify(j) fires with it < j < the next prune after it
+    """GridSchedule.densify_before_next_prune(it): some densify(j) fires with it < j < the next prune after it
     (and before the end of training) -- when grid.prune_with_densify defers the prune of ``it``."""
     for extra in ([], ["grid.densify_until=3300"], ["grid.prune_until=3200"], ["grid.densify=false"],
                   ["grid.densify_start=100", "grid.densify_every=700", "grid.prune_every=300"]):
         cfg = load_config(None, ["train.iterations=4500"] + extra)
-        s = Schedule(cfg)
+        s = GridSchedule(cfg)
         dens = [j for j in range(4500) if s.densify(j)]
         prunes = [j for j in range(4500) if s.prune(j)]
         for i in prunes:
             nxt = min([j for j in prunes if j > i] + [4500])
             assert s.densify_before_next_prune(i) == any(i < j < nxt for j in dens), (extra, i)
-    s = Schedule(load_config(None))
+    s = GridSchedule(load_config(None))
     assert [s.densify_before_next_prune(i) for i in (2000, 2500, 3000, 3500, 4000)] == [True] * 5
-    assert not Schedule(load_config(None, ["grid.densify_until=4100"])).densify_before_next_prune(4000)
+    assert not GridSchedule(load_config(None, ["grid.densify_until=4100"])).densify_before_next_prune(4000)
 
 
 def test_prune_with_densify_defers_and_resumes(scene, tmp_path):
     """grid.prune_with_densify: a prune followed by a densify before the next prune only marks vertices,
     the densify removes them and inserts in one update (one Delaunay rebuild instead of two); the pending
     marks survive a checkpoint / resume exactly."""
+    import adele.train.loop as L
     import adele.train.trainer as T
 
     base = ("train.iterations=8", "render.volumetric=false", "grid.densify=true", "grid.densify_start=5",
             "grid.densify_every=3", "grid.densify_until=8", "grid.prune=true", "grid.prune_every=10",
             "grid.prune_start=3", "grid.max_points=2600", "train.checkpoint_every=4")
     cfg = tiny_cfg(*base, "grid.prune_with_densify=true")
-    ref = T.train(tiny_cfg(*base, "grid.prune_with_densify=false"), scene, "cpu", str(tmp_path / "ref"), progress=False,
+    ref = L.train(tiny_cfg(*base, "grid.prune_with_densify=false"), scene, "cpu", str(tmp_path / "ref"), progress=False,
                   evaluate_at_end=False)
-    full = T.train(cfg, scene, "cpu", str(tmp_path / "a"), progress=False, evaluate_at_end=False)
-    part = T.train(cfg, scene, "cpu", str(tmp_path / "b"), progress=False, max_steps=4, evaluate_at_end=False)
+    full = L.train(cfg, scene, "cpu", str(tmp_path / "a"), progress=False, evaluate_at_end=False)
+    part = L.train(cfg, scene, "cpu", str(tmp_path / "b"), progress=False, max_steps=4, evaluate_at_end=False)
     st = ckpt.load_checkpoint(ckpt.latest_checkpoint(str(tmp_path / "b" / "checkpoints")))
     assert int(st["grid"]["prune_pending"].sum()) > 0  # marked at 3, not yet removed at the checkpoint of 4
-    rest = T.train(cfg, scene, "cpu", str(tmp_path / "b"), resume=str(tmp_path / "b"), progress=False,
+    rest = L.train(cfg, scene, "cpu", str(tmp_path / "b"), resume=str(tmp_path / "b"), progress=False,
                    evaluate_at_end=False)
     assert part.iteration == 4 and rest.iteration == 8
     ha, hb, hr = (json.load(open(tmp_path / n / "history.json")) for n in ("a", "b", "ref"))
@@ -144,7 +148,7 @@ def test_clip_vertex_grads_matches_the_compacting_median():
     """clip_vertex_grads computes the median of the nonzero row norms without compacting them (no host
     sync); it must equal the plain ``n[n > 0].median()`` form for odd and even counts, ties, all-zero and
     empty gradients, and ignore NaN rows as that form does."""
-    from adele.train.trainer import clip_vertex_grads
+    from adele.train.optim import clip_vertex_grads
 
     def ref(g, factor):
         n = g.norm(dim=1)
@@ -169,7 +173,7 @@ def test_clip_vertex_grads_matches_the_compacting_median():
 
 
 def test_visible_faces_is_the_set_of_rasterized_ids():
-    from adele.train.render import visible_faces
+    from adele.render.mesh import visible_faces
 
     gen = torch.Generator().manual_seed(0)
     F = 5000  # more faces than pixels: some are not hit
@@ -187,7 +191,8 @@ def test_visible_faces_is_the_set_of_rasterized_ids():
 
 
 def test_tiny_training_run_improves_loss_and_chamfer(scene, tmp_path):
-    from adele.train.trainer import Trainer, train
+    from adele.train.loop import train
+    from adele.train.trainer import Trainer
 
     cfg = tiny_cfg("train.iterations=40", "train.joint_iterations=20", "train.anneal_start=0",
                    "train.anneal_end=20", "train.checkpoint_every=20", "train.preview_every=20")
@@ -257,7 +262,8 @@ def _params(tr):
 
 
 def test_resume_is_bit_identical(scene, tmp_path):
-    from adele.train.trainer import Trainer, train
+    from adele.train.loop import train
+    from adele.train.trainer import Trainer
 
     extra = ["train.iterations=8", "train.joint_iterations=5", "train.anneal_start=0", "train.anneal_end=5",
              "grid.rebuild_every=3", "grid.densify=true", "grid.densify_start=4", "grid.densify_every=100",
@@ -286,10 +292,13 @@ def test_resume_is_bit_identical(scene, tmp_path):
 
 
 def test_nan_loss_stops_with_last_good_checkpoint(scene, tmp_path, monkeypatch):
+    import adele.train.loop as L
     import adele.train.trainer as T
 
     cfg = tiny_cfg("train.iterations=10", "render.volumetric=false", "train.checkpoint_every=2")
-    real = T.photo_l1
+    import adele.train.losses as losses
+
+    real = losses.photo_l1
     calls = {"n": 0}
 
     def bad(pred, gt, weight=None):
@@ -297,9 +306,9 @@ def test_nan_loss_stops_with_last_good_checkpoint(scene, tmp_path, monkeypatch):
         v = real(pred, gt, weight)
         return v * float("nan") if calls["n"] == 4 else v
 
-    monkeypatch.setattr(T, "photo_l1", bad)
+    monkeypatch.setattr(losses, "photo_l1", bad)
     with pytest.raises(T.NonFiniteLossError, match="ckpt_0000002.pt"):
-        T.train(cfg, scene, "cpu", str(tmp_path / "r"), progress=False)
+        L.train(cfg, scene, "cpu", str(tmp_path / "r"), progress=False)
     cks = ckpt.list_checkpoints(str(tmp_path / "r" / "checkpoints"))
     assert [i for i, _ in cks] == [2]
     st = ckpt.load_checkpoint(cks[-1][1])
@@ -308,7 +317,7 @@ def test_nan_loss_stops_with_last_good_checkpoint(scene, tmp_path, monkeypatch):
 
 
 def test_empty_mesh_fails_clearly_without_volumetric_branch(scene):
-    from adele.train.render import EmptyMeshError
+    from adele.render.mesh import EmptyMeshError
     from adele.train.trainer import Trainer
 
     # a sphere of radius 0.001 contains no grid vertex: the SDF is positive everywhere
@@ -323,6 +332,7 @@ def test_empty_mesh_fails_clearly_without_volumetric_branch(scene):
 
 
 def test_interrupt_writes_a_valid_checkpoint(scene, tmp_path, monkeypatch):
+    import adele.train.loop as L
     import adele.train.trainer as T
 
     cfg = tiny_cfg("train.iterations=20", "render.volumetric=false")
@@ -335,7 +345,7 @@ def test_interrupt_writes_a_valid_checkpoint(scene, tmp_path, monkeypatch):
         return out
 
     monkeypatch.setattr(T.Trainer, "step", step)
-    res = T.train(cfg, scene, "cpu", str(tmp_path / "r"), progress=False)
+    res = L.train(cfg, scene, "cpu", str(tmp_path / "r"), progress=False)
     assert res.status == "interrupted" and res.iteration == 3
     cks = ckpt.list_checkpoints(str(tmp_path / "r" / "checkpoints"))
     assert cks[-1][0] == 3
@@ -347,6 +357,7 @@ def test_interrupt_writes_a_valid_checkpoint(scene, tmp_path, monkeypatch):
 def test_time_limit_stops_with_checkpoint_and_resumes(scene, tmp_path, monkeypatch):
     """train(max_time_s=...) (adele-train --max-minutes): stops once the time is used, writes a
     checkpoint, and --resume continues from it to the end."""
+    import adele.train.loop as L
     import adele.train.trainer as T
 
     cfg = tiny_cfg("train.iterations=6", "render.volumetric=false")
@@ -358,24 +369,25 @@ def test_time_limit_stops_with_checkpoint_and_resumes(scene, tmp_path, monkeypat
         return clock["t"]
 
     monkeypatch.setattr(T.time, "perf_counter", fake)
-    res = T.train(cfg, scene, "cpu", str(tmp_path / "r"), progress=False, max_time_s=3.5)
+    res = L.train(cfg, scene, "cpu", str(tmp_path / "r"), progress=False, max_time_s=3.5)
     monkeypatch.setattr(T.time, "perf_counter", real)
     assert res.status == "interrupted" and 1 <= res.iteration < 6
     cks = ckpt.list_checkpoints(str(tmp_path / "r" / "checkpoints"))
     assert cks[-1][0] == res.iteration
-    rest = T.train(cfg, scene, "cpu", str(tmp_path / "r"), resume=str(tmp_path / "r"), progress=False)
+    rest = L.train(cfg, scene, "cpu", str(tmp_path / "r"), resume=str(tmp_path / "r"), progress=False)
     assert rest.status == "completed" and rest.iteration == 6
     # metrics.json: peak memory of the whole run = the max over both processes' parts
     parts = rest.metrics["peak_memory_parts"]
     assert [(p["from_iteration"], p["to_iteration"]) for p in parts] == [(0, res.iteration), (res.iteration, 6)]
     assert rest.metrics["peak_memory"]["process_peak_rss_mb"] == max(p["process_peak_rss_mb"] for p in parts) > 0
     with pytest.raises(ValueError, match="single-process"):
-        T.train(cfg, scene, "cpu", None, progress=False, max_time_s=1.0, dist=type("D", (), {"enabled": True})())
+        L.train(cfg, scene, "cpu", None, progress=False, max_time_s=1.0, dist=type("D", (), {"enabled": True})())
 
 
 def test_wall_time_counts_every_process_setup(scene, tmp_path, monkeypatch):
     """metrics wall_time_s of a resumed run = every process's setup + training, plus the eval: the
     first process's setup (trainer build, first triangulation) is carried in the checkpoint."""
+    import adele.train.loop as L
     import adele.train.trainer as T
 
     cfg = tiny_cfg("train.iterations=4", "render.volumetric=false")
@@ -389,10 +401,10 @@ def test_wall_time_counts_every_process_setup(scene, tmp_path, monkeypatch):
         offset["s"] += 100.0
 
     monkeypatch.setattr(T.Trainer, "__init__", slow_init)
-    first = T.train(cfg, scene, "cpu", str(tmp_path / "w"), progress=False, max_steps=2)
+    first = L.train(cfg, scene, "cpu", str(tmp_path / "w"), progress=False, max_steps=2)
     assert first.status == "completed" and first.iteration == 2
     monkeypatch.setattr(T.Trainer, "__init__", init)
-    rest = T.train(cfg, scene, "cpu", str(tmp_path / "w"), resume=str(tmp_path / "w"), progress=False)
+    rest = L.train(cfg, scene, "cpu", str(tmp_path / "w"), resume=str(tmp_path / "w"), progress=False)
     m = rest.metrics
     assert rest.iteration == 4 and m["setup_time_s"] >= 100.0
     assert m["train_time_s"] < 100.0  # the slow setup is not loop time
@@ -408,17 +420,18 @@ def test_fused_adamw_trains_like_foreach_through_densify_and_resume(scene, tmp_p
     triangles and the visibility for the next prune changes (at 36c70ab: losses equal to 1e-6 for 5 steps,
     then 0.02% apart at step 5 and 0.7% at step 7; 17619 against 17634 points after the second prune), so
     they are not compared there."""
+    import adele.train.loop as L
     import adele.train.trainer as T
 
     cfg = tiny_cfg("train.iterations=8", "render.volumetric=false", "grid.densify=true", "grid.densify_start=2",
                    "grid.densify_every=3", "grid.densify_until=8", "grid.prune=true", "grid.prune_every=4",
                    "grid.prune_start=3", "train.checkpoint_every=4")
-    T.train(cfg, scene, "cpu", str(tmp_path / "a"), progress=False, evaluate_at_end=False)
+    L.train(cfg, scene, "cpu", str(tmp_path / "a"), progress=False, evaluate_at_end=False)
     real = T.build_optimizer
     monkeypatch.setattr(T, "build_optimizer", lambda c, f, g: real(c, f, g, fused=True))
-    T.train(cfg, scene, "cpu", str(tmp_path / "f"), progress=False, evaluate_at_end=False)
-    part = T.train(cfg, scene, "cpu", str(tmp_path / "b"), progress=False, max_steps=5, evaluate_at_end=False)
-    rest = T.train(cfg, scene, "cpu", str(tmp_path / "b"), resume=str(tmp_path / "b"), progress=False,
+    L.train(cfg, scene, "cpu", str(tmp_path / "f"), progress=False, evaluate_at_end=False)
+    part = L.train(cfg, scene, "cpu", str(tmp_path / "b"), progress=False, max_steps=5, evaluate_at_end=False)
+    rest = L.train(cfg, scene, "cpu", str(tmp_path / "b"), resume=str(tmp_path / "b"), progress=False,
                    evaluate_at_end=False)
     assert part.iteration == 5 and rest.status == "completed" and rest.iteration == 8
     st = ckpt.load_checkpoint(ckpt.latest_checkpoint(str(tmp_path / "b" / "checkpoints")))
@@ -462,7 +475,7 @@ def test_random_background_recomposites_gt(scene):
     try:
         tr = Trainer(cfg, scene, "cpu")
         assert tr.random_bg
-        b = tr.sample_rays(4096)
+        b = tr.volumetric.rays.sample(4096)
         m = b["mask"][:, None]
         # empty pixels show exactly the random colour, object pixels are unchanged
         assert torch.allclose(b["rgb"][(m[:, 0] == 0)], b["bg_color"][(m[:, 0] == 0)], atol=1e-6)
@@ -526,7 +539,7 @@ def test_profile_from_a_checkpoint(scene, tmp_path):
 def test_shade_pixels_matches_per_sample_shading(extra):
     """Fields.shade_pixels (per-pixel direction encodings) gives the colours of Fields.shade on the
     expanded samples, with and without per-image embeddings and for the UniSDF appearance."""
-    from adele.train.trainer import AdeleFields
+    from adele.model.assembly import AdeleFields
 
     torch.manual_seed(0)
     fields = AdeleFields(tiny_cfg(*extra), num_images=3)
@@ -547,7 +560,7 @@ def test_shade_pixels_matches_per_sample_shading(extra):
 def test_shade_precision_bfloat16_is_close_and_trains():
     """model.shade_precision=bfloat16: the same fields shade within bf16 rounding of float32, the result
     is float32, and gradients reach the hash table and the colour MLP in float32; bad values are refused."""
-    from adele.train.trainer import AdeleFields
+    from adele.model.assembly import AdeleFields
 
     torch.manual_seed(0)
     f32 = AdeleFields(tiny_cfg())
@@ -577,7 +590,7 @@ def test_hashgrid_regather_gives_the_same_shading_gradients():
     """model.hashgrid_regather=true reaches the Warp hash grid: the mesh-branch shading and its
     gradients (positions, table, MLPs) are the same as with the stored d(features)/dx, bit for bit
     on the CPU (serial atomics)."""
-    from adele.train.trainer import AdeleFields
+    from adele.model.assembly import AdeleFields
 
     res = []
     for v in ("false", "true"):
@@ -600,7 +613,7 @@ def test_hashgrid_regather_gives_the_same_shading_gradients():
 def test_resume_on_cuda(scene, tmp_path):
     """A CUDA run resumes: the checkpoint is loaded with map_location=cuda, which moves the RNG states
     (CPU ByteTensors) to the GPU; they are moved back before use (this failed on an H100 once)."""
-    from adele.train.trainer import train
+    from adele.train.loop import train
 
     cfg = tiny_cfg("train.iterations=4", "grid.rebuild_every=2")
     part = train(cfg, scene, "cuda", str(tmp_path / "r"), progress=False, max_steps=2, evaluate_at_end=False)
@@ -724,7 +737,7 @@ def test_no_culling_with_a_camera_inside_the_grid(scene):
 def test_shade_rows_checkpointed_empty_batch():
     """render_mesh with shade_checkpoint (stored = 0) and no covered pixel: the shader runs once on the
     empty batch instead of concatenating zero chunks."""
-    from adele.train.render import _shade_rows
+    from adele.render.mesh import _shade_rows
 
     calls = []
 
@@ -750,11 +763,11 @@ def test_started_volumetric_march_gives_the_same_loss(scene):
     tr.occ.update(tr.fields.sdf_net, tr.fields.variance, 0, generator=tr.gen)
     state = tr.gen.get_state()
     nrays = tr.ray_batch.num_rays
-    plain, pout = tr.volumetric_loss(0)
+    plain, pout = tr.volumetric.loss(0)
     tr.gen.set_state(state)
     tr.ray_batch.num_rays = nrays
-    st = tr.volumetric_start()
-    started, sout = tr.volumetric_loss(0, started=st)
+    st = tr.volumetric.start()
+    started, sout = tr.volumetric.loss(0, started=st)
     assert pout["num_samples"] == sout["num_samples"] > 0
     for k in ("loss", "photo", "mask", "eikonal"):
         assert torch.equal(plain[k], started[k]), k

@@ -229,7 +229,7 @@ def test_train_viewer_updates_during_training(tmp_path, monkeypatch, capsys):
     from test_trainer import tiny_cfg
 
     from adele.data import load_scene
-    from adele.train.trainer import train
+    from adele.train.loop import train
     from adele.view import live
 
     seen = {}

@@ -30,7 +30,7 @@ Order of work (nothing is written before everything is validated):
    a temporary sibling and renamed into place. With ``--resume`` the checkpoints directory is tidied
    first (:func:`adele.train.resume.apply_plan`: stale temp files removed, newer checkpoints than the
    chosen one renamed aside, a trusted legacy checkpoint rewritten in the safe format).
-7. ``adele.train.trainer.train(cfg, scene, device, run_dir, resume=path or None, started_at=t)`` runs
+7. ``adele.train.loop.train(cfg, scene, device, run_dir, resume=path or None, started_at=t)`` runs
    (``resume`` is the chosen checkpoint file with ``--resume``, None for a fresh run or a run without a
    checkpoint yet; ``t`` is ``time.perf_counter()`` at step 2, so the run's wall time includes loading
    the scene); skipped with ``--prepare-only`` or while that module does not exist.
@@ -60,7 +60,7 @@ from ..device import DeviceError, resolve_device
 from . import rundir
 from .rundir import RunDirError, check_run_dir
 
-TRAINER_MODULE = "adele.train.trainer"
+TRAINER_MODULE = "adele.train.loop"
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -47,7 +47,7 @@ def triangle_angles(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     """Interior angles [F,3] (radians) of triangles ``faces`` [F,3] (long) over ``verts`` [V,3];
     angle k is at corner k. Degenerate triangles get finite (clamped) values."""
     f = faces.long()
-    # index_select: deterministic backward on CPU (see adele.train.render.face_normals)
+    # index_select: deterministic backward on CPU (see adele.render.mesh.face_normals)
     p = torch.index_select(verts, 0, f.reshape(-1)).reshape(f.shape[0], 3, 3)  # [F,3,3]
     out = []
     for k in range(3):
@@ -64,3 +64,32 @@ def fairness(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
         return verts.sum() * 0.0
     th = triangle_angles(verts, faces)
     return ((th - math.pi / 3) ** 2).mean()
+
+
+def mesh_losses(out: dict, gt: torch.Tensor, gt_mask: torch.Tensor | None, verts: torch.Tensor,
+                faces: torch.Tensor, train_cfg) -> tuple[torch.Tensor, dict]:
+    """The mesh branch's loss of one micro-batch (App. A, D): ``lambda_photo`` L1 of the render ``out["rgb"]``
+    [B,H,W,3] against ``gt`` + ``lambda_mask`` mask MSE of ``out["mask"]`` [B,H,W] against ``gt_mask`` (when
+    given and the weight is > 0) + ``lambda_fairness`` fairness of the mesh (``verts`` [K,3], ``faces``
+    [F,3]; when > 0), weights from ``train_cfg`` (:class:`adele.config.TrainConfig`). Returns the weighted
+    sum and the unweighted terms ``{"mesh_photo", "mesh_mask", "mesh_fairness"}`` (those computed)."""
+    t = train_cfg
+    l_photo = photo_l1(out["rgb"], gt)
+    l_mesh = t.lambda_photo * l_photo
+    terms = {"mesh_photo": l_photo}
+    if gt_mask is not None and t.lambda_mask > 0:
+        l_mask = mask_mse(out["mask"], gt_mask)
+        l_mesh = l_mesh + t.lambda_mask * l_mask
+        terms["mesh_mask"] = l_mask
+    if t.lambda_fairness > 0:
+        l_fair = fairness(verts, faces)
+        l_mesh = l_mesh + t.lambda_fairness * l_fair
+        terms["mesh_fairness"] = l_fair
+    return l_mesh, terms
+
+
+@torch.no_grad()
+def batch_psnr(rgb: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    """PSNR (dB) of ``rgb`` against ``gt`` over all their pixels, a detached 0-d device tensor (no host read)."""
+    mse = ((rgb - gt) ** 2).mean()
+    return -10 * torch.log10(mse.clamp_min(1e-12))
