@@ -34,6 +34,7 @@ from adele.train.loggers import open_logger, training_scalars
 from adele.train.previews import PANEL_LABELS, BackgroundWriter, plot_curves, preview_grid_u8, write_png
 from adele.train.timers import StageTimers
 from adele.train.trainer import NonFiniteLossError, Trainer, TrainingError
+from adele.view.live import LiveViewer
 
 log = logging.getLogger("adele.train")
 # per-iteration statistics: written to <run>/train.log only (the console shows them in the tqdm bar)
@@ -194,8 +195,6 @@ def _train(cfg, scene, device, run_dir, resume, progress, timers, max_steps, eva
     last_ckpt = ckpt.latest_checkpoint(os.path.join(run_dir, "checkpoints")) if run_dir else None
     viewer = None  # train.viewer: the web viewer (adele.view.live), rank 0 only
     if cfg.train.viewer and tr.dist.is_main:
-        from adele.view.live import LiveViewer
-
         viewer = LiveViewer(tr, scene)
     try:
         with _SigintGuard() as guard:
