@@ -20,7 +20,7 @@ from adele.ops.occupancy import (
     unpack_bits,
 )
 from adele.ops.reference.occupancy import cell_index_ref, march_ref, pack_bits_ref, roi_interval_ref
-from adele.model.neus import OccupancyGrid
+from adele.render.neus import OccupancyGrid
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
