@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from typing import Optional
 
 import torch
+from adele.numfmt import nearest_int
 
 GL_TO_CV = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0]))
 
@@ -172,5 +173,5 @@ class Cameras:
         """Cameras for images resized by ``factor`` (e.g. 0.5 for half size), intrinsics scaled consistently."""
         K = self.K.clone()
         K[:, :2, :] *= factor  # u' = factor * u for pixel-edge-anchored coordinates
-        W, H = int(round(self.width * factor)), int(round(self.height * factor))
+        W, H = nearest_int(self.width * factor), nearest_int(self.height * factor)
         return Cameras(self.c2w.clone(), K, W, H, self.near, self.far)

@@ -4,7 +4,7 @@
 override, after type conversion) and the relations between fields (:data:`CROSS_RULES`) once the whole
 configuration is assembled, so a bad value fails at load, naming the key, before anything is written.
 A rule accepts ``None`` only when it is declared ``optional`` (the field's type is ``Optional[...]``);
-``tests/test_config_rules.py`` checks that every dataclass field of :mod:`adele.config` has a rule of
+``tests/config/test_config_rules.py`` checks that every dataclass field of :mod:`adele.config` has a rule of
 its type, so a new field cannot go unchecked.
 
 This module imports nothing from :mod:`adele.config`: the checks return an error message (``None`` when

@@ -207,7 +207,7 @@ def main():
         rec = {"op": "full", "points": n, "tets": int(len(res.tets)), "ms": statistics.median(times),
                "ms_min": min(times), "device_ms": statistics.median(dtimes), "certified": res.certified,
                "info": {k: v for k, v in res.info.items() if k in ("seeds", "waves", "apex_searches", "waves_failed",
-                                                                      "grid_dims", "grid_rounds")},
+                                                                      "grid_dims", "grid_passes")},
                "stage_ms": {k: round(v * 1e3, 2) for k, v in res.stage_seconds.items()},
                "mpoints_per_s": n / statistics.median(times) / 1e3}
         sc = None
@@ -254,7 +254,7 @@ def main():
             rec = {"op": "repair", "move": kind, "amount": amount, "move_spacings": move_h, "points": n,
                    "tets": int(len(r.tets)), "ms": statistics.median(times), "ms_min": min(times),
                    "device_ms": statistics.median(dtimes), "repaired": r.repaired, "fallback": r.fallback,
-                   "certified": r.certified, "recomputed": r.n_recomputed, "rounds": r.rounds,
+                   "certified": r.certified, "recomputed": r.n_recomputed, "passes": r.passes,
                    "info": {k: v for k, v in r.info.items() if k in ("method", "removed_tets", "new_tets", "waves",
                                                                      "verified_tets", "apex_searches")},
                    "changed_tets": int(changed), "stage_ms": {k: round(v * 1e3, 2) for k, v in r.stage_seconds.items()}}

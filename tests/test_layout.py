@@ -8,10 +8,10 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent / "adele"
 MAX_LINES = 800
-# being split on other branches; empty these lists once they are merged
-LINE_COUNT_SKIP = ["adele/ops/", "adele/delaunay/"]
-# cycles known and fixed elsewhere (pairs of modules); the cycle check ignores an edge between them
-KNOWN_CYCLES = [("adele.device", "adele.ops._wp")]
+# modules allowed over the limit (none)
+LINE_COUNT_SKIP: list = []
+# import cycles tolerated (pairs of modules; none): the cycle check ignores an edge between them
+KNOWN_CYCLES: list = []
 
 
 def _modules() -> dict:

@@ -3,9 +3,6 @@
 # for PSNR. Chamfer distance needs the official DTU ground truth (adele-eval --dtu-gt-dir):
 #   adele-train --config configs/dtu24_cpu.yaml --device cpu --out runs/dtu24_cpu \
 #       data.path=../shared/data/dtu_scan24_400x300
-# Measured on the 2-core dev VM (commit 4c27626): 9.6 min of CPU time (17.9 min wall on the busy
-# machine), test PSNR 23.8 dB / SSIM 0.889 on 4 held-out views, 69k faces, watertight
-# (docs/images/dtu24_cpu_preview.png).
 base: dtu.yaml
 name: dtu24_cpu
 

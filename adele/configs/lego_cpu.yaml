@@ -3,9 +3,6 @@
 # 20 val views used as the test split):
 #   adele-train --config configs/lego_cpu.yaml --device cpu --out runs/lego_cpu \
 #       data.path=../shared/data/nerf_synthetic_lego_200
-# Measured on the 2-core dev VM (commit 4c27626): 7.7 min of CPU time (15.7 min wall on the busy
-# machine), test PSNR 22.4 dB / SSIM 0.895 on 4 val views, 30k faces, watertight
-# (docs/images/lego_cpu_preview.png).
 base: nerf_synthetic.yaml
 name: lego_cpu
 

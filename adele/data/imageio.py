@@ -105,10 +105,10 @@ def write_image(path: str, img, bits: int = 8, png_compression: int | None = Non
         q = arr
         fmt = oiio.UINT8
     elif bits == 8:
-        q = np.round(np.clip(arr, 0, 1) * 255.0).astype(np.uint8)
+        q = np.rint(np.clip(arr, 0, 1) * 255.0).astype(np.uint8)
         fmt = oiio.UINT8
     elif bits == 16:
-        q = np.round(np.clip(arr, 0, 1) * 65535.0).astype(np.uint16)
+        q = np.rint(np.clip(arr, 0, 1) * 65535.0).astype(np.uint16)
         fmt = oiio.UINT16
     else:
         raise ValueError(f"write_image {path}: bits must be 8 or 16, got {bits}")

@@ -31,6 +31,7 @@ from .. import envvars
 from ..cameras import Cameras
 from .errors import DatasetError, MissingFileError
 from .imageio import image_info, read_image
+from ..numfmt import nearest_int
 
 ROI_RADIUS = 0.6
 
@@ -220,7 +221,7 @@ def select_views(n: int, k: Optional[int]) -> list:
         return list(range(n))
     if k <= 0:
         return []
-    return sorted(set(int(round(x)) for x in np.linspace(0, n - 1, k)))
+    return sorted(set(nearest_int(x) for x in np.linspace(0, n - 1, k)))
 
 
 # --------------------------------------------------------------------------------------------
@@ -329,7 +330,7 @@ def scaled_size(width: int, height: int, downscale: float, what: str = "data.dow
     """Image size after dividing by ``downscale`` (>= 1; 2 = half resolution), rounded to integers."""
     if not (downscale >= 1.0) or not np.isfinite(downscale):
         raise DatasetError(f"{what} must be >= 1 (2 = half resolution), got {downscale}")
-    w, h = int(round(width / downscale)), int(round(height / downscale))
+    w, h = nearest_int(width / downscale), nearest_int(height / downscale)
     if w < 1 or h < 1:
         raise DatasetError(f"{what}={downscale} leaves no pixels of the {width}x{height} images")
     return w, h
@@ -480,7 +481,7 @@ def load_split(
 
 def _decode_workers(n: int) -> int:
     """Threads decoding the images of a split: ``ADELE_DECODE_THREADS`` (default ``min(8, cpu count)``);
-    OpenImageIO's decode and the torch / numpy ops below release the GIL."""
+    OpenImageIO's decode and the torch / numpy ops below drop the GIL."""
     try:
         k = envvars.get("ADELE_DECODE_THREADS") or min(8, os.cpu_count() or 1)
     except ValueError as e:
@@ -494,7 +495,7 @@ def duplicate_views(raw: RawSplit) -> list:
     out, seen_path, seen_pose = [], {}, {}
     for j in range(len(raw.image_paths)):
         p = os.path.normcase(os.path.abspath(raw.image_paths[j]))
-        key = np.round(np.asarray(raw.c2w[j], dtype=np.float64), 9).tobytes()
+        key = np.around(np.asarray(raw.c2w[j], dtype=np.float64), 9).tobytes()
         if p in seen_path:
             out.append((seen_path[p], j, "the same image file"))
         elif key in seen_pose:

@@ -454,7 +454,8 @@ def generate(out_dir: str, params: Optional[UnboundedParams] = None) -> str:
         np.save(os.path.join(tmp, "gt_points.npy"), pts.float().numpy())
         np.save(os.path.join(tmp, "gt_normals.npy"), nrm.float().numpy())
         sparse = pts[:: max(1, len(pts) // 2000)]
-        col = (surface_color(sparse.float(), _normals(sparse, p).float(), p).numpy() * 255).round()
+        col = (surface_color(sparse.float(), _normals(sparse, p).float(), p).numpy() * 255)
+        col = np.rint(col)
         write_colmap_text(os.path.join(tmp, "sparse", "0"), c2w, K, p.width, p.height, names,
                           sparse.numpy(), col, p.distortion)
         bv, bf = base_mesh(p, p.seed)

@@ -175,8 +175,8 @@ def grid_to_mesh(values, aabb, valid=None):
     st = s[tets]
     keep = (st < 0).any(1) & (st >= 0).any(1)
     if valid is not None:
-        vm = torch.as_tensor(np.asarray(valid) if not isinstance(valid, torch.Tensor) else valid).reshape(-1).bool()
-        keep &= vm[tets].all(1)
+        valid_v = torch.as_tensor(np.asarray(valid) if not isinstance(valid, torch.Tensor) else valid).reshape(-1).bool()
+        keep &= valid_v[tets].all(1)
     tets = tets[keep]
     if tets.shape[0] == 0:
         return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)

@@ -6,7 +6,7 @@ Warp modules. The kernels are spread over five Warp modules so that a cold compi
 ~20 s for sm_90 and 8-12 s on a 2-core CPU, split 3.5 s (host) / 4.1 s (star) / 2.2 s (apex) /
 2.3 s (check) / 1.0 s (waves) there. A Warp module is a compile unit, not a file: every kernel names its
 module in its decorator, whichever file holds it (a bare ``@wp.kernel`` would open a module of its own
-that the preload does not know, ``tests/test_kernel_preload.py`` checks), and each ``wp.func`` is
+that the preload does not know, ``tests/train/test_kernel_preload.py`` checks), and each ``wp.func`` is
 compiled into every module whose kernels call it. The host module, named after :mod:`.warp` (importing
 that file defines every kernel), holds the grid construction, compaction and bookkeeping kernels.
 Every module gets the same options (:data:`_OPTIONS`): set them here only.

@@ -13,13 +13,13 @@ Back ends
     randomly *moved* copies of the points, so the result is not exactly Delaunay for the real
     positions and a nearly flat tet can come out inverted; we therefore do not use ``QJ`` by default
     (it can still be requested with ``qhull_options``; orientation is fixed afterwards either way).
-    Qhull releases the GIL, so a background *thread* keeps the training loop running.
+    Qhull drops the GIL, so a background *thread* keeps the training loop running.
 ``"tetgen"`` (optional, AGPL: never a hard dependency)
     TetGen through the ``tetgen`` PyPI package. Its high-level ``tetgen.TetGen`` class of 0.8.x
     refuses point-only input ("Failed to load input faces"), but the bundled low-level extension
     ``tetgen._tetgen.PyTetgen`` accepts an empty face array and, with ``plc=0, quality=0`` (no ``-p``,
     no ``-q``), computes the plain Delaunay tetrahedralisation of the points (verified with 0.8.4).
-    For older releases (0.6.x) the high-level class with point-only input is tried instead. Usability
+    For older versions (0.6.x) the high-level class with point-only input is tried instead. Usability
     is probed once per process in a *subprocess* (so an incompatible build that segfaults cannot take
     the trainer down) and cached; :func:`tetgen_status` reports the outcome and the reason. TetGen
     silently merges duplicate points and renumbers its output nodes; input is de-duplicated here
@@ -38,10 +38,9 @@ Back ends
     :func:`repair_triangulation` restores the Delaunay property after the points moved, reusing the
     previous tets (falls back to a full rebuild; ``Triangulation.repaired`` says which ran); passing the
     previous :class:`Triangulation` chains on the device (its ``warp_result``: tets and face adjacency
-    reused, CUDA tensors accepted without a host round trip). When there is nothing to repair (no near-duplicate,
-    no flat or non-positive tet for the input positions) ``triangulate`` returns the warp result after
-    one run with those checks done on the device, skipping the host-side cKDTree and orientation passes
-    (seconds at 1M points); otherwise the generic loop below runs.
+    reused, CUDA tensors accepted without a copy to the host). With nothing to repair (no near-duplicate,
+    no flat or non-positive tet) ``triangulate`` returns the warp result of one run checked on the device,
+    skipping the host-side cKDTree and orientation passes (seconds at 1M points); else the loop below runs.
 
 Front end (:func:`triangulate`) guarantees, for every back end:
   * input validation with clear :class:`TriangulationError`: fewer than 5 points, NaN/inf, all points
@@ -76,6 +75,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from adele import envvars
+from adele.numfmt import decimals
 
 logger = logging.getLogger("adele.tetgrid")
 
@@ -440,7 +440,7 @@ def _run_warp(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     except dw.WarpDelaunayError as e:
         logger.warning("triangulate[warp]: %s; falling back to scipy for this run", e)
         return _run_scipy(points)
-    logger.debug("triangulate[warp] on %s: %s", res.device, {k: round(v, 4) for k, v in res.stage_seconds.items()})
+    logger.debug("triangulate[warp] on %s: %s", res.device, {k: decimals(v, 4) for k, v in res.stage_seconds.items()})
     inv = _warp_inverted(points, res.tets)
     if len(inv):
         logger.warning("triangulate[warp]: %d tets non-positive for the unsnapped positions (co-spherical within "
@@ -737,7 +737,7 @@ def repair_triangulation(points, prev_tets, backend: str = "warp", download: boo
 
     Args:
         points: float [N,3]: numpy, or a torch tensor. A CUDA tensor goes to the Warp device without a
-            host round trip (validated there: shape, N >= 5, finite).
+            copy to the host (validated there: shape, N >= 5, finite).
         prev_tets: int [M,4] numpy / torch (CUDA tensors are viewed on the device), a wp.vec4i array, a
             previous :class:`Triangulation` (its ``warp_result`` when set, else its ``tets``) or a
             :class:`~adele.delaunay.warp.WarpResult`; from a WarpResult on the same Warp device
@@ -792,8 +792,8 @@ def repair_triangulation(points, prev_tets, backend: str = "warp", download: boo
         _warp_validate(p if p is not None else p_in.double().cpu().numpy(),
                        tets if tets is not None else res.tets_wp.numpy().reshape(-1, 4))
     seconds = time.perf_counter() - t_start
-    logger.info("repair_triangulation[warp]: %d points -> %d tets in %.3f s (%d stars recomputed in %d round(s)%s; %s)",
-                len(p_in), len(res.tets_wp), seconds, res.n_recomputed, res.rounds,
+    logger.info("repair_triangulation[warp]: %d points -> %d tets in %.3f s (%d stars recomputed in %d pass(es)%s; %s)",
+                len(p_in), len(res.tets_wp), seconds, res.n_recomputed, res.passes,
                 "" if tets is not None else ", tets left on " + str(res.device), _warp_summary(res))
     return Triangulation(tets=tets, points=p if p is not None else p_in.clone(), backend="warp", seconds=seconds,
                          backend_seconds=res.seconds, stage_seconds=dict(res.stage_seconds),

@@ -18,7 +18,7 @@
 The result is certified (:mod:`.certify`); otherwise a full rebuild runs (logged).
 
 The host functions take ``dl``, the :class:`~adele.delaunay.warp.WarpDelaunay` of the points (:mod:`.warp`
-imports this file, not the other way round).
+imports this file, not the reverse).
 """
 
 from __future__ import annotations
@@ -35,6 +35,7 @@ from .predicates import _insphere
 from .search import _Grid, _find_apex, _sphere_has_point
 from .star import _sort4
 from .waves import _regrow, _tet_hash
+from ..numfmt import decimals
 
 wp.set_module_options(_OPTIONS)  # the Warp module of this file's wp.func helpers: the kernels' options
 
@@ -328,29 +329,29 @@ def _repair_cavity(dl, old, nb, tbad, max_waves: int = 64):
         wp.copy(res_t, new_t, dest_offset=len(ki), src_offset=0, count=len(new_t))
     return res_t, {"method": "cavity", "removed_tets": m - len(ki), "new_tets": len(new_t), "waves": waves,
                    "verified_tets": n_verified, "hull_removed": int(nhull.numpy()[0]), "apex_searches": n_search,
-                   "refill_s": round(time.perf_counter() - t_refill, 4)}
+                   "refill_s": decimals(time.perf_counter() - t_refill, 4)}
 
 
-def _star_closure(dl, old, mark, method: str, max_rounds: int, max_star_fraction: float):
+def _star_closure(dl, old, mark, method: str, max_passes: int, max_star_fraction: float):
     """Star closure: recompute the stars of the marked points (``mark`` int32 [N]: the vertices of the
     failing tets / faces / hull edges of ``old`` and the points it leaves out) -- the set S; the kept old
     tets (no vertex in S) and the canonical new star tets must agree on every vertex outside S, else
-    those vertices join S and their stars are recomputed too, up to ``max_rounds`` times. With ``method``
+    those vertices join S and their stars are recomputed too, up to ``max_passes`` times. With ``method``
     "auto", gives up once more than ``max_star_fraction`` of the stars would be recomputed.
-    Returns (tets wp.vec4i, info: recomputed, rounds, new_tets, kept_tets) or (None, why)."""
+    Returns (tets wp.vec4i, info: recomputed, passes, new_tets, kept_tets) or (None, why)."""
     dev = dl.device
     m_old = len(old)
     ins_np = np.zeros(dl.n, np.int32)
     inS = wp.zeros(dl.n, dtype=wp.int32, device=dev)
     new_chunks = []  # (tets, prod)
     mark_np = mark.numpy()
-    rounds = 0
+    passes = 0
     touch = wp.empty(m_old, dtype=wp.int32, device=dev)
     ext_old = wp.empty(m_old, dtype=wp.int32, device=dev)
     keep = wp.empty(m_old, dtype=wp.int32, device=dev)
     converged = False
-    while rounds < max_rounds:
-        rounds += 1
+    while passes < max_passes:
+        passes += 1
         add = np.flatnonzero(mark_np).astype(np.int32)
         if len(add) == 0:
             converged = True
@@ -388,8 +389,8 @@ def _star_closure(dl, old, mark, method: str, max_rounds: int, max_star_fraction
         mark_np = mark.numpy()
         mark_np[ins_np == 1] = 0
     if not converged:
-        return None, f"closure did not converge in {max_rounds} rounds"
-    # assemble: old tets not touching S (flags of the last round) + canonical new tets
+        return None, f"closure did not converge in {max_passes} passes"
+    # assemble: old tets not touching S (flags of the last pass) + canonical new tets
     ki = _compact_indices(keep, dev)
     ci = _compact_indices(canon[: len(new_t)], dev)
     total = len(ki) + len(ci)
@@ -399,4 +400,4 @@ def _star_closure(dl, old, mark, method: str, max_rounds: int, max_star_fraction
     if len(ci):
         wp.launch(_k_gather_tets, dim=len(ci), inputs=[new_t, ci, res_t, len(ki)], device=dev)
     res_t = res_t[:total]
-    return res_t, {"recomputed": int(ins_np.sum()), "rounds": rounds, "new_tets": len(ci), "kept_tets": len(ki)}
+    return res_t, {"recomputed": int(ins_np.sum()), "passes": passes, "new_tets": len(ci), "kept_tets": len(ki)}

@@ -48,6 +48,7 @@ from .search import (
 )
 from .star import ST_ITER, ST_OVERFLOW, _k_compact, _k_count_bad, _k_set_prod, _k_star
 from .waves import _full_waves
+from ..numfmt import decimals
 
 logger = logging.getLogger("adele.tetgrid")
 
@@ -90,7 +91,7 @@ class StarResult:
 def _points_in(points, device: str):
     """float64 [N,3] Warp array on ``device`` from numpy or torch (a float64 CUDA tensor on that device is
     viewed without a copy), with the bounding box (numpy float64 [3] lo, extent). A ``wp.array`` of vec3d /
-    [N,3] float64 on a CUDA device is viewed through torch (no host round trip of the points)."""
+    [N,3] float64 on a CUDA device is viewed through torch (no copy of the points to the host)."""
     if isinstance(points, wp.array) and points.device.is_cuda:
         points = wp.to_torch(points)  # vec3d [N] -> float64 [N,3] view
     if hasattr(points, "detach"):  # torch tensor, without importing torch here
@@ -202,8 +203,8 @@ class WarpDelaunay:
         that: a trained grid's points crowd into a band around the surface (the CPU demo's final grid:
         22% of the cells hold every point, 105 points per cell as a point sees it), and every apex and
         nearest-neighbour search scans a point's neighbouring cells. The cell edge shrinks by
-        ``sqrt(target / seen)`` per round (the band's occupancy scales with the area of a cell; a
-        volume-like crowd needs more rounds). One counting kernel and one 8-byte read-back per round."""
+        ``sqrt(target / seen)`` per pass (the band's occupancy scales with the area of a cell; a
+        volume-like crowd needs more passes). One counting kernel and one 8-byte read-back per pass."""
         vol = float(np.prod(qext))
         cap = 8 * n + 64
 
@@ -214,7 +215,7 @@ class WarpDelaunay:
         hc = max(hc, float(qext.max()) / 512.0, 1.0)
         while ncell(hc) > cap:
             hc *= 1.25
-        self.grid_rounds = []
+        self.grid_passes = []
         if not adaptive:
             return self._grid(qext, hc)
         dev = self.device
@@ -231,7 +232,7 @@ class WarpDelaunay:
                 sq.zero_()
             wp.launch(_k_cell_load, dim=n, inputs=[self.Q, g, counts, sq], device=dev)
             seen = 1.0 + 2.0 * float(sq.numpy()[0]) / n
-            self.grid_rounds.append((round(hc, 3), nc, round(seen, 2)))
+            self.grid_passes.append((decimals(hc, 3), nc, decimals(seen, 2)))
             if seen <= 1.5 * target:
                 return g
             h2 = max(hc * (target / seen) ** 0.5, float(qext.max()) / 512.0, 1.0)
@@ -417,7 +418,7 @@ class WarpResult:
     certified: bool | None = None
     repaired: bool = False
     n_recomputed: int = 0
-    rounds: int = 0
+    passes: int = 0
     fallback: str | None = None
     info: dict = field(default_factory=dict)
     nb: "wp.array | None" = None
@@ -454,8 +455,8 @@ def _finish(dl, tets_wp, stages, t_start, download, flat_tol=None, **kw) -> Warp
     info = kw.pop("info", {})
     nb = info.pop("nb", None)
     info.setdefault("grid_dims", dl.dims)
-    if dl.grid_rounds:
-        info.setdefault("grid_rounds", list(dl.grid_rounds))  # (cell edge, cells, occupancy seen) per round
+    if dl.grid_passes:
+        info.setdefault("grid_passes", list(dl.grid_passes))  # (cell edge, cells, occupancy seen) per pass
     return WarpResult(tets=out, tets_wp=tets_wp, missing=dl.duplicates, device=dl.device,
                       seconds=time.perf_counter() - t_start, stage_seconds=stages, info=info, nb=nb, **kw)
 
@@ -503,7 +504,7 @@ def triangulate_warp(points, device: str | None = None, verify: bool = True, occ
 
     ``method``: "waves" grows the tets from the stars of one seed point per grid block by gift-wrapping
     waves (each tet found about once); "stars" computes the star of every point (each tet found four
-    times, one kernel, no host round trips); "auto" (default) runs waves, and stars if they fail.
+    times, one kernel, no copies to the host); "auto" (default) runs waves, and stars if they fail.
     Returns a :class:`WarpResult`. ``verify`` certifies the result on the device
     (:meth:`WarpDelaunay.certify`). ``occupancy`` / ``adaptive``: the point grid (:class:`WarpDelaunay`).
     Raises :class:`WarpDelaunayError` on failure.
@@ -530,7 +531,7 @@ def triangulate_dl(dl: WarpDelaunay, verify: bool = True, download: bool = True,
     return _finish(dl, tets, stages, t_start, download, certified=certified, info=info)
 
 
-def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, verify: bool = True,
+def repair(points, prev_tets, device: str | None = None, max_passes: int = 12, verify: bool = True,
            occupancy: float = 6.0, full_fallback: bool = True, download: bool = True,
            prev_nb=None, method: str = "auto", flat_tol: float | None = None, max_star_fraction: float = 0.1,
            max_left_out: int = 4096, adaptive: bool | None = None) -> WarpResult:
@@ -553,7 +554,7 @@ def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, v
     build is cheaper then: on an H100 recomputing 98% of 1M stars took 10 s, a full build 1-2.6 s).
 
     Falls back to a full rebuild (``result.fallback`` says why, logged) when the closure does not
-    converge within ``max_rounds``, the old tets are not a face-matched complex, or certification fails
+    converge within ``max_passes``, the old tets are not a face-matched complex, or certification fails
     (``full_fallback=False`` raises :class:`WarpDelaunayError` instead). With ``flat_tol`` the result's
     ``info`` has ``real_nonpositive`` / ``real_flat`` as in :func:`triangulate_dl`. ``occupancy`` /
     ``adaptive``: the point grid (:class:`WarpDelaunay`).
@@ -622,7 +623,7 @@ def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, v
                 info.update(vinfo)
             if certified or not verify:
                 return _finish(dl, res_t, stages, t_start, download, flat_tol, certified=certified, repaired=True,
-                               n_recomputed=0, rounds=cinfo["waves"], info=info)
+                               n_recomputed=0, passes=cinfo["waves"], info=info)
             t0 = time.perf_counter()
             passes = 0
             while (passes < 3 and vinfo["violations"] == 0 and vinfo["face_errors"] == 0
@@ -643,7 +644,7 @@ def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, v
                     stages["left_out"] = time.perf_counter() - t0
                     info.update(vinfo)
                     return _finish(dl, res_t, stages, t_start, download, flat_tol, certified=True, repaired=True,
-                                   n_recomputed=0, rounds=cinfo["waves"], info=info)
+                                   n_recomputed=0, passes=cinfo["waves"], info=info)
             stages["left_out"] = time.perf_counter() - t0
             why_cavity = f"cavity result failed certification ({ {k: v for k, v in vinfo.items() if k != 'nb'} })"
         else:
@@ -653,14 +654,14 @@ def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, v
     if why_cavity and method == "auto":
         logger.info("warp delaunay repair: cavity regrowth not used (%s); recomputing stars", why_cavity)
     t0 = time.perf_counter()
-    res_t, sinfo = _star_closure(dl, old, mark, method, max_rounds, max_star_fraction)
+    res_t, sinfo = _star_closure(dl, old, mark, method, max_passes, max_star_fraction)
     if res_t is None:
         return fallback(sinfo)
-    n_s, rounds = sinfo["recomputed"], sinfo["rounds"]
+    n_s, passes = sinfo["recomputed"], sinfo["passes"]
     _sync(dev)
     stages["repair"] = time.perf_counter() - t0
     certified = None
-    info = {"recomputed": n_s, "rounds": rounds, "violations_before": nviol, "unused_before": nun,
+    info = {"recomputed": n_s, "passes": passes, "violations_before": nviol, "unused_before": nun,
             "new_tets": sinfo["new_tets"], "kept_tets": sinfo["kept_tets"]}
     if verify:
         t0 = time.perf_counter()
@@ -671,4 +672,4 @@ def repair(points, prev_tets, device: str | None = None, max_rounds: int = 12, v
             info.pop("nb", None)
             return fallback(f"repaired tets failed certification ({ {k: v for k, v in cinfo.items() if k != 'nb'} })")
     return _finish(dl, res_t, stages, t_start, download, flat_tol, certified=certified, repaired=True, n_recomputed=n_s,
-                   rounds=rounds, info=info)
+                   passes=passes, info=info)

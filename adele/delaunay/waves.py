@@ -10,7 +10,7 @@
   (:func:`adele.delaunay.warp.triangulate_dl`).
 
 The host functions take ``dl``, the :class:`~adele.delaunay.warp.WarpDelaunay` of the points (:mod:`.warp`
-imports this file, not the other way round).
+imports this file, not the reverse).
 """
 
 from __future__ import annotations

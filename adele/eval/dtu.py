@@ -1,7 +1,7 @@
 """The DTU surface evaluation protocol (as used by NeuS / 2DGS / PGSR / ADELE), for users who have the
 official DTU ground-truth files.
 
-Needed files under ``dtu_gt_dir`` (the "SampleSet/MVS Data" release of DTU)::
+Needed files under ``dtu_gt_dir`` (the "SampleSet/MVS Data" download of DTU)::
 
     ObsMask/ObsMask{scan}_10.mat   (ObsMask [X,Y,Z] bool, BB [2,3], Res scalar; millimetres)
     ObsMask/Plane{scan}.mat        (P [4] ground-plane coefficients)

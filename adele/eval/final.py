@@ -31,6 +31,7 @@ from adele.eval.metrics import mesh_chamfer, psnr
 from adele.model.bundle import ModelBundle
 from adele.render.mesh import vertex_normals
 from adele.train.previews import PANEL_LABELS, preview_grid_u8, write_png
+from adele.numfmt import decimals
 
 log = logging.getLogger("adele.train")
 
@@ -51,13 +52,13 @@ def evaluate(model: ModelBundle, scene, out_dir: Optional[str] = None, write_out
         if model.dev.type == "cuda":
             torch.cuda.synchronize(model.dev)
         now = time.perf_counter()
-        parts[name] = round(now - t_last, 3)
+        parts[name] = decimals(now - t_last, 3)
         t_last = now
 
     def timed(name, fn, *args):  # a worker part: its own duration
         t0 = time.perf_counter()
         out = fn(*args)
-        parts[name] = round(time.perf_counter() - t0, 3)
+        parts[name] = decimals(time.perf_counter() - t0, 3)
         return out
 
     if cfg.eval.dense_extraction > 0:  # a dense lattice instead of the tet grid (adele.eval.dense)
@@ -119,7 +120,7 @@ def evaluate(model: ModelBundle, scene, out_dir: Optional[str] = None, write_out
         rep = rep_job.result()
         for j in jobs:
             j.result()
-        parts["wait"] = round(time.perf_counter() - t_wait, 3)
+        parts["wait"] = decimals(time.perf_counter() - t_wait, 3)
     res.update(watertight=rep["watertight"], manifold=rep["vertex_manifold"],
                num_components=rep["num_components"], mesh_quality=rep)
     em = (scene.meta.get("eval_masks") or {}).get(res["image_split"])

@@ -154,7 +154,7 @@ def triangle_view_counts(verts, faces, cameras, scale: float = 2.0, device="cpu"
         sub = cams[list(range(s, min(s + batch, len(cams))))]
         pos = sub.world_to_clip(v)
         rast, _ = rasterize(None, pos, f, (sub.height, sub.width))
-        ids = rast[..., 3].round().long()  # id + 1, 0 = empty
+        ids = torch.floor(rast[..., 3] + 0.5).long()  # id + 1 (an exact integer in float32), 0 = empty
         for b in range(ids.shape[0]):
             seen = torch.unique(ids[b])
             seen = seen[seen > 0] - 1

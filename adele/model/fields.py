@@ -259,7 +259,7 @@ def softplus_linear(h: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | 
     ``recompute`` (default: on for CUDA tensors): :class:`_SoftplusLinear`, the same forward with one
     activation less saved, at the cost of a second softplus in the backward pass -- a cheap
     memory-bound pass on a GPU, where the saved activations set the peak memory, but ~10% of a CPU
-    training step (the demo on the 2-core VM: 214 -> 235 ms), whose transcendental functions are slow.
+    training step (the demo on a 2-core CPU: 214 -> 235 ms), whose transcendental functions are slow.
     Otherwise, and under ``torch.autocast`` (which picks the ops' dtypes), the two plain torch ops."""
     if recompute is None:
         recompute = h.is_cuda
@@ -629,7 +629,7 @@ def rgb_activation(h: torch.Tensor, tail: float = RGB_TAIL) -> torch.Tensor:
     (value and slope match at ``+-tail``), so ``d rgb / d h >= sigmoid'(tail)`` everywhere.
 
     Why not a plain sigmoid: its derivative vanishes as ``e^-|h|`` and, in float32, is exactly 0 once
-    ``sigmoid(h)`` rounds to 1 (``h > ~17``). Early in training the colour head cannot tell the object from
+    ``sigmoid(h)`` is exactly 1 in float32 (``h > ~17``). Early in training the colour head cannot tell the object from
     the background (the initial sphere covers most of every view of a small object), so with a constant
     background colour the L1 loss pushes all its outputs towards that colour at full strength (the L1
     gradient does not fade near the target); Adam's momentum then carries the pre-activation far past it

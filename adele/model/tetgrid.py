@@ -77,6 +77,7 @@ from torch import nn
 from adele.delaunay import frontend as _dl
 from adele.delaunay import Triangulation, TriangulationError, triangulate
 from adele.model.tetmesh import remap_optimizer_state, tet_signed_volumes6
+from adele.numfmt import nearest_int
 
 logger = logging.getLogger("adele.tetgrid")
 
@@ -220,7 +221,7 @@ class TetGrid(nn.Module):
             r = self.radius * (1.0 + self.cage_margin) * (1.0 + 0.05 * rng.random(cage_points))
             return c + d * r[:, None]
         a = self.half_extent * (1.0 + self.cage_margin)
-        k = max(2, int(round(math.sqrt(max(cage_points - 8, 6) / 6.0))))
+        k = max(2, nearest_int(math.sqrt(max(cage_points - 8, 6) / 6.0)))
         u = (np.arange(k) + 0.5) / k * 2.0 - 1.0
         uu, vv = np.meshgrid(u, u, indexing="ij")
         faces = []

@@ -215,11 +215,11 @@ def _red_cell_snippet(F: int, pair: int) -> str:
     neighbouring pixels share the coarse levels' cells), so many of a warp's 32 lanes scatter into the
     same 8 rows: one float reduction per lane to one address serialises in L2. Here (CUDA) the lanes are
     cut into runs: a lane starts a new run unless the previous lane is active and has the same 8 rows;
-    each run's contributions are summed by a segmented suffix sum (5 shuffle rounds; lane i adds lane
+    each run's contributions are summed by a segmented suffix sum (5 shuffle steps; lane i adds lane
     i + k's partial sum while that is inside its run) and only the run's first lane issues the 8 row
     reductions (x pairs merged as :func:`_row_ops`' ``red_pair`` with ``pair`` bit 1). A warp without a
     repeated cell skips the sums (one uniform branch). Equal rows, not equal cells, define a run, so a
-    hash collision cannot mis-add. The products ``w[c] * go[f]`` round as the element-wise path's; only
+    hash collision cannot mis-add. The products ``w[c] * go[f]`` are rounded as the element-wise path's; only
     the summation order of the table gradient changes (it is not fixed with atomics anyway). On the CPU
     (and GPUs before sm_70, which lack the warp-synchronous intrinsics) every lane is its own run (same
     code for the reductions)."""

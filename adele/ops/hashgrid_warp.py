@@ -51,7 +51,7 @@ The kernels are generated in :mod:`adele.ops._hashgrid_kernels`; this module hol
 tables, variant choice, launches, the autograd functions).
 
 Where the time goes (H100, 2^20 uniform random points, 16 levels x 2 features, T = 2^19; Nsight
-Compute, twenty-first round): the forward (0.84 ms) runs at 96% and the backward (1.31 ms) at 94% of the
+Compute): the forward (0.84 ms) runs at 96% and the backward (1.31 ms) at 94% of the
 L2 cache's peak throughput. The forward's L2 traffic is the table gathers (~5 sectors per point and
 level: the four x-pairs, three in four of them within one 32-byte sector), the backward's the reductions
 (~6 per point and level: one per x-pair in one 16-byte block, two otherwise). A 2^14 table, with
@@ -91,7 +91,7 @@ Autograd:
 Trilinear weights are formed as ``w_x * (w_y * w_z)``, bit-identical to the torch back end's
 ``(w_z * w_y) * w_x``. Kernels are compiled per variant (F in {1, 2, 4, 8}, ``lpt``, ``vec``,
 ``pair``, ``maxreg``, CPU/CUDA; one Warp module each, built on first use) with FMA contraction disabled
-(``fuse_fp=False``) so that ``u * scale + 0.5`` rounds exactly like the torch back end and both pick
+(``fuse_fp=False``) so that ``u * scale + 0.5`` is rounded exactly like the torch back end and both pick
 the same cell. Index arithmetic is int32: ``P * L * 3 < 2^31`` is required (about 44M points for 16
 levels; larger batches raise).
 """

@@ -41,6 +41,7 @@ from .. import __version__
 from ..config import ConfigError, resolve_config_path
 from ..data.imageio import is_image_file
 from . import sfm
+from ..numfmt import decimals
 
 # image files COLMAP's reader decodes (EXR / HDR are refused: SfM wants 8-bit photos)
 PHOTO_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")
@@ -263,7 +264,7 @@ def _process(args, argv, pycolmap, stage, out, base, masks, names, photo_dir, t0
     sfm.undistort(res.model_dir, photo_dir, stage)
     if masks is not None:
         sfm.undistort_masks(res.model_dir, masks, os.path.join(stage, "masks"))
-    res.times_s["undistortion"] = round(time.perf_counter() - t, 2)
+    res.times_s["undistortion"] = decimals(time.perf_counter() - t, 2)
     # keep the estimated model, drop the feature database (large) and extracted video frames
     os.remove(os.path.join(work, "database.db"))
     shutil.rmtree(os.path.join(work, "models"), ignore_errors=True)
@@ -294,7 +295,7 @@ def _process(args, argv, pycolmap, stage, out, base, masks, names, photo_dir, t0
         "matcher": res.matcher,
         "features": args.features,
         "masks": masks is not None,
-        "times_s": {**res.times_s, "total": round(time.perf_counter() - t0, 2)},
+        "times_s": {**res.times_s, "total": decimals(time.perf_counter() - t0, 2)},
     }
     with open(os.path.join(stage, MARKER), "w") as f:
         json.dump(info, f, indent=1)

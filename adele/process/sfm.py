@@ -14,7 +14,7 @@ defaults) registered 10.
 Sequential matching pairs each image with the next ``sequential_overlap`` ones (and quadratically farther
 ones), without COLMAP's loop detection (it needs a vocabulary tree file): a video that comes back to its
 start is not closed, and its ends drift (a 24-frame orbit of the demo solid: camera centres within 1.7 % of
-the orbit radius, 0.8 % with exhaustive matching; tests/test_process.py).
+the orbit radius, 0.8 % with exhaustive matching; tests/e2e/test_process.py).
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from typing import Callable, Optional
 
 import numpy as np
+from adele.numfmt import decimals
 
 CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
 MATCHERS = ("auto", "exhaustive", "sequential")
@@ -82,7 +83,7 @@ def _stage(opts: SfmOptions, name: str, times: dict):
             self.t = time.perf_counter()
 
         def __exit__(self, *exc):
-            times[name] = round(time.perf_counter() - self.t, 2)
+            times[name] = decimals(time.perf_counter() - self.t, 2)
             if exc[0] is None:
                 opts.log(f"adele-process: {name}: {times[name]:.1f} s")
 
@@ -197,7 +198,7 @@ def read_mask(path: str) -> np.ndarray:
     from ..data.imageio import read_image
 
     m = read_image(path)[:, :, :3].mean(axis=2)
-    return np.round(np.clip(m, 0, 1) * 255).astype(np.uint8)
+    return np.rint(np.clip(m, 0, 1) * 255).astype(np.uint8)
 
 
 def undistort_masks(model_dir: str, masks: dict, out_dir: str, progress: bool = True) -> None:

@@ -12,6 +12,7 @@ import os
 from typing import Optional
 
 import numpy as np
+from adele.numfmt import nearest_int
 
 
 class VideoError(ValueError):
@@ -46,11 +47,11 @@ def select_frames(n_frames: int, video_fps: float, fps: Optional[float] = None, 
     if count is not None:
         if count <= 0:
             raise ValueError(f"count must be > 0, got {count}")
-        return sorted({int(round(x)) for x in np.linspace(0, n_frames - 1, min(count, n_frames))})
+        return sorted({nearest_int(x) for x in np.linspace(0, n_frames - 1, min(count, n_frames))})
     if not fps > 0 or not video_fps > 0:
         raise ValueError(f"fps must be > 0 (video: {video_fps} fps), got {fps}")
     step = video_fps / fps
-    return sorted({int(round(k * step)) for k in range(int(np.floor((n_frames - 1) / step)) + 1)})
+    return sorted({nearest_int(k * step) for k in range(int(np.floor((n_frames - 1) / step)) + 1)})
 
 
 def _frames_ffmpeg(path: str):
@@ -81,16 +82,18 @@ def _frames_opencv(path: str):
     n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
     fps = float(cap.get(cv2.CAP_PROP_FPS))
     size = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+    reader = [cap]  # the generator owns the capture: dropping it closes the file (OpenCV's destructor)
+    del cap
 
     def frames():
         try:
             while True:
-                ok, bgr = cap.read()
+                ok, bgr = reader[0].read()
                 if not ok:
                     return
                 yield bgr[:, :, ::-1]
         finally:
-            cap.release()
+            reader.clear()
 
     return n, fps, size, frames()
 

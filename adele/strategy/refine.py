@@ -29,6 +29,7 @@ import torch
 
 from adele.model.tetgrid import TetGrid
 from adele.model.tetmesh import GridUpdate, one_ring_mask
+from adele.numfmt import nearest_int
 
 logger = logging.getLogger("adele.tetgrid")
 
@@ -123,7 +124,7 @@ def _refresh_pending(grid: TetGrid) -> int:
 @torch.no_grad()
 def densify(grid: TetGrid, fraction: float = 0.5, max_points: int = 1_000_000, generator: torch.Generator | None = None,
             optimizer=None, rebuild: bool = True, min_barycentric: float = 1e-3) -> GridUpdate:
-    """Insert one point into each of K sampled tets of ``grid``, K = min(round(fraction * M), max_points - N).
+    """Insert one point into each of K sampled tets of ``grid``, K = min(nearest_int(fraction * M), max_points - N).
 
     Tets are sampled without replacement with probability proportional to the mean ``grad_ema`` of their
     corners (Efraimidis-Spirakis keys; zero-weight tets only fill up when fewer than K tets have weight,
@@ -152,7 +153,7 @@ def densify(grid: TetGrid, fraction: float = 0.5, max_points: int = 1_000_000, g
     else:
         kept, eligible, n_base = None, None, n
     m = grid.num_tets if eligible is None else int(eligible.shape[0])
-    k = max(0, min(int(round(fraction * m)), int(max_points) - n_base))
+    k = max(0, min(nearest_int(fraction * m), int(max_points) - n_base))
     if k <= 0:
         logger.info("tetgrid densify: nothing to insert (N=%d, max_points=%d, fraction=%.3f)", n_base, max_points,
                     fraction)

@@ -73,7 +73,7 @@ def init_from_env(device_spec: str) -> tuple[DistContext, str]:
 
 
 def shard(items: list, ctx: DistContext) -> list:
-    """This rank's disjoint share of ``items`` (round robin). Requires ``len(items) % world == 0`` so every
+    """This rank's disjoint share of ``items`` (every world-th item, starting at the rank). Requires ``len(items) % world == 0`` so every
     rank's loss is a mean over the same number of views (the average of the means is then the global mean)."""
     if not ctx.enabled:
         return list(items)

@@ -57,7 +57,7 @@ class RunLogger:
         """``image``: uint8 [H,W,3] (numpy or torch, row 0 at the top) at iteration ``step``."""
 
     def close(self) -> None:
-        """Flush and release the back end."""
+        """Flush and close the back end."""
 
     def log_final(self, step: int, metrics: dict, run_dir: str) -> None:
         """The final metrics (:func:`final_scalars`) and the test previews ``run_dir/previews/final_test*.png``."""

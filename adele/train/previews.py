@@ -109,7 +109,7 @@ def preview_grid(gt, render: dict, max_rows: int = 4) -> np.ndarray:
 
 
 def preview_grid_u8(gt, render: dict, max_rows: int = 4, labels: Optional[Sequence[str]] = None) -> torch.Tensor:
-    """:func:`preview_grid` quantised to uint8 ``round(255 x)`` on the render's device (a GPU does the
+    """:func:`preview_grid` quantised to uint8 (the nearest integer to ``255 x``) on the render's device (a GPU does the
     per-pixel work; the host gets a quarter of the float bytes), for :func:`write_png`. ``labels`` (e.g.
     :data:`PANEL_LABELS`): one name per panel, drawn in a :func:`label_strip` above the grid
     ([LABEL_HEIGHT + rows*H, 5*W, 3])."""

@@ -6,7 +6,7 @@ under torchrun) is therefore restricted to what torch's weights-only unpickler r
 ``int``, ``float``, ``str``, and ``dict`` / ``OrderedDict`` (a module state_dict keeps its
 ``_metadata``) / ``list`` / ``tuple`` of those. numpy arrays and scalars (the numpy RNG states, the
 view sampler's permutation) are written as a tagged dict holding their bytes in a uint8 tensor
-(:func:`encode`) and rebuilt exactly by :func:`decode`, so a round trip is bit-identical. Any other
+(:func:`encode`) and rebuilt exactly by :func:`decode`, so encoding then decoding is bit-identical. Any other
 object is refused when writing (``TypeError`` naming where it sits in the state), not when reading.
 
 Files of an older adele pickled numpy arrays directly. :data:`LEGACY_GLOBALS` names exactly the numpy

@@ -4,7 +4,7 @@
 With ``enabled=True`` every stage boundary synchronises the device (``torch.cuda.synchronize`` +
 ``wp.synchronize_device`` on CUDA; nothing on CPU) so the wall times are attributable, and each stage is
 also a ``torch.profiler.record_function`` range so a chrome trace shows the same names. ``sync=False``
-keeps the ranges without the synchronisation (``benchmarks/diag_gpu_idle.py``: where a real step leaves
+keeps the ranges without the synchronisation (``benchmarks/diag/diag_gpu_idle.py``: where a real step leaves
 the GPU idle).
 
 Nested stages are allowed; a stage's time includes its children (``profile`` reports both).

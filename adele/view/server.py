@@ -40,6 +40,7 @@ import torch
 
 from adele.view import require_viser
 from adele.view.snapshot import COLOR_MODES
+from adele.numfmt import nearest_int
 
 log = logging.getLogger("adele.view")
 
@@ -70,7 +71,7 @@ def thumbnails(images: torch.Tensor, max_side: int = THUMBNAIL_MAX_SIDE) -> np.n
     H, W = images.shape[1:3]
     s = min(1.0, max_side / max(H, W))
     if s < 1.0:
-        images = downscale_images(images.float(), (max(1, round(H * s)), max(1, round(W * s))))
+        images = downscale_images(images.float(), (max(1, nearest_int(H * s)), max(1, nearest_int(W * s))))
     return to_uint8(images)
 
 

@@ -251,7 +251,7 @@ def test_repair_no_move_and_large_move():
     p = rng.random((n, 3))
     old = dw.triangulate_warp(p, device="cpu").tets
     res = dw.repair(p, old, device="cpu")
-    assert res.repaired and res.n_recomputed == 0 and res.rounds == 0
+    assert res.repaired and res.n_recomputed == 0 and res.passes == 0
     np.testing.assert_array_equal(res.tets, old)
     # a move of 0.3 spacings inverts tets and moves hull points; still equal to a fresh triangulation
     p3 = p + 0.3 * spacing(n) * rng.normal(size=p.shape)
@@ -409,9 +409,9 @@ def test_adaptive_grid_refines_crowded_cells_same_tets(device):
     pts = np.concatenate([d * (0.35 + 0.01 * rng.random(3200))[:, None], rng.random((800, 3)) - 0.5])
     a = dw.triangulate_warp(pts, device=device, adaptive=False)
     b = dw.triangulate_warp(pts, device=device, adaptive=True)
-    assert "grid_rounds" not in a.info
-    rounds = b.info["grid_rounds"]
-    assert len(rounds) >= 2 and rounds[0][2] > 3 * 7.0 and rounds[-1][2] < rounds[0][2] / 2
+    assert "grid_passes" not in a.info
+    passes = b.info["grid_passes"]
+    assert len(passes) >= 2 and passes[0][2] > 3 * 7.0 and passes[-1][2] < passes[0][2] / 2
     assert np.prod(b.info["grid_dims"]) > np.prod(a.info["grid_dims"])
     assert a.certified and b.certified and same_as_scipy(pts, b.tets)
     np.testing.assert_array_equal(tet_set(a.tets), tet_set(b.tets))
@@ -429,10 +429,10 @@ def test_adaptive_grid_environment_default(monkeypatch):
     d = rng.normal(size=(1500, 3))
     pts = np.concatenate([d / np.linalg.norm(d, axis=1, keepdims=True) * 0.35, rng.random((300, 3)) - 0.5])
     monkeypatch.setenv("ADELE_DELAUNAY_ADAPTIVE", "1")
-    assert len(dw.WarpDelaunay(pts, device="cpu").grid_rounds) >= 2
-    assert dw.WarpDelaunay(pts, device="cpu", adaptive=False).grid_rounds == []
+    assert len(dw.WarpDelaunay(pts, device="cpu").grid_passes) >= 2
+    assert dw.WarpDelaunay(pts, device="cpu", adaptive=False).grid_passes == []
     monkeypatch.setenv("ADELE_DELAUNAY_ADAPTIVE", "0")
-    assert dw.WarpDelaunay(pts, device="cpu").grid_rounds == []
+    assert dw.WarpDelaunay(pts, device="cpu").grid_passes == []
     monkeypatch.setenv("ADELE_DELAUNAY_ADAPTIVE", "yes please")
     with pytest.raises(ValueError, match="ADELE_DELAUNAY_ADAPTIVE"):
         dw.WarpDelaunay(pts, device="cpu")
