@@ -40,11 +40,11 @@ render:
   target_samples: 12288
 
 train:
-  iterations: 1500
+  iterations: 3000          # cow_100, 2-core CPU: 1500 gave Chamfer 0.0028 / 25.8 dB, 3000 give 0.0025 / 26.9 dB
   joint_iterations: 600
   anneal_start: 150
   anneal_end: 600
-  batch_images: 4           # 2 gave Chamfer 0.0042 / PSNR 24.8 dB on cow_100, 4 gives 0.0027 / 26.4 dB
+  batch_images: 4           # 2 per step gave Chamfer 0.0042 / PSNR 24.8 dB (1500 iterations)
   grad_accum: 1
   lr_warmup: 100
   lr_final_factor: 0.1

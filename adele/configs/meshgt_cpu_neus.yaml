@@ -1,6 +1,6 @@
 # NeuS-only counterpart of meshgt_cpu.yaml (the same schedule and budget, the volumetric branch alone, as the
-# ablation "w/o mesh-based rendering"); its mesh is extracted by marching tets on a 64^3 lattice (262,144
-# points, more than the 80,000 of meshgt_cpu.yaml's final grid) instead of the static initial grid:
+# ablation "w/o mesh-based rendering"); its mesh is extracted by marching tets on a 128^3 lattice (2.1M
+# points, more than the 80,000 allowed in meshgt_cpu.yaml's grid) instead of the static initial grid:
 #   adele-train --config configs/meshgt_cpu_neus.yaml --device cpu --out runs/cow_100_neus \
 #       data.path=../shared/data/meshgt/cow_100
 base: meshgt_cpu.yaml
@@ -10,4 +10,4 @@ render:
   mesh: false
 
 eval:
-  dense_extraction: 64
+  dense_extraction: 128
