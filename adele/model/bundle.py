@@ -37,9 +37,10 @@ def _null_timer(_name):
 
 
 def apply_run_settings(cfg: Config, device) -> None:
-    """The process-wide settings of a run (as :class:`adele.train.trainer.Trainer` sets them): the global torch,
-    numpy and Python RNGs seeded with ``train.seed``, deterministic algorithms with ``train.deterministic``, and
-    on CUDA the TF32 matmul flag of ``train.tf32`` (``device``: a :class:`adele.device.Device`)."""
+    """The process-wide settings of a run, applied by the trainer and by a model loaded for a scene: the global
+    torch, numpy and Python RNGs seeded with ``train.seed``, deterministic algorithms with
+    ``train.deterministic``, and on CUDA the TF32 matmul flag of ``train.tf32`` (``device``: a
+    :class:`adele.device.Device`)."""
     t = cfg.train
     torch.manual_seed(t.seed)
     np.random.seed(t.seed % (2**32))

@@ -28,7 +28,6 @@ diffuse-albedo protocol of the evaluation).
 from __future__ import annotations
 
 import contextlib
-import sys
 from dataclasses import dataclass
 from typing import Callable, Optional
 
@@ -40,11 +39,7 @@ from adele.device import PendingInt
 from adele.ops.antialias import antialias as aa_op
 from adele.ops.interpolate import interpolate
 from adele.ops.offset_sampling import offset_sample
-import adele.ops.rasterize  # noqa: F401 -- the module itself, see _rasterize_module
-
-# the rasterizer's module itself (adele.ops re-exports its function under the module's name), looked up at
-# call time as the function-local imports before did, so that a patched adele.ops.rasterize.rasterize is used
-_rasterize_module = sys.modules["adele.ops.rasterize"]
+from adele.ops.rasterize import rasterize
 
 ShadeFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -237,7 +232,7 @@ def rasterize_views(verts: torch.Tensor, faces: torch.Tensor, cams: Cameras, *, 
     with T("clip"):
         pos = cams.world_to_clip(verts)  # [B,K,4]
     with T("rasterize"):
-        rast, _ = _rasterize_module.rasterize(None, pos, faces, (H, W), cull=1 if cull_backfaces else 0)
+        rast, _ = rasterize(None, pos, faces, (H, W), cull=1 if cull_backfaces else 0)
     with T("interpolate"):
         if vertex_attr is None:
             attr = torch.cat([verts, vertex_normals(verts, faces)], -1).contiguous()  # [K,6]
@@ -381,7 +376,7 @@ def render_vertex_colors(verts: torch.Tensor, faces: torch.Tensor, cams: Cameras
     ``depth`` [B,H,W] camera z and ``normal`` [B,H,W,3] unit world normals (0 where empty)."""
     faces = faces.to(torch.int32).contiguous()
     pos = cams.world_to_clip(verts)
-    rast, _ = _rasterize_module.rasterize(None, pos, faces, (cams.height, cams.width))
+    rast, _ = rasterize(None, pos, faces, (cams.height, cams.width))
     vn = vertex_normals(verts, faces)
     attr = torch.cat([colors.to(verts.dtype), vn, verts], -1).contiguous()
     feat, _ = interpolate(attr, rast, faces)

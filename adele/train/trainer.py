@@ -41,7 +41,6 @@ from __future__ import annotations
 import logging
 import math
 import os
-import random
 import time
 from dataclasses import dataclass, field
 from typing import Optional
@@ -52,7 +51,7 @@ import torch
 from adele.config import Config, to_dict
 from adele.device import peak_memory, resolve_device
 from adele.model.assembly import BaseSDFError, distill_base_sdf
-from adele.model.bundle import ModelBundle, build_fields
+from adele.model.bundle import ModelBundle, apply_run_settings, build_fields
 from adele.model.bundle import build_grid as build_tet_grid
 from adele.model.roi import ROI, cover_roi_clip_planes, scene_roi
 from adele.render.mesh import EmptyMeshError, rasterize_views, shade_views, vertex_normals
@@ -166,16 +165,10 @@ class Trainer:
         self.dist = dist or SINGLE  # torch.distributed context (adele.train.distributed); SINGLE = one process
         self.schedule = Schedule(cfg)
         self.strategy = GridStrategy(cfg)
+        apply_run_settings(cfg, self.device)  # global seeds (checkpointed), deterministic, tf32: as a loaded model
         t = cfg.train
-        torch.manual_seed(t.seed)
-        np.random.seed(t.seed % (2**32))
-        random.seed(t.seed)  # checkpointed with the others: two fresh runs of one config hold the same state
         self.np_rng = np.random.default_rng(t.seed)
         self.gen = torch.Generator(device=dev).manual_seed(t.seed + 1)
-        if t.deterministic:
-            torch.use_deterministic_algorithms(True, warn_only=True)
-        if self.device.is_cuda:  # process-wide flag, so set it either way (no leak between trainers)
-            torch.backends.cuda.matmul.allow_tf32 = bool(t.tf32)
 
         tr = scene.train
         # seconds of each part of the build, logged at the end (the H100 run's log shows 6-8 s between the

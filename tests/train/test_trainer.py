@@ -700,11 +700,9 @@ def test_cull_backfaces_gives_the_same_step(scene, monkeypatch):
     """Training renders cull back faces when every camera is outside the grid (the trainer decides:
     ``Trainer.cull_backfaces``); that trains exactly like not culling: the cameras are outside the closed
     marching-tets mesh, so no back face was ever visible."""
-    import importlib
-
+    import adele.render.mesh as R
     from adele.train.trainer import Trainer
 
-    R = importlib.import_module("adele.ops.rasterize")  # the module (the package re-exports the function)
     culls, real = [], R.rasterize
     monkeypatch.setattr(R, "rasterize", lambda *a, cull=0, **k: culls.append(cull) or real(*a, cull=cull, **k))
     out = []
