@@ -197,6 +197,12 @@ class TrainConfig:
     lambda_vol_end: float = 0.0
     batch_images: int = 4
     grad_accum: int = 4
+    # the micro-batches of one step are rendered together, as many at a time (a divisor of grad_accum) as keep
+    # the images of one such pass at most this many pixels: the loss and its gradient are the micro-batches'
+    # (each pass's loss is the mean of its micro-batches' losses, weighted by their number), computed with
+    # fewer, larger launches; the random draws come in another order. 0 = one micro-batch at a time. The
+    # default renders DTU's 4 x 4 images of 400x300 in one pass and those of 800x600 one micro-batch at a time
+    pass_pixels: int = 2_000_000
     lr: float = 1e-2  # everything except grid positions
     lr_inv_variance: Optional[float] = None  # None: same as lr
     lr_offset_sigma: Optional[float] = None

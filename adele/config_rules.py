@@ -261,6 +261,7 @@ RULES: dict[str, Rule] = {
     "train.lambda_vol_end": number(0.0),
     "train.batch_images": integer(1),
     "train.grad_accum": integer(1),
+    "train.pass_pixels": integer(0),
     "train.lr": positive(),
     "train.lr_inv_variance": positive(optional=True),
     "train.lr_offset_sigma": positive(optional=True),

@@ -633,27 +633,30 @@ def render_rays_chunked(rays_o, rays_d, field, color_fn, inv_s, chunk: int = 409
 # ----------------------------------------------------------------------------------------------
 
 
-def eikonal_loss(grad: torch.Tensor) -> torch.Tensor:
-    """``mean((|grad f| - 1)^2)`` over samples (0 for no samples)."""
+def eikonal_loss(grad: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
+    """``mean((|grad f| - 1)^2)`` over samples (0 for no samples); with ``weights`` [S] the weighted sum
+    instead (weights that sum to 1 per group of samples give the mean of the group means)."""
     if grad.shape[0] == 0:
         return grad.new_zeros(())
-    return ((grad.norm(dim=-1) - 1.0) ** 2).mean()
+    e = (grad.norm(dim=-1) - 1.0) ** 2
+    return e.mean() if weights is None else (e * weights).sum()
 
 
 def neus_losses(out: dict, gt_rgb: torch.Tensor, gt_mask: torch.Tensor | None = None, lambda_photo: float = 10.0,
-                lambda_mask: float = 1.0, lambda_eik: float = 0.1) -> dict:
+                lambda_mask: float = 1.0, lambda_eik: float = 0.1, eikonal_weights: torch.Tensor | None = None) -> dict:
     """Volumetric loss (App. A): ``loss = 10 * mean|rgb - gt| + 1 * mean((opacity - mask)^2) + 0.1 * eikonal``.
 
     gt_rgb float [R,3], gt_mask float/bool [R] or [R,1] or None (mask term skipped). Returns dict with
     ``loss`` (weighted total), ``photo``, ``mask``, ``eikonal`` (unweighted) and ``psnr`` (of rgb; a detached
-    0-dim tensor, so that reading it is the caller's choice of host sync)."""
+    0-dim tensor, so that reading it is the caller's choice of host sync). ``eikonal_weights`` [S]: per-sample
+    weights of the eikonal term (:func:`eikonal_loss`; a pass of several micro-batches of rays)."""
     photo = (out["rgb"] - gt_rgb).abs().mean()
     if gt_mask is not None:
         m = gt_mask.reshape(-1).to(out["opacity"].dtype)
         mask = ((out["opacity"] - m) ** 2).mean()
     else:
         mask = photo.new_zeros(())
-    eik = eikonal_loss(out["eikonal_grad"])
+    eik = eikonal_loss(out["eikonal_grad"], eikonal_weights)
     loss = lambda_photo * photo + lambda_mask * mask + lambda_eik * eik
     with torch.no_grad():
         mse = ((out["rgb"] - gt_rgb) ** 2).mean().clamp_min(1e-12)

@@ -3,9 +3,10 @@
 
 - :class:`RaySampler`: random training pixels -> world rays, colours and masks (pixel centres,
   docs/conventions.md), with the random-background recomposition of ``data.background=random``.
-- :class:`VolumetricBranch`: one micro-batch of the NeuS branch: :meth:`~VolumetricBranch.start` draws the
-  rays and their jitter and queues their ray march up to its host read; :meth:`~VolumetricBranch.loss`
-  renders them and returns the volumetric losses and the render (rgb, opacity, depth, normal, samples).
+- :class:`VolumetricBranch`: one pass of the NeuS branch (``groups`` micro-batches of rays at once):
+  :meth:`~VolumetricBranch.start` draws the rays and their jitter and queues their ray march up to its host
+  read; :meth:`~VolumetricBranch.loss` renders them and returns the volumetric losses (the mean of the
+  micro-batches' losses) and the render (rgb, opacity, depth, normal, samples).
   With per-image appearance embeddings the rays are drawn from the micro-batch's views and rendered view
   by view instead.
 - :func:`volumetric_step`: one NeuS step without the optimizer (grid update, render, losses, ray-batch
@@ -102,22 +103,25 @@ class VolumetricBranch:
         cams = self.rays.cams
         return dict(near=cams.near, far=cams.far, max_samples=self.cfg.render.max_samples_per_ray)
 
-    def start(self) -> Optional[dict]:
-        """The start of the next micro-batch: its rays and jitter drawn and its ray march queued up to the
-        march's host read (:meth:`OccupancyGrid.sample_start`), for :meth:`loss` (``started=``), so that the
-        caller can queue other device work before that read. None with per-image embeddings (their rays
-        are rendered view by view)."""
+    def start(self, groups: int = 1) -> Optional[dict]:
+        """The start of the next pass of ``groups`` micro-batches: their ``groups x`` the ray batch's rays and
+        jitter drawn and their ray march queued up to the march's host read
+        (:meth:`OccupancyGrid.sample_start`), for :meth:`loss` (``started=``), so that the caller can queue
+        other device work before that read. None with per-image embeddings (their rays are rendered view by
+        view)."""
         if self.fields.embeddings is not None:
             return None
-        batch = self.split(self.rays.sample(self.ray_batch.num_rays))
+        if groups > 1 and self.world_size > 1:
+            raise ValueError("VolumetricBranch: passes of several micro-batches need a single process")
+        batch = self.split(self.rays.sample(self.ray_batch.num_rays * int(groups)))
         jit = torch.rand(batch["rays_o"].shape[0], device=batch["rays_o"].device, generator=self.gen)
         m = self._march_args()
         start = self.occ.sample_start(batch["rays_o"], batch["rays_d"], None, m["near"], m["far"], m["max_samples"],
                                       jit)
-        return {"batch": batch, "jitter": jit, "samples": start}
+        return {"batch": batch, "jitter": jit, "samples": start, "groups": int(groups)}
 
-    def loss(self, it: int, views=None, started: Optional[dict] = None) -> tuple[dict, dict]:
-        """The NeuS branch of one micro-batch at iteration ``it`` -> ``(losses, out)`` (:func:`volumetric_step`:
+    def loss(self, it: int, views=None, started: Optional[dict] = None, groups: int = 1) -> tuple[dict, dict]:
+        """The NeuS branch of one pass of ``groups`` micro-batches at iteration ``it`` -> ``(losses, out)`` (:func:`volumetric_step`:
         ``losses["loss"]`` the weighted total, ``photo`` / ``mask`` / ``eikonal`` / ``psnr``; ``out`` the
         render, ``num_samples`` among it).
 
@@ -125,21 +129,24 @@ class VolumetricBranch:
         this micro-batch's ``views`` instead and rendered view by view (the colour function of a NeuS render
         takes no per-ray input, so each view's render binds its own embedding). The background is the
         environment model when there is one. ``started``: this micro-batch's :meth:`start` (its rays,
-        jitter and queued march; the same random draws in the same order as without it)."""
+        jitter and queued march; the same random draws in the same order as without it; its own ``groups``
+        count is used)."""
         t, r = self.cfg.train, self.cfg.render
         f = self.fields
         bg = f.background if f.env is not None else self.background
         common = self._march_args()
         if f.embeddings is None:
             if started is None:
-                started = self.start()
+                started = self.start(groups)
             return volumetric_step(
                 f, f.color, f.variance, self.occ, started["batch"], it, ray_batch=self.ray_batch,
                 cos_anneal_end=r.cos_anneal_end, bg_color=bg, lambda_photo=t.lambda_photo, lambda_mask=t.lambda_mask,
                 lambda_eik=t.lambda_eik, update_grid=False, generator=self.gen, jitter=started["jitter"],
-                samples=started["samples"], **common)
+                samples=started["samples"], groups=started.get("groups", 1), **common)
         if views is None:
             raise ValueError("VolumetricBranch.loss: per-image embeddings need the micro-batch's views")
+        if groups != 1:
+            raise ValueError("VolumetricBranch.loss: per-image embeddings render one micro-batch at a time")
         n = max(self.ray_batch.num_rays // self.world_size, 1)
         batch = self.rays.sample(n, views=views)
         jit = torch.rand(n, device=batch["rays_o"].device, generator=self.gen)
@@ -172,7 +179,7 @@ def volumetric_step(field, color_fn, inv_s, occ_grid: OccupancyGrid, batch: dict
                     cos_anneal_end: int = 0, bg_color=None, lambda_photo: float = 10.0, lambda_mask: float = 1.0,
                     lambda_eik: float = 0.1, early_stop_eps: float = 0.0, jitter: bool = True, near: float = 0.0,
                     far: float = 1e10, max_samples: int = MAX_SAMPLES_DEFAULT, update_grid: bool = True,
-                    generator: torch.Generator | None = None, samples=None) -> tuple[dict, dict]:
+                    generator: torch.Generator | None = None, samples=None, groups: int = 1) -> tuple[dict, dict]:
     """One NeuS branch step without the optimizer: grid update (every ``occ_grid.update_every``, once per
     iteration; ``update_grid=False`` skips it), jittered render of ``batch`` (dict: rays_o, rays_d float32
     [R,3]; rgb [R,3]; optional mask [R], bg_color), losses (mask term only when ``batch`` has "mask"),
@@ -180,7 +187,9 @@ def volumetric_step(field, color_fn, inv_s, occ_grid: OccupancyGrid, batch: dict
     ``lambda_vol * losses["loss"]``. Grid updates evaluate the field under no_grad; ``generator`` drives
     the grid's cell sampling and the ray jitter. ``jitter``: True (drawn here), False, or the float32 [R]
     offsets themselves; ``samples``: the march of ``batch``'s rays already started with those offsets
-    (:func:`render_rays`; then ``update_grid`` must be False)."""
+    (:func:`render_rays`; then ``update_grid`` must be False). ``groups``: ``batch`` holds that many
+    micro-batches of rays one after another (equally many each): the losses are the mean of their losses
+    (the eikonal term averaged over each one's samples) and the ray batch is updated once per micro-batch."""
     if update_grid:
         occ_grid.update(field, inv_s, iteration, step_size, generator=generator)
     bg = batch.get("bg_color", bg_color)
@@ -192,10 +201,28 @@ def volumetric_step(field, color_fn, inv_s, occ_grid: OccupancyGrid, batch: dict
     out = render_rays(batch["rays_o"], batch["rays_d"], field, color_fn, inv_s, occ_grid, step_size=step_size,
                       bg_color=bg, cos_anneal_ratio=cos_anneal_ratio(iteration, cos_anneal_end), jitter=jit,
                       early_stop_eps=early_stop_eps, near=near, far=far, max_samples=max_samples, samples=samples)
-    losses = neus_losses(out, batch["rgb"], batch.get("mask"), lambda_photo, lambda_mask, lambda_eik)
+    groups = max(int(groups), 1)
+    eik_w = group_sample_weights(out["samples"], R, groups) if groups > 1 and out["num_samples"] > 0 else None
+    losses = neus_losses(out, batch["rgb"], batch.get("mask"), lambda_photo, lambda_mask, lambda_eik,
+                         eikonal_weights=eik_w)
     if ray_batch is not None:
-        ray_batch.update(out["num_samples"], R)
+        for _ in range(groups):  # as if the micro-batches had come one by one, each with the mean sample count
+            ray_batch.update(out["num_samples"] / groups, R // groups)
     return losses, out
+
+
+def group_sample_weights(samples, num_rays: int, groups: int) -> torch.Tensor:
+    """Per-sample weights [S] that turn a weighted sum over the samples of ``num_rays`` rays (``groups``
+    consecutive groups of ``num_rays // groups`` rays) into the mean over the groups of each group's sample
+    mean: ``1 / (groups * samples in the sample's group)`` (a group without samples adds 0, as the eikonal
+    term of an empty micro-batch does). ``samples``: :class:`adele.ops.occupancy.PackedSamples` (``ray_idx``
+    [S], ``ray_count`` [R])."""
+    if num_rays % groups:
+        raise ValueError(f"group_sample_weights: {num_rays} rays do not split into {groups} equal groups")
+    per = num_rays // groups
+    counts = samples.ray_count.long().reshape(groups, per).sum(1)  # [groups]
+    w = 1.0 / (groups * counts.clamp_min(1).double())
+    return w.float()[samples.ray_idx.long() // per]
 
 
 def _params(*mods):

@@ -59,6 +59,17 @@ class Schedule:
             return max(lo, 1)
         return int(rng.integers(lo, hi + 1))
 
+    # ----------------------------------------------------------------------------- micro-batches per pass
+    def micro_batches_per_pass(self, image_pixels: int, merge: bool = True) -> int:
+        """How many of a step's ``train.grad_accum`` micro-batches are rendered together: the largest divisor
+        ``m`` of grad_accum with ``m * batch_images * image_pixels <= train.pass_pixels`` (at least 1; 1 when
+        ``pass_pixels`` is 0 or ``merge`` is False)."""
+        t = self.cfg.train
+        accum, per = max(int(t.grad_accum), 1), max(int(t.batch_images), 1) * max(int(image_pixels), 1)
+        if not merge or int(t.pass_pixels) <= 0:
+            return 1
+        return max([m for m in range(1, accum + 1) if accum % m == 0 and m * per <= int(t.pass_pixels)], default=1)
+
     # ----------------------------------------------------------------------------- run events
     def checkpoint(self, it: int) -> bool:
         e = self.cfg.train.checkpoint_every

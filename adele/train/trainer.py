@@ -5,17 +5,21 @@ One optimiser step (:meth:`Trainer.step`) reads top-down::
     lambda_mesh, lambda_vol = schedule.weights(it);  N ~ U{1..3}
     sdf   = grid.force_cage_positive(SDF(grid.points))          # SDF at tet vertices, cage > 0
     mesh  = marching_tets(grid.points, topology, sdf)            # watertight mesh, differentiable
-    for each of grad_accum micro-batches of batch_images views:
+    for each pass of m of the grad_accum micro-batches (m * batch_images views, train.pass_pixels):
         rast  = rasterize(cameras.world_to_clip(mesh.verts), faces)   # adele.render.mesh
         rgb   = sum_i w_i colour(x_i, d, n) over N depth-offset samples; antialias(rgb, coverage)
-        loss  = lambda_mesh (10 L1 + 1 mask MSE [+ fairness]) + lambda_vol NeuS(rays)   # adele.render.volumetric
-        loss.backward()        # per micro-batch; mesh-vertex grads accumulate on a detached leaf
+        loss  = lambda_mesh (10 L1 + 1 mask MSE [+ fairness]) + lambda_vol NeuS(m x rays)   # adele.render.volumetric
+        (m / grad_accum * loss).backward()   # mesh-vertex grads accumulate on a detached leaf
     mesh.verts.backward(accumulated grad)   # one backward through MT + SDF at the grid vertices
     AdamW step (grid points lr 1e-4, everything else 1e-2); clamp      # adele.train.optim
     densify / prune / Delaunay rebuild per schedule                     # adele.strategy.GridStrategy
 
 The marching-tets mesh is shared by the micro-batches of one step (the parameters do not change
-between them, so this equals per-micro-batch extraction) and its graph is backpropagated once.
+between them, so this equals per-micro-batch extraction) and its graph is backpropagated once. A pass of
+m micro-batches computes their mean loss in one go: every loss term is a mean over equally many pixels
+or rays per micro-batch (the NeuS eikonal term is averaged per micro-batch), so m / grad_accum times it is
+what the m micro-batches would add one by one; fewer, larger launches leave the host less to do, which is
+what bounds a step on images of 400x300 (H100: GPU busy 66 of 197 ms of a profiled hybrid step).
 
 The model itself -- fields, grid, config, ROI -- is :attr:`Trainer.model` (:class:`adele.model.bundle.ModelBundle`);
 the loop around the steps (logging, checkpoints, previews, SIGINT, the final evaluation) is
@@ -129,17 +133,20 @@ class StepSums:
     vol_psnr: Optional[torch.Tensor] = None
     terms: dict = field(default_factory=dict)
 
-    def add_loss(self, v: torch.Tensor) -> None:
-        self.loss = v.detach() if self.loss is None else self.loss + v.detach()
+    def add_loss(self, v: torch.Tensor, weight: int = 1) -> None:
+        v = v.detach() * weight if weight != 1 else v.detach()
+        self.loss = v if self.loss is None else self.loss + v
 
     def add_psnr(self, p: torch.Tensor) -> None:
         self.psnr = p if self.psnr is None else self.psnr + p
         self.n_psnr += 1
 
-    def add_terms(self, terms: dict, prefix: str = "") -> None:
+    def add_terms(self, terms: dict, prefix: str = "", weight: int = 1) -> None:
+        """Add the unweighted terms of a pass of ``weight`` micro-batches (their mean): ``weight`` times."""
         for name, v in terms.items():
             k = prefix + name
-            self.terms[k] = v.detach() if k not in self.terms else self.terms[k] + v.detach()
+            v = v.detach() * weight if weight != 1 else v.detach()
+            self.terms[k] = v if k not in self.terms else self.terms[k] + v
 
 
 class Trainer:
@@ -212,6 +219,11 @@ class Trainer:
         # ties at silhouettes) for about half the rasterizer's triangle work
         self.cull_backfaces = bool(grid.outside_hull(tr.cameras.centers).all())
         self.background = self.model.background  # [3] on the device
+        # micro-batches rendered together per pass (train.pass_pixels); one at a time for distributed training
+        # (each rank's share of a micro-batch) and per-image embeddings (their rays are rendered view by view)
+        self.pass_size = self.schedule.micro_batches_per_pass(
+            int(self.images.shape[1] * self.images.shape[2]),
+            merge=not self.dist.enabled and fields.embeddings is None)
         lap("images to the device")
         log.info("trainer build %.2f s: %s", clock[-1] - clock[0], ", ".join(parts))
         # data.background=random (with masks): every training image / ray gets a fresh random background
@@ -295,6 +307,7 @@ class Trainer:
         n_off = self.schedule.offset_samples(self.np_rng)
         stats = {"lambda_mesh": lam_mesh, "lambda_vol": lam_vol, "n_offset": n_off}
         accum = max(int(self.cfg.train.grad_accum), 1)
+        m = self.pass_size  # micro-batches per pass, a divisor of accum
         sums = StepSums()  # loss and PSNR stay on the device until one host read after the micro-batches
         # the SDF network's weight-normalised weights are built once for all of this step's evaluations (grid
         # vertices, micro-batches, NeuS samples) and their gradients propagated once, before the optimiser
@@ -304,23 +317,23 @@ class Trainer:
             if lam_vol > 0:
                 with T("occupancy"):
                     self.occ.update(self.fields.sdf_net, self.fields.variance, it, generator=self.gen)
-            # micro-batch k + 1 is rasterized before micro-batch k is shaded: the covered-pixel count of k that
-            # shade_views reads then waits for k's rasterization only, while the device works on k + 1's (the
-            # torch RNG draws keep their order: rasterization draws none)
+            # pass k + 1 is rasterized before pass k is shaded: the covered-pixel count of k that shade_views
+            # reads then waits for k's rasterization only, while the device works on k + 1's (the torch RNG
+            # draws keep their order: rasterization draws none)
             pending = self._rasterize_next(sm) if sm is not None else None
-            for k in range(accum):
+            for k in range(accum // m):
                 loss, views = None, None
-                # the NeuS rays of this micro-batch and their march are queued before the mesh shading, so that
-                # the march's host read finds the device busy with that shading instead of draining its queue
+                # the NeuS rays of this pass and their march are queued before the mesh shading, so that the
+                # march's host read finds the device busy with that shading instead of draining its queue
                 # (H100, DTU 800x600 hybrid step: 199 -> 177 ms; the same computation, with the torch RNG
                 # drawing these rays and jitter before the offset samples)
                 vol_started = None
                 if lam_vol > 0 and sm is not None:
                     with T("volumetric"):
-                        vol_started = self.volumetric.start()
+                        vol_started = self.volumetric.start(groups=m)
                 if sm is not None:
                     views, ids_t, rp = pending
-                    pending = self._rasterize_next(sm) if k + 1 < accum else None
+                    pending = self._rasterize_next(sm) if k + 1 < accum // m else None
                     loss = lam_mesh * self._mesh_loss(it, sm, views, ids_t, rp, n_off, sums)
                     del rp
                 if lam_vol > 0:
@@ -328,9 +341,9 @@ class Trainer:
                     loss = lv if loss is None else loss + lv
                 if loss is None:
                     continue
-                sums.add_loss(loss)
+                sums.add_loss(loss, m)  # the pass's loss is the mean of its m micro-batches' losses
                 with T("backward"):
-                    (loss / accum).backward()  # a non-finite loss is caught below, before the optimiser step
+                    (loss * (m / accum)).backward()  # a non-finite loss is caught below, before the optimiser step
             with T("losses"):
                 self.strategy.after_backward(it, self.grid, sm.mesh if sm is not None else None)
             self._backward_mesh(sm)
@@ -383,11 +396,19 @@ class Trainer:
             return t.pin_memory().to(self.dev, non_blocking=True)
         return t.to(self.dev)
 
+    def _next_views(self) -> list:
+        """The views of the next pass: :attr:`pass_size` micro-batches of ``train.batch_images`` views (this
+        rank's share of each), in sampling order."""
+        ids = []
+        for _ in range(self.pass_size):
+            ids += shard(self.views.next(int(self.cfg.train.batch_images)), self.dist)
+        return ids
+
     def _rasterize_next(self, sm: StepMesh) -> tuple:
-        """The next micro-batch's views (this rank's share), their ids on the device and their rasterization
+        """The next pass's views (:meth:`_next_views`), their ids on the device and their rasterization
         (:func:`adele.render.mesh.rasterize_views`)."""
         with self.timers("data"):
-            ids = shard(self.views.next(int(self.cfg.train.batch_images)), self.dist)
+            ids = self._next_views()
             ids_t = self._device_index(ids)
         rp = rasterize_views(sm.verts_leaf, sm.mesh.faces, self.cams[ids_t], timers=self.timers,
                              cull_backfaces=self.cull_backfaces, vertex_attr=sm.attr_leaf)
@@ -395,8 +416,9 @@ class Trainer:
 
     def _mesh_loss(self, it: int, sm: StepMesh, views: list, ids_t: torch.Tensor, rp, n_off: int,
                    sums: StepSums) -> torch.Tensor:
-        """Shade the rasterized micro-batch ``rp`` of ``views`` and return its mesh loss (unweighted by
-        lambda_mesh); the terms and PSNR go to ``sums``, what the rasterizer saw to the strategy."""
+        """Shade the rasterized pass ``rp`` of ``views`` and return its mesh loss (unweighted by lambda_mesh;
+        the mean of its micro-batches' losses, which have equally many pixels); the terms and PSNR go to
+        ``sums``, what the rasterizer saw to the strategy."""
         T, t, r, f = self.timers, self.cfg.train, self.cfg.render, self.fields
         with T("data"):
             gt = self.images[ids_t]
@@ -411,25 +433,27 @@ class Trainer:
                           shade_checkpoint=r.shade_checkpoint, shade_budget=r.shade_budget, depth_normal=False)
         with T("losses"):
             l_mesh, terms = mesh_losses(out, gt, gtm, sm.verts_leaf, sm.mesh.faces, t)
-            sums.add_terms(terms)
+            sums.add_terms(terms, weight=self.pass_size)
             sums.add_psnr(batch_psnr(out["rgb"], gt))
             self.strategy.on_visibility(it, out["rast"][..., 3], sm.mesh)  # for the next prune
         return l_mesh
 
     def _volumetric_loss(self, it: int, views, started, sums: StepSums, stats: dict, alone: bool) -> torch.Tensor:
-        """The NeuS branch of one micro-batch (:class:`adele.render.volumetric.VolumetricBranch`; ``views``:
-        the micro-batch's, for per-image embeddings) -> its loss (unweighted by lambda_vol). ``alone``: no
-        mesh branch this step, so the volumetric PSNR is the step's."""
+        """The NeuS branch of one pass (:class:`adele.render.volumetric.VolumetricBranch`, :attr:`pass_size`
+        micro-batches of rays; ``views``: the pass's, for per-image embeddings) -> its loss (unweighted by
+        lambda_vol; the mean of its micro-batches' losses). ``alone``: no mesh branch this step, so the
+        volumetric PSNR is the step's."""
+        m = self.pass_size
         with self.timers("volumetric"):
-            if views is None and self.fields.embeddings is not None:  # this micro-batch's views
-                views = shard(self.views.next(int(self.cfg.train.batch_images)), self.dist)
-            vl, vout = self.volumetric.loss(it, views, started=started)
-            stats["vol_samples"] = int(vout["num_samples"])
+            if views is None and self.fields.embeddings is not None:  # this pass's views
+                views = self._next_views()
+            vl, vout = self.volumetric.loss(it, views, started=started, groups=m)
+            stats["vol_samples"] = int(vout["num_samples"]) // m  # per micro-batch
             sums.vol_psnr = vl["psnr"].float()  # a detached device scalar, read with the step's one host read
             if alone:
                 sums.add_psnr(sums.vol_psnr)
             sums.add_terms({name: vl[name] for name in ("photo", "mask", "eikonal") if torch.is_tensor(vl.get(name))},
-                           prefix="vol_")
+                           prefix="vol_", weight=m)
             return vl["loss"]
 
     def _backward_mesh(self, sm: Optional[StepMesh]) -> None:

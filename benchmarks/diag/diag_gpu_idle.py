@@ -223,6 +223,7 @@ def main(argv=None) -> int:
 
     a = window_parser(__doc__.split("\n\n")[0], warmup=2, top=20)
     a.add_argument("--steps", type=int, default=4, help="profiled steps per window")
+    a.add_argument("--trace-dir", default=None, help="also keep each window's chrome trace here (trace_<it>.json.gz)")
     a = a.parse_args(argv)
     t0 = time.perf_counter()
     timers = StageTimers(enabled=False, sync=False)
@@ -253,6 +254,13 @@ def main(argv=None) -> int:
             prof.export_chrome_trace(path)
             with open(path) as f:
                 events = json.load(f)["traceEvents"]
+            if a.trace_dir:
+                import gzip
+                import shutil
+
+                os.makedirs(a.trace_dir, exist_ok=True)
+                with open(path, "rb") as src, gzip.open(os.path.join(a.trace_dir, f"trace_{start}.json.gz"), "wb") as dst:
+                    shutil.copyfileobj(src, dst)
         rep = analyse_trace(events, a.steps, top=a.top)
         if dev.is_cuda:  # the caching allocator's device allocations / frees / retries in the window
             mem1 = torch.cuda.memory_stats(dev.torch)
