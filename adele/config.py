@@ -165,8 +165,8 @@ class RenderConfig:
     # recompute the mesh-branch shading (SDF feature + colour MLPs at the offset samples) in the backward
     # pass instead of storing its activations (torch.utils.checkpoint): less peak memory, more compute
     shade_checkpoint: bool = False
-    # store the shading activations of at most this many offset samples per micro-batch and recompute the
-    # rest as shade_checkpoint does (0 = no limit): bounds the peak of steps covering unusually many pixels
+    # store the shading activations of at most this many offset samples per pass (train.pass_pixels) and
+    # recompute the rest as shade_checkpoint does (0 = no limit): bounds the peak of steps covering unusually many pixels
     # (the initial sphere seen from a close camera); the same values either way
     shade_budget: int = 8_388_608
     near: float = 0.05

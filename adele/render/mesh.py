@@ -18,7 +18,7 @@ Given a triangle mesh (marching-tets output), cameras and a shading function it 
 Everything stays on the device of the mesh; the only host syncs are the ones inside the kernels
 (variable-size outputs) and the read of the number of covered pixels. That read waits for an event behind
 the rasterization only: :func:`rasterize_views` (steps 1-3) queues it, :func:`shade_views` (4-6) reads it,
-so a caller can queue other work in between (the trainer rasterizes its next micro-batch there) and the
+so a caller can queue other work in between (the trainer rasterizes its next pass of micro-batches there) and the
 device stays busy while the host waits; :func:`render_mesh` is the two in a row.
 
 :func:`render_vertex_colors` draws a mesh with fixed per-vertex colours instead (the extracted-mesh /
@@ -206,7 +206,7 @@ def covered_pixel_ids(cover: torch.Tensor, count: int) -> torch.Tensor:
 class RasterPass:
     """The first half of :func:`render_mesh` (:func:`rasterize_views`): everything before the covered pixels
     are known. ``count`` is their number, queued for a host read that waits only for this pass's own work,
-    so a caller can queue more work (the next micro-batch's rasterization) before :func:`shade_views` reads
+    so a caller can queue more work (the next pass's rasterization) before :func:`shade_views` reads
     it."""
 
     cams: Cameras

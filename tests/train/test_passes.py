@@ -80,7 +80,8 @@ def test_volumetric_pass_is_the_mean_of_its_micro_batches():
     rb = DynamicRayBatch(start_rays=24, target_samples=4096, max_rays=256, min_rays=8)
     lp, op, gp = run(both, torch.cat([j1, j2]), 2, rb)
     for k in ("loss", "photo", "mask", "eikonal"):
-        assert float(lp[k].detach()) == pytest.approx(0.5 * (float(l1[k].detach()) + float(l2[k].detach())), rel=1e-5, abs=1e-7), k
+        mean = 0.5 * (float(l1[k].detach()) + float(l2[k].detach()))
+        assert float(lp[k].detach()) == pytest.approx(mean, rel=1e-5, abs=1e-7), k
     for a, b, c in zip(g1, g2, gp):
         torch.testing.assert_close(c, 0.5 * (a + b), rtol=1e-4, atol=1e-6)
     ref = DynamicRayBatch(start_rays=24, target_samples=4096, max_rays=256, min_rays=8)
