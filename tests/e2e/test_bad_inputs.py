@@ -240,6 +240,7 @@ TRAIN_CASES = [
     T("n-init-zero", _v("grid.n_init=0", words=["grid.n_init"])),
     T("max-points-zero", _v("grid.max_points=0", words=["grid.max_points"])),
     T("grad-accum-zero", _v("train.grad_accum=0", words=["train.grad_accum"])),
+    T("pass-pixels-negative", _v("train.pass_pixels=-1", words=["train.pass_pixels"])),
     T("rebuild-every-zero", _v("grid.rebuild_every=0", words=["grid.rebuild_every"])),
     T("offset-samples-order", _v("render.offset_samples_min=4", "render.offset_samples_max=2",
                                  words=["render.offset_samples_min (4)", "render.offset_samples_max (2)"])),

@@ -116,3 +116,22 @@ def test_trainer_pass_matches_micro_batches_one_by_one(scene):  # noqa: F811
     assert grads[0].keys() == grads[1].keys() and grads[0]
     for k in grads[0]:
         torch.testing.assert_close(grads[1][k], grads[0][k], rtol=1e-3, atol=1e-6)
+
+
+@pytest.mark.parametrize("extra", [
+    ["render.mesh=false"],                              # volumetric only: the pass's rays, no mesh
+    ["model.embedding_dim=4"],                          # per-image embeddings: one micro-batch at a time
+    [],                                                 # both branches
+])
+def test_trainer_steps_with_passes(scene, extra):  # noqa: F811
+    """Steps with two micro-batches per step run in every branch combination; passes merge only where allowed."""
+    from adele.train.trainer import Trainer
+
+    cfg = load_config(None, TINY + ["train.grad_accum=2"] + extra)
+    tr = Trainer(cfg, scene, "cpu")
+    assert tr.pass_size == (1 if "model.embedding_dim=4" in extra else 2)
+    for _ in range(2):
+        st = tr.step()
+        assert st["loss"] == st["loss"] and st["loss"] > 0  # finite
+    if cfg.render.volumetric:
+        assert st["vol_samples"] > 0
