@@ -643,13 +643,15 @@ def eikonal_loss(grad: torch.Tensor, weights: torch.Tensor | None = None) -> tor
 
 
 def neus_losses(out: dict, gt_rgb: torch.Tensor, gt_mask: torch.Tensor | None = None, lambda_photo: float = 10.0,
-                lambda_mask: float = 1.0, lambda_eik: float = 0.1, eikonal_weights: torch.Tensor | None = None) -> dict:
+                lambda_mask: float = 1.0, lambda_eik: float = 0.1, eikonal_weights: torch.Tensor | None = None,
+                groups: int = 1) -> dict:
     """Volumetric loss (App. A): ``loss = 10 * mean|rgb - gt| + 1 * mean((opacity - mask)^2) + 0.1 * eikonal``.
 
     gt_rgb float [R,3], gt_mask float/bool [R] or [R,1] or None (mask term skipped). Returns dict with
     ``loss`` (weighted total), ``photo``, ``mask``, ``eikonal`` (unweighted) and ``psnr`` (of rgb; a detached
     0-dim tensor, so that reading it is the caller's choice of host sync). ``eikonal_weights`` [S]: per-sample
-    weights of the eikonal term (:func:`eikonal_loss`; a pass of several micro-batches of rays)."""
+    weights of the eikonal term (:func:`eikonal_loss`; a pass of several micro-batches of rays); ``groups``:
+    the rays are that many equal micro-batches, and ``psnr`` is the mean of theirs."""
     photo = (out["rgb"] - gt_rgb).abs().mean()
     if gt_mask is not None:
         m = gt_mask.reshape(-1).to(out["opacity"].dtype)
@@ -659,8 +661,9 @@ def neus_losses(out: dict, gt_rgb: torch.Tensor, gt_mask: torch.Tensor | None = 
     eik = eikonal_loss(out["eikonal_grad"], eikonal_weights)
     loss = lambda_photo * photo + lambda_mask * mask + lambda_eik * eik
     with torch.no_grad():
-        mse = ((out["rgb"] - gt_rgb) ** 2).mean().clamp_min(1e-12)
-        psnr = -10.0 * torch.log10(mse)  # a tensor: float() here would wait for the device every micro-batch
+        se = (out["rgb"] - gt_rgb) ** 2
+        mse = (se.reshape(int(groups), -1).mean(1) if groups > 1 else se.mean()).clamp_min(1e-12)
+        psnr = (-10.0 * torch.log10(mse)).mean()  # a tensor: float() here would wait for the device every pass
     return dict(loss=loss, photo=photo, mask=mask, eikonal=eik, psnr=psnr)
 
 

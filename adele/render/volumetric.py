@@ -204,7 +204,7 @@ def volumetric_step(field, color_fn, inv_s, occ_grid: OccupancyGrid, batch: dict
     groups = max(int(groups), 1)
     eik_w = group_sample_weights(out["samples"], R, groups) if groups > 1 and out["num_samples"] > 0 else None
     losses = neus_losses(out, batch["rgb"], batch.get("mask"), lambda_photo, lambda_mask, lambda_eik,
-                         eikonal_weights=eik_w)
+                         eikonal_weights=eik_w, groups=groups)
     if ray_batch is not None:
         for _ in range(groups):  # as if the micro-batches had come one by one, each with the mean sample count
             ray_batch.update(out["num_samples"] / groups, R // groups)

@@ -434,7 +434,7 @@ class Trainer:
         with T("losses"):
             l_mesh, terms = mesh_losses(out, gt, gtm, sm.verts_leaf, sm.mesh.faces, t)
             sums.add_terms(terms, weight=self.pass_size)
-            sums.add_psnr(batch_psnr(out["rgb"], gt))
+            sums.add_psnr(batch_psnr(out["rgb"], gt, groups=self.pass_size))  # the micro-batches' mean
             self.strategy.on_visibility(it, out["rast"][..., 3], sm.mesh)  # for the next prune
         return l_mesh
 
@@ -486,7 +486,7 @@ class Trainer:
             + [v.float().reshape(()) for v in sums.terms.values()]).tolist()
         stats.update({f"loss_{k}": v / accum for k, v in zip(sums.terms, tvals)})  # per micro-batch, unweighted
         if sums.vol_psnr is not None:
-            stats["vol_psnr"] = vpsnr  # the last micro-batch's
+            stats["vol_psnr"] = vpsnr  # the last pass's (the mean of its micro-batches')
         lval /= accum
         if not math.isfinite(lval):
             self.optimizer.zero_grad(set_to_none=True)

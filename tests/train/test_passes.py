@@ -79,7 +79,7 @@ def test_volumetric_pass_is_the_mean_of_its_micro_batches():
     both = {k: torch.cat([b1[k], b2[k]]) for k in b1}
     rb = DynamicRayBatch(start_rays=24, target_samples=4096, max_rays=256, min_rays=8)
     lp, op, gp = run(both, torch.cat([j1, j2]), 2, rb)
-    for k in ("loss", "photo", "mask", "eikonal"):
+    for k in ("loss", "photo", "mask", "eikonal", "psnr"):
         mean = 0.5 * (float(l1[k].detach()) + float(l2[k].detach()))
         assert float(lp[k].detach()) == pytest.approx(mean, rel=1e-5, abs=1e-7), k
     for a, b, c in zip(g1, g2, gp):
@@ -88,6 +88,16 @@ def test_volumetric_pass_is_the_mean_of_its_micro_batches():
     for _ in range(2):
         ref.update(op["num_samples"] / 2, 24)
     assert rb.num_rays == ref.num_rays
+
+
+def test_batch_psnr_of_a_pass_is_the_mean_of_its_micro_batches():
+    from adele.train.losses import batch_psnr
+
+    g = torch.Generator().manual_seed(0)
+    rgb, gt = torch.rand(4, 5, 6, 3, generator=g), torch.rand(4, 5, 6, 3, generator=g)
+    parts = [batch_psnr(rgb[k:k + 2], gt[k:k + 2]) for k in (0, 2)]
+    assert float(batch_psnr(rgb, gt, groups=2)) == pytest.approx(float(sum(parts) / 2), rel=1e-6)
+    assert float(batch_psnr(rgb, gt, groups=2)) != pytest.approx(float(batch_psnr(rgb, gt)), rel=1e-6)
 
 
 def test_trainer_pass_matches_micro_batches_one_by_one(scene):  # noqa: F811
@@ -110,9 +120,10 @@ def test_trainer_pass_matches_micro_batches_one_by_one(scene):  # noqa: F811
             return step(*a, **k)
 
         tr.optimizer.step = capture
-        losses.append(tr.step()["loss"])
+        st = tr.step()
+        losses.append((st["loss"], st["psnr"]))
         grads.append(seen)
-    assert losses[0] == pytest.approx(losses[1], rel=1e-5)
+    assert losses[0] == pytest.approx(losses[1], rel=1e-5)  # the loss and the logged PSNR
     assert grads[0].keys() == grads[1].keys() and grads[0]
     for k in grads[0]:
         torch.testing.assert_close(grads[1][k], grads[0][k], rtol=1e-3, atol=1e-6)
