@@ -146,3 +146,19 @@ def test_trainer_steps_with_passes(scene, extra):  # noqa: F811
         assert st["loss"] == st["loss"] and st["loss"] > 0  # finite
     if cfg.render.volumetric:
         assert st["vol_samples"] > 0
+
+
+@pytest.mark.parametrize("config,pixels,expected", [
+    ("dtu.yaml", 400 * 300, 4),             # the 400x300 copy: one pass per step
+    ("dtu.yaml", 800 * 600, 1),
+    ("dtu.yaml", 1600 * 1200, 1),           # full-size DTU
+    ("memory_saving.yaml", 400 * 300, 1),   # the memory-saving variant keeps one micro-batch at a time
+    ("nerf_synthetic.yaml", 200 * 200, 4),
+])
+def test_shipped_configs_pass_sizes(config, pixels, expected):
+    import os
+
+    from adele.config import CONFIG_DIR
+
+    cfg = load_config(os.path.join(CONFIG_DIR, config))
+    assert Schedule(cfg).micro_batches_per_pass(pixels) == expected
