@@ -75,6 +75,7 @@ from ..ops.occupancy import (
     query_occupancy,
     unpack_bits,
 )
+from ..train.losses import batch_psnr
 
 __all__ = [
     "VarianceNetwork",
@@ -660,10 +661,7 @@ def neus_losses(out: dict, gt_rgb: torch.Tensor, gt_mask: torch.Tensor | None = 
         mask = photo.new_zeros(())
     eik = eikonal_loss(out["eikonal_grad"], eikonal_weights)
     loss = lambda_photo * photo + lambda_mask * mask + lambda_eik * eik
-    with torch.no_grad():
-        se = (out["rgb"] - gt_rgb) ** 2
-        mse = (se.reshape(int(groups), -1).mean(1) if groups > 1 else se.mean()).clamp_min(1e-12)
-        psnr = (-10.0 * torch.log10(mse)).mean()  # a tensor: float() here would wait for the device every pass
+    psnr = batch_psnr(out["rgb"], gt_rgb, groups)  # a tensor: float() here would wait for the device every pass
     return dict(loss=loss, photo=photo, mask=mask, eikonal=eik, psnr=psnr)
 
 

@@ -142,7 +142,7 @@ class VolumetricBranch:
                 f, f.color, f.variance, self.occ, started["batch"], it, ray_batch=self.ray_batch,
                 cos_anneal_end=r.cos_anneal_end, bg_color=bg, lambda_photo=t.lambda_photo, lambda_mask=t.lambda_mask,
                 lambda_eik=t.lambda_eik, update_grid=False, generator=self.gen, jitter=started["jitter"],
-                samples=started["samples"], groups=started.get("groups", 1), **common)
+                samples=started["samples"], groups=started["groups"], **common)
         if views is None:
             raise ValueError("VolumetricBranch.loss: per-image embeddings need the micro-batch's views")
         if groups != 1:
