@@ -2,13 +2,13 @@
 
 - :func:`photo_l1`: mean absolute error of rendered vs input colours ([...,3]), optionally masked.
 - :func:`mask_mse`: mean squared error of rendered coverage vs GT mask ([...]).
-- :func:`eikonal`: mean (|grad f| - 1)^2 over SDF gradient samples [P,3].
 - :func:`fairness`: App. D triangle fairness, mean over faces of mean over the 3 interior angles of
   (theta - pi/3)^2 (the paper writes a sum over faces; the mean keeps the weight independent of the
   triangle count).
 
 The paper's sums over cameras are implemented as means over pixels (the loss weights 10 / 1 / 0.1 are
-then the paper's lambda_photo / lambda_mask / lambda_eik).
+then the paper's lambda_photo / lambda_mask / lambda_eik). The NeuS branch's losses, the eikonal term among
+them, are :func:`adele.render.neus.neus_losses`.
 """
 
 from __future__ import annotations
@@ -34,13 +34,6 @@ def mask_mse(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     if pred.shape != gt.shape:
         raise ValueError(f"mask_mse: shapes differ {tuple(pred.shape)} vs {tuple(gt.shape)}")
     return ((pred - gt.to(pred.dtype)) ** 2).mean()
-
-
-def eikonal(grad: torch.Tensor) -> torch.Tensor:
-    """Eikonal regulariser mean((|grad| - 1)^2) of SDF gradients [P,3] (0 for P = 0)."""
-    if grad.numel() == 0:
-        return grad.sum() * 0.0
-    return ((grad.norm(dim=-1) - 1.0) ** 2).mean()
 
 
 def triangle_angles(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
