@@ -29,12 +29,15 @@ def face_angles(verts, faces) -> np.ndarray:
     """Interior angles [F,3] in degrees (angle k at corner k)."""
     v, f = _np_mesh(verts, faces)
     p = v[f]
-    out = np.zeros((len(f), 3))
+    # the three edge vectors and their lengths once: corner k's sides are e[k] (to the next corner) and
+    # -e[k - 1] (to the previous one), so cos = -(e[k] . e[k - 1]) / (|e[k]| |e[k - 1]|)
+    e = [p[:, (k + 1) % 3] - p[:, k] for k in range(3)]
+    ln = [np.sqrt(np.einsum("ij,ij->i", x, x)) for x in e]
+    out = np.empty((len(f), 3))
     for k in range(3):
-        a = p[:, (k + 1) % 3] - p[:, k]
-        b = p[:, (k + 2) % 3] - p[:, k]
-        den = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
-        cos = np.where(den > 0, (a * b).sum(1) / np.maximum(den, 1e-300), 1.0)
+        den = ln[k] * ln[k - 1]
+        dot = -np.einsum("ij,ij->i", e[k], e[k - 1])
+        cos = np.where(den > 0, dot / np.maximum(den, 1e-300), 1.0)
         out[:, k] = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
     return out
 
@@ -50,21 +53,55 @@ def _components(n_nodes: int, a: np.ndarray, b: np.ndarray):
 
 def _edge_table(f: np.ndarray):
     """(undirected edge keys [E,2], use count [E], directed-duplicate flag [E], edge of each face side
-    [3F]) of an int64 face array; face side j of face i (vertices f[i, j] -> f[i, (j + 1) % 3]) is entry
-    j * F + i."""
+    [3F], face sides grouped by edge [3F]) of an int64 face array; face side j of face i (vertices
+    f[i, j] -> f[i, (j + 1) % 3]) is entry j * F + i, and the sides of edge e are
+    ``order[start_e:start_e + count_e]`` (edges in key order)."""
     d = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], 0)
     u = np.sort(d, axis=1)
-    # rows (lo, hi) as one int64 key lo * n + hi: a 1-D unique sorts ~10x faster than np.unique(axis=0),
-    # with the same (lexicographic) order
+    # rows (lo, hi) as one int64 key lo * n + hi, sorted once (lexicographic order of the rows)
     n = int(f.max()) + 1 if f.size else 1
-    ukeys, inv, counts = np.unique(u[:, 0] * n + u[:, 1], return_inverse=True, return_counts=True)
-    inv = inv.ravel()
+    k = u[:, 0] * n + u[:, 1]
+    order = np.argsort(k)
+    ks = k[order]
+    new = np.empty(len(ks), bool)
+    new[:1] = True
+    np.not_equal(ks[1:], ks[:-1], out=new[1:])
+    starts = np.flatnonzero(new)
+    ukeys = ks[starts]
+    counts = np.diff(np.append(starts, len(ks)))
+    inv = np.empty(len(k), np.int64)
+    inv[order] = np.cumsum(new) - 1
     keys = np.stack([ukeys // n, ukeys % n], 1)
     # directed uses: an edge used twice must be used once in each direction
     fwd = (d[:, 0] < d[:, 1]).astype(np.int64)
     nfwd = np.bincount(inv, weights=fwd, minlength=len(keys))
     bad_dir = (counts == 2) & (nfwd != 1)
-    return keys, counts, bad_dir, inv
+    return keys, counts, bad_dir, inv, order
+
+
+def _fans_closed(f: np.ndarray, order: np.ndarray, nv: int) -> np.ndarray:
+    """Fans per vertex [nv] of a closed, consistently oriented, edge-manifold mesh (every edge in two
+    faces, once in each direction; ``order``: :func:`_edge_table`'s sides grouped by edge, so the two
+    sides of each edge are neighbours). The corners around a vertex form cycles: corner (i, j) at w has the
+    outgoing side w -> u; its twin u -> w is side j' of face i', whose corner at w is (i', j' + 1). Each
+    cycle is one fan; it is labelled with its smallest corner by pointer doubling (the cycles are as long
+    as vertex degrees, so a few rounds)."""
+    nf = len(f)
+    pairs = order.reshape(-1, 2)
+    twin = np.empty(3 * nf, np.int64)
+    twin[pairs[:, 0]] = pairs[:, 1]
+    twin[pairs[:, 1]] = pairs[:, 0]
+    nxt = ((twin // nf + 1) % 3) * nf + twin % nf
+    corner_v = f.T.reshape(-1)
+    max_deg = int(np.bincount(corner_v, minlength=nv).max())
+    lab = np.arange(3 * nf, dtype=np.int64)
+    span = 1
+    while span < max_deg:  # lab[c] = min over c, nxt(c), ..., nxt^(2 span - 1)(c)
+        np.minimum(lab, lab[nxt], out=lab)
+        nxt = nxt[nxt]
+        span *= 2
+    heads = lab == np.arange(3 * nf)
+    return np.bincount(corner_v[heads], minlength=nv)
 
 
 def edge_stats(faces):
@@ -82,27 +119,31 @@ def mesh_report(verts, faces, angle_bins: int = 18) -> dict:
                    num_components=0, euler_characteristic=int(len(v)), boundary_edges=0,
                    nonmanifold_edges=0, degenerate_faces=0, angle_hist_deg={"edges": [], "counts": []})
         return rep
-    keys, counts, bad_dir, side_edge = _edge_table(f)
+    keys, counts, bad_dir, side_edge, order = _edge_table(f)
     boundary = int((counts == 1).sum())
     nonman = int((counts > 2).sum())
     edge_manifold = nonman == 0
     oriented = bool(edge_manifold and not bad_dir.any())
-    # vertex manifoldness: the link of every used vertex must be one connected fan. A fan node is a (vertex,
-    # incident edge) pair, numbered 2 e + (the vertex is edge e's higher end); the corner of face i at vertex
-    # f[i, j] joins its two edges' nodes: side j (to the next vertex) and side j - 1 (from the previous one)
     nv, nf = len(v), len(f)
     corner_v = f.T.reshape(-1)  # corner j * F + i = f[i, j]
-    e_next = side_edge
-    e_prev = side_edge.reshape(3, nf)[[2, 0, 1]].reshape(-1)
-    node_a = 2 * e_next + (corner_v == keys[e_next, 1])
-    node_b = 2 * e_prev + (corner_v == keys[e_prev, 1])
-    n_comp, comp = _components(2 * len(keys), node_a, node_b)
-    owner = keys.reshape(-1)  # node 2 e + s belongs to keys[e, s]
-    # every edge's two ends are used vertices, so each fan has nodes, and all of them have one owner
-    comp_owner = np.empty(n_comp, np.int64)
-    comp_owner[comp] = owner
-    fans = np.bincount(comp_owner, minlength=nv)
     used_v = np.flatnonzero(np.bincount(corner_v, minlength=nv))  # = np.unique(corner_v)
+    if boundary == 0 and oriented:  # closed (the marching-tets case): fans are cycles of corners
+        fans = _fans_closed(f, order, nv)
+    else:
+        # vertex manifoldness: the link of every used vertex must be one connected fan. A fan node is a
+        # (vertex, incident edge) pair, numbered 2 e + (the vertex is edge e's higher end); the corner of
+        # face i at vertex f[i, j] joins its two edges' nodes: side j (to the next vertex) and side j - 1
+        # (from the previous one)
+        e_next = side_edge
+        e_prev = side_edge.reshape(3, nf)[[2, 0, 1]].reshape(-1)
+        node_a = 2 * e_next + (corner_v == keys[e_next, 1])
+        node_b = 2 * e_prev + (corner_v == keys[e_prev, 1])
+        n_comp, comp = _components(2 * len(keys), node_a, node_b)
+        owner = keys.reshape(-1)  # node 2 e + s belongs to keys[e, s]
+        # every edge's two ends are used vertices, so each fan has nodes, and all of them have one owner
+        comp_owner = np.empty(n_comp, np.int64)
+        comp_owner[comp] = owner
+        fans = np.bincount(comp_owner, minlength=nv)
     vertex_manifold = bool(edge_manifold and (fans[used_v] == 1).all())
     # connected components over faces via shared vertices
     fc = _components(nv, np.concatenate([f[:, 0], f[:, 1]]), np.concatenate([f[:, 1], f[:, 2]]))[1]

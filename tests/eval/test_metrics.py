@@ -187,6 +187,25 @@ def test_mesh_report_and_filters():
             ff = np.concatenate([tf, ff % 7])
         assert mesh_report(tv if trial % 2 else rng.normal(size=(nv, 3)), ff)["vertex_manifold"] == \
             _vertex_manifold_reference(ff)
+    # closed, oriented meshes (the fan-cycle path of mesh_report): tetrahedra and a sphere whose vertices
+    # are merged at random, which pinches vertices together; a glued pair that shares an edge is not
+    # edge-manifold and takes the general path, so both paths meet the reference
+    tet = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    closed = 0
+    for trial in range(30):
+        k = int(rng.integers(2, 5))
+        ff = np.concatenate([tet + 4 * i for i in range(k)])
+        merge = rng.permutation(4 * k)[: int(rng.integers(1, 4))]  # these collapse onto one vertex...
+        lab = np.arange(4 * k)
+        lab[merge] = merge[0]
+        ff = lab[ff]
+        ff = ff[(ff[:, 0] != ff[:, 1]) & (ff[:, 1] != ff[:, 2]) & (ff[:, 0] != ff[:, 2])]
+        r = mesh_report(rng.normal(size=(4 * k, 3)), ff)
+        closed += r["watertight"]
+        assert r["vertex_manifold"] == _vertex_manifold_reference(ff), (trial, ff.tolist())
+    assert closed >= 10  # the cycle path ran
+    rs = mesh_report(v, f)  # a sphere: one fan at every vertex on the cycle path
+    assert rs["vertex_manifold"] and len(f) > 100
     # visibility filtering
     counts = np.zeros(len(f), int)
     counts[: len(f) // 2] = 3
