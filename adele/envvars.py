@@ -81,8 +81,8 @@ def _switches():
     s += [
         Switch("ADELE_WARP_DELAUNAY_DEVICE", "device", None,
                "device of the Warp Delaunay (default: cuda:0 when Warp sees a GPU, else cpu)", "adele.delaunay.frontend"),
-        Switch("ADELE_DELAUNAY_ADAPTIVE", "flag", False,
-               "Warp Delaunay: grid cells sized by the point density (default of every caller)", "adele.delaunay.warp"),
+        Switch("ADELE_DELAUNAY_ADAPTIVE", "flag", True,
+               "Warp Delaunay: finer grid cells when the points crowd (0: the bounding box's cells)", "adele.delaunay.warp"),
         Switch("ADELE_DELAUNAY_VALIDATE", "flag", False,
                "check every Warp triangulation against an independent float64 checker and scipy (slow)",
                "adele.delaunay.frontend"),

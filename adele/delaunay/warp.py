@@ -61,11 +61,14 @@ MAX_POINTS = (1 << 21) - 1
 LINK_CAP = 128  # open edges of a star's link (first pass)
 LINK_CAP_BIG = 16384  # retry of the stars that overflowed
 SCRATCH_EDGES = 1 << 25  # open-edge scratch entries per launch (batches the first pass)
+CROWDED_SEEN = 3.0  # adaptive grid: crowded when a point sees more than this x (occupancy + 1) points per cell
+CROWDED_CELLS_PER_POINT = 1.5  # ... and then this many cells per point (WarpDelaunay._fit_grid)
 
 
 def _adaptive_default() -> bool:
     """``ADELE_DELAUNAY_ADAPTIVE`` = 1 / 0: the default of ``adaptive`` (:class:`WarpDelaunay`) for every
-    caller, the tet grid's rebuilds included (unset: off); anything else is refused."""
+    caller, the tet grid's rebuilds included (unset: on); anything else is refused. A developer's A/B
+    switch."""
     from adele import envvars
 
     return envvars.get("ADELE_DELAUNAY_ADAPTIVE")
@@ -119,14 +122,9 @@ class WarpDelaunay:
         points: float [N,3] (numpy, or a torch tensor), finite, 5 <= N <= MAX_POINTS.
         device: Warp device ("cpu", "cuda", "cuda:N"); default :func:`warp_device_default`.
         occupancy: target mean points per grid cell (6 is fastest on the CPU path; a benchmark knob).
-        adaptive: size the cells by the occupancy the points actually see (:meth:`_fit_grid`) instead of
-            by the mean over the bounding box; the triangulation is the same either way. None: the
-            environment's ``ADELE_DELAUNAY_ADAPTIVE`` (default off). On the CPU it helps a trained grid's
-            points (``benchmarks/data/demo_grid_it1000.npy`` upsampled to 100k: full build 6.9 -> 5.9 s,
-            38 -> 19 waves, 8x fewer points tested per apex search) and slows a thin shell (more empty
-            cells scanned). On an H100 it loses: that grid upsampled to 1M built in 6.81 s with it
-            (196x198x195 cells, 28 waves) against 1.26 s without (55x56x55 cells, 51 waves), 6,521,528
-            tets each (``benchmarks/results/h100_s9_delaunay_adaptive_ab.jsonl``). Keep it off on CUDA.
+        adaptive: shrink the cells when the points crowd (:meth:`_fit_grid`: a trained grid's full build
+            6.91 -> 2.5 s on an H200); the triangulation is the same either way. None: the environment's
+            ``ADELE_DELAUNAY_ADAPTIVE`` (default on).
     """
 
     def __init__(self, points, device: str | None = None, occupancy: float = 6.0, adaptive: bool | None = None):
@@ -198,50 +196,58 @@ class WarpDelaunay:
 
     def _fit_grid(self, qext: np.ndarray, n: int, occupancy: float, adaptive: bool) -> _Grid:
         """Cell size: ``occupancy`` points per cell on average over the bounding box, at most 8 n + 64
-        cells. With ``adaptive``, then up to 4 refinements while the occupancy a point sees -- the
-        point-weighted mean ``sum_c count_c^2 / n``, ``occupancy + 1`` for uniform points -- exceeds 1.5x
-        that: a trained grid's points crowd into a band around the surface (the CPU demo's final grid:
-        22% of the cells hold every point, 105 points per cell as a point sees it), and every apex and
-        nearest-neighbour search scans a point's neighbouring cells. The cell edge shrinks by
-        ``sqrt(target / seen)`` per pass (the band's occupancy scales with the area of a cell; a
-        volume-like crowd needs more passes). One counting kernel and one 8-byte read-back per pass."""
+        cells. With ``adaptive``, one counting pass then measures the occupancy a point sees -- the
+        point-weighted mean ``sum_c count_c^2 / n``, ``occupancy + 1`` for uniform points -- and when it
+        is above :data:`CROWDED_SEEN` x that (the points crowd into a band around the surface, as a
+        trained grid's do), the cells shrink to :data:`CROWDED_CELLS_PER_POINT` per point (a mean
+        occupancy of 2/3 over the box). Every apex and nearest-neighbour search scans a point's
+        neighbouring cells: crowded cells make each search test hundreds of points, cells much finer
+        than that make the searches of the sparse points walk through empty cells.
+
+        Measured on the 1M points of a trained DTU grid (``benchmarks/results/h200_delaunay_trained_grid.jsonl``,
+        one H200, one call): at the box's 6 per cell a point sees 1,231 (4,376 of 169,400 cells hold
+        every point) and a full build takes 6.91 s, a repair after an Adam step 1.57 s; 1 per cell
+        (1.0M cells) 2.68 / 0.83 s, 1/2 (2.0M cells) 2.47 / 0.73 s, 1/4 2.93 / 0.74 s, 12 per cell
+        5.30 / 2.05 s. Uniform points in a ball (252k) see 12 at 6 per cell, the fastest there (0.26 s;
+        1 per cell 0.52 s), and keep the box's grid. ``grid_passes`` records (cell edge, cells, occupancy
+        seen) per counting pass: one when the grid is kept, two when it shrank."""
         vol = float(np.prod(qext))
         cap = 8 * n + 64
 
         def ncell(hc):
             return int(np.prod(self._grid_dims(qext, hc)))
 
-        hc = (vol * occupancy / n) ** (1.0 / 3.0)
-        hc = max(hc, float(qext.max()) / 512.0, 1.0)
-        while ncell(hc) > cap:
-            hc *= 1.25
+        def edge(occ):
+            hc = (vol * occ / n) ** (1.0 / 3.0)
+            hc = max(hc, float(qext.max()) / 512.0, 1.0)
+            while ncell(hc) > cap:
+                hc *= 1.25
+            return hc
+
+        hc = edge(occupancy)
         self.grid_passes = []
         if not adaptive:
             return self._grid(qext, hc)
+        seen = self._seen(self._grid(qext, hc), hc)
+        if seen <= CROWDED_SEEN * (occupancy + 1.0):
+            return self._grid(qext, hc)
+        h2 = edge(1.0 / CROWDED_CELLS_PER_POINT)
+        if h2 >= hc:  # the box's grid is already as fine
+            return self._grid(qext, hc)
+        self._seen(self._grid(qext, h2), h2)
+        return self._grid(qext, h2)
+
+    def _seen(self, g: _Grid, hc: float) -> float:
+        """The occupancy a point sees on grid ``g`` (one counting kernel, one 8-byte read-back), appended
+        to ``grid_passes``."""
         dev = self.device
-        target = occupancy + 1.0
-        counts = sq = None
-        for _ in range(4):
-            g = self._grid(qext, hc)
-            nc = g.gx * g.gy * g.gz
-            if counts is None or len(counts) < nc:
-                counts = wp.zeros(nc, dtype=wp.int32, device=dev)
-                sq = wp.zeros(1, dtype=wp.int64, device=dev)
-            else:
-                counts.zero_()
-                sq.zero_()
-            wp.launch(_k_cell_load, dim=n, inputs=[self.Q, g, counts, sq], device=dev)
-            seen = 1.0 + 2.0 * float(sq.numpy()[0]) / n
-            self.grid_passes.append((decimals(hc, 3), nc, decimals(seen, 2)))
-            if seen <= 1.5 * target:
-                return g
-            h2 = max(hc * (target / seen) ** 0.5, float(qext.max()) / 512.0, 1.0)
-            while ncell(h2) > cap and h2 < hc:
-                h2 *= 1.1
-            if h2 >= hc * 0.95:  # at the cell cap
-                return g
-            hc = h2
-        return self._grid(qext, hc)
+        nc = g.gx * g.gy * g.gz
+        counts = wp.zeros(nc, dtype=wp.int32, device=dev)
+        sq = wp.zeros(1, dtype=wp.int64, device=dev)
+        wp.launch(_k_cell_load, dim=self.n, inputs=[self.Q, g, counts, sq], device=dev)
+        seen = 1.0 + 2.0 * float(sq.numpy()[0]) / self.n
+        self.grid_passes.append((decimals(hc, 3), nc, decimals(seen, 2)))
+        return seen
 
     # -- stars ---------------------------------------------------------------------------------
     def active_targets(self):

@@ -400,9 +400,9 @@ def test_cpu_cuda_agree():
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_adaptive_grid_refines_crowded_cells_same_tets(device):
-    """adaptive=True shrinks the cells while the occupancy points see (point-weighted) is far above the
-    target -- points in a thin band around a sphere, as a trained grid's -- and the triangulation and its
-    repair are the same as with the bounding-box grid (and as scipy's)."""
+    """adaptive=True shrinks the cells when the occupancy points see (point-weighted) is far above the
+    bounding box's mean -- points in a thin band around a sphere, as a trained grid's -- and the
+    triangulation and its repair are the same as with the bounding-box grid (and as scipy's)."""
     rng = np.random.default_rng(3)
     d = rng.normal(size=(3200, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
@@ -411,7 +411,8 @@ def test_adaptive_grid_refines_crowded_cells_same_tets(device):
     b = dw.triangulate_warp(pts, device=device, adaptive=True)
     assert "grid_passes" not in a.info
     passes = b.info["grid_passes"]
-    assert len(passes) >= 2 and passes[0][2] > 3 * 7.0 and passes[-1][2] < passes[0][2] / 2
+    assert len(passes) == 2 and passes[0][2] > dw.CROWDED_SEEN * 7.0 and passes[-1][2] < passes[0][2] / 2
+    assert passes[-1][1] <= 2 * dw.CROWDED_CELLS_PER_POINT * len(pts)
     assert np.prod(b.info["grid_dims"]) > np.prod(a.info["grid_dims"])
     assert a.certified and b.certified and same_as_scipy(pts, b.tets)
     np.testing.assert_array_equal(tet_set(a.tets), tet_set(b.tets))
@@ -423,13 +424,22 @@ def test_adaptive_grid_refines_crowded_cells_same_tets(device):
 
 
 def test_adaptive_grid_environment_default(monkeypatch):
-    """ADELE_DELAUNAY_ADAPTIVE sets the default of every caller (the tet grid's rebuilds too); an explicit
-    argument wins; a bad value is refused by name."""
+    """The adaptive grid is every caller's default (the tet grid's rebuilds too); ADELE_DELAUNAY_ADAPTIVE=0
+    turns it off; an explicit argument wins; a bad value is refused by name. Uniform points keep the
+    bounding box's grid (one counting pass), crowded ones get finer cells."""
     rng = np.random.default_rng(4)
-    d = rng.normal(size=(1500, 3))
+    d = rng.normal(size=(3000, 3))
     pts = np.concatenate([d / np.linalg.norm(d, axis=1, keepdims=True) * 0.35, rng.random((300, 3)) - 0.5])
+    monkeypatch.delenv("ADELE_DELAUNAY_ADAPTIVE", raising=False)
+    crowded = dw.WarpDelaunay(pts, device="cpu")
+    assert len(crowded.grid_passes) == 2 and crowded.ncell > dw.WarpDelaunay(pts, device="cpu", adaptive=False).ncell
+    assert crowded.ncell <= 2 * dw.CROWDED_CELLS_PER_POINT * len(pts)
+    uni = rng.random((1800, 3))
+    kept = dw.WarpDelaunay(uni, device="cpu")
+    assert len(kept.grid_passes) == 1 and kept.grid_passes[0][2] < dw.CROWDED_SEEN * 7.0
+    assert kept.dims == dw.WarpDelaunay(uni, device="cpu", adaptive=False).dims
     monkeypatch.setenv("ADELE_DELAUNAY_ADAPTIVE", "1")
-    assert len(dw.WarpDelaunay(pts, device="cpu").grid_passes) >= 2
+    assert len(dw.WarpDelaunay(pts, device="cpu").grid_passes) == 2
     assert dw.WarpDelaunay(pts, device="cpu", adaptive=False).grid_passes == []
     monkeypatch.setenv("ADELE_DELAUNAY_ADAPTIVE", "0")
     assert dw.WarpDelaunay(pts, device="cpu").grid_passes == []
