@@ -1,6 +1,6 @@
 """Mesh-quality report and visibility-based triangle filtering.
 
-- :func:`mesh_report`: watertight (every undirected edge in exactly two faces, opposite directions),
+- :func:`mesh_report` (numpy) and :func:`mesh_report_torch` (where the tensors are): watertight (every undirected edge in exactly two faces, opposite directions),
   edge/vertex manifoldness, triangle / vertex counts, connected components, Euler characteristic,
   interior-angle histogram (degrees) and degenerate-face count.
 - :func:`triangle_view_counts`: in how many views every triangle is visible, from the rasterizer's
@@ -169,6 +169,86 @@ def mesh_report(verts, faces, angle_bins: int = 18) -> dict:
         angle_hist_deg={"edges": [float(x) for x in edges], "counts": [int(x) for x in hist]},
     )
     return rep
+
+
+@torch.no_grad()
+def mesh_report_torch(verts: torch.Tensor, faces: torch.Tensor, angle_bins: int = 18) -> dict:
+    """:func:`mesh_report` of a mesh held in torch tensors (``verts`` [V,3] float, ``faces`` [F,3] int,
+    on any device), computed where they are: on a GPU the edge table, the fans and the angles take
+    milliseconds for the 1.7M faces of a DTU mesh that cost :func:`mesh_report` 7 s on a GPU machine's
+    worker thread. Only the connected components run on the host (scipy). A mesh that is not closed and
+    consistently oriented goes to :func:`mesh_report` (its fans need the general component search).
+    Same fields and values; the angle figures agree to float64 rounding."""
+    if faces.numel() == 0:
+        return mesh_report(verts, faces, angle_bins)
+    dev = faces.device
+    v = verts.detach().to(torch.float64)
+    f = faces.detach().to(torch.int64).reshape(-1, 3)
+    nv, nf = v.shape[0], f.shape[0]
+    d = torch.cat([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], 0)  # side j * F + i of face i
+    u = d.sort(1).values
+    n = int(f.max()) + 1
+    ks, order = torch.sort(u[:, 0] * n + u[:, 1])
+    new = torch.ones(ks.shape[0], dtype=torch.bool, device=dev)
+    new[1:] = ks[1:] != ks[:-1]
+    starts = new.nonzero().squeeze(1)
+    counts = torch.diff(starts, append=torch.tensor([ks.shape[0]], device=dev))
+    inv = torch.empty_like(order)
+    inv[order] = torch.cumsum(new, 0) - 1
+    nfwd = torch.bincount(inv[d[:, 0] < d[:, 1]], minlength=counts.shape[0])
+    boundary = int((counts == 1).sum())
+    nonman = int((counts > 2).sum())
+    bad_dir = bool(((counts == 2) & (nfwd != 1)).any())
+    if boundary or nonman or bad_dir:
+        return mesh_report(verts, faces, angle_bins)
+    n_edges = int(counts.shape[0])
+    # fans: cycles of corners (as _fans_closed)
+    pairs = order.reshape(-1, 2)
+    twin = torch.empty_like(order)
+    twin[pairs[:, 0]] = pairs[:, 1]
+    twin[pairs[:, 1]] = pairs[:, 0]
+    nxt = (torch.div(twin, nf, rounding_mode="floor") + 1) % 3 * nf + twin % nf
+    corner_v = f.T.reshape(-1)
+    deg = torch.bincount(corner_v, minlength=nv)
+    ar = torch.arange(3 * nf, device=dev)
+    lab = ar.clone()
+    span, max_deg = 1, int(deg.max())
+    while span < max_deg:
+        lab = torch.minimum(lab, lab[nxt])
+        nxt = nxt[nxt]
+        span *= 2
+    fans = torch.bincount(corner_v[lab == ar], minlength=nv)
+    used = deg > 0
+    vertex_manifold = bool((fans[used] == 1).all())
+    n_used = int(used.sum())
+    # connected components over faces via shared vertices (host)
+    fh = f.cpu().numpy()
+    fc = _components(nv, np.concatenate([fh[:, 0], fh[:, 1]]), np.concatenate([fh[:, 1], fh[:, 2]]))[1]
+    ncomp = int(len(np.unique(fc[used.cpu().numpy()])))
+    # interior angles (as face_angles) and areas
+    p = v[f]
+    e = [p[:, (k + 1) % 3] - p[:, k] for k in range(3)]
+    ln = [x.norm(dim=1) for x in e]
+    ang = torch.empty((nf, 3), dtype=torch.float64, device=dev)
+    for k in range(3):
+        den = ln[k] * ln[k - 1]
+        dot = -(e[k] * e[k - 1]).sum(1)
+        cos = torch.where(den > 0, dot / den.clamp_min(1e-300), torch.ones_like(den))
+        ang[:, k] = torch.rad2deg(torch.arccos(cos.clamp(-1.0, 1.0)))
+    area2 = torch.linalg.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]).norm(dim=1)
+    hist = torch.histc(ang.reshape(-1), bins=angle_bins, min=0.0, max=180.0)
+    edges = np.histogram_bin_edges(np.zeros(1), bins=angle_bins, range=(0.0, 180.0))
+    return {
+        "num_vertices": int(nv), "num_faces": int(nf),
+        "watertight": True, "edge_manifold": True, "vertex_manifold": vertex_manifold,
+        "consistently_oriented": True, "boundary_edges": 0, "nonmanifold_edges": 0,
+        "num_components": ncomp, "num_used_vertices": n_used,
+        "euler_characteristic": int(n_used - n_edges + nf),
+        "degenerate_faces": int((area2 <= 1e-14).sum()),
+        "min_angle_deg": float(ang.min()), "max_angle_deg": float(ang.max()),
+        "mean_abs_dev_from_60_deg": float((ang - 60.0).abs().mean()),
+        "angle_hist_deg": {"edges": [float(x) for x in edges], "counts": [int(x) for x in hist.round().long().tolist()]},
+    }
 
 
 # --------------------------------------------------------------------------------- visibility

@@ -238,3 +238,49 @@ def test_image_metrics_on_cuda_match_cpu():
     assert metrics.ssim(a.cuda(), b) == pytest.approx(metrics.ssim(a, b), rel=1e-9)
     m = torch.rand(64, 80, generator=gen) > 0.5
     assert metrics.psnr(a, b.cuda(), mask=m) == pytest.approx(metrics.psnr(a, b, mask=m), rel=1e-12)
+
+
+def _pinched_tets(rng, k):
+    tet = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    ff = np.concatenate([tet + 4 * i for i in range(k)])
+    merge = rng.permutation(4 * k)[: int(rng.integers(1, 4))]
+    lab = np.arange(4 * k)
+    lab[merge] = merge[0]
+    ff = lab[ff]
+    return ff[(ff[:, 0] != ff[:, 1]) & (ff[:, 1] != ff[:, 2]) & (ff[:, 0] != ff[:, 2])]
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="needs CUDA"))])
+def test_mesh_report_torch_matches_numpy(device):
+    """mesh_report_torch (the final evaluation's, on the mesh's device) gives mesh_report's fields and
+    values: a sphere, a sphere with shuffled vertices, closed meshes with pinched vertices, and open or
+    flipped meshes (which it hands to mesh_report)."""
+    from adele.eval.mesh_quality import mesh_report_torch
+
+    rng = np.random.default_rng(7)
+    v, f = _sphere_mesh(3)
+    perm = rng.permutation(len(v))
+    inv = np.empty_like(perm)
+    inv[perm] = np.arange(len(perm))
+    flipped = f.copy()
+    flipped[0] = flipped[0, ::-1]
+    cases = [(v, f), (v[perm], inv[f]), (v, f[1:]), (v, flipped)]
+    cases += [(rng.normal(size=(16, 3)), _pinched_tets(rng, 4)) for _ in range(12)]
+    n_closed_pinched = 0
+    for vv, ff in cases:
+        a = mesh_report(vv, ff)
+        b = mesh_report_torch(torch.as_tensor(vv, dtype=torch.float32, device=device),
+                              torch.as_tensor(ff, dtype=torch.int32, device=device))
+        a32 = mesh_report(np.asarray(vv, np.float32), ff)  # the same float32 vertices
+        assert set(a) == set(b)
+        for key in a:
+            if key in ("min_angle_deg", "max_angle_deg", "mean_abs_dev_from_60_deg"):
+                assert b[key] == pytest.approx(a32[key], rel=1e-9, abs=1e-9), key
+            elif key == "angle_hist_deg":
+                assert b[key]["edges"] == a32[key]["edges"] and sum(b[key]["counts"]) == 3 * len(ff)
+                assert np.abs(np.subtract(b[key]["counts"], a32[key]["counts"])).sum() <= 2, key
+            else:
+                assert b[key] == a[key], key
+        n_closed_pinched += a["watertight"] and not a["vertex_manifold"]
+    assert n_closed_pinched >= 2  # the fan cycles met vertices with two fans
