@@ -183,3 +183,15 @@ def test_bench_hashgrid_morton_points(capsys):
     recs = [json.loads(ln) for ln in capsys.readouterr().out.splitlines() if ln.startswith("{")]
     assert [r["bench"] for r in recs] == ["diag_hashgrid_sort", "diag_hashgrid_config"]
     assert recs[0]["wall_ms"] > 0 and recs[1]["points_kind"] == "sorted"
+
+
+def test_bench_mesh_report_reports_a_closed_torus(capsys):
+    """benchmarks/bench_mesh_report.py times both mesh reports of its torus: closed, genus 1 (Euler 0)."""
+    import json
+
+    from benchmarks import bench_mesh_report as bm
+
+    bm.main(["--device", "cpu", "--faces", "2000", "--repeat", "1"])
+    recs = [json.loads(ln) for ln in capsys.readouterr().out.splitlines()]
+    assert [r["op"] for r in recs] == ["mesh_report", "mesh_report_torch"]
+    assert all(r["watertight"] and r["euler_characteristic"] == 0 and r["faces"] == 2 * 32 * 32 for r in recs)
