@@ -236,8 +236,15 @@ def mesh_report_torch(verts: torch.Tensor, faces: torch.Tensor, angle_bins: int 
         cos = torch.where(den > 0, dot / den.clamp_min(1e-300), torch.ones_like(den))
         ang[:, k] = torch.rad2deg(torch.arccos(cos.clamp(-1.0, 1.0)))
     area2 = torch.linalg.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]).norm(dim=1)
-    hist = torch.histc(ang.reshape(-1), bins=angle_bins, min=0.0, max=180.0)
+    # np.histogram's binning (bin from the scaled value, then corrected against the edges), without
+    # torch.histc, which has no deterministic CUDA implementation
     edges = np.histogram_bin_edges(np.zeros(1), bins=angle_bins, range=(0.0, 180.0))
+    x = ang.reshape(-1)
+    e_t = torch.as_tensor(edges, dtype=torch.float64, device=dev)
+    idx = (x * (angle_bins / 180.0)).floor().long().clamp_(0, angle_bins - 1)
+    idx -= (x < e_t[idx]).long()
+    idx += ((x >= e_t[idx + 1]) & (idx != angle_bins - 1)).long()
+    hist = torch.bincount(idx, minlength=angle_bins)
     return {
         "num_vertices": int(nv), "num_faces": int(nf),
         "watertight": True, "edge_manifold": True, "vertex_manifold": vertex_manifold,
@@ -247,7 +254,7 @@ def mesh_report_torch(verts: torch.Tensor, faces: torch.Tensor, angle_bins: int 
         "degenerate_faces": int((area2 <= 1e-14).sum()),
         "min_angle_deg": float(ang.min()), "max_angle_deg": float(ang.max()),
         "mean_abs_dev_from_60_deg": float((ang - 60.0).abs().mean()),
-        "angle_hist_deg": {"edges": [float(x) for x in edges], "counts": [int(x) for x in hist.round().long().tolist()]},
+        "angle_hist_deg": {"edges": [float(x) for x in edges], "counts": [int(c) for c in hist.tolist()]},
     }
 
 

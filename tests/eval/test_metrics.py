@@ -279,7 +279,7 @@ def test_mesh_report_torch_matches_numpy(device):
                 assert b[key] == pytest.approx(a32[key], rel=1e-9, abs=1e-9), key
             elif key == "angle_hist_deg":
                 assert b[key]["edges"] == a32[key]["edges"] and sum(b[key]["counts"]) == 3 * len(ff)
-                assert np.abs(np.subtract(b[key]["counts"], a32[key]["counts"])).sum() <= 2, key
+                assert np.abs(np.subtract(b[key]["counts"], a32[key]["counts"])).sum() <= 2, key  # arccos rounding
             else:
                 assert b[key] == a[key], key
         n_closed_pinched += a["watertight"] and not a["vertex_manifold"]
