@@ -1,6 +1,7 @@
 """Benchmark: the final evaluation's mesh report (adele.eval.mesh_quality) of a closed mesh the size of a
-trained DTU mesh. JSON lines on stdout: ``mesh_report`` (numpy, on the host) and ``mesh_report_torch`` on
-each ``--device`` (the tensors already there), median of ``--repeat`` warm calls after one warm-up.
+trained DTU mesh. JSON lines on stdout: ``general`` (the numpy component-search path, on the host) and
+``mesh_report`` of tensors on each ``--device`` (already there; a closed mesh takes the corner-cycle path),
+median of ``--repeat`` warm calls after one warm-up.
 
 The mesh is a torus of ``--faces`` triangles (a grid of quads, vertex order shuffled as a marching-tets
 mesh's is): closed, consistently oriented, genus 1.
@@ -43,7 +44,7 @@ def torus(n_faces: int, seed: int = 0):
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--device", default="cpu", help="comma-separated torch devices for mesh_report_torch")
+    ap.add_argument("--device", default="cpu", help="comma-separated torch devices for mesh_report")
     ap.add_argument("--faces", type=int, default=1_700_000)
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args(argv)
@@ -51,7 +52,7 @@ def main(argv=None) -> None:
     import torch
 
     from adele.device import cpu_name
-    from adele.eval.mesh_quality import mesh_report, mesh_report_torch
+    from adele.eval.mesh_quality import _general_report, mesh_report
 
     v, f = torus(args.faces)
 
@@ -68,11 +69,11 @@ def main(argv=None) -> None:
                           "ms": round(statistics.median(ts), 1), "watertight": rep["watertight"],
                           "euler_characteristic": rep["euler_characteristic"]}), flush=True)
 
-    run("mesh_report", cpu_name(), lambda: mesh_report(v, f))
+    run("general", cpu_name(), lambda: _general_report(v, f))
     for dev in args.device.split(","):
         tv, tf = torch.from_numpy(v).to(dev), torch.from_numpy(f).to(dev)
         card = torch.cuda.get_device_name(dev) if dev.startswith("cuda") else cpu_name()
-        run("mesh_report_torch", card, lambda: mesh_report_torch(tv, tf),
+        run("mesh_report", card, lambda: mesh_report(tv, tf),
             torch.cuda.synchronize if dev.startswith("cuda") else None)
 
 

@@ -26,7 +26,7 @@ from adele.eval.crop import roi_chamfer
 from adele.eval.dense import extract_dense
 from adele.eval.export import write_mesh
 from adele.eval.gt_mesh import find_gt_mesh, gt_mesh_metrics
-from adele.eval.mesh_quality import cull_unseen, mesh_report_torch, triangle_view_counts, visibility_filter
+from adele.eval.mesh_quality import cull_unseen, mesh_report, triangle_view_counts, visibility_filter
 from adele.eval.metrics import mesh_chamfer, psnr
 from adele.model.bundle import ModelBundle
 from adele.render.mesh import vertex_normals
@@ -86,7 +86,7 @@ def evaluate(model: ModelBundle, scene, out_dir: Optional[str] = None, write_out
         if write_outputs and out_dir:
             jobs.append(pool.submit(timed, "write_mesh", write_mesh, os.path.join(out_dir, "mesh.ply"), gv, gf,
                                     albedo.cpu().numpy()))
-        rep_job = pool.submit(timed, "mesh_report", mesh_report_torch, verts, faces)  # on the mesh's device
+        rep_job = pool.submit(timed, "mesh_report", mesh_report, verts, faces)  # on the mesh's device
         # image metrics on the test views (falls back to training views when there are none)
         views = scene.test if len(scene.test) else scene.train
         res["image_split"] = "test" if len(scene.test) else "train"

@@ -1,6 +1,6 @@
 """Mesh-quality report and visibility-based triangle filtering.
 
-- :func:`mesh_report` (numpy) and :func:`mesh_report_torch` (where the tensors are): watertight (every undirected edge in exactly two faces, opposite directions),
+- :func:`mesh_report`: watertight (every undirected edge in exactly two faces, opposite directions),
   edge/vertex manifoldness, triangle / vertex counts, connected components, Euler characteristic,
   interior-angle histogram (degrees) and degenerate-face count.
 - :func:`triangle_view_counts`: in how many views every triangle is visible, from the rasterizer's
@@ -53,9 +53,8 @@ def _components(n_nodes: int, a: np.ndarray, b: np.ndarray):
 
 def _edge_table(f: np.ndarray):
     """(undirected edge keys [E,2], use count [E], directed-duplicate flag [E], edge of each face side
-    [3F], face sides grouped by edge [3F]) of an int64 face array; face side j of face i (vertices
-    f[i, j] -> f[i, (j + 1) % 3]) is entry j * F + i, and the sides of edge e are
-    ``order[start_e:start_e + count_e]`` (edges in key order)."""
+    [3F]) of an int64 face array; face side j of face i (vertices f[i, j] -> f[i, (j + 1) % 3]) is entry
+    j * F + i."""
     d = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], 0)
     u = np.sort(d, axis=1)
     # rows (lo, hi) as one int64 key lo * n + hi, sorted once (lexicographic order of the rows)
@@ -76,32 +75,7 @@ def _edge_table(f: np.ndarray):
     fwd = (d[:, 0] < d[:, 1]).astype(np.int64)
     nfwd = np.bincount(inv, weights=fwd, minlength=len(keys))
     bad_dir = (counts == 2) & (nfwd != 1)
-    return keys, counts, bad_dir, inv, order
-
-
-def _fans_closed(f: np.ndarray, order: np.ndarray, nv: int) -> np.ndarray:
-    """Fans per vertex [nv] of a closed, consistently oriented, edge-manifold mesh (every edge in two
-    faces, once in each direction; ``order``: :func:`_edge_table`'s sides grouped by edge, so the two
-    sides of each edge are neighbours). The corners around a vertex form cycles: corner (i, j) at w has the
-    outgoing side w -> u; its twin u -> w is side j' of face i', whose corner at w is (i', j' + 1). Each
-    cycle is one fan; it is labelled with its smallest corner by pointer doubling (the cycles are as long
-    as vertex degrees, so a few rounds)."""
-    nf = len(f)
-    pairs = order.reshape(-1, 2)
-    twin = np.empty(3 * nf, np.int64)
-    twin[pairs[:, 0]] = pairs[:, 1]
-    twin[pairs[:, 1]] = pairs[:, 0]
-    nxt = ((twin // nf + 1) % 3) * nf + twin % nf
-    corner_v = f.T.reshape(-1)
-    max_deg = int(np.bincount(corner_v, minlength=nv).max())
-    lab = np.arange(3 * nf, dtype=np.int64)
-    span = 1
-    while span < max_deg:  # lab[c] = min over c, nxt(c), ..., nxt^(2 span - 1)(c)
-        np.minimum(lab, lab[nxt], out=lab)
-        nxt = nxt[nxt]
-        span *= 2
-    heads = lab == np.arange(3 * nf)
-    return np.bincount(corner_v[heads], minlength=nv)
+    return keys, counts, bad_dir, inv
 
 
 def edge_stats(faces):
@@ -111,7 +85,21 @@ def edge_stats(faces):
 
 
 def mesh_report(verts, faces, angle_bins: int = 18) -> dict:
-    """Quality report of a triangle mesh (JSON-serialisable dict)."""
+    """Quality report of a triangle mesh (JSON-serialisable dict), ``verts`` / ``faces`` numpy arrays or
+    torch tensors. A closed, consistently oriented mesh (the marching-tets case) is reported where its
+    tensors are (:func:`_closed_report`: torch, on a GPU when they are there; numpy input on the CPU);
+    any other mesh, and an empty one, by :func:`_general_report` (numpy)."""
+    if isinstance(verts, torch.Tensor) and isinstance(faces, torch.Tensor):
+        vt, ft = verts.detach(), faces.detach()
+    else:
+        v, f = _np_mesh(verts, faces)
+        vt, ft = torch.from_numpy(v), torch.from_numpy(f)
+    rep = _closed_report(vt, ft, angle_bins) if ft.numel() else None
+    return rep if rep is not None else _general_report(verts, faces, angle_bins)
+
+
+def _general_report(verts, faces, angle_bins: int = 18) -> dict:
+    """:func:`mesh_report` of any mesh (numpy): the fans of every vertex by a component search."""
     v, f = _np_mesh(verts, faces)
     rep = {"num_vertices": int(len(v)), "num_faces": int(len(f))}
     if len(f) == 0:
@@ -119,31 +107,27 @@ def mesh_report(verts, faces, angle_bins: int = 18) -> dict:
                    num_components=0, euler_characteristic=int(len(v)), boundary_edges=0,
                    nonmanifold_edges=0, degenerate_faces=0, angle_hist_deg={"edges": [], "counts": []})
         return rep
-    keys, counts, bad_dir, side_edge, order = _edge_table(f)
+    keys, counts, bad_dir, side_edge = _edge_table(f)
     boundary = int((counts == 1).sum())
     nonman = int((counts > 2).sum())
     edge_manifold = nonman == 0
     oriented = bool(edge_manifold and not bad_dir.any())
+    # vertex manifoldness: the link of every used vertex must be one connected fan. A fan node is a (vertex,
+    # incident edge) pair, numbered 2 e + (the vertex is edge e's higher end); the corner of face i at vertex
+    # f[i, j] joins its two edges' nodes: side j (to the next vertex) and side j - 1 (from the previous one)
     nv, nf = len(v), len(f)
     corner_v = f.T.reshape(-1)  # corner j * F + i = f[i, j]
+    e_next = side_edge
+    e_prev = side_edge.reshape(3, nf)[[2, 0, 1]].reshape(-1)
+    node_a = 2 * e_next + (corner_v == keys[e_next, 1])
+    node_b = 2 * e_prev + (corner_v == keys[e_prev, 1])
+    n_comp, comp = _components(2 * len(keys), node_a, node_b)
+    owner = keys.reshape(-1)  # node 2 e + s belongs to keys[e, s]
+    # every edge's two ends are used vertices, so each fan has nodes, and all of them have one owner
+    comp_owner = np.empty(n_comp, np.int64)
+    comp_owner[comp] = owner
+    fans = np.bincount(comp_owner, minlength=nv)
     used_v = np.flatnonzero(np.bincount(corner_v, minlength=nv))  # = np.unique(corner_v)
-    if boundary == 0 and oriented:  # closed (the marching-tets case): fans are cycles of corners
-        fans = _fans_closed(f, order, nv)
-    else:
-        # vertex manifoldness: the link of every used vertex must be one connected fan. A fan node is a
-        # (vertex, incident edge) pair, numbered 2 e + (the vertex is edge e's higher end); the corner of
-        # face i at vertex f[i, j] joins its two edges' nodes: side j (to the next vertex) and side j - 1
-        # (from the previous one)
-        e_next = side_edge
-        e_prev = side_edge.reshape(3, nf)[[2, 0, 1]].reshape(-1)
-        node_a = 2 * e_next + (corner_v == keys[e_next, 1])
-        node_b = 2 * e_prev + (corner_v == keys[e_prev, 1])
-        n_comp, comp = _components(2 * len(keys), node_a, node_b)
-        owner = keys.reshape(-1)  # node 2 e + s belongs to keys[e, s]
-        # every edge's two ends are used vertices, so each fan has nodes, and all of them have one owner
-        comp_owner = np.empty(n_comp, np.int64)
-        comp_owner[comp] = owner
-        fans = np.bincount(comp_owner, minlength=nv)
     vertex_manifold = bool(edge_manifold and (fans[used_v] == 1).all())
     # connected components over faces via shared vertices
     fc = _components(nv, np.concatenate([f[:, 0], f[:, 1]]), np.concatenate([f[:, 1], f[:, 2]]))[1]
@@ -172,15 +156,16 @@ def mesh_report(verts, faces, angle_bins: int = 18) -> dict:
 
 
 @torch.no_grad()
-def mesh_report_torch(verts: torch.Tensor, faces: torch.Tensor, angle_bins: int = 18) -> dict:
-    """:func:`mesh_report` of a mesh held in torch tensors (``verts`` [V,3] float, ``faces`` [F,3] int,
-    on any device), computed where they are: on a GPU the edge table, the fans and the angles take
-    milliseconds for the 1.7M faces of a DTU mesh that cost :func:`mesh_report` 7 s on a GPU machine's
-    worker thread. Only the connected components run on the host (scipy). A mesh that is not closed and
-    consistently oriented goes to :func:`mesh_report` (its fans need the general component search).
-    Same fields and values; the angle figures agree to float64 rounding."""
-    if faces.numel() == 0:
-        return mesh_report(verts, faces, angle_bins)
+def _closed_report(verts: torch.Tensor, faces: torch.Tensor, angle_bins: int = 18) -> dict | None:
+    """:func:`mesh_report` of a closed, consistently oriented mesh in torch tensors (``verts`` [V,3]
+    float, ``faces`` [F,3] int, F > 0, on any device), computed where they are (only the connected
+    components on the host, scipy); None for any other mesh. The corners around a vertex of such a mesh
+    form cycles: corner (i, j) at w has the outgoing side w -> u, whose twin u -> w is side j' of face i',
+    whose corner at w is (i', j' + 1). Each cycle is one fan, labelled with its smallest corner by pointer
+    doubling (cycles are as long as vertex degrees: a few rounds), so no graph search is needed. For the
+    1.7M faces of a DTU mesh: 0.61 s on an H200 against 3.6 s for :func:`_general_report` on its host
+    (``benchmarks/bench_mesh_report.py``). The same fields and values as :func:`_general_report`; the
+    angle figures agree to float64 rounding."""
     dev = faces.device
     v = verts.detach().to(torch.float64)
     f = faces.detach().to(torch.int64).reshape(-1, 3)
@@ -200,9 +185,9 @@ def mesh_report_torch(verts: torch.Tensor, faces: torch.Tensor, angle_bins: int 
     nonman = int((counts > 2).sum())
     bad_dir = bool(((counts == 2) & (nfwd != 1)).any())
     if boundary or nonman or bad_dir:
-        return mesh_report(verts, faces, angle_bins)
+        return None
     n_edges = int(counts.shape[0])
-    # fans: cycles of corners (as _fans_closed)
+    # fans: cycles of corners
     pairs = order.reshape(-1, 2)
     twin = torch.empty_like(order)
     twin[pairs[:, 0]] = pairs[:, 1]

@@ -193,5 +193,5 @@ def test_bench_mesh_report_reports_a_closed_torus(capsys):
 
     bm.main(["--device", "cpu", "--faces", "2000", "--repeat", "1"])
     recs = [json.loads(ln) for ln in capsys.readouterr().out.splitlines()]
-    assert [r["op"] for r in recs] == ["mesh_report", "mesh_report_torch"]
+    assert [r["op"] for r in recs] == ["general", "mesh_report"]
     assert all(r["watertight"] and r["euler_characteristic"] == 0 and r["faces"] == 2 * 32 * 32 for r in recs)

@@ -252,11 +252,12 @@ def _pinched_tets(rng, k):
 
 @pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
     not torch.cuda.is_available(), reason="needs CUDA"))])
-def test_mesh_report_torch_matches_numpy(device):
-    """mesh_report_torch (the final evaluation's, on the mesh's device) gives mesh_report's fields and
-    values: a sphere, a sphere with shuffled vertices, closed meshes with pinched vertices, and open or
-    flipped meshes (which it hands to mesh_report)."""
-    from adele.eval.mesh_quality import mesh_report_torch
+def test_mesh_report_closed_path_matches_general(device):
+    """mesh_report of torch tensors on ``device`` (the final evaluation's call: the corner-cycle path for
+    closed meshes) gives the fields and values of the numpy component-search path (_general_report): a
+    sphere, a sphere with shuffled vertices, closed meshes with pinched vertices, and open or flipped
+    meshes (which take the general path)."""
+    from adele.eval.mesh_quality import _closed_report, _general_report
 
     rng = np.random.default_rng(7)
     v, f = _sphere_mesh(3)
@@ -267,20 +268,22 @@ def test_mesh_report_torch_matches_numpy(device):
     flipped[0] = flipped[0, ::-1]
     cases = [(v, f), (v[perm], inv[f]), (v, f[1:]), (v, flipped)]
     cases += [(rng.normal(size=(16, 3)), _pinched_tets(rng, 4)) for _ in range(12)]
-    n_closed_pinched = 0
+    n_closed_pinched = n_closed = 0
     for vv, ff in cases:
-        a = mesh_report(vv, ff)
-        b = mesh_report_torch(torch.as_tensor(vv, dtype=torch.float32, device=device),
-                              torch.as_tensor(ff, dtype=torch.int32, device=device))
-        a32 = mesh_report(np.asarray(vv, np.float32), ff)  # the same float32 vertices
+        tv = torch.as_tensor(vv, dtype=torch.float32, device=device)
+        tf = torch.as_tensor(ff, dtype=torch.int32, device=device)
+        a = _general_report(np.asarray(vv, np.float32), ff)  # the same float32 vertices
+        b = mesh_report(tv, tf)
+        assert (_closed_report(tv, tf) is not None) == a["watertight"]
         assert set(a) == set(b)
         for key in a:
             if key in ("min_angle_deg", "max_angle_deg", "mean_abs_dev_from_60_deg"):
-                assert b[key] == pytest.approx(a32[key], rel=1e-9, abs=1e-9), key
+                assert b[key] == pytest.approx(a[key], rel=1e-9, abs=1e-9), key
             elif key == "angle_hist_deg":
-                assert b[key]["edges"] == a32[key]["edges"] and sum(b[key]["counts"]) == 3 * len(ff)
-                assert np.abs(np.subtract(b[key]["counts"], a32[key]["counts"])).sum() <= 2, key  # arccos rounding
+                assert b[key]["edges"] == a[key]["edges"] and sum(b[key]["counts"]) == 3 * len(ff)
+                assert np.abs(np.subtract(b[key]["counts"], a[key]["counts"])).sum() <= 2, key  # arccos rounding
             else:
                 assert b[key] == a[key], key
+        n_closed += a["watertight"]
         n_closed_pinched += a["watertight"] and not a["vertex_manifold"]
-    assert n_closed_pinched >= 2  # the fan cycles met vertices with two fans
+    assert n_closed >= 4 and n_closed_pinched >= 2  # the cycle path met vertices with two fans
