@@ -162,7 +162,7 @@ def _closed_report(verts: torch.Tensor, faces: torch.Tensor, angle_bins: int = 1
     components on the host, scipy); None for any other mesh. The corners around a vertex of such a mesh
     form cycles: corner (i, j) at w has the outgoing side w -> u, whose twin u -> w is side j' of face i',
     whose corner at w is (i', j' + 1). Each cycle is one fan, labelled with its smallest corner by pointer
-    doubling (cycles are as long as vertex degrees: a few rounds), so no graph search is needed. For the
+    doubling (cycles are as long as vertex degrees: a few doublings), so no graph search is needed. For the
     1.7M faces of a DTU mesh: 0.61 s on an H200 against 3.6 s for :func:`_general_report` on its host
     (``benchmarks/bench_mesh_report.py``). The same fields and values as :func:`_general_report`; the
     angle figures agree to float64 rounding."""
