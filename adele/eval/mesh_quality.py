@@ -25,21 +25,35 @@ def _np_mesh(verts, faces):
     return v.astype(np.float64), f.astype(np.int64).reshape(-1, 3)
 
 
-def face_angles(verts, faces) -> np.ndarray:
-    """Interior angles [F,3] in degrees (angle k at corner k)."""
-    v, f = _np_mesh(verts, faces)
+def _angle_stats(v: torch.Tensor, f: torch.Tensor, angle_bins: int) -> dict:
+    """The angle and area fields of :func:`mesh_report` from float64 ``v`` [V,3] and int64 ``f`` [F,3]
+    (F > 0) on any device (both report paths): interior angles in degrees (corner k's sides are e[k], to the next corner, and
+    -e[k - 1], to the previous one), degenerate faces (twice the area <= 1e-14), and the angle histogram
+    binned as np.histogram does (bin from the scaled value, then corrected against the edges) with a
+    bincount (torch.histc has no deterministic CUDA kernel)."""
     p = v[f]
-    # the three edge vectors and their lengths once: corner k's sides are e[k] (to the next corner) and
-    # -e[k - 1] (to the previous one), so cos = -(e[k] . e[k - 1]) / (|e[k]| |e[k - 1]|)
     e = [p[:, (k + 1) % 3] - p[:, k] for k in range(3)]
-    ln = [np.sqrt(np.einsum("ij,ij->i", x, x)) for x in e]
-    out = np.empty((len(f), 3))
+    ln = [x.norm(dim=1) for x in e]
+    ang = torch.empty((f.shape[0], 3), dtype=torch.float64, device=f.device)
     for k in range(3):
         den = ln[k] * ln[k - 1]
-        dot = -np.einsum("ij,ij->i", e[k], e[k - 1])
-        cos = np.where(den > 0, dot / np.maximum(den, 1e-300), 1.0)
-        out[:, k] = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-    return out
+        dot = -(e[k] * e[k - 1]).sum(1)
+        cos = torch.where(den > 0, dot / den.clamp_min(1e-300), torch.ones_like(den))
+        ang[:, k] = torch.rad2deg(torch.arccos(cos.clamp(-1.0, 1.0)))
+    area2 = torch.linalg.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]).norm(dim=1)
+    edges = np.histogram_bin_edges(np.zeros(1), bins=angle_bins, range=(0.0, 180.0))
+    x = ang.reshape(-1)
+    e_t = torch.as_tensor(edges, dtype=torch.float64, device=f.device)
+    idx = (x * (angle_bins / 180.0)).floor().long().clamp_(0, angle_bins - 1)
+    idx -= (x < e_t[idx]).long()
+    idx += ((x >= e_t[idx + 1]) & (idx != angle_bins - 1)).long()
+    hist = torch.bincount(idx, minlength=angle_bins)
+    return {
+        "degenerate_faces": int((area2 <= 1e-14).sum()),
+        "min_angle_deg": float(ang.min()), "max_angle_deg": float(ang.max()),
+        "mean_abs_dev_from_60_deg": float((ang - 60.0).abs().mean()),
+        "angle_hist_deg": {"edges": [float(x) for x in edges], "counts": [int(c) for c in hist.tolist()]},
+    }
 
 
 def _components(n_nodes: int, a: np.ndarray, b: np.ndarray):
@@ -51,37 +65,35 @@ def _components(n_nodes: int, a: np.ndarray, b: np.ndarray):
     return connected_components(g, directed=False)
 
 
-def _edge_table(f: np.ndarray):
-    """(undirected edge keys [E,2], use count [E], directed-duplicate flag [E], edge of each face side
-    [3F]) of an int64 face array; face side j of face i (vertices f[i, j] -> f[i, (j + 1) % 3]) is entry
-    j * F + i."""
-    d = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], 0)
-    u = np.sort(d, axis=1)
-    # rows (lo, hi) as one int64 key lo * n + hi, sorted once (lexicographic order of the rows)
-    n = int(f.max()) + 1 if f.size else 1
-    k = u[:, 0] * n + u[:, 1]
-    order = np.argsort(k)
-    ks = k[order]
-    new = np.empty(len(ks), bool)
-    new[:1] = True
-    np.not_equal(ks[1:], ks[:-1], out=new[1:])
-    starts = np.flatnonzero(new)
+def _edge_table(f: torch.Tensor):
+    """(undirected edge keys [E,2] in lexicographic order, use count [E], directed-duplicate flag [E], edge
+    of each face side [3F], face sides grouped by edge [3F]) of an int64 face tensor [F,3] on any device;
+    face side j of face i (vertices f[i, j] -> f[i, (j + 1) % 3]) is entry j * F + i, and the sides of
+    edge e are ``order[start_e:start_e + count_e]``."""
+    dev = f.device
+    d = torch.cat([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], 0)
+    u = d.sort(1).values
+    # rows (lo, hi) as one int64 key lo * n + hi, sorted once
+    n = int(f.max()) + 1 if f.numel() else 1
+    ks, order = torch.sort(u[:, 0] * n + u[:, 1])
+    new = torch.ones(ks.shape[0], dtype=torch.bool, device=dev)
+    new[1:] = ks[1:] != ks[:-1]
+    starts = new.nonzero().squeeze(1)
+    counts = torch.diff(starts, append=torch.tensor([ks.shape[0]], device=dev))
+    inv = torch.empty_like(order)
+    inv[order] = torch.cumsum(new, 0) - 1
     ukeys = ks[starts]
-    counts = np.diff(np.append(starts, len(ks)))
-    inv = np.empty(len(k), np.int64)
-    inv[order] = np.cumsum(new) - 1
-    keys = np.stack([ukeys // n, ukeys % n], 1)
+    keys = torch.stack([torch.div(ukeys, n, rounding_mode="floor"), ukeys % n], 1)
     # directed uses: an edge used twice must be used once in each direction
-    fwd = (d[:, 0] < d[:, 1]).astype(np.int64)
-    nfwd = np.bincount(inv, weights=fwd, minlength=len(keys))
+    nfwd = torch.bincount(inv[d[:, 0] < d[:, 1]], minlength=counts.shape[0])
     bad_dir = (counts == 2) & (nfwd != 1)
-    return keys, counts, bad_dir, inv
+    return keys, counts, bad_dir, inv, order
 
 
 def edge_stats(faces):
     """(undirected edge keys [E,2], use count [E], directed-duplicate flag [E]) of a face array."""
     _, f = _np_mesh(np.zeros((0, 3)), faces)
-    return _edge_table(f)[:3]
+    return tuple(x.numpy() for x in _edge_table(torch.from_numpy(f))[:3])
 
 
 def mesh_report(verts, faces, angle_bins: int = 18) -> dict:
@@ -99,7 +111,7 @@ def mesh_report(verts, faces, angle_bins: int = 18) -> dict:
 
 
 def _general_report(verts, faces, angle_bins: int = 18) -> dict:
-    """:func:`mesh_report` of any mesh (numpy): the fans of every vertex by a component search."""
+    """:func:`mesh_report` of any mesh, on the host: the fans of every vertex by a component search (scipy)."""
     v, f = _np_mesh(verts, faces)
     rep = {"num_vertices": int(len(v)), "num_faces": int(len(f))}
     if len(f) == 0:
@@ -107,7 +119,8 @@ def _general_report(verts, faces, angle_bins: int = 18) -> dict:
                    num_components=0, euler_characteristic=int(len(v)), boundary_edges=0,
                    nonmanifold_edges=0, degenerate_faces=0, angle_hist_deg={"edges": [], "counts": []})
         return rep
-    keys, counts, bad_dir, side_edge = _edge_table(f)
+    vt, ft = torch.from_numpy(v), torch.from_numpy(f)
+    keys, counts, bad_dir, side_edge = (x.numpy() for x in _edge_table(ft)[:4])
     boundary = int((counts == 1).sum())
     nonman = int((counts > 2).sum())
     edge_manifold = nonman == 0
@@ -132,9 +145,6 @@ def _general_report(verts, faces, angle_bins: int = 18) -> dict:
     # connected components over faces via shared vertices
     fc = _components(nv, np.concatenate([f[:, 0], f[:, 1]]), np.concatenate([f[:, 1], f[:, 2]]))[1]
     ncomp = int(len(np.unique(fc[used_v])))
-    ang = face_angles(v, f)
-    area2 = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
-    hist, edges = np.histogram(ang.ravel(), bins=angle_bins, range=(0.0, 180.0))
     used = len(used_v)
     rep.update(
         watertight=bool(boundary == 0 and oriented),
@@ -146,11 +156,7 @@ def _general_report(verts, faces, angle_bins: int = 18) -> dict:
         num_components=ncomp,
         num_used_vertices=int(used),
         euler_characteristic=int(used - len(keys) + len(f)),
-        degenerate_faces=int((area2 <= 1e-14).sum()),
-        min_angle_deg=float(ang.min()),
-        max_angle_deg=float(ang.max()),
-        mean_abs_dev_from_60_deg=float(np.abs(ang - 60.0).mean()),
-        angle_hist_deg={"edges": [float(x) for x in edges], "counts": [int(x) for x in hist]},
+        **_angle_stats(vt, ft, angle_bins),
     )
     return rep
 
@@ -170,21 +176,8 @@ def _closed_report(verts: torch.Tensor, faces: torch.Tensor, angle_bins: int = 1
     v = verts.detach().to(torch.float64)
     f = faces.detach().to(torch.int64).reshape(-1, 3)
     nv, nf = v.shape[0], f.shape[0]
-    d = torch.cat([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], 0)  # side j * F + i of face i
-    u = d.sort(1).values
-    n = int(f.max()) + 1
-    ks, order = torch.sort(u[:, 0] * n + u[:, 1])
-    new = torch.ones(ks.shape[0], dtype=torch.bool, device=dev)
-    new[1:] = ks[1:] != ks[:-1]
-    starts = new.nonzero().squeeze(1)
-    counts = torch.diff(starts, append=torch.tensor([ks.shape[0]], device=dev))
-    inv = torch.empty_like(order)
-    inv[order] = torch.cumsum(new, 0) - 1
-    nfwd = torch.bincount(inv[d[:, 0] < d[:, 1]], minlength=counts.shape[0])
-    boundary = int((counts == 1).sum())
-    nonman = int((counts > 2).sum())
-    bad_dir = bool(((counts == 2) & (nfwd != 1)).any())
-    if boundary or nonman or bad_dir:
+    _, counts, bad_dir, _, order = _edge_table(f)
+    if bool(((counts != 2) | bad_dir).any()):  # a boundary or non-manifold edge, or faces flipped
         return None
     n_edges = int(counts.shape[0])
     # fans: cycles of corners
@@ -210,36 +203,13 @@ def _closed_report(verts: torch.Tensor, faces: torch.Tensor, angle_bins: int = 1
     fh = f.cpu().numpy()
     fc = _components(nv, np.concatenate([fh[:, 0], fh[:, 1]]), np.concatenate([fh[:, 1], fh[:, 2]]))[1]
     ncomp = int(len(np.unique(fc[used.cpu().numpy()])))
-    # interior angles (as face_angles) and areas
-    p = v[f]
-    e = [p[:, (k + 1) % 3] - p[:, k] for k in range(3)]
-    ln = [x.norm(dim=1) for x in e]
-    ang = torch.empty((nf, 3), dtype=torch.float64, device=dev)
-    for k in range(3):
-        den = ln[k] * ln[k - 1]
-        dot = -(e[k] * e[k - 1]).sum(1)
-        cos = torch.where(den > 0, dot / den.clamp_min(1e-300), torch.ones_like(den))
-        ang[:, k] = torch.rad2deg(torch.arccos(cos.clamp(-1.0, 1.0)))
-    area2 = torch.linalg.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]).norm(dim=1)
-    # np.histogram's binning (bin from the scaled value, then corrected against the edges), without
-    # torch.histc, which has no deterministic CUDA implementation
-    edges = np.histogram_bin_edges(np.zeros(1), bins=angle_bins, range=(0.0, 180.0))
-    x = ang.reshape(-1)
-    e_t = torch.as_tensor(edges, dtype=torch.float64, device=dev)
-    idx = (x * (angle_bins / 180.0)).floor().long().clamp_(0, angle_bins - 1)
-    idx -= (x < e_t[idx]).long()
-    idx += ((x >= e_t[idx + 1]) & (idx != angle_bins - 1)).long()
-    hist = torch.bincount(idx, minlength=angle_bins)
     return {
         "num_vertices": int(nv), "num_faces": int(nf),
         "watertight": True, "edge_manifold": True, "vertex_manifold": vertex_manifold,
         "consistently_oriented": True, "boundary_edges": 0, "nonmanifold_edges": 0,
         "num_components": ncomp, "num_used_vertices": n_used,
         "euler_characteristic": int(n_used - n_edges + nf),
-        "degenerate_faces": int((area2 <= 1e-14).sum()),
-        "min_angle_deg": float(ang.min()), "max_angle_deg": float(ang.max()),
-        "mean_abs_dev_from_60_deg": float((ang - 60.0).abs().mean()),
-        "angle_hist_deg": {"edges": [float(x) for x in edges], "counts": [int(c) for c in hist.tolist()]},
+        **_angle_stats(v, f, angle_bins),
     }
 
 
