@@ -123,7 +123,7 @@ class WarpDelaunay:
         device: Warp device ("cpu", "cuda", "cuda:N"); default :func:`warp_device_default`.
         occupancy: target mean points per grid cell (6 is fastest on the CPU path; a benchmark knob).
         adaptive: shrink the cells when the points crowd (:meth:`_fit_grid`: a trained grid's full build
-            6.91 -> 2.5 s on an H200); the triangulation is the same either way. None: the environment's
+            6.77 -> 2.27 s on an H200); the triangulation is the same either way. None: the environment's
             ``ADELE_DELAUNAY_ADAPTIVE`` (default on).
     """
 
@@ -224,20 +224,18 @@ class WarpDelaunay:
                 hc *= 1.25
             return hc
 
-        hc = edge(occupancy)
+        g = self._grid(qext, edge(occupancy))
         self.grid_passes = []
-        if not adaptive:
-            return self._grid(qext, hc)
-        seen = self._seen(self._grid(qext, hc), hc)
-        if seen <= CROWDED_SEEN * (occupancy + 1.0):
-            return self._grid(qext, hc)
+        if not adaptive or self._seen(g) <= CROWDED_SEEN * (occupancy + 1.0):
+            return g
         h2 = edge(1.0 / CROWDED_CELLS_PER_POINT)
-        if h2 >= hc:  # the box's grid is already as fine
-            return self._grid(qext, hc)
-        self._seen(self._grid(qext, h2), h2)
-        return self._grid(qext, h2)
+        if h2 >= g.hc:  # the box's grid is already as fine
+            return g
+        g2 = self._grid(qext, h2)
+        self._seen(g2)
+        return g2
 
-    def _seen(self, g: _Grid, hc: float) -> float:
+    def _seen(self, g: _Grid) -> float:
         """The occupancy a point sees on grid ``g`` (one counting kernel, one 8-byte read-back), appended
         to ``grid_passes``."""
         dev = self.device
@@ -246,7 +244,7 @@ class WarpDelaunay:
         sq = wp.zeros(1, dtype=wp.int64, device=dev)
         wp.launch(_k_cell_load, dim=self.n, inputs=[self.Q, g, counts, sq], device=dev)
         seen = 1.0 + 2.0 * float(sq.numpy()[0]) / self.n
-        self.grid_passes.append((decimals(hc, 3), nc, decimals(seen, 2)))
+        self.grid_passes.append((decimals(g.hc, 3), nc, decimals(seen, 2)))
         return seen
 
     # -- stars ---------------------------------------------------------------------------------
