@@ -3,7 +3,9 @@
 Images are float arrays/tensors [H,W,C] (or [B,H,W,C]) with values in [0, max_val] (row 0 = top,
 docs/conventions.md). Point sets are [P,3] in any consistent unit (normalised scene units for the
 synthetic scene, millimetres for DTU). Everything here runs on CPU (numpy / scipy / torch) and is
-deterministic given a ``seed``.
+deterministic given a ``seed``; the image metrics also run on the GPU for CUDA tensors.
+
+:func:`batch_psnr` is the training log's PSNR (both branches' steps): a device tensor, no host read.
 """
 
 from __future__ import annotations
@@ -207,3 +209,13 @@ def mesh_chamfer(verts, faces, gt_points, n_samples: int = 200_000, threshold: f
                 "recall": 0.0, "f_score": 0.0, "threshold": float(threshold)}
     pts = sample_mesh(verts, faces, n_samples, seed=seed)
     return chamfer(pts, gt_points, threshold=threshold)
+
+
+@torch.no_grad()
+def batch_psnr(rgb: torch.Tensor, gt: torch.Tensor, groups: int = 1) -> torch.Tensor:
+    """PSNR (dB) of ``rgb`` against ``gt`` over all their pixels, a detached 0-d device tensor (no host read).
+    ``groups > 1``: the leading dimension holds that many equal groups (the micro-batches of a pass), and the
+    result is the mean of their PSNRs, as if each had been rendered alone."""
+    se = (rgb - gt) ** 2
+    mse = se.reshape(int(groups), -1).mean(1) if groups > 1 else se.mean()
+    return (-10 * torch.log10(mse.clamp_min(1e-12))).mean()

@@ -75,7 +75,7 @@ from ..ops.occupancy import (
     query_occupancy,
     unpack_bits,
 )
-from ..train.losses import batch_psnr
+from ..eval.metrics import batch_psnr
 
 __all__ = [
     "VarianceNetwork",

@@ -79,13 +79,3 @@ def mesh_losses(out: dict, gt: torch.Tensor, gt_mask: torch.Tensor | None, verts
         l_mesh = l_mesh + t.lambda_fairness * l_fair
         terms["mesh_fairness"] = l_fair
     return l_mesh, terms
-
-
-@torch.no_grad()
-def batch_psnr(rgb: torch.Tensor, gt: torch.Tensor, groups: int = 1) -> torch.Tensor:
-    """PSNR (dB) of ``rgb`` against ``gt`` over all their pixels, a detached 0-d device tensor (no host read).
-    ``groups > 1``: the leading dimension holds that many equal groups (the micro-batches of a pass), and the
-    result is the mean of their PSNRs, as if each had been rendered alone."""
-    se = (rgb - gt) ** 2
-    mse = se.reshape(int(groups), -1).mean(1) if groups > 1 else se.mean()
-    return (-10 * torch.log10(mse.clamp_min(1e-12))).mean()

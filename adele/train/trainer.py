@@ -64,7 +64,8 @@ from adele.render.volumetric import RaySampler, VolumetricBranch
 from adele.strategy import GridStrategy
 from adele.train import checkpoint as ckpt
 from adele.train.distributed import SINGLE, average_gradients, broadcast_object, or_reduce_, shard, shard_rays
-from adele.train.losses import batch_psnr, mesh_losses
+from adele.eval.metrics import batch_psnr
+from adele.train.losses import mesh_losses
 from adele.train.optim import build_optimizer, clip_vertex_grads, grads_finite, lr_factor, optimized_params, set_lr
 from adele.train.schedule import Schedule
 from adele.train.timers import StageTimers

@@ -91,7 +91,7 @@ def test_volumetric_pass_is_the_mean_of_its_micro_batches():
 
 
 def test_batch_psnr_of_a_pass_is_the_mean_of_its_micro_batches():
-    from adele.train.losses import batch_psnr
+    from adele.eval.metrics import batch_psnr
 
     g = torch.Generator().manual_seed(0)
     rgb, gt = torch.rand(4, 5, 6, 3, generator=g), torch.rand(4, 5, 6, 3, generator=g)
