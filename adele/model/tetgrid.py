@@ -22,6 +22,9 @@ Connectivity ``tets`` (int32 [M,4], positively oriented) is rebuilt by Delaunay 
 (a worker thread or process triangulates a snapshot while training goes on; the result is swapped in
 only if all its tets are still positively oriented for the moved points, else a synchronous rebuild
 runs). ``tets_version`` increases with every new connectivity (cache marching-tets topology on it).
+Installed tets are in canonical form (:func:`adele.model.tetmesh.canonical_tets`: ids ascending within a
+tet up to orientation, tets sorted), so the same Delaunay tets give the same tensor whichever back end or
+path found them.
 
 With ``repair=True`` and ``backend="warp"`` a rebuild of an unchanged vertex set (one that only follows
 optimiser moves; not the first one after construction, densify, prune or a checkpoint load of a dirty
@@ -76,7 +79,7 @@ from torch import nn
 
 from adele.delaunay import frontend as _dl
 from adele.delaunay import Triangulation, TriangulationError, triangulate
-from adele.model.tetmesh import remap_optimizer_state, tet_signed_volumes6
+from adele.model.tetmesh import canonical_tets, remap_optimizer_state, tet_signed_volumes6
 from adele.numfmt import nearest_int
 
 logger = logging.getLogger("adele.tetgrid")
@@ -411,7 +414,10 @@ class TetGrid(nn.Module):
                     delta = tri.points[tri.jittered] - snapshot[tri.jittered]
                     self.points.data[idx] += torch.from_numpy(delta).to(self.points.dtype).to(self.device)
             logger.info("tetgrid: wrote back %d jittered positions", len(tri.jittered))
-        self.tets = tets if tets is not None else torch.from_numpy(tri.tets).to(self.device)
+        # canonical order (adele.model.tetmesh.canonical_tets): every back end and path (scipy, Warp build,
+        # Warp repair) that finds the same Delaunay tets installs the same tensor, so the run does not depend
+        # on which one found them; the back end's own order stays in `tri` for the next repair
+        self.tets = canonical_tets(tets if tets is not None else torch.from_numpy(tri.tets).to(self.device))
         self.unused_vertices = torch.from_numpy(tri.unused)
         self.last_triangulation = tri
         self.tets_version += 1

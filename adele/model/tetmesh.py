@@ -1,5 +1,5 @@
 """Tet-mesh helpers of the tet grid (:mod:`adele.model.tetgrid`) and its refinement (:mod:`adele.strategy`):
-signed tet volumes, the vertex 1-ring, vertex adjacency, and the bookkeeping of an insert/remove of grid
+signed tet volumes, the canonical form of a triangulation, the vertex 1-ring, vertex adjacency, and the bookkeeping of an insert/remove of grid
 vertices (:class:`GridUpdate`, :func:`remap_optimizer_state`).
 
 Conventions: docs/conventions.md (tets [a, b, c, d] positively oriented, det[b-a, c-a, d-a] > 0).
@@ -28,6 +28,37 @@ def tet_signed_volumes6(points: torch.Tensor, tets: torch.Tensor, chunk: int = 1
         e = q[:, 1:] - q[:, :1]
         out[s : s + chunk] = (e[:, 0] * torch.linalg.cross(e[:, 1], e[:, 2])).sum(1)
     return out
+
+
+def canonical_tets(tets: torch.Tensor) -> torch.Tensor:
+    """The canonical form of a triangulation: every tet [M,4] (int32 or int64, any device) written with its
+    vertex ids ascending, the last two swapped where that permutation is odd (so each tet keeps its
+    orientation), and the tets sorted lexicographically by those ids. Returns a new tensor of the same
+    dtype and device.
+
+    A Delaunay triangulation of points in general position is unique as a set of tets, but every back end
+    lists it in its own order (scipy's Qhull, the Warp build, the Warp repair of the previous tets), and
+    everything downstream -- the marching-tets faces and their order, the densification's draws over the
+    tets, float sums in that order -- follows the order. In canonical form the same set is the same tensor,
+    so back ends that agree on the set give the same training run.
+    """
+    if tets.ndim != 2 or tets.shape[1] != 4:
+        raise ValueError(f"canonical_tets: expected tets of shape [M,4], got {tuple(tets.shape)}")
+    if tets.shape[0] == 0:
+        return tets.clone()
+    t = tets.long()
+    s, perm = torch.sort(t, dim=1)
+    inversions = torch.zeros(t.shape[0], dtype=torch.long, device=t.device)
+    for i in range(3):
+        for j in range(i + 1, 4):
+            inversions += (perm[:, i] > perm[:, j]).long()
+    odd = (inversions & 1).bool()
+    s = torch.stack([s[:, 0], s[:, 1], torch.where(odd, s[:, 3], s[:, 2]), torch.where(odd, s[:, 2], s[:, 3])], 1)
+    # lexicographic order of (s0, s1, s2, s3): two stable sorts on packed pairs (ids < 2^31); no host sync
+    base = 1 << 31
+    order = torch.argsort(s[:, 2] * base + s[:, 3], stable=True)
+    order = order[torch.argsort(s[order, 0] * base + s[order, 1], stable=True)]
+    return s[order].to(tets.dtype)
 
 
 def one_ring_mask(tets: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

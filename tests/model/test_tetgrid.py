@@ -872,3 +872,51 @@ def test_deferred_prune_survives_a_checkpoint_and_old_checkpoints_load():
     h2 = TetGrid(50, seed=9, cage_points=40, build=False)
     h2.load_state_dict(old)
     assert h2.prune_pending.shape == (g.num_points,) and refine.pending_prune_count(h2) == 0
+
+
+def test_canonical_tets_is_order_free_and_keeps_orientation():
+    from scipy.spatial import Delaunay
+
+    from adele.model.tetmesh import canonical_tets
+
+    rng = np.random.default_rng(3)
+    pts = torch.from_numpy(rng.uniform(-1, 1, (300, 3)))
+    tets, _, _ = dl.orient_tets(pts.numpy(), Delaunay(pts.numpy()).simplices.astype(np.int32))
+    tets = torch.from_numpy(tets)
+    c = canonical_tets(tets)
+    assert c.dtype == tets.dtype and c.shape == tets.shape
+    assert _tet_set(c.numpy()) == _tet_set(tets.numpy())
+    assert (tet_signed_volumes6(pts, c) > 0).all()  # orientation kept
+    # ids ascending up to the last two; rows in lexicographic order
+    assert (c[:, 0] < c[:, 1]).all() and (c[:, 1] < c[:, 2]).all() and (c[:, 1] < c[:, 3]).all()
+    key = [tuple(r) for r in c.tolist()]
+    assert key == sorted(key)
+    # the same tets listed in another order, each written with another even permutation of its corners:
+    # the same tensor
+    evens = [(0, 1, 2, 3), (1, 2, 0, 3), (2, 0, 1, 3), (1, 0, 3, 2), (3, 2, 1, 0), (0, 2, 3, 1), (0, 3, 1, 2),
+             (2, 3, 0, 1), (3, 1, 0, 2), (1, 3, 2, 0), (2, 1, 3, 0), (3, 0, 2, 1)]
+    pick = torch.from_numpy(rng.integers(0, len(evens), len(tets)))
+    perm = torch.tensor(evens)[pick]
+    shuffled = torch.gather(tets, 1, perm)[torch.from_numpy(rng.permutation(len(tets)))]
+    assert (tet_signed_volumes6(pts, shuffled) > 0).all()
+    assert torch.equal(canonical_tets(shuffled), c)
+    assert torch.equal(canonical_tets(c.long()), c.long())
+    # an odd permutation flips the orientation, and so does its canonical form
+    flipped = tets[:, [1, 0, 2, 3]]
+    assert (tet_signed_volumes6(pts, canonical_tets(flipped)) < 0).all()
+    with pytest.raises(ValueError, match="shape"):
+        canonical_tets(tets[:, :3])
+
+
+def test_scipy_and_warp_grids_install_the_same_tets():
+    """The same points rebuilt by scipy (full builds) and by the Warp back end (full build, then repairs of
+    its previous tets) give the same tets tensor: canonical form, the Delaunay tets being unique."""
+    gs = [_repair_grid(backend="scipy"), _repair_grid(backend="warp", repair=True)]
+    assert torch.equal(gs[0].points, gs[1].points)
+    assert torch.equal(gs[0].tets, gs[1].tets)
+    for k in range(3):
+        for g in gs:
+            _move(g, 0.01, 10 + k)
+            g.rebuild()
+        assert gs[1].last_rebuild_path == "repair"
+        assert torch.equal(gs[0].tets, gs[1].tets)
