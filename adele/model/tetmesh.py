@@ -46,14 +46,15 @@ def canonical_tets(tets: torch.Tensor) -> torch.Tensor:
         raise ValueError(f"canonical_tets: expected tets of shape [M,4], got {tuple(tets.shape)}")
     if tets.shape[0] == 0:
         return tets.clone()
-    t = tets.long()
-    s, perm = torch.sort(t, dim=1)
-    inversions = torch.zeros(t.shape[0], dtype=torch.long, device=t.device)
-    for i in range(3):
-        for j in range(i + 1, 4):
-            inversions += (perm[:, i] > perm[:, j]).long()
-    odd = (inversions & 1).bool()
-    s = torch.stack([s[:, 0], s[:, 1], torch.where(odd, s[:, 3], s[:, 2]), torch.where(odd, s[:, 2], s[:, 3])], 1)
+    # a 4-input sorting network (5 compare-exchanges, elementwise: no segmented sort); the parity of the
+    # permutation is the parity of the number of exchanges that swapped
+    c = [tets[:, k].long() for k in range(4)]
+    odd = torch.zeros(tets.shape[0], dtype=torch.bool, device=tets.device)
+    for i, j in ((0, 1), (2, 3), (0, 2), (1, 3), (1, 2)):
+        swap = c[i] > c[j]
+        odd ^= swap
+        c[i], c[j] = torch.minimum(c[i], c[j]), torch.maximum(c[i], c[j])
+    s = torch.stack([c[0], c[1], torch.where(odd, c[3], c[2]), torch.where(odd, c[2], c[3])], 1)
     # lexicographic order of (s0, s1, s2, s3): two stable sorts on packed pairs (ids < 2^31); no host sync
     base = 1 << 31
     order = torch.argsort(s[:, 2] * base + s[:, 3], stable=True)

@@ -14,7 +14,7 @@ from scipy.spatial import ConvexHull
 
 from adele.delaunay import frontend as dl
 from adele.model.tetgrid import TetGrid, TriangulationError
-from adele.model.tetmesh import GridUpdate, one_ring_mask, remap_optimizer_state, tet_signed_volumes6, vertex_adjacency
+from adele.model.tetmesh import GridUpdate, canonical_tets, one_ring_mask, remap_optimizer_state, tet_signed_volumes6, vertex_adjacency
 from adele.strategy import refine
 from adele.strategy.refine import sample_weighted
 from adele.strategy.schedule import is_scheduled
@@ -647,7 +647,8 @@ def test_repair_off_is_the_old_full_path(monkeypatch):
         seed = g.seed + g.n_rebuilds
         g.rebuild()
         assert g.last_rebuild_path == "full"
-        assert torch.equal(g.tets, torch.from_numpy(dl.triangulate(snap, kw["backend"], seed=seed).tets))
+        full = dl.triangulate(snap, kw["backend"], seed=seed).tets
+        assert torch.equal(g.tets, canonical_tets(torch.from_numpy(full)))  # the full build, in canonical form
 
 
 def test_repair_failure_falls_back_to_full(monkeypatch, caplog):
@@ -710,7 +711,9 @@ def test_repair_chains_previous_warp_result(monkeypatch, caplog, warp_repair_cal
         assert g.last_rebuild_path == "repair" and g.last_triangulation.repaired
         assert seen[-1] is prev and prev.nb is not None  # chained: the previous result, adjacency and all
         assert _tet_set(g.tets.numpy()) == _scipy_tets(g.points) and g.tets.dtype == torch.int32
-        assert torch.equal(g.tets, torch.from_numpy(g.last_triangulation.warp_result.tets_wp.numpy().reshape(-1, 4)))
+        # the grid holds the repaired tets in canonical form; the WarpResult keeps the back end's own order
+        wp_tets = torch.from_numpy(g.last_triangulation.warp_result.tets_wp.numpy().reshape(-1, 4))
+        assert torch.equal(g.tets, canonical_tets(wp_tets))
     # the real internal fallback (the warp repair fails) is detected through `repaired`
     n_calls = len(seen)
 
@@ -877,8 +880,6 @@ def test_deferred_prune_survives_a_checkpoint_and_old_checkpoints_load():
 def test_canonical_tets_is_order_free_and_keeps_orientation():
     from scipy.spatial import Delaunay
 
-    from adele.model.tetmesh import canonical_tets
-
     rng = np.random.default_rng(3)
     pts = torch.from_numpy(rng.uniform(-1, 1, (300, 3)))
     tets, _, _ = dl.orient_tets(pts.numpy(), Delaunay(pts.numpy()).simplices.astype(np.int32))
@@ -907,6 +908,16 @@ def test_canonical_tets_is_order_free_and_keeps_orientation():
     with pytest.raises(ValueError, match="shape"):
         canonical_tets(tets[:, :3])
 
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_canonical_tets_cuda_matches_cpu():
+    from scipy.spatial import Delaunay
+
+    pts = np.random.default_rng(4).uniform(-1, 1, (2000, 3))
+    tets = torch.from_numpy(Delaunay(pts).simplices.astype(np.int32))
+    tets = tets[torch.randperm(len(tets), generator=torch.Generator().manual_seed(0))]
+    assert torch.equal(canonical_tets(tets.cuda()).cpu(), canonical_tets(tets))
 
 def test_scipy_and_warp_grids_install_the_same_tets():
     """The same points rebuilt by scipy (full builds) and by the Warp back end (full build, then repairs of
