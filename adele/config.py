@@ -123,7 +123,8 @@ class GridConfig:
     cage_points: int = 2000  # fixed outer layer, sdf forced positive
     # Delaunay back end: auto (the Warp Delaunay on the GPU when training on CUDA, scipy on the CPU) | scipy |
     # tetgen | warp. Delaunay tets are unique for points in general position, so every back end gives the same
-    # tets (tests/delaunay/test_delaunay_warp.py checks it on a trained grid); auto picks the fastest for the device
+    # tets (tests/train/test_fast_defaults.py checks it on a trained grid), which the grid keeps in canonical
+    # order: the same run whichever back end builds them; auto picks the fastest for the device
     backend: str = "auto"
     rebuild_every: int = 100
     background_rebuild: bool = False
