@@ -1,6 +1,6 @@
 """Tet-mesh helpers of the tet grid (:mod:`adele.model.tetgrid`) and its refinement (:mod:`adele.strategy`):
-signed tet volumes, the canonical form of a triangulation, the vertex 1-ring, vertex adjacency, and the bookkeeping of an insert/remove of grid
-vertices (:class:`GridUpdate`, :func:`remap_optimizer_state`).
+signed tet volumes, the canonical form of a triangulation, the vertex 1-ring, vertex adjacency, and the
+bookkeeping of an insert/remove of grid vertices (:class:`GridUpdate`, :func:`remap_optimizer_state`).
 
 Conventions: docs/conventions.md (tets [a, b, c, d] positively oriented, det[b-a, c-a, d-a] > 0).
 """
