@@ -10,7 +10,8 @@ Two parts, each printing JSON lines (config, device name, ms, throughput):
 * ``densify_prune``: a TetGrid of ``--grid-points`` free points (built with ``--grid-backend``), random
   gradient EMA, an AdamW state (one step), then ``densify(0.5, max_points=...)`` (sampling + insertion
   + optimiser remap, without re-triangulation), the re-triangulation, ``mark_visible`` of the tets
-  crossing a sphere SDF, ``prune()`` (again without re-triangulation) and its re-triangulation.
+  crossing a sphere SDF, ``prune()`` (again without re-triangulation) and its re-triangulation, then
+  :func:`adele.model.tetmesh.canonical_tets` of the grid's tets (what each rebuild adds on its device).
   The triangulation runs on the CPU; with ``--device cuda`` the grid tensors live on the GPU
   (timings synchronised).
 
@@ -57,8 +58,6 @@ from adele.device import cpu_name  # noqa: E402
 
 def device_name(device: str) -> str:
     import torch
-
-    from adele.strategy import refine
 
     if device.startswith("cuda"):
         return torch.cuda.get_device_name(torch.device(device))
@@ -121,6 +120,7 @@ def part_densify_prune(args) -> None:
     import torch
 
     from adele.model.tetgrid import TetGrid
+    from adele.strategy import refine
 
     dev = torch.device(args.device)
 
@@ -184,6 +184,21 @@ def part_densify_prune(args) -> None:
     dt = time.perf_counter() - t0
     print(json.dumps({**base, "stage": "rebuild_after_prune", "points": g.num_points, "tets": g.num_tets,
                       "ms": dt * 1e3}), flush=True)
+
+    # what every rebuild adds on the grid's device: the tets into canonical form (best of 3, after a warm-up)
+    from adele.model.tetmesh import canonical_tets
+
+    tets = g.tets.flip(0).contiguous()  # another order of the same tets
+    canonical_tets(tets)
+    times = []
+    for _ in range(3):
+        sync()
+        t0 = time.perf_counter()
+        out = canonical_tets(tets)
+        sync()
+        times.append(time.perf_counter() - t0)
+    assert torch.equal(out, g.tets)
+    print(json.dumps({**base, "stage": "canonical_tets", "tets": g.num_tets, "ms": min(times) * 1e3}), flush=True)
 
 
 def _tet_hash(tets):

@@ -195,3 +195,17 @@ def test_bench_mesh_report_reports_a_closed_torus(capsys):
     recs = [json.loads(ln) for ln in capsys.readouterr().out.splitlines()]
     assert [r["op"] for r in recs] == ["general", "mesh_report"]
     assert all(r["watertight"] and r["euler_characteristic"] == 0 and r["faces"] == 2 * 32 * 32 for r in recs)
+
+
+def test_bench_tetgrid_densify_prune_runs_on_cpu(capsys):
+    """benchmarks/bench_tetgrid.py --part densify_prune: every stage prints a line, the last one the
+    canonical form of the grid's tets (checked equal to the grid's own inside the benchmark)."""
+    import json
+
+    from benchmarks import bench_tetgrid as bt
+
+    bt.main(["--part", "densify_prune", "--grid-points", "3000", "--device", "cpu"])
+    recs = [json.loads(ln) for ln in capsys.readouterr().out.splitlines()]
+    assert [r["stage"] for r in recs] == ["init+triangulate", "densify", "rebuild_after_densify", "prune",
+                                          "rebuild_after_prune", "canonical_tets"]
+    assert recs[-1]["tets"] == recs[-2]["tets"] > 0 and recs[-1]["ms"] > 0
