@@ -110,6 +110,25 @@ def test_compile_ahead_writes_sm90_binaries_without_a_gpu(monkeypatch, capsys):
     assert found, os.listdir(wp.config.kernel_cache_dir)
     assert kp.main(["--config", "configs/demo.yaml", "--arch", "9"]) == 2  # not a compute capability
     assert kp.main(["--config", "configs/no_such.yaml", "--arch", "90"]) == 2
+    assert kp.main(["--config", "configs/demo.yaml", "--arch", "90", "--jobs", "0"]) == 2
+
+
+def test_compile_ahead_on_threads_reports_every_module_in_order(monkeypatch):
+    import glob
+    import os
+
+    import warp as wp
+
+    names = ["adele.ops.sh_encode", "adele.ops.softplus_grad"]
+    monkeypatch.setattr(kp, "kernel_modules", lambda cfg, device: list(names))
+    from adele.config import load_config
+
+    lines = []
+    done = kp.compile_ahead(load_config("configs/demo.yaml"), 90, log=lines.append, jobs=2)
+    assert [n for n, _ in done] == names and all(sec >= 0 for _, sec in done)
+    assert [ln.split(":")[0].strip() for ln in lines] == names
+    for n in names:
+        assert glob.glob(os.path.join(wp.config.kernel_cache_dir, f"wp_{n}_*", "*.sm90.cubin")), n
 
 
 @pytest.mark.slow
