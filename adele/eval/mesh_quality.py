@@ -65,6 +65,13 @@ def _components(n_nodes: int, a: np.ndarray, b: np.ndarray):
     return connected_components(g, directed=False)
 
 
+def _face_components(nv: int, f: np.ndarray, used) -> int:
+    """Connected components of the faces ``f`` [F,3] through shared vertices, counted over the ``used``
+    vertices (indices or a mask over the ``nv`` vertices)."""
+    fc = _components(nv, np.concatenate([f[:, 0], f[:, 1]]), np.concatenate([f[:, 1], f[:, 2]]))[1]
+    return int(len(np.unique(fc[used])))
+
+
 def _edge_table(f: torch.Tensor):
     """(undirected edge keys [E,2] in lexicographic order, use count [E], directed-duplicate flag [E], edge
     of each face side [3F], face sides grouped by edge [3F]) of an int64 face tensor [F,3] on any device;
@@ -102,16 +109,20 @@ def mesh_report(verts, faces, angle_bins: int = 18) -> dict:
     tensors are (:func:`_closed_report`: torch, on a GPU when they are there; numpy input on the CPU);
     any other mesh, and an empty one, by :func:`_general_report` (numpy)."""
     if isinstance(verts, torch.Tensor) and isinstance(faces, torch.Tensor):
-        vt, ft = verts.detach(), faces.detach()
+        vt, ft = verts.detach(), faces.detach().to(torch.int64).reshape(-1, 3)
     else:
         v, f = _np_mesh(verts, faces)
         vt, ft = torch.from_numpy(v), torch.from_numpy(f)
-    rep = _closed_report(vt, ft, angle_bins) if ft.numel() else None
-    return rep if rep is not None else _general_report(verts, faces, angle_bins)
+    if not ft.numel():
+        return _general_report(verts, faces, angle_bins)
+    table = _edge_table(ft)  # shared by both paths: the closed one returns None early from it
+    rep = _closed_report(vt, ft, angle_bins, table)
+    return rep if rep is not None else _general_report(verts, faces, angle_bins, table)
 
 
-def _general_report(verts, faces, angle_bins: int = 18) -> dict:
-    """:func:`mesh_report` of any mesh, on the host: the fans of every vertex by a component search (scipy)."""
+def _general_report(verts, faces, angle_bins: int = 18, table=None) -> dict:
+    """:func:`mesh_report` of any mesh, on the host: the fans of every vertex by a component search (scipy).
+    ``table``: the faces' :func:`_edge_table` when the caller has it (on any device)."""
     v, f = _np_mesh(verts, faces)
     rep = {"num_vertices": int(len(v)), "num_faces": int(len(f))}
     if len(f) == 0:
@@ -120,7 +131,7 @@ def _general_report(verts, faces, angle_bins: int = 18) -> dict:
                    nonmanifold_edges=0, degenerate_faces=0, angle_hist_deg={"edges": [], "counts": []})
         return rep
     vt, ft = torch.from_numpy(v), torch.from_numpy(f)
-    keys, counts, bad_dir, side_edge = (x.numpy() for x in _edge_table(ft)[:4])
+    keys, counts, bad_dir, side_edge = (x.cpu().numpy() for x in (table or _edge_table(ft))[:4])
     boundary = int((counts == 1).sum())
     nonman = int((counts > 2).sum())
     edge_manifold = nonman == 0
@@ -142,9 +153,7 @@ def _general_report(verts, faces, angle_bins: int = 18) -> dict:
     fans = np.bincount(comp_owner, minlength=nv)
     used_v = np.flatnonzero(np.bincount(corner_v, minlength=nv))  # = np.unique(corner_v)
     vertex_manifold = bool(edge_manifold and (fans[used_v] == 1).all())
-    # connected components over faces via shared vertices
-    fc = _components(nv, np.concatenate([f[:, 0], f[:, 1]]), np.concatenate([f[:, 1], f[:, 2]]))[1]
-    ncomp = int(len(np.unique(fc[used_v])))
+    ncomp = _face_components(nv, f, used_v)
     used = len(used_v)
     rep.update(
         watertight=bool(boundary == 0 and oriented),
@@ -162,7 +171,7 @@ def _general_report(verts, faces, angle_bins: int = 18) -> dict:
 
 
 @torch.no_grad()
-def _closed_report(verts: torch.Tensor, faces: torch.Tensor, angle_bins: int = 18) -> dict | None:
+def _closed_report(verts: torch.Tensor, faces: torch.Tensor, angle_bins: int = 18, table=None) -> dict | None:
     """:func:`mesh_report` of a closed, consistently oriented mesh in torch tensors (``verts`` [V,3]
     float, ``faces`` [F,3] int, F > 0, on any device), computed where they are (only the connected
     components on the host, scipy); None for any other mesh. The corners around a vertex of such a mesh
@@ -171,12 +180,12 @@ def _closed_report(verts: torch.Tensor, faces: torch.Tensor, angle_bins: int = 1
     doubling (cycles are as long as vertex degrees: a few doublings), so no graph search is needed. For the
     1.7M faces of a DTU mesh: 0.61 s on an H200 against 3.6 s for :func:`_general_report` on its host
     (``benchmarks/bench_mesh_report.py``). The same fields and values as :func:`_general_report`; the
-    angle figures agree to float64 rounding."""
+    angle figures agree to float64 rounding. ``table``: the faces' :func:`_edge_table` when the caller has it."""
     dev = faces.device
     v = verts.detach().to(torch.float64)
     f = faces.detach().to(torch.int64).reshape(-1, 3)
     nv, nf = v.shape[0], f.shape[0]
-    _, counts, bad_dir, _, order = _edge_table(f)
+    _, counts, bad_dir, _, order = table or _edge_table(f)
     if bool(((counts != 2) | bad_dir).any()):  # a boundary or non-manifold edge, or faces flipped
         return None
     n_edges = int(counts.shape[0])
@@ -199,10 +208,7 @@ def _closed_report(verts: torch.Tensor, faces: torch.Tensor, angle_bins: int = 1
     used = deg > 0
     vertex_manifold = bool((fans[used] == 1).all())
     n_used = int(used.sum())
-    # connected components over faces via shared vertices (host)
-    fh = f.cpu().numpy()
-    fc = _components(nv, np.concatenate([fh[:, 0], fh[:, 1]]), np.concatenate([fh[:, 1], fh[:, 2]]))[1]
-    ncomp = int(len(np.unique(fc[used.cpu().numpy()])))
+    ncomp = _face_components(nv, f.cpu().numpy(), used.cpu().numpy())  # on the host (scipy)
     return {
         "num_vertices": int(nv), "num_faces": int(nf),
         "watertight": True, "edge_manifold": True, "vertex_manifold": vertex_manifold,
