@@ -66,6 +66,24 @@ def kernel_modules(cfg, device) -> list[str]:
 
 
 
+def default_workers() -> int:
+    """Modules compiled at a time by default (the preload and ``adele-kernels``): min(8, CPU count)."""
+    return min(8, os.cpu_count() or 1)
+
+
+def warp_modules(names: list[str]) -> list:
+    """The Warp modules (``wp.Module``) named by :func:`kernel_modules`, their Python files imported first
+    (importing a file defines its kernels; the Delaunay file's import defines its other modules too)."""
+    import importlib
+
+    import warp as wp
+
+    for name in names:
+        if name.startswith(("adele.ops.", "adele.delaunay.")):
+            importlib.import_module(name)
+    return [wp.get_module(name) for name in names]
+
+
 class KernelPreload:
     """Compile ``modules`` for ``device`` on a background thread (:meth:`start`, :meth:`wait`).
 
@@ -78,7 +96,7 @@ class KernelPreload:
         from ..device import resolve_device
 
         self.device = resolve_device(device).warp
-        self.max_workers = max_workers if max_workers is not None else min(8, os.cpu_count() or 1)
+        self.max_workers = max_workers if max_workers is not None else default_workers()
         self.seconds: float | None = None
         self.waited = 0.0
         self.import_seconds = 0.0  # torch._dynamo, imported after the kernels (see _run)
@@ -100,12 +118,7 @@ class KernelPreload:
         try:
             import warp as wp
 
-            mods = []
-            for name in self.modules:
-                if name.startswith(("adele.ops.", "adele.delaunay.")):
-                    importlib.import_module(name)  # defines the module's kernels
-                mods.append(wp.get_module(name))
-            wp.force_load(device=self.device, modules=mods, max_workers=self.max_workers)
+            wp.force_load(device=self.device, modules=warp_modules(self.modules), max_workers=self.max_workers)
         except BaseException as e:  # noqa: BLE001 -- reported by wait(); first launches compile instead
             self.error = e
         self.seconds = time.perf_counter() - t0
@@ -168,7 +181,6 @@ def compile_ahead(cfg, arch: int, log=print, jobs: int | None = None) -> list[tu
     (the case on the H100 / H200 machines used here); a newer driver makes Warp prefer PTX, which
     ``WARP_CUDA_OUTPUT=ptx`` here produces instead. Returns ``[(module, seconds)]`` in the order of
     :func:`kernel_modules` (the longest first), each module's own compile time."""
-    import importlib
     from concurrent.futures import ThreadPoolExecutor
 
     from ..device import init_warp
@@ -176,17 +188,14 @@ def compile_ahead(cfg, arch: int, log=print, jobs: int | None = None) -> list[tu
     wp = init_warp()
     use_ptx = os.environ.get("WARP_CUDA_OUTPUT", "cubin").strip().lower() == "ptx"
     names = kernel_modules(cfg, "cuda")
-    for name in names:
-        if name.startswith(("adele.ops.", "adele.delaunay.")):
-            importlib.import_module(name)  # defines the module's kernels (on this thread, before any compile)
-    mods = [wp.get_module(name) for name in names]
+    mods = warp_modules(names)  # on this thread, before any compile
 
     def one(mod) -> float:
         t0 = time.perf_counter()
         wp.compile_aot_module(mod, arch=int(arch), use_ptx=use_ptx)
         return time.perf_counter() - t0
 
-    jobs = max(1, int(jobs if jobs is not None else min(8, os.cpu_count() or 1)))
+    jobs = max(1, int(jobs if jobs is not None else default_workers()))
     done = []
     with ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="adele-kernels") as pool:
         for name, seconds in zip(names, pool.map(one, mods)):  # in order; a failure raises here
